@@ -1,0 +1,18 @@
+"""The public ops of ``paiworld``: drop-in, differentiable, validated, backend-dispatched.
+
+Each op takes ``backend="auto"``; see ``paiworld.ops.available_backends``.
+"""
+from ._backends import BackendUnavailableError, available_backends
+from .cross_view_attention import cross_view_attention
+from .geo_rope import geo_rope, geo_rope_qk
+from .relation_loss import latent_3d_repa_loss, relation_loss
+
+__all__ = [
+    "geo_rope",
+    "geo_rope_qk",
+    "cross_view_attention",
+    "relation_loss",
+    "latent_3d_repa_loss",
+    "available_backends",
+    "BackendUnavailableError",
+]

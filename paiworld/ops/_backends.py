@@ -1,0 +1,106 @@
+"""Backend resolution: which implementation runs an op, with a clear error when none can.
+
+Backends: ``"reference"`` (pure PyTorch, any device), ``"triton"`` (``paiworld.kernels``: CUDA
+tensors, or CPU tensors under ``TRITON_INTERPRET=1``), ``"cpp"`` (``paiworld._cpp``: CPU tensors,
+built on first use), and for attention ``"sdpa"``. Nothing here touches a GPU at import time.
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import os
+from types import ModuleType
+from typing import Callable
+
+import torch
+
+__all__ = ["BackendUnavailableError", "available_backends", "get_impl", "check_backend"]
+
+_BACKENDS = {
+    "geo_rope": ("auto", "triton", "cpp", "reference"),
+    "geo_rope_qk": ("auto", "triton", "cpp", "reference"),
+    "cross_view_attention": ("auto", "triton", "cpp", "sdpa", "reference"),
+    "relation_loss": ("auto", "triton", "cpp", "reference"),
+}
+
+
+class BackendUnavailableError(RuntimeError):
+    """The requested backend is not built, not installed, or not usable for the tensors' device."""
+
+
+def check_backend(op: str, backend) -> None:
+    if not isinstance(backend, str):
+        raise TypeError(f"backend must be a str, got {type(backend).__name__}")
+    if backend not in _BACKENDS[op]:
+        raise ValueError(f"backend must be one of {_BACKENDS[op]} for {op}, got {backend!r}")
+
+
+def _interpreting() -> bool:
+    return os.environ.get("TRITON_INTERPRET", "0") == "1"
+
+
+def _triton_problem(device: torch.device) -> str | None:
+    if importlib.util.find_spec("triton") is None:
+        return "triton is not installed"
+    if device.type == "cuda":
+        return None
+    if device.type == "cpu" and _interpreting():
+        return None
+    return (f"the triton backend needs CUDA tensors (or CPU tensors with TRITON_INTERPRET=1 "
+            f"set before triton is imported), got tensors on {device}")
+
+
+def _cpp_problem(device: torch.device) -> str | None:
+    if device.type != "cpu":
+        return f"the cpp backend runs on CPU tensors, got tensors on {device}"
+    from paiworld import _cpp
+
+    return _cpp.unavailable_reason()
+
+
+def _module(backend: str) -> ModuleType:
+    if backend == "reference":
+        return importlib.import_module("paiworld.reference")
+    if backend == "triton":
+        return importlib.import_module("paiworld.kernels")
+    from paiworld import _cpp
+
+    return _cpp.load()
+
+
+def _problem(backend: str, device: torch.device) -> str | None:
+    if backend == "triton":
+        return _triton_problem(device)
+    if backend == "cpp":
+        return _cpp_problem(device)
+    return None
+
+
+def available_backends(op: str, device: torch.device | str) -> list[str]:
+    """Backends (other than ``"auto"``) that can run ``op`` on tensors of ``device``."""
+    device = torch.device(device)
+    return [b for b in _BACKENDS[op] if b != "auto" and _problem(b, device) is None]
+
+
+def get_impl(op: str, backend: str, device: torch.device) -> Callable:
+    """The function implementing ``op`` in ``backend``; raises ``BackendUnavailableError``."""
+    problem = _problem(backend, device)
+    if problem is not None:
+        raise BackendUnavailableError(f"{op}: backend {backend!r} is unavailable: {problem}")
+    try:
+        fn = getattr(_module(backend), op, None)
+    except ImportError as err:
+        raise BackendUnavailableError(f"{op}: backend {backend!r} failed to import: {err}") from err
+    if fn is None:
+        raise BackendUnavailableError(f"{op}: backend {backend!r} has no implementation of it "
+                                      "in this build")
+    return fn
+
+
+def default_backend(op: str, device: torch.device) -> str:
+    """The fastest correct backend for ``op`` on ``device`` (attention decides per shape)."""
+    if device.type == "cuda" and _triton_problem(device) is None:
+        return "triton"
+    if device.type == "cpu" and _cpp_problem(device) is None:
+        return "cpp"
+    return "reference"

@@ -1,0 +1,105 @@
+"""Input checks shared by the public ops: clear ``TypeError``/``ValueError`` naming the argument."""
+from __future__ import annotations
+
+import torch
+
+TOKEN_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+GEOMETRY_DTYPES = (torch.float32, torch.float64)
+MAX_HEAD_DIM = 256
+
+
+def check_tensor(name: str, x, ndim: int, dtypes, layout: str) -> None:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.dim() != ndim:
+        raise ValueError(f"{name} must have shape {layout} ({ndim} dims), got {tuple(x.shape)}")
+    if x.dtype not in dtypes:
+        names = ", ".join(str(d).replace("torch.", "") for d in dtypes)
+        raise TypeError(f"{name} must have dtype in ({names}), got {x.dtype}")
+
+
+def check_same_device(ref_name: str, ref: torch.Tensor, **others) -> None:
+    for name, t in others.items():
+        if t is not None and t.device != ref.device:
+            raise ValueError(f"{name} is on {t.device} but {ref_name} is on {ref.device}")
+
+
+def check_int(name: str, value, minimum: int) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return value
+
+
+def check_bool(name: str, value) -> None:
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+
+
+def check_tokens(name: str, x) -> None:
+    """``x`` is ``(B, S, H, D)`` of a token dtype with ``D % 4 == 0`` and ``D <= 256``."""
+    check_tensor(name, x, 4, TOKEN_DTYPES, "(B, S, H, D)")
+    D = x.shape[-1]
+    if D % 4 != 0:
+        raise ValueError(f"{name}: head dim D must be a multiple of 4, got D={D}")
+    if D > MAX_HEAD_DIM:
+        raise ValueError(f"{name}: head dim D must be <= {MAX_HEAD_DIM}, got D={D}")
+
+
+def check_num_views(num_views, S: int) -> None:
+    check_int("num_views", num_views, 1)
+    if S % num_views != 0:
+        raise ValueError(f"S={S} tokens must be a multiple of num_views={num_views} (S = V * L)")
+
+
+def check_like(name: str, x, ref_name: str, ref: torch.Tensor) -> None:
+    """``x`` has the shape and dtype of ``ref``."""
+    check_tokens(name, x)
+    if x.shape != ref.shape:
+        raise ValueError(f"{name} must have the shape of {ref_name} {tuple(ref.shape)}, "
+                         f"got {tuple(x.shape)}")
+    if x.dtype != ref.dtype:
+        raise TypeError(f"{name} must have the dtype of {ref_name} ({ref.dtype}), got {x.dtype}")
+    check_same_device(ref_name, ref, **{name: x})
+
+
+def check_geometry(x_name: str, x: torch.Tensor, rays, pose, ray_freqs, pose_freqs,
+                   num_views: int) -> None:
+    """Geo-RoPE geometry for tokens ``x (B, S, H, D)``: rays ``(B, S, 3)``, pose ``(B, V, 12)``,
+    frequencies ``(D/4,)``, float32/float64, on ``x``'s device."""
+    B, S, _, D = x.shape
+    check_tensor("rays", rays, 3, GEOMETRY_DTYPES, "(B, S, 3)")
+    if tuple(rays.shape) != (B, S, 3):
+        raise ValueError(f"rays must have shape (B, S, 3) = {(B, S, 3)} to match {x_name}, "
+                         f"got {tuple(rays.shape)}")
+    check_tensor("pose", pose, 3, GEOMETRY_DTYPES, "(B, V, 12)")
+    if tuple(pose.shape) != (B, num_views, 12):
+        raise ValueError(f"pose must have shape (B, num_views, 12) = {(B, num_views, 12)}, "
+                         f"got {tuple(pose.shape)}")
+    for name, f in (("ray_freqs", ray_freqs), ("pose_freqs", pose_freqs)):
+        check_tensor(name, f, 1, GEOMETRY_DTYPES, "(D/4,)")
+        if f.shape[0] != D // 4:
+            raise ValueError(f"{name} must have shape (D/4,) = ({D // 4},) for D={D}, "
+                             f"got {tuple(f.shape)}")
+    check_same_device(x_name, x, rays=rays, pose=pose, ray_freqs=ray_freqs,
+                      pose_freqs=pose_freqs)
+
+
+def check_no_geometry_given(**given) -> None:
+    extra = [name for name, value in given.items() if value is not None]
+    if extra:
+        raise ValueError(f"{', '.join(extra)} given without rays and pose: pass rays and pose "
+                         "for Geo-RoPE, or leave all geometry None for plain attention")
+
+
+def check_anchor_range(anchors: torch.Tensor, M: int) -> None:
+    """``0 <= anchors < M``; a sync in eager mode, an async device assert under compile."""
+    if anchors.numel() == 0:
+        return
+    ok = (anchors.min() >= 0) & (anchors.max() < M)
+    if torch.compiler.is_compiling():
+        torch._assert_async(ok, f"anchors must lie in [0, M={M})")
+    elif not bool(ok):
+        raise ValueError(f"anchors must lie in [0, M={M}), got values in "
+                         f"[{int(anchors.min())}, {int(anchors.max())}]")

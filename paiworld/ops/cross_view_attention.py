@@ -1,0 +1,121 @@
+"""Public cross-view attention op: validate, pick a backend, run it."""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from paiworld.geometry import geo_rope_frequencies
+
+from ._backends import _triton_problem, check_backend, get_impl
+from ._validation import (
+    check_bool,
+    check_geometry,
+    check_like,
+    check_no_geometry_given,
+    check_num_views,
+    check_tokens,
+)
+from .geo_rope import geo_rope_qk
+
+__all__ = ["cross_view_attention"]
+
+
+def _auto_backend(q: torch.Tensor, has_geometry: bool, return_lse: bool) -> str:
+    if q.device.type == "cuda" and _triton_problem(q.device) is None:
+        from paiworld.kernels.cross_view_attention import auto_backend
+
+        return auto_backend(q.shape, q.dtype, has_geometry=has_geometry, return_lse=return_lse)
+    return "reference" if return_lse else "sdpa"
+
+
+def _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs, interleaved,
+                    softmax_scale, rope_backend):
+    if rays is not None:
+        q, k = geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
+                           interleaved=interleaved, backend=rope_backend)
+    out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2),
+                                         v.transpose(1, 2), scale=softmax_scale)
+    return out.transpose(1, 2)
+
+
+def cross_view_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    num_views: int,
+    rays: torch.Tensor | None = None,
+    pose: torch.Tensor | None = None,
+    ray_freqs: torch.Tensor | None = None,
+    pose_freqs: torch.Tensor | None = None,
+    interleaved: bool = True,
+    softmax_scale: float | None = None,
+    return_lse: bool = False,
+    backend: str = "auto",
+):
+    """Joint (non-causal) attention of every view of a frame, with Geo-RoPE on q and k.
+
+    ``out = softmax(scale * GeoRoPE(q) GeoRoPE(k)^T) v`` over all ``S = V * L`` tokens.
+
+    Args:
+        q, k, v: ``(B, S, H, D)``, one shape and dtype (float16/bfloat16/float32/float64),
+            ``B`` = batch x frames, ``S`` view-major. Any ``S``; ``D % 4 == 0``, ``D <= 256``.
+        num_views: ``V``, dividing ``S``.
+        rays: ``(B, S, 3)`` and pose: ``(B, V, 12)`` (float32/float64), given together; both
+            None is plain attention.
+        ray_freqs, pose_freqs: ``(D/4,)``; default ``paiworld.geo_rope_frequencies(D)`` when
+            rays and pose are given.
+        interleaved: the Geo-RoPE pair layout (see ``geo_rope``).
+        softmax_scale: defaults to ``1/sqrt(D)``.
+        return_lse: also return the log-sum-exp (not offered by ``"sdpa"``/``"cpp"``).
+        backend: ``"auto"`` (CUDA: fused Triton kernel or Triton Geo-RoPE + SDPA, chosen per
+            shape; CPU: Geo-RoPE + SDPA, or the reference when ``return_lse``), ``"triton"``,
+            ``"sdpa"`` (fastest Geo-RoPE backend, then PyTorch SDPA), ``"cpp"`` (cpp Geo-RoPE,
+            then SDPA) or ``"reference"``.
+
+    Returns:
+        ``out (B, S, H, D)`` in the input dtype; with ``return_lse`` also ``lse (B, H, S)``
+        float32, natural log.
+    """
+    check_tokens("q", q)
+    check_like("k", k, "q", q)
+    check_like("v", v, "q", q)
+    check_num_views(num_views, q.shape[1])
+    check_bool("interleaved", interleaved)
+    check_bool("return_lse", return_lse)
+    if rays is None and pose is None:
+        check_no_geometry_given(ray_freqs=ray_freqs, pose_freqs=pose_freqs)
+    elif rays is None or pose is None:
+        raise ValueError("rays and pose must be given together (or both left None)")
+    else:
+        if ray_freqs is None and pose_freqs is None:
+            ray_freqs, pose_freqs = geo_rope_frequencies(q.shape[-1], device=q.device)
+        elif ray_freqs is None or pose_freqs is None:
+            raise ValueError("ray_freqs and pose_freqs must be given together (or both None "
+                             "for the defaults)")
+        check_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)
+    if softmax_scale is not None:
+        if not isinstance(softmax_scale, (int, float)) or isinstance(softmax_scale, bool):
+            raise TypeError(f"softmax_scale must be a float or None, got "
+                            f"{type(softmax_scale).__name__}")
+        if not math.isfinite(softmax_scale):
+            raise ValueError(f"softmax_scale must be finite, got {softmax_scale}")
+        softmax_scale = float(softmax_scale)
+    check_backend("cross_view_attention", backend)
+    if backend == "auto":
+        backend = _auto_backend(q, rays is not None, return_lse)
+    if backend in ("sdpa", "cpp"):
+        if return_lse:
+            raise ValueError(f"return_lse=True is not supported by backend {backend!r}; use "
+                             "'triton' (CUDA) or 'reference'")
+        if backend == "cpp":
+            get_impl("geo_rope_qk", "cpp", q.device)
+        return _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs,
+                               interleaved, softmax_scale,
+                               "cpp" if backend == "cpp" else "auto")
+    impl = get_impl("cross_view_attention", backend, q.device)
+    return impl(q, k, v, num_views=num_views, rays=rays, pose=pose, ray_freqs=ray_freqs,
+                pose_freqs=pose_freqs, interleaved=interleaved, softmax_scale=softmax_scale,
+                return_lse=return_lse)

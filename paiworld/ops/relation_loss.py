@@ -1,0 +1,125 @@
+"""Public relation-loss ops (Latent 3D-REPA): validate, pick a backend, run it."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from paiworld.reference.relation_loss import draw_anchors
+
+from ._backends import check_backend, default_backend, get_impl
+from ._validation import TOKEN_DTYPES, check_anchor_range, check_int, check_same_device, check_tensor
+
+__all__ = ["relation_loss", "latent_3d_repa_loss"]
+
+
+def _check_beta(beta) -> None:
+    if not isinstance(beta, (int, float)) or isinstance(beta, bool):
+        raise TypeError(f"beta must be a float, got {type(beta).__name__}")
+    if not (math.isfinite(beta) and beta >= 0):
+        raise ValueError(f"beta must be finite and >= 0, got {beta}")
+
+
+def _check_features(f_model, f_teacher, ndim: int, layout: str) -> None:
+    check_tensor("f_model", f_model, ndim, TOKEN_DTYPES, layout)
+    check_tensor("f_teacher", f_teacher, ndim, TOKEN_DTYPES, layout)
+    if f_teacher.shape[:-1] != f_model.shape[:-1]:
+        raise ValueError(f"f_teacher must match f_model in all but the channel dim: "
+                         f"{tuple(f_teacher.shape)} vs {tuple(f_model.shape)}")
+    check_same_device("f_model", f_model, f_teacher=f_teacher)
+    if f_teacher.requires_grad:
+        raise ValueError("f_teacher requires grad: the teacher is a constant (frozen); pass "
+                         "f_teacher.detach() or compute it under torch.no_grad()")
+
+
+def _relation_loss(f_model, f_teacher, anchors, beta, backend):
+    check_backend("relation_loss", backend)
+    if backend == "auto":
+        backend = default_backend("relation_loss", f_model.device)
+    impl = get_impl("relation_loss", backend, f_model.device)
+    return impl(f_model, f_teacher, anchors, beta=float(beta))
+
+
+def relation_loss(
+    f_model: torch.Tensor,
+    f_teacher: torch.Tensor,
+    anchors: torch.Tensor,
+    *,
+    beta: float = 1.0,
+    backend: str = "auto",
+) -> torch.Tensor:
+    """Anchor-sampled cosine-relation distillation loss.
+
+    ``S(f)[g,i,a] = cos(f[g,i], f[g,anchors[g,a]])`` (norms clamped at 1e-12);
+    ``loss = mean(smooth_l1(S(f_model) - S(f_teacher), beta))`` over all ``G*M*K`` entries.
+
+    Args:
+        f_model: ``(G, M, C1)`` float16/bfloat16/float32/float64; receives the gradient,
+            anchor rows included.
+        f_teacher: ``(G, M, C2)`` of the same dtypes, must not require grad (``C2`` may differ).
+        anchors: ``(G, K)`` int64 indices in ``[0, M)``; repeats are allowed.
+        beta: SmoothL1 threshold, ``>= 0`` (0 is L1).
+        backend: ``"auto"``, ``"triton"``, ``"cpp"`` or ``"reference"``.
+
+    Returns:
+        0-d float32 loss (float64 for float64 ``f_model``).
+    """
+    _check_features(f_model, f_teacher, 3, "(G, M, C)")
+    check_tensor("anchors", anchors, 2, (torch.int64,), "(G, K)")
+    if anchors.shape[0] != f_model.shape[0]:
+        raise ValueError(f"anchors must have shape (G, K) with G={f_model.shape[0]}, "
+                         f"got {tuple(anchors.shape)}")
+    if anchors.shape[1] < 1:
+        raise ValueError("anchors must hold at least one anchor per group (K >= 1)")
+    check_same_device("f_model", f_model, anchors=anchors)
+    _check_beta(beta)
+    check_anchor_range(anchors, f_model.shape[1])
+    return _relation_loss(f_model, f_teacher, anchors, beta, backend)
+
+
+def latent_3d_repa_loss(
+    f_model: torch.Tensor,
+    f_teacher: torch.Tensor,
+    *,
+    num_frames: int,
+    spatial_anchors: int = 256,
+    temporal_anchors: int = 1024,
+    beta: float = 1.0,
+    generator: torch.Generator | None = None,
+    backend: str = "auto",
+):
+    """Latent 3D-REPA: spatial (per-frame anchors) + temporal (clip-wide anchors) relation loss.
+
+    Args:
+        f_model: ``(B, T*N, C1)`` projected DiT features, frames contiguous (token ``t*N + n``).
+        f_teacher: ``(B, T*N, C2)`` frozen teacher features on the same grid.
+        num_frames: ``T``; ``T*N`` must divide evenly.
+        spatial_anchors: anchors per frame (clamped to ``N``).
+        temporal_anchors: anchors per clip (clamped to ``T*N``).
+        beta: SmoothL1 threshold.
+        generator: draws the anchors (uniform, without replacement): spatial groups first,
+            then temporal, so a seeded generator reproduces a step exactly.
+        backend: as ``relation_loss``.
+
+    Returns:
+        ``(loss, {"spatial": l_s, "temporal": l_t})``, 0-d float32 tensors, ``loss = l_s + l_t``.
+        The per-frame groups are views of ``f_model`` (no copy for contiguous features).
+    """
+    _check_features(f_model, f_teacher, 3, "(B, T*N, C)")
+    check_int("num_frames", num_frames, 1)
+    check_int("spatial_anchors", spatial_anchors, 1)
+    check_int("temporal_anchors", temporal_anchors, 1)
+    _check_beta(beta)
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+    B, TN, _ = f_model.shape
+    if TN % num_frames != 0:
+        raise ValueError(f"f_model has {TN} tokens, not a multiple of num_frames={num_frames}")
+    N = TN // num_frames
+    device = f_model.device
+    a_s = draw_anchors(B * num_frames, N, spatial_anchors, generator=generator, device=device)
+    a_t = draw_anchors(B, TN, temporal_anchors, generator=generator, device=device)
+    l_s = _relation_loss(f_model.reshape(B * num_frames, N, -1),
+                         f_teacher.reshape(B * num_frames, N, -1), a_s, beta, backend)
+    l_t = _relation_loss(f_model, f_teacher, a_t, beta, backend)
+    return l_s + l_t, {"spatial": l_s, "temporal": l_t}

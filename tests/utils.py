@@ -1,0 +1,64 @@
+"""Shared test helpers: realistic geometry, flash-attn-style error checks, poisoned memory."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+import paiworld
+
+DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def random_geometry(B: int, S: int, V: int, D: int, *, dtype=torch.float32, device=DEVICE):
+    """``(rays (B,S,3), pose (B,V,12), ray_freqs, pose_freqs)`` from random cameras."""
+    rays = torch.nn.functional.normalize(torch.randn(B, S, 3, dtype=dtype, device=device), dim=-1)
+    angles = (torch.rand(B, V, 3, dtype=dtype, device=device) - 0.5) * math.pi
+    t = torch.randn(B, V, 9, dtype=dtype, device=device)
+    pose = torch.cat([angles, t], dim=-1)
+    ray_freqs, pose_freqs = paiworld.geo_rope_frequencies(D, dtype=dtype, device=device)
+    return rays, pose, ray_freqs, pose_freqs
+
+
+def _where(diff: torch.Tensor) -> str:
+    flat = int(torch.nan_to_num(diff, nan=float("inf")).flatten().argmax())
+    return str(tuple(int(i) for i in torch.unravel_index(torch.tensor(flat), diff.shape)))
+
+
+def assert_close(name: str, actual: torch.Tensor, expected: torch.Tensor, *, atol: float,
+                 rtol: float = 0.0) -> None:
+    """Elementwise ``|a - e| <= atol + rtol |e|``; NaN anywhere fails; the message says where."""
+    assert actual.shape == expected.shape, f"{name}: shape {tuple(actual.shape)} != {tuple(expected.shape)}"
+    a, e = actual.double(), expected.double()
+    diff = (a - e).abs()
+    bad = ~(diff <= atol + rtol * e.abs())
+    if bool(bad.any()):
+        at = _where(torch.where(bad, diff, torch.zeros_like(diff)) + bad.double())
+        idx = tuple(int(i) for i in at.strip("()").split(",") if i.strip())
+        raise AssertionError(f"{name}: {int(bad.sum())}/{bad.numel()} elements off; worst at "
+                             f"{idx}: got {a[idx].item():.6g}, expected {e[idx].item():.6g} "
+                             f"(atol={atol}, rtol={rtol})")
+
+
+def assert_flash_close(name: str, out: torch.Tensor, ref: torch.Tensor, base: torch.Tensor, *,
+                       factor: float = 2.0, atol: float = 1e-5) -> None:
+    """flash-attn's rule: ``max|out - ref| <= factor * max|base - ref| + atol``.
+
+    ``ref`` is the float64 reference, ``base`` PyTorch computing in ``out``'s dtype.
+    """
+    assert out.shape == ref.shape, f"{name}: shape {tuple(out.shape)} != {tuple(ref.shape)}"
+    diff = (out.double() - ref.double()).abs()
+    err = torch.nan_to_num(diff, nan=float("inf")).max().item()
+    base_err = (base.double() - ref.double()).abs().max().item()
+    bound = factor * base_err + atol
+    assert err <= bound, (f"{name}: max error {err:.3e} at {_where(diff)} exceeds "
+                          f"{factor} x PyTorch's {base_err:.3e} + {atol:.1e} = {bound:.3e}")
+
+
+def poison_allocator(device: str | torch.device, nbytes: int = 1 << 26) -> None:
+    """Fill a block of the CUDA caching allocator with NaN and free it, so outputs allocated
+    next with ``torch.empty`` start as NaN and unwritten elements show. No-op on CPU."""
+    if torch.device(device).type != "cuda":
+        return
+    block = torch.full((nbytes // 4,), float("nan"), device=device)
+    del block
