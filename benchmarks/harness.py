@@ -1,0 +1,209 @@
+"""Benchmark harness: time cases, measure the card's ceilings in the same run, tabulate.
+
+Times are medians: ``triton.testing.do_bench`` (CUDA events) on CUDA, a ``perf_counter``
+loop on CPU. Ceilings measured here, not datasheet numbers: device copy bandwidth (bytes read
+plus written) and matmul throughput (bf16 on CUDA, float32 on CPU).
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import pkgutil
+import platform
+import statistics
+import subprocess
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+__all__ = ["Case", "time_ms", "measure_ceilings", "collect_cases", "run_cases",
+           "format_markdown", "environment"]
+
+
+@dataclasses.dataclass
+class Case:
+    """One timed callable. ``group`` names what is measured; ``name`` the peer within it."""
+
+    group: str
+    name: str
+    fn: Callable[[], Any]
+    flops: float = 0.0
+    bytes: float = 0.0
+    peak_memory: bool = False
+
+
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_ms(fn: Callable[[], Any], device: torch.device, *, budget_s: float = 0.5) -> float:
+    """Median milliseconds of one call of ``fn``."""
+    if device.type == "cuda":
+        from triton.testing import do_bench
+
+        return float(do_bench(fn, warmup=25, rep=100, return_mode="median"))
+    fn()
+    times = []
+    start = time.perf_counter()
+    while len(times) < 5 or (time.perf_counter() - start < budget_s and len(times) < 200):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def peak_extra_bytes(fn: Callable[[], Any], device: torch.device) -> float | None:
+    """Peak CUDA memory allocated during one call beyond what was allocated before it."""
+    if device.type != "cuda":
+        return None
+    synchronize(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    before = torch.cuda.memory_allocated(device)
+    fn()
+    synchronize(device)
+    return float(torch.cuda.max_memory_allocated(device) - before)
+
+
+def measure_ceilings(device: torch.device, quick: bool) -> dict:
+    """Copy bandwidth (GB/s, read + write) and matmul rate (TFLOP/s) of ``device``."""
+    if device.type == "cuda":
+        nbytes = (256 if quick else 2048) << 20
+        n = 4096 if quick else 8192
+        mm_dtype = torch.bfloat16
+    else:
+        nbytes = 64 << 20
+        n = 1024
+        mm_dtype = torch.float32
+    src = torch.randn(nbytes // 4, device=device)
+    dst = torch.empty_like(src)
+    t_copy = time_ms(lambda: dst.copy_(src), device)
+    a = torch.randn(n, n, device=device, dtype=mm_dtype)
+    b = torch.randn(n, n, device=device, dtype=mm_dtype)
+    t_mm = time_ms(lambda: a @ b, device)
+    del src, dst, a, b
+    return {
+        "copy_bytes": 2 * nbytes, "copy_ms": t_copy, "copy_gbps": 2 * nbytes / t_copy / 1e6,
+        "matmul_n": n, "matmul_dtype": str(mm_dtype).replace("torch.", ""),
+        "matmul_ms": t_mm, "matmul_tflops": 2 * n ** 3 / t_mm / 1e9,
+    }
+
+
+def collect_cases(device: torch.device, quick: bool, only: list[str] | None = None):
+    """``(module name, cases)`` for every ``benchmarks/bench_*.py`` (optionally filtered)."""
+    import benchmarks
+
+    out = []
+    for info in sorted(pkgutil.iter_modules(benchmarks.__path__), key=lambda m: m.name):
+        if not info.name.startswith("bench_"):
+            continue
+        if only and not any(o in info.name for o in only):
+            continue
+        module = importlib.import_module(f"benchmarks.{info.name}")
+        out.append((info.name, module.cases(device, quick)))
+    return out
+
+
+def run_cases(cases: list[Case], device: torch.device, ceilings: dict, log=print) -> list[dict]:
+    """Time every case; a failing case is recorded with its error and the run goes on."""
+    rows = []
+    for case in cases:
+        row = {"group": case.group, "name": case.name}
+        try:
+            ms = time_ms(case.fn, device)
+            row["ms"] = ms
+            if case.flops:
+                row["tflops"] = case.flops / ms / 1e9
+                row["pct_matmul"] = 100 * row["tflops"] / ceilings["matmul_tflops"]
+            if case.bytes:
+                row["gbps"] = case.bytes / ms / 1e6
+                row["pct_copy"] = 100 * row["gbps"] / ceilings["copy_gbps"]
+            if case.peak_memory:
+                peak = peak_extra_bytes(case.fn, device)
+                if peak is not None:
+                    row["peak_mib"] = peak / 2 ** 20
+        except Exception as err:  # a peer failing (compile error, OOM) must not stop the run
+            row["error"] = f"{type(err).__name__}: {str(err).splitlines()[0][:160] if str(err) else ''}"
+            log(traceback.format_exc())
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+        rows.append(row)
+        log(_row_text(row))
+    return rows
+
+
+def _fmt(row: dict, key: str, spec: str) -> str:
+    return format(row[key], spec) if key in row else ""
+
+
+def _row_text(row: dict) -> str:
+    if "error" in row:
+        return f"{row['group']:<44} {row['name']:<34} ERROR {row['error']}"
+    return (f"{row['group']:<44} {row['name']:<34} {row['ms']:9.3f} ms "
+            f"{_fmt(row, 'tflops', '8.3g')} TFLOP/s {_fmt(row, 'gbps', '8.1f')} GB/s")
+
+
+def format_markdown(rows: list[dict], ceilings: dict, meta: dict) -> str:
+    """A markdown table per group, with speed-up against the group's slowest peer."""
+    lines = [
+        f"Device: {meta['device_name']}; torch {meta['torch']}, triton {meta['triton']}; "
+        f"commit {meta['commit']}; {meta['date']}",
+        "",
+        f"Ceilings in this run: copy {ceilings['copy_gbps']:.0f} GB/s "
+        f"({ceilings['copy_bytes'] / 2 ** 30:.2f} GiB moved in {ceilings['copy_ms']:.3f} ms); "
+        f"{ceilings['matmul_dtype']} matmul {ceilings['matmul_n']}^3 "
+        f"{ceilings['matmul_tflops']:.1f} TFLOP/s.",
+        "",
+    ]
+    groups: dict[str, list[dict]] = {}
+    for row in rows:
+        groups.setdefault(row["group"], []).append(row)
+    for group, members in groups.items():
+        times = [r["ms"] for r in members if "ms" in r]
+        slowest = max(times) if times else None
+        lines += [f"### {group}", "",
+                  "| peer | ms | TFLOP/s | % matmul | GB/s | % copy | peak MiB | speed-up |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in members:
+            if "error" in r:
+                lines.append(f"| {r['name']} | error: {r['error']} | | | | | | |")
+                continue
+            lines.append(
+                f"| {r['name']} | {r['ms']:.3f} | {_fmt(r, 'tflops', '.3g')} | "
+                f"{_fmt(r, 'pct_matmul', '.0f')} | {_fmt(r, 'gbps', '.0f')} | "
+                f"{_fmt(r, 'pct_copy', '.0f')} | {_fmt(r, 'peak_mib', '.0f')} | "
+                f"{slowest / r['ms']:.2f}x |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def environment(device: torch.device) -> dict:
+    try:
+        import triton
+
+        triton_version = triton.__version__
+    except ImportError:
+        triton_version = "not installed"
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    except OSError:
+        commit = "unknown"
+    name = (torch.cuda.get_device_name(device) if device.type == "cuda"
+            else f"CPU {platform.processor() or platform.machine()}, "
+                 f"{torch.get_num_threads()} threads")
+    return {"device_name": name, "torch": torch.__version__, "triton": triton_version,
+            "commit": commit, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+
+
+def save(out_dir: Path, rows: list[dict], ceilings: dict, meta: dict) -> tuple[Path, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    json_path = out_dir / "results.json"
+    md_path = out_dir / "results.md"
+    json_path.write_text(json.dumps({"meta": meta, "ceilings": ceilings, "rows": rows}, indent=2))
+    md_path.write_text(format_markdown(rows, ceilings, meta))
+    return json_path, md_path

@@ -1,0 +1,46 @@
+"""Run the benchmark suite and print/save the table.
+
+    python -m benchmarks.run            # full issue shapes (meant for the GPU)
+    python -m benchmarks.run --quick    # the small default config (CPU or GPU, seconds)
+    python -m benchmarks.run --only attention --out /tmp/bench
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from benchmarks.harness import collect_cases, environment, format_markdown, measure_ceilings, \
+    run_cases, save
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="small default shapes")
+    parser.add_argument("--only", nargs="*", help="substrings of bench_* module names")
+    parser.add_argument("--device", default=None, help="default: cuda if available, else cpu")
+    parser.add_argument("--out", default="benchmarks/out", help="directory for JSON + markdown")
+    args = parser.parse_args(argv)
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda given but no CUDA device is available")
+    meta = environment(device)
+    print(f"# paiworld benchmarks on {meta['device_name']} (quick={args.quick})", flush=True)
+    ceilings = measure_ceilings(device, args.quick)
+    print(f"ceilings: copy {ceilings['copy_gbps']:.0f} GB/s, {ceilings['matmul_dtype']} matmul "
+          f"{ceilings['matmul_tflops']:.1f} TFLOP/s", flush=True)
+    rows = []
+    for module, cases in collect_cases(device, args.quick, args.only):
+        print(f"## {module}: {len(cases)} cases", flush=True)
+        rows += run_cases(cases, device, ceilings, log=lambda s: print(s, flush=True))
+    json_path, md_path = save(Path(args.out), rows, ceilings, meta)
+    print()
+    print(format_markdown(rows, ceilings, meta))
+    print(f"saved {json_path} and {md_path}")
+    return 1 if any("error" in r for r in rows) else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
