@@ -20,6 +20,12 @@ Pair layouts: ``interleaved=True`` pairs channels ``(2p, 2p+1)``; ``interleaved=
 Layout of this file: ``@triton.jit`` helpers (angles, rotation; importable by other kernels),
 the kernel, the launcher ``geo_rope_forward``, then the ``torch.library`` custom ops with their
 autograd and the public ``geo_rope`` / ``geo_rope_qk``.
+
+Fusing Geo-RoPE into another kernel (e.g. attention, one head per program): for a block of
+flat token ids ``offs_n = b * S + s`` (int64), ``geo_rope_cos_sin(..., PAIRS=D_POW2 // 2)``
+gives ``[T, D_POW2 // 2]`` cos/sin and ``rotate_interleaved`` rotates a ``[T, D_POW2]`` tile;
+for rotate-half, load the four quarters and call ``rotate_pairs`` with the
+``geo_rope_ray_angles`` / ``geo_rope_pose_angles`` of ``j = tl.arange(0, D_POW2 // 4)``.
 """
 from __future__ import annotations
 
@@ -37,6 +43,7 @@ __all__ = [
     "geo_rope_ray_angles",
     "geo_rope_pose_angles",
     "geo_rope_pair_angles",
+    "geo_rope_cos_sin",
     "rotate_pairs",
     "rotate_interleaved",
 ]
@@ -125,6 +132,35 @@ def geo_rope_pair_angles(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, ray_
 
 
 @triton.jit
+def geo_rope_cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, offs_n, tok_mask, S, L,
+                     N, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc,
+                     stride_rf, stride_pf, PAIRS: tl.constexpr, INVERSE: tl.constexpr):
+    """``(cos, sin)`` of every pair of a block of tokens, each ``[T, PAIRS]`` float32.
+
+    Loads the tokens' rays and view poses and builds the angles in float32 (pair order of
+    ``geo_rope_pair_angles``: ray pairs, then pose pairs, then zero padding), ready for
+    ``rotate_interleaved`` on a ``[T, ..., 2 * PAIRS]`` tile.
+
+    Args:
+        rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr: the geometry (float32/float64).
+        offs_n: ``[T]`` int64 flat token ids ``b * S + s``. tok_mask: ``[T]`` bool.
+        S, L: tokens per sequence and per view. N: ``D / 4``.
+        stride_*: strides of rays ``(B, S, 3)``, pose ``(B, V, 12)`` and the frequencies.
+        PAIRS: tile width in pairs (``D_POW2 // 2``; a power of two, >= ``2 * N``).
+        INVERSE: return ``-sin``, i.e. the rotation by ``-theta`` (backward / un-rotation).
+    """
+    ray_rows, pose_rows = geo_rope_token_rows(offs_n, S, L, stride_rb, stride_rs, stride_pb,
+                                              stride_pv)
+    theta = geo_rope_pair_angles(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, ray_rows,
+                                 pose_rows, tl.arange(0, PAIRS), tok_mask, N, stride_rc,
+                                 stride_pc, stride_rf, stride_pf)
+    sin = tl.sin(theta)
+    if INVERSE:
+        sin = -sin
+    return tl.cos(theta), sin
+
+
+@triton.jit
 def rotate_pairs(x1, x2, cos, sin):
     """Rotate pairs: ``(x1 cos - x2 sin, x1 sin + x2 cos)``; pass ``-sin`` for the inverse
     (transposed) rotation. Float32 tensors of broadcast-compatible shapes."""
@@ -187,12 +223,13 @@ def _geo_rope_kernel(
     # One program = BLOCK_T consecutive flat tokens n = b * S + s, all H heads of q (and k).
     # Forward: y = R(theta) x, pairwise (y1, y2) = (x1 c - x2 s, x1 s + x2 c).
     # Backward: dx = R(theta)^T dy = R(-theta) dy, i.e. the same code with s -> -s.
+    # Heads are walked by a while loop, not `range(0, H, BLOCK_H)`: the Triton 3.6 interpreter
+    # (the CPU tests) calls int() on a 1-element array for a runtime range bound, an error
+    # with NumPy 2.4; compiled, both are the same scf loop.
     N: tl.constexpr = HEAD_DIM // 4
     pid = tl.program_id(0).to(tl.int64)
     offs_n = pid * BLOCK_T + tl.arange(0, BLOCK_T).to(tl.int64)
     tok_mask = offs_n < n_tokens
-    ray_rows, pose_rows = geo_rope_token_rows(offs_n, S, L, stride_rb, stride_rs, stride_pb,
-                                              stride_pv)
     b = offs_n // S
     s = offs_n - b * S
     q_rows = (b * stride_qb + s * stride_qs)[:, None, None]
@@ -206,14 +243,14 @@ def _geo_rope_kernel(
         d = tl.arange(0, D_POW2)
         dmask = (d < HEAD_DIM)[None, None, :]
         d64 = d.to(tl.int64)[None, None, :]
-        theta = geo_rope_pair_angles(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
-                                     ray_rows, pose_rows, tl.arange(0, D_POW2 // 2), tok_mask,
-                                     N, stride_rc, stride_pc, stride_rf, stride_pf)
-        cos = tl.cos(theta)[:, None, :]
-        sin = tl.sin(theta)[:, None, :]
-        if INVERSE:
-            sin = -sin
-        for h0 in range(0, H, BLOCK_H):
+        cos, sin = geo_rope_cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, offs_n,
+                                    tok_mask, S, L, N, stride_rb, stride_rs, stride_rc,
+                                    stride_pb, stride_pv, stride_pc, stride_rf, stride_pf,
+                                    D_POW2 // 2, INVERSE)
+        cos = cos[:, None, :]
+        sin = sin[:, None, :]
+        h0 = 0
+        while h0 < H:
             offs_h = (h0 + tl.arange(0, BLOCK_H)).to(tl.int64)[None, :, None]
             mask = tmask & (offs_h < H) & dmask
             xq = tl.load(q_ptr + q_rows + offs_h * stride_qh + d64 * stride_qd, mask=mask)
@@ -225,12 +262,15 @@ def _geo_rope_kernel(
             if HAS_K:
                 yk = rotate_interleaved(xk.to(tl.float32), cos, sin)
                 tl.store(k_out_ptr + out_offs, yk.to(k_out_ptr.dtype.element_ty), mask=mask)
+            h0 += BLOCK_H
     else:
         # Rotate-half: four contiguous quarter tiles [BLOCK_T, BLOCK_H, D_POW2 // 4] at channel
         # offsets 0, N, 2N, 3N; the ray pairs are (q0, q1), the pose pairs (q2, q3).
         j = tl.arange(0, D_POW2 // 4)
         jmask = (j < N)[None, None, :]
         j64 = j.to(tl.int64)[None, None, :]
+        ray_rows, pose_rows = geo_rope_token_rows(offs_n, S, L, stride_rb, stride_rs,
+                                                  stride_pb, stride_pv)
         theta_r = geo_rope_ray_angles(rays_ptr, ray_freqs_ptr, ray_rows, j, tok_mask, N,
                                       stride_rc, stride_rf)
         theta_p = geo_rope_pose_angles(pose_ptr, pose_freqs_ptr, pose_rows, j, tok_mask, N,
@@ -242,7 +282,8 @@ def _geo_rope_kernel(
         if INVERSE:
             sin_r = -sin_r
             sin_p = -sin_p
-        for h0 in range(0, H, BLOCK_H):
+        h0 = 0
+        while h0 < H:
             offs_h = (h0 + tl.arange(0, BLOCK_H)).to(tl.int64)[None, :, None]
             mask = tmask & (offs_h < H) & jmask
             q_base = q_ptr + q_rows + offs_h * stride_qh
@@ -262,6 +303,7 @@ def _geo_rope_kernel(
             if HAS_K:
                 _store_rotate_half(k_out_ptr + out_offs, k0, k1, k2, k3, cos_r, sin_r, cos_p,
                                    sin_p, mask, N)
+            h0 += BLOCK_H
 
 
 # ----------------------------------------------------------------------------------------------
@@ -376,6 +418,9 @@ def _geo_rope_qk_fake(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interl
 
 def _setup_context(ctx, inputs, output):
     *_, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, inverse = inputs
+    # An output that takes no part in the loss gets grad None (not a zero tensor), so its
+    # backward pass is skipped rather than rotating zeros.
+    ctx.set_materialize_grads(False)
     ctx.save_for_backward(rays, pose, ray_freqs, pose_freqs)
     ctx.num_views, ctx.interleaved, ctx.inverse = num_views, interleaved, inverse
 

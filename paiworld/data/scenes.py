@@ -55,7 +55,7 @@ _GRIPPER_COLOUR = (0.22, 0.23, 0.26)
 # Gripper geometry (metres): finger half extents along (forward, lateral, up), palm half
 # extents, the finger gap at fully open and fully closed, and the palm-to-fingertip drop.
 _FINGER_HALF = (0.010, 0.006, 0.028)
-_PALM_HALF = (0.012, 0.048, 0.008)
+_PALM_HALF = (0.012, 0.032, 0.006)
 _GAP_OPEN, _GAP_CLOSED = 0.040, 0.010
 
 
@@ -263,21 +263,21 @@ def _one_scene(g: torch.Generator, config: SceneConfig):
 
     # Cameras: two fixed (jittered per scene), the wrist one rides behind/above the gripper.
     j = config.camera_jitter
-    ego_eye = torch.tensor([-0.62, 0.0, 0.52]) + j * torch.randn(3, generator=g)
-    ego_at = torch.tensor([0.02, 0.0, 0.0]) + j * torch.randn(3, generator=g)
+    ego_eye = torch.tensor([-0.40, 0.0, 0.48]) + j * torch.randn(3, generator=g)
+    ego_at = torch.tensor([0.06, 0.0, 0.0]) + j * torch.randn(3, generator=g)
     side = 1.0 if float(torch.rand((), generator=g)) < 0.5 else -1.0
-    e2h_eye = torch.tensor([0.28, -0.62 * side, 0.42]) + j * torch.randn(3, generator=g)
-    e2h_at = torch.tensor([0.0, 0.0, 0.04]) + j * torch.randn(3, generator=g)
+    e2h_eye = torch.tensor([0.16, -0.40 * side, 0.40]) + j * torch.randn(3, generator=g)
+    e2h_at = torch.tensor([0.0, 0.0, 0.03]) + j * torch.randn(3, generator=g)
     forward = torch.stack([torch.cos(ee_yaw), torch.sin(ee_yaw), torch.zeros(T)], dim=-1)
-    wrist_eye = ee - 0.10 * forward + torch.tensor([0.0, 0.0, 0.09])
-    wrist_at = ee + 0.05 * forward - torch.tensor([0.0, 0.0, 0.12])
+    wrist_eye = ee - 0.04 * forward + torch.tensor([0.0, 0.0, 0.09])
+    wrist_at = ee + 0.10 * forward - torch.tensor([0.0, 0.0, 0.10])
     R_ego, t_ego = look_at(ego_eye, ego_at)
     R_e2h, t_e2h = look_at(e2h_eye, e2h_at)
     R_wr, t_wr = look_at(wrist_eye, wrist_at)
     R = torch.stack([R_ego.expand(T, 3, 3), R_e2h.expand(T, 3, 3), R_wr], dim=1)
     t = torch.stack([t_ego.expand(T, 3), t_e2h.expand(T, 3), t_wr], dim=1)
-    K = torch.stack([pinhole_intrinsics(60.0, (H, W)), pinhole_intrinsics(62.0, (H, W)),
-                     pinhole_intrinsics(80.0, (H, W))]).expand(T, 3, 3, 3)
+    K = torch.stack([pinhole_intrinsics(55.0, (H, W)), pinhole_intrinsics(55.0, (H, W)),
+                     pinhole_intrinsics(75.0, (H, W))]).expand(T, 3, 3, 3)
 
     points = torch.cat([ee.unsqueeze(1), tips], dim=1)
     gripper = closure.unsqueeze(-1).expand(T, TRAJECTORY_POINTS)

@@ -95,3 +95,29 @@ Action maps (``action_maps.py``)
     the latent grid) and splatted as a Gaussian of ``sigma`` pixels; channel ``P`` is the
     gripper state painted on the same blobs. Points behind a camera render nothing.
 """
+from .action_maps import render_action_maps
+from .attention import CrossViewAttention, SpatialConcatAttention, TemporalAttention
+from .cameras import Cameras
+from .dit import MultiViewDiT, MultiViewDiTBlock, MultiViewDiTConfig, timestep_embedding
+from .flow import euler_sample, flow_matching_loss
+from .repa import Latent3DREPA, REPAProjector, align_teacher_features
+from .rope import GeoRoPE, Rope3D
+
+__all__ = [
+    "Cameras",
+    "GeoRoPE",
+    "Rope3D",
+    "SpatialConcatAttention",
+    "TemporalAttention",
+    "CrossViewAttention",
+    "MultiViewDiTConfig",
+    "MultiViewDiTBlock",
+    "MultiViewDiT",
+    "timestep_embedding",
+    "flow_matching_loss",
+    "euler_sample",
+    "REPAProjector",
+    "align_teacher_features",
+    "Latent3DREPA",
+    "render_action_maps",
+]

@@ -1,0 +1,85 @@
+"""Geo-RoPE of q and k (issue 3): the Triton kernel against the eager reference and
+``torch.compile`` of the reference, forward and backward, in the same groups.
+
+Full shapes: B=8, S=3600 (3 views of 30x40 tokens), H=40, D=128, bfloat16. GB/s counts the
+bytes of q and k read and written (backward: the incoming gradients read, the token gradients
+written); geometry is a few KiB and not counted. Bar (H100): forward and backward each at least
+85% of the copy bandwidth of the same run and at least 2x faster than ``torch.compile``.
+"""
+from __future__ import annotations
+
+import torch
+
+import paiworld
+from benchmarks.harness import Case
+from paiworld import reference
+
+__all__ = ["cases"]
+
+
+def _compiled_reference():
+    return torch.compile(reference.geo_rope_qk)
+
+
+def _inputs(B, V, L, H, D, dtype, device, packed):
+    S = V * L
+    if packed:
+        qkv = torch.randn(B, S, 3, H, D, device=device, dtype=dtype)
+        q, k = qkv[:, :, 0], qkv[:, :, 1]
+    else:
+        q = torch.randn(B, S, H, D, device=device, dtype=dtype)
+        k = torch.randn(B, S, H, D, device=device, dtype=dtype)
+    rays = torch.nn.functional.normalize(torch.randn(B, S, 3, device=device), dim=-1)
+    pose = torch.randn(B, V, 12, device=device)
+    ray_freqs, pose_freqs = paiworld.geo_rope_frequencies(D, device=device)
+    return q, k, (rays, pose, ray_freqs, pose_freqs)
+
+
+def _forward_fn(impl, q, k, geo, V, interleaved):
+    def fn():
+        with torch.no_grad():
+            return impl(q, k, *geo, num_views=V, interleaved=interleaved)
+    return fn
+
+
+def _backward_fn(impl, q, k, geo, V, interleaved):
+    """One backward pass through a graph built once (``retain_graph``): only the backward is
+    timed, from incoming gradients ``(g_q, g_k)`` to ``(dq, dk)``."""
+    q = q.detach().requires_grad_()
+    k = k.detach().requires_grad_()
+    q_rot, k_rot = impl(q, k, *geo, num_views=V, interleaved=interleaved)
+    g_q, g_k = torch.randn_like(q_rot), torch.randn_like(k_rot)
+
+    def fn():
+        return torch.autograd.grad((q_rot, k_rot), (q, k), (g_q, g_k), retain_graph=True)
+    return fn
+
+
+def cases(device: torch.device, quick: bool) -> list[Case]:
+    if quick:
+        B, V, L, H, D = 1, 3, 16, 2, 32
+    else:
+        B, V, L, H, D = 8, 3, 1200, 40, 128
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    peers = [("eager reference", reference.geo_rope_qk),
+             ("torch.compile(reference)", _compiled_reference())]
+    if device.type == "cuda":
+        from paiworld.kernels.geo_rope import geo_rope_qk
+
+        peers.insert(0, ("triton", geo_rope_qk))
+    S = V * L
+    tag = f"B{B} S{S} H{H} D{D} {str(dtype).replace('torch.', '')}"
+    out = []
+    variants = [("fwd", _forward_fn, True, False), ("bwd", _backward_fn, True, False)]
+    if not quick:
+        variants += [("fwd rotate-half", _forward_fn, False, False),
+                     ("fwd qkv-slices", _forward_fn, True, True)]
+    for label, make, interleaved, packed in variants:
+        q, k, geo = _inputs(B, V, L, H, D, dtype, device, packed)
+        nbytes = 4.0 * q.numel() * q.element_size()
+        for name, impl in peers:
+            fn = make(impl, q, k, geo, V, interleaved)
+            out.append(Case(f"geo_rope_qk {label} {tag}", name, fn, bytes=nbytes,
+                            peak_memory=label.startswith("fwd")))
+    return out
+

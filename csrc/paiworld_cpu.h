@@ -1,0 +1,45 @@
+// C++ CPU kernels of paiworld (the "cpp" backend): declarations shared by the kernel files
+// and the pybind11 bindings. Inputs are CPU tensors of any strides; outputs are contiguous.
+// Token math runs in float32 (float64 for float64 tokens), as in paiworld.reference.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <tuple>
+#include <type_traits>
+
+namespace paiworld {
+
+// The type the kernels compute in for tokens of type scalar_t: double for double, else float.
+template <typename scalar_t>
+using acc_type_t = std::conditional_t<std::is_same_v<scalar_t, double>, double, float>;
+
+// Geo-RoPE of one token tensor x (B, S, H, D): rotates every pair by +theta (forward) or by
+// -theta (inverse = the backward pass, the transposed rotation). rays (B, S, 3),
+// pose (B, V, 12), ray_freqs / pose_freqs (D/4,), float32 or float64.
+at::Tensor geo_rope(const at::Tensor& x, const at::Tensor& rays, const at::Tensor& pose,
+                    const at::Tensor& ray_freqs, const at::Tensor& pose_freqs,
+                    int64_t num_views, bool interleaved, bool inverse);
+
+// Geo-RoPE of q and k (same shape and dtype, strides may differ) with one geometry: the
+// angles' cos/sin are computed once per token and shared by both tensors and all heads.
+std::tuple<at::Tensor, at::Tensor> geo_rope_qk(const at::Tensor& q, const at::Tensor& k,
+                                               const at::Tensor& rays, const at::Tensor& pose,
+                                               const at::Tensor& ray_freqs,
+                                               const at::Tensor& pose_freqs,
+                                               int64_t num_views, bool interleaved,
+                                               bool inverse);
+
+// Relation loss: mean over (g, i, a) of smooth_l1(S_model - S_teacher, beta) with
+// S(f)[g, i, a] = cos(f[g, i], f[g, anchors[g, a]]). f_model (G, M, C1), f_teacher
+// (G, M, C2), anchors (G, K) int64. Returns a 0-d float32 tensor (float64 for float64).
+at::Tensor relation_loss_forward(const at::Tensor& f_model, const at::Tensor& f_teacher,
+                                 const at::Tensor& anchors, double beta);
+
+// Gradient of relation_loss_forward with respect to f_model (row and anchor shares), scaled
+// by the 0-d grad_loss: (G, M, C1) contiguous, in f_model's dtype.
+at::Tensor relation_loss_backward(const at::Tensor& grad_loss, const at::Tensor& f_model,
+                                  const at::Tensor& f_teacher, const at::Tensor& anchors,
+                                  double beta);
+
+}  // namespace paiworld

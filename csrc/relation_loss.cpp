@@ -1,0 +1,366 @@
+// Anchor-sampled cosine-relation loss (Latent 3D-REPA) on CPU tensors, forward and backward.
+//
+//   Y = f / max(|f|, eps) per row (eps = 1e-12), A[g] = Y[g, anchors[g]]  (K rows)
+//   S[g] = Y[g] A[g]^T (M x K), for the model (C1 channels) and the teacher (C2 channels)
+//   loss = mean_{g,i,a} smooth_l1(S_model - S_teacher, beta)
+//
+// Backward, with P = smooth_l1'(S_model - S_teacher) * grad_loss / (G M K):
+//   dY      = P A          (the rows' own share)
+//   dA      = P^T Y        (the anchors' share, scattered onto rows anchors[g, a])
+//   df_row  = (dY_row - <dY_row, Y_row> Y_row) / max(|f_row|, eps)   (|f_row| >= eps)
+//   df_row  = dY_row / eps                                          (clamped norm)
+//
+// Work split: rows are cut into blocks of kBlockRows; a block normalises its rows into a
+// scratch tile and multiplies it with the K normalised anchors (computed once), so only
+// kBlockRows x K of each relation matrix exists at a time. Determinism: the loss is the sum
+// of per-block partial sums in block order; blocks are dealt to at most get_num_threads()
+// chunks in a fixed way, each chunk accumulates its dA, and the chunks' dA are summed in
+// chunk order before the anchors' share is added row by row in anchor order.
+#include "paiworld_cpu.h"
+
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+
+#include <cmath>
+#include <vector>
+
+namespace paiworld {
+namespace {
+
+constexpr double kNormEps = 1e-12;
+constexpr int64_t kBlockRows = 128;
+
+// A (G, M, C) feature tensor of any token dtype, read by strides (in elements).
+struct Features {
+  const void* data;
+  at::ScalarType dtype;
+  int64_t C, stride_g, stride_m, stride_c;
+};
+
+Features features_of(const at::Tensor& f) {
+  return {f.data_ptr(), f.scalar_type(), f.size(2), f.stride(0), f.stride(1), f.stride(2)};
+}
+
+// out = src / max(|src|, eps) (as F.normalize: a division); returns |src|, NaN stays NaN.
+template <typename src_t, typename acc_t>
+acc_t normalize_row_typed(const src_t* __restrict__ src, int64_t stride_c, int64_t C,
+                          acc_t* __restrict__ out) {
+  acc_t sum_sq = 0;
+  if (stride_c == 1) {
+#pragma omp simd reduction(+ : sum_sq)
+    for (int64_t c = 0; c < C; ++c) {
+      const acc_t v = static_cast<acc_t>(src[c]);
+      out[c] = v;
+      sum_sq += v * v;
+    }
+  } else {
+    for (int64_t c = 0; c < C; ++c) {
+      const acc_t v = static_cast<acc_t>(src[c * stride_c]);
+      out[c] = v;
+      sum_sq += v * v;
+    }
+  }
+  const acc_t norm = std::sqrt(sum_sq);
+  const acc_t den = norm < acc_t(kNormEps) ? acc_t(kNormEps) : norm;
+  for (int64_t c = 0; c < C; ++c) {
+    out[c] = out[c] / den;
+  }
+  return norm;
+}
+
+template <typename acc_t>
+acc_t normalize_row(const Features& f, int64_t g, int64_t i, acc_t* out) {
+  const int64_t off = g * f.stride_g + i * f.stride_m;
+  switch (f.dtype) {
+    case at::kFloat:
+      return normalize_row_typed(static_cast<const float*>(f.data) + off, f.stride_c, f.C, out);
+    case at::kDouble:
+      return normalize_row_typed(static_cast<const double*>(f.data) + off, f.stride_c, f.C, out);
+    case at::kHalf:
+      return normalize_row_typed(static_cast<const at::Half*>(f.data) + off, f.stride_c, f.C,
+                                 out);
+    case at::kBFloat16:
+      return normalize_row_typed(static_cast<const at::BFloat16*>(f.data) + off, f.stride_c,
+                                 f.C, out);
+    default:
+      TORCH_CHECK(false, "relation_loss (cpp): unsupported feature dtype ", f.dtype);
+  }
+}
+
+// The clamped norm of a row and whether the norm's own gradient flows (|f| >= eps, as
+// clamp_min's backward); NaN norms keep NaN denominators.
+template <typename acc_t>
+struct RowNorm {
+  acc_t den;
+  bool through;
+  explicit RowNorm(acc_t norm)
+      : den(norm < acc_t(kNormEps) ? acc_t(kNormEps) : norm), through(norm >= acc_t(kNormEps)) {}
+  RowNorm() : den(1), through(true) {}
+};
+
+// df += or = (dy - <dy, y> y) / den: the normalisation's backward for one row.
+template <typename acc_t, bool kAccumulate>
+inline void normalize_backward_row(const acc_t* __restrict__ dy, const acc_t* __restrict__ y,
+                                   RowNorm<acc_t> rn, int64_t C, acc_t* __restrict__ df) {
+  acc_t dot = 0;
+#pragma omp simd reduction(+ : dot)
+  for (int64_t c = 0; c < C; ++c) {
+    dot += dy[c] * y[c];
+  }
+  const acc_t proj = rn.through ? dot : acc_t(0);
+  for (int64_t c = 0; c < C; ++c) {
+    const acc_t v = (dy[c] - proj * y[c]) / rn.den;
+    df[c] = kAccumulate ? df[c] + v : v;
+  }
+}
+
+template <typename acc_t>
+inline acc_t smooth_l1(acc_t d, acc_t beta) {
+  const acc_t ad = std::abs(d);
+  return ad < beta ? acc_t(0.5) * ad * ad / beta : ad - acc_t(0.5) * beta;
+}
+
+// d/dd smooth_l1: d / beta inside, sign(d) outside (sign(0) = 0 for beta = 0, NaN stays NaN).
+template <typename acc_t>
+inline acc_t smooth_l1_grad(acc_t d, acc_t beta) {
+  const acc_t sign = d > 0 ? acc_t(1) : (d < 0 ? acc_t(-1) : d);
+  return std::abs(d) < beta ? d / beta : sign;
+}
+
+template <typename acc_t>
+struct Problem {
+  Features model, teacher;
+  int64_t G, M, K, C1, C2;
+  acc_t beta;
+  at::TensorOptions opts;  // compute dtype on the CPU
+};
+
+// The K anchors of every group, normalised once: model (G, K, C1), teacher (G, K, C2).
+template <typename acc_t>
+struct AnchorRows {
+  at::Tensor model, teacher;
+  std::vector<int64_t> index;     // (G * K) row of each anchor
+  std::vector<RowNorm<acc_t>> norm;  // (G * K) of the model rows
+};
+
+template <typename acc_t>
+AnchorRows<acc_t> normalize_anchors(const Problem<acc_t>& p, const at::Tensor& anchors) {
+  AnchorRows<acc_t> a;
+  a.index.resize(p.G * p.K);
+  a.norm.resize(p.G * p.K);
+  const int64_t* ip = anchors.data_ptr<int64_t>();
+  for (int64_t g = 0; g < p.G; ++g) {
+    for (int64_t k = 0; k < p.K; ++k) {
+      const int64_t r = ip[g * anchors.stride(0) + k * anchors.stride(1)];
+      TORCH_CHECK(r >= 0 && r < p.M, "relation_loss (cpp): anchors must lie in [0, M=", p.M,
+                  "), got ", r);
+      a.index[g * p.K + k] = r;
+    }
+  }
+  a.model = at::empty({p.G, p.K, p.C1}, p.opts);
+  a.teacher = at::empty({p.G, p.K, p.C2}, p.opts);
+  acc_t* am = a.model.template data_ptr<acc_t>();
+  acc_t* at_ = a.teacher.template data_ptr<acc_t>();
+  at::parallel_for(0, p.G * p.K, 16, [&](int64_t begin, int64_t end) {
+    for (int64_t t = begin; t < end; ++t) {
+      const int64_t g = t / p.K, r = a.index[t];
+      a.norm[t] = RowNorm<acc_t>(normalize_row(p.model, g, r, am + t * p.C1));
+      normalize_row(p.teacher, g, r, at_ + t * p.C2);
+    }
+  });
+  return a;
+}
+
+// Per-chunk partial sums of dA = P^T Y: chunk c covers groups first_group[c]..last_group[c].
+template <typename acc_t>
+struct AnchorGradPartials {
+  std::vector<at::Tensor> grad;  // per chunk: (groups of the chunk, K, C1)
+  std::vector<int64_t> first_group, last_group;
+};
+
+// Runs every row block. Forward (kBackward = false): returns the sum of all smooth_l1 terms.
+// Backward: writes the rows' own share of df (G, M, C1) contiguous for every row, given
+// grad_scale = grad_loss / (G M K), and fills `partials` with the anchors' share; returns 0.
+template <typename acc_t, bool kBackward>
+double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc_t grad_scale,
+                  acc_t* df, AnchorGradPartials<acc_t>* partials) {
+  const int64_t T = kBlockRows, K = p.K, C1 = p.C1, C2 = p.C2;
+  const int64_t nblk = (p.M + T - 1) / T;
+  const int64_t ntasks = p.G * nblk;
+  // Blocks are dealt to chunks by index alone, so a given thread count fixes every sum.
+  const int64_t nchunks = std::min<int64_t>(ntasks, at::get_num_threads());
+  auto task_begin = [&](int64_t c) { return c * ntasks / nchunks; };
+  std::vector<double> task_loss(ntasks, 0.0);
+  if constexpr (kBackward) {
+    partials->grad.resize(nchunks);
+    partials->first_group.resize(nchunks);
+    partials->last_group.resize(nchunks);
+  }
+
+  at::parallel_for(0, nchunks, 1, [&](int64_t c_begin, int64_t c_end) {
+    at::Tensor ym = at::empty({T, C1}, p.opts), yt = at::empty({T, C2}, p.opts);
+    at::Tensor sm = at::empty({T, K}, p.opts), st = at::empty({T, K}, p.opts);
+    at::Tensor dy = kBackward ? at::empty({T, C1}, p.opts) : at::Tensor();
+    std::vector<RowNorm<acc_t>> rn(T);
+    acc_t* ymp = ym.template data_ptr<acc_t>();
+    acc_t* ytp = yt.template data_ptr<acc_t>();
+    acc_t* smp = sm.template data_ptr<acc_t>();
+    const acc_t* stp = st.template data_ptr<acc_t>();
+    for (int64_t c = c_begin; c < c_end; ++c) {
+      const int64_t t0 = task_begin(c), t1 = task_begin(c + 1);
+      at::Tensor grad_anchor;
+      if constexpr (kBackward) {
+        partials->first_group[c] = t0 / nblk;
+        partials->last_group[c] = (t1 - 1) / nblk;
+        grad_anchor = at::zeros({(t1 - 1) / nblk - t0 / nblk + 1, K, C1}, p.opts);
+        partials->grad[c] = grad_anchor;
+      }
+      for (int64_t task = t0; task < t1; ++task) {
+        const int64_t g = task / nblk, i0 = (task % nblk) * T;
+        const int64_t rows = std::min(T, p.M - i0);
+        for (int64_t r = 0; r < rows; ++r) {
+          rn[r] = RowNorm<acc_t>(normalize_row(p.model, g, i0 + r, ymp + r * C1));
+          normalize_row(p.teacher, g, i0 + r, ytp + r * C2);
+        }
+        const at::Tensor ym_v = ym.narrow(0, 0, rows), yt_v = yt.narrow(0, 0, rows);
+        at::Tensor sm_v = sm.narrow(0, 0, rows), st_v = st.narrow(0, 0, rows);
+        const at::Tensor am = anchors.model.select(0, g);
+        at::mm_out(sm_v, ym_v, am.t());
+        at::mm_out(st_v, yt_v, anchors.teacher.select(0, g).t());
+        if constexpr (!kBackward) {
+          double block_sum = 0.0;
+          for (int64_t r = 0; r < rows; ++r) {
+            acc_t row_sum = 0;
+            const acc_t* a = smp + r * K;
+            const acc_t* b = stp + r * K;
+#pragma omp simd reduction(+ : row_sum)
+            for (int64_t k = 0; k < K; ++k) {
+              row_sum += smooth_l1(a[k] - b[k], p.beta);
+            }
+            block_sum += static_cast<double>(row_sum);
+          }
+          task_loss[task] = block_sum;
+        } else {
+          // P overwrites S_model in place: P = smooth_l1'(S_model - S_teacher) * grad_scale.
+          for (int64_t e = 0; e < rows * K; ++e) {
+            smp[e] = smooth_l1_grad(smp[e] - stp[e], p.beta) * grad_scale;
+          }
+          at::Tensor dy_v = dy.narrow(0, 0, rows);
+          at::mm_out(dy_v, sm_v, am);
+          const acc_t* dyp = dy.template data_ptr<acc_t>();
+          for (int64_t r = 0; r < rows; ++r) {
+            normalize_backward_row<acc_t, false>(dyp + r * C1, ymp + r * C1, rn[r], C1,
+                                                 df + (g * p.M + i0 + r) * C1);
+          }
+          grad_anchor.select(0, g - t0 / nblk).addmm_(sm_v.t(), ym_v);
+        }
+      }
+    }
+  });
+
+  double total = 0.0;
+  for (double v : task_loss) {
+    total += v;
+  }
+  return total;
+}
+
+// The anchors' share of df: dA summed over the chunks in chunk order, then pushed through the
+// normalisation of each anchor row and added to that row in anchor order (anchors may repeat).
+template <typename acc_t>
+void add_anchor_share(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors,
+                      const AnchorGradPartials<acc_t>& partials, acc_t* df) {
+  const int64_t K = p.K, C1 = p.C1;
+  const int64_t nchunks = static_cast<int64_t>(partials.grad.size());
+  at::parallel_for(0, p.G, 1, [&](int64_t g_begin, int64_t g_end) {
+    at::Tensor grad_anchor = at::empty({K, C1}, p.opts);
+    for (int64_t g = g_begin; g < g_end; ++g) {
+      grad_anchor.zero_();
+      for (int64_t c = 0; c < nchunks; ++c) {
+        if (partials.first_group[c] <= g && g <= partials.last_group[c]) {
+          grad_anchor.add_(partials.grad[c].select(0, g - partials.first_group[c]));
+        }
+      }
+      const acc_t* dap = grad_anchor.template data_ptr<acc_t>();
+      const acc_t* amp = anchors.model.template data_ptr<acc_t>() + g * K * C1;
+      for (int64_t k = 0; k < K; ++k) {
+        const int64_t t = g * K + k;
+        normalize_backward_row<acc_t, true>(dap + k * C1, amp + k * C1, anchors.norm[t], C1,
+                                            df + (g * p.M + anchors.index[t]) * C1);
+      }
+    }
+  });
+}
+
+void check_inputs(const at::Tensor& f_model, const at::Tensor& f_teacher,
+                  const at::Tensor& anchors, double beta) {
+  TORCH_CHECK(f_model.dim() == 3 && f_teacher.dim() == 3,
+              "relation_loss (cpp): features must be (G, M, C), got ", f_model.sizes(), " and ",
+              f_teacher.sizes());
+  TORCH_CHECK(f_model.size(0) == f_teacher.size(0) && f_model.size(1) == f_teacher.size(1),
+              "relation_loss (cpp): f_teacher must match f_model in (G, M)");
+  TORCH_CHECK(anchors.dim() == 2 && anchors.size(0) == f_model.size(0) &&
+                  anchors.scalar_type() == at::kLong,
+              "relation_loss (cpp): anchors must be (G, K) int64, got ", anchors.sizes(), " ",
+              anchors.scalar_type());
+  for (const at::Tensor* t : {&f_model, &f_teacher, &anchors}) {
+    TORCH_CHECK(t->device().is_cpu(), "relation_loss (cpp): inputs must be CPU tensors");
+  }
+  TORCH_CHECK(std::isfinite(beta) && beta >= 0, "relation_loss (cpp): beta must be >= 0");
+}
+
+template <typename acc_t>
+Problem<acc_t> problem_of(const at::Tensor& f_model, const at::Tensor& f_teacher,
+                          const at::Tensor& anchors, double beta) {
+  return {features_of(f_model), features_of(f_teacher), f_model.size(0), f_model.size(1),
+          anchors.size(1), f_model.size(2), f_teacher.size(2), static_cast<acc_t>(beta),
+          at::TensorOptions().dtype(c10::CppTypeToScalarType<acc_t>::value)};
+}
+
+template <typename acc_t>
+at::Tensor forward_impl(const at::Tensor& f_model, const at::Tensor& f_teacher,
+                        const at::Tensor& anchors, double beta) {
+  const auto p = problem_of<acc_t>(f_model, f_teacher, anchors, beta);
+  const auto a = normalize_anchors(p, anchors);
+  const double total = run_blocks<acc_t, false>(p, a, acc_t(0), nullptr, nullptr);
+  const double count = static_cast<double>(p.G) * p.M * p.K;
+  return at::scalar_tensor(total / count, p.opts);
+}
+
+template <typename acc_t>
+at::Tensor backward_impl(const at::Tensor& grad_loss, const at::Tensor& f_model,
+                         const at::Tensor& f_teacher, const at::Tensor& anchors, double beta) {
+  const auto p = problem_of<acc_t>(f_model, f_teacher, anchors, beta);
+  const auto a = normalize_anchors(p, anchors);
+  const double count = static_cast<double>(p.G) * p.M * p.K;
+  const acc_t scale = static_cast<acc_t>(grad_loss.item<double>() / count);
+  at::Tensor df = at::empty({p.G, p.M, p.C1}, p.opts);
+  AnchorGradPartials<acc_t> partials;
+  run_blocks<acc_t, true>(p, a, scale, df.template data_ptr<acc_t>(), &partials);
+  add_anchor_share(p, a, partials, df.template data_ptr<acc_t>());
+  return df.scalar_type() == f_model.scalar_type() ? df : df.to(f_model.scalar_type());
+}
+
+}  // namespace
+
+at::Tensor relation_loss_forward(const at::Tensor& f_model, const at::Tensor& f_teacher,
+                                 const at::Tensor& anchors, double beta) {
+  check_inputs(f_model, f_teacher, anchors, beta);
+  if (f_model.scalar_type() == at::kDouble) {
+    return forward_impl<double>(f_model, f_teacher, anchors, beta);
+  }
+  return forward_impl<float>(f_model, f_teacher, anchors, beta);
+}
+
+at::Tensor relation_loss_backward(const at::Tensor& grad_loss, const at::Tensor& f_model,
+                                  const at::Tensor& f_teacher, const at::Tensor& anchors,
+                                  double beta) {
+  check_inputs(f_model, f_teacher, anchors, beta);
+  TORCH_CHECK(grad_loss.numel() == 1, "relation_loss (cpp): grad_loss must be a scalar");
+  if (f_model.scalar_type() == at::kDouble) {
+    return backward_impl<double>(grad_loss, f_model, f_teacher, anchors, beta);
+  }
+  return backward_impl<float>(grad_loss, f_model, f_teacher, anchors, beta);
+}
+
+}  // namespace paiworld

@@ -1,0 +1,834 @@
+"""Flash-style cross-view attention in Triton, with Geo-RoPE folded in: forward and backward.
+
+Math (``SPEC.md``, "cross_view_attention"), per batch-frame ``b`` and head ``h``, over all
+``S = V * L`` tokens of the group (no mask):
+
+    q_r = R(theta) q,  k_r = R(theta) k          (Geo-RoPE, ``kernels/geo_rope.py``)
+    s   = c * q_r k_r^T                           (c = softmax_scale)
+    lse = logsumexp(s, -1),  p = exp(s - lse),  out = p v
+
+Backward (``g = dL/d out``, ``dlse = dL/d lse`` when lse is used):
+
+    delta = rowsum(g * out) - dlse
+    dv = p^T g,  dp = g v^T,  ds = p * (dp - delta)
+    dq = c * R(theta)^T (ds k_r),  dk = c * R(theta)^T (ds^T q_r)
+
+Design:
+- Forward: one program per (Q block, head, batch). The Q tile is loaded once, rotated in
+  registers (angles built in float32 from rays/pose in the prologue) and kept; K is rotated once
+  beforehand by the Geo-RoPE kernel, so the inner loop is plain online-softmax attention in
+  base 2 (``log2(e)`` folded into the scale), float32 accumulators. The loop runs over full K
+  blocks without masks; the last partial block (any S) is a separate masked step. When
+  gradients are needed the rotated Q tile is also written out (one extra store per tile), so
+  the backward never rotates anything but its own results.
+- Backward: ``delta`` preprocess; a dK/dV kernel (one program per K block, looping over Q
+  blocks) and a dQ kernel (one program per Q block, looping over K blocks), so no atomics. Both
+  read the rotated q and k saved by the forward; the transposed rotation R(-theta) of dk and dq
+  happens in their epilogues, on the float32 accumulators, so no extra pass over dq/dk exists.
+  Padding rows/keys are loaded as zeros and contribute exactly zero to the gradients, so only
+  loads are masked in the backward loops.
+- Head dims: tiles are ``D_PAD = next_pow2(D)`` wide. Rotate-half with ``D < D_PAD`` loads
+  channels through a column map that keeps each quarter at a fixed quarter of the tile, so the
+  pair split is a reshape either way (the map is the identity when ``D`` is a power of two).
+- Block shapes are autotuned per kernel (configs built at the first launch, pruned by head dim
+  and dtype, keyed on S and D); the Triton interpreter runs one fixed small config.
+
+Layout of this file: ``@triton.jit`` helpers, the four kernels, configs, launchers
+(``attention_forward``, ``attention_backward``), the ``torch.library`` custom ops with their
+autograd, then the public ``cross_view_attention`` and ``auto_backend``.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import math
+import os
+from typing import Optional
+
+import torch
+import triton
+import triton.language as tl
+
+from .geo_rope import (
+    geo_rope_forward,
+    geo_rope_pair_angles,
+    geo_rope_token_rows,
+    rotate_interleaved,
+    rotate_pairs,
+)
+
+__all__ = ["cross_view_attention", "auto_backend", "attention_forward", "attention_backward"]
+
+_LOG2E = 1.4426950408889634
+_TRITON_TOKEN_DTYPES = (torch.float16, torch.bfloat16, torch.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# Triton helpers
+# ----------------------------------------------------------------------------------------------
+@triton.jit
+def _columns(HEAD_DIM: tl.constexpr, D_PAD: tl.constexpr, INTERLEAVED: tl.constexpr):
+    """Channel of each of the ``D_PAD`` tile columns and whether it is a real channel.
+
+    Interleaved (and any power-of-two D): column c is channel c. Rotate-half with D < D_PAD:
+    tile quarter i (width D_PAD/4) holds channel quarter i (width D/4), zero-padded, so the
+    tile splits into pairs exactly as a power-of-two head would.
+    """
+    c = tl.arange(0, D_PAD)
+    if INTERLEAVED or HEAD_DIM == D_PAD:
+        ch = c
+        ok = c < HEAD_DIM
+    else:
+        QP: tl.constexpr = D_PAD // 4
+        N: tl.constexpr = HEAD_DIM // 4
+        j = c % QP
+        ch = (c // QP) * N + j
+        ok = j < N
+    return ch, ok
+
+
+@triton.jit
+def _load_tile(ptrs, row_ok, col_ok, MASK_ROWS: tl.constexpr, MASK_COLS: tl.constexpr):
+    """Load a [rows, D_PAD] tile; masked rows/columns read as 0 (no access outside the group)."""
+    if MASK_ROWS:
+        if MASK_COLS:
+            x = tl.load(ptrs, mask=row_ok[:, None] & col_ok[None, :], other=0.0)
+        else:
+            x = tl.load(ptrs, mask=row_ok[:, None], other=0.0)
+    else:
+        if MASK_COLS:
+            x = tl.load(ptrs, mask=col_ok[None, :], other=0.0)
+        else:
+            x = tl.load(ptrs)
+    return x
+
+
+@triton.jit
+def _store_tile(ptrs, x, row_ok, col_ok, MASK_COLS: tl.constexpr):
+    if MASK_COLS:
+        tl.store(ptrs, x, mask=row_ok[:, None] & col_ok[None, :])
+    else:
+        tl.store(ptrs, x, mask=row_ok[:, None])
+
+
+@triton.jit
+def _cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b, offs_s, s_ok, S, L,
+             stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc, stride_rf,
+             stride_pf, HEAD_DIM: tl.constexpr, D_PAD: tl.constexpr, INTERLEAVED: tl.constexpr):
+    """cos/sin of every pair of the tile's tokens: two [T, D_PAD // 2] float32 tensors, pairs in
+    the order ``_rotate_tile`` splits them (padding pairs get some finite angle: their
+    channels are zero, so they stay zero)."""
+    pp = tl.arange(0, D_PAD // 2)
+    if INTERLEAVED or HEAD_DIM == D_PAD:
+        p = pp
+    else:
+        QP: tl.constexpr = D_PAD // 4
+        p = (pp // QP) * (HEAD_DIM // 4) + pp % QP
+    flat = b.to(tl.int64) * S + offs_s.to(tl.int64)
+    ray_rows, pose_rows = geo_rope_token_rows(flat, S, L, stride_rb, stride_rs, stride_pb,
+                                              stride_pv)
+    theta = geo_rope_pair_angles(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, ray_rows,
+                                 pose_rows, p, s_ok, HEAD_DIM // 4, stride_rc, stride_pc,
+                                 stride_rf, stride_pf)
+    return tl.cos(theta), tl.sin(theta)
+
+
+@triton.jit
+def _rotate_tile(x, cos, sin, ROWS: tl.constexpr, D_PAD: tl.constexpr,
+                 INTERLEAVED: tl.constexpr):
+    """Rotate the pairs of a float32 [ROWS, D_PAD] tile by (cos, sin) [ROWS, D_PAD // 2]; pass
+    ``-sin`` for the transposed rotation. Rotate-half: columns are quarters
+    [x1_ray | x2_ray | x1_pose | x2_pose]; viewed as [2 * ROWS, 2, D_PAD // 4] the pairs are
+    the two entries of the middle axis."""
+    if INTERLEAVED:
+        y = rotate_interleaved(x, cos, sin)
+    else:
+        QP: tl.constexpr = D_PAD // 4
+        x1, x2 = tl.split(tl.permute(tl.reshape(x, (2 * ROWS, 2, QP)), (0, 2, 1)))
+        y1, y2 = rotate_pairs(x1, x2, tl.reshape(cos, (2 * ROWS, QP)),
+                              tl.reshape(sin, (2 * ROWS, QP)))
+        y = tl.reshape(tl.permute(tl.join(y1, y2), (0, 2, 1)), (ROWS, D_PAD))
+    return y
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernels
+# ----------------------------------------------------------------------------------------------
+@triton.jit
+def _fwd_block(acc, l_i, m_i, q, k_ptrs, v_ptrs, offs_n, S, col_ok, qk_scale,
+               MASK_N: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+    # Online softmax in base 2, with t = qk_scale * s = log2(e) * c * q k^T:
+    #   m' = max(m, rowmax t), p = 2^(t - m'), l' = 2^(m - m') l + rowsum p,
+    #   acc' = 2^(m - m') acc + p v.   (qk_scale >= 0: the sign of c is folded into q.)
+    n_ok = offs_n < S
+    k = _load_tile(k_ptrs, n_ok, col_ok, MASK_N, MASK_COLS)
+    s = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
+    if MASK_N:
+        s = tl.where(n_ok[None, :], s, float("-inf"))
+    m_new = tl.maximum(m_i, tl.max(s, 1) * qk_scale)
+    p = tl.exp2(s * qk_scale - m_new[:, None])
+    if MASK_N:
+        p = tl.where(n_ok[None, :], p, 0.0)  # also right when qk_scale == 0 (-inf * 0 = nan)
+    alpha = tl.exp2(m_i - m_new)
+    l_i = l_i * alpha + tl.sum(p, 1)
+    v = _load_tile(v_ptrs, n_ok, col_ok, MASK_N, MASK_COLS)
+    acc = acc * alpha[:, None]
+    acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
+    return acc, l_i, m_new
+
+
+@triton.jit
+def _attn_fwd_kernel(
+    # pointers
+    q_ptr, k_ptr, v_ptr, out_ptr, lse_ptr, q_rot_ptr,
+    rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
+    # sizes
+    S, L,
+    # strides (elements; the last dim of q, k, v, out, q_rot is contiguous)
+    stride_qb, stride_qs, stride_qh,
+    stride_kb, stride_ks, stride_kh,
+    stride_vb, stride_vs, stride_vh,
+    stride_ob, stride_os, stride_oh,   # out and q_rot (allocated alike)
+    stride_rb, stride_rs, stride_rc,
+    stride_pb, stride_pv, stride_pc,
+    stride_rf, stride_pf,
+    # scalars
+    qk_scale,  # |softmax_scale| * log2(e)
+    q_sign,    # sign of softmax_scale, folded into q so the running max stays a row max
+    # meta-parameters
+    HEAD_DIM: tl.constexpr,       # D: channel count (masks and the rotate-half column map)
+    D_PAD: tl.constexpr,          # next power of two >= max(D, 16): tile width for tl.dot
+    BLOCK_M: tl.constexpr,        # queries per program
+    BLOCK_N: tl.constexpr,        # keys per inner-loop step
+    HAS_ROPE: tl.constexpr,       # rotate the Q tile by Geo-RoPE (k arrives rotated)
+    INTERLEAVED: tl.constexpr,    # Geo-RoPE pair layout
+    SAVE_Q_ROT: tl.constexpr,     # also store the rotated Q tile (for the backward)
+    DOT_PRECISION: tl.constexpr,  # "ieee" for float32 tokens (exact fp32 dots), else "tf32"
+):
+    pid_m = tl.program_id(0)
+    h = tl.program_id(1).to(tl.int64)
+    b = tl.program_id(2)
+    H = tl.num_programs(1)
+    MASK_COLS: tl.constexpr = HEAD_DIM != D_PAD
+    cols, col_ok = _columns(HEAD_DIM, D_PAD, INTERLEAVED)
+    offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
+    m_ok = offs_m < S
+    rows_m = offs_m.to(tl.int64)[:, None]
+    b64 = b.to(tl.int64)
+
+    q = _load_tile(q_ptr + b64 * stride_qb + h * stride_qh + rows_m * stride_qs + cols[None, :],
+                   m_ok, col_ok, True, MASK_COLS)
+    o_offs = b64 * stride_ob + h * stride_oh + rows_m * stride_os + cols[None, :]
+    if HAS_ROPE:
+        cos, sin = _cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b, offs_m, m_ok,
+                            S, L, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv,
+                            stride_pc, stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
+        q_rot = _rotate_tile(q.to(tl.float32), cos, sin, BLOCK_M, D_PAD, INTERLEAVED)
+        if SAVE_Q_ROT:
+            _store_tile(q_rot_ptr + o_offs, q_rot.to(q_rot_ptr.dtype.element_ty), m_ok, col_ok,
+                        MASK_COLS)
+        q = (q_rot * q_sign).to(q_ptr.dtype.element_ty)
+    else:
+        q = (q.to(tl.float32) * q_sign).to(q_ptr.dtype.element_ty)
+
+    m_i = tl.full([BLOCK_M], float("-inf"), tl.float32)
+    l_i = tl.zeros([BLOCK_M], dtype=tl.float32)
+    acc = tl.zeros([BLOCK_M, D_PAD], dtype=tl.float32)
+    offs_n = tl.arange(0, BLOCK_N)
+    k_ptrs = k_ptr + b64 * stride_kb + h * stride_kh + offs_n[:, None] * stride_ks + cols[None, :]
+    v_ptrs = v_ptr + b64 * stride_vb + h * stride_vh + offs_n[:, None] * stride_vs + cols[None, :]
+    n_full = S - S % BLOCK_N
+    for start_n in range(0, n_full, BLOCK_N):
+        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_ptrs, v_ptrs, start_n + offs_n, S,
+                                   col_ok, qk_scale, False, MASK_COLS, DOT_PRECISION)
+        k_ptrs += BLOCK_N * stride_ks
+        v_ptrs += BLOCK_N * stride_vs
+    if n_full < S:
+        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_ptrs, v_ptrs, n_full + offs_n, S,
+                                   col_ok, qk_scale, True, MASK_COLS, DOT_PRECISION)
+
+    # lse = ln(sum exp(c s)) = ln2 * (m + log2 l); out = acc / l.
+    lse = (m_i + tl.log2(l_i)) * 0.6931471805599453
+    tl.store(lse_ptr + (b64 * H + h) * S + offs_m, lse, mask=m_ok)
+    out = acc / l_i[:, None]
+    _store_tile(out_ptr + o_offs, out.to(out_ptr.dtype.element_ty), m_ok, col_ok, MASK_COLS)
+
+
+@triton.jit
+def _bwd_preprocess_kernel(
+    # pointers
+    out_ptr, dout_ptr, dlse_ptr, delta_ptr,
+    # sizes
+    S,
+    # strides
+    stride_ob, stride_os, stride_oh,
+    stride_gb, stride_gs, stride_gh,
+    # meta-parameters
+    HEAD_DIM: tl.constexpr,  # D: channel mask
+    D_PAD: tl.constexpr,     # tile width (power of two)
+    BLOCK_M: tl.constexpr,   # rows per program
+    HAS_DLSE: tl.constexpr,  # lse was used downstream: subtract its gradient
+):
+    # delta = rowsum(dO * O) - dlse: the softmax-gradient term shared by a query's row.
+    pid_m = tl.program_id(0)
+    h = tl.program_id(1).to(tl.int64)
+    b = tl.program_id(2).to(tl.int64)
+    H = tl.num_programs(1)
+    offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
+    d = tl.arange(0, D_PAD)
+    mask = (offs_m < S)[:, None] & (d < HEAD_DIM)[None, :]
+    rows = offs_m.to(tl.int64)[:, None]
+    o = tl.load(out_ptr + b * stride_ob + h * stride_oh + rows * stride_os + d[None, :],
+                mask=mask, other=0.0)
+    g = tl.load(dout_ptr + b * stride_gb + h * stride_gh + rows * stride_gs + d[None, :],
+                mask=mask, other=0.0)
+    delta = tl.sum(o.to(tl.float32) * g.to(tl.float32), axis=1)
+    stats = (b * H + h) * S + offs_m
+    if HAS_DLSE:
+        delta -= tl.load(dlse_ptr + stats, mask=offs_m < S, other=0.0)
+    tl.store(delta_ptr + stats, delta, mask=offs_m < S)
+
+
+@triton.jit
+def _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_m, S, col_ok, qk_scale,
+                MASK_M: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+    # Transposed tiles (keys on rows): p^T = 2^(t^T - lse2), dv += p^T g,
+    # ds^T = p^T (v g^T - delta), dk += ds^T q. Padding queries load as 0 and add exactly 0.
+    m_ok = offs_m < S
+    q = _load_tile(q_ptrs, m_ok, col_ok, MASK_M, MASK_COLS)
+    g = _load_tile(g_ptrs, m_ok, col_ok, MASK_M, MASK_COLS)
+    if MASK_M:
+        lse2 = tl.load(lse_ptrs, mask=m_ok, other=0.0) * 1.4426950408889634
+        delta = tl.load(delta_ptrs, mask=m_ok, other=0.0)
+    else:
+        lse2 = tl.load(lse_ptrs) * 1.4426950408889634
+        delta = tl.load(delta_ptrs)
+    s_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
+    p_t = tl.exp2(s_t * qk_scale - lse2[None, :])
+    dv = tl.dot(p_t.to(g.dtype), g, dv, input_precision=DOT_PRECISION)
+    dp_t = tl.dot(v, tl.trans(g), input_precision=DOT_PRECISION)
+    ds_t = p_t * (dp_t - delta[None, :])
+    dk = tl.dot(ds_t.to(q.dtype), q, dk, input_precision=DOT_PRECISION)
+    return dk, dv
+
+
+@triton.jit
+def _attn_bwd_dkdv_kernel(
+    # pointers (q and k rotated)
+    q_ptr, k_ptr, v_ptr, dout_ptr, lse_ptr, delta_ptr, dk_ptr, dv_ptr,
+    rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
+    # sizes
+    S, L,
+    # strides
+    stride_qb, stride_qs, stride_qh,
+    stride_kb, stride_ks, stride_kh,
+    stride_vb, stride_vs, stride_vh,
+    stride_gb, stride_gs, stride_gh,
+    stride_db, stride_ds, stride_dh,   # dk and dv (allocated alike)
+    stride_rb, stride_rs, stride_rc,
+    stride_pb, stride_pv, stride_pc,
+    stride_rf, stride_pf,
+    # scalars
+    qk_scale,       # softmax_scale * log2(e) (signed)
+    softmax_scale,  # c, applied to dk in the epilogue
+    # meta-parameters
+    HEAD_DIM: tl.constexpr,       # D
+    D_PAD: tl.constexpr,          # tile width
+    BLOCK_M: tl.constexpr,        # queries per inner-loop step
+    BLOCK_N: tl.constexpr,        # keys per program (rows of dk/dv accumulated here)
+    HAS_ROPE: tl.constexpr,       # rotate dk back by -theta in the epilogue
+    INTERLEAVED: tl.constexpr,    # Geo-RoPE pair layout
+    DOT_PRECISION: tl.constexpr,  # "ieee" for float32 tokens, else "tf32"
+):
+    pid_n = tl.program_id(0)
+    h = tl.program_id(1).to(tl.int64)
+    b = tl.program_id(2)
+    H = tl.num_programs(1)
+    MASK_COLS: tl.constexpr = HEAD_DIM != D_PAD
+    cols, col_ok = _columns(HEAD_DIM, D_PAD, INTERLEAVED)
+    b64 = b.to(tl.int64)
+    offs_n = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
+    n_ok = offs_n < S
+    rows_n = offs_n.to(tl.int64)[:, None]
+    k = _load_tile(k_ptr + b64 * stride_kb + h * stride_kh + rows_n * stride_ks + cols[None, :],
+                   n_ok, col_ok, True, MASK_COLS)
+    v = _load_tile(v_ptr + b64 * stride_vb + h * stride_vh + rows_n * stride_vs + cols[None, :],
+                   n_ok, col_ok, True, MASK_COLS)
+    dk = tl.zeros([BLOCK_N, D_PAD], dtype=tl.float32)
+    dv = tl.zeros([BLOCK_N, D_PAD], dtype=tl.float32)
+
+    offs_m = tl.arange(0, BLOCK_M)
+    q_ptrs = q_ptr + b64 * stride_qb + h * stride_qh + offs_m[:, None] * stride_qs + cols[None, :]
+    g_ptrs = (dout_ptr + b64 * stride_gb + h * stride_gh + offs_m[:, None] * stride_gs
+              + cols[None, :])
+    stats = (b64 * H + h) * S
+    m_full = S - S % BLOCK_M
+    for start_m in range(0, m_full, BLOCK_M):
+        dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + start_m + offs_m,
+                             delta_ptr + stats + start_m + offs_m, start_m + offs_m, S, col_ok,
+                             qk_scale, False, MASK_COLS, DOT_PRECISION)
+        q_ptrs += BLOCK_M * stride_qs
+        g_ptrs += BLOCK_M * stride_gs
+    if m_full < S:
+        dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + m_full + offs_m,
+                             delta_ptr + stats + m_full + offs_m, m_full + offs_m, S, col_ok,
+                             qk_scale, True, MASK_COLS, DOT_PRECISION)
+
+    # dk = c R(theta)^T (ds^T q_r): scale and rotate back the float32 accumulator.
+    dk = dk * softmax_scale
+    if HAS_ROPE:
+        cos, sin = _cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b, offs_n, n_ok,
+                            S, L, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv,
+                            stride_pc, stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
+        dk = _rotate_tile(dk, cos, -sin, BLOCK_N, D_PAD, INTERLEAVED)
+    d_offs = b64 * stride_db + h * stride_dh + rows_n * stride_ds + cols[None, :]
+    _store_tile(dk_ptr + d_offs, dk.to(dk_ptr.dtype.element_ty), n_ok, col_ok, MASK_COLS)
+    _store_tile(dv_ptr + d_offs, dv.to(dv_ptr.dtype.element_ty), n_ok, col_ok, MASK_COLS)
+
+
+@triton.jit
+def _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_n, S, col_ok, qk_scale,
+              MASK_N: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+    # p = 2^(t - lse2), ds = p (g v^T - delta), dq += ds k. Padding keys load as k = v = 0, so
+    # their (nonzero) p meets a zero row of k and adds exactly 0.
+    n_ok = offs_n < S
+    k = _load_tile(k_ptrs, n_ok, col_ok, MASK_N, MASK_COLS)
+    v = _load_tile(v_ptrs, n_ok, col_ok, MASK_N, MASK_COLS)
+    s = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
+    p = tl.exp2(s * qk_scale - lse2[:, None])
+    dp = tl.dot(g, tl.trans(v), input_precision=DOT_PRECISION)
+    ds = p * (dp - delta[:, None])
+    dq = tl.dot(ds.to(k.dtype), k, dq, input_precision=DOT_PRECISION)
+    return dq
+
+
+@triton.jit
+def _attn_bwd_dq_kernel(
+    # pointers (q and k rotated)
+    q_ptr, k_ptr, v_ptr, dout_ptr, lse_ptr, delta_ptr, dq_ptr,
+    rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
+    # sizes
+    S, L,
+    # strides
+    stride_qb, stride_qs, stride_qh,
+    stride_kb, stride_ks, stride_kh,
+    stride_vb, stride_vs, stride_vh,
+    stride_gb, stride_gs, stride_gh,
+    stride_db, stride_ds, stride_dh,   # dq
+    stride_rb, stride_rs, stride_rc,
+    stride_pb, stride_pv, stride_pc,
+    stride_rf, stride_pf,
+    # scalars
+    qk_scale,       # softmax_scale * log2(e) (signed)
+    softmax_scale,  # c, applied to dq in the epilogue
+    # meta-parameters
+    HEAD_DIM: tl.constexpr,       # D
+    D_PAD: tl.constexpr,          # tile width
+    BLOCK_M: tl.constexpr,        # queries per program (rows of dq accumulated here)
+    BLOCK_N: tl.constexpr,        # keys per inner-loop step
+    HAS_ROPE: tl.constexpr,       # rotate dq back by -theta in the epilogue
+    INTERLEAVED: tl.constexpr,    # Geo-RoPE pair layout
+    DOT_PRECISION: tl.constexpr,  # "ieee" for float32 tokens, else "tf32"
+):
+    pid_m = tl.program_id(0)
+    h = tl.program_id(1).to(tl.int64)
+    b = tl.program_id(2)
+    H = tl.num_programs(1)
+    MASK_COLS: tl.constexpr = HEAD_DIM != D_PAD
+    cols, col_ok = _columns(HEAD_DIM, D_PAD, INTERLEAVED)
+    b64 = b.to(tl.int64)
+    offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
+    m_ok = offs_m < S
+    rows_m = offs_m.to(tl.int64)[:, None]
+    q = _load_tile(q_ptr + b64 * stride_qb + h * stride_qh + rows_m * stride_qs + cols[None, :],
+                   m_ok, col_ok, True, MASK_COLS)
+    g = _load_tile(dout_ptr + b64 * stride_gb + h * stride_gh + rows_m * stride_gs
+                   + cols[None, :], m_ok, col_ok, True, MASK_COLS)
+    stats = (b64 * H + h) * S + offs_m
+    lse2 = tl.load(lse_ptr + stats, mask=m_ok, other=0.0) * 1.4426950408889634
+    delta = tl.load(delta_ptr + stats, mask=m_ok, other=0.0)
+    dq = tl.zeros([BLOCK_M, D_PAD], dtype=tl.float32)
+
+    offs_n = tl.arange(0, BLOCK_N)
+    k_ptrs = k_ptr + b64 * stride_kb + h * stride_kh + offs_n[:, None] * stride_ks + cols[None, :]
+    v_ptrs = v_ptr + b64 * stride_vb + h * stride_vh + offs_n[:, None] * stride_vs + cols[None, :]
+    n_full = S - S % BLOCK_N
+    for start_n in range(0, n_full, BLOCK_N):
+        dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, start_n + offs_n, S, col_ok,
+                       qk_scale, False, MASK_COLS, DOT_PRECISION)
+        k_ptrs += BLOCK_N * stride_ks
+        v_ptrs += BLOCK_N * stride_vs
+    if n_full < S:
+        dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, n_full + offs_n, S, col_ok,
+                       qk_scale, True, MASK_COLS, DOT_PRECISION)
+
+    # dq = c R(theta)^T (ds k_r).
+    dq = dq * softmax_scale
+    if HAS_ROPE:
+        cos, sin = _cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b, offs_m, m_ok,
+                            S, L, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv,
+                            stride_pc, stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
+        dq = _rotate_tile(dq, cos, -sin, BLOCK_M, D_PAD, INTERLEAVED)
+    _store_tile(dq_ptr + b64 * stride_db + h * stride_dh + rows_m * stride_ds + cols[None, :],
+                dq.to(dq_ptr.dtype.element_ty), m_ok, col_ok, MASK_COLS)
+
+
+# ----------------------------------------------------------------------------------------------
+# Configs (built at the first launch, never at import)
+# ----------------------------------------------------------------------------------------------
+def _interpreting() -> bool:
+    return os.environ.get("TRITON_INTERPRET", "0") == "1"
+
+
+# Candidates (BLOCK_M, BLOCK_N, num_warps, num_stages) per kernel and tile width class; the
+# autotuner times those that survive pruning at the first launch of each (S, D, dtype).
+# Measured on the H100 (benchmarks/tune_cross_view_attention.py; numbers in auto_backend's
+# docstring and benchmarks/RESULTS.md).
+_CANDIDATES = {
+    "fwd": {64: [(128, 128, 8, 3), (128, 64, 4, 3)],
+            128: [(128, 128, 8, 2), (128, 64, 4, 3), (128, 128, 8, 3)],
+            256: [(128, 64, 8, 2), (64, 64, 4, 2)],
+            "fp32": [(64, 32, 4, 2), (32, 32, 4, 1)]},
+    "dkdv": {64: [(64, 128, 8, 3), (64, 64, 4, 3)],
+             128: [(64, 128, 8, 3), (64, 128, 8, 2)],
+             256: [(64, 64, 8, 2), (32, 64, 4, 2)],
+             "fp32": [(32, 32, 4, 1), (16, 32, 4, 1)]},
+    "dq": {64: [(128, 64, 8, 3), (64, 64, 4, 3)],
+           128: [(128, 64, 8, 3), (128, 64, 8, 2)],
+           256: [(64, 64, 8, 2), (64, 32, 4, 2)],
+           "fp32": [(32, 32, 4, 1), (32, 16, 4, 1)]},
+}
+# The interpreter runs one small config: BLOCK_M != BLOCK_N so both tails are exercised.
+_INTERPRETER_META = {"fwd": (32, 64), "dkdv": (32, 64), "dq": (64, 32)}
+
+
+def _width_class(d_pad: int, dtype: torch.dtype):
+    if dtype == torch.float32:
+        return "fp32"
+    return 64 if d_pad <= 64 else d_pad
+
+
+def _prune(kind: str):
+    def prune(configs, named_args, **kwargs):
+        want = set(_CANDIDATES[kind][_width_class(kwargs["D_PAD"], named_args["q_ptr"].dtype)])
+        kept = [c for c in configs
+                if (c.kwargs["BLOCK_M"], c.kwargs["BLOCK_N"], c.num_warps, c.num_stages) in want]
+        return kept
+
+    return prune
+
+
+def _bench(fn, quantiles):
+    return triton.testing.do_bench(fn, warmup=10, rep=40, quantiles=quantiles)
+
+
+@functools.cache
+def _kernel(kind: str):
+    """``(launchable kernel, fixed meta-parameters)``: autotuned on GPU, fixed when interpreting."""
+    fn = {"fwd": _attn_fwd_kernel, "dkdv": _attn_bwd_dkdv_kernel, "dq": _attn_bwd_dq_kernel}[kind]
+    if _interpreting():
+        _fix_interpreter_loops()
+        bm, bn = _INTERPRETER_META[kind]
+        return fn, {"BLOCK_M": bm, "BLOCK_N": bn}
+    cands = sorted({c for per_width in _CANDIDATES[kind].values() for c in per_width})
+    configs = [triton.Config({"BLOCK_M": bm, "BLOCK_N": bn}, num_warps=w, num_stages=s)
+               for bm, bn, w, s in cands]
+    tuned = triton.autotune(configs, key=["S", "HEAD_DIM"],
+                            prune_configs_by={"early_config_prune": _prune(kind)},
+                            do_bench=_bench)(fn)
+    return tuned, {}
+
+
+def _fix_interpreter_loops() -> None:
+    """Let the Triton 3.6 interpreter run ``range`` over runtime bounds with NumPy >= 2.4.
+
+    Its scalars are 1-element arrays and ``int()`` of those raises on NumPy >= 2.4
+    (triton-lang/triton#9171, fixed upstream by #9172 after 3.6). Applies that fix (read the
+    single element) when the bug is present; compiled kernels are unaffected.
+    """
+    import numpy as np
+    from triton.runtime import interpreter
+
+    try:
+        int(np.zeros(1, dtype=np.int32))
+        return
+    except TypeError:
+        pass
+    original = interpreter._patch_lang_tensor
+    if getattr(original, "_reads_single_element", False):
+        return
+
+    def patched(tensor, scope):
+        original(tensor, scope)
+        scope.set_attr(tensor, "__index__", lambda self: int(self.handle.data.reshape(-1)[0]))
+
+    patched._reads_single_element = True
+    interpreter._patch_lang_tensor = patched
+
+
+# ----------------------------------------------------------------------------------------------
+# Launchers
+# ----------------------------------------------------------------------------------------------
+def _device_guard(t: torch.Tensor):
+    return torch.cuda.device(t.device) if t.device.type == "cuda" else contextlib.nullcontext()
+
+
+def _unit_last(x: torch.Tensor) -> torch.Tensor:
+    return x if x.stride(-1) == 1 else x.contiguous()
+
+
+def _d_pad(D: int) -> int:
+    return max(16, triton.next_power_of_2(D))
+
+
+def _geometry_args(rays, pose, ray_freqs, pose_freqs, like: torch.Tensor):
+    """Pointer and stride arguments of the geometry (dummies, never read, when it is None)."""
+    if rays is None:
+        return (like, like, like, like), (0,) * 8
+    return ((rays, pose, ray_freqs, pose_freqs),
+            (*rays.stride(), *pose.stride(), ray_freqs.stride(0), pose_freqs.stride(0)))
+
+
+def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
+                      interleaved: bool, softmax_scale: float, save_rotated: bool):
+    """Forward launch: no autograd, inputs already validated (``paiworld.ops``).
+
+    Args:
+        q, k, v: ``(B, S, H, D)`` float16/bfloat16/float32, one dtype, any strides.
+        rays ``(B, S, 3)``, pose ``(B, V, 12)``, ray_freqs/pose_freqs ``(D/4,)`` (float32/64),
+            or all None for plain attention.
+        num_views: ``V``. interleaved: Geo-RoPE pair layout. softmax_scale: ``c`` (any finite).
+        save_rotated: also return the rotated q and k (what the backward reads).
+
+    Returns:
+        ``(out, lse, q_rot, k_rot)``: out ``(B, S, H, D)`` contiguous in q's dtype, lse
+        ``(B, H, S)`` float32 (natural log), q_rot/k_rot ``(B, S, H, D)`` contiguous when
+        ``save_rotated`` and geometry is given, else empty ``(0,)`` tensors.
+    """
+    B, S, H, D = q.shape
+    q, k, v = _unit_last(q), _unit_last(k), _unit_last(v)
+    out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
+    lse = torch.empty((B, H, S), dtype=torch.float32, device=q.device)
+    has_rope = rays is not None
+    keep = has_rope and save_rotated
+    q_rot = torch.empty((B, S, H, D) if keep else (0,), dtype=q.dtype, device=q.device)
+    if B * S * H == 0:
+        return out, lse, q_rot, torch.empty_like(q_rot)
+    with _device_guard(q):
+        k_in = k
+        if has_rope:
+            k_in = geo_rope_forward(k, None, rays, pose, ray_freqs, pose_freqs, num_views,
+                                    interleaved, False)[0]
+        geo_ptrs, geo_strides = _geometry_args(rays, pose, ray_freqs, pose_freqs, q)
+        kernel, meta = _kernel("fwd")
+        grid = lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)  # noqa: E731
+        kernel[grid](
+            q, k_in, v, out, lse, q_rot if keep else out, *geo_ptrs,
+            S, S // num_views,
+            q.stride(0), q.stride(1), q.stride(2),
+            k_in.stride(0), k_in.stride(1), k_in.stride(2),
+            v.stride(0), v.stride(1), v.stride(2),
+            out.stride(0), out.stride(1), out.stride(2),
+            *geo_strides,
+            abs(softmax_scale) * _LOG2E, -1.0 if softmax_scale < 0 else 1.0,
+            HEAD_DIM=D, D_PAD=_d_pad(D), HAS_ROPE=has_rope, INTERLEAVED=interleaved,
+            SAVE_Q_ROT=keep, DOT_PRECISION="ieee" if q.dtype == torch.float32 else "tf32",
+            **meta,
+        )
+    k_rot = k_in if keep else torch.empty((0,), dtype=q.dtype, device=q.device)
+    return out, lse, q_rot, k_rot
+
+
+def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
+                       pose_freqs, num_views: int, interleaved: bool, softmax_scale: float):
+    """Backward launches (preprocess, dK/dV, dQ): no autograd.
+
+    Args:
+        dout: ``(B, S, H, D)`` gradient of out. dlse: ``(B, H, S)`` gradient of lse, or None.
+        q_rot, k_rot: the rotated q and k (``attention_forward(save_rotated=True)``; q and k
+            themselves for plain attention). v, out: as in the forward. lse: ``(B, H, S)``.
+        rays, pose, ray_freqs, pose_freqs, num_views, interleaved, softmax_scale: as forward.
+
+    Returns:
+        ``(dq, dk, dv)``, contiguous ``(B, S, H, D)`` in the tokens' dtype (gradients with
+        respect to the unrotated q and k).
+    """
+    B, S, H, D = q_rot.shape
+    dq = torch.empty((B, S, H, D), dtype=q_rot.dtype, device=q_rot.device)
+    dk = torch.empty_like(dq)
+    dv = torch.empty_like(dq)
+    if B * S * H == 0:
+        return dq, dk, dv
+    dout, q_rot, k_rot, v = _unit_last(dout), _unit_last(q_rot), _unit_last(k_rot), _unit_last(v)
+    d_pad = _d_pad(D)
+    has_rope = rays is not None
+    delta = torch.empty((B, H, S), dtype=torch.float32, device=q_rot.device)
+    if dlse is not None:
+        dlse = dlse.to(torch.float32).contiguous()
+    geo_ptrs, geo_strides = _geometry_args(rays, pose, ray_freqs, pose_freqs, q_rot)
+    common = dict(HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=has_rope, INTERLEAVED=interleaved,
+                  DOT_PRECISION="ieee" if q_rot.dtype == torch.float32 else "tf32")
+    strides = (q_rot.stride(0), q_rot.stride(1), q_rot.stride(2),
+               k_rot.stride(0), k_rot.stride(1), k_rot.stride(2),
+               v.stride(0), v.stride(1), v.stride(2),
+               dout.stride(0), dout.stride(1), dout.stride(2),
+               dq.stride(0), dq.stride(1), dq.stride(2))
+    scales = (softmax_scale * _LOG2E, softmax_scale)
+    with _device_guard(q_rot):
+        pre_block = 32 if d_pad > 128 else 64
+        _bwd_preprocess_kernel[(triton.cdiv(S, pre_block), H, B)](
+            out, dout, dlse if dlse is not None else delta, delta, S,
+            out.stride(0), out.stride(1), out.stride(2),
+            dout.stride(0), dout.stride(1), dout.stride(2),
+            HEAD_DIM=D, D_PAD=d_pad, BLOCK_M=pre_block, HAS_DLSE=dlse is not None,
+            num_warps=4,
+        )
+        kernel, meta = _kernel("dkdv")
+        kernel[lambda m: (triton.cdiv(S, m["BLOCK_N"]), H, B)](
+            q_rot, k_rot, v, dout, lse, delta, dk, dv, *geo_ptrs, S, S // num_views,
+            *strides, *geo_strides, *scales, **common, **meta,
+        )
+        kernel, meta = _kernel("dq")
+        kernel[lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)](
+            q_rot, k_rot, v, dout, lse, delta, dq, *geo_ptrs, S, S // num_views,
+            *strides, *geo_strides, *scales, **common, **meta,
+        )
+    return dq, dk, dv
+
+
+# ----------------------------------------------------------------------------------------------
+# Custom ops (opaque to torch.compile) and autograd
+# ----------------------------------------------------------------------------------------------
+@torch.library.custom_op("paiworld::cross_view_attention_triton", mutates_args=())
+def _attention_op(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                  rays: Optional[torch.Tensor], pose: Optional[torch.Tensor],
+                  ray_freqs: Optional[torch.Tensor], pose_freqs: Optional[torch.Tensor],
+                  num_views: int, interleaved: bool, softmax_scale: float,
+                  save_rotated: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                               torch.Tensor]:
+    """``(out, lse, q_rot, k_rot)``; see ``attention_forward``."""
+    return attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                             softmax_scale, save_rotated)
+
+
+@_attention_op.register_fake
+def _attention_fake(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                    softmax_scale, save_rotated):
+    B, S, H, D = q.shape
+    rot_shape = (B, S, H, D) if (save_rotated and rays is not None) else (0,)
+    return (q.new_empty((B, S, H, D)), q.new_empty((B, H, S), dtype=torch.float32),
+            q.new_empty(rot_shape), q.new_empty(rot_shape))
+
+
+@torch.library.custom_op("paiworld::cross_view_attention_triton_backward", mutates_args=())
+def _attention_backward_op(dout: torch.Tensor, dlse: Optional[torch.Tensor],
+                           q_rot: torch.Tensor, k_rot: torch.Tensor, v: torch.Tensor,
+                           out: torch.Tensor, lse: torch.Tensor, rays: Optional[torch.Tensor],
+                           pose: Optional[torch.Tensor], ray_freqs: Optional[torch.Tensor],
+                           pose_freqs: Optional[torch.Tensor], num_views: int,
+                           interleaved: bool, softmax_scale: float
+                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(dq, dk, dv)``; see ``attention_backward``."""
+    return attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
+                              pose_freqs, num_views, interleaved, softmax_scale)
+
+
+@_attention_backward_op.register_fake
+def _attention_backward_fake(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
+                             pose_freqs, num_views, interleaved, softmax_scale):
+    shape = tuple(q_rot.shape)
+    return q_rot.new_empty(shape), q_rot.new_empty(shape), q_rot.new_empty(shape)
+
+
+def _setup_context(ctx, inputs, output):
+    q, k, v, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, softmax_scale, \
+        save_rotated = inputs
+    out, lse, q_rot, k_rot = output
+    # Unused outputs (lse, q_rot, k_rot) get grad None rather than materialised zeros.
+    ctx.set_materialize_grads(False)
+    ctx.has_rotated = rays is None or save_rotated
+    if rays is None:
+        q_rot, k_rot = q, k
+    ctx.save_for_backward(q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs)
+    ctx.num_views, ctx.interleaved, ctx.softmax_scale = num_views, interleaved, softmax_scale
+
+
+def _backward(ctx, dout, dlse, _dq_rot, _dk_rot):
+    if not ctx.has_rotated:
+        raise RuntimeError("paiworld::cross_view_attention_triton ran with save_rotated=False, "
+                           "so it kept no rotated q/k to differentiate through; call it with "
+                           "save_rotated=True (cross_view_attention does when grads are needed)")
+    q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs = ctx.saved_tensors
+    if dout is None:
+        dout = torch.zeros_like(out)
+    dq, dk, dv = _attention_backward_op(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose,
+                                        ray_freqs, pose_freqs, ctx.num_views, ctx.interleaved,
+                                        ctx.softmax_scale)
+    return dq, dk, dv, None, None, None, None, None, None, None, None
+
+
+_attention_op.register_autograd(_backward, setup_context=_setup_context)
+
+
+# ----------------------------------------------------------------------------------------------
+# Public API (signature of paiworld.reference.cross_view_attention)
+# ----------------------------------------------------------------------------------------------
+def cross_view_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    num_views: int,
+    rays: torch.Tensor | None = None,
+    pose: torch.Tensor | None = None,
+    ray_freqs: torch.Tensor | None = None,
+    pose_freqs: torch.Tensor | None = None,
+    interleaved: bool = True,
+    softmax_scale: float | None = None,
+    return_lse: bool = False,
+):
+    """Joint attention of all views of a frame with Geo-RoPE folded in (fused Triton kernels).
+
+    Args:
+        q, k, v: ``(B, S, H, D)`` float16/bfloat16/float32 (float64 raises TypeError), one
+            dtype, any strides (e.g. slices of a packed qkv), ``S = num_views * L`` (any S),
+            ``D % 4 == 0``, ``D <= 256``.
+        num_views: ``V``.
+        rays ``(B, S, 3)``, pose ``(B, V, 12)``, ray_freqs/pose_freqs ``(D/4,)`` (float32/64),
+            or all None for plain attention.
+        interleaved: Geo-RoPE pair layout (``(2p, 2p+1)`` if True, else rotate-half).
+        softmax_scale: defaults to ``1/sqrt(D)``.
+        return_lse: also return the log-sum-exp.
+
+    Returns:
+        ``out (B, S, H, D)`` in q's dtype; with ``return_lse`` also ``lse (B, H, S)`` float32,
+        natural log (differentiable too). Gradients flow to q, k and v; the geometry gets none.
+    """
+    if q.dtype not in _TRITON_TOKEN_DTYPES:
+        raise TypeError(f"q: the triton backend of cross_view_attention takes float16, bfloat16 "
+                        f"or float32 tokens, got {q.dtype}; use backend='reference' for float64")
+    scale = 1.0 / math.sqrt(q.shape[-1]) if softmax_scale is None else float(softmax_scale)
+    save = (rays is not None and torch.is_grad_enabled()
+            and (q.requires_grad or k.requires_grad or v.requires_grad))
+    out, lse, _, _ = _attention_op(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views,
+                                   interleaved, scale, save)
+    return (out, lse) if return_lse else out
+
+
+def auto_backend(shape, dtype: torch.dtype, *, has_geometry: bool, return_lse: bool) -> str:
+    """The faster CUDA backend of cross_view_attention for a problem: "triton" or "sdpa".
+
+    Args:
+        shape: ``(B, S, H, D)`` of q. dtype: the token dtype.
+        has_geometry: Geo-RoPE is applied. return_lse: the caller wants the log-sum-exp.
+
+    Returns:
+        ``"triton"`` (this module's fused kernels) or ``"sdpa"`` (Triton Geo-RoPE, then
+        ``torch.nn.functional.scaled_dot_product_attention``); ``"reference"`` for float64
+        tokens with ``return_lse`` (neither fast backend offers that).
+    """
+    if dtype == torch.float64:
+        return "reference" if return_lse else "sdpa"
+    if return_lse:
+        return "triton"
+    return "sdpa"

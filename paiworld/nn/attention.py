@@ -1,0 +1,162 @@
+"""Attention layers of the multi-view DiT.
+
+- ``SpatialConcatAttention``: joint self-attention over all views of a frame (their token
+  grids concatenated, ``S = V * L``) with Geo-RoPE, through ``ops.cross_view_attention``.
+- ``TemporalAttention``: per-view self-attention over the ``T * L`` tokens of a view's clip
+  with a 3D ``(t, h, w)`` RoPE; its ``attend`` method is the swappable attention core.
+- ``CrossViewAttention``: the gated (AdaLN-Zero) residual cross-view layer around the joint
+  attention: an exact identity at init, so it can be added to a pretrained single-view model.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from paiworld import ops
+
+from .cameras import Cameras
+from .layers import AdaLNModulation, QKVProjection, check_backend, modulate, rope_backend
+from .rope import GeoRoPE, Rope3D
+
+__all__ = ["SpatialConcatAttention", "TemporalAttention", "CrossViewAttention"]
+
+
+def _check_tokens(x: torch.Tensor, ndim: int, layout: str, dim: int) -> None:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
+    if x.dim() != ndim or x.shape[-1] != dim:
+        raise ValueError(f"x must have shape {layout} with C={dim}, got {tuple(x.shape)}")
+
+
+def _check_cameras(cameras, B: int, T: int, V: int, L: int) -> None:
+    if not isinstance(cameras, Cameras):
+        raise TypeError(f"cameras must be paiworld.nn.Cameras, got {type(cameras).__name__}")
+    if (cameras.B, cameras.T, cameras.V) != (B, T, V) or cameras.num_tokens != L:
+        raise ValueError(f"cameras (B={cameras.B}, T={cameras.T}, V={cameras.V}, h*w="
+                         f"{cameras.num_tokens}) do not match x (B={B}, T={T}, V={V}, L={L})")
+
+
+class SpatialConcatAttention(nn.Module):
+    """Joint self-attention over the ``V * L`` tokens of each frame, with Geo-RoPE.
+
+    ``qkv -> RMSNorm(q), RMSNorm(k) -> ops.cross_view_attention(Geo-RoPE from the cameras)
+    -> output projection``; no norm, gate or residual (the caller adds them). With a fixed
+    frequency ladder the rotation runs inside the attention op (fused on the triton backend);
+    with ``learnable_rope_scale`` q and k are rotated first by ``GeoRoPE`` so the scale gets
+    its gradient.
+
+    Args:
+        dim: model width ``C``; ``num_heads`` must divide it, ``D = C / H`` a multiple of 4.
+        num_heads: ``H``.
+        qk_norm: per-head RMSNorm of q and k.
+        learnable_rope_scale: see ``GeoRoPE``.
+        backend: ``ops.cross_view_attention`` backend (``"auto"``, ``"triton"``, ``"cpp"``,
+            ``"sdpa"``, ``"reference"``).
+    """
+
+    def __init__(self, dim: int, num_heads: int, *, qk_norm: bool = True,
+                 learnable_rope_scale: bool = False, backend: str = "auto"):
+        super().__init__()
+        self.backend = check_backend(backend)
+        self.dim = dim
+        self.qkv = QKVProjection(dim, num_heads, qk_norm=qk_norm)
+        self.rope = GeoRoPE(self.qkv.head_dim, learnable_rope_scale,
+                            backend=rope_backend(backend))
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, cameras: Cameras) -> torch.Tensor:
+        """``x (B, T, V, L, C)``, ``cameras`` with the same ``B, T, V`` and ``h*w = L``
+        -> ``(B, T, V, L, C)``."""
+        _check_tokens(x, 5, "(B, T, V, L, C)", self.dim)
+        B, T, V, L, C = x.shape
+        _check_cameras(cameras, B, T, V, L)
+        q, k, v = self.qkv(x.reshape(B * T, V * L, C))
+        if self.rope.learnable_scale:
+            q, k = self.rope(q, k, cameras)
+            out = ops.cross_view_attention(q, k, v, num_views=V, backend=self.backend)
+        else:
+            ray_freqs, pose_freqs = self.rope.frequencies()
+            out = ops.cross_view_attention(q, k, v, num_views=V, rays=cameras.rays(),
+                                           pose=cameras.pose(), ray_freqs=ray_freqs,
+                                           pose_freqs=pose_freqs,
+                                           interleaved=self.rope.interleaved,
+                                           backend=self.backend)
+        return self.proj(out.reshape(B, T, V, L, C))
+
+
+class TemporalAttention(nn.Module):
+    """Per-view self-attention over the ``T * L`` tokens of each view's clip, with 3D RoPE.
+
+    Input is ``(B*V, T, L, C)``: one row per (sample, view), the frame dim explicit. The
+    pipeline is ``qkv -> RMSNorm(q), RMSNorm(k) -> Rope3D -> attend -> output projection``.
+    ``attend(q, k, v)`` is full softmax attention over the ``T * L`` tokens (the op
+    ``ops.cross_view_attention`` with one view and no geometry); a sequence-parallel variant
+    overrides it (e.g. all-to-all over heads, or ring attention over frame shards) and passes
+    ``frame_offset`` so the 3D RoPE positions stay global.
+
+    Args:
+        dim, num_heads, qk_norm, backend: as ``SpatialConcatAttention``.
+        rope_theta: base of the 3D RoPE.
+    """
+
+    def __init__(self, dim: int, num_heads: int, *, qk_norm: bool = True,
+                 rope_theta: float = 10000.0, backend: str = "auto"):
+        super().__init__()
+        self.backend = check_backend(backend)
+        self.dim = dim
+        self.qkv = QKVProjection(dim, num_heads, qk_norm=qk_norm)
+        self.rope = Rope3D(self.qkv.head_dim, theta=rope_theta)
+        self.proj = nn.Linear(dim, dim)
+
+    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """Softmax attention of ``q, k, v (B*V, T*L, H, D)`` -> ``(B*V, T*L, H, D)``."""
+        return ops.cross_view_attention(q, k, v, num_views=1, backend=self.backend)
+
+    def forward(self, x: torch.Tensor, grid_hw: Sequence[int], *,
+                frame_offset: int = 0) -> torch.Tensor:
+        """``x (B*V, T, L, C)`` with ``L = h*w`` of ``grid_hw`` -> ``(B*V, T, L, C)``.
+
+        ``frame_offset``: global index of the first frame of ``x`` (0 unless frames are
+        sharded), used for the temporal RoPE positions.
+        """
+        _check_tokens(x, 4, "(B*V, T, L, C)", self.dim)
+        N, T, L, C = x.shape
+        if L != grid_hw[0] * grid_hw[1]:
+            raise ValueError(f"x has L={L} tokens per frame, grid_hw={tuple(grid_hw)} has "
+                             f"{grid_hw[0] * grid_hw[1]}")
+        q, k, v = self.qkv(x.reshape(N, T * L, C))
+        q, k = self.rope(q, k, T, grid_hw, frame_offset=frame_offset)
+        out = self.attend(q, k, v)
+        return self.proj(out.reshape(N, T, L, C))
+
+
+class CrossViewAttention(nn.Module):
+    """Geometry-aware cross-view attention as a gated residual layer (AdaLN-Zero).
+
+    ``x + gate * SpatialConcatAttention(LayerNorm(x) * (1 + scale) + shift, cameras)`` with
+    ``(shift, scale, gate) = Linear(SiLU(cond))``; the linear is zero at init, so the layer is
+    exactly the identity at step 0 and a pretrained single-view model is unchanged.
+
+    Args:
+        dim: model width ``C``; ``num_heads`` must divide it, ``D = C / H`` a multiple of 4.
+        num_heads: ``H``.
+        cond_dim: width of the conditioning vector ``cond (B, cond_dim)``.
+        qk_norm, learnable_rope_scale, backend: as ``SpatialConcatAttention``.
+    """
+
+    def __init__(self, dim: int, num_heads: int, cond_dim: int, *, qk_norm: bool = True,
+                 learnable_rope_scale: bool = False, backend: str = "auto"):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.modulation = AdaLNModulation(cond_dim, dim, 3)
+        self.attn = SpatialConcatAttention(dim, num_heads, qk_norm=qk_norm,
+                                           learnable_rope_scale=learnable_rope_scale,
+                                           backend=backend)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, cameras: Cameras) -> torch.Tensor:
+        """``x (B, T, V, L, C)``, ``cond (B, cond_dim)``, ``cameras`` (``B, T, V``, ``h*w = L``)
+        -> ``(B, T, V, L, C)``."""
+        shift, scale, gate = self.modulation(cond, 5)
+        return x + gate * self.attn(modulate(self.norm(x), shift, scale), cameras)

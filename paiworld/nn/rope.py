@@ -1,0 +1,228 @@
+"""Rotary embeddings of the DiT: Geo-RoPE (camera geometry, through ``ops.geo_rope_qk``) for
+the cross-view layers and a standard 3D ``(t, h, w)`` RoPE (plain torch) for temporal attention.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from paiworld import ops
+from paiworld.geometry import geo_rope_frequencies
+
+from .cameras import Cameras
+
+__all__ = ["GeoRoPE", "Rope3D"]
+
+
+def _geometry(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in a geometry dtype: float32/float64 kept, half types upcast to float32."""
+    return x if x.dtype in (torch.float32, torch.float64) else x.float()
+
+
+def _split_pairs(x: torch.Tensor, interleaved: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(x1, x2)``, each ``(..., D/2)``, in Geo-RoPE pair order (ray pairs, then pose pairs)."""
+    if interleaved:
+        return x[..., 0::2], x[..., 1::2]
+    n = x.shape[-1] // 4
+    return (torch.cat([x[..., :n], x[..., 2 * n:3 * n]], dim=-1),
+            torch.cat([x[..., n:2 * n], x[..., 3 * n:]], dim=-1))
+
+
+def _angle_grad(y: torch.Tensor, g: torch.Tensor | None, interleaved: bool,
+                dtype: torch.dtype) -> torch.Tensor | None:
+    """``dL/da (B, S, D/2)`` of a rotated tensor ``y (B, S, H, D)`` with gradient ``g``.
+
+    ``y1 = x1 cos a - x2 sin a``, ``y2 = x1 sin a + x2 cos a`` give ``dy1/da = -y2`` and
+    ``dy2/da = y1``, so ``dL/da = sum_h (g2 y1 - g1 y2)``.
+    """
+    if g is None:
+        return None
+    y1, y2 = _split_pairs(y.to(dtype), interleaved)
+    g1, g2 = _split_pairs(g.to(dtype), interleaved)
+    return (g2 * y1 - g1 * y2).sum(dim=2)
+
+
+class _GeoRoPEWithFrequencyGrad(torch.autograd.Function):
+    """``ops.geo_rope_qk`` that also differentiates the frequency ladders.
+
+    The op gives gradients to q and k only. Its transpose is the rotation by ``-angle``, i.e.
+    the same op with negated frequencies; the frequency gradient follows from the angle
+    gradient: ray pair ``j`` has ``a = rays[.., j % 3] * ray_freqs[j]``, pose pair ``j`` has
+    ``a = pose[.., view, j % 12] * pose_freqs[j]``.
+    """
+
+    @staticmethod
+    def forward(ctx, q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, backend):
+        q_rot, k_rot = ops.geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs,
+                                       num_views=num_views, interleaved=interleaved,
+                                       backend=backend)
+        ctx.save_for_backward(q_rot, k_rot, rays, pose, ray_freqs, pose_freqs)
+        ctx.num_views, ctx.interleaved, ctx.backend = num_views, interleaved, backend
+        return q_rot, k_rot
+
+    @staticmethod
+    def backward(ctx, g_q, g_k):
+        q_rot, k_rot, rays, pose, ray_freqs, pose_freqs = ctx.saved_tensors
+        if g_q is None:
+            g_q = torch.zeros_like(q_rot)
+        if g_k is None:
+            g_k = torch.zeros_like(k_rot)
+        grad_q, grad_k = ops.geo_rope_qk(g_q, g_k, rays, pose, -ray_freqs, -pose_freqs,
+                                         num_views=ctx.num_views, interleaved=ctx.interleaved,
+                                         backend=ctx.backend)
+        grad_ray = grad_pose = None
+        if ctx.needs_input_grad[4] or ctx.needs_input_grad[5]:
+            cd = torch.float64 if q_rot.dtype == torch.float64 else torch.float32
+            d_angle = (_angle_grad(q_rot, g_q, ctx.interleaved, cd)
+                       + _angle_grad(k_rot, g_k, ctx.interleaved, cd))      # (B, S, D/2)
+            n = ray_freqs.shape[0]
+            B, S = rays.shape[:2]
+            j = torch.arange(n, device=rays.device)
+            grad_ray = (d_angle[..., :n] * rays.to(cd)[..., j % 3]).sum(dim=(0, 1))
+            per_view = d_angle[..., n:].reshape(B, ctx.num_views, S // ctx.num_views, n).sum(2)
+            grad_pose = (per_view * pose.to(cd)[..., j % 12]).sum(dim=(0, 1))
+            grad_ray, grad_pose = grad_ray.to(ray_freqs.dtype), grad_pose.to(pose_freqs.dtype)
+        return grad_q, grad_k, None, None, grad_ray, grad_pose, None, None, None
+
+
+class GeoRoPE(nn.Module):
+    """Geo-RoPE of q and k: ray half by each token's world ray, pose half by its view's pose.
+
+    Args:
+        head_dim: ``D``, a multiple of 4 in ``[4, 256]``.
+        learnable_scale: learn a per-frequency log-scale ``(D/4,)`` of each ladder (zero at
+            init, so the ladders start at the defaults); it receives gradients through a
+            custom backward around ``ops.geo_rope_qk``.
+        interleaved: Geo-RoPE pair layout (see ``paiworld.ops.geo_rope``).
+        backend: backend of ``ops.geo_rope_qk``.
+        **frequency_kwargs: ``ray_max_freq``, ``ray_min_freq``, ``pose_max_freq``,
+            ``pose_min_freq`` of ``paiworld.geo_rope_frequencies``.
+
+    Buffers ``ray_freqs`` and ``pose_freqs`` are ``(D/4,)`` float32 (non-persistent: they
+    follow from the arguments); they are used in float32 even if the module is cast to half
+    (``module.half()`` rounds them, so prefer autocast for half-precision training).
+    """
+
+    def __init__(self, head_dim: int, learnable_scale: bool = False, *, interleaved: bool = True,
+                 backend: str = "auto", **frequency_kwargs):
+        super().__init__()
+        ray_freqs, pose_freqs = geo_rope_frequencies(head_dim, **frequency_kwargs)
+        self.register_buffer("ray_freqs", ray_freqs, persistent=False)
+        self.register_buffer("pose_freqs", pose_freqs, persistent=False)
+        self.head_dim = head_dim
+        self.learnable_scale = bool(learnable_scale)
+        self.interleaved = interleaved
+        self.backend = backend
+        if self.learnable_scale:
+            self.ray_log_scale = nn.Parameter(torch.zeros(head_dim // 4))
+            self.pose_log_scale = nn.Parameter(torch.zeros(head_dim // 4))
+
+    def frequencies(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(ray_freqs, pose_freqs)`` in use, each ``(D/4,)`` (scaled if learnable); float32,
+        or float64 if the module was cast to float64."""
+        ray_freqs, pose_freqs = _geometry(self.ray_freqs), _geometry(self.pose_freqs)
+        if self.learnable_scale:
+            ray_freqs = ray_freqs * _geometry(self.ray_log_scale).exp()
+            pose_freqs = pose_freqs * _geometry(self.pose_log_scale).exp()
+        return ray_freqs, pose_freqs
+
+    def forward(self, q: torch.Tensor, k: torch.Tensor, cameras: Cameras | None = None, *,
+                rays: torch.Tensor | None = None, pose: torch.Tensor | None = None,
+                num_views: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rotate q and k.
+
+        Args:
+            q, k: ``(B*T, V*L, H, D)`` token tensors (float16/bfloat16/float32/float64).
+            cameras: the clip's ``Cameras`` (gives rays, pose and ``V``); or instead
+            rays: ``(B*T, V*L, 3)``, pose: ``(B*T, V, 12)``, num_views: ``V``.
+
+        Returns:
+            ``(q_rot, k_rot)``, shapes and dtype of q.
+        """
+        if cameras is not None:
+            if rays is not None or pose is not None or num_views is not None:
+                raise ValueError("pass either cameras or (rays, pose, num_views), not both")
+            rays, pose, num_views = cameras.rays(), cameras.pose(), cameras.V
+        elif rays is None or pose is None or num_views is None:
+            raise ValueError("GeoRoPE needs cameras, or rays, pose and num_views")
+        ray_freqs, pose_freqs = self.frequencies()
+        if self.learnable_scale:
+            return _GeoRoPEWithFrequencyGrad.apply(q, k, rays, pose, ray_freqs, pose_freqs,
+                                                   num_views, self.interleaved, self.backend)
+        return ops.geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
+                               interleaved=self.interleaved, backend=self.backend)
+
+    def extra_repr(self) -> str:
+        return (f"head_dim={self.head_dim}, learnable_scale={self.learnable_scale}, "
+                f"interleaved={self.interleaved}, backend={self.backend!r}")
+
+
+class Rope3D(nn.Module):
+    """Standard 3D rotary embedding over ``(t, h, w)`` token positions (interleaved pairs).
+
+    The head dim splits into ``axes_dims = (d_t, d_h, d_w)`` channels; axis ``a`` rotates its
+    ``d_a / 2`` pairs by ``pos_a * theta ** (-2i / d_a)``. Positions are integer token indices;
+    frame ``i`` of a shard that starts at ``frame_offset`` has temporal position
+    ``frame_offset + i``, so frame-sharded ranks agree with the unsharded model.
+
+    Args:
+        head_dim: ``D``.
+        theta: the RoPE base.
+        axes_dims: ``(d_t, d_h, d_w)``, even, summing to ``D``; default
+            ``d_h = d_w = 2 * (D // 6)``, ``d_t = D - d_h - d_w``.
+    """
+
+    def __init__(self, head_dim: int, *, theta: float = 10000.0,
+                 axes_dims: Sequence[int] | None = None):
+        super().__init__()
+        if axes_dims is None:
+            d_hw = 2 * (head_dim // 6)
+            axes_dims = (head_dim - 2 * d_hw, d_hw, d_hw)
+        axes_dims = tuple(int(d) for d in axes_dims)
+        if len(axes_dims) != 3 or sum(axes_dims) != head_dim or any(d < 2 or d % 2 for d in axes_dims):
+            raise ValueError(f"axes_dims must be three even dims >= 2 summing to head_dim="
+                             f"{head_dim}, got {axes_dims}")
+        if not theta > 0:
+            raise ValueError(f"theta must be positive, got {theta}")
+        self.head_dim = head_dim
+        self.theta = float(theta)
+        self.axes_dims = axes_dims
+
+    def angles(self, num_frames: int, grid_hw: Sequence[int], *, frame_offset: int = 0,
+               device: torch.device | str | None = None,
+               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """``(T*h*w, D/2)`` angles of ``dtype``, tokens ordered ``(t, row, col)``."""
+        h, w = grid_hw
+        positions = [torch.arange(frame_offset, frame_offset + num_frames, device=device),
+                     torch.arange(h, device=device), torch.arange(w, device=device)]
+        grid = torch.meshgrid(*positions, indexing="ij")
+        parts = []
+        for pos, d in zip(grid, self.axes_dims):
+            inv_freq = self.theta ** (-torch.arange(0, d, 2, device=device, dtype=dtype) / d)
+            parts.append(pos.reshape(-1, 1).to(dtype) * inv_freq)
+        return torch.cat(parts, dim=-1)
+
+    def forward(self, q: torch.Tensor, k: torch.Tensor, num_frames: int,
+                grid_hw: Sequence[int], *, frame_offset: int = 0
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rotate ``q, k (N, T*h*w, H, D)`` (tokens ``(t, row, col)``); math in float32
+        (float64 for float64), output in q's dtype."""
+        cd = torch.float64 if q.dtype == torch.float64 else torch.float32
+        angles = self.angles(num_frames, grid_hw, frame_offset=frame_offset, device=q.device,
+                             dtype=cd)
+        if q.shape[1] != angles.shape[0]:
+            raise ValueError(f"q has {q.shape[1]} tokens, expected T*h*w = {angles.shape[0]}")
+        cos = angles.cos()[None, :, None, :]
+        sin = angles.sin()[None, :, None, :]
+        return self._rotate(q, cos, sin), self._rotate(k, cos, sin)
+
+    @staticmethod
+    def _rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+        x1, x2 = x[..., 0::2].to(cos.dtype), x[..., 1::2].to(cos.dtype)
+        y = torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+        return y.flatten(-2).to(x.dtype)
+
+    def extra_repr(self) -> str:
+        return f"head_dim={self.head_dim}, theta={self.theta}, axes_dims={self.axes_dims}"

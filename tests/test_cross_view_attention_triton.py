@@ -1,0 +1,207 @@
+"""Triton cross-view attention (Geo-RoPE folded in) against the float64 reference.
+
+CPU runs the kernels through the Triton interpreter (conftest sets ``TRITON_INTERPRET=1``) at
+small shapes; the ``gpu`` tests run the compiled kernels at the issue's sequence lengths and head
+dims. Tolerance the flash-attn way: error against float64 at most 2x (3x for gradients) the
+error of PyTorch computing the same attention in the inputs' dtype.
+"""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from paiworld import ops, reference
+from paiworld.kernels import cross_view_attention as cva
+from tests.utils import DEVICE, assert_flash_close, poison_allocator, random_geometry
+
+F64 = torch.float64
+
+
+def _tokens(B, S, H, D, dtype, packed=False):
+    if packed:  # q, k, v as strided slices of one (B, S, 3, H, D) projection
+        qkv = torch.randn(B, S, 3, H, D, device=DEVICE, dtype=dtype)
+        return [x.detach().requires_grad_() for x in qkv.unbind(2)]
+    return [torch.randn(B, S, H, D, device=DEVICE, dtype=dtype, requires_grad=True)
+            for _ in range(3)]
+
+
+def _geometry(B, S, V, D, geo):
+    return random_geometry(B, S, V, D) if geo else (None, None, None, None)
+
+
+def _torch_same_dtype(q, k, v, geometry, V, interleaved, scale):
+    """Attention as PyTorch computes it in q's dtype: rounded rotated q/k, scores in the
+    dtype, softmax in float32 rounded back (flash-attn's ``attention_ref`` without upcast)."""
+    if geometry[0] is not None:
+        q, k = reference.geo_rope_qk(q, k, *geometry, num_views=V, interleaved=interleaved)
+    qh, kh, vh = (x.transpose(1, 2) for x in (q, k, v))
+    s = (qh @ kh.transpose(-1, -2)) * scale
+    lse = torch.logsumexp(s.float(), dim=-1)
+    p = torch.softmax(s.float(), dim=-1).to(q.dtype)
+    return (p @ vh).transpose(1, 2), lse
+
+
+def _grads(out, lse, inputs, dout, dlse):
+    loss = (out.float() * dout.float()).sum()
+    if dlse is not None:
+        loss = loss + (lse * dlse).sum()
+    return torch.autograd.grad(loss, inputs)
+
+
+def _check_parity(q, k, v, geometry, V, interleaved, softmax_scale, *, lse_grad=False,
+                  fwd_factor=2.0, grad_factor=3.0):
+    scale = 1.0 / math.sqrt(q.shape[-1]) if softmax_scale is None else softmax_scale
+    B, S, H, _ = q.shape
+    dout = torch.randn_like(q)
+    dlse = torch.randn(B, H, S, device=q.device) if lse_grad else None
+    rays, pose, rf, pf = geometry
+
+    poison_allocator(q.device)
+    out, lse = cva.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose,
+                                        ray_freqs=rf, pose_freqs=pf, interleaved=interleaved,
+                                        softmax_scale=softmax_scale, return_lse=True)
+    got = (out, lse, *_grads(out, lse, (q, k, v), dout, dlse))
+
+    q64, k64, v64 = (x.detach().to(F64).requires_grad_() for x in (q, k, v))
+    ref_out, ref_lse = reference.cross_view_attention(
+        q64, k64, v64, num_views=V, rays=rays, pose=pose, ray_freqs=rf, pose_freqs=pf,
+        interleaved=interleaved, softmax_scale=softmax_scale, return_lse=True)
+    ref = (ref_out, ref_lse, *_grads(ref_out, ref_lse, (q64, k64, v64), dout,
+                                     None if dlse is None else dlse.to(F64)))
+
+    qb, kb, vb = (x.detach().requires_grad_() for x in (q, k, v))
+    base_out, base_lse = _torch_same_dtype(qb, kb, vb, geometry, V, interleaved, scale)
+    base = (base_out, base_lse, *_grads(base_out, base_lse, (qb, kb, vb), dout, dlse))
+
+    for name, g, r, b in zip(("out", "lse", "dq", "dk", "dv"), got, ref, base):
+        assert g.dtype == (torch.float32 if name == "lse" else q.dtype), f"{name}: {g.dtype}"
+        factor = fwd_factor if name in ("out", "lse") else grad_factor
+        assert_flash_close(name, g, r, b, factor=factor)
+
+
+# (B, V, L, H, D, dtype, interleaved, geometry, softmax_scale): odd S everywhere.
+CPU_CASES = [
+    (1, 3, 37, 2, 32, torch.float32, True, True, None),
+    (1, 3, 37, 2, 80, torch.float32, False, True, None),
+    (1, 5, 9, 2, 32, torch.float16, False, True, 0.3),
+    (1, 1, 37, 2, 80, torch.float16, True, True, None),
+    (2, 3, 37, 1, 32, torch.float32, True, False, -0.2),
+    (1, 5, 7, 3, 80, torch.float16, True, False, None),
+    (1, 3, 5, 2, 4, torch.float32, False, True, 1.5),
+]
+
+
+@pytest.mark.parametrize("B,V,L,H,D,dtype,interleaved,geo,scale", CPU_CASES)
+def test_triton_parity(B, V, L, H, D, dtype, interleaved, geo, scale):
+    q, k, v = _tokens(B, V * L, H, D, dtype)
+    _check_parity(q, k, v, _geometry(B, V * L, V, D, geo), V, interleaved, scale)
+
+
+def test_triton_strided_inputs_and_lse_gradient():
+    """q/k/v as slices of a packed qkv, strided float64 rays, and a loss that uses lse."""
+    B, V, L, H, D = 1, 3, 13, 2, 32
+    S = V * L
+    q, k, v = _tokens(B, S, H, D, torch.float32, packed=True)
+    assert not q.is_contiguous()
+    rays, pose, rf, pf = random_geometry(B, S, V, D, dtype=F64)
+    rays = torch.cat([rays, torch.zeros_like(rays[..., :1])], dim=-1)[..., :3]
+    assert not rays.is_contiguous()
+    _check_parity(q, k, v, (rays, pose, rf, pf), V, False, None, lse_grad=True)
+
+
+def test_triton_through_public_op():
+    B, V, L, H, D = 1, 3, 11, 2, 32
+    S = V * L
+    q, k, v = (torch.randn(B, S, H, D, device=DEVICE) for _ in range(3))
+    rays, pose, rf, pf = random_geometry(B, S, V, D)
+    out, lse = ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose,
+                                        return_lse=True, backend="triton")
+    ref_out, ref_lse = reference.cross_view_attention(q, k, v, num_views=V, rays=rays,
+                                                      pose=pose, ray_freqs=rf, pose_freqs=pf,
+                                                      return_lse=True)
+    assert lse.shape == (B, H, S) and lse.dtype == torch.float32
+    assert_flash_close("out", out, ref_out, ref_out, atol=1e-5)
+    assert_flash_close("lse", lse, ref_lse, ref_lse, atol=1e-5)
+
+
+@pytest.mark.parametrize("where", ["q", "k", "v"])
+def test_triton_nan_in_nan_out(where):
+    B, V, L, H, D = 1, 3, 7, 2, 32
+    S = V * L
+    tensors = {n: torch.randn(B, S, H, D, device=DEVICE) for n in "qkv"}
+    tensors[where][0, 5, 1, 3] = float("nan")
+    geometry = random_geometry(B, S, V, D)
+    kw = dict(num_views=V, rays=geometry[0], pose=geometry[1], ray_freqs=geometry[2],
+              pose_freqs=geometry[3])
+    out = cva.cross_view_attention(tensors["q"], tensors["k"], tensors["v"], **kw)
+    ref = reference.cross_view_attention(tensors["q"].double(), tensors["k"].double(),
+                                         tensors["v"].double(), **kw)
+    assert bool(ref.isnan().any())
+    assert torch.equal(out.isnan(), ref.isnan()), (
+        f"NaN pattern differs: {int(out.isnan().sum())} NaN vs the reference's "
+        f"{int(ref.isnan().sum())}")
+
+
+def test_triton_rejects_float64():
+    q = torch.randn(1, 4, 1, 8, device=DEVICE, dtype=F64)
+    with pytest.raises(TypeError, match="float64"):
+        cva.cross_view_attention(q, q, q, num_views=1)
+
+
+@pytest.mark.parametrize("geo", [True, False])
+def test_triton_opcheck(geo):
+    B, V, L, H, D = 1, 2, 5, 2, 16
+    S = V * L
+    q, k, v = (torch.randn(B, S, H, D, device=DEVICE, requires_grad=True) for _ in range(3))
+    geometry = _geometry(B, S, V, D, geo)
+    torch.library.opcheck(torch.ops.paiworld.cross_view_attention_triton.default,
+                          (q, k, v, *geometry, V, True, 0.3, geo))
+    q_rot, k_rot = ((q, k) if not geo else reference.geo_rope_qk(q, k, *geometry, num_views=V))
+    out, lse = reference.cross_view_attention(q, k, v, num_views=V, rays=geometry[0],
+                                              pose=geometry[1], ray_freqs=geometry[2],
+                                              pose_freqs=geometry[3], softmax_scale=0.3,
+                                              return_lse=True)
+    args = (torch.randn_like(out), torch.randn_like(lse), q_rot.detach(), k_rot.detach(),
+            v.detach(), out.detach(), lse.detach(), *geometry, V, True, 0.3)
+    torch.library.opcheck(torch.ops.paiworld.cross_view_attention_triton_backward.default, args)
+
+
+# GPU: the issue's sequence lengths and head dims, a curated list (not a product).
+GPU_CASES = [
+    (2, 1, 113, 2, 64, torch.bfloat16, True, True),
+    (1, 3, 400, 2, 128, torch.float16, False, True),
+    (1, 3, 1200, 2, 128, torch.bfloat16, True, True),
+    (1, 4, 1024, 1, 256, torch.bfloat16, True, True),
+    (1, 3, 400, 2, 256, torch.float16, False, False),
+    (1, 1, 4096, 1, 64, torch.float16, True, False),
+    (1, 3, 400, 2, 80, torch.bfloat16, False, True),
+    (1, 1, 113, 2, 128, torch.float32, True, True),
+]
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("B,V,L,H,D,dtype,interleaved,geo", GPU_CASES)
+def test_triton_parity_gpu(B, V, L, H, D, dtype, interleaved, geo):
+    q, k, v = _tokens(B, V * L, H, D, dtype, packed=(D == 128))
+    _check_parity(q, k, v, _geometry(B, V * L, V, D, geo), V, interleaved, None)
+
+
+@pytest.mark.gpu
+def test_auto_backend_is_usable():
+    B, V, L, H, D = 1, 3, 100, 2, 64
+    S = V * L
+    q, k, v = (torch.randn(B, S, H, D, device=DEVICE, dtype=torch.bfloat16) for _ in range(3))
+    rays, pose, rf, pf = random_geometry(B, S, V, D)
+    for has_geometry in (True, False):
+        for return_lse in (True, False):
+            choice = cva.auto_backend(q.shape, q.dtype, has_geometry=has_geometry,
+                                      return_lse=return_lse)
+            assert choice in ("triton", "sdpa")
+            assert choice == "triton" or not return_lse
+    out = ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose)
+    ref = reference.cross_view_attention(q.double(), k.double(), v.double(), num_views=V,
+                                         rays=rays, pose=pose, ray_freqs=rf, pose_freqs=pf)
+    base, _ = _torch_same_dtype(q, k, v, (rays, pose, rf, pf), V, True, 1 / math.sqrt(D))
+    assert_flash_close("auto out", out, ref, base)
