@@ -74,4 +74,6 @@ def shard_model(model: nn.Module, mesh_or_group: DeviceMesh | dist.ProcessGroup,
     if gradient_divide_factor is not None:
         for module in units + [model]:
             module.set_gradient_divide_factor(float(gradient_divide_factor))
+            # SUM plus a separate scaling: gloo has no PREMUL_SUM, NCCL is as fast.
+            module.set_force_sum_reduction_for_comms(True)
     return model

@@ -58,11 +58,13 @@ def _cpp_problem(device: torch.device) -> str | None:
     return _cpp.unavailable_reason()
 
 
-def _module(backend: str) -> ModuleType:
+def _module(backend: str, op: str) -> ModuleType:
     if backend == "reference":
         return importlib.import_module("paiworld.reference")
     if backend == "triton":
-        return importlib.import_module("paiworld.kernels")
+        from paiworld.kernels import op_module
+
+        return op_module(op)
     from paiworld import _cpp
 
     return _cpp.load()
@@ -88,7 +90,7 @@ def get_impl(op: str, backend: str, device: torch.device) -> Callable:
     if problem is not None:
         raise BackendUnavailableError(f"{op}: backend {backend!r} is unavailable: {problem}")
     try:
-        fn = getattr(_module(backend), op, None)
+        fn = getattr(_module(backend, op), op, None)
     except ImportError as err:
         raise BackendUnavailableError(f"{op}: backend {backend!r} failed to import: {err}") from err
     if fn is None:

@@ -1,0 +1,121 @@
+"""Cross-view attention with Geo-RoPE: the fused Triton kernels against SDPA, FlexAttention
+and the unfused pipelines, forward and forward+backward.
+
+Full shapes (bf16, the issue's): P1 B=8, H=40, S=3600 (3 views of 30x40 tokens), D=128 and
+P2 B=16, H=16, S=3072 (3 views of 32x32), D=64. FLOPs: ``4 B H S^2 D`` forward, 2.5x that for
+the backward (forward+backward 3.5x). Tokens are ``(B, S, H, D)`` for every peer; SDPA and
+FlexAttention get the ``(B, H, S, D)`` views of the same tensors (no copies), as a user of
+this layout would call them. Peers without Geo-RoPE (SDPA backends, FlexAttention, Triton plain)
+are the ceiling the fused kernel is measured against; the ``+ Geo-RoPE`` rows compute the op.
+"""
+from __future__ import annotations
+
+import importlib.util
+
+import torch
+import torch.nn.functional as F
+
+import paiworld
+from benchmarks.harness import Case
+from paiworld import ops, reference
+
+
+def _sdpa(backend):
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    chosen = getattr(SDPBackend, backend)
+
+    def run(q, k, v):
+        with sdpa_kernel([chosen]):
+            return F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2),
+                                                  v.transpose(1, 2)).transpose(1, 2)
+
+    return run
+
+
+def _flex():
+    from torch.nn.attention.flex_attention import flex_attention
+
+    compiled = torch.compile(flex_attention, dynamic=False)
+
+    def run(q, k, v):
+        return compiled(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)).transpose(1, 2)
+
+    return run
+
+
+def _peers(device: torch.device, V: int, geometry):
+    """``{name: fn(q, k, v) -> out}``: every peer that runs on ``device``."""
+    rays, pose, rf, pf = geometry
+    geo = dict(rays=rays, pose=pose, ray_freqs=rf, pose_freqs=pf)
+
+    def rope_then(attention, rope=reference.geo_rope_qk):
+        def run(q, k, v):
+            qr, kr = rope(q, k, rays, pose, rf, pf, num_views=V)
+            return attention(qr, kr, v)
+
+        return run
+
+    if device.type != "cuda":
+        def sdpa(q, k, v):
+            return F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2),
+                                                  v.transpose(1, 2)).transpose(1, 2)
+
+        return {
+            "sdpa (no rope)": sdpa,
+            "eager ref Geo-RoPE + sdpa": rope_then(sdpa),
+            "eager reference": lambda q, k, v: reference.cross_view_attention(
+                q, k, v, num_views=V, **geo),
+        }
+    cudnn = _sdpa("CUDNN_ATTENTION")
+    return {
+        "sdpa cudnn (no rope)": cudnn,
+        "sdpa flash (no rope)": _sdpa("FLASH_ATTENTION"),
+        "sdpa efficient (no rope)": _sdpa("EFFICIENT_ATTENTION"),
+        "flex_attention compiled (no rope)": _flex(),
+        "triton plain (no rope)": lambda q, k, v: ops.cross_view_attention(
+            q, k, v, num_views=V, backend="triton"),
+        "triton fused + Geo-RoPE": lambda q, k, v: ops.cross_view_attention(
+            q, k, v, num_views=V, backend="triton", **geo),
+        "auto + Geo-RoPE": lambda q, k, v: ops.cross_view_attention(
+            q, k, v, num_views=V, backend="auto", **geo),
+        "eager ref Geo-RoPE + sdpa cudnn": rope_then(cudnn),
+        "compiled ref Geo-RoPE + sdpa cudnn": rope_then(
+            cudnn, torch.compile(reference.geo_rope_qk, dynamic=False)),
+    }
+
+
+def _shape_cases(device, label, B, V, L, H, D, dtype):
+    S = V * L
+    q, k, v = (torch.randn(B, S, H, D, device=device, dtype=dtype, requires_grad=True)
+               for _ in range(3))
+    dout = torch.randn(B, S, H, D, device=device, dtype=dtype)
+    rays = F.normalize(torch.randn(B, S, 3, device=device), dim=-1)
+    pose = torch.randn(B, V, 12, device=device)
+    rf, pf = paiworld.geo_rope_frequencies(D, device=device)
+    flops = 4.0 * B * H * S * S * D
+    tag = f"{label} B{B} H{H} S{S} D{D} {str(dtype).replace('torch.', '')}"
+    cases = []
+    for name, fn in _peers(device, V, (rays, pose, rf, pf)).items():
+        def fwd(fn=fn):
+            with torch.no_grad():
+                return fn(q, k, v)
+
+        def fwd_bwd(fn=fn):
+            return torch.autograd.grad(fn(q, k, v), (q, k, v), dout)
+
+        cases.append(Case(f"cross_view_attention fwd {tag}", name, fwd, flops=flops))
+        cases.append(Case(f"cross_view_attention fwd+bwd {tag}", name, fwd_bwd,
+                          flops=3.5 * flops, peak_memory=True))
+    cases.sort(key=lambda c: c.group)
+    return cases
+
+
+def cases(device: torch.device, quick: bool) -> list[Case]:
+    if device.type == "cuda" and importlib.util.find_spec("triton") is None:
+        return []
+    if quick:
+        dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+        return _shape_cases(device, "quick", 1, 3, 64, 2, 64, dtype)
+    return (_shape_cases(device, "P1", 8, 3, 1200, 40, 128, torch.bfloat16)
+            + _shape_cases(device, "P2", 16, 3, 1024, 16, 64, torch.bfloat16))

@@ -1,0 +1,205 @@
+"""``torch.compile`` readiness of ``paiworld.nn`` and the registered ``paiworld::`` ops (CPU).
+
+- A training step of a tiny ``MultiViewDiT`` (flow matching + Latent 3D-REPA) traces with no
+  graph break (so none inside ``paiworld.ops``), on the reference backend and, when built, the
+  cpp backend; compiled, its loss and gradients equal the eager step's.
+- ``torch.library.opcheck`` on every registered ``paiworld::`` op, with arguments recorded
+  from real calls of the public ops (forward and backward), so the checks need no knowledge
+  of each backend's op signatures.
+"""
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+import paiworld
+from paiworld import ops
+from paiworld.nn import Latent3DREPA, MultiViewDiT, MultiViewDiTConfig, flow_matching_loss
+from tests.test_nn import make_cameras, perturb_zero_inits
+from tests.utils import assert_close
+
+OPS_DIR = os.path.dirname(ops.__file__)
+PAIWORLD_DIR = os.path.dirname(paiworld.__file__)
+
+
+def _backend_param(backend: str):
+    reason = None
+    if backend == "cpp":
+        from paiworld import _cpp
+
+        reason = _cpp.unavailable_reason()
+    return pytest.param(backend, marks=pytest.mark.skipif(
+        reason is not None, reason=f"cpp backend unavailable: {reason}"))
+
+
+BACKENDS = [_backend_param("reference"), _backend_param("cpp")]
+
+
+def tiny_step(backend: str):
+    """``(step, inputs, modules)``: a tiny DiT + REPA training loss and its inputs.
+
+    Two blocks: block 0 temporal attention + cross-view attention, block 1 spatial-concat; REPA
+    on block 0. Noise and flow times are inputs; the REPA anchors come from the global RNG (a
+    ``torch.Generator`` argument is not traceable by dynamo).
+    """
+    config = MultiViewDiTConfig(latent_channels=2, patch_size=2, dim=16, depth=2, num_heads=2,
+                                cross_view_layers=(0,), spatial_concat_period=2, text_dim=4,
+                                action_channels=0, repa_layer=0, mlp_ratio=2.0,
+                                attention_backend=backend, time_embed_dim=16)
+    model = MultiViewDiT(config)
+    repa = Latent3DREPA(config.dim, 3, spatial_anchors=3, temporal_anchors=5, backend=backend)
+    perturb_zero_inits(model)
+    B, V, T, hw = 1, 2, 2, (4, 4)
+    cams = make_cameras(B, T, V, (2, 2))
+    z0 = torch.randn(B, V, config.latent_channels, T, *hw)
+    inputs = dict(z0=z0, s=torch.rand(B), noise=torch.randn_like(z0),
+                  text=torch.randn(B, config.text_dim), teacher=torch.randn(B, V, 3, 3, 3, 3))
+
+    def step(z0, s, noise, text, teacher):
+        loss, feats = flow_matching_loss(model, z0, s=s, noise=noise, return_features=True,
+                                         text=text, cameras=cams)
+        loss_repa, _ = repa(feats, teacher, num_frames=T, grid_hw=cams.grid_hw)
+        return loss + loss_repa
+
+    return step, inputs, (model, repa)
+
+
+def _grads(modules):
+    return {f"{i}.{n}": p.grad.clone() for i, m in enumerate(modules)
+            for n, p in m.named_parameters()}
+
+
+def _frames_in_paiworld_ops(reason) -> list[str]:
+    return [f"{f.filename}:{f.lineno} ({f.name})" for f in reason.user_stack
+            if f.filename.startswith(OPS_DIR) or f.filename.startswith(PAIWORLD_DIR + os.sep
+                                                                        + "reference")]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_training_step_has_no_graph_break(backend):
+    step, inputs, _ = tiny_step(backend)
+    torch._dynamo.reset()
+    explanation = torch._dynamo.explain(step)(**inputs)
+    inside_ops = [(str(r.reason).splitlines()[0], _frames_in_paiworld_ops(r))
+                  for r in explanation.break_reasons if _frames_in_paiworld_ops(r)]
+    assert not inside_ops, f"graph breaks inside paiworld.ops: {inside_ops}"
+    assert explanation.graph_break_count == 0, (
+        f"{explanation.graph_break_count} graph breaks: "
+        f"{[str(r.reason).splitlines()[0] for r in explanation.break_reasons]}")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_compiled_training_step_matches_eager(backend):
+    step, inputs, modules = tiny_step(backend)
+    torch._dynamo.reset()
+    compiled = torch.compile(step, fullgraph=True)
+    # Inductor would draw the anchors with its own RNG; fallback_random keeps eager's.
+    with torch._inductor.config.patch(fallback_random=True):
+        torch.manual_seed(1234)
+        loss_c = compiled(**inputs)
+        loss_c.backward()
+    grads_c = _grads(modules)
+    for m in modules:
+        m.zero_grad(set_to_none=True)
+    torch.manual_seed(1234)
+    loss_e = step(**inputs)
+    loss_e.backward()
+    grads_e = _grads(modules)
+    assert_close("loss", loss_c, loss_e, atol=1e-6, rtol=1e-5)
+    assert grads_c.keys() == grads_e.keys()
+    for name in grads_e:
+        assert_close(f"grad {name}", grads_c[name], grads_e[name], atol=1e-6, rtol=1e-4)
+
+
+# ----------------------------------------------------------------------------- opcheck
+
+class _RecordPaiworldOps(TorchDispatchMode):
+    """Records the first call of every ``paiworld::`` op overload (args cloned)."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = {}
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func.namespace == "paiworld" and func not in self.calls:
+            self.calls[func] = torch.utils._pytree.tree_map_only(
+                torch.Tensor, lambda t: t.detach().clone().requires_grad_(t.requires_grad),
+                (args, kwargs))
+        return func(*args, **kwargs)
+
+
+def _exercise(backend: str) -> None:
+    """Forward and backward of every public op on ``backend`` (tiny shapes, both layouts)."""
+    B, V, L, H, D = 2, 2, 3, 2, 16
+    S = V * L
+    rays, pose, rf, pf = (g.detach() for g in _geometry(B, S, V, D))
+
+    def leaf(*shape):
+        return torch.randn(*shape, requires_grad=True)
+
+    for interleaved in (True, False):
+        x = leaf(B, S, H, D)
+        ops.geo_rope(x, rays, pose, rf, pf, num_views=V, interleaved=interleaved,
+                     backend=backend).sum().backward()
+        q, k, v = leaf(B, S, H, D), leaf(B, S, H, D), leaf(B, S, H, D)
+        qr, kr = ops.geo_rope_qk(q, k, rays, pose, rf, pf, num_views=V,
+                                 interleaved=interleaved, backend=backend)
+        (qr.sum() + kr.square().sum()).backward()
+        ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose, ray_freqs=rf,
+                                 pose_freqs=pf, interleaved=interleaved,
+                                 backend=backend).square().sum().backward()
+    q, k, v = leaf(B, S, H, D), leaf(B, S, H, D), leaf(B, S, H, D)
+    ops.cross_view_attention(q, k, v, num_views=V, backend=backend).square().sum().backward()
+    if backend != "cpp":
+        out, lse = ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose,
+                                            return_lse=True, backend=backend)
+        (out.square().sum() + lse.sum()).backward()
+    f_model = leaf(3, 7, 5)
+    ops.relation_loss(f_model, torch.randn(3, 7, 4), torch.randint(0, 7, (3, 4)),
+                      backend=backend).backward()
+
+
+def _geometry(B, S, V, D):
+    from tests.utils import random_geometry
+
+    return random_geometry(B, S, V, D, device="cpu")
+
+
+def _cpu_op_backends() -> list[str]:
+    """Backends other than the reference that can run on CPU here."""
+    return [b for b in ("triton", "cpp") if b in ops.available_backends("geo_rope", "cpu")]
+
+
+def _registered_paiworld_ops() -> set[str]:
+    return {name for name in torch._C._dispatch_get_all_op_names()
+            if name.startswith("paiworld::")}
+
+
+def _op_name(op: torch._ops.OpOverload) -> str:
+    base = f"paiworld::{op._opname}"
+    return base if op._overloadname == "default" else f"{base}.{op._overloadname}"
+
+
+def test_opcheck_every_registered_op():
+    recorder = _RecordPaiworldOps()
+    exercised = []
+    for backend in _cpu_op_backends():
+        try:
+            with recorder:
+                _exercise(backend)
+            exercised.append(backend)
+        except ops.BackendUnavailableError:
+            continue
+    registered = _registered_paiworld_ops()
+    if not registered:
+        pytest.skip("no paiworld:: op is registered in this build (only the reference "
+                    f"backend runs on CPU; tried {_cpu_op_backends() or 'none'})")
+    unchecked = registered - {_op_name(op) for op in recorder.calls}
+    assert not unchecked, (f"registered ops {sorted(unchecked)} were not reached by the public "
+                           f"ops on the CPU backends {exercised}, so opcheck cannot test them")
+    for op, (args, kwargs) in recorder.calls.items():
+        torch.library.opcheck(op, args, kwargs)

@@ -1,0 +1,439 @@
+"""The cpp backend (csrc/ + paiworld/_cpp.py): build, cache and the no-compiler path; parity
+with paiworld.reference (float32 tight, half precision the flash-attn way), gradients,
+strided inputs, NaN propagation, determinism per thread count, torch.library registration.
+
+One real build per session: two processes build into one empty cache at once (the file lock
+lets one compile while the other waits), and the in-process tests load that build.
+"""
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+import paiworld
+from paiworld import reference
+from paiworld.ops import BackendUnavailableError
+from tests.utils import assert_close, assert_flash_close, random_geometry
+
+CPU = torch.device("cpu")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run_python(args, env, timeout):
+    return subprocess.run([sys.executable, *args], cwd=REPO, env={**os.environ, **env},
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="session")
+def cache_build(tmp_path_factory):
+    """Two concurrent ``python -m paiworld._cpp build`` into one empty cache directory."""
+    if shutil.which(os.environ.get("CXX", "c++").split()[0]) is None:
+        pytest.skip("no C++ compiler on this machine")
+    cache = tmp_path_factory.mktemp("paiworld_cache")
+    env = {**os.environ, "PAIWORLD_CACHE_DIR": str(cache)}
+    procs = [subprocess.Popen([sys.executable, "-m", "paiworld._cpp", "build"], cwd=REPO, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    results = []
+    for p in procs:
+        out, err = p.communicate(timeout=900)
+        results.append(SimpleNamespace(rc=p.returncode, out=out, err=err))
+    return SimpleNamespace(cache=cache, results=results)
+
+
+@pytest.fixture(scope="session")
+def cpp(cache_build):
+    """The cpp backend loaded in this process (from the session's build unless already
+    loaded by an earlier test module)."""
+    from paiworld import _cpp
+
+    old = os.environ.get("PAIWORLD_CACHE_DIR")
+    os.environ["PAIWORLD_CACHE_DIR"] = str(cache_build.cache)
+    try:
+        reason = _cpp.unavailable_reason()
+    finally:
+        if old is None:
+            del os.environ["PAIWORLD_CACHE_DIR"]
+        else:
+            os.environ["PAIWORLD_CACHE_DIR"] = old
+    assert reason is None, reason
+    return _cpp.load()
+
+
+# ---------------------------------------------------------------------------- build & cache
+
+
+def test_build_from_empty_cache_under_lock(cache_build):
+    for r in cache_build.results:
+        assert r.rc == 0, f"build failed (rc={r.rc}):\n{r.err[-3000:]}"
+    dirs = {r.out.strip() for r in cache_build.results}
+    assert len(dirs) == 1, f"the two builds report different directories: {dirs}"
+    built = Path(dirs.pop())
+    assert built.parent == cache_build.cache / "cpp"
+    assert f"torch-{torch.__version__}" in built.name and f"paiworld-{paiworld.__version__}" in built.name
+    assert (built / "paiworld_cpp.so").is_file() and (built / "build.ok").is_file()
+    compiled = [r for r in cache_build.results if "compiling" in r.err]
+    assert len(compiled) == 1, ("exactly one of two concurrent builds must compile, the other "
+                                f"wait on the lock; compiled: {len(compiled)}")
+
+
+def test_cached_load_is_quiet(cache_build, cpp):
+    code = ("import torch, paiworld\n"
+            "from paiworld import _cpp\n"
+            "assert _cpp.unavailable_reason() is None, _cpp.unavailable_reason()\n"
+            "from tests.utils import random_geometry\n"
+            "x = torch.randn(1, 6, 2, 8)\n"
+            "y = paiworld.ops.geo_rope(x, *random_geometry(1, 6, 2, 8, device='cpu'), "
+            "num_views=2, backend='cpp')\n")
+    r = _run_python(["-c", code], {"PAIWORLD_CACHE_DIR": str(cache_build.cache)}, 300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout == "" and r.stderr == "", f"cached load printed:\n{r.stdout}{r.stderr}"
+
+
+_FALLBACK_CHECK = """
+import torch, paiworld
+from paiworld import _cpp, reference
+from paiworld.ops import BackendUnavailableError
+from tests.utils import random_geometry
+reason = _cpp.unavailable_reason()
+assert reason is not None and {expected!r} in reason, reason
+assert "cpp" not in paiworld.ops.available_backends("geo_rope", "cpu")
+x = torch.randn(1, 6, 2, 8)
+g = random_geometry(1, 6, 2, 8, device="cpu")
+try:
+    paiworld.ops.geo_rope(x, *g, num_views=2, backend="cpp")
+except BackendUnavailableError as err:
+    assert {expected!r} in str(err), str(err)
+else:
+    raise AssertionError("backend='cpp' did not raise BackendUnavailableError")
+torch.testing.assert_close(paiworld.ops.geo_rope(x, *g, num_views=2),
+                           reference.geo_rope(x, *g, num_views=2), rtol=0, atol=0)
+f, t, a = torch.randn(1, 9, 4), torch.randn(1, 9, 3), torch.tensor([[0, 4]])
+torch.testing.assert_close(paiworld.ops.relation_loss(f, t, a), reference.relation_loss(f, t, a),
+                           rtol=0, atol=0)
+"""
+
+
+@pytest.mark.parametrize("cxx, expected", [("/nonexistent/bin/c++", "no C++ compiler found"),
+                                           ("false", "build failed")])
+def test_no_usable_compiler_falls_back(tmp_path, cxx, expected):
+    r = _run_python(["-c", _FALLBACK_CHECK.format(expected=expected)],
+                    {"PAIWORLD_CACHE_DIR": str(tmp_path), "CXX": cxx}, 300)
+    assert r.returncode == 0, r.stderr[-3000:]
+
+
+# ------------------------------------------------------------------------------ Geo-RoPE
+
+
+# (B, S, H, D, V, interleaved): odd S, D = 32/80/128/256, V = 1/3/5, both layouts.
+GEO_CASES = [
+    (2, 113, 3, 32, 1, True),
+    (1, 3 * 37, 2, 80, 3, False),
+    (2, 3 * 40, 4, 128, 3, True),
+    (1, 113, 2, 128, 1, False),
+    (1, 5 * 7, 2, 256, 5, True),
+    (2, 3 * 16, 2, 80, 3, True),
+]
+
+
+def _case_id(case):
+    B, S, H, D, V, il = case
+    return f"B{B}-S{S}-H{H}-D{D}-V{V}-{'inter' if il else 'half'}"
+
+
+@pytest.mark.parametrize("case", GEO_CASES, ids=_case_id)
+def test_geo_rope_qk_float32(cpp, case):
+    B, S, H, D, V, il = case
+    q = torch.randn(B, S, H, D, requires_grad=True)
+    k = torch.randn(B, S, H, D, requires_grad=True)
+    g = random_geometry(B, S, V, D, device=CPU)
+    q_out, k_out = paiworld.ops.geo_rope_qk(q, k, *g, num_views=V, interleaved=il, backend="cpp")
+    q_ref, k_ref = reference.geo_rope_qk(q, k, *g, num_views=V, interleaved=il)
+    assert_close("q_rot", q_out, q_ref, atol=1e-5, rtol=1e-5)
+    assert_close("k_rot", k_out, k_ref, atol=1e-5, rtol=1e-5)
+    wq, wk = torch.randn_like(q_ref), torch.randn_like(k_ref)
+    grads = torch.autograd.grad((q_out * wq).sum() + (k_out * wk).sum(), (q, k))
+    grads_ref = torch.autograd.grad((q_ref * wq).sum() + (k_ref * wk).sum(), (q, k))
+    for name, a, e in zip(("dq", "dk"), grads, grads_ref):
+        assert_close(name, a, e, atol=1e-5, rtol=1e-5)
+    x_out = paiworld.ops.geo_rope(q, *g, num_views=V, interleaved=il, backend="cpp")
+    assert torch.equal(x_out, q_out), "geo_rope and geo_rope_qk disagree on q"
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("case", [GEO_CASES[1], GEO_CASES[2]], ids=_case_id)
+def test_geo_rope_half_precision_flash_style(cpp, case, dtype):
+    B, S, H, D, V, il = case
+    x = torch.randn(B, S, H, D).to(dtype).requires_grad_()
+    g = random_geometry(B, S, V, D, device=CPU)
+    g64 = [t.double() for t in g]
+    x64 = x.detach().double().requires_grad_()
+    out = paiworld.ops.geo_rope(x, *g, num_views=V, interleaved=il, backend="cpp")
+    base = reference.geo_rope(x, *g, num_views=V, interleaved=il)
+    ref64 = reference.geo_rope(x64, *g64, num_views=V, interleaved=il)
+    assert out.dtype == dtype
+    assert_flash_close("x_rot", out, ref64, base)
+    w = torch.randn(out.shape, dtype=torch.float64)
+    (dx,) = torch.autograd.grad((out.double() * w).sum(), x)
+    (dx_base,) = torch.autograd.grad((base.double() * w).sum(), x)
+    (dx_ref,) = torch.autograd.grad((ref64 * w).sum(), x64)
+    assert_flash_close("dx", dx, dx_ref, dx_base, factor=3.0)
+
+
+def test_geo_rope_strided_inputs(cpp):
+    B, S, H, D, V = 2, 3 * 11, 3, 80, 3
+    qkv = torch.randn(B, S, 3, H, D)
+    q, k = qkv[:, :, 0], qkv[:, :, 1]
+    rays_base, pose_base, rf, pf = random_geometry(B, S, V, D, device=CPU)
+    rays = torch.cat([rays_base, torch.randn(B, S, 2)], -1)[..., :3]  # strided rays
+    pose = pose_base.transpose(1, 2).contiguous().transpose(1, 2)      # strided pose
+    g = (rays, pose, rf, pf)
+    gc = (rays_base, pose_base, rf, pf)
+    for il in (True, False):
+        q_out, k_out = paiworld.ops.geo_rope_qk(q, k, *g, num_views=V, interleaved=il,
+                                                backend="cpp")
+        q_c, k_c = paiworld.ops.geo_rope_qk(q.contiguous(), k.contiguous(), *gc, num_views=V,
+                                            interleaved=il, backend="cpp")
+        assert torch.equal(q_out, q_c) and torch.equal(k_out, k_c), "qkv slices differ"
+        # channel stride != 1 (D is not the innermost dimension in memory)
+        x = torch.randn(B, S, D, H).transpose(2, 3).requires_grad_()
+        y = paiworld.ops.geo_rope(x, *g, num_views=V, interleaved=il, backend="cpp")
+        assert torch.equal(y, paiworld.ops.geo_rope(x.detach().contiguous(), *gc, num_views=V,
+                                                    interleaved=il, backend="cpp"))
+        grad_out = torch.randn(B, S, D, H).transpose(2, 3)  # non-contiguous incoming gradient
+        (dx,) = torch.autograd.grad(y, x, grad_out)
+        (dx_ref,) = torch.autograd.grad(reference.geo_rope(x, *gc, num_views=V, interleaved=il),
+                                        x, grad_out)
+        assert_close("dx (strided)", dx, dx_ref, atol=1e-5, rtol=1e-5)
+
+
+def test_geo_rope_float64_geometry_and_tokens(cpp):
+    B, S, H, D, V = 1, 3 * 5, 2, 32, 3
+    g64 = random_geometry(B, S, V, D, dtype=torch.float64, device=CPU)
+    x = torch.randn(B, S, H, D)
+    assert_close("f32 tokens, f64 geometry",
+                 paiworld.ops.geo_rope(x, *g64, num_views=V, backend="cpp"),
+                 reference.geo_rope(x, *g64, num_views=V), atol=1e-5, rtol=1e-5)
+    x64 = torch.randn(B, S, H, D, dtype=torch.float64, requires_grad=True)
+    out = paiworld.ops.geo_rope(x64, *g64, num_views=V, backend="cpp")
+    assert out.dtype == torch.float64
+    assert_close("f64", out, reference.geo_rope(x64, *g64, num_views=V), atol=1e-12, rtol=1e-12)
+    fn = lambda t: cpp.geo_rope(t, *g64, num_views=V, interleaved=False)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (x64,))
+    assert torch.autograd.gradgradcheck(fn, (x64,))
+
+
+def test_geo_rope_nan_in_nan_out(cpp):
+    B, S, H, D, V = 1, 2 * 6, 2, 32, 2
+    g = random_geometry(B, S, V, D, device=CPU)
+    x = torch.randn(B, S, H, D)
+    x[0, 3, 1, 10] = float("nan")  # interleaved pair 5 = channels (10, 11)
+    out = paiworld.ops.geo_rope(x, *g, num_views=V, backend="cpp")
+    expected = torch.zeros_like(out, dtype=torch.bool)
+    expected[0, 3, 1, 10:12] = True
+    assert torch.equal(out.isnan(), expected), "NaN spread beyond (or vanished from) its pair"
+    rays = g[0].clone()
+    rays[0, 4, 0] = float("nan")  # ray component 0 feeds ray pairs 0, 3, 6 (of D/4 = 8)
+    out = paiworld.ops.geo_rope(torch.randn(B, S, H, D), rays, *g[1:], num_views=V,
+                                backend="cpp")
+    assert torch.equal(out.isnan(), reference.geo_rope(torch.randn(B, S, H, D), rays, *g[1:],
+                                                       num_views=V).isnan())
+
+
+# ---------------------------------------------------------------------------- relation loss
+
+
+# (G, M, C1, C2, K, beta): M not a multiple of the 128-row block, several groups, K > M.
+RL_CASES = [
+    (1, 300, 64, 48, 37, 1.0),
+    (3, 129, 32, 32, 16, 0.0),
+    (2, 1000, 80, 24, 128, 0.25),
+    (1, 5, 8, 8, 12, 1.0),
+]
+
+
+def _rl_id(case):
+    G, M, C1, C2, K, beta = case
+    return f"G{G}-M{M}-C{C1}x{C2}-K{K}-beta{beta}"
+
+
+def _relation_inputs(G, M, C1, C2, K, dtype=torch.float32):
+    f_model = torch.randn(G, M, C1).to(dtype).requires_grad_()
+    f_teacher = torch.randn(G, M, C2).to(dtype)
+    anchors = torch.randint(0, M, (G, K))
+    return f_model, f_teacher, anchors
+
+
+def _loss_and_grad(fn, f_model, f_teacher, anchors, beta):
+    loss = fn(f_model, f_teacher, anchors, beta=beta)
+    (grad,) = torch.autograd.grad(loss, f_model)
+    return loss, grad
+
+
+def _cpp_loss(f_model, f_teacher, anchors, beta):
+    return paiworld.ops.relation_loss(f_model, f_teacher, anchors, beta=beta, backend="cpp")
+
+
+@pytest.mark.parametrize("case", RL_CASES, ids=_rl_id)
+def test_relation_loss_float32(cpp, case):
+    *shape, beta = case
+    f_model, f_teacher, anchors = _relation_inputs(*shape)
+    loss, grad = _loss_and_grad(_cpp_loss, f_model, f_teacher, anchors, beta)
+    loss_ref, grad_ref = _loss_and_grad(reference.relation_loss, f_model, f_teacher, anchors,
+                                        beta)
+    assert loss.dtype == torch.float32 and loss.shape == ()
+    assert_close("loss", loss, loss_ref, atol=1e-7, rtol=1e-5)
+    assert_close("grad f_model", grad, grad_ref, atol=1e-5 * grad_ref.abs().max().item(),
+                 rtol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_relation_loss_half_precision_flash_style(cpp, dtype):
+    f_model, f_teacher, anchors = _relation_inputs(2, 333, 48, 40, 64, dtype)
+    f64 = f_model.detach().double().requires_grad_()
+    loss, grad = _loss_and_grad(_cpp_loss, f_model, f_teacher, anchors, 1.0)
+    loss_base, grad_base = _loss_and_grad(reference.relation_loss, f_model, f_teacher, anchors,
+                                          1.0)
+    loss_ref, grad_ref = _loss_and_grad(reference.relation_loss, f64, f_teacher.double(),
+                                        anchors, 1.0)
+    assert loss.dtype == torch.float32 and grad.dtype == dtype
+    assert_flash_close("loss", loss, loss_ref, loss_base, atol=1e-7)
+    assert_flash_close("grad f_model", grad, grad_ref, grad_base, factor=3.0, atol=1e-9)
+
+
+def test_relation_loss_strided_and_mixed_dtypes(cpp):
+    G, M, C1, C2, K = 2, 200, 32, 24, 50
+    f_model = torch.randn(G, M, 2 * C1)[..., ::2].requires_grad_()       # channel stride 2
+    f_teacher = torch.randn(G, C2, M, dtype=torch.float64).transpose(1, 2)  # f64, stride M
+    anchors = torch.randint(0, M, (K, G)).t()                             # strided anchors
+    loss, grad = _loss_and_grad(_cpp_loss, f_model, f_teacher, anchors, 0.5)
+    loss_ref, grad_ref = _loss_and_grad(reference.relation_loss, f_model, f_teacher, anchors,
+                                        0.5)
+    assert_close("loss", loss, loss_ref, atol=1e-7, rtol=1e-5)
+    assert_close("grad f_model", grad, grad_ref, atol=1e-5 * grad_ref.abs().max().item(),
+                 rtol=1e-4)
+
+
+def test_relation_loss_float64_gradcheck(cpp):
+    f_model, f_teacher, anchors = _relation_inputs(2, 7, 5, 4, 3, torch.float64)
+    anchors[0, 2] = anchors[0, 0]  # a repeated anchor
+    for beta in (1.0, 0.3):
+        assert torch.autograd.gradcheck(
+            lambda f: cpp.relation_loss(f, f_teacher, anchors, beta=beta), (f_model,))
+
+
+def test_relation_loss_zero_and_nan_rows(cpp):
+    f_model, f_teacher, anchors = _relation_inputs(1, 150, 16, 12, 20)
+    with torch.no_grad():
+        f_model[0, 5] = 0.0           # a zero row that is also an anchor
+        f_model[0, 9] = 1e-14         # a norm below the clamp
+    anchors[0, 3] = 5
+    loss, grad = _loss_and_grad(_cpp_loss, f_model, f_teacher, anchors, 1.0)
+    loss_ref, grad_ref = _loss_and_grad(reference.relation_loss, f_model, f_teacher, anchors,
+                                        1.0)
+    assert bool(loss.isfinite()) and bool(grad.isfinite().all()), "clamped norms gave inf/NaN"
+    assert_close("loss", loss, loss_ref, atol=1e-7, rtol=1e-5)
+    assert_close("grad f_model", grad, grad_ref, atol=1e-5 * grad_ref.abs().max().item(),
+                 rtol=1e-4)
+    nan_model = f_model.detach().clone()
+    nan_model[0, 7, 3] = float("nan")  # not an anchor: NaN in its row and the anchor rows
+    anchors[0] = torch.where(anchors[0] == 7, 8, anchors[0])
+    nan_model.requires_grad_()
+    loss, grad = _loss_and_grad(_cpp_loss, nan_model, f_teacher, anchors, 1.0)
+    loss_ref, grad_ref = _loss_and_grad(reference.relation_loss, nan_model, f_teacher, anchors,
+                                        1.0)
+    assert bool(loss.isnan()) and bool(loss_ref.isnan())
+    assert torch.equal(grad.isnan(), grad_ref.isnan()), "NaN gradient pattern differs"
+
+
+# ---------------------------------------------------------------- threads, dispatch, compile
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_bitwise_deterministic_per_thread_count(cpp, threads):
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        f_model, f_teacher, anchors = _relation_inputs(3, 700, 64, 48, 96)
+        B, S, H, D, V = 2, 3 * 50, 4, 64, 3
+        q = torch.randn(B, S, H, D, requires_grad=True)
+        k = torch.randn(B, S, H, D, requires_grad=True)
+        g = random_geometry(B, S, V, D, device=CPU)
+        runs = []
+        for _ in range(3):
+            loss, grad = _loss_and_grad(_cpp_loss, f_model, f_teacher, anchors, 1.0)
+            qo, ko = paiworld.ops.geo_rope_qk(q, k, *g, num_views=V, backend="cpp")
+            dq, dk = torch.autograd.grad((qo * ko).sum(), (q, k))
+            runs.append((loss, grad, qo, ko, dq, dk))
+        for run in runs[1:]:
+            for name, a, b in zip(("loss", "grad", "q_rot", "k_rot", "dq", "dk"), runs[0], run):
+                assert torch.equal(a, b), f"{name} differs between runs at {threads} threads"
+    finally:
+        torch.set_num_threads(previous)
+
+
+def test_auto_picks_cpp_on_cpu(cpp):
+    from paiworld.ops._backends import default_backend
+
+    for op in ("geo_rope", "geo_rope_qk", "relation_loss"):
+        assert "cpp" in paiworld.ops.available_backends(op, CPU)
+        assert default_backend(op, CPU) == "cpp"
+    B, S, H, D, V = 1, 3 * 9, 2, 32, 3
+    q, k, v = (torch.randn(B, S, H, D) for _ in range(3))
+    g = random_geometry(B, S, V, D, device=CPU)
+    kwargs = dict(num_views=V, rays=g[0], pose=g[1], ray_freqs=g[2], pose_freqs=g[3])
+    out = paiworld.ops.cross_view_attention(q, k, v, backend="cpp", **kwargs)
+    assert_close("cross_view_attention (cpp)", out,
+                 reference.cross_view_attention(q, k, v, **kwargs), atol=1e-5, rtol=1e-5)
+    assert torch.equal(paiworld.ops.cross_view_attention(q, k, v, **kwargs), out)
+
+
+def _opcheck_cases():
+    B, S, H, D, V = 1, 2 * 5, 2, 16, 2
+    g = random_geometry(B, S, V, D, device=CPU)
+    x = torch.randn(B, S, H, D, requires_grad=True)
+    y = torch.randn(B, S, H, D, requires_grad=True)
+    f_model = torch.randn(2, 20, 8, requires_grad=True)
+    f_teacher, anchors = torch.randn(2, 20, 6), torch.randint(0, 20, (2, 5))
+    return {
+        "geo_rope_cpp": (x, *g, V, True),
+        "geo_rope_backward_cpp": (x, *g, V, False),
+        "geo_rope_qk_cpp": (x, y, *g, V, False),
+        "geo_rope_qk_backward_cpp": (x, y, *g, V, True),
+        "relation_loss_cpp": (f_model, f_teacher, anchors, 0.5),
+        "relation_loss_backward_cpp": (torch.tensor(2.0), f_model.detach(), f_teacher, anchors,
+                                       0.5),
+    }
+
+
+@pytest.mark.parametrize("name", list(_opcheck_cases()))
+def test_opcheck(cpp, name):
+    op = getattr(torch.ops.paiworld, name).default
+    torch.library.opcheck(op, _opcheck_cases()[name])
+
+
+def test_torch_compile_fullgraph(cpp):
+    B, S, H, D, V = 1, 3 * 6, 2, 32, 3
+    g = random_geometry(B, S, V, D, device=CPU)
+    q = torch.randn(B, S, H, D, requires_grad=True)
+    k = torch.randn(B, S, H, D, requires_grad=True)
+    f_model, f_teacher, anchors = _relation_inputs(1, 40, 8, 6, 5)
+
+    def step(q, k, f_model):
+        qr, kr = paiworld.ops.geo_rope_qk(q, k, *g, num_views=V, backend="cpp")
+        return (qr * kr).sum() + paiworld.ops.relation_loss(f_model, f_teacher, anchors,
+                                                            backend="cpp")
+
+    compiled = torch.compile(step, backend="aot_eager", fullgraph=True)
+    eager_out = step(q, k, f_model)
+    eager_grads = torch.autograd.grad(eager_out, (q, k, f_model))
+    out = compiled(q, k, f_model)
+    grads = torch.autograd.grad(out, (q, k, f_model))
+    assert torch.equal(out, eager_out)
+    for name, a, b in zip(("dq", "dk", "df"), grads, eager_grads):
+        assert torch.equal(a, b), f"compiled {name} differs from eager"
