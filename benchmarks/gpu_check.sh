@@ -5,6 +5,7 @@
 #   bash benchmarks/gpu_check.sh all                  # tests, then every benchmark
 #   bash benchmarks/gpu_check.sh tests                # GPU tests only
 #   bash benchmarks/gpu_check.sh bench geo_rope ...   # benchmarks whose module names match
+#   TESTS="tests/test_geo_rope_triton.py" bash benchmarks/gpu_check.sh all geo_rope
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/paiworld_gpu_check}
@@ -22,7 +23,8 @@ python -m pip install -q --no-deps --no-build-isolation -e . > "$OUT/install.log
 status=0
 if [[ $mode == tests || $mode == all ]]; then
   # On a CUDA machine the triton-backend parity tests run on the GPU, plus the gpu-marked ones.
-  python -m pytest tests -q -rs -x -p no:cacheprovider \
+  # shellcheck disable=SC2086
+  python -m pytest ${TESTS:-tests} -q -rs -p no:cacheprovider \
     -k "triton or gpu or cuda" 2>&1 | tee "$OUT/gpu_tests.log" | tail -n 40
   status=${PIPESTATUS[0]}
 fi

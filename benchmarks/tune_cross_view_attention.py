@@ -3,7 +3,10 @@
     PYTHONPATH=. python benchmarks/tune_cross_view_attention.py [--phase all] [--jobs 8]
 
 ``--phase compile`` compiles every candidate config in ``--jobs`` worker processes (they fill
-Triton's disk cache); ``--phase time`` then times them one after the other in one process: the forward kernel, the dK/dV
+Triton's disk cache); ``--phase warm`` runs every case of bench_cross_view_attention once (filling
+the compile caches before ``python -m benchmarks.run``) and prints the autotuner's picks with
+the registers, spills and shared memory of each compiled variant; ``--phase time`` times the
+sweep one config after the other in one process: the forward kernel, the dK/dV
 kernel (dQ config fixed) and the dQ kernel (dK/dV at its best), at P1 (B 8, H 40, S 3600,
 D 128) and P2 (B 16, H 16, S 3072, D 64), bf16, next to SDPA cuDNN measured in the same run.
 The winners feed ``_CANDIDATES`` in ``kernels/cross_view_attention.py``.
@@ -27,12 +30,17 @@ SHAPES = {"P1": (8, 3, 1200, 40, 128), "P2": (16, 3, 1024, 16, 64)}
 # (BLOCK_M, BLOCK_N, num_warps, num_stages); for dkdv BLOCK_N is the program's key block.
 SWEEP = {
     "fwd": [(128, 128, 8, 2), (128, 128, 8, 3), (128, 64, 4, 3), (128, 64, 4, 4),
-            (128, 64, 8, 3), (64, 64, 4, 3), (128, 128, 4, 2)],
-    "dkdv": [(64, 128, 8, 3), (64, 128, 8, 2), (32, 128, 4, 3), (32, 128, 8, 4),
-             (64, 64, 4, 3), (64, 64, 4, 2), (128, 128, 8, 2)],
-    "dq": [(128, 64, 8, 3), (128, 64, 8, 2), (64, 64, 4, 3), (128, 32, 4, 3),
-           (128, 128, 8, 2), (64, 128, 4, 2)],
+            (128, 64, 8, 3), (128, 64, 8, 4), (64, 64, 4, 3), (128, 128, 4, 2), (64, 128, 4, 3)],
+    "dkdv": [(64, 128, 8, 3), (64, 128, 8, 2), (64, 128, 8, 4), (32, 128, 4, 3),
+             (32, 128, 8, 3), (64, 64, 4, 3), (64, 64, 4, 2), (32, 64, 4, 3), (128, 128, 8, 2),
+             (64, 128, 4, 2)],
+    "dq": [(128, 64, 8, 3), (128, 64, 8, 2), (128, 64, 8, 4), (64, 64, 4, 3), (128, 32, 4, 3),
+           (128, 32, 8, 4), (128, 128, 8, 2), (64, 128, 4, 2), (64, 32, 4, 4)],
 }
+# Extra shapes for the auto rule (fused kernel vs Triton Geo-RoPE + SDPA), with geometry.
+ROUTE_SHAPES = {"P1": SHAPES["P1"], "P2": SHAPES["P2"], "M1": (8, 3, 400, 40, 128),
+                "M2": (4, 3, 1200, 16, 256), "M3": (32, 1, 113, 16, 64)}
+D256 = {"fwd": (128, 64, 8, 2), "dkdv": (64, 64, 8, 2), "dq": (64, 64, 8, 2)}
 DEFAULT = {"fwd": (128, 64, 4, 3), "dkdv": (64, 128, 8, 3), "dq": (128, 64, 8, 3)}
 _KERNELS = {"fwd": "_attn_fwd_kernel", "dkdv": "_attn_bwd_dkdv_kernel", "dq": "_attn_bwd_dq_kernel"}
 
@@ -48,7 +56,7 @@ def use(configs: dict) -> None:
 
 
 def inputs(name: str, geometry: bool):
-    B, V, L, H, D = SHAPES[name]
+    B, V, L, H, D = ROUTE_SHAPES[name]
     S = V * L
     dev = torch.device("cuda")
     q, k, v, do = (torch.randn(B, S, H, D, device=dev, dtype=torch.bfloat16) for _ in range(4))
@@ -104,6 +112,27 @@ def compile_part(part: int, parts: int) -> None:
     torch.cuda.synchronize()
 
 
+def warm() -> None:
+    from benchmarks.bench_cross_view_attention import cases
+
+    for case in cases(torch.device("cuda"), False):
+        try:
+            case.fn()
+        except Exception as err:
+            print(f"{case.group} | {case.name}: {type(err).__name__} {str(err)[:120]}")
+    torch.cuda.synchronize()
+    for kind, name in _KERNELS.items():
+        tuner, _ = cva._kernel(kind)
+        for key, cfg in getattr(tuner, "cache", {}).items():
+            print(f"{kind} autotune {key[:3]} -> {cfg}", flush=True)
+        for cache in getattr(cva, name).device_caches.values():
+            for key, compiled in cache[0].items():
+                print(f"{kind} warps {compiled.metadata.num_warps} stages "
+                      f"{compiled.metadata.num_stages} regs {compiled.n_regs} spills "
+                      f"{compiled.n_spills} smem {compiled.metadata.shared} "
+                      f"{str(key)[-150:]}", flush=True)
+
+
 def ms(fn):
     from triton.testing import do_bench
 
@@ -127,7 +156,7 @@ def sdpa_ms(x, backend, backward):
 
 def main() -> int:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--phase", choices=("compile", "time", "all"), default="all")
+    parser.add_argument("--phase", choices=("compile", "warm", "time", "all"), default="all")
     parser.add_argument("--jobs", type=int, default=8)
     parser.add_argument("--compile-part", type=int, default=None)
     parser.add_argument("--out", default=os.environ.get("OUT", "/tmp"))
@@ -136,6 +165,10 @@ def main() -> int:
         compile_part(args.compile_part, args.jobs)
         return 0
     t0 = time.time()
+    if args.phase == "warm":
+        warm()
+        print(f"# warm {time.time() - t0:.0f}s", flush=True)
+        return 0
     if args.phase in ("compile", "all"):
         procs = [subprocess.Popen([sys.executable, __file__, "--jobs", str(args.jobs),
                                    "--compile-part", str(i)]) for i in range(args.jobs)]
@@ -192,6 +225,33 @@ def main() -> int:
             print(f"  {name} {key}: {row[key]:.3f} ms{extra}", flush=True)
         print(f"  {name} best {best}; sdpa default backend id {row['sdpa default choice']}",
               flush=True)
+    from paiworld import ops
+
+    bests = {D: results[n]["best"] for n, (_, _, _, _, D) in SHAPES.items()}
+    for name, (B, V, L, H, D) in ROUTE_SHAPES.items():
+        use({k: tuple(v) for k, v in bests.get(D, D256).items()} if D in bests else D256)
+        x = inputs(name, True)
+        q, k, v = (t.detach().requires_grad_() for t in (x["q"], x["k"], x["v"]))
+        kw = dict(num_views=V, rays=x["geo"][0], pose=x["geo"][1])
+        row = results.setdefault(name, {})
+        for route in ("triton", "sdpa"):
+            def f(route=route):
+                with torch.no_grad():
+                    return ops.cross_view_attention(q, k, v, backend=route, **kw)
+
+            def fb(route=route):
+                return torch.autograd.grad(ops.cross_view_attention(q, k, v, backend=route, **kw),
+                                           (q, k, v), x["do"])
+
+            try:
+                row[f"route {route} fwd"] = ms(f)
+                row[f"route {route} fwd+bwd"] = ms(fb)
+            except Exception as err:
+                print(f"  {name} route {route}: {type(err).__name__} {str(err)[:120]}")
+                continue
+        print(f"  route {name} B{B} S{V * L} H{H} D{D}: " + ", ".join(
+            f"{key[6:]} {val:.3f}" for key, val in row.items() if key.startswith("route")),
+            flush=True)
     with open(os.path.join(args.out, "tune_cross_view_attention.json"), "w") as f:
         json.dump(results, f, indent=1)
     print(f"# total {time.time() - t0:.0f}s")

@@ -1,6 +1,6 @@
 // pybind11 bindings of the C++ CPU kernels. paiworld/_cpp.py builds this extension and wraps
 // the functions as torch.library custom ops (paiworld::*_cpp) with autograd and fake kernels.
-#include <torch/extension.h>
+#include <torch/csrc/utils/pybind.h>
 
 #include "paiworld_cpu.h"
 
@@ -18,13 +18,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("q"), py::arg("k"), py::arg("rays"), py::arg("pose"), py::arg("ray_freqs"),
         py::arg("pose_freqs"), py::arg("num_views"), py::arg("interleaved"),
         py::arg("inverse"));
-  m.def("relation_loss_forward", &paiworld::relation_loss_forward,
-        py::call_guard<py::gil_scoped_release>(),
-        "Relation loss of f_model (G, M, C1) against f_teacher (G, M, C2) at anchors (G, K)",
-        py::arg("f_model"), py::arg("f_teacher"), py::arg("anchors"), py::arg("beta"));
-  m.def("relation_loss_backward", &paiworld::relation_loss_backward,
-        py::call_guard<py::gil_scoped_release>(),
-        "Gradient of the relation loss with respect to f_model, times grad_loss",
-        py::arg("grad_loss"), py::arg("f_model"), py::arg("f_teacher"), py::arg("anchors"),
-        py::arg("beta"));
+  m.def("relation_loss", &paiworld::relation_loss, py::call_guard<py::gil_scoped_release>(),
+        "Relation loss of f_model (G, M, C1) against f_teacher (G, M, C2) at anchors (G, K); "
+        "with compute_grad also d loss / d f_model, computed in the same pass",
+        py::arg("f_model"), py::arg("f_teacher"), py::arg("anchors"), py::arg("beta"),
+        py::arg("compute_grad"));
 }

@@ -15,6 +15,7 @@
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
 
 #include <array>
 #include <cmath>
@@ -23,7 +24,8 @@
 namespace paiworld {
 namespace {
 
-constexpr int64_t kMaxPairs = 128;  // D <= 256, so at most 128 pairs per head
+constexpr int64_t kMaxPairs = 128;        // D <= 256, so at most 128 pairs per head
+constexpr int64_t kGrainElements = 32768;  // elements per parallel task (ATen's GRAIN_SIZE)
 
 // One tensor to rotate: input read by strides (elements), output contiguous (B, S, H, D).
 template <typename scalar_t>
@@ -98,7 +100,7 @@ void rotate_tokens(const std::vector<TokenTensor<scalar_t>>& tensors, const at::
   const acc_t* rp = r.data_ptr<acc_t>();
   const acc_t* rfp = rf.data_ptr<acc_t>();
   const int64_t rsb = r.stride(0), rss = r.stride(1), rsc = r.stride(2);
-  const int64_t grain = std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(1, H * D));
+  const int64_t grain = std::max<int64_t>(1, kGrainElements / std::max<int64_t>(1, H * D));
 
   at::parallel_for(0, B * S, grain, [&](int64_t begin, int64_t end) {
     std::array<acc_t, kMaxPairs> c, s;

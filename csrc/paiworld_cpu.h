@@ -3,7 +3,7 @@
 // Token math runs in float32 (float64 for float64 tokens), as in paiworld.reference.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include <tuple>
 #include <type_traits>
@@ -32,14 +32,12 @@ std::tuple<at::Tensor, at::Tensor> geo_rope_qk(const at::Tensor& q, const at::Te
 
 // Relation loss: mean over (g, i, a) of smooth_l1(S_model - S_teacher, beta) with
 // S(f)[g, i, a] = cos(f[g, i], f[g, anchors[g, a]]). f_model (G, M, C1), f_teacher
-// (G, M, C2), anchors (G, K) int64. Returns a 0-d float32 tensor (float64 for float64).
-at::Tensor relation_loss_forward(const at::Tensor& f_model, const at::Tensor& f_teacher,
-                                 const at::Tensor& anchors, double beta);
-
-// Gradient of relation_loss_forward with respect to f_model (row and anchor shares), scaled
-// by the 0-d grad_loss: (G, M, C1) contiguous, in f_model's dtype.
-at::Tensor relation_loss_backward(const at::Tensor& grad_loss, const at::Tensor& f_model,
-                                  const at::Tensor& f_teacher, const at::Tensor& anchors,
-                                  double beta);
+// (G, M, C2), anchors (G, K) int64. Returns (loss, grad): loss 0-d float32 (float64 for
+// float64 f_model); with compute_grad, grad = d loss / d f_model (G, M, C1) contiguous in the
+// loss dtype (row and anchor shares), computed in the same pass; else an empty tensor.
+std::tuple<at::Tensor, at::Tensor> relation_loss(const at::Tensor& f_model,
+                                                 const at::Tensor& f_teacher,
+                                                 const at::Tensor& anchors, double beta,
+                                                 bool compute_grad);
 
 }  // namespace paiworld

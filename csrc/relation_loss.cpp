@@ -4,11 +4,17 @@
 //   S[g] = Y[g] A[g]^T (M x K), for the model (C1 channels) and the teacher (C2 channels)
 //   loss = mean_{g,i,a} smooth_l1(S_model - S_teacher, beta)
 //
-// Backward, with P = smooth_l1'(S_model - S_teacher) * grad_loss / (G M K):
+// Gradient with respect to f_model (for a unit upstream gradient), P = smooth_l1'(S_model -
+// S_teacher) / (G M K):
 //   dY      = P A          (the rows' own share)
 //   dA      = P^T Y        (the anchors' share, scattered onto rows anchors[g, a])
 //   df_row  = (dY_row - <dY_row, Y_row> Y_row) / max(|f_row|, eps)   (|f_row| >= eps)
 //   df_row  = dY_row / eps                                          (clamped norm)
+//
+// The gradient is computed in the same pass as the loss when asked for (as Liger-Kernel's
+// fused linear cross-entropy does): the relation tiles are then used once for both, so a
+// training step costs four tile matmuls (S_model, S_teacher, dY, dA) instead of six for a
+// forward plus a recomputing backward. Autograd scales it by the upstream gradient.
 //
 // Work split: rows are cut into blocks of kBlockRows; a block normalises its rows into a
 // scratch tile and multiplies it with the K normalised anchors (computed once), so only
@@ -20,6 +26,10 @@
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/mm.h>
+#include <ATen/ops/scalar_tensor.h>
+#include <ATen/ops/zeros.h>
 
 #include <cmath>
 #include <vector>
@@ -178,10 +188,10 @@ struct AnchorGradPartials {
   std::vector<int64_t> first_group, last_group;
 };
 
-// Runs every row block. Forward (kBackward = false): returns the sum of all smooth_l1 terms.
-// Backward: writes the rows' own share of df (G, M, C1) contiguous for every row, given
-// grad_scale = grad_loss / (G M K), and fills `partials` with the anchors' share; returns 0.
-template <typename acc_t, bool kBackward>
+// Runs every row block; returns the sum of all smooth_l1 terms. With kGrad it also writes the
+// rows' own share of df (G, M, C1) contiguous for every row, P scaled by grad_scale = 1/(G M K),
+// and fills `partials` with the anchors' share.
+template <typename acc_t, bool kGrad>
 double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc_t grad_scale,
                   acc_t* df, AnchorGradPartials<acc_t>* partials) {
   const int64_t T = kBlockRows, K = p.K, C1 = p.C1, C2 = p.C2;
@@ -191,7 +201,7 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
   const int64_t nchunks = std::min<int64_t>(ntasks, at::get_num_threads());
   auto task_begin = [&](int64_t c) { return c * ntasks / nchunks; };
   std::vector<double> task_loss(ntasks, 0.0);
-  if constexpr (kBackward) {
+  if constexpr (kGrad) {
     partials->grad.resize(nchunks);
     partials->first_group.resize(nchunks);
     partials->last_group.resize(nchunks);
@@ -200,7 +210,7 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
   at::parallel_for(0, nchunks, 1, [&](int64_t c_begin, int64_t c_end) {
     at::Tensor ym = at::empty({T, C1}, p.opts), yt = at::empty({T, C2}, p.opts);
     at::Tensor sm = at::empty({T, K}, p.opts), st = at::empty({T, K}, p.opts);
-    at::Tensor dy = kBackward ? at::empty({T, C1}, p.opts) : at::Tensor();
+    at::Tensor dy = kGrad ? at::empty({T, C1}, p.opts) : at::Tensor();
     std::vector<RowNorm<acc_t>> rn(T);
     acc_t* ymp = ym.template data_ptr<acc_t>();
     acc_t* ytp = yt.template data_ptr<acc_t>();
@@ -209,7 +219,7 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
     for (int64_t c = c_begin; c < c_end; ++c) {
       const int64_t t0 = task_begin(c), t1 = task_begin(c + 1);
       at::Tensor grad_anchor;
-      if constexpr (kBackward) {
+      if constexpr (kGrad) {
         partials->first_group[c] = t0 / nblk;
         partials->last_group[c] = (t1 - 1) / nblk;
         grad_anchor = at::zeros({(t1 - 1) / nblk - t0 / nblk + 1, K, C1}, p.opts);
@@ -227,20 +237,19 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
         const at::Tensor am = anchors.model.select(0, g);
         at::mm_out(sm_v, ym_v, am.t());
         at::mm_out(st_v, yt_v, anchors.teacher.select(0, g).t());
-        if constexpr (!kBackward) {
-          double block_sum = 0.0;
-          for (int64_t r = 0; r < rows; ++r) {
-            acc_t row_sum = 0;
-            const acc_t* a = smp + r * K;
-            const acc_t* b = stp + r * K;
+        double block_sum = 0.0;
+        for (int64_t r = 0; r < rows; ++r) {
+          acc_t row_sum = 0;
+          const acc_t* a = smp + r * K;
+          const acc_t* b = stp + r * K;
 #pragma omp simd reduction(+ : row_sum)
-            for (int64_t k = 0; k < K; ++k) {
-              row_sum += smooth_l1(a[k] - b[k], p.beta);
-            }
-            block_sum += static_cast<double>(row_sum);
+          for (int64_t k = 0; k < K; ++k) {
+            row_sum += smooth_l1(a[k] - b[k], p.beta);
           }
-          task_loss[task] = block_sum;
-        } else {
+          block_sum += static_cast<double>(row_sum);
+        }
+        task_loss[task] = block_sum;
+        if constexpr (kGrad) {
           // P overwrites S_model in place: P = smooth_l1'(S_model - S_teacher) * grad_scale.
           for (int64_t e = 0; e < rows * K; ++e) {
             smp[e] = smooth_l1_grad(smp[e] - stp[e], p.beta) * grad_scale;
@@ -318,49 +327,36 @@ Problem<acc_t> problem_of(const at::Tensor& f_model, const at::Tensor& f_teacher
 }
 
 template <typename acc_t>
-at::Tensor forward_impl(const at::Tensor& f_model, const at::Tensor& f_teacher,
-                        const at::Tensor& anchors, double beta) {
-  const auto p = problem_of<acc_t>(f_model, f_teacher, anchors, beta);
-  const auto a = normalize_anchors(p, anchors);
-  const double total = run_blocks<acc_t, false>(p, a, acc_t(0), nullptr, nullptr);
-  const double count = static_cast<double>(p.G) * p.M * p.K;
-  return at::scalar_tensor(total / count, p.opts);
-}
-
-template <typename acc_t>
-at::Tensor backward_impl(const at::Tensor& grad_loss, const at::Tensor& f_model,
-                         const at::Tensor& f_teacher, const at::Tensor& anchors, double beta) {
+std::tuple<at::Tensor, at::Tensor> relation_loss_impl(const at::Tensor& f_model,
+                                                      const at::Tensor& f_teacher,
+                                                      const at::Tensor& anchors, double beta,
+                                                      bool compute_grad) {
   const auto p = problem_of<acc_t>(f_model, f_teacher, anchors, beta);
   const auto a = normalize_anchors(p, anchors);
   const double count = static_cast<double>(p.G) * p.M * p.K;
-  const acc_t scale = static_cast<acc_t>(grad_loss.item<double>() / count);
+  if (!compute_grad) {
+    const double total = run_blocks<acc_t, false>(p, a, acc_t(0), nullptr, nullptr);
+    return {at::scalar_tensor(total / count, p.opts), at::empty({0}, p.opts)};
+  }
   at::Tensor df = at::empty({p.G, p.M, p.C1}, p.opts);
   AnchorGradPartials<acc_t> partials;
-  run_blocks<acc_t, true>(p, a, scale, df.template data_ptr<acc_t>(), &partials);
+  const double total = run_blocks<acc_t, true>(p, a, static_cast<acc_t>(1.0 / count),
+                                               df.template data_ptr<acc_t>(), &partials);
   add_anchor_share(p, a, partials, df.template data_ptr<acc_t>());
-  return df.scalar_type() == f_model.scalar_type() ? df : df.to(f_model.scalar_type());
+  return {at::scalar_tensor(total / count, p.opts), df};
 }
 
 }  // namespace
 
-at::Tensor relation_loss_forward(const at::Tensor& f_model, const at::Tensor& f_teacher,
-                                 const at::Tensor& anchors, double beta) {
+std::tuple<at::Tensor, at::Tensor> relation_loss(const at::Tensor& f_model,
+                                                 const at::Tensor& f_teacher,
+                                                 const at::Tensor& anchors, double beta,
+                                                 bool compute_grad) {
   check_inputs(f_model, f_teacher, anchors, beta);
   if (f_model.scalar_type() == at::kDouble) {
-    return forward_impl<double>(f_model, f_teacher, anchors, beta);
+    return relation_loss_impl<double>(f_model, f_teacher, anchors, beta, compute_grad);
   }
-  return forward_impl<float>(f_model, f_teacher, anchors, beta);
-}
-
-at::Tensor relation_loss_backward(const at::Tensor& grad_loss, const at::Tensor& f_model,
-                                  const at::Tensor& f_teacher, const at::Tensor& anchors,
-                                  double beta) {
-  check_inputs(f_model, f_teacher, anchors, beta);
-  TORCH_CHECK(grad_loss.numel() == 1, "relation_loss (cpp): grad_loss must be a scalar");
-  if (f_model.scalar_type() == at::kDouble) {
-    return backward_impl<double>(grad_loss, f_model, f_teacher, anchors, beta);
-  }
-  return backward_impl<float>(grad_loss, f_model, f_teacher, anchors, beta);
+  return relation_loss_impl<float>(f_model, f_teacher, anchors, beta, compute_grad);
 }
 
 }  // namespace paiworld

@@ -30,8 +30,9 @@ Design:
 - Head dims: tiles are ``D_PAD = next_pow2(D)`` wide. Rotate-half with ``D < D_PAD`` loads
   channels through a column map that keeps each quarter at a fixed quarter of the tile, so the
   pair split is a reshape either way (the map is the identity when ``D`` is a power of two).
-- Block shapes are autotuned per kernel (configs built at the first launch, pruned by head dim
-  and dtype, keyed on S and D); the Triton interpreter runs one fixed small config.
+- Block shapes are autotuned per kernel (configs built at the first launch, pruned to the
+  candidates measured for the head dim and dtype, keyed on S, D, Geo-RoPE on/off and dtype);
+  the Triton interpreter runs one fixed small config.
 
 Layout of this file: ``@triton.jit`` helpers, the four kernels, configs, launchers
 (``attention_forward``, ``attention_backward``), the ``torch.library`` custom ops with their
@@ -374,6 +375,9 @@ def _attn_bwd_dkdv_kernel(
                              delta_ptr + stats + m_full + offs_m, m_full + offs_m, S, col_ok,
                              qk_scale, True, MASK_COLS, DOT_PRECISION)
 
+    # dv first, so its registers are free for the rotation of dk.
+    d_offs = b64 * stride_db + h * stride_dh + rows_n * stride_ds + cols[None, :]
+    _store_tile(dv_ptr + d_offs, dv.to(dv_ptr.dtype.element_ty), n_ok, col_ok, MASK_COLS)
     # dk = c R(theta)^T (ds^T q_r): scale and rotate back the float32 accumulator.
     dk = dk * softmax_scale
     if HAS_ROPE:
@@ -381,9 +385,7 @@ def _attn_bwd_dkdv_kernel(
                             S, L, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv,
                             stride_pc, stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
         dk = _rotate_tile(dk, cos, -sin, BLOCK_N, D_PAD, INTERLEAVED)
-    d_offs = b64 * stride_db + h * stride_dh + rows_n * stride_ds + cols[None, :]
     _store_tile(dk_ptr + d_offs, dk.to(dk_ptr.dtype.element_ty), n_ok, col_ok, MASK_COLS)
-    _store_tile(dv_ptr + d_offs, dv.to(dv_ptr.dtype.element_ty), n_ok, col_ok, MASK_COLS)
 
 
 @triton.jit
@@ -480,22 +482,31 @@ def _interpreting() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") == "1"
 
 
-# Candidates (BLOCK_M, BLOCK_N, num_warps, num_stages) per kernel and tile width class; the
-# autotuner times those that survive pruning at the first launch of each (S, D, dtype).
-# Measured on the H100 (benchmarks/tune_cross_view_attention.py; numbers in auto_backend's
-# docstring and benchmarks/RESULTS.md).
+# Candidates (BLOCK_M, BLOCK_N, num_warps, num_stages) per kernel and tile width; the autotuner
+# times those of the launch's width at its first launch per (S, D, Geo-RoPE or not, dtype).
+# D <= 128: the three fastest of the sweep in benchmarks/tune_cross_view_attention.py on the
+# H100 (bf16; P1 = B 8, H 40, S 3600, D 128; P2 = B 16, H 16, S 3072, D 64), in ms:
+#   fwd  P1 (128, 64, 8, 4) 4.96, (64, 64, 4, 3) 4.97, (128, 64, 8, 3) 4.98 [128x128 tiles 7.4+]
+#        P2 (128, 128, 8, 3) 1.65, (64, 64, 4, 3) 1.67, (64, 128, 4, 3) 1.71
+#   bwd (preprocess + dK/dV + dQ) with the other kernel at its best:
+#   dkdv P1 (64, 128, 8, 3) 14.58, (32, 128, 8, 3) 15.03, (32, 64, 4, 3) 15.08
+#        P2 (32, 128, 4, 3) 4.05, (32, 128, 8, 3) 4.35, (64, 64, 4, 3) 4.38
+#   dq   P1 (128, 32, 4, 3) 14.16, (128, 64, 8, 3) 14.46, (64, 64, 4, 3) 16.28
+#        P2 (64, 64, 4, 3) 4.23, (128, 64, 8, 3) 4.26, (64, 32, 4, 4) 4.37
+# D = 256 keeps the accumulators at <= 128 fp32 registers per thread (64 rows per warpgroup,
+# 64-wide steps); float32 tokens use exact (FMA) dots and small tiles.
 _CANDIDATES = {
-    "fwd": {64: [(128, 128, 8, 3), (128, 64, 4, 3)],
-            128: [(128, 128, 8, 2), (128, 64, 4, 3), (128, 128, 8, 3)],
-            256: [(128, 64, 8, 2), (64, 64, 4, 2)],
+    "fwd": {64: [(128, 128, 8, 3), (64, 64, 4, 3), (64, 128, 4, 3)],
+            128: [(128, 64, 8, 4), (64, 64, 4, 3), (128, 64, 8, 3)],
+            256: [(64, 64, 4, 2), (128, 64, 8, 2), (64, 32, 4, 3)],
             "fp32": [(64, 32, 4, 2), (32, 32, 4, 1)]},
-    "dkdv": {64: [(64, 128, 8, 3), (64, 64, 4, 3)],
-             128: [(64, 128, 8, 3), (64, 128, 8, 2)],
-             256: [(64, 64, 8, 2), (32, 64, 4, 2)],
+    "dkdv": {64: [(32, 128, 4, 3), (64, 64, 4, 3), (32, 128, 8, 3)],
+             128: [(64, 128, 8, 3), (32, 128, 8, 3), (32, 64, 4, 3)],
+             256: [(64, 64, 8, 2), (32, 64, 4, 2), (32, 32, 4, 2)],
              "fp32": [(32, 32, 4, 1), (16, 32, 4, 1)]},
-    "dq": {64: [(128, 64, 8, 3), (64, 64, 4, 3)],
-           128: [(128, 64, 8, 3), (128, 64, 8, 2)],
-           256: [(64, 64, 8, 2), (64, 32, 4, 2)],
+    "dq": {64: [(64, 64, 4, 3), (128, 64, 8, 3), (64, 32, 4, 4)],
+           128: [(128, 32, 4, 3), (128, 64, 8, 3), (64, 64, 4, 3)],
+           256: [(64, 64, 8, 2), (64, 32, 4, 2), (32, 64, 4, 2)],
            "fp32": [(32, 32, 4, 1), (32, 16, 4, 1)]},
 }
 # The interpreter runs one small config: BLOCK_M != BLOCK_N so both tails are exercised.
@@ -533,7 +544,8 @@ def _kernel(kind: str):
     cands = sorted({c for per_width in _CANDIDATES[kind].values() for c in per_width})
     configs = [triton.Config({"BLOCK_M": bm, "BLOCK_N": bn}, num_warps=w, num_stages=s)
                for bm, bn, w, s in cands]
-    tuned = triton.autotune(configs, key=["S", "HEAD_DIM"],
+    # HAS_ROPE is in the key: the rotation's prologue/epilogue registers can change the winner.
+    tuned = triton.autotune(configs, key=["S", "HEAD_DIM", "HAS_ROPE"],
                             prune_configs_by={"early_config_prune": _prune(kind)},
                             do_bench=_bench)(fn)
     return tuned, {}
@@ -818,17 +830,33 @@ def cross_view_attention(
 def auto_backend(shape, dtype: torch.dtype, *, has_geometry: bool, return_lse: bool) -> str:
     """The faster CUDA backend of cross_view_attention for a problem: "triton" or "sdpa".
 
+    Rule: ``"triton"`` (the fused kernels) when ``return_lse`` (SDPA offers no lse), else
+    ``"sdpa"`` (Triton Geo-RoPE of q and k, then ``scaled_dot_product_attention``, which picks
+    cuDNN on the H100 with torch 2.11). Measured on the H100, bf16, Geo-RoPE on, in one run
+    (``benchmarks/tune_cross_view_attention.py``), fused vs Geo-RoPE + SDPA, ms fwd / fwd+bwd:
+
+        B 8,  S 3600, H 40, D 128   5.69 / 24.13   vs  4.60 / 16.50
+        B 16, S 3072, H 16, D 64    2.11 /  7.10   vs  1.67 /  5.99
+        B 8,  S 1200, H 40, D 128   1.14 /  5.28   vs  0.84 /  3.00
+        B 4,  S 3600, H 16, D 256   4.56 / 18.02   vs  1.77 /  9.53
+        B 32, S  113, H 16, D 64    0.39 /  1.94   vs  0.37 /  2.11
+
+    and without geometry cuDNN alone is 3.73 / 14.78 ms at the first shape against the fused
+    kernel's 4.98 (forward) and 14.48 (backward). The SDPA route wins everywhere except the
+    backward of the smallest shape, by less than it loses elsewhere, so the rule does not split
+    on S or D. (SDPA's flash backend, 6.26 / 24.04 ms at the first shape without geometry, is
+    slower than the fused kernel: where cuDNN SDPA is unavailable, ``backend="triton"`` is the
+    faster choice.) float32 tokens also go to SDPA (the fused kernel's float32 path uses exact
+    FMA dots and is not tuned).
+
     Args:
         shape: ``(B, S, H, D)`` of q. dtype: the token dtype.
         has_geometry: Geo-RoPE is applied. return_lse: the caller wants the log-sum-exp.
 
     Returns:
-        ``"triton"`` (this module's fused kernels) or ``"sdpa"`` (Triton Geo-RoPE, then
-        ``torch.nn.functional.scaled_dot_product_attention``); ``"reference"`` for float64
-        tokens with ``return_lse`` (neither fast backend offers that).
+        ``"triton"`` or ``"sdpa"``; ``"reference"`` for float64 tokens with ``return_lse``
+        (neither fast backend offers that).
     """
-    if dtype == torch.float64:
-        return "reference" if return_lse else "sdpa"
     if return_lse:
-        return "triton"
+        return "reference" if dtype == torch.float64 else "triton"
     return "sdpa"

@@ -13,11 +13,13 @@ directly (no compiler, no ninja, no output). Without a usable compiler, ``import
 still works: ``unavailable_reason()`` says why, ``backend="auto"`` falls back to the
 reference, and ``backend="cpp"`` raises ``paiworld.ops.BackendUnavailableError``.
 
-Ops. ``paiworld::geo_rope_cpp``, ``paiworld::geo_rope_qk_cpp`` and
-``paiworld::relation_loss_cpp`` (CPU), with backward ops ``paiworld::*_backward_cpp``, fake
-kernels and autograd formulas, so autograd and ``torch.compile`` see opaque ops. Geo-RoPE's
-backward is the rotation by ``-theta``; its own backward is the rotation by ``+theta``, so
-Geo-RoPE is twice differentiable. ``load()`` returns this module, whose ``geo_rope``,
+Ops. ``paiworld::geo_rope_cpp`` and ``paiworld::geo_rope_qk_cpp`` with their backward ops
+``paiworld::geo_rope_backward_cpp`` / ``paiworld::geo_rope_qk_backward_cpp`` (the rotation by
+``-theta``, whose own backward is the rotation by ``+theta``: twice differentiable), and
+``paiworld::relation_loss_cpp``, which returns the loss and, when asked, its gradient with
+respect to ``f_model`` computed in the same pass (the backward formula scales it by the
+upstream gradient). All have fake kernels and autograd formulas, so autograd and
+``torch.compile`` see opaque ops. ``load()`` returns this module, whose ``geo_rope``,
 ``geo_rope_qk`` and ``relation_loss`` have the signatures of ``paiworld.reference``.
 float16, bfloat16, float32 and float64 tokens are supported (math in float32, float64 for
 float64).
@@ -25,6 +27,7 @@ float64).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import os
 import platform
@@ -189,10 +192,13 @@ def _load_extension() -> ModuleType:
         return _compile(directory)
 
 
+@dataclasses.dataclass
 class _State:
+    """The outcome of the process's first build-or-load attempt, kept for its lifetime."""
+
+    resolved: bool = False
     module: ModuleType | None = None
     reason: str | None = None
-    resolved = False
 
 
 _state = _State()
@@ -354,39 +360,31 @@ _geo_rope_qk_backward_op.register_autograd(_geo_rope_qk_backward_grad,
 
 @torch.library.custom_op("paiworld::relation_loss_cpp", mutates_args=(), device_types="cpu")
 def _relation_loss_op(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: torch.Tensor,
-                      beta: float) -> torch.Tensor:
-    return _ext().relation_loss_forward(f_model, f_teacher, anchors, beta)
+                      beta: float, compute_grad: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    return _ext().relation_loss(f_model, f_teacher, anchors, beta, compute_grad)
 
 
 @_relation_loss_op.register_fake
-def _relation_loss_fake(f_model, f_teacher, anchors, beta):
-    return f_model.new_empty((), dtype=_acc_dtype(f_model.dtype))
-
-
-@torch.library.custom_op("paiworld::relation_loss_backward_cpp", mutates_args=(),
-                         device_types="cpu")
-def _relation_loss_backward_op(grad_loss: torch.Tensor, f_model: torch.Tensor,
-                               f_teacher: torch.Tensor, anchors: torch.Tensor,
-                               beta: float) -> torch.Tensor:
-    return _ext().relation_loss_backward(grad_loss, f_model, f_teacher, anchors, beta)
-
-
-@_relation_loss_backward_op.register_fake
-def _relation_loss_backward_fake(grad_loss, f_model, f_teacher, anchors, beta):
-    return torch.empty_like(f_model, memory_format=torch.contiguous_format)
+def _relation_loss_fake(f_model, f_teacher, anchors, beta, compute_grad):
+    dtype = _acc_dtype(f_model.dtype)
+    grad_shape = f_model.shape if compute_grad else (0,)
+    return f_model.new_empty((), dtype=dtype), f_model.new_empty(grad_shape, dtype=dtype)
 
 
 def _relation_loss_setup(ctx, inputs, output):
-    f_model, f_teacher, anchors, beta = inputs
-    ctx.save_for_backward(f_model, f_teacher, anchors)
-    ctx.beta = beta
+    f_model, _, _, _, compute_grad = inputs
+    ctx.save_for_backward(output[1])
+    ctx.dtype, ctx.has_grad = f_model.dtype, compute_grad
 
 
-def _relation_loss_grad(ctx, grad_loss):
-    # Recomputes the relation tiles (flash-attention style) instead of saving M x K matrices.
-    f_model, f_teacher, anchors = ctx.saved_tensors
-    g = _relation_loss_backward_op(grad_loss, f_model, f_teacher, anchors, ctx.beta)
-    return g, None, None, None
+def _relation_loss_grad(ctx, grad_loss, _grad_of_grad):
+    # The kernel computed d loss / d f_model in the forward pass (no M x K matrix is kept, no
+    # tile is recomputed); the chain rule only scales it by the upstream gradient.
+    if not ctx.has_grad:
+        raise RuntimeError("paiworld::relation_loss_cpp ran with compute_grad=False, so it has "
+                           "no gradient; call paiworld._cpp.relation_loss with grad enabled")
+    (grad_unit,) = ctx.saved_tensors
+    return (grad_unit * grad_loss).to(ctx.dtype), None, None, None, None
 
 
 _relation_loss_op.register_autograd(_relation_loss_grad, setup_context=_relation_loss_setup)
@@ -430,6 +428,9 @@ def relation_loss(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: torch
                   beta: float = 1.0) -> torch.Tensor:
     """Relation loss on the CPU (``paiworld::relation_loss_cpp``), blocked over rows.
 
+    When ``f_model`` requires grad (and grad mode is on), the kernel computes the gradient in
+    the same pass and keeps it, ``(G, M, C1)`` float32, until the backward.
+
     Args:
         f_model: ``(G, M, C1)`` float16/bfloat16/float32/float64, any strides; gets the
             gradient, anchor rows included.
@@ -439,4 +440,6 @@ def relation_loss(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: torch
     Returns:
         0-d float32 loss (float64 for float64 ``f_model``).
     """
-    return _relation_loss_op(f_model, f_teacher, anchors, float(beta))
+    compute_grad = torch.is_grad_enabled() and f_model.requires_grad
+    loss, _ = _relation_loss_op(f_model, f_teacher, anchors, float(beta), compute_grad)
+    return loss

@@ -256,13 +256,24 @@ def _render_pool(num: int, scene_cfg: SceneConfig, generator: torch.Generator) -
 
 
 def _prepare(clips: dict, codec: PatchCodec, teacher: GeometryTeacher | None,
-             token_grid: tuple[int, int], latent_grid: tuple[int, int], device) -> dict:
-    """Latents, action maps and teacher features of rendered clips, moved to ``device``."""
+             token_grid: tuple[int, int], latent_grid: tuple[int, int], context_frames: int,
+             device) -> dict:
+    """Latents, conditioning maps and teacher features of rendered clips, on ``device``.
+
+    ``cond (B, V, A, T, h, w)`` goes to the DiT's action-map input: the action maps
+    (``P + 1`` channels), then, with context frames, the last context frame's latent repeated
+    over every frame (``C`` channels), as image-to-video models concatenate their
+    conditioning latent.
+    """
     H, W = clips["rgb"].shape[-2:]
     out = {k: v.to(device) for k, v in clips.items()}
     out["latent"] = codec.encode(out["rgb"])
     cams = Cameras.from_image_intrinsics(out["K"], (H, W), out["R"], out["t"], token_grid)
-    out["action"] = render_action_maps(out["points"], out["gripper"], cams, out_hw=latent_grid)
+    action = render_action_maps(out["points"], out["gripper"], cams, out_hw=latent_grid)
+    if context_frames:
+        last = out["latent"][:, :, :, context_frames - 1:context_frames]
+        action = torch.cat([action, last.expand_as(out["latent"])], dim=2)
+    out["cond"] = action
     if teacher is not None:
         out["teacher"] = torch.cat([
             teacher(out["rgb"][i:i + _RENDER_BATCH], depth=out["depth"][i:i + _RENDER_BATCH],
@@ -311,7 +322,7 @@ def _select(pool: dict, idx: torch.Tensor) -> dict:
 def _model_inputs(batch: dict, image_hw, token_grid) -> dict:
     cams = Cameras.from_image_intrinsics(batch["K"], image_hw, batch["R"], batch["t"],
                                          token_grid)
-    return dict(text=batch["caption"], cameras=cams, action_maps=batch["action"])
+    return dict(text=batch["caption"], cameras=cams, action_maps=batch["cond"])
 
 
 @torch.no_grad()
@@ -403,12 +414,13 @@ def main(argv=None) -> dict:
         REPA), ``consistency_samples``, ``consistency_ground_truth`` (mean abs photometric
         error of depth-warped views over the generated frames), ``consistency_coverage``,
         ``sample_l1`` (mean abs error of the samples to the ground truth on generated frames),
-        ``tokens_per_second``, ``train_seconds``, ``total_seconds``, ``steps``, ``device``,
+        ``tokens_per_second``, ``data_seconds``, ``train_seconds``, ``total_seconds`` (wall),
+        ``cpu_seconds`` (this process's CPU time), ``steps``, ``device``,
         ``out_dir``, ``checkpoint``, ``metrics``, ``loss_plot``, ``samples_plot`` (None when
         matplotlib is missing).
     """
     args = parse_args(argv)
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     device = torch.device(args.device)
     out_dir = _run_dir(args.out)
     torch.manual_seed(args.seed)
@@ -432,14 +444,16 @@ def main(argv=None) -> dict:
                               torch.Generator().manual_seed(args.seed + 1_000_003))
     codec = PatchCodec.fit(train_clips["rgb"], CODEC_PATCH)
     teacher = GeometryTeacher(patch_size=CODEC_PATCH) if args.repa else None
-    train = _prepare(train_clips, codec, teacher, token_grid, latent_grid, device)
-    held_out = _prepare(eval_clips, codec, None, token_grid, latent_grid, device)
+    train = _prepare(train_clips, codec, teacher, token_grid, latent_grid,
+                     args.context_frames, device)
+    held_out = _prepare(eval_clips, codec, None, token_grid, latent_grid, args.context_frames,
+                        device)
     data_seconds = time.perf_counter() - t0
     _log(args, f"rendered and encoded the data in {data_seconds:.1f}s (codec scale "
                f"{codec.scale:.3f})")
 
     config = _model_config(args, codec.latent_channels(), caption_dim(scene_cfg),
-                           train["action"].shape[2], dit_patch)
+                           train["cond"].shape[2], dit_patch)
     model = MultiViewDiT(config).to(device)
     repa = None
     if args.repa:
@@ -572,6 +586,7 @@ def main(argv=None) -> dict:
         "samples_plot": samples_plot,
     }
     summary["total_seconds"] = time.perf_counter() - t_start
+    summary["cpu_seconds"] = time.process_time() - cpu_start
     with open(summary["metrics"], "w") as f:
         json.dump({"summary": summary, "args": vars(args), "model_config": asdict(config),
                    "history": history}, f, indent=1)
@@ -589,7 +604,8 @@ def main(argv=None) -> dict:
     _log(args, f"  samples vs ground truth, mean abs error {sample_l1:.4f}")
     _log(args, f"run directory: {out_dir} (checkpoint.pt, metrics.json"
                + (", loss.png, samples.png)" if plt is not None else ")")
-               + f"; {summary['total_seconds']:.0f}s in all")
+               + f"; {summary['total_seconds']:.0f}s wall, {summary['cpu_seconds']:.0f} CPU-s "
+               f"on {torch.get_num_threads()} threads")
     return summary
 
 

@@ -2,7 +2,8 @@
 
 - A training step of a tiny ``MultiViewDiT`` (flow matching + Latent 3D-REPA) traces with no
   graph break (so none inside ``paiworld.ops``), on the reference backend and, when built, the
-  cpp backend; compiled, its loss and gradients equal the eager step's.
+  cpp backend; compiled (``fullgraph=True``, ``COMPILE_BACKEND``), its loss and gradients
+  equal the eager step's.
 - ``torch.library.opcheck`` on every registered ``paiworld::`` op, with arguments recorded
   from real calls of the public ops (forward and backward), so the checks need no knowledge
   of each backend's op signatures.
@@ -21,6 +22,11 @@ from paiworld.nn import Latent3DREPA, MultiViewDiT, MultiViewDiTConfig, flow_mat
 from tests.test_nn import make_cameras, perturb_zero_inits
 from tests.utils import assert_close
 
+# Everything torch.compile does short of code generation: dynamo capture (fullgraph, so any
+# graph break fails), fake-tensor propagation through the ops' fake kernels, AOTAutograd's
+# functionalised joint forward/backward graph, run op by op. Inductor's CPU codegen of the
+# same graph takes minutes on the 2-core CI machine and tests torch, not these ops.
+COMPILE_BACKEND = "aot_eager"
 OPS_DIR = os.path.dirname(ops.__file__)
 PAIWORLD_DIR = os.path.dirname(paiworld.__file__)
 
@@ -95,12 +101,10 @@ def test_training_step_has_no_graph_break(backend):
 def test_compiled_training_step_matches_eager(backend):
     step, inputs, modules = tiny_step(backend)
     torch._dynamo.reset()
-    compiled = torch.compile(step, fullgraph=True)
-    # Inductor would draw the anchors with its own RNG; fallback_random keeps eager's.
-    with torch._inductor.config.patch(fallback_random=True):
-        torch.manual_seed(1234)
-        loss_c = compiled(**inputs)
-        loss_c.backward()
+    compiled = torch.compile(step, fullgraph=True, backend=COMPILE_BACKEND)
+    torch.manual_seed(1234)
+    loss_c = compiled(**inputs)
+    loss_c.backward()
     grads_c = _grads(modules)
     for m in modules:
         m.zero_grad(set_to_none=True)
@@ -117,50 +121,74 @@ def test_compiled_training_step_matches_eager(backend):
 # ----------------------------------------------------------------------------- opcheck
 
 class _RecordPaiworldOps(TorchDispatchMode):
-    """Records the first call of every ``paiworld::`` op overload (args cloned)."""
+    """Records the first call of every ``paiworld::`` op overload, arguments cloned.
+
+    In the forward phase inputs keep ``requires_grad`` (opcheck then checks the op's autograd
+    registration); in the backward phase they get none, as backward ops need no formula.
+    """
 
     def __init__(self):
         super().__init__()
         self.calls = {}
+        self.differentiable = True
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         if func.namespace == "paiworld" and func not in self.calls:
+            keep = self.differentiable
             self.calls[func] = torch.utils._pytree.tree_map_only(
-                torch.Tensor, lambda t: t.detach().clone().requires_grad_(t.requires_grad),
+                torch.Tensor, lambda t: t.detach().clone().requires_grad_(keep and t.requires_grad),
                 (args, kwargs))
         return func(*args, **kwargs)
 
+    def run(self, loss_fn) -> None:
+        """Record the forward of ``loss_fn()`` and then its backward."""
+        self.differentiable = True
+        with self:
+            loss = loss_fn()
+        self.differentiable = False
+        with self:
+            loss.backward()
 
-def _exercise(backend: str) -> None:
-    """Forward and backward of every public op on ``backend`` (tiny shapes, both layouts)."""
+
+def _public_op_calls(backend: str) -> list[tuple[str, list]]:
+    """``(op, [loss_fn, ..])``: calls of every public op on ``backend`` reduced to a scalar
+    (tiny shapes, both pair layouts, with and without geometry, with lse)."""
     B, V, L, H, D = 2, 2, 3, 2, 16
     S = V * L
-    rays, pose, rf, pf = (g.detach() for g in _geometry(B, S, V, D))
+    rays, pose, rf, pf = _geometry(B, S, V, D)
 
     def leaf(*shape):
         return torch.randn(*shape, requires_grad=True)
 
-    for interleaved in (True, False):
-        x = leaf(B, S, H, D)
-        ops.geo_rope(x, rays, pose, rf, pf, num_views=V, interleaved=interleaved,
-                     backend=backend).sum().backward()
+    def geo_rope(interleaved):
+        return ops.geo_rope(leaf(B, S, H, D), rays, pose, rf, pf, num_views=V,
+                            interleaved=interleaved, backend=backend).sum()
+
+    def geo_rope_qk(interleaved):
+        qr, kr = ops.geo_rope_qk(leaf(B, S, H, D), leaf(B, S, H, D), rays, pose, rf, pf,
+                                 num_views=V, interleaved=interleaved, backend=backend)
+        return qr.sum() + kr.square().sum()
+
+    def attention(geometry, interleaved=True, return_lse=False):
         q, k, v = leaf(B, S, H, D), leaf(B, S, H, D), leaf(B, S, H, D)
-        qr, kr = ops.geo_rope_qk(q, k, rays, pose, rf, pf, num_views=V,
-                                 interleaved=interleaved, backend=backend)
-        (qr.sum() + kr.square().sum()).backward()
-        ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose, ray_freqs=rf,
-                                 pose_freqs=pf, interleaved=interleaved,
-                                 backend=backend).square().sum().backward()
-    q, k, v = leaf(B, S, H, D), leaf(B, S, H, D), leaf(B, S, H, D)
-    ops.cross_view_attention(q, k, v, num_views=V, backend=backend).square().sum().backward()
+        kw = dict(rays=rays, pose=pose, ray_freqs=rf, pose_freqs=pf) if geometry else {}
+        out = ops.cross_view_attention(q, k, v, num_views=V, interleaved=interleaved,
+                                       return_lse=return_lse, backend=backend, **kw)
+        return out[0].square().sum() + out[1].sum() if return_lse else out.square().sum()
+
+    def relation_loss():
+        return ops.relation_loss(leaf(3, 7, 5), torch.randn(3, 7, 4),
+                                 torch.randint(0, 7, (3, 4)), backend=backend)
+
+    attention_calls = [lambda: attention(True), lambda: attention(True, interleaved=False),
+                       lambda: attention(False)]
     if backend != "cpp":
-        out, lse = ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose,
-                                            return_lse=True, backend=backend)
-        (out.square().sum() + lse.sum()).backward()
-    f_model = leaf(3, 7, 5)
-    ops.relation_loss(f_model, torch.randn(3, 7, 4), torch.randint(0, 7, (3, 4)),
-                      backend=backend).backward()
+        attention_calls.append(lambda: attention(True, return_lse=True))
+    return [("geo_rope", [lambda: geo_rope(True), lambda: geo_rope(False)]),
+            ("geo_rope_qk", [lambda: geo_rope_qk(True), lambda: geo_rope_qk(False)]),
+            ("cross_view_attention", attention_calls),
+            ("relation_loss", [relation_loss])]
 
 
 def _geometry(B, S, V, D):
@@ -186,20 +214,21 @@ def _op_name(op: torch._ops.OpOverload) -> str:
 
 def test_opcheck_every_registered_op():
     recorder = _RecordPaiworldOps()
-    exercised = []
+    ran, unavailable = [], []
     for backend in _cpu_op_backends():
-        try:
-            with recorder:
-                _exercise(backend)
-            exercised.append(backend)
-        except ops.BackendUnavailableError:
-            continue
+        for op, loss_fns in _public_op_calls(backend):
+            try:
+                for loss_fn in loss_fns:
+                    recorder.run(loss_fn)
+                ran.append(f"{op}/{backend}")
+            except ops.BackendUnavailableError:
+                unavailable.append(f"{op}/{backend}")
     registered = _registered_paiworld_ops()
     if not registered:
-        pytest.skip("no paiworld:: op is registered in this build (only the reference "
-                    f"backend runs on CPU; tried {_cpu_op_backends() or 'none'})")
+        pytest.skip(f"no paiworld:: op is registered in this build (CPU backends tried: "
+                    f"{_cpu_op_backends() or 'none'}; unavailable: {unavailable})")
     unchecked = registered - {_op_name(op) for op in recorder.calls}
     assert not unchecked, (f"registered ops {sorted(unchecked)} were not reached by the public "
-                           f"ops on the CPU backends {exercised}, so opcheck cannot test them")
+                           f"ops ({ran}), so opcheck cannot test them")
     for op, (args, kwargs) in recorder.calls.items():
         torch.library.opcheck(op, args, kwargs)

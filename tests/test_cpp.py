@@ -103,6 +103,7 @@ from tests.utils import random_geometry
 reason = _cpp.unavailable_reason()
 assert reason is not None and {expected!r} in reason, reason
 assert "cpp" not in paiworld.ops.available_backends("geo_rope", "cpu")
+assert _cpp.main(["build"]) == 1  # `python -m paiworld._cpp build` fails with the reason
 x = torch.randn(1, 6, 2, 8)
 g = random_geometry(1, 6, 2, 8, device="cpu")
 try:
@@ -405,15 +406,14 @@ def _opcheck_cases():
         "geo_rope_backward_cpp": (x, *g, V, False),
         "geo_rope_qk_cpp": (x, y, *g, V, False),
         "geo_rope_qk_backward_cpp": (x, y, *g, V, True),
-        "relation_loss_cpp": (f_model, f_teacher, anchors, 0.5),
-        "relation_loss_backward_cpp": (torch.tensor(2.0), f_model.detach(), f_teacher, anchors,
-                                       0.5),
+        "relation_loss_cpp": (f_model, f_teacher, anchors, 0.5, True),
+        "relation_loss_cpp (no grad)": (f_model.detach(), f_teacher, anchors, 0.5, False),
     }
 
 
 @pytest.mark.parametrize("name", list(_opcheck_cases()))
 def test_opcheck(cpp, name):
-    op = getattr(torch.ops.paiworld, name).default
+    op = getattr(torch.ops.paiworld, name.split()[0]).default
     torch.library.opcheck(op, _opcheck_cases()[name])
 
 

@@ -1,12 +1,18 @@
-"""paiworld.distributed on CPU: 2 gloo processes (torch.multiprocessing.spawn, FileStore).
+"""paiworld.distributed on CPU: 2 gloo ranks (torch.multiprocessing, spawn).
 
-Every distributed check builds the whole clip identically on every rank (a fixed seed), runs
-the single-process computation on it, then the sharded one on the rank's frames, and
-compares the rank's part of outputs and gradients (parameter gradients after summing over the
-ranks). A failing assertion in a worker fails the test with the worker's traceback.
+The two ranks start once for the module (``workers``; they initialise their process group
+with ``init_distributed`` from a torchrun-like environment, a free port on 127.0.0.1) and run
+one check per test. Every distributed check builds the whole clip identically on every rank
+(a fixed seed), runs the single-process computation on it, then the sharded one on the rank's
+frames, and compares the rank's part of outputs and gradients (parameter gradients after
+summing over the ranks). An exception in a rank fails the test with that rank's traceback.
 """
+import copy
 import os
+import queue
 import socket
+import time
+import traceback
 
 import pytest
 import torch
@@ -20,20 +26,90 @@ from paiworld.nn import Cameras, Latent3DREPA, MultiViewDiT, MultiViewDiTConfig
 from tests.utils import assert_close
 
 WORLD = 2
+STARTUP_S = 300      # the first check also waits for the ranks to import and connect
+CHECK_S = 120
+GRACE_S = 10
 
 
-def _worker(rank, store_path, check, kwargs):
+def _serve(rank, port, tasks, results):
+    """A rank: join the group from torchrun's variables, then run checks until ``None``."""
     torch.set_num_threads(1)
-    store = dist.FileStore(store_path, WORLD)
-    dist.init_process_group("gloo", store=store, rank=rank, world_size=WORLD)
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(WORLD), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     try:
-        check(**kwargs)
-    finally:
-        dist.destroy_process_group()
+        pdist.init_distributed("cpu")
+    except Exception:
+        results.put((rank, traceback.format_exc()))
+        return
+    while (task := tasks.get()) is not None:
+        check, kwargs = task
+        try:
+            check(**kwargs)
+            results.put((rank, None))
+        except BaseException:
+            results.put((rank, traceback.format_exc()))
+    pdist.shutdown_distributed()
 
 
-def _spawn(tmp_path, check, **kwargs):
-    mp.spawn(_worker, args=(str(tmp_path / "store"), check, kwargs), nprocs=WORLD, join=True)
+class _Workers:
+    """The two ranks; restarted after a failed check (the ranks may be out of step)."""
+
+    def __init__(self):
+        self.procs = []
+
+    def _start(self):
+        ctx = mp.get_context("spawn")
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.tasks = [ctx.Queue() for _ in range(WORLD)]
+        self.results = ctx.Queue()
+        self.procs = [ctx.Process(target=_serve, args=(r, port, self.tasks[r], self.results),
+                                  daemon=True) for r in range(WORLD)]
+        for p in self.procs:
+            p.start()
+        self.timeout = STARTUP_S
+
+    def run(self, check, **kwargs):
+        if not self.procs:
+            self._start()
+        for q in self.tasks:
+            q.put((check, kwargs))
+        deadline = time.monotonic() + self.timeout
+        reports = {}
+        while len(reports) < WORLD:
+            try:
+                rank, error = self.results.get(timeout=max(deadline - time.monotonic(), 0.1))
+            except queue.Empty:
+                break
+            reports[rank] = error
+            if error:       # the other rank may wait in a collective for the failed one
+                deadline = min(deadline, time.monotonic() + GRACE_S)
+        self.timeout = CHECK_S
+        if len(reports) == WORLD and not any(reports.values()):
+            return
+        self.close()
+        lines = [f"rank {r}:\n{e}" for r, e in sorted(reports.items()) if e]
+        lines += [f"rank {r}: no report within the time limit" for r in range(WORLD)
+                  if r not in reports]
+        raise AssertionError(f"{check.__name__}({kwargs}) failed\n" + "\n".join(lines))
+
+    def close(self):
+        for q, p in zip(self.tasks, self.procs):
+            if p.is_alive():
+                q.put(None)
+        for p in self.procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+        self.procs = []
+
+
+@pytest.fixture(scope="module")
+def workers():
+    pool = _Workers()
+    yield pool
+    pool.close()
 
 
 def _attend(q, k, v):
@@ -55,7 +131,6 @@ def _check_ulysses(dtype, N, T, L, H, D):
     full = [t.detach().requires_grad_() for t in (q, k, v)]
     ref = _attend(*full)
     (ref * w).sum().backward()
-    start, stop = pdist.frame_range(T)
     local = [pdist.shard_frames(t.detach(), 1, num_frames=T).requires_grad_() for t in (q, k, v)]
     out = pdist.ulysses_attention(*local, _attend)
     (out * pdist.shard_frames(w, 1, num_frames=T)).sum().backward()
@@ -73,8 +148,8 @@ def _check_ulysses(dtype, N, T, L, H, D):
     (torch.float64, 2, 4, 3, 4, 8),
     (torch.float32, 1, 2, 5, 2, 16),
 ])
-def test_ulysses_attention_matches_unsharded(tmp_path, dtype, N, T, L, H, D):
-    _spawn(tmp_path, _check_ulysses, dtype=dtype, N=N, T=T, L=L, H=H, D=D)
+def test_ulysses_attention_matches_unsharded(workers, dtype, N, T, L, H, D):
+    workers.run(_check_ulysses, dtype=dtype, N=N, T=T, L=L, H=H, D=D)
 
 
 # --------------------------------------------------------------------------- halo exchange
@@ -101,8 +176,8 @@ def _check_halo(T, halo):
 
 
 @pytest.mark.parametrize("T, halo", [(4, 1), (2, 1), (6, 3)])
-def test_halo_exchange_matches_padded_clip(tmp_path, T, halo):
-    _spawn(tmp_path, _check_halo, T=T, halo=halo)
+def test_halo_exchange_matches_padded_clip(workers, T, halo):
+    workers.run(_check_halo, T=T, halo=halo)
 
 
 # --------------------------------------------------------------------------- REPA loss
@@ -141,9 +216,9 @@ def _check_repa_loss(dtype, B, T, N, C1, C2, spatial, temporal, beta):
     (torch.float32, 1, 2, 9, 8, 8, 16, 7, 0.05),      # spatial anchors clamped to N
     (torch.float64, 2, 2, 4, 3, 5, 2, 1, 0.5),        # one temporal anchor: a rank owns none
 ])
-def test_repa_loss_matches_single_process(tmp_path, dtype, B, T, N, C1, C2, spatial,
+def test_repa_loss_matches_single_process(workers, dtype, B, T, N, C1, C2, spatial,
                                           temporal, beta):
-    _spawn(tmp_path, _check_repa_loss, dtype=dtype, B=B, T=T, N=N, C1=C1, C2=C2,
+    workers.run(_check_repa_loss, dtype=dtype, B=B, T=T, N=N, C1=C1, C2=C2,
            spatial=spatial, temporal=temporal, beta=beta)
 
 
@@ -182,9 +257,9 @@ def _check_repa_module(B, V, T, T_teacher, grid_hw):
     (2, 2, 4, 6, (2, 3)),
     (1, 1, 2, 2, (3, 2)),        # one frame per rank: the halo is the whole shard
 ])
-def test_frame_parallel_repa_module_matches_single_process(tmp_path, B, V, T, T_teacher,
+def test_frame_parallel_repa_module_matches_single_process(workers, B, V, T, T_teacher,
                                                            grid_hw):
-    _spawn(tmp_path, _check_repa_module, B=B, V=V, T=T, T_teacher=T_teacher, grid_hw=grid_hw)
+    workers.run(_check_repa_module, B=B, V=V, T=T, T_teacher=T_teacher, grid_hw=grid_hw)
 
 
 # --------------------------------------------------------------------------- the DiT
@@ -208,11 +283,11 @@ def _tiny_dit_config(num_heads=4):
                               time_embed_dim=16)
 
 
-def _randomised(module):
+def _randomised(module, std=0.3):
     """Random weights everywhere (the zero-initialised AdaLN gates would hide most paths)."""
     with torch.no_grad():
         for p in module.parameters():
-            p.copy_(torch.randn_like(p) * 0.3)
+            p.copy_(torch.randn_like(p) * std)
     return module
 
 
@@ -223,28 +298,27 @@ def _clip(B=2, V=2, T=4, grid_hw=(2, 3)):
                 action_maps=torch.randn(B, V, 2, T, h, w), teacher=torch.randn(B, V, T, h, w, 6))
 
 
-def _train_loss(model, repa, clip, group=None):
-    """Flow matching + 0.5 REPA on ``clip``: the whole clip, or this rank's frames of it (the
-    losses are then the clip's, replicated)."""
+def _train_loss(model, repa, clip, *, sharded, group=None):
+    """Flow matching + 0.5 REPA on ``clip``: on the whole clip, or (``sharded``) on this
+    rank's frames of it, the losses then being the clip's, replicated."""
     T = clip["z0"].shape[3]
     grid_hw = clip["cameras"].grid_hw
-    local = {}
-    for name in ("z0", "noise", "action_maps"):
-        local[name] = clip[name] if group is False else pdist.shard_frames(clip[name], 3, group)
-    cameras = clip["cameras"] if group is False else \
-        clip["cameras"].select_frames(*pdist.frame_range(T, group))
+    z0, noise, action_maps = clip["z0"], clip["noise"], clip["action_maps"]
+    cameras = clip["cameras"]
+    if sharded:
+        z0, noise, action_maps = (pdist.shard_frames(x, 3, group) for x in (z0, noise, action_maps))
+        cameras = cameras.select_frames(*pdist.frame_range(T, group))
     s = clip["s"].reshape(-1, 1, 1, 1, 1, 1)
-    z_s = (1 - s) * local["z0"] + s * local["noise"]
-    velocity, features = model(z_s, clip["s"], clip["text"], cameras,
-                               action_maps=local["action_maps"], return_features=True)
-    flow = F.mse_loss(velocity.float(), (local["noise"] - local["z0"]).float())
+    velocity, features = model((1 - s) * z0 + s * noise, clip["s"], clip["text"], cameras,
+                               action_maps=action_maps, return_features=True)
+    flow = F.mse_loss(velocity.float(), (noise - z0).float())
     gen = torch.Generator().manual_seed(11)
-    if group is False:
-        l_repa, _ = repa(features, clip["teacher"], num_frames=T, grid_hw=grid_hw, generator=gen)
-    else:
+    if sharded:
         flow = pdist.all_reduce_mean(flow, group)
         l_repa, _ = pdist.frame_parallel_repa(repa, features, clip["teacher"], num_frames=T,
                                               grid_hw=grid_hw, generator=gen, group=group)
+    else:
+        l_repa, _ = repa(features, clip["teacher"], num_frames=T, grid_hw=grid_hw, generator=gen)
     return flow + l_repa, velocity, features
 
 
@@ -255,13 +329,13 @@ def _check_dit():
                                     backend="reference"))
     clip = _clip()
     T = clip["z0"].shape[3]
-    loss, velocity, features = _train_loss(model, repa, clip, group=False)
+    loss, velocity, features = _train_loss(model, repa, clip, sharded=False)
     loss.backward()
     ref = {n: p.grad.clone() for n, p in [*model.named_parameters(), *repa.named_parameters()]}
     model.zero_grad()
     repa.zero_grad()
     pdist.make_frame_parallel(model)
-    d_loss, d_velocity, d_features = _train_loss(model, repa, clip, group=None)
+    d_loss, d_velocity, d_features = _train_loss(model, repa, clip, sharded=True)
     d_loss.backward()
     pdist.sum_gradients(model)
     pdist.sum_gradients(repa)
@@ -275,6 +349,11 @@ def _check_dit():
         scale = ref[n].abs().max().item()
         assert_close(f"rank {rank} {n}.grad", p.grad, ref[n], atol=1e-5 * scale + 1e-7,
                      rtol=1e-4)
+    ema = copy.deepcopy(model)                            # e.g. an EMA copy
+    assert ema.blocks[0].attn.attend.attend.__self__ is ema.blocks[0].attn
+    with torch.no_grad():
+        ema_loss, _, _ = _train_loss(ema, repa, clip, sharded=True)
+    assert_close(f"rank {rank} copy's loss", ema_loss, d_loss.detach(), atol=0)
     with pytest.raises(ValueError, match="already frame-parallel"):
         pdist.make_frame_parallel(model)
     with pytest.raises(ValueError, match="frame_offset"):
@@ -285,8 +364,8 @@ def _check_dit():
         pdist.make_frame_parallel(MultiViewDiT(_tiny_dit_config(num_heads=3)))
 
 
-def test_frame_parallel_dit_matches_unsharded(tmp_path):
-    _spawn(tmp_path, _check_dit)
+def test_frame_parallel_dit_matches_unsharded(workers):
+    workers.run(_check_dit)
 
 
 # --------------------------------------------------------------------------- FSDP2
@@ -298,18 +377,28 @@ def _check_fsdp_frame_parallel():
     repa = _randomised(Latent3DREPA(32, 6, spatial_anchors=4, temporal_anchors=9,
                                     backend="reference"))
     clip = _clip()
-    loss, _, _ = _train_loss(model, repa, clip, group=False)
+    loss, _, _ = _train_loss(model, repa, clip, sharded=False)
     loss.backward()
     ref = {n: p.grad.clone() for n, p in [*model.named_parameters(), *repa.named_parameters()]}
     model.zero_grad()
     repa.zero_grad()
+    state = {k: v.clone() for k, v in model.state_dict().items()}
     group = dist.group.WORLD
     pdist.make_frame_parallel(model, group)
     pdist.shard_model(model, group, mixed_precision=False, gradient_divide_factor=1.0)
     pdist.shard_model(repa, group, mixed_precision=False, gradient_divide_factor=1.0)
-    d_loss, _, _ = _train_loss(model, repa, clip, group=group)
+    full = pdist.full_model_state_dict(model)
+    d_loss, _, _ = _train_loss(model, repa, clip, sharded=True, group=group)
     d_loss.backward()
     rank = dist.get_rank()
+    if rank == 0:
+        assert full.keys() == state.keys(), set(full.keys()) ^ set(state.keys())
+        for k, v in state.items():
+            assert_close(f"state dict {k}", full[k], v, atol=0)
+    else:
+        assert full == {}, f"rank {rank} got a state dict"
+    with pytest.raises(TypeError, match="FSDP-sharded"):
+        pdist.sum_gradients(model)
     assert_close(f"rank {rank} loss", d_loss, loss.detach(), atol=1e-6, rtol=1e-5)
     for n, p in [*model.named_parameters(), *repa.named_parameters()]:
         grad = p.grad.full_tensor()
@@ -317,75 +406,85 @@ def _check_fsdp_frame_parallel():
         assert_close(f"rank {rank} {n}.grad", grad, ref[n], atol=1e-5 * scale + 1e-7, rtol=1e-4)
 
 
-def _check_fsdp_mixed_precision():
-    """FSDP2 data parallel, bf16 compute / fp32 reduce: a step runs and learns."""
+def _check_fsdp_mixed_precision(std):
+    """FSDP2 data parallel, bf16 compute / fp32 reduce: a step runs and learns; the bf16
+    loss is near the fp32 one (weights of ``std`` small enough for bf16 to be accurate)."""
     torch.manual_seed(0)
-    model = _randomised(MultiViewDiT(_tiny_dit_config()))
+    model = _randomised(MultiViewDiT(_tiny_dit_config()), std)
     repa = _randomised(Latent3DREPA(32, 6, spatial_anchors=4, temporal_anchors=9,
-                                    backend="reference"))
+                                    backend="reference"), std)
     rank = dist.get_rank()
     torch.manual_seed(100 + rank)                         # data parallel: a clip per rank
     clip = _clip()
     with torch.no_grad():
-        fp32_loss, _, _ = _train_loss(model, repa, clip, group=False)
+        fp32_loss, _, _ = _train_loss(model, repa, clip, sharded=False)
     mesh = torch.distributed.device_mesh.init_device_mesh("cpu", (WORLD,))
     pdist.shard_model(model, mesh)
     pdist.shard_model(repa, mesh)
     dtypes = []
     model.blocks[0].mlp.fc1.register_forward_hook(
         lambda m, args, out: dtypes.append((m.weight.dtype, out.dtype)))
-    params = [*model.parameters(), *repa.parameters()]
+    both = torch.nn.ModuleDict({"dit": model, "repa": repa})
+    params = list(both.parameters())
     before = [p.full_tensor().clone() for p in params]
     opt = torch.optim.AdamW(params, lr=1e-2)
-    loss, _, _ = _train_loss(model, repa, clip, group=False)
+    loss, _, _ = _train_loss(model, repa, clip, sharded=False)
     loss.backward()
-    assert dtypes == [(torch.bfloat16, torch.bfloat16)], f"rank {rank}: block ran in {dtypes}"
-    assert torch.isfinite(loss), f"rank {rank}: loss {loss}"
-    assert abs(loss.item() - fp32_loss.item()) <= 0.05 * abs(fp32_loss.item()), \
-        f"rank {rank}: bf16 loss {loss.item()} vs fp32 {fp32_loss.item()}"
-    for p in params:
-        assert p.dtype == torch.float32 and p.grad.dtype == torch.float32
+    grad_dtypes = {(p.dtype, p.grad.dtype) for p in params}
     opt.step()
     moved = [not torch.equal(p.full_tensor(), b) for p, b in zip(params, before)]
+    opt_state = pdist.full_optimizer_state_dict(both, opt)
+    if rank == 0:
+        names = {n for n, _ in both.named_parameters()}
+        assert set(opt_state["state"]) == names, set(opt_state["state"]) ^ names
+        assert all(v["exp_avg"].device.type == "cpu" and v["exp_avg"].dtype == torch.float32
+                   for v in opt_state["state"].values())
+    else:
+        assert opt_state == {}, f"rank {rank} got an optimizer state"
+    assert dtypes == [(torch.bfloat16, torch.bfloat16)], f"rank {rank}: block ran in {dtypes}"
+    assert grad_dtypes == {(torch.float32, torch.float32)}, grad_dtypes
+    assert abs(loss.item() - fp32_loss.item()) <= 0.05 * abs(fp32_loss.item()), \
+        f"rank {rank}: bf16 loss {loss.item()} vs fp32 {fp32_loss.item()}"
     assert all(moved), f"rank {rank}: {moved.count(False)} parameters did not change"
 
 
-def test_fsdp_frame_parallel_step_matches_unsharded(tmp_path):
-    _spawn(tmp_path, _check_fsdp_frame_parallel)
+def test_fsdp_frame_parallel_step_matches_unsharded(workers):
+    workers.run(_check_fsdp_frame_parallel)
 
 
-def test_fsdp_mixed_precision_step(tmp_path):
-    _spawn(tmp_path, _check_fsdp_mixed_precision)
+def test_fsdp_mixed_precision_step(workers):
+    workers.run(_check_fsdp_mixed_precision, std=0.1)
 
 
 # --------------------------------------------------------------------------- launch helpers
 
-def _launch_worker(rank, port):
-    torch.set_num_threads(1)
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(WORLD), LOCAL_RANK=str(rank),
-                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    env = pdist.init_distributed("cpu")
-    try:
-        assert env == pdist.DistributedEnv(rank, WORLD, rank, torch.device("cpu"), "gloo"), env
-        assert env.distributed and pdist.init_distributed("cpu") == env
-        assert pdist.is_main_process() == (rank == 0)
-        mean = pdist.all_reduce_mean(torch.tensor([float(rank), 2.0 * rank]))
-        assert torch.equal(mean, torch.tensor([0.5, 1.0])), mean
-        x = torch.arange(2 * 6 * 5).reshape(2, 6 * 5)
-        assert pdist.frame_range(6) == (3 * rank, 3 * rank + 3)
-        assert torch.equal(pdist.shard_frames(x, 1, num_frames=6), x[:, 15 * rank:15 * rank + 15])
-        with pytest.raises(ValueError, match="multiple of the frame group"):
-            pdist.frame_range(5)
-    finally:
-        pdist.shutdown_distributed()
-    assert not dist.is_initialized()
+def _check_launch():
+    rank = dist.get_rank()
+    env = pdist.init_distributed("cpu")               # the group exists: describes it
+    assert env == pdist.DistributedEnv(rank, WORLD, rank, torch.device("cpu"), "gloo"), env
+    assert env.distributed and pdist.is_main_process() == (rank == 0)
+    mean = pdist.all_reduce_mean(torch.tensor([float(rank), 2.0 * rank]))
+    assert torch.equal(mean, torch.tensor([0.5, 1.0])), mean
+    x = torch.arange(2 * 6 * 5).reshape(2, 6 * 5)
+    assert pdist.frame_range(6) == (3 * rank, 3 * rank + 3)
+    assert torch.equal(pdist.shard_frames(x, 1, num_frames=6), x[:, 15 * rank:15 * rank + 15])
+    with pytest.raises(ValueError, match="multiple of the frame group"):
+        pdist.frame_range(5)
+    local = pdist.shard_frames(x, 1, num_frames=6).double().requires_grad_()
+    whole = pdist.gather_frames(local, 1)
+    assert torch.equal(whole, x.double()), whole
+    whole.sum().backward()                               # both ranks use every block
+    assert torch.equal(local.grad, torch.full_like(local, WORLD)), local.grad
+    y = torch.tensor([rank + 1.0], requires_grad=True)
+    total = pdist.all_reduce_sum(y * 3)
+    total.backward()
+    assert total.item() == 9.0 and y.grad.item() == 3.0, (total, y.grad)
 
 
-def test_init_distributed_under_torchrun_environment():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    mp.spawn(_launch_worker, args=(port,), nprocs=WORLD, join=True)
+def test_init_distributed_under_torchrun_environment(workers):
+    """The ranks joined through ``init_distributed`` (RANK, WORLD_SIZE, LOCAL_RANK,
+    MASTER_ADDR, MASTER_PORT); the launch helpers agree with the group."""
+    workers.run(_check_launch)
 
 
 # --------------------------------------------------------------------------- one process
@@ -411,8 +510,27 @@ def test_single_process_helpers(monkeypatch):
                                             backend="reference")
     assert_close("one-rank loss", got, ref, atol=1e-14, rtol=1e-12)
     f[0, 2, 1] = float("nan")
-    nan, _ = pdist.frame_parallel_repa_loss(f, ft, num_frames=3, generator=torch.Generator())
+    nan, _ = pdist.frame_parallel_repa_loss(f, ft, num_frames=3, generator=torch.Generator(),
+                                            backend="reference")
     assert torch.isnan(nan), "NaN in the features must give a NaN loss"
+
+
+@pytest.mark.parametrize("dtype, beta", [(torch.float64, 1.0), (torch.float32, 0.0)])
+def test_anchor_relation_loss_is_the_relation_loss(dtype, beta):
+    """With the anchors' features taken from the rows, it is ``relation_loss``; a part of
+    the rows with the full row count gives that part's share of the mean."""
+    G, M, K = 3, 11, 4
+    f, ft = torch.randn(G, M, 7, dtype=dtype), torch.randn(G, M, 5, dtype=dtype)
+    anchors = torch.randint(0, M, (G, K))
+    pick = anchors.unsqueeze(-1)
+    a, at = f.gather(1, pick.expand(-1, -1, 7)), ft.gather(1, pick.expand(-1, -1, 5))
+    ref = ops.relation_loss(f, ft, anchors, beta=beta, backend="reference")
+    got = pdist.anchor_relation_loss(f, ft, a, at, beta=beta)
+    parts = sum(pdist.anchor_relation_loss(f[:, i:i + 4], ft[:, i:i + 4], a, at, beta=beta,
+                                           num_rows=M) for i in range(0, M, 4))
+    tol = 1e-14 if dtype == torch.float64 else 1e-6
+    assert_close("anchor_relation_loss", got, ref, atol=tol, rtol=tol)
+    assert_close("sum of row blocks", parts, ref, atol=tol, rtol=tol)
 
 
 def test_bad_arguments():

@@ -19,7 +19,7 @@ __all__ = ["PatchCodec", "dct_matrix"]
 
 
 def dct_matrix(n: int, *, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """``(n, n)`` orthonormal DCT-II matrix ``D`` (``D @ D.T = I``); row ``k`` is frequency ``k``."""
+    """``(n, n)`` orthonormal DCT-II matrix ``D`` (``D @ D.T = I``), row ``k`` = frequency ``k``."""
     k = torch.arange(n, dtype=torch.float64).unsqueeze(1)
     i = torch.arange(n, dtype=torch.float64).unsqueeze(0)
     D = torch.cos(math.pi * (i + 0.5) * k / n) * math.sqrt(2.0 / n)

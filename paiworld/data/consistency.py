@@ -17,7 +17,8 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-__all__ = ["backproject", "project", "smooth_surface_mask", "warp_view", "ConsistencyScore", "cross_view_consistency"]
+__all__ = ["backproject", "project", "smooth_surface_mask", "warp_view", "ConsistencyScore",
+           "cross_view_consistency"]
 
 
 def _pixel_grid(H: int, W: int, like: torch.Tensor) -> torch.Tensor:
@@ -42,7 +43,8 @@ def backproject(depth: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
 
 def project(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor):
     """World points ``(..., H, W, 3)`` into a camera: ``(uv (..., H, W, 2), z (..., H, W))``
-    with ``uv`` continuous pixel coordinates (pixel ``(v, u)``'s centre is ``(u + 0.5, v + 0.5)``)."""
+    with ``uv`` continuous pixel coordinates (pixel ``(v, u)`` has its centre at
+    ``(u + 0.5, v + 0.5)``)."""
     cam = points @ R.transpose(-1, -2).unsqueeze(-3) + t[..., None, None, :]
     z = cam[..., 2]
     pix = cam @ K.transpose(-1, -2).unsqueeze(-3)

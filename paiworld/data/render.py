@@ -6,9 +6,9 @@ intersected analytically with every primitive of its frame at once (boxes: slab 
 box's frame; spheres: the quadratic; upright cylinders: side quadratic plus caps) and with the
 table plane ``z = 0``; the nearest hit wins. Shading is Lambertian with one directional light
 plus ambient (view-independent, so a surface point has one colour in every view); the table is
-a checkerboard. Depth is the camera-frame ``z`` (OpenCV) of the centre ray's hit, exactly the
-depth that back-projects the pixel centre ``(u + 0.5, v + 0.5)`` through ``K``; rays that hit
-nothing get the sky colour and depth 0.
+a soft checkerboard (smooth enough to resample between views). Depth is the camera-frame
+``z`` (OpenCV) of the centre ray's hit, exactly the depth that back-projects the pixel centre
+``(u + 0.5, v + 0.5)`` through ``K``; rays that hit nothing get the sky colour and depth 0.
 """
 from __future__ import annotations
 

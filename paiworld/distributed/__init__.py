@@ -17,19 +17,22 @@ gradients: anchors drawn globally from a generator seeded alike on every rank, o
 anchors' features gathered.
 
 Parameters: ``shard_model`` (FSDP2 ``fully_shard`` per DiT block, bf16 compute, fp32 gradient
-reduction). Launch: ``init_distributed`` (torchrun environment), ``is_main_process``,
-``all_reduce_mean``, ``shutdown_distributed``.
+reduction); ``full_model_state_dict`` / ``full_optimizer_state_dict`` for checkpoints.
+Launch: ``init_distributed`` (torchrun environment), ``is_main_process``, ``all_reduce_mean``
+/ ``all_reduce_sum``, ``gather_frames``, ``shutdown_distributed``.
 
-Gradient convention: frame-parallel losses (``frame_parallel_repa*``, and a per-rank mean
-passed through ``all_reduce_mean``) are the whole clip's value on every rank; ``backward()``
-on every rank gives each rank's activations their exact gradient, and parameter gradients are
-per-rank parts to be summed over the frame group (``sum_gradients``, or ``shard_model(...,
-gradient_divide_factor=data-parallel replicas)``).
+Gradient convention: frame-parallel losses (``frame_parallel_repa*``; a per-rank mean passed
+through ``all_reduce_mean``; a per-rank share of a sum through ``all_reduce_sum``) are the
+whole clip's value on every rank; ``backward()`` on every rank gives each rank's activations
+their exact gradient, and parameter gradients are per-rank parts to be summed over the frame
+group (``sum_gradients``, or ``shard_model(..., gradient_divide_factor=<data-parallel
+replicas>)``).
 """
-from .collectives import all_gather, all_reduce_mean, all_to_all, group_rank, group_size, halo_exchange
-from .frame_parallel import (UlyssesAttend, frame_range, make_frame_parallel, shard_frames,
-                             sum_gradients, ulysses_attention)
-from .fsdp import shard_model
+from .collectives import (all_gather, all_reduce_mean, all_reduce_sum, all_to_all, group_rank,
+                          group_size, halo_exchange)
+from .frame_parallel import (UlyssesAttend, frame_range, gather_frames, make_frame_parallel,
+                             shard_frames, sum_gradients, ulysses_attention)
+from .fsdp import full_model_state_dict, full_optimizer_state_dict, shard_model
 from .launch import DistributedEnv, init_distributed, is_main_process, shutdown_distributed
 from .repa import anchor_relation_loss, frame_parallel_repa, frame_parallel_repa_loss
 
@@ -40,12 +43,14 @@ __all__ = [
     "is_main_process",
     "group_size",
     "group_rank",
+    "all_reduce_sum",
     "all_reduce_mean",
     "all_to_all",
     "all_gather",
     "halo_exchange",
     "frame_range",
     "shard_frames",
+    "gather_frames",
     "ulysses_attention",
     "UlyssesAttend",
     "make_frame_parallel",
@@ -54,4 +59,6 @@ __all__ = [
     "frame_parallel_repa_loss",
     "frame_parallel_repa",
     "shard_model",
+    "full_model_state_dict",
+    "full_optimizer_state_dict",
 ]

@@ -15,8 +15,8 @@ from __future__ import annotations
 import torch
 import torch.distributed as dist
 
-__all__ = ["group_size", "group_rank", "replicated_sum", "all_reduce_mean", "all_to_all", "all_gather",
-           "halo_exchange"]
+__all__ = ["group_size", "group_rank", "all_reduce_sum", "all_reduce_mean", "all_to_all",
+           "all_gather", "halo_exchange"]
 
 # torch 2.13 renamed the single-tensor all-gather / reduce-scatter (the old names warn there);
 # torch 2.11 has only the old ones.
@@ -59,10 +59,23 @@ class _ReplicatedSum(torch.autograd.Function):
         return grad, None
 
 
-def replicated_sum(x: torch.Tensor, group: dist.ProcessGroup | None = None) -> torch.Tensor:
-    """Sum of ``x`` over the ranks of ``group``, replicated; see ``_ReplicatedSum``."""
+def all_reduce_sum(x: torch.Tensor, group: dist.ProcessGroup | None = None) -> torch.Tensor:
+    """Sum of ``x`` over the ranks of ``group`` (a new tensor; ``x`` is untouched).
+
+    For frame-parallel losses whose ranks hold unequal shares (e.g. a masked mean): each rank
+    passes ``sum over its elements / global element count`` and gets the clip's loss.
+    Differentiable as one replicated value: its backward, run on every rank with the same
+    upstream gradient, passes that gradient to each rank's ``x`` (see ``_ReplicatedSum``).
+
+    Args:
+        x: any floating tensor, same shape and dtype on every rank.
+        group: the process group (default: the default group).
+
+    Returns:
+        tensor of ``x``'s shape and dtype.
+    """
     if group_size(group) == 1:
-        return x
+        return x.clone()
     return _ReplicatedSum.apply(x, group)
 
 
@@ -83,10 +96,7 @@ def all_reduce_mean(x: torch.Tensor, group: dist.ProcessGroup | None = None) -> 
     Returns:
         tensor of ``x``'s shape and dtype.
     """
-    n = group_size(group)
-    if n == 1:
-        return x.clone()
-    return replicated_sum(x, group) / n
+    return all_reduce_sum(x, group) / group_size(group)
 
 
 def _exchange(x: torch.Tensor, group, out_splits=None, in_splits=None) -> torch.Tensor:
@@ -172,6 +182,17 @@ def _halo_splits(rank: int, W: int, halo: int) -> list[int]:
     return [halo if abs(j - rank) == 1 else 0 for j in range(W)]
 
 
+def _to_neighbours(first: torch.Tensor, last: torch.Tensor, rank: int, W: int) -> torch.Tensor:
+    """The all-to-all send buffer in rank order: ``first`` for rank - 1, ``last`` for
+    rank + 1 (a neighbour past the clip's ends gets nothing)."""
+    parts = []
+    if rank > 0:
+        parts.append(first)
+    if rank < W - 1:
+        parts.append(last)
+    return torch.cat(parts)
+
+
 class _HaloExchange(torch.autograd.Function):
     """``x (T_local, ...)`` -> ``(T_local + 2 halo, ...)``: the previous rank's last ``halo``
     frames, ``x``, the next rank's first ``halo`` frames (zeros past the clip's ends).
@@ -186,9 +207,8 @@ class _HaloExchange(torch.autograd.Function):
     def forward(ctx, x, halo, group):
         W, r = group_size(group), group_rank(group)
         ctx.halo, ctx.group, ctx.rank, ctx.W = halo, group, r, W
-        splits = _halo_splits(r, W, halo)
-        send = torch.cat([x[:halo]] * (r > 0) + [x[-halo:]] * (r < W - 1))
-        recv = _exchange(send, group, splits, splits)
+        recv = _exchange(_to_neighbours(x[:halo], x[-halo:], r, W), group,
+                         _halo_splits(r, W, halo), _halo_splits(r, W, halo))
         zeros = x.new_zeros((halo,) + tuple(x.shape[1:]))
         left = recv[:halo] if r > 0 else zeros
         right = recv[-halo:] if r < W - 1 else zeros
@@ -197,9 +217,8 @@ class _HaloExchange(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         halo, r, W = ctx.halo, ctx.rank, ctx.W
-        splits = _halo_splits(r, W, halo)
-        send = torch.cat([grad[:halo]] * (r > 0) + [grad[-halo:]] * (r < W - 1))
-        recv = _exchange(send, ctx.group, splits, splits)
+        recv = _exchange(_to_neighbours(grad[:halo], grad[-halo:], r, W), ctx.group,
+                         _halo_splits(r, W, halo), _halo_splits(r, W, halo))
         g = grad[halo:grad.shape[0] - halo].clone()
         if r > 0:
             g[:halo] += recv[:halo]

@@ -10,17 +10,19 @@ global frame index (``frame_offset``), so positions match the unsharded model.
 """
 from __future__ import annotations
 
+import copy
 from typing import Callable
 
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.distributed.tensor import DTensor
 
 from paiworld.nn import MultiViewDiT, TemporalAttention
 
-from .collectives import all_to_all, group_rank, group_size
+from .collectives import all_gather, all_to_all, group_rank, group_size
 
-__all__ = ["frame_range", "shard_frames", "ulysses_attention", "UlyssesAttend",
+__all__ = ["frame_range", "shard_frames", "gather_frames", "ulysses_attention", "UlyssesAttend",
            "make_frame_parallel", "sum_gradients"]
 
 
@@ -70,6 +72,28 @@ def shard_frames(x: torch.Tensor, dim: int, group: dist.ProcessGroup | None = No
     return x.narrow(dim, start * per_frame, (stop - start) * per_frame)
 
 
+def gather_frames(x: torch.Tensor, dim: int,
+                  group: dist.ProcessGroup | None = None) -> torch.Tensor:
+    """The whole clip from every rank's block of frames: the inverse of ``shard_frames``
+    (all-gather, differentiable; every rank gets the clip).
+
+    Args:
+        x: this rank's frames on ``dim`` (e.g. a velocity ``(B, V, C, T_local, h, w)``,
+            ``dim=3``, or features ``(B, T_local*N, C)``, ``dim=1``), the same shape on
+            every rank.
+        dim: the frame dim.
+        group: the frame group.
+
+    Returns:
+        ``x`` with ``W`` times as many entries on ``dim``, in rank (= frame) order.
+    """
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
+    if not isinstance(dim, int) or not -x.dim() <= dim < x.dim():
+        raise ValueError(f"dim must be an int in [-{x.dim()}, {x.dim()}), got {dim!r}")
+    return all_gather(x.movedim(dim, 0), group).movedim(0, dim)
+
+
 def _heads_for_all_frames(qkv: torch.Tensor, group) -> torch.Tensor:
     """``(P, N, S_local, H, D)`` -> ``(P, N, W * S_local, H / W, D)``: rank ``j`` gets heads
     ``[j H/W, (j+1) H/W)`` of every rank's frames, in rank (= frame) order."""
@@ -115,6 +139,8 @@ def ulysses_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     if q.shape != k.shape or q.shape != v.shape or q.dim() != 4:
         raise ValueError(f"q, k, v must share one (N, S, H, D) shape, got {tuple(q.shape)}, "
                          f"{tuple(k.shape)}, {tuple(v.shape)}")
+    if k.dtype != q.dtype or v.dtype != q.dtype:
+        raise TypeError(f"q, k, v must share one dtype, got {q.dtype}, {k.dtype}, {v.dtype}")
     W = group_size(group)
     H = q.shape[2]
     if H % W != 0:
@@ -141,6 +167,11 @@ class UlyssesAttend:
 
     def __call__(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         return ulysses_attention(q, k, v, self.attend, group=self.group)
+
+    def __deepcopy__(self, memo):
+        # A copied model (e.g. an EMA copy) gets its own bound attend but the same group: a
+        # process group is a handle, not data.
+        return UlyssesAttend(copy.deepcopy(self.attend, memo), self.group)
 
     def __repr__(self) -> str:
         return f"UlyssesAttend(world_size={group_size(self.group)})"
@@ -203,8 +234,11 @@ def sum_gradients(module: nn.Module, group: dist.ProcessGroup | None = None) -> 
     backward gives the gradient of its frames' paths only; their sum is the unsharded
     gradient.
     """
+    grads = [p.grad for p in module.parameters() if p.grad is not None]
+    if any(isinstance(g, DTensor) for g in grads):
+        raise TypeError("module is FSDP-sharded: FSDP reduces its gradients; pass "
+                        "gradient_divide_factor to shard_model instead")
     if group_size(group) == 1:
         return
-    for p in module.parameters():
-        if p.grad is not None:
-            dist.all_reduce(p.grad, op=dist.ReduceOp.SUM, group=group)
+    for g in grads:
+        dist.all_reduce(g, op=dist.ReduceOp.SUM, group=group)

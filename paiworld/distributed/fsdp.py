@@ -4,16 +4,27 @@ from __future__ import annotations
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.distributed.checkpoint.state_dict import (StateDictOptions, get_model_state_dict,
+                                                     get_optimizer_state_dict)
 from torch.distributed.device_mesh import DeviceMesh
 from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
 
-from paiworld.nn import MultiViewDiTBlock, REPAProjector
+from paiworld.nn import MultiViewDiT, MultiViewDiTBlock, REPAProjector
 
-__all__ = ["shard_model"]
+__all__ = ["shard_model", "full_model_state_dict", "full_optimizer_state_dict"]
 
 # The FSDP units below the root: one all-gather / reduce-scatter per transformer block; the
 # REPA projector is its own unit because frame-parallel REPA calls it directly.
 _UNIT_TYPES = (MultiViewDiTBlock, REPAProjector)
+
+
+def _units(model: nn.Module) -> list[nn.Module]:
+    """The submodules to shard as their own units. A ``MultiViewDiT``'s time-embedding MLP is
+    one too: its input (the sinusoidal embedding) is made in float32 inside the forward, and
+    an FSDP unit casts its inputs to the compute dtype."""
+    units = [m for m in model.modules() if isinstance(m, _UNIT_TYPES) and m is not model]
+    units += [m.time_embed for m in model.modules() if isinstance(m, MultiViewDiT)]
+    return units
 
 
 def _mesh(mesh_or_group, model: nn.Module) -> DeviceMesh:
@@ -33,15 +44,15 @@ def shard_model(model: nn.Module, mesh_or_group: DeviceMesh | dist.ProcessGroup,
                 gradient_divide_factor: float | None = None) -> nn.Module:
     """Shard ``model``'s parameters with FSDP2, one unit per DiT block, in place.
 
-    Every ``MultiViewDiTBlock`` and ``REPAProjector`` inside ``model`` becomes an FSDP unit
-    (parameters all-gathered just before its forward and backward, resharded after), then
-    ``model`` itself (the remaining parameters: embeddings, final layer, ...). Parameters stay
-    sharded float32 ``DTensor``s, which the optimizer updates; build it after this call.
+    Every ``MultiViewDiTBlock`` and ``REPAProjector`` inside ``model``, and a DiT's
+    ``time_embed``, becomes an FSDP unit (parameters all-gathered just before its forward and
+    backward, resharded after), then ``model`` itself (the remaining parameters: embeddings,
+    final layer, ...). Parameters stay sharded float32 ``DTensor``s, which the optimizer
+    updates; build the optimizer after this call.
 
     Args:
         model: on the mesh's device (e.g. ``cuda:LOCAL_RANK``), identically initialised on
-            every rank (same seed), or on the ``meta`` device with ``to_empty`` +
-            initialisation after sharding.
+            every rank (same seed).
         mesh_or_group: a 1-D ``DeviceMesh`` (shard over it) or 2-D (replicate over dim 0,
             shard over dim 1: HSDP), or a ``ProcessGroup`` (a 1-D mesh on the parameters'
             device type).
@@ -67,7 +78,7 @@ def shard_model(model: nn.Module, mesh_or_group: DeviceMesh | dist.ProcessGroup,
     mesh = _mesh(mesh_or_group, model)
     policy = (MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
               if mixed_precision else MixedPrecisionPolicy())
-    units = [m for m in model.modules() if isinstance(m, _UNIT_TYPES) and m is not model]
+    units = _units(model)
     for unit in units:
         fully_shard(unit, mesh=mesh, mp_policy=policy)
     fully_shard(model, mesh=mesh, mp_policy=policy)
@@ -77,3 +88,26 @@ def shard_model(model: nn.Module, mesh_or_group: DeviceMesh | dist.ProcessGroup,
             # SUM plus a separate scaling: gloo has no PREMUL_SUM, NCCL is as fast.
             module.set_force_sum_reduction_for_comms(True)
     return model
+
+
+# Whole tensors, gathered to rank 0's CPU memory only (the other ranks get an empty dict).
+_FULL_ON_RANK0 = StateDictOptions(full_state_dict=True, cpu_offload=True)
+
+
+def full_model_state_dict(model: nn.Module) -> dict:
+    """The unsharded state dict of a (possibly FSDP-sharded) model, for a checkpoint.
+
+    A collective: call it on every rank. Rank 0 gets every tensor whole, on the CPU, under
+    the unwrapped module's names (loadable into an unsharded model with
+    ``load_state_dict``); the other ranks get ``{}``. A plain module gives its state dict on
+    CPU.
+    """
+    return get_model_state_dict(model, options=_FULL_ON_RANK0)
+
+
+def full_optimizer_state_dict(model: nn.Module, optimizer: torch.optim.Optimizer) -> dict:
+    """The unsharded state of an optimizer of ``model``'s parameters, rank 0 only, like
+    ``full_model_state_dict`` (``torch.distributed.checkpoint`` layout: state keyed by
+    parameter name). Every parameter of ``optimizer`` must belong to ``model``: for several
+    modules (DiT and REPA) pass an ``nn.ModuleDict`` of them."""
+    return get_optimizer_state_dict(model, optimizer, options=_FULL_ON_RANK0)

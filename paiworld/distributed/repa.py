@@ -32,7 +32,7 @@ from paiworld.nn import Latent3DREPA, align_teacher_features
 from paiworld.ops._validation import TOKEN_DTYPES, check_int, check_same_device, check_tensor
 from paiworld.reference.relation_loss import NORM_EPS, draw_anchors
 
-from .collectives import all_gather, group_rank, group_size, halo_exchange, replicated_sum
+from .collectives import all_gather, all_reduce_sum, group_rank, group_size, halo_exchange
 from .frame_parallel import frame_range, shard_frames
 
 __all__ = ["anchor_relation_loss", "frame_parallel_repa_loss", "frame_parallel_repa"]
@@ -187,7 +187,7 @@ def frame_parallel_repa_loss(
     C1 = f_model.shape[-1]
     l_t = anchor_relation_loss(f_model, f_teacher, anchors[..., :C1], anchors[..., C1:].detach(),
                                beta=beta, num_rows=num_frames * N)
-    l_s, l_t = replicated_sum(torch.stack([l_s.to(l_t.dtype) / group_size(group), l_t]),
+    l_s, l_t = all_reduce_sum(torch.stack([l_s.to(l_t.dtype) / group_size(group), l_t]),
                               group).unbind(0)
     return l_s + l_t, {"spatial": l_s, "temporal": l_t}
 
@@ -247,10 +247,11 @@ def frame_parallel_repa(repa: Latent3DREPA, features: torch.Tensor,
         raise ValueError("teacher_features must have shape (B, V, T', h', w', C)")
     start, stop = frame_range(num_frames, group)
     T_local = stop - start
-    if not isinstance(features, torch.Tensor) or features.dim() != 3 \
-            or features.shape[1] % T_local != 0:
+    if not isinstance(features, torch.Tensor):
+        raise TypeError(f"features must be a torch.Tensor, got {type(features).__name__}")
+    if features.dim() != 3 or features.shape[1] % T_local != 0:
         raise ValueError(f"features must have shape (B, T_local*N, C) with T_local={T_local}, "
-                         f"got {tuple(features.shape) if isinstance(features, torch.Tensor) else features!r}")
+                         f"got {tuple(features.shape)}")
     with torch.no_grad():
         teacher = align_teacher_features(teacher_features.detach(), num_frames, grid_hw)
     teacher = shard_frames(teacher, 1, group, num_frames=num_frames)

@@ -1,0 +1,97 @@
+"""CPU kernels (issue 6): the C++ backend against the eager reference and ``torch.compile`` of
+the reference, in the same groups. Runs only on CPU (``cases`` returns nothing elsewhere).
+
+Shapes (quick and full alike; each call takes milliseconds):
+- Geo-RoPE of q and k, forward and forward+backward: B=2, S=3*16*16, H=8, D=64, float32,
+  interleaved. GB/s counts q and k read and rotated q and k written, twice for forward+backward
+  (the incoming gradients read, dq and dk written). The backward is timed together with its
+  forward because ``torch.compile``'s backward donates its buffers (no ``retain_graph``).
+- Relation loss, forward and forward+backward: G=1, M=4096, C1=C2=256, K=128, float32.
+  TFLOP/s counts the relation matmuls, 2*M*K*(C1+C2) forward plus 4*M*K*C1 backward.
+Bar: Geo-RoPE at least 3x the eager reference and no slower than ``torch.compile``; relation
+loss forward+backward at least 2x the eager reference.
+"""
+from __future__ import annotations
+
+import torch
+
+import paiworld
+from benchmarks.harness import Case
+from paiworld import _cpp, reference
+
+__all__ = ["cases"]
+
+
+def _rope_inputs(B, V, L, H, D):
+    S = V * L
+    q = torch.randn(B, S, H, D)
+    k = torch.randn(B, S, H, D)
+    rays = torch.nn.functional.normalize(torch.randn(B, S, 3), dim=-1)
+    pose = torch.randn(B, V, 12)
+    ray_freqs, pose_freqs = paiworld.geo_rope_frequencies(D)
+    return q, k, (rays, pose, ray_freqs, pose_freqs)
+
+
+def _rope_forward(impl, q, k, geo, V):
+    def fn():
+        with torch.no_grad():
+            return impl(q, k, *geo, num_views=V)
+    return fn
+
+
+def _rope_forward_backward(impl, q, k, geo, V):
+    q = q.detach().requires_grad_()
+    k = k.detach().requires_grad_()
+    g_q, g_k = torch.randn_like(q), torch.randn_like(k)
+
+    def fn():
+        q_rot, k_rot = impl(q, k, *geo, num_views=V)
+        return torch.autograd.grad((q_rot, k_rot), (q, k), (g_q, g_k))
+    return fn
+
+
+def _loss_forward(impl, f_model, f_teacher, anchors):
+    def fn():
+        with torch.no_grad():
+            return impl(f_model, f_teacher, anchors)
+    return fn
+
+
+def _loss_forward_backward(impl, f_model, f_teacher, anchors):
+    f_model = f_model.detach().requires_grad_()
+
+    def fn():
+        return torch.autograd.grad(impl(f_model, f_teacher, anchors), f_model)
+    return fn
+
+
+def cases(device: torch.device, quick: bool) -> list[Case]:
+    if device.type != "cpu":
+        return []
+    out = []
+
+    B, V, L, H, D = 2, 3, 16 * 16, 8, 64
+    rope_peers = [("cpp", _cpp.geo_rope_qk), ("eager reference", reference.geo_rope_qk),
+                  ("torch.compile(reference)", torch.compile(reference.geo_rope_qk))]
+    q, k, geo = _rope_inputs(B, V, L, H, D)
+    tensor_bytes = 4.0 * q.numel() * q.element_size()  # q and k read and written
+    tag = f"B{B} S{V * L} H{H} D{D} float32"
+    for label, make, nbytes in (("fwd", _rope_forward, tensor_bytes),
+                                ("fwd+bwd", _rope_forward_backward, 2 * tensor_bytes)):
+        for name, impl in rope_peers:
+            out.append(Case(f"cpu geo_rope_qk {label} {tag}", name, make(impl, q, k, geo, V),
+                            bytes=nbytes))
+
+    G, M, C, K = 1, 4096, 256, 128
+    loss_peers = [("cpp", _cpp.relation_loss), ("eager reference", reference.relation_loss),
+                  ("torch.compile(reference)", torch.compile(reference.relation_loss))]
+    f_model, f_teacher = torch.randn(G, M, C), torch.randn(G, M, C)
+    anchors = torch.stack([torch.randperm(M)[:K] for _ in range(G)])
+    fwd_flops = 2.0 * G * M * K * (C + C)
+    tag = f"G{G} M{M} C{C} K{K} float32"
+    for label, make, flops in (("fwd", _loss_forward, fwd_flops),
+                               ("fwd+bwd", _loss_forward_backward, fwd_flops + 4.0 * G * M * K * C)):
+        for name, impl in loss_peers:
+            out.append(Case(f"cpu relation_loss {label} {tag}", name,
+                            make(impl, f_model, f_teacher, anchors), flops=flops))
+    return out
