@@ -1,30 +1,31 @@
-// Anchor-sampled cosine-relation loss (Latent 3D-REPA) on CPU tensors, forward and backward.
+// Anchor-sampled cosine-relation loss (Latent 3D-REPA) on CPU tensors and its gradient.
 //
 //   Y = f / max(|f|, eps) per row (eps = 1e-12), A[g] = Y[g, anchors[g]]  (K rows)
 //   S[g] = Y[g] A[g]^T (M x K), for the model (C1 channels) and the teacher (C2 channels)
 //   loss = mean_{g,i,a} smooth_l1(S_model - S_teacher, beta)
 //
-// Gradient with respect to f_model (for a unit upstream gradient), P = smooth_l1'(S_model -
-// S_teacher) / (G M K):
-//   dY      = P A          (the rows' own share)
-//   dA      = P^T Y        (the anchors' share, scattered onto rows anchors[g, a])
+// Gradient with respect to f_model for a unit upstream gradient, with
+// P = smooth_l1'(S_model - S_teacher) / (G M K):
+//   dY      = P A_model    (the rows' own share)
+//   dA      = P^T Y_model  (the anchors' share, added onto rows anchors[g, a])
 //   df_row  = (dY_row - <dY_row, Y_row> Y_row) / max(|f_row|, eps)   (|f_row| >= eps)
 //   df_row  = dY_row / eps                                          (clamped norm)
 //
-// The gradient is computed in the same pass as the loss when asked for (as Liger-Kernel's
-// fused linear cross-entropy does): the relation tiles are then used once for both, so a
-// training step costs four tile matmuls (S_model, S_teacher, dY, dA) instead of six for a
-// forward plus a recomputing backward. Autograd scales it by the upstream gradient.
+// One matmul gives the difference of the relations: a block's rows are normalised into
+// X = [Y_model | Y_teacher] (rows x (C1 + C2)) and the anchors once into
+// B = [A_model | -A_teacher] (K x (C1 + C2)), so X B^T = S_model - S_teacher.
+// The gradient is computed in the same pass when asked for (as Liger-Kernel's fused linear
+// cross-entropy does): a training step then costs the matmuls X B^T, P A_model and
+// P^T Y_model once each, and no tile is recomputed in a backward pass; autograd only scales
+// the result by the upstream gradient.
 //
-// Work split: rows are cut into blocks of kBlockRows; a block normalises its rows into a
-// scratch tile and multiplies it with the K normalised anchors (computed once), so only
-// kBlockRows x K of each relation matrix exists at a time. Determinism: the loss is the sum
-// of per-block partial sums in block order; blocks are dealt to at most get_num_threads()
-// chunks in a fixed way, each chunk accumulates its dA, and the chunks' dA are summed in
-// chunk order before the anchors' share is added row by row in anchor order.
+// Work split: rows are cut into blocks of kBlockRows, so only kBlockRows x K of the relation
+// matrices exists at a time. Determinism: the loss is the sum of per-block partial sums in
+// block order; blocks are dealt to at most get_num_threads() chunks by index alone, each
+// chunk accumulates its own dA, and the chunks' dA are summed in chunk order before the
+// anchors' share is added to the rows in anchor order.
 #include "paiworld_cpu.h"
 
-#include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
 #include <ATen/ops/mm.h>
@@ -38,6 +39,8 @@ namespace paiworld {
 namespace {
 
 constexpr double kNormEps = 1e-12;
+// Rows per block: a block's tiles (normalised rows, relations, dY) stay in a core's L2 for
+// channel counts up to ~1k, and M = 4096 still gives 32 blocks to share among threads.
 constexpr int64_t kBlockRows = 128;
 
 // A (G, M, C) feature tensor of any token dtype, read by strides (in elements).
@@ -51,10 +54,22 @@ Features features_of(const at::Tensor& f) {
   return {f.data_ptr(), f.scalar_type(), f.size(2), f.stride(0), f.stride(1), f.stride(2)};
 }
 
-// out = src / max(|src|, eps) (as F.normalize: a division); returns |src|, NaN stays NaN.
+// The clamped norm of a row as a reciprocal, and whether the norm's own gradient flows
+// (|f| >= eps, as clamp_min's backward). A NaN norm gives a NaN scale.
+template <typename acc_t>
+struct RowNorm {
+  acc_t inv;
+  bool through;
+  explicit RowNorm(acc_t norm)
+      : inv(acc_t(1) / (norm < acc_t(kNormEps) ? acc_t(kNormEps) : norm)),
+        through(norm >= acc_t(kNormEps)) {}
+  RowNorm() : inv(1), through(true) {}
+};
+
+// out = sign * src / max(|src|, eps); returns the row's RowNorm.
 template <typename src_t, typename acc_t>
-acc_t normalize_row_typed(const src_t* __restrict__ src, int64_t stride_c, int64_t C,
-                          acc_t* __restrict__ out) {
+RowNorm<acc_t> normalize_row_typed(const src_t* __restrict__ src, int64_t stride_c, int64_t C,
+                                   acc_t sign, acc_t* __restrict__ out) {
   acc_t sum_sq = 0;
   if (stride_c == 1) {
 #pragma omp simd reduction(+ : sum_sq)
@@ -70,45 +85,36 @@ acc_t normalize_row_typed(const src_t* __restrict__ src, int64_t stride_c, int64
       sum_sq += v * v;
     }
   }
-  const acc_t norm = std::sqrt(sum_sq);
-  const acc_t den = norm < acc_t(kNormEps) ? acc_t(kNormEps) : norm;
+  const RowNorm<acc_t> rn(std::sqrt(sum_sq));
+  const acc_t scale = sign * rn.inv;
   for (int64_t c = 0; c < C; ++c) {
-    out[c] = out[c] / den;
+    out[c] *= scale;
   }
-  return norm;
+  return rn;
 }
 
 template <typename acc_t>
-acc_t normalize_row(const Features& f, int64_t g, int64_t i, acc_t* out) {
+RowNorm<acc_t> normalize_row(const Features& f, int64_t g, int64_t i, acc_t sign, acc_t* out) {
   const int64_t off = g * f.stride_g + i * f.stride_m;
   switch (f.dtype) {
     case at::kFloat:
-      return normalize_row_typed(static_cast<const float*>(f.data) + off, f.stride_c, f.C, out);
+      return normalize_row_typed(static_cast<const float*>(f.data) + off, f.stride_c, f.C,
+                                 sign, out);
     case at::kDouble:
-      return normalize_row_typed(static_cast<const double*>(f.data) + off, f.stride_c, f.C, out);
+      return normalize_row_typed(static_cast<const double*>(f.data) + off, f.stride_c, f.C,
+                                 sign, out);
     case at::kHalf:
       return normalize_row_typed(static_cast<const at::Half*>(f.data) + off, f.stride_c, f.C,
-                                 out);
+                                 sign, out);
     case at::kBFloat16:
       return normalize_row_typed(static_cast<const at::BFloat16*>(f.data) + off, f.stride_c,
-                                 f.C, out);
+                                 f.C, sign, out);
     default:
       TORCH_CHECK(false, "relation_loss (cpp): unsupported feature dtype ", f.dtype);
   }
 }
 
-// The clamped norm of a row and whether the norm's own gradient flows (|f| >= eps, as
-// clamp_min's backward); NaN norms keep NaN denominators.
-template <typename acc_t>
-struct RowNorm {
-  acc_t den;
-  bool through;
-  explicit RowNorm(acc_t norm)
-      : den(norm < acc_t(kNormEps) ? acc_t(kNormEps) : norm), through(norm >= acc_t(kNormEps)) {}
-  RowNorm() : den(1), through(true) {}
-};
-
-// df += or = (dy - <dy, y> y) / den: the normalisation's backward for one row.
+// df = or += (dy - <dy, y> y) / max(|f|, eps): the normalisation's backward for one row.
 template <typename acc_t, bool kAccumulate>
 inline void normalize_backward_row(const acc_t* __restrict__ dy, const acc_t* __restrict__ y,
                                    RowNorm<acc_t> rn, int64_t C, acc_t* __restrict__ df) {
@@ -119,7 +125,7 @@ inline void normalize_backward_row(const acc_t* __restrict__ dy, const acc_t* __
   }
   const acc_t proj = rn.through ? dot : acc_t(0);
   for (int64_t c = 0; c < C; ++c) {
-    const acc_t v = (dy[c] - proj * y[c]) / rn.den;
+    const acc_t v = (dy[c] - proj * y[c]) * rn.inv;
     df[c] = kAccumulate ? df[c] + v : v;
   }
 }
@@ -145,16 +151,17 @@ struct Problem {
   at::TensorOptions opts;  // compute dtype on the CPU
 };
 
-// The K anchors of every group, normalised once: model (G, K, C1), teacher (G, K, C2).
+// The K anchors of every group, normalised once: rows (G, K, C1 + C2) = [A_model | -A_teacher].
 template <typename acc_t>
 struct AnchorRows {
-  at::Tensor model, teacher;
-  std::vector<int64_t> index;     // (G * K) row of each anchor
+  at::Tensor rows;
+  std::vector<int64_t> index;        // (G * K) row of each anchor
   std::vector<RowNorm<acc_t>> norm;  // (G * K) of the model rows
 };
 
 template <typename acc_t>
 AnchorRows<acc_t> normalize_anchors(const Problem<acc_t>& p, const at::Tensor& anchors) {
+  const int64_t C = p.C1 + p.C2;
   AnchorRows<acc_t> a;
   a.index.resize(p.G * p.K);
   a.norm.resize(p.G * p.K);
@@ -167,21 +174,20 @@ AnchorRows<acc_t> normalize_anchors(const Problem<acc_t>& p, const at::Tensor& a
       a.index[g * p.K + k] = r;
     }
   }
-  a.model = at::empty({p.G, p.K, p.C1}, p.opts);
-  a.teacher = at::empty({p.G, p.K, p.C2}, p.opts);
-  acc_t* am = a.model.template data_ptr<acc_t>();
-  acc_t* at_ = a.teacher.template data_ptr<acc_t>();
+  a.rows = at::empty({p.G, p.K, C}, p.opts);
+  acc_t* ap = a.rows.template data_ptr<acc_t>();
   at::parallel_for(0, p.G * p.K, 16, [&](int64_t begin, int64_t end) {
     for (int64_t t = begin; t < end; ++t) {
       const int64_t g = t / p.K, r = a.index[t];
-      a.norm[t] = RowNorm<acc_t>(normalize_row(p.model, g, r, am + t * p.C1));
-      normalize_row(p.teacher, g, r, at_ + t * p.C2);
+      a.norm[t] = normalize_row(p.model, g, r, acc_t(1), ap + t * C);
+      normalize_row(p.teacher, g, r, acc_t(-1), ap + t * C + p.C1);
     }
   });
   return a;
 }
 
-// Per-chunk partial sums of dA = P^T Y: chunk c covers groups first_group[c]..last_group[c].
+// Per-chunk partial sums of dA = P^T Y_model: chunk c covers groups first_group[c] ..
+// last_group[c].
 template <typename acc_t>
 struct AnchorGradPartials {
   std::vector<at::Tensor> grad;  // per chunk: (groups of the chunk, K, C1)
@@ -189,15 +195,14 @@ struct AnchorGradPartials {
 };
 
 // Runs every row block; returns the sum of all smooth_l1 terms. With kGrad it also writes the
-// rows' own share of df (G, M, C1) contiguous for every row, P scaled by grad_scale = 1/(G M K),
-// and fills `partials` with the anchors' share.
+// rows' own share of df (G, M, C1) contiguous for every row, with P scaled by grad_scale, and
+// fills `partials` with the anchors' share.
 template <typename acc_t, bool kGrad>
 double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc_t grad_scale,
                   acc_t* df, AnchorGradPartials<acc_t>* partials) {
-  const int64_t T = kBlockRows, K = p.K, C1 = p.C1, C2 = p.C2;
+  const int64_t T = kBlockRows, K = p.K, C1 = p.C1, C = p.C1 + p.C2;
   const int64_t nblk = (p.M + T - 1) / T;
   const int64_t ntasks = p.G * nblk;
-  // Blocks are dealt to chunks by index alone, so a given thread count fixes every sum.
   const int64_t nchunks = std::min<int64_t>(ntasks, at::get_num_threads());
   auto task_begin = [&](int64_t c) { return c * ntasks / nchunks; };
   std::vector<double> task_loss(ntasks, 0.0);
@@ -208,14 +213,12 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
   }
 
   at::parallel_for(0, nchunks, 1, [&](int64_t c_begin, int64_t c_end) {
-    at::Tensor ym = at::empty({T, C1}, p.opts), yt = at::empty({T, C2}, p.opts);
-    at::Tensor sm = at::empty({T, K}, p.opts), st = at::empty({T, K}, p.opts);
+    at::Tensor x = at::empty({T, C}, p.opts);  // [Y_model | Y_teacher] of the block's rows
+    at::Tensor d = at::empty({T, K}, p.opts);  // S_model - S_teacher, then P
     at::Tensor dy = kGrad ? at::empty({T, C1}, p.opts) : at::Tensor();
     std::vector<RowNorm<acc_t>> rn(T);
-    acc_t* ymp = ym.template data_ptr<acc_t>();
-    acc_t* ytp = yt.template data_ptr<acc_t>();
-    acc_t* smp = sm.template data_ptr<acc_t>();
-    const acc_t* stp = st.template data_ptr<acc_t>();
+    acc_t* xp = x.template data_ptr<acc_t>();
+    acc_t* dp = d.template data_ptr<acc_t>();
     for (int64_t c = c_begin; c < c_end; ++c) {
       const int64_t t0 = task_begin(c), t1 = task_begin(c + 1);
       at::Tensor grad_anchor;
@@ -229,39 +232,37 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
         const int64_t g = task / nblk, i0 = (task % nblk) * T;
         const int64_t rows = std::min(T, p.M - i0);
         for (int64_t r = 0; r < rows; ++r) {
-          rn[r] = RowNorm<acc_t>(normalize_row(p.model, g, i0 + r, ymp + r * C1));
-          normalize_row(p.teacher, g, i0 + r, ytp + r * C2);
+          rn[r] = normalize_row(p.model, g, i0 + r, acc_t(1), xp + r * C);
+          normalize_row(p.teacher, g, i0 + r, acc_t(1), xp + r * C + C1);
         }
-        const at::Tensor ym_v = ym.narrow(0, 0, rows), yt_v = yt.narrow(0, 0, rows);
-        at::Tensor sm_v = sm.narrow(0, 0, rows), st_v = st.narrow(0, 0, rows);
-        const at::Tensor am = anchors.model.select(0, g);
-        at::mm_out(sm_v, ym_v, am.t());
-        at::mm_out(st_v, yt_v, anchors.teacher.select(0, g).t());
+        const at::Tensor x_v = x.narrow(0, 0, rows);
+        at::Tensor d_v = d.narrow(0, 0, rows);
+        const at::Tensor b = anchors.rows.select(0, g);
+        at::mm_out(d_v, x_v, b.t());
         double block_sum = 0.0;
         for (int64_t r = 0; r < rows; ++r) {
           acc_t row_sum = 0;
-          const acc_t* a = smp + r * K;
-          const acc_t* b = stp + r * K;
+          acc_t* dr = dp + r * K;
 #pragma omp simd reduction(+ : row_sum)
           for (int64_t k = 0; k < K; ++k) {
-            row_sum += smooth_l1(a[k] - b[k], p.beta);
+            const acc_t diff = dr[k];
+            row_sum += smooth_l1(diff, p.beta);
+            if constexpr (kGrad) {
+              dr[k] = smooth_l1_grad(diff, p.beta) * grad_scale;  // P overwrites the difference
+            }
           }
           block_sum += static_cast<double>(row_sum);
         }
         task_loss[task] = block_sum;
         if constexpr (kGrad) {
-          // P overwrites S_model in place: P = smooth_l1'(S_model - S_teacher) * grad_scale.
-          for (int64_t e = 0; e < rows * K; ++e) {
-            smp[e] = smooth_l1_grad(smp[e] - stp[e], p.beta) * grad_scale;
-          }
           at::Tensor dy_v = dy.narrow(0, 0, rows);
-          at::mm_out(dy_v, sm_v, am);
+          at::mm_out(dy_v, d_v, b.narrow(1, 0, C1));
           const acc_t* dyp = dy.template data_ptr<acc_t>();
           for (int64_t r = 0; r < rows; ++r) {
-            normalize_backward_row<acc_t, false>(dyp + r * C1, ymp + r * C1, rn[r], C1,
+            normalize_backward_row<acc_t, false>(dyp + r * C1, xp + r * C, rn[r], C1,
                                                  df + (g * p.M + i0 + r) * C1);
           }
-          grad_anchor.select(0, g - t0 / nblk).addmm_(sm_v.t(), ym_v);
+          grad_anchor.select(0, g - t0 / nblk).addmm_(d_v.t(), x_v.narrow(1, 0, C1));
         }
       }
     }
@@ -279,7 +280,7 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
 template <typename acc_t>
 void add_anchor_share(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors,
                       const AnchorGradPartials<acc_t>& partials, acc_t* df) {
-  const int64_t K = p.K, C1 = p.C1;
+  const int64_t K = p.K, C1 = p.C1, C = p.C1 + p.C2;
   const int64_t nchunks = static_cast<int64_t>(partials.grad.size());
   at::parallel_for(0, p.G, 1, [&](int64_t g_begin, int64_t g_end) {
     at::Tensor grad_anchor = at::empty({K, C1}, p.opts);
@@ -291,10 +292,10 @@ void add_anchor_share(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors,
         }
       }
       const acc_t* dap = grad_anchor.template data_ptr<acc_t>();
-      const acc_t* amp = anchors.model.template data_ptr<acc_t>() + g * K * C1;
+      const acc_t* ap = anchors.rows.template data_ptr<acc_t>() + g * K * C;
       for (int64_t k = 0; k < K; ++k) {
         const int64_t t = g * K + k;
-        normalize_backward_row<acc_t, true>(dap + k * C1, amp + k * C1, anchors.norm[t], C1,
+        normalize_backward_row<acc_t, true>(dap + k * C1, ap + k * C, anchors.norm[t], C1,
                                             df + (g * p.M + anchors.index[t]) * C1);
       }
     }
@@ -319,19 +320,14 @@ void check_inputs(const at::Tensor& f_model, const at::Tensor& f_teacher,
 }
 
 template <typename acc_t>
-Problem<acc_t> problem_of(const at::Tensor& f_model, const at::Tensor& f_teacher,
-                          const at::Tensor& anchors, double beta) {
-  return {features_of(f_model), features_of(f_teacher), f_model.size(0), f_model.size(1),
-          anchors.size(1), f_model.size(2), f_teacher.size(2), static_cast<acc_t>(beta),
-          at::TensorOptions().dtype(c10::CppTypeToScalarType<acc_t>::value)};
-}
-
-template <typename acc_t>
 std::tuple<at::Tensor, at::Tensor> relation_loss_impl(const at::Tensor& f_model,
                                                       const at::Tensor& f_teacher,
                                                       const at::Tensor& anchors, double beta,
                                                       bool compute_grad) {
-  const auto p = problem_of<acc_t>(f_model, f_teacher, anchors, beta);
+  const Problem<acc_t> p{features_of(f_model), features_of(f_teacher), f_model.size(0),
+                         f_model.size(1), anchors.size(1), f_model.size(2), f_teacher.size(2),
+                         static_cast<acc_t>(beta),
+                         at::TensorOptions().dtype(c10::CppTypeToScalarType<acc_t>::value)};
   const auto a = normalize_anchors(p, anchors);
   const double count = static_cast<double>(p.G) * p.M * p.K;
   if (!compute_grad) {

@@ -6,19 +6,20 @@ One op per module; each exposes functions with the signatures of ``paiworld.refe
 """
 from __future__ import annotations
 
-import importlib
 from types import ModuleType
 
 __all__ = ["op_module"]
 
-_OP_MODULES = {
-    "geo_rope": "geo_rope",
-    "geo_rope_qk": "geo_rope",
-    "cross_view_attention": "cross_view_attention",
-    "relation_loss": "relation_loss",
-}
-
 
 def op_module(op: str) -> ModuleType:
-    """The kernel module implementing ``op`` (imports triton on first call)."""
-    return importlib.import_module(f"{__name__}.{_OP_MODULES[op]}")
+    """The kernel module implementing ``op`` (imports triton on first call). Plain import
+    statements, not importlib, so that torch.compile traces the dispatch without a break."""
+    if op in ("geo_rope", "geo_rope_qk"):
+        from . import geo_rope as module
+    elif op == "cross_view_attention":
+        from . import cross_view_attention as module
+    elif op == "relation_loss":
+        from . import relation_loss as module
+    else:
+        raise KeyError(f"no Triton kernel module for op {op!r}")
+    return module

@@ -136,105 +136,88 @@ def _relation_fwd_kernel(
     # pointers
     f_ptr, t_ptr, anchor_ptr,            # features (G, M, C1), (G, M, C2); anchors (G, K) int64
     norm_f_ptr, norm_t_ptr,              # unclamped row norms (G, M) fp32
-    loss_part_ptr, radial_row_ptr, radial_part_ptr,  # out: (G, NMB), D (G, M), E partials (G, NMB, K)
+    loss_part_ptr,                       # out: SmoothL1 sum per program (G * NMB,) fp32
     # sizes
     M, K, C1, C2,
-    beta, half_inv_beta, inv_beta,       # SmoothL1 threshold and its reciprocals (0 when beta = 0)
+    beta, half_inv_beta,                 # SmoothL1 threshold, 0.5 / beta (0 when beta = 0)
     # strides
     stride_fg, stride_fm, stride_fc, stride_tg, stride_tm, stride_tc, stride_ag, stride_ak,
     # meta-parameters
-    BLOCK_M: tl.constexpr,     # rows per program
-    BLOCK_K: tl.constexpr,     # anchors per relation tile
-    BLOCK_C: tl.constexpr,     # channels per tl.dot step
-    NUM_STAGES: tl.constexpr,  # software-pipelining depth of the channel loop
-    PRECISION_F: tl.constexpr,  # tl.dot input precision ("ieee" keeps fp32 inputs exact)
+    BLOCK_M: tl.constexpr,      # rows per program
+    BLOCK_K: tl.constexpr,      # anchors per relation tile
+    BLOCK_C: tl.constexpr,      # channels per tl.dot step
+    NUM_STAGES: tl.constexpr,   # software-pipelining depth of the channel loops
+    PRECISION_F: tl.constexpr,  # tl.dot input precision per side ("ieee" keeps fp32 exact)
     PRECISION_T: tl.constexpr,
 ):
-    """One (group, row block) against all K anchors: SmoothL1 partial sum, ``D_i`` of its rows
-    and its partial of every ``E_a`` (summed over row blocks by the finish kernel)."""
+    """One (group, row block) against all K anchors: the sum of l(S_f - S_t) over the tile."""
     g = tl.program_id(0).to(tl.int64)
     mb = tl.program_id(1)
-    nmb = tl.num_programs(1)
     rows = mb * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = rows < M
     rows = rows.to(tl.int64)
     f_g = f_ptr + g * stride_fg
     t_g = t_ptr + g * stride_tg
-    rn_f_x = 1.0 / _clamp_norm(tl.load(norm_f_ptr + g * M + rows, mask=row_ok, other=1.0))
+    nc_f_x = _clamp_norm(tl.load(norm_f_ptr + g * M + rows, mask=row_ok, other=1.0))
     rn_t_x = 1.0 / _clamp_norm(tl.load(norm_t_ptr + g * M + rows, mask=row_ok, other=1.0))
-
+    rn_f_x = 1.0 / nc_f_x
     loss_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
-    radial_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
     for k0 in range(0, K, BLOCK_K):
         slots = k0 + tl.arange(0, BLOCK_K)
         slot_ok = slots < K
         a_rows = tl.load(anchor_ptr + g * stride_ag + slots * stride_ak, mask=slot_ok, other=0)
-        rn_f_y = 1.0 / _clamp_norm(tl.load(norm_f_ptr + g * M + a_rows, mask=slot_ok, other=1.0))
+        nc_f_y = _clamp_norm(tl.load(norm_f_ptr + g * M + a_rows, mask=slot_ok, other=1.0))
         rn_t_y = 1.0 / _clamp_norm(tl.load(norm_t_ptr + g * M + a_rows, mask=slot_ok, other=1.0))
-        # S[i, a] = <f_i, f_a> / (n_i n_a): raw dot products, normalised afterwards.
-        s_f = _rows_dot(tl.zeros([BLOCK_M, BLOCK_K], dtype=tl.float32), f_g, rows, row_ok,
-                        a_rows, slot_ok, C1, stride_fm, stride_fc, BLOCK_C, NUM_STAGES, PRECISION_F)
-        s_f = s_f * rn_f_x[:, None] * rn_f_y[None, :]
-        s_t = _rows_dot(tl.zeros([BLOCK_M, BLOCK_K], dtype=tl.float32), t_g, rows, row_ok,
+        # acc <- -S_t n^f_x n^f_y, then += <f_x, f_y>, so acc / (n^f_x n^f_y) = S_f - S_t:
+        # the teacher tile folds into the model one and a single fp32 tile stays live.
+        acc = _rows_dot(tl.zeros([BLOCK_M, BLOCK_K], dtype=tl.float32), t_g, rows, row_ok,
                         a_rows, slot_ok, C2, stride_tm, stride_tc, BLOCK_C, NUM_STAGES, PRECISION_T)
-        s_t = s_t * rn_t_x[:, None] * rn_t_y[None, :]
-        d = s_f - s_t
+        acc = -acc * ((nc_f_x * rn_t_x)[:, None] * (nc_f_y * rn_t_y)[None, :])
+        acc = _rows_dot(acc, f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc,
+                        BLOCK_C, NUM_STAGES, PRECISION_F)
+        d = acc * (rn_f_x[:, None] * (1.0 / nc_f_y)[None, :])
         ok = row_ok[:, None] & slot_ok[None, :]
         loss_rows += tl.sum(tl.where(ok, _smooth_l1(d, beta, half_inv_beta), 0.0), axis=1)
-        hs = tl.where(ok, _smooth_l1_grad(d, beta, inv_beta) * s_f, 0.0)
-        radial_rows += tl.sum(hs, axis=1)
-        tl.store(radial_part_ptr + (g * nmb + mb) * K + slots, tl.sum(hs, axis=0), mask=slot_ok)
-    tl.store(radial_row_ptr + g * M + rows, radial_rows, mask=row_ok)
-    tl.store(loss_part_ptr + g * nmb + mb, tl.sum(loss_rows, axis=0))
+    tl.store(loss_part_ptr + g * tl.num_programs(1) + mb, tl.sum(loss_rows, axis=0))
 
 
 @triton.jit
-def _relation_fwd_finish_kernel(
+def _sum_kernel(
     # pointers
-    loss_part_ptr, radial_part_ptr, loss_ptr, radial_anchor_ptr,
+    part_ptr, out_ptr,
     # sizes
-    num_loss_parts, NMB, K,
-    count,                  # G * M * K as a float: the mean's denominator
+    n, count,               # number of partials; the mean's denominator G * M * K
     # meta-parameters
-    BLOCK: tl.constexpr,    # slots (and loss partials) summed per step
+    BLOCK: tl.constexpr,    # partials added per step (fixed order: bitwise reproducible)
 ):
-    """``E[g, a] = sum_mb E_part[g, mb, a]`` and ``loss = sum(partials) / count``, both in a
-    fixed order (program (0, 0) also reduces the loss)."""
-    g = tl.program_id(0).to(tl.int64)
-    kb = tl.program_id(1)
-    slots = kb * BLOCK + tl.arange(0, BLOCK)
-    slot_ok = slots < K
-    acc = tl.zeros([BLOCK], dtype=tl.float32)
-    for mb in range(0, NMB):
-        acc += tl.load(radial_part_ptr + (g * NMB + mb) * K + slots, mask=slot_ok, other=0.0)
-    tl.store(radial_anchor_ptr + g * K + slots, acc, mask=slot_ok)
-    if (g == 0) & (kb == 0):
-        total = tl.zeros([BLOCK], dtype=tl.float32)
-        for p0 in range(0, num_loss_parts, BLOCK):
-            offs = p0 + tl.arange(0, BLOCK)
-            total += tl.load(loss_part_ptr + offs, mask=offs < num_loss_parts, other=0.0)
-        tl.store(loss_ptr, tl.sum(total, axis=0) / count)
+    """``out = sum(part[:n]) / count`` in one program, in a fixed order."""
+    total = tl.zeros([BLOCK], dtype=tl.float32)
+    for p0 in range(0, n, BLOCK):
+        offs = p0 + tl.arange(0, BLOCK)
+        total += tl.load(part_ptr + offs, mask=offs < n, other=0.0)
+    tl.store(out_ptr, tl.sum(total, axis=0) / count)
 
 
 @triton.jit
 def _grad_tile(
-    f_g, t_g, anchor_g, norm_f_g, norm_t_g, radial_g, out_ptr, run_ptr, sem_ptr,
+    f_g, t_g, anchor_g, norm_f_g, norm_t_g, out_ptr, run_ptr, run_r_ptr, sem_ptr,
     scale, xb, ob, slab, num_slabs, rows_per_slab,
     M, K, C1, C2, beta, inv_beta,
     stride_fm, stride_fc, stride_tm, stride_tc, stride_ak,
     X_IS_SLOT: tl.constexpr, BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr,
     BLOCK_C: tl.constexpr, BLOCK_O: tl.constexpr, NUM_STAGES: tl.constexpr,
-    PRECISION_F: tl.constexpr, PRECISION_T: tl.constexpr,
+    PRECISION_F: tl.constexpr, PRECISION_T: tl.constexpr, SCALE_PARTNER_ROWS: tl.constexpr,
 ):
     """Gradient of ``BLOCK_X`` owned vectors (rows, or anchor slots when ``X_IS_SLOT``) for
     output channels ``[ob*BLOCK_O, +BLOCK_O)``, looping over their partners ``y`` (all anchor
     slots, or the rows of one slab)::
 
-        out_x = c / n_x * (sum_y h[x, y] u_y - [|f_x| >= eps] R_x u_x)
+        out_x = c / n_x * (sum_y h[x,y] u_y - [|f_x| >= eps] (sum_y h[x,y] S_f[x,y]) u_x)
 
-    where ``R`` is ``D`` (rows) or ``E`` (slots), both from the forward.  Row tiles store into
-    the gradient; slot tiles store their share (or, with slabs, add into the fp32 run buffer in
-    slab order first)."""
+    The radial sum uses the very ``h`` of the tangential one, so the two cancel exactly where
+    they should (e.g. the self-pair of an anchor row, whose sign is arbitrary when beta = 0).
+    Row tiles store into the gradient; slot tiles store their share (with slabs, the raw sums
+    are first added in slab order through the fp32 run buffers)."""
     n_x = K if X_IS_SLOT else M
     xs = xb * BLOCK_X + tl.arange(0, BLOCK_X)
     x_ok = xs < n_x
@@ -247,17 +230,14 @@ def _grad_tile(
         y_lo = 0
         y_hi = K
     n_f_x = tl.load(norm_f_g + x_rows, mask=x_ok, other=1.0)
-    nc_f_x = _clamp_norm(n_f_x)
-    rn_f_x = 1.0 / nc_f_x
+    rn_f_x = 1.0 / _clamp_norm(n_f_x)
     rn_t_x = 1.0 / _clamp_norm(tl.load(norm_t_g + x_rows, mask=x_ok, other=1.0))
-    # -S_t n_x^f n_y^f = -<m_x, m_y> * (n_x^f / n_x^t) * (n_y^f / n_y^t): folding the teacher
-    # tile into the model accumulator leaves one (BLOCK_X, BLOCK_Y) fp32 tile in registers.
-    fold_x = nc_f_x * rn_t_x
     offs_o = ob * BLOCK_O + tl.arange(0, BLOCK_O)
     o_ok = offs_o < C1
     dot_dtype = f_g.dtype.element_ty
 
-    acc_o = tl.zeros([BLOCK_X, BLOCK_O], dtype=tl.float32)
+    acc_o = tl.zeros([BLOCK_X, BLOCK_O], dtype=tl.float32)   # sum_y h[x,y] u_y, chunk ob
+    radial = tl.zeros([BLOCK_X], dtype=tl.float32)            # sum_y h[x,y] S_f[x,y]
     for y0 in tl.range(y_lo, y_hi, BLOCK_Y, num_stages=1):
         ys = y0 + tl.arange(0, BLOCK_Y)
         y_ok = ys < y_hi
@@ -265,46 +245,53 @@ def _grad_tile(
             y_rows = ys.to(tl.int64)
         else:
             y_rows = tl.load(anchor_g + ys * stride_ak, mask=y_ok, other=0)
-        nc_f_y = _clamp_norm(tl.load(norm_f_g + y_rows, mask=y_ok, other=1.0))
-        rn_f_y = 1.0 / nc_f_y
+        rn_f_y = 1.0 / _clamp_norm(tl.load(norm_f_g + y_rows, mask=y_ok, other=1.0))
         rn_t_y = 1.0 / _clamp_norm(tl.load(norm_t_g + y_rows, mask=y_ok, other=1.0))
-        acc = _rows_dot(tl.zeros([BLOCK_X, BLOCK_Y], dtype=tl.float32), t_g, x_rows, x_ok,
+        s_f = _rows_dot(tl.zeros([BLOCK_X, BLOCK_Y], dtype=tl.float32), f_g, x_rows, x_ok,
+                        y_rows, y_ok, C1, stride_fm, stride_fc, BLOCK_C, NUM_STAGES, PRECISION_F)
+        s_f = s_f * (rn_f_x[:, None] * rn_f_y[None, :])
+        s_t = _rows_dot(tl.zeros([BLOCK_X, BLOCK_Y], dtype=tl.float32), t_g, x_rows, x_ok,
                         y_rows, y_ok, C2, stride_tm, stride_tc, BLOCK_C, NUM_STAGES, PRECISION_T)
-        acc = -acc * fold_x[:, None] * (nc_f_y * rn_t_y)[None, :]
-        acc = _rows_dot(acc, f_g, x_rows, x_ok, y_rows, y_ok, C1, stride_fm, stride_fc,
-                        BLOCK_C, NUM_STAGES, PRECISION_F)
-        d = acc * rn_f_x[:, None] * rn_f_y[None, :]  # S_f - S_t
-        h = tl.where(x_ok[:, None] & y_ok[None, :], _smooth_l1_grad(d, beta, inv_beta), 0.0)
-        u_y = tl.load(f_g + y_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
-                      mask=y_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
-        u_y = (u_y * rn_f_y[:, None]).to(dot_dtype)
-        acc_o = tl.dot(h.to(dot_dtype), u_y, acc_o, input_precision=PRECISION_F)
+        s_t = s_t * (rn_t_x[:, None] * rn_t_y[None, :])
+        h = tl.where(x_ok[:, None] & y_ok[None, :], _smooth_l1_grad(s_f - s_t, beta, inv_beta), 0.0)
+        radial += tl.sum(h * s_f, axis=1)
+        f_y = tl.load(f_g + y_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+                      mask=y_ok[:, None] & o_ok[None, :], other=0.0)
+        if SCALE_PARTNER_ROWS:
+            u_y = (f_y.to(tl.float32) * rn_f_y[:, None]).to(dot_dtype)
+            acc_o = tl.dot(h.to(dot_dtype), u_y, acc_o, input_precision=PRECISION_F)
+        else:  # sum_y h u_y = sum_y (h / n_y) f_y: scale h's columns, feed f_y as loaded
+            acc_o = tl.dot((h * rn_f_y[None, :]).to(dot_dtype), f_y, acc_o,
+                           input_precision=PRECISION_F)
 
     last = True
     if X_IS_SLOT:
         last = slab == num_slabs - 1
         if num_slabs > 1:
-            # Slab s adds its partial after slab s - 1 (a fixed order: deterministic).  Programs
-            # of one tile are consecutive and launched in order, so a waiter's predecessor runs.
+            # Slab s adds its partial sums after slab s - 1 (a fixed order: deterministic).  The
+            # programs of one tile are consecutive and launched in order, so a waiting program's
+            # predecessor is already running.
             tile_sem = sem_ptr + (tl.program_id(0) // num_slabs)
             run = run_ptr + xs.to(tl.int64)[:, None] * C1 + offs_o[None, :]
             run_mask = x_ok[:, None] & o_ok[None, :]
+            run_r = run_r_ptr + ob * K + xs
             if slab > 0:
                 seen = tl.atomic_add(tile_sem, 0, sem="acquire")
                 while seen != slab:
                     seen = tl.atomic_add(tile_sem, 0, sem="acquire")
                 acc_o += tl.load(run, mask=run_mask, other=0.0, cache_modifier=".cg")
+                radial += tl.load(run_r, mask=x_ok, other=0.0, cache_modifier=".cg")
             if slab < num_slabs - 1:
                 tl.store(run, acc_o, mask=run_mask)
+                tl.store(run_r, radial, mask=x_ok)
                 tl.debug_barrier()
                 tl.atomic_xchg(tile_sem, slab + 1, sem="release")
     if last:
-        radial = tl.load(radial_g + xs, mask=x_ok, other=0.0)
-        radial = tl.where(n_f_x >= _EPS, radial, 0.0)  # F.normalize's clamp: no radial term
+        radial = tl.where(n_f_x >= _EPS, radial, 0.0)  # below eps F.normalize is linear
         f_x = tl.load(f_g + x_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
                       mask=x_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
         out = (acc_o - (radial * rn_f_x)[:, None] * f_x) * (scale * rn_f_x)[:, None]
-        # rows: out_ptr is the gradient (G, M, C1); slots: the shares (G, K, C1); contiguous.
+        # rows: out_ptr is the group's gradient (M, C1); slots: its shares (K, C1); contiguous.
         tl.store(out_ptr + xs.to(tl.int64)[:, None] * C1 + offs_o[None, :],
                  out.to(out_ptr.dtype.element_ty), mask=x_ok[:, None] & o_ok[None, :])
 
@@ -315,28 +302,28 @@ def _relation_bwd_kernel(
     grad_loss_ptr,                       # 0-d fp32 upstream gradient
     f_ptr, t_ptr, anchor_ptr,            # features and anchors, as in the forward
     norm_f_ptr, norm_t_ptr,              # unclamped row norms (G, M) fp32
-    radial_row_ptr, radial_anchor_ptr,   # D (G, M), E (G, K) fp32 from the forward
     grad_ptr, share_ptr,                 # out: gradient (G, M, C1), anchor shares (G, K, C1)
-    run_ptr, sem_ptr,                    # slab scratch: fp32 (G, K, C1), int32 per anchor tile
+    run_ptr, run_r_ptr, sem_ptr,         # slab scratch: fp32 (G, K, C1), (G, NOB, K); int32/tile
     # sizes
     M, K, C1, C2,
-    beta, inv_beta,
+    beta, inv_beta,                      # SmoothL1 threshold, 1 / beta (0 when beta = 0)
     count,                               # G * M * K
     num_slot_programs,                   # programs [0, num_slot_programs) are anchor programs
     num_slabs, rows_per_slab,            # anchor programs split the rows into num_slabs slabs
     # strides
     stride_fg, stride_fm, stride_fc, stride_tg, stride_tm, stride_tc, stride_ag, stride_ak,
     # meta-parameters
-    BLOCK_X: tl.constexpr,     # owned rows / slots per program
-    BLOCK_Y: tl.constexpr,     # partners per relation tile
-    BLOCK_C: tl.constexpr,     # channels per tl.dot step of the relation tiles
-    BLOCK_O: tl.constexpr,     # output channels per program (relation tiles recomputed per chunk)
-    NUM_STAGES: tl.constexpr,  # pipelining depth of the channel loops
+    BLOCK_X: tl.constexpr,      # owned rows / slots per program
+    BLOCK_Y: tl.constexpr,      # partners per relation tile
+    BLOCK_C: tl.constexpr,      # channels per tl.dot step of the relation tiles
+    BLOCK_O: tl.constexpr,      # output channels per program (relation tiles recomputed per chunk)
+    NUM_STAGES: tl.constexpr,   # pipelining depth of the channel loops
     PRECISION_F: tl.constexpr,  # tl.dot input precision per side ("ieee" for fp32 inputs)
     PRECISION_T: tl.constexpr,
+    SCALE_PARTNER_ROWS: tl.constexpr,  # fp16: normalise f_y itself (h / n_y can overflow fp16)
 ):
-    """Anchor programs first (they are the long ones: each loops over a slab of rows), then row
-    programs; one launch keeps the GPU busy while the few anchor programs run."""
+    """Anchor programs first (the long ones: each loops over a slab of rows), then row programs:
+    one launch keeps every SM busy while the few anchor programs run."""
     pid = tl.program_id(0)
     num_ob = tl.cdiv(C1, BLOCK_O)
     scale = tl.load(grad_loss_ptr) / count
@@ -347,24 +334,26 @@ def _relation_bwd_kernel(
         xb = (tile // num_ob) % tl.cdiv(K, BLOCK_X)
         g = (tile // num_ob // tl.cdiv(K, BLOCK_X)).to(tl.int64)
         _grad_tile(f_ptr + g * stride_fg, t_ptr + g * stride_tg, anchor_ptr + g * stride_ag,
-                   norm_f_ptr + g * M, norm_t_ptr + g * M, radial_anchor_ptr + g * K,
-                   share_ptr + g * K * C1, run_ptr + g * K * C1, sem_ptr,
+                   norm_f_ptr + g * M, norm_t_ptr + g * M, share_ptr + g * K * C1,
+                   run_ptr + g * K * C1, run_r_ptr + g * num_ob * K, sem_ptr,
                    scale, xb, ob, slab, num_slabs, rows_per_slab,
                    M, K, C1, C2, beta, inv_beta,
                    stride_fm, stride_fc, stride_tm, stride_tc, stride_ak,
-                   True, BLOCK_X, BLOCK_Y, BLOCK_C, BLOCK_O, NUM_STAGES, PRECISION_F, PRECISION_T)
+                   True, BLOCK_X, BLOCK_Y, BLOCK_C, BLOCK_O, NUM_STAGES, PRECISION_F, PRECISION_T,
+                   SCALE_PARTNER_ROWS)
     else:
         q = pid - num_slot_programs
         ob = q % num_ob
         xb = (q // num_ob) % tl.cdiv(M, BLOCK_X)
         g = (q // num_ob // tl.cdiv(M, BLOCK_X)).to(tl.int64)
         _grad_tile(f_ptr + g * stride_fg, t_ptr + g * stride_tg, anchor_ptr + g * stride_ag,
-                   norm_f_ptr + g * M, norm_t_ptr + g * M, radial_row_ptr + g * M,
-                   grad_ptr + g * M * C1, run_ptr, sem_ptr,
+                   norm_f_ptr + g * M, norm_t_ptr + g * M, grad_ptr + g * M * C1,
+                   run_ptr, run_r_ptr, sem_ptr,
                    scale, xb, ob, 0, 1, 0,
                    M, K, C1, C2, beta, inv_beta,
                    stride_fm, stride_fc, stride_tm, stride_tc, stride_ak,
-                   False, BLOCK_X, BLOCK_Y, BLOCK_C, BLOCK_O, NUM_STAGES, PRECISION_F, PRECISION_T)
+                   False, BLOCK_X, BLOCK_Y, BLOCK_C, BLOCK_O, NUM_STAGES, PRECISION_F, PRECISION_T,
+                   SCALE_PARTNER_ROWS)
 
 
 @triton.jit
@@ -382,7 +371,7 @@ def _anchor_share_scatter_kernel(
 ):
     """``grad[r] += count_r * share[first slot of r]`` for every distinct anchor row ``r``.
 
-    Repeated slots have identical shares (same relation column), so the first occurrence adds
+    Repeated slots have the same share (same relation column), so the first occurrence adds
     ``count`` times its share and the others add nothing: one writer per row, no atomics."""
     g = tl.program_id(0).to(tl.int64)
     xs = tl.program_id(1) * BLOCK_X + tl.arange(0, BLOCK_X)
@@ -455,26 +444,21 @@ def _num_sms(device: torch.device) -> int:
 
 
 def _config(device: torch.device, dtype: torch.dtype, C1: int) -> dict:
-    """Block sizes: small ones under the interpreter (so that tests cross every block border),
-    tensor-core tiles on GPU (fp32 inputs run IEEE FMA dots, so they get narrower tiles)."""
-    o_cap = 512 if dtype != torch.float32 else 128
+    """Block sizes: one small config under the interpreter (tests cross every block border at
+    small shapes), tensor-core tiles on GPU (fp32 inputs run IEEE FMA dots: narrower tiles)."""
     if device.type != "cuda":
-        return dict(norm_m=64, norm_c=64, fwd_m=64, fwd_k=64, c=64, stages=1,
-                    bwd_x=64, bwd_y=64, bwd_o=64, scatter_o=64, fwd_warps=4, bwd_warps=4)
-    return dict(norm_m=16, norm_c=256, fwd_m=128, fwd_k=128 if dtype != torch.float32 else 64,
-                c=64 if dtype != torch.float32 else 32, stages=3,
-                bwd_x=64, bwd_y=128 if dtype != torch.float32 else 64,
-                bwd_o=min(o_cap, max(16, triton.next_power_of_2(C1))), scatter_o=128,
-                fwd_warps=8, bwd_warps=8)
+        return dict(norm_m=64, norm_c=64, fwd_m=64, fwd_k=64, c=64, stages=1, fwd_warps=4,
+                    bwd_x=64, bwd_y=64, bwd_o=64, bwd_warps=4, scatter_o=64, sum_block=64)
+    wide = dtype != torch.float32
+    return dict(norm_m=16, norm_c=256, fwd_m=128, fwd_k=128 if wide else 64, c=64 if wide else 32,
+                stages=3, fwd_warps=8, bwd_x=64, bwd_y=128 if wide else 64,
+                bwd_o=min(256 if wide else 128, max(16, triton.next_power_of_2(C1))),
+                bwd_warps=8, scatter_o=128, sum_block=1024)
 
 
 def _precision(dtype: torch.dtype) -> str:
-    # fp32 inputs: exact IEEE products (TF32 would lose 13 mantissa bits); 16-bit: tensor cores.
+    # fp32 inputs: exact IEEE products (TF32 would drop 13 mantissa bits); 16-bit: tensor cores.
     return "ieee" if dtype == torch.float32 else "tf32"
-
-
-def _smooth_l1_constants(beta: float) -> tuple[float, float]:
-    return (0.5 / beta, 1.0 / beta) if beta > 0 else (0.0, 0.0)
 
 
 def _forward(f_model, f_teacher, anchors, beta):
@@ -487,40 +471,34 @@ def _forward(f_model, f_teacher, anchors, beta):
     f32 = dict(dtype=torch.float32, device=device)
     norm_f = torch.empty(G, M, **f32)
     norm_t = torch.empty(G, M, **f32)
-    radial_rows = torch.empty(G, M, **f32)
-    radial_anchors = torch.empty(G, K, **f32)
     loss = torch.empty((), **f32)
     if G == 0:
-        return loss.fill_(float("nan")), norm_f, norm_t, radial_rows, radial_anchors
-    fs, ts, as_ = f_model.stride(), f_teacher.stride(), anchors.stride()
+        return loss.fill_(float("nan")), norm_f, norm_t
+    fs, ts = f_model.stride(), f_teacher.stride()
     _row_norms_kernel[(G, triton.cdiv(M, cfg["norm_m"]))](
         f_model, f_teacher, norm_f, norm_t, M, C1, C2, *fs, *ts,
         BLOCK_M=cfg["norm_m"], BLOCK_C=cfg["norm_c"], num_warps=4)
     nmb = triton.cdiv(M, cfg["fwd_m"])
-    loss_parts = torch.empty(G, nmb, **f32)
-    radial_parts = torch.empty(G, nmb, K, **f32)
-    half_inv_beta, inv_beta = _smooth_l1_constants(beta)
+    loss_parts = torch.empty(G * nmb, **f32)
     _relation_fwd_kernel[(G, nmb)](
-        f_model, f_teacher, anchors, norm_f, norm_t, loss_parts, radial_rows, radial_parts,
-        M, K, C1, C2, beta, half_inv_beta, inv_beta, *fs, *ts, *as_,
+        f_model, f_teacher, anchors, norm_f, norm_t, loss_parts,
+        M, K, C1, C2, beta, 0.5 / beta if beta > 0 else 0.0, *fs, *ts, *anchors.stride(),
         BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"], NUM_STAGES=cfg["stages"],
         PRECISION_F=_precision(f_model.dtype), PRECISION_T=_precision(f_teacher.dtype),
         num_warps=cfg["fwd_warps"])
-    finish_block = 256 if device.type == "cuda" else 64
-    _relation_fwd_finish_kernel[(G, triton.cdiv(K, finish_block))](
-        loss_parts, radial_parts, loss, radial_anchors, G * nmb, nmb, K, float(G * M * K),
-        BLOCK=finish_block, num_warps=4)
-    return loss, norm_f, norm_t, radial_rows, radial_anchors
+    _sum_kernel[(1,)](loss_parts, loss, G * nmb, float(G * M * K), BLOCK=cfg["sum_block"],
+                      num_warps=4)
+    return loss, norm_f, norm_t
 
 
 def _num_slabs(num_tiles: int, num_row_blocks: int, device: torch.device) -> int:
-    """Anchor programs should cover about half the SMs (the row programs take the rest): split
-    the rows into slabs only when there are fewer anchor tiles than that."""
+    """Anchor programs should cover about half the SMs (row programs fill the rest): split the
+    rows into slabs only when there are fewer anchor tiles than that.  Slabs need the fp32 run
+    buffer (G, K, C1), so they are used only when G * K is small."""
     return max(1, min(num_row_blocks, round(_num_sms(device) / (2 * num_tiles))))
 
 
-def _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, radial_rows,
-              radial_anchors, beta):
+def _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta):
     G, M, C1 = f_model.shape
     C2 = f_teacher.shape[2]
     K = anchors.shape[1]
@@ -538,29 +516,29 @@ def _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, radial_row
     rows_per_slab = triton.cdiv(row_blocks, num_slabs) * by
     num_slabs = triton.cdiv(M, rows_per_slab)
     share = torch.empty(G, K, C1, dtype=f_model.dtype, device=device)
+    f32 = dict(dtype=torch.float32, device=device)
     if num_slabs > 1:
-        run = torch.empty(G, K, C1, dtype=torch.float32, device=device)
+        run = torch.empty(G, K, C1, **f32)
+        run_r = torch.empty(G, num_ob, K, **f32)
         sem = torch.zeros(slot_tiles, dtype=torch.int32, device=device)
-    else:  # never read: the slab branch is skipped
-        run = torch.empty(0, dtype=torch.float32, device=device)
+    else:  # never touched: the slab branch is skipped
+        run = run_r = torch.empty(0, **f32)
         sem = torch.empty(0, dtype=torch.int32, device=device)
     num_slot_programs = slot_tiles * num_slabs
     num_row_programs = G * triton.cdiv(M, bx) * num_ob
-    _, inv_beta = _smooth_l1_constants(beta)
     _relation_bwd_kernel[(num_slot_programs + num_row_programs,)](
         grad_loss.to(torch.float32), f_model, f_teacher, anchors, norm_f, norm_t,
-        radial_rows, radial_anchors, grad, share, run, sem,
-        M, K, C1, C2, beta, inv_beta, float(G * M * K),
+        grad, share, run, run_r, sem,
+        M, K, C1, C2, beta, 1.0 / beta if beta > 0 else 0.0, float(G * M * K),
         num_slot_programs, num_slabs, rows_per_slab,
         *f_model.stride(), *f_teacher.stride(), *anchors.stride(),
         BLOCK_X=bx, BLOCK_Y=by, BLOCK_C=cfg["c"], BLOCK_O=bo, NUM_STAGES=cfg["stages"],
         PRECISION_F=_precision(f_model.dtype), PRECISION_T=_precision(f_teacher.dtype),
-        num_warps=cfg["bwd_warps"])
-    scatter_x = 64
+        SCALE_PARTNER_ROWS=f_model.dtype == torch.float16, num_warps=cfg["bwd_warps"])
     so = cfg["scatter_o"]
-    _anchor_share_scatter_kernel[(G, triton.cdiv(K, scatter_x), triton.cdiv(C1, so))](
+    _anchor_share_scatter_kernel[(G, triton.cdiv(K, 64), triton.cdiv(C1, so))](
         share, anchors, grad, M, K, C1, *anchors.stride(),
-        BLOCK_X=scatter_x, BLOCK_Y=scatter_x, BLOCK_O=so, num_warps=4)
+        BLOCK_X=64, BLOCK_Y=64, BLOCK_O=so, num_warps=4)
     return grad
 
 
@@ -569,49 +547,43 @@ def _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, radial_row
 # ----------------------------------------------------------------------------------------------
 @torch.library.custom_op("paiworld::relation_loss_fwd", mutates_args=())
 def _relation_loss_fwd(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: torch.Tensor,
-                       beta: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
-                                             torch.Tensor, torch.Tensor]:
-    """``(loss, norm_f (G,M), norm_t (G,M), D (G,M), E (G,K))``, all fp32."""
+                       beta: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(loss (), norm_f (G, M), norm_t (G, M))``, fp32; the norms are unclamped row norms."""
     return _forward(f_model, f_teacher, anchors, beta)
 
 
 @_relation_loss_fwd.register_fake
 def _(f_model, f_teacher, anchors, beta):
     G, M, _ = f_model.shape
-    K = anchors.shape[1]
     empty = functools.partial(f_model.new_empty, dtype=torch.float32)
-    return empty(()), empty(G, M), empty(G, M), empty(G, M), empty(G, K)
+    return empty(()), empty(G, M), empty(G, M)
 
 
 @torch.library.custom_op("paiworld::relation_loss_bwd", mutates_args=())
 def _relation_loss_bwd(grad_loss: torch.Tensor, f_model: torch.Tensor, f_teacher: torch.Tensor,
                        anchors: torch.Tensor, norm_f: torch.Tensor, norm_t: torch.Tensor,
-                       radial_rows: torch.Tensor, radial_anchors: torch.Tensor,
                        beta: float) -> torch.Tensor:
-    """Gradient of the loss w.r.t. ``f_model``: ``(G, M, C1)`` contiguous, ``f_model``'s dtype."""
-    return _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, radial_rows,
-                     radial_anchors, beta)
+    """Gradient w.r.t. ``f_model``: ``(G, M, C1)`` contiguous, ``f_model``'s dtype."""
+    return _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta)
 
 
 @_relation_loss_bwd.register_fake
-def _(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, radial_rows, radial_anchors, beta):
+def _(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta):
     return f_model.new_empty(f_model.shape)
 
 
 def _setup_context(ctx, inputs, output):
     f_model, f_teacher, anchors, beta = inputs
-    _, norm_f, norm_t, radial_rows, radial_anchors = output
-    ctx.mark_non_differentiable(norm_f, norm_t, radial_rows, radial_anchors)
-    ctx.save_for_backward(f_model, f_teacher, anchors, norm_f, norm_t, radial_rows,
-                          radial_anchors)
+    _, norm_f, norm_t = output
+    ctx.mark_non_differentiable(norm_f, norm_t)
+    ctx.save_for_backward(f_model, f_teacher, anchors, norm_f, norm_t)
     ctx.beta = beta
 
 
 def _backward_rule(ctx, grad_loss, *_unused):
     if not ctx.needs_input_grad[0]:
         return None, None, None, None
-    grad = _relation_loss_bwd(grad_loss, *ctx.saved_tensors, ctx.beta)
-    return grad, None, None, None
+    return _relation_loss_bwd(grad_loss, *ctx.saved_tensors, ctx.beta), None, None, None
 
 
 _relation_loss_fwd.register_autograd(_backward_rule, setup_context=_setup_context)

@@ -14,8 +14,10 @@ What a run does:
    linear warm-up and cosine decay, a plain-text progress bar (loss parts, tokens/s).
    The first ``--context-frames`` latent frames of every view are given clean (the world
    model predicts the rest from them and the actions): they are left un-noised at every
-   flow time and out of the loss; with ``--context-frames 0`` the loss is exactly
-   ``paiworld.nn.flow_matching_loss``.
+   flow time and out of the loss (with ``--context-frames 0`` the loss is exactly
+   ``paiworld.nn.flow_matching_loss``), and the last of them is also concatenated on
+   channels to every frame, next to the action maps, through the DiT's action-map input
+   (as image-to-video models concatenate their conditioning latent).
 3. Samples the held-out clips (Euler), and prints the cross-view consistency score of the
    samples and of the ground truth (``paiworld.data.cross_view_consistency``: warp each view
    into the others with the known depth and cameras; mean abs photometric error, lower is
@@ -95,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The demo's command-line interface."""
     p = argparse.ArgumentParser(
         prog="python -m paiworld.demo",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description="Train a small multi-view world-model DiT (flow matching + 0.5 x Latent "
                     "3D-REPA) on generated three-camera robot scenes, then sample it and score "
                     "the cross-view consistency of the samples.")
@@ -121,16 +124,17 @@ def build_parser() -> argparse.ArgumentParser:
     ablation.add_argument("--repa", action=argparse.BooleanOptionalAction, default=True,
                           help="the 0.5 x Latent 3D-REPA loss against the offline 3D teacher")
     train = p.add_argument_group("optimisation and run")
-    train.add_argument("--lr", type=_positive_float, default=1e-3, help="peak AdamW learning rate")
+    train.add_argument("--lr", type=_positive_float, default=2e-3, help="peak AdamW learning rate")
     train.add_argument("--warmup", type=_int_at_least(0), default=20,
                        help="linear warm-up steps (then cosine decay to 10%% of --lr)")
     train.add_argument("--sample-steps", type=_int_at_least(1), default=20,
                        help="Euler steps when sampling")
     train.add_argument("--device", choices=("cpu", "cuda"), default=None,
-                       help="default: cuda if available, else cpu")
-    train.add_argument("--out", default=None, help="run directory (default runs/<timestamp>)")
+                       help="unset: cuda if available, else cpu")
+    train.add_argument("--out", default=None, help="run directory; unset: runs/<timestamp>")
     train.add_argument("--seed", type=_int_at_least(0), default=0, help="seed of data, init, noise")
-    train.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    train.add_argument("--quiet", action="store_true",
+                       help="print nothing but errors and warnings (e.g. no matplotlib)")
     return p
 
 
@@ -399,10 +403,155 @@ def _plot_samples(plt, truth: torch.Tensor, samples: torch.Tensor, context_frame
                     if f == 0:
                         ax.set_ylabel(f"clip {b}\n{VIEW_NAMES[v]}\n{('truth', 'sample')[kind]}",
                                       fontsize=7)
-    fig.suptitle("sampled frames (odd rows) under the ground truth (even rows)", fontsize=9)
+    fig.suptitle("each view: ground truth (upper row), sample (lower row)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def _build_data(args, device):
+    """Render, encode and move the training pool and the held-out clips."""
+    H = W = args.image_size
+    latent_grid = (H // CODEC_PATCH, W // CODEC_PATCH)
+    dit_patch = 1 if args.image_size <= 32 else 2
+    token_grid = (latent_grid[0] // dit_patch, latent_grid[1] // dit_patch)
+    scene_cfg = SceneConfig(image_size=H, frames=args.frames)
+    train_clips = _render_pool(args.train_clips, scene_cfg,
+                               torch.Generator().manual_seed(args.seed))
+    eval_clips = _render_pool(args.eval_clips, scene_cfg,
+                              torch.Generator().manual_seed(args.seed + 1_000_003))
+    codec = PatchCodec.fit(train_clips["rgb"], CODEC_PATCH)
+    teacher = GeometryTeacher(patch_size=CODEC_PATCH) if args.repa else None
+    train = _prepare(train_clips, codec, teacher, token_grid, latent_grid,
+                     args.context_frames, device)
+    held_out = _prepare(eval_clips, codec, None, token_grid, latent_grid, args.context_frames,
+                        device)
+    return dict(train=train, held_out=held_out, codec=codec, teacher=teacher,
+                scene_cfg=scene_cfg, image_hw=(H, W), token_grid=token_grid,
+                dit_patch=dit_patch)
+
+
+def _build_model(args, data, device):
+    """The DiT and (with ``--repa``) the Latent 3D-REPA module on ``device``."""
+    config = _model_config(args, data["codec"].latent_channels(),
+                           caption_dim(data["scene_cfg"]), data["train"]["cond"].shape[2],
+                           data["dit_patch"])
+    model = MultiViewDiT(config).to(device)
+    repa = None
+    if args.repa:
+        gh, gw = data["token_grid"]
+        tokens_per_frame = len(VIEW_NAMES) * gh * gw
+        repa = Latent3DREPA(config.dim, data["teacher"].feature_dim,
+                            spatial_anchors=min(64, tokens_per_frame),
+                            temporal_anchors=min(256, tokens_per_frame * args.frames),
+                            weight=REPA_WEIGHT).to(device)
+    return config, model, repa
+
+
+def _train(args, model, repa, data, device):
+    """The training loop; returns ``(history, optimizer, scheduler, seconds)``."""
+    train, image_hw, token_grid = data["train"], data["image_hw"], data["token_grid"]
+    params = list(model.parameters()) + (list(repa.parameters()) if repa is not None else [])
+    optimizer = torch.optim.AdamW(params, lr=args.lr, betas=(0.9, 0.99), weight_decay=0.01)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: lr_factor(step, args.warmup, args.steps))
+    step_gen = torch.Generator(device=device).manual_seed(args.seed + 1)
+    index_gen = torch.Generator().manual_seed(args.seed + 2)
+    history = {"step": [], "lr": [], "loss": [], "flow": []}
+    if repa is not None:
+        history.update(repa_spatial=[], repa_temporal=[])
+    tokens_per_step = (args.batch_size * args.frames * len(VIEW_NAMES)
+                       * token_grid[0] * token_grid[1])
+    bar = ProgressBar(args.steps, enabled=not args.quiet)
+    recent = []
+    model.train()
+    t_train = time.perf_counter()
+    for step in range(1, args.steps + 1):
+        t_step = time.perf_counter()
+        idx = torch.randint(args.train_clips, (args.batch_size,), generator=index_gen)
+        batch = _select(train, idx.to(device))
+        inputs = _model_inputs(batch, image_hw, token_grid)
+        values = {}
+        if repa is not None:
+            flow, features = context_flow_loss(model, batch["latent"],
+                                               context_frames=args.context_frames,
+                                               generator=step_gen, return_features=True,
+                                               **inputs)
+            repa_loss, parts = repa(features, batch["teacher"], num_frames=args.frames,
+                                    grid_hw=token_grid, generator=step_gen)
+            loss = flow + repa_loss
+            values.update(repa_spatial=parts["spatial"].item(),
+                          repa_temporal=parts["temporal"].item())
+        else:
+            flow = context_flow_loss(model, batch["latent"], context_frames=args.context_frames,
+                                     generator=step_gen, **inputs)
+            loss = flow
+        values = {"loss": loss.item(), "flow": flow.item(), **values}
+        if not math.isfinite(values["loss"]):
+            raise FloatingPointError(f"loss became {values['loss']} at step {step}; try a lower "
+                                     "--lr")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        lr = optimizer.param_groups[0]["lr"]
+        scheduler.step()
+        history["step"].append(step)
+        history["lr"].append(lr)
+        for k, v in values.items():
+            history[k].append(v)
+        recent = (recent + [time.perf_counter() - t_step])[-20:]
+        bar.update(step, values, tokens_per_step * len(recent) / sum(recent), lr)
+    return history, optimizer, scheduler, time.perf_counter() - t_train
+
+
+def _evaluate(args, model, data, device):
+    """Sample the held-out clips; ``(samples (B, V, 3, T, H, W), score, score_gt, l1)``."""
+    held_out = data["held_out"]
+    model.eval()
+    latents = _sample(model, held_out, data["image_hw"], data["token_grid"],
+                      args.context_frames, args.sample_steps,
+                      torch.Generator(device=device).manual_seed(args.seed + 3))
+    samples = data["codec"].decode(latents).clamp(0, 1)
+    generated = list(range(args.context_frames, args.frames))
+    cams = (held_out["K"], held_out["R"], held_out["t"])
+    score = cross_view_consistency(samples, held_out["depth"], *cams, frames=generated)
+    score_gt = cross_view_consistency(held_out["rgb"], held_out["depth"], *cams,
+                                      frames=generated)
+    l1 = float((samples - held_out["rgb"])[:, :, :, args.context_frames:].abs().mean())
+    return samples, score, score_gt, l1
+
+
+def _write_plots(args, out_dir, history, truth, samples):
+    """``(loss_plot, samples_plot)`` paths, or Nones (with a note) without matplotlib."""
+    plt = _load_pyplot()
+    if plt is None:
+        print("note: matplotlib is not installed (pip install 'paiworld[demo]'); skipping "
+              "loss.png and samples.png", file=sys.stderr)
+        return None, None
+    loss_plot = os.path.join(out_dir, "loss.png")
+    samples_plot = os.path.join(out_dir, "samples.png")
+    _plot_losses(plt, history, loss_plot)
+    _plot_samples(plt, truth, samples, args.context_frames, samples_plot)
+    return loss_plot, samples_plot
+
+
+def _report(args, summary) -> None:
+    s = summary
+    repa = (f", REPA spatial {s['final_repa_spatial']:.4f}, temporal "
+            f"{s['final_repa_temporal']:.4f}" if s["final_repa_spatial"] is not None else "")
+    _log(args, f"trained {s['steps']} steps in {s['train_seconds']:.1f}s "
+               f"({s['tokens_per_second'] / 1000:.1f}k tokens/s); final loss "
+               f"{s['final_loss']:.4f} (flow {s['final_flow']:.4f}{repa})")
+    _log(args, f"cross-view consistency over the generated frames (mean abs photometric "
+               f"error of depth-warped views, lower is better; {s['consistency_coverage']:.0%} "
+               f"of pixel pairs visible):")
+    _log(args, f"  samples       {s['consistency_samples']:.4f}")
+    _log(args, f"  ground truth  {s['consistency_ground_truth']:.4f}")
+    _log(args, f"  samples vs ground truth, mean abs error {s['sample_l1']:.4f}")
+    files = "checkpoint.pt, metrics.json" + (", loss.png, samples.png" if s["loss_plot"] else "")
+    _log(args, f"run directory: {s['out_dir']} ({files}); {s['total_seconds']:.0f}s wall, "
+               f"{s['cpu_seconds']:.0f} CPU-s on {torch.get_num_threads()} threads")
 
 
 def main(argv=None) -> dict:
@@ -415,9 +564,9 @@ def main(argv=None) -> dict:
         error of depth-warped views over the generated frames), ``consistency_coverage``,
         ``sample_l1`` (mean abs error of the samples to the ground truth on generated frames),
         ``tokens_per_second``, ``data_seconds``, ``train_seconds``, ``total_seconds`` (wall),
-        ``cpu_seconds`` (this process's CPU time), ``steps``, ``device``,
-        ``out_dir``, ``checkpoint``, ``metrics``, ``loss_plot``, ``samples_plot`` (None when
-        matplotlib is missing).
+        ``cpu_seconds`` (this process's CPU time), ``steps``, ``device``, ``out_dir``,
+        ``checkpoint``, ``metrics``, ``loss_plot``, ``samples_plot`` (None when matplotlib is
+        missing).
     """
     args = parse_args(argv)
     t_start, cpu_start = time.perf_counter(), time.process_time()
@@ -425,115 +574,24 @@ def main(argv=None) -> dict:
     out_dir = _run_dir(args.out)
     torch.manual_seed(args.seed)
 
-    H = W = args.image_size
-    latent_grid = (H // CODEC_PATCH, W // CODEC_PATCH)
-    dit_patch = 1 if args.image_size <= 32 else 2
-    token_grid = (latent_grid[0] // dit_patch, latent_grid[1] // dit_patch)
-    scene_cfg = SceneConfig(image_size=H, frames=args.frames)
-    V = len(VIEW_NAMES)
-    tokens_per_step = args.batch_size * args.frames * V * token_grid[0] * token_grid[1]
-
-    _log(args, f"paiworld demo: {args.train_clips} training clips of {V} views x "
-               f"{args.frames} frames at {H}x{W} px on {device}; latent grid {latent_grid}, "
-               f"token grid {token_grid}; cross-view {'on' if args.cross_view else 'off'}, "
+    _log(args, f"paiworld demo: {args.train_clips} training clips of {len(VIEW_NAMES)} views x "
+               f"{args.frames} frames at {args.image_size}x{args.image_size} px on {device}; "
+               f"cross-view {'on' if args.cross_view else 'off'}, "
                f"REPA {'on' if args.repa else 'off'}")
     t0 = time.perf_counter()
-    data_gen = torch.Generator().manual_seed(args.seed)
-    train_clips = _render_pool(args.train_clips, scene_cfg, data_gen)
-    eval_clips = _render_pool(args.eval_clips, scene_cfg,
-                              torch.Generator().manual_seed(args.seed + 1_000_003))
-    codec = PatchCodec.fit(train_clips["rgb"], CODEC_PATCH)
-    teacher = GeometryTeacher(patch_size=CODEC_PATCH) if args.repa else None
-    train = _prepare(train_clips, codec, teacher, token_grid, latent_grid,
-                     args.context_frames, device)
-    held_out = _prepare(eval_clips, codec, None, token_grid, latent_grid, args.context_frames,
-                        device)
+    data = _build_data(args, device)
     data_seconds = time.perf_counter() - t0
-    _log(args, f"rendered and encoded the data in {data_seconds:.1f}s (codec scale "
-               f"{codec.scale:.3f})")
+    _log(args, f"rendered and encoded the data in {data_seconds:.1f}s (latent grid "
+               f"{tuple(data['train']['latent'].shape[-2:])}, token grid {data['token_grid']}, "
+               f"codec scale {data['codec'].scale:.3f})")
 
-    config = _model_config(args, codec.latent_channels(), caption_dim(scene_cfg),
-                           train["cond"].shape[2], dit_patch)
-    model = MultiViewDiT(config).to(device)
-    repa = None
-    if args.repa:
-        tokens_per_frame = V * token_grid[0] * token_grid[1]
-        repa = Latent3DREPA(config.dim, teacher.feature_dim,
-                            spatial_anchors=min(64, tokens_per_frame),
-                            temporal_anchors=min(256, tokens_per_frame * args.frames),
-                            weight=REPA_WEIGHT).to(device)
-    params = list(model.parameters()) + (list(repa.parameters()) if repa is not None else [])
-    n_params = sum(p.numel() for p in model.parameters())
-    _log(args, f"MultiViewDiT: {n_params / 1e6:.2f}M parameters, dim {config.dim}, depth "
-               f"{config.depth}, heads {config.num_heads}, cross-view layers "
-               f"{list(config.cross_view_layers)}, spatial-concat period "
+    config, model, repa = _build_model(args, data, device)
+    _log(args, f"MultiViewDiT: {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M "
+               f"parameters, dim {config.dim}, depth {config.depth}, heads {config.num_heads}, "
+               f"cross-view layers {list(config.cross_view_layers)}, spatial-concat period "
                f"{config.spatial_concat_period}, REPA layer {config.repa_layer}")
-    optimizer = torch.optim.AdamW(params, lr=args.lr, betas=(0.9, 0.99), weight_decay=0.01)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: lr_factor(step, args.warmup, args.steps))
-
-    step_gen = torch.Generator(device=device).manual_seed(args.seed + 1)
-    index_gen = torch.Generator().manual_seed(args.seed + 2)
-    history = {"step": [], "loss": [], "flow": [], "lr": []}
-    if repa is not None:
-        history.update(repa_spatial=[], repa_temporal=[])
-    bar = ProgressBar(args.steps, enabled=not args.quiet)
-    image_hw = (H, W)
-    model.train()
-    t_train = time.perf_counter()
-    recent = []
-    for step in range(1, args.steps + 1):
-        t_step = time.perf_counter()
-        idx = torch.randint(args.train_clips, (args.batch_size,), generator=index_gen)
-        batch = _select(train, idx.to(device))
-        inputs = _model_inputs(batch, image_hw, token_grid)
-        if repa is not None:
-            flow, features = context_flow_loss(model, batch["latent"],
-                                               context_frames=args.context_frames,
-                                               generator=step_gen, return_features=True,
-                                               **inputs)
-            repa_loss, parts = repa(features, batch["teacher"], num_frames=args.frames,
-                                    grid_hw=token_grid, generator=step_gen)
-            loss = flow + repa_loss
-        else:
-            flow = context_flow_loss(model, batch["latent"], context_frames=args.context_frames,
-                                     generator=step_gen, **inputs)
-            loss, parts = flow, {}
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"loss became {loss.item()} at step {step}; try a lower --lr")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        optimizer.step()
-        lr = optimizer.param_groups[0]["lr"]
-        scheduler.step()
-
-        values = {"loss": loss.item(), "flow": flow.item()}
-        if repa is not None:
-            values.update(repa_spatial=parts["spatial"].item(),
-                          repa_temporal=parts["temporal"].item())
-        history["step"].append(step)
-        history["lr"].append(lr)
-        for k, v in values.items():
-            history[k].append(v)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        recent = (recent + [time.perf_counter() - t_step])[-20:]
-        bar.update(step, values, tokens_per_step * len(recent) / sum(recent), lr)
-    train_seconds = time.perf_counter() - t_train
-    tokens_per_second = tokens_per_step * args.steps / train_seconds
-
-    model.eval()
-    sample_gen = torch.Generator(device=device).manual_seed(args.seed + 3)
-    latents = _sample(model, held_out, image_hw, token_grid, args.context_frames,
-                      args.sample_steps, sample_gen)
-    samples = codec.decode(latents).clamp(0, 1)
-    generated = list(range(args.context_frames, args.frames))
-    cams = (held_out["K"], held_out["R"], held_out["t"])
-    score = cross_view_consistency(samples, held_out["depth"], *cams, frames=generated)
-    score_gt = cross_view_consistency(held_out["rgb"], held_out["depth"], *cams,
-                                      frames=generated)
-    sample_l1 = float((samples - held_out["rgb"])[:, :, :, args.context_frames:].abs().mean())
+    history, optimizer, scheduler, train_seconds = _train(args, model, repa, data, device)
+    samples, score, score_gt, sample_l1 = _evaluate(args, model, data, device)
 
     checkpoint = os.path.join(out_dir, "checkpoint.pt")
     torch.save({
@@ -542,22 +600,13 @@ def main(argv=None) -> dict:
         "optimizer": optimizer.state_dict(),
         "scheduler": scheduler.state_dict(),
         "model_config": asdict(config),
-        "scene_config": asdict(scene_cfg),
-        "codec": {"patch_size": codec.patch_size, "scale": codec.scale},
+        "scene_config": asdict(data["scene_cfg"]),
+        "codec": {"patch_size": data["codec"].patch_size, "scale": data["codec"].scale},
         "args": vars(args),
         "step": args.steps,
     }, checkpoint)
-
-    plt = _load_pyplot()
-    loss_plot = samples_plot = None
-    if plt is None:
-        print("note: matplotlib is not installed (pip install 'paiworld[demo]'); skipping "
-              "loss.png and samples.png", file=sys.stderr)
-    else:
-        loss_plot = os.path.join(out_dir, "loss.png")
-        samples_plot = os.path.join(out_dir, "samples.png")
-        _plot_losses(plt, history, loss_plot)
-        _plot_samples(plt, held_out["rgb"], samples, args.context_frames, samples_plot)
+    loss_plot, samples_plot = _write_plots(args, out_dir, history, data["held_out"]["rgb"],
+                                           samples)
 
     tail = max(1, args.steps // 10)
 
@@ -565,6 +614,8 @@ def main(argv=None) -> dict:
         values = history.get(key)
         return sum(values[-tail:]) / len(values[-tail:]) if values else None
 
+    tokens = (args.batch_size * args.frames * len(VIEW_NAMES) * data["token_grid"][0]
+              * data["token_grid"][1])
     summary = {
         "final_loss": final("loss"),
         "final_flow": final("flow"),
@@ -574,7 +625,7 @@ def main(argv=None) -> dict:
         "consistency_ground_truth": score_gt.error,
         "consistency_coverage": score.coverage,
         "sample_l1": sample_l1,
-        "tokens_per_second": tokens_per_second,
+        "tokens_per_second": tokens * args.steps / train_seconds,
         "data_seconds": data_seconds,
         "train_seconds": train_seconds,
         "steps": args.steps,
@@ -584,28 +635,13 @@ def main(argv=None) -> dict:
         "metrics": os.path.join(out_dir, "metrics.json"),
         "loss_plot": loss_plot,
         "samples_plot": samples_plot,
+        "total_seconds": time.perf_counter() - t_start,
+        "cpu_seconds": time.process_time() - cpu_start,
     }
-    summary["total_seconds"] = time.perf_counter() - t_start
-    summary["cpu_seconds"] = time.process_time() - cpu_start
     with open(summary["metrics"], "w") as f:
         json.dump({"summary": summary, "args": vars(args), "model_config": asdict(config),
                    "history": history}, f, indent=1)
-
-    _log(args, f"trained {args.steps} steps in {train_seconds:.1f}s "
-               f"({tokens_per_second / 1000:.1f}k tokens/s); final loss "
-               f"{summary['final_loss']:.4f} (flow {summary['final_flow']:.4f}"
-               + (f", REPA spatial {summary['final_repa_spatial']:.4f}, temporal "
-                  f"{summary['final_repa_temporal']:.4f}" if repa is not None else "") + ")")
-    _log(args, f"cross-view consistency over the generated frames (mean abs photometric "
-               f"error of depth-warped views, lower is better; {score.coverage:.0%} of pixel "
-               f"pairs visible):")
-    _log(args, f"  samples       {score.error:.4f}")
-    _log(args, f"  ground truth  {score_gt.error:.4f}")
-    _log(args, f"  samples vs ground truth, mean abs error {sample_l1:.4f}")
-    _log(args, f"run directory: {out_dir} (checkpoint.pt, metrics.json"
-               + (", loss.png, samples.png)" if plt is not None else ")")
-               + f"; {summary['total_seconds']:.0f}s wall, {summary['cpu_seconds']:.0f} CPU-s "
-               f"on {torch.get_num_threads()} threads")
+    _report(args, summary)
     return summary
 
 

@@ -42,9 +42,12 @@ def _backend_param(backend: str):
 
 
 BACKENDS = [_backend_param("reference"), _backend_param("cpp")]
+# Fixed Geo-RoPE ladders run the rotation inside the attention op; learned scales run
+# GeoRoPE's autograd.Function (op forward, op backward with negated frequencies) first.
+ROPE_SCALES = [pytest.param(False, id="fixed_rope"), pytest.param(True, id="learned_rope")]
 
 
-def tiny_step(backend: str):
+def tiny_step(backend: str, learnable_rope_scale: bool):
     """``(step, inputs, modules)``: a tiny DiT + REPA training loss and its inputs.
 
     Two blocks: block 0 temporal attention + cross-view attention, block 1 spatial-concat; REPA
@@ -54,7 +57,8 @@ def tiny_step(backend: str):
     config = MultiViewDiTConfig(latent_channels=2, patch_size=2, dim=16, depth=2, num_heads=2,
                                 cross_view_layers=(0,), spatial_concat_period=2, text_dim=4,
                                 action_channels=0, repa_layer=0, mlp_ratio=2.0,
-                                attention_backend=backend, time_embed_dim=16)
+                                attention_backend=backend, time_embed_dim=16,
+                                learnable_rope_scale=learnable_rope_scale)
     model = MultiViewDiT(config)
     repa = Latent3DREPA(config.dim, 3, spatial_anchors=3, temporal_anchors=5, backend=backend)
     perturb_zero_inits(model)
@@ -84,9 +88,10 @@ def _frames_in_paiworld_ops(reason) -> list[str]:
                                                                         + "reference")]
 
 
+@pytest.mark.parametrize("learnable_rope_scale", ROPE_SCALES)
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_training_step_has_no_graph_break(backend):
-    step, inputs, _ = tiny_step(backend)
+def test_training_step_has_no_graph_break(backend, learnable_rope_scale):
+    step, inputs, _ = tiny_step(backend, learnable_rope_scale)
     torch._dynamo.reset()
     explanation = torch._dynamo.explain(step)(**inputs)
     inside_ops = [(str(r.reason).splitlines()[0], _frames_in_paiworld_ops(r))
@@ -97,9 +102,10 @@ def test_training_step_has_no_graph_break(backend):
         f"{[str(r.reason).splitlines()[0] for r in explanation.break_reasons]}")
 
 
+@pytest.mark.parametrize("learnable_rope_scale", ROPE_SCALES)
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_compiled_training_step_matches_eager(backend):
-    step, inputs, modules = tiny_step(backend)
+def test_compiled_training_step_matches_eager(backend, learnable_rope_scale):
+    step, inputs, modules = tiny_step(backend, learnable_rope_scale)
     torch._dynamo.reset()
     compiled = torch.compile(step, fullgraph=True, backend=COMPILE_BACKEND)
     torch.manual_seed(1234)
@@ -112,10 +118,10 @@ def test_compiled_training_step_matches_eager(backend):
     loss_e = step(**inputs)
     loss_e.backward()
     grads_e = _grads(modules)
-    assert_close("loss", loss_c, loss_e, atol=1e-6, rtol=1e-5)
+    assert_close("loss", loss_c, loss_e, atol=1e-6, rtol=1e-6)
     assert grads_c.keys() == grads_e.keys()
     for name in grads_e:
-        assert_close(f"grad {name}", grads_c[name], grads_e[name], atol=1e-6, rtol=1e-4)
+        assert_close(f"grad {name}", grads_c[name], grads_e[name], atol=1e-6, rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------- opcheck

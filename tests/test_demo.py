@@ -54,7 +54,8 @@ def test_tiny_run_writes_checkpoint_metrics_and_plots(tmp_path):
         assert summary["loss_plot"] is None and summary["samples_plot"] is None
 
 
-def test_ablation_run_without_cross_view_and_repa(tmp_path, capsys):
+def test_ablation_run_without_cross_view_repa_or_matplotlib(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(demo, "_load_pyplot", lambda: None)  # as if matplotlib were missing
     argv = [a for a in TINY if a != "--quiet"] + ["--no-cross-view", "--no-repa",
                                                   "--context-frames", "0",
                                                   "--out", str(tmp_path)]
@@ -65,9 +66,13 @@ def test_ablation_run_without_cross_view_and_repa(tmp_path, capsys):
     assert ckpt["model_config"]["cross_view_layers"] == ()
     assert ckpt["model_config"]["spatial_concat_period"] == 0
     assert ckpt["repa"] is None
-    printed = capsys.readouterr().out
-    assert "3/3" in printed and "tok/s" in printed, "the progress bar should report steps"
-    assert "cross-view consistency" in printed and "ground truth" in printed
+    printed = capsys.readouterr()
+    assert "3/3" in printed.out and "tok/s" in printed.out, "the progress bar should report"
+    assert "cross-view consistency" in printed.out and "ground truth" in printed.out
+    assert summary["loss_plot"] is None and summary["samples_plot"] is None
+    assert "matplotlib is not installed" in printed.err
+    assert not list(tmp_path.glob("*.png"))
+    assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "metrics.json").exists()
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -24,9 +24,9 @@ each pixel with a depth, the world point ``X = R^T (z K^-1 [u + 0.5, v + 0.5, 1]
 encoded as Fourier features ``sin / cos(2^k pi X / extent)``, ``k < num_frequencies``, plus
 the unit surface normal (from the cross product of the point map's image gradients, turned
 towards the camera), average-pooled over ``patch_size x patch_size`` pixels (pixels without
-depth count as zero features and are left out of the average). The same surface point gets
-the same feature in every view and frame, which is the cross-view, 3D-consistent structure
-Latent 3D-REPA distils. It is deterministic and has no parameters.
+depth are left out of the average; a patch with none gets zeros). Before pooling, a surface
+point has the same feature in every view and frame: the cross-view, 3D-consistent structure
+that Latent 3D-REPA distils. It is deterministic and has no parameters.
 
 Plugging in Depth Anything 3
 ----------------------------
@@ -35,9 +35,11 @@ DA3 weights plug into the same interface unchanged: wrap the model in a callable
 as DA3's multi-view input (``(B*T, V, 3, H, W)``, ImageNet-normalised and resized to a multiple
 of the ViT patch, 14 px), takes the backbone's token features of the chosen layer
 (``(B*T, V, h'*w', C)``), and returns them reshaped to ``(B, V, T, h', w', C)`` under
-``torch.no_grad()``, with ``feature_dim = C``. Pass it wherever a ``Teacher`` is taken (for
-example as the ``teacher`` of the demo's training step); nothing else changes, because the
-alignment to the token grid happens in ``Latent3DREPA``.
+``torch.no_grad()``, with ``feature_dim = C``. Use it wherever a ``Teacher`` is called: the
+demo (``paiworld.demo``) calls its teacher once per clip as
+``teacher(rgb, depth=depth, K=K, R=R, t=t)`` and hands the features to ``Latent3DREPA``, so
+putting the DA3 wrapper in place of ``GeometryTeacher`` changes nothing else (the
+alignment to the token grid happens inside ``Latent3DREPA``).
 """
 from __future__ import annotations
 

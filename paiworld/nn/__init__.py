@@ -14,7 +14,8 @@ Shapes: ``B`` batch, ``T`` latent frames, ``V`` views, ``(h, w)`` the latent gri
 Cameras (``cameras.py``)
     ``Cameras(K, R, t, grid_hw)``: ``K``, ``R`` ``(B, T, V, 3, 3)``, ``t`` ``(B, T, V, 3)``,
     float32/float64, ``K`` on the token grid ``grid_hw = (h', w')``; moving cameras (a wrist
-    camera) simply differ per frame. ``.rays() -> (B*T, V*h'*w', 3)`` unit world rays,
+    camera) simply differ per frame. Rays and pose are computed once, at construction.
+    ``.rays() -> (B*T, V*h'*w', 3)`` unit world rays,
     ``.pose() -> (B*T, V, 12)`` pose features, ``.project(points (B, T, P, 3)) ->
     (uv (B, T, V, P, 2), depth (B, T, V, P))``, ``.select_frames(start, stop)``,
     ``.to(device, dtype)``; properties ``B, T, V, grid_hw, dtype, device``.
@@ -24,8 +25,9 @@ Cameras (``cameras.py``)
 Rotary embeddings (``rope.py``)
     ``GeoRoPE(head_dim, learnable_scale=False, *, interleaved=True, backend="auto",
     **frequency_kwargs)``: buffers ``ray_freqs``/``pose_freqs`` ``(D/4,)`` float32 from
-    ``paiworld.geo_rope_frequencies`` (``learnable_scale=True`` adds a learned per-frequency
-    log-scale that receives gradients); ``forward(q, k, cameras=None, *, rays=None,
+    ``paiworld.geo_rope_frequencies`` (``learnable_scale=True`` adds learned per-frequency
+    log-scales ``ray_log_scale``/``pose_log_scale``, zero at init, that receive gradients
+    through a custom backward around the op); ``forward(q, k, cameras=None, *, rays=None,
     pose=None, num_views=None) -> (q_rot, k_rot)`` on ``(B*T, V*L, H, D)`` via
     ``ops.geo_rope_qk``; ``.frequencies()`` gives the ladders in use.
     ``Rope3D(head_dim, *, theta=10000.0, axes_dims=None)``: standard 3D ``(t, h, w)`` RoPE in
@@ -33,10 +35,10 @@ Rotary embeddings (``rope.py``)
     ``(N, T*h'*w', H, D)``; ``.angles(...) -> (T*h'*w', D/2)``.
 
 Attention (``attention.py``; ``C = dim``, ``D = dim / num_heads``, ``D % 4 == 0``)
-    ``SpatialConcatAttention(dim, num_heads, *, qk_norm=True, geo_rope=True,
-    learnable_rope_scale=False, backend="auto")``: joint self-attention over all ``V*L``
-    tokens of each frame (the views concatenated), Geo-RoPE from the cameras;
-    ``forward(x (B, T, V, L, C), cameras=None) -> (B, T, V, L, C)`` (no residual).
+    ``SpatialConcatAttention(dim, num_heads, *, qk_norm=True, learnable_rope_scale=False,
+    backend="auto")``: joint self-attention over all ``V*L`` tokens of each frame (the views
+    concatenated), Geo-RoPE from the cameras (fused into ``ops.cross_view_attention``);
+    ``forward(x (B, T, V, L, C), cameras) -> (B, T, V, L, C)`` (no norm, gate or residual).
     ``TemporalAttention(dim, num_heads, *, qk_norm=True, rope_theta=10000.0,
     backend="auto")``: per-view self-attention over the ``T*L`` tokens of one view's clip with
     a 3D RoPE; ``forward(x (B*V, T, L, C), grid_hw, *, frame_offset=0) -> (B*V, T, L, C)``;
@@ -60,7 +62,9 @@ DiT (``dit.py``)
     cross_view=False, qk_norm=True, learnable_rope_scale=False, rope_theta=10000.0,
     backend="auto")``: AdaLN-Zero [temporal | spatial-concat] attention, optional
     ``CrossViewAttention``, AdaLN-Zero MLP; ``forward(x (B, T, V, L, C), cond (B, cond_dim),
-    cameras, *, frame_offset=0)``; identity at init.
+    cameras, *, frame_offset=0)``; identity at init. ``block.attn`` is the
+    ``TemporalAttention`` (or ``SpatialConcatAttention``), ``block.cross_view`` the
+    ``CrossViewAttention`` or None.
     ``MultiViewDiT(config)``: ``forward(latent (B, V, C, T, h, w), s (B,), text (B, text_dim),
     cameras, *, action_maps=None (B, V, A, T, h, w), return_features=False,
     frame_offset=0) -> velocity (B, V, C, T, h, w)`` (and ``features (B, T*N, dim)``, frames
@@ -85,15 +89,26 @@ Latent 3D-REPA (``repa.py``)
     ``Latent3DREPA(model_dim, teacher_dim, spatial_anchors=256, temporal_anchors=1024,
     weight=0.5, *, beta=1.0, hidden_dim=None, backend="auto")``: ``forward(features,
     teacher_feats (B, V, T', h', w', C_t), *, num_frames, grid_hw, generator=None) ->
-    (weight * (spatial + temporal), {"spatial": .., "temporal": ..})``; the teacher is
-    aligned, detached and never receives a gradient.
+    (weight * (spatial + temporal), {"spatial": .., "temporal": ..})`` (parts unweighted);
+    the teacher is aligned, detached and never receives a gradient; ``.projector`` is its
+    ``REPAProjector``. Under ``torch.compile`` pass ``generator=None`` (anchors from the
+    global RNG): dynamo cannot trace a ``torch.Generator`` argument.
 
 Action maps (``action_maps.py``)
     ``render_action_maps(points_world (B, T, P, 3), gripper (B, T, P), cameras, *,
     sigma=1.0, out_hw=None) -> (B, V, P + 1, T, h, w)``: each end-effector point projected
     into each camera (pinhole, K R t; ``out_hw`` defaults to ``cameras.grid_hw``, e.g. pass
-    the latent grid) and splatted as a Gaussian of ``sigma`` pixels; channel ``P`` is the
-    gripper state painted on the same blobs. Points behind a camera render nothing.
+    the latent grid) and splatted as a Gaussian of ``sigma`` pixels (peak 1); channel ``P``
+    is the gripper state painted on the same blobs. Points behind a camera render nothing.
+    So ``config.action_channels = P + 1``.
+
+Building blocks (``layers.py``, not re-exported): ``HeadRMSNorm``, ``AdaLNModulation``
+(zero-initialised ``Linear(SiLU(cond))`` chunks), ``modulate``, ``QKVProjection``,
+``FeedForward``.
+
+Backends: every module takes the ``backend`` of ``ops.cross_view_attention`` (``"auto"``,
+``"triton"``, ``"cpp"``, ``"sdpa"``, ``"reference"``); its Geo-RoPE uses the same backend of
+``ops.geo_rope_qk`` (``"auto"`` for ``"sdpa"``).
 """
 from .action_maps import render_action_maps
 from .attention import CrossViewAttention, SpatialConcatAttention, TemporalAttention

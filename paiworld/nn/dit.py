@@ -232,20 +232,20 @@ class MultiViewDiT(nn.Module):
 
     def unpatchify(self, tokens: torch.Tensor, grid_hw: tuple[int, int]) -> torch.Tensor:
         """``(B, T, V, L, p*p*C)`` on a ``grid_hw`` token grid -> ``(B, V, C, T, h, w)``."""
-        B, T, V, _, F_ = tokens.shape
+        B, T, V, _, width = tokens.shape
         p = self.config.patch_size
         gh, gw = grid_hw
-        C = F_ // (p * p)
+        C = width // (p * p)
         x = tokens.reshape(B, T, V, gh, gw, p, p, C).permute(0, 2, 7, 1, 3, 5, 4, 6)
         return x.reshape(B, V, C, T, gh * p, gw * p)
 
     def _check_inputs(self, latent, s, text, cameras, action_maps) -> torch.Tensor:
         c = self.config
-        if not isinstance(latent, torch.Tensor) or latent.dim() != 6 \
-                or latent.shape[2] != c.latent_channels:
-            raise ValueError(f"latent must be a (B, V, C, T, h, w) tensor with C="
-                             f"{c.latent_channels}, got "
-                             f"{tuple(latent.shape) if isinstance(latent, torch.Tensor) else latent!r}")
+        if not isinstance(latent, torch.Tensor):
+            raise TypeError(f"latent must be a torch.Tensor, got {type(latent).__name__}")
+        if latent.dim() != 6 or latent.shape[2] != c.latent_channels:
+            raise ValueError(f"latent must have shape (B, V, C, T, h, w) with C="
+                             f"{c.latent_channels}, got {tuple(latent.shape)}")
         B, V, _, T, h, w = latent.shape
         p = c.patch_size
         if h % p or w % p:

@@ -16,9 +16,10 @@ __all__ = ["REPAProjector", "align_teacher_features", "Latent3DREPA"]
 def _grid_tokens(features: torch.Tensor, num_frames: int, grid_hw: Sequence[int],
                  num_views: int | None = None) -> int:
     """Validate ``features (B, T*V*h*w, C)`` and return ``V``."""
-    if not isinstance(features, torch.Tensor) or features.dim() != 3:
-        raise ValueError(f"features must have shape (B, T*N, C), got "
-                         f"{tuple(features.shape) if isinstance(features, torch.Tensor) else features!r}")
+    if not isinstance(features, torch.Tensor):
+        raise TypeError(f"features must be a torch.Tensor, got {type(features).__name__}")
+    if features.dim() != 3:
+        raise ValueError(f"features must have shape (B, T*N, C), got {tuple(features.shape)}")
     per_view = num_frames * grid_hw[0] * grid_hw[1]
     if features.shape[1] % per_view != 0:
         raise ValueError(f"features have {features.shape[1]} tokens, not a multiple of "
@@ -95,9 +96,10 @@ def align_teacher_features(feats: torch.Tensor, num_frames: int,
         ``(B, T*V*h*w, C)`` in token order ``(t, v, row, col)`` (frames contiguous), dtype of
         ``feats`` (math in float32 for half inputs).
     """
-    if not isinstance(feats, torch.Tensor) or feats.dim() != 6 or not feats.is_floating_point():
-        raise ValueError(f"feats must be a floating (B, V, T', h', w', C) tensor, got "
-                         f"{tuple(feats.shape) if isinstance(feats, torch.Tensor) else feats!r}")
+    if not isinstance(feats, torch.Tensor) or not feats.is_floating_point():
+        raise TypeError("feats must be a floating-point torch.Tensor")
+    if feats.dim() != 6:
+        raise ValueError(f"feats must have shape (B, V, T', h', w', C), got {tuple(feats.shape)}")
     if not isinstance(num_frames, int) or num_frames < 1:
         raise ValueError(f"num_frames must be a positive int, got {num_frames!r}")
     h, w = grid_hw

@@ -30,15 +30,13 @@ def _split_pairs(x: torch.Tensor, interleaved: bool) -> tuple[torch.Tensor, torc
             torch.cat([x[..., n:2 * n], x[..., 3 * n:]], dim=-1))
 
 
-def _angle_grad(y: torch.Tensor, g: torch.Tensor | None, interleaved: bool,
-                dtype: torch.dtype) -> torch.Tensor | None:
+def _angle_grad(y: torch.Tensor, g: torch.Tensor, interleaved: bool,
+                dtype: torch.dtype) -> torch.Tensor:
     """``dL/da (B, S, D/2)`` of a rotated tensor ``y (B, S, H, D)`` with gradient ``g``.
 
     ``y1 = x1 cos a - x2 sin a``, ``y2 = x1 sin a + x2 cos a`` give ``dy1/da = -y2`` and
     ``dy2/da = y1``, so ``dL/da = sum_h (g2 y1 - g1 y2)``.
     """
-    if g is None:
-        return None
     y1, y2 = _split_pairs(y.to(dtype), interleaved)
     g1, g2 = _split_pairs(g.to(dtype), interleaved)
     return (g2 * y1 - g1 * y2).sum(dim=2)
@@ -181,7 +179,8 @@ class Rope3D(nn.Module):
             d_hw = 2 * (head_dim // 6)
             axes_dims = (head_dim - 2 * d_hw, d_hw, d_hw)
         axes_dims = tuple(int(d) for d in axes_dims)
-        if len(axes_dims) != 3 or sum(axes_dims) != head_dim or any(d < 2 or d % 2 for d in axes_dims):
+        if (len(axes_dims) != 3 or sum(axes_dims) != head_dim
+                or any(d < 2 or d % 2 for d in axes_dims)):
             raise ValueError(f"axes_dims must be three even dims >= 2 summing to head_dim="
                              f"{head_dim}, got {axes_dims}")
         if not theta > 0:

@@ -6,7 +6,7 @@ built on first use), and for attention ``"sdpa"``. Nothing here touches a GPU at
 """
 from __future__ import annotations
 
-import importlib
+
 import importlib.util
 import os
 from types import ModuleType
@@ -39,8 +39,11 @@ def _interpreting() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") == "1"
 
 
+_HAS_TRITON = importlib.util.find_spec("triton") is not None  # looks, does not import
+
+
 def _triton_problem(device: torch.device) -> str | None:
-    if importlib.util.find_spec("triton") is None:
+    if not _HAS_TRITON:
         return "triton is not installed"
     if device.type == "cuda":
         return None
@@ -59,8 +62,11 @@ def _cpp_problem(device: torch.device) -> str | None:
 
 
 def _module(backend: str, op: str) -> ModuleType:
+    # Plain import statements, not importlib: torch.compile traces them without a graph break.
     if backend == "reference":
-        return importlib.import_module("paiworld.reference")
+        import paiworld.reference as reference
+
+        return reference
     if backend == "triton":
         from paiworld.kernels import op_module
 

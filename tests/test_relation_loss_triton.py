@@ -1,0 +1,276 @@
+"""Triton relation loss (Latent 3D-REPA, issue 5) against the float64 reference.
+
+On CPU the kernels run through the Triton interpreter (tests/conftest.py), float32 and float16
+only (the interpreter's bfloat16 ``tl.dot`` is wrong). Accuracy follows flash-attn's rule: the
+kernel's error against the float64 reference is at most 2x (3x for gradients) the error of
+PyTorch computing in the input dtype, plus a small atol. Gradients are taken for an upstream
+gradient of ``G*M*K`` (so their entries are O(1/|f|), and the atol means something).
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from paiworld import ops, reference
+from paiworld.reference.relation_loss import NORM_EPS
+from tests.utils import DEVICE, assert_close, assert_flash_close, poison_allocator
+
+kernels = pytest.importorskip("paiworld.kernels.relation_loss")
+
+
+def _features(G, M, C1, C2, dtype, *, device=DEVICE):
+    """Model features correlated with a random projection of the teacher's, so the relation
+    differences span both SmoothL1 branches at the betas used below."""
+    f_teacher = torch.randn(G, M, C2, device=device)
+    mix = torch.randn(C2, C1, device=device) / C2 ** 0.5
+    f_model = 0.7 * f_teacher @ mix + 0.5 * torch.randn(G, M, C1, device=device)
+    return f_model.to(dtype), f_teacher.to(dtype)
+
+
+def _anchors(G, M, K, *, repeat=False, device=DEVICE):
+    if repeat:  # with replacement: repeats likely, plus one certain repeat per group
+        a = torch.randint(0, M, (G, K), device=device)
+        if K > 1:
+            a[:, -1] = a[:, 0]
+        return a
+    return torch.stack([torch.randperm(M, device=device)[:K] for _ in range(G)])
+
+
+def _torch_in_dtype(f_model, f_teacher, anchors, beta):
+    """The relation loss with every op in the inputs' dtype (flash-attn's ``upcast=False``)."""
+    def relation(f):
+        fn = F.normalize(f, dim=-1, eps=NORM_EPS)
+        an = torch.gather(fn, 1, anchors.unsqueeze(-1).expand(-1, -1, fn.shape[-1]))
+        return fn @ an.transpose(1, 2)
+
+    return F.smooth_l1_loss(relation(f_model), relation(f_teacher), beta=beta)
+
+
+def _loss_and_grad(fn, f_model, f_teacher, anchors, beta):
+    f = f_model.detach().clone().requires_grad_()
+    loss = fn(f, f_teacher, anchors, beta=beta)
+    G, M, _ = f.shape
+    (grad,) = torch.autograd.grad(loss, f, torch.tensor(float(G * M * anchors.shape[1]),
+                                                         device=f.device, dtype=loss.dtype))
+    return loss.detach(), grad
+
+
+def _triton(f_model, f_teacher, anchors, beta):
+    poison_allocator(f_model.device)
+    return _loss_and_grad(kernels.relation_loss, f_model, f_teacher, anchors, beta)
+
+
+def _check(f_model, f_teacher, anchors, beta, *, rows=None):
+    """Loss and gradient of the kernel against float64, with PyTorch-in-dtype as the base."""
+    loss, grad = _triton(f_model, f_teacher, anchors, beta)
+    ref_loss, ref_grad = _loss_and_grad(reference.relation_loss, f_model.double(),
+                                        f_teacher.double(), anchors, beta)
+    if f_model.dtype == torch.float32:
+        base_fn = reference.relation_loss
+    else:
+        base_fn = _torch_in_dtype
+    base_loss, base_grad = _loss_and_grad(base_fn, f_model, f_teacher, anchors, beta)
+    assert loss.dtype == torch.float32 and loss.shape == ()
+    assert grad.dtype == f_model.dtype and grad.shape == f_model.shape
+    assert_flash_close("loss", loss, ref_loss, base_loss.float(), atol=1e-6)
+    sel = slice(None) if rows is None else rows
+    assert_flash_close("grad", grad[sel], ref_grad[sel], base_grad[sel], factor=3.0, atol=1e-5)
+    return loss, grad
+
+
+# (G, M, C1, C2, K, dtype, beta, repeat): G = 1 and 3, odd M, K = 1 / 7 / 64, C1 != C2, each
+# SmoothL1 branch. With G*K small the anchor programs split rows into slabs (the ordered
+# cross-slab sum); with G = 3, K = 64 they do not.
+CASES = [
+    (1, 111, 80, 48, 7, torch.float32, 1.0, True),
+    (3, 111, 80, 48, 64, torch.float32, 0.1, False),
+    (3, 111, 72, 40, 64, torch.float16, 0.0, True),
+    (1, 111, 40, 96, 1, torch.float16, 1.0, False),
+    (3, 37, 32, 130, 7, torch.float32, 0.0, True),
+    (1, 200, 65, 33, 64, torch.float16, 0.3, True),
+]
+
+
+@pytest.mark.parametrize("G,M,C1,C2,K,dtype,beta,repeat", CASES)
+def test_matches_reference(G, M, C1, C2, K, dtype, beta, repeat):
+    f_model, f_teacher = _features(G, M, C1, C2, dtype)
+    _check(f_model, f_teacher, _anchors(G, M, K, repeat=repeat), beta)
+
+
+def test_heavily_repeated_anchors():
+    """Every slot of group 0 is the same row; group 1 has repeats scattered among others."""
+    G, M, C1, C2, K = 2, 50, 48, 24, 12
+    f_model, f_teacher = _features(G, M, C1, C2, torch.float32)
+    anchors = torch.tensor([[7] * K, [3, 9, 3, 40, 9, 9, 0, 3, 41, 0, 5, 40]], device=DEVICE)
+    _check(f_model, f_teacher, anchors, 0.5)
+
+
+def test_zero_rows_follow_the_clamp():
+    """Zero rows (one of them an anchor) have zero cosines, no NaN; their gradient is the
+    clamped normalisation's, ``dL/du / eps``, huge but finite, and matches the reference."""
+    G, M, C1, C2, K = 2, 40, 48, 24, 9
+    f_model, f_teacher = _features(G, M, C1, C2, torch.float32)
+    anchors = _anchors(G, M, K)
+    zero = torch.zeros(G, M, dtype=torch.bool, device=DEVICE)
+    zero[0, anchors[0, 2]] = True
+    zero[1, 5] = True
+    zero[:, M - 1] = True
+    f_model[zero] = 0.0
+    f_teacher[0, 11] = 0.0
+    f_teacher[1, anchors[1, 0]] = 0.0
+    loss, grad = _check(f_model, f_teacher, anchors, 1.0, rows=~zero)
+    assert torch.isfinite(loss) and torch.isfinite(grad).all()
+    ref_loss, ref_grad = _loss_and_grad(reference.relation_loss, f_model.double(),
+                                        f_teacher.double(), anchors, 1.0)
+    assert_close("grad of zero rows", grad[zero], ref_grad[zero], atol=0.0, rtol=1e-4)
+
+
+def test_non_contiguous_inputs():
+    """Strided views (channel-strided model, transposed teacher, sliced anchors) are read in
+    place, no copies needed."""
+    G, M, C1, C2, K = 3, 37, 40, 24, 7
+    f_model, f_teacher = _features(G, M, 2 * C1, C2, torch.float32)
+    f_model = f_model[:, :, ::2]
+    f_teacher = f_teacher.transpose(1, 2).contiguous().transpose(1, 2)
+    anchors = _anchors(G, M, 2 * K)[:, ::2]
+    assert not (f_model.is_contiguous() or f_teacher.is_contiguous() or anchors.is_contiguous())
+    _check(f_model, f_teacher, anchors, 0.5)
+
+
+@pytest.mark.parametrize("G,K", [(1, 7), (3, 64)])
+def test_bitwise_deterministic(G, K):
+    f_model, f_teacher = _features(G, 111, 80, 48, torch.float32)
+    anchors = _anchors(G, 111, K, repeat=True)
+    loss_a, grad_a = _triton(f_model, f_teacher, anchors, 0.5)
+    loss_b, grad_b = _triton(f_model, f_teacher, anchors, 0.5)
+    assert torch.equal(loss_a, loss_b), f"loss differs: {loss_a.item()!r} vs {loss_b.item()!r}"
+    assert torch.equal(grad_a, grad_b), (
+        f"gradient differs at {int((grad_a != grad_b).sum())} of {grad_a.numel()} entries")
+
+
+@pytest.mark.parametrize("side", ["model", "teacher"])
+def test_nan_in_gives_nan_out(side):
+    f_model, f_teacher = _features(2, 37, 32, 24, torch.float32)
+    (f_model if side == "model" else f_teacher)[1, 4, 3] = float("nan")
+    loss, grad = _triton(f_model, f_teacher, _anchors(2, 37, 5), 1.0)
+    assert torch.isnan(loss), f"loss is {loss.item()} with a NaN in f_{side}"
+    assert torch.isnan(grad[1]).any(), f"no NaN in the gradient of group 1 (NaN in f_{side})"
+    assert not torch.isnan(grad[0]).any(), "NaN leaked into group 0"
+
+
+def test_float64_is_rejected():
+    f_model, f_teacher = _features(1, 8, 16, 16, torch.float64)
+    with pytest.raises(TypeError, match="float64"):
+        kernels.relation_loss(f_model, f_teacher, _anchors(1, 8, 2))
+
+
+def test_teacher_gets_no_gradient_and_no_grad_mode_works():
+    f_model, f_teacher = _features(1, 37, 32, 24, torch.float32)
+    anchors = _anchors(1, 37, 5)
+    with torch.no_grad():
+        loss = kernels.relation_loss(f_model, f_teacher, anchors)
+    ref = reference.relation_loss(f_model.double(), f_teacher.double(), anchors)
+    assert_close("loss", loss, ref, atol=1e-6)
+    f = f_model.clone().requires_grad_()
+    out = kernels.relation_loss(f, f_teacher, anchors)
+    assert out.requires_grad and not f_teacher.requires_grad
+
+
+def test_opcheck():
+    f_model, f_teacher = _features(2, 37, 32, 24, torch.float32)
+    anchors = _anchors(2, 37, 5, repeat=True)
+    f = f_model.clone().requires_grad_()
+    torch.library.opcheck(torch.ops.paiworld.relation_loss_fwd.default,
+                          (f, f_teacher, anchors, 0.5))
+    _, norm_f, norm_t = torch.ops.paiworld.relation_loss_fwd(f_model, f_teacher, anchors, 0.5)
+    torch.library.opcheck(torch.ops.paiworld.relation_loss_bwd.default,
+                          (torch.tensor(2.0, device=DEVICE), f_model, f_teacher, anchors,
+                           norm_f, norm_t, 0.5))
+
+
+def test_compiles_as_one_opaque_op():
+    f_model, f_teacher = _features(2, 37, 32, 24, torch.float32)
+    anchors = _anchors(2, 37, 5)
+
+    def step(f, t, a):
+        return 3.0 * kernels.relation_loss(f, t, a, beta=0.5)
+
+    compiled = torch.compile(step, backend="aot_eager", fullgraph=True)
+    f = f_model.clone().requires_grad_()
+    loss = compiled(f, f_teacher, anchors)
+    (grad,) = torch.autograd.grad(loss, f)
+    f_eager = f_model.clone().requires_grad_()
+    eager = step(f_eager, f_teacher, anchors)
+    (grad_eager,) = torch.autograd.grad(eager, f_eager)
+    assert torch.equal(loss, eager) and torch.equal(grad, grad_eager)
+
+
+def test_dispatch_relation_loss():
+    f_model, f_teacher = _features(3, 37, 40, 24, torch.float32)
+    anchors = _anchors(3, 37, 7, repeat=True)
+
+    def run(backend):
+        return _loss_and_grad(lambda f, t, a, beta: ops.relation_loss(f, t, a, beta=beta,
+                                                                      backend=backend),
+                              f_model, f_teacher, anchors, 0.5)
+
+    (loss, grad), (ref_loss, ref_grad) = run("triton"), run("reference")
+    assert_close("loss", loss, ref_loss, atol=1e-6)
+    assert_close("grad", grad, ref_grad, atol=1e-5, rtol=1e-4)
+
+
+def test_dispatch_latent_3d_repa_loss():
+    """Same generator seed, same anchors: both terms and the gradient match the reference."""
+    B, T, N, C1, C2 = 2, 3, 37, 40, 24
+    f_model, f_teacher = _features(B, T * N, C1, C2, torch.float32)
+
+    def run(backend):
+        gen = torch.Generator(device=DEVICE).manual_seed(1234)
+        f = f_model.clone().requires_grad_()
+        loss, parts = ops.latent_3d_repa_loss(f, f_teacher, num_frames=T, spatial_anchors=8,
+                                              temporal_anchors=16, beta=0.5, generator=gen,
+                                              backend=backend)
+        (grad,) = torch.autograd.grad(loss, f)
+        return loss.detach(), {k: v.detach() for k, v in parts.items()}, grad
+
+    loss, parts, grad = run("triton")
+    ref_loss, ref_parts, ref_grad = run("reference")
+    assert_close("loss", loss, ref_loss, atol=1e-6)
+    for key in ("spatial", "temporal"):
+        assert_close(key, parts[key], ref_parts[key], atol=1e-6)
+    scale = ref_grad.abs().max().item()
+    assert_close("grad", grad, ref_grad, atol=1e-5 * scale, rtol=1e-4)
+
+
+# ---------------------------------------------------------------------------------------------
+# GPU: bfloat16 at the benchmark shapes, float16/float32 and DA3-Giant-wide teachers
+# ---------------------------------------------------------------------------------------------
+GPU_CASES = [
+    (1, 28800, 1024, 1024, 512, torch.bfloat16, 1.0),   # temporal (8 frames x 3600 tokens)
+    (8, 3600, 1024, 1024, 256, torch.bfloat16, 1.0),    # spatial (one group per frame)
+    (2, 3600, 1024, 3072, 256, torch.bfloat16, 0.1),    # DA3-Giant concatenated teacher
+    (1, 4099, 3072, 768, 100, torch.bfloat16, 0.0),     # wide model features, L1
+    (3, 1111, 256, 384, 64, torch.float16, 0.5),
+    (3, 1111, 256, 384, 64, torch.float32, 0.5),
+]
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("G,M,C1,C2,K,dtype,beta", GPU_CASES)
+def test_gpu_matches_reference(G, M, C1, C2, K, dtype, beta):
+    device = torch.device("cuda")
+    f_model, f_teacher = _features(G, M, C1, C2, dtype, device=device)
+    anchors = _anchors(G, M, K, repeat=True, device=device)
+    _check(f_model, f_teacher, anchors, beta)
+
+
+@pytest.mark.gpu
+def test_gpu_bitwise_deterministic():
+    device = torch.device("cuda")
+    for G, M, K in [(1, 28800, 512), (8, 3600, 256)]:
+        f_model, f_teacher = _features(G, M, 1024, 1024, torch.bfloat16, device=device)
+        anchors = _anchors(G, M, K, repeat=True, device=device)
+        loss_a, grad_a = _triton(f_model, f_teacher, anchors, 1.0)
+        loss_b, grad_b = _triton(f_model, f_teacher, anchors, 1.0)
+        assert torch.equal(loss_a, loss_b) and torch.equal(grad_a, grad_b), f"G={G} differs"
