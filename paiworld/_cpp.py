@@ -77,9 +77,11 @@ def _source_dir() -> Path:
 
 
 def _cflags() -> list[str]:
-    """-O3, OpenMP (at::parallel_for), no FMA contraction (rounds like the eager reference),
-    and the vector ISA PyTorch itself dispatches to on this CPU (part of the cache key)."""
-    flags = ["-O3", "-fopenmp", "-ffp-contract=off"]
+    """-O3; OpenMP (at::parallel_for's threads and ``omp simd`` reductions); no FMA contraction
+    (products round like the eager reference's); no errno and no FP traps, as PyTorch builds,
+    so branches on floats if-convert and the loops vectorise; and the vector ISA PyTorch itself
+    dispatches to on this CPU (part of the cache key)."""
+    flags = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"]
     if platform.machine().lower() in ("x86_64", "amd64"):
         capability = torch.backends.cpu.get_cpu_capability()
         if capability in ("AVX2", "AVX512"):

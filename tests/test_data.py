@@ -69,9 +69,10 @@ def test_fixed_cameras_stay_and_wrist_camera_moves(clips):
 
 
 def test_same_seed_same_clips_other_seed_differs():
-    a = generate_clips(2, CONFIG, torch.Generator().manual_seed(3))
-    b = generate_clips(2, CONFIG, torch.Generator().manual_seed(3))
-    c = generate_clips(2, CONFIG, torch.Generator().manual_seed(4))
+    small = SceneConfig(image_size=16, frames=2)
+    a = generate_clips(2, small, torch.Generator().manual_seed(3))
+    b = generate_clips(2, small, torch.Generator().manual_seed(3))
+    c = generate_clips(2, small, torch.Generator().manual_seed(4))
     for key in CLIP_KEYS:
         assert torch.equal(a[key], b[key]), f"{key} differs for one seed"
     assert not torch.equal(a["rgb"], c["rgb"])

@@ -306,7 +306,8 @@ class MultiViewDiT(nn.Module):
         grid_hw = (h // c.patch_size, w // c.patch_size)
         x = latent if action_maps is None else torch.cat([latent, action_maps.to(latent.dtype)], 2)
         x = self.patch_embed(self.patchify(x))
-        cond = self.time_embed(timestep_embedding(s, c.time_embed_dim)) + self.text_embed(text)
+        cond = (self.time_embed(timestep_embedding(s, c.time_embed_dim).to(x.dtype))
+                + self.text_embed(text.to(x.dtype)))
         features = None
         for i, block in enumerate(self.blocks):
             x = block(x, cond, cameras, frame_offset=frame_offset)
