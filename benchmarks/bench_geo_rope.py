@@ -18,6 +18,11 @@ __all__ = ["cases"]
 
 
 def _compiled_reference():
+    # The backward case replays one graph with retain_graph=True, which compiled graphs only
+    # allow when their saved buffers are not donated to the backward.
+    import torch._functorch.config as functorch_config
+
+    functorch_config.donated_buffer = False
     return torch.compile(reference.geo_rope_qk)
 
 

@@ -143,8 +143,9 @@ def _fmt(row: dict, key: str, spec: str) -> str:
 def _row_text(row: dict) -> str:
     if "error" in row:
         return f"{row['group']:<44} {row['name']:<34} ERROR {row['error']}"
-    return (f"{row['group']:<44} {row['name']:<34} {row['ms']:9.3f} ms "
-            f"{_fmt(row, 'tflops', '8.3g')} TFLOP/s {_fmt(row, 'gbps', '8.1f')} GB/s")
+    rates = [f"{row[key]:8.3g} {unit}" for key, unit in (("tflops", "TFLOP/s"), ("gbps", "GB/s"))
+             if key in row]
+    return f"{row['group']:<44} {row['name']:<34} {row['ms']:9.3f} ms " + " ".join(rates)
 
 
 def format_markdown(rows: list[dict], ceilings: dict, meta: dict) -> str:

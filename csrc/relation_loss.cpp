@@ -242,19 +242,18 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
         double block_sum = 0.0;
         for (int64_t r = 0; r < rows; ++r) {
           acc_t row_sum = 0;
-          acc_t* dr = dp + r * K;
+          const acc_t* dr = dp + r * K;
 #pragma omp simd reduction(+ : row_sum)
           for (int64_t k = 0; k < K; ++k) {
-            const acc_t diff = dr[k];
-            row_sum += smooth_l1(diff, p.beta);
-            if constexpr (kGrad) {
-              dr[k] = smooth_l1_grad(diff, p.beta) * grad_scale;  // P overwrites the difference
-            }
+            row_sum += smooth_l1(dr[k], p.beta);
           }
           block_sum += static_cast<double>(row_sum);
         }
         task_loss[task] = block_sum;
         if constexpr (kGrad) {
+          for (int64_t e = 0; e < rows * K; ++e) {  // P overwrites the difference
+            dp[e] = smooth_l1_grad(dp[e], p.beta) * grad_scale;
+          }
           at::Tensor dy_v = dy.narrow(0, 0, rows);
           at::mm_out(dy_v, d_v, b.narrow(1, 0, C1));
           const acc_t* dyp = dy.template data_ptr<acc_t>();

@@ -2,43 +2,44 @@
 
 Math, per group ``g`` (rows ``i < M``, anchor slots ``a < K``, anchor row ``r_a = anchors[g, a]``)::
 
-    n_i = max(|f_i|, 1e-12),  u_i = f_i / n_i         (model; teacher: m_i, v_i likewise)
+    n_i = max(|f_i|, 1e-12),  u_i = f_i / n_i             (model; teacher m_i, v_i likewise)
     S_f[i, a] = u_i . u_{r_a},   S_t[i, a] = v_i . v_{r_a},   d = S_f - S_t
     loss = sum_{g,i,a} l(d) / (G M K),   l = SmoothL1_beta,   h = l'(d)
 
-Backward, with ``c = dloss / (G M K)`` and ``J_i = ([n_i > eps] ... )`` the normalisation Jacobian::
+Backward, with ``c = dloss / (G M K)``::
 
-    dL/du_i        = c sum_a h[i,a] u_{r_a}                     row share
+    dL/du_i        = c sum_a h[i,a] u_{r_a}                     row share (every row)
     dL/du_{r_a}   += c sum_i h[i,a] u_i                          anchor share (every slot a)
     dL/df_i        = (dL/du_i - [|f_i| >= eps] (dL/du_i . u_i) u_i) / n_i
-    dL/du_i . u_i  = c D_i,  D_i = sum_a h[i,a] S_f[i,a]       (row share)
-                   = c E_a,  E_a = sum_i h[i,a] S_f[i,a]       (anchor share of slot a)
+    dL/du_i . u_i  = c D_i,  D_i = sum_a h[i,a] S_f[i,a]         (row share)
+                   = c E_a,  E_a = sum_i h[i,a] S_f[i,a]         (anchor share of slot a)
 
-Nothing of size ``(G, M, K)`` is ever stored: every kernel tiles rows x anchors, recomputes the
-cosine tiles from the raw features (``tl.dot`` on tensor cores, fp32 accumulation) and reduces.
+The cosine tiles are matrix products of the raw features (``tl.dot``: tensor cores for 16-bit
+inputs, IEEE fp32 for fp32; fp32 accumulation), normalised afterwards with the row norms.  The
+``(G, M, K)`` relation matrices, their difference and their full gradient are never stored:
 
-Kernels, in launch order:
-  1. ``_row_norms_kernel``: ``|f_i|`` and ``|m_i|`` of every row (one read of both inputs).
-  2. ``_relation_fwd_kernel``: per (group, row block), all anchors: loss partial, ``D_i`` and
-     per-row-block partials of ``E_a``.  ``_relation_fwd_finish_kernel`` sums the partials in a
-     fixed order (no atomics), so the loss is bitwise reproducible.
-  3. ``_relation_bwd_kernel``: one launch with two kinds of programs.  *Row programs* own a block
-     of rows and an output-channel chunk and loop over all anchors (row share, written to the
-     gradient).  *Anchor programs* own a block of anchor slots and a channel chunk and loop over
-     the rows of one slab (anchor share); when a few anchor tiles would leave the GPU idle the
-     rows are split into slabs whose partial sums are added in slab order through an fp32 buffer
-     guarded by a per-tile counter (a fixed order, so still deterministic).
-  4. ``_anchor_share_scatter_kernel``: adds each anchor row's share to its gradient row once,
-     summing repeated slots (an anchor may repeat; a slot's row is also a row, so it gets both).
+* forward: each program owns a block of rows, loops over all anchors and adds up SmoothL1 of its
+  tiles (the teacher tile is folded into the model one, so one fp32 tile is live); a second,
+  single-program kernel adds the per-program sums in a fixed order.
+* backward: the rows are cut into chunks whose ``h`` fits a fixed workspace (``_H_WORKSPACE``, a
+  few MiB: one chunk of ``R x K``, ``R << M``, never the whole matrix).  Per chunk, one pass
+  recomputes the cosine tiles, writes ``h`` and the tiles' partial ``D``/``E`` sums; a second
+  launch turns it into gradients with two kinds of programs: *row programs* (row share of the
+  chunk's rows, straight into the gradient) and *anchor programs* (``sum_i h u_i`` of the chunk,
+  added to an fp32 ``(K, C1)`` accumulator per group, chunk after chunk in stream order).  When a
+  group's last chunk is done, a third kernel adds every distinct anchor row's share to its
+  gradient row once, summing repeated slots.  Why not recompute instead of storing a chunk of
+  ``h``: the per-program output accumulators are ``(rows, C1)`` or ``(anchors, C1)`` wide, and on
+  H100 Triton spills registers above 256 output channels per program (ptxas), so C1 = 1024 would
+  recompute every cosine tile 4 times in each half of the backward (~3x the FLOPs, L2-bound).
 
-Cost: the relation tiles are recomputed once per output-channel chunk of ``BLOCK_O`` channels in
-each backward half, so forward+backward does ``2MK(C1+C2)G * (1 + 2 ceil(C1/BLOCK_O)) +
-4MKC1G`` FLOPs (``BLOCK_O = 512`` on GPU).  Wider features just take more chunks: ``C1`` or
-``C2 = 3072`` (DA3-Giant's concatenated teacher features) loops over 48 channel chunks of 64 in
-every relation tile and, for ``C1 = 3072``, 6 output chunks per backward half; registers do not
-grow with ``C``.  Extra memory: ``O((G M + G K) * 4)`` bytes of norms and radial terms, the anchor
-shares ``(G, K, C1)`` in the gradient's dtype and, only when rows are split into slabs, an fp32
-``(G, K, C1)`` buffer (slabs are used only when ``G K`` is small, so that buffer is bounded).
+Every reduction runs in a fixed order and no float atomics are used: loss and gradient are
+bitwise reproducible.  FLOPs: forward ``2MK(C1+C2)G``; backward the same again plus
+``4MKC1G`` for the two gradient products.  Channel widths only change loop trip counts:
+``C2 = 3072`` (DA3-Giant's concatenated teacher features) takes 48 steps of 64 channels per
+cosine tile instead of 16, and any ``C1`` is covered by ``BLOCK_O``-wide output chunks, so
+registers never grow with ``C``; ``K`` is looped over in blocks too (a larger ``K`` only makes
+the backward chunks shorter).
 """
 from __future__ import annotations
 
@@ -199,209 +200,258 @@ def _sum_kernel(
 
 
 @triton.jit
-def _grad_tile(
-    f_g, t_g, anchor_g, norm_f_g, norm_t_g, out_ptr, run_ptr, run_r_ptr, sem_ptr,
-    scale, xb, ob, slab, num_slabs, rows_per_slab,
-    M, K, C1, C2, beta, inv_beta,
-    stride_fm, stride_fc, stride_tm, stride_tc, stride_ak,
-    X_IS_SLOT: tl.constexpr, BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr,
-    BLOCK_C: tl.constexpr, BLOCK_O: tl.constexpr, NUM_STAGES: tl.constexpr,
-    PRECISION_F: tl.constexpr, PRECISION_T: tl.constexpr, SCALE_PARTNER_ROWS: tl.constexpr,
-):
-    """Gradient of ``BLOCK_X`` owned vectors (rows, or anchor slots when ``X_IS_SLOT``) for
-    output channels ``[ob*BLOCK_O, +BLOCK_O)``, looping over their partners ``y`` (all anchor
-    slots, or the rows of one slab)::
-
-        out_x = c / n_x * (sum_y h[x,y] u_y - [|f_x| >= eps] (sum_y h[x,y] S_f[x,y]) u_x)
-
-    The radial sum uses the very ``h`` of the tangential one, so the two cancel exactly where
-    they should (e.g. the self-pair of an anchor row, whose sign is arbitrary when beta = 0).
-    Row tiles store into the gradient; slot tiles store their share (with slabs, the raw sums
-    are first added in slab order through the fp32 run buffers)."""
-    n_x = K if X_IS_SLOT else M
-    xs = xb * BLOCK_X + tl.arange(0, BLOCK_X)
-    x_ok = xs < n_x
-    if X_IS_SLOT:
-        x_rows = tl.load(anchor_g + xs * stride_ak, mask=x_ok, other=0)
-        y_lo = slab * rows_per_slab
-        y_hi = tl.minimum(y_lo + rows_per_slab, M)
-    else:
-        x_rows = xs.to(tl.int64)
-        y_lo = 0
-        y_hi = K
-    n_f_x = tl.load(norm_f_g + x_rows, mask=x_ok, other=1.0)
-    rn_f_x = 1.0 / _clamp_norm(n_f_x)
-    rn_t_x = 1.0 / _clamp_norm(tl.load(norm_t_g + x_rows, mask=x_ok, other=1.0))
-    offs_o = ob * BLOCK_O + tl.arange(0, BLOCK_O)
-    o_ok = offs_o < C1
-    dot_dtype = f_g.dtype.element_ty
-
-    acc_o = tl.zeros([BLOCK_X, BLOCK_O], dtype=tl.float32)   # sum_y h[x,y] u_y, chunk ob
-    radial = tl.zeros([BLOCK_X], dtype=tl.float32)            # sum_y h[x,y] S_f[x,y]
-    for y0 in tl.range(y_lo, y_hi, BLOCK_Y, num_stages=1):
-        ys = y0 + tl.arange(0, BLOCK_Y)
-        y_ok = ys < y_hi
-        if X_IS_SLOT:
-            y_rows = ys.to(tl.int64)
-        else:
-            y_rows = tl.load(anchor_g + ys * stride_ak, mask=y_ok, other=0)
-        rn_f_y = 1.0 / _clamp_norm(tl.load(norm_f_g + y_rows, mask=y_ok, other=1.0))
-        rn_t_y = 1.0 / _clamp_norm(tl.load(norm_t_g + y_rows, mask=y_ok, other=1.0))
-        s_f = _rows_dot(tl.zeros([BLOCK_X, BLOCK_Y], dtype=tl.float32), f_g, x_rows, x_ok,
-                        y_rows, y_ok, C1, stride_fm, stride_fc, BLOCK_C, NUM_STAGES, PRECISION_F)
-        s_f = s_f * (rn_f_x[:, None] * rn_f_y[None, :])
-        s_t = _rows_dot(tl.zeros([BLOCK_X, BLOCK_Y], dtype=tl.float32), t_g, x_rows, x_ok,
-                        y_rows, y_ok, C2, stride_tm, stride_tc, BLOCK_C, NUM_STAGES, PRECISION_T)
-        s_t = s_t * (rn_t_x[:, None] * rn_t_y[None, :])
-        h = tl.where(x_ok[:, None] & y_ok[None, :], _smooth_l1_grad(s_f - s_t, beta, inv_beta), 0.0)
-        radial += tl.sum(h * s_f, axis=1)
-        f_y = tl.load(f_g + y_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
-                      mask=y_ok[:, None] & o_ok[None, :], other=0.0)
-        if SCALE_PARTNER_ROWS:
-            u_y = (f_y.to(tl.float32) * rn_f_y[:, None]).to(dot_dtype)
-            acc_o = tl.dot(h.to(dot_dtype), u_y, acc_o, input_precision=PRECISION_F)
-        else:  # sum_y h u_y = sum_y (h / n_y) f_y: scale h's columns, feed f_y as loaded
-            acc_o = tl.dot((h * rn_f_y[None, :]).to(dot_dtype), f_y, acc_o,
-                           input_precision=PRECISION_F)
-
-    last = True
-    if X_IS_SLOT:
-        last = slab == num_slabs - 1
-        if num_slabs > 1:
-            # Slab s adds its partial sums after slab s - 1 (a fixed order: deterministic).  The
-            # programs of one tile are consecutive and launched in order, so a waiting program's
-            # predecessor is already running.
-            tile_sem = sem_ptr + (tl.program_id(0) // num_slabs)
-            run = run_ptr + xs.to(tl.int64)[:, None] * C1 + offs_o[None, :]
-            run_mask = x_ok[:, None] & o_ok[None, :]
-            run_r = run_r_ptr + ob * K + xs
-            if slab > 0:
-                seen = tl.atomic_add(tile_sem, 0, sem="acquire")
-                while seen != slab:
-                    seen = tl.atomic_add(tile_sem, 0, sem="acquire")
-                acc_o += tl.load(run, mask=run_mask, other=0.0, cache_modifier=".cg")
-                radial += tl.load(run_r, mask=x_ok, other=0.0, cache_modifier=".cg")
-            if slab < num_slabs - 1:
-                tl.store(run, acc_o, mask=run_mask)
-                tl.store(run_r, radial, mask=x_ok)
-                tl.debug_barrier()
-                tl.atomic_xchg(tile_sem, slab + 1, sem="release")
-    if last:
-        radial = tl.where(n_f_x >= _EPS, radial, 0.0)  # below eps F.normalize is linear
-        f_x = tl.load(f_g + x_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
-                      mask=x_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
-        out = (acc_o - (radial * rn_f_x)[:, None] * f_x) * (scale * rn_f_x)[:, None]
-        # rows: out_ptr is the group's gradient (M, C1); slots: its shares (K, C1); contiguous.
-        tl.store(out_ptr + xs.to(tl.int64)[:, None] * C1 + offs_o[None, :],
-                 out.to(out_ptr.dtype.element_ty), mask=x_ok[:, None] & o_ok[None, :])
-
-
-@triton.jit
-def _relation_bwd_kernel(
+def _grad_terms_kernel(
     # pointers
-    grad_loss_ptr,                       # 0-d fp32 upstream gradient
-    f_ptr, t_ptr, anchor_ptr,            # features and anchors, as in the forward
+    f_ptr, t_ptr, anchor_ptr,            # features (G, M, C1), (G, M, C2); anchors (G, K) int64
     norm_f_ptr, norm_t_ptr,              # unclamped row norms (G, M) fp32
-    grad_ptr, share_ptr,                 # out: gradient (G, M, C1), anchor shares (G, K, C1)
-    run_ptr, run_r_ptr, sem_ptr,         # slab scratch: fp32 (G, K, C1), (G, NOB, K); int32/tile
+    h_ptr,                               # out: h (G_c, R_pad, K) of the chunk, f_model's dtype
+    radial_row_ptr, radial_slot_ptr,     # out: D partials (G_c, NKB, R_pad), E partials (G_c, NMB, K)
     # sizes
     M, K, C1, C2,
+    g0, r0, r1, R_pad,                   # chunk: groups g0 + [0, G_c), rows [r0, r1) of each
     beta, inv_beta,                      # SmoothL1 threshold, 1 / beta (0 when beta = 0)
-    count,                               # G * M * K
-    num_slot_programs,                   # programs [0, num_slot_programs) are anchor programs
-    num_slabs, rows_per_slab,            # anchor programs split the rows into num_slabs slabs
     # strides
     stride_fg, stride_fm, stride_fc, stride_tg, stride_tm, stride_tc, stride_ag, stride_ak,
     # meta-parameters
-    BLOCK_X: tl.constexpr,      # owned rows / slots per program
-    BLOCK_Y: tl.constexpr,      # partners per relation tile
-    BLOCK_C: tl.constexpr,      # channels per tl.dot step of the relation tiles
-    BLOCK_O: tl.constexpr,      # output channels per program (relation tiles recomputed per chunk)
-    NUM_STAGES: tl.constexpr,   # pipelining depth of the channel loops
-    PRECISION_F: tl.constexpr,  # tl.dot input precision per side ("ieee" for fp32 inputs)
+    BLOCK_M: tl.constexpr,      # rows per tile
+    BLOCK_K: tl.constexpr,      # anchors per tile
+    BLOCK_C: tl.constexpr,      # channels per tl.dot step
+    NUM_STAGES: tl.constexpr,   # software-pipelining depth of the channel loops
+    PRECISION_F: tl.constexpr,  # tl.dot input precision per side ("ieee" keeps fp32 exact)
     PRECISION_T: tl.constexpr,
-    SCALE_PARTNER_ROWS: tl.constexpr,  # fp16: normalise f_y itself (h / n_y can overflow fp16)
 ):
-    """Anchor programs first (the long ones: each loops over a slab of rows), then row programs:
-    one launch keeps every SM busy while the few anchor programs run."""
-    pid = tl.program_id(0)
-    num_ob = tl.cdiv(C1, BLOCK_O)
-    scale = tl.load(grad_loss_ptr) / count
-    if pid < num_slot_programs:
-        slab = pid % num_slabs
-        tile = pid // num_slabs
-        ob = tile % num_ob
-        xb = (tile // num_ob) % tl.cdiv(K, BLOCK_X)
-        g = (tile // num_ob // tl.cdiv(K, BLOCK_X)).to(tl.int64)
-        _grad_tile(f_ptr + g * stride_fg, t_ptr + g * stride_tg, anchor_ptr + g * stride_ag,
-                   norm_f_ptr + g * M, norm_t_ptr + g * M, share_ptr + g * K * C1,
-                   run_ptr + g * K * C1, run_r_ptr + g * num_ob * K, sem_ptr,
-                   scale, xb, ob, slab, num_slabs, rows_per_slab,
-                   M, K, C1, C2, beta, inv_beta,
-                   stride_fm, stride_fc, stride_tm, stride_tc, stride_ak,
-                   True, BLOCK_X, BLOCK_Y, BLOCK_C, BLOCK_O, NUM_STAGES, PRECISION_F, PRECISION_T,
-                   SCALE_PARTNER_ROWS)
-    else:
-        q = pid - num_slot_programs
-        ob = q % num_ob
-        xb = (q // num_ob) % tl.cdiv(M, BLOCK_X)
-        g = (q // num_ob // tl.cdiv(M, BLOCK_X)).to(tl.int64)
-        _grad_tile(f_ptr + g * stride_fg, t_ptr + g * stride_tg, anchor_ptr + g * stride_ag,
-                   norm_f_ptr + g * M, norm_t_ptr + g * M, grad_ptr + g * M * C1,
-                   run_ptr, run_r_ptr, sem_ptr,
-                   scale, xb, ob, 0, 1, 0,
-                   M, K, C1, C2, beta, inv_beta,
-                   stride_fm, stride_fc, stride_tm, stride_tc, stride_ak,
-                   False, BLOCK_X, BLOCK_Y, BLOCK_C, BLOCK_O, NUM_STAGES, PRECISION_F, PRECISION_T,
-                   SCALE_PARTNER_ROWS)
+    """One (group, row block, anchor block) tile of a chunk: ``h = l'(S_f - S_t)`` (zero outside
+    the chunk), and the tile's row sums and column sums of ``h * S_f`` (partials of D and E, so
+    the radial terms use exactly the ``h`` of the tangential ones)."""
+    gc = tl.program_id(0)
+    mb = tl.program_id(1)
+    kb = tl.program_id(2)
+    g = (g0 + gc).to(tl.int64)
+    local = mb * BLOCK_M + tl.arange(0, BLOCK_M)
+    rows = (r0 + local).to(tl.int64)
+    row_ok = rows < r1
+    slots = kb * BLOCK_K + tl.arange(0, BLOCK_K)
+    slot_ok = slots < K
+    a_rows = tl.load(anchor_ptr + g * stride_ag + slots * stride_ak, mask=slot_ok, other=0)
+    f_g = f_ptr + g * stride_fg
+    t_g = t_ptr + g * stride_tg
+    rn_f_x = 1.0 / _clamp_norm(tl.load(norm_f_ptr + g * M + rows, mask=row_ok, other=1.0))
+    rn_t_x = 1.0 / _clamp_norm(tl.load(norm_t_ptr + g * M + rows, mask=row_ok, other=1.0))
+    rn_f_y = 1.0 / _clamp_norm(tl.load(norm_f_ptr + g * M + a_rows, mask=slot_ok, other=1.0))
+    rn_t_y = 1.0 / _clamp_norm(tl.load(norm_t_ptr + g * M + a_rows, mask=slot_ok, other=1.0))
+    s_f = _rows_dot(tl.zeros([BLOCK_M, BLOCK_K], dtype=tl.float32), f_g, rows, row_ok,
+                    a_rows, slot_ok, C1, stride_fm, stride_fc, BLOCK_C, NUM_STAGES, PRECISION_F)
+    s_f = s_f * (rn_f_x[:, None] * rn_f_y[None, :])
+    s_t = _rows_dot(tl.zeros([BLOCK_M, BLOCK_K], dtype=tl.float32), t_g, rows, row_ok,
+                    a_rows, slot_ok, C2, stride_tm, stride_tc, BLOCK_C, NUM_STAGES, PRECISION_T)
+    s_t = s_t * (rn_t_x[:, None] * rn_t_y[None, :])
+    h = tl.where(row_ok[:, None] & slot_ok[None, :], _smooth_l1_grad(s_f - s_t, beta, inv_beta), 0.0)
+    h_rows = h_ptr + (gc * R_pad + local).to(tl.int64)[:, None] * K
+    tl.store(h_rows + slots[None, :], h.to(h_ptr.dtype.element_ty), mask=slot_ok[None, :])
+    hs = h * s_f
+    tl.store(radial_row_ptr + (gc * tl.num_programs(2) + kb) * R_pad + local, tl.sum(hs, axis=1))
+    tl.store(radial_slot_ptr + (gc * tl.num_programs(1) + mb) * K + slots, tl.sum(hs, axis=0),
+             mask=slot_ok)
 
 
 @triton.jit
-def _anchor_share_scatter_kernel(
+def _chunk_product(acc, h_tile, f_ptr_rows, col_offs, o_ok, part_ok, rn_part,
+                   SCALE_PART_ROWS: tl.constexpr, PRECISION: tl.constexpr):
+    """``acc += h_tile @ (f_part / n_part)`` for one step of partners (anchors or rows):
+    ``h_tile`` is (owned, partners), ``f_ptr_rows`` points at the partners' rows (one per row,
+    ``[:, None]``) and ``col_offs`` are the output channels' element offsets."""
+    f_part = tl.load(f_ptr_rows + col_offs[None, :], mask=part_ok[:, None] & o_ok[None, :],
+                     other=0.0)
+    if SCALE_PART_ROWS:
+        # fp16: normalise the rows themselves (h / n can overflow fp16's 5-bit exponent).
+        u = (f_part.to(tl.float32) * rn_part[:, None]).to(f_part.dtype)
+        return tl.dot(h_tile, u, acc, input_precision=PRECISION)
+    # sum_p h u_p = sum_p (h / n_p) f_p: scale h's columns and feed the rows as loaded.
+    scaled = (h_tile.to(tl.float32) * rn_part[None, :]).to(f_part.dtype)
+    return tl.dot(scaled, f_part, acc, input_precision=PRECISION)
+
+
+@triton.jit
+def _anchor_program(
+    f_g, norm_f_g, h_g, radial_slot_g, acc_g, radial_acc_g,
+    K, C1, r0, r1, num_row_tiles, accumulate, xb, ob, stride_fm, stride_fc,
+    BLOCK_A: tl.constexpr, BLOCK_O: tl.constexpr, BLOCK_P: tl.constexpr,
+    NUM_STAGES: tl.constexpr, PRECISION: tl.constexpr, SCALE_PART_ROWS: tl.constexpr,
+):
+    """``A[a] (+)= sum_i h[i,a] u_i`` over the chunk's rows for ``BLOCK_A`` slots and
+    ``BLOCK_O`` channels; channel block 0 also adds the chunk's ``E`` partials."""
+    slots = xb * BLOCK_A + tl.arange(0, BLOCK_A)
+    slot_ok = slots < K
+    offs_o = ob * BLOCK_O + tl.arange(0, BLOCK_O)
+    o_ok = offs_o < C1
+    acc_ptrs = acc_g + slots.to(tl.int64)[:, None] * C1 + offs_o[None, :]
+    acc_mask = slot_ok[:, None] & o_ok[None, :]
+    acc = tl.load(acc_ptrs, mask=acc_mask & (accumulate != 0), other=0.0)
+    for p0 in tl.range(0, r1 - r0, BLOCK_P, num_stages=NUM_STAGES):
+        local = p0 + tl.arange(0, BLOCK_P)
+        rows = (r0 + local).to(tl.int64)
+        row_ok = rows < r1
+        h_t = tl.load(h_g + local.to(tl.int64)[None, :] * K + slots[:, None],
+                      mask=slot_ok[:, None] & row_ok[None, :], other=0.0)
+        rn = 1.0 / _clamp_norm(tl.load(norm_f_g + rows, mask=row_ok, other=1.0))
+        acc = _chunk_product(acc, h_t, f_g + rows[:, None] * stride_fm, offs_o * stride_fc, o_ok,
+                             row_ok, rn, SCALE_PART_ROWS, PRECISION)
+    tl.store(acc_ptrs, acc, mask=acc_mask)
+    if ob == 0:
+        e = tl.load(radial_acc_g + slots, mask=slot_ok & (accumulate != 0), other=0.0)
+        for mb in range(0, num_row_tiles):
+            e += tl.load(radial_slot_g + mb * K + slots, mask=slot_ok, other=0.0)
+        tl.store(radial_acc_g + slots, e, mask=slot_ok)
+
+
+@triton.jit
+def _row_program(
+    grad_loss_ptr, f_g, anchor_g, norm_f_g, h_g, radial_row_g, grad_g,
+    K, C1, r0, r1, R_pad, num_anchor_tiles, count, xb, ob, stride_fm, stride_fc, stride_ak,
+    BLOCK_R: tl.constexpr, BLOCK_O: tl.constexpr, BLOCK_P: tl.constexpr,
+    NUM_STAGES: tl.constexpr, PRECISION: tl.constexpr, SCALE_PART_ROWS: tl.constexpr,
+):
+    """``grad_i = c / n_i (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i)`` for ``BLOCK_R``
+    rows of the chunk and ``BLOCK_O`` channels (the row share; anchor shares come later)."""
+    local = xb * BLOCK_R + tl.arange(0, BLOCK_R)
+    rows = (r0 + local).to(tl.int64)
+    row_ok = rows < r1
+    offs_o = ob * BLOCK_O + tl.arange(0, BLOCK_O)
+    o_ok = offs_o < C1
+    h_rows = h_g + local.to(tl.int64)[:, None] * K
+    acc = tl.zeros([BLOCK_R, BLOCK_O], dtype=tl.float32)
+    for p0 in tl.range(0, K, BLOCK_P, num_stages=NUM_STAGES):
+        slots = p0 + tl.arange(0, BLOCK_P)
+        slot_ok = slots < K
+        a_rows = tl.load(anchor_g + slots * stride_ak, mask=slot_ok, other=0)
+        h_t = tl.load(h_rows + slots[None, :], mask=row_ok[:, None] & slot_ok[None, :], other=0.0)
+        rn = 1.0 / _clamp_norm(tl.load(norm_f_g + a_rows, mask=slot_ok, other=1.0))
+        acc = _chunk_product(acc, h_t, f_g + a_rows[:, None] * stride_fm, offs_o * stride_fc,
+                             o_ok, slot_ok, rn, SCALE_PART_ROWS, PRECISION)
+    radial = tl.zeros([BLOCK_R], dtype=tl.float32)
+    for kb in range(0, num_anchor_tiles):
+        radial += tl.load(radial_row_g + kb * R_pad + local, mask=local < R_pad, other=0.0)
+    n_x = tl.load(norm_f_g + rows, mask=row_ok, other=1.0)
+    rn_x = 1.0 / _clamp_norm(n_x)
+    radial = tl.where(n_x >= _EPS, radial, 0.0)  # below eps F.normalize is just f / eps
+    f_x = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+                  mask=row_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
+    scale = tl.load(grad_loss_ptr) / count
+    out = (acc - (radial * rn_x)[:, None] * f_x) * (scale * rn_x)[:, None]
+    tl.store(grad_g + rows[:, None] * C1 + offs_o[None, :], out.to(grad_g.dtype.element_ty),
+             mask=row_ok[:, None] & o_ok[None, :])
+
+
+@triton.jit
+def _grad_gemm_kernel(
     # pointers
-    share_ptr, anchor_ptr, grad_ptr,     # shares (G, K, C1); anchors (G, K); gradient (G, M, C1)
+    grad_loss_ptr,                       # 0-d fp32 upstream gradient
+    f_ptr, anchor_ptr, norm_f_ptr,       # model features, anchors, model row norms
+    h_ptr, radial_row_ptr, radial_slot_ptr,  # the chunk's h and D / E partials
+    grad_ptr,                            # out: gradient (G, M, C1) contiguous
+    anchor_acc_ptr, radial_acc_ptr,      # per-group sum_i h u_i (G_c, K, C1) and E (G_c, K), fp32
     # sizes
     M, K, C1,
+    g0, r0, r1, R_pad,                   # the chunk, as in _grad_terms_kernel
+    num_row_tiles, num_anchor_tiles,     # its tile counts there (D and E partials to add)
+    accumulate,                          # 1: add to the accumulators (not the group's 1st chunk)
+    count,                               # G * M * K
+    num_anchor_programs,                 # programs [0, num_anchor_programs) are anchor programs
     # strides
-    stride_ag, stride_ak,
+    stride_fg, stride_fm, stride_fc, stride_ag, stride_ak,
     # meta-parameters
-    BLOCK_X: tl.constexpr,  # slots per program
+    BLOCK_R: tl.constexpr,      # rows per row program
+    BLOCK_A: tl.constexpr,      # anchor slots per anchor program
+    BLOCK_O: tl.constexpr,      # output channels per program
+    BLOCK_P: tl.constexpr,      # partners (anchors / rows) per tl.dot step
+    NUM_STAGES: tl.constexpr,   # pipelining depth of the partner loops
+    PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 inputs)
+    SCALE_PART_ROWS: tl.constexpr,  # fp16: normalise partner rows instead of scaling h
+):
+    """Anchor programs ``(group, slot block, channel block)`` first, then row programs
+    ``(group, row block, channel block)``; one launch keeps both kinds of work on the GPU."""
+    pid = tl.program_id(0)
+    num_ob = tl.cdiv(C1, BLOCK_O)
+    if pid < num_anchor_programs:
+        ob = pid % num_ob
+        xb = (pid // num_ob) % tl.cdiv(K, BLOCK_A)
+        gc = pid // num_ob // tl.cdiv(K, BLOCK_A)
+        g = (g0 + gc).to(tl.int64)
+        _anchor_program(f_ptr + g * stride_fg, norm_f_ptr + g * M,
+                        h_ptr + gc.to(tl.int64) * R_pad * K,
+                        radial_slot_ptr + gc.to(tl.int64) * num_row_tiles * K,
+                        anchor_acc_ptr + gc.to(tl.int64) * K * C1, radial_acc_ptr + gc * K,
+                        K, C1, r0, r1, num_row_tiles, accumulate, xb, ob, stride_fm, stride_fc,
+                        BLOCK_A, BLOCK_O, BLOCK_P, NUM_STAGES, PRECISION, SCALE_PART_ROWS)
+    else:
+        q = pid - num_anchor_programs
+        ob = q % num_ob
+        xb = (q // num_ob) % tl.cdiv(R_pad, BLOCK_R)
+        gc = q // num_ob // tl.cdiv(R_pad, BLOCK_R)
+        g = (g0 + gc).to(tl.int64)
+        _row_program(grad_loss_ptr, f_ptr + g * stride_fg, anchor_ptr + g * stride_ag,
+                     norm_f_ptr + g * M, h_ptr + gc.to(tl.int64) * R_pad * K,
+                     radial_row_ptr + gc.to(tl.int64) * num_anchor_tiles * R_pad,
+                     grad_ptr + g * M * C1,
+                     K, C1, r0, r1, R_pad, num_anchor_tiles, count, xb, ob,
+                     stride_fm, stride_fc, stride_ak,
+                     BLOCK_R, BLOCK_O, BLOCK_P, NUM_STAGES, PRECISION, SCALE_PART_ROWS)
+
+
+@triton.jit
+def _anchor_share_kernel(
+    # pointers
+    grad_loss_ptr, f_ptr, anchor_ptr, norm_f_ptr,
+    anchor_acc_ptr, radial_acc_ptr,      # sum_i h u_i (G_c, K, C1) and E (G_c, K), fp32
+    grad_ptr,                            # in/out: gradient (G, M, C1), row shares already in
+    # sizes
+    M, K, C1, g0,
+    count,                               # G * M * K
+    # strides
+    stride_fg, stride_fm, stride_fc, stride_ag, stride_ak,
+    # meta-parameters
+    BLOCK_A: tl.constexpr,  # slots per program
     BLOCK_Y: tl.constexpr,  # slots compared per step when counting repeats
     BLOCK_O: tl.constexpr,  # channels per program
 ):
-    """``grad[r] += count_r * share[first slot of r]`` for every distinct anchor row ``r``.
-
-    Repeated slots have the same share (same relation column), so the first occurrence adds
-    ``count`` times its share and the others add nothing: one writer per row, no atomics."""
-    g = tl.program_id(0).to(tl.int64)
-    xs = tl.program_id(1) * BLOCK_X + tl.arange(0, BLOCK_X)
-    x_ok = xs < K
-    x_rows = tl.load(anchor_ptr + g * stride_ag + xs * stride_ak, mask=x_ok, other=-1)
-    count = tl.zeros([BLOCK_X], dtype=tl.int32)
-    earlier = tl.zeros([BLOCK_X], dtype=tl.int32)
+    """``grad[r] += count_r * c / n_r (A[a] - [|f_r| >= eps] E[a] u_r)`` for the first slot ``a``
+    of every distinct anchor row ``r``: repeated slots have identical columns, so the first adds
+    ``count`` times its share and the others nothing (one writer per row, no atomics)."""
+    gc = tl.program_id(0)
+    g = (g0 + gc).to(tl.int64)
+    slots = tl.program_id(1) * BLOCK_A + tl.arange(0, BLOCK_A)
+    slot_ok = slots < K
+    x_rows = tl.load(anchor_ptr + g * stride_ag + slots * stride_ak, mask=slot_ok, other=-1)
+    repeats = tl.zeros([BLOCK_A], dtype=tl.int32)
+    earlier = tl.zeros([BLOCK_A], dtype=tl.int32)
     for y0 in range(0, K, BLOCK_Y):
         ys = y0 + tl.arange(0, BLOCK_Y)
         y_rows = tl.load(anchor_ptr + g * stride_ag + ys * stride_ak, mask=ys < K, other=-2)
         same = x_rows[:, None] == y_rows[None, :]
-        count += tl.sum(same.to(tl.int32), axis=1)
-        earlier += tl.sum((same & (ys[None, :] < xs[:, None])).to(tl.int32), axis=1)
-    first = x_ok & (earlier == 0)
+        repeats += tl.sum(same.to(tl.int32), axis=1)
+        earlier += tl.sum((same & (ys[None, :] < slots[:, None])).to(tl.int32), axis=1)
+    first = slot_ok & (earlier == 0)
     offs_o = tl.program_id(2) * BLOCK_O + tl.arange(0, BLOCK_O)
     mask = first[:, None] & (offs_o < C1)[None, :]
-    share = tl.load(share_ptr + (g * K + xs)[:, None] * C1 + offs_o[None, :], mask=mask, other=0.0)
+    acc = tl.load(anchor_acc_ptr + (gc * K + slots).to(tl.int64)[:, None] * C1 + offs_o[None, :],
+                  mask=mask, other=0.0)
+    n_r = tl.load(norm_f_ptr + g * M + x_rows, mask=first, other=1.0)
+    rn_r = 1.0 / _clamp_norm(n_r)
+    radial = tl.where(n_r >= _EPS, tl.load(radial_acc_ptr + gc * K + slots, mask=first, other=0.0),
+                      0.0)
+    f_r = tl.load(f_ptr + g * stride_fg + x_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+                  mask=mask, other=0.0).to(tl.float32)
+    scale = tl.load(grad_loss_ptr) / count
+    share = (acc - (radial * rn_r)[:, None] * f_r) * (scale * repeats.to(tl.float32) * rn_r)[:, None]
     dst = grad_ptr + (g * M + x_rows)[:, None] * C1 + offs_o[None, :]
     cur = tl.load(dst, mask=mask, other=0.0).to(tl.float32)
-    new = cur + count.to(tl.float32)[:, None] * share.to(tl.float32)
-    tl.store(dst, new.to(grad_ptr.dtype.element_ty), mask=mask)
+    tl.store(dst, (cur + share).to(grad_ptr.dtype.element_ty), mask=mask)
 
 
 # ----------------------------------------------------------------------------------------------
 # Launchers
 # ----------------------------------------------------------------------------------------------
 _FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
-# Without CUDA there are no SMs to fill: the interpreter stands in 8, which makes the slab
-# path of the anchor programs run at test sizes.
-_INTERPRETER_SMS = 8
 
 
 @functools.cache
@@ -436,24 +486,28 @@ def _prepare_interpreter() -> None:
     interpreter._patch_lang_tensor = patched
 
 
-@functools.cache
-def _num_sms(device: torch.device) -> int:
-    if device.type != "cuda":
-        return _INTERPRETER_SMS
-    return torch.cuda.get_device_properties(device).multi_processor_count
+# Bytes of ``h`` one backward chunk may hold.  On GPU 2.5 MiB: at K = 512 that is 2560 rows,
+# 160 relation tiles (1.2 waves on an H100), and with the fp32 (K, C1) accumulator the whole
+# backward workspace stays under 10% of a (28800, 1024) bf16 f_model.  The interpreter uses a
+# tiny one so the tests cover chunks inside a group as well as several groups per chunk.
+_H_WORKSPACE = {"cuda": 5 << 19, "cpu": 8 << 10}
 
 
-def _config(device: torch.device, dtype: torch.dtype, C1: int) -> dict:
-    """Block sizes: one small config under the interpreter (tests cross every block border at
-    small shapes), tensor-core tiles on GPU (fp32 inputs run IEEE FMA dots: narrower tiles)."""
-    if device.type != "cuda":
-        return dict(norm_m=64, norm_c=64, fwd_m=64, fwd_k=64, c=64, stages=1, fwd_warps=4,
-                    bwd_x=64, bwd_y=64, bwd_o=64, bwd_warps=4, scatter_o=64, sum_block=64)
-    wide = dtype != torch.float32
-    return dict(norm_m=16, norm_c=256, fwd_m=128, fwd_k=128 if wide else 64, c=64 if wide else 32,
-                stages=3, fwd_warps=8, bwd_x=64, bwd_y=128 if wide else 64,
-                bwd_o=min(256 if wide else 128, max(16, triton.next_power_of_2(C1))),
-                bwd_warps=8, scatter_o=128, sum_block=1024)
+def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
+    """Tile sizes: one small config under the interpreter (tests cross every block border at
+    small shapes); tensor-core tiles on GPU, chosen so ptxas reports no spills on sm_90 (fp32
+    inputs run IEEE FMA dots and get narrower tiles)."""
+    if f_model.device.type != "cuda":
+        return dict(norm_m=32, norm_c=32, fwd_m=32, fwd_k=32, c=32, stages=1, fwd_warps=4,
+                    terms_m=32, terms_k=32, terms_warps=4, gemm_r=32, gemm_a=32, gemm_o=32,
+                    gemm_p=32, gemm_warps=4, share_a=32, share_o=32, sum_block=64)
+    if torch.float32 in (f_model.dtype, f_teacher.dtype):
+        return dict(norm_m=16, norm_c=256, fwd_m=64, fwd_k=64, c=32, stages=2, fwd_warps=4,
+                    terms_m=64, terms_k=64, terms_warps=4, gemm_r=64, gemm_a=32, gemm_o=64,
+                    gemm_p=32, gemm_warps=4, share_a=64, share_o=64, sum_block=1024)
+    return dict(norm_m=16, norm_c=256, fwd_m=128, fwd_k=128, c=64, stages=3, fwd_warps=8,
+                terms_m=128, terms_k=64, terms_warps=8, gemm_r=128, gemm_a=64, gemm_o=128,
+                gemm_p=64, gemm_warps=8, share_a=64, share_o=128, sum_block=1024)
 
 
 def _precision(dtype: torch.dtype) -> str:
@@ -467,7 +521,7 @@ def _forward(f_model, f_teacher, anchors, beta):
     K = anchors.shape[1]
     device = f_model.device
     _prepare_interpreter()
-    cfg = _config(device, f_model.dtype, C1)
+    cfg = _config(f_model, f_teacher)
     f32 = dict(dtype=torch.float32, device=device)
     norm_f = torch.empty(G, M, **f32)
     norm_t = torch.empty(G, M, **f32)
@@ -491,11 +545,16 @@ def _forward(f_model, f_teacher, anchors, beta):
     return loss, norm_f, norm_t
 
 
-def _num_slabs(num_tiles: int, num_row_blocks: int, device: torch.device) -> int:
-    """Anchor programs should cover about half the SMs (row programs fill the rest): split the
-    rows into slabs only when there are fewer anchor tiles than that.  Slabs need the fp32 run
-    buffer (G, K, C1), so they are used only when G * K is small."""
-    return max(1, min(num_row_blocks, round(_num_sms(device) / (2 * num_tiles))))
+def _chunks(G: int, M: int, K: int, row_tile: int, elt: int, budget: int):
+    """``(g0, g1, r0, r1)`` chunks of the backward and the padded rows per group of the ``h``
+    buffer: whole groups while several fit the workspace, else row ranges of one group."""
+    m_pad = triton.cdiv(M, row_tile) * row_tile
+    rows_fit = budget // max(1, K * elt)
+    if rows_fit >= m_pad:
+        per = min(G, rows_fit // m_pad)
+        return [(g0, min(G, g0 + per), 0, M) for g0 in range(0, G, per)], m_pad
+    R = max(row_tile, rows_fit // row_tile * row_tile)
+    return [(g, g + 1, r0, min(M, r0 + R)) for g in range(G) for r0 in range(0, M, R)], R
 
 
 def _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta):
@@ -504,41 +563,50 @@ def _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta):
     K = anchors.shape[1]
     device = f_model.device
     _prepare_interpreter()
-    cfg = _config(device, f_model.dtype, C1)
+    cfg = _config(f_model, f_teacher)
     grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
     if grad.numel() == 0:
         return grad
-    bx, by, bo = cfg["bwd_x"], cfg["bwd_y"], cfg["bwd_o"]
-    num_ob = triton.cdiv(C1, bo)
-    slot_tiles = G * triton.cdiv(K, bx) * num_ob
-    row_blocks = triton.cdiv(M, by)
-    num_slabs = _num_slabs(slot_tiles, row_blocks, device)
-    rows_per_slab = triton.cdiv(row_blocks, num_slabs) * by
-    num_slabs = triton.cdiv(M, rows_per_slab)
-    share = torch.empty(G, K, C1, dtype=f_model.dtype, device=device)
+    grad_loss = grad_loss.to(torch.float32)
+    chunks, r_pad = _chunks(G, M, K, cfg["terms_m"], f_model.element_size(),
+                            _H_WORKSPACE[device.type])
+    g_c = max(g1 - g0 for g0, g1, _, _ in chunks)
+    n_mt, n_kt = r_pad // cfg["terms_m"], triton.cdiv(K, cfg["terms_k"])
     f32 = dict(dtype=torch.float32, device=device)
-    if num_slabs > 1:
-        run = torch.empty(G, K, C1, **f32)
-        run_r = torch.empty(G, num_ob, K, **f32)
-        sem = torch.zeros(slot_tiles, dtype=torch.int32, device=device)
-    else:  # never touched: the slab branch is skipped
-        run = run_r = torch.empty(0, **f32)
-        sem = torch.empty(0, dtype=torch.int32, device=device)
-    num_slot_programs = slot_tiles * num_slabs
-    num_row_programs = G * triton.cdiv(M, bx) * num_ob
-    _relation_bwd_kernel[(num_slot_programs + num_row_programs,)](
-        grad_loss.to(torch.float32), f_model, f_teacher, anchors, norm_f, norm_t,
-        grad, share, run, run_r, sem,
-        M, K, C1, C2, beta, 1.0 / beta if beta > 0 else 0.0, float(G * M * K),
-        num_slot_programs, num_slabs, rows_per_slab,
-        *f_model.stride(), *f_teacher.stride(), *anchors.stride(),
-        BLOCK_X=bx, BLOCK_Y=by, BLOCK_C=cfg["c"], BLOCK_O=bo, NUM_STAGES=cfg["stages"],
-        PRECISION_F=_precision(f_model.dtype), PRECISION_T=_precision(f_teacher.dtype),
-        SCALE_PARTNER_ROWS=f_model.dtype == torch.float16, num_warps=cfg["bwd_warps"])
-    so = cfg["scatter_o"]
-    _anchor_share_scatter_kernel[(G, triton.cdiv(K, 64), triton.cdiv(C1, so))](
-        share, anchors, grad, M, K, C1, *anchors.stride(),
-        BLOCK_X=64, BLOCK_Y=64, BLOCK_O=so, num_warps=4)
+    h = torch.empty(g_c, r_pad, K, dtype=f_model.dtype, device=device)
+    radial_rows = torch.empty(g_c, n_kt, r_pad, **f32)
+    radial_slots = torch.empty(g_c, n_mt, K, **f32)
+    anchor_acc = torch.empty(g_c, K, C1, **f32)
+    radial_acc = torch.empty(g_c, K, **f32)
+    fs, ts, as_ = f_model.stride(), f_teacher.stride(), anchors.stride()
+    inv_beta = 1.0 / beta if beta > 0 else 0.0
+    count = float(G * M * K)
+    prec_f, prec_t = _precision(f_model.dtype), _precision(f_teacher.dtype)
+    num_ob = triton.cdiv(C1, cfg["gemm_o"])
+    for g0, g1, r0, r1 in chunks:
+        n = g1 - g0
+        _grad_terms_kernel[(n, n_mt, n_kt)](
+            f_model, f_teacher, anchors, norm_f, norm_t, h, radial_rows, radial_slots,
+            M, K, C1, C2, g0, r0, r1, r_pad, beta, inv_beta, *fs, *ts, *as_,
+            BLOCK_M=cfg["terms_m"], BLOCK_K=cfg["terms_k"], BLOCK_C=cfg["c"],
+            NUM_STAGES=cfg["stages"], PRECISION_F=prec_f, PRECISION_T=prec_t,
+            num_warps=cfg["terms_warps"])
+        num_anchor_programs = n * triton.cdiv(K, cfg["gemm_a"]) * num_ob
+        num_row_programs = n * triton.cdiv(r_pad, cfg["gemm_r"]) * num_ob
+        _grad_gemm_kernel[(num_anchor_programs + num_row_programs,)](
+            grad_loss, f_model, anchors, norm_f, h, radial_rows, radial_slots, grad,
+            anchor_acc, radial_acc, M, K, C1, g0, r0, r1, r_pad, n_mt, n_kt, int(r0 > 0),
+            count, num_anchor_programs, *fs, *as_,
+            BLOCK_R=cfg["gemm_r"], BLOCK_A=cfg["gemm_a"], BLOCK_O=cfg["gemm_o"],
+            BLOCK_P=cfg["gemm_p"], NUM_STAGES=cfg["stages"], PRECISION=prec_f,
+            SCALE_PART_ROWS=f_model.dtype == torch.float16, num_warps=cfg["gemm_warps"])
+        if r1 == M:  # the chunk finishes its groups: add their anchor shares
+            _anchor_share_kernel[(n, triton.cdiv(K, cfg["share_a"]),
+                                  triton.cdiv(C1, cfg["share_o"]))](
+                grad_loss, f_model, anchors, norm_f, anchor_acc, radial_acc, grad,
+                M, K, C1, g0, count, *fs, *as_,
+                BLOCK_A=cfg["share_a"], BLOCK_Y=cfg["share_a"], BLOCK_O=cfg["share_o"],
+                num_warps=4)
     return grad
 
 

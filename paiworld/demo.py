@@ -1,6 +1,7 @@
 """The main job: train the small multi-view world model end to end on generated scenes.
 
     python -m paiworld.demo [--steps N] [--device cuda] [--no-cross-view] [--no-repa] ...
+    torchrun --nproc-per-node N -m paiworld.demo [the same flags]
 
 What a run does:
 
@@ -30,6 +31,15 @@ matplotlib (the ``demo`` extra: ``pip install 'paiworld[demo]'``); without it th
 skipped with a note. ``--device cuda`` runs every op with ``backend="auto"``, i.e. the Triton
 kernels; on CPU ``"auto"`` picks the C++ backend when built, else PyTorch.
 
+Under ``torchrun --nproc-per-node N`` (``paiworld.distributed``; NCCL on GPUs, gloo on CPU)
+the ranks train one model together on the same clips: every clip's frames are split over
+the ranks (frame parallelism: per-view temporal attention exchanges heads all-to-all,
+Latent 3D-REPA gathers only its anchors' features), the parameters are sharded with FSDP2
+(bf16 compute, fp32 gradient reduction on CUDA; fp32 on CPU), and every rank draws the same
+clips, flow times and noise, so the losses are the single-process ones up to float rounding.
+``--frames`` and ``--heads`` must be multiples of ``N``. Rank 0 alone prints, plots and
+writes the run directory.
+
 ``main(argv)`` runs the demo and returns its summary dict (also used by the tests).
 """
 from __future__ import annotations
@@ -43,8 +53,11 @@ import time
 from dataclasses import asdict
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
+from torch import nn
 
+from paiworld import distributed as pdist
 from paiworld.data import (
     VIEW_NAMES,
     GeometryTeacher,
@@ -163,6 +176,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def _check_world_size(args: argparse.Namespace, world_size: int) -> None:
+    """Frame parallelism splits the frames and the temporal-attention heads over the ranks;
+    a mismatch exits through ``parser.error`` (SystemExit 2)."""
+    for flag, value, what in (("--frames", args.frames, "frames of every clip"),
+                              ("--heads", args.heads, "temporal-attention heads")):
+        if value % world_size:
+            build_parser().error(f"{flag} ({value}) must be a multiple of the number of "
+                                 f"processes ({world_size}, torchrun --nproc-per-node): the "
+                                 f"{what} are split over them")
+
+
 def lr_factor(step: int, warmup: int, total: int, final: float = 0.1) -> float:
     """Learning-rate multiplier at optimiser step ``step`` (0-based): linear warm-up from
     ``1/warmup`` to 1 over ``warmup`` steps, then cosine decay from 1 to ``final``."""
@@ -183,18 +207,26 @@ def context_flow_loss(model, z0: torch.Tensor, *, context_frames: int,
                       generator: torch.Generator | None = None, return_features: bool = False,
                       **model_kwargs):
     """Rectified-flow loss with clean context frames (``paiworld.nn.flow_matching_loss`` when
-    ``context_frames == 0``).
+    ``context_frames == 0``), frame-parallel under ``torchrun``.
 
-    ``s ~ U[0, 1)``, ``eps ~ N(0, 1)`` drawn from ``generator`` (``s`` first);
-    ``z_s = (1 - s) z0 + s eps`` except on the first ``context_frames`` frames, which stay
-    ``z0``; loss ``mean((model(z_s, s) - (eps - z0))^2)`` over the other frames.
+    ``s ~ U[0, 1)``, ``eps ~ N(0, 1)`` drawn from ``generator`` (``s`` first) for the whole
+    clip; ``z_s = (1 - s) z0 + s eps`` except on the first ``context_frames`` frames, which
+    stay ``z0``; loss ``mean((model(z_s, s) - (eps - z0))^2)`` over the other frames.
+
+    With several ranks (``paiworld.distributed``'s default group) the model is frame-parallel
+    (``paiworld.distributed.make_frame_parallel``): every rank passes the whole clip ``z0``
+    and the same ``generator`` state, the model sees this rank's frames of ``z_s``, and each
+    rank adds its frames' squared errors divided by the clip's count (ranks hold unequal
+    shares of the context frames), summed over the ranks: the clip's loss, on every rank.
+    One process: the same with the whole clip.
 
     Args:
         model: ``MultiViewDiT`` (or any ``model(z, s, **kw)``).
-        z0: ``(B, V, C, T, h, w)`` clean latents.
+        z0: ``(B, V, C, T, h, w)`` clean latents of the whole clip.
         context_frames: leading frames kept clean, ``0 <= context_frames < T``.
         generator: source of ``s`` and ``eps``.
-        return_features: also return the model's REPA features.
+        return_features: also return the model's REPA features (this rank's frames).
+        model_kwargs: the model's other inputs for this rank's frames (see ``_model_inputs``).
 
     Returns:
         ``loss`` (0-d float32) or ``(loss, features)``.
@@ -208,16 +240,19 @@ def context_flow_loss(model, z0: torch.Tensor, *, context_frames: int,
     z_s = (1 - s_b) * z0 + s_b * noise
     if context_frames:
         z_s = torch.where(_context_mask(T, context_frames, z0.device), z0, z_s)
+    z_s, target = pdist.shard_frames(z_s, 3), pdist.shard_frames(noise - z0, 3)
     out = model(z_s, s, return_features=return_features, **model_kwargs)
     velocity, features = out if return_features else (out, None)
-    target = noise - z0
-    loss = F.mse_loss(velocity[:, :, :, context_frames:].float(),
-                      target[:, :, :, context_frames:].float())
+    # This rank's first frame in the loss (past its block when all its frames are context).
+    first = max(context_frames - pdist.frame_range(T)[0], 0)
+    sq_err = F.mse_loss(velocity[:, :, :, first:].float(), target[:, :, :, first:].float(),
+                        reduction="sum")
+    loss = pdist.all_reduce_sum(sq_err / z0[:, :, :, context_frames:].numel())
     return (loss, features) if return_features else loss
 
 
 def _log(args, *parts, **kwargs) -> None:
-    if not args.quiet:
+    if not args.quiet and pdist.is_main_process():
         print(*parts, **kwargs, flush=True)
 
 
@@ -324,26 +359,34 @@ def _select(pool: dict, idx: torch.Tensor) -> dict:
 
 
 def _model_inputs(batch: dict, image_hw, token_grid) -> dict:
+    """The DiT's conditioning of this rank's frames of ``batch`` (all of them in one process)."""
+    T = batch["cond"].shape[3]
     cams = Cameras.from_image_intrinsics(batch["K"], image_hw, batch["R"], batch["t"],
                                          token_grid)
-    return dict(text=batch["caption"], cameras=cams, action_maps=batch["cond"])
+    return dict(text=batch["caption"], cameras=cams.select_frames(*pdist.frame_range(T)),
+                action_maps=pdist.shard_frames(batch["cond"], 3))
 
 
 @torch.no_grad()
 def _sample(model, batch: dict, image_hw, token_grid, context_frames: int, steps: int,
             generator: torch.Generator) -> torch.Tensor:
-    """Euler samples of ``batch``'s latents, context frames fixed to the ground truth."""
+    """Euler samples of ``batch``'s latents, context frames fixed to the ground truth.
+
+    Every rank draws the whole clip's noise and integrates its own frames (the ranks run the
+    frame-parallel model in lockstep); returns the whole clip on every rank.
+    """
     z0 = batch["latent"]
     T = z0.shape[3]
     mask = _context_mask(T, context_frames, z0.device)
     noise = torch.randn(z0.shape, generator=generator, device=generator.device,
                         dtype=z0.dtype).to(z0.device)
-    start = torch.where(mask, z0, noise)
+    start, mask = pdist.shard_frames(torch.where(mask, z0, noise), 3), pdist.shard_frames(mask, 3)
 
     def velocity(z, s, **kwargs):
         return model(z, s, **kwargs).masked_fill(mask, 0.0)
 
-    return euler_sample(velocity, start, steps, **_model_inputs(batch, image_hw, token_grid))
+    local = euler_sample(velocity, start, steps, **_model_inputs(batch, image_hw, token_grid))
+    return pdist.gather_frames(local, 3)
 
 
 def _load_pyplot():
@@ -448,6 +491,41 @@ def _build_model(args, data, device):
     return config, model, repa
 
 
+def _distribute(model, repa, device: torch.device) -> None:
+    """Under torchrun: the DiT frame-parallel over all ranks and both modules' parameters
+    sharded with FSDP2, in place (mixed precision on CUDA). The ranks share one clip, so
+    their per-frame gradient parts are summed (``gradient_divide_factor=1``), not averaged.
+    One process: nothing to do."""
+    if pdist.group_size() == 1:
+        return
+    pdist.make_frame_parallel(model)
+    for module in (model, repa):
+        if module is not None:
+            pdist.shard_model(module, dist.group.WORLD, mixed_precision=device.type == "cuda",
+                              gradient_divide_factor=1.0)
+
+
+def _repa_loss(repa, features, teacher, *, num_frames: int, grid_hw, generator):
+    """Latent 3D-REPA of this rank's frames: the module itself in one process, its
+    frame-parallel form (the same loss and gradients, replicated) under torchrun."""
+    if pdist.group_size() == 1:
+        return repa(features, teacher, num_frames=num_frames, grid_hw=grid_hw,
+                    generator=generator)
+    return pdist.frame_parallel_repa(repa, features, teacher, num_frames=num_frames,
+                                     grid_hw=grid_hw, generator=generator)
+
+
+def _checkpoint_state(model, repa, optimizer) -> dict:
+    """Unsharded model, REPA and optimizer state (the optimizer's keyed by parameter name,
+    ``dit.*`` / ``repa.*``: ``torch.distributed.checkpoint.state_dict``'s layout, loadable
+    with its ``set_optimizer_state_dict``) on rank 0's CPU, ``{}`` on the other ranks.
+    A collective: call it on every rank."""
+    modules = nn.ModuleDict({"dit": model} if repa is None else {"dit": model, "repa": repa})
+    return {"model": pdist.full_model_state_dict(model),
+            "repa": pdist.full_model_state_dict(repa) if repa is not None else None,
+            "optimizer": pdist.full_optimizer_state_dict(modules, optimizer)}
+
+
 def _train(args, model, repa, data, device):
     """The training loop; returns ``(history, optimizer, scheduler, seconds)``."""
     train, image_hw, token_grid = data["train"], data["image_hw"], data["token_grid"]
@@ -462,7 +540,7 @@ def _train(args, model, repa, data, device):
         history.update(repa_spatial=[], repa_temporal=[])
     tokens_per_step = (args.batch_size * args.frames * len(VIEW_NAMES)
                        * token_grid[0] * token_grid[1])
-    bar = ProgressBar(args.steps, enabled=not args.quiet)
+    bar = ProgressBar(args.steps, enabled=not args.quiet and pdist.is_main_process())
     recent = []
     model.train()
     t_train = time.perf_counter()
@@ -477,8 +555,9 @@ def _train(args, model, repa, data, device):
                                                context_frames=args.context_frames,
                                                generator=step_gen, return_features=True,
                                                **inputs)
-            repa_loss, parts = repa(features, batch["teacher"], num_frames=args.frames,
-                                    grid_hw=token_grid, generator=step_gen)
+            repa_loss, parts = _repa_loss(repa, features, batch["teacher"],
+                                          num_frames=args.frames, grid_hw=token_grid,
+                                          generator=step_gen)
             loss = flow + repa_loss
             values.update(repa_spatial=parts["spatial"].item(),
                           repa_temporal=parts["temporal"].item())
@@ -505,13 +584,17 @@ def _train(args, model, repa, data, device):
     return history, optimizer, scheduler, time.perf_counter() - t_train
 
 
-def _evaluate(args, model, data, device):
-    """Sample the held-out clips; ``(samples (B, V, 3, T, H, W), score, score_gt, l1)``."""
-    held_out = data["held_out"]
+def _sample_held_out(args, model, data, device) -> torch.Tensor:
+    """Latent samples ``(B, V, C, T, h, w)`` of the held-out clips (all ranks together)."""
     model.eval()
-    latents = _sample(model, held_out, data["image_hw"], data["token_grid"],
-                      args.context_frames, args.sample_steps,
-                      torch.Generator(device=device).manual_seed(args.seed + 3))
+    return _sample(model, data["held_out"], data["image_hw"], data["token_grid"],
+                   args.context_frames, args.sample_steps,
+                   torch.Generator(device=device).manual_seed(args.seed + 3))
+
+
+def _evaluate(args, latents, data):
+    """Decode and score the samples; ``(samples (B, V, 3, T, H, W), score, score_gt, l1)``."""
+    held_out = data["held_out"]
     samples = data["codec"].decode(latents).clamp(0, 1)
     generated = list(range(args.context_frames, args.frames))
     cams = (held_out["K"], held_out["R"], held_out["t"])
@@ -554,29 +637,45 @@ def _report(args, summary) -> None:
                f"{s['cpu_seconds']:.0f} CPU-s on {torch.get_num_threads()} threads")
 
 
-def main(argv=None) -> dict:
+def main(argv=None) -> dict | None:
     """Run the demo with command-line ``argv`` (default ``sys.argv[1:]``).
 
+    Under ``torchrun`` every rank calls it: it joins the process group from torchrun's
+    environment (``paiworld.distributed.init_distributed``), trains and samples with the other
+    ranks, and destroys the group at the end.
+
     Returns:
-        summary dict: ``final_loss``, ``final_flow``, ``final_repa_spatial``,
-        ``final_repa_temporal`` (means over the last 10% of steps; REPA parts None without
-        REPA), ``consistency_samples``, ``consistency_ground_truth`` (mean abs photometric
-        error of depth-warped views over the generated frames), ``consistency_coverage``,
-        ``sample_l1`` (mean abs error of the samples to the ground truth on generated frames),
-        ``tokens_per_second``, ``data_seconds``, ``train_seconds``, ``total_seconds`` (wall),
-        ``cpu_seconds`` (this process's CPU time), ``steps``, ``device``, ``out_dir``,
-        ``checkpoint``, ``metrics``, ``loss_plot``, ``samples_plot`` (None when matplotlib is
-        missing).
+        on rank 0 (the only rank in a plain run), the summary dict: ``final_loss``,
+        ``final_flow``, ``final_repa_spatial``, ``final_repa_temporal`` (means over the last
+        10% of steps; REPA parts None without REPA), ``consistency_samples``,
+        ``consistency_ground_truth`` (mean abs photometric error of depth-warped views over
+        the generated frames), ``consistency_coverage``, ``sample_l1`` (mean abs error of the
+        samples to the ground truth on generated frames), ``tokens_per_second`` (whole clips,
+        all ranks together), ``data_seconds``, ``train_seconds``, ``total_seconds`` (wall),
+        ``cpu_seconds`` (this process's CPU time), ``steps``, ``device``, ``world_size``,
+        ``out_dir``, ``checkpoint``, ``metrics``, ``loss_plot``, ``samples_plot`` (None when
+        matplotlib is missing); None on the other ranks.
     """
     args = parse_args(argv)
-    t_start, cpu_start = time.perf_counter(), time.process_time()
-    device = torch.device(args.device)
-    out_dir = _run_dir(args.out)
-    torch.manual_seed(args.seed)
+    env = pdist.init_distributed(args.device)
+    try:
+        _check_world_size(args, env.world_size)
+        return _run(args, env)
+    finally:
+        pdist.shutdown_distributed()
 
+
+def _run(args, env: pdist.DistributedEnv) -> dict | None:
+    t_start, cpu_start = time.perf_counter(), time.process_time()
+    device = env.device
+    main_process = pdist.is_main_process()
+    out_dir = _run_dir(args.out) if main_process else None
+    torch.manual_seed(args.seed)   # the same on every rank: the same model, clips and noise
+
+    ranks = (f" x {env.world_size} ranks (frame-parallel, FSDP2)" if env.distributed else "")
     _log(args, f"paiworld demo: {args.train_clips} training clips of {len(VIEW_NAMES)} views x "
-               f"{args.frames} frames at {args.image_size}x{args.image_size} px on {device}; "
-               f"cross-view {'on' if args.cross_view else 'off'}, "
+               f"{args.frames} frames at {args.image_size}x{args.image_size} px on {device}"
+               f"{ranks}; cross-view {'on' if args.cross_view else 'off'}, "
                f"REPA {'on' if args.repa else 'off'}")
     t0 = time.perf_counter()
     data = _build_data(args, device)
@@ -590,14 +689,17 @@ def main(argv=None) -> dict:
                f"parameters, dim {config.dim}, depth {config.depth}, heads {config.num_heads}, "
                f"cross-view layers {list(config.cross_view_layers)}, spatial-concat period "
                f"{config.spatial_concat_period}, REPA layer {config.repa_layer}")
+    _distribute(model, repa, device)
     history, optimizer, scheduler, train_seconds = _train(args, model, repa, data, device)
-    samples, score, score_gt, sample_l1 = _evaluate(args, model, data, device)
+    latents = _sample_held_out(args, model, data, device)
+    state = _checkpoint_state(model, repa, optimizer)
+    if not main_process:
+        return None
+    samples, score, score_gt, sample_l1 = _evaluate(args, latents, data)
 
     checkpoint = os.path.join(out_dir, "checkpoint.pt")
     torch.save({
-        "model": model.state_dict(),
-        "repa": repa.state_dict() if repa is not None else None,
-        "optimizer": optimizer.state_dict(),
+        **state,
         "scheduler": scheduler.state_dict(),
         "model_config": asdict(config),
         "scene_config": asdict(data["scene_cfg"]),
@@ -630,6 +732,7 @@ def main(argv=None) -> dict:
         "train_seconds": train_seconds,
         "steps": args.steps,
         "device": str(device),
+        "world_size": env.world_size,
         "out_dir": out_dir,
         "checkpoint": checkpoint,
         "metrics": os.path.join(out_dir, "metrics.json"),
