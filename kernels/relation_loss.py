@@ -14,35 +14,41 @@ Backward, with ``c = dloss / (G M K)``::
     dL/du_i . u_i  = c D_i,  D_i = sum_a h[i,a] S_f[i,a]         (row share)
                    = c E_a,  E_a = sum_i h[i,a] S_f[i,a]         (anchor share of slot a)
 
-The cosine tiles are matrix products of the raw features (``tl.dot``: tensor cores for 16-bit
-inputs, IEEE fp32 for fp32; fp32 accumulation), normalised afterwards with the row norms.  The
-``(G, M, K)`` relation matrices, their difference and their full gradient are never stored:
+Cosine tiles are matrix products of the raw features (``tl.dot``: tensor cores for 16-bit inputs,
+IEEE fp32 for fp32; fp32 accumulation) scaled by the row norms afterwards.  Neither the
+``(G, M, K)`` relation matrices nor their difference or gradient are ever held in memory:
 
-* forward: each program owns a block of rows, loops over all anchors and adds up SmoothL1 of its
-  tiles (the teacher tile is folded into the model one, so one fp32 tile is live); a second,
-  single-program kernel adds the per-program sums in a fixed order.
-* backward: the rows are cut into chunks whose ``h`` fits a fixed workspace (``_H_WORKSPACE``, a
-  few MiB: one chunk of ``R x K``, ``R << M``, never the whole matrix).  Per chunk, one pass
-  recomputes the cosine tiles, writes ``h`` and the tiles' partial ``D``/``E`` sums; a second
-  launch turns it into gradients with two kinds of programs: *row programs* (row share of the
-  chunk's rows, straight into the gradient) and *anchor programs* (``sum_i h u_i`` of the chunk,
-  added to an fp32 ``(K, C1)`` accumulator per group, chunk after chunk in stream order).  When a
-  group's last chunk is done, a third kernel adds every distinct anchor row's share to its
-  gradient row once, summing repeated slots.  Why not recompute instead of storing a chunk of
-  ``h``: the per-program output accumulators are ``(rows, C1)`` or ``(anchors, C1)`` wide, and on
-  H100 Triton spills registers above 256 output channels per program (ptxas), so C1 = 1024 would
-  recompute every cosine tile 4 times in each half of the backward (~3x the FLOPs, L2-bound).
+* forward: a program owns a block of rows and loops over all anchors, summing SmoothL1 of its
+  tiles (the teacher tile is folded into the model one, so a single fp32 tile is live); one
+  more program adds the per-program sums in a fixed order.
+* backward: the rows are cut into chunks whose ``h`` fits a small fixed workspace
+  (``_H_WORKSPACE``, 2.5 MiB on GPU: an ``R x K`` slab with ``R << M``).  Per chunk, one kernel
+  recomputes the cosine tiles and writes ``h`` (in ``f_model``'s dtype, the precision the
+  tensor-core products read it in) with the tiles' partial ``D`` / ``E`` sums; a second kernel
+  runs two kinds of programs: *row programs* write the chunk rows' row share into the gradient,
+  *anchor programs* add ``sum_i h[i,a] u_i`` over the chunk into an fp32 ``(K, C1)``
+  accumulator of the group (chunks follow each other in stream order).  After a group's last
+  chunk a third kernel adds each distinct anchor row's share to its gradient row once,
+  counting repeated slots.  Storing a bounded slab of ``h`` instead of recomputing the tiles:
+  the output accumulators are ``(rows, C1)`` or ``(anchors, C1)`` wide, and on sm_90 Triton
+  spills registers beyond ~256 output channels per 64-row program (ptxas), so recomputing would
+  redo every cosine tile ``C1 / 256`` times in each half of the backward (~3x the FLOPs at
+  C1 = 1024, in L2-bound tiles).  The radial sums ``D``, ``E`` come from the very ``h`` of the
+  tangential ones, so the two cancel exactly where they must (an anchor's self-pair, whose sign
+  is arbitrary for beta = 0).
 
-Every reduction runs in a fixed order and no float atomics are used: loss and gradient are
-bitwise reproducible.  FLOPs: forward ``2MK(C1+C2)G``; backward the same again plus
-``4MKC1G`` for the two gradient products.  Channel widths only change loop trip counts:
-``C2 = 3072`` (DA3-Giant's concatenated teacher features) takes 48 steps of 64 channels per
-cosine tile instead of 16, and any ``C1`` is covered by ``BLOCK_O``-wide output chunks, so
-registers never grow with ``C``; ``K`` is looped over in blocks too (a larger ``K`` only makes
-the backward chunks shorter).
+Every reduction runs in a fixed order with no float atomics: loss and gradient are bitwise
+reproducible.  FLOPs: forward ``2MK(C1+C2)G``; backward the same again plus ``4MKC1G``.  Extra
+memory besides the gradient: row norms ``2GM`` fp32, the ``h`` slab, the fp32 ``(K, C1)``
+accumulator of the groups in a chunk and ``O((R + K) K / 64)`` partials.  Channel widths only
+change loop trip counts: ``C2 = 3072`` (DA3-Giant's concatenated teacher features) takes 48
+steps of 64 channels per cosine tile instead of 16, any ``C1`` is covered in output blocks, so
+registers do not grow with ``C``; ``K`` is looped over in blocks (a larger ``K`` only shortens
+the backward's chunks).
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 
@@ -199,13 +205,14 @@ def _sum_kernel(
     tl.store(out_ptr, tl.sum(total, axis=0) / count)
 
 
-@triton.jit
+# Chunk coordinates change from launch to launch: keep them out of the specialisation key.
+@triton.jit(do_not_specialize=["g0", "r0", "r1"])
 def _grad_terms_kernel(
     # pointers
     f_ptr, t_ptr, anchor_ptr,            # features (G, M, C1), (G, M, C2); anchors (G, K) int64
     norm_f_ptr, norm_t_ptr,              # unclamped row norms (G, M) fp32
     h_ptr,                               # out: h (G_c, R_pad, K) of the chunk, f_model's dtype
-    radial_row_ptr, radial_slot_ptr,     # out: D partials (G_c, NKB, R_pad), E partials (G_c, NMB, K)
+    radial_row_ptr, radial_slot_ptr,     # out: D partials (G_c, NKB, R_pad), E (G_c, NMB, K)
     # sizes
     M, K, C1, C2,
     g0, r0, r1, R_pad,                   # chunk: groups g0 + [0, G_c), rows [r0, r1) of each
@@ -245,7 +252,8 @@ def _grad_terms_kernel(
     s_t = _rows_dot(tl.zeros([BLOCK_M, BLOCK_K], dtype=tl.float32), t_g, rows, row_ok,
                     a_rows, slot_ok, C2, stride_tm, stride_tc, BLOCK_C, NUM_STAGES, PRECISION_T)
     s_t = s_t * (rn_t_x[:, None] * rn_t_y[None, :])
-    h = tl.where(row_ok[:, None] & slot_ok[None, :], _smooth_l1_grad(s_f - s_t, beta, inv_beta), 0.0)
+    ok = row_ok[:, None] & slot_ok[None, :]
+    h = tl.where(ok, _smooth_l1_grad(s_f - s_t, beta, inv_beta), 0.0)
     h_rows = h_ptr + (gc * R_pad + local).to(tl.int64)[:, None] * K
     tl.store(h_rows + slots[None, :], h.to(h_ptr.dtype.element_ty), mask=slot_ok[None, :])
     hs = h * s_f
@@ -342,7 +350,7 @@ def _row_program(
              mask=row_ok[:, None] & o_ok[None, :])
 
 
-@triton.jit
+@triton.jit(do_not_specialize=["g0", "r0", "r1", "accumulate", "num_anchor_programs"])
 def _grad_gemm_kernel(
     # pointers
     grad_loss_ptr,                       # 0-d fp32 upstream gradient
@@ -398,7 +406,7 @@ def _grad_gemm_kernel(
                      BLOCK_R, BLOCK_O, BLOCK_P, NUM_STAGES, PRECISION, SCALE_PART_ROWS)
 
 
-@triton.jit
+@triton.jit(do_not_specialize=["g0"])
 def _anchor_share_kernel(
     # pointers
     grad_loss_ptr, f_ptr, anchor_ptr, norm_f_ptr,
@@ -442,7 +450,8 @@ def _anchor_share_kernel(
     f_r = tl.load(f_ptr + g * stride_fg + x_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
                   mask=mask, other=0.0).to(tl.float32)
     scale = tl.load(grad_loss_ptr) / count
-    share = (acc - (radial * rn_r)[:, None] * f_r) * (scale * repeats.to(tl.float32) * rn_r)[:, None]
+    weight = scale * repeats.to(tl.float32) * rn_r
+    share = (acc - (radial * rn_r)[:, None] * f_r) * weight[:, None]
     dst = grad_ptr + (g * M + x_rows)[:, None] * C1 + offs_o[None, :]
     cur = tl.load(dst, mask=mask, other=0.0).to(tl.float32)
     tl.store(dst, (cur + share).to(grad_ptr.dtype.element_ty), mask=mask)
@@ -510,6 +519,11 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
                 gemm_p=64, gemm_warps=8, share_a=64, share_o=128, sum_block=1024)
 
 
+def _device_guard(t: torch.Tensor):
+    """Launch on ``t``'s GPU even when another one is current."""
+    return torch.cuda.device(t.device) if t.device.type == "cuda" else contextlib.nullcontext()
+
+
 def _precision(dtype: torch.dtype) -> str:
     # fp32 inputs: exact IEEE products (TF32 would drop 13 mantissa bits); 16-bit: tensor cores.
     return "ieee" if dtype == torch.float32 else "tf32"
@@ -529,19 +543,20 @@ def _forward(f_model, f_teacher, anchors, beta):
     if G == 0:
         return loss.fill_(float("nan")), norm_f, norm_t
     fs, ts = f_model.stride(), f_teacher.stride()
-    _row_norms_kernel[(G, triton.cdiv(M, cfg["norm_m"]))](
-        f_model, f_teacher, norm_f, norm_t, M, C1, C2, *fs, *ts,
-        BLOCK_M=cfg["norm_m"], BLOCK_C=cfg["norm_c"], num_warps=4)
     nmb = triton.cdiv(M, cfg["fwd_m"])
     loss_parts = torch.empty(G * nmb, **f32)
-    _relation_fwd_kernel[(G, nmb)](
-        f_model, f_teacher, anchors, norm_f, norm_t, loss_parts,
-        M, K, C1, C2, beta, 0.5 / beta if beta > 0 else 0.0, *fs, *ts, *anchors.stride(),
-        BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"], NUM_STAGES=cfg["stages"],
-        PRECISION_F=_precision(f_model.dtype), PRECISION_T=_precision(f_teacher.dtype),
-        num_warps=cfg["fwd_warps"])
-    _sum_kernel[(1,)](loss_parts, loss, G * nmb, float(G * M * K), BLOCK=cfg["sum_block"],
-                      num_warps=4)
+    with _device_guard(f_model):
+        _row_norms_kernel[(G, triton.cdiv(M, cfg["norm_m"]))](
+            f_model, f_teacher, norm_f, norm_t, M, C1, C2, *fs, *ts,
+            BLOCK_M=cfg["norm_m"], BLOCK_C=cfg["norm_c"], num_warps=4)
+        _relation_fwd_kernel[(G, nmb)](
+            f_model, f_teacher, anchors, norm_f, norm_t, loss_parts,
+            M, K, C1, C2, beta, 0.5 / beta if beta > 0 else 0.0, *fs, *ts, *anchors.stride(),
+            BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"],
+            NUM_STAGES=cfg["stages"], PRECISION_F=_precision(f_model.dtype),
+            PRECISION_T=_precision(f_teacher.dtype), num_warps=cfg["fwd_warps"])
+        _sum_kernel[(1,)](loss_parts, loss, G * nmb, float(G * M * K), BLOCK=cfg["sum_block"],
+                          num_warps=4)
     return loss, norm_f, norm_t
 
 
@@ -583,30 +598,31 @@ def _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta):
     count = float(G * M * K)
     prec_f, prec_t = _precision(f_model.dtype), _precision(f_teacher.dtype)
     num_ob = triton.cdiv(C1, cfg["gemm_o"])
-    for g0, g1, r0, r1 in chunks:
-        n = g1 - g0
-        _grad_terms_kernel[(n, n_mt, n_kt)](
-            f_model, f_teacher, anchors, norm_f, norm_t, h, radial_rows, radial_slots,
-            M, K, C1, C2, g0, r0, r1, r_pad, beta, inv_beta, *fs, *ts, *as_,
-            BLOCK_M=cfg["terms_m"], BLOCK_K=cfg["terms_k"], BLOCK_C=cfg["c"],
-            NUM_STAGES=cfg["stages"], PRECISION_F=prec_f, PRECISION_T=prec_t,
-            num_warps=cfg["terms_warps"])
-        num_anchor_programs = n * triton.cdiv(K, cfg["gemm_a"]) * num_ob
-        num_row_programs = n * triton.cdiv(r_pad, cfg["gemm_r"]) * num_ob
-        _grad_gemm_kernel[(num_anchor_programs + num_row_programs,)](
-            grad_loss, f_model, anchors, norm_f, h, radial_rows, radial_slots, grad,
-            anchor_acc, radial_acc, M, K, C1, g0, r0, r1, r_pad, n_mt, n_kt, int(r0 > 0),
-            count, num_anchor_programs, *fs, *as_,
-            BLOCK_R=cfg["gemm_r"], BLOCK_A=cfg["gemm_a"], BLOCK_O=cfg["gemm_o"],
-            BLOCK_P=cfg["gemm_p"], NUM_STAGES=cfg["stages"], PRECISION=prec_f,
-            SCALE_PART_ROWS=f_model.dtype == torch.float16, num_warps=cfg["gemm_warps"])
-        if r1 == M:  # the chunk finishes its groups: add their anchor shares
-            _anchor_share_kernel[(n, triton.cdiv(K, cfg["share_a"]),
-                                  triton.cdiv(C1, cfg["share_o"]))](
-                grad_loss, f_model, anchors, norm_f, anchor_acc, radial_acc, grad,
-                M, K, C1, g0, count, *fs, *as_,
-                BLOCK_A=cfg["share_a"], BLOCK_Y=cfg["share_a"], BLOCK_O=cfg["share_o"],
-                num_warps=4)
+    with _device_guard(f_model):
+        for g0, g1, r0, r1 in chunks:
+            n = g1 - g0
+            _grad_terms_kernel[(n, n_mt, n_kt)](
+                f_model, f_teacher, anchors, norm_f, norm_t, h, radial_rows, radial_slots,
+                M, K, C1, C2, g0, r0, r1, r_pad, beta, inv_beta, *fs, *ts, *as_,
+                BLOCK_M=cfg["terms_m"], BLOCK_K=cfg["terms_k"], BLOCK_C=cfg["c"],
+                NUM_STAGES=cfg["stages"], PRECISION_F=prec_f, PRECISION_T=prec_t,
+                num_warps=cfg["terms_warps"])
+            num_anchor_programs = n * triton.cdiv(K, cfg["gemm_a"]) * num_ob
+            num_row_programs = n * triton.cdiv(r_pad, cfg["gemm_r"]) * num_ob
+            _grad_gemm_kernel[(num_anchor_programs + num_row_programs,)](
+                grad_loss, f_model, anchors, norm_f, h, radial_rows, radial_slots, grad,
+                anchor_acc, radial_acc, M, K, C1, g0, r0, r1, r_pad, n_mt, n_kt, int(r0 > 0),
+                count, num_anchor_programs, *fs, *as_,
+                BLOCK_R=cfg["gemm_r"], BLOCK_A=cfg["gemm_a"], BLOCK_O=cfg["gemm_o"],
+                BLOCK_P=cfg["gemm_p"], NUM_STAGES=cfg["stages"], PRECISION=prec_f,
+                SCALE_PART_ROWS=f_model.dtype == torch.float16, num_warps=cfg["gemm_warps"])
+            if r1 == M:  # the chunk finishes its groups: add their anchor shares
+                _anchor_share_kernel[(n, triton.cdiv(K, cfg["share_a"]),
+                                      triton.cdiv(C1, cfg["share_o"]))](
+                    grad_loss, f_model, anchors, norm_f, anchor_acc, radial_acc, grad,
+                    M, K, C1, g0, count, *fs, *as_,
+                    BLOCK_A=cfg["share_a"], BLOCK_Y=cfg["share_a"], BLOCK_O=cfg["share_o"],
+                    num_warps=4)
     return grad
 
 
@@ -676,10 +692,11 @@ def relation_loss(
 
     Returns:
         0-d float32 loss: ``mean_{g,i,a} smooth_l1(S(f_model) - S(f_teacher), beta)`` with
-        ``S(f)[g,i,a] = cos(f[g,i], f[g,anchors[g,a]])`` (norms clamped at 1e-12, so zero rows
-        give zero cosines; a NaN feature gives a NaN loss).  Bitwise reproducible: every
-        reduction runs in a fixed order.  Math in fp32; the gradient has ``f_model``'s dtype
-        (anchor rows round twice: their row share and their anchor share).
+        ``S(f)[g,i,a] = cos(f[g,i], f[g,anchors[g,a]])`` (norms clamped at 1e-12 as in
+        ``F.normalize``: zero rows give zero cosines, no NaN; a NaN feature gives a NaN loss).
+        Bitwise reproducible (fixed-order reductions).  Math in fp32; the gradient, of
+        ``f_model``'s dtype and contiguous, rounds anchor rows twice (row share, then anchor
+        share added).
 
     Raises:
         TypeError: float64 features (the Triton path computes in fp32; use the reference).

@@ -1,16 +1,16 @@
 """The demo under torchrun: 2 gloo ranks on CPU (frame-parallel DiT and REPA, FSDP2-sharded
 parameters) against the same flags in one process.
 
-Each launch is ``python -m torch.distributed.run --nproc-per-node 2 -m paiworld.demo`` in a
-subprocess (one thread per rank, a free port on 127.0.0.1), in its own session so that a
-hung launch is killed with its ranks.
+Each launch is ``python -m torch.distributed.run --standalone --nproc-per-node 2 -m
+paiworld.demo`` in a subprocess (one thread per rank; ``--standalone``: a rendezvous on a
+port the OS picks, so parallel test runs cannot collide), in its own session so that a hung
+launch is killed with its ranks.
 """
 import importlib.util
 import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 
@@ -30,17 +30,10 @@ TINY = ["--steps", str(STEPS), "--lr", str(LR), "--batch-size", "2", "--image-si
 PLOTS = {"loss.png", "samples.png"} if importlib.util.find_spec("matplotlib") else set()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _torchrun(argv, cwd) -> subprocess.CompletedProcess:
     """Run the demo on ``WORLD`` ranks with ``argv``; kill the whole launch on a timeout."""
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(WORLD),
-           "--master-addr", "127.0.0.1", "--master-port", str(_free_port()),
-           "-m", "paiworld.demo", *argv]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+           "--nproc-per-node", str(WORLD), "-m", "paiworld.demo", *argv]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -62,9 +55,14 @@ def _torchrun(argv, cwd) -> subprocess.CompletedProcess:
 # lr * m / (sqrt(v) + eps): rounding barely moves that for a gradient well above eps, but a
 # gradient near eps amplifies it, so a weight's difference is bounded by its steps (~lr each),
 # not by the gradients' error (measured after 2 steps: 2.7e-6, 0.14% of lr, in the REPA
-# projector). Checked: losses and sample scores to 1e-5 relative, weights to 1% of lr.
+# projector). AdamW barely sees a gradient's scale, so the optimizer's moments, sums of the
+# (clipped) gradients, are checked too: against each tensor's largest entry they differ by
+# 1e-5 (summation order, step 2's gradients at rounding-different weights), while averaging
+# the ranks' gradient parts instead of summing them is off by 0.5 there.
+# Checked: losses and sample scores to 1e-5 relative, weights to 1% of lr, moments to 1e-3.
 LOSS_RTOL = 1e-5
 WEIGHT_ATOL = 0.01 * LR
+MOMENT_RTOL = 1e-3
 
 
 @pytest.mark.parametrize("flags", [
@@ -124,7 +122,11 @@ def test_two_rank_run_equals_one_process(flags, tmp_path):
                          atol=WEIGHT_ATOL)
     state, ref_state = ckpt["optimizer"]["state"], ref_ckpt["optimizer"]["state"]
     assert state.keys() == ref_state.keys() and len(state) > 0
-    assert all(v["exp_avg"].shape == ref_state[k]["exp_avg"].shape for k, v in state.items())
+    for name, ref_moments in ref_state.items():
+        for moment in ("exp_avg", "exp_avg_sq"):
+            want = ref_moments[moment]
+            assert_close(f"optimizer {name} {moment}", state[name][moment], want,
+                         atol=MOMENT_RTOL * want.abs().max().item())
     assert ckpt["scheduler"] == ref_ckpt["scheduler"]
 
 

@@ -4,9 +4,12 @@ On CPU the kernels run through the Triton interpreter (tests/conftest.py), float
 only (the interpreter's bfloat16 ``tl.dot`` is wrong). Accuracy follows flash-attn's rule: the
 kernel's error against the float64 reference is at most 2x (3x for gradients) the error of
 PyTorch computing in the input dtype, plus a small atol. Gradients are taken for an upstream
-gradient of ``G*M*K`` (so their entries are O(1/|f|), and the atol means something).
+gradient near ``G*M*K`` (so their entries are O(1/|f|) and the atol means something): a power of
+two, capped at 2**15, so it is exact in every dtype and no float16 base overflows.
 """
 from __future__ import annotations
+
+import math
 
 import pytest
 import torch
@@ -51,8 +54,9 @@ def _loss_and_grad(fn, f_model, f_teacher, anchors, beta):
     f = f_model.detach().clone().requires_grad_()
     loss = fn(f, f_teacher, anchors, beta=beta)
     G, M, _ = f.shape
-    (grad,) = torch.autograd.grad(loss, f, torch.tensor(float(G * M * anchors.shape[1]),
-                                                         device=f.device, dtype=loss.dtype))
+    upstream = 2.0 ** min(round(math.log2(G * M * anchors.shape[1])), 15)
+    (grad,) = torch.autograd.grad(loss, f, torch.tensor(upstream, device=f.device,
+                                                         dtype=loss.dtype))
     return loss.detach(), grad
 
 
@@ -80,8 +84,9 @@ def _check(f_model, f_teacher, anchors, beta, *, rows=None):
 
 
 # (G, M, C1, C2, K, dtype, beta, repeat): G = 1 and 3, odd M, K = 1 / 7 / 64, C1 != C2, each
-# SmoothL1 branch. With G*K small the anchor programs split rows into slabs (the ordered
-# cross-slab sum); with G = 3, K = 64 they do not.
+# SmoothL1 branch. With the interpreter's small backward workspace, K = 64 splits every group
+# into row chunks (the anchor accumulators carry over chunks) and G = 3, M = 37, K = 7 puts all
+# groups in one chunk.
 CASES = [
     (1, 111, 80, 48, 7, torch.float32, 1.0, True),
     (3, 111, 80, 48, 64, torch.float32, 0.1, False),
@@ -165,16 +170,19 @@ def test_float64_is_rejected():
         kernels.relation_loss(f_model, f_teacher, _anchors(1, 8, 2))
 
 
-def test_teacher_gets_no_gradient_and_no_grad_mode_works():
+def test_no_grad_mode_and_constant_teacher():
     f_model, f_teacher = _features(1, 37, 32, 24, torch.float32)
     anchors = _anchors(1, 37, 5)
     with torch.no_grad():
         loss = kernels.relation_loss(f_model, f_teacher, anchors)
     ref = reference.relation_loss(f_model.double(), f_teacher.double(), anchors)
-    assert_close("loss", loss, ref, atol=1e-6)
+    assert_close("loss under no_grad", loss, ref, atol=1e-6)
     f = f_model.clone().requires_grad_()
-    out = kernels.relation_loss(f, f_teacher, anchors)
-    assert out.requires_grad and not f_teacher.requires_grad
+    t = f_teacher.clone().requires_grad_()
+    grad_f, grad_t = torch.autograd.grad(kernels.relation_loss(f, t, anchors), (f, t),
+                                         allow_unused=True)
+    assert grad_t is None, "the teacher is a constant and must get no gradient"
+    assert grad_f is not None and torch.isfinite(grad_f).all()
 
 
 def test_opcheck():
@@ -263,6 +271,26 @@ def test_gpu_matches_reference(G, M, C1, C2, K, dtype, beta):
     f_model, f_teacher = _features(G, M, C1, C2, dtype, device=device)
     anchors = _anchors(G, M, K, repeat=True, device=device)
     _check(f_model, f_teacher, anchors, beta)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("G,M,K", [(1, 28800, 512), (8, 3600, 256)])
+def test_gpu_extra_memory_under_a_tenth_of_f_model(G, M, K):
+    """The issue's bar at the benchmark shapes: forward + backward allocate, beyond the inputs
+    and the returned gradient, less than 10% of ``f_model``'s bytes."""
+    device = torch.device("cuda")
+    f_model, f_teacher = _features(G, M, 1024, 1024, torch.bfloat16, device=device)
+    anchors = _anchors(G, M, K, device=device)
+    f = f_model.requires_grad_()
+    torch.cuda.synchronize(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    before = torch.cuda.memory_allocated(device)
+    loss = kernels.relation_loss(f, f_teacher, anchors)
+    (grad,) = torch.autograd.grad(loss, f)
+    torch.cuda.synchronize(device)
+    extra = torch.cuda.max_memory_allocated(device) - before - grad.numel() * grad.element_size()
+    budget = 0.1 * f.numel() * f.element_size()
+    assert extra < budget, f"extra peak {extra / 2**20:.2f} MiB >= {budget / 2**20:.2f} MiB"
 
 
 @pytest.mark.gpu

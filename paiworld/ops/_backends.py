@@ -105,9 +105,11 @@ def get_impl(op: str, backend: str, device: torch.device) -> Callable:
     return fn
 
 
-def default_backend(op: str, device: torch.device) -> str:
-    """The fastest correct backend for ``op`` on ``device`` (attention decides per shape)."""
-    if device.type == "cuda" and _triton_problem(device) is None:
+def default_backend(op: str, device: torch.device, dtype: torch.dtype) -> str:
+    """The fastest correct backend for ``op`` on tensors of ``device`` and ``dtype``
+    (attention decides per shape). The Triton kernels take 16/32-bit floats: float64 on CUDA
+    runs the reference."""
+    if device.type == "cuda" and _triton_problem(device) is None and dtype != torch.float64:
         return "triton"
     if device.type == "cpu" and _cpp_problem(device) is None:
         return "cpp"

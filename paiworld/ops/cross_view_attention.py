@@ -23,7 +23,7 @@ __all__ = ["cross_view_attention"]
 
 
 def _auto_backend(q: torch.Tensor, has_geometry: bool, return_lse: bool) -> str:
-    if q.device.type == "cuda" and _triton_problem(q.device) is None:
+    if q.device.type == "cuda" and _triton_problem(q.device) is None and q.dtype != torch.float64:
         from paiworld.kernels.cross_view_attention import auto_backend
 
         return auto_backend(q.shape, q.dtype, has_geometry=has_geometry, return_lse=return_lse)

@@ -9,9 +9,9 @@ from ._validation import check_bool, check_geometry, check_like, check_num_views
 __all__ = ["geo_rope", "geo_rope_qk"]
 
 
-def _resolve(op: str, backend: str, device: torch.device) -> str:
+def _resolve(op: str, backend: str, x: torch.Tensor) -> str:
     check_backend(op, backend)
-    return default_backend(op, device) if backend == "auto" else backend
+    return default_backend(op, x.device, x.dtype) if backend == "auto" else backend
 
 
 def geo_rope(
@@ -45,7 +45,7 @@ def geo_rope(
     check_tokens("x", x)
     check_num_views(num_views, x.shape[1])
     check_bool("interleaved", interleaved)
-    backend = _resolve("geo_rope", backend, x.device)
+    backend = _resolve("geo_rope", backend, x)
     if rays is None and pose is None and ray_freqs is None and pose_freqs is None:
         return x
     check_geometry("x", x, rays, pose, ray_freqs, pose_freqs, num_views)
@@ -81,7 +81,7 @@ def geo_rope_qk(
     check_like("k", k, "q", q)
     check_num_views(num_views, q.shape[1])
     check_bool("interleaved", interleaved)
-    backend = _resolve("geo_rope_qk", backend, q.device)
+    backend = _resolve("geo_rope_qk", backend, q)
     if rays is None and pose is None and ray_freqs is None and pose_freqs is None:
         return q, k
     check_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)

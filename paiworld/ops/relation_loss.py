@@ -35,7 +35,7 @@ def _check_features(f_model, f_teacher, ndim: int, layout: str) -> None:
 def _relation_loss(f_model, f_teacher, anchors, beta, backend):
     check_backend("relation_loss", backend)
     if backend == "auto":
-        backend = default_backend("relation_loss", f_model.device)
+        backend = default_backend("relation_loss", f_model.device, f_model.dtype)
     impl = get_impl("relation_loss", backend, f_model.device)
     return impl(f_model, f_teacher, anchors, beta=float(beta))
 
