@@ -14,8 +14,11 @@ export PYTHONUNBUFFERED=1
 mode=${1:-all}
 shift || true
 
-python -m pip install -q --no-deps --no-build-isolation -e . > "$OUT/install.log" 2>&1 \
-  || { cat "$OUT/install.log"; exit 1; }
+# The device's Python environment is not writable, so run from the source tree: the package
+# maps kernels/ to paiworld.kernels, which a link reproduces in this throwaway copy.
+[[ -e paiworld/kernels ]] || ln -s ../kernels paiworld/kernels
+export PYTHONPATH=$PWD
+python -c "import paiworld.kernels" || exit 1
 { nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv
   python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
   git rev-parse --short HEAD 2>/dev/null; } | tee "$OUT/env.txt"

@@ -383,7 +383,7 @@ def test_auto_picks_cpp_on_cpu(cpp):
 
     for op in ("geo_rope", "geo_rope_qk", "relation_loss"):
         assert "cpp" in paiworld.ops.available_backends(op, CPU)
-        assert default_backend(op, CPU) == "cpp"
+        assert default_backend(op, CPU, torch.float32) == "cpp"
     B, S, H, D, V = 1, 3 * 9, 2, 32, 3
     q, k, v = (torch.randn(B, S, H, D) for _ in range(3))
     g = random_geometry(B, S, V, D, device=CPU)
