@@ -85,7 +85,6 @@ def measure_ceilings(device: torch.device, quick: bool) -> dict:
     a = torch.randn(n, n, device=device, dtype=mm_dtype)
     b = torch.randn(n, n, device=device, dtype=mm_dtype)
     t_mm = time_ms(lambda: a @ b, device)
-    del src, dst, a, b
     return {
         "copy_bytes": 2 * nbytes, "copy_ms": t_copy, "copy_gbps": 2 * nbytes / t_copy / 1e6,
         "matmul_n": n, "matmul_dtype": str(mm_dtype).replace("torch.", ""),

@@ -43,12 +43,13 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
-import os
 from typing import Optional
 
 import torch
 import triton
 import triton.language as tl
+
+from ._interpreter import interpreting, patch_interpreter_loops
 
 from .geo_rope import (
     geo_rope_forward,
@@ -478,10 +479,6 @@ def _attn_bwd_dq_kernel(
 # ----------------------------------------------------------------------------------------------
 # Configs (built at the first launch, never at import)
 # ----------------------------------------------------------------------------------------------
-def _interpreting() -> bool:
-    return os.environ.get("TRITON_INTERPRET", "0") == "1"
-
-
 # Candidates (BLOCK_M, BLOCK_N, num_warps, num_stages) per kernel and tile width; the autotuner
 # times those of the launch's width at its first launch per (S, D, Geo-RoPE or not, dtype).
 # D <= 128: the three fastest of the sweep in benchmarks/tune_cross_view_attention.py on the
@@ -537,8 +534,8 @@ def _bench(fn, quantiles):
 def _kernel(kind: str):
     """``(launchable kernel, fixed meta-parameters)``: autotuned on GPU, fixed when interpreting."""
     fn = {"fwd": _attn_fwd_kernel, "dkdv": _attn_bwd_dkdv_kernel, "dq": _attn_bwd_dq_kernel}[kind]
-    if _interpreting():
-        _fix_interpreter_loops()
+    if interpreting():
+        patch_interpreter_loops()
         bm, bn = _INTERPRETER_META[kind]
         return fn, {"BLOCK_M": bm, "BLOCK_N": bn}
     cands = sorted({c for per_width in _CANDIDATES[kind].values() for c in per_width})
@@ -549,33 +546,6 @@ def _kernel(kind: str):
                             prune_configs_by={"early_config_prune": _prune(kind)},
                             do_bench=_bench)(fn)
     return tuned, {}
-
-
-def _fix_interpreter_loops() -> None:
-    """Let the Triton 3.6 interpreter run ``range`` over runtime bounds with NumPy >= 2.4.
-
-    Its scalars are 1-element arrays and ``int()`` of those raises on NumPy >= 2.4
-    (triton-lang/triton#9171, fixed upstream by #9172 after 3.6). Applies that fix (read the
-    single element) when the bug is present; compiled kernels are unaffected.
-    """
-    import numpy as np
-    from triton.runtime import interpreter
-
-    try:
-        int(np.zeros(1, dtype=np.int32))
-        return
-    except TypeError:
-        pass
-    original = interpreter._patch_lang_tensor
-    if getattr(original, "_reads_single_element", False):
-        return
-
-    def patched(tensor, scope):
-        original(tensor, scope)
-        scope.set_attr(tensor, "__index__", lambda self: int(self.handle.data.reshape(-1)[0]))
-
-    patched._reads_single_element = True
-    interpreter._patch_lang_tensor = patched
 
 
 # ----------------------------------------------------------------------------------------------

@@ -50,11 +50,12 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import os
 
 import torch
 import triton
 import triton.language as tl
+
+from ._interpreter import patch_interpreter_loops
 
 from paiworld.reference.relation_loss import NORM_EPS
 
@@ -463,38 +464,6 @@ def _anchor_share_kernel(
 _FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 
 
-@functools.cache
-def _prepare_interpreter() -> None:
-    """Let the Triton 3.6 interpreter run ``range`` over runtime bounds with NumPy >= 2.4.
-
-    Its scalars are 1-element arrays and ``int()`` of those raises on NumPy >= 2.4
-    (triton-lang/triton#9171, fixed upstream by #9172 after 3.6); this reads the single element
-    instead, only when interpreting and only while the bug is present (the same patch as
-    ``cross_view_attention``'s, marked the same way so it is applied once).  Compiled kernels are
-    unaffected.
-    """
-    if os.environ.get("TRITON_INTERPRET", "0") != "1":
-        return
-    import numpy as np
-    from triton.runtime import interpreter
-
-    try:
-        int(np.zeros(1, dtype=np.int32))
-        return
-    except TypeError:
-        pass
-    original = interpreter._patch_lang_tensor
-    if getattr(original, "_reads_single_element", False):
-        return
-
-    def patched(tensor, scope):
-        original(tensor, scope)
-        scope.set_attr(tensor, "__index__", lambda self: int(self.handle.data.reshape(-1)[0]))
-
-    patched._reads_single_element = True
-    interpreter._patch_lang_tensor = patched
-
-
 # Bytes of ``h`` one backward chunk may hold.  On GPU 2.5 MiB: at K = 512 that is 2560 rows,
 # 160 relation tiles (1.2 waves on an H100), and with the fp32 (K, C1) accumulator the whole
 # backward workspace stays under 10% of a (28800, 1024) bf16 f_model.  The interpreter uses a
@@ -534,7 +503,7 @@ def _forward(f_model, f_teacher, anchors, beta):
     C2 = f_teacher.shape[2]
     K = anchors.shape[1]
     device = f_model.device
-    _prepare_interpreter()
+    patch_interpreter_loops()
     cfg = _config(f_model, f_teacher)
     f32 = dict(dtype=torch.float32, device=device)
     norm_f = torch.empty(G, M, **f32)
@@ -577,7 +546,7 @@ def _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta):
     C2 = f_teacher.shape[2]
     K = anchors.shape[1]
     device = f_model.device
-    _prepare_interpreter()
+    patch_interpreter_loops()
     cfg = _config(f_model, f_teacher)
     grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
     if grad.numel() == 0:

@@ -17,7 +17,6 @@ import torch
 
 import paiworld
 from paiworld import reference
-from paiworld.ops import BackendUnavailableError
 from tests.utils import assert_close, assert_flash_close, random_geometry
 
 CPU = torch.device("cpu")

@@ -216,7 +216,6 @@ def render(scenes: Scenes, config: SceneConfig, *, max_elements: int = 1 << 19):
     B, T, V = scenes.K.shape[:3]
     H, W = config.image_size
     s = config.supersample
-    M = scenes.kind.shape[1]
     F_ = B * T * V
     K_ss = scale_intrinsics(scenes.K, (H, W), (H * s, W * s))
     dirs = camera_rays(K_ss, scenes.R, (H * s, W * s)).reshape(F_, H * s * W * s, 3)
