@@ -156,7 +156,7 @@ def format_markdown(rows: list[dict], ceilings: dict, meta: dict) -> str:
         f"Ceilings in this run: copy {ceilings['copy_gbps']:.0f} GB/s "
         f"({ceilings['copy_bytes'] / 2 ** 30:.2f} GiB moved in {ceilings['copy_ms']:.3f} ms); "
         f"{ceilings['matmul_dtype']} matmul {ceilings['matmul_n']}^3 "
-        f"{ceilings['matmul_tflops']:.1f} TFLOP/s.",
+        f"{ceilings['matmul_tflops']:.3g} TFLOP/s.",
         "",
     ]
     groups: dict[str, list[dict]] = {}

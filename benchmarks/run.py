@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     print(f"# paiworld benchmarks on {meta['device_name']} (quick={args.quick})", flush=True)
     ceilings = measure_ceilings(device, args.quick)
     print(f"ceilings: copy {ceilings['copy_gbps']:.0f} GB/s, {ceilings['matmul_dtype']} matmul "
-          f"{ceilings['matmul_tflops']:.1f} TFLOP/s", flush=True)
+          f"{ceilings['matmul_tflops']:.3g} TFLOP/s", flush=True)
     rows = []
     for module, cases in collect_cases(device, args.quick, args.only):
         print(f"## {module}: {len(cases)} cases", flush=True)
