@@ -76,6 +76,20 @@ def geo_rope_token_rows(offs_n, S, L, stride_rb, stride_rs, stride_pb, stride_pv
 
 
 @triton.jit
+def _cyclic_angles(coord_ptr, freqs_ptr, rows, j, tok_mask, N, stride_c, stride_f,
+                   PERIOD: tl.constexpr):
+    """``coord[tok, j % PERIOD] * freqs[j]`` in float32, ``[T, J]``; 0 for padding tokens and
+    for ``j`` outside ``[0, N)``. ``PERIOD`` is the number of geometry components the half
+    cycles through (3 ray components, 12 pose features): constexpr so ``j % PERIOD`` folds."""
+    valid_j = (j >= 0) & (j < N)
+    j = tl.where(valid_j, j, 0)
+    c = tl.load(coord_ptr + rows[:, None] + (j % PERIOD)[None, :] * stride_c,
+                mask=tok_mask[:, None] & valid_j[None, :], other=0.0)
+    f = tl.load(freqs_ptr + j * stride_f, mask=valid_j, other=0.0)
+    return c.to(tl.float32) * f.to(tl.float32)[None, :]
+
+
+@triton.jit
 def geo_rope_ray_angles(rays_ptr, ray_freqs_ptr, ray_rows, j, tok_mask, N, stride_rc,
                         stride_rf):
     """Ray-half angles ``rays[tok, j % 3] * ray_freqs[j]`` in float32, shape ``[T, J]``.
@@ -88,12 +102,8 @@ def geo_rope_ray_angles(rays_ptr, ray_freqs_ptr, ray_rows, j, tok_mask, N, strid
         N: ``D / 4``, pairs per half. stride_rc, stride_rf: strides of rays over the component
             and of ray_freqs.
     """
-    valid_j = (j >= 0) & (j < N)
-    j = tl.where(valid_j, j, 0)
-    r = tl.load(rays_ptr + ray_rows[:, None] + (j % 3)[None, :] * stride_rc,
-                mask=tok_mask[:, None] & valid_j[None, :], other=0.0)
-    f = tl.load(ray_freqs_ptr + j * stride_rf, mask=valid_j, other=0.0)
-    return r.to(tl.float32) * f.to(tl.float32)[None, :]
+    return _cyclic_angles(rays_ptr, ray_freqs_ptr, ray_rows, j, tok_mask, N, stride_rc,
+                          stride_rf, 3)
 
 
 @triton.jit
@@ -108,12 +118,8 @@ def geo_rope_pose_angles(pose_ptr, pose_freqs_ptr, pose_rows, j, tok_mask, N, st
         tok_mask: ``[T]`` bool, False for padding tokens. N: ``D / 4``.
         stride_pc, stride_pf: strides of pose over the component and of pose_freqs.
     """
-    valid_j = (j >= 0) & (j < N)
-    j = tl.where(valid_j, j, 0)
-    c = tl.load(pose_ptr + pose_rows[:, None] + (j % 12)[None, :] * stride_pc,
-                mask=tok_mask[:, None] & valid_j[None, :], other=0.0)
-    f = tl.load(pose_freqs_ptr + j * stride_pf, mask=valid_j, other=0.0)
-    return c.to(tl.float32) * f.to(tl.float32)[None, :]
+    return _cyclic_angles(pose_ptr, pose_freqs_ptr, pose_rows, j, tok_mask, N, stride_pc,
+                          stride_pf, 12)
 
 
 @triton.jit

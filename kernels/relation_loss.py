@@ -105,6 +105,20 @@ def _rows_dot(acc, base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
 
 
 @triton.jit
+def _row_sum_squares(row_ptrs, row_ok, offs_c, C, stride_c, BLOCK_M: tl.constexpr,
+                     BLOCK_C: tl.constexpr):
+    """``sum_c x[m, c]^2`` in float32 over ``C`` channels read ``BLOCK_C`` at a time, ``[BLOCK_M]``.
+    ``row_ptrs`` are ``[BLOCK_M, 1]`` row starts; masked rows and channels read as 0."""
+    ss = tl.zeros([BLOCK_M], dtype=tl.float32)
+    for c0 in range(0, C, BLOCK_C):
+        cc = c0 + offs_c
+        x = tl.load(row_ptrs + cc[None, :] * stride_c, mask=row_ok[:, None] & (cc < C)[None, :],
+                    other=0.0).to(tl.float32)
+        ss += tl.sum(x * x, axis=1)
+    return ss
+
+
+@triton.jit
 def _row_norms_kernel(
     # pointers
     f_ptr, t_ptr, norm_f_ptr, norm_t_ptr,
@@ -123,18 +137,8 @@ def _row_norms_kernel(
     offs_c = tl.arange(0, BLOCK_C)
     f_rows = f_ptr + g * stride_fg + rows.to(tl.int64)[:, None] * stride_fm
     t_rows = t_ptr + g * stride_tg + rows.to(tl.int64)[:, None] * stride_tm
-    ss_f = tl.zeros([BLOCK_M], dtype=tl.float32)
-    for c0 in range(0, C1, BLOCK_C):
-        cc = c0 + offs_c
-        x = tl.load(f_rows + cc[None, :] * stride_fc, mask=row_ok[:, None] & (cc < C1)[None, :],
-                    other=0.0).to(tl.float32)
-        ss_f += tl.sum(x * x, axis=1)
-    ss_t = tl.zeros([BLOCK_M], dtype=tl.float32)
-    for c0 in range(0, C2, BLOCK_C):
-        cc = c0 + offs_c
-        x = tl.load(t_rows + cc[None, :] * stride_tc, mask=row_ok[:, None] & (cc < C2)[None, :],
-                    other=0.0).to(tl.float32)
-        ss_t += tl.sum(x * x, axis=1)
+    ss_f = _row_sum_squares(f_rows, row_ok, offs_c, C1, stride_fc, BLOCK_M, BLOCK_C)
+    ss_t = _row_sum_squares(t_rows, row_ok, offs_c, C2, stride_tc, BLOCK_M, BLOCK_C)
     tl.store(norm_f_ptr + g * M + rows, tl.sqrt(ss_f), mask=row_ok)
     tl.store(norm_t_ptr + g * M + rows, tl.sqrt(ss_t), mask=row_ok)
 

@@ -40,14 +40,7 @@ def render_action_maps(points_world: torch.Tensor, gripper: torch.Tensor, camera
     """
     if not isinstance(cameras, Cameras):
         raise TypeError(f"cameras must be paiworld.nn.Cameras, got {type(cameras).__name__}")
-    if not isinstance(points_world, torch.Tensor) or points_world.dim() != 4 \
-            or points_world.shape[-1] != 3 \
-            or tuple(points_world.shape[:2]) != (cameras.B, cameras.T):
-        raise ValueError(f"points_world must have shape (B, T, P, 3) with (B, T) = "
-                         f"{(cameras.B, cameras.T)}")
-    if points_world.dtype != cameras.dtype:
-        raise TypeError(f"points_world must have the cameras' dtype {cameras.dtype}, got "
-                        f"{points_world.dtype}")
+    cameras.check_points(points_world)
     if not isinstance(gripper, torch.Tensor) or gripper.shape != points_world.shape[:3]:
         raise ValueError(f"gripper must have shape (B, T, P) = {tuple(points_world.shape[:3])}")
     if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):

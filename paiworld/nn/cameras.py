@@ -146,6 +146,11 @@ class Cameras:
             ``uv (B, T, V, P, 2)`` and ``depth (B, T, V, P)`` (camera ``z``; ``<= 0`` is behind
             the camera, where ``uv`` is finite but meaningless).
         """
+        self.check_points(points_world)
+        return pinhole_project(self.K, self.R, self.t, points_world)
+
+    def check_points(self, points_world) -> None:
+        """Raise unless ``points_world`` is ``(B, T, P, 3)`` of these cameras' B, T and dtype."""
         _check_float("points_world", points_world)
         if points_world.dim() != 4 or points_world.shape[-1] != 3 \
                 or tuple(points_world.shape[:2]) != (self.B, self.T):
@@ -154,7 +159,6 @@ class Cameras:
         if points_world.dtype != self.dtype:
             raise TypeError(f"points_world must have the cameras' dtype {self.dtype}, got "
                             f"{points_world.dtype}")
-        return pinhole_project(self.K, self.R, self.t, points_world)
 
     def select_frames(self, start: int, stop: int) -> "Cameras":
         """The cameras of frames ``start .. stop-1`` (e.g. one rank's shard of the clip)."""

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 
 import importlib.util
-import os
 from types import ModuleType
 from typing import Callable
 
 import torch
+
+from paiworld.kernels._interpreter import interpreting
 
 __all__ = ["BackendUnavailableError", "available_backends", "get_impl", "check_backend"]
 
@@ -35,10 +36,6 @@ def check_backend(op: str, backend) -> None:
         raise ValueError(f"backend must be one of {_BACKENDS[op]} for {op}, got {backend!r}")
 
 
-def _interpreting() -> bool:
-    return os.environ.get("TRITON_INTERPRET", "0") == "1"
-
-
 _HAS_TRITON = importlib.util.find_spec("triton") is not None  # looks, does not import
 
 
@@ -47,7 +44,7 @@ def _triton_problem(device: torch.device) -> str | None:
         return "triton is not installed"
     if device.type == "cuda":
         return None
-    if device.type == "cpu" and _interpreting():
+    if device.type == "cpu" and interpreting():
         return None
     return (f"the triton backend needs CUDA tensors (or CPU tensors with TRITON_INTERPRET=1 "
             f"set before triton is imported), got tensors on {device}")
