@@ -6,10 +6,18 @@
 Triton's disk cache); ``--phase warm`` runs every case of bench_cross_view_attention once (filling
 the compile caches before ``python -m benchmarks.run``) and prints the autotuner's picks with
 the registers, spills and shared memory of each compiled variant; ``--phase time`` times the
-sweep one config after the other in one process: the forward kernel, the dK/dV
-kernel (dQ config fixed) and the dQ kernel (dK/dV at its best), at P1 (B 8, H 40, S 3600,
-D 128) and P2 (B 16, H 16, S 3072, D 64), bf16, next to SDPA cuDNN measured in the same run.
+sweep one config after the other in one process: the forward kernel (on the path the
+launcher picks: TMA on an H100), the dK/dV kernel (dQ config fixed) and the dQ kernel (dK/dV
+at its best), at P1 (B 8, H 40, S 3600, D 128) and P2 (B 16, H 16, S 3072, D 64), bf16, next
+to SDPA cuDNN measured in the same run.
 The winners feed ``_CANDIDATES`` in ``kernels/cross_view_attention.py``.
+
+``--phase fwd_tma`` (one process after a parallel compile, 2-3 minutes on an H100) times
+the forward at P1 and P2: SDPA cuDNN, the pointer path at its best config and a sweep of
+tensor-descriptor (TMA) configs, each with its max abs error against a float32 reference on
+the same inputs; then Geo-RoPE on (with and without saving the rotated q) for the best of each
+path, and the TMA path on strided layouts (packed qkv, (B, H, S, D) transposed) and its pointer
+fallback (misaligned base). It prints one table per shape and writes ``fwd_tma.json``.
 """
 from __future__ import annotations
 
@@ -37,29 +45,58 @@ SWEEP = {
     "dq": [(128, 64, 8, 3), (128, 64, 8, 2), (128, 64, 8, 4), (64, 64, 4, 3), (128, 32, 4, 3),
            (128, 32, 8, 4), (128, 128, 8, 2), (64, 128, 4, 2), (64, 32, 4, 4)],
 }
+# Forward on the tensor-descriptor path: (BLOCK_M, BLOCK_N, num_warps, num_stages) per shape.
+# Pruned by cross-compiling for sm_90 (registers, local memory, shared memory): 128 x 128
+# tiles on 4 warps spill, 128 x 128 x D 128 tiles with 4 stages pass the 227 KB of shared
+# memory, and 8 warps run only 128-row tiles (one warpgroup per 64 rows).
+TMA_SWEEP = {
+    "P1": [(128, 128, 8, 2), (128, 128, 8, 3), (128, 64, 4, 2), (128, 64, 4, 3), (128, 64, 4, 4),
+           (128, 64, 8, 2), (128, 64, 8, 3), (128, 64, 8, 4), (64, 64, 4, 2), (64, 64, 4, 3),
+           (64, 64, 4, 4), (64, 128, 4, 2), (64, 128, 4, 3), (64, 128, 4, 4), (128, 32, 4, 3)],
+    "P2": [(128, 128, 8, 2), (128, 128, 8, 3), (128, 128, 8, 4), (128, 64, 4, 2), (128, 64, 4, 3),
+           (128, 64, 4, 4), (128, 64, 8, 3), (128, 64, 8, 4), (64, 64, 4, 2), (64, 64, 4, 3),
+           (64, 64, 4, 4), (64, 128, 4, 2), (64, 128, 4, 3), (64, 128, 4, 4), (128, 32, 4, 3)],
+}
+# The Geo-RoPE variants compiled for every TMA config (the best is only known after timing).
+TMA_VARIANTS = ("plain", "rope", "rope save")
 # Extra shapes for the auto rule (fused kernel vs Triton Geo-RoPE + SDPA), with geometry.
 ROUTE_SHAPES = {"P1": SHAPES["P1"], "P2": SHAPES["P2"], "M1": (8, 3, 400, 40, 128),
                 "M2": (4, 3, 1200, 16, 256), "M3": (32, 1, 113, 16, 64)}
 D256 = {"fwd": (128, 64, 8, 2), "dkdv": (64, 64, 8, 2), "dq": (64, 64, 8, 2)}
 DEFAULT = {"fwd": (128, 64, 4, 3), "dkdv": (64, 128, 8, 3), "dq": (128, 64, 8, 3)}
-_KERNELS = {"fwd": "_attn_fwd_kernel", "dkdv": "_attn_bwd_dkdv_kernel", "dq": "_attn_bwd_dq_kernel"}
 
 
-def use(configs: dict) -> None:
-    """Route the launchers to fixed configs ``{kind: (BM, BN, warps, stages)}``."""
+def use(configs: dict, tma: bool | None = None) -> None:
+    """Route the launchers to fixed configs ``{kind: (BM, BN, warps, stages)}`` (the forward's
+    TMA path takes "fwd_tma", else "fwd"); ``tma`` True/False forces the forward's path where
+    its inputs allow it (None: the launcher's own choice)."""
     def kernel(kind):
-        bm, bn, w, s = configs[kind]
-        return getattr(cva, _KERNELS[kind]), {"BLOCK_M": bm, "BLOCK_N": bn, "num_warps": w,
-                                               "num_stages": s}
+        key = "fwd" if kind == "fwd_tma" and kind not in configs else kind
+        bm, bn, w, s = configs[key]
+        return cva._KERNELS[kind], {"BLOCK_M": bm, "BLOCK_N": bn, "num_warps": w,
+                                    "num_stages": s}
 
     cva._kernel = kernel
+    cva._use_tma = _USE_TMA if tma is None else (lambda *a: tma and _USE_TMA(*a))
 
 
-def inputs(name: str, geometry: bool):
+_USE_TMA = cva._use_tma
+
+
+def inputs(name: str, geometry: bool, layout: str = "bshd"):
+    """Random bf16 q, k, v, dout ``(B, S, H, D)`` (``layout`` "packed": slices of one
+    (B, S, 3, H, D) qkv; "bhsd": transposed views of (B, H, S, D) tensors), geometry if asked."""
     B, V, L, H, D = ROUTE_SHAPES[name]
     S = V * L
     dev = torch.device("cuda")
-    q, k, v, do = (torch.randn(B, S, H, D, device=dev, dtype=torch.bfloat16) for _ in range(4))
+    if layout == "packed":
+        q, k, v = torch.randn(B, S, 3, H, D, device=dev, dtype=torch.bfloat16).unbind(2)
+    elif layout == "bhsd":
+        q, k, v = (torch.randn(B, H, S, D, device=dev, dtype=torch.bfloat16).transpose(1, 2)
+                   for _ in range(3))
+    else:
+        q, k, v = (torch.randn(B, S, H, D, device=dev, dtype=torch.bfloat16) for _ in range(3))
+    do = torch.randn(B, S, H, D, device=dev, dtype=torch.bfloat16)
     geo = (None,) * 4
     if geometry:
         rays = F.normalize(torch.randn(B, S, 3, device=dev), dim=-1)
@@ -99,8 +136,33 @@ def run_one(x, kind, cfg, best):
     return fwd_call(x) if kind == "fwd" else bwd_call(x)
 
 
-def compile_part(part: int, parts: int) -> None:
+def pointer_best(name: str) -> tuple:
+    """The pointer path's measured best forward config for a shape (first candidate)."""
+    return cva._CANDIDATES["fwd"][SHAPES[name][-1]][0]
+
+
+def tma_jobs():
+    """Every (shape, variant, path, config) that ``--phase fwd_tma`` times, in a fixed order."""
+    return [(name, variant, path, cfg) for name in SHAPES for variant in TMA_VARIANTS
+            for path, cfg in [("pointer", pointer_best(name))]
+            + [("tma", c) for c in TMA_SWEEP[name]]]
+
+
+def compile_part(part: int, parts: int, phase: str) -> None:
     cache = {}
+    if phase == "fwd_tma":
+        for i, (name, variant, path, cfg) in enumerate(tma_jobs()):
+            if i % parts != part:
+                continue
+            x = cache.setdefault((name, variant != "plain"), inputs(name, variant != "plain"))
+            use({"fwd": cfg, "fwd_tma": cfg}, tma=path == "tma")
+            try:
+                fwd_call(x, variant == "rope save")()
+            except Exception as err:  # out of resources etc.: the timing phase reports it
+                print(f"compile {name} {path} {variant} {cfg}: {type(err).__name__}",
+                      flush=True)
+        torch.cuda.synchronize()
+        return
     for i, (name, kind, cfg) in enumerate(jobs()):
         if i % parts != part:
             continue
@@ -121,13 +183,14 @@ def warm() -> None:
         except Exception as err:
             print(f"{case.group} | {case.name}: {type(err).__name__} {str(err)[:120]}")
     torch.cuda.synchronize()
-    for kind, name in _KERNELS.items():
+    for kind in cva._KERNELS:
         tuner, _ = cva._kernel(kind)
         for key, cfg in getattr(tuner, "cache", {}).items():
             print(f"{kind} autotune {key[:3]} -> {cfg}", flush=True)
-        for cache in getattr(cva, name).device_caches.values():
+    for fn in {id(f): f for f in cva._KERNELS.values()}.values():
+        for cache in fn.device_caches.values():
             for key, compiled in cache[0].items():
-                print(f"{kind} warps {compiled.metadata.num_warps} stages "
+                print(f"{fn.__name__} warps {compiled.metadata.num_warps} stages "
                       f"{compiled.metadata.num_stages} regs {compiled.n_regs} spills "
                       f"{compiled.n_spills} smem {compiled.metadata.shared} "
                       f"{str(key)[-150:]}", flush=True)
@@ -154,29 +217,126 @@ def sdpa_ms(x, backend, backward):
     return ms(fn)
 
 
+def reference_out(x):
+    """float32 attention of the same inputs (Geo-RoPE by the reference in float32, SDPA's
+    memory-efficient backend in float32): what every config's error is measured against."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    q, k, v = (t.float() for t in (x["q"], x["k"], x["v"]))
+    if x["geo"][0] is not None:
+        q, k = paiworld.reference.geo_rope_qk(q, k, *x["geo"], num_views=x["V"])
+    with sdpa_kernel([SDPBackend.EFFICIENT_ATTENTION]):
+        out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2),
+                                             v.transpose(1, 2), scale=x["scale"])
+    return out.transpose(1, 2)
+
+
+def max_err(out, ref) -> float:
+    return float(torch.nan_to_num((out.float() - ref).abs(), nan=float("inf")).max())
+
+
+def fwd_tma_phase(out_dir: str) -> dict:
+    """Time and check the forward's TMA configs against cuDNN and the pointer path."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    results = {}
+    for name in SHAPES:
+        B, V, L, H, D = SHAPES[name]
+        x = inputs(name, False)
+        fl = x["flops"]
+        ref = reference_out(x)
+        with sdpa_kernel([SDPBackend.CUDNN_ATTENTION]):
+            cudnn_out = F.scaled_dot_product_attention(
+                x["q"].transpose(1, 2), x["k"].transpose(1, 2), x["v"].transpose(1, 2))
+        cudnn = sdpa_ms(x, "CUDNN_ATTENTION", False)
+        rows = [("sdpa cudnn", "", cudnn, max_err(cudnn_out.transpose(1, 2), ref))]
+        del cudnn_out
+        runs = [("pointer", pointer_best(name), False)] + [("tma", c, True)
+                                                            for c in TMA_SWEEP[name]]
+        timings = {}
+        for path, cfg, tma in runs:
+            use({"fwd": cfg, "fwd_tma": cfg}, tma=tma)
+            try:
+                err = max_err(fwd_call(x)()[0], ref)
+                timings[(path, cfg)] = ms(fwd_call(x))
+            except Exception as e:  # out of resources etc.
+                print(f"  {name} {path} {cfg}: {type(e).__name__} {str(e)[:100]}", flush=True)
+                continue
+            rows.append((path, cfg, timings[(path, cfg)], err))
+        del ref
+        best = {p: min((k for k in timings if k[0] == p), key=timings.get, default=None)
+                for p in ("pointer", "tma")}
+        xg = inputs(name, True)
+        ref_g = reference_out(xg)
+        for path, key in best.items():
+            if key is None:
+                continue
+            use({"fwd": key[1], "fwd_tma": key[1]}, tma=path == "tma")
+            for save in (False, True):
+                label = f"{path} Geo-RoPE{' save' if save else ''}"
+                err = max_err(fwd_call(xg, save)()[0], ref_g)
+                rows.append((label, key[1], ms(fwd_call(xg, save)), err))
+        del ref_g, xg
+        print(f"\n{name}: B {B}, S {V * L}, H {H}, D {D}, bf16 forward; cuDNN {cudnn:.3f} ms; "
+              f"bar 0.85x cuDNN = {cudnn / 0.85:.3f} ms", flush=True)
+        print(f"  {'path':<22} {'BM, BN, warps, stages':<22} {'ms':>7} {'TFLOP/s':>8} "
+              f"{'x cuDNN':>8} {'max|err|':>9}")
+        for path, cfg, t, err in rows:
+            print(f"  {path:<22} {str(cfg):<22} {t:7.3f} {fl / t / 1e9:8.0f} {cudnn / t:8.3f} "
+                  f"{err:9.2e}", flush=True)
+        results[name] = {"cudnn ms": cudnn, "rows": [[p, list(c) if c else None, t, e]
+                                                     for p, c, t, e in rows],
+                         "best": {p: list(k[1]) for p, k in best.items() if k}}
+        if name == "P2" and best["tma"] is not None:
+            use({"fwd": best["tma"][1], "fwd_tma": best["tma"][1]}, tma=True)
+            checks = {}
+            for layout in ("packed", "bhsd"):
+                xl = inputs(name, True, layout)
+                checks[f"{layout} (tma {_USE_TMA(xl['q'], xl['k'], xl['v'])})"] = max_err(
+                    fwd_call(xl)()[0], reference_out(xl))
+            xm = inputs(name, True)
+            flat = torch.empty(xm["q"].numel() + 1, dtype=xm["q"].dtype, device=xm["q"].device)
+            xm["q"] = flat[1:].view_as(xm["q"]).copy_(xm["q"])
+            checks[f"misaligned q (tma {_USE_TMA(xm['q'], xm['k'], xm['v'])})"] = max_err(
+                fwd_call(xm)()[0], reference_out(xm))
+            print("  layouts, Geo-RoPE on, best TMA config: " + ", ".join(
+                f"{k} max|err| {v:.2e}" for k, v in checks.items()), flush=True)
+            results[name]["layouts"] = checks
+    with open(os.path.join(out_dir, "fwd_tma.json"), "w") as f:
+        json.dump(results, f, indent=1)
+    return results
+
+
 def main() -> int:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--phase", choices=("compile", "warm", "time", "all"), default="all")
+    parser.add_argument("--phase", choices=("compile", "warm", "time", "all", "fwd_tma"),
+                        default="all")
     parser.add_argument("--jobs", type=int, default=8)
     parser.add_argument("--compile-part", type=int, default=None)
     parser.add_argument("--out", default=os.environ.get("OUT", "/tmp"))
     args = parser.parse_args()
     if args.compile_part is not None:
-        compile_part(args.compile_part, args.jobs)
+        compile_part(args.compile_part, args.jobs, args.phase)
         return 0
     t0 = time.time()
     if args.phase == "warm":
         warm()
         print(f"# warm {time.time() - t0:.0f}s", flush=True)
         return 0
-    if args.phase in ("compile", "all"):
+    if args.phase in ("compile", "all", "fwd_tma"):
         procs = [subprocess.Popen([sys.executable, __file__, "--jobs", str(args.jobs),
-                                   "--compile-part", str(i)]) for i in range(args.jobs)]
+                                   "--phase", args.phase, "--compile-part", str(i)])
+                 for i in range(args.jobs)]
         for p in procs:
             p.wait()
         print(f"# parallel compile: {time.time() - t0:.0f}s", flush=True)
         if args.phase == "compile":
             return 0
+    if args.phase == "fwd_tma":
+        print(f"# device {torch.cuda.get_device_name()}", flush=True)
+        fwd_tma_phase(args.out)
+        print(f"# total {time.time() - t0:.0f}s")
+        return 0
     print(f"# device {torch.cuda.get_device_name()}", flush=True)
     results = {}
     for name in SHAPES:

@@ -21,6 +21,18 @@ Design:
   blocks without masks; the last partial block (any S) is a separate masked step. When
   gradients are needed the rotated Q tile is also written out (one extra store per tile), so
   the backward never rotates anything but its own results.
+- Forward token I/O, two paths of the same kernel (``USE_TMA``): on Hopper and newer, with
+  16-bit tokens, a power-of-two head dim and 16-byte aligned q/k/v, q, k, v, out (and q_rot)
+  are 4-D ``(B, S, H, D)`` tensor descriptors built on the host: each tile is one TMA box
+  ``[1, rows, 1, D]`` (reshaped to ``[rows, D]`` in shared memory, straight into the MMA), rows
+  past S are zero-filled (stored: dropped) by the hardware per batch, so a tail block never
+  touches another batch's tokens, and no ``[rows, D]`` pointer tensors hold registers, which is
+  what makes 128 x 128 tiles on 8 warps fit. Otherwise pointer tiles (any D, float32, any
+  alignment). The Triton 3.6 interpreter runs descriptor arguments (zero fill included), so
+  the CPU tests run both paths. Warp specialization (``tl.range(warp_specialize=True)``) is
+  not offered: on Hopper, Triton 3.6 applies it only to 4-warp loops, and for this kernel its
+  pass either aborts the compiler (4-D descriptor loads reshaped in the partitioned region;
+  a descriptor store after the loop) or leaves the loop as it was.
 - Backward: ``delta`` preprocess; a dK/dV kernel (one program per K block, looping over Q
   blocks) and a dQ kernel (one program per Q block, looping over K blocks), so no atomics. Both
   read the rotated q and k saved by the forward; the transposed rotation R(-theta) of dk and dq
@@ -48,6 +60,7 @@ from typing import Optional
 import torch
 import triton
 import triton.language as tl
+from triton.tools.tensor_descriptor import TensorDescriptor
 
 from ._interpreter import interpreting, patch_interpreter_loops
 
@@ -114,6 +127,41 @@ def _store_tile(ptrs, x, row_ok, col_ok, MASK_COLS: tl.constexpr):
 
 
 @triton.jit
+def _rows_at(src, b, h, offs, cols, stride_b, stride_s, stride_h, USE_TMA: tl.constexpr):
+    """Where ``_load_rows``/``_store_rows`` find rows ``offs`` of batch b, head h of a
+    (B, S, H, D) tensor: the tensor descriptor itself, or the tile's pointers (int64 offsets)."""
+    if USE_TMA:
+        at = src
+    else:
+        at = (src + b.to(tl.int64) * stride_b + h.to(tl.int64) * stride_h
+              + offs.to(tl.int64)[:, None] * stride_s + cols[None, :])
+    return at
+
+
+@triton.jit
+def _load_rows(at, b, h, start, row_ok, col_ok, ROWS: tl.constexpr, D_PAD: tl.constexpr,
+               MASK_ROWS: tl.constexpr, MASK_COLS: tl.constexpr, USE_TMA: tl.constexpr):
+    """Rows ``start .. start + ROWS`` of batch b, head h as a [ROWS, D_PAD] tile. TMA: one
+    [1, ROWS, 1, D_PAD] box of the 4-D descriptor; rows past S (of this batch: S is its own
+    dimension) arrive as zeros. Pointers: as ``_load_tile``."""
+    if USE_TMA:
+        x = tl.reshape(at.load([b, start, h, 0]), (ROWS, D_PAD))
+    else:
+        x = _load_tile(at, row_ok, col_ok, MASK_ROWS, MASK_COLS)
+    return x
+
+
+@triton.jit
+def _store_rows(at, x, b, h, start, row_ok, col_ok, ROWS: tl.constexpr, D_PAD: tl.constexpr,
+                MASK_COLS: tl.constexpr, USE_TMA: tl.constexpr):
+    """Store a [ROWS, D_PAD] tile where ``_load_rows`` reads it; rows past S are dropped."""
+    if USE_TMA:
+        at.store([b, start, h, 0], tl.reshape(x, (1, ROWS, 1, D_PAD)))
+    else:
+        _store_tile(at, x, row_ok, col_ok, MASK_COLS)
+
+
+@triton.jit
 def _cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b, offs_s, s_ok, S, L,
              stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc, stride_rf,
              stride_pf, HEAD_DIM: tl.constexpr, D_PAD: tl.constexpr, INTERLEAVED: tl.constexpr):
@@ -157,13 +205,14 @@ def _rotate_tile(x, cos, sin, ROWS: tl.constexpr, D_PAD: tl.constexpr,
 # Kernels
 # ----------------------------------------------------------------------------------------------
 @triton.jit
-def _fwd_block(acc, l_i, m_i, q, k_ptrs, v_ptrs, offs_n, S, col_ok, qk_scale,
-               MASK_N: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+def _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_n, S, col_ok, qk_scale,
+               BLOCK_N: tl.constexpr, D_PAD: tl.constexpr, MASK_N: tl.constexpr,
+               MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr, USE_TMA: tl.constexpr):
     # Online softmax in base 2, with t = qk_scale * s = log2(e) * c * q k^T:
     #   m' = max(m, rowmax t), p = 2^(t - m'), l' = 2^(m - m') l + rowsum p,
     #   acc' = 2^(m - m') acc + p v.   (qk_scale >= 0: the sign of c is folded into q.)
-    n_ok = offs_n < S
-    k = _load_tile(k_ptrs, n_ok, col_ok, MASK_N, MASK_COLS)
+    n_ok = start_n + offs_n < S
+    k = _load_rows(k_at, b, h, start_n, n_ok, col_ok, BLOCK_N, D_PAD, MASK_N, MASK_COLS, USE_TMA)
     s = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
     if MASK_N:
         s = tl.where(n_ok[None, :], s, float("-inf"))
@@ -173,7 +222,7 @@ def _fwd_block(acc, l_i, m_i, q, k_ptrs, v_ptrs, offs_n, S, col_ok, qk_scale,
         p = tl.where(n_ok[None, :], p, 0.0)  # also right when qk_scale == 0 (-inf * 0 = nan)
     alpha = tl.exp2(m_i - m_new)
     l_i = l_i * alpha + tl.sum(p, 1)
-    v = _load_tile(v_ptrs, n_ok, col_ok, MASK_N, MASK_COLS)
+    v = _load_rows(v_at, b, h, start_n, n_ok, col_ok, BLOCK_N, D_PAD, MASK_N, MASK_COLS, USE_TMA)
     acc = acc * alpha[:, None]
     acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
     return acc, l_i, m_new
@@ -181,12 +230,13 @@ def _fwd_block(acc, l_i, m_i, q, k_ptrs, v_ptrs, offs_n, S, col_ok, qk_scale,
 
 @triton.jit
 def _attn_fwd_kernel(
+    # token tensors (B, S, H, D): pointers, or tensor descriptors when USE_TMA
+    q_src, k_src, v_src, out_dst, q_rot_dst,
     # pointers
-    q_ptr, k_ptr, v_ptr, out_ptr, lse_ptr, q_rot_ptr,
-    rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
+    lse_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
     # sizes
     S, L,
-    # strides (elements; the last dim of q, k, v, out, q_rot is contiguous)
+    # strides (elements; the last dim of q, k, v, out, q_rot is contiguous; unused with USE_TMA)
     stride_qb, stride_qs, stride_qh,
     stride_kb, stride_ks, stride_kh,
     stride_vb, stride_vs, stride_vh,
@@ -198,62 +248,69 @@ def _attn_fwd_kernel(
     qk_scale,  # |softmax_scale| * log2(e)
     q_sign,    # sign of softmax_scale, folded into q so the running max stays a row max
     # meta-parameters
-    HEAD_DIM: tl.constexpr,       # D: channel count (masks and the rotate-half column map)
-    D_PAD: tl.constexpr,          # next power of two >= max(D, 16): tile width for tl.dot
-    BLOCK_M: tl.constexpr,        # queries per program
-    BLOCK_N: tl.constexpr,        # keys per inner-loop step
-    HAS_ROPE: tl.constexpr,       # rotate the Q tile by Geo-RoPE (k arrives rotated)
-    INTERLEAVED: tl.constexpr,    # Geo-RoPE pair layout
-    SAVE_Q_ROT: tl.constexpr,     # also store the rotated Q tile (for the backward)
-    DOT_PRECISION: tl.constexpr,  # "ieee" for float32 tokens (exact fp32 dots), else "tf32"
+    HEAD_DIM: tl.constexpr,         # D: channel count (masks and the rotate-half column map)
+    D_PAD: tl.constexpr,            # next power of two >= max(D, 16): tile width for tl.dot
+    BLOCK_M: tl.constexpr,          # queries per program
+    BLOCK_N: tl.constexpr,          # keys per inner-loop step
+    HAS_ROPE: tl.constexpr,         # rotate the Q tile by Geo-RoPE (k arrives rotated)
+    INTERLEAVED: tl.constexpr,      # Geo-RoPE pair layout
+    SAVE_Q_ROT: tl.constexpr,       # also store the rotated Q tile (for the backward)
+    DOT_PRECISION: tl.constexpr,    # "ieee" for float32 tokens (exact fp32 dots), else "tf32"
+    USE_TMA: tl.constexpr,          # token tensors are descriptors: TMA copies, no pointer tiles
 ):
     pid_m = tl.program_id(0)
-    h = tl.program_id(1).to(tl.int64)
+    h = tl.program_id(1)
     b = tl.program_id(2)
     H = tl.num_programs(1)
     MASK_COLS: tl.constexpr = HEAD_DIM != D_PAD
     cols, col_ok = _columns(HEAD_DIM, D_PAD, INTERLEAVED)
-    offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
+    start_m = pid_m * BLOCK_M
+    offs_m = start_m + tl.arange(0, BLOCK_M)
     m_ok = offs_m < S
-    rows_m = offs_m.to(tl.int64)[:, None]
-    b64 = b.to(tl.int64)
 
-    q = _load_tile(q_ptr + b64 * stride_qb + h * stride_qh + rows_m * stride_qs + cols[None, :],
-                   m_ok, col_ok, True, MASK_COLS)
-    o_offs = b64 * stride_ob + h * stride_oh + rows_m * stride_os + cols[None, :]
+    q_at = _rows_at(q_src, b, h, offs_m, cols, stride_qb, stride_qs, stride_qh, USE_TMA)
+    q = _load_rows(q_at, b, h, start_m, m_ok, col_ok, BLOCK_M, D_PAD, True, MASK_COLS, USE_TMA)
+    dtype = q.dtype
     if HAS_ROPE:
         cos, sin = _cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b, offs_m, m_ok,
                             S, L, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv,
                             stride_pc, stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
         q_rot = _rotate_tile(q.to(tl.float32), cos, sin, BLOCK_M, D_PAD, INTERLEAVED)
         if SAVE_Q_ROT:
-            _store_tile(q_rot_ptr + o_offs, q_rot.to(q_rot_ptr.dtype.element_ty), m_ok, col_ok,
-                        MASK_COLS)
-        q = (q_rot * q_sign).to(q_ptr.dtype.element_ty)
+            r_at = _rows_at(q_rot_dst, b, h, offs_m, cols, stride_ob, stride_os, stride_oh,
+                            USE_TMA)
+            _store_rows(r_at, q_rot.to(dtype), b, h, start_m, m_ok, col_ok, BLOCK_M, D_PAD,
+                        MASK_COLS, USE_TMA)
+        q = (q_rot * q_sign).to(dtype)
     else:
-        q = (q.to(tl.float32) * q_sign).to(q_ptr.dtype.element_ty)
+        q = (q.to(tl.float32) * q_sign).to(dtype)
 
     m_i = tl.full([BLOCK_M], float("-inf"), tl.float32)
     l_i = tl.zeros([BLOCK_M], dtype=tl.float32)
     acc = tl.zeros([BLOCK_M, D_PAD], dtype=tl.float32)
     offs_n = tl.arange(0, BLOCK_N)
-    k_ptrs = k_ptr + b64 * stride_kb + h * stride_kh + offs_n[:, None] * stride_ks + cols[None, :]
-    v_ptrs = v_ptr + b64 * stride_vb + h * stride_vh + offs_n[:, None] * stride_vs + cols[None, :]
+    k_at = _rows_at(k_src, b, h, offs_n, cols, stride_kb, stride_ks, stride_kh, USE_TMA)
+    v_at = _rows_at(v_src, b, h, offs_n, cols, stride_vb, stride_vs, stride_vh, USE_TMA)
     n_full = S - S % BLOCK_N
     for start_n in range(0, n_full, BLOCK_N):
-        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_ptrs, v_ptrs, start_n + offs_n, S,
-                                   col_ok, qk_scale, False, MASK_COLS, DOT_PRECISION)
-        k_ptrs += BLOCK_N * stride_ks
-        v_ptrs += BLOCK_N * stride_vs
+        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_n, S,
+                                   col_ok, qk_scale, BLOCK_N, D_PAD, False, MASK_COLS,
+                                   DOT_PRECISION, USE_TMA)
+        if not USE_TMA:
+            k_at += BLOCK_N * stride_ks
+            v_at += BLOCK_N * stride_vs
     if n_full < S:
-        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_ptrs, v_ptrs, n_full + offs_n, S,
-                                   col_ok, qk_scale, True, MASK_COLS, DOT_PRECISION)
+        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h, n_full, offs_n, S,
+                                   col_ok, qk_scale, BLOCK_N, D_PAD, True, MASK_COLS,
+                                   DOT_PRECISION, USE_TMA)
 
     # lse = ln(sum exp(c s)) = ln2 * (m + log2 l); out = acc / l.
     lse = (m_i + tl.log2(l_i)) * 0.6931471805599453
-    tl.store(lse_ptr + (b64 * H + h) * S + offs_m, lse, mask=m_ok)
+    tl.store(lse_ptr + (b.to(tl.int64) * H + h) * S + offs_m, lse, mask=m_ok)
     out = acc / l_i[:, None]
-    _store_tile(out_ptr + o_offs, out.to(out_ptr.dtype.element_ty), m_ok, col_ok, MASK_COLS)
+    o_at = _rows_at(out_dst, b, h, offs_m, cols, stride_ob, stride_os, stride_oh, USE_TMA)
+    _store_rows(o_at, out.to(dtype), b, h, start_m, m_ok, col_ok, BLOCK_M, D_PAD, MASK_COLS,
+                USE_TMA)
 
 
 @triton.jit
@@ -481,6 +538,7 @@ def _attn_bwd_dq_kernel(
 # ----------------------------------------------------------------------------------------------
 # Candidates (BLOCK_M, BLOCK_N, num_warps, num_stages) per kernel and tile width; the autotuner
 # times those of the launch's width at its first launch per (S, D, Geo-RoPE or not, dtype).
+# "fwd" is the forward's pointer path, "fwd_tma" its tensor-descriptor path (``_use_tma``).
 # D <= 128: the three fastest of the sweep in benchmarks/tune_cross_view_attention.py on the
 # H100 (bf16; P1 = B 8, H 40, S 3600, D 128; P2 = B 16, H 16, S 3072, D 64), in ms:
 #   fwd  P1 (128, 64, 8, 4) 4.96, (64, 64, 4, 3) 4.97, (128, 64, 8, 3) 4.98 [128x128 tiles 7.4+]
@@ -490,6 +548,8 @@ def _attn_bwd_dq_kernel(
 #        P2 (32, 128, 4, 3) 4.05, (32, 128, 8, 3) 4.35, (64, 64, 4, 3) 4.38
 #   dq   P1 (128, 32, 4, 3) 14.16, (128, 64, 8, 3) 14.46, (64, 64, 4, 3) 16.28
 #        P2 (64, 64, 4, 3) 4.23, (128, 64, 8, 3) 4.26, (64, 32, 4, 4) 4.37
+# fwd_tma: not yet measured (``--phase fwd_tma`` of the tuning script sweeps it); without
+# pointer tiles the 128 x 128 tiles of 8 warps (one warpgroup per 64 rows) fit the registers.
 # D = 256 keeps the accumulators at <= 128 fp32 registers per thread (64 rows per warpgroup,
 # 64-wide steps); float32 tokens use exact (FMA) dots and small tiles.
 _CANDIDATES = {
@@ -497,6 +557,9 @@ _CANDIDATES = {
             128: [(128, 64, 8, 4), (64, 64, 4, 3), (128, 64, 8, 3)],
             256: [(64, 64, 4, 2), (128, 64, 8, 2), (64, 32, 4, 3)],
             "fp32": [(64, 32, 4, 2), (32, 32, 4, 1)]},
+    "fwd_tma": {64: [(128, 128, 8, 3), (128, 64, 4, 3), (128, 128, 8, 2), (64, 128, 4, 3)],
+                128: [(128, 128, 8, 2), (128, 128, 8, 3), (128, 64, 4, 3), (128, 64, 8, 3)],
+                256: [(64, 64, 4, 2), (128, 64, 8, 2), (64, 32, 4, 3)]},
     "dkdv": {64: [(32, 128, 4, 3), (64, 64, 4, 3), (32, 128, 8, 3)],
              128: [(64, 128, 8, 3), (32, 128, 8, 3), (32, 64, 4, 3)],
              256: [(64, 64, 8, 2), (32, 64, 4, 2), (32, 32, 4, 2)],
@@ -507,7 +570,12 @@ _CANDIDATES = {
            "fp32": [(32, 32, 4, 1), (32, 16, 4, 1)]},
 }
 # The interpreter runs one small config: BLOCK_M != BLOCK_N so both tails are exercised.
-_INTERPRETER_META = {"fwd": (32, 64), "dkdv": (32, 64), "dq": (64, 32)}
+_INTERPRETER_META = {"fwd": (32, 64), "fwd_tma": (32, 64), "dkdv": (32, 64), "dq": (64, 32)}
+_KERNELS = {"fwd": _attn_fwd_kernel, "fwd_tma": _attn_fwd_kernel, "dkdv": _attn_bwd_dkdv_kernel,
+            "dq": _attn_bwd_dq_kernel}
+# The forward's token arguments and the rows of their TMA boxes.
+_FWD_TMA_ROWS = {"q_src": "BLOCK_M", "k_src": "BLOCK_N", "v_src": "BLOCK_N",
+                 "out_dst": "BLOCK_M", "q_rot_dst": "BLOCK_M"}
 
 
 def _width_class(d_pad: int, dtype: torch.dtype):
@@ -516,12 +584,19 @@ def _width_class(d_pad: int, dtype: torch.dtype):
     return 64 if d_pad <= 64 else d_pad
 
 
+def _fwd_tma_pre_hook(nargs) -> None:
+    """Give the forward's descriptors the boxes of a config: ``[1, rows, 1, D_PAD]``."""
+    for name, rows in _FWD_TMA_ROWS.items():
+        nargs[name].block_shape = [1, nargs[rows], 1, nargs["D_PAD"]]
+
+
 def _prune(kind: str):
     def prune(configs, named_args, **kwargs):
-        want = set(_CANDIDATES[kind][_width_class(kwargs["D_PAD"], named_args["q_ptr"].dtype)])
-        kept = [c for c in configs
+        tokens = named_args["q_src" if _KERNELS[kind] is _attn_fwd_kernel else "q_ptr"]
+        dtype = getattr(tokens, "base", tokens).dtype  # a descriptor's tensor is its base
+        want = set(_CANDIDATES[kind][_width_class(kwargs["D_PAD"], dtype)])
+        return [c for c in configs
                 if (c.kwargs["BLOCK_M"], c.kwargs["BLOCK_N"], c.num_warps, c.num_stages) in want]
-        return kept
 
     return prune
 
@@ -532,16 +607,23 @@ def _bench(fn, quantiles):
 
 @functools.cache
 def _kernel(kind: str):
-    """``(launchable kernel, fixed meta-parameters)``: autotuned on GPU, fixed when interpreting."""
-    fn = {"fwd": _attn_fwd_kernel, "dkdv": _attn_bwd_dkdv_kernel, "dq": _attn_bwd_dq_kernel}[kind]
+    """``(launchable kernel, fixed meta-parameters)``: autotuned on GPU, fixed when interpreting.
+
+    ``kind``: "fwd" (pointer path), "fwd_tma" (descriptor path), "dkdv" or "dq". With fixed
+    meta-parameters the launcher sets the TMA boxes itself (``_fwd_tma_pre_hook``).
+    """
+    fn = _KERNELS[kind]
     if interpreting():
         patch_interpreter_loops()
         bm, bn = _INTERPRETER_META[kind]
         return fn, {"BLOCK_M": bm, "BLOCK_N": bn}
+    hook = _fwd_tma_pre_hook if kind == "fwd_tma" else None
     cands = sorted({c for per_width in _CANDIDATES[kind].values() for c in per_width})
-    configs = [triton.Config({"BLOCK_M": bm, "BLOCK_N": bn}, num_warps=w, num_stages=s)
-               for bm, bn, w, s in cands]
+    configs = [triton.Config({"BLOCK_M": bm, "BLOCK_N": bn}, num_warps=w, num_stages=s,
+                             pre_hook=hook) for bm, bn, w, s in cands]
     # HAS_ROPE is in the key: the rotation's prologue/epilogue registers can change the winner.
+    # The autotuner adds the dtypes of tensor arguments; descriptors have none, so float16 and
+    # bfloat16 launches of the TMA path share one pick (same candidates, same speed).
     tuned = triton.autotune(configs, key=["S", "HEAD_DIM", "HAS_ROPE"],
                             prune_configs_by={"early_config_prune": _prune(kind)},
                             do_bench=_bench)(fn)
@@ -571,9 +653,40 @@ def _geometry_args(rays, pose, ray_freqs, pose_freqs, like: torch.Tensor):
             (*rays.stride(), *pose.stride(), ray_freqs.stride(0), pose_freqs.stride(0)))
 
 
+def _tma_addressable(x: torch.Tensor) -> bool:
+    """The TMA unit can copy boxes of x: 16-byte aligned base and (nonzero) strides, last 1."""
+    size = x.element_size()
+    return (x.data_ptr() % 16 == 0 and x.stride(-1) == 1
+            and all(st > 0 and st * size % 16 == 0 for st in x.stride()[:-1]))
+
+
+def _use_tma(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> bool:
+    """Whether the forward takes its tensor-descriptor (TMA) path: 16-bit tokens, a power-of-two
+    head dim (no column map), TMA-addressable q/k/v, and an NVIDIA GPU of compute capability 9+
+    or the interpreter (which emulates descriptor copies, zero fill included)."""
+    D = q.shape[-1]
+    if q.dtype not in (torch.float16, torch.bfloat16) or D != _d_pad(D):
+        return False
+    if not interpreting() and (q.device.type != "cuda" or torch.version.hip is not None
+                               or torch.cuda.get_device_capability(q.device)[0] < 9):
+        return False
+    return all(_tma_addressable(x) for x in (q, k, v))
+
+
+def _descriptor(x: torch.Tensor) -> TensorDescriptor:
+    """Descriptor of a (B, S, H, D) tensor; ``_fwd_tma_pre_hook`` sets its box per config."""
+    return TensorDescriptor(x, list(x.shape), list(x.stride()), [1, 1, 1, x.shape[-1]])
+
+
 def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
                       interleaved: bool, softmax_scale: float, save_rotated: bool):
     """Forward launch: no autograd, inputs already validated (``paiworld.ops``).
+
+    Two paths, same math: on compute capability 9+ with 16-bit tokens, a power-of-two head dim
+    and 16-byte aligned q/k/v (base and strides), the kernel reads and writes tokens through
+    4-D tensor descriptors (TMA copies; rows past S of a batch arrive as zeros, never another
+    batch's tokens); otherwise through pointer tiles (any D, float32, any alignment). The
+    Triton interpreter takes the descriptor path under the same conditions (bar the GPU).
 
     Args:
         q, k, v: ``(B, S, H, D)`` float16/bfloat16/float32, one dtype, any strides.
@@ -596,16 +709,29 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     q_rot = torch.empty((B, S, H, D) if keep else (0,), dtype=q.dtype, device=q.device)
     if B * S * H == 0:
         return out, lse, q_rot, torch.empty_like(q_rot)
+    d_pad = _d_pad(D)
     with _device_guard(q):
         k_in = k
         if has_rope:
             k_in = geo_rope_forward(k, None, rays, pose, ray_freqs, pose_freqs, num_views,
                                     interleaved, False)[0]
+        tma = _use_tma(q, k_in, v)
+        kernel, meta = _kernel("fwd_tma" if tma else "fwd")
+        if tma:
+            # One descriptor per argument (q, k, v may be one tensor, with boxes of their own);
+            # out stands in for q_rot when that is not stored.
+            o_desc = _descriptor(out)
+            tokens = (_descriptor(q), _descriptor(k_in), _descriptor(v), o_desc,
+                      _descriptor(q_rot) if keep else o_desc)
+            if meta:  # a fixed config: no autotuner runs the pre-hook
+                _fwd_tma_pre_hook({**dict(zip(_FWD_TMA_ROWS, tokens, strict=True)), **meta,
+                                   "D_PAD": d_pad})
+        else:
+            tokens = (q, k_in, v, out, q_rot if keep else out)
         geo_ptrs, geo_strides = _geometry_args(rays, pose, ray_freqs, pose_freqs, q)
-        kernel, meta = _kernel("fwd")
         grid = lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)  # noqa: E731
         kernel[grid](
-            q, k_in, v, out, lse, q_rot if keep else out, *geo_ptrs,
+            *tokens, lse, *geo_ptrs,
             S, S // num_views,
             q.stride(0), q.stride(1), q.stride(2),
             k_in.stride(0), k_in.stride(1), k_in.stride(2),
@@ -613,9 +739,9 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
             out.stride(0), out.stride(1), out.stride(2),
             *geo_strides,
             abs(softmax_scale) * _LOG2E, -1.0 if softmax_scale < 0 else 1.0,
-            HEAD_DIM=D, D_PAD=_d_pad(D), HAS_ROPE=has_rope, INTERLEAVED=interleaved,
+            HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=has_rope, INTERLEAVED=interleaved,
             SAVE_Q_ROT=keep, DOT_PRECISION="ieee" if q.dtype == torch.float32 else "tf32",
-            **meta,
+            USE_TMA=tma, **meta,
         )
     k_rot = k_in if keep else torch.empty((0,), dtype=q.dtype, device=q.device)
     return out, lse, q_rot, k_rot

@@ -14,37 +14,42 @@ Backward, with ``c = dloss / (G M K)``::
     dL/du_i . u_i  = c D_i,  D_i = sum_a h[i,a] S_f[i,a]         (row share)
                    = c E_a,  E_a = sum_i h[i,a] S_f[i,a]         (anchor share of slot a)
 
-Cosine tiles are matrix products of the raw features (``tl.dot``: tensor cores for 16-bit inputs,
-IEEE fp32 for fp32; fp32 accumulation) scaled by the row norms afterwards.  Neither the
-``(G, M, K)`` relation matrices nor their difference or gradient are ever held in memory:
+Three launches, none of which holds a ``(G, M, K)`` relation matrix in memory of its own:
 
-* forward: a program owns a block of rows and loops over all anchors, summing SmoothL1 of its
-  tiles (the teacher tile is folded into the model one, so a single fp32 tile is live); one
-  more program adds the per-program sums in a fixed order.
-* backward: the rows are cut into chunks whose ``h`` fits a small fixed workspace
-  (``_H_WORKSPACE``, 2.5 MiB on GPU: an ``R x K`` slab with ``R << M``).  Per chunk, one kernel
-  recomputes the cosine tiles and writes ``h`` (in ``f_model``'s dtype, the precision the
-  tensor-core products read it in) with the tiles' partial ``D`` / ``E`` sums; a second kernel
-  runs two kinds of programs: *row programs* write the chunk rows' row share into the gradient,
-  *anchor programs* add ``sum_i h[i,a] u_i`` over the chunk into an fp32 ``(K, C1)``
-  accumulator of the group (chunks follow each other in stream order).  After a group's last
-  chunk a third kernel adds each distinct anchor row's share to its gradient row once,
-  counting repeated slots.  Storing a bounded slab of ``h`` instead of recomputing the tiles:
-  the output accumulators are ``(rows, C1)`` or ``(anchors, C1)`` wide, and on sm_90 Triton
-  spills registers beyond ~256 output channels per 64-row program (ptxas), so recomputing would
-  redo every cosine tile ``C1 / 256`` times in each half of the backward (~3x the FLOPs at
-  C1 = 1024, in L2-bound tiles).  The radial sums ``D``, ``E`` come from the very ``h`` of the
-  tangential ones, so the two cancel exactly where they must (an anchor's self-pair, whose sign
-  is arbitrary for beta = 0).
+* forward (``_relation_fwd_kernel``): one program per (group, block of rows) loops over all
+  anchors; per anchor block it takes the cosine tiles of both sides as matrix products of the
+  raw features (``tl.dot``, fp32 accumulation) and scales them by the norms afterwards.  The
+  norms come out of the same loads: row norms while the first anchor block streams its rows,
+  anchor norms from every anchor block's columns, so there is no pass of its own over the
+  features.  SmoothL1 sums go to one partial per program, added in a fixed order by
+  ``torch.sum``.  When ``f_model`` needs a gradient the program also writes ``h`` (in
+  ``f_model``'s dtype, ``|h| <= 1``) into the first ``K`` columns of the gradient's own buffer
+  (which the backward overwrites with the gradient: ``K <= C1``), plus ``D`` per row and ``E``
+  per (row block, slot) partials.  Nothing is recomputed in the backward.
+* backward, anchor shares (``_anchor_share_kernel``): one program per (group, slot block,
+  channel block) reads the column of ``h`` of its slots for all rows, forms ``sum_i h u_i``,
+  subtracts the radial part and writes the finished share of the first slot of every distinct
+  anchor row (times its number of repeats) to a small ``(G, K, C1)`` buffer.
+* backward, row shares (``_row_share_kernel``): one program per (group, block of rows) loads
+  its rows of ``h`` once into registers, then, channel block by channel block, forms
+  ``h @ u_anchors``, subtracts the radial part, adds the share when the row is an anchor and
+  writes the gradient over the ``h`` it has read (in place, its own rows only).
 
-Every reduction runs in a fixed order with no float atomics: loss and gradient are bitwise
-reproducible.  FLOPs: forward ``2MK(C1+C2)G``; backward the same again plus ``4MKC1G``.  Extra
-memory besides the gradient: row norms ``2GM`` fp32, the ``h`` slab, the fp32 ``(K, C1)``
-accumulator of the groups in a chunk and ``O((R + K) K / 64)`` partials.  Channel widths only
-change loop trip counts: ``C2 = 3072`` (DA3-Giant's concatenated teacher features) takes 48
-steps of 64 channels per cosine tile instead of 16, any ``C1`` is covered in output blocks, so
-registers do not grow with ``C``; ``K`` is looped over in blocks (a larger ``K`` only shortens
-the backward's chunks).
+``h`` lives in the gradient buffer when ``K <= C1`` and ``next_pow2(K)`` fits the row kernel's
+registers (1024 on GPU for 16-bit features): then the extra memory is the ``(G, K, C1)``
+share buffer plus ``O(GM + GMK / BLOCK_M)`` fp32 partials, e.g. 1.4 MiB at the temporal shape
+(G 1, M 28800, K 512, C 1024, bf16: 2.4% of ``f_model``) and 4.6 MiB at the spatial one
+(G 8, M 3600, K 256: 8%).  Beyond that (``K > C1``, or a K too wide for the registers) ``h``
+gets a ``(G, M, K)`` buffer of its own and the row kernel streams it in anchor blocks.  Channel
+widths only change loop trip counts: ``C2 = 3072`` (DA3-Giant's concatenated teacher features)
+takes 48 steps of 64 channels per tile instead of 16, so registers do not grow with ``C``.
+
+Every reduction runs in a fixed order with no atomics: loss and gradient are bitwise
+reproducible.  ``D`` and ``E`` are summed from the rounded ``h`` that the gradient products
+read, so the radial and tangential terms cancel exactly where they must (an anchor's self-pair,
+whose sign is arbitrary for beta = 0).  FLOPs: forward ``2MK(C1+C2)G``, backward ``4MKC1G``.
+The backward overwrites what the forward saved, so one forward supports one backward
+(``retain_graph`` double backward raises).
 """
 from __future__ import annotations
 
@@ -88,28 +93,39 @@ def _smooth_l1_grad(d, beta, inv_beta):
 
 
 @triton.jit
-def _rows_dot(acc, base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
-              BLOCK_C: tl.constexpr, NUM_STAGES: tl.constexpr, PRECISION: tl.constexpr):
-    """``acc[x, y] += <row x_rows[x], row y_rows[y]>`` of one group's ``(M, C)`` features, in
-    chunks of ``BLOCK_C`` channels (registers bounded for any C); fp32 accumulation."""
+def _rows_dot(base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
+              BLOCK_C: tl.constexpr, NUM_STAGES: tl.constexpr, PRECISION: tl.constexpr,
+              X_SQUARES: tl.constexpr, Y_SQUARES: tl.constexpr):
+    """``<row x_rows[x], row y_rows[y]>`` of one group's ``(M, C)`` features, ``[X, Y]`` fp32, in
+    chunks of ``BLOCK_C`` channels (registers bounded for any C), with the sums of squares of
+    the x rows ``[X]`` and y rows ``[Y]`` from the same loads where asked (else zeros)."""
     offs_c = tl.arange(0, BLOCK_C)
     x_base = base_ptr + x_rows[:, None] * stride_m
     y_base = base_ptr + y_rows[None, :] * stride_m
+    acc = tl.zeros([x_rows.shape[0], y_rows.shape[0]], dtype=tl.float32)
+    ss_x = tl.zeros([x_rows.shape[0]], dtype=tl.float32)
+    ss_y = tl.zeros([y_rows.shape[0]], dtype=tl.float32)
     for c0 in tl.range(0, C, BLOCK_C, num_stages=NUM_STAGES):
         cc = c0 + offs_c
         c_ok = cc < C
         a = tl.load(x_base + cc[None, :] * stride_c, mask=x_ok[:, None] & c_ok[None, :], other=0.0)
         b = tl.load(y_base + cc[:, None] * stride_c, mask=c_ok[:, None] & y_ok[None, :], other=0.0)
         acc = tl.dot(a, b, acc, input_precision=PRECISION)
-    return acc
+        if X_SQUARES:
+            a32 = a.to(tl.float32)
+            ss_x += tl.sum(a32 * a32, axis=1)
+        if Y_SQUARES:
+            b32 = b.to(tl.float32)
+            ss_y += tl.sum(b32 * b32, axis=0)
+    return acc, ss_x, ss_y
 
 
 @triton.jit
-def _row_sum_squares(row_ptrs, row_ok, offs_c, C, stride_c, BLOCK_M: tl.constexpr,
-                     BLOCK_C: tl.constexpr):
-    """``sum_c x[m, c]^2`` in float32 over ``C`` channels read ``BLOCK_C`` at a time, ``[BLOCK_M]``.
-    ``row_ptrs`` are ``[BLOCK_M, 1]`` row starts; masked rows and channels read as 0."""
-    ss = tl.zeros([BLOCK_M], dtype=tl.float32)
+def _row_sum_squares(row_ptrs, row_ok, C, stride_c, BLOCK_C: tl.constexpr):
+    """``sum_c x[m, c]^2`` in float32 over ``C`` channels read ``BLOCK_C`` at a time; ``row_ptrs``
+    are ``[BLOCK_M, 1]`` row starts; masked rows and channels read as 0."""
+    offs_c = tl.arange(0, BLOCK_C)
+    ss = tl.zeros([row_ptrs.shape[0]], dtype=tl.float32)
     for c0 in range(0, C, BLOCK_C):
         cc = c0 + offs_c
         x = tl.load(row_ptrs + cc[None, :] * stride_c, mask=row_ok[:, None] & (cc < C)[None, :],
@@ -134,26 +150,57 @@ def _row_norms_kernel(
     g = tl.program_id(0).to(tl.int64)
     rows = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = rows < M
-    offs_c = tl.arange(0, BLOCK_C)
     f_rows = f_ptr + g * stride_fg + rows.to(tl.int64)[:, None] * stride_fm
     t_rows = t_ptr + g * stride_tg + rows.to(tl.int64)[:, None] * stride_tm
-    ss_f = _row_sum_squares(f_rows, row_ok, offs_c, C1, stride_fc, BLOCK_M, BLOCK_C)
-    ss_t = _row_sum_squares(t_rows, row_ok, offs_c, C2, stride_tc, BLOCK_M, BLOCK_C)
+    ss_f = _row_sum_squares(f_rows, row_ok, C1, stride_fc, BLOCK_C)
+    ss_t = _row_sum_squares(t_rows, row_ok, C2, stride_tc, BLOCK_C)
     tl.store(norm_f_ptr + g * M + rows, tl.sqrt(ss_f), mask=row_ok)
     tl.store(norm_t_ptr + g * M + rows, tl.sqrt(ss_t), mask=row_ok)
+
+
+@triton.jit
+def _anchor_block_terms(
+    s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
+    anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
+    beta, half_inv_beta, inv_beta, WITH_GRAD: tl.constexpr,
+):
+    """SmoothL1 row sums of one ``[rows, slots]`` tile of raw products; with ``WITH_GRAD`` also
+    its ``h`` (stored), the tile's ``D`` row sums (returned) and ``E`` column sums (stored)."""
+    rn_f_y = 1.0 / _clamp_norm(n_f_y)
+    rn_t_y = 1.0 / _clamp_norm(n_t_y)
+    s_f = s_f * (rn_f_x[:, None] * rn_f_y[None, :])
+    d = s_f - s_t * (rn_t_x[:, None] * rn_t_y[None, :])
+    ok = row_ok[:, None] & slot_ok[None, :]
+    loss_rows = tl.sum(tl.where(ok, _smooth_l1(d, beta, half_inv_beta), 0.0), axis=1)
+    radial_rows = tl.zeros_like(loss_rows)
+    if WITH_GRAD:
+        if mb == 0:  # every program sees all anchors; the first of the group keeps their norms
+            tl.store(anchor_norm_ptr + g * K + slots, n_f_y, mask=slot_ok)
+        h = tl.where(ok, _smooth_l1_grad(d, beta, inv_beta), 0.0).to(h_ptr.dtype.element_ty)
+        tl.store(h_ptr + g * stride_hg + rows[:, None] * stride_hm + slots[None, :], h, mask=ok)
+        # D and E from the rounded h that the backward's products read.
+        hs = h.to(tl.float32) * s_f
+        radial_rows = tl.sum(hs, axis=1)
+        tl.store(radial_part_ptr + (g * tl.num_programs(1) + mb) * K + slots,
+                 tl.sum(hs, axis=0), mask=slot_ok)
+    return loss_rows, radial_rows
 
 
 @triton.jit
 def _relation_fwd_kernel(
     # pointers
     f_ptr, t_ptr, anchor_ptr,            # features (G, M, C1), (G, M, C2); anchors (G, K) int64
-    norm_f_ptr, norm_t_ptr,              # unclamped row norms (G, M) fp32
+    norm_f_ptr, norm_t_ptr,              # unclamped row norms (G, M) fp32: in, or out (in-loop)
     loss_part_ptr,                       # out: SmoothL1 sum per program (G * NMB,) fp32
+    anchor_norm_ptr,                     # out (WITH_GRAD): model norms of anchor slots (G, K)
+    h_ptr,                               # out (WITH_GRAD): h, rows of (G, M, >= K), f_model dtype
+    radial_row_ptr, radial_part_ptr,     # out (WITH_GRAD): D (G, M); E partials (G, NMB, K)
     # sizes
     M, K, C1, C2,
-    beta, half_inv_beta,                 # SmoothL1 threshold, 0.5 / beta (0 when beta = 0)
+    beta, half_inv_beta, inv_beta,       # SmoothL1 threshold, 0.5 / beta, 1 / beta (0 if beta 0)
     # strides
     stride_fg, stride_fm, stride_fc, stride_tg, stride_tm, stride_tc, stride_ag, stride_ak,
+    stride_hg, stride_hm,
     # meta-parameters
     BLOCK_M: tl.constexpr,      # rows per program
     BLOCK_K: tl.constexpr,      # anchors per relation tile
@@ -161,8 +208,10 @@ def _relation_fwd_kernel(
     NUM_STAGES: tl.constexpr,   # software-pipelining depth of the channel loops
     PRECISION_F: tl.constexpr,  # tl.dot input precision per side ("ieee" keeps fp32 exact)
     PRECISION_T: tl.constexpr,
+    NORMS_IN_LOOP: tl.constexpr,  # take the norms from the tiles' own loads (no norm pass)
+    WITH_GRAD: tl.constexpr,    # also write what the backward needs (h, D, E, anchor norms)
 ):
-    """One (group, row block) against all K anchors: the sum of l(S_f - S_t) over the tile."""
+    """One (group, row block) against all K anchors: the sum of l(S_f - S_t) over its tiles."""
     g = tl.program_id(0).to(tl.int64)
     mb = tl.program_id(1)
     rows = mb * BLOCK_M + tl.arange(0, BLOCK_M)
@@ -170,296 +219,209 @@ def _relation_fwd_kernel(
     rows = rows.to(tl.int64)
     f_g = f_ptr + g * stride_fg
     t_g = t_ptr + g * stride_tg
-    nc_f_x = _clamp_norm(tl.load(norm_f_ptr + g * M + rows, mask=row_ok, other=1.0))
-    rn_t_x = 1.0 / _clamp_norm(tl.load(norm_t_ptr + g * M + rows, mask=row_ok, other=1.0))
-    rn_f_x = 1.0 / nc_f_x
+    offs_k = tl.arange(0, BLOCK_K)
     loss_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
-    for k0 in range(0, K, BLOCK_K):
-        slots = k0 + tl.arange(0, BLOCK_K)
+    radial_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
+    if NORMS_IN_LOOP:
+        # The first anchor block's loads of the rows give the row norms, every block's loads
+        # of its anchors their norms.
+        k_start = BLOCK_K
+        slot_ok = offs_k < K
+        a_rows = tl.load(anchor_ptr + g * stride_ag + offs_k * stride_ak, mask=slot_ok, other=0)
+        s_f, ss_f_x, ss_f_y = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm,
+                                        stride_fc, BLOCK_C, NUM_STAGES, PRECISION_F, True, True)
+        s_t, ss_t_x, ss_t_y = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm,
+                                        stride_tc, BLOCK_C, NUM_STAGES, PRECISION_T, True, True)
+        n_f_x = tl.sqrt(ss_f_x)
+        tl.store(norm_f_ptr + g * M + rows, n_f_x, mask=row_ok)
+        rn_f_x = 1.0 / _clamp_norm(n_f_x)
+        rn_t_x = 1.0 / _clamp_norm(tl.sqrt(ss_t_x))
+        loss_rows, radial_rows = _anchor_block_terms(
+            s_f, s_t, rn_f_x, rn_t_x, tl.sqrt(ss_f_y), tl.sqrt(ss_t_y), rows, row_ok, offs_k,
+            slot_ok, mb, g, anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
+            beta, half_inv_beta, inv_beta, WITH_GRAD)
+    else:
+        k_start = 0
+        rn_f_x = 1.0 / _clamp_norm(tl.load(norm_f_ptr + g * M + rows, mask=row_ok, other=1.0))
+        rn_t_x = 1.0 / _clamp_norm(tl.load(norm_t_ptr + g * M + rows, mask=row_ok, other=1.0))
+    for k0 in range(k_start, K, BLOCK_K):
+        slots = k0 + offs_k
         slot_ok = slots < K
         a_rows = tl.load(anchor_ptr + g * stride_ag + slots * stride_ak, mask=slot_ok, other=0)
-        nc_f_y = _clamp_norm(tl.load(norm_f_ptr + g * M + a_rows, mask=slot_ok, other=1.0))
-        rn_t_y = 1.0 / _clamp_norm(tl.load(norm_t_ptr + g * M + a_rows, mask=slot_ok, other=1.0))
-        # acc <- -S_t n^f_x n^f_y, then += <f_x, f_y>, so acc / (n^f_x n^f_y) = S_f - S_t:
-        # the teacher tile folds into the model one and a single fp32 tile stays live.
-        acc = _rows_dot(tl.zeros([BLOCK_M, BLOCK_K], dtype=tl.float32), t_g, rows, row_ok,
-                        a_rows, slot_ok, C2, stride_tm, stride_tc, BLOCK_C, NUM_STAGES, PRECISION_T)
-        acc = -acc * ((nc_f_x * rn_t_x)[:, None] * (nc_f_y * rn_t_y)[None, :])
-        acc = _rows_dot(acc, f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc,
-                        BLOCK_C, NUM_STAGES, PRECISION_F)
-        d = acc * (rn_f_x[:, None] * (1.0 / nc_f_y)[None, :])
-        ok = row_ok[:, None] & slot_ok[None, :]
-        loss_rows += tl.sum(tl.where(ok, _smooth_l1(d, beta, half_inv_beta), 0.0), axis=1)
+        s_f, _, ss_f_y = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc,
+                                   BLOCK_C, NUM_STAGES, PRECISION_F, False, NORMS_IN_LOOP)
+        s_t, _, ss_t_y = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm, stride_tc,
+                                   BLOCK_C, NUM_STAGES, PRECISION_T, False, NORMS_IN_LOOP)
+        if NORMS_IN_LOOP:
+            n_f_y = tl.sqrt(ss_f_y)
+            n_t_y = tl.sqrt(ss_t_y)
+        else:
+            n_f_y = tl.load(norm_f_ptr + g * M + a_rows, mask=slot_ok, other=1.0)
+            n_t_y = tl.load(norm_t_ptr + g * M + a_rows, mask=slot_ok, other=1.0)
+        part_loss, part_radial = _anchor_block_terms(
+            s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
+            anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
+            beta, half_inv_beta, inv_beta, WITH_GRAD)
+        loss_rows += part_loss
+        radial_rows += part_radial
     tl.store(loss_part_ptr + g * tl.num_programs(1) + mb, tl.sum(loss_rows, axis=0))
+    if WITH_GRAD:
+        tl.store(radial_row_ptr + g * M + rows, radial_rows, mask=row_ok)
 
 
 @triton.jit
-def _sum_kernel(
-    # pointers
-    part_ptr, out_ptr,
-    # sizes
-    n, count,               # number of partials; the mean's denominator G * M * K
-    # meta-parameters
-    BLOCK: tl.constexpr,    # partials added per step (fixed order: bitwise reproducible)
-):
-    """``out = sum(part[:n]) / count`` in one program, in a fixed order."""
-    total = tl.zeros([BLOCK], dtype=tl.float32)
-    for p0 in range(0, n, BLOCK):
-        offs = p0 + tl.arange(0, BLOCK)
-        total += tl.load(part_ptr + offs, mask=offs < n, other=0.0)
-    tl.store(out_ptr, tl.sum(total, axis=0) / count)
-
-
-# Chunk coordinates change from launch to launch: keep them out of the specialisation key.
-@triton.jit(do_not_specialize=["g0", "r0", "r1"])
-def _grad_terms_kernel(
-    # pointers
-    f_ptr, t_ptr, anchor_ptr,            # features (G, M, C1), (G, M, C2); anchors (G, K) int64
-    norm_f_ptr, norm_t_ptr,              # unclamped row norms (G, M) fp32
-    h_ptr,                               # out: h (G_c, R_pad, K) of the chunk, f_model's dtype
-    radial_row_ptr, radial_slot_ptr,     # out: D partials (G_c, NKB, R_pad), E (G_c, NMB, K)
-    # sizes
-    M, K, C1, C2,
-    g0, r0, r1, R_pad,                   # chunk: groups g0 + [0, G_c), rows [r0, r1) of each
-    beta, inv_beta,                      # SmoothL1 threshold, 1 / beta (0 when beta = 0)
-    # strides
-    stride_fg, stride_fm, stride_fc, stride_tg, stride_tm, stride_tc, stride_ag, stride_ak,
-    # meta-parameters
-    BLOCK_M: tl.constexpr,      # rows per tile
-    BLOCK_K: tl.constexpr,      # anchors per tile
-    BLOCK_C: tl.constexpr,      # channels per tl.dot step
-    NUM_STAGES: tl.constexpr,   # software-pipelining depth of the channel loops
-    PRECISION_F: tl.constexpr,  # tl.dot input precision per side ("ieee" keeps fp32 exact)
-    PRECISION_T: tl.constexpr,
-):
-    """One (group, row block, anchor block) tile of a chunk: ``h = l'(S_f - S_t)`` (zero outside
-    the chunk), and the tile's row sums and column sums of ``h * S_f`` (partials of D and E, so
-    the radial terms use exactly the ``h`` of the tangential ones)."""
-    gc = tl.program_id(0)
-    mb = tl.program_id(1)
-    kb = tl.program_id(2)
-    g = (g0 + gc).to(tl.int64)
-    local = mb * BLOCK_M + tl.arange(0, BLOCK_M)
-    rows = (r0 + local).to(tl.int64)
-    row_ok = rows < r1
-    slots = kb * BLOCK_K + tl.arange(0, BLOCK_K)
-    slot_ok = slots < K
-    a_rows = tl.load(anchor_ptr + g * stride_ag + slots * stride_ak, mask=slot_ok, other=0)
-    f_g = f_ptr + g * stride_fg
-    t_g = t_ptr + g * stride_tg
-    rn_f_x = 1.0 / _clamp_norm(tl.load(norm_f_ptr + g * M + rows, mask=row_ok, other=1.0))
-    rn_t_x = 1.0 / _clamp_norm(tl.load(norm_t_ptr + g * M + rows, mask=row_ok, other=1.0))
-    rn_f_y = 1.0 / _clamp_norm(tl.load(norm_f_ptr + g * M + a_rows, mask=slot_ok, other=1.0))
-    rn_t_y = 1.0 / _clamp_norm(tl.load(norm_t_ptr + g * M + a_rows, mask=slot_ok, other=1.0))
-    s_f = _rows_dot(tl.zeros([BLOCK_M, BLOCK_K], dtype=tl.float32), f_g, rows, row_ok,
-                    a_rows, slot_ok, C1, stride_fm, stride_fc, BLOCK_C, NUM_STAGES, PRECISION_F)
-    s_f = s_f * (rn_f_x[:, None] * rn_f_y[None, :])
-    s_t = _rows_dot(tl.zeros([BLOCK_M, BLOCK_K], dtype=tl.float32), t_g, rows, row_ok,
-                    a_rows, slot_ok, C2, stride_tm, stride_tc, BLOCK_C, NUM_STAGES, PRECISION_T)
-    s_t = s_t * (rn_t_x[:, None] * rn_t_y[None, :])
-    ok = row_ok[:, None] & slot_ok[None, :]
-    h = tl.where(ok, _smooth_l1_grad(s_f - s_t, beta, inv_beta), 0.0)
-    h_rows = h_ptr + (gc * R_pad + local).to(tl.int64)[:, None] * K
-    tl.store(h_rows + slots[None, :], h.to(h_ptr.dtype.element_ty), mask=slot_ok[None, :])
-    hs = h * s_f
-    tl.store(radial_row_ptr + (gc * tl.num_programs(2) + kb) * R_pad + local, tl.sum(hs, axis=1))
-    tl.store(radial_slot_ptr + (gc * tl.num_programs(1) + mb) * K + slots, tl.sum(hs, axis=0),
-             mask=slot_ok)
-
-
-@triton.jit
-def _chunk_product(acc, h_tile, f_ptr_rows, col_offs, o_ok, part_ok, rn_part,
-                   SCALE_PART_ROWS: tl.constexpr, PRECISION: tl.constexpr):
-    """``acc += h_tile @ (f_part / n_part)`` for one step of partners (anchors or rows):
-    ``h_tile`` is (owned, partners), ``f_ptr_rows`` points at the partners' rows (one per row,
-    ``[:, None]``) and ``col_offs`` are the output channels' element offsets."""
-    f_part = tl.load(f_ptr_rows + col_offs[None, :], mask=part_ok[:, None] & o_ok[None, :],
-                     other=0.0)
-    if SCALE_PART_ROWS:
-        # fp16: normalise the rows themselves (h / n can overflow fp16's 5-bit exponent).
-        u = (f_part.to(tl.float32) * rn_part[:, None]).to(f_part.dtype)
-        return tl.dot(h_tile, u, acc, input_precision=PRECISION)
-    # sum_p h u_p = sum_p (h / n_p) f_p: scale h's columns and feed the rows as loaded.
-    scaled = (h_tile.to(tl.float32) * rn_part[None, :]).to(f_part.dtype)
-    return tl.dot(scaled, f_part, acc, input_precision=PRECISION)
-
-
-@triton.jit
-def _anchor_program(
-    f_g, norm_f_g, h_g, radial_slot_g, acc_g, radial_acc_g,
-    K, C1, r0, r1, num_row_tiles, accumulate, xb, ob, stride_fm, stride_fc,
-    BLOCK_A: tl.constexpr, BLOCK_O: tl.constexpr, BLOCK_P: tl.constexpr,
-    NUM_STAGES: tl.constexpr, PRECISION: tl.constexpr, SCALE_PART_ROWS: tl.constexpr,
-):
-    """``A[a] (+)= sum_i h[i,a] u_i`` over the chunk's rows for ``BLOCK_A`` slots and
-    ``BLOCK_O`` channels; channel block 0 also adds the chunk's ``E`` partials."""
-    slots = xb * BLOCK_A + tl.arange(0, BLOCK_A)
-    slot_ok = slots < K
-    offs_o = ob * BLOCK_O + tl.arange(0, BLOCK_O)
-    o_ok = offs_o < C1
-    acc_ptrs = acc_g + slots.to(tl.int64)[:, None] * C1 + offs_o[None, :]
-    acc_mask = slot_ok[:, None] & o_ok[None, :]
-    acc = tl.load(acc_ptrs, mask=acc_mask & (accumulate != 0), other=0.0)
-    for p0 in tl.range(0, r1 - r0, BLOCK_P, num_stages=NUM_STAGES):
-        local = p0 + tl.arange(0, BLOCK_P)
-        rows = (r0 + local).to(tl.int64)
-        row_ok = rows < r1
-        h_t = tl.load(h_g + local.to(tl.int64)[None, :] * K + slots[:, None],
-                      mask=slot_ok[:, None] & row_ok[None, :], other=0.0)
-        rn = 1.0 / _clamp_norm(tl.load(norm_f_g + rows, mask=row_ok, other=1.0))
-        acc = _chunk_product(acc, h_t, f_g + rows[:, None] * stride_fm, offs_o * stride_fc, o_ok,
-                             row_ok, rn, SCALE_PART_ROWS, PRECISION)
-    tl.store(acc_ptrs, acc, mask=acc_mask)
-    if ob == 0:
-        e = tl.load(radial_acc_g + slots, mask=slot_ok & (accumulate != 0), other=0.0)
-        for mb in range(0, num_row_tiles):
-            e += tl.load(radial_slot_g + mb * K + slots, mask=slot_ok, other=0.0)
-        tl.store(radial_acc_g + slots, e, mask=slot_ok)
-
-
-@triton.jit
-def _row_program(
-    grad_loss_ptr, f_g, anchor_g, norm_f_g, h_g, radial_row_g, grad_g,
-    K, C1, r0, r1, R_pad, num_anchor_tiles, count, xb, ob, stride_fm, stride_fc, stride_ak,
-    BLOCK_R: tl.constexpr, BLOCK_O: tl.constexpr, BLOCK_P: tl.constexpr,
-    NUM_STAGES: tl.constexpr, PRECISION: tl.constexpr, SCALE_PART_ROWS: tl.constexpr,
-):
-    """``grad_i = c / n_i (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i)`` for ``BLOCK_R``
-    rows of the chunk and ``BLOCK_O`` channels (the row share; anchor shares come later)."""
-    local = xb * BLOCK_R + tl.arange(0, BLOCK_R)
-    rows = (r0 + local).to(tl.int64)
-    row_ok = rows < r1
-    offs_o = ob * BLOCK_O + tl.arange(0, BLOCK_O)
-    o_ok = offs_o < C1
-    h_rows = h_g + local.to(tl.int64)[:, None] * K
-    acc = tl.zeros([BLOCK_R, BLOCK_O], dtype=tl.float32)
-    for p0 in tl.range(0, K, BLOCK_P, num_stages=NUM_STAGES):
-        slots = p0 + tl.arange(0, BLOCK_P)
-        slot_ok = slots < K
-        a_rows = tl.load(anchor_g + slots * stride_ak, mask=slot_ok, other=0)
-        h_t = tl.load(h_rows + slots[None, :], mask=row_ok[:, None] & slot_ok[None, :], other=0.0)
-        rn = 1.0 / _clamp_norm(tl.load(norm_f_g + a_rows, mask=slot_ok, other=1.0))
-        acc = _chunk_product(acc, h_t, f_g + a_rows[:, None] * stride_fm, offs_o * stride_fc,
-                             o_ok, slot_ok, rn, SCALE_PART_ROWS, PRECISION)
-    radial = tl.zeros([BLOCK_R], dtype=tl.float32)
-    for kb in range(0, num_anchor_tiles):
-        radial += tl.load(radial_row_g + kb * R_pad + local, mask=local < R_pad, other=0.0)
-    n_x = tl.load(norm_f_g + rows, mask=row_ok, other=1.0)
-    rn_x = 1.0 / _clamp_norm(n_x)
-    radial = tl.where(n_x >= _EPS, radial, 0.0)  # below eps F.normalize is just f / eps
-    f_x = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
-                  mask=row_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
-    scale = tl.load(grad_loss_ptr) / count
-    out = (acc - (radial * rn_x)[:, None] * f_x) * (scale * rn_x)[:, None]
-    tl.store(grad_g + rows[:, None] * C1 + offs_o[None, :], out.to(grad_g.dtype.element_ty),
-             mask=row_ok[:, None] & o_ok[None, :])
-
-
-@triton.jit(do_not_specialize=["g0", "r0", "r1", "accumulate", "num_anchor_programs"])
-def _grad_gemm_kernel(
-    # pointers
-    grad_loss_ptr,                       # 0-d fp32 upstream gradient
-    f_ptr, anchor_ptr, norm_f_ptr,       # model features, anchors, model row norms
-    h_ptr, radial_row_ptr, radial_slot_ptr,  # the chunk's h and D / E partials
-    grad_ptr,                            # out: gradient (G, M, C1) contiguous
-    anchor_acc_ptr, radial_acc_ptr,      # per-group sum_i h u_i (G_c, K, C1) and E (G_c, K), fp32
-    # sizes
-    M, K, C1,
-    g0, r0, r1, R_pad,                   # the chunk, as in _grad_terms_kernel
-    num_row_tiles, num_anchor_tiles,     # its tile counts there (D and E partials to add)
-    accumulate,                          # 1: add to the accumulators (not the group's 1st chunk)
-    count,                               # G * M * K
-    num_anchor_programs,                 # programs [0, num_anchor_programs) are anchor programs
-    # strides
-    stride_fg, stride_fm, stride_fc, stride_ag, stride_ak,
-    # meta-parameters
-    BLOCK_R: tl.constexpr,      # rows per row program
-    BLOCK_A: tl.constexpr,      # anchor slots per anchor program
-    BLOCK_O: tl.constexpr,      # output channels per program
-    BLOCK_P: tl.constexpr,      # partners (anchors / rows) per tl.dot step
-    NUM_STAGES: tl.constexpr,   # pipelining depth of the partner loops
-    PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 inputs)
-    SCALE_PART_ROWS: tl.constexpr,  # fp16: normalise partner rows instead of scaling h
-):
-    """Anchor programs ``(group, slot block, channel block)`` first, then row programs
-    ``(group, row block, channel block)``; one launch keeps both kinds of work on the GPU."""
-    pid = tl.program_id(0)
-    num_ob = tl.cdiv(C1, BLOCK_O)
-    if pid < num_anchor_programs:
-        ob = pid % num_ob
-        xb = (pid // num_ob) % tl.cdiv(K, BLOCK_A)
-        gc = pid // num_ob // tl.cdiv(K, BLOCK_A)
-        g = (g0 + gc).to(tl.int64)
-        _anchor_program(f_ptr + g * stride_fg, norm_f_ptr + g * M,
-                        h_ptr + gc.to(tl.int64) * R_pad * K,
-                        radial_slot_ptr + gc.to(tl.int64) * num_row_tiles * K,
-                        anchor_acc_ptr + gc.to(tl.int64) * K * C1, radial_acc_ptr + gc * K,
-                        K, C1, r0, r1, num_row_tiles, accumulate, xb, ob, stride_fm, stride_fc,
-                        BLOCK_A, BLOCK_O, BLOCK_P, NUM_STAGES, PRECISION, SCALE_PART_ROWS)
-    else:
-        q = pid - num_anchor_programs
-        ob = q % num_ob
-        xb = (q // num_ob) % tl.cdiv(R_pad, BLOCK_R)
-        gc = q // num_ob // tl.cdiv(R_pad, BLOCK_R)
-        g = (g0 + gc).to(tl.int64)
-        _row_program(grad_loss_ptr, f_ptr + g * stride_fg, anchor_ptr + g * stride_ag,
-                     norm_f_ptr + g * M, h_ptr + gc.to(tl.int64) * R_pad * K,
-                     radial_row_ptr + gc.to(tl.int64) * num_anchor_tiles * R_pad,
-                     grad_ptr + g * M * C1,
-                     K, C1, r0, r1, R_pad, num_anchor_tiles, count, xb, ob,
-                     stride_fm, stride_fc, stride_ak,
-                     BLOCK_R, BLOCK_O, BLOCK_P, NUM_STAGES, PRECISION, SCALE_PART_ROWS)
-
-
-@triton.jit(do_not_specialize=["g0"])
 def _anchor_share_kernel(
     # pointers
-    grad_loss_ptr, f_ptr, anchor_ptr, norm_f_ptr,
-    anchor_acc_ptr, radial_acc_ptr,      # sum_i h u_i (G_c, K, C1) and E (G_c, K), fp32
-    grad_ptr,                            # in/out: gradient (G, M, C1), row shares already in
+    grad_loss_ptr,                       # 0-d fp32 upstream gradient
+    f_ptr, anchor_ptr,                   # model features (G, M, C1), anchors (G, K)
+    norm_ptr, anchor_norm_ptr,           # model norms of rows (G, M) and slots (G, K), fp32
+    h_ptr, radial_part_ptr,              # h rows of (G, M, >= K); E partials (G, NMB, K)
+    share_ptr,                           # out: anchor share of first slots (G, K, C1), f dtype
     # sizes
-    M, K, C1, g0,
+    M, K, C1, NMB,
     count,                               # G * M * K
     # strides
-    stride_fg, stride_fm, stride_fc, stride_ag, stride_ak,
+    stride_fg, stride_fm, stride_fc, stride_ag, stride_ak, stride_hg, stride_hm,
     # meta-parameters
-    BLOCK_A: tl.constexpr,  # slots per program
-    BLOCK_Y: tl.constexpr,  # slots compared per step when counting repeats
-    BLOCK_O: tl.constexpr,  # channels per program
+    BLOCK_A: tl.constexpr,      # slots per program
+    BLOCK_O: tl.constexpr,      # output channels per program
+    BLOCK_R: tl.constexpr,      # rows per tl.dot step
+    NUM_STAGES: tl.constexpr,   # software-pipelining depth of the row loop
+    PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 features)
 ):
-    """``grad[r] += count_r * c / n_r (A[a] - [|f_r| >= eps] E[a] u_r)`` for the first slot ``a``
-    of every distinct anchor row ``r``: repeated slots have identical columns, so the first adds
-    ``count`` times its share and the others nothing (one writer per row, no atomics)."""
-    gc = tl.program_id(0)
-    g = (g0 + gc).to(tl.int64)
+    """``share[a] = count_r * c / n_r (sum_i h[i,a] u_i - [|f_r| >= eps] E_a u_r)`` for the
+    first slot ``a`` of every distinct anchor row ``r``: repeated slots have identical columns,
+    so the first carries ``count_r`` times its share and the others none."""
+    g = tl.program_id(0).to(tl.int64)
     slots = tl.program_id(1) * BLOCK_A + tl.arange(0, BLOCK_A)
     slot_ok = slots < K
+    offs_o = tl.program_id(2) * BLOCK_O + tl.arange(0, BLOCK_O)
+    o_ok = offs_o < C1
+    f_g = f_ptr + g * stride_fg
+    h_g = h_ptr + g * stride_hg
+    # A = sum_i h[i, a] u_i: a (slots x rows) @ (rows x channels) product over all rows.
+    acc = tl.zeros([BLOCK_A, BLOCK_O], dtype=tl.float32)
+    offs_r = tl.arange(0, BLOCK_R)
+    for r0 in tl.range(0, M, BLOCK_R, num_stages=NUM_STAGES):
+        rows = (r0 + offs_r).to(tl.int64)
+        row_ok = rows < M
+        h_t = tl.load(h_g + rows[None, :] * stride_hm + slots[:, None],
+                      mask=slot_ok[:, None] & row_ok[None, :], other=0.0)
+        rn = 1.0 / _clamp_norm(tl.load(norm_ptr + g * M + rows, mask=row_ok, other=1.0))
+        u = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+                    mask=row_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
+        acc = tl.dot(h_t, (u * rn[:, None]).to(h_t.dtype), acc, input_precision=PRECISION)
+    # E_a from the forward's per-row-block partials, in a fixed order.
+    radial = tl.zeros([BLOCK_A], dtype=tl.float32)
+    for mb in range(0, NMB):
+        radial += tl.load(radial_part_ptr + (g * NMB + mb) * K + slots, mask=slot_ok, other=0.0)
+    # Repeats: how many slots name this slot's row, and whether an earlier one does.
     x_rows = tl.load(anchor_ptr + g * stride_ag + slots * stride_ak, mask=slot_ok, other=-1)
     repeats = tl.zeros([BLOCK_A], dtype=tl.int32)
     earlier = tl.zeros([BLOCK_A], dtype=tl.int32)
-    for y0 in range(0, K, BLOCK_Y):
-        ys = y0 + tl.arange(0, BLOCK_Y)
+    for y0 in range(0, K, BLOCK_A):
+        ys = y0 + tl.arange(0, BLOCK_A)
         y_rows = tl.load(anchor_ptr + g * stride_ag + ys * stride_ak, mask=ys < K, other=-2)
         same = x_rows[:, None] == y_rows[None, :]
         repeats += tl.sum(same.to(tl.int32), axis=1)
         earlier += tl.sum((same & (ys[None, :] < slots[:, None])).to(tl.int32), axis=1)
     first = slot_ok & (earlier == 0)
-    offs_o = tl.program_id(2) * BLOCK_O + tl.arange(0, BLOCK_O)
-    mask = first[:, None] & (offs_o < C1)[None, :]
-    acc = tl.load(anchor_acc_ptr + (gc * K + slots).to(tl.int64)[:, None] * C1 + offs_o[None, :],
-                  mask=mask, other=0.0)
-    n_r = tl.load(norm_f_ptr + g * M + x_rows, mask=first, other=1.0)
+    n_r = tl.load(anchor_norm_ptr + g * K + slots, mask=slot_ok, other=1.0)
     rn_r = 1.0 / _clamp_norm(n_r)
-    radial = tl.where(n_r >= _EPS, tl.load(radial_acc_ptr + gc * K + slots, mask=first, other=0.0),
-                      0.0)
-    f_r = tl.load(f_ptr + g * stride_fg + x_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+    radial = tl.where(n_r >= _EPS, radial, 0.0)  # below eps F.normalize is just f / eps
+    mask = first[:, None] & o_ok[None, :]
+    f_r = tl.load(f_g + x_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
                   mask=mask, other=0.0).to(tl.float32)
-    scale = tl.load(grad_loss_ptr) / count
-    weight = scale * repeats.to(tl.float32) * rn_r
+    weight = tl.load(grad_loss_ptr) / count * repeats.to(tl.float32) * rn_r
     share = (acc - (radial * rn_r)[:, None] * f_r) * weight[:, None]
-    dst = grad_ptr + (g * M + x_rows)[:, None] * C1 + offs_o[None, :]
-    cur = tl.load(dst, mask=mask, other=0.0).to(tl.float32)
-    tl.store(dst, (cur + share).to(grad_ptr.dtype.element_ty), mask=mask)
+    tl.store(share_ptr + (g * K + slots)[:, None] * C1 + offs_o[None, :],
+             share.to(share_ptr.dtype.element_ty), mask=mask)
+
+
+@triton.jit
+def _row_share_kernel(
+    # pointers
+    grad_loss_ptr,                       # 0-d fp32 upstream gradient
+    f_ptr, anchor_ptr,                   # model features (G, M, C1), anchors (G, K)
+    norm_ptr, anchor_norm_ptr,           # model norms of rows (G, M) and slots (G, K), fp32
+    radial_row_ptr,                      # D (G, M) fp32
+    share_ptr,                           # anchor shares of first slots (G, K, C1)
+    h_ptr,                               # h rows of (G, M, >= K); may be grad's own buffer
+    grad_ptr,                            # out: gradient (G, M, C1) contiguous
+    # sizes
+    M, K, C1,
+    count,                               # G * M * K
+    # strides
+    stride_fg, stride_fm, stride_fc, stride_ag, stride_ak, stride_hg, stride_hm,
+    # meta-parameters
+    BLOCK_M: tl.constexpr,      # rows per program
+    BLOCK_O: tl.constexpr,      # output channels per step
+    BLOCK_K: tl.constexpr,      # slots per step: K_PAD (all) when RESIDENT
+    RESIDENT: tl.constexpr,     # hold the rows' h in registers (then grad may alias h)
+    NUM_STAGES: tl.constexpr,   # software-pipelining depth of the slot loop (streamed h)
+    PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 features)
+):
+    """``grad_i = c / n_i (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i) + share_i`` for a
+    block of rows, ``share_i`` the anchor share when row i is an anchor (of its first slot)."""
+    g = tl.program_id(0).to(tl.int64)
+    rows = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
+    row_ok = rows < M
+    rows = rows.to(tl.int64)
+    f_g = f_ptr + g * stride_fg
+    a_g = anchor_ptr + g * stride_ag
+    h_rows = h_ptr + g * stride_hg + rows[:, None] * stride_hm
+    offs_k = tl.arange(0, BLOCK_K)
+    if RESIDENT:
+        # All of the rows' h, read before any gradient is written: the two may share memory,
+        # and the barrier keeps every warp's reads ahead of every warp's writes.
+        k_ok = offs_k < K
+        h = tl.load(h_rows + offs_k[None, :], mask=row_ok[:, None] & k_ok[None, :], other=0.0)
+        tl.debug_barrier()
+        a_rows = tl.load(a_g + offs_k * stride_ak, mask=k_ok, other=0)
+        rn_a = 1.0 / _clamp_norm(tl.load(anchor_norm_ptr + g * K + offs_k, mask=k_ok, other=1.0))
+    # First slot naming each row (K if it is no anchor).
+    slot_of = tl.full([BLOCK_M], K, dtype=tl.int32)
+    for y0 in range(0, K, BLOCK_K):
+        ys = y0 + offs_k
+        y_rows = tl.load(a_g + ys * stride_ak, mask=ys < K, other=-1)
+        hit = tl.where(rows[:, None] == y_rows[None, :], ys[None, :], K)
+        slot_of = tl.minimum(slot_of, tl.min(hit, axis=1))
+    is_anchor = slot_of < K
+    n_x = tl.load(norm_ptr + g * M + rows, mask=row_ok, other=1.0)
+    rn_x = 1.0 / _clamp_norm(n_x)
+    radial = tl.load(radial_row_ptr + g * M + rows, mask=row_ok, other=0.0)
+    radial = tl.where(n_x >= _EPS, radial, 0.0)  # below eps F.normalize is just f / eps
+    scale = tl.load(grad_loss_ptr) / count
+    share_rows = share_ptr + (g * K + slot_of.to(tl.int64))[:, None] * C1
+    grad_rows = grad_ptr + (g * M + rows)[:, None] * C1
+    for o0 in range(0, C1, BLOCK_O):
+        offs_o = o0 + tl.arange(0, BLOCK_O)
+        o_ok = offs_o < C1
+        if RESIDENT:
+            u_a = tl.load(f_g + a_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+                          mask=k_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
+            acc = tl.dot(h, (u_a * rn_a[:, None]).to(h.dtype), input_precision=PRECISION)
+        else:
+            acc = tl.zeros([BLOCK_M, BLOCK_O], dtype=tl.float32)
+            for k0 in tl.range(0, K, BLOCK_K, num_stages=NUM_STAGES):
+                slots = k0 + offs_k
+                k_ok = slots < K
+                h_t = tl.load(h_rows + slots[None, :], mask=row_ok[:, None] & k_ok[None, :],
+                              other=0.0)
+                a_rows = tl.load(a_g + slots * stride_ak, mask=k_ok, other=0)
+                rn_a = 1.0 / _clamp_norm(tl.load(anchor_norm_ptr + g * K + slots, mask=k_ok,
+                                                 other=1.0))
+                u_a = tl.load(f_g + a_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+                              mask=k_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
+                acc = tl.dot(h_t, (u_a * rn_a[:, None]).to(h_t.dtype), acc,
+                             input_precision=PRECISION)
+        mask = row_ok[:, None] & o_ok[None, :]
+        f_x = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc, mask=mask,
+                      other=0.0).to(tl.float32)
+        out = (acc - (radial * rn_x)[:, None] * f_x) * (scale * rn_x)[:, None]
+        out += tl.load(share_rows + offs_o[None, :], mask=is_anchor[:, None] & mask,
+                       other=0.0).to(tl.float32)
+        tl.store(grad_rows + offs_o[None, :], out.to(grad_ptr.dtype.element_ty), mask=mask)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -468,28 +430,37 @@ def _anchor_share_kernel(
 _FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 
 
-# Bytes of ``h`` one backward chunk may hold.  On GPU 2.5 MiB: at K = 512 that is 2560 rows,
-# 160 relation tiles (1.2 waves on an H100), and with the fp32 (K, C1) accumulator the whole
-# backward workspace stays under 10% of a (28800, 1024) bf16 f_model.  The interpreter uses a
-# tiny one so the tests cover chunks inside a group as well as several groups per chunk.
-_H_WORKSPACE = {"cuda": 5 << 19, "cpu": 8 << 10}
-
-
 def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
-    """Tile sizes: one small config under the interpreter (tests cross every block border at
-    small shapes); tensor-core tiles on GPU, chosen so ptxas reports no spills on sm_90 (fp32
-    inputs run IEEE FMA dots and get narrower tiles)."""
+    """Tile sizes (fixed, not autotuned: the reduction order, hence every bit, depends on them).
+
+    Interpreter: small tiles, so tests at small shapes cross every block border, and a
+    resident-h limit of 32 slots, so they take both row-kernel paths.  GPU: tensor-core tiles
+    (fp32 features run IEEE FMA dots and get narrower ones). ``resident_k``: the widest
+    ``next_pow2(K)`` whose h the row kernel holds in registers, ``row_m`` its rows per program.
+    """
     if f_model.device.type != "cuda":
-        return dict(norm_m=32, norm_c=32, fwd_m=32, fwd_k=32, c=32, stages=1, fwd_warps=4,
-                    terms_m=32, terms_k=32, terms_warps=4, gemm_r=32, gemm_a=32, gemm_o=32,
-                    gemm_p=32, gemm_warps=4, share_a=32, share_o=32, sum_block=64)
+        return dict(norms_in_loop=True, norm_m=16, norm_c=32,
+                    fwd_m=32, fwd_k=32, c=32, fwd_stages=1, fwd_warps=4,
+                    share_a=32, share_o=32, share_r=32, share_stages=1, share_warps=4,
+                    row_m=16, row_o=32, row_k=32, row_stages=1, row_warps=4, resident_k=32)
     if torch.float32 in (f_model.dtype, f_teacher.dtype):
-        return dict(norm_m=16, norm_c=256, fwd_m=64, fwd_k=64, c=32, stages=2, fwd_warps=4,
-                    terms_m=64, terms_k=64, terms_warps=4, gemm_r=64, gemm_a=32, gemm_o=64,
-                    gemm_p=32, gemm_warps=4, share_a=64, share_o=64, sum_block=1024)
-    return dict(norm_m=16, norm_c=256, fwd_m=128, fwd_k=128, c=64, stages=3, fwd_warps=8,
-                terms_m=128, terms_k=64, terms_warps=8, gemm_r=128, gemm_a=64, gemm_o=128,
-                gemm_p=64, gemm_warps=8, share_a=64, share_o=128, sum_block=1024)
+        return dict(norms_in_loop=False, norm_m=16, norm_c=256,
+                    fwd_m=64, fwd_k=64, c=32, fwd_stages=2, fwd_warps=4,
+                    share_a=64, share_o=64, share_r=32, share_stages=2, share_warps=4,
+                    row_m=32, row_o=64, row_k=32, row_stages=2, row_warps=4, resident_k=256)
+    return dict(norms_in_loop=False, norm_m=16, norm_c=256,
+                fwd_m=128, fwd_k=64, c=64, fwd_stages=3, fwd_warps=8,
+                share_a=64, share_o=64, share_r=64, share_stages=3, share_warps=4,
+                row_m=64, row_o=64, row_k=64, row_stages=3, row_warps=8, resident_k=1024)
+
+
+def _row_tiles(cfg: dict, K: int) -> tuple[int, bool]:
+    """``(rows per row-kernel program, whether h is resident)`` for ``K`` slots."""
+    k_pad = triton.next_power_of_2(K)
+    if k_pad > cfg["resident_k"]:
+        return cfg["row_m"], False
+    # Keep the resident tile at the size of the widest one: fewer rows for wider h.
+    return max(16, min(cfg["row_m"], cfg["row_m"] * 512 // max(k_pad, 512))), True
 
 
 def _device_guard(t: torch.Tensor):
@@ -502,7 +473,8 @@ def _precision(dtype: torch.dtype) -> str:
     return "ieee" if dtype == torch.float32 else "tf32"
 
 
-def _forward(f_model, f_teacher, anchors, beta):
+def _forward(f_model, f_teacher, anchors, beta, with_grad):
+    """``(loss, saved)``: ``saved`` holds what the backward reads (``with_grad``), else empties."""
     G, M, C1 = f_model.shape
     C2 = f_teacher.shape[2]
     K = anchors.shape[1]
@@ -510,92 +482,72 @@ def _forward(f_model, f_teacher, anchors, beta):
     patch_interpreter_loops()
     cfg = _config(f_model, f_teacher)
     f32 = dict(dtype=torch.float32, device=device)
-    norm_f = torch.empty(G, M, **f32)
-    norm_t = torch.empty(G, M, **f32)
-    loss = torch.empty((), **f32)
-    if G == 0:
-        return loss.fill_(float("nan")), norm_f, norm_t
-    fs, ts = f_model.stride(), f_teacher.stride()
     nmb = triton.cdiv(M, cfg["fwd_m"])
+    norm = torch.empty(G, M, **f32)
+    norm_t = torch.empty(G, M if not cfg["norms_in_loop"] else 0, **f32)
+    if with_grad:
+        _, resident = _row_tiles(cfg, K)
+        grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
+        h = grad if resident and K <= C1 else torch.empty(G, M, K, dtype=f_model.dtype,
+                                                           device=device)
+        anchor_norm = torch.empty(G, K, **f32)
+        radial_rows = torch.empty(G, M, **f32)
+        radial_parts = torch.empty(G, nmb, K, **f32)
+    else:  # distinct empties (a custom op's outputs may not alias)
+        grad, h, anchor_norm, radial_rows, radial_parts = (torch.empty(0, **f32)
+                                                           for _ in range(5))
+    saved = (grad, h, norm, anchor_norm, radial_rows, radial_parts)
+    if G * M == 0:
+        return torch.full((), float("nan"), **f32), saved
     loss_parts = torch.empty(G * nmb, **f32)
+    h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
+    fs, ts = f_model.stride(), f_teacher.stride()
     with _device_guard(f_model):
-        _row_norms_kernel[(G, triton.cdiv(M, cfg["norm_m"]))](
-            f_model, f_teacher, norm_f, norm_t, M, C1, C2, *fs, *ts,
-            BLOCK_M=cfg["norm_m"], BLOCK_C=cfg["norm_c"], num_warps=4)
+        if not cfg["norms_in_loop"]:
+            _row_norms_kernel[(G, triton.cdiv(M, cfg["norm_m"]))](
+                f_model, f_teacher, norm, norm_t, M, C1, C2, *fs, *ts,
+                BLOCK_M=cfg["norm_m"], BLOCK_C=cfg["norm_c"], num_warps=4)
         _relation_fwd_kernel[(G, nmb)](
-            f_model, f_teacher, anchors, norm_f, norm_t, loss_parts,
-            M, K, C1, C2, beta, 0.5 / beta if beta > 0 else 0.0, *fs, *ts, *anchors.stride(),
+            f_model, f_teacher, anchors, norm, norm_t, loss_parts, anchor_norm, h, radial_rows,
+            radial_parts, M, K, C1, C2, beta, 0.5 / beta if beta > 0 else 0.0,
+            1.0 / beta if beta > 0 else 0.0, *fs, *ts, *anchors.stride(), *h_strides,
             BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"],
-            NUM_STAGES=cfg["stages"], PRECISION_F=_precision(f_model.dtype),
-            PRECISION_T=_precision(f_teacher.dtype), num_warps=cfg["fwd_warps"])
-        _sum_kernel[(1,)](loss_parts, loss, G * nmb, float(G * M * K), BLOCK=cfg["sum_block"],
-                          num_warps=4)
-    return loss, norm_f, norm_t
+            NUM_STAGES=cfg["fwd_stages"], PRECISION_F=_precision(f_model.dtype),
+            PRECISION_T=_precision(f_teacher.dtype), NORMS_IN_LOOP=cfg["norms_in_loop"],
+            WITH_GRAD=with_grad, num_warps=cfg["fwd_warps"])
+    # A fixed-order (deterministic) sum of the per-program partials.
+    return loss_parts.sum() / (G * M * K), saved
 
 
-def _chunks(G: int, M: int, K: int, row_tile: int, elt: int, budget: int):
-    """``(g0, g1, r0, r1)`` chunks of the backward and the padded rows per group of the ``h``
-    buffer: whole groups while several fit the workspace, else row ranges of one group."""
-    m_pad = triton.cdiv(M, row_tile) * row_tile
-    rows_fit = budget // max(1, K * elt)
-    if rows_fit >= m_pad:
-        per = min(G, rows_fit // m_pad)
-        return [(g0, min(G, g0 + per), 0, M) for g0 in range(0, G, per)], m_pad
-    R = max(row_tile, rows_fit // row_tile * row_tile)
-    return [(g, g + 1, r0, min(M, r0 + R)) for g in range(G) for r0 in range(0, M, R)], R
-
-
-def _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta):
+def _backward(grad_loss, f_model, f_teacher, anchors, saved):
+    """The gradient w.r.t. ``f_model``, written into ``saved``'s gradient buffer (its ``h``
+    is consumed)."""
+    grad, h, norm, anchor_norm, radial_rows, radial_parts = saved
     G, M, C1 = f_model.shape
-    C2 = f_teacher.shape[2]
     K = anchors.shape[1]
-    device = f_model.device
-    patch_interpreter_loops()
-    cfg = _config(f_model, f_teacher)
-    grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
     if grad.numel() == 0:
         return grad
+    patch_interpreter_loops()
+    cfg = _config(f_model, f_teacher)
     grad_loss = grad_loss.to(torch.float32)
-    chunks, r_pad = _chunks(G, M, K, cfg["terms_m"], f_model.element_size(),
-                            _H_WORKSPACE[device.type])
-    g_c = max(g1 - g0 for g0, g1, _, _ in chunks)
-    n_mt, n_kt = r_pad // cfg["terms_m"], triton.cdiv(K, cfg["terms_k"])
-    f32 = dict(dtype=torch.float32, device=device)
-    h = torch.empty(g_c, r_pad, K, dtype=f_model.dtype, device=device)
-    radial_rows = torch.empty(g_c, n_kt, r_pad, **f32)
-    radial_slots = torch.empty(g_c, n_mt, K, **f32)
-    anchor_acc = torch.empty(g_c, K, C1, **f32)
-    radial_acc = torch.empty(g_c, K, **f32)
-    fs, ts, as_ = f_model.stride(), f_teacher.stride(), anchors.stride()
-    inv_beta = 1.0 / beta if beta > 0 else 0.0
+    shares = torch.empty(G, K, C1, dtype=f_model.dtype, device=f_model.device)
+    row_m, resident = _row_tiles(cfg, K)
     count = float(G * M * K)
-    prec_f, prec_t = _precision(f_model.dtype), _precision(f_teacher.dtype)
-    num_ob = triton.cdiv(C1, cfg["gemm_o"])
+    precision = _precision(f_model.dtype)
+    fs, as_, hs = f_model.stride(), anchors.stride(), (h.stride(0), h.stride(1))
     with _device_guard(f_model):
-        for g0, g1, r0, r1 in chunks:
-            n = g1 - g0
-            _grad_terms_kernel[(n, n_mt, n_kt)](
-                f_model, f_teacher, anchors, norm_f, norm_t, h, radial_rows, radial_slots,
-                M, K, C1, C2, g0, r0, r1, r_pad, beta, inv_beta, *fs, *ts, *as_,
-                BLOCK_M=cfg["terms_m"], BLOCK_K=cfg["terms_k"], BLOCK_C=cfg["c"],
-                NUM_STAGES=cfg["stages"], PRECISION_F=prec_f, PRECISION_T=prec_t,
-                num_warps=cfg["terms_warps"])
-            num_anchor_programs = n * triton.cdiv(K, cfg["gemm_a"]) * num_ob
-            num_row_programs = n * triton.cdiv(r_pad, cfg["gemm_r"]) * num_ob
-            _grad_gemm_kernel[(num_anchor_programs + num_row_programs,)](
-                grad_loss, f_model, anchors, norm_f, h, radial_rows, radial_slots, grad,
-                anchor_acc, radial_acc, M, K, C1, g0, r0, r1, r_pad, n_mt, n_kt, int(r0 > 0),
-                count, num_anchor_programs, *fs, *as_,
-                BLOCK_R=cfg["gemm_r"], BLOCK_A=cfg["gemm_a"], BLOCK_O=cfg["gemm_o"],
-                BLOCK_P=cfg["gemm_p"], NUM_STAGES=cfg["stages"], PRECISION=prec_f,
-                SCALE_PART_ROWS=f_model.dtype == torch.float16, num_warps=cfg["gemm_warps"])
-            if r1 == M:  # the chunk finishes its groups: add their anchor shares
-                _anchor_share_kernel[(n, triton.cdiv(K, cfg["share_a"]),
-                                      triton.cdiv(C1, cfg["share_o"]))](
-                    grad_loss, f_model, anchors, norm_f, anchor_acc, radial_acc, grad,
-                    M, K, C1, g0, count, *fs, *as_,
-                    BLOCK_A=cfg["share_a"], BLOCK_Y=cfg["share_a"], BLOCK_O=cfg["share_o"],
-                    num_warps=4)
+        _anchor_share_kernel[(G, triton.cdiv(K, cfg["share_a"]), triton.cdiv(C1, cfg["share_o"]))](
+            grad_loss, f_model, anchors, norm, anchor_norm, h, radial_parts, shares,
+            M, K, C1, radial_parts.shape[1], count, *fs, *as_, *hs,
+            BLOCK_A=cfg["share_a"], BLOCK_O=cfg["share_o"], BLOCK_R=cfg["share_r"],
+            NUM_STAGES=cfg["share_stages"], PRECISION=precision, num_warps=cfg["share_warps"])
+        _row_share_kernel[(G, triton.cdiv(M, row_m))](
+            grad_loss, f_model, anchors, norm, anchor_norm, radial_rows, shares, h, grad,
+            M, K, C1, count, *fs, *as_, *hs,
+            BLOCK_M=row_m, BLOCK_O=cfg["row_o"],
+            BLOCK_K=triton.next_power_of_2(K) if resident else cfg["row_k"],
+            RESIDENT=resident, NUM_STAGES=cfg["row_stages"], PRECISION=precision,
+            num_warps=cfg["row_warps"])
     return grad
 
 
@@ -604,43 +556,73 @@ def _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta):
 # ----------------------------------------------------------------------------------------------
 @torch.library.custom_op("paiworld::relation_loss_fwd", mutates_args=())
 def _relation_loss_fwd(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: torch.Tensor,
-                       beta: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(loss (), norm_f (G, M), norm_t (G, M))``, fp32; the norms are unclamped row norms."""
-    return _forward(f_model, f_teacher, anchors, beta)
+                       beta: float, with_grad: bool) -> list[torch.Tensor]:
+    """``[loss, grad, h, norm, anchor_norm, radial_rows, radial_parts]``: the 0-d fp32 loss and,
+    the backward's state: the future gradient buffer ``(G, M, C1)`` in ``f_model``'s dtype,
+    ``h`` (empty when it lives in that buffer, else ``(G, M, K)``), fp32 model norms of rows
+    ``(G, M)`` and anchor slots ``(G, K)``, ``D`` ``(G, M)`` and ``E`` partials ``(G, NMB, K)``;
+    all but the row norms are empty unless ``with_grad``."""
+    loss, saved = _forward(f_model, f_teacher, anchors, beta, with_grad)
+    grad, h = saved[:2]
+    # Outputs may not alias each other: when h lives in grad's buffer, return a view-free
+    # marker (empty) and let the backward use grad.
+    return [loss, grad, h if h.data_ptr() != grad.data_ptr() or h.numel() == 0
+            else h.new_empty(0), *saved[2:]]
 
 
 @_relation_loss_fwd.register_fake
-def _(f_model, f_teacher, anchors, beta):
-    G, M, _ = f_model.shape
-    empty = functools.partial(f_model.new_empty, dtype=torch.float32)
-    return empty(()), empty(G, M), empty(G, M)
+def _(f_model, f_teacher, anchors, beta, with_grad):
+    G, M, C1 = f_model.shape
+    K = anchors.shape[1]
+    f32 = functools.partial(f_model.new_empty, dtype=torch.float32)
+    if not with_grad:
+        return [f32(()), f32(0), f32(0), f32(G, M), f32(0), f32(0), f32(0)]
+    cfg = _config(f_model, f_teacher)
+    _, resident = _row_tiles(cfg, K)
+    h = f_model.new_empty(0) if (resident and K <= C1) else f_model.new_empty(G, M, K)
+    nmb = triton.cdiv(M, cfg["fwd_m"])
+    return [f32(()), f_model.new_empty(G, M, C1), h, f32(G, M), f32(G, K), f32(G, M),
+            f32(G, nmb, K)]
 
 
-@torch.library.custom_op("paiworld::relation_loss_bwd", mutates_args=())
+@torch.library.custom_op("paiworld::relation_loss_bwd", mutates_args=("grad", "h"))
 def _relation_loss_bwd(grad_loss: torch.Tensor, f_model: torch.Tensor, f_teacher: torch.Tensor,
-                       anchors: torch.Tensor, norm_f: torch.Tensor, norm_t: torch.Tensor,
-                       beta: float) -> torch.Tensor:
-    """Gradient w.r.t. ``f_model``: ``(G, M, C1)`` contiguous, ``f_model``'s dtype."""
-    return _backward(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta)
-
-
-@_relation_loss_bwd.register_fake
-def _(grad_loss, f_model, f_teacher, anchors, norm_f, norm_t, beta):
-    return f_model.new_empty(f_model.shape)
+                       anchors: torch.Tensor, grad: torch.Tensor, h: torch.Tensor,
+                       norm: torch.Tensor, anchor_norm: torch.Tensor, radial_rows: torch.Tensor,
+                       radial_parts: torch.Tensor) -> None:
+    """Writes the gradient w.r.t. ``f_model`` into ``grad`` (the forward's buffer, consuming
+    the ``h`` it holds, or the separate ``h``)."""
+    h = grad if h.numel() == 0 else h
+    _backward(grad_loss, f_model, f_teacher, anchors,
+              (grad, h, norm, anchor_norm, radial_rows, radial_parts))
 
 
 def _setup_context(ctx, inputs, output):
-    f_model, f_teacher, anchors, beta = inputs
-    _, norm_f, norm_t = output
-    ctx.mark_non_differentiable(norm_f, norm_t)
-    ctx.save_for_backward(f_model, f_teacher, anchors, norm_f, norm_t)
-    ctx.beta = beta
+    f_model, f_teacher, anchors, _beta, with_grad = inputs
+    _, *saved = output
+    for t in saved:
+        ctx.mark_non_differentiable(t)
+    ctx.with_grad = with_grad
+    ctx.consumed = False
+    ctx.save_for_backward(f_model, f_teacher, anchors, *saved)
 
 
-def _backward_rule(ctx, grad_loss, *_unused):
+def _backward_rule(ctx, grads):
+    grad_loss = grads[0]  # the op returns a list: its gradients come as one list
     if not ctx.needs_input_grad[0]:
-        return None, None, None, None
-    return _relation_loss_bwd(grad_loss, *ctx.saved_tensors, ctx.beta), None, None, None
+        return None, None, None, None, None
+    if not ctx.with_grad:
+        raise RuntimeError("paiworld::relation_loss_fwd ran with with_grad=False, so it kept no "
+                           "state to differentiate; call it with with_grad=True "
+                           "(relation_loss does when f_model requires grad)")
+    if ctx.consumed:
+        raise RuntimeError("the triton relation_loss backward writes the gradient over the "
+                           "state its forward saved, so it runs once per forward; for a second "
+                           "backward (retain_graph) use backend='reference' or 'cpp'")
+    ctx.consumed = True
+    f_model, f_teacher, anchors, grad, h, *rest = ctx.saved_tensors
+    _relation_loss_bwd(grad_loss, f_model, f_teacher, anchors, grad, h, *rest)
+    return grad, None, None, None, None
 
 
 _relation_loss_fwd.register_autograd(_backward_rule, setup_context=_setup_context)
@@ -668,8 +650,9 @@ def relation_loss(
         ``S(f)[g,i,a] = cos(f[g,i], f[g,anchors[g,a]])`` (norms clamped at 1e-12 as in
         ``F.normalize``: zero rows give zero cosines, no NaN; a NaN feature gives a NaN loss).
         Bitwise reproducible (fixed-order reductions).  Math in fp32; the gradient, of
-        ``f_model``'s dtype and contiguous, rounds anchor rows twice (row share, then anchor
-        share added).
+        ``f_model``'s dtype and contiguous, rounds anchor rows twice (the anchor share is
+        stored in that dtype before it is added).  One backward per forward: the backward
+        writes the gradient over the state the forward saved (a second one raises).
 
     Raises:
         TypeError: float64 features (the Triton path computes in fp32; use the reference).
@@ -678,4 +661,5 @@ def relation_loss(
         if t.dtype not in _FLOAT_DTYPES:
             raise TypeError(f"{name}: the triton relation_loss supports float32, float16 and "
                             f"bfloat16, got {t.dtype} (use backend='reference' for float64)")
-    return _relation_loss_fwd(f_model, f_teacher, anchors, float(beta))[0]
+    with_grad = torch.is_grad_enabled() and f_model.requires_grad
+    return _relation_loss_fwd(f_model, f_teacher, anchors, float(beta), with_grad)[0]

@@ -237,4 +237,14 @@ def test_opcheck_every_registered_op():
     assert not unchecked, (f"registered ops {sorted(unchecked)} were not reached by the public "
                            f"ops ({ran}), so opcheck cannot test them")
     for op, (args, kwargs) in recorder.calls.items():
-        torch.library.opcheck(op, args, kwargs)
+        torch.library.opcheck(op, args, kwargs,
+                              test_utils=_OPCHECK_LIMITS.get(_op_name(op), _ALL_OPCHECKS))
+
+
+_ALL_OPCHECKS = ("test_schema", "test_autograd_registration", "test_faketensor",
+                 "test_aot_dispatch_dynamic")
+# The triton relation loss's forward hands its backward a state (h in the future gradient's
+# buffer) that the backward overwrites with the gradient: AOT's check, which returns every
+# output of the op to the caller, rejects that. Its compiled forward + backward is checked in
+# tests/test_relation_loss_triton.py::test_compiles_as_one_opaque_op (aot_eager, inductor).
+_OPCHECK_LIMITS = {"paiworld::relation_loss_fwd": _ALL_OPCHECKS[:3]}

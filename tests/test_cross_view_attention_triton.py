@@ -144,6 +144,57 @@ def test_triton_nan_in_nan_out(where):
         f"{int(ref.isnan().sum())}")
 
 
+def _tma_capable() -> bool:
+    """Where the forward's tensor-descriptor path can run: the interpreter, or NVIDIA Hopper+."""
+    if not torch.cuda.is_available():
+        return True
+    return torch.version.hip is None and torch.cuda.get_device_capability()[0] >= 9
+
+
+def _layout(layout, B, S, H, D, dtype):
+    """q, k, v leaves ``(B, S, H, D)`` in a memory layout: "bshd" (contiguous), "packed"
+    (slices of one qkv), "bhsd" (transposed views), "misaligned" (base 2 bytes off 16)."""
+    if layout == "packed":
+        return _tokens(B, S, H, D, dtype, packed=True)
+    if layout == "bhsd":
+        return [torch.randn(B, H, S, D, device=DEVICE, dtype=dtype).transpose(1, 2)
+                .requires_grad_() for _ in range(3)]
+    if layout == "misaligned":
+        n = B * S * H * D
+        return [torch.randn(n + 1, device=DEVICE, dtype=dtype)[1:].view(B, S, H, D).detach()
+                .requires_grad_() for _ in range(3)]
+    return _tokens(B, S, H, D, dtype)
+
+
+@pytest.mark.parametrize("layout,tma", [("bshd", True), ("packed", True), ("bhsd", True),
+                                        ("misaligned", False)])
+def test_triton_forward_paths(layout, tma):
+    """float16, D = 32: the descriptor path for every 16-byte aligned layout (the interpreter
+    too), the pointer path for a misaligned base; out, lse and gradients match either way."""
+    B, V, L, H, D = 1, 3, 13, 2, 32
+    q, k, v = _layout(layout, B, V * L, H, D, torch.float16)
+    assert cva._use_tma(q, k, v) == (tma and _tma_capable()), f"{layout}: path"
+    _check_parity(q, k, v, _geometry(B, V * L, V, D, True), V, False, None)
+
+
+def test_triton_tail_block_stays_in_its_batch():
+    """NaN in batch 1's first key/value must not reach batch 0, whose last K block runs past S
+    (on the descriptor path the hardware zero-fills those rows instead of reading batch 1)."""
+    B, V, L, H, D = 2, 3, 13, 2, 32
+    S = V * L
+    q, k, v = (torch.randn(B, S, H, D, device=DEVICE, dtype=torch.float16) for _ in range(3))
+    k[1, 0], v[1, 0] = float("nan"), float("nan")
+    assert cva._use_tma(q, k, v) == _tma_capable()
+    out = cva.cross_view_attention(q, k, v, num_views=V)
+    ref = reference.cross_view_attention(q.double(), k.double(), v.double(), num_views=V)
+    assert bool(ref[1].isnan().all()) and not bool(ref[0].isnan().any())
+    assert torch.equal(out.isnan(), ref.isnan()), (
+        f"NaN pattern differs: {int(out[0].isnan().sum())} NaN in batch 0 (expected none), "
+        f"{int(out[1].isnan().sum())}/{out[1].numel()} in batch 1 (expected all)")
+    assert_flash_close("out batch 0", out[0], ref[0], _torch_same_dtype(
+        q[:1], k[:1], v[:1], (None,) * 4, V, True, 1 / math.sqrt(D))[0][0])
+
+
 def test_triton_rejects_float64():
     q = torch.randn(1, 4, 1, 8, device=DEVICE, dtype=F64)
     with pytest.raises(TypeError, match="float64"):

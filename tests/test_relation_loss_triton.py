@@ -83,10 +83,10 @@ def _check(f_model, f_teacher, anchors, beta, *, rows=None):
     return loss, grad
 
 
-# (G, M, C1, C2, K, dtype, beta, repeat): G = 1 and 3, odd M, K = 1 / 7 / 64, C1 != C2, each
-# SmoothL1 branch. With the interpreter's small backward workspace, K = 64 splits every group
-# into row chunks (the anchor accumulators carry over chunks) and G = 3, M = 37, K = 7 puts all
-# groups in one chunk.
+# (G, M, C1, C2, K, dtype, beta, repeat): G = 1 and 3, odd M, K = 1 / 7 / 20 / 64, C1 != C2,
+# each SmoothL1 branch. Under the interpreter the row kernel holds h in registers up to 32 slots:
+# K <= 32 <= C1 keeps h in the gradient's buffer (in place), K = 64 streams it from a buffer of
+# its own, and K = 20 > C1 = 16 holds it in registers but from its own buffer.
 CASES = [
     (1, 111, 80, 48, 7, torch.float32, 1.0, True),
     (3, 111, 80, 48, 64, torch.float32, 0.1, False),
@@ -94,6 +94,7 @@ CASES = [
     (1, 111, 40, 96, 1, torch.float16, 1.0, False),
     (3, 37, 32, 130, 7, torch.float32, 0.0, True),
     (1, 200, 65, 33, 64, torch.float16, 0.3, True),
+    (2, 50, 16, 24, 20, torch.float32, 0.5, True),
 ]
 
 
@@ -101,6 +102,15 @@ CASES = [
 def test_matches_reference(G, M, C1, C2, K, dtype, beta, repeat):
     f_model, f_teacher = _features(G, M, C1, C2, dtype)
     _check(f_model, f_teacher, _anchors(G, M, K, repeat=repeat), beta)
+
+
+def test_norms_from_a_pass_of_their_own(monkeypatch):
+    """The interpreter's config takes the norms from the tiles' own loads; the GPU configs
+    may run a norm pass first: check that path here too."""
+    config = kernels._config
+    monkeypatch.setattr(kernels, "_config", lambda f, t: {**config(f, t), "norms_in_loop": False})
+    f_model, f_teacher = _features(3, 111, 80, 48, torch.float16)
+    _check(f_model, f_teacher, _anchors(3, 111, 40, repeat=True), 0.5)
 
 
 def test_heavily_repeated_anchors():
@@ -189,22 +199,29 @@ def test_opcheck():
     f_model, f_teacher = _features(2, 37, 32, 24, torch.float32)
     anchors = _anchors(2, 37, 5, repeat=True)
     f = f_model.clone().requires_grad_()
-    torch.library.opcheck(torch.ops.paiworld.relation_loss_fwd.default,
-                          (f, f_teacher, anchors, 0.5))
-    _, norm_f, norm_t = torch.ops.paiworld.relation_loss_fwd(f_model, f_teacher, anchors, 0.5)
+    fwd = torch.ops.paiworld.relation_loss_fwd.default
+    torch.library.opcheck(fwd, (f_model, f_teacher, anchors, 0.5, False))
+    # With with_grad the op's state outputs are overwritten by its backward (the gradient is
+    # written in place over h), so AOT's check, which hands every output back to the caller,
+    # rejects it; relation_loss returns only the loss, and test_compiles_as_one_opaque_op
+    # compiles forward + backward with AOT and inductor instead.
+    torch.library.opcheck(fwd, (f, f_teacher, anchors, 0.5, True),
+                          test_utils=("test_schema", "test_autograd_registration",
+                                      "test_faketensor"))
+    _, *saved = torch.ops.paiworld.relation_loss_fwd(f_model, f_teacher, anchors, 0.5, True)
     torch.library.opcheck(torch.ops.paiworld.relation_loss_bwd.default,
-                          (torch.tensor(2.0, device=DEVICE), f_model, f_teacher, anchors,
-                           norm_f, norm_t, 0.5))
+                          (torch.tensor(2.0, device=DEVICE), f_model, f_teacher, anchors, *saved))
 
 
-def test_compiles_as_one_opaque_op():
+@pytest.mark.parametrize("backend,dynamic", [("aot_eager", False), ("inductor", True)])
+def test_compiles_as_one_opaque_op(backend, dynamic):
     f_model, f_teacher = _features(2, 37, 32, 24, torch.float32)
     anchors = _anchors(2, 37, 5)
 
     def step(f, t, a):
         return 3.0 * kernels.relation_loss(f, t, a, beta=0.5)
 
-    compiled = torch.compile(step, backend="aot_eager", fullgraph=True)
+    compiled = torch.compile(step, backend=backend, fullgraph=True, dynamic=dynamic)
     f = f_model.clone().requires_grad_()
     loss = compiled(f, f_teacher, anchors)
     (grad,) = torch.autograd.grad(loss, f)
@@ -212,6 +229,16 @@ def test_compiles_as_one_opaque_op():
     eager = step(f_eager, f_teacher, anchors)
     (grad_eager,) = torch.autograd.grad(eager, f_eager)
     assert torch.equal(loss, eager) and torch.equal(grad, grad_eager)
+
+
+def test_second_backward_raises():
+    """The backward consumes the forward's state: a retained graph cannot run it twice."""
+    f_model, f_teacher = _features(1, 37, 32, 24, torch.float32)
+    f = f_model.clone().requires_grad_()
+    loss = kernels.relation_loss(f, f_teacher, _anchors(1, 37, 5))
+    torch.autograd.grad(loss, f, retain_graph=True)
+    with pytest.raises(RuntimeError, match="runs once per forward"):
+        torch.autograd.grad(loss, f)
 
 
 def test_dispatch_relation_loss():

@@ -1,0 +1,95 @@
+"""Where an op's time goes on the GPU: per-kernel device time, host launch time, and the median.
+
+    python -m benchmarks.profile_ops relation_loss attention   # targets, all by default
+
+For each target (a fwd+bwd call at the benchmark shape) it prints the median time from
+``do_bench``, the host time one call takes to enqueue its launches (no synchronisation: when
+this is close to the median, launch overhead, not the kernels, sets the time), and the device
+time of every kernel from ``torch.profiler``, per call.  Diagnostic only; the numbers that go
+into ``RESULTS.md`` come from ``python -m benchmarks.run``.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import time
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+from triton.testing import do_bench
+
+from benchmarks import bench_relation_loss
+
+
+def _relation_targets(device):
+    from paiworld.kernels.relation_loss import relation_loss
+
+    out = {}
+    for label, G, M, C, K in (("temporal", 1, 28800, 1024, 512), ("spatial", 8, 3600, 1024, 256)):
+        f_model, f_teacher, anchors = bench_relation_loss._inputs(G, M, C, C, K, torch.bfloat16,
+                                                                  device)
+        out[f"relation_loss {label}"] = bench_relation_loss._fwd_bwd(relation_loss, f_model,
+                                                                     f_teacher, anchors)
+    return out
+
+
+def _attention_targets(device):
+    from paiworld.kernels.cross_view_attention import cross_view_attention
+
+    B, S, H, D, V = 8, 3600, 40, 128, 3
+    q, k, v = (torch.randn(B, S, H, D, device=device, dtype=torch.bfloat16, requires_grad=True)
+               for _ in range(3))
+    dout = torch.randn_like(q)
+
+    def fwd():
+        with torch.no_grad():
+            return cross_view_attention(q, k, v, num_views=V)
+
+    def fwd_bwd():
+        out = cross_view_attention(q, k, v, num_views=V)
+        return torch.autograd.grad(out, (q, k, v), dout)
+
+    return {"attention fwd P1": fwd, "attention fwd+bwd P1": fwd_bwd}
+
+
+TARGETS = {"relation_loss": _relation_targets, "attention": _attention_targets}
+
+
+def profile_one(name, fn, iters: int = 10) -> None:
+    fn()
+    torch.cuda.synchronize()
+    median = do_bench(fn, warmup=25, rep=100, return_mode="median")
+    torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        fn()
+    host = (time.perf_counter() - t0) * 1e3 / iters
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(iters):
+            fn()
+        torch.cuda.synchronize()
+    per_kernel = collections.defaultdict(lambda: [0, 0.0])
+    for evt in prof.events():
+        if evt.device_type == torch.autograd.DeviceType.CUDA:
+            per_kernel[evt.name][0] += 1
+            per_kernel[evt.name][1] += evt.device_time
+    busy = sum(t for _, t in per_kernel.values()) / iters / 1e3
+    print(f"\n## {name}: median {median:.3f} ms, host enqueue {host:.3f} ms/call, "
+          f"kernels busy {busy:.3f} ms/call")
+    for kname, (calls, us) in sorted(per_kernel.items(), key=lambda kv: -kv[1][1]):
+        print(f"  {us / iters / 1e3:8.3f} ms  {calls / iters:5.1f}x  {kname[:90]}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("targets", nargs="*", default=list(TARGETS))
+    args = parser.parse_args()
+    device = torch.device("cuda")
+    for target in args.targets:
+        for name, fn in TARGETS[target](device).items():
+            profile_one(name, fn)
+
+
+if __name__ == "__main__":
+    main()

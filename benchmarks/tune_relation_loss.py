@@ -1,0 +1,137 @@
+"""Sweep the tile configs of the relation-loss kernels on the GPU and print the table.
+
+    PYTHONPATH=. python benchmarks/tune_relation_loss.py [--smoke]
+
+At the benchmark shapes (bf16; temporal G 1, M 28800, K 512; spatial G 8, M 3600, K 256;
+C1 = C2 = 1024) every variant of ``VARIANTS`` (overrides of ``kernels.relation_loss._config``)
+runs forward + backward: median ms (``do_bench``), the host time to enqueue one call, the
+device time per kernel (``torch.profiler``) and the largest gradient difference to the first
+variant (a broken config shows there).  The eager reference and ``torch.compile`` of it are
+timed in the same run.  ``--smoke`` runs tiny shapes on the CPU interpreter to check the
+script itself.  The winner goes into ``_config``.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import time
+
+import torch
+
+from benchmarks import bench_relation_loss
+from paiworld import reference
+from paiworld.kernels import relation_loss as rl
+
+VARIANTS = {
+    "base": {},
+    "norms in loop": {"norms_in_loop": True},
+    "fwd 64x64 w4": {"fwd_m": 64, "fwd_k": 64, "fwd_warps": 4},
+    "fwd 128x128 w8": {"fwd_k": 128},
+    "fwd c128 s2": {"c": 128, "fwd_stages": 2},
+    "fwd s4": {"fwd_stages": 4},
+    "share o128": {"share_o": 128},
+    "share a128 w8": {"share_a": 128, "share_warps": 8},
+    "share r128 s2": {"share_r": 128, "share_stages": 2},
+    "row o128": {"row_o": 128},
+    "row w4": {"row_warps": 4},
+    "row m32": {"row_m": 32, "row_warps": 4},
+}
+
+
+def use(override: dict):
+    base = rl._config.__wrapped__ if hasattr(rl._config, "__wrapped__") else rl._config
+
+    def config(f_model, f_teacher):
+        return {**base(f_model, f_teacher), **override}
+
+    config.__wrapped__ = base
+    rl._config = config
+
+
+def _median_ms(fn, device):
+    if device.type == "cuda":
+        from triton.testing import do_bench
+
+        return do_bench(fn, warmup=25, rep=100, return_mode="median")
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(3):
+        fn()
+    return (time.perf_counter() - t0) / 3 * 1e3
+
+
+def _kernel_times(fn, device, iters=5):
+    if device.type != "cuda":
+        return {}
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(iters):
+            fn()
+        torch.cuda.synchronize()
+    out = collections.defaultdict(float)
+    for evt in prof.events():
+        if evt.device_type == torch.autograd.DeviceType.CUDA:
+            out[evt.name.split("(")[0][:28]] += evt.device_time / iters / 1e3
+    return out
+
+
+def _host_ms(fn, device, iters=10):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        fn()
+    host = (time.perf_counter() - t0) / iters * 1e3
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return host
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--smoke", action="store_true", help="tiny shapes on the CPU")
+    parser.add_argument("--only", nargs="*", help="variant names to run (default: all)")
+    args = parser.parse_args()
+    device = torch.device("cpu" if args.smoke else "cuda")
+    dtype = torch.float32 if args.smoke else torch.bfloat16
+    shapes = ([("temporal", 1, 300, 64, 48), ("spatial", 3, 100, 64, 20)] if args.smoke else
+              [("temporal", 1, 28800, 1024, 512), ("spatial", 8, 3600, 1024, 256)])
+    names = args.only or list(VARIANTS)
+    lines = []
+    for label, G, M, C, K in shapes:
+        f_model, f_teacher, anchors = bench_relation_loss._inputs(G, M, C, C, K, dtype, device)
+        peers = {"eager": reference.relation_loss,
+                 "compile": torch.compile(reference.relation_loss)}
+        for name, impl in peers.items():
+            fn = bench_relation_loss._fwd_bwd(impl, f_model, f_teacher, anchors)
+            lines.append(f"{label:9s} {name:16s} {_median_ms(fn, device):8.3f} ms")
+            print(lines[-1], flush=True)
+        first = None
+        for name in names:
+            use(VARIANTS[name])
+            fn = bench_relation_loss._fwd_bwd(rl.relation_loss, f_model, f_teacher, anchors)
+            try:
+                (grad,) = fn()
+            except Exception as err:  # a config that does not compile must not stop the sweep
+                lines.append(f"{label:9s} {name:16s} ERROR {type(err).__name__}: "
+                             f"{str(err).splitlines()[0][:100] if str(err) else ''}")
+                print(lines[-1], flush=True)
+                continue
+            if first is None:
+                first = grad.float()
+            diff = (grad.float() - first).abs().max().item() / first.abs().max().item()
+            ms = _median_ms(fn, device)
+            host = _host_ms(fn, device)
+            kernels = " ".join(f"{k.strip('_')[:14]}={v:.3f}" for k, v in
+                               sorted(_kernel_times(fn, device).items(), key=lambda kv: -kv[1]))
+            lines.append(f"{label:9s} {name:16s} {ms:8.3f} ms host {host:6.3f} "
+                         f"rel.diff {diff:.1e} | {kernels}")
+            print(lines[-1], flush=True)
+    print("\n=== relation loss sweep ===")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
