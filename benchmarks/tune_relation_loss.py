@@ -19,6 +19,7 @@ import time
 import torch
 
 from benchmarks import bench_relation_loss
+from benchmarks.harness import measure_ceilings
 from paiworld import reference
 from paiworld.kernels import relation_loss as rl
 
@@ -27,14 +28,9 @@ VARIANTS = {
     "norms in loop": {"norms_in_loop": True},
     "fwd 64x64 w4": {"fwd_m": 64, "fwd_k": 64, "fwd_warps": 4},
     "fwd 128x128 w8": {"fwd_k": 128},
-    "fwd c128 s2": {"c": 128, "fwd_stages": 2},
-    "fwd s4": {"fwd_stages": 4},
     "share o128": {"share_o": 128},
-    "share a128 w8": {"share_a": 128, "share_warps": 8},
-    "share r128 s2": {"share_r": 128, "share_stages": 2},
     "row o128": {"row_o": 128},
     "row w4": {"row_warps": 4},
-    "row m32": {"row_m": 32, "row_warps": 4},
 }
 
 
@@ -99,9 +95,15 @@ def main() -> None:
     shapes = ([("temporal", 1, 300, 64, 48), ("spatial", 3, 100, 64, 20)] if args.smoke else
               [("temporal", 1, 28800, 1024, 512), ("spatial", 8, 3600, 1024, 256)])
     names = args.only or list(VARIANTS)
-    lines = []
+    ceilings = measure_ceilings(device, quick=args.smoke)
+    lines = [f"ceilings: copy {ceilings['copy_gbps']:.0f} GB/s, {ceilings['matmul_dtype']} "
+             f"matmul {ceilings['matmul_tflops']:.0f} TFLOP/s"]
     for label, G, M, C, K in shapes:
         f_model, f_teacher, anchors = bench_relation_loss._inputs(G, M, C, C, K, dtype, device)
+        flops = 2.0 * M * K * (C + C) * G + 4.0 * M * K * C * G
+        nbytes = 3.0 * f_model.numel() * f_model.element_size()
+        lines.append(f"{label}: FLOP floor {flops / ceilings['matmul_tflops'] / 1e9:.3f} ms, "
+                     f"byte floor {nbytes / ceilings['copy_gbps'] / 1e6:.3f} ms")
         peers = {"eager": reference.relation_loss,
                  "compile": torch.compile(reference.relation_loss)}
         for name, impl in peers.items():
@@ -123,10 +125,19 @@ def main() -> None:
                 first = grad.float()
             diff = (grad.float() - first).abs().max().item() / first.abs().max().item()
             ms = _median_ms(fn, device)
-            host = _host_ms(fn, device)
+            host = f"{_host_ms(fn, device):6.3f}"
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+                torch.cuda.reset_peak_memory_stats()
+                before = torch.cuda.memory_allocated()
+                fn()
+                torch.cuda.synchronize()
+                extra = (torch.cuda.max_memory_allocated() - before) / 2**20 - grad.numel() * \
+                    grad.element_size() / 2**20
+                host += f" +{extra:.1f}MiB"
             kernels = " ".join(f"{k.strip('_')[:14]}={v:.3f}" for k, v in
                                sorted(_kernel_times(fn, device).items(), key=lambda kv: -kv[1]))
-            lines.append(f"{label:9s} {name:16s} {ms:8.3f} ms host {host:6.3f} "
+            lines.append(f"{label:9s} {name:16s} {ms:8.3f} ms host {host} "
                          f"rel.diff {diff:.1e} | {kernels}")
             print(lines[-1], flush=True)
     print("\n=== relation loss sweep ===")

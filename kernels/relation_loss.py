@@ -37,9 +37,9 @@ Three launches, none of which holds a ``(G, M, K)`` relation matrix in memory of
 
 ``h`` lives in the gradient buffer when ``K <= C1`` and ``next_pow2(K)`` fits the row kernel's
 registers (1024 on GPU for 16-bit features): then the extra memory is the ``(G, K, C1)``
-share buffer plus ``O(GM + GMK / BLOCK_M)`` fp32 partials, e.g. 1.4 MiB at the temporal shape
-(G 1, M 28800, K 512, C 1024, bf16: 2.4% of ``f_model``) and 4.6 MiB at the spatial one
-(G 8, M 3600, K 256: 8%).  Beyond that (``K > C1``, or a K too wide for the registers) ``h``
+share buffer plus ``O(GM + GMK / BLOCK_M)`` fp32 norms and partials, e.g. 1.8 MiB at the
+temporal shape (G 1, M 28800, K 512, C 1024, bf16: 3% of ``f_model``) and 4.6 MiB at the
+spatial one (G 8, M 3600, K 256: 8%).  Beyond that (``K > C1``, or a K too wide for the registers) ``h``
 gets a ``(G, M, K)`` buffer of its own and the row kernel streams it in anchor blocks.  Channel
 widths only change loop trip counts: ``C2 = 3072`` (DA3-Giant's concatenated teacher features)
 takes 48 steps of 64 channels per tile instead of 16, so registers do not grow with ``C``.
