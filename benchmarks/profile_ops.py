@@ -1,6 +1,7 @@
 """Where an op's time goes on the GPU: per-kernel device time, host launch time, and the median.
 
     python -m benchmarks.profile_ops relation_loss attention   # targets, all by default
+    python -m benchmarks.profile_ops --host relation_loss      # + cProfile of the host side
 
 For each target (a fwd+bwd call at the benchmark shape) it prints the median time from
 ``do_bench``, the host time one call takes to enqueue its launches (no synchronisation: when
@@ -55,6 +56,23 @@ def _attention_targets(device):
 TARGETS = {"relation_loss": _relation_targets, "attention": _attention_targets}
 
 
+def host_profile(name, fn, iters: int = 20, top: int = 25) -> None:
+    """cProfile of ``iters`` calls: where the host time of enqueueing the launches goes."""
+    import cProfile
+    import pstats
+
+    fn()
+    torch.cuda.synchronize()
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(iters):
+        fn()
+    prof.disable()
+    torch.cuda.synchronize()
+    print(f"\n## {name}: host profile of {iters} calls (tottime, top {top})")
+    pstats.Stats(prof).sort_stats("tottime").print_stats(top)
+
+
 def profile_one(name, fn, iters: int = 10) -> None:
     fn()
     torch.cuda.synchronize()
@@ -84,11 +102,14 @@ def profile_one(name, fn, iters: int = 10) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("targets", nargs="*", default=list(TARGETS))
+    parser.add_argument("--host", action="store_true", help="also cProfile the host side")
     args = parser.parse_args()
     device = torch.device("cuda")
     for target in args.targets:
         for name, fn in TARGETS[target](device).items():
             profile_one(name, fn)
+            if args.host:
+                host_profile(name, fn)
 
 
 if __name__ == "__main__":

@@ -77,7 +77,9 @@ def use(configs: dict, tma: bool | None = None) -> None:
                                     "num_stages": s}
 
     cva._kernel = kernel
-    cva._use_tma = _USE_TMA if tma is None else (lambda *a: tma and _USE_TMA(*a))
+    # Forcing the descriptor path applies with Geo-RoPE too (the launcher's rule would not).
+    cva._use_tma = _USE_TMA if tma is None else (
+        lambda q, k, v, has_rope: tma and _USE_TMA(q, k, v, False))
 
 
 _USE_TMA = cva._use_tma

@@ -548,8 +548,13 @@ def _attn_bwd_dq_kernel(
 #        P2 (32, 128, 4, 3) 4.05, (32, 128, 8, 3) 4.35, (64, 64, 4, 3) 4.38
 #   dq   P1 (128, 32, 4, 3) 14.16, (128, 64, 8, 3) 14.46, (64, 64, 4, 3) 16.28
 #        P2 (64, 64, 4, 3) 4.23, (128, 64, 8, 3) 4.26, (64, 32, 4, 4) 4.37
-# fwd_tma: not yet measured (``--phase fwd_tma`` of the tuning script sweeps it); without
-# pointer tiles the 128 x 128 tiles of 8 warps (one warpgroup per 64 rows) fit the registers.
+# fwd_tma (``--phase fwd_tma``, H100, cuDNN 3.956 / 1.384 ms in the same run): without pointer
+# tiles the 128 x 128 tiles of 8 warps (one warpgroup per 64 rows) fit the registers.
+#        P1 (128, 128, 8, 3) 4.515, (128, 64, 8, 4) 4.769, (128, 64, 8, 3) 4.820 [pointer 4.767]
+#        P2 (128, 64, 4, 3) 1.458, (128, 64, 4, 4) 1.463, (64, 64, 4, 3) 1.515 [pointer 1.645]
+#   With Geo-RoPE the descriptor path lost (P1 5.661 vs pointer 5.424 ms; P2 2.107 vs 1.842):
+#   the rotated Q tile is computed, not copied, so only the K/V copies gain, and the launcher
+#   takes the pointer path there. D = 256 candidates are not measured yet.
 # D = 256 keeps the accumulators at <= 128 fp32 registers per thread (64 rows per warpgroup,
 # 64-wide steps); float32 tokens use exact (FMA) dots and small tiles.
 _CANDIDATES = {
@@ -557,8 +562,8 @@ _CANDIDATES = {
             128: [(128, 64, 8, 4), (64, 64, 4, 3), (128, 64, 8, 3)],
             256: [(64, 64, 4, 2), (128, 64, 8, 2), (64, 32, 4, 3)],
             "fp32": [(64, 32, 4, 2), (32, 32, 4, 1)]},
-    "fwd_tma": {64: [(128, 128, 8, 3), (128, 64, 4, 3), (128, 128, 8, 2), (64, 128, 4, 3)],
-                128: [(128, 128, 8, 2), (128, 128, 8, 3), (128, 64, 4, 3), (128, 64, 8, 3)],
+    "fwd_tma": {64: [(128, 64, 4, 3), (128, 64, 4, 4), (64, 64, 4, 3)],
+                128: [(128, 128, 8, 3), (128, 64, 8, 4), (128, 64, 8, 3)],
                 256: [(64, 64, 4, 2), (128, 64, 8, 2), (64, 32, 4, 3)]},
     "dkdv": {64: [(32, 128, 4, 3), (64, 64, 4, 3), (32, 128, 8, 3)],
              128: [(64, 128, 8, 3), (32, 128, 8, 3), (32, 64, 4, 3)],
@@ -660,12 +665,13 @@ def _tma_addressable(x: torch.Tensor) -> bool:
             and all(st > 0 and st * size % 16 == 0 for st in x.stride()[:-1]))
 
 
-def _use_tma(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> bool:
-    """Whether the forward takes its tensor-descriptor (TMA) path: 16-bit tokens, a power-of-two
-    head dim (no column map), TMA-addressable q/k/v, and an NVIDIA GPU of compute capability 9+
-    or the interpreter (which emulates descriptor copies, zero fill included)."""
+def _use_tma(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, has_rope: bool) -> bool:
+    """Whether the forward takes its tensor-descriptor (TMA) path: no Geo-RoPE (with it the
+    pointer path measured faster, see ``_CANDIDATES``), 16-bit tokens, a power-of-two head dim
+    (no column map), TMA-addressable q/k/v, and an NVIDIA GPU of compute capability 9+ or the
+    interpreter (which emulates descriptor copies, zero fill included)."""
     D = q.shape[-1]
-    if q.dtype not in (torch.float16, torch.bfloat16) or D != _d_pad(D):
+    if has_rope or q.dtype not in (torch.float16, torch.bfloat16) or D != _d_pad(D):
         return False
     if not interpreting() and (q.device.type != "cuda" or torch.version.hip is not None
                                or torch.cuda.get_device_capability(q.device)[0] < 9):
@@ -682,8 +688,9 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
                       interleaved: bool, softmax_scale: float, save_rotated: bool):
     """Forward launch: no autograd, inputs already validated (``paiworld.ops``).
 
-    Two paths, same math: on compute capability 9+ with 16-bit tokens, a power-of-two head dim
-    and 16-byte aligned q/k/v (base and strides), the kernel reads and writes tokens through
+    Two paths, same math: without Geo-RoPE, on compute capability 9+ with 16-bit tokens, a
+    power-of-two head dim and 16-byte aligned q/k/v (base and strides), the kernel reads and
+    writes tokens through
     4-D tensor descriptors (TMA copies; rows past S of a batch arrive as zeros, never another
     batch's tokens); otherwise through pointer tiles (any D, float32, any alignment). The
     Triton interpreter takes the descriptor path under the same conditions (bar the GPU).
@@ -715,7 +722,7 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
         if has_rope:
             k_in = geo_rope_forward(k, None, rays, pose, ray_freqs, pose_freqs, num_views,
                                     interleaved, False)[0]
-        tma = _use_tma(q, k_in, v)
+        tma = _use_tma(q, k_in, v, has_rope)
         kernel, meta = _kernel("fwd_tma" if tma else "fwd")
         if tma:
             # One descriptor per argument (q, k, v may be one tensor, with boxes of their own);

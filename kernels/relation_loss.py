@@ -95,10 +95,11 @@ def _smooth_l1_grad(d, beta, inv_beta):
 @triton.jit
 def _rows_dot(base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
               BLOCK_C: tl.constexpr, NUM_STAGES: tl.constexpr, PRECISION: tl.constexpr,
-              X_SQUARES: tl.constexpr, Y_SQUARES: tl.constexpr):
+              X_SQUARES: tl.constexpr):
     """``<row x_rows[x], row y_rows[y]>`` of one group's ``(M, C)`` features, ``[X, Y]`` fp32, in
     chunks of ``BLOCK_C`` channels (registers bounded for any C), with the sums of squares of
-    the x rows ``[X]`` and y rows ``[Y]`` from the same loads where asked (else zeros)."""
+    the y rows ``[Y]`` and, if ``X_SQUARES``, of the x rows ``[X]`` (else zeros) from the same
+    loads."""
     offs_c = tl.arange(0, BLOCK_C)
     x_base = base_ptr + x_rows[:, None] * stride_m
     y_base = base_ptr + y_rows[None, :] * stride_m
@@ -111,51 +112,12 @@ def _rows_dot(base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
         a = tl.load(x_base + cc[None, :] * stride_c, mask=x_ok[:, None] & c_ok[None, :], other=0.0)
         b = tl.load(y_base + cc[:, None] * stride_c, mask=c_ok[:, None] & y_ok[None, :], other=0.0)
         acc = tl.dot(a, b, acc, input_precision=PRECISION)
+        b32 = b.to(tl.float32)
+        ss_y += tl.sum(b32 * b32, axis=0)
         if X_SQUARES:
             a32 = a.to(tl.float32)
             ss_x += tl.sum(a32 * a32, axis=1)
-        if Y_SQUARES:
-            b32 = b.to(tl.float32)
-            ss_y += tl.sum(b32 * b32, axis=0)
     return acc, ss_x, ss_y
-
-
-@triton.jit
-def _row_sum_squares(row_ptrs, row_ok, C, stride_c, BLOCK_C: tl.constexpr):
-    """``sum_c x[m, c]^2`` in float32 over ``C`` channels read ``BLOCK_C`` at a time; ``row_ptrs``
-    are ``[BLOCK_M, 1]`` row starts; masked rows and channels read as 0."""
-    offs_c = tl.arange(0, BLOCK_C)
-    ss = tl.zeros([row_ptrs.shape[0]], dtype=tl.float32)
-    for c0 in range(0, C, BLOCK_C):
-        cc = c0 + offs_c
-        x = tl.load(row_ptrs + cc[None, :] * stride_c, mask=row_ok[:, None] & (cc < C)[None, :],
-                    other=0.0).to(tl.float32)
-        ss += tl.sum(x * x, axis=1)
-    return ss
-
-
-@triton.jit
-def _row_norms_kernel(
-    # pointers
-    f_ptr, t_ptr, norm_f_ptr, norm_t_ptr,
-    # sizes
-    M, C1, C2,
-    # strides
-    stride_fg, stride_fm, stride_fc, stride_tg, stride_tm, stride_tc,
-    # meta-parameters
-    BLOCK_M: tl.constexpr,  # rows per program
-    BLOCK_C: tl.constexpr,  # channels per load, bounds registers for any C
-):
-    """Unclamped L2 norms of every row of both feature tensors, ``(G, M)`` fp32 each."""
-    g = tl.program_id(0).to(tl.int64)
-    rows = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
-    row_ok = rows < M
-    f_rows = f_ptr + g * stride_fg + rows.to(tl.int64)[:, None] * stride_fm
-    t_rows = t_ptr + g * stride_tg + rows.to(tl.int64)[:, None] * stride_tm
-    ss_f = _row_sum_squares(f_rows, row_ok, C1, stride_fc, BLOCK_C)
-    ss_t = _row_sum_squares(t_rows, row_ok, C2, stride_tc, BLOCK_C)
-    tl.store(norm_f_ptr + g * M + rows, tl.sqrt(ss_f), mask=row_ok)
-    tl.store(norm_t_ptr + g * M + rows, tl.sqrt(ss_t), mask=row_ok)
 
 
 @triton.jit
@@ -190,9 +152,8 @@ def _anchor_block_terms(
 def _relation_fwd_kernel(
     # pointers
     f_ptr, t_ptr, anchor_ptr,            # features (G, M, C1), (G, M, C2); anchors (G, K) int64
-    norm_f_ptr, norm_t_ptr,              # unclamped row norms (G, M) fp32: in, or out (in-loop)
     loss_part_ptr,                       # out: SmoothL1 sum per program (G * NMB,) fp32
-    anchor_norm_ptr,                     # out (WITH_GRAD): model norms of anchor slots (G, K)
+    norm_ptr, anchor_norm_ptr,           # out (WITH_GRAD): model norms of rows (G, M), slots (G, K)
     h_ptr,                               # out (WITH_GRAD): h, rows of (G, M, >= K), f_model dtype
     radial_row_ptr, radial_part_ptr,     # out (WITH_GRAD): D (G, M); E partials (G, NMB, K)
     # sizes
@@ -208,7 +169,6 @@ def _relation_fwd_kernel(
     NUM_STAGES: tl.constexpr,   # software-pipelining depth of the channel loops
     PRECISION_F: tl.constexpr,  # tl.dot input precision per side ("ieee" keeps fp32 exact)
     PRECISION_T: tl.constexpr,
-    NORMS_IN_LOOP: tl.constexpr,  # take the norms from the tiles' own loads (no norm pass)
     WITH_GRAD: tl.constexpr,    # also write what the backward needs (h, D, E, anchor norms)
 ):
     """One (group, row block) against all K anchors: the sum of l(S_f - S_t) over its tiles."""
@@ -220,52 +180,38 @@ def _relation_fwd_kernel(
     f_g = f_ptr + g * stride_fg
     t_g = t_ptr + g * stride_tg
     offs_k = tl.arange(0, BLOCK_K)
-    loss_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
-    radial_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
-    if NORMS_IN_LOOP:
-        # The first anchor block's loads of the rows give the row norms, every block's loads
-        # of its anchors their norms.
-        k_start = BLOCK_K
-        slot_ok = offs_k < K
-        a_rows = tl.load(anchor_ptr + g * stride_ag + offs_k * stride_ak, mask=slot_ok, other=0)
-        s_f, ss_f_x, ss_f_y = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm,
-                                        stride_fc, BLOCK_C, NUM_STAGES, PRECISION_F, True, True)
-        s_t, ss_t_x, ss_t_y = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm,
-                                        stride_tc, BLOCK_C, NUM_STAGES, PRECISION_T, True, True)
-        n_f_x = tl.sqrt(ss_f_x)
-        tl.store(norm_f_ptr + g * M + rows, n_f_x, mask=row_ok)
-        rn_f_x = 1.0 / _clamp_norm(n_f_x)
-        rn_t_x = 1.0 / _clamp_norm(tl.sqrt(ss_t_x))
-        loss_rows, radial_rows = _anchor_block_terms(
-            s_f, s_t, rn_f_x, rn_t_x, tl.sqrt(ss_f_y), tl.sqrt(ss_t_y), rows, row_ok, offs_k,
-            slot_ok, mb, g, anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
-            beta, half_inv_beta, inv_beta, WITH_GRAD)
-    else:
-        k_start = 0
-        rn_f_x = 1.0 / _clamp_norm(tl.load(norm_f_ptr + g * M + rows, mask=row_ok, other=1.0))
-        rn_t_x = 1.0 / _clamp_norm(tl.load(norm_t_ptr + g * M + rows, mask=row_ok, other=1.0))
-    for k0 in range(k_start, K, BLOCK_K):
+    # The first anchor block's loads of the rows give the row norms, every block's loads of
+    # its anchors their norms: no pass over the features of its own.
+    slot_ok = offs_k < K
+    a_rows = tl.load(anchor_ptr + g * stride_ag + offs_k * stride_ak, mask=slot_ok, other=0)
+    s_f, ss_f_x, ss_f_y = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc,
+                                    BLOCK_C, NUM_STAGES, PRECISION_F, True)
+    s_t, ss_t_x, ss_t_y = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm, stride_tc,
+                                    BLOCK_C, NUM_STAGES, PRECISION_T, True)
+    n_f_x = tl.sqrt(ss_f_x)
+    rn_f_x = 1.0 / _clamp_norm(n_f_x)
+    rn_t_x = 1.0 / _clamp_norm(tl.sqrt(ss_t_x))
+    loss_rows, radial_rows = _anchor_block_terms(
+        s_f, s_t, rn_f_x, rn_t_x, tl.sqrt(ss_f_y), tl.sqrt(ss_t_y), rows, row_ok, offs_k,
+        slot_ok, mb, g, anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
+        beta, half_inv_beta, inv_beta, WITH_GRAD)
+    for k0 in range(BLOCK_K, K, BLOCK_K):
         slots = k0 + offs_k
         slot_ok = slots < K
         a_rows = tl.load(anchor_ptr + g * stride_ag + slots * stride_ak, mask=slot_ok, other=0)
         s_f, _, ss_f_y = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc,
-                                   BLOCK_C, NUM_STAGES, PRECISION_F, False, NORMS_IN_LOOP)
+                                   BLOCK_C, NUM_STAGES, PRECISION_F, False)
         s_t, _, ss_t_y = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm, stride_tc,
-                                   BLOCK_C, NUM_STAGES, PRECISION_T, False, NORMS_IN_LOOP)
-        if NORMS_IN_LOOP:
-            n_f_y = tl.sqrt(ss_f_y)
-            n_t_y = tl.sqrt(ss_t_y)
-        else:
-            n_f_y = tl.load(norm_f_ptr + g * M + a_rows, mask=slot_ok, other=1.0)
-            n_t_y = tl.load(norm_t_ptr + g * M + a_rows, mask=slot_ok, other=1.0)
+                                   BLOCK_C, NUM_STAGES, PRECISION_T, False)
         part_loss, part_radial = _anchor_block_terms(
-            s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
-            anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
+            s_f, s_t, rn_f_x, rn_t_x, tl.sqrt(ss_f_y), tl.sqrt(ss_t_y), rows, row_ok, slots,
+            slot_ok, mb, g, anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
             beta, half_inv_beta, inv_beta, WITH_GRAD)
         loss_rows += part_loss
         radial_rows += part_radial
     tl.store(loss_part_ptr + g * tl.num_programs(1) + mb, tl.sum(loss_rows, axis=0))
     if WITH_GRAD:
+        tl.store(norm_ptr + g * M + rows, n_f_x, mask=row_ok)
         tl.store(radial_row_ptr + g * M + rows, radial_rows, mask=row_ok)
 
 
@@ -358,7 +304,6 @@ def _row_share_kernel(
     BLOCK_O: tl.constexpr,      # output channels per step
     BLOCK_K: tl.constexpr,      # slots per step: K_PAD (all) when RESIDENT
     RESIDENT: tl.constexpr,     # hold the rows' h in registers (then grad may alias h)
-    NUM_STAGES: tl.constexpr,   # software-pipelining depth of the slot loop (streamed h)
     PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 features)
 ):
     """``grad_i = c / n_i (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i) + share_i`` for a
@@ -403,7 +348,7 @@ def _row_share_kernel(
             acc = tl.dot(h, (u_a * rn_a[:, None]).to(h.dtype), input_precision=PRECISION)
         else:
             acc = tl.zeros([BLOCK_M, BLOCK_O], dtype=tl.float32)
-            for k0 in tl.range(0, K, BLOCK_K, num_stages=NUM_STAGES):
+            for k0 in range(0, K, BLOCK_K):
                 slots = k0 + offs_k
                 k_ok = slots < K
                 h_t = tl.load(h_rows + slots[None, :], mask=row_ok[:, None] & k_ok[None, :],
@@ -431,36 +376,48 @@ _FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 
 
 def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
-    """Tile sizes (fixed, not autotuned: the reduction order, hence every bit, depends on them).
+    """Tile sizes of the forward and anchor-share kernels (fixed, not autotuned: the reduction
+    order, hence every bit, depends on them), and ``resident_k``, the widest ``next_pow2(K)``
+    whose h the row kernel holds on chip (``_row_tiles``).
 
-    Interpreter: small tiles, so tests at small shapes cross every block border, and a
-    resident-h limit of 32 slots, so they take both row-kernel paths.  GPU: tensor-core tiles
-    (fp32 features run IEEE FMA dots and get narrower ones). ``resident_k``: the widest
-    ``next_pow2(K)`` whose h the row kernel holds in registers, ``row_m`` its rows per program.
+    Interpreter: small tiles, so tests at small shapes cross every block border, and a resident
+    limit of 32 slots, so they take both row-kernel paths.  GPU, 16-bit features: the fastest of
+    ``benchmarks/tune_relation_loss.py`` on the H100 (bf16, spatial shape: forward 128 x 128
+    tiles 0.140 ms against 0.218 for 128 x 64; anchor share 64 x 128 0.087 ms against 0.117 for
+    64 x 64).  fp32 features run IEEE FMA dots and get narrower tiles.
     """
     if f_model.device.type != "cuda":
-        return dict(norms_in_loop=True, norm_m=16, norm_c=32,
-                    fwd_m=32, fwd_k=32, c=32, fwd_stages=1, fwd_warps=4,
-                    share_a=32, share_o=32, share_r=32, share_stages=1, share_warps=4,
-                    row_m=16, row_o=32, row_k=32, row_stages=1, row_warps=4, resident_k=32)
+        return dict(fwd_m=32, fwd_k=32, c=32, fwd_stages=1, fwd_warps=4, share_a=32, share_o=32,
+                    share_r=32, share_stages=1, share_warps=4, resident_k=32)
     if torch.float32 in (f_model.dtype, f_teacher.dtype):
-        return dict(norms_in_loop=False, norm_m=16, norm_c=256,
-                    fwd_m=64, fwd_k=64, c=32, fwd_stages=2, fwd_warps=4,
-                    share_a=64, share_o=64, share_r=32, share_stages=2, share_warps=4,
-                    row_m=32, row_o=64, row_k=32, row_stages=2, row_warps=4, resident_k=256)
-    return dict(norms_in_loop=False, norm_m=16, norm_c=256,
-                fwd_m=128, fwd_k=64, c=64, fwd_stages=3, fwd_warps=8,
-                share_a=64, share_o=64, share_r=64, share_stages=3, share_warps=4,
-                row_m=64, row_o=64, row_k=64, row_stages=3, row_warps=8, resident_k=1024)
+        return dict(fwd_m=64, fwd_k=64, c=32, fwd_stages=2, fwd_warps=4, share_a=64, share_o=64,
+                    share_r=32, share_stages=2, share_warps=4, resident_k=256)
+    return dict(fwd_m=128, fwd_k=128, c=64, fwd_stages=3, fwd_warps=8, share_a=64, share_o=128,
+                share_r=64, share_stages=3, share_warps=4, resident_k=1024)
 
 
-def _row_tiles(cfg: dict, K: int) -> tuple[int, bool]:
-    """``(rows per row-kernel program, whether h is resident)`` for ``K`` slots."""
+def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
+    """Row-kernel launch parameters for ``K`` slots and whether h is resident.
+
+    Resident h takes ``BLOCK_M x next_pow2(K)`` of shared memory next to two stages of the
+    ``next_pow2(K) x BLOCK_O`` anchor tile (sizes checked against the 227 KiB of an sm_90 block
+    by compiling for it): wider h, fewer rows and channels per program.
+    """
     k_pad = triton.next_power_of_2(K)
-    if k_pad > cfg["resident_k"]:
-        return cfg["row_m"], False
-    # Keep the resident tile at the size of the widest one: fewer rows for wider h.
-    return max(16, min(cfg["row_m"], cfg["row_m"] * 512 // max(k_pad, 512))), True
+    if f_model.device.type != "cuda":
+        tiles = dict(BLOCK_M=16, BLOCK_O=32, num_warps=4, num_stages=1)
+    elif f_model.dtype == torch.float32:
+        tiles = dict(BLOCK_M=32, BLOCK_O=64, num_warps=4, num_stages=2)
+    elif k_pad <= 256:
+        tiles = dict(BLOCK_M=64, BLOCK_O=128, num_warps=8, num_stages=2)
+    elif k_pad <= 512:
+        tiles = dict(BLOCK_M=64, BLOCK_O=64, num_warps=8, num_stages=2)
+    else:
+        tiles = dict(BLOCK_M=32, BLOCK_O=32, num_warps=4, num_stages=2)
+    resident = k_pad <= cfg["resident_k"]
+    if not resident and f_model.device.type == "cuda" and f_model.dtype != torch.float32:
+        tiles = dict(BLOCK_M=64, BLOCK_O=128, num_warps=8, num_stages=3)
+    return {**tiles, "BLOCK_K": k_pad if resident else cfg["share_r"]}, resident
 
 
 def _device_guard(t: torch.Tensor):
@@ -483,40 +440,40 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
     cfg = _config(f_model, f_teacher)
     f32 = dict(dtype=torch.float32, device=device)
     nmb = triton.cdiv(M, cfg["fwd_m"])
-    norm = torch.empty(G, M, **f32)
-    norm_t = torch.empty(G, M if not cfg["norms_in_loop"] else 0, **f32)
     if with_grad:
-        _, resident = _row_tiles(cfg, K)
         grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
-        h = grad if resident and K <= C1 else torch.empty(G, M, K, dtype=f_model.dtype,
-                                                           device=device)
+        h = grad if _h_in_grad(cfg, f_model, K) else torch.empty(G, M, K, dtype=f_model.dtype,
+                                                                 device=device)
+        norm = torch.empty(G, M, **f32)
         anchor_norm = torch.empty(G, K, **f32)
         radial_rows = torch.empty(G, M, **f32)
         radial_parts = torch.empty(G, nmb, K, **f32)
     else:  # distinct empties (a custom op's outputs may not alias)
-        grad, h, anchor_norm, radial_rows, radial_parts = (torch.empty(0, **f32)
-                                                           for _ in range(5))
+        grad, h, norm, anchor_norm, radial_rows, radial_parts = (torch.empty(0, **f32)
+                                                                 for _ in range(6))
     saved = (grad, h, norm, anchor_norm, radial_rows, radial_parts)
     if G * M == 0:
         return torch.full((), float("nan"), **f32), saved
     loss_parts = torch.empty(G * nmb, **f32)
     h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
-    fs, ts = f_model.stride(), f_teacher.stride()
     with _device_guard(f_model):
-        if not cfg["norms_in_loop"]:
-            _row_norms_kernel[(G, triton.cdiv(M, cfg["norm_m"]))](
-                f_model, f_teacher, norm, norm_t, M, C1, C2, *fs, *ts,
-                BLOCK_M=cfg["norm_m"], BLOCK_C=cfg["norm_c"], num_warps=4)
         _relation_fwd_kernel[(G, nmb)](
-            f_model, f_teacher, anchors, norm, norm_t, loss_parts, anchor_norm, h, radial_rows,
+            f_model, f_teacher, anchors, loss_parts, norm, anchor_norm, h, radial_rows,
             radial_parts, M, K, C1, C2, beta, 0.5 / beta if beta > 0 else 0.0,
-            1.0 / beta if beta > 0 else 0.0, *fs, *ts, *anchors.stride(), *h_strides,
+            1.0 / beta if beta > 0 else 0.0, *f_model.stride(), *f_teacher.stride(),
+            *anchors.stride(), *h_strides,
             BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"],
             NUM_STAGES=cfg["fwd_stages"], PRECISION_F=_precision(f_model.dtype),
-            PRECISION_T=_precision(f_teacher.dtype), NORMS_IN_LOOP=cfg["norms_in_loop"],
-            WITH_GRAD=with_grad, num_warps=cfg["fwd_warps"])
+            PRECISION_T=_precision(f_teacher.dtype), WITH_GRAD=with_grad,
+            num_warps=cfg["fwd_warps"])
     # A fixed-order (deterministic) sum of the per-program partials.
     return loss_parts.sum() / (G * M * K), saved
+
+
+def _h_in_grad(cfg: dict, f_model: torch.Tensor, K: int) -> bool:
+    """Whether h can live in the gradient's buffer: it fits its rows, and the row kernel holds
+    it on chip (so it may write the gradient over it)."""
+    return K <= f_model.shape[2] and _row_tiles(cfg, f_model, K)[1]
 
 
 def _backward(grad_loss, f_model, f_teacher, anchors, saved):
@@ -531,7 +488,7 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
     cfg = _config(f_model, f_teacher)
     grad_loss = grad_loss.to(torch.float32)
     shares = torch.empty(G, K, C1, dtype=f_model.dtype, device=f_model.device)
-    row_m, resident = _row_tiles(cfg, K)
+    row_tiles, resident = _row_tiles(cfg, f_model, K)
     count = float(G * M * K)
     precision = _precision(f_model.dtype)
     fs, as_, hs = f_model.stride(), anchors.stride(), (h.stride(0), h.stride(1))
@@ -541,13 +498,10 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
             M, K, C1, radial_parts.shape[1], count, *fs, *as_, *hs,
             BLOCK_A=cfg["share_a"], BLOCK_O=cfg["share_o"], BLOCK_R=cfg["share_r"],
             NUM_STAGES=cfg["share_stages"], PRECISION=precision, num_warps=cfg["share_warps"])
-        _row_share_kernel[(G, triton.cdiv(M, row_m))](
+        _row_share_kernel[(G, triton.cdiv(M, row_tiles["BLOCK_M"]))](
             grad_loss, f_model, anchors, norm, anchor_norm, radial_rows, shares, h, grad,
-            M, K, C1, count, *fs, *as_, *hs,
-            BLOCK_M=row_m, BLOCK_O=cfg["row_o"],
-            BLOCK_K=triton.next_power_of_2(K) if resident else cfg["row_k"],
-            RESIDENT=resident, NUM_STAGES=cfg["row_stages"], PRECISION=precision,
-            num_warps=cfg["row_warps"])
+            M, K, C1, count, *fs, *as_, *hs, RESIDENT=resident, PRECISION=precision,
+            **row_tiles)
     return grad
 
 
@@ -561,7 +515,7 @@ def _relation_loss_fwd(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: 
     the backward's state: the future gradient buffer ``(G, M, C1)`` in ``f_model``'s dtype,
     ``h`` (empty when it lives in that buffer, else ``(G, M, K)``), fp32 model norms of rows
     ``(G, M)`` and anchor slots ``(G, K)``, ``D`` ``(G, M)`` and ``E`` partials ``(G, NMB, K)``;
-    all but the row norms are empty unless ``with_grad``."""
+    all empty unless ``with_grad``."""
     loss, saved = _forward(f_model, f_teacher, anchors, beta, with_grad)
     grad, h = saved[:2]
     # Outputs may not alias each other: when h lives in grad's buffer, return a view-free
@@ -576,10 +530,9 @@ def _(f_model, f_teacher, anchors, beta, with_grad):
     K = anchors.shape[1]
     f32 = functools.partial(f_model.new_empty, dtype=torch.float32)
     if not with_grad:
-        return [f32(()), f32(0), f32(0), f32(G, M), f32(0), f32(0), f32(0)]
+        return [f32(())] + [f32(0) for _ in range(6)]
     cfg = _config(f_model, f_teacher)
-    _, resident = _row_tiles(cfg, K)
-    h = f_model.new_empty(0) if (resident and K <= C1) else f_model.new_empty(G, M, K)
+    h = f_model.new_empty(0) if _h_in_grad(cfg, f_model, K) else f_model.new_empty(G, M, K)
     nmb = triton.cdiv(M, cfg["fwd_m"])
     return [f32(()), f_model.new_empty(G, M, C1), h, f32(G, M), f32(G, K), f32(G, M),
             f32(G, nmb, K)]

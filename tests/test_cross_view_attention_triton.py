@@ -173,8 +173,10 @@ def test_triton_forward_paths(layout, tma):
     too), the pointer path for a misaligned base; out, lse and gradients match either way."""
     B, V, L, H, D = 1, 3, 13, 2, 32
     q, k, v = _layout(layout, B, V * L, H, D, torch.float16)
-    assert cva._use_tma(q, k, v) == (tma and _tma_capable()), f"{layout}: path"
-    _check_parity(q, k, v, _geometry(B, V * L, V, D, True), V, False, None)
+    assert cva._use_tma(q, k, v, False) == (tma and _tma_capable()), f"{layout}: path"
+    assert not cva._use_tma(q, k, v, True), f"{layout}: Geo-RoPE takes the pointer path"
+    for geo in (False, True):
+        _check_parity(q, k, v, _geometry(B, V * L, V, D, geo), V, False, None)
 
 
 def test_triton_tail_block_stays_in_its_batch():
@@ -184,7 +186,7 @@ def test_triton_tail_block_stays_in_its_batch():
     S = V * L
     q, k, v = (torch.randn(B, S, H, D, device=DEVICE, dtype=torch.float16) for _ in range(3))
     k[1, 0], v[1, 0] = float("nan"), float("nan")
-    assert cva._use_tma(q, k, v) == _tma_capable()
+    assert cva._use_tma(q, k, v, False) == _tma_capable()
     out = cva.cross_view_attention(q, k, v, num_views=V)
     ref = reference.cross_view_attention(q.double(), k.double(), v.double(), num_views=V)
     assert bool(ref[1].isnan().all()) and not bool(ref[0].isnan().any())

@@ -104,15 +104,6 @@ def test_matches_reference(G, M, C1, C2, K, dtype, beta, repeat):
     _check(f_model, f_teacher, _anchors(G, M, K, repeat=repeat), beta)
 
 
-def test_norms_from_a_pass_of_their_own(monkeypatch):
-    """The interpreter's config takes the norms from the tiles' own loads; the GPU configs
-    may run a norm pass first: check that path here too."""
-    config = kernels._config
-    monkeypatch.setattr(kernels, "_config", lambda f, t: {**config(f, t), "norms_in_loop": False})
-    f_model, f_teacher = _features(3, 111, 80, 48, torch.float16)
-    _check(f_model, f_teacher, _anchors(3, 111, 40, repeat=True), 0.5)
-
-
 def test_heavily_repeated_anchors():
     """Every slot of group 0 is the same row; group 1 has repeats scattered among others."""
     G, M, C1, C2, K = 2, 50, 48, 24, 12
