@@ -510,8 +510,10 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
 # ----------------------------------------------------------------------------------------------
 @torch.library.custom_op("paiworld::relation_loss_fwd", mutates_args=())
 def _relation_loss_fwd(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: torch.Tensor,
-                       beta: float, with_grad: bool) -> list[torch.Tensor]:
-    """``[loss, grad, h, norm, anchor_norm, radial_rows, radial_parts]``: the 0-d fp32 loss and,
+                       beta: float, with_grad: bool
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
+                                  torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(loss, grad, h, norm, anchor_norm, radial_rows, radial_parts)``: the 0-d fp32 loss and,
     the backward's state: the future gradient buffer ``(G, M, C1)`` in ``f_model``'s dtype,
     ``h`` (empty when it lives in that buffer, else ``(G, M, K)``), fp32 model norms of rows
     ``(G, M)`` and anchor slots ``(G, K)``, ``D`` ``(G, M)`` and ``E`` partials ``(G, NMB, K)``;
@@ -520,8 +522,8 @@ def _relation_loss_fwd(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: 
     grad, h = saved[:2]
     # Outputs may not alias each other: when h lives in grad's buffer, return a view-free
     # marker (empty) and let the backward use grad.
-    return [loss, grad, h if h.data_ptr() != grad.data_ptr() or h.numel() == 0
-            else h.new_empty(0), *saved[2:]]
+    return (loss, grad, h if h.data_ptr() != grad.data_ptr() or h.numel() == 0
+            else h.new_empty(0), *saved[2:])
 
 
 @_relation_loss_fwd.register_fake
@@ -530,12 +532,12 @@ def _(f_model, f_teacher, anchors, beta, with_grad):
     K = anchors.shape[1]
     f32 = functools.partial(f_model.new_empty, dtype=torch.float32)
     if not with_grad:
-        return [f32(())] + [f32(0) for _ in range(6)]
+        return (f32(()), *(f32(0) for _ in range(6)))
     cfg = _config(f_model, f_teacher)
     h = f_model.new_empty(0) if _h_in_grad(cfg, f_model, K) else f_model.new_empty(G, M, K)
     nmb = triton.cdiv(M, cfg["fwd_m"])
-    return [f32(()), f_model.new_empty(G, M, C1), h, f32(G, M), f32(G, K), f32(G, M),
-            f32(G, nmb, K)]
+    return (f32(()), f_model.new_empty(G, M, C1), h, f32(G, M), f32(G, K), f32(G, M),
+            f32(G, nmb, K))
 
 
 @torch.library.custom_op("paiworld::relation_loss_bwd", mutates_args=("grad", "h"))
@@ -553,16 +555,17 @@ def _relation_loss_bwd(grad_loss: torch.Tensor, f_model: torch.Tensor, f_teacher
 def _setup_context(ctx, inputs, output):
     f_model, f_teacher, anchors, _beta, with_grad = inputs
     _, *saved = output
-    for t in saved:
-        ctx.mark_non_differentiable(t)
+    ctx.mark_non_differentiable(*saved)
+    # Only the loss is differentiable: no zero gradients materialised for the state outputs
+    # (one would be a gradient-sized buffer).
+    ctx.set_materialize_grads(False)
     ctx.with_grad = with_grad
     ctx.consumed = False
     ctx.save_for_backward(f_model, f_teacher, anchors, *saved)
 
 
-def _backward_rule(ctx, grads):
-    grad_loss = grads[0]  # the op returns a list: its gradients come as one list
-    if not ctx.needs_input_grad[0]:
+def _backward_rule(ctx, grad_loss, *_state_grads):
+    if grad_loss is None or not ctx.needs_input_grad[0]:
         return None, None, None, None, None
     if not ctx.with_grad:
         raise RuntimeError("paiworld::relation_loss_fwd ran with with_grad=False, so it kept no "

@@ -222,6 +222,33 @@ def test_compiles_as_one_opaque_op(backend, dynamic):
     assert torch.equal(loss, eager) and torch.equal(grad, grad_eager)
 
 
+def test_no_gradient_sized_temporaries():
+    """Forward + backward dispatch the two kernel ops and nothing of f_model's size beside them
+    (e.g. no zero gradients materialised for the op's state outputs): the memory bar's CPU
+    check."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Record(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.big = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            outs = out if isinstance(out, (tuple, list)) else (out,)
+            if not str(func).startswith("paiworld."):
+                self.big += [str(func) for o in outs
+                             if isinstance(o, torch.Tensor) and o.numel() >= f.numel()]
+            return out
+
+    f_model, f_teacher = _features(2, 37, 32, 24, torch.float32)
+    f = f_model.clone().requires_grad_()
+    with Record() as rec:
+        loss = kernels.relation_loss(f, f_teacher, _anchors(2, 37, 5))
+        torch.autograd.grad(loss, f)
+    assert not rec.big, f"ops making f_model-sized tensors: {rec.big}"
+
+
 def test_second_backward_raises():
     """The backward consumes the forward's state: a retained graph cannot run it twice."""
     f_model, f_teacher = _features(1, 37, 32, 24, torch.float32)
