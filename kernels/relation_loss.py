@@ -121,6 +121,24 @@ def _rows_dot(base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
 
 
 @triton.jit
+def _anchor_block_products(f_g, t_g, anchor_g, rows, row_ok, k0, K, C1, C2, stride_fm,
+                           stride_fc, stride_tm, stride_tc, stride_ak, BLOCK_K: tl.constexpr,
+                           BLOCK_C: tl.constexpr, NUM_STAGES: tl.constexpr,
+                           PRECISION_F: tl.constexpr, PRECISION_T: tl.constexpr,
+                           ROW_SQUARES: tl.constexpr):
+    """Raw products of the rows with anchor slots ``k0 .. k0 + BLOCK_K`` on both sides, the
+    anchors' norms and, if ``ROW_SQUARES``, the rows' sums of squares (else zeros)."""
+    slots = k0 + tl.arange(0, BLOCK_K)
+    slot_ok = slots < K
+    a_rows = tl.load(anchor_g + slots * stride_ak, mask=slot_ok, other=0)
+    s_f, ss_f_x, ss_f_y = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc,
+                                    BLOCK_C, NUM_STAGES, PRECISION_F, ROW_SQUARES)
+    s_t, ss_t_x, ss_t_y = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm, stride_tc,
+                                    BLOCK_C, NUM_STAGES, PRECISION_T, ROW_SQUARES)
+    return s_f, s_t, ss_f_x, ss_t_x, tl.sqrt(ss_f_y), tl.sqrt(ss_t_y), slots, slot_ok
+
+
+@triton.jit
 def _anchor_block_terms(
     s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
     anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
@@ -179,33 +197,27 @@ def _relation_fwd_kernel(
     rows = rows.to(tl.int64)
     f_g = f_ptr + g * stride_fg
     t_g = t_ptr + g * stride_tg
-    offs_k = tl.arange(0, BLOCK_K)
     # The first anchor block's loads of the rows give the row norms, every block's loads of
     # its anchors their norms: no pass over the features of its own.
-    slot_ok = offs_k < K
-    a_rows = tl.load(anchor_ptr + g * stride_ag + offs_k * stride_ak, mask=slot_ok, other=0)
-    s_f, ss_f_x, ss_f_y = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc,
-                                    BLOCK_C, NUM_STAGES, PRECISION_F, True)
-    s_t, ss_t_x, ss_t_y = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm, stride_tc,
-                                    BLOCK_C, NUM_STAGES, PRECISION_T, True)
+    s_f, s_t, ss_f_x, ss_t_x, n_f_y, n_t_y, slots, slot_ok = _anchor_block_products(
+        f_g, t_g, anchor_ptr + g * stride_ag, rows, row_ok, 0, K, C1, C2, stride_fm, stride_fc,
+        stride_tm, stride_tc, stride_ak, BLOCK_K, BLOCK_C, NUM_STAGES, PRECISION_F, PRECISION_T,
+        True)
     n_f_x = tl.sqrt(ss_f_x)
     rn_f_x = 1.0 / _clamp_norm(n_f_x)
     rn_t_x = 1.0 / _clamp_norm(tl.sqrt(ss_t_x))
     loss_rows, radial_rows = _anchor_block_terms(
-        s_f, s_t, rn_f_x, rn_t_x, tl.sqrt(ss_f_y), tl.sqrt(ss_t_y), rows, row_ok, offs_k,
-        slot_ok, mb, g, anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
+        s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
+        anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
         beta, half_inv_beta, inv_beta, WITH_GRAD)
     for k0 in range(BLOCK_K, K, BLOCK_K):
-        slots = k0 + offs_k
-        slot_ok = slots < K
-        a_rows = tl.load(anchor_ptr + g * stride_ag + slots * stride_ak, mask=slot_ok, other=0)
-        s_f, _, ss_f_y = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc,
-                                   BLOCK_C, NUM_STAGES, PRECISION_F, False)
-        s_t, _, ss_t_y = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm, stride_tc,
-                                   BLOCK_C, NUM_STAGES, PRECISION_T, False)
+        s_f, s_t, _, _, n_f_y, n_t_y, slots, slot_ok = _anchor_block_products(
+            f_g, t_g, anchor_ptr + g * stride_ag, rows, row_ok, k0, K, C1, C2, stride_fm,
+            stride_fc, stride_tm, stride_tc, stride_ak, BLOCK_K, BLOCK_C, NUM_STAGES,
+            PRECISION_F, PRECISION_T, False)
         part_loss, part_radial = _anchor_block_terms(
-            s_f, s_t, rn_f_x, rn_t_x, tl.sqrt(ss_f_y), tl.sqrt(ss_t_y), rows, row_ok, slots,
-            slot_ok, mb, g, anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
+            s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
+            anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
             beta, half_inv_beta, inv_beta, WITH_GRAD)
         loss_rows += part_loss
         radial_rows += part_radial
@@ -259,7 +271,7 @@ def _anchor_share_kernel(
         acc = tl.dot(h_t, (u * rn[:, None]).to(h_t.dtype), acc, input_precision=PRECISION)
     # E_a from the forward's per-row-block partials, in a fixed order.
     radial = tl.zeros([BLOCK_A], dtype=tl.float32)
-    for mb in range(0, NMB):
+    for mb in range(NMB):
         radial += tl.load(radial_part_ptr + (g * NMB + mb) * K + slots, mask=slot_ok, other=0.0)
     # Repeats: how many slots name this slot's row, and whether an earlier one does.
     x_rows = tl.load(anchor_ptr + g * stride_ag + slots * stride_ak, mask=slot_ok, other=-1)
