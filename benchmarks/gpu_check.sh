@@ -26,8 +26,12 @@ python -c "import paiworld.kernels" || exit 1
 status=0
 if [[ $mode == tests || $mode == all ]]; then
   # On a CUDA machine the triton-backend parity tests run on the GPU, plus the gpu-marked ones.
+  # Autotuning compiles every candidate config of each new shape key: with pytest-xdist (in
+  # the device image) the test files' compiles run in parallel worker processes.
+  workers=()
+  python -c "import xdist" 2>/dev/null && workers=(-n 8)
   # shellcheck disable=SC2086
-  python -m pytest ${TESTS:-tests} -q -rs -p no:cacheprovider \
+  python -m pytest ${TESTS:-tests} -q -rs -p no:cacheprovider "${workers[@]}" \
     -k "triton or gpu or cuda" 2>&1 | tee "$OUT/gpu_tests.log" | tail -n 40
   status=${PIPESTATUS[0]}
 fi

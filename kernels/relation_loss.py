@@ -387,6 +387,17 @@ def _row_share_kernel(
 _FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 
 
+# Host-side integer helpers in plain Python (triton.cdiv and triton.next_power_of_2 are
+# constexpr functions, a few microseconds a call; the launchers are on the host's critical
+# path at the benchmark shapes).
+def _cdiv(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << max(0, n - 1).bit_length()
+
+
 def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
     """Tile sizes of the forward and anchor-share kernels (fixed, not autotuned: the reduction
     order, hence every bit, depends on them), and ``resident_k``, the widest ``next_pow2(K)``
@@ -415,7 +426,7 @@ def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
     ``next_pow2(K) x BLOCK_O`` anchor tile (sizes checked against the 227 KiB of an sm_90 block
     by compiling for it): wider h, fewer rows and channels per program.
     """
-    k_pad = triton.next_power_of_2(K)
+    k_pad = _next_pow2(K)
     if f_model.device.type != "cuda":
         tiles = dict(BLOCK_M=16, BLOCK_O=32, num_warps=4, num_stages=1)
     elif f_model.dtype == torch.float32:
@@ -451,7 +462,7 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
     patch_interpreter_loops()
     cfg = _config(f_model, f_teacher)
     f32 = dict(dtype=torch.float32, device=device)
-    nmb = triton.cdiv(M, cfg["fwd_m"])
+    nmb = _cdiv(M, cfg["fwd_m"])
     if with_grad:
         grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
         h = grad if _h_in_grad(cfg, f_model, K) else torch.empty(G, M, K, dtype=f_model.dtype,
@@ -505,12 +516,12 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
     precision = _precision(f_model.dtype)
     fs, as_, hs = f_model.stride(), anchors.stride(), (h.stride(0), h.stride(1))
     with _device_guard(f_model):
-        _anchor_share_kernel[(G, triton.cdiv(K, cfg["share_a"]), triton.cdiv(C1, cfg["share_o"]))](
+        _anchor_share_kernel[(G, _cdiv(K, cfg["share_a"]), _cdiv(C1, cfg["share_o"]))](
             grad_loss, f_model, anchors, norm, anchor_norm, h, radial_parts, shares,
             M, K, C1, radial_parts.shape[1], count, *fs, *as_, *hs,
             BLOCK_A=cfg["share_a"], BLOCK_O=cfg["share_o"], BLOCK_R=cfg["share_r"],
             NUM_STAGES=cfg["share_stages"], PRECISION=precision, num_warps=cfg["share_warps"])
-        _row_share_kernel[(G, triton.cdiv(M, row_tiles["BLOCK_M"]))](
+        _row_share_kernel[(G, _cdiv(M, row_tiles["BLOCK_M"]))](
             grad_loss, f_model, anchors, norm, anchor_norm, radial_rows, shares, h, grad,
             M, K, C1, count, *fs, *as_, *hs, RESIDENT=resident, PRECISION=precision,
             **row_tiles)
@@ -547,7 +558,7 @@ def _(f_model, f_teacher, anchors, beta, with_grad):
         return (f32(()), *(f32(0) for _ in range(6)))
     cfg = _config(f_model, f_teacher)
     h = f_model.new_empty(0) if _h_in_grad(cfg, f_model, K) else f_model.new_empty(G, M, K)
-    nmb = triton.cdiv(M, cfg["fwd_m"])
+    nmb = _cdiv(M, cfg["fwd_m"])
     return (f32(()), f_model.new_empty(G, M, C1), h, f32(G, M), f32(G, K), f32(G, M),
             f32(G, nmb, K))
 
@@ -562,6 +573,15 @@ def _relation_loss_bwd(grad_loss: torch.Tensor, f_model: torch.Tensor, f_teacher
     h = grad if h.numel() == 0 else h
     _backward(grad_loss, f_model, f_teacher, anchors,
               (grad, h, norm, anchor_norm, radial_rows, radial_parts))
+
+
+def _consume(ctx) -> None:
+    """The backward writes the gradient over the forward's state: allow it once per forward."""
+    if ctx.consumed:
+        raise RuntimeError("the triton relation_loss backward writes the gradient over the "
+                           "state its forward saved, so it runs once per forward; for a second "
+                           "backward (retain_graph) use backend='reference' or 'cpp'")
+    ctx.consumed = True
 
 
 def _setup_context(ctx, inputs, output):
@@ -583,17 +603,33 @@ def _backward_rule(ctx, grad_loss, *_state_grads):
         raise RuntimeError("paiworld::relation_loss_fwd ran with with_grad=False, so it kept no "
                            "state to differentiate; call it with with_grad=True "
                            "(relation_loss does when f_model requires grad)")
-    if ctx.consumed:
-        raise RuntimeError("the triton relation_loss backward writes the gradient over the "
-                           "state its forward saved, so it runs once per forward; for a second "
-                           "backward (retain_graph) use backend='reference' or 'cpp'")
-    ctx.consumed = True
+    _consume(ctx)
     f_model, f_teacher, anchors, grad, h, *rest = ctx.saved_tensors
     _relation_loss_bwd(grad_loss, f_model, f_teacher, anchors, grad, h, *rest)
     return grad, None, None, None, None
 
 
 _relation_loss_fwd.register_autograd(_backward_rule, setup_context=_setup_context)
+
+
+class _RelationLossEager(torch.autograd.Function):
+    """The eager path: the same launchers and state as the custom ops, without their dispatch.
+    Measured on the CPU with the kernels stubbed out, the custom-op route costs ~220 us of host
+    time per forward + backward beyond the launchers' own ~80 us, which at the benchmark shapes
+    is as much as the kernels' GPU time; under ``torch.compile`` the ops above are used."""
+
+    @staticmethod
+    def forward(ctx, f_model, f_teacher, anchors, beta):
+        loss, saved = _forward(f_model, f_teacher, anchors, beta, True)
+        ctx.consumed = False
+        ctx.save_for_backward(f_model, f_teacher, anchors, *saved)
+        return loss
+
+    @staticmethod
+    def backward(ctx, grad_loss):
+        _consume(ctx)
+        f_model, f_teacher, anchors, *saved = ctx.saved_tensors
+        return _backward(grad_loss, f_model, f_teacher, anchors, saved), None, None, None
 
 
 def relation_loss(
@@ -630,4 +666,8 @@ def relation_loss(
             raise TypeError(f"{name}: the triton relation_loss supports float32, float16 and "
                             f"bfloat16, got {t.dtype} (use backend='reference' for float64)")
     with_grad = torch.is_grad_enabled() and f_model.requires_grad
-    return _relation_loss_fwd(f_model, f_teacher, anchors, float(beta), with_grad)[0]
+    if torch.compiler.is_compiling():
+        return _relation_loss_fwd(f_model, f_teacher, anchors, float(beta), with_grad)[0]
+    if with_grad:
+        return _RelationLossEager.apply(f_model, f_teacher, anchors, float(beta))
+    return _forward(f_model, f_teacher, anchors, float(beta), False)[0]

@@ -187,6 +187,12 @@ def _public_op_calls(backend: str) -> list[tuple[str, list]]:
         return ops.relation_loss(leaf(3, 7, 5), torch.randn(3, 7, 4),
                                  torch.randint(0, 7, (3, 4)), backend=backend)
 
+    def relation_loss_ops():
+        # The triton relation loss reaches its custom ops only under torch.compile (eagerly it
+        # skips their dispatch): call them directly so that opcheck sees them.
+        return torch.ops.paiworld.relation_loss_fwd(leaf(3, 7, 5), torch.randn(3, 7, 4),
+                                                    torch.randint(0, 7, (3, 4)), 1.0, True)[0]
+
     attention_calls = [lambda: attention(True), lambda: attention(True, interleaved=False),
                        lambda: attention(False)]
     if backend != "cpp":
@@ -194,7 +200,8 @@ def _public_op_calls(backend: str) -> list[tuple[str, list]]:
     return [("geo_rope", [lambda: geo_rope(True), lambda: geo_rope(False)]),
             ("geo_rope_qk", [lambda: geo_rope_qk(True), lambda: geo_rope_qk(False)]),
             ("cross_view_attention", attention_calls),
-            ("relation_loss", [relation_loss])]
+            ("relation_loss", [relation_loss] + ([relation_loss_ops] if backend == "triton"
+                                                  else []))]
 
 
 def _geometry(B, S, V, D):

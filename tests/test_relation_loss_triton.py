@@ -223,9 +223,9 @@ def test_compiles_as_one_opaque_op(backend, dynamic):
 
 
 def test_no_gradient_sized_temporaries():
-    """Forward + backward dispatch the two kernel ops and nothing of f_model's size beside them
-    (e.g. no zero gradients materialised for the op's state outputs): the memory bar's CPU
-    check."""
+    """Forward + backward allocate one f_model-sized tensor, the gradient (which holds h in
+    between), and nothing else of that size (e.g. no zero gradients for state outputs), on the
+    eager path and through the custom ops: the memory bar's CPU check."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
     class Record(TorchDispatchMode):
@@ -236,17 +236,24 @@ def test_no_gradient_sized_temporaries():
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
             out = func(*args, **(kwargs or {}))
             outs = out if isinstance(out, (tuple, list)) else (out,)
-            if not str(func).startswith("paiworld."):
+            # New tensors only: in-place ops (the interpreter's set_/copy_ of its buffers)
+            # allocate nothing.
+            if not str(func).startswith("paiworld.") and not func._opname.endswith("_"):
                 self.big += [str(func) for o in outs
                              if isinstance(o, torch.Tensor) and o.numel() >= f.numel()]
             return out
 
     f_model, f_teacher = _features(2, 37, 32, 24, torch.float32)
+    anchors = _anchors(2, 37, 5)
     f = f_model.clone().requires_grad_()
     with Record() as rec:
-        loss = kernels.relation_loss(f, f_teacher, _anchors(2, 37, 5))
+        loss = kernels.relation_loss(f, f_teacher, anchors)
         torch.autograd.grad(loss, f)
-    assert not rec.big, f"ops making f_model-sized tensors: {rec.big}"
+    assert rec.big == ["aten.empty.memory_format"], f"f_model-sized tensors: {rec.big}"
+    with Record() as rec:
+        loss = torch.ops.paiworld.relation_loss_fwd(f, f_teacher, anchors, 1.0, True)[0]
+        torch.autograd.grad(loss, f)
+    assert not rec.big, f"f_model-sized tensors besides the ops': {rec.big}"
 
 
 def test_second_backward_raises():
