@@ -3,7 +3,7 @@
     PYTHONPATH=. python benchmarks/tune_relation_loss.py [--smoke]
 
 At the benchmark shapes (bf16; temporal G 1, M 28800, K 512; spatial G 8, M 3600, K 256;
-C1 = C2 = 1024) every variant of ``VARIANTS`` (overrides of ``kernels.relation_loss._config``)
+C1 = C2 = 1024) every variant of ``VARIANTS`` (overrides of the kernels' tile choices)
 runs forward + backward: median ms (``do_bench``), the host time to enqueue one call, the
 device time per kernel (``torch.profiler``) and the largest gradient difference to the first
 variant (a broken config shows there).  The eager reference and ``torch.compile`` of it are
@@ -23,25 +23,29 @@ from benchmarks.harness import measure_ceilings
 from paiworld import reference
 from paiworld.kernels import relation_loss as rl
 
+# name -> overrides of ``_config`` ("cfg") and of the row kernel's launch tiles ("row").
 VARIANTS = {
     "base": {},
-    "norms in loop": {"norms_in_loop": True},
-    "fwd 64x64 w4": {"fwd_m": 64, "fwd_k": 64, "fwd_warps": 4},
-    "fwd 128x128 w8": {"fwd_k": 128},
-    "share o128": {"share_o": 128},
-    "row o128": {"row_o": 128},
-    "row w4": {"row_warps": 4},
+    "fwd 128x64": {"cfg": {"fwd_k": 64}},
+    "fwd 64x64 w4": {"cfg": {"fwd_m": 64, "fwd_k": 64, "fwd_warps": 4}},
+    "share o64": {"cfg": {"share_o": 64}},
+    "share a128 w8": {"cfg": {"share_a": 128, "share_warps": 8}},
+    "row o64": {"row": {"BLOCK_O": 64}},
+    "row m32 w4": {"row": {"BLOCK_M": 32, "num_warps": 4}},
 }
+_CONFIG, _ROW_TILES = rl._config, rl._row_tiles
 
 
-def use(override: dict):
-    base = rl._config.__wrapped__ if hasattr(rl._config, "__wrapped__") else rl._config
-
+def use(variant: dict) -> None:
+    """Route the launchers to ``_config`` / ``_row_tiles`` with a variant's overrides."""
     def config(f_model, f_teacher):
-        return {**base(f_model, f_teacher), **override}
+        return {**_CONFIG(f_model, f_teacher), **variant.get("cfg", {})}
 
-    config.__wrapped__ = base
-    rl._config = config
+    def row_tiles(cfg, f_model, K):
+        tiles, resident = _ROW_TILES(cfg, f_model, K)
+        return {**tiles, **variant.get("row", {})}, resident
+
+    rl._config, rl._row_tiles = config, row_tiles
 
 
 def _median_ms(fn, device):
