@@ -31,25 +31,29 @@ Three launches, none of which holds a ``(G, M, K)`` relation matrix in memory of
   subtracts the radial part and writes the finished share of the first slot of every distinct
   anchor row (times its number of repeats) to a small ``(G, K, C1)`` buffer.
 * backward, row shares (``_row_share_kernel``): one program per (group, block of rows) loads
-  its rows of ``h`` once into registers, then, channel block by channel block, forms
+  its rows of ``h`` once (they stay on chip), then, channel block by channel block, forms
   ``h @ u_anchors``, subtracts the radial part, adds the share when the row is an anchor and
   writes the gradient over the ``h`` it has read (in place, its own rows only).
 
-``h`` lives in the gradient buffer when ``K <= C1`` and ``next_pow2(K)`` fits the row kernel's
-registers (1024 on GPU for 16-bit features): then the extra memory is the ``(G, K, C1)``
-share buffer plus ``O(GM + GMK / BLOCK_M)`` fp32 norms and partials, e.g. 1.8 MiB at the
-temporal shape (G 1, M 28800, K 512, C 1024, bf16: 3% of ``f_model``) and 4.6 MiB at the
-spatial one (G 8, M 3600, K 256: 8%).  Beyond that (``K > C1``, or a K too wide for the registers) ``h``
-gets a ``(G, M, K)`` buffer of its own and the row kernel streams it in anchor blocks.  Channel
-widths only change loop trip counts: ``C2 = 3072`` (DA3-Giant's concatenated teacher features)
-takes 48 steps of 64 channels per tile instead of 16, so registers do not grow with ``C``.
+``h`` lives in the gradient buffer when ``K <= C1`` and ``next_pow2(K)`` rows of it fit the row
+kernel's shared memory (up to 1024 on GPU for 16-bit features): then the extra memory is the
+``(G, K, C1)`` share buffer plus ``O(GM + GMK / BLOCK_M)`` fp32 norms and partials, e.g.
+1.8 MiB at the temporal shape (G 1, M 28800, K 512, C 1024, bf16: 3% of ``f_model``) and
+4.6 MiB at the spatial one (G 8, M 3600, K 256: 8%).  Beyond that (``K > C1``, or a wider K)
+``h`` gets a ``(G, M, K)`` buffer of its own and the row kernel streams it in anchor blocks.
+Channel
+widths only change loop trip counts: ``C2 = 3072`` (DA3-Giant's concatenated teacher
+features) takes 48 steps of 64 channels per tile instead of 16, so registers do not grow with
+``C``.
 
 Every reduction runs in a fixed order with no atomics: loss and gradient are bitwise
 reproducible.  ``D`` and ``E`` are summed from the rounded ``h`` that the gradient products
 read, so the radial and tangential terms cancel exactly where they must (an anchor's self-pair,
 whose sign is arbitrary for beta = 0).  FLOPs: forward ``2MK(C1+C2)G``, backward ``4MKC1G``.
 The backward overwrites what the forward saved, so one forward supports one backward
-(``retain_graph`` double backward raises).
+(``retain_graph`` double backward raises).  Eager calls run the launchers from a
+``torch.autograd.Function``; under ``torch.compile`` the same launchers run inside the custom
+ops ``paiworld::relation_loss_fwd`` / ``_bwd`` (opaque to the compiler, with fake kernels).
 """
 from __future__ import annotations
 
@@ -443,6 +447,25 @@ def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
     return {**tiles, "BLOCK_K": k_pad if resident else cfg["share_r"]}, resident
 
 
+@functools.cache
+def _multiprocessors(device: torch.device) -> int:
+    return torch.cuda.get_device_properties(device).multi_processor_count
+
+
+def _share_width(cfg: dict, f_model: torch.Tensor, slot_blocks: int) -> int:
+    """Channels per anchor-share program: ``cfg["share_o"]``, halved (down to 64) while the
+    grid would leave multiprocessors idle.  Each program loops over all M rows, so with few
+    slot blocks (the temporal shape: G 1, K 512 gives 8) the channel blocks are the parallelism;
+    this is an occupancy rule, measured only where it keeps the swept width (spatial)."""
+    width = cfg["share_o"]
+    if f_model.device.type != "cuda":
+        return width
+    C1 = f_model.shape[2]
+    while width > 64 and slot_blocks * _cdiv(C1, width) < _multiprocessors(f_model.device):
+        width //= 2
+    return width
+
+
 def _device_guard(t: torch.Tensor):
     """Launch on ``t``'s GPU even when another one is current."""
     return torch.cuda.device(t.device) if t.device.type == "cuda" else contextlib.nullcontext()
@@ -515,11 +538,12 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
     count = float(G * M * K)
     precision = _precision(f_model.dtype)
     fs, as_, hs = f_model.stride(), anchors.stride(), (h.stride(0), h.stride(1))
+    share_o = _share_width(cfg, f_model, G * _cdiv(K, cfg["share_a"]))
     with _device_guard(f_model):
-        _anchor_share_kernel[(G, _cdiv(K, cfg["share_a"]), _cdiv(C1, cfg["share_o"]))](
+        _anchor_share_kernel[(G, _cdiv(K, cfg["share_a"]), _cdiv(C1, share_o))](
             grad_loss, f_model, anchors, norm, anchor_norm, h, radial_parts, shares,
             M, K, C1, radial_parts.shape[1], count, *fs, *as_, *hs,
-            BLOCK_A=cfg["share_a"], BLOCK_O=cfg["share_o"], BLOCK_R=cfg["share_r"],
+            BLOCK_A=cfg["share_a"], BLOCK_O=share_o, BLOCK_R=cfg["share_r"],
             NUM_STAGES=cfg["share_stages"], PRECISION=precision, num_warps=cfg["share_warps"])
         _row_share_kernel[(G, _cdiv(M, row_tiles["BLOCK_M"]))](
             grad_loss, f_model, anchors, norm, anchor_norm, radial_rows, shares, h, grad,
