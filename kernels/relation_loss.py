@@ -319,7 +319,8 @@ def _row_share_kernel(
     BLOCK_M: tl.constexpr,      # rows per program
     BLOCK_O: tl.constexpr,      # output channels per step
     BLOCK_K: tl.constexpr,      # slots per step: K_PAD (all) when RESIDENT
-    RESIDENT: tl.constexpr,     # hold the rows' h in registers (then grad may alias h)
+    BLOCK_Y: tl.constexpr,      # slots compared per step when finding a row's first slot
+    RESIDENT: tl.constexpr,     # hold the rows' h on chip (then grad may alias h)
     PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 features)
 ):
     """``grad_i = c / n_i (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i) + share_i`` for a
@@ -342,8 +343,8 @@ def _row_share_kernel(
         rn_a = 1.0 / _clamp_norm(tl.load(anchor_norm_ptr + g * K + offs_k, mask=k_ok, other=1.0))
     # First slot naming each row (K if it is no anchor).
     slot_of = tl.full([BLOCK_M], K, dtype=tl.int32)
-    for y0 in range(0, K, BLOCK_K):
-        ys = y0 + offs_k
+    for y0 in range(0, K, BLOCK_Y):
+        ys = y0 + tl.arange(0, BLOCK_Y)
         y_rows = tl.load(a_g + ys * stride_ak, mask=ys < K, other=-1)
         hit = tl.where(rows[:, None] == y_rows[None, :], ys[None, :], K)
         slot_of = tl.minimum(slot_of, tl.min(hit, axis=1))
@@ -426,9 +427,10 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
 def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
     """Row-kernel launch parameters for ``K`` slots and whether h is resident.
 
-    Resident h takes ``BLOCK_M x next_pow2(K)`` of shared memory next to two stages of the
-    ``next_pow2(K) x BLOCK_O`` anchor tile (sizes checked against the 227 KiB of an sm_90 block
-    by compiling for it): wider h, fewer rows and channels per program.
+    Resident h takes ``BLOCK_M x next_pow2(K)`` of shared memory next to the stages of the
+    ``next_pow2(K) x BLOCK_O`` anchor tile. Sizes checked by compiling for sm_90 (ptxas: no
+    spills; shared memory under the 227 KiB of a block): K 256 160 KiB, 512 192 KiB,
+    1024 192 KiB. Not yet timed on a GPU beyond K 256.
     """
     k_pad = _next_pow2(K)
     if f_model.device.type != "cuda":
@@ -439,12 +441,13 @@ def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
         tiles = dict(BLOCK_M=64, BLOCK_O=128, num_warps=8, num_stages=2)
     elif k_pad <= 512:
         tiles = dict(BLOCK_M=64, BLOCK_O=64, num_warps=8, num_stages=2)
-    else:
-        tiles = dict(BLOCK_M=32, BLOCK_O=32, num_warps=4, num_stages=2)
+    else:  # 64 x 1024 of h: one stage of 32 channels (32 x 32 tiles of 4 warps spill)
+        tiles = dict(BLOCK_M=64, BLOCK_O=32, num_warps=8, num_stages=1)
     resident = k_pad <= cfg["resident_k"]
     if not resident and f_model.device.type == "cuda" and f_model.dtype != torch.float32:
         tiles = dict(BLOCK_M=64, BLOCK_O=128, num_warps=8, num_stages=3)
-    return {**tiles, "BLOCK_K": k_pad if resident else cfg["share_r"]}, resident
+    block_k = k_pad if resident else cfg["share_r"]
+    return {**tiles, "BLOCK_K": block_k, "BLOCK_Y": min(block_k, 64)}, resident
 
 
 @functools.cache
