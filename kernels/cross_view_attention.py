@@ -201,6 +201,22 @@ def _rotate_tile(x, cos, sin, ROWS: tl.constexpr, D_PAD: tl.constexpr,
     return y
 
 
+@triton.jit
+def _grad_epilogue(acc, softmax_scale, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b,
+                   offs, ok, S, L, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv,
+                   stride_pc, stride_rf, stride_pf, ROWS: tl.constexpr, HEAD_DIM: tl.constexpr,
+                   D_PAD: tl.constexpr, HAS_ROPE: tl.constexpr, INTERLEAVED: tl.constexpr):
+    """``c R(theta)^T acc``: dq or dk from its float32 accumulator over rotated partners
+    (scaled, then rotated back by -theta in registers: no extra pass over dq/dk)."""
+    acc = acc * softmax_scale
+    if HAS_ROPE:
+        cos, sin = _cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b, offs, ok, S, L,
+                            stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc,
+                            stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
+        acc = _rotate_tile(acc, cos, -sin, ROWS, D_PAD, INTERLEAVED)
+    return acc
+
+
 # ----------------------------------------------------------------------------------------------
 # Kernels
 # ----------------------------------------------------------------------------------------------
@@ -405,22 +421,19 @@ def _attn_bwd_dkdv_kernel(
     H = tl.num_programs(1)
     MASK_COLS: tl.constexpr = HEAD_DIM != D_PAD
     cols, col_ok = _columns(HEAD_DIM, D_PAD, INTERLEAVED)
-    b64 = b.to(tl.int64)
     offs_n = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
     n_ok = offs_n < S
-    rows_n = offs_n.to(tl.int64)[:, None]
-    k = _load_tile(k_ptr + b64 * stride_kb + h * stride_kh + rows_n * stride_ks + cols[None, :],
+    k = _load_tile(_rows_at(k_ptr, b, h, offs_n, cols, stride_kb, stride_ks, stride_kh, False),
                    n_ok, col_ok, True, MASK_COLS)
-    v = _load_tile(v_ptr + b64 * stride_vb + h * stride_vh + rows_n * stride_vs + cols[None, :],
+    v = _load_tile(_rows_at(v_ptr, b, h, offs_n, cols, stride_vb, stride_vs, stride_vh, False),
                    n_ok, col_ok, True, MASK_COLS)
     dk = tl.zeros([BLOCK_N, D_PAD], dtype=tl.float32)
     dv = tl.zeros([BLOCK_N, D_PAD], dtype=tl.float32)
 
     offs_m = tl.arange(0, BLOCK_M)
-    q_ptrs = q_ptr + b64 * stride_qb + h * stride_qh + offs_m[:, None] * stride_qs + cols[None, :]
-    g_ptrs = (dout_ptr + b64 * stride_gb + h * stride_gh + offs_m[:, None] * stride_gs
-              + cols[None, :])
-    stats = (b64 * H + h) * S
+    q_ptrs = _rows_at(q_ptr, b, h, offs_m, cols, stride_qb, stride_qs, stride_qh, False)
+    g_ptrs = _rows_at(dout_ptr, b, h, offs_m, cols, stride_gb, stride_gs, stride_gh, False)
+    stats = (b.to(tl.int64) * H + h) * S
     m_full = S - S % BLOCK_M
     for start_m in range(0, m_full, BLOCK_M):
         dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + start_m + offs_m,
@@ -434,16 +447,15 @@ def _attn_bwd_dkdv_kernel(
                              qk_scale, True, MASK_COLS, DOT_PRECISION)
 
     # dv first, so its registers are free for the rotation of dk.
-    d_offs = b64 * stride_db + h * stride_dh + rows_n * stride_ds + cols[None, :]
-    _store_tile(dv_ptr + d_offs, dv.to(dv_ptr.dtype.element_ty), n_ok, col_ok, MASK_COLS)
-    # dk = c R(theta)^T (ds^T q_r): scale and rotate back the float32 accumulator.
-    dk = dk * softmax_scale
-    if HAS_ROPE:
-        cos, sin = _cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b, offs_n, n_ok,
-                            S, L, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv,
-                            stride_pc, stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
-        dk = _rotate_tile(dk, cos, -sin, BLOCK_N, D_PAD, INTERLEAVED)
-    _store_tile(dk_ptr + d_offs, dk.to(dk_ptr.dtype.element_ty), n_ok, col_ok, MASK_COLS)
+    _store_tile(_rows_at(dv_ptr, b, h, offs_n, cols, stride_db, stride_ds, stride_dh, False),
+                dv.to(dv_ptr.dtype.element_ty), n_ok, col_ok, MASK_COLS)
+    # dk = c R(theta)^T (ds^T q_r).
+    dk = _grad_epilogue(dk, softmax_scale, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b,
+                        offs_n, n_ok, S, L, stride_rb, stride_rs, stride_rc, stride_pb,
+                        stride_pv, stride_pc, stride_rf, stride_pf, BLOCK_N, HEAD_DIM, D_PAD,
+                        HAS_ROPE, INTERLEAVED)
+    _store_tile(_rows_at(dk_ptr, b, h, offs_n, cols, stride_db, stride_ds, stride_dh, False),
+                dk.to(dk_ptr.dtype.element_ty), n_ok, col_ok, MASK_COLS)
 
 
 @triton.jit
@@ -496,22 +508,20 @@ def _attn_bwd_dq_kernel(
     H = tl.num_programs(1)
     MASK_COLS: tl.constexpr = HEAD_DIM != D_PAD
     cols, col_ok = _columns(HEAD_DIM, D_PAD, INTERLEAVED)
-    b64 = b.to(tl.int64)
     offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
     m_ok = offs_m < S
-    rows_m = offs_m.to(tl.int64)[:, None]
-    q = _load_tile(q_ptr + b64 * stride_qb + h * stride_qh + rows_m * stride_qs + cols[None, :],
+    q = _load_tile(_rows_at(q_ptr, b, h, offs_m, cols, stride_qb, stride_qs, stride_qh, False),
                    m_ok, col_ok, True, MASK_COLS)
-    g = _load_tile(dout_ptr + b64 * stride_gb + h * stride_gh + rows_m * stride_gs
-                   + cols[None, :], m_ok, col_ok, True, MASK_COLS)
-    stats = (b64 * H + h) * S + offs_m
+    g = _load_tile(_rows_at(dout_ptr, b, h, offs_m, cols, stride_gb, stride_gs, stride_gh,
+                            False), m_ok, col_ok, True, MASK_COLS)
+    stats = (b.to(tl.int64) * H + h) * S + offs_m
     lse2 = tl.load(lse_ptr + stats, mask=m_ok, other=0.0) * 1.4426950408889634
     delta = tl.load(delta_ptr + stats, mask=m_ok, other=0.0)
     dq = tl.zeros([BLOCK_M, D_PAD], dtype=tl.float32)
 
     offs_n = tl.arange(0, BLOCK_N)
-    k_ptrs = k_ptr + b64 * stride_kb + h * stride_kh + offs_n[:, None] * stride_ks + cols[None, :]
-    v_ptrs = v_ptr + b64 * stride_vb + h * stride_vh + offs_n[:, None] * stride_vs + cols[None, :]
+    k_ptrs = _rows_at(k_ptr, b, h, offs_n, cols, stride_kb, stride_ks, stride_kh, False)
+    v_ptrs = _rows_at(v_ptr, b, h, offs_n, cols, stride_vb, stride_vs, stride_vh, False)
     n_full = S - S % BLOCK_N
     for start_n in range(0, n_full, BLOCK_N):
         dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, start_n + offs_n, S, col_ok,
@@ -523,13 +533,11 @@ def _attn_bwd_dq_kernel(
                        qk_scale, True, MASK_COLS, DOT_PRECISION)
 
     # dq = c R(theta)^T (ds k_r).
-    dq = dq * softmax_scale
-    if HAS_ROPE:
-        cos, sin = _cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b, offs_m, m_ok,
-                            S, L, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv,
-                            stride_pc, stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
-        dq = _rotate_tile(dq, cos, -sin, BLOCK_M, D_PAD, INTERLEAVED)
-    _store_tile(dq_ptr + b64 * stride_db + h * stride_dh + rows_m * stride_ds + cols[None, :],
+    dq = _grad_epilogue(dq, softmax_scale, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b,
+                        offs_m, m_ok, S, L, stride_rb, stride_rs, stride_rc, stride_pb,
+                        stride_pv, stride_pc, stride_rf, stride_pf, BLOCK_M, HEAD_DIM, D_PAD,
+                        HAS_ROPE, INTERLEAVED)
+    _store_tile(_rows_at(dq_ptr, b, h, offs_m, cols, stride_db, stride_ds, stride_dh, False),
                 dq.to(dq_ptr.dtype.element_ty), m_ok, col_ok, MASK_COLS)
 
 

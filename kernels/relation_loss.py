@@ -480,7 +480,7 @@ def _precision(dtype: torch.dtype) -> str:
 
 
 def _forward(f_model, f_teacher, anchors, beta, with_grad):
-    """``(loss, saved)``: ``saved`` holds what the backward reads (``with_grad``), else empties."""
+    """``(loss, saved)``: ``saved`` holds what the backward reads (``with_grad``), else None."""
     G, M, C1 = f_model.shape
     C2 = f_teacher.shape[2]
     K = anchors.shape[1]
@@ -489,21 +489,18 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
     cfg = _config(f_model, f_teacher)
     f32 = dict(dtype=torch.float32, device=device)
     nmb = _cdiv(M, cfg["fwd_m"])
+    loss_parts = torch.empty(G * nmb, **f32)
+    saved = None
     if with_grad:
         grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
         h = grad if _h_in_grad(cfg, f_model, K) else torch.empty(G, M, K, dtype=f_model.dtype,
                                                                  device=device)
-        norm = torch.empty(G, M, **f32)
-        anchor_norm = torch.empty(G, K, **f32)
-        radial_rows = torch.empty(G, M, **f32)
-        radial_parts = torch.empty(G, nmb, K, **f32)
-    else:  # distinct empties (a custom op's outputs may not alias)
-        grad, h, norm, anchor_norm, radial_rows, radial_parts = (torch.empty(0, **f32)
-                                                                 for _ in range(6))
-    saved = (grad, h, norm, anchor_norm, radial_rows, radial_parts)
+        saved = (grad, h, torch.empty(G, M, **f32), torch.empty(G, K, **f32),
+                 torch.empty(G, M, **f32), torch.empty(G, nmb, K, **f32))
     if G * M == 0:
         return torch.full((), float("nan"), **f32), saved
-    loss_parts = torch.empty(G * nmb, **f32)
+    # Without a gradient the state pointers are never dereferenced: any tensor stands in.
+    _, h, norm, anchor_norm, radial_rows, radial_parts = saved or (loss_parts,) * 6
     h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
     with _device_guard(f_model):
         _relation_fwd_kernel[(G, nmb)](
@@ -569,11 +566,12 @@ def _relation_loss_fwd(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: 
     ``(G, M)`` and anchor slots ``(G, K)``, ``D`` ``(G, M)`` and ``E`` partials ``(G, NMB, K)``;
     all empty unless ``with_grad``."""
     loss, saved = _forward(f_model, f_teacher, anchors, beta, with_grad)
+    if saved is None:  # six distinct empties (a custom op's outputs may not alias)
+        return (loss, *(f_model.new_empty(0, dtype=torch.float32) for _ in range(6)))
     grad, h = saved[:2]
-    # Outputs may not alias each other: when h lives in grad's buffer, return a view-free
-    # marker (empty) and let the backward use grad.
-    return (loss, grad, h if h.data_ptr() != grad.data_ptr() or h.numel() == 0
-            else h.new_empty(0), *saved[2:])
+    # Outputs may not alias each other: when h lives in grad's buffer, return an empty marker
+    # in its place and let the backward use grad.
+    return (loss, grad, h if h is not grad else h.new_empty(0), *saved[2:])
 
 
 @_relation_loss_fwd.register_fake
