@@ -421,6 +421,8 @@ def _check_fsdp_mixed_precision(std):
     mesh = torch.distributed.device_mesh.init_device_mesh("cpu", (WORLD,))
     pdist.shard_model(model, mesh)
     pdist.shard_model(repa, mesh)
+    time_dtypes = []  # the flow time as the DiT's forward receives it, after FSDP's hooks
+    model.register_forward_pre_hook(lambda m, args: time_dtypes.append(args[1].dtype))
     dtypes = []
     model.blocks[0].mlp.fc1.register_forward_hook(
         lambda m, args, out: dtypes.append((m.weight.dtype, out.dtype)))
@@ -442,6 +444,8 @@ def _check_fsdp_mixed_precision(std):
     else:
         assert opt_state == {}, f"rank {rank} got an optimizer state"
     assert dtypes == [(torch.bfloat16, torch.bfloat16)], f"rank {rank}: block ran in {dtypes}"
+    assert time_dtypes == [torch.float32], \
+        f"rank {rank}: flow time reached the DiT as {time_dtypes}"
     assert grad_dtypes == {(torch.float32, torch.float32)}, grad_dtypes
     assert abs(loss.item() - fp32_loss.item()) <= 0.05 * abs(fp32_loss.item()), \
         f"rank {rank}: bf16 loss {loss.item()} vs fp32 {fp32_loss.item()}"

@@ -27,6 +27,16 @@ def _units(model: nn.Module) -> list[nn.Module]:
     return units
 
 
+def _policy(module: nn.Module, mixed_precision: bool) -> MixedPrecisionPolicy:
+    """bf16 compute, fp32 gradient reduction; a ``MultiViewDiT`` keeps its inputs' dtypes (it
+    casts them to its parameters' dtype itself, after embedding the flow time in float32: a
+    bf16 ``s`` would shift the phases ``1000 s w_i`` of the time embedding by up to ~2 rad)."""
+    if not mixed_precision:
+        return MixedPrecisionPolicy()
+    return MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32,
+                                cast_forward_inputs=not isinstance(module, MultiViewDiT))
+
+
 def _mesh(mesh_or_group, model: nn.Module) -> DeviceMesh:
     if isinstance(mesh_or_group, DeviceMesh):
         return mesh_or_group
@@ -58,7 +68,8 @@ def shard_model(model: nn.Module, mesh_or_group: DeviceMesh | dist.ProcessGroup,
             device type).
         mixed_precision: compute in bfloat16 (``MixedPrecisionPolicy(param_dtype=bfloat16,
             reduce_dtype=float32)``: bf16 all-gathered parameters and activations, fp32
-            gradient reduction); ``False`` keeps everything in the parameters' dtype.
+            gradient reduction; a ``MultiViewDiT``'s own inputs keep their dtype, so its flow
+            time is embedded in float32); ``False`` keeps everything in the parameters' dtype.
         gradient_divide_factor: FSDP averages gradients over all its ranks (data parallel).
             When its ranks also shard the frames of a clip (``make_frame_parallel``), the
             frame-parallel ranks' gradients must be summed instead: pass the number of
@@ -76,12 +87,9 @@ def shard_model(model: nn.Module, mesh_or_group: DeviceMesh | dist.ProcessGroup,
         raise ValueError(f"gradient_divide_factor must be a positive number, got "
                          f"{gradient_divide_factor!r}")
     mesh = _mesh(mesh_or_group, model)
-    policy = (MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
-              if mixed_precision else MixedPrecisionPolicy())
     units = _units(model)
-    for unit in units:
-        fully_shard(unit, mesh=mesh, mp_policy=policy)
-    fully_shard(model, mesh=mesh, mp_policy=policy)
+    for module in units + [model]:
+        fully_shard(module, mesh=mesh, mp_policy=_policy(module, mixed_precision))
     if gradient_divide_factor is not None:
         for module in units + [model]:
             module.set_gradient_divide_factor(float(gradient_divide_factor))

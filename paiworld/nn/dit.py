@@ -294,7 +294,8 @@ class MultiViewDiT(nn.Module):
                 ``TemporalAttention``).
 
         Returns:
-            velocity ``(B, V, C, T, h, w)`` in the parameters' dtype; with
+            velocity ``(B, V, C, T, h, w)`` in the parameters' dtype (the inputs are cast
+            to it; ``s`` is embedded in float32 first); with
             ``return_features`` also ``features (B, T*N, dim)``, ``N = V*L``, frames
             contiguous, each frame view-major (the layout of ``ops.latent_3d_repa_loss``).
         """
@@ -304,7 +305,10 @@ class MultiViewDiT(nn.Module):
         s = self._check_inputs(latent, s, text, cameras, action_maps)
         B, V, _, T, h, w = latent.shape
         grid_hw = (h // c.patch_size, w // c.patch_size)
-        x = latent if action_maps is None else torch.cat([latent, action_maps.to(latent.dtype)], 2)
+        dtype = self.patch_embed.weight.dtype  # compute dtype: bf16 under FSDP2 mixed precision
+        x = latent.to(dtype)
+        if action_maps is not None:
+            x = torch.cat([x, action_maps.to(dtype)], 2)
         x = self.patch_embed(self.patchify(x))
         cond = (self.time_embed(timestep_embedding(s, c.time_embed_dim).to(x.dtype))
                 + self.text_embed(text.to(x.dtype)))
