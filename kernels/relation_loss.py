@@ -403,6 +403,12 @@ def _next_pow2(n: int) -> int:
     return 1 << max(0, n - 1).bit_length()
 
 
+def _gpu_tiles(t: torch.Tensor) -> bool:
+    """Whether launches on ``t`` take the GPU tiles (else the interpreter's small ones);
+    ``benchmarks/ptxas_report.py`` replaces it to compile the GPU tiles on a CPU machine."""
+    return t.device.type == "cuda"
+
+
 def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
     """Tile sizes of the forward and anchor-share kernels (fixed, not autotuned: the reduction
     order, hence every bit, depends on them), and ``resident_k``, the widest ``next_pow2(K)``
@@ -414,7 +420,7 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
     tiles 0.140 ms against 0.218 for 128 x 64; anchor share 64 x 128 0.087 ms against 0.117 for
     64 x 64).  fp32 features run IEEE FMA dots and get narrower tiles.
     """
-    if f_model.device.type != "cuda":
+    if not _gpu_tiles(f_model):
         return dict(fwd_m=32, fwd_k=32, c=32, fwd_stages=1, fwd_warps=4, share_a=32, share_o=32,
                     share_r=32, share_stages=1, share_warps=4, resident_k=32)
     if torch.float32 in (f_model.dtype, f_teacher.dtype):
@@ -433,7 +439,7 @@ def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
     1024 192 KiB. Not yet timed on a GPU beyond K 256.
     """
     k_pad = _next_pow2(K)
-    if f_model.device.type != "cuda":
+    if not _gpu_tiles(f_model):
         tiles = dict(BLOCK_M=16, BLOCK_O=32, num_warps=4, num_stages=1)
     elif f_model.dtype == torch.float32:
         tiles = dict(BLOCK_M=32, BLOCK_O=64, num_warps=4, num_stages=2)
@@ -444,7 +450,7 @@ def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
     else:  # 64 x 1024 of h: one stage of 32 channels (32 x 32 tiles of 4 warps spill)
         tiles = dict(BLOCK_M=64, BLOCK_O=32, num_warps=8, num_stages=1)
     resident = k_pad <= cfg["resident_k"]
-    if not resident and f_model.device.type == "cuda" and f_model.dtype != torch.float32:
+    if not resident and _gpu_tiles(f_model) and f_model.dtype != torch.float32:
         tiles = dict(BLOCK_M=64, BLOCK_O=128, num_warps=8, num_stages=3)
     block_k = k_pad if resident else cfg["share_r"]
     return {**tiles, "BLOCK_K": block_k, "BLOCK_Y": min(block_k, 64)}, resident
@@ -461,7 +467,7 @@ def _share_width(cfg: dict, f_model: torch.Tensor, slot_blocks: int) -> int:
     slot blocks (the temporal shape: G 1, K 512 gives 8) the channel blocks are the parallelism;
     this is an occupancy rule, measured only where it keeps the swept width (spatial)."""
     width = cfg["share_o"]
-    if f_model.device.type != "cuda":
+    if not _gpu_tiles(f_model):
         return width
     C1 = f_model.shape[2]
     while width > 64 and slot_blocks * _cdiv(C1, width) < _multiprocessors(f_model.device):

@@ -10,11 +10,15 @@ two, capped at 2**15, so it is exact in every dtype and no float16 base overflow
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
 import torch.nn.functional as F
 
+from benchmarks import ptxas_report
 from paiworld import ops, reference
 from paiworld.reference.relation_loss import NORM_EPS
 from tests.utils import DEVICE, assert_close, assert_flash_close, poison_allocator
@@ -264,6 +268,19 @@ def test_second_backward_raises():
     torch.autograd.grad(loss, f, retain_graph=True)
     with pytest.raises(RuntimeError, match="runs once per forward"):
         torch.autograd.grad(loss, f)
+
+
+def test_gpu_tiles_fit_an_h100():
+    """The fixed GPU tiles of the three kernels compile for sm_90 within a block's shared
+    memory at both benchmark shapes (compiled here with Triton's bundled ptxas, nothing run)."""
+    if not os.path.exists(ptxas_report._PTXAS):
+        pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", "relation_loss"],
+                         env=env, capture_output=True, text=True, timeout=600,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    lines = [line for line in run.stdout.splitlines() if "smem" in line]
+    assert run.returncode == 0 and len(lines) == 6, run.stdout + run.stderr
 
 
 def test_dispatch_relation_loss():

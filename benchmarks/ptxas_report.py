@@ -1,0 +1,190 @@
+"""Registers, spills and shared memory of the Triton kernels compiled for an H100 (sm_90), on a
+machine without a GPU.
+
+    python -m benchmarks.ptxas_report relation_loss attention    # targets, all by default
+    python -m benchmarks.ptxas_report attention --head-dims 256
+
+Each target runs the launchers at a benchmark shape on CPU tensors with a stand-in Triton
+driver: every launch compiles for sm_90 and returns without running (no kernel executes,
+outputs stay unwritten), and ``ptxas -v`` reports each compiled kernel's registers per thread
+and spill bytes; shared memory is what Triton's allocator gave the kernel (a block may use
+227 KiB on the H100). Relation loss: the tiles ``_config`` / ``_row_tiles`` give on a GPU at
+the temporal and spatial shapes. Attention: every candidate of ``_CANDIDATES`` at each head
+dim of ``--head-dims``, with and without Geo-RoPE. A config that spills or does not fit shows
+here before it costs device time (the exit status is 1 when a kernel does not fit); whether a
+spill costs speed is for the GPU to say.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import re
+import subprocess
+import tempfile
+
+import torch
+import triton
+from triton.backends.compiler import GPUTarget
+from triton.runtime import driver
+from triton.runtime.jit import JITFunction
+
+from paiworld.geometry import geo_rope_frequencies
+from paiworld.kernels import cross_view_attention as cva
+from paiworld.kernels import relation_loss as rl
+
+_TARGET = GPUTarget("cuda", 90, 32)
+_PTXAS = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
+_SMEM_LIMIT = 227 * 1024
+
+
+class _CompileOnlyDriver:
+    """What ``JITFunction.run`` asks of the active driver, for a GPU that is not there."""
+
+    def get_current_target(self):
+        return _TARGET
+
+    def get_current_device(self):
+        return 0
+
+    def get_current_stream(self, device=None):
+        return 0
+
+
+@contextlib.contextmanager
+def compile_only(compiled: list):
+    """Launches inside compile for sm_90 and append ``(kernel name, options, compiled)``."""
+    run = JITFunction.run
+
+    def compile_run(self, *args, grid, warmup, **kwargs):
+        kernel = run(self, *args, grid=grid, warmup=True, **kwargs)
+        options = {k: kwargs[k] for k in ("BLOCK_M", "BLOCK_N", "BLOCK_K", "BLOCK_O", "BLOCK_A",
+                                          "num_warps", "num_stages") if k in kwargs}
+        compiled.append((self.fn.__name__, options, kernel))
+        return kernel
+
+    active = driver._active  # None on a machine without a GPU driver
+    driver.set_active(_CompileOnlyDriver())
+    JITFunction.run = compile_run
+    try:
+        yield
+    finally:
+        JITFunction.run = run
+        driver._active = active
+
+
+def ptxas_usage(ptx: str) -> tuple[int, int]:
+    """``(registers per thread, spill store bytes)`` of a PTX kernel from ``ptxas -v``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "kernel.ptx")
+        with open(path, "w") as f:
+            f.write(ptx)
+        arch = re.search(r"\.target\s+(\w+)", ptx).group(1)
+        out = subprocess.run([_PTXAS, "-v", f"--gpu-name={arch}", path, "-o", os.devnull],
+                             capture_output=True, text=True, check=True).stderr
+    regs = int(re.search(r"Used (\d+) registers", out).group(1))
+    spills = int(re.search(r"(\d+) bytes spill stores", out).group(1))
+    return regs, spills
+
+
+def report(label: str, compiled: list) -> int:
+    """Print one line per compiled kernel; return how many need more shared memory than a
+    block may have."""
+    over = 0
+    for name, options, kernel in compiled:
+        regs, spills = ptxas_usage(kernel.asm["ptx"])
+        smem = kernel.metadata.shared
+        flag = "  OVER 227 KiB" if smem > _SMEM_LIMIT else ""
+        over += smem > _SMEM_LIMIT
+        meta = " ".join(f"{k}={v}" for k, v in options.items())
+        print(f"{label:28s} {name:26s} {meta:58s} regs {regs:3d}  spill {spills:5d} B  "
+              f"smem {smem / 1024:6.1f} KiB{flag}", flush=True)
+    return over
+
+
+@contextlib.contextmanager
+def _patched(module, **attrs):
+    saved = {name: getattr(module, name) for name in attrs}
+    for name, value in attrs.items():
+        setattr(module, name, value)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(module, name, value)
+
+
+def relation_loss_report(head_dims) -> None:
+    """The three relation-loss kernels with the GPU tiles, bf16, C1 = C2 = 1024 (``head_dims``
+    is the attention's); returns the count of kernels over the shared-memory limit."""
+    over = 0
+    for label, G, M, K in (("temporal G1 M28800 K512", 1, 28800, 512),
+                           ("spatial G8 M3600 K256", 8, 3600, 256)):
+        f_model = torch.randn(G, M, 1024, dtype=torch.bfloat16)
+        f_teacher = torch.randn(G, M, 1024, dtype=torch.bfloat16)
+        anchors = torch.randint(0, M, (G, K))
+        compiled = []
+        with _patched(rl, _gpu_tiles=lambda t: True, _multiprocessors=lambda device: 132), \
+                compile_only(compiled):
+            _, saved = rl._forward(f_model, f_teacher, anchors, 1.0, True)
+            rl._backward(torch.ones(()), f_model, f_teacher, anchors, saved)
+        over += report(label, compiled)
+    return over
+
+
+def _attention_inputs(S, H, D, V):
+    q, k, v = (torch.randn(1, S, H, D, dtype=torch.bfloat16) for _ in range(3))
+    rays = torch.nn.functional.normalize(torch.randn(1, S, 3), dim=-1)
+    pose = torch.randn(1, V, 12)
+    return q, k, v, (rays, pose, *geo_rope_frequencies(D))
+
+
+def attention_report(head_dims) -> None:
+    """Every autotune candidate of the four attention kernels, bf16, S 3600 (3 views); returns
+    the count of kernels over the shared-memory limit."""
+    S, H, V = 3600, 40, 3
+    over = 0
+    for D in head_dims:
+        q, k, v, geometry = _attention_inputs(S, H, D, V)
+        width = cva._width_class(D, q.dtype)
+        for kind in ("fwd_tma", "fwd", "dkdv", "dq"):
+            for rope in ((False,) if kind == "fwd_tma" else (False, True)):
+                geo = geometry if rope else (None,) * 4
+                for bm, bn, warps, stages in cva._CANDIDATES[kind][width]:
+                    meta = dict(BLOCK_M=bm, BLOCK_N=bn, num_warps=warps, num_stages=stages)
+                    compiled = []
+                    # The other kernels of a pass keep their first candidate (compiled once).
+                    firsts = {kd: dict(zip(("BLOCK_M", "BLOCK_N", "num_warps", "num_stages"),
+                                           cva._CANDIDATES[kd][width][0])) for kd in cva._KERNELS}
+
+                    def kernel(kd, meta=meta, kind=kind, firsts=firsts):
+                        return cva._KERNELS[kd], (meta if kd == kind else firsts[kd])
+
+                    with _patched(cva, _kernel=kernel,
+                                  _use_tma=lambda *args, kind=kind: kind == "fwd_tma"), \
+                            compile_only(compiled):
+                        if kind.startswith("fwd"):
+                            cva.attention_forward(q, k, v, *geo, V, True, D ** -0.5, rope)
+                        else:
+                            cva.attention_backward(q, None, q, k, v, q, torch.zeros(1, H, S),
+                                                   *geo, V, True, D ** -0.5)
+                    mine = [c for c in compiled if c[0] == cva._KERNELS[kind].fn.__name__]
+                    over += report(f"{kind} D{D}{' Geo-RoPE' if rope else ''}", mine)
+    return over
+
+
+TARGETS = {"relation_loss": relation_loss_report, "attention": attention_report}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("targets", nargs="*", default=list(TARGETS), choices=list(TARGETS))
+    parser.add_argument("--head-dims", nargs="*", type=int, default=[128, 64, 256],
+                        help="attention head dims (default: 128 64 256)")
+    args = parser.parse_args()
+    over = sum(TARGETS[target](args.head_dims) for target in args.targets)
+    return 1 if over else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
