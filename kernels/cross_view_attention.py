@@ -562,24 +562,28 @@ def _attn_bwd_dq_kernel(
 #        P2 (128, 64, 4, 3) 1.458, (128, 64, 4, 4) 1.463, (64, 64, 4, 3) 1.515 [pointer 1.645]
 #   With Geo-RoPE the descriptor path lost (P1 5.661 vs pointer 5.424 ms; P2 2.107 vs 1.842):
 #   the rotated Q tile is computed, not copied, so only the K/V copies gain, and the launcher
-#   takes the pointer path there. D = 256 candidates are not measured yet.
-# D = 256 keeps the accumulators at <= 128 fp32 registers per thread (64 rows per warpgroup,
-# 64-wide steps); float32 tokens use exact (FMA) dots and small tiles.
+#   takes the pointer path there.
+# D = 256 (not timed yet): the tiles that compile for sm_90 with no or the fewest spills
+# (``python -m benchmarks.ptxas_report attention --head-dims 256``, bf16; spill bytes without /
+# with Geo-RoPE): fwd (64, 32, 8, 2) 0/56, (64, 64, 8, 2) 68/160, (128, 64, 8, 2) 368/1568 (the
+# 4-warp tiles spill 240-1968); fwd_tma none of its three; dkdv (32, 64, 8, 2) 0/0,
+# (64, 64, 8, 2) 228/180, (32, 32, 8, 2) 624/640; dq (64, 64, 8, 2), (64, 32, 8, 2) 0/0,
+# (64, 32, 4, 2) 0/1632. float32 tokens use exact (FMA) dots and small tiles.
 _CANDIDATES = {
     "fwd": {64: [(128, 128, 8, 3), (64, 64, 4, 3), (64, 128, 4, 3)],
             128: [(128, 64, 8, 4), (64, 64, 4, 3), (128, 64, 8, 3)],
-            256: [(64, 64, 4, 2), (128, 64, 8, 2), (64, 32, 4, 3)],
+            256: [(64, 32, 8, 2), (64, 64, 8, 2), (128, 64, 8, 2)],
             "fp32": [(64, 32, 4, 2), (32, 32, 4, 1)]},
     "fwd_tma": {64: [(128, 64, 4, 3), (128, 64, 4, 4), (64, 64, 4, 3)],
                 128: [(128, 128, 8, 3), (128, 64, 8, 4), (128, 64, 8, 3)],
                 256: [(64, 64, 4, 2), (128, 64, 8, 2), (64, 32, 4, 3)]},
     "dkdv": {64: [(32, 128, 4, 3), (64, 64, 4, 3), (32, 128, 8, 3)],
              128: [(64, 128, 8, 3), (32, 128, 8, 3), (32, 64, 4, 3)],
-             256: [(64, 64, 8, 2), (32, 64, 4, 2), (32, 32, 4, 2)],
+             256: [(32, 64, 8, 2), (64, 64, 8, 2), (32, 32, 8, 2)],
              "fp32": [(32, 32, 4, 1), (16, 32, 4, 1)]},
     "dq": {64: [(64, 64, 4, 3), (128, 64, 8, 3), (64, 32, 4, 4)],
            128: [(128, 32, 4, 3), (128, 64, 8, 3), (64, 64, 4, 3)],
-           256: [(64, 64, 8, 2), (64, 32, 4, 2), (32, 64, 4, 2)],
+           256: [(64, 64, 8, 2), (64, 32, 8, 2), (64, 32, 4, 2)],
            "fp32": [(32, 32, 4, 1), (32, 16, 4, 1)]},
 }
 # The interpreter runs one small config: BLOCK_M != BLOCK_N so both tails are exercised.
