@@ -22,6 +22,7 @@ import os
 import re
 import subprocess
 import tempfile
+from unittest import mock
 
 import torch
 import triton
@@ -36,6 +37,8 @@ from paiworld.kernels import relation_loss as rl
 _TARGET = GPUTarget("cuda", 90, 32)
 _PTXAS = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
 _SMEM_LIMIT = 227 * 1024
+_H100_MULTIPROCESSORS = 132  # what ``rl._multiprocessors`` reads on the card
+_META_KEYS = ("BLOCK_M", "BLOCK_N", "num_warps", "num_stages")  # order of ``_CANDIDATES``
 
 
 class _CompileOnlyDriver:
@@ -102,21 +105,9 @@ def report(label: str, compiled: list) -> int:
     return over
 
 
-@contextlib.contextmanager
-def _patched(module, **attrs):
-    saved = {name: getattr(module, name) for name in attrs}
-    for name, value in attrs.items():
-        setattr(module, name, value)
-    try:
-        yield
-    finally:
-        for name, value in saved.items():
-            setattr(module, name, value)
-
-
-def relation_loss_report(head_dims) -> None:
-    """The three relation-loss kernels with the GPU tiles, bf16, C1 = C2 = 1024 (``head_dims``
-    is the attention's); returns the count of kernels over the shared-memory limit."""
+def relation_loss_report() -> int:
+    """The three relation-loss kernels with the GPU tiles, bf16, C1 = C2 = 1024; returns the
+    count of kernels over the shared-memory limit."""
     over = 0
     for label, G, M, K in (("temporal G1 M28800 K512", 1, 28800, 512),
                            ("spatial G8 M3600 K256", 8, 3600, 256)):
@@ -124,7 +115,8 @@ def relation_loss_report(head_dims) -> None:
         f_teacher = torch.randn(G, M, 1024, dtype=torch.bfloat16)
         anchors = torch.randint(0, M, (G, K))
         compiled = []
-        with _patched(rl, _gpu_tiles=lambda t: True, _multiprocessors=lambda device: 132), \
+        with mock.patch.multiple(rl, _gpu_tiles=lambda t: True,
+                                 _multiprocessors=lambda device: _H100_MULTIPROCESSORS), \
                 compile_only(compiled):
             _, saved = rl._forward(f_model, f_teacher, anchors, 1.0, True)
             rl._backward(torch.ones(()), f_model, f_teacher, anchors, saved)
@@ -139,7 +131,7 @@ def _attention_inputs(S, H, D, V):
     return q, k, v, (rays, pose, *geo_rope_frequencies(D))
 
 
-def attention_report(head_dims) -> None:
+def attention_report(head_dims) -> int:
     """Every autotune candidate of the four attention kernels, bf16, S 3600 (3 views); returns
     the count of kernels over the shared-memory limit."""
     S, H, V = 3600, 40, 3
@@ -147,21 +139,20 @@ def attention_report(head_dims) -> None:
     for D in head_dims:
         q, k, v, geometry = _attention_inputs(S, H, D, V)
         width = cva._width_class(D, q.dtype)
+        # The other kernels of a pass keep their first candidate (compiled once).
+        firsts = {kd: dict(zip(_META_KEYS, cva._CANDIDATES[kd][width][0])) for kd in cva._KERNELS}
         for kind in ("fwd_tma", "fwd", "dkdv", "dq"):
             for rope in ((False,) if kind == "fwd_tma" else (False, True)):
                 geo = geometry if rope else (None,) * 4
-                for bm, bn, warps, stages in cva._CANDIDATES[kind][width]:
-                    meta = dict(BLOCK_M=bm, BLOCK_N=bn, num_warps=warps, num_stages=stages)
+                for candidate in cva._CANDIDATES[kind][width]:
+                    meta = dict(zip(_META_KEYS, candidate))
                     compiled = []
-                    # The other kernels of a pass keep their first candidate (compiled once).
-                    firsts = {kd: dict(zip(("BLOCK_M", "BLOCK_N", "num_warps", "num_stages"),
-                                           cva._CANDIDATES[kd][width][0])) for kd in cva._KERNELS}
 
                     def kernel(kd, meta=meta, kind=kind, firsts=firsts):
                         return cva._KERNELS[kd], (meta if kd == kind else firsts[kd])
 
-                    with _patched(cva, _kernel=kernel,
-                                  _use_tma=lambda *args, kind=kind: kind == "fwd_tma"), \
+                    with mock.patch.multiple(cva, _kernel=kernel,
+                                             _use_tma=lambda *args, kind=kind: kind == "fwd_tma"), \
                             compile_only(compiled):
                         if kind.startswith("fwd"):
                             cva.attention_forward(q, k, v, *geo, V, True, D ** -0.5, rope)
@@ -173,16 +164,20 @@ def attention_report(head_dims) -> None:
     return over
 
 
-TARGETS = {"relation_loss": relation_loss_report, "attention": attention_report}
+TARGETS = ("relation_loss", "attention")
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("targets", nargs="*", default=list(TARGETS), choices=list(TARGETS))
+    parser.add_argument("targets", nargs="*", default=list(TARGETS), choices=TARGETS)
     parser.add_argument("--head-dims", nargs="*", type=int, default=[128, 64, 256],
                         help="attention head dims (default: 128 64 256)")
     args = parser.parse_args()
-    over = sum(TARGETS[target](args.head_dims) for target in args.targets)
+    over = 0
+    if "relation_loss" in args.targets:
+        over += relation_loss_report()
+    if "attention" in args.targets:
+        over += attention_report(args.head_dims)
     return 1 if over else 0
 
 

@@ -87,11 +87,11 @@ def shard_model(model: nn.Module, mesh_or_group: DeviceMesh | dist.ProcessGroup,
         raise ValueError(f"gradient_divide_factor must be a positive number, got "
                          f"{gradient_divide_factor!r}")
     mesh = _mesh(mesh_or_group, model)
-    units = _units(model)
-    for module in units + [model]:
+    modules = _units(model) + [model]  # the root last: it owns what the units leave
+    for module in modules:
         fully_shard(module, mesh=mesh, mp_policy=_policy(module, mixed_precision))
     if gradient_divide_factor is not None:
-        for module in units + [model]:
+        for module in modules:
             module.set_gradient_divide_factor(float(gradient_divide_factor))
             # SUM plus a separate scaling: gloo has no PREMUL_SUM, NCCL is as fast.
             module.set_force_sum_reduction_for_comms(True)
