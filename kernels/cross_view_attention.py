@@ -566,7 +566,7 @@ def _attn_bwd_dq_kernel(
 # D = 256 (not timed yet): the tiles that compile for sm_90 with no or the fewest spills
 # (``python -m benchmarks.ptxas_report attention --head-dims 256``, bf16; spill bytes without /
 # with Geo-RoPE): fwd (64, 32, 8, 2) 0/56, (64, 64, 8, 2) 68/160, (128, 64, 8, 2) 368/1568 (the
-# 4-warp tiles spill 240-1968); fwd_tma none of its three; dkdv (32, 64, 8, 2) 0/0,
+# 4-warp tiles spill 240-1968); fwd_tma: none of its three spills; dkdv (32, 64, 8, 2) 0/0,
 # (64, 64, 8, 2) 228/180, (32, 32, 8, 2) 624/640; dq (64, 64, 8, 2), (64, 32, 8, 2) 0/0,
 # (64, 32, 4, 2) 0/1632. float32 tokens use exact (FMA) dots and small tiles.
 _CANDIDATES = {

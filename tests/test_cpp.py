@@ -17,10 +17,9 @@ import torch
 
 import paiworld
 from paiworld import reference
-from tests.utils import assert_close, assert_flash_close, random_geometry
+from tests.utils import REPO, assert_close, assert_flash_close, random_geometry
 
 CPU = torch.device("cpu")
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _run_python(args, env, timeout):

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from benchmarks import ptxas_report
 from paiworld import ops, reference
 from paiworld.reference.relation_loss import NORM_EPS
-from tests.utils import DEVICE, assert_close, assert_flash_close, poison_allocator
+from tests.utils import DEVICE, REPO, assert_close, assert_flash_close, poison_allocator
 
 kernels = pytest.importorskip("paiworld.kernels.relation_loss")
 
@@ -278,7 +278,7 @@ def test_gpu_tiles_fit_an_h100():
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", "relation_loss"],
                          env=env, capture_output=True, text=True, timeout=600,
-                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+                         cwd=REPO)
     lines = [line for line in run.stdout.splitlines() if "smem" in line]
     assert run.returncode == 0 and len(lines) == 6, run.stdout + run.stderr
 

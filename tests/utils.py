@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 
 import paiworld
 
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
+REPO = Path(__file__).resolve().parents[1]  # the repository root, for subprocesses
 
 
 def random_geometry(B: int, S: int, V: int, D: int, *, dtype=torch.float32, device=DEVICE):
