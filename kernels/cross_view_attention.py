@@ -52,7 +52,6 @@ autograd, then the public ``cross_view_attention`` and ``auto_backend``.
 """
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 from typing import Optional
@@ -63,6 +62,7 @@ import triton.language as tl
 from triton.tools.tensor_descriptor import TensorDescriptor
 
 from ._interpreter import interpreting, patch_interpreter_loops
+from ._launch import device_guard
 
 from .geo_rope import (
     geo_rope_forward,
@@ -650,10 +650,6 @@ def _kernel(kind: str):
 # ----------------------------------------------------------------------------------------------
 # Launchers
 # ----------------------------------------------------------------------------------------------
-def _device_guard(t: torch.Tensor):
-    return torch.cuda.device(t.device) if t.device.type == "cuda" else contextlib.nullcontext()
-
-
 def _unit_last(x: torch.Tensor) -> torch.Tensor:
     return x if x.stride(-1) == 1 else x.contiguous()
 
@@ -729,7 +725,7 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     if B * S * H == 0:
         return out, lse, q_rot, torch.empty_like(q_rot)
     d_pad = _d_pad(D)
-    with _device_guard(q):
+    with device_guard(q):
         k_in = k
         if has_rope:
             k_in = geo_rope_forward(k, None, rays, pose, ray_freqs, pose_freqs, num_views,
@@ -801,7 +797,7 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
                dout.stride(0), dout.stride(1), dout.stride(2),
                dq.stride(0), dq.stride(1), dq.stride(2))
     scales = (softmax_scale * _LOG2E, softmax_scale)
-    with _device_guard(q_rot):
+    with device_guard(q_rot):
         pre_block = 32 if d_pad > 128 else 64
         _bwd_preprocess_kernel[(triton.cdiv(S, pre_block), H, B)](
             out, dout, dlse if dlse is not None else delta, delta, S,

@@ -29,11 +29,11 @@ for rotate-half, load the four quarters and call ``rotate_pairs`` with the
 """
 from __future__ import annotations
 
-import contextlib
-
 import torch
 import triton
 import triton.language as tl
+
+from ._launch import device_guard
 
 __all__ = [
     "geo_rope",
@@ -335,10 +335,6 @@ def _block_sizes(H: int, D: int, elem_size: int) -> tuple[int, int]:
     return block_t, block_h
 
 
-def _device_guard(t: torch.Tensor):
-    return torch.cuda.device(t.device) if t.device.type == "cuda" else contextlib.nullcontext()
-
-
 def geo_rope_forward(
     q: torch.Tensor,
     k: torch.Tensor | None,
@@ -378,7 +374,7 @@ def geo_rope_forward(
     block_t, block_h = _block_sizes(H, D, q.element_size())
     k_in, k_dst = (q, q_out) if k is None else (k, k_out)
     grid = (triton.cdiv(n_tokens, block_t),)
-    with _device_guard(q):
+    with device_guard(q):
         _geo_rope_kernel[grid](
             q, k_in, q_out, k_dst, rays, pose, ray_freqs, pose_freqs,
             n_tokens, S, S // num_views, H,

@@ -57,7 +57,6 @@ ops ``paiworld::relation_loss_fwd`` / ``_bwd`` (opaque to the compiler, with fak
 """
 from __future__ import annotations
 
-import contextlib
 import functools
 
 import torch
@@ -65,6 +64,7 @@ import triton
 import triton.language as tl
 
 from ._interpreter import patch_interpreter_loops
+from ._launch import device_guard
 
 from paiworld.reference.relation_loss import NORM_EPS
 
@@ -475,11 +475,6 @@ def _share_width(cfg: dict, f_model: torch.Tensor, slot_blocks: int) -> int:
     return width
 
 
-def _device_guard(t: torch.Tensor):
-    """Launch on ``t``'s GPU even when another one is current."""
-    return torch.cuda.device(t.device) if t.device.type == "cuda" else contextlib.nullcontext()
-
-
 def _precision(dtype: torch.dtype) -> str:
     # fp32 inputs: exact IEEE products (TF32 would drop 13 mantissa bits); 16-bit: tensor cores.
     return "ieee" if dtype == torch.float32 else "tf32"
@@ -508,7 +503,7 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
     # Without a gradient the state pointers are never dereferenced: any tensor stands in.
     _, h, norm, anchor_norm, radial_rows, radial_parts = saved or (loss_parts,) * 6
     h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
-    with _device_guard(f_model):
+    with device_guard(f_model):
         _relation_fwd_kernel[(G, nmb)](
             f_model, f_teacher, anchors, loss_parts, norm, anchor_norm, h, radial_rows,
             radial_parts, M, K, C1, C2, beta, 0.5 / beta if beta > 0 else 0.0,
@@ -545,7 +540,7 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
     precision = _precision(f_model.dtype)
     fs, as_, hs = f_model.stride(), anchors.stride(), (h.stride(0), h.stride(1))
     share_o = _share_width(cfg, f_model, G * _cdiv(K, cfg["share_a"]))
-    with _device_guard(f_model):
+    with device_guard(f_model):
         _anchor_share_kernel[(G, _cdiv(K, cfg["share_a"]), _cdiv(C1, share_o))](
             grad_loss, f_model, anchors, norm, anchor_norm, h, radial_parts, shares,
             M, K, C1, radial_parts.shape[1], count, *fs, *as_, *hs,
