@@ -169,14 +169,21 @@ TARGETS = ("relation_loss", "attention")
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("targets", nargs="*", default=list(TARGETS), choices=TARGETS)
+    # No ``choices=``: Python 3.11's argparse checks an empty ``nargs="*"`` list against them
+    # and rejects it, so the names are checked here.
+    parser.add_argument("targets", nargs="*", metavar="TARGET",
+                        help=f"any of {', '.join(TARGETS)} (default: all)")
     parser.add_argument("--head-dims", nargs="*", type=int, default=[128, 64, 256],
                         help="attention head dims (default: 128 64 256)")
     args = parser.parse_args()
+    unknown = sorted(set(args.targets) - set(TARGETS))
+    if unknown:
+        parser.error(f"unknown target(s) {', '.join(unknown)}; choose from {', '.join(TARGETS)}")
+    targets = args.targets or TARGETS
     over = 0
-    if "relation_loss" in args.targets:
+    if "relation_loss" in targets:
         over += relation_loss_report()
-    if "attention" in args.targets:
+    if "attention" in targets:
         over += attention_report(args.head_dims)
     return 1 if over else 0
 
