@@ -90,6 +90,7 @@ CPU_CASES = [
     (2, 3, 37, 1, 32, torch.float32, True, False, -0.2),
     (1, 5, 7, 3, 80, torch.float16, True, False, None),
     (1, 3, 5, 2, 4, torch.float32, False, True, 1.5),
+    (1, 3, 11, 1, 256, torch.float16, False, True, None),
 ]
 
 
