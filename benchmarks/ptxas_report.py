@@ -2,6 +2,7 @@
 machine without a GPU.
 
     python -m benchmarks.ptxas_report relation_loss attention    # targets, all by default
+    python -m benchmarks.ptxas_report relation_loss_edges        # the other tile paths
     python -m benchmarks.ptxas_report attention --head-dims 256
 
 Each target runs the launchers at a benchmark shape on CPU tensors with a stand-in Triton
@@ -124,6 +125,36 @@ def relation_loss_report() -> int:
     return over
 
 
+# (label, G, M, C1, C2, K, dtype): the tile paths the benchmark shapes do not take. A few
+# slots (a tl.dot reduction under 16 does not compile), h in a buffer of its own (K > C1),
+# h streamed in anchor blocks (K past the resident limit), for each feature dtype.
+RELATION_EDGE_SHAPES = (
+    ("K1 fp16", 1, 111, 40, 96, 1, torch.float16),
+    ("K7 fp32", 3, 111, 80, 48, 7, torch.float32),
+    ("K20 > C1 bf16", 2, 50, 16, 24, 20, torch.bfloat16),
+    ("K300 streamed fp32", 1, 1111, 256, 384, 300, torch.float32),
+    ("K1500 streamed bf16", 1, 4099, 256, 128, 1500, torch.bfloat16),
+)
+
+
+def relation_loss_edge_report() -> int:
+    """The relation-loss kernels with the GPU tiles at ``RELATION_EDGE_SHAPES``: a launch that
+    does not compile raises; returns the count of kernels over the shared-memory limit."""
+    over = 0
+    for label, G, M, C1, C2, K, dtype in RELATION_EDGE_SHAPES:
+        f_model = torch.randn(G, M, C1).to(dtype)
+        f_teacher = torch.randn(G, M, C2).to(dtype)
+        anchors = torch.randint(0, M, (G, K))
+        compiled = []
+        with mock.patch.multiple(rl, _gpu_tiles=lambda t: True,
+                                 _multiprocessors=lambda device: _H100_MULTIPROCESSORS), \
+                compile_only(compiled):
+            _, saved = rl._forward(f_model, f_teacher, anchors, 1.0, True)
+            rl._backward(torch.ones(()), f_model, f_teacher, anchors, saved)
+        over += report(label, compiled)
+    return over
+
+
 def _attention_inputs(S, H, D, V):
     q, k, v = (torch.randn(1, S, H, D, dtype=torch.bfloat16) for _ in range(3))
     rays = torch.nn.functional.normalize(torch.randn(1, S, 3), dim=-1)
@@ -164,7 +195,7 @@ def attention_report(head_dims) -> int:
     return over
 
 
-TARGETS = ("relation_loss", "attention")
+TARGETS = ("relation_loss", "relation_loss_edges", "attention")
 
 
 def main() -> int:
@@ -183,6 +214,8 @@ def main() -> int:
     over = 0
     if "relation_loss" in targets:
         over += relation_loss_report()
+    if "relation_loss_edges" in targets:
+        over += relation_loss_edge_report()
     if "attention" in targets:
         over += attention_report(args.head_dims)
     return 1 if over else 0

@@ -19,10 +19,10 @@ Three launches, none of which holds a ``(G, M, K)`` relation matrix in memory of
 * forward (``_relation_fwd_kernel``): one program per (group, block of rows) loops over all
   anchors; per anchor block it takes the cosine tiles of both sides as matrix products of the
   raw features (``tl.dot``, fp32 accumulation) and scales them by the norms afterwards.  The
-  norms come out of the same loads: row norms while the first anchor block streams its rows,
-  anchor norms from every anchor block's columns, so there is no pass of its own over the
-  features.  SmoothL1 sums go to one partial per program, added in a fixed order by
-  ``torch.sum``.  When ``f_model`` needs a gradient the program also writes ``h`` (in
+  norms come from loops of their own (row norms once per program, anchor norms per anchor
+  block), not from the dot's tiles: Triton 3.6 raced a pipelined tile that had a second use
+  on sm_90 (``_rows_dot``).  SmoothL1 sums go to one partial per program, added in a fixed
+  order by ``torch.sum``.  When ``f_model`` needs a gradient the program also writes ``h`` (in
   ``f_model``'s dtype, ``|h| <= 1``) into the first ``K`` columns of the gradient's own buffer
   (which the backward overwrites with the gradient: ``K <= C1``), plus ``D`` per row and ``E``
   per (row block, slot) partials.  Nothing is recomputed in the backward.
@@ -98,48 +98,57 @@ def _smooth_l1_grad(d, beta, inv_beta):
 
 @triton.jit
 def _rows_dot(base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
-              BLOCK_C: tl.constexpr, NUM_STAGES: tl.constexpr, PRECISION: tl.constexpr,
-              X_SQUARES: tl.constexpr):
+              BLOCK_C: tl.constexpr, NUM_STAGES: tl.constexpr, PRECISION: tl.constexpr):
     """``<row x_rows[x], row y_rows[y]>`` of one group's ``(M, C)`` features, ``[X, Y]`` fp32, in
-    chunks of ``BLOCK_C`` channels (registers bounded for any C), with the sums of squares of
-    the y rows ``[Y]`` and, if ``X_SQUARES``, of the x rows ``[X]`` (else zeros) from the same
-    loads."""
+    chunks of ``BLOCK_C`` channels (registers bounded for any C).  The loads feed the dot and
+    nothing else: in Triton 3.6 a pipelined load with a second, non-dot use (a sum of squares
+    from the same tile) could be overwritten by the next stage before that use read it on
+    sm_90 (nondeterministic cosines), so the norms come from ``_sum_squares``."""
     offs_c = tl.arange(0, BLOCK_C)
     x_base = base_ptr + x_rows[:, None] * stride_m
     y_base = base_ptr + y_rows[None, :] * stride_m
     acc = tl.zeros([x_rows.shape[0], y_rows.shape[0]], dtype=tl.float32)
-    ss_x = tl.zeros([x_rows.shape[0]], dtype=tl.float32)
-    ss_y = tl.zeros([y_rows.shape[0]], dtype=tl.float32)
     for c0 in tl.range(0, C, BLOCK_C, num_stages=NUM_STAGES):
         cc = c0 + offs_c
         c_ok = cc < C
         a = tl.load(x_base + cc[None, :] * stride_c, mask=x_ok[:, None] & c_ok[None, :], other=0.0)
         b = tl.load(y_base + cc[:, None] * stride_c, mask=c_ok[:, None] & y_ok[None, :], other=0.0)
         acc = tl.dot(a, b, acc, input_precision=PRECISION)
-        b32 = b.to(tl.float32)
-        ss_y += tl.sum(b32 * b32, axis=0)
-        if X_SQUARES:
-            a32 = a.to(tl.float32)
-            ss_x += tl.sum(a32 * a32, axis=1)
-    return acc, ss_x, ss_y
+    return acc
+
+
+@triton.jit
+def _sum_squares(base_ptr, rows, row_ok, C, stride_m, stride_c, BLOCK_C: tl.constexpr):
+    """``sum_c f[row, c]^2`` in fp32 for a block of rows, ``[R]``, in chunks of ``BLOCK_C``
+    channels; a loop of its own, not software-pipelined (see ``_rows_dot``)."""
+    offs_c = tl.arange(0, BLOCK_C)
+    row_base = base_ptr + rows[:, None] * stride_m
+    ss = tl.zeros([rows.shape[0]], dtype=tl.float32)
+    for c0 in tl.range(0, C, BLOCK_C, num_stages=1):
+        cc = c0 + offs_c
+        x = tl.load(row_base + cc[None, :] * stride_c, mask=row_ok[:, None] & (cc < C)[None, :],
+                    other=0.0).to(tl.float32)
+        ss += tl.sum(x * x, axis=1)
+    return ss
 
 
 @triton.jit
 def _anchor_block_products(f_g, t_g, anchor_g, rows, row_ok, k0, K, C1, C2, stride_fm,
                            stride_fc, stride_tm, stride_tc, stride_ak, BLOCK_K: tl.constexpr,
                            BLOCK_C: tl.constexpr, NUM_STAGES: tl.constexpr,
-                           PRECISION_F: tl.constexpr, PRECISION_T: tl.constexpr,
-                           ROW_SQUARES: tl.constexpr):
-    """Raw products of the rows with anchor slots ``k0 .. k0 + BLOCK_K`` on both sides, the
-    anchors' norms and, if ``ROW_SQUARES``, the rows' sums of squares (else zeros)."""
+                           PRECISION_F: tl.constexpr, PRECISION_T: tl.constexpr):
+    """Raw products of the rows with anchor slots ``k0 .. k0 + BLOCK_K`` on both sides and the
+    anchors' norms."""
     slots = k0 + tl.arange(0, BLOCK_K)
     slot_ok = slots < K
     a_rows = tl.load(anchor_g + slots * stride_ak, mask=slot_ok, other=0)
-    s_f, ss_f_x, ss_f_y = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc,
-                                    BLOCK_C, NUM_STAGES, PRECISION_F, ROW_SQUARES)
-    s_t, ss_t_x, ss_t_y = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm, stride_tc,
-                                    BLOCK_C, NUM_STAGES, PRECISION_T, ROW_SQUARES)
-    return s_f, s_t, ss_f_x, ss_t_x, tl.sqrt(ss_f_y), tl.sqrt(ss_t_y), slots, slot_ok
+    s_f = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc, BLOCK_C,
+                    NUM_STAGES, PRECISION_F)
+    s_t = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm, stride_tc, BLOCK_C,
+                    NUM_STAGES, PRECISION_T)
+    n_f_y = tl.sqrt(_sum_squares(f_g, a_rows, slot_ok, C1, stride_fm, stride_fc, BLOCK_C))
+    n_t_y = tl.sqrt(_sum_squares(t_g, a_rows, slot_ok, C2, stride_tm, stride_tc, BLOCK_C))
+    return s_f, s_t, n_f_y, n_t_y, slots, slot_ok
 
 
 @triton.jit
@@ -201,24 +210,17 @@ def _relation_fwd_kernel(
     rows = rows.to(tl.int64)
     f_g = f_ptr + g * stride_fg
     t_g = t_ptr + g * stride_tg
-    # The first anchor block's loads of the rows give the row norms, every block's loads of
-    # its anchors their norms: no pass over the features of its own.
-    s_f, s_t, ss_f_x, ss_t_x, n_f_y, n_t_y, slots, slot_ok = _anchor_block_products(
-        f_g, t_g, anchor_ptr + g * stride_ag, rows, row_ok, 0, K, C1, C2, stride_fm, stride_fc,
-        stride_tm, stride_tc, stride_ak, BLOCK_K, BLOCK_C, NUM_STAGES, PRECISION_F, PRECISION_T,
-        True)
-    n_f_x = tl.sqrt(ss_f_x)
+    n_f_x = tl.sqrt(_sum_squares(f_g, rows, row_ok, C1, stride_fm, stride_fc, BLOCK_C))
     rn_f_x = 1.0 / _clamp_norm(n_f_x)
-    rn_t_x = 1.0 / _clamp_norm(tl.sqrt(ss_t_x))
-    loss_rows, radial_rows = _anchor_block_terms(
-        s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
-        anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
-        beta, half_inv_beta, inv_beta, WITH_GRAD)
-    for k0 in range(BLOCK_K, K, BLOCK_K):
-        s_f, s_t, _, _, n_f_y, n_t_y, slots, slot_ok = _anchor_block_products(
+    rn_t_x = 1.0 / _clamp_norm(tl.sqrt(_sum_squares(t_g, rows, row_ok, C2, stride_tm,
+                                                    stride_tc, BLOCK_C)))
+    loss_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
+    radial_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
+    for k0 in range(0, K, BLOCK_K):
+        s_f, s_t, n_f_y, n_t_y, slots, slot_ok = _anchor_block_products(
             f_g, t_g, anchor_ptr + g * stride_ag, rows, row_ok, k0, K, C1, C2, stride_fm,
             stride_fc, stride_tm, stride_tc, stride_ak, BLOCK_K, BLOCK_C, NUM_STAGES,
-            PRECISION_F, PRECISION_T, False)
+            PRECISION_F, PRECISION_T)
         part_loss, part_radial = _anchor_block_terms(
             s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
             anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
@@ -436,9 +438,10 @@ def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
     Resident h takes ``BLOCK_M x next_pow2(K)`` of shared memory next to the stages of the
     ``next_pow2(K) x BLOCK_O`` anchor tile. Sizes checked by compiling for sm_90 (ptxas: no
     spills; shared memory under the 227 KiB of a block): K 256 160 KiB, 512 192 KiB,
-    1024 192 KiB. Not yet timed on a GPU beyond K 256.
+    1024 192 KiB. Not yet timed on a GPU beyond K 256. At least 16 slots: ``tl.dot`` needs a
+    reduction width of 16 when compiled (the interpreter does not check).
     """
-    k_pad = _next_pow2(K)
+    k_pad = max(16, _next_pow2(K))
     if not _gpu_tiles(f_model):
         tiles = dict(BLOCK_M=16, BLOCK_O=32, num_warps=4, num_stages=1)
     elif f_model.dtype == torch.float32:

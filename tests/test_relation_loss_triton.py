@@ -283,6 +283,20 @@ def test_gpu_tiles_fit_an_h100():
     assert run.returncode == 0 and len(lines) == 6, run.stdout + run.stderr
 
 
+def test_gpu_tiles_compile_at_edge_shapes():
+    """The GPU tiles of the paths the benchmark shapes skip (a few slots, h in its own buffer,
+    h streamed; each feature dtype) compile for sm_90: the interpreter runs tile shapes that
+    the compiler rejects (a ``tl.dot`` reduction under 16)."""
+    if not os.path.exists(ptxas_report._PTXAS):
+        pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", "relation_loss_edges"],
+                         env=env, capture_output=True, text=True, timeout=600, cwd=REPO)
+    lines = [line for line in run.stdout.splitlines() if "smem" in line]
+    expected = 3 * len(ptxas_report.RELATION_EDGE_SHAPES)
+    assert run.returncode == 0 and len(lines) == expected, run.stdout + run.stderr[-4000:]
+
+
 def test_dispatch_relation_loss():
     f_model, f_teacher = _features(3, 37, 40, 24, torch.float32)
     anchors = _anchors(3, 37, 7, repeat=True)
@@ -330,6 +344,7 @@ GPU_CASES = [
     (1, 4099, 3072, 768, 100, torch.bfloat16, 0.0),     # wide model features, L1
     (3, 1111, 256, 384, 64, torch.float16, 0.5),
     (3, 1111, 256, 384, 64, torch.float32, 0.5),
+    (1, 4099, 256, 128, 1500, torch.bfloat16, 0.5),    # h streamed in anchor blocks
 ]
 
 
@@ -365,9 +380,12 @@ def test_gpu_extra_memory_under_a_tenth_of_f_model(G, M, K):
 @pytest.mark.gpu
 def test_gpu_bitwise_deterministic():
     device = torch.device("cuda")
-    for G, M, K in [(1, 28800, 512), (8, 3600, 256)]:
-        f_model, f_teacher = _features(G, M, 1024, 1024, torch.bfloat16, device=device)
+    for G, M, C, K in [(1, 28800, 1024, 512), (8, 3600, 1024, 256), (1, 4099, 256, 1500)]:
+        f_model, f_teacher = _features(G, M, C, C, torch.bfloat16, device=device)
         anchors = _anchors(G, M, K, repeat=True, device=device)
         loss_a, grad_a = _triton(f_model, f_teacher, anchors, 1.0)
-        loss_b, grad_b = _triton(f_model, f_teacher, anchors, 1.0)
-        assert torch.equal(loss_a, loss_b) and torch.equal(grad_a, grad_b), f"G={G} differs"
+        for _ in range(3):
+            loss_b, grad_b = _triton(f_model, f_teacher, anchors, 1.0)
+            assert torch.equal(loss_a, loss_b), f"G={G} K={K}: loss {loss_a} vs {loss_b}"
+            assert torch.equal(grad_a, grad_b), (
+                f"G={G} K={K}: gradient differs at {int((grad_a != grad_b).sum())} entries")
