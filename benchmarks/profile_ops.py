@@ -1,22 +1,26 @@
 """Where an op's time goes on the GPU: per-kernel device time, host launch time, and the median.
 
     python -m benchmarks.profile_ops relation_loss attention   # targets, all by default
-    python -m benchmarks.profile_ops --host relation_loss      # + cProfile of the host side
+    python -m benchmarks.profile_ops --host relation_loss      # + the host side in detail
 
 For each target (a fwd+bwd call at the benchmark shape) it prints the median time from
 ``do_bench``, the host time one call takes to enqueue its launches (no synchronisation: when
 this is close to the median, launch overhead, not the kernels, sets the time), and the device
-time of every kernel from ``torch.profiler``, per call.  Diagnostic only; the numbers that go
+time of every kernel from ``torch.profiler``, per call.  ``--host`` adds the host time with
+Triton's launches stubbed out (what PyTorch, autograd and the launchers' own Python cost; the
+difference is Triton's argument binding and launch) and a cProfile of the real calls.  Diagnostic only; the numbers that go
 into ``RESULTS.md`` come from ``python -m benchmarks.run``.
 """
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import time
 
 import torch
 from torch.profiler import ProfilerActivity, profile
+from triton.runtime.jit import JITFunction
 from triton.testing import do_bench
 
 from benchmarks import bench_relation_loss
@@ -56,13 +60,38 @@ def _attention_targets(device):
 TARGETS = {"relation_loss": _relation_targets, "attention": _attention_targets}
 
 
+def host_ms(fn, iters: int = 10) -> float:
+    """Host milliseconds one call takes to return, without synchronising inside the loop."""
+    torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        fn()
+    host = (time.perf_counter() - t0) * 1e3 / iters
+    torch.cuda.synchronize()
+    return host
+
+
+@contextlib.contextmanager
+def triton_launches_stubbed():
+    """Every Triton JIT launch returns at once, enqueueing nothing (outputs stay unwritten)."""
+    run = JITFunction.run
+    JITFunction.run = lambda self, *args, grid, warmup, **kwargs: None
+    try:
+        yield
+    finally:
+        JITFunction.run = run
+
+
 def host_profile(name, fn, iters: int = 20, top: int = 25) -> None:
     """cProfile of ``iters`` calls: where the host time of enqueueing the launches goes."""
     import cProfile
     import pstats
 
     fn()
-    torch.cuda.synchronize()
+    with triton_launches_stubbed():
+        stubbed = host_ms(fn, iters)
+    print(f"\n## {name}: host {host_ms(fn, iters):.3f} ms/call, {stubbed:.3f} ms/call with the "
+          f"Triton launches stubbed")
     prof = cProfile.Profile()
     prof.enable()
     for _ in range(iters):
@@ -77,12 +106,7 @@ def profile_one(name, fn, iters: int = 10) -> None:
     fn()
     torch.cuda.synchronize()
     median = do_bench(fn, warmup=25, rep=100, return_mode="median")
-    torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(iters):
-        fn()
-    host = (time.perf_counter() - t0) * 1e3 / iters
-    torch.cuda.synchronize()
+    host = host_ms(fn, iters)
     with profile(activities=[ProfilerActivity.CUDA]) as prof:
         for _ in range(iters):
             fn()

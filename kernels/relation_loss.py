@@ -20,8 +20,8 @@ Three launches, none of which holds a ``(G, M, K)`` relation matrix in memory of
   anchors; per anchor block it takes the cosine tiles of both sides as matrix products of the
   raw features (``tl.dot``, fp32 accumulation) and scales them by the norms afterwards.  The
   norms come from loops of their own (row norms once per program, anchor norms per anchor
-  block), not from the dot's tiles: Triton 3.6 raced a pipelined tile that had a second use
-  on sm_90 (``_rows_dot``).  SmoothL1 sums go to one partial per program, added in a fixed
+  block), not from the dot's tiles: on sm_90, Triton 3.6 gave a pipelined tile with a
+  second use nondeterministic values (``_rows_dot``).  SmoothL1 sums go to one partial per program, added in a fixed
   order by ``torch.sum``.  When ``f_model`` needs a gradient the program also writes ``h`` (in
   ``f_model``'s dtype, ``|h| <= 1``) into the first ``K`` columns of the gradient's own buffer
   (which the backward overwrites with the gradient: ``K <= C1``), plus ``D`` per row and ``E``
@@ -101,9 +101,10 @@ def _rows_dot(base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
               BLOCK_C: tl.constexpr, NUM_STAGES: tl.constexpr, PRECISION: tl.constexpr):
     """``<row x_rows[x], row y_rows[y]>`` of one group's ``(M, C)`` features, ``[X, Y]`` fp32, in
     chunks of ``BLOCK_C`` channels (registers bounded for any C).  The loads feed the dot and
-    nothing else: in Triton 3.6 a pipelined load with a second, non-dot use (a sum of squares
-    from the same tile) could be overwritten by the next stage before that use read it on
-    sm_90 (nondeterministic cosines), so the norms come from ``_sum_squares``."""
+    nothing else.  When the anchor tile also gave the anchors' sums of squares, Triton 3.6
+    compiled it for sm_90 with two shared-memory buffers against the row tile's three, and
+    identical calls gave cosines differing by up to 0.014 in a few tiles (H200, 2026-12-19);
+    with the norms from ``_sum_squares`` they are bitwise equal."""
     offs_c = tl.arange(0, BLOCK_C)
     x_base = base_ptr + x_rows[:, None] * stride_m
     y_base = base_ptr + y_rows[None, :] * stride_m
@@ -438,8 +439,8 @@ def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
     Resident h takes ``BLOCK_M x next_pow2(K)`` of shared memory next to the stages of the
     ``next_pow2(K) x BLOCK_O`` anchor tile. Sizes checked by compiling for sm_90 (ptxas: no
     spills; shared memory under the 227 KiB of a block): K 256 160 KiB, 512 192 KiB,
-    1024 192 KiB. Not yet timed on a GPU beyond K 256. At least 16 slots: ``tl.dot`` needs a
-    reduction width of 16 when compiled (the interpreter does not check).
+    1024 192 KiB. Timed on a GPU at K 256 and 512 only. At least 16 slots: ``tl.dot`` needs
+    a reduction width of 16 when compiled (the interpreter does not check).
     """
     k_pad = max(16, _next_pow2(K))
     if not _gpu_tiles(f_model):
