@@ -106,28 +106,14 @@ def report(label: str, compiled: list) -> int:
     return over
 
 
-def relation_loss_report() -> int:
-    """The three relation-loss kernels with the GPU tiles, bf16, C1 = C2 = 1024; returns the
-    count of kernels over the shared-memory limit."""
-    over = 0
-    for label, G, M, K in (("temporal G1 M28800 K512", 1, 28800, 512),
-                           ("spatial G8 M3600 K256", 8, 3600, 256)):
-        f_model = torch.randn(G, M, 1024, dtype=torch.bfloat16)
-        f_teacher = torch.randn(G, M, 1024, dtype=torch.bfloat16)
-        anchors = torch.randint(0, M, (G, K))
-        compiled = []
-        with mock.patch.multiple(rl, _gpu_tiles=lambda t: True,
-                                 _multiprocessors=lambda device: _H100_MULTIPROCESSORS), \
-                compile_only(compiled):
-            _, saved = rl._forward(f_model, f_teacher, anchors, 1.0, True)
-            rl._backward(torch.ones(()), f_model, f_teacher, anchors, saved)
-        over += report(label, compiled)
-    return over
-
-
-# (label, G, M, C1, C2, K, dtype): the tile paths the benchmark shapes do not take. A few
-# slots (a tl.dot reduction under 16 does not compile), h in a buffer of its own (K > C1),
-# h streamed in anchor blocks (K past the resident limit), for each feature dtype.
+# (label, G, M, C1, C2, K, dtype)
+RELATION_BENCH_SHAPES = (
+    ("temporal G1 M28800 K512", 1, 28800, 1024, 1024, 512, torch.bfloat16),
+    ("spatial G8 M3600 K256", 8, 3600, 1024, 1024, 256, torch.bfloat16),
+)
+# The tile paths the benchmark shapes do not take: a few slots (a tl.dot reduction under 16
+# does not compile), h in a buffer of its own (K > C1), h streamed in anchor blocks (K past the
+# resident limit), for each feature dtype.
 RELATION_EDGE_SHAPES = (
     ("K1 fp16", 1, 111, 40, 96, 1, torch.float16),
     ("K7 fp32", 3, 111, 80, 48, 7, torch.float32),
@@ -137,11 +123,12 @@ RELATION_EDGE_SHAPES = (
 )
 
 
-def relation_loss_edge_report() -> int:
-    """The relation-loss kernels with the GPU tiles at ``RELATION_EDGE_SHAPES``: a launch that
-    does not compile raises; returns the count of kernels over the shared-memory limit."""
+def relation_loss_report(shapes=RELATION_BENCH_SHAPES) -> int:
+    """The three relation-loss kernels with the GPU tiles of ``_config`` / ``_row_tiles`` at
+    each of ``shapes`` (a launch that does not compile raises); returns the count of kernels
+    over the shared-memory limit."""
     over = 0
-    for label, G, M, C1, C2, K, dtype in RELATION_EDGE_SHAPES:
+    for label, G, M, C1, C2, K, dtype in shapes:
         f_model = torch.randn(G, M, C1).to(dtype)
         f_teacher = torch.randn(G, M, C2).to(dtype)
         anchors = torch.randint(0, M, (G, K))
@@ -215,7 +202,7 @@ def main() -> int:
     if "relation_loss" in targets:
         over += relation_loss_report()
     if "relation_loss_edges" in targets:
-        over += relation_loss_edge_report()
+        over += relation_loss_report(RELATION_EDGE_SHAPES)
     if "attention" in targets:
         over += attention_report(args.head_dims)
     return 1 if over else 0
