@@ -8,8 +8,8 @@ For each target (a fwd+bwd call at the benchmark shape) it prints the median tim
 this is close to the median, launch overhead, not the kernels, sets the time), and the device
 time of every kernel from ``torch.profiler``, per call.  ``--host`` adds the host time with
 Triton's launches stubbed out (what PyTorch, autograd and the launchers' own Python cost; the
-difference is Triton's argument binding and launch) and a cProfile of the real calls.  Diagnostic only; the numbers that go
-into ``RESULTS.md`` come from ``python -m benchmarks.run``.
+difference is Triton's argument binding and launch) and a cProfile of the real calls.
+Diagnostic only; the numbers that go into ``RESULTS.md`` come from ``python -m benchmarks.run``.
 """
 from __future__ import annotations
 

@@ -270,31 +270,24 @@ def test_second_backward_raises():
         torch.autograd.grad(loss, f)
 
 
-def test_gpu_tiles_fit_an_h100():
+@pytest.mark.parametrize("target,shapes", [
+    ("relation_loss", ptxas_report.RELATION_BENCH_SHAPES),
+    ("relation_loss_edges", ptxas_report.RELATION_EDGE_SHAPES),
+])
+def test_gpu_tiles_compile_for_sm90(target, shapes):
     """The fixed GPU tiles of the three kernels compile for sm_90 within a block's shared
-    memory at both benchmark shapes (compiled here with Triton's bundled ptxas, nothing run)."""
+    memory (compiled here with Triton's bundled ptxas, nothing run): at both benchmark shapes,
+    and on the paths those skip (a few slots, h in its own buffer, h streamed; each feature
+    dtype), where the interpreter runs tile shapes the compiler rejects (a ``tl.dot``
+    reduction under 16)."""
     if not os.path.exists(ptxas_report._PTXAS):
         pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", "relation_loss"],
-                         env=env, capture_output=True, text=True, timeout=600,
-                         cwd=REPO)
+    run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", target], env=env,
+                         capture_output=True, text=True, timeout=600, cwd=REPO)
     lines = [line for line in run.stdout.splitlines() if "smem" in line]
-    assert run.returncode == 0 and len(lines) == 6, run.stdout + run.stderr
-
-
-def test_gpu_tiles_compile_at_edge_shapes():
-    """The GPU tiles of the paths the benchmark shapes skip (a few slots, h in its own buffer,
-    h streamed; each feature dtype) compile for sm_90: the interpreter runs tile shapes that
-    the compiler rejects (a ``tl.dot`` reduction under 16)."""
-    if not os.path.exists(ptxas_report._PTXAS):
-        pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", "relation_loss_edges"],
-                         env=env, capture_output=True, text=True, timeout=600, cwd=REPO)
-    lines = [line for line in run.stdout.splitlines() if "smem" in line]
-    expected = 3 * len(ptxas_report.RELATION_EDGE_SHAPES)
-    assert run.returncode == 0 and len(lines) == expected, run.stdout + run.stderr[-4000:]
+    assert run.returncode == 0 and len(lines) == 3 * len(shapes), (
+        run.stdout + run.stderr[-4000:])
 
 
 def test_dispatch_relation_loss():
