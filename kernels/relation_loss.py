@@ -139,7 +139,9 @@ def _anchor_block_products(f_g, t_g, anchor_g, rows, row_ok, k0, K, C1, C2, stri
                            BLOCK_C: tl.constexpr, NUM_STAGES: tl.constexpr,
                            PRECISION_F: tl.constexpr, PRECISION_T: tl.constexpr):
     """Raw products of the rows with anchor slots ``k0 .. k0 + BLOCK_K`` on both sides and the
-    anchors' norms."""
+    anchors' norms.  Every program of a group recomputes the same anchor norms (``BLOCK_K`` rows
+    per block, read from L2): computing them once would take a launch of its own, and the call
+    is host-bound at the benchmark shapes (RESULTS.md, 2026-12-19)."""
     slots = k0 + tl.arange(0, BLOCK_K)
     slot_ok = slots < K
     a_rows = tl.load(anchor_g + slots * stride_ak, mask=slot_ok, other=0)
