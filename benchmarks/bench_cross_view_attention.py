@@ -2,7 +2,9 @@
 and the unfused pipelines, forward and forward+backward.
 
 Full shapes (bf16, the issue's): P1 B=8, H=40, S=3600 (3 views of 30x40 tokens), D=128 and
-P2 B=16, H=16, S=3072 (3 views of 32x32), D=64. FLOPs: ``4 B H S^2 D`` forward, 2.5x that for
+P2 B=16, H=16, S=3072 (3 views of 32x32), D=64; and the other head dims the kernel is tuned
+for, at S=3600 with fewer peers (SDPA cuDNN and flash, the Triton paths, the compiled unfused
+pipeline): P3 B=4, H=16, D=256 and P4 B=8, H=40, D=32. FLOPs: ``4 B H S^2 D`` forward, 2.5x that for
 the backward (forward+backward 3.5x). Tokens are ``(B, S, H, D)`` for every peer; SDPA and
 FlexAttention get the ``(B, H, S, D)`` views of the same tensors (no copies), as a user of
 this layout would call them. Peers without Geo-RoPE (SDPA backends, FlexAttention, Triton plain)
@@ -85,7 +87,13 @@ def _peers(device: torch.device, V: int, geometry):
     }
 
 
-def _shape_cases(device, label, B, V, L, H, D, dtype):
+# The peers timed at the extra head dims (P3, P4): the bar's reference and the Triton paths.
+_HEAD_DIM_PEERS = ("sdpa cudnn (no rope)", "sdpa flash (no rope)", "triton plain (no rope)",
+                   "triton fused + Geo-RoPE", "auto + Geo-RoPE",
+                   "compiled ref Geo-RoPE + sdpa cudnn")
+
+
+def _shape_cases(device, label, B, V, L, H, D, dtype, peers=None):
     S = V * L
     q, k, v = (torch.randn(B, S, H, D, device=device, dtype=dtype, requires_grad=True)
                for _ in range(3))
@@ -97,6 +105,8 @@ def _shape_cases(device, label, B, V, L, H, D, dtype):
     tag = f"{label} B{B} H{H} S{S} D{D} {str(dtype).replace('torch.', '')}"
     cases = []
     for name, fn in _peers(device, V, (rays, pose, rf, pf)).items():
+        if peers is not None and name not in peers:
+            continue
         def fwd(fn=fn):
             with torch.no_grad():
                 return fn(q, k, v)
@@ -118,4 +128,6 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
         dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
         return _shape_cases(device, "quick", 1, 3, 64, 2, 64, dtype)
     return (_shape_cases(device, "P1", 8, 3, 1200, 40, 128, torch.bfloat16)
-            + _shape_cases(device, "P2", 16, 3, 1024, 16, 64, torch.bfloat16))
+            + _shape_cases(device, "P2", 16, 3, 1024, 16, 64, torch.bfloat16)
+            + _shape_cases(device, "P3", 4, 3, 1200, 16, 256, torch.bfloat16, _HEAD_DIM_PEERS)
+            + _shape_cases(device, "P4", 8, 3, 1200, 40, 32, torch.bfloat16, _HEAD_DIM_PEERS))
