@@ -6,9 +6,11 @@
 For each target (a fwd+bwd call at the benchmark shape) it prints the median time from
 ``do_bench``, the host time one call takes to enqueue its launches (no synchronisation: when
 this is close to the median, launch overhead, not the kernels, sets the time), and the device
-time of every kernel from ``torch.profiler``, per call.  ``--host`` adds the host time with
-Triton's launches stubbed out (what PyTorch, autograd and the launchers' own Python cost; the
-difference is Triton's argument binding and launch) and a cProfile of the real calls.
+time of every kernel from ``torch.profiler``, per call. ``--host`` adds the host cost of the
+pieces a call is made of (an allocation, a small torch op, empty Triton launches, an autograd
+round trip), the host time with Triton's launches stubbed out (what PyTorch, autograd and the
+launchers' own Python cost; the difference is Triton's argument binding and launch) and a
+cProfile of the real calls.
 Diagnostic only; the numbers that go into ``RESULTS.md`` come from ``python -m benchmarks.run``.
 """
 from __future__ import annotations
@@ -19,6 +21,8 @@ import contextlib
 import time
 
 import torch
+import triton
+import triton.language as tl
 from torch.profiler import ProfilerActivity, profile
 from triton.runtime.jit import JITFunction
 from triton.testing import do_bench
@@ -102,6 +106,52 @@ def host_profile(name, fn, iters: int = 20, top: int = 25) -> None:
     pstats.Stats(prof).sort_stats("tottime").print_stats(top)
 
 
+@triton.jit
+def _noop_kernel(x_ptr, n):
+    """Writes nothing (the program exits at once): launches of it cost only host time."""
+    if n < 0:
+        tl.store(x_ptr, 0.0)
+
+
+@triton.jit
+def _noop_kernel_wide(p0, p1, p2, p3, p4, p5, p6, p7, n0, n1, n2, n3, n4, n5, n6, n7, n8, n9,
+                      n10, n11, n12, n13, n14, n15, x0, x1, x2, B0: tl.constexpr,
+                      B1: tl.constexpr, B2: tl.constexpr):
+    """As ``_noop_kernel`` with the relation-loss forward's number of arguments."""
+    if n0 < 0:
+        tl.store(p0, 0.0)
+
+
+def host_pieces(iters: int = 200) -> None:
+    """Host microseconds of the pieces a fused op's call is made of, on this machine."""
+    dev = torch.device("cuda")
+    x = torch.zeros(1024, device=dev)
+    wide = dict(B0=128, B1=64, B2=32)
+    pieces = {
+        "torch.empty (1024 fp32)": lambda: torch.empty(1024, device=dev),
+        "x.sum() (1024 fp32)": lambda: x.sum(),
+        "triton launch, 2 args": lambda: _noop_kernel[(1,)](x, 1),
+        "triton launch, 27 args + 3 constexpr": lambda: _noop_kernel_wide[(1,)](
+            *([x] * 8), *range(1, 17), 1.0, 0.5, 2.0, **wide),
+    }
+
+    class _Noop(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, t):
+            return t.sum()
+
+        @staticmethod
+        def backward(ctx, g):
+            return g.expand(1024)
+
+    leaf = torch.zeros(1024, device=dev, requires_grad=True)
+    pieces["autograd.Function (sum) + autograd.grad"] = lambda: torch.autograd.grad(
+        _Noop.apply(leaf), leaf)
+    print("\n## host pieces (us per call, no synchronisation)")
+    for name, fn in pieces.items():
+        print(f"  {host_ms(fn, iters) * 1e3:8.1f} us  {name}")
+
+
 def profile_one(name, fn, iters: int = 10) -> None:
     fn()
     torch.cuda.synchronize()
@@ -129,6 +179,8 @@ def main() -> None:
     parser.add_argument("--host", action="store_true", help="also cProfile the host side")
     args = parser.parse_args()
     device = torch.device("cuda")
+    if args.host:
+        host_pieces()
     for target in args.targets:
         for name, fn in TARGETS[target](device).items():
             profile_one(name, fn)
