@@ -133,7 +133,7 @@ def relation_loss_report(shapes=RELATION_BENCH_SHAPES) -> int:
         f_teacher = torch.randn(G, M, C2).to(dtype)
         anchors = torch.randint(0, M, (G, K))
         compiled = []
-        with mock.patch.multiple(rl, _gpu_tiles=lambda t: True,
+        with mock.patch.multiple(rl, _gpu_tiles=lambda t: True, _PLANS={},
                                  _multiprocessors=lambda device: _H100_MULTIPROCESSORS), \
                 compile_only(compiled):
             _, saved = rl._forward(f_model, f_teacher, anchors, 1.0, True)

@@ -46,6 +46,7 @@ def use(variant: dict) -> None:
         return {**tiles, **variant.get("row", {})}, resident
 
     rl._config, rl._row_tiles = config, row_tiles
+    rl._PLANS.clear()  # plans cached under the previous rules
 
 
 def _median_ms(fn, device):

@@ -58,6 +58,7 @@ ops ``paiworld::relation_loss_fwd`` / ``_bwd`` (opaque to the compiler, with fak
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import torch
 import triton
@@ -155,6 +156,18 @@ def _anchor_block_products(f_g, t_g, anchor_g, rows, row_ok, k0, K, C1, C2, stri
 
 
 @triton.jit
+def _state(ws_ptr, G, M, K, NMB):
+    """The fp32 state's places in the workspace (one allocation, ``_workspace_size``): after the
+    ``G * NMB`` loss partials come the row norms ``(G, M)``, ``D`` ``(G, M)``, the slot norms
+    ``(G, K)`` and the ``E`` partials ``(G, NMB, K)``."""
+    norm_ptr = ws_ptr + G.to(tl.int64) * NMB
+    radial_row_ptr = norm_ptr + G.to(tl.int64) * M
+    anchor_norm_ptr = radial_row_ptr + G.to(tl.int64) * M
+    radial_part_ptr = anchor_norm_ptr + G.to(tl.int64) * K
+    return norm_ptr, radial_row_ptr, anchor_norm_ptr, radial_part_ptr
+
+
+@triton.jit
 def _anchor_block_terms(
     s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
     anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
@@ -186,12 +199,12 @@ def _anchor_block_terms(
 def _relation_fwd_kernel(
     # pointers
     f_ptr, t_ptr, anchor_ptr,            # features (G, M, C1), (G, M, C2); anchors (G, K) int64
-    loss_part_ptr,                       # out: SmoothL1 sum per program (G * NMB,) fp32
-    norm_ptr, anchor_norm_ptr,           # out (WITH_GRAD): model norms of rows (G, M), slots (G, K)
+    ws_ptr,                              # out: fp32 workspace (``_state``): the loss partials
+                                         # and, WITH_GRAD, norms of rows and slots, D, E parts
     h_ptr,                               # out (WITH_GRAD): h, rows of (G, M, >= K), f_model dtype
-    radial_row_ptr, radial_part_ptr,     # out (WITH_GRAD): D (G, M); E partials (G, NMB, K)
     # sizes
     M, K, C1, C2,
+    inv_count,                           # 1 / (G M K): the partials are of the mean
     beta, half_inv_beta, inv_beta,       # SmoothL1 threshold, 0.5 / beta, 1 / beta (0 if beta 0)
     # strides
     stride_fg, stride_fm, stride_fc, stride_tg, stride_tm, stride_tc, stride_ag, stride_ak,
@@ -205,9 +218,12 @@ def _relation_fwd_kernel(
     PRECISION_T: tl.constexpr,
     WITH_GRAD: tl.constexpr,    # also write what the backward needs (h, D, E, anchor norms)
 ):
-    """One (group, row block) against all K anchors: the sum of l(S_f - S_t) over its tiles."""
+    """One (group, row block) against all K anchors: the sum of l(S_f - S_t) over its tiles,
+    divided by ``G M K``."""
     g = tl.program_id(0).to(tl.int64)
     mb = tl.program_id(1)
+    norm_ptr, radial_row_ptr, anchor_norm_ptr, radial_part_ptr = _state(
+        ws_ptr, tl.num_programs(0), M, K, tl.num_programs(1))
     rows = mb * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = rows < M
     rows = rows.to(tl.int64)
@@ -230,7 +246,7 @@ def _relation_fwd_kernel(
             beta, half_inv_beta, inv_beta, WITH_GRAD)
         loss_rows += part_loss
         radial_rows += part_radial
-    tl.store(loss_part_ptr + g * tl.num_programs(1) + mb, tl.sum(loss_rows, axis=0))
+    tl.store(ws_ptr + g * tl.num_programs(1) + mb, tl.sum(loss_rows, axis=0) * inv_count)
     if WITH_GRAD:
         tl.store(norm_ptr + g * M + rows, n_f_x, mask=row_ok)
         tl.store(radial_row_ptr + g * M + rows, radial_rows, mask=row_ok)
@@ -241,12 +257,12 @@ def _anchor_share_kernel(
     # pointers
     grad_loss_ptr,                       # 0-d fp32 upstream gradient
     f_ptr, anchor_ptr,                   # model features (G, M, C1), anchors (G, K)
-    norm_ptr, anchor_norm_ptr,           # model norms of rows (G, M) and slots (G, K), fp32
-    h_ptr, radial_part_ptr,              # h rows of (G, M, >= K); E partials (G, NMB, K)
+    ws_ptr,                              # the forward's fp32 workspace (``_state``)
+    h_ptr,                               # h rows of (G, M, >= K)
     share_ptr,                           # out: anchor share of first slots (G, K, C1), f dtype
     # sizes
-    M, K, C1, NMB,
-    count,                               # G * M * K
+    M, K, C1, NMB,                       # NMB: the forward's row blocks
+    inv_count,                           # 1 / (G M K)
     # strides
     stride_fg, stride_fm, stride_fc, stride_ag, stride_ak, stride_hg, stride_hm,
     # meta-parameters
@@ -260,6 +276,7 @@ def _anchor_share_kernel(
     first slot ``a`` of every distinct anchor row ``r``: repeated slots have identical columns,
     so the first carries ``count_r`` times its share and the others none."""
     g = tl.program_id(0).to(tl.int64)
+    norm_ptr, _, anchor_norm_ptr, radial_part_ptr = _state(ws_ptr, tl.num_programs(0), M, K, NMB)
     slots = tl.program_id(1) * BLOCK_A + tl.arange(0, BLOCK_A)
     slot_ok = slots < K
     offs_o = tl.program_id(2) * BLOCK_O + tl.arange(0, BLOCK_O)
@@ -299,7 +316,7 @@ def _anchor_share_kernel(
     mask = first[:, None] & o_ok[None, :]
     f_r = tl.load(f_g + x_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
                   mask=mask, other=0.0).to(tl.float32)
-    weight = tl.load(grad_loss_ptr) / count * repeats.to(tl.float32) * rn_r
+    weight = tl.load(grad_loss_ptr) * inv_count * repeats.to(tl.float32) * rn_r
     share = (acc - (radial * rn_r)[:, None] * f_r) * weight[:, None]
     tl.store(share_ptr + (g * K + slots)[:, None] * C1 + offs_o[None, :],
              share.to(share_ptr.dtype.element_ty), mask=mask)
@@ -310,14 +327,13 @@ def _row_share_kernel(
     # pointers
     grad_loss_ptr,                       # 0-d fp32 upstream gradient
     f_ptr, anchor_ptr,                   # model features (G, M, C1), anchors (G, K)
-    norm_ptr, anchor_norm_ptr,           # model norms of rows (G, M) and slots (G, K), fp32
-    radial_row_ptr,                      # D (G, M) fp32
+    ws_ptr,                              # the forward's fp32 workspace (``_state``)
     share_ptr,                           # anchor shares of first slots (G, K, C1)
     h_ptr,                               # h rows of (G, M, >= K); may be grad's own buffer
     grad_ptr,                            # out: gradient (G, M, C1) contiguous
     # sizes
-    M, K, C1,
-    count,                               # G * M * K
+    M, K, C1, NMB,                       # NMB: the forward's row blocks
+    inv_count,                           # 1 / (G M K)
     # strides
     stride_fg, stride_fm, stride_fc, stride_ag, stride_ak, stride_hg, stride_hm,
     # meta-parameters
@@ -331,6 +347,7 @@ def _row_share_kernel(
     """``grad_i = c / n_i (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i) + share_i`` for a
     block of rows, ``share_i`` the anchor share when row i is an anchor (of its first slot)."""
     g = tl.program_id(0).to(tl.int64)
+    norm_ptr, radial_row_ptr, anchor_norm_ptr, _ = _state(ws_ptr, tl.num_programs(0), M, K, NMB)
     rows = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = rows < M
     rows = rows.to(tl.int64)
@@ -358,7 +375,7 @@ def _row_share_kernel(
     rn_x = 1.0 / _clamp_norm(n_x)
     radial = tl.load(radial_row_ptr + g * M + rows, mask=row_ok, other=0.0)
     radial = tl.where(n_x >= _EPS, radial, 0.0)  # below eps F.normalize is just f / eps
-    scale = tl.load(grad_loss_ptr) / count
+    scale = tl.load(grad_loss_ptr) * inv_count
     share_rows = share_ptr + (g * K + slot_of.to(tl.int64))[:, None] * C1
     grad_rows = grad_ptr + (g * M + rows)[:, None] * C1
     for o0 in range(0, C1, BLOCK_O):
@@ -481,81 +498,127 @@ def _share_width(cfg: dict, f_model: torch.Tensor, slot_blocks: int) -> int:
     return width
 
 
+class _Plan(NamedTuple):
+    """Everything about a call's launches that its shapes and dtypes fix (``_plan``)."""
+
+    nmb: int                # the forward's row blocks per group
+    ws_grad: int            # workspace elements with the backward's state (``_state``)
+    h_in_grad: bool         # h lives in the gradient's buffer (``_state_layout``)
+    inv_count: float        # 1 / (G M K)
+    fwd_grid: tuple
+    fwd_meta: dict          # the forward's meta-parameters (without WITH_GRAD) and num_warps
+    share_grid: tuple
+    share_meta: dict
+    row_grid: tuple
+    row_meta: dict
+
+
+_PLANS: dict = {}
+
+
+def _plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan:
+    """The launch plan of a call, built once per (device, dtypes, sizes) and then looked up:
+    the launchers sit on the host's critical path at the benchmark shapes, and the tile rules
+    (``_config``, ``_row_tiles``, ``_share_width``) cost more host time than the lookup.
+    Tools that change those rules (``benchmarks/tune_relation_loss.py``, ``ptxas_report``)
+    clear ``_PLANS``."""
+    key = (f_model.device, f_model.dtype, f_teacher.dtype, *f_model.shape, f_teacher.shape[2], K)
+    plan = _PLANS.get(key)
+    if plan is None:
+        plan = _PLANS[key] = _build_plan(f_model, f_teacher, K)
+    return plan
+
+
+def _state_layout(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int):
+    """``(nmb, ws_grad, h_in_grad)``: the forward's row blocks per group, the workspace's
+    elements with the backward's state (``_state``) and whether h can live in the gradient's
+    buffer: it fits its rows, and the row kernel holds it on chip (so it may write the gradient
+    over it).  Sizes may be symbolic (the custom op's fake)."""
+    G, M, C1 = f_model.shape
+    cfg = _config(f_model, f_teacher)
+    nmb = _cdiv(M, cfg["fwd_m"])
+    h_in_grad = K <= C1 and _row_tiles(cfg, f_model, K)[1]
+    return nmb, G * nmb * (K + 1) + 2 * G * M + G * K, h_in_grad
+
+
+def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan:
+    G, M, C1 = f_model.shape
+    cfg = _config(f_model, f_teacher)
+    nmb, ws_grad, h_in_grad = _state_layout(f_model, f_teacher, K)
+    row_tiles, resident = _row_tiles(cfg, f_model, K)
+    share_o = _share_width(cfg, f_model, G * _cdiv(K, cfg["share_a"]))
+    precision = _precision(f_model.dtype)
+    return _Plan(
+        nmb=nmb, ws_grad=ws_grad, h_in_grad=h_in_grad, inv_count=1.0 / (G * M * K),
+        fwd_grid=(G, nmb),
+        fwd_meta=dict(BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"],
+                      NUM_STAGES=cfg["fwd_stages"], PRECISION_F=precision,
+                      PRECISION_T=_precision(f_teacher.dtype), num_warps=cfg["fwd_warps"]),
+        share_grid=(G, _cdiv(K, cfg["share_a"]), _cdiv(C1, share_o)),
+        share_meta=dict(BLOCK_A=cfg["share_a"], BLOCK_O=share_o, BLOCK_R=cfg["share_r"],
+                        NUM_STAGES=cfg["share_stages"], PRECISION=precision,
+                        num_warps=cfg["share_warps"]),
+        row_grid=(G, _cdiv(M, row_tiles["BLOCK_M"])),
+        row_meta=dict(RESIDENT=resident, PRECISION=precision, **row_tiles),
+    )
+
+
 def _precision(dtype: torch.dtype) -> str:
     # fp32 inputs: exact IEEE products (TF32 would drop 13 mantissa bits); 16-bit: tensor cores.
     return "ieee" if dtype == torch.float32 else "tf32"
 
 
 def _forward(f_model, f_teacher, anchors, beta, with_grad):
-    """``(loss, saved)``: ``saved`` holds what the backward reads (``with_grad``), else None."""
+    """``(loss, saved)``: ``saved = (grad, h, ws)`` holds what the backward reads
+    (``with_grad``), else None: the future gradient buffer, h (that buffer itself when h lives
+    in it) and the fp32 workspace."""
     G, M, C1 = f_model.shape
-    C2 = f_teacher.shape[2]
     K = anchors.shape[1]
     device = f_model.device
     patch_interpreter_loops()
-    cfg = _config(f_model, f_teacher)
-    f32 = dict(dtype=torch.float32, device=device)
-    nmb = _cdiv(M, cfg["fwd_m"])
-    loss_parts = torch.empty(G * nmb, **f32)
+    plan = _plan(f_model, f_teacher, K)
+    n_parts = G * plan.nmb
+    ws = torch.empty(plan.ws_grad if with_grad else n_parts, dtype=torch.float32, device=device)
     saved = None
+    h = ws  # without a gradient h is never dereferenced: any tensor stands in
     if with_grad:
         grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
-        h = grad if _h_in_grad(cfg, f_model, K) else torch.empty(G, M, K, dtype=f_model.dtype,
-                                                                 device=device)
-        saved = (grad, h, torch.empty(G, M, **f32), torch.empty(G, K, **f32),
-                 torch.empty(G, M, **f32), torch.empty(G, nmb, K, **f32))
+        h = grad if plan.h_in_grad else torch.empty(G, M, K, dtype=f_model.dtype, device=device)
+        saved = (grad, h, ws)
     if G * M == 0:
-        return torch.full((), float("nan"), **f32), saved
-    # Without a gradient the state pointers are never dereferenced: any tensor stands in.
-    _, h, norm, anchor_norm, radial_rows, radial_parts = saved or (loss_parts,) * 6
+        return torch.full((), float("nan"), dtype=torch.float32, device=device), saved
     h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
     with device_guard(f_model):
-        _relation_fwd_kernel[(G, nmb)](
-            f_model, f_teacher, anchors, loss_parts, norm, anchor_norm, h, radial_rows,
-            radial_parts, M, K, C1, C2, beta, 0.5 / beta if beta > 0 else 0.0,
-            1.0 / beta if beta > 0 else 0.0, *f_model.stride(), *f_teacher.stride(),
-            *anchors.stride(), *h_strides,
-            BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"],
-            NUM_STAGES=cfg["fwd_stages"], PRECISION_F=_precision(f_model.dtype),
-            PRECISION_T=_precision(f_teacher.dtype), WITH_GRAD=with_grad,
-            num_warps=cfg["fwd_warps"])
-    # A fixed-order (deterministic) sum of the per-program partials.
-    return loss_parts.sum() / (G * M * K), saved
-
-
-def _h_in_grad(cfg: dict, f_model: torch.Tensor, K: int) -> bool:
-    """Whether h can live in the gradient's buffer: it fits its rows, and the row kernel holds
-    it on chip (so it may write the gradient over it)."""
-    return K <= f_model.shape[2] and _row_tiles(cfg, f_model, K)[1]
+        _relation_fwd_kernel[plan.fwd_grid](
+            f_model, f_teacher, anchors, ws, h, M, K, C1, f_teacher.shape[2], plan.inv_count,
+            beta, 0.5 / beta if beta > 0 else 0.0, 1.0 / beta if beta > 0 else 0.0,
+            *f_model.stride(), *f_teacher.stride(), *anchors.stride(), *h_strides,
+            WITH_GRAD=with_grad, **plan.fwd_meta)
+    # A fixed-order (deterministic) sum of the per-program partials of the mean.
+    return (ws.narrow(0, 0, n_parts) if with_grad else ws).sum(), saved
 
 
 def _backward(grad_loss, f_model, f_teacher, anchors, saved):
     """The gradient w.r.t. ``f_model``, written into ``saved``'s gradient buffer (its ``h``
     is consumed)."""
-    grad, h, norm, anchor_norm, radial_rows, radial_parts = saved
+    grad, h, ws = saved
     G, M, C1 = f_model.shape
     K = anchors.shape[1]
     if grad.numel() == 0:
         return grad
     patch_interpreter_loops()
-    cfg = _config(f_model, f_teacher)
-    grad_loss = grad_loss.to(torch.float32)
+    plan = _plan(f_model, f_teacher, K)
+    if grad_loss.dtype != torch.float32:
+        grad_loss = grad_loss.float()
     shares = torch.empty(G, K, C1, dtype=f_model.dtype, device=f_model.device)
-    row_tiles, resident = _row_tiles(cfg, f_model, K)
-    count = float(G * M * K)
-    precision = _precision(f_model.dtype)
     fs, as_, hs = f_model.stride(), anchors.stride(), (h.stride(0), h.stride(1))
-    share_o = _share_width(cfg, f_model, G * _cdiv(K, cfg["share_a"]))
     with device_guard(f_model):
-        _anchor_share_kernel[(G, _cdiv(K, cfg["share_a"]), _cdiv(C1, share_o))](
-            grad_loss, f_model, anchors, norm, anchor_norm, h, radial_parts, shares,
-            M, K, C1, radial_parts.shape[1], count, *fs, *as_, *hs,
-            BLOCK_A=cfg["share_a"], BLOCK_O=share_o, BLOCK_R=cfg["share_r"],
-            NUM_STAGES=cfg["share_stages"], PRECISION=precision, num_warps=cfg["share_warps"])
-        _row_share_kernel[(G, _cdiv(M, row_tiles["BLOCK_M"]))](
-            grad_loss, f_model, anchors, norm, anchor_norm, radial_rows, shares, h, grad,
-            M, K, C1, count, *fs, *as_, *hs, RESIDENT=resident, PRECISION=precision,
-            **row_tiles)
+        _anchor_share_kernel[plan.share_grid](
+            grad_loss, f_model, anchors, ws, h, shares, M, K, C1, plan.nmb, plan.inv_count,
+            *fs, *as_, *hs, **plan.share_meta)
+        _row_share_kernel[plan.row_grid](
+            grad_loss, f_model, anchors, ws, shares, h, grad, M, K, C1, plan.nmb,
+            plan.inv_count, *fs, *as_, *hs, **plan.row_meta)
     return grad
 
 
@@ -565,20 +628,18 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
 @torch.library.custom_op("paiworld::relation_loss_fwd", mutates_args=())
 def _relation_loss_fwd(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: torch.Tensor,
                        beta: float, with_grad: bool
-                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
-                                  torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(loss, grad, h, norm, anchor_norm, radial_rows, radial_parts)``: the 0-d fp32 loss and,
-    the backward's state: the future gradient buffer ``(G, M, C1)`` in ``f_model``'s dtype,
-    ``h`` (empty when it lives in that buffer, else ``(G, M, K)``), fp32 model norms of rows
-    ``(G, M)`` and anchor slots ``(G, K)``, ``D`` ``(G, M)`` and ``E`` partials ``(G, NMB, K)``;
-    all empty unless ``with_grad``."""
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(loss, grad, h, ws)``: the 0-d fp32 loss and the backward's state: the future gradient
+    buffer ``(G, M, C1)`` in ``f_model``'s dtype, ``h`` (empty when it lives in that buffer,
+    else ``(G, M, K)``) and the fp32 workspace (``_state``); all three empty unless
+    ``with_grad``."""
     loss, saved = _forward(f_model, f_teacher, anchors, beta, with_grad)
-    if saved is None:  # six distinct empties (a custom op's outputs may not alias)
-        return (loss, *(f_model.new_empty(0, dtype=torch.float32) for _ in range(6)))
-    grad, h = saved[:2]
+    if saved is None:  # three distinct empties (a custom op's outputs may not alias)
+        return (loss, *(f_model.new_empty(0, dtype=torch.float32) for _ in range(3)))
+    grad, h, ws = saved
     # Outputs may not alias each other: when h lives in grad's buffer, return an empty marker
     # in its place and let the backward use grad.
-    return (loss, grad, h if h is not grad else h.new_empty(0), *saved[2:])
+    return loss, grad, h if h is not grad else h.new_empty(0), ws
 
 
 @_relation_loss_fwd.register_fake
@@ -587,24 +648,20 @@ def _(f_model, f_teacher, anchors, beta, with_grad):
     K = anchors.shape[1]
     f32 = functools.partial(f_model.new_empty, dtype=torch.float32)
     if not with_grad:
-        return (f32(()), *(f32(0) for _ in range(6)))
-    cfg = _config(f_model, f_teacher)
-    h = f_model.new_empty(0) if _h_in_grad(cfg, f_model, K) else f_model.new_empty(G, M, K)
-    nmb = _cdiv(M, cfg["fwd_m"])
-    return (f32(()), f_model.new_empty(G, M, C1), h, f32(G, M), f32(G, K), f32(G, M),
-            f32(G, nmb, K))
+        return (f32(()), *(f32(0) for _ in range(3)))
+    _, ws_grad, h_in_grad = _state_layout(f_model, f_teacher, K)  # sizes may be symbolic
+    h = f_model.new_empty(0) if h_in_grad else f_model.new_empty(G, M, K)
+    return f32(()), f_model.new_empty(G, M, C1), h, f32(ws_grad)
 
 
 @torch.library.custom_op("paiworld::relation_loss_bwd", mutates_args=("grad", "h"))
 def _relation_loss_bwd(grad_loss: torch.Tensor, f_model: torch.Tensor, f_teacher: torch.Tensor,
                        anchors: torch.Tensor, grad: torch.Tensor, h: torch.Tensor,
-                       norm: torch.Tensor, anchor_norm: torch.Tensor, radial_rows: torch.Tensor,
-                       radial_parts: torch.Tensor) -> None:
+                       ws: torch.Tensor) -> None:
     """Writes the gradient w.r.t. ``f_model`` into ``grad`` (the forward's buffer, consuming
     the ``h`` it holds, or the separate ``h``)."""
     h = grad if h.numel() == 0 else h
-    _backward(grad_loss, f_model, f_teacher, anchors,
-              (grad, h, norm, anchor_norm, radial_rows, radial_parts))
+    _backward(grad_loss, f_model, f_teacher, anchors, (grad, h, ws))
 
 
 def _consume(ctx) -> None:
@@ -636,8 +693,8 @@ def _backward_rule(ctx, grad_loss, *_state_grads):
                            "state to differentiate; call it with with_grad=True "
                            "(relation_loss does when f_model requires grad)")
     _consume(ctx)
-    f_model, f_teacher, anchors, grad, h, *rest = ctx.saved_tensors
-    _relation_loss_bwd(grad_loss, f_model, f_teacher, anchors, grad, h, *rest)
+    f_model, f_teacher, anchors, grad, h, ws = ctx.saved_tensors
+    _relation_loss_bwd(grad_loss, f_model, f_teacher, anchors, grad, h, ws)
     return grad, None, None, None, None
 
 
