@@ -157,14 +157,21 @@ def _anchor_block_products(f_g, t_g, anchor_g, rows, row_ok, k0, K, C1, C2, stri
 
 @triton.jit
 def _state(ws_ptr, G, M, K, NMB):
-    """The fp32 state's places in the workspace (one allocation, ``_workspace_size``): after the
+    """The fp32 state's places in the workspace (one allocation, ``_state_layout``): after the
     ``G * NMB`` loss partials come the row norms ``(G, M)``, ``D`` ``(G, M)``, the slot norms
-    ``(G, K)`` and the ``E`` partials ``(G, NMB, K)``."""
+    ``(G, K)``, the ``E`` partials ``(G, NMB, K)`` and the anchor-share tickets (``_tickets``)."""
     norm_ptr = ws_ptr + G.to(tl.int64) * NMB
     radial_row_ptr = norm_ptr + G.to(tl.int64) * M
     anchor_norm_ptr = radial_row_ptr + G.to(tl.int64) * M
     radial_part_ptr = anchor_norm_ptr + G.to(tl.int64) * K
     return norm_ptr, radial_row_ptr, anchor_norm_ptr, radial_part_ptr
+
+
+@triton.jit
+def _tickets(ws_ptr, G, M, K, NMB):
+    """The anchor-share tickets, one fp32 counter per (group, slot block, channel block), after
+    the rest of the state (``_state``); the forward zeroes them."""
+    return ws_ptr + G.to(tl.int64) * (NMB * (K + 1) + 2 * M + K)
 
 
 @triton.jit
@@ -205,6 +212,7 @@ def _relation_fwd_kernel(
     # sizes
     M, K, C1, C2,
     inv_count,                           # 1 / (G M K): the partials are of the mean
+    n_tickets,                           # WITH_GRAD: anchor-share tickets per group to zero
     beta, half_inv_beta, inv_beta,       # SmoothL1 threshold, 0.5 / beta, 1 / beta (0 if beta 0)
     # strides
     stride_fg, stride_fm, stride_fc, stride_tg, stride_tm, stride_tc, stride_ag, stride_ak,
@@ -250,62 +258,41 @@ def _relation_fwd_kernel(
     if WITH_GRAD:
         tl.store(norm_ptr + g * M + rows, n_f_x, mask=row_ok)
         tl.store(radial_row_ptr + g * M + rows, radial_rows, mask=row_ok)
+        if mb == 0:
+            tickets = _tickets(ws_ptr, tl.num_programs(0), M, K, tl.num_programs(1))
+            for t0 in range(0, n_tickets, BLOCK_M):
+                offs_t = t0 + tl.arange(0, BLOCK_M)
+                tl.store(tickets + g * n_tickets + offs_t, tl.zeros([BLOCK_M], tl.float32),
+                         mask=offs_t < n_tickets)
 
 
 @triton.jit
-def _anchor_share_kernel(
-    # pointers
-    grad_loss_ptr,                       # 0-d fp32 upstream gradient
-    f_ptr, anchor_ptr,                   # model features (G, M, C1), anchors (G, K)
-    ws_ptr,                              # the forward's fp32 workspace (``_state``)
-    h_ptr,                               # h rows of (G, M, >= K)
-    share_ptr,                           # out: anchor share of first slots (G, K, C1), f dtype
-    # sizes
-    M, K, C1, NMB,                       # NMB: the forward's row blocks
-    inv_count,                           # 1 / (G M K)
-    # strides
-    stride_fg, stride_fm, stride_fc, stride_ag, stride_ak, stride_hg, stride_hm,
-    # meta-parameters
-    BLOCK_A: tl.constexpr,      # slots per program
-    BLOCK_O: tl.constexpr,      # output channels per program
-    BLOCK_R: tl.constexpr,      # rows per tl.dot step
-    NUM_STAGES: tl.constexpr,   # software-pipelining depth of the row loop
-    PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 features)
-):
-    """``share[a] = count_r * c / n_r (sum_i h[i,a] u_i - [|f_r| >= eps] E_a u_r)`` for the
-    first slot ``a`` of every distinct anchor row ``r``: repeated slots have identical columns,
-    so the first carries ``count_r`` times its share and the others none."""
-    g = tl.program_id(0).to(tl.int64)
-    norm_ptr, _, anchor_norm_ptr, radial_part_ptr = _state(ws_ptr, tl.num_programs(0), M, K, NMB)
-    slots = tl.program_id(1) * BLOCK_A + tl.arange(0, BLOCK_A)
-    slot_ok = slots < K
-    offs_o = tl.program_id(2) * BLOCK_O + tl.arange(0, BLOCK_O)
-    o_ok = offs_o < C1
-    f_g = f_ptr + g * stride_fg
-    h_g = h_ptr + g * stride_hg
-    # A = sum_i h[i, a] u_i: a (slots x rows) @ (rows x channels) product over all rows.
-    acc = tl.zeros([BLOCK_A, BLOCK_O], dtype=tl.float32)
-    offs_r = tl.arange(0, BLOCK_R)
-    for r0 in tl.range(0, M, BLOCK_R, num_stages=NUM_STAGES):
-        rows = (r0 + offs_r).to(tl.int64)
-        row_ok = rows < M
-        h_t = tl.load(h_g + rows[None, :] * stride_hm + slots[:, None],
-                      mask=slot_ok[:, None] & row_ok[None, :], other=0.0)
-        rn = 1.0 / _clamp_norm(tl.load(norm_ptr + g * M + rows, mask=row_ok, other=1.0))
-        u = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
-                    mask=row_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
-        acc = tl.dot(h_t, (u * rn[:, None]).to(h_t.dtype), acc, input_precision=PRECISION)
+def _partial_at(part_ptr, tile, split, part_row, part_col, part_chunks, SPLIT: tl.constexpr,
+                BLOCK_A: tl.constexpr, BLOCK_O: tl.constexpr):
+    """Where the anchor-share partial of (tile, split) lives: ``BLOCK_A`` chunks of ``BLOCK_O``
+    fp32, chunk ``q`` at row ``q // part_chunks``, column ``part_col + (q % part_chunks) *
+    BLOCK_O`` of the ``part_row``-wide fp32 rows at ``part_ptr``; ``[BLOCK_A, BLOCK_O]``."""
+    q = (tile * SPLIT + split) * BLOCK_A + tl.arange(0, BLOCK_A)
+    return (part_ptr + (q // part_chunks)[:, None] * part_row + part_col
+            + ((q % part_chunks) * BLOCK_O)[:, None] + tl.arange(0, BLOCK_O)[None, :])
+
+
+@triton.jit
+def _share_epilogue(acc, grad_loss_ptr, f_g, anchor_g, anchor_norm_ptr, radial_part_ptr,
+                    share_ptr, g, slots, slot_ok, offs_o, o_ok, K, C1, NMB, inv_count,
+                    stride_fm, stride_fc, stride_ak, BLOCK_A: tl.constexpr):
+    """The finished share of each first slot from ``acc = sum_i h[i, a] u_i`` (all rows)."""
     # E_a from the forward's per-row-block partials, in a fixed order.
     radial = tl.zeros([BLOCK_A], dtype=tl.float32)
     for mb in range(NMB):
         radial += tl.load(radial_part_ptr + (g * NMB + mb) * K + slots, mask=slot_ok, other=0.0)
     # Repeats: how many slots name this slot's row, and whether an earlier one does.
-    x_rows = tl.load(anchor_ptr + g * stride_ag + slots * stride_ak, mask=slot_ok, other=-1)
+    x_rows = tl.load(anchor_g + slots * stride_ak, mask=slot_ok, other=-1)
     repeats = tl.zeros([BLOCK_A], dtype=tl.int32)
     earlier = tl.zeros([BLOCK_A], dtype=tl.int32)
     for y0 in range(0, K, BLOCK_A):
         ys = y0 + tl.arange(0, BLOCK_A)
-        y_rows = tl.load(anchor_ptr + g * stride_ag + ys * stride_ak, mask=ys < K, other=-2)
+        y_rows = tl.load(anchor_g + ys * stride_ak, mask=ys < K, other=-2)
         same = x_rows[:, None] == y_rows[None, :]
         repeats += tl.sum(same.to(tl.int32), axis=1)
         earlier += tl.sum((same & (ys[None, :] < slots[:, None])).to(tl.int32), axis=1)
@@ -320,6 +307,89 @@ def _anchor_share_kernel(
     share = (acc - (radial * rn_r)[:, None] * f_r) * weight[:, None]
     tl.store(share_ptr + (g * K + slots)[:, None] * C1 + offs_o[None, :],
              share.to(share_ptr.dtype.element_ty), mask=mask)
+
+
+@triton.jit
+def _anchor_share_kernel(
+    # pointers
+    grad_loss_ptr,                       # 0-d fp32 upstream gradient
+    f_ptr, anchor_ptr,                   # model features (G, M, C1), anchors (G, K)
+    ws_ptr,                              # the forward's fp32 workspace (``_state``)
+    h_ptr,                               # h rows of (G, M, >= K)
+    share_ptr,                           # out: anchor share of first slots (G, K, C1), f dtype
+    part_ptr,                            # SPLIT > 1: fp32 rows (G * M, part_row), the free
+                                         # columns of h's rows in the gradient's buffer
+    # sizes
+    M, K, C1, NMB,                       # NMB: the forward's row blocks
+    inv_count,                           # 1 / (G M K)
+    split_rows,                          # rows per split (a multiple of BLOCK_R)
+    part_row, part_col, part_chunks,     # SPLIT > 1: fp32 row stride of part_ptr, first free
+                                         # column, BLOCK_O-wide chunks per row
+    # strides
+    stride_fg, stride_fm, stride_fc, stride_ag, stride_ak, stride_hg, stride_hm,
+    # meta-parameters
+    BLOCK_A: tl.constexpr,      # slots per program
+    BLOCK_O: tl.constexpr,      # output channels per program
+    BLOCK_R: tl.constexpr,      # rows per tl.dot step
+    SPLIT: tl.constexpr,        # programs per (slot block, channel block), each over a row range
+    NUM_STAGES: tl.constexpr,   # software-pipelining depth of the row loop
+    PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 features)
+):
+    """``share[a] = count_r * c / n_r (sum_i h[i,a] u_i - [|f_r| >= eps] E_a u_r)`` for the
+    first slot ``a`` of every distinct anchor row ``r``: repeated slots have identical columns,
+    so the first carries ``count_r`` times its share and the others none.
+
+    With ``SPLIT > 1`` the rows are split over ``SPLIT`` programs (few slot and channel blocks
+    leave multiprocessors idle otherwise): each stores its fp32 partial sum, takes a ticket
+    from a counter that the forward zeroed, and the program that draws the last ticket adds
+    the ``SPLIT`` partials in split order (fixed, so bitwise reproducible) and finishes."""
+    g = tl.program_id(0).to(tl.int64)
+    norm_ptr, _, anchor_norm_ptr, radial_part_ptr = _state(ws_ptr, tl.num_programs(0), M, K, NMB)
+    slot_block = tl.program_id(1)
+    slots = slot_block * BLOCK_A + tl.arange(0, BLOCK_A)
+    slot_ok = slots < K
+    o_block = tl.program_id(2) // SPLIT
+    split = tl.program_id(2) % SPLIT
+    offs_o = o_block * BLOCK_O + tl.arange(0, BLOCK_O)
+    o_ok = offs_o < C1
+    f_g = f_ptr + g * stride_fg
+    h_g = h_ptr + g * stride_hg
+    # A = sum_i h[i, a] u_i: a (slots x rows) @ (rows x channels) product over this split's rows.
+    acc = tl.zeros([BLOCK_A, BLOCK_O], dtype=tl.float32)
+    offs_r = tl.arange(0, BLOCK_R)
+    r_start = split * split_rows
+    r_end = tl.minimum(r_start + split_rows, M)
+    for r0 in tl.range(r_start, r_end, BLOCK_R, num_stages=NUM_STAGES):
+        rows = (r0 + offs_r).to(tl.int64)
+        row_ok = rows < r_end
+        h_t = tl.load(h_g + rows[None, :] * stride_hm + slots[:, None],
+                      mask=slot_ok[:, None] & row_ok[None, :], other=0.0)
+        rn = 1.0 / _clamp_norm(tl.load(norm_ptr + g * M + rows, mask=row_ok, other=1.0))
+        u = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+                    mask=row_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
+        acc = tl.dot(h_t, (u * rn[:, None]).to(h_t.dtype), acc, input_precision=PRECISION)
+    if SPLIT == 1:
+        _share_epilogue(acc, grad_loss_ptr, f_g, anchor_ptr + g * stride_ag, anchor_norm_ptr,
+                        radial_part_ptr, share_ptr, g, slots, slot_ok, offs_o, o_ok, K, C1, NMB,
+                        inv_count, stride_fm, stride_fc, stride_ak, BLOCK_A)
+    else:
+        tile = (g * tl.num_programs(1) + slot_block) * (tl.num_programs(2) // SPLIT) + o_block
+        tl.store(_partial_at(part_ptr, tile, split, part_row, part_col, part_chunks, SPLIT,
+                             BLOCK_A, BLOCK_O), acc)
+        tl.debug_barrier()  # every thread's partial is stored before the ticket is taken
+        # fp32 tickets count exactly; acq_rel: the partials stored before an earlier ticket
+        # are visible to the program that draws a later one.
+        ticket = tl.atomic_add(_tickets(ws_ptr, tl.num_programs(0), M, K, NMB) + tile, 1.0,
+                               sem="acq_rel")
+        if ticket == SPLIT - 1:
+            acc = tl.zeros([BLOCK_A, BLOCK_O], dtype=tl.float32)
+            for s_i in range(SPLIT):  # L2 reads (.cg): other programs wrote these
+                acc += tl.load(_partial_at(part_ptr, tile, s_i, part_row, part_col, part_chunks,
+                                           SPLIT, BLOCK_A, BLOCK_O), cache_modifier=".cg")
+            _share_epilogue(acc, grad_loss_ptr, f_g, anchor_ptr + g * stride_ag,
+                            anchor_norm_ptr, radial_part_ptr, share_ptr, g, slots, slot_ok,
+                            offs_o, o_ok, K, C1, NMB, inv_count, stride_fm, stride_fc,
+                            stride_ak, BLOCK_A)
 
 
 @triton.jit
@@ -444,12 +514,12 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
     """
     if not _gpu_tiles(f_model):
         return dict(fwd_m=32, fwd_k=32, c=32, fwd_stages=1, fwd_warps=4, share_a=32, share_o=32,
-                    share_r=32, share_stages=1, share_warps=4, resident_k=32)
+                    share_r=32, share_stages=1, share_warps=4, share_split=2, resident_k=32)
     if torch.float32 in (f_model.dtype, f_teacher.dtype):
         return dict(fwd_m=64, fwd_k=64, c=32, fwd_stages=2, fwd_warps=4, share_a=64, share_o=64,
-                    share_r=32, share_stages=2, share_warps=4, resident_k=256)
+                    share_r=32, share_stages=2, share_warps=4, share_split=8, resident_k=256)
     return dict(fwd_m=128, fwd_k=128, c=64, fwd_stages=3, fwd_warps=8, share_a=64, share_o=128,
-                share_r=64, share_stages=3, share_warps=4, resident_k=1024)
+                share_r=64, share_stages=3, share_warps=4, share_split=8, resident_k=1024)
 
 
 def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
@@ -508,7 +578,9 @@ class _Plan(NamedTuple):
     fwd_grid: tuple
     fwd_meta: dict          # the forward's meta-parameters (without WITH_GRAD) and num_warps
     share_grid: tuple
-    share_meta: dict
+    share_meta: dict        # the anchor-share kernel's meta-parameters, SPLIT included
+    share_sizes: tuple      # its (split_rows, part_row, part_col, part_chunks)
+    n_tickets: int          # anchor-share tickets per group (0 without a split)
     row_grid: tuple
     row_meta: dict
 
@@ -529,35 +601,78 @@ def _plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan:
     return plan
 
 
-def _state_layout(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int):
-    """``(nmb, ws_grad, h_in_grad)``: the forward's row blocks per group, the workspace's
-    elements with the backward's state (``_state``) and whether h can live in the gradient's
-    buffer: it fits its rows, and the row kernel holds it on chip (so it may write the gradient
-    over it).  Sizes may be symbolic (the custom op's fake)."""
+def _share_split(cfg: dict, f_model: torch.Tensor, K: int, share_o: int, h_in_grad: bool):
+    """``(SPLIT, part_row, part_col, part_chunks)``: how many programs share the rows of one
+    anchor-share tile, and where their fp32 partials go: the gradient's buffer, which holds
+    nothing but h until the row kernel writes the gradient, seen as fp32 rows ``part_row`` wide
+    whose columns from ``part_col`` on (past h's, 128-byte aligned; all when h has a buffer of
+    its own) take ``part_chunks`` chunks of ``share_o`` fp32 each.  No extra memory.
+
+    GPU: doubled (up to ``cfg["share_split"]``) while the grid holds fewer than two programs
+    per multiprocessor, as long as every split keeps 8 row steps (not timed yet: the temporal
+    shape's 128 tiles loop over all 28800 rows, and the kernel took 0.31 ms there, H200,
+    2026-12-19); the interpreter splits in two where that fits, so the CPU tests take both
+    paths.  1 where the partials do not fit the free space or the buffer's rows are not
+    16-byte multiples."""
     G, M, C1 = f_model.shape
-    cfg = _config(f_model, f_teacher)
+    size = f_model.element_size()
+    part_row = C1 * size // 4
+    part_col = -(-K * size // 128) * 32 if h_in_grad else 0
+    part_chunks = (part_row - part_col) // share_o
+    tiles = G * _cdiv(K, cfg["share_a"]) * _cdiv(C1, share_o)
+    if C1 * size % 16 or part_chunks < 1:
+        return 1, part_row, part_col, part_chunks
+    if _gpu_tiles(f_model):
+        split, target = 1, 2 * _multiprocessors(f_model.device)
+        while (tiles * split < target and split < cfg["share_split"]
+               and M >= 2 * split * 8 * cfg["share_r"]):
+            split *= 2
+    else:
+        split = cfg["share_split"] if M >= cfg["share_split"] * cfg["share_r"] else 1
+    while split > 1 and tiles * split * cfg["share_a"] > G * M * part_chunks:
+        split //= 2
+    return split, part_row, part_col, part_chunks
+
+
+def _state_layout(cfg: dict, f_model: torch.Tensor, K: int) -> dict:
+    """The sizes that the state's layout depends on: ``nmb`` (the forward's row blocks per
+    group), ``h_in_grad`` (h can live in the gradient's buffer: it fits its rows, and the row
+    kernel holds it on chip, so it may write the gradient over it), the anchor share's
+    ``slot_blocks``, ``share_o`` and ``_share_split``'s values, ``n_tickets`` and ``ws_grad``
+    (the workspace's elements with the backward's state, ``_state``).  Sizes may be symbolic
+    (the custom op's fake)."""
+    G, M, C1 = f_model.shape
     nmb = _cdiv(M, cfg["fwd_m"])
     h_in_grad = K <= C1 and _row_tiles(cfg, f_model, K)[1]
-    return nmb, G * nmb * (K + 1) + 2 * G * M + G * K, h_in_grad
+    slot_blocks = _cdiv(K, cfg["share_a"])
+    share_o = _share_width(cfg, f_model, G * slot_blocks)
+    split, part_row, part_col, part_chunks = _share_split(cfg, f_model, K, share_o, h_in_grad)
+    n_tickets = slot_blocks * _cdiv(C1, share_o) if split > 1 else 0
+    return dict(nmb=nmb, h_in_grad=h_in_grad, slot_blocks=slot_blocks, share_o=share_o,
+                split=split, parts=(part_row, part_col, part_chunks), n_tickets=n_tickets,
+                ws_grad=G * (nmb * (K + 1) + 2 * M + K + n_tickets))
 
 
 def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan:
     G, M, C1 = f_model.shape
     cfg = _config(f_model, f_teacher)
-    nmb, ws_grad, h_in_grad = _state_layout(f_model, f_teacher, K)
+    layout = _state_layout(cfg, f_model, K)
+    nmb, split, share_o = layout["nmb"], layout["split"], layout["share_o"]
     row_tiles, resident = _row_tiles(cfg, f_model, K)
-    share_o = _share_width(cfg, f_model, G * _cdiv(K, cfg["share_a"]))
+    split_rows = _cdiv(_cdiv(M, split), cfg["share_r"]) * cfg["share_r"]
     precision = _precision(f_model.dtype)
     return _Plan(
-        nmb=nmb, ws_grad=ws_grad, h_in_grad=h_in_grad, inv_count=1.0 / (G * M * K),
+        nmb=nmb, ws_grad=layout["ws_grad"], h_in_grad=layout["h_in_grad"],
+        inv_count=1.0 / (G * M * K),
         fwd_grid=(G, nmb),
         fwd_meta=dict(BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"],
                       NUM_STAGES=cfg["fwd_stages"], PRECISION_F=precision,
                       PRECISION_T=_precision(f_teacher.dtype), num_warps=cfg["fwd_warps"]),
-        share_grid=(G, _cdiv(K, cfg["share_a"]), _cdiv(C1, share_o)),
+        share_grid=(G, layout["slot_blocks"], _cdiv(C1, share_o) * split),
         share_meta=dict(BLOCK_A=cfg["share_a"], BLOCK_O=share_o, BLOCK_R=cfg["share_r"],
-                        NUM_STAGES=cfg["share_stages"], PRECISION=precision,
+                        SPLIT=split, NUM_STAGES=cfg["share_stages"], PRECISION=precision,
                         num_warps=cfg["share_warps"]),
+        share_sizes=(split_rows, *layout["parts"]), n_tickets=layout["n_tickets"],
         row_grid=(G, _cdiv(M, row_tiles["BLOCK_M"])),
         row_meta=dict(RESIDENT=resident, PRECISION=precision, **row_tiles),
     )
@@ -591,6 +706,7 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
     with device_guard(f_model):
         _relation_fwd_kernel[plan.fwd_grid](
             f_model, f_teacher, anchors, ws, h, M, K, C1, f_teacher.shape[2], plan.inv_count,
+            plan.n_tickets,
             beta, 0.5 / beta if beta > 0 else 0.0, 1.0 / beta if beta > 0 else 0.0,
             *f_model.stride(), *f_teacher.stride(), *anchors.stride(), *h_strides,
             WITH_GRAD=with_grad, **plan.fwd_meta)
@@ -613,9 +729,11 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
     shares = torch.empty(G, K, C1, dtype=f_model.dtype, device=f_model.device)
     fs, as_, hs = f_model.stride(), anchors.stride(), (h.stride(0), h.stride(1))
     with device_guard(f_model):
+        # With a split the partials go to grad's free columns, as fp32 (any tensor otherwise).
+        parts = grad.view(torch.float32) if plan.n_tickets else grad
         _anchor_share_kernel[plan.share_grid](
-            grad_loss, f_model, anchors, ws, h, shares, M, K, C1, plan.nmb, plan.inv_count,
-            *fs, *as_, *hs, **plan.share_meta)
+            grad_loss, f_model, anchors, ws, h, shares, parts, M, K, C1, plan.nmb,
+            plan.inv_count, *plan.share_sizes, *fs, *as_, *hs, **plan.share_meta)
         _row_share_kernel[plan.row_grid](
             grad_loss, f_model, anchors, ws, shares, h, grad, M, K, C1, plan.nmb,
             plan.inv_count, *fs, *as_, *hs, **plan.row_meta)
@@ -649,9 +767,9 @@ def _(f_model, f_teacher, anchors, beta, with_grad):
     f32 = functools.partial(f_model.new_empty, dtype=torch.float32)
     if not with_grad:
         return (f32(()), *(f32(0) for _ in range(3)))
-    _, ws_grad, h_in_grad = _state_layout(f_model, f_teacher, K)  # sizes may be symbolic
-    h = f_model.new_empty(0) if h_in_grad else f_model.new_empty(G, M, K)
-    return f32(()), f_model.new_empty(G, M, C1), h, f32(ws_grad)
+    layout = _state_layout(_config(f_model, f_teacher), f_model, K)  # sizes may be symbolic
+    h = f_model.new_empty(0) if layout["h_in_grad"] else f_model.new_empty(G, M, K)
+    return f32(()), f_model.new_empty(G, M, C1), h, f32(layout["ws_grad"])
 
 
 @torch.library.custom_op("paiworld::relation_loss_bwd", mutates_args=("grad", "h"))

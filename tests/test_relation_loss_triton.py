@@ -108,6 +108,24 @@ def test_matches_reference(G, M, C1, C2, K, dtype, beta, repeat):
     _check(f_model, f_teacher, _anchors(G, M, K, repeat=repeat), beta)
 
 
+@pytest.mark.parametrize("G,M,C1,C2,K,dtype,in_grad", [
+    (1, 211, 80, 48, 7, torch.float32, True),
+    (2, 300, 128, 40, 5, torch.float16, True),
+    (3, 200, 80, 48, 64, torch.float32, False),
+])
+def test_anchor_share_split_over_rows(G, M, C1, C2, K, dtype, in_grad):
+    """The anchor share with its rows split over two programs (partials in the gradient
+    buffer's free columns, the last program adding them): the plan splits, and loss and
+    gradient match the reference and repeat bitwise."""
+    f_model, f_teacher = _features(G, M, C1, C2, dtype)
+    plan = kernels._plan(f_model, f_teacher, K)
+    assert plan.share_meta["SPLIT"] == 2 and plan.h_in_grad == in_grad, plan
+    anchors = _anchors(G, M, K, repeat=True)
+    loss, grad = _check(f_model, f_teacher, anchors, 0.5)
+    loss_b, grad_b = _triton(f_model, f_teacher, anchors, 0.5)
+    assert torch.equal(loss, loss_b) and torch.equal(grad, grad_b)
+
+
 def test_heavily_repeated_anchors():
     """Every slot of group 0 is the same row; group 1 has repeats scattered among others."""
     G, M, C1, C2, K = 2, 50, 48, 24, 12
