@@ -21,15 +21,18 @@ Three launches, none of which holds a ``(G, M, K)`` relation matrix in memory of
   raw features (``tl.dot``, fp32 accumulation) and scales them by the norms afterwards.  The
   norms come from loops of their own (row norms once per program, anchor norms per anchor
   block), not from the dot's tiles: on sm_90, Triton 3.6 gave a pipelined tile with a second use
-  nondeterministic values (``_rows_dot``).  SmoothL1 sums go to one partial per program, added
-  in a fixed order by ``torch.sum``.  When ``f_model`` needs a gradient the program also writes
+  nondeterministic values (``_rows_dot``).  SmoothL1 sums, divided by ``G M K``, go to one partial per
+  program, added in a fixed order by ``torch.sum``.  When ``f_model`` needs a gradient the program also writes
   ``h`` (in ``f_model``'s dtype, ``|h| <= 1``) into the first ``K`` columns of the gradient's
   own buffer (which the backward overwrites with the gradient: ``K <= C1``), plus ``D`` per row
   and ``E`` per (row block, slot) partials.  Nothing is recomputed in the backward.
 * backward, anchor shares (``_anchor_share_kernel``): one program per (group, slot block,
   channel block) reads the column of ``h`` of its slots for all rows, forms ``sum_i h u_i``,
   subtracts the radial part and writes the finished share of the first slot of every distinct
-  anchor row (times its number of repeats) to a small ``(G, K, C1)`` buffer.
+  anchor row (times its number of repeats) to a small ``(G, K, C1)`` buffer.  Where those
+  tiles are too few to fill the GPU (the temporal shape: 128), ``SPLIT`` programs share a
+  tile's rows; their fp32 partials go to the gradient buffer's free columns and the program
+  that takes the last ticket of the tile adds them in split order and finishes.
 * backward, row shares (``_row_share_kernel``): one program per (group, block of rows) loads
   its rows of ``h`` once (they stay on chip), then, channel block by channel block, forms
   ``h @ u_anchors``, subtracts the radial part, adds the share when the row is an anchor and
@@ -41,12 +44,13 @@ kernel's shared memory (up to 1024 on GPU for 16-bit features): then the extra m
 1.8 MiB at the temporal shape (G 1, M 28800, K 512, C 1024, bf16: 3% of ``f_model``) and
 4.6 MiB at the spatial one (G 8, M 3600, K 256: 8%).  Beyond that (``K > C1``, or a wider K)
 ``h`` gets a ``(G, M, K)`` buffer of its own and the row kernel streams it in anchor blocks.
-Channel
+The fp32 state (norms, partials, tickets) is one workspace allocation (``_state``).  Channel
 widths only change loop trip counts: ``C2 = 3072`` (DA3-Giant's concatenated teacher
 features) takes 48 steps of 64 channels per tile instead of 16, so registers do not grow with
 ``C``.
 
-Every reduction runs in a fixed order with no atomics: loss and gradient are bitwise
+Every reduction runs in a fixed order (the only atomic is the anchor share's ticket counter,
+which decides who adds the partials, not their order): loss and gradient are bitwise
 reproducible.  ``D`` and ``E`` are summed from the rounded ``h`` that the gradient products
 read, so the radial and tangential terms cancel exactly where they must (an anchor's self-pair,
 whose sign is arbitrary for beta = 0).  FLOPs: forward ``2MK(C1+C2)G``, backward ``4MKC1G``.
