@@ -30,6 +30,8 @@ VARIANTS = {
     "fwd 64x64 w4": {"cfg": {"fwd_m": 64, "fwd_k": 64, "fwd_warps": 4}},
     "share o64": {"cfg": {"share_o": 64}},
     "share a128 w8": {"cfg": {"share_a": 128, "share_warps": 8}},
+    "norms c128": {"cfg": {"norm_c": 128}},
+    "norms c256": {"cfg": {"norm_c": 256}},
     "share split 1": {"cfg": {"share_split": 1}},
     "share split 2": {"cfg": {"share_split": 2}},
     "row o64": {"row": {"BLOCK_O": 64}},

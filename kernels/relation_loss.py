@@ -141,7 +141,8 @@ def _sum_squares(base_ptr, rows, row_ok, C, stride_m, stride_c, BLOCK_C: tl.cons
 @triton.jit
 def _anchor_block_products(f_g, t_g, anchor_g, rows, row_ok, k0, K, C1, C2, stride_fm,
                            stride_fc, stride_tm, stride_tc, stride_ak, BLOCK_K: tl.constexpr,
-                           BLOCK_C: tl.constexpr, NUM_STAGES: tl.constexpr,
+                           BLOCK_C: tl.constexpr, NORM_C: tl.constexpr,
+                           NUM_STAGES: tl.constexpr,
                            PRECISION_F: tl.constexpr, PRECISION_T: tl.constexpr):
     """Raw products of the rows with anchor slots ``k0 .. k0 + BLOCK_K`` on both sides and the
     anchors' norms.  Every program of a group recomputes the same anchor norms (``BLOCK_K`` rows
@@ -150,12 +151,13 @@ def _anchor_block_products(f_g, t_g, anchor_g, rows, row_ok, k0, K, C1, C2, stri
     slots = k0 + tl.arange(0, BLOCK_K)
     slot_ok = slots < K
     a_rows = tl.load(anchor_g + slots * stride_ak, mask=slot_ok, other=0)
+    # The norms first: their loops then run while the product tiles hold no registers.
+    n_f_y = tl.sqrt(_sum_squares(f_g, a_rows, slot_ok, C1, stride_fm, stride_fc, NORM_C))
+    n_t_y = tl.sqrt(_sum_squares(t_g, a_rows, slot_ok, C2, stride_tm, stride_tc, NORM_C))
     s_f = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc, BLOCK_C,
                     NUM_STAGES, PRECISION_F)
     s_t = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm, stride_tc, BLOCK_C,
                     NUM_STAGES, PRECISION_T)
-    n_f_y = tl.sqrt(_sum_squares(f_g, a_rows, slot_ok, C1, stride_fm, stride_fc, BLOCK_C))
-    n_t_y = tl.sqrt(_sum_squares(t_g, a_rows, slot_ok, C2, stride_tm, stride_tc, BLOCK_C))
     return s_f, s_t, n_f_y, n_t_y, slots, slot_ok
 
 
@@ -225,6 +227,7 @@ def _relation_fwd_kernel(
     BLOCK_M: tl.constexpr,      # rows per program
     BLOCK_K: tl.constexpr,      # anchors per relation tile
     BLOCK_C: tl.constexpr,      # channels per tl.dot step
+    NORM_C: tl.constexpr,       # channels per step of the (not pipelined) norm loops
     NUM_STAGES: tl.constexpr,   # software-pipelining depth of the channel loops
     PRECISION_F: tl.constexpr,  # tl.dot input precision per side ("ieee" keeps fp32 exact)
     PRECISION_T: tl.constexpr,
@@ -241,16 +244,16 @@ def _relation_fwd_kernel(
     rows = rows.to(tl.int64)
     f_g = f_ptr + g * stride_fg
     t_g = t_ptr + g * stride_tg
-    n_f_x = tl.sqrt(_sum_squares(f_g, rows, row_ok, C1, stride_fm, stride_fc, BLOCK_C))
+    n_f_x = tl.sqrt(_sum_squares(f_g, rows, row_ok, C1, stride_fm, stride_fc, NORM_C))
     rn_f_x = 1.0 / _clamp_norm(n_f_x)
     rn_t_x = 1.0 / _clamp_norm(tl.sqrt(_sum_squares(t_g, rows, row_ok, C2, stride_tm,
-                                                    stride_tc, BLOCK_C)))
+                                                    stride_tc, NORM_C)))
     loss_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
     radial_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
     for k0 in range(0, K, BLOCK_K):
         s_f, s_t, n_f_y, n_t_y, slots, slot_ok = _anchor_block_products(
             f_g, t_g, anchor_ptr + g * stride_ag, rows, row_ok, k0, K, C1, C2, stride_fm,
-            stride_fc, stride_tm, stride_tc, stride_ak, BLOCK_K, BLOCK_C, NUM_STAGES,
+            stride_fc, stride_tm, stride_tc, stride_ak, BLOCK_K, BLOCK_C, NORM_C, NUM_STAGES,
             PRECISION_F, PRECISION_T)
         part_loss, part_radial = _anchor_block_terms(
             s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
@@ -514,16 +517,21 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
     limit of 32 slots, so they take both row-kernel paths.  GPU, 16-bit features: the fastest of
     ``benchmarks/tune_relation_loss.py`` on the H100 (bf16, spatial shape: forward 128 x 128
     tiles 0.140 ms against 0.218 for 128 x 64; anchor share 64 x 128 0.087 ms against 0.117 for
-    64 x 64).  fp32 features run IEEE FMA dots and get narrower tiles.
+    64 x 64).  ``norm_c``: channels per step of the forward's norm loops, whose loads are not
+    pipelined (``_sum_squares``), so wider steps keep more of them in flight.  fp32 features
+    run IEEE FMA dots and get narrower tiles.
     """
     if not _gpu_tiles(f_model):
         return dict(fwd_m=32, fwd_k=32, c=32, fwd_stages=1, fwd_warps=4, share_a=32, share_o=32,
-                    share_r=32, share_stages=1, share_warps=4, share_split=2, resident_k=32)
+                    share_r=32, share_stages=1, share_warps=4, share_split=2, norm_c=32,
+                    resident_k=32)
     if torch.float32 in (f_model.dtype, f_teacher.dtype):
         return dict(fwd_m=64, fwd_k=64, c=32, fwd_stages=2, fwd_warps=4, share_a=64, share_o=64,
-                    share_r=32, share_stages=2, share_warps=4, share_split=8, resident_k=256)
+                    share_r=32, share_stages=2, share_warps=4, share_split=8, norm_c=32,
+                    resident_k=256)
     return dict(fwd_m=128, fwd_k=128, c=64, fwd_stages=3, fwd_warps=8, share_a=64, share_o=128,
-                share_r=64, share_stages=3, share_warps=4, share_split=8, resident_k=1024)
+                share_r=64, share_stages=3, share_warps=4, share_split=8, norm_c=64,
+                resident_k=1024)
 
 
 def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
@@ -670,6 +678,7 @@ def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan
         inv_count=1.0 / (G * M * K),
         fwd_grid=(G, nmb),
         fwd_meta=dict(BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"],
+                      NORM_C=cfg["norm_c"],
                       NUM_STAGES=cfg["fwd_stages"], PRECISION_F=precision,
                       PRECISION_T=_precision(f_teacher.dtype), num_warps=cfg["fwd_warps"]),
         share_grid=(G, layout["slot_blocks"], _cdiv(C1, share_o) * split),
