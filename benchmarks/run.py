@@ -3,6 +3,7 @@
     python -m benchmarks.run            # full issue shapes (meant for the GPU)
     python -m benchmarks.run --quick    # the small default config (CPU or GPU, seconds)
     python -m benchmarks.run --only attention --out /tmp/bench
+    python -m benchmarks.run --only cross_view --groups P3 P4   # cases whose group names match
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="small default shapes")
     parser.add_argument("--only", nargs="*", help="substrings of bench_* module names")
+    parser.add_argument("--groups", nargs="*", help="substrings of case group names to keep")
     parser.add_argument("--device", default=None, help="default: cuda if available, else cpu")
     parser.add_argument("--out", default="benchmarks/out", help="directory for JSON + markdown")
     args = parser.parse_args(argv)
@@ -33,6 +35,8 @@ def main(argv=None) -> int:
           f"{ceilings['matmul_tflops']:.3g} TFLOP/s", flush=True)
     rows = []
     for module, cases in collect_cases(device, args.quick, args.only):
+        if args.groups:
+            cases = [c for c in cases if any(g in c.group for g in args.groups)]
         print(f"## {module}: {len(cases)} cases", flush=True)
         rows += run_cases(cases, device, ceilings, log=lambda s: print(s, flush=True))
     json_path, md_path = save(Path(args.out), rows, ceilings, meta)
