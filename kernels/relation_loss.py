@@ -21,11 +21,12 @@ Three launches, none of which holds a ``(G, M, K)`` relation matrix in memory of
   raw features (``tl.dot``, fp32 accumulation) and scales them by the norms afterwards.  The
   norms come from loops of their own (row norms once per program, anchor norms per anchor
   block), not from the dot's tiles: on sm_90, Triton 3.6 gave a pipelined tile with a second use
-  nondeterministic values (``_rows_dot``).  SmoothL1 sums, divided by ``G M K``, go to one partial per
-  program, added in a fixed order by ``torch.sum``.  When ``f_model`` needs a gradient the program also writes
-  ``h`` (in ``f_model``'s dtype, ``|h| <= 1``) into the first ``K`` columns of the gradient's
-  own buffer (which the backward overwrites with the gradient: ``K <= C1``), plus ``D`` per row
-  and ``E`` per (row block, slot) partials.  Nothing is recomputed in the backward.
+  nondeterministic values (``_rows_dot``).  SmoothL1 sums, divided by ``G M K``, go to one
+  partial per program, added in a fixed order by ``torch.sum``.  When ``f_model`` needs a
+  gradient the program also writes ``h`` (in ``f_model``'s dtype, ``|h| <= 1``) into the first
+  ``K`` columns of the gradient's own buffer (which the backward overwrites with the gradient:
+  ``K <= C1``), plus ``D`` per row and ``E`` per (row block, slot) partials.  Nothing is
+  recomputed in the backward.
 * backward, anchor shares (``_anchor_share_kernel``): one program per (group, slot block,
   channel block) reads the column of ``h`` of its slots for all rows, forms ``sum_i h u_i``,
   subtracts the radial part and writes the finished share of the first slot of every distinct
