@@ -226,10 +226,13 @@ def test_opcheck():
                           (torch.tensor(2.0, device=DEVICE), f_model, f_teacher, anchors, *saved))
 
 
-@pytest.mark.parametrize("backend,dynamic", [("aot_eager", False), ("inductor", True)])
-def test_compiles_as_one_opaque_op(backend, dynamic):
-    f_model, f_teacher = _features(2, 37, 32, 24, torch.float32)
-    anchors = _anchors(2, 37, 5)
+# The second case splits the anchor share's rows (its state holds the split's tickets).
+@pytest.mark.parametrize("backend,dynamic,G,M,C1,K,split", [
+    ("aot_eager", False, 2, 37, 32, 5, 1), ("inductor", True, 1, 211, 80, 7, 2)])
+def test_compiles_as_one_opaque_op(backend, dynamic, G, M, C1, K, split):
+    f_model, f_teacher = _features(G, M, C1, 24, torch.float32)
+    anchors = _anchors(G, M, K)
+    assert kernels._plan(f_model, f_teacher, K).share_meta["SPLIT"] == split
 
     def step(f, t, a):
         return 3.0 * kernels.relation_loss(f, t, a, beta=0.5)
