@@ -32,8 +32,8 @@ VARIANTS = {
     "share a128 w8": {"cfg": {"share_a": 128, "share_warps": 8}},
     "norms c128": {"cfg": {"norm_c": 128}},
     "norms c256": {"cfg": {"norm_c": 256}},
-    "share split 1": {"cfg": {"share_split": 1}},
     "share split 2": {"cfg": {"share_split": 2}},
+    "share split 8": {"cfg": {"share_split": 8}},
     "row o64": {"row": {"BLOCK_O": 64}},
     "row m32 w4": {"row": {"BLOCK_M": 32, "num_warps": 4}},
 }

@@ -519,8 +519,11 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
     ``benchmarks/tune_relation_loss.py`` on the H100 (bf16, spatial shape: forward 128 x 128
     tiles 0.140 ms against 0.218 for 128 x 64; anchor share 64 x 128 0.087 ms against 0.117 for
     64 x 64).  ``norm_c``: channels per step of the forward's norm loops, whose loads are not
-    pipelined (``_sum_squares``), so wider steps keep more of them in flight.  fp32 features
-    run IEEE FMA dots and get narrower tiles.
+    pipelined (``_sum_squares``), so wider steps keep more of them in flight.
+    ``share_split``: the most programs that share an anchor-share tile's rows
+    (``_share_split``); 1 on the GPU until the split path has run its GPU tests (it has run
+    only in the interpreter, whose programs run one after another), 2 in the interpreter.
+    fp32 features run IEEE FMA dots and get narrower tiles.
     """
     if not _gpu_tiles(f_model):
         return dict(fwd_m=32, fwd_k=32, c=32, fwd_stages=1, fwd_warps=4, share_a=32, share_o=32,
@@ -528,10 +531,10 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
                     resident_k=32)
     if torch.float32 in (f_model.dtype, f_teacher.dtype):
         return dict(fwd_m=64, fwd_k=64, c=32, fwd_stages=2, fwd_warps=4, share_a=64, share_o=64,
-                    share_r=32, share_stages=2, share_warps=4, share_split=8, norm_c=32,
+                    share_r=32, share_stages=2, share_warps=4, share_split=1, norm_c=32,
                     resident_k=256)
     return dict(fwd_m=128, fwd_k=128, c=64, fwd_stages=3, fwd_warps=8, share_a=64, share_o=128,
-                share_r=64, share_stages=3, share_warps=4, share_split=8, norm_c=64,
+                share_r=64, share_stages=3, share_warps=4, share_split=1, norm_c=64,
                 resident_k=1024)
 
 
@@ -624,8 +627,8 @@ def _share_split(cfg: dict, f_model: torch.Tensor, K: int, share_o: int, h_in_gr
     GPU: doubled (up to ``cfg["share_split"]``) while the grid holds fewer than two programs
     per multiprocessor, as long as every split keeps 8 row steps (not timed yet: the temporal
     shape's 128 tiles loop over all 28800 rows, and the kernel took 0.31 ms there, H200,
-    2026-12-19); the interpreter splits in two where that fits, so the CPU tests take both
-    paths.  1 where the partials do not fit the free space or the buffer's rows are not
+    2026-12-19); the interpreter splits in ``cfg["share_split"]`` where that fits, so the CPU
+    tests take both paths.  1 where the partials do not fit the free space or the buffer's rows are not
     16-byte multiples."""
     G, M, C1 = f_model.shape
     size = f_model.element_size()
