@@ -404,3 +404,24 @@ def test_gpu_bitwise_deterministic():
             assert torch.equal(loss_a, loss_b), f"G={G} K={K}: loss {loss_a} vs {loss_b}"
             assert torch.equal(grad_a, grad_b), (
                 f"G={G} K={K}: gradient differs at {int((grad_a != grad_b).sum())} entries")
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("G,M,K", [(1, 28800, 512), (8, 3600, 256)])
+def test_gpu_anchor_share_split(G, M, K, monkeypatch):
+    """The anchor share with its rows split over programs (off by default on the GPU until
+    this passes): the plan splits, the result matches float64 and repeats bitwise over 4
+    calls (the programs run concurrently here, unlike in the interpreter)."""
+    base = kernels._config
+    monkeypatch.setattr(kernels, "_config", lambda f, t: {**base(f, t), "share_split": 8})
+    monkeypatch.setattr(kernels, "_PLANS", {})
+    device = torch.device("cuda")
+    f_model, f_teacher = _features(G, M, 1024, 1024, torch.bfloat16, device=device)
+    assert kernels._plan(f_model, f_teacher, K).share_meta["SPLIT"] > 1
+    anchors = _anchors(G, M, K, repeat=True, device=device)
+    loss_a, grad_a = _check(f_model, f_teacher, anchors, 1.0)
+    for _ in range(3):
+        loss_b, grad_b = _triton(f_model, f_teacher, anchors, 1.0)
+        assert torch.equal(loss_a, loss_b), f"loss {loss_a} vs {loss_b}"
+        assert torch.equal(grad_a, grad_b), (
+            f"gradient differs at {int((grad_a != grad_b).sum())} entries")
