@@ -117,7 +117,8 @@ def _noop_kernel(x_ptr, n):
 def _noop_kernel_wide(p0, p1, p2, p3, p4, p5, p6, p7, n0, n1, n2, n3, n4, n5, n6, n7, n8, n9,
                       n10, n11, n12, n13, n14, n15, x0, x1, x2, B0: tl.constexpr,
                       B1: tl.constexpr, B2: tl.constexpr):
-    """As ``_noop_kernel`` with the relation-loss forward's number of arguments."""
+    """As ``_noop_kernel`` with 27 arguments and 3 constexprs, about what each relation-loss
+    kernel takes."""
     if n0 < 0:
         tl.store(p0, 0.0)
 
