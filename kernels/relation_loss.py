@@ -628,8 +628,8 @@ def _share_split(cfg: dict, f_model: torch.Tensor, K: int, share_o: int, h_in_gr
     per multiprocessor, as long as every split keeps 8 row steps (not timed yet: the temporal
     shape's 128 tiles loop over all 28800 rows, and the kernel took 0.31 ms there, H200,
     2026-12-19); the interpreter splits in ``cfg["share_split"]`` where that fits, so the CPU
-    tests take both paths.  1 where the partials do not fit the free space or the buffer's rows are not
-    16-byte multiples."""
+    tests take both paths.  1 where the partials do not fit the free space or the buffer's
+    rows are not 16-byte multiples."""
     G, M, C1 = f_model.shape
     size = f_model.element_size()
     part_row = C1 * size // 4

@@ -69,6 +69,18 @@ def _triton(f_model, f_teacher, anchors, beta):
     return _loss_and_grad(kernels.relation_loss, f_model, f_teacher, anchors, beta)
 
 
+def _assert_repeats(first, f_model, f_teacher, anchors, beta, *, calls=1, label=""):
+    """``calls`` more runs give the ``(loss, grad)`` of ``first`` bitwise."""
+    loss_a, grad_a = first
+    for _ in range(calls):
+        loss_b, grad_b = _triton(f_model, f_teacher, anchors, beta)
+        assert torch.equal(loss_a, loss_b), (
+            f"{label}loss differs: {loss_a.item()!r} vs {loss_b.item()!r}")
+        assert torch.equal(grad_a, grad_b), (
+            f"{label}gradient differs at {int((grad_a != grad_b).sum())} of {grad_a.numel()} "
+            f"entries")
+
+
 def _check(f_model, f_teacher, anchors, beta, *, rows=None):
     """Loss and gradient of the kernel against float64, with PyTorch-in-dtype as the base."""
     loss, grad = _triton(f_model, f_teacher, anchors, beta)
@@ -121,9 +133,7 @@ def test_anchor_share_split_over_rows(G, M, C1, C2, K, dtype, in_grad):
     plan = kernels._plan(f_model, f_teacher, K)
     assert plan.share_meta["SPLIT"] == 2 and plan.h_in_grad == in_grad, plan
     anchors = _anchors(G, M, K, repeat=True)
-    loss, grad = _check(f_model, f_teacher, anchors, 0.5)
-    loss_b, grad_b = _triton(f_model, f_teacher, anchors, 0.5)
-    assert torch.equal(loss, loss_b) and torch.equal(grad, grad_b)
+    _assert_repeats(_check(f_model, f_teacher, anchors, 0.5), f_model, f_teacher, anchors, 0.5)
 
 
 def test_heavily_repeated_anchors():
@@ -170,11 +180,8 @@ def test_non_contiguous_inputs():
 def test_bitwise_deterministic(G, K):
     f_model, f_teacher = _features(G, 111, 80, 48, torch.float32)
     anchors = _anchors(G, 111, K, repeat=True)
-    loss_a, grad_a = _triton(f_model, f_teacher, anchors, 0.5)
-    loss_b, grad_b = _triton(f_model, f_teacher, anchors, 0.5)
-    assert torch.equal(loss_a, loss_b), f"loss differs: {loss_a.item()!r} vs {loss_b.item()!r}"
-    assert torch.equal(grad_a, grad_b), (
-        f"gradient differs at {int((grad_a != grad_b).sum())} of {grad_a.numel()} entries")
+    first = _triton(f_model, f_teacher, anchors, 0.5)
+    _assert_repeats(first, f_model, f_teacher, anchors, 0.5)
 
 
 @pytest.mark.parametrize("side", ["model", "teacher"])
@@ -398,12 +405,8 @@ def test_gpu_bitwise_deterministic():
     for G, M, C, K in [(1, 28800, 1024, 512), (8, 3600, 1024, 256), (1, 4099, 256, 1500)]:
         f_model, f_teacher = _features(G, M, C, C, torch.bfloat16, device=device)
         anchors = _anchors(G, M, K, repeat=True, device=device)
-        loss_a, grad_a = _triton(f_model, f_teacher, anchors, 1.0)
-        for _ in range(3):
-            loss_b, grad_b = _triton(f_model, f_teacher, anchors, 1.0)
-            assert torch.equal(loss_a, loss_b), f"G={G} K={K}: loss {loss_a} vs {loss_b}"
-            assert torch.equal(grad_a, grad_b), (
-                f"G={G} K={K}: gradient differs at {int((grad_a != grad_b).sum())} entries")
+        first = _triton(f_model, f_teacher, anchors, 1.0)
+        _assert_repeats(first, f_model, f_teacher, anchors, 1.0, calls=3, label=f"G={G} K={K}: ")
 
 
 @pytest.mark.gpu
@@ -419,9 +422,5 @@ def test_gpu_anchor_share_split(G, M, K, monkeypatch):
     f_model, f_teacher = _features(G, M, 1024, 1024, torch.bfloat16, device=device)
     assert kernels._plan(f_model, f_teacher, K).share_meta["SPLIT"] > 1
     anchors = _anchors(G, M, K, repeat=True, device=device)
-    loss_a, grad_a = _check(f_model, f_teacher, anchors, 1.0)
-    for _ in range(3):
-        loss_b, grad_b = _triton(f_model, f_teacher, anchors, 1.0)
-        assert torch.equal(loss_a, loss_b), f"loss {loss_a} vs {loss_b}"
-        assert torch.equal(grad_a, grad_b), (
-            f"gradient differs at {int((grad_a != grad_b).sum())} entries")
+    first = _check(f_model, f_teacher, anchors, 1.0)
+    _assert_repeats(first, f_model, f_teacher, anchors, 1.0, calls=3, label=f"G={G} K={K}: ")
