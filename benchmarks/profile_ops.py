@@ -123,17 +123,32 @@ def _noop_kernel_wide(p0, p1, p2, p3, p4, p5, p6, p7, n0, n1, n2, n3, n4, n5, n6
         tl.store(p0, 0.0)
 
 
+def _enter_exit(ctx) -> None:
+    with ctx:
+        pass
+
+
 def host_pieces(iters: int = 200) -> None:
     """Host microseconds of the pieces a fused op's call is made of, on this machine."""
     dev = torch.device("cuda")
     x = torch.zeros(1024, device=dev)
     wide = dict(B0=128, B1=64, B2=32)
+    wide_args = (*([x] * 8), *range(1, 17), 1.0, 0.5, 2.0)
+    # The compiled kernel that the JIT launch resolves to, launched without the JIT's argument
+    # binding, specialisation and cache lookup (what a launch cache in the launchers would skip).
+    compiled = _noop_kernel_wide[(1,)](*wide_args, **wide)
+    stream = torch.cuda.current_stream().cuda_stream
+    direct = (1, 1, 1, stream, compiled.function, compiled.packed_metadata, None, None, None,
+              *wide_args, *wide.values())
     pieces = {
         "torch.empty (1024 fp32)": lambda: torch.empty(1024, device=dev),
         "x.sum() (1024 fp32)": lambda: x.sum(),
         "triton launch, 2 args": lambda: _noop_kernel[(1,)](x, 1),
         "triton launch, 27 args + 3 constexpr": lambda: _noop_kernel_wide[(1,)](
-            *([x] * 8), *range(1, 17), 1.0, 0.5, 2.0, **wide),
+            *wide_args, **wide),
+        "CompiledKernel.run of the same, direct": lambda: compiled.run(*direct),
+        "torch.cuda.device(x.device) enter + exit": lambda: _enter_exit(torch.cuda.device(
+            x.device)),
     }
 
     class _Noop(torch.autograd.Function):

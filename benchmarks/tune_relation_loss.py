@@ -21,9 +21,10 @@ import torch
 from benchmarks import bench_relation_loss
 from benchmarks.harness import measure_ceilings
 from paiworld import reference
-from paiworld.kernels import relation_loss as rl
+from paiworld.kernels import _launch, relation_loss as rl
 
-# name -> overrides of ``_config`` ("cfg") and of the row kernel's launch tiles ("row").
+# name -> overrides of ``_config`` ("cfg") and of the row kernel's launch tiles ("row");
+# "jit": every launch through Triton's JIT dispatch, none replayed by ``LaunchCache``.
 VARIANTS = {
     "base": {},
     "fwd 128x64": {"cfg": {"fwd_k": 64}},
@@ -36,8 +37,9 @@ VARIANTS = {
     "share split 8": {"cfg": {"share_split": 8}},
     "row o64": {"row": {"BLOCK_O": 64}},
     "row m32 w4": {"row": {"BLOCK_M": 32, "num_warps": 4}},
+    "jit launches": {"jit": True},
 }
-_CONFIG, _ROW_TILES = rl._config, rl._row_tiles
+_CONFIG, _ROW_TILES, _INTERPRETING = rl._config, rl._row_tiles, _launch.interpreting
 
 
 def use(variant: dict) -> None:
@@ -50,6 +52,8 @@ def use(variant: dict) -> None:
         return {**tiles, **variant.get("row", {})}, resident
 
     rl._config, rl._row_tiles = config, row_tiles
+    # LaunchCache caches nothing where it believes it interprets: each launch takes the JIT path.
+    _launch.interpreting = _INTERPRETING if not variant.get("jit") else (lambda: True)
     rl._PLANS.clear()  # plans cached under the previous rules
 
 

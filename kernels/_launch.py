@@ -4,11 +4,78 @@ from __future__ import annotations
 import contextlib
 
 import torch
+from triton import knobs
+from triton.runtime import driver
 
-__all__ = ["device_guard"]
+from ._interpreter import interpreting
+
+__all__ = ["device_guard", "LaunchCache", "specialization_key"]
 
 
 def device_guard(t: torch.Tensor) -> contextlib.AbstractContextManager:
     """Make ``t``'s GPU current for a launch (Triton launches on the current device, which may
     be another one); a no-op for CPU tensors (the interpreter)."""
     return torch.cuda.device(t.device) if t.device.type == "cuda" else contextlib.nullcontext()
+
+
+class LaunchCache:
+    """Repeat launches of one ``@triton.jit`` kernel, sent straight to the compiled kernel.
+
+    ``fn[grid](*args, **meta)`` binds and specialises every argument and builds Triton's cache
+    key on each call: about 17 us of host time for a no-op kernel of 27 arguments and 30 us for
+    each relation-loss kernel, measured on this project's 2-core CPU machine (Triton 3.6). A
+    launch whose ``key`` was seen before skips that and calls the compiled kernel's launcher
+    (under 1 us of Python).
+
+    The caller's ``key`` must fix everything Triton specialises on that can change between its
+    calls: the tensors' dtypes and 16-byte data alignment, and every integer argument's value as
+    far as ``== 1`` and ``% 16 == 0`` (``specialization_key`` gives those of chosen arguments),
+    plus the grid and ``meta``. Launches while a launch hook is installed (profilers) and in the
+    interpreter take the JIT path, with nothing cached for the interpreter.
+    """
+
+    def __init__(self, fn):
+        self._fn = fn
+        self._compiled: dict = {}
+
+    def __call__(self, key, grid: tuple, args: tuple, meta: dict) -> None:
+        """Launch ``fn[grid](*args, **meta)``; ``args`` are positional, in signature order,
+        and ``meta`` holds the constexpr parameters that follow them (plus launch options)."""
+        entry = self._compiled.get(key)
+        if entry is None or not _hooks_idle():
+            kernel = self._fn[grid](*args, **meta)
+            if entry is None and not interpreting():
+                if hasattr(kernel, "result"):  # an asynchronous compile's future
+                    kernel = kernel.result()
+                # The launcher takes every parameter positionally, constexprs included (it skips
+                # them); their values follow the runtime arguments in signature order.
+                consts = tuple(meta[name] for name in self._fn.arg_names[len(args):])
+                self._compiled[key] = (kernel, (*grid, 1, 1)[:3], consts)
+            return
+        kernel, (g0, g1, g2), consts = entry
+        stream = driver.active.get_current_stream(driver.active.get_current_device())
+        kernel.run(g0, g1, g2, stream, kernel.function, kernel.packed_metadata, None, None, None,
+                   *args, *consts)
+
+
+def _hooks_idle() -> bool:
+    """No launch hook is installed (Triton 3.6 keeps them in chains, empty by default): the
+    launch needs neither the launch metadata nor the hook calls."""
+    enter, exit_ = knobs.runtime.launch_enter_hook, knobs.runtime.launch_exit_hook
+    return (type(enter) is knobs.HookChain and not enter.calls
+            and type(exit_) is knobs.HookChain and not exit_.calls)
+
+
+def specialization_key(*values) -> tuple:
+    """What Triton's specialisation sees of tensors (dtype, 16-byte-aligned data) and integers
+    (``== 1``, ``% 16 == 0``, beyond int32) among ``values``; other values are returned as they
+    are."""
+    out = []
+    for v in values:
+        if isinstance(v, torch.Tensor):
+            out.append((v.dtype, v.data_ptr() % 16 == 0))
+        elif isinstance(v, int):
+            out.append((v == 1, v % 16 == 0, -2 ** 31 <= v < 2 ** 31))
+        else:
+            out.append(v)
+    return tuple(out)

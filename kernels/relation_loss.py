@@ -70,7 +70,7 @@ import triton
 import triton.language as tl
 
 from ._interpreter import patch_interpreter_loops
-from ._launch import device_guard
+from ._launch import LaunchCache, device_guard
 
 from paiworld.reference.relation_loss import NORM_EPS
 
@@ -592,13 +592,18 @@ class _Plan(NamedTuple):
     h_in_grad: bool         # h lives in the gradient's buffer (``_state_layout``)
     inv_count: float        # 1 / (G M K)
     fwd_grid: tuple
-    fwd_meta: dict          # the forward's meta-parameters (without WITH_GRAD) and num_warps
+    fwd_meta: tuple         # the forward's meta-parameters and num_warps, by WITH_GRAD
     share_grid: tuple
     share_meta: dict        # the anchor-share kernel's meta-parameters, SPLIT included
     share_sizes: tuple      # its (split_rows, part_row, part_col, part_chunks)
     n_tickets: int          # anchor-share tickets per group (0 without a split)
     row_grid: tuple
     row_meta: dict
+    # The three kernels' launches, repeated without the JIT's argument binding (``LaunchCache``)
+    # under keys of what a call may change: the layouts and data alignment of its inputs.
+    fwd_launch: LaunchCache
+    share_launch: LaunchCache
+    row_launch: LaunchCache
 
 
 _PLANS: dict = {}
@@ -681,10 +686,11 @@ def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan
         nmb=nmb, ws_grad=layout["ws_grad"], h_in_grad=layout["h_in_grad"],
         inv_count=1.0 / (G * M * K),
         fwd_grid=(G, nmb),
-        fwd_meta=dict(BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"],
-                      NORM_C=cfg["norm_c"],
-                      NUM_STAGES=cfg["fwd_stages"], PRECISION_F=precision,
-                      PRECISION_T=_precision(f_teacher.dtype), num_warps=cfg["fwd_warps"]),
+        fwd_meta=tuple(dict(BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"],
+                            NORM_C=cfg["norm_c"], NUM_STAGES=cfg["fwd_stages"],
+                            PRECISION_F=precision, PRECISION_T=_precision(f_teacher.dtype),
+                            WITH_GRAD=with_grad, num_warps=cfg["fwd_warps"])
+                       for with_grad in (False, True)),
         share_grid=(G, layout["slot_blocks"], _cdiv(C1, share_o) * split),
         share_meta=dict(BLOCK_A=cfg["share_a"], BLOCK_O=share_o, BLOCK_R=cfg["share_r"],
                         SPLIT=split, NUM_STAGES=cfg["share_stages"], PRECISION=precision,
@@ -692,7 +698,19 @@ def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan
         share_sizes=(split_rows, *layout["parts"]), n_tickets=layout["n_tickets"],
         row_grid=(G, _cdiv(M, row_tiles["BLOCK_M"])),
         row_meta=dict(RESIDENT=resident, PRECISION=precision, **row_tiles),
+        fwd_launch=LaunchCache(_relation_fwd_kernel),
+        share_launch=LaunchCache(_anchor_share_kernel),
+        row_launch=LaunchCache(_row_share_kernel),
     )
+
+
+def _launch_key(with_grad: bool, *tensors: torch.Tensor) -> tuple:
+    """What may change between calls of one plan and enters Triton's specialisation: the
+    strides of ``tensors`` (their dtypes and sizes are the plan's) and whether their data is
+    16-byte aligned.  The buffers a call allocates itself (workspace, gradient, h, shares) are
+    aligned by the allocator and laid out by the plan."""
+    return (with_grad, *(t.stride() for t in tensors),
+            *(t.data_ptr() % 16 == 0 for t in tensors))
 
 
 def _precision(dtype: torch.dtype) -> str:
@@ -721,12 +739,13 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
         return torch.full((), float("nan"), dtype=torch.float32, device=device), saved
     h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
     with device_guard(f_model):
-        _relation_fwd_kernel[plan.fwd_grid](
-            f_model, f_teacher, anchors, ws, h, M, K, C1, f_teacher.shape[2], plan.inv_count,
-            plan.n_tickets,
-            beta, 0.5 / beta if beta > 0 else 0.0, 1.0 / beta if beta > 0 else 0.0,
-            *f_model.stride(), *f_teacher.stride(), *anchors.stride(), *h_strides,
-            WITH_GRAD=with_grad, **plan.fwd_meta)
+        plan.fwd_launch(
+            _launch_key(with_grad, f_model, f_teacher, anchors), plan.fwd_grid,
+            (f_model, f_teacher, anchors, ws, h, M, K, C1, f_teacher.shape[2], plan.inv_count,
+             plan.n_tickets,
+             beta, 0.5 / beta if beta > 0 else 0.0, 1.0 / beta if beta > 0 else 0.0,
+             *f_model.stride(), *f_teacher.stride(), *anchors.stride(), *h_strides),
+            plan.fwd_meta[with_grad])
     # A fixed-order (deterministic) sum of the per-program partials of the mean.
     return (ws.narrow(0, 0, n_parts) if with_grad else ws).sum(), saved
 
@@ -745,15 +764,18 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
         grad_loss = grad_loss.float()
     shares = torch.empty(G, K, C1, dtype=f_model.dtype, device=f_model.device)
     fs, as_, hs = f_model.stride(), anchors.stride(), (h.stride(0), h.stride(1))
+    key = _launch_key(True, grad_loss, f_model, anchors)
     with device_guard(f_model):
         # With a split the partials go to grad's free columns, as fp32 (any tensor otherwise).
         parts = grad.view(torch.float32) if plan.n_tickets else grad
-        _anchor_share_kernel[plan.share_grid](
-            grad_loss, f_model, anchors, ws, h, shares, parts, M, K, C1, plan.nmb,
-            plan.inv_count, *plan.share_sizes, *fs, *as_, *hs, **plan.share_meta)
-        _row_share_kernel[plan.row_grid](
-            grad_loss, f_model, anchors, ws, shares, h, grad, M, K, C1, plan.nmb,
-            plan.inv_count, *fs, *as_, *hs, **plan.row_meta)
+        plan.share_launch(
+            key, plan.share_grid,
+            (grad_loss, f_model, anchors, ws, h, shares, parts, M, K, C1, plan.nmb,
+             plan.inv_count, *plan.share_sizes, *fs, *as_, *hs), plan.share_meta)
+        plan.row_launch(
+            key, plan.row_grid,
+            (grad_loss, f_model, anchors, ws, shares, h, grad, M, K, C1, plan.nmb,
+             plan.inv_count, *fs, *as_, *hs), plan.row_meta)
     return grad
 
 
