@@ -35,6 +35,7 @@ VARIANTS = {
     "norms c256": {"cfg": {"norm_c": 256}},
     "share split 2": {"cfg": {"share_split": 2}},
     "share split 8": {"cfg": {"share_split": 8}},
+    "share split 8 w8": {"cfg": {"share_split": 8, "share_warps": 8}},
     "row o64": {"row": {"BLOCK_O": 64}},
     "row m32 w4": {"row": {"BLOCK_M": 32, "num_warps": 4}},
     "jit launches": {"jit": True},

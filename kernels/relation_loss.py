@@ -570,18 +570,24 @@ def _multiprocessors(device: torch.device) -> int:
     return torch.cuda.get_device_properties(device).multi_processor_count
 
 
-def _share_width(cfg: dict, f_model: torch.Tensor, slot_blocks: int) -> int:
-    """Channels per anchor-share program: ``cfg["share_o"]``, halved (down to 64) while the
-    grid would leave multiprocessors idle.  Each program loops over all M rows, so with few
-    slot blocks (the temporal shape: G 1, K 512 gives 8) the channel blocks are the parallelism;
-    this is an occupancy rule, measured only where it keeps the swept width (spatial)."""
+def _share_width(cfg: dict, f_model: torch.Tensor, K: int, h_in_grad: bool):
+    """``(share_o, _share_split(...))``: channels per anchor-share program and the split of
+    its rows.  ``cfg["share_o"]``, halved (down to 64) while even the split grid would leave
+    multiprocessors idle.  Each program loops over all M rows (or its split's share of them),
+    reading its ``BLOCK_A`` columns of h and ``BLOCK_O`` channels of every row: halving the
+    width doubles what the grid reads in all, a split does not, so the split comes first.
+    With few slot blocks (the temporal shape: G 1, K 512 gives 8) the channel blocks and the
+    split are the parallelism; an occupancy rule, measured only where it keeps the swept width
+    (spatial)."""
     width = cfg["share_o"]
-    if not _gpu_tiles(f_model):
-        return width
-    C1 = f_model.shape[2]
-    while width > 64 and slot_blocks * _cdiv(C1, width) < _multiprocessors(f_model.device):
+    G, _, C1 = f_model.shape
+    slot_blocks = G * _cdiv(K, cfg["share_a"])
+    while True:
+        split = _share_split(cfg, f_model, K, width, h_in_grad)
+        if (not _gpu_tiles(f_model) or width <= 64
+                or slot_blocks * _cdiv(C1, width) * split[0] >= _multiprocessors(f_model.device)):
+            return width, split
         width //= 2
-    return width
 
 
 class _Plan(NamedTuple):
@@ -630,9 +636,9 @@ def _share_split(cfg: dict, f_model: torch.Tensor, K: int, share_o: int, h_in_gr
     its own) take ``part_chunks`` chunks of ``share_o`` fp32 each.  No extra memory.
 
     GPU: doubled (up to ``cfg["share_split"]``) while the grid holds fewer than two programs
-    per multiprocessor, as long as every split keeps 8 row steps (not timed yet: the temporal
-    shape's 128 tiles loop over all 28800 rows, and the kernel took 0.31 ms there, H200,
-    2026-12-19); the interpreter splits in ``cfg["share_split"]`` where that fits, so the CPU
+    per multiprocessor, as long as every split keeps 8 row steps (not timed yet: unsplit, the
+    temporal shape's 128 tiles of 64 channels loop over all 28800 rows, and the kernel took
+    0.31 ms there, H200, 2026-12-19); the interpreter splits in ``cfg["share_split"]`` where that fits, so the CPU
     tests take both paths.  1 where the partials do not fit the free space or the buffer's
     rows are not 16-byte multiples."""
     G, M, C1 = f_model.shape
@@ -666,8 +672,7 @@ def _state_layout(cfg: dict, f_model: torch.Tensor, K: int) -> dict:
     nmb = _cdiv(M, cfg["fwd_m"])
     h_in_grad = K <= C1 and _row_tiles(cfg, f_model, K)[1]
     slot_blocks = _cdiv(K, cfg["share_a"])
-    share_o = _share_width(cfg, f_model, G * slot_blocks)
-    split, part_row, part_col, part_chunks = _share_split(cfg, f_model, K, share_o, h_in_grad)
+    share_o, (split, part_row, part_col, part_chunks) = _share_width(cfg, f_model, K, h_in_grad)
     n_tickets = slot_blocks * _cdiv(C1, share_o) if split > 1 else 0
     return dict(nmb=nmb, h_in_grad=h_in_grad, slot_blocks=slot_blocks, share_o=share_o,
                 split=split, parts=(part_row, part_col, part_chunks), n_tickets=n_tickets,
