@@ -3,7 +3,6 @@ machine without a GPU.
 
     python -m benchmarks.ptxas_report relation_loss attention    # targets, all by default
     python -m benchmarks.ptxas_report relation_loss_edges        # the other tile paths
-    python -m benchmarks.ptxas_report relation_loss_split        # the anchor share split
     python -m benchmarks.ptxas_report attention --head-dims 256
 
 Each target runs the launchers at a benchmark shape on CPU tensors with a stand-in Triton
@@ -124,21 +123,17 @@ RELATION_EDGE_SHAPES = (
 )
 
 
-def relation_loss_report(shapes=RELATION_BENCH_SHAPES, overrides=None) -> int:
+def relation_loss_report(shapes=RELATION_BENCH_SHAPES) -> int:
     """The three relation-loss kernels with the GPU tiles of ``_config`` / ``_row_tiles`` at
-    each of ``shapes`` (a launch that does not compile raises), ``_config``'s values replaced by
-    ``overrides``; returns the count of kernels over the shared-memory limit."""
-    base = config = rl._config
-    if overrides:
-        def config(f_model, f_teacher):
-            return {**base(f_model, f_teacher), **overrides}
+    each of ``shapes`` (a launch that does not compile raises); returns the count of kernels
+    over the shared-memory limit."""
     over = 0
     for label, G, M, C1, C2, K, dtype in shapes:
         f_model = torch.randn(G, M, C1).to(dtype)
         f_teacher = torch.randn(G, M, C2).to(dtype)
         anchors = torch.randint(0, M, (G, K))
         compiled = []
-        with mock.patch.multiple(rl, _gpu_tiles=lambda t: True, _PLANS={}, _config=config,
+        with mock.patch.multiple(rl, _gpu_tiles=lambda t: True, _PLANS={},
                                  _multiprocessors=lambda device: _H100_MULTIPROCESSORS), \
                 compile_only(compiled):
             _, saved = rl._forward(f_model, f_teacher, anchors, 1.0, True)
@@ -187,7 +182,7 @@ def attention_report(head_dims) -> int:
     return over
 
 
-TARGETS = ("relation_loss", "relation_loss_edges", "relation_loss_split", "attention")
+TARGETS = ("relation_loss", "relation_loss_edges", "attention")
 
 
 def main() -> int:
@@ -208,8 +203,6 @@ def main() -> int:
         over += relation_loss_report()
     if "relation_loss_edges" in targets:
         over += relation_loss_report(RELATION_EDGE_SHAPES)
-    if "relation_loss_split" in targets:  # the anchor share's rows split over 8 programs
-        over += relation_loss_report(RELATION_BENCH_SHAPES, {"share_split": 8})
     if "attention" in targets:
         over += attention_report(args.head_dims)
     return 1 if over else 0

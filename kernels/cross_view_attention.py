@@ -76,6 +76,8 @@ __all__ = ["cross_view_attention", "auto_backend", "attention_forward", "attenti
 
 _LOG2E = 1.4426950408889634
 _TRITON_TOKEN_DTYPES = (torch.float16, torch.bfloat16, torch.float32)
+# backend="auto" takes the fused kernels for 16-bit heads up to this width (``auto_backend``).
+_FUSED_MAX_HEAD_DIM = 32
 
 
 # ----------------------------------------------------------------------------------------------
@@ -941,24 +943,24 @@ def cross_view_attention(
 def auto_backend(shape, dtype: torch.dtype, *, has_geometry: bool, return_lse: bool) -> str:
     """The faster CUDA backend of cross_view_attention for a problem: "triton" or "sdpa".
 
-    Rule: ``"triton"`` (the fused kernels) when ``return_lse`` (SDPA offers no lse), else
-    ``"sdpa"`` (Triton Geo-RoPE of q and k, then ``scaled_dot_product_attention``, which picks
-    cuDNN on the H100 with torch 2.11). Measured on the H100, bf16, Geo-RoPE on, in one run
-    (``benchmarks/tune_cross_view_attention.py``), fused vs Geo-RoPE + SDPA, ms fwd / fwd+bwd:
+    Rule: ``"triton"`` (the fused kernels) when ``return_lse`` (SDPA offers no lse) or for
+    16-bit heads of at most 32 channels, else ``"sdpa"`` (Triton Geo-RoPE of q and k, then
+    ``scaled_dot_product_attention``, which picks cuDNN with torch 2.11). Measured in
+    ``benchmarks/bench_cross_view_attention.py``, bf16, S 3600 (three views of 1200 tokens)
+    unless noted, fused Geo-RoPE kernel vs ``backend="sdpa"`` with Geo-RoPE, ms fwd / fwd+bwd:
 
-        B 8,  S 3600, H 40, D 128   5.69 / 24.13   vs  4.60 / 16.50
-        B 16, S 3072, H 16, D 64    2.11 /  7.10   vs  1.67 /  5.99
-        B 8,  S 1200, H 40, D 128   1.14 /  5.28   vs  0.84 /  3.00
-        B 4,  S 3600, H 16, D 256   4.56 / 18.02   vs  1.77 /  9.53
-        B 32, S  113, H 16, D 64    0.39 /  1.94   vs  0.37 /  2.11
+        H200, 2026-12-20:  B 8,  H 40, D 32    2.12 /  7.36   vs  2.70 /  9.12
+                           B 4,  H 16, D 256   4.28 / 16.90   vs  1.58 /  8.52
+        H200, 2026-12-19:  B 8,  H 40, D 128   5.54 / 20.06   vs  4.25 / 15.39
+                           B 16, H 16, D 64, S 3072   1.74 / 6.36   vs  1.44 / 5.27
 
-    and without geometry cuDNN alone is 3.73 / 14.78 ms at the first shape against the fused
-    kernel's 4.98 (forward) and 14.48 (backward). The SDPA route wins everywhere except the
-    backward of the smallest shape, by less than it loses elsewhere, so the rule does not split
-    on S or D. (SDPA's flash backend, 6.26 / 24.04 ms at the first shape without geometry, is
-    slower than the fused kernel: where cuDNN SDPA is unavailable, ``backend="triton"`` is the
-    faster choice.) float32 tokens also go to SDPA (the fused kernel's float32 path uses exact
-    FMA dots and is not tuned).
+    Without geometry the same holds against SDPA cuDNN alone (D 32: 1.94 / 6.52 vs 2.61 /
+    8.94 ms; D 128: 4.66 / 18.79 vs 4.03 / 14.95). Heads under 32 channels take the fused
+    kernel too (not timed: the narrower the head, the more memory-bound attention is, which
+    the fused kernel's single pass favours). float32 tokens go to SDPA (the fused kernel's
+    float32 path uses exact FMA dots and is not tuned). On the H100 (2026-12-14, an older
+    kernel) the SDPA route won at D 64, 128 and 256 too, all but the fwd+bwd of B 32, S 113,
+    D 64 (1.94 vs 2.11 ms); D 32 was not timed there.
 
     Args:
         shape: ``(B, S, H, D)`` of q. dtype: the token dtype.
@@ -970,4 +972,6 @@ def auto_backend(shape, dtype: torch.dtype, *, has_geometry: bool, return_lse: b
     """
     if return_lse:
         return "reference" if dtype == torch.float64 else "triton"
+    if dtype in (torch.float16, torch.bfloat16) and shape[-1] <= _FUSED_MAX_HEAD_DIM:
+        return "triton"
     return "sdpa"

@@ -519,11 +519,12 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
     ``benchmarks/tune_relation_loss.py`` on the H100 (bf16, spatial shape: forward 128 x 128
     tiles 0.140 ms against 0.218 for 128 x 64; anchor share 64 x 128 0.087 ms against 0.117 for
     64 x 64).  ``norm_c``: channels per step of the forward's norm loops, whose loads are not
-    pipelined (``_sum_squares``), so wider steps keep more of them in flight.
-    ``share_split``: the most programs that share an anchor-share tile's rows
-    (``_share_split``); 1 on the GPU until the split path has run its GPU tests (it has run
-    only in the interpreter, whose programs run one after another), 2 in the interpreter.
-    fp32 features run IEEE FMA dots and get narrower tiles.
+    pipelined (``_sum_squares``), so wider steps keep more of them in flight (H200, bf16,
+    2026-12-20: 128 channels took the forward 0.365 / 0.204 ms at the temporal / spatial shape
+    against 0.434 / 0.244 for 64).  ``share_split``: the most programs that share an
+    anchor-share tile's rows (``_share_split``): 8 for 16-bit features on the GPU (its GPU
+    tests passed, H200, 2026-12-20), 1 for fp32 ones (not timed), 2 in the interpreter.  fp32
+    features run IEEE FMA dots and get narrower tiles.
     """
     if not _gpu_tiles(f_model):
         return dict(fwd_m=32, fwd_k=32, c=32, fwd_stages=1, fwd_warps=4, share_a=32, share_o=32,
@@ -534,7 +535,7 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
                     share_r=32, share_stages=2, share_warps=4, share_split=1, norm_c=32,
                     resident_k=256)
     return dict(fwd_m=128, fwd_k=128, c=64, fwd_stages=3, fwd_warps=8, share_a=64, share_o=128,
-                share_r=64, share_stages=3, share_warps=4, share_split=1, norm_c=64,
+                share_r=64, share_stages=3, share_warps=4, share_split=8, norm_c=128,
                 resident_k=1024)
 
 
@@ -635,12 +636,14 @@ def _share_split(cfg: dict, f_model: torch.Tensor, K: int, share_o: int, h_in_gr
     whose columns from ``part_col`` on (past h's, 128-byte aligned; all when h has a buffer of
     its own) take ``part_chunks`` chunks of ``share_o`` fp32 each.  No extra memory.
 
-    GPU: doubled (up to ``cfg["share_split"]``) while the grid holds fewer than two programs
-    per multiprocessor, as long as every split keeps 8 row steps (not timed yet: unsplit, the
-    temporal shape's 128 tiles of 64 channels loop over all 28800 rows, and the kernel took
-    0.31 ms there, H200, 2026-12-19); the interpreter splits in ``cfg["share_split"]`` where that fits, so the CPU
-    tests take both paths.  1 where the partials do not fit the free space or the buffer's
-    rows are not 16-byte multiples."""
+    GPU: where the unsplit tiles are fewer than the multiprocessors, doubled (up to
+    ``cfg["share_split"]``) while the grid holds fewer than two programs per multiprocessor, as
+    long as every split keeps 8 row steps.  Measured on the H200 (bf16, 2026-12-20): the
+    temporal shape (64 tiles of 128 channels) takes SPLIT 8 and its anchor share 0.233 ms
+    against 0.311 unsplit; the spatial shape (256 tiles) is left whole, since a split of 2 took
+    0.116 ms there against 0.082.  The interpreter splits in ``cfg["share_split"]`` where that
+    fits, so the CPU tests take both paths.  1 where the partials do not fit the free space or
+    the buffer's rows are not 16-byte multiples."""
     G, M, C1 = f_model.shape
     size = f_model.element_size()
     part_row = C1 * size // 4
@@ -650,8 +653,8 @@ def _share_split(cfg: dict, f_model: torch.Tensor, K: int, share_o: int, h_in_gr
     if C1 * size % 16 or part_chunks < 1:
         return 1, part_row, part_col, part_chunks
     if _gpu_tiles(f_model):
-        split, target = 1, 2 * _multiprocessors(f_model.device)
-        while (tiles * split < target and split < cfg["share_split"]
+        split, sms = 1, _multiprocessors(f_model.device)
+        while (tiles < sms and tiles * split < 2 * sms and split < cfg["share_split"]
                and M >= 2 * split * 8 * cfg["share_r"]):
             split *= 2
     else:

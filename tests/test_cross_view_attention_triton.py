@@ -232,6 +232,9 @@ GPU_CASES = [
     (1, 1, 4096, 1, 64, torch.float16, True, False),
     (1, 3, 400, 2, 80, torch.bfloat16, False, True),
     (1, 1, 113, 2, 128, torch.float32, True, True),
+    (1, 3, 1200, 2, 32, torch.bfloat16, True, True),
+    (2, 5, 113, 2, 32, torch.float16, False, False),
+    (1, 3, 200, 2, 16, torch.bfloat16, False, True),
 ]
 
 
@@ -240,6 +243,19 @@ GPU_CASES = [
 def test_triton_parity_gpu(B, V, L, H, D, dtype, interleaved, geo):
     q, k, v = _tokens(B, V * L, H, D, dtype, packed=(D == 128))
     _check_parity(q, k, v, _geometry(B, V * L, V, D, geo), V, interleaved, None)
+
+
+@pytest.mark.parametrize("D,dtype,return_lse,expected", [
+    (32, torch.bfloat16, False, "triton"), (16, torch.float16, False, "triton"),
+    (64, torch.bfloat16, False, "sdpa"), (256, torch.float16, False, "sdpa"),
+    (32, torch.float32, False, "sdpa"), (64, torch.bfloat16, True, "triton"),
+    (64, torch.float64, True, "reference"),
+])
+def test_auto_backend_rule(D, dtype, return_lse, expected):
+    for has_geometry in (True, False):
+        choice = cva.auto_backend((2, 300, 4, D), dtype, has_geometry=has_geometry,
+                                  return_lse=return_lse)
+        assert choice == expected, (D, dtype, return_lse, has_geometry, choice)
 
 
 @pytest.mark.gpu

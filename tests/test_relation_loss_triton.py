@@ -120,6 +120,13 @@ def test_matches_reference(G, M, C1, C2, K, dtype, beta, repeat):
     _check(f_model, f_teacher, _anchors(G, M, K, repeat=repeat), beta)
 
 
+# The GPU rule splits only grids under one program per multiprocessor, at thousands of rows:
+# test_gpu_anchor_share_split covers it at the benchmark shapes.
+_INTERPRETER_SPLIT = pytest.mark.skipif(torch.cuda.is_available(),
+                                        reason="the interpreter's split of small shapes")
+
+
+@_INTERPRETER_SPLIT
 @pytest.mark.parametrize("G,M,C1,C2,K,dtype,in_grad", [
     (1, 211, 80, 48, 7, torch.float32, True),
     (2, 300, 128, 40, 5, torch.float16, True),
@@ -235,7 +242,8 @@ def test_opcheck():
 
 # The second case splits the anchor share's rows (its state holds the split's tickets).
 @pytest.mark.parametrize("backend,dynamic,G,M,C1,K,split", [
-    ("aot_eager", False, 2, 37, 32, 5, 1), ("inductor", True, 1, 211, 80, 7, 2)])
+    ("aot_eager", False, 2, 37, 32, 5, 1),
+    pytest.param("inductor", True, 1, 211, 80, 7, 2, marks=_INTERPRETER_SPLIT)])
 def test_compiles_as_one_opaque_op(backend, dynamic, G, M, C1, K, split):
     f_model, f_teacher = _features(G, M, C1, 24, torch.float32)
     anchors = _anchors(G, M, K)
@@ -301,13 +309,12 @@ def test_second_backward_raises():
 @pytest.mark.parametrize("target,shapes", [
     ("relation_loss", ptxas_report.RELATION_BENCH_SHAPES),
     ("relation_loss_edges", ptxas_report.RELATION_EDGE_SHAPES),
-    ("relation_loss_split", ptxas_report.RELATION_BENCH_SHAPES),
 ])
 def test_gpu_tiles_compile_for_sm90(target, shapes):
     """The fixed GPU tiles of the three kernels compile for sm_90 within a block's shared
     memory (compiled here with Triton's bundled ptxas, nothing run): at both benchmark shapes,
     and on the paths those skip (a few slots, h in its own buffer, h streamed; each feature
-    dtype; the anchor share with its rows split), where the interpreter runs tile shapes the
+    dtype), where the interpreter runs tile shapes the
     compiler rejects (a ``tl.dot`` reduction under 16)."""
     if not os.path.exists(ptxas_report._PTXAS):
         pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
@@ -410,13 +417,14 @@ def test_gpu_bitwise_deterministic():
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("G,M,K", [(1, 28800, 512), (8, 3600, 256)])
-def test_gpu_anchor_share_split(G, M, K, monkeypatch):
-    """The anchor share with its rows split over programs (off by default on the GPU until
-    this passes): the plan splits, the result matches float64 and repeats bitwise over 4
-    calls (the programs run concurrently here, unlike in the interpreter)."""
-    base = kernels._config
-    monkeypatch.setattr(kernels, "_config", lambda f, t: {**base(f, t), "share_split": 8})
+@pytest.mark.parametrize("G,M,K,forced", [(1, 28800, 512, False), (8, 3600, 256, True)])
+def test_gpu_anchor_share_split(G, M, K, forced, monkeypatch):
+    """The anchor share with its rows split over programs: the plan splits (the temporal shape
+    by default; the spatial one, 8 groups of tickets, where the rule is made to see 1024
+    multiprocessors), the result matches float64 and repeats bitwise over 4 calls (the
+    programs run concurrently here, unlike in the interpreter)."""
+    if forced:
+        monkeypatch.setattr(kernels, "_multiprocessors", lambda device: 1024)
     monkeypatch.setattr(kernels, "_PLANS", {})
     device = torch.device("cuda")
     f_model, f_teacher = _features(G, M, 1024, 1024, torch.bfloat16, device=device)
