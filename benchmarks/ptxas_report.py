@@ -124,7 +124,7 @@ RELATION_EDGE_SHAPES = (
 
 
 def relation_loss_report(shapes=RELATION_BENCH_SHAPES) -> int:
-    """The three relation-loss kernels with the GPU tiles of ``_config`` / ``_row_tiles`` at
+    """The four relation-loss kernels with the GPU tiles of ``_config`` / ``_row_tiles`` at
     each of ``shapes`` (a launch that does not compile raises); returns the count of kernels
     over the shared-memory limit."""
     over = 0

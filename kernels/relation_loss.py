@@ -14,14 +14,17 @@ Backward, with ``c = dloss / (G M K)``::
     dL/du_i . u_i  = c D_i,  D_i = sum_a h[i,a] S_f[i,a]         (row share)
                    = c E_a,  E_a = sum_i h[i,a] S_f[i,a]         (anchor share of slot a)
 
-Three launches, none of which holds a ``(G, M, K)`` relation matrix in memory of its own:
+Four launches, none of which holds a ``(G, M, K)`` relation matrix in memory of its own:
 
+* norms (``_row_norms_kernel``): the fp32 norm of every row of both sides, into the workspace:
+  one read of the inputs, which spares the forward's programs a norm loop over their rows and
+  one over every anchor block (an anchor's norm is its row's).  Not from the forward's dot
+  tiles: on sm_90, Triton 3.6 gave a pipelined tile with a second use nondeterministic values
+  (``_rows_dot``).
 * forward (``_relation_fwd_kernel``): one program per (group, block of rows) loops over all
   anchors; per anchor block it takes the cosine tiles of both sides as matrix products of the
-  raw features (``tl.dot``, fp32 accumulation) and scales them by the norms afterwards.  The
-  norms come from loops of their own (row norms once per program, anchor norms per anchor
-  block), not from the dot's tiles: on sm_90, Triton 3.6 gave a pipelined tile with a second use
-  nondeterministic values (``_rows_dot``).  SmoothL1 sums, divided by ``G M K``, go to one
+  raw features (``tl.dot``, fp32 accumulation) and scales them by the norms afterwards.
+  SmoothL1 sums, divided by ``G M K``, go to one
   partial per program, added in a fixed order by ``torch.sum``.  When ``f_model`` needs a
   gradient the program also writes ``h`` (in ``f_model``'s dtype, ``|h| <= 1``) into the first
   ``K`` columns of the gradient's own buffer (which the backward overwrites with the gradient:
@@ -110,7 +113,7 @@ def _rows_dot(base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
     nothing else.  When the anchor tile also gave the anchors' sums of squares, Triton 3.6
     compiled it for sm_90 with two shared-memory buffers against the row tile's three, and
     identical calls gave cosines differing by up to 0.014 in a few tiles (H200, 2026-12-19);
-    with the norms from ``_sum_squares`` they are bitwise equal."""
+    with the norms from a pass of their own (``_row_norms_kernel``) they are bitwise equal."""
     offs_c = tl.arange(0, BLOCK_C)
     x_base = base_ptr + x_rows[:, None] * stride_m
     y_base = base_ptr + y_rows[None, :] * stride_m
@@ -127,7 +130,7 @@ def _rows_dot(base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
 @triton.jit
 def _sum_squares(base_ptr, rows, row_ok, C, stride_m, stride_c, BLOCK_C: tl.constexpr):
     """``sum_c f[row, c]^2`` in fp32 for a block of rows, ``[R]``, in chunks of ``BLOCK_C``
-    channels; a loop of its own, not software-pipelined (see ``_rows_dot``)."""
+    channels; not software-pipelined (the norm pass runs many small programs instead)."""
     offs_c = tl.arange(0, BLOCK_C)
     row_base = base_ptr + rows[:, None] * stride_m
     ss = tl.zeros([rows.shape[0]], dtype=tl.float32)
@@ -140,21 +143,18 @@ def _sum_squares(base_ptr, rows, row_ok, C, stride_m, stride_c, BLOCK_C: tl.cons
 
 
 @triton.jit
-def _anchor_block_products(f_g, t_g, anchor_g, rows, row_ok, k0, K, C1, C2, stride_fm,
-                           stride_fc, stride_tm, stride_tc, stride_ak, BLOCK_K: tl.constexpr,
-                           BLOCK_C: tl.constexpr, NORM_C: tl.constexpr,
+def _anchor_block_products(f_g, t_g, norm_f_g, norm_t_g, anchor_g, rows, row_ok, k0, K, C1, C2,
+                           stride_fm, stride_fc, stride_tm, stride_tc, stride_ak,
+                           BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr,
                            NUM_STAGES: tl.constexpr,
                            PRECISION_F: tl.constexpr, PRECISION_T: tl.constexpr):
     """Raw products of the rows with anchor slots ``k0 .. k0 + BLOCK_K`` on both sides and the
-    anchors' norms.  Every program of a group recomputes the same anchor norms (``BLOCK_K`` rows
-    per block, read from L2): computing them once would take a launch of its own, and the call
-    is host-bound at the benchmark shapes (RESULTS.md, 2026-12-19)."""
+    anchors' norms (gathered from the norm pass's rows)."""
     slots = k0 + tl.arange(0, BLOCK_K)
     slot_ok = slots < K
     a_rows = tl.load(anchor_g + slots * stride_ak, mask=slot_ok, other=0)
-    # The norms first: their loops then run while the product tiles hold no registers.
-    n_f_y = tl.sqrt(_sum_squares(f_g, a_rows, slot_ok, C1, stride_fm, stride_fc, NORM_C))
-    n_t_y = tl.sqrt(_sum_squares(t_g, a_rows, slot_ok, C2, stride_tm, stride_tc, NORM_C))
+    n_f_y = tl.load(norm_f_g + a_rows, mask=slot_ok, other=0.0)
+    n_t_y = tl.load(norm_t_g + a_rows, mask=slot_ok, other=0.0)
     s_f = _rows_dot(f_g, rows, row_ok, a_rows, slot_ok, C1, stride_fm, stride_fc, BLOCK_C,
                     NUM_STAGES, PRECISION_F)
     s_t = _rows_dot(t_g, rows, row_ok, a_rows, slot_ok, C2, stride_tm, stride_tc, BLOCK_C,
@@ -165,20 +165,22 @@ def _anchor_block_products(f_g, t_g, anchor_g, rows, row_ok, k0, K, C1, C2, stri
 @triton.jit
 def _state(ws_ptr, G, M, K, NMB):
     """The fp32 state's places in the workspace (one allocation, ``_state_layout``): after the
-    ``G * NMB`` loss partials come the row norms ``(G, M)``, ``D`` ``(G, M)``, the slot norms
-    ``(G, K)``, the ``E`` partials ``(G, NMB, K)`` and the anchor-share tickets (``_tickets``)."""
+    ``G * NMB`` loss partials come the row norms of ``f_model`` and of ``f_teacher`` ``(G, M)``
+    each (the forward's workspace ends there), then ``D`` ``(G, M)``, the slot norms ``(G, K)``,
+    the ``E`` partials ``(G, NMB, K)`` and the anchor-share tickets (``_tickets``)."""
     norm_ptr = ws_ptr + G.to(tl.int64) * NMB
-    radial_row_ptr = norm_ptr + G.to(tl.int64) * M
+    teacher_norm_ptr = norm_ptr + G.to(tl.int64) * M
+    radial_row_ptr = teacher_norm_ptr + G.to(tl.int64) * M
     anchor_norm_ptr = radial_row_ptr + G.to(tl.int64) * M
     radial_part_ptr = anchor_norm_ptr + G.to(tl.int64) * K
-    return norm_ptr, radial_row_ptr, anchor_norm_ptr, radial_part_ptr
+    return norm_ptr, teacher_norm_ptr, radial_row_ptr, anchor_norm_ptr, radial_part_ptr
 
 
 @triton.jit
 def _tickets(ws_ptr, G, M, K, NMB):
     """The anchor-share tickets, one fp32 counter per (group, slot block, channel block), after
     the rest of the state (``_state``); the forward zeroes them."""
-    return ws_ptr + G.to(tl.int64) * (NMB * (K + 1) + 2 * M + K)
+    return ws_ptr + G.to(tl.int64) * (NMB * (K + 1) + 3 * M + K)
 
 
 @triton.jit
@@ -210,6 +212,35 @@ def _anchor_block_terms(
 
 
 @triton.jit
+def _row_norms_kernel(
+    # pointers
+    f_ptr, t_ptr,                        # features (G, M, C1), (G, M, C2)
+    ws_ptr,                              # out: the workspace's row norms of both (``_state``)
+    # sizes
+    M, K, NMB, C1, C2,                   # K and NMB (forward row blocks) place the norms in ws
+    # strides
+    stride_fg, stride_fm, stride_fc, stride_tg, stride_tm, stride_tc,
+    # meta-parameters
+    BLOCK_R: tl.constexpr,      # rows per program
+    BLOCK_C: tl.constexpr,      # channels per step
+):
+    """``|f_i|`` and ``|t_i|`` in fp32 (unclamped) of one (group, block of rows): the forward
+    reads them for its rows and gathers the anchors' from them, the backward reads the
+    model's."""
+    g = tl.program_id(0).to(tl.int64)
+    rows = tl.program_id(1) * BLOCK_R + tl.arange(0, BLOCK_R)
+    row_ok = rows < M
+    rows = rows.to(tl.int64)
+    norm_ptr, teacher_norm_ptr, _, _, _ = _state(ws_ptr, tl.num_programs(0), M, K, NMB)
+    n_f = tl.sqrt(_sum_squares(f_ptr + g * stride_fg, rows, row_ok, C1, stride_fm, stride_fc,
+                               BLOCK_C))
+    tl.store(norm_ptr + g * M + rows, n_f, mask=row_ok)
+    n_t = tl.sqrt(_sum_squares(t_ptr + g * stride_tg, rows, row_ok, C2, stride_tm, stride_tc,
+                               BLOCK_C))
+    tl.store(teacher_norm_ptr + g * M + rows, n_t, mask=row_ok)
+
+
+@triton.jit
 def _relation_fwd_kernel(
     # pointers
     f_ptr, t_ptr, anchor_ptr,            # features (G, M, C1), (G, M, C2); anchors (G, K) int64
@@ -228,7 +259,6 @@ def _relation_fwd_kernel(
     BLOCK_M: tl.constexpr,      # rows per program
     BLOCK_K: tl.constexpr,      # anchors per relation tile
     BLOCK_C: tl.constexpr,      # channels per tl.dot step
-    NORM_C: tl.constexpr,       # channels per step of the (not pipelined) norm loops
     NUM_STAGES: tl.constexpr,   # software-pipelining depth of the channel loops
     PRECISION_F: tl.constexpr,  # tl.dot input precision per side ("ieee" keeps fp32 exact)
     PRECISION_T: tl.constexpr,
@@ -238,24 +268,24 @@ def _relation_fwd_kernel(
     divided by ``G M K``."""
     g = tl.program_id(0).to(tl.int64)
     mb = tl.program_id(1)
-    norm_ptr, radial_row_ptr, anchor_norm_ptr, radial_part_ptr = _state(
+    norm_ptr, teacher_norm_ptr, radial_row_ptr, anchor_norm_ptr, radial_part_ptr = _state(
         ws_ptr, tl.num_programs(0), M, K, tl.num_programs(1))
     rows = mb * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = rows < M
     rows = rows.to(tl.int64)
     f_g = f_ptr + g * stride_fg
     t_g = t_ptr + g * stride_tg
-    n_f_x = tl.sqrt(_sum_squares(f_g, rows, row_ok, C1, stride_fm, stride_fc, NORM_C))
-    rn_f_x = 1.0 / _clamp_norm(n_f_x)
-    rn_t_x = 1.0 / _clamp_norm(tl.sqrt(_sum_squares(t_g, rows, row_ok, C2, stride_tm,
-                                                    stride_tc, NORM_C)))
+    norm_f_g = norm_ptr + g * M
+    norm_t_g = teacher_norm_ptr + g * M
+    rn_f_x = 1.0 / _clamp_norm(tl.load(norm_f_g + rows, mask=row_ok, other=0.0))
+    rn_t_x = 1.0 / _clamp_norm(tl.load(norm_t_g + rows, mask=row_ok, other=0.0))
     loss_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
     radial_rows = tl.zeros([BLOCK_M], dtype=tl.float32)
     for k0 in range(0, K, BLOCK_K):
         s_f, s_t, n_f_y, n_t_y, slots, slot_ok = _anchor_block_products(
-            f_g, t_g, anchor_ptr + g * stride_ag, rows, row_ok, k0, K, C1, C2, stride_fm,
-            stride_fc, stride_tm, stride_tc, stride_ak, BLOCK_K, BLOCK_C, NORM_C, NUM_STAGES,
-            PRECISION_F, PRECISION_T)
+            f_g, t_g, norm_f_g, norm_t_g, anchor_ptr + g * stride_ag, rows, row_ok, k0, K, C1,
+            C2, stride_fm, stride_fc, stride_tm, stride_tc, stride_ak, BLOCK_K, BLOCK_C,
+            NUM_STAGES, PRECISION_F, PRECISION_T)
         part_loss, part_radial = _anchor_block_terms(
             s_f, s_t, rn_f_x, rn_t_x, n_f_y, n_t_y, rows, row_ok, slots, slot_ok, mb, g,
             anchor_norm_ptr, h_ptr, radial_part_ptr, K, stride_hg, stride_hm,
@@ -264,7 +294,6 @@ def _relation_fwd_kernel(
         radial_rows += part_radial
     tl.store(ws_ptr + g * tl.num_programs(1) + mb, tl.sum(loss_rows, axis=0) * inv_count)
     if WITH_GRAD:
-        tl.store(norm_ptr + g * M + rows, n_f_x, mask=row_ok)
         tl.store(radial_row_ptr + g * M + rows, radial_rows, mask=row_ok)
         if mb == 0:
             tickets = _tickets(ws_ptr, tl.num_programs(0), M, K, tl.num_programs(1))
@@ -352,7 +381,8 @@ def _anchor_share_kernel(
     from a counter that the forward zeroed, and the program that draws the last ticket adds
     the ``SPLIT`` partials in split order (fixed, so bitwise reproducible) and finishes."""
     g = tl.program_id(0).to(tl.int64)
-    norm_ptr, _, anchor_norm_ptr, radial_part_ptr = _state(ws_ptr, tl.num_programs(0), M, K, NMB)
+    norm_ptr, _, _, anchor_norm_ptr, radial_part_ptr = _state(ws_ptr, tl.num_programs(0), M, K,
+                                                              NMB)
     slot_block = tl.program_id(1)
     slots = slot_block * BLOCK_A + tl.arange(0, BLOCK_A)
     slot_ok = slots < K
@@ -425,7 +455,8 @@ def _row_share_kernel(
     """``grad_i = c / n_i (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i) + share_i`` for a
     block of rows, ``share_i`` the anchor share when row i is an anchor (of its first slot)."""
     g = tl.program_id(0).to(tl.int64)
-    norm_ptr, radial_row_ptr, anchor_norm_ptr, _ = _state(ws_ptr, tl.num_programs(0), M, K, NMB)
+    norm_ptr, _, radial_row_ptr, anchor_norm_ptr, _ = _state(ws_ptr, tl.num_programs(0), M, K,
+                                                             NMB)
     rows = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = rows < M
     rows = rows.to(tl.int64)
@@ -518,25 +549,25 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
     limit of 32 slots, so they take both row-kernel paths.  GPU, 16-bit features: the fastest of
     ``benchmarks/tune_relation_loss.py`` on the H100 (bf16, spatial shape: forward 128 x 128
     tiles 0.140 ms against 0.218 for 128 x 64; anchor share 64 x 128 0.087 ms against 0.117 for
-    64 x 64).  ``norm_c``: channels per step of the forward's norm loops, whose loads are not
-    pipelined (``_sum_squares``), so wider steps keep more of them in flight (H200, bf16,
-    2026-12-20: 128 channels took the forward 0.365 / 0.204 ms at the temporal / spatial shape
-    against 0.434 / 0.244 for 64).  ``share_split``: the most programs that share an
+    64 x 64).  ``norm_r`` x ``norm_c``: rows x channels per step of the norm pass, whose loads
+    are not pipelined (``_sum_squares``), so its programs are many and small.  (When the norms
+    were loops of the forward, on the H200, bf16, 2026-12-20, 128-channel steps took it 0.365 /
+    0.204 ms at the temporal / spatial shape against 0.434 / 0.244 for 64.)  ``share_split``: the most programs that share an
     anchor-share tile's rows (``_share_split``): 8 for 16-bit features on the GPU (its GPU
     tests passed, H200, 2026-12-20), 1 for fp32 ones (not timed), 2 in the interpreter.  fp32
     features run IEEE FMA dots and get narrower tiles.
     """
     if not _gpu_tiles(f_model):
         return dict(fwd_m=32, fwd_k=32, c=32, fwd_stages=1, fwd_warps=4, share_a=32, share_o=32,
-                    share_r=32, share_stages=1, share_warps=4, share_split=2, norm_c=32,
-                    resident_k=32)
+                    share_r=32, share_stages=1, share_warps=4, share_split=2, norm_r=16,
+                    norm_c=32, resident_k=32)
     if torch.float32 in (f_model.dtype, f_teacher.dtype):
         return dict(fwd_m=64, fwd_k=64, c=32, fwd_stages=2, fwd_warps=4, share_a=64, share_o=64,
-                    share_r=32, share_stages=2, share_warps=4, share_split=1, norm_c=32,
-                    resident_k=256)
+                    share_r=32, share_stages=2, share_warps=4, share_split=1, norm_r=32,
+                    norm_c=64, resident_k=256)
     return dict(fwd_m=128, fwd_k=128, c=64, fwd_stages=3, fwd_warps=8, share_a=64, share_o=128,
-                share_r=64, share_stages=3, share_warps=4, share_split=8, norm_c=128,
-                resident_k=1024)
+                share_r=64, share_stages=3, share_warps=4, share_split=8, norm_r=32,
+                norm_c=128, resident_k=1024)
 
 
 def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
@@ -595,9 +626,12 @@ class _Plan(NamedTuple):
     """Everything about a call's launches that its shapes and dtypes fix (``_plan``)."""
 
     nmb: int                # the forward's row blocks per group
-    ws_grad: int            # workspace elements with the backward's state (``_state``)
+    ws_fwd: int             # workspace elements of a forward alone (``_state``)
+    ws_grad: int            # and with the backward's state
     h_in_grad: bool         # h lives in the gradient's buffer (``_state_layout``)
     inv_count: float        # 1 / (G M K)
+    norm_grid: tuple
+    norm_meta: dict
     fwd_grid: tuple
     fwd_meta: tuple         # the forward's meta-parameters and num_warps, by WITH_GRAD
     share_grid: tuple
@@ -606,8 +640,9 @@ class _Plan(NamedTuple):
     n_tickets: int          # anchor-share tickets per group (0 without a split)
     row_grid: tuple
     row_meta: dict
-    # The three kernels' launches, repeated without the JIT's argument binding (``LaunchCache``)
+    # The four kernels' launches, repeated without the JIT's argument binding (``LaunchCache``)
     # under keys of what a call may change: the layouts and data alignment of its inputs.
+    norm_launch: LaunchCache
     fwd_launch: LaunchCache
     share_launch: LaunchCache
     row_launch: LaunchCache
@@ -669,7 +704,8 @@ def _state_layout(cfg: dict, f_model: torch.Tensor, K: int) -> dict:
     group), ``h_in_grad`` (h can live in the gradient's buffer: it fits its rows, and the row
     kernel holds it on chip, so it may write the gradient over it), the anchor share's
     ``slot_blocks``, ``share_o`` and ``_share_split``'s values, ``n_tickets`` and ``ws_grad``
-    (the workspace's elements with the backward's state, ``_state``).  Sizes may be symbolic
+    and ``ws_fwd`` (the workspace's elements with the backward's state, ``_state``, and
+    without it).  Sizes may be symbolic
     (the custom op's fake)."""
     G, M, C1 = f_model.shape
     nmb = _cdiv(M, cfg["fwd_m"])
@@ -679,7 +715,7 @@ def _state_layout(cfg: dict, f_model: torch.Tensor, K: int) -> dict:
     n_tickets = slot_blocks * _cdiv(C1, share_o) if split > 1 else 0
     return dict(nmb=nmb, h_in_grad=h_in_grad, slot_blocks=slot_blocks, share_o=share_o,
                 split=split, parts=(part_row, part_col, part_chunks), n_tickets=n_tickets,
-                ws_grad=G * (nmb * (K + 1) + 2 * M + K + n_tickets))
+                ws_fwd=G * (nmb + 2 * M), ws_grad=G * (nmb * (K + 1) + 3 * M + K + n_tickets))
 
 
 def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan:
@@ -691,11 +727,13 @@ def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan
     split_rows = _cdiv(_cdiv(M, split), cfg["share_r"]) * cfg["share_r"]
     precision = _precision(f_model.dtype)
     return _Plan(
-        nmb=nmb, ws_grad=layout["ws_grad"], h_in_grad=layout["h_in_grad"],
-        inv_count=1.0 / (G * M * K),
+        nmb=nmb, ws_fwd=layout["ws_fwd"], ws_grad=layout["ws_grad"],
+        h_in_grad=layout["h_in_grad"], inv_count=1.0 / (G * M * K),
+        norm_grid=(G, _cdiv(M, cfg["norm_r"])),
+        norm_meta=dict(BLOCK_R=cfg["norm_r"], BLOCK_C=cfg["norm_c"], num_warps=4),
         fwd_grid=(G, nmb),
         fwd_meta=tuple(dict(BLOCK_M=cfg["fwd_m"], BLOCK_K=cfg["fwd_k"], BLOCK_C=cfg["c"],
-                            NORM_C=cfg["norm_c"], NUM_STAGES=cfg["fwd_stages"],
+                            NUM_STAGES=cfg["fwd_stages"],
                             PRECISION_F=precision, PRECISION_T=_precision(f_teacher.dtype),
                             WITH_GRAD=with_grad, num_warps=cfg["fwd_warps"])
                        for with_grad in (False, True)),
@@ -706,6 +744,7 @@ def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan
         share_sizes=(split_rows, *layout["parts"]), n_tickets=layout["n_tickets"],
         row_grid=(G, _cdiv(M, row_tiles["BLOCK_M"])),
         row_meta=dict(RESIDENT=resident, PRECISION=precision, **row_tiles),
+        norm_launch=LaunchCache(_row_norms_kernel),
         fwd_launch=LaunchCache(_relation_fwd_kernel),
         share_launch=LaunchCache(_anchor_share_kernel),
         row_launch=LaunchCache(_row_share_kernel),
@@ -736,7 +775,8 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
     patch_interpreter_loops()
     plan = _plan(f_model, f_teacher, K)
     n_parts = G * plan.nmb
-    ws = torch.empty(plan.ws_grad if with_grad else n_parts, dtype=torch.float32, device=device)
+    ws = torch.empty(plan.ws_grad if with_grad else plan.ws_fwd, dtype=torch.float32,
+                     device=device)
     saved = None
     h = ws  # without a gradient h is never dereferenced: any tensor stands in
     if with_grad:
@@ -746,16 +786,21 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
     if G * M == 0:
         return torch.full((), float("nan"), dtype=torch.float32, device=device), saved
     h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
+    key = _launch_key(with_grad, f_model, f_teacher, anchors)
     with device_guard(f_model):
+        plan.norm_launch(
+            key, plan.norm_grid,
+            (f_model, f_teacher, ws, M, K, plan.nmb, C1, f_teacher.shape[2], *f_model.stride(),
+             *f_teacher.stride()), plan.norm_meta)
         plan.fwd_launch(
-            _launch_key(with_grad, f_model, f_teacher, anchors), plan.fwd_grid,
+            key, plan.fwd_grid,
             (f_model, f_teacher, anchors, ws, h, M, K, C1, f_teacher.shape[2], plan.inv_count,
              plan.n_tickets,
              beta, 0.5 / beta if beta > 0 else 0.0, 1.0 / beta if beta > 0 else 0.0,
              *f_model.stride(), *f_teacher.stride(), *anchors.stride(), *h_strides),
             plan.fwd_meta[with_grad])
     # A fixed-order (deterministic) sum of the per-program partials of the mean.
-    return (ws.narrow(0, 0, n_parts) if with_grad else ws).sum(), saved
+    return ws.narrow(0, 0, n_parts).sum(), saved
 
 
 def _backward(grad_loss, f_model, f_teacher, anchors, saved):

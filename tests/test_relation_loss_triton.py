@@ -311,7 +311,7 @@ def test_second_backward_raises():
     ("relation_loss_edges", ptxas_report.RELATION_EDGE_SHAPES),
 ])
 def test_gpu_tiles_compile_for_sm90(target, shapes):
-    """The fixed GPU tiles of the three kernels compile for sm_90 within a block's shared
+    """The fixed GPU tiles of the four kernels compile for sm_90 within a block's shared
     memory (compiled here with Triton's bundled ptxas, nothing run): at both benchmark shapes,
     and on the paths those skip (a few slots, h in its own buffer, h streamed; each feature
     dtype), where the interpreter runs tile shapes the
@@ -322,7 +322,7 @@ def test_gpu_tiles_compile_for_sm90(target, shapes):
     run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", target], env=env,
                          capture_output=True, text=True, timeout=600, cwd=REPO)
     lines = [line for line in run.stdout.splitlines() if "smem" in line]
-    assert run.returncode == 0 and len(lines) == 3 * len(shapes), (
+    assert run.returncode == 0 and len(lines) == 4 * len(shapes), (
         run.stdout + run.stderr[-4000:])
 
 
