@@ -751,13 +751,14 @@ def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan
     )
 
 
-def _launch_key(with_grad: bool, *tensors: torch.Tensor) -> tuple:
+def _launch_key(with_grad: bool, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor) -> tuple:
     """What may change between calls of one plan and enters Triton's specialisation: the
-    strides of ``tensors`` (their dtypes and sizes are the plan's) and whether their data is
-    16-byte aligned.  The buffers a call allocates itself (workspace, gradient, h, shares) are
-    aligned by the allocator and laid out by the plan."""
-    return (with_grad, *(t.stride() for t in tensors),
-            *(t.data_ptr() % 16 == 0 for t in tensors))
+    strides of a call's inputs ``a, b, c`` (their dtypes and sizes are the plan's) and whether
+    their data is 16-byte aligned.  The buffers a call allocates itself (workspace, gradient,
+    h, shares) are aligned by the allocator and laid out by the plan.  Spelled out for three
+    tensors: the launchers call it on the host's critical path."""
+    return (with_grad, a.stride(), b.stride(), c.stride(), a.data_ptr() % 16 == 0,
+            b.data_ptr() % 16 == 0, c.data_ptr() % 16 == 0)
 
 
 def _precision(dtype: torch.dtype) -> str:
@@ -787,17 +788,17 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
         return torch.full((), float("nan"), dtype=torch.float32, device=device), saved
     h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
     key = _launch_key(with_grad, f_model, f_teacher, anchors)
+    _, fs, ts, as_ = key[:4]
+    C2 = f_teacher.shape[2]
     with device_guard(f_model):
-        plan.norm_launch(
-            key, plan.norm_grid,
-            (f_model, f_teacher, ws, M, K, plan.nmb, C1, f_teacher.shape[2], *f_model.stride(),
-             *f_teacher.stride()), plan.norm_meta)
+        plan.norm_launch(key, plan.norm_grid,
+                         (f_model, f_teacher, ws, M, K, plan.nmb, C1, C2, *fs, *ts),
+                         plan.norm_meta)
         plan.fwd_launch(
             key, plan.fwd_grid,
-            (f_model, f_teacher, anchors, ws, h, M, K, C1, f_teacher.shape[2], plan.inv_count,
-             plan.n_tickets,
+            (f_model, f_teacher, anchors, ws, h, M, K, C1, C2, plan.inv_count, plan.n_tickets,
              beta, 0.5 / beta if beta > 0 else 0.0, 1.0 / beta if beta > 0 else 0.0,
-             *f_model.stride(), *f_teacher.stride(), *anchors.stride(), *h_strides),
+             *fs, *ts, *as_, *h_strides),
             plan.fwd_meta[with_grad])
     # A fixed-order (deterministic) sum of the per-program partials of the mean.
     return ws.narrow(0, 0, n_parts).sum(), saved
@@ -816,8 +817,8 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
     if grad_loss.dtype != torch.float32:
         grad_loss = grad_loss.float()
     shares = torch.empty(G, K, C1, dtype=f_model.dtype, device=f_model.device)
-    fs, as_, hs = f_model.stride(), anchors.stride(), (h.stride(0), h.stride(1))
     key = _launch_key(True, grad_loss, f_model, anchors)
+    fs, as_, hs = key[2], key[3], (h.stride(0), h.stride(1))
     with device_guard(f_model):
         # With a split the partials go to grad's free columns, as fp32 (any tensor otherwise).
         parts = grad.view(torch.float32) if plan.n_tickets else grad
