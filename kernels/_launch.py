@@ -9,7 +9,7 @@ from triton.runtime import driver
 
 from ._interpreter import interpreting
 
-__all__ = ["device_guard", "LaunchCache", "specialization_key"]
+__all__ = ["device_guard", "LaunchCache"]
 
 
 def device_guard(t: torch.Tensor) -> contextlib.AbstractContextManager:
@@ -29,8 +29,8 @@ class LaunchCache:
 
     The caller's ``key`` must fix everything Triton specialises on that can change between its
     calls: the tensors' dtypes and 16-byte data alignment, and every integer argument's value as
-    far as ``== 1`` and ``% 16 == 0`` (``specialization_key`` gives those of chosen arguments),
-    plus the grid and ``meta``. Launches while a launch hook is installed (profilers) and in the
+    far as ``== 1`` and ``% 16 == 0`` (the values themselves will do), plus the grid and
+    ``meta``. Launches while a launch hook is installed (profilers) and in the
     interpreter take the JIT path, with nothing cached for the interpreter.
     """
 
@@ -64,18 +64,3 @@ def _hooks_idle() -> bool:
     enter, exit_ = knobs.runtime.launch_enter_hook, knobs.runtime.launch_exit_hook
     return (type(enter) is knobs.HookChain and not enter.calls
             and type(exit_) is knobs.HookChain and not exit_.calls)
-
-
-def specialization_key(*values) -> tuple:
-    """What Triton's specialisation sees of tensors (dtype, 16-byte-aligned data) and integers
-    (``== 1``, ``% 16 == 0``, beyond int32) among ``values``; other values are returned as they
-    are."""
-    out = []
-    for v in values:
-        if isinstance(v, torch.Tensor):
-            out.append((v.dtype, v.data_ptr() % 16 == 0))
-        elif isinstance(v, int):
-            out.append((v == 1, v % 16 == 0, -2 ** 31 <= v < 2 ** 31))
-        else:
-            out.append(v)
-    return tuple(out)

@@ -24,12 +24,11 @@ Four launches, none of which holds a ``(G, M, K)`` relation matrix in memory of 
 * forward (``_relation_fwd_kernel``): one program per (group, block of rows) loops over all
   anchors; per anchor block it takes the cosine tiles of both sides as matrix products of the
   raw features (``tl.dot``, fp32 accumulation) and scales them by the norms afterwards.
-  SmoothL1 sums, divided by ``G M K``, go to one
-  partial per program, added in a fixed order by ``torch.sum``.  When ``f_model`` needs a
-  gradient the program also writes ``h`` (in ``f_model``'s dtype, ``|h| <= 1``) into the first
-  ``K`` columns of the gradient's own buffer (which the backward overwrites with the gradient:
-  ``K <= C1``), plus ``D`` per row and ``E`` per (row block, slot) partials.  Nothing is
-  recomputed in the backward.
+  SmoothL1 sums, divided by ``G M K``, go to one partial per program, added in a fixed order
+  by ``torch.sum``.  When ``f_model`` needs a gradient the program also writes ``h`` (in
+  ``f_model``'s dtype, ``|h| <= 1``) into the first ``K`` columns of the gradient's own buffer
+  (which the backward overwrites with the gradient: ``K <= C1``), plus ``D`` per row and ``E``
+  per (row block, slot) partials.  Nothing is recomputed in the backward.
 * backward, anchor shares (``_anchor_share_kernel``): one program per (group, slot block,
   channel block) reads the column of ``h`` of its slots for all rows, forms ``sum_i h u_i``,
   subtracts the radial part and writes the finished share of the first slot of every distinct
@@ -550,12 +549,12 @@ def _config(f_model: torch.Tensor, f_teacher: torch.Tensor) -> dict:
     ``benchmarks/tune_relation_loss.py`` on the H100 (bf16, spatial shape: forward 128 x 128
     tiles 0.140 ms against 0.218 for 128 x 64; anchor share 64 x 128 0.087 ms against 0.117 for
     64 x 64).  ``norm_r`` x ``norm_c``: rows x channels per step of the norm pass, whose loads
-    are not pipelined (``_sum_squares``), so its programs are many and small.  (When the norms
-    were loops of the forward, on the H200, bf16, 2026-12-20, 128-channel steps took it 0.365 /
-    0.204 ms at the temporal / spatial shape against 0.434 / 0.244 for 64.)  ``share_split``: the most programs that share an
-    anchor-share tile's rows (``_share_split``): 8 for 16-bit features on the GPU (its GPU
-    tests passed, H200, 2026-12-20), 1 for fp32 ones (not timed), 2 in the interpreter.  fp32
-    features run IEEE FMA dots and get narrower tiles.
+    are not pipelined (``_sum_squares``), so its programs are many and small (H200, bf16,
+    2026-12-20: 0.044 ms a call at both benchmark shapes, 0.037 with 64 channels).
+    ``share_split``: the most programs that share an anchor-share tile's rows
+    (``_share_split``): 8 for 16-bit features on the GPU (its GPU tests passed, H200,
+    2026-12-20), 1 for fp32 ones (not timed), 2 in the interpreter.  fp32 features run IEEE
+    FMA dots and get narrower tiles.
     """
     if not _gpu_tiles(f_model):
         return dict(fwd_m=32, fwd_k=32, c=32, fwd_stages=1, fwd_warps=4, share_a=32, share_o=32,

@@ -1,5 +1,6 @@
-"""The launch cache of the kernel modules (``kernels/_launch.py``), on the CPU: its key against
-Triton's own specialisation, and which launches it replays through a compiled kernel."""
+"""The launch cache of the kernel modules (``kernels/_launch.py``), on the CPU: what Triton
+specialises a tensor on (the relation loss keys its launches on it), and which launches the
+cache replays through a compiled kernel."""
 import types
 
 import pytest
@@ -9,30 +10,35 @@ from triton._C.libtriton import native_specialize_impl
 from triton.backends.nvidia.compiler import CUDABackend
 
 from paiworld.kernels import _launch
-from paiworld.kernels._launch import LaunchCache, specialization_key
-
-_INTS = (0, 1, 2, 3, 15, 16, 17, 32, 48, 1024, 2 ** 31 - 16, 2 ** 31 - 1, 2 ** 31, 2 ** 32,
-         -1, -16, -(2 ** 31), -(2 ** 31) - 16)
-
-
-def _tensors():
-    base = torch.zeros(64)
-    return (base, base[1:], base[4:], base.to(torch.bfloat16), base.to(torch.bfloat16)[8:],
-            base.to(torch.bfloat16)[3:], base.to(torch.int64)[2:])
+from paiworld.kernels import relation_loss as rl
+from paiworld.kernels._launch import LaunchCache
 
 
 def _triton_spec(value):
     return native_specialize_impl(CUDABackend, value, False, True, True)
 
 
-@pytest.mark.parametrize("values", [_INTS, _tensors()], ids=["ints", "tensors"])
-def test_specialization_key_is_as_fine_as_triton(values):
-    # Two values with one key must specialise alike, or a replayed launch would run a kernel
-    # compiled for the other one.
-    for a in values:
-        for b in values:
-            if specialization_key(a) == specialization_key(b):
-                assert _triton_spec(a) == _triton_spec(b), (a, b)
+def test_triton_specializes_tensors_on_dtype_and_alignment_only():
+    # The relation loss keys a launch on its inputs' strides and 16-byte alignment, their
+    # dtypes being the plan's: two tensors alike in those must specialise alike.
+    for dtype in (torch.float32, torch.bfloat16, torch.int64):
+        base = torch.zeros(96, dtype=dtype)
+        views = [base[i:] for i in (0, 1, 2, 4, 8, 12)] + [base[:64].view(8, 8).t()]
+        for a in views:
+            for b in views:
+                if (a.data_ptr() % 16 == 0) == (b.data_ptr() % 16 == 0):
+                    assert _triton_spec(a) == _triton_spec(b), (dtype, a.storage_offset(),
+                                                                 b.storage_offset())
+
+
+def test_relation_launch_key_tells_layouts_and_alignment_apart():
+    x = torch.zeros(2, 40, 16)
+    transposed = x.transpose(1, 2).contiguous().transpose(1, 2)
+    offset = torch.zeros(x.numel() + 1)[1:].view(2, 40, 16)  # 4 bytes past an aligned start
+    keys = {rl._launch_key(True, t, x, x) for t in (x, transposed, offset)}
+    keys.add(rl._launch_key(False, x, x, x))
+    assert len(keys) == 4
+    assert rl._launch_key(True, x, x, x) == rl._launch_key(True, x.clone(), x, x)
 
 
 class _Compiled:
