@@ -5,10 +5,11 @@ Full shapes (bf16, the issue's): P1 B=8, H=40, S=3600 (3 views of 30x40 tokens),
 P2 B=16, H=16, S=3072 (3 views of 32x32), D=64; and the other head dims the kernel is tuned
 for, at S=3600 with fewer peers (SDPA cuDNN and flash, the Triton paths, the compiled unfused
 pipeline): P3 B=4, H=16, D=256 and P4 B=8, H=40, D=32. FLOPs: ``4 B H S^2 D`` forward, 2.5x
-that for the backward (forward+backward 3.5x). Tokens are ``(B, S, H, D)`` for every peer; SDPA and
-FlexAttention get the ``(B, H, S, D)`` views of the same tensors (no copies), as a user of
-this layout would call them. Peers without Geo-RoPE (SDPA backends, FlexAttention, Triton plain)
-are the ceiling the fused kernel is measured against; the ``+ Geo-RoPE`` rows compute the op.
+that for the backward (forward+backward 3.5x). Tokens are ``(B, S, H, D)`` for every peer;
+SDPA and FlexAttention get the ``(B, H, S, D)`` views of the same tensors (no copies), as a
+user of this layout would call them. Peers without Geo-RoPE (SDPA backends, FlexAttention,
+Triton plain) are the ceiling the fused kernel is measured against; the ``+ Geo-RoPE`` rows
+compute the op.
 """
 from __future__ import annotations
 

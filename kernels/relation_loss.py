@@ -33,7 +33,7 @@ Four launches, none of which holds a ``(G, M, K)`` relation matrix in memory of 
   channel block) reads the column of ``h`` of its slots for all rows, forms ``sum_i h u_i``,
   subtracts the radial part and writes the finished share of the first slot of every distinct
   anchor row (times its number of repeats) to a small ``(G, K, C1)`` buffer.  Where those
-  tiles are too few to fill the GPU (the temporal shape: 128), ``SPLIT`` programs share a
+  tiles are too few to fill the GPU (the temporal shape: 64), ``SPLIT`` programs share a
   tile's rows; their fp32 partials go to the gradient buffer's free columns and the program
   that takes the last ticket of the tile adds them in split order and finishes.
 * backward, row shares (``_row_share_kernel``): one program per (group, block of rows) loads
@@ -178,8 +178,10 @@ def _state(ws_ptr, G, M, K, NMB):
 @triton.jit
 def _tickets(ws_ptr, G, M, K, NMB):
     """The anchor-share tickets, one fp32 counter per (group, slot block, channel block), after
-    the rest of the state (``_state``); the forward zeroes them."""
-    return ws_ptr + G.to(tl.int64) * (NMB * (K + 1) + 3 * M + K)
+    the ``E`` partials, the last of the rest of the state (``_state``); the forward zeroes
+    them."""
+    radial_part_ptr = _state(ws_ptr, G, M, K, NMB)[4]
+    return radial_part_ptr + G.to(tl.int64) * NMB * K
 
 
 @triton.jit
@@ -702,10 +704,9 @@ def _state_layout(cfg: dict, f_model: torch.Tensor, K: int) -> dict:
     """The sizes that the state's layout depends on: ``nmb`` (the forward's row blocks per
     group), ``h_in_grad`` (h can live in the gradient's buffer: it fits its rows, and the row
     kernel holds it on chip, so it may write the gradient over it), the anchor share's
-    ``slot_blocks``, ``share_o`` and ``_share_split``'s values, ``n_tickets`` and ``ws_grad``
+    ``slot_blocks``, ``share_o`` and ``_share_split``'s values, ``n_tickets``, and ``ws_grad``
     and ``ws_fwd`` (the workspace's elements with the backward's state, ``_state``, and
-    without it).  Sizes may be symbolic
-    (the custom op's fake)."""
+    without it).  Sizes may be symbolic (the custom op's fake)."""
     G, M, C1 = f_model.shape
     nmb = _cdiv(M, cfg["fwd_m"])
     h_in_grad = K <= C1 and _row_tiles(cfg, f_model, K)[1]

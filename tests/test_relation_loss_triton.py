@@ -314,8 +314,8 @@ def test_gpu_tiles_compile_for_sm90(target, shapes):
     """The fixed GPU tiles of the four kernels compile for sm_90 within a block's shared
     memory (compiled here with Triton's bundled ptxas, nothing run): at both benchmark shapes,
     and on the paths those skip (a few slots, h in its own buffer, h streamed; each feature
-    dtype), where the interpreter runs tile shapes the
-    compiler rejects (a ``tl.dot`` reduction under 16)."""
+    dtype), where the interpreter runs tile shapes the compiler rejects (a ``tl.dot``
+    reduction under 16)."""
     if not os.path.exists(ptxas_report._PTXAS):
         pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
