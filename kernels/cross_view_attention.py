@@ -20,7 +20,10 @@ Design:
   base 2 (``log2(e)`` folded into the scale), float32 accumulators. The loop runs over full K
   blocks without masks; the last partial block (any S) is a separate masked step. When
   gradients are needed the rotated Q tile is also written out (one extra store per tile), so
-  the backward never rotates anything but its own results.
+  the backward never rotates anything but its own results. Heads wider than 128 channels
+  (``_ROPE_IN_KERNEL_MAX_D_PAD``) are the exception: there the prologue's rotation spills
+  registers, so the Geo-RoPE kernel rotates q together with k and the forward runs as plain
+  attention on them (its tensor-descriptor path included).
 - Forward token I/O, two paths of the same kernel (``USE_TMA``): on Hopper and newer, with
   16-bit tokens, a power-of-two head dim and 16-byte aligned q/k/v, q, k, v, out (and q_rot)
   are 4-D ``(B, S, H, D)`` tensor descriptors built on the host: each tile is one TMA box
@@ -78,6 +81,13 @@ _LOG2E = 1.4426950408889634
 _TRITON_TOKEN_DTYPES = (torch.float16, torch.bfloat16, torch.float32)
 # backend="auto" takes the fused kernels for 16-bit heads up to this width (``auto_backend``).
 _FUSED_MAX_HEAD_DIM = 32
+# The forward rotates Q tiles in its prologue for tiles up to this width; wider heads get q
+# rotated with k by the Geo-RoPE kernel first (``attention_forward``).  At D 256 the rotation's
+# registers spill in every pointer-path candidate compiled for sm_90 (32-1568 B, ptxas_report)
+# and the fused forward took 4.282 ms against 1.774 without Geo-RoPE (H200, 2026-12-20, B 4,
+# H 16, S 3600, bf16); rotated first, q costs one more read, and the kernel can take its
+# tensor-descriptor path.
+_ROPE_IN_KERNEL_MAX_D_PAD = 128
 
 
 # ----------------------------------------------------------------------------------------------
@@ -698,7 +708,12 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
                       interleaved: bool, softmax_scale: float, save_rotated: bool):
     """Forward launch: no autograd, inputs already validated (``paiworld.ops``).
 
-    Two paths, same math: without Geo-RoPE, on compute capability 9+ with 16-bit tokens, a
+    Geo-RoPE: k is rotated by the Geo-RoPE kernel, q in the forward's prologue; for heads
+    wider than ``_ROPE_IN_KERNEL_MAX_D_PAD`` both by the Geo-RoPE kernel (one launch), after
+    which the forward is plain attention.
+
+    Two paths, same math: without Geo-RoPE in the kernel, on compute capability 9+ with 16-bit
+    tokens, a
     power-of-two head dim and 16-byte aligned q/k/v (base and strides), the kernel reads and
     writes tokens through
     4-D tensor descriptors (TMA copies; rows past S of a batch arrive as zeros, never another
@@ -721,43 +736,54 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     q, k, v = _unit_last(q), _unit_last(k), _unit_last(v)
     out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, S), dtype=torch.float32, device=q.device)
+    d_pad = _d_pad(D)
     has_rope = rays is not None
     keep = has_rope and save_rotated
-    q_rot = torch.empty((B, S, H, D) if keep else (0,), dtype=q.dtype, device=q.device)
+    # Wide heads: q arrives rotated like k, and the kernel runs as plain attention.
+    rotate_q_first = has_rope and d_pad > _ROPE_IN_KERNEL_MAX_D_PAD
+    q_rot = torch.empty((B, S, H, D) if keep and not rotate_q_first else (0,), dtype=q.dtype,
+                        device=q.device)
     if B * S * H == 0:
         return out, lse, q_rot, torch.empty_like(q_rot)
-    d_pad = _d_pad(D)
     with device_guard(q):
-        k_in = k
-        if has_rope:
+        q_in, k_in = q, k
+        if rotate_q_first:
+            q_in, k_in = geo_rope_forward(q, k, rays, pose, ray_freqs, pose_freqs, num_views,
+                                          interleaved, False)
+            if keep:
+                q_rot = q_in
+        elif has_rope:
             k_in = geo_rope_forward(k, None, rays, pose, ray_freqs, pose_freqs, num_views,
                                     interleaved, False)[0]
-        tma = _use_tma(q, k_in, v, has_rope)
+        in_kernel_rope = has_rope and not rotate_q_first
+        store_q_rot = keep and in_kernel_rope
+        tma = _use_tma(q_in, k_in, v, in_kernel_rope)
         kernel, meta = _kernel("fwd_tma" if tma else "fwd")
         if tma:
             # One descriptor per argument (q, k, v may be one tensor, with boxes of their own);
             # out stands in for q_rot when that is not stored.
             o_desc = _descriptor(out)
-            tokens = (_descriptor(q), _descriptor(k_in), _descriptor(v), o_desc,
-                      _descriptor(q_rot) if keep else o_desc)
+            tokens = (_descriptor(q_in), _descriptor(k_in), _descriptor(v), o_desc,
+                      _descriptor(q_rot) if store_q_rot else o_desc)
             if meta:  # a fixed config: no autotuner runs the pre-hook
                 _fwd_tma_pre_hook({**dict(zip(_FWD_TMA_ROWS, tokens, strict=True)), **meta,
                                    "D_PAD": d_pad})
         else:
-            tokens = (q, k_in, v, out, q_rot if keep else out)
-        geo_ptrs, geo_strides = _geometry_args(rays, pose, ray_freqs, pose_freqs, q)
+            tokens = (q_in, k_in, v, out, q_rot if store_q_rot else out)
+        geo = (rays, pose, ray_freqs, pose_freqs) if in_kernel_rope else (None,) * 4
+        geo_ptrs, geo_strides = _geometry_args(*geo, q)
         grid = lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)  # noqa: E731
         kernel[grid](
             *tokens, lse, *geo_ptrs,
             S, S // num_views,
-            q.stride(0), q.stride(1), q.stride(2),
+            q_in.stride(0), q_in.stride(1), q_in.stride(2),
             k_in.stride(0), k_in.stride(1), k_in.stride(2),
             v.stride(0), v.stride(1), v.stride(2),
             out.stride(0), out.stride(1), out.stride(2),
             *geo_strides,
             abs(softmax_scale) * _LOG2E, -1.0 if softmax_scale < 0 else 1.0,
-            HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=has_rope, INTERLEAVED=interleaved,
-            SAVE_Q_ROT=keep, DOT_PRECISION="ieee" if q.dtype == torch.float32 else "tf32",
+            HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=in_kernel_rope, INTERLEAVED=interleaved,
+            SAVE_Q_ROT=store_q_rot, DOT_PRECISION="ieee" if q.dtype == torch.float32 else "tf32",
             USE_TMA=tma, **meta,
         )
     k_rot = k_in if keep else torch.empty((0,), dtype=q.dtype, device=q.device)

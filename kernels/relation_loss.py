@@ -24,12 +24,15 @@ Four launches, none of which holds a ``(G, M, K)`` relation matrix in memory of 
 * forward (``_relation_fwd_kernel``): one program per (group, block of rows) loops over all
   anchors; per anchor block it takes the cosine tiles of both sides as matrix products of the
   raw features (``tl.dot``, fp32 accumulation) and scales them by the norms afterwards.
-  SmoothL1 sums, divided by ``G M K``, go to one partial per program, added in a fixed order
-  by ``torch.sum``.  When ``f_model`` needs a gradient the program also writes ``h`` (in
+  SmoothL1 sums, divided by ``G M K``, go to one partial per program; the program that takes
+  the last ticket adds them in a fixed order into the loss.  When ``f_model`` needs a gradient the program also writes ``h`` (in
   ``f_model``'s dtype, ``|h| <= 1``) into the first ``K`` columns of the gradient's own buffer
   (which the backward overwrites with the gradient: ``K <= C1``), plus ``D`` per row and ``E``
   per (row block, slot) partials.  Nothing is recomputed in the backward.
-* backward, anchor shares (``_anchor_share_kernel``): one program per (group, slot block,
+* anchor shares (``_anchor_share_kernel``), the backward's work launched at the end of the
+  forward (when ``f_model`` needs a gradient): the share is linear in the upstream gradient,
+  so it is formed per unit of it and the row kernel scales it.  Launched there, it runs on the
+  GPU while the host hands over to the backward.  One program per (group, slot block,
   channel block) reads the column of ``h`` of its slots for all rows, forms ``sum_i h u_i``,
   subtracts the radial part and writes the finished share of the first slot of every distinct
   anchor row (times its number of repeats) to a small ``(G, K, C1)`` buffer.  Where those
@@ -38,8 +41,9 @@ Four launches, none of which holds a ``(G, M, K)`` relation matrix in memory of 
   that takes the last ticket of the tile adds them in split order and finishes.
 * backward, row shares (``_row_share_kernel``): one program per (group, block of rows) loads
   its rows of ``h`` once (they stay on chip), then, channel block by channel block, forms
-  ``h @ u_anchors``, subtracts the radial part, adds the share when the row is an anchor and
-  writes the gradient over the ``h`` it has read (in place, its own rows only).
+  ``h @ u_anchors``, subtracts the radial part, adds the share (times the upstream gradient)
+  when the row is an anchor and writes the gradient over the ``h`` it has read (in place, its
+  own rows only).  The backward's only launch.
 
 ``h`` lives in the gradient buffer when ``K <= C1`` and ``next_pow2(K)`` rows of it fit the row
 kernel's shared memory (up to 1024 on GPU for 16-bit features): then the extra memory is the
@@ -52,11 +56,11 @@ widths only change loop trip counts: ``C2 = 3072`` (DA3-Giant's concatenated tea
 features) takes 48 steps of 64 channels per tile instead of 16, so registers do not grow with
 ``C``.
 
-Every reduction runs in a fixed order (the only atomic is the anchor share's ticket counter,
-which decides who adds the partials, not their order): loss and gradient are bitwise
-reproducible.  ``D`` and ``E`` are summed from the rounded ``h`` that the gradient products
-read, so the radial and tangential terms cancel exactly where they must (an anchor's self-pair,
-whose sign is arbitrary for beta = 0).  FLOPs: forward ``2MK(C1+C2)G``, backward ``4MKC1G``.
+Every reduction runs in a fixed order (the only atomics are the ticket counters of the loss
+and of the anchor share, which decide who adds the partials, not their order): loss and
+gradient are bitwise reproducible.  ``D`` and ``E`` are summed from the rounded ``h`` that the
+gradient products read, so the radial and tangential terms cancel exactly where they must (an
+anchor's self-pair, whose sign is arbitrary for beta = 0).  FLOPs: forward ``2MK(C1+C2)G``, backward ``4MKC1G``.
 The backward overwrites what the forward saved, so one forward supports one backward
 (``retain_graph`` double backward raises).  Eager calls run the launchers from a
 ``torch.autograd.Function``; under ``torch.compile`` the same launchers run inside the custom
@@ -164,15 +168,23 @@ def _anchor_block_products(f_g, t_g, norm_f_g, norm_t_g, anchor_g, rows, row_ok,
 @triton.jit
 def _state(ws_ptr, G, M, K, NMB):
     """The fp32 state's places in the workspace (one allocation, ``_state_layout``): after the
-    ``G * NMB`` loss partials come the row norms of ``f_model`` and of ``f_teacher`` ``(G, M)``
-    each (the forward's workspace ends there), then ``D`` ``(G, M)``, the slot norms ``(G, K)``,
-    the ``E`` partials ``(G, NMB, K)`` and the anchor-share tickets (``_tickets``)."""
-    norm_ptr = ws_ptr + G.to(tl.int64) * NMB
+    ``G * NMB`` loss partials and their ticket (``_loss_ticket``) come the row norms of
+    ``f_model`` and of ``f_teacher`` ``(G, M)`` each (the forward's workspace ends there), then
+    ``D`` ``(G, M)``, the slot norms ``(G, K)``, the ``E`` partials ``(G, NMB, K)`` and the
+    anchor-share tickets (``_tickets``)."""
+    norm_ptr = _loss_ticket(ws_ptr, G, NMB) + 1
     teacher_norm_ptr = norm_ptr + G.to(tl.int64) * M
     radial_row_ptr = teacher_norm_ptr + G.to(tl.int64) * M
     anchor_norm_ptr = radial_row_ptr + G.to(tl.int64) * M
     radial_part_ptr = anchor_norm_ptr + G.to(tl.int64) * K
     return norm_ptr, teacher_norm_ptr, radial_row_ptr, anchor_norm_ptr, radial_part_ptr
+
+
+@triton.jit
+def _loss_ticket(ws_ptr, G, NMB):
+    """The fp32 counter after the loss partials that picks the forward program which adds them
+    (the norm pass zeroes it)."""
+    return ws_ptr + G.to(tl.int64) * NMB
 
 
 @triton.jit
@@ -227,8 +239,10 @@ def _row_norms_kernel(
 ):
     """``|f_i|`` and ``|t_i|`` in fp32 (unclamped) of one (group, block of rows): the forward
     reads them for its rows and gathers the anchors' from them, the backward reads the
-    model's."""
+    model's.  The first program also zeroes the forward's loss ticket."""
     g = tl.program_id(0).to(tl.int64)
+    if (tl.program_id(0) == 0) & (tl.program_id(1) == 0):
+        tl.store(_loss_ticket(ws_ptr, tl.num_programs(0), NMB), 0.0)
     rows = tl.program_id(1) * BLOCK_R + tl.arange(0, BLOCK_R)
     row_ok = rows < M
     rows = rows.to(tl.int64)
@@ -248,6 +262,7 @@ def _relation_fwd_kernel(
     ws_ptr,                              # out: fp32 workspace (``_state``): the loss partials
                                          # and, WITH_GRAD, norms of rows and slots, D, E parts
     h_ptr,                               # out (WITH_GRAD): h, rows of (G, M, >= K), f_model dtype
+    loss_ptr,                            # out: 0-d fp32 loss
     # sizes
     M, K, C1, C2,
     inv_count,                           # 1 / (G M K): the partials are of the mean
@@ -266,7 +281,8 @@ def _relation_fwd_kernel(
     WITH_GRAD: tl.constexpr,    # also write what the backward needs (h, D, E, anchor norms)
 ):
     """One (group, row block) against all K anchors: the sum of l(S_f - S_t) over its tiles,
-    divided by ``G M K``."""
+    divided by ``G M K``, stored as the program's partial.  The program that draws the last
+    ticket adds all partials in their fixed order (bitwise reproducible) into the loss."""
     g = tl.program_id(0).to(tl.int64)
     mb = tl.program_id(1)
     norm_ptr, teacher_norm_ptr, radial_row_ptr, anchor_norm_ptr, radial_part_ptr = _state(
@@ -293,7 +309,20 @@ def _relation_fwd_kernel(
             beta, half_inv_beta, inv_beta, WITH_GRAD)
         loss_rows += part_loss
         radial_rows += part_radial
+    n_parts = tl.num_programs(0) * tl.num_programs(1)
     tl.store(ws_ptr + g * tl.num_programs(1) + mb, tl.sum(loss_rows, axis=0) * inv_count)
+    tl.debug_barrier()  # the partial is stored before the ticket is taken
+    # fp32 tickets count exactly (up to 2^24 programs); acq_rel: every partial stored before an
+    # earlier ticket is visible to the program that draws the last one.
+    ticket = tl.atomic_add(_loss_ticket(ws_ptr, tl.num_programs(0), tl.num_programs(1)), 1.0,
+                           sem="acq_rel")
+    if ticket == n_parts - 1:
+        total = tl.zeros([BLOCK_M], dtype=tl.float32)
+        for p0 in range(0, n_parts, BLOCK_M):  # L2 reads (.cg): other programs wrote these
+            offs_p = p0 + tl.arange(0, BLOCK_M)
+            total += tl.load(ws_ptr + offs_p, mask=offs_p < n_parts, other=0.0,
+                             cache_modifier=".cg")
+        tl.store(loss_ptr, tl.sum(total, axis=0))
     if WITH_GRAD:
         tl.store(radial_row_ptr + g * M + rows, radial_rows, mask=row_ok)
         if mb == 0:
@@ -316,10 +345,11 @@ def _partial_at(part_ptr, tile, split, part_row, part_col, part_chunks, SPLIT: t
 
 
 @triton.jit
-def _share_epilogue(acc, grad_loss_ptr, f_g, anchor_g, anchor_norm_ptr, radial_part_ptr,
-                    share_ptr, g, slots, slot_ok, offs_o, o_ok, K, C1, NMB, inv_count,
-                    stride_fm, stride_fc, stride_ak, BLOCK_A: tl.constexpr):
-    """The finished share of each first slot from ``acc = sum_i h[i, a] u_i`` (all rows)."""
+def _share_epilogue(acc, f_g, anchor_g, anchor_norm_ptr, radial_part_ptr, share_ptr, g, slots,
+                    slot_ok, offs_o, o_ok, K, C1, NMB, inv_count, stride_fm, stride_fc,
+                    stride_ak, BLOCK_A: tl.constexpr):
+    """The finished share of each first slot, per unit upstream gradient, from
+    ``acc = sum_i h[i, a] u_i`` (all rows)."""
     # E_a from the forward's per-row-block partials, in a fixed order.
     radial = tl.zeros([BLOCK_A], dtype=tl.float32)
     for mb in range(NMB):
@@ -341,7 +371,7 @@ def _share_epilogue(acc, grad_loss_ptr, f_g, anchor_g, anchor_norm_ptr, radial_p
     mask = first[:, None] & o_ok[None, :]
     f_r = tl.load(f_g + x_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
                   mask=mask, other=0.0).to(tl.float32)
-    weight = tl.load(grad_loss_ptr) * inv_count * repeats.to(tl.float32) * rn_r
+    weight = inv_count * repeats.to(tl.float32) * rn_r
     share = (acc - (radial * rn_r)[:, None] * f_r) * weight[:, None]
     tl.store(share_ptr + (g * K + slots)[:, None] * C1 + offs_o[None, :],
              share.to(share_ptr.dtype.element_ty), mask=mask)
@@ -350,7 +380,6 @@ def _share_epilogue(acc, grad_loss_ptr, f_g, anchor_g, anchor_norm_ptr, radial_p
 @triton.jit
 def _anchor_share_kernel(
     # pointers
-    grad_loss_ptr,                       # 0-d fp32 upstream gradient
     f_ptr, anchor_ptr,                   # model features (G, M, C1), anchors (G, K)
     ws_ptr,                              # the forward's fp32 workspace (``_state``)
     h_ptr,                               # h rows of (G, M, >= K)
@@ -373,9 +402,11 @@ def _anchor_share_kernel(
     NUM_STAGES: tl.constexpr,   # software-pipelining depth of the row loop
     PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 features)
 ):
-    """``share[a] = count_r * c / n_r (sum_i h[i,a] u_i - [|f_r| >= eps] E_a u_r)`` for the
+    """``share[a] = count_r / (G M K n_r) (sum_i h[i,a] u_i - [|f_r| >= eps] E_a u_r)`` for the
     first slot ``a`` of every distinct anchor row ``r``: repeated slots have identical columns,
-    so the first carries ``count_r`` times its share and the others none.
+    so the first carries ``count_r`` times its share and the others none.  Per unit upstream
+    gradient (the share is linear in it): launched at the end of the forward, before the
+    upstream gradient exists, and scaled by the row kernel.
 
     With ``SPLIT > 1`` the rows are split over ``SPLIT`` programs (few slot and channel blocks
     leave multiprocessors idle otherwise): each stores its fp32 partial sum, takes a ticket
@@ -408,9 +439,9 @@ def _anchor_share_kernel(
                     mask=row_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
         acc = tl.dot(h_t, (u * rn[:, None]).to(h_t.dtype), acc, input_precision=PRECISION)
     if SPLIT == 1:
-        _share_epilogue(acc, grad_loss_ptr, f_g, anchor_ptr + g * stride_ag, anchor_norm_ptr,
-                        radial_part_ptr, share_ptr, g, slots, slot_ok, offs_o, o_ok, K, C1, NMB,
-                        inv_count, stride_fm, stride_fc, stride_ak, BLOCK_A)
+        _share_epilogue(acc, f_g, anchor_ptr + g * stride_ag, anchor_norm_ptr, radial_part_ptr,
+                        share_ptr, g, slots, slot_ok, offs_o, o_ok, K, C1, NMB, inv_count,
+                        stride_fm, stride_fc, stride_ak, BLOCK_A)
     else:
         tile = (g * tl.num_programs(1) + slot_block) * (tl.num_programs(2) // SPLIT) + o_block
         tl.store(_partial_at(part_ptr, tile, split, part_row, part_col, part_chunks, SPLIT,
@@ -425,10 +456,9 @@ def _anchor_share_kernel(
             for s_i in range(SPLIT):  # L2 reads (.cg): other programs wrote these
                 acc += tl.load(_partial_at(part_ptr, tile, s_i, part_row, part_col, part_chunks,
                                            SPLIT, BLOCK_A, BLOCK_O), cache_modifier=".cg")
-            _share_epilogue(acc, grad_loss_ptr, f_g, anchor_ptr + g * stride_ag,
-                            anchor_norm_ptr, radial_part_ptr, share_ptr, g, slots, slot_ok,
-                            offs_o, o_ok, K, C1, NMB, inv_count, stride_fm, stride_fc,
-                            stride_ak, BLOCK_A)
+            _share_epilogue(acc, f_g, anchor_ptr + g * stride_ag, anchor_norm_ptr,
+                            radial_part_ptr, share_ptr, g, slots, slot_ok, offs_o, o_ok, K, C1,
+                            NMB, inv_count, stride_fm, stride_fc, stride_ak, BLOCK_A)
 
 
 @triton.jit
@@ -437,7 +467,8 @@ def _row_share_kernel(
     grad_loss_ptr,                       # 0-d fp32 upstream gradient
     f_ptr, anchor_ptr,                   # model features (G, M, C1), anchors (G, K)
     ws_ptr,                              # the forward's fp32 workspace (``_state``)
-    share_ptr,                           # anchor shares of first slots (G, K, C1)
+    share_ptr,                           # anchor shares of first slots (G, K, C1), per unit
+                                         # upstream gradient
     h_ptr,                               # h rows of (G, M, >= K); may be grad's own buffer
     grad_ptr,                            # out: gradient (G, M, C1) contiguous
     # sizes
@@ -453,8 +484,9 @@ def _row_share_kernel(
     RESIDENT: tl.constexpr,     # hold the rows' h on chip (then grad may alias h)
     PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 features)
 ):
-    """``grad_i = c / n_i (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i) + share_i`` for a
-    block of rows, ``share_i`` the anchor share when row i is an anchor (of its first slot)."""
+    """``grad_i = c / n_i (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i) + dloss share_i`` for
+    a block of rows, ``share_i`` the anchor share when row i is an anchor (of its first
+    slot)."""
     g = tl.program_id(0).to(tl.int64)
     norm_ptr, _, radial_row_ptr, anchor_norm_ptr, _ = _state(ws_ptr, tl.num_programs(0), M, K,
                                                              NMB)
@@ -485,7 +517,8 @@ def _row_share_kernel(
     rn_x = 1.0 / _clamp_norm(n_x)
     radial = tl.load(radial_row_ptr + g * M + rows, mask=row_ok, other=0.0)
     radial = tl.where(n_x >= _EPS, radial, 0.0)  # below eps F.normalize is just f / eps
-    scale = tl.load(grad_loss_ptr) * inv_count
+    grad_loss = tl.load(grad_loss_ptr)
+    scale = grad_loss * inv_count
     share_rows = share_ptr + (g * K + slot_of.to(tl.int64))[:, None] * C1
     grad_rows = grad_ptr + (g * M + rows)[:, None] * C1
     for o0 in range(0, C1, BLOCK_O):
@@ -513,8 +546,8 @@ def _row_share_kernel(
         f_x = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc, mask=mask,
                       other=0.0).to(tl.float32)
         out = (acc - (radial * rn_x)[:, None] * f_x) * (scale * rn_x)[:, None]
-        out += tl.load(share_rows + offs_o[None, :], mask=is_anchor[:, None] & mask,
-                       other=0.0).to(tl.float32)
+        out += grad_loss * tl.load(share_rows + offs_o[None, :], mask=is_anchor[:, None] & mask,
+                                   other=0.0).to(tl.float32)
         tl.store(grad_rows + offs_o[None, :], out.to(grad_ptr.dtype.element_ty), mask=mask)
 
 
@@ -715,7 +748,8 @@ def _state_layout(cfg: dict, f_model: torch.Tensor, K: int) -> dict:
     n_tickets = slot_blocks * _cdiv(C1, share_o) if split > 1 else 0
     return dict(nmb=nmb, h_in_grad=h_in_grad, slot_blocks=slot_blocks, share_o=share_o,
                 split=split, parts=(part_row, part_col, part_chunks), n_tickets=n_tickets,
-                ws_fwd=G * (nmb + 2 * M), ws_grad=G * (nmb * (K + 1) + 3 * M + K + n_tickets))
+                ws_fwd=G * (nmb + 2 * M) + 1,
+                ws_grad=G * (nmb * (K + 1) + 3 * M + K + n_tickets) + 1)
 
 
 def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan:
@@ -767,25 +801,29 @@ def _precision(dtype: torch.dtype) -> str:
 
 
 def _forward(f_model, f_teacher, anchors, beta, with_grad):
-    """``(loss, saved)``: ``saved = (grad, h, ws)`` holds what the backward reads
+    """``(loss, saved)``: ``saved = (grad, h, ws, shares)`` holds what the backward reads
     (``with_grad``), else None: the future gradient buffer, h (that buffer itself when h lives
-    in it) and the fp32 workspace."""
+    in it), the fp32 workspace and the anchor shares per unit upstream gradient.  The anchor
+    share is the backward's work, launched here: it needs only the forward's state, and at the
+    spatial shape the host's autograd hand-over to the backward outlasts it on the GPU, which
+    leaves one kernel (the row share) behind the upstream gradient."""
     G, M, C1 = f_model.shape
     K = anchors.shape[1]
     device = f_model.device
     patch_interpreter_loops()
     plan = _plan(f_model, f_teacher, K)
-    n_parts = G * plan.nmb
     ws = torch.empty(plan.ws_grad if with_grad else plan.ws_fwd, dtype=torch.float32,
                      device=device)
+    loss = torch.empty((), dtype=torch.float32, device=device)
     saved = None
     h = ws  # without a gradient h is never dereferenced: any tensor stands in
     if with_grad:
         grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
         h = grad if plan.h_in_grad else torch.empty(G, M, K, dtype=f_model.dtype, device=device)
-        saved = (grad, h, ws)
+        shares = torch.empty(G, K, C1, dtype=f_model.dtype, device=device)
+        saved = (grad, h, ws, shares)
     if G * M == 0:
-        return torch.full((), float("nan"), dtype=torch.float32, device=device), saved
+        return loss.fill_(float("nan")), saved
     h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
     key = _launch_key(with_grad, f_model, f_teacher, anchors)
     _, fs, ts, as_ = key[:4]
@@ -796,19 +834,25 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
                          plan.norm_meta)
         plan.fwd_launch(
             key, plan.fwd_grid,
-            (f_model, f_teacher, anchors, ws, h, M, K, C1, C2, plan.inv_count, plan.n_tickets,
-             beta, 0.5 / beta if beta > 0 else 0.0, 1.0 / beta if beta > 0 else 0.0,
-             *fs, *ts, *as_, *h_strides),
+            (f_model, f_teacher, anchors, ws, h, loss, M, K, C1, C2, plan.inv_count,
+             plan.n_tickets, beta, 0.5 / beta if beta > 0 else 0.0,
+             1.0 / beta if beta > 0 else 0.0, *fs, *ts, *as_, *h_strides),
             plan.fwd_meta[with_grad])
-    # A fixed-order (deterministic) sum of the per-program partials of the mean.
-    return ws.narrow(0, 0, n_parts).sum(), saved
+        if with_grad:
+            # With a split the partials go to grad's free columns, as fp32 (any tensor
+            # otherwise).
+            parts = grad.view(torch.float32) if plan.n_tickets else grad
+            plan.share_launch(
+                key, plan.share_grid,
+                (f_model, anchors, ws, h, shares, parts, M, K, C1, plan.nmb, plan.inv_count,
+                 *plan.share_sizes, *fs, *as_, *h_strides), plan.share_meta)
+    return loss, saved
 
 
 def _backward(grad_loss, f_model, f_teacher, anchors, saved):
     """The gradient w.r.t. ``f_model``, written into ``saved``'s gradient buffer (its ``h``
     is consumed)."""
-    grad, h, ws = saved
-    G, M, C1 = f_model.shape
+    grad, h, ws, shares = saved
     K = anchors.shape[1]
     if grad.numel() == 0:
         return grad
@@ -816,16 +860,10 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
     plan = _plan(f_model, f_teacher, K)
     if grad_loss.dtype != torch.float32:
         grad_loss = grad_loss.float()
-    shares = torch.empty(G, K, C1, dtype=f_model.dtype, device=f_model.device)
+    G, M, C1 = f_model.shape
     key = _launch_key(True, grad_loss, f_model, anchors)
     fs, as_, hs = key[2], key[3], (h.stride(0), h.stride(1))
     with device_guard(f_model):
-        # With a split the partials go to grad's free columns, as fp32 (any tensor otherwise).
-        parts = grad.view(torch.float32) if plan.n_tickets else grad
-        plan.share_launch(
-            key, plan.share_grid,
-            (grad_loss, f_model, anchors, ws, h, shares, parts, M, K, C1, plan.nmb,
-             plan.inv_count, *plan.share_sizes, *fs, *as_, *hs), plan.share_meta)
         plan.row_launch(
             key, plan.row_grid,
             (grad_loss, f_model, anchors, ws, shares, h, grad, M, K, C1, plan.nmb,
@@ -839,18 +877,19 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
 @torch.library.custom_op("paiworld::relation_loss_fwd", mutates_args=())
 def _relation_loss_fwd(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: torch.Tensor,
                        beta: float, with_grad: bool
-                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(loss, grad, h, ws)``: the 0-d fp32 loss and the backward's state: the future gradient
-    buffer ``(G, M, C1)`` in ``f_model``'s dtype, ``h`` (empty when it lives in that buffer,
-    else ``(G, M, K)``) and the fp32 workspace (``_state``); all three empty unless
-    ``with_grad``."""
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
+                                  torch.Tensor]:
+    """``(loss, grad, h, ws, shares)``: the 0-d fp32 loss and the backward's state: the future
+    gradient buffer ``(G, M, C1)`` in ``f_model``'s dtype, ``h`` (empty when it lives in that
+    buffer, else ``(G, M, K)``), the fp32 workspace (``_state``) and the anchor shares
+    ``(G, K, C1)`` in ``f_model``'s dtype; all four empty unless ``with_grad``."""
     loss, saved = _forward(f_model, f_teacher, anchors, beta, with_grad)
-    if saved is None:  # three distinct empties (a custom op's outputs may not alias)
-        return (loss, *(f_model.new_empty(0, dtype=torch.float32) for _ in range(3)))
-    grad, h, ws = saved
+    if saved is None:  # four distinct empties (a custom op's outputs may not alias)
+        return (loss, *(f_model.new_empty(0, dtype=torch.float32) for _ in range(4)))
+    grad, h, ws, shares = saved
     # Outputs may not alias each other: when h lives in grad's buffer, return an empty marker
     # in its place and let the backward use grad.
-    return loss, grad, h if h is not grad else h.new_empty(0), ws
+    return loss, grad, h if h is not grad else h.new_empty(0), ws, shares
 
 
 @_relation_loss_fwd.register_fake
@@ -859,20 +898,21 @@ def _(f_model, f_teacher, anchors, beta, with_grad):
     K = anchors.shape[1]
     f32 = functools.partial(f_model.new_empty, dtype=torch.float32)
     if not with_grad:
-        return (f32(()), *(f32(0) for _ in range(3)))
+        return (f32(()), *(f32(0) for _ in range(4)))
     layout = _state_layout(_config(f_model, f_teacher), f_model, K)  # sizes may be symbolic
     h = f_model.new_empty(0) if layout["h_in_grad"] else f_model.new_empty(G, M, K)
-    return f32(()), f_model.new_empty(G, M, C1), h, f32(layout["ws_grad"])
+    return (f32(()), f_model.new_empty(G, M, C1), h, f32(layout["ws_grad"]),
+            f_model.new_empty(G, K, C1))
 
 
 @torch.library.custom_op("paiworld::relation_loss_bwd", mutates_args=("grad", "h"))
 def _relation_loss_bwd(grad_loss: torch.Tensor, f_model: torch.Tensor, f_teacher: torch.Tensor,
                        anchors: torch.Tensor, grad: torch.Tensor, h: torch.Tensor,
-                       ws: torch.Tensor) -> None:
+                       ws: torch.Tensor, shares: torch.Tensor) -> None:
     """Writes the gradient w.r.t. ``f_model`` into ``grad`` (the forward's buffer, consuming
     the ``h`` it holds, or the separate ``h``)."""
     h = grad if h.numel() == 0 else h
-    _backward(grad_loss, f_model, f_teacher, anchors, (grad, h, ws))
+    _backward(grad_loss, f_model, f_teacher, anchors, (grad, h, ws, shares))
 
 
 def _consume(ctx) -> None:
@@ -904,8 +944,8 @@ def _backward_rule(ctx, grad_loss, *_state_grads):
                            "state to differentiate; call it with with_grad=True "
                            "(relation_loss does when f_model requires grad)")
     _consume(ctx)
-    f_model, f_teacher, anchors, grad, h, ws = ctx.saved_tensors
-    _relation_loss_bwd(grad_loss, f_model, f_teacher, anchors, grad, h, ws)
+    f_model, f_teacher, anchors, grad, h, ws, shares = ctx.saved_tensors
+    _relation_loss_bwd(grad_loss, f_model, f_teacher, anchors, grad, h, ws, shares)
     return grad, None, None, None, None
 
 

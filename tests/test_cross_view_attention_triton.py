@@ -180,6 +180,26 @@ def test_triton_forward_paths(layout, tma):
         _check_parity(q, k, v, _geometry(B, V * L, V, D, geo), V, False, None)
 
 
+@pytest.mark.parametrize("interleaved,dtype", [(True, torch.float32), (False, torch.float16)])
+def test_triton_wide_head_route(monkeypatch, interleaved, dtype):
+    """Heads wider than ``_ROPE_IN_KERNEL_MAX_D_PAD`` get q rotated with k by the Geo-RoPE
+    kernel before a plain forward (forced here at D 32): one rotation launch for both, and out,
+    lse (with its gradient) and dq, dk, dv match."""
+    monkeypatch.setattr(cva, "_ROPE_IN_KERNEL_MAX_D_PAD", 16)
+    rotations = []
+    real = cva.geo_rope_forward
+
+    def spy(q, k, *args):
+        rotations.append((k is not None, args[-1]))
+        return real(q, k, *args)
+
+    monkeypatch.setattr(cva, "geo_rope_forward", spy)
+    B, V, L, H, D = 1, 3, 13, 2, 32
+    q, k, v = _tokens(B, V * L, H, D, dtype)
+    _check_parity(q, k, v, _geometry(B, V * L, V, D, True), V, interleaved, None, lse_grad=True)
+    assert rotations == [(True, False)], f"rotation launches (with k, inverse): {rotations}"
+
+
 def test_triton_tail_block_stays_in_its_batch():
     """NaN in batch 1's first key/value must not reach batch 0, whose last K block runs past S
     (on the descriptor path the hardware zero-fills those rows instead of reading batch 1)."""
@@ -229,6 +249,7 @@ GPU_CASES = [
     (1, 3, 1200, 2, 128, torch.bfloat16, True, True),
     (1, 4, 1024, 1, 256, torch.bfloat16, True, True),
     (1, 3, 400, 2, 256, torch.float16, False, False),
+    (1, 3, 400, 2, 160, torch.bfloat16, False, True),
     (1, 1, 4096, 1, 64, torch.float16, True, False),
     (1, 3, 400, 2, 80, torch.bfloat16, False, True),
     (1, 1, 113, 2, 128, torch.float32, True, True),
