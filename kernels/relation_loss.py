@@ -59,8 +59,9 @@ features) takes 48 steps of 64 channels per tile instead of 16, so registers do 
 Every reduction runs in a fixed order (the only atomics are the ticket counters of the loss
 and of the anchor share, which decide who adds the partials, not their order): loss and
 gradient are bitwise reproducible.  ``D`` and ``E`` are summed from the rounded ``h`` that the
-gradient products read, so the radial and tangential terms cancel exactly where they must (an
-anchor's self-pair, whose sign is arbitrary for beta = 0).  FLOPs: forward ``2MK(C1+C2)G``, backward ``4MKC1G``.
+forward stores; the backward's products take raw feature tiles as loaded, against ``h``
+scaled by the inverse norms of the other side's rows and rounded to the features' dtype (the
+smaller of the two operands to scale).  FLOPs: forward ``2MK(C1+C2)G``, backward ``4MKC1G``.
 The backward overwrites what the forward saved, so one forward supports one backward
 (``retain_graph`` double backward raises).  Eager calls run the launchers from a
 ``torch.autograd.Function``; under ``torch.compile`` the same launchers run inside the custom
@@ -216,7 +217,7 @@ def _anchor_block_terms(
             tl.store(anchor_norm_ptr + g * K + slots, n_f_y, mask=slot_ok)
         h = tl.where(ok, _smooth_l1_grad(d, beta, inv_beta), 0.0).to(h_ptr.dtype.element_ty)
         tl.store(h_ptr + g * stride_hg + rows[:, None] * stride_hm + slots[None, :], h, mask=ok)
-        # D and E from the rounded h that the backward's products read.
+        # D and E from the rounded h that the backward reads.
         hs = h.to(tl.float32) * s_f
         radial_rows = tl.sum(hs, axis=1)
         tl.store(radial_part_ptr + (g * tl.num_programs(1) + mb) * K + slots,
@@ -435,9 +436,12 @@ def _anchor_share_kernel(
         h_t = tl.load(h_g + rows[None, :] * stride_hm + slots[:, None],
                       mask=slot_ok[:, None] & row_ok[None, :], other=0.0)
         rn = 1.0 / _clamp_norm(tl.load(norm_ptr + g * M + rows, mask=row_ok, other=1.0))
-        u = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
-                    mask=row_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
-        acc = tl.dot(h_t, (u * rn[:, None]).to(h_t.dtype), acc, input_precision=PRECISION)
+        f_rows = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+                         mask=row_ok[:, None] & o_ok[None, :], other=0.0)
+        # h[i, a] / n_i times the raw rows: the (rows x slots) scaling is half the size of the
+        # (rows x channels) one, and the feature tile goes to the dot as loaded.
+        h_t = (h_t.to(tl.float32) * rn[None, :]).to(f_rows.dtype)
+        acc = tl.dot(h_t, f_rows, acc, input_precision=PRECISION)
     if SPLIT == 1:
         _share_epilogue(acc, f_g, anchor_ptr + g * stride_ag, anchor_norm_ptr, radial_part_ptr,
                         share_ptr, g, slots, slot_ok, offs_o, o_ok, K, C1, NMB, inv_count,
@@ -505,6 +509,8 @@ def _row_share_kernel(
         tl.debug_barrier()
         a_rows = tl.load(a_g + offs_k * stride_ak, mask=k_ok, other=0)
         rn_a = 1.0 / _clamp_norm(tl.load(anchor_norm_ptr + g * K + offs_k, mask=k_ok, other=1.0))
+        # h[i, a] / n_a, once: the channel loop's products take the anchors' raw features.
+        h = (h.to(tl.float32) * rn_a[None, :]).to(h.dtype)
     # First slot naming each row (K if it is no anchor).
     slot_of = tl.full([BLOCK_M], K, dtype=tl.int32)
     for y0 in range(0, K, BLOCK_Y):
@@ -525,9 +531,9 @@ def _row_share_kernel(
         offs_o = o0 + tl.arange(0, BLOCK_O)
         o_ok = offs_o < C1
         if RESIDENT:
-            u_a = tl.load(f_g + a_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
-                          mask=k_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
-            acc = tl.dot(h, (u_a * rn_a[:, None]).to(h.dtype), input_precision=PRECISION)
+            f_a = tl.load(f_g + a_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+                          mask=k_ok[:, None] & o_ok[None, :], other=0.0)
+            acc = tl.dot(h, f_a, input_precision=PRECISION)
         else:
             acc = tl.zeros([BLOCK_M, BLOCK_O], dtype=tl.float32)
             for k0 in range(0, K, BLOCK_K):
@@ -538,10 +544,10 @@ def _row_share_kernel(
                 a_rows = tl.load(a_g + slots * stride_ak, mask=k_ok, other=0)
                 rn_a = 1.0 / _clamp_norm(tl.load(anchor_norm_ptr + g * K + slots, mask=k_ok,
                                                  other=1.0))
-                u_a = tl.load(f_g + a_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
-                              mask=k_ok[:, None] & o_ok[None, :], other=0.0).to(tl.float32)
-                acc = tl.dot(h_t, (u_a * rn_a[:, None]).to(h_t.dtype), acc,
-                             input_precision=PRECISION)
+                f_a = tl.load(f_g + a_rows[:, None] * stride_fm + offs_o[None, :] * stride_fc,
+                              mask=k_ok[:, None] & o_ok[None, :], other=0.0)
+                h_t = (h_t.to(tl.float32) * rn_a[None, :]).to(f_a.dtype)
+                acc = tl.dot(h_t, f_a, acc, input_precision=PRECISION)
         mask = row_ok[:, None] & o_ok[None, :]
         f_x = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc, mask=mask,
                       other=0.0).to(tl.float32)
