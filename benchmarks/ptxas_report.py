@@ -136,8 +136,7 @@ def relation_loss_report(shapes=RELATION_BENCH_SHAPES) -> int:
         with mock.patch.multiple(rl, _gpu_tiles=lambda t: True, _PLANS={},
                                  _multiprocessors=lambda device: _H100_MULTIPROCESSORS), \
                 compile_only(compiled):
-            _, saved = rl._forward(f_model, f_teacher, anchors, 1.0, True)
-            rl._backward(torch.ones(()), f_model, f_teacher, anchors, saved)
+            rl._forward(f_model, f_teacher, anchors, 1.0, True)
         over += report(label, compiled)
     return over
 

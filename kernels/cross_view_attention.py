@@ -976,7 +976,9 @@ def auto_backend(shape, dtype: torch.dtype, *, has_geometry: bool, return_lse: b
     unless noted, fused Geo-RoPE kernel vs ``backend="sdpa"`` with Geo-RoPE, ms fwd / fwd+bwd:
 
         H200, 2026-12-20:  B 8,  H 40, D 32    2.12 /  7.36   vs  2.70 /  9.12
-                           B 4,  H 16, D 256   4.28 / 16.90   vs  1.58 /  8.52
+                           B 4,  H 16, D 256   1.83 / 14.33   vs  1.62 /  8.39
+                           (q rotated first, ``_ROPE_IN_KERNEL_MAX_D_PAD``; 4.28 / 16.90
+                           with the rotation in the prologue)
         H200, 2026-12-19:  B 8,  H 40, D 128   5.54 / 20.06   vs  4.25 / 15.39
                            B 16, H 16, D 64, S 3072   1.74 / 6.36   vs  1.44 / 5.27
 

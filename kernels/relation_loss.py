@@ -14,36 +14,36 @@ Backward, with ``c = dloss / (G M K)``::
     dL/du_i . u_i  = c D_i,  D_i = sum_a h[i,a] S_f[i,a]         (row share)
                    = c E_a,  E_a = sum_i h[i,a] S_f[i,a]         (anchor share of slot a)
 
-Four launches, none of which holds a ``(G, M, K)`` relation matrix in memory of its own:
+Four launches, none of which holds a ``(G, M, K)`` relation matrix in memory of its own.  When
+``f_model`` needs a gradient all four run in the forward and form the gradient per unit
+upstream gradient (it is linear in that scalar); the backward scales it in place (one
+elementwise pass).  The gradient's kernels then run on the GPU while the host hands over to
+the backward, which at the spatial benchmark shape is longer than they take.
 
 * norms (``_row_norms_kernel``): the fp32 norm of every row of both sides, into the workspace:
   one read of the inputs, which spares the forward's programs a norm loop over their rows and
   one over every anchor block (an anchor's norm is its row's).  Not from the forward's dot
   tiles: on sm_90, Triton 3.6 gave a pipelined tile with a second use nondeterministic values
   (``_rows_dot``).
-* forward (``_relation_fwd_kernel``): one program per (group, block of rows) loops over all
+* loss (``_relation_fwd_kernel``): one program per (group, block of rows) loops over all
   anchors; per anchor block it takes the cosine tiles of both sides as matrix products of the
   raw features (``tl.dot``, fp32 accumulation) and scales them by the norms afterwards.
   SmoothL1 sums, divided by ``G M K``, go to one partial per program; the program that takes
-  the last ticket adds them in a fixed order into the loss.  When ``f_model`` needs a gradient the program also writes ``h`` (in
-  ``f_model``'s dtype, ``|h| <= 1``) into the first ``K`` columns of the gradient's own buffer
-  (which the backward overwrites with the gradient: ``K <= C1``), plus ``D`` per row and ``E``
-  per (row block, slot) partials.  Nothing is recomputed in the backward.
-* anchor shares (``_anchor_share_kernel``), the backward's work launched at the end of the
-  forward (when ``f_model`` needs a gradient): the share is linear in the upstream gradient,
-  so it is formed per unit of it and the row kernel scales it.  Launched there, it runs on the
-  GPU while the host hands over to the backward.  One program per (group, slot block,
-  channel block) reads the column of ``h`` of its slots for all rows, forms ``sum_i h u_i``,
+  the last ticket adds them in a fixed order into the loss.  With a gradient the program also
+  writes ``h`` (in ``f_model``'s dtype, ``|h| <= 1``) into the first ``K`` columns of the
+  gradient's own buffer (which the row kernel overwrites with the gradient: ``K <= C1``), plus
+  ``D`` per row and ``E`` per (row block, slot) partials.  Nothing is recomputed.
+* anchor shares (``_anchor_share_kernel``): one program per (group, slot block, channel
+  block) reads the column of ``h`` of its slots for all rows, forms ``sum_i h u_i``,
   subtracts the radial part and writes the finished share of the first slot of every distinct
   anchor row (times its number of repeats) to a small ``(G, K, C1)`` buffer.  Where those
   tiles are too few to fill the GPU (the temporal shape: 64), ``SPLIT`` programs share a
   tile's rows; their fp32 partials go to the gradient buffer's free columns and the program
   that takes the last ticket of the tile adds them in split order and finishes.
-* backward, row shares (``_row_share_kernel``): one program per (group, block of rows) loads
-  its rows of ``h`` once (they stay on chip), then, channel block by channel block, forms
-  ``h @ u_anchors``, subtracts the radial part, adds the share (times the upstream gradient)
-  when the row is an anchor and writes the gradient over the ``h`` it has read (in place, its
-  own rows only).  The backward's only launch.
+* row shares (``_row_share_kernel``): one program per (group, block of rows) loads its rows
+  of ``h`` once (they stay on chip), then, channel block by channel block, forms
+  ``h @ u_anchors``, subtracts the radial part, adds the share when the row is an anchor and
+  writes the gradient over the ``h`` it has read (in place, its own rows only).
 
 ``h`` lives in the gradient buffer when ``K <= C1`` and ``next_pow2(K)`` rows of it fit the row
 kernel's shared memory (up to 1024 on GPU for 16-bit features): then the extra memory is the
@@ -62,7 +62,7 @@ gradient are bitwise reproducible.  ``D`` and ``E`` are summed from the rounded 
 forward stores; the backward's products take raw feature tiles as loaded, against ``h``
 scaled by the inverse norms of the other side's rows and rounded to the features' dtype (the
 smaller of the two operands to scale).  FLOPs: forward ``2MK(C1+C2)G``, backward ``4MKC1G``.
-The backward overwrites what the forward saved, so one forward supports one backward
+The backward scales the forward's gradient in place, so one forward supports one backward
 (``retain_graph`` double backward raises).  Eager calls run the launchers from a
 ``torch.autograd.Function``; under ``torch.compile`` the same launchers run inside the custom
 ops ``paiworld::relation_loss_fwd`` / ``_bwd`` (opaque to the compiler, with fake kernels).
@@ -406,8 +406,7 @@ def _anchor_share_kernel(
     """``share[a] = count_r / (G M K n_r) (sum_i h[i,a] u_i - [|f_r| >= eps] E_a u_r)`` for the
     first slot ``a`` of every distinct anchor row ``r``: repeated slots have identical columns,
     so the first carries ``count_r`` times its share and the others none.  Per unit upstream
-    gradient (the share is linear in it): launched at the end of the forward, before the
-    upstream gradient exists, and scaled by the row kernel.
+    gradient, like the whole gradient the forward forms.
 
     With ``SPLIT > 1`` the rows are split over ``SPLIT`` programs (few slot and channel blocks
     leave multiprocessors idle otherwise): each stores its fp32 partial sum, takes a ticket
@@ -468,13 +467,12 @@ def _anchor_share_kernel(
 @triton.jit
 def _row_share_kernel(
     # pointers
-    grad_loss_ptr,                       # 0-d fp32 upstream gradient
     f_ptr, anchor_ptr,                   # model features (G, M, C1), anchors (G, K)
     ws_ptr,                              # the forward's fp32 workspace (``_state``)
-    share_ptr,                           # anchor shares of first slots (G, K, C1), per unit
-                                         # upstream gradient
+    share_ptr,                           # anchor shares of first slots (G, K, C1)
     h_ptr,                               # h rows of (G, M, >= K); may be grad's own buffer
-    grad_ptr,                            # out: gradient (G, M, C1) contiguous
+    grad_ptr,                            # out: gradient per unit upstream gradient,
+                                         # (G, M, C1) contiguous
     # sizes
     M, K, C1, NMB,                       # NMB: the forward's row blocks
     inv_count,                           # 1 / (G M K)
@@ -488,9 +486,9 @@ def _row_share_kernel(
     RESIDENT: tl.constexpr,     # hold the rows' h on chip (then grad may alias h)
     PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 features)
 ):
-    """``grad_i = c / n_i (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i) + dloss share_i`` for
-    a block of rows, ``share_i`` the anchor share when row i is an anchor (of its first
-    slot)."""
+    """``grad_i = 1 / (G M K n_i) (sum_a h[i,a] u_{r_a} - [|f_i| >= eps] D_i u_i) + share_i``
+    for a block of rows, ``share_i`` the anchor share when row i is an anchor (of its first
+    slot): the gradient per unit upstream gradient."""
     g = tl.program_id(0).to(tl.int64)
     norm_ptr, _, radial_row_ptr, anchor_norm_ptr, _ = _state(ws_ptr, tl.num_programs(0), M, K,
                                                              NMB)
@@ -523,8 +521,6 @@ def _row_share_kernel(
     rn_x = 1.0 / _clamp_norm(n_x)
     radial = tl.load(radial_row_ptr + g * M + rows, mask=row_ok, other=0.0)
     radial = tl.where(n_x >= _EPS, radial, 0.0)  # below eps F.normalize is just f / eps
-    grad_loss = tl.load(grad_loss_ptr)
-    scale = grad_loss * inv_count
     share_rows = share_ptr + (g * K + slot_of.to(tl.int64))[:, None] * C1
     grad_rows = grad_ptr + (g * M + rows)[:, None] * C1
     for o0 in range(0, C1, BLOCK_O):
@@ -551,9 +547,9 @@ def _row_share_kernel(
         mask = row_ok[:, None] & o_ok[None, :]
         f_x = tl.load(f_g + rows[:, None] * stride_fm + offs_o[None, :] * stride_fc, mask=mask,
                       other=0.0).to(tl.float32)
-        out = (acc - (radial * rn_x)[:, None] * f_x) * (scale * rn_x)[:, None]
-        out += grad_loss * tl.load(share_rows + offs_o[None, :], mask=is_anchor[:, None] & mask,
-                                   other=0.0).to(tl.float32)
+        out = (acc - (radial * rn_x)[:, None] * f_x) * (inv_count * rn_x)[:, None]
+        out += tl.load(share_rows + offs_o[None, :], mask=is_anchor[:, None] & mask,
+                       other=0.0).to(tl.float32)
         tl.store(grad_rows + offs_o[None, :], out.to(grad_ptr.dtype.element_ty), mask=mask)
 
 
@@ -615,8 +611,9 @@ def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
 
     Resident h takes ``BLOCK_M x next_pow2(K)`` of shared memory next to the stages of the
     ``next_pow2(K) x BLOCK_O`` anchor tile. Sizes checked by compiling for sm_90 (ptxas: no
-    spills; shared memory under the 227 KiB of a block): K 256 160 KiB, 512 192 KiB,
-    1024 192 KiB. Timed on a GPU at K 256 and 512 only. At least 16 slots: ``tl.dot`` needs
+    spills; shared memory under the 227 KiB of a block): K 256 176 KiB, 512 200 KiB,
+    1024 192 KiB. Timed on a GPU at K 256 and 512 only; 128-row tiles at K 256 read the
+    anchors' features half as often. At least 16 slots: ``tl.dot`` needs
     a reduction width of 16 when compiled (the interpreter does not check).
     """
     k_pad = max(16, _next_pow2(K))
@@ -624,8 +621,8 @@ def _row_tiles(cfg: dict, f_model: torch.Tensor, K: int) -> tuple[dict, bool]:
         tiles = dict(BLOCK_M=16, BLOCK_O=32, num_warps=4, num_stages=1)
     elif f_model.dtype == torch.float32:
         tiles = dict(BLOCK_M=32, BLOCK_O=64, num_warps=4, num_stages=2)
-    elif k_pad <= 256:
-        tiles = dict(BLOCK_M=64, BLOCK_O=128, num_warps=8, num_stages=2)
+    elif k_pad <= 256:  # H200, bf16, K 256: 0.104 ms against 0.118 for 64 x 128 tiles of 2 stages
+        tiles = dict(BLOCK_M=128, BLOCK_O=64, num_warps=8, num_stages=3)
     elif k_pad <= 512:
         tiles = dict(BLOCK_M=64, BLOCK_O=64, num_warps=8, num_stages=2)
     else:  # 64 x 1024 of h: one stage of 32 channels (32 x 32 tiles of 4 warps spill)
@@ -807,12 +804,10 @@ def _precision(dtype: torch.dtype) -> str:
 
 
 def _forward(f_model, f_teacher, anchors, beta, with_grad):
-    """``(loss, saved)``: ``saved = (grad, h, ws, shares)`` holds what the backward reads
-    (``with_grad``), else None: the future gradient buffer, h (that buffer itself when h lives
-    in it), the fp32 workspace and the anchor shares per unit upstream gradient.  The anchor
-    share is the backward's work, launched here: it needs only the forward's state, and at the
-    spatial shape the host's autograd hand-over to the backward outlasts it on the GPU, which
-    leaves one kernel (the row share) behind the upstream gradient."""
+    """``(loss, grad)``: the 0-d fp32 loss and, ``with_grad``, the gradient w.r.t. ``f_model``
+    per unit upstream gradient (else None).  All four kernels run here: the gradient needs
+    nothing from the upstream one but a final scale (``_backward``), and formed in the
+    forward it is on the GPU while the host hands over to the backward."""
     G, M, C1 = f_model.shape
     K = anchors.shape[1]
     device = f_model.device
@@ -821,15 +816,13 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
     ws = torch.empty(plan.ws_grad if with_grad else plan.ws_fwd, dtype=torch.float32,
                      device=device)
     loss = torch.empty((), dtype=torch.float32, device=device)
-    saved = None
+    grad = None
     h = ws  # without a gradient h is never dereferenced: any tensor stands in
     if with_grad:
         grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
         h = grad if plan.h_in_grad else torch.empty(G, M, K, dtype=f_model.dtype, device=device)
-        shares = torch.empty(G, K, C1, dtype=f_model.dtype, device=device)
-        saved = (grad, h, ws, shares)
     if G * M == 0:
-        return loss.fill_(float("nan")), saved
+        return loss.fill_(float("nan")), grad
     h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
     key = _launch_key(with_grad, f_model, f_teacher, anchors)
     _, fs, ts, as_ = key[:4]
@@ -845,6 +838,7 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
              1.0 / beta if beta > 0 else 0.0, *fs, *ts, *as_, *h_strides),
             plan.fwd_meta[with_grad])
         if with_grad:
+            shares = torch.empty(G, K, C1, dtype=f_model.dtype, device=device)
             # With a split the partials go to grad's free columns, as fp32 (any tensor
             # otherwise).
             parts = grad.view(torch.float32) if plan.n_tickets else grad
@@ -852,29 +846,17 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
                 key, plan.share_grid,
                 (f_model, anchors, ws, h, shares, parts, M, K, C1, plan.nmb, plan.inv_count,
                  *plan.share_sizes, *fs, *as_, *h_strides), plan.share_meta)
-    return loss, saved
+            plan.row_launch(
+                key, plan.row_grid,
+                (f_model, anchors, ws, shares, h, grad, M, K, C1, plan.nmb, plan.inv_count,
+                 *fs, *as_, *h_strides), plan.row_meta)
+    return loss, grad
 
 
-def _backward(grad_loss, f_model, f_teacher, anchors, saved):
-    """The gradient w.r.t. ``f_model``, written into ``saved``'s gradient buffer (its ``h``
-    is consumed)."""
-    grad, h, ws, shares = saved
-    K = anchors.shape[1]
-    if grad.numel() == 0:
-        return grad
-    patch_interpreter_loops()
-    plan = _plan(f_model, f_teacher, K)
-    if grad_loss.dtype != torch.float32:
-        grad_loss = grad_loss.float()
-    G, M, C1 = f_model.shape
-    key = _launch_key(True, grad_loss, f_model, anchors)
-    fs, as_, hs = key[2], key[3], (h.stride(0), h.stride(1))
-    with device_guard(f_model):
-        plan.row_launch(
-            key, plan.row_grid,
-            (grad_loss, f_model, anchors, ws, shares, h, grad, M, K, C1, plan.nmb,
-             plan.inv_count, *fs, *as_, *hs), plan.row_meta)
-    return grad
+def _backward(grad_loss: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """``dloss * grad`` in place: the gradient w.r.t. ``f_model`` from the forward's gradient
+    per unit upstream gradient (one elementwise pass; rounded twice where ``dloss != 1``)."""
+    return grad.mul_(grad_loss)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -882,76 +864,57 @@ def _backward(grad_loss, f_model, f_teacher, anchors, saved):
 # ----------------------------------------------------------------------------------------------
 @torch.library.custom_op("paiworld::relation_loss_fwd", mutates_args=())
 def _relation_loss_fwd(f_model: torch.Tensor, f_teacher: torch.Tensor, anchors: torch.Tensor,
-                       beta: float, with_grad: bool
-                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
-                                  torch.Tensor]:
-    """``(loss, grad, h, ws, shares)``: the 0-d fp32 loss and the backward's state: the future
-    gradient buffer ``(G, M, C1)`` in ``f_model``'s dtype, ``h`` (empty when it lives in that
-    buffer, else ``(G, M, K)``), the fp32 workspace (``_state``) and the anchor shares
-    ``(G, K, C1)`` in ``f_model``'s dtype; all four empty unless ``with_grad``."""
-    loss, saved = _forward(f_model, f_teacher, anchors, beta, with_grad)
-    if saved is None:  # four distinct empties (a custom op's outputs may not alias)
-        return (loss, *(f_model.new_empty(0, dtype=torch.float32) for _ in range(4)))
-    grad, h, ws, shares = saved
-    # Outputs may not alias each other: when h lives in grad's buffer, return an empty marker
-    # in its place and let the backward use grad.
-    return loss, grad, h if h is not grad else h.new_empty(0), ws, shares
+                       beta: float, with_grad: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(loss, grad)``: the 0-d fp32 loss and, ``with_grad``, the gradient w.r.t. ``f_model``
+    per unit upstream gradient, ``(G, M, C1)`` in ``f_model``'s dtype (else an empty
+    tensor)."""
+    loss, grad = _forward(f_model, f_teacher, anchors, beta, with_grad)
+    return loss, f_model.new_empty(0) if grad is None else grad
 
 
 @_relation_loss_fwd.register_fake
 def _(f_model, f_teacher, anchors, beta, with_grad):
-    G, M, C1 = f_model.shape
-    K = anchors.shape[1]
-    f32 = functools.partial(f_model.new_empty, dtype=torch.float32)
-    if not with_grad:
-        return (f32(()), *(f32(0) for _ in range(4)))
-    layout = _state_layout(_config(f_model, f_teacher), f_model, K)  # sizes may be symbolic
-    h = f_model.new_empty(0) if layout["h_in_grad"] else f_model.new_empty(G, M, K)
-    return (f32(()), f_model.new_empty(G, M, C1), h, f32(layout["ws_grad"]),
-            f_model.new_empty(G, K, C1))
+    loss = f_model.new_empty((), dtype=torch.float32)
+    return loss, f_model.new_empty(f_model.shape if with_grad else 0)
 
 
-@torch.library.custom_op("paiworld::relation_loss_bwd", mutates_args=("grad", "h"))
-def _relation_loss_bwd(grad_loss: torch.Tensor, f_model: torch.Tensor, f_teacher: torch.Tensor,
-                       anchors: torch.Tensor, grad: torch.Tensor, h: torch.Tensor,
-                       ws: torch.Tensor, shares: torch.Tensor) -> None:
-    """Writes the gradient w.r.t. ``f_model`` into ``grad`` (the forward's buffer, consuming
-    the ``h`` it holds, or the separate ``h``)."""
-    h = grad if h.numel() == 0 else h
-    _backward(grad_loss, f_model, f_teacher, anchors, (grad, h, ws, shares))
+@torch.library.custom_op("paiworld::relation_loss_bwd", mutates_args=("grad",))
+def _relation_loss_bwd(grad_loss: torch.Tensor, grad: torch.Tensor) -> None:
+    """Scales the forward's gradient ``grad`` by ``grad_loss`` in place."""
+    _backward(grad_loss, grad)
 
 
 def _consume(ctx) -> None:
-    """The backward writes the gradient over the forward's state: allow it once per forward."""
+    """The backward scales the forward's gradient in place: allow it once per forward."""
     if ctx.consumed:
-        raise RuntimeError("the triton relation_loss backward writes the gradient over the "
-                           "state its forward saved, so it runs once per forward; for a second "
+        raise RuntimeError("the triton relation_loss backward scales the gradient its forward "
+                           "formed in place, so it runs once per forward; for a second "
                            "backward (retain_graph) use backend='reference' or 'cpp'")
     ctx.consumed = True
 
 
 def _setup_context(ctx, inputs, output):
-    f_model, f_teacher, anchors, _beta, with_grad = inputs
-    _, *saved = output
-    ctx.mark_non_differentiable(*saved)
-    # Only the loss is differentiable: no zero gradients materialised for the state outputs
-    # (one would be a gradient-sized buffer).
+    _f_model, _f_teacher, _anchors, _beta, with_grad = inputs
+    _, grad = output
+    ctx.mark_non_differentiable(grad)
+    # Only the loss is differentiable: no zero gradient materialised for the gradient output
+    # (it would be f_model's size).
     ctx.set_materialize_grads(False)
     ctx.with_grad = with_grad
     ctx.consumed = False
-    ctx.save_for_backward(f_model, f_teacher, anchors, *saved)
+    ctx.save_for_backward(grad)
 
 
-def _backward_rule(ctx, grad_loss, *_state_grads):
+def _backward_rule(ctx, grad_loss, _grad_grad):
     if grad_loss is None or not ctx.needs_input_grad[0]:
         return None, None, None, None, None
     if not ctx.with_grad:
-        raise RuntimeError("paiworld::relation_loss_fwd ran with with_grad=False, so it kept no "
-                           "state to differentiate; call it with with_grad=True "
-                           "(relation_loss does when f_model requires grad)")
+        raise RuntimeError("paiworld::relation_loss_fwd ran with with_grad=False, so it formed "
+                           "no gradient; call it with with_grad=True (relation_loss does when "
+                           "f_model requires grad)")
     _consume(ctx)
-    f_model, f_teacher, anchors, grad, h, ws, shares = ctx.saved_tensors
-    _relation_loss_bwd(grad_loss, f_model, f_teacher, anchors, grad, h, ws, shares)
+    (grad,) = ctx.saved_tensors
+    _relation_loss_bwd(grad_loss, grad)
     return grad, None, None, None, None
 
 
@@ -959,23 +922,23 @@ _relation_loss_fwd.register_autograd(_backward_rule, setup_context=_setup_contex
 
 
 class _RelationLossEager(torch.autograd.Function):
-    """The eager path: the same launchers and state as the custom ops, without their dispatch.
+    """The eager path: the same launchers as the custom ops, without their dispatch.
     Measured on the CPU with the kernels stubbed out, the custom-op route costs ~220 us of host
     time per forward + backward beyond the launchers' own ~80 us, which at the benchmark shapes
     is as much as the kernels' GPU time; under ``torch.compile`` the ops above are used."""
 
     @staticmethod
     def forward(ctx, f_model, f_teacher, anchors, beta):
-        loss, saved = _forward(f_model, f_teacher, anchors, beta, True)
+        loss, grad = _forward(f_model, f_teacher, anchors, beta, True)
         ctx.consumed = False
-        ctx.save_for_backward(f_model, f_teacher, anchors, *saved)
+        ctx.save_for_backward(grad)
         return loss
 
     @staticmethod
     def backward(ctx, grad_loss):
         _consume(ctx)
-        f_model, f_teacher, anchors, *saved = ctx.saved_tensors
-        return _backward(grad_loss, f_model, f_teacher, anchors, saved), None, None, None
+        (grad,) = ctx.saved_tensors
+        return _backward(grad_loss, grad), None, None, None
 
 
 def relation_loss(
@@ -1001,8 +964,10 @@ def relation_loss(
         ``F.normalize``: zero rows give zero cosines, no NaN; a NaN feature gives a NaN loss).
         Bitwise reproducible (fixed-order reductions).  Math in fp32; the gradient, of
         ``f_model``'s dtype and contiguous, rounds anchor rows twice (the anchor share is
-        stored in that dtype before it is added).  One backward per forward: the backward
-        writes the gradient over the state the forward saved (a second one raises).
+        stored in that dtype before it is added), and every entry once more where the upstream
+        gradient is not 1.  When ``f_model`` requires grad, the forward forms the gradient per
+        unit upstream gradient (the backward's kernels run in it) and the backward scales it
+        in place, so one backward per forward (a second one raises).
 
     Raises:
         TypeError: float64 features (the Triton path computes in fp32; use the reference).

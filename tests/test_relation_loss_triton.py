@@ -228,16 +228,16 @@ def test_opcheck():
     f = f_model.clone().requires_grad_()
     fwd = torch.ops.paiworld.relation_loss_fwd.default
     torch.library.opcheck(fwd, (f_model, f_teacher, anchors, 0.5, False))
-    # With with_grad the op's state outputs are overwritten by its backward (the gradient is
-    # written in place over h), so AOT's check, which hands every output back to the caller,
-    # rejects it; relation_loss returns only the loss, and test_compiles_as_one_opaque_op
-    # compiles forward + backward with AOT and inductor instead.
+    # With with_grad the op's gradient output is scaled in place by its backward, so AOT's
+    # check, which hands every output back to the caller, rejects it; relation_loss returns
+    # only the loss, and test_compiles_as_one_opaque_op compiles forward + backward with AOT
+    # and inductor instead.
     torch.library.opcheck(fwd, (f, f_teacher, anchors, 0.5, True),
                           test_utils=("test_schema", "test_autograd_registration",
                                       "test_faketensor"))
-    _, *saved = torch.ops.paiworld.relation_loss_fwd(f_model, f_teacher, anchors, 0.5, True)
+    _, grad = torch.ops.paiworld.relation_loss_fwd(f_model, f_teacher, anchors, 0.5, True)
     torch.library.opcheck(torch.ops.paiworld.relation_loss_bwd.default,
-                          (torch.tensor(2.0, device=DEVICE), f_model, f_teacher, anchors, *saved))
+                          (torch.tensor(2.0, device=DEVICE), grad))
 
 
 # The second case splits the anchor share's rows (its state holds the split's tickets).
@@ -297,7 +297,8 @@ def test_no_gradient_sized_temporaries():
 
 
 def test_second_backward_raises():
-    """The backward consumes the forward's state: a retained graph cannot run it twice."""
+    """The backward scales the forward's gradient in place: a retained graph cannot run it
+    twice."""
     f_model, f_teacher = _features(1, 37, 32, 24, torch.float32)
     f = f_model.clone().requires_grad_()
     loss = kernels.relation_loss(f, f_teacher, _anchors(1, 37, 5))
