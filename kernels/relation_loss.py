@@ -855,7 +855,11 @@ def _forward(f_model, f_teacher, anchors, beta, with_grad):
 
 def _backward(grad_loss: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
     """``dloss * grad`` in place: the gradient w.r.t. ``f_model`` from the forward's gradient
-    per unit upstream gradient (one elementwise pass; rounded twice where ``dloss != 1``)."""
+    per unit upstream gradient (one elementwise pass; rounded twice where ``dloss != 1``).
+    PyTorch's ``mul_`` with a 0-d fp32 factor on 16-bit data takes its casting loop, 0.11 ms
+    of GPU time at the benchmark shapes (H200, 2026-12-20).  A Triton kernel in its place cut
+    the GPU-bound temporal call from 0.81 to 0.73 ms but made the host-bound spatial one slower
+    (0.60-0.65 against 0.47 ms, same machine, cause not found), so it stays one PyTorch op."""
     return grad.mul_(grad_loss)
 
 
