@@ -739,12 +739,13 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     d_pad = _d_pad(D)
     has_rope = rays is not None
     keep = has_rope and save_rotated
+    if B * S * H == 0:
+        q_rot = torch.empty((B, S, H, D) if keep else (0,), dtype=q.dtype, device=q.device)
+        return out, lse, q_rot, torch.empty_like(q_rot)
     # Wide heads: q arrives rotated like k, and the kernel runs as plain attention.
     rotate_q_first = has_rope and d_pad > _ROPE_IN_KERNEL_MAX_D_PAD
     q_rot = torch.empty((B, S, H, D) if keep and not rotate_q_first else (0,), dtype=q.dtype,
                         device=q.device)
-    if B * S * H == 0:
-        return out, lse, q_rot, torch.empty_like(q_rot)
     with device_guard(q):
         q_in, k_in = q, k
         if rotate_q_first:

@@ -59,9 +59,10 @@ features) takes 48 steps of 64 channels per tile instead of 16, so registers do 
 Every reduction runs in a fixed order (the only atomics are the ticket counters of the loss
 and of the anchor share, which decide who adds the partials, not their order): loss and
 gradient are bitwise reproducible.  ``D`` and ``E`` are summed from the rounded ``h`` that the
-forward stores; the backward's products take raw feature tiles as loaded, against ``h``
-scaled by the inverse norms of the other side's rows and rounded to the features' dtype (the
-smaller of the two operands to scale).  FLOPs: forward ``2MK(C1+C2)G``, backward ``4MKC1G``.
+loss kernel stores; the share kernels' products take raw feature tiles as loaded, against
+``h`` scaled by the inverse norms of the other side's rows and rounded to the features' dtype
+(the smaller of the two operands to scale).  FLOPs: loss ``2MK(C1+C2)G``, gradient
+``4MKC1G``.
 The backward scales the forward's gradient in place, so one forward supports one backward
 (``retain_graph`` double backward raises).  Eager calls run the launchers from a
 ``torch.autograd.Function``; under ``torch.compile`` the same launchers run inside the custom
@@ -170,9 +171,9 @@ def _anchor_block_products(f_g, t_g, norm_f_g, norm_t_g, anchor_g, rows, row_ok,
 def _state(ws_ptr, G, M, K, NMB):
     """The fp32 state's places in the workspace (one allocation, ``_state_layout``): after the
     ``G * NMB`` loss partials and their ticket (``_loss_ticket``) come the row norms of
-    ``f_model`` and of ``f_teacher`` ``(G, M)`` each (the forward's workspace ends there), then
-    ``D`` ``(G, M)``, the slot norms ``(G, K)``, the ``E`` partials ``(G, NMB, K)`` and the
-    anchor-share tickets (``_tickets``)."""
+    ``f_model`` and of ``f_teacher`` ``(G, M)`` each (without a gradient the workspace ends
+    there), then ``D`` ``(G, M)``, the slot norms ``(G, K)``, the ``E`` partials
+    ``(G, NMB, K)`` and the anchor-share tickets (``_tickets``)."""
     norm_ptr = _loss_ticket(ws_ptr, G, NMB) + 1
     teacher_norm_ptr = norm_ptr + G.to(tl.int64) * M
     radial_row_ptr = teacher_norm_ptr + G.to(tl.int64) * M
@@ -217,7 +218,7 @@ def _anchor_block_terms(
             tl.store(anchor_norm_ptr + g * K + slots, n_f_y, mask=slot_ok)
         h = tl.where(ok, _smooth_l1_grad(d, beta, inv_beta), 0.0).to(h_ptr.dtype.element_ty)
         tl.store(h_ptr + g * stride_hg + rows[:, None] * stride_hm + slots[None, :], h, mask=ok)
-        # D and E from the rounded h that the backward reads.
+        # D and E from the rounded h that the share kernels read.
         hs = h.to(tl.float32) * s_f
         radial_rows = tl.sum(hs, axis=1)
         tl.store(radial_part_ptr + (g * tl.num_programs(1) + mb) * K + slots,
@@ -239,7 +240,7 @@ def _row_norms_kernel(
     BLOCK_C: tl.constexpr,      # channels per step
 ):
     """``|f_i|`` and ``|t_i|`` in fp32 (unclamped) of one (group, block of rows): the forward
-    reads them for its rows and gathers the anchors' from them, the backward reads the
+    reads them for its rows and gathers the anchors' from them, the share kernels read the
     model's.  The first program also zeroes the forward's loss ticket."""
     g = tl.program_id(0).to(tl.int64)
     if (tl.program_id(0) == 0) & (tl.program_id(1) == 0):
@@ -279,7 +280,7 @@ def _relation_fwd_kernel(
     NUM_STAGES: tl.constexpr,   # software-pipelining depth of the channel loops
     PRECISION_F: tl.constexpr,  # tl.dot input precision per side ("ieee" keeps fp32 exact)
     PRECISION_T: tl.constexpr,
-    WITH_GRAD: tl.constexpr,    # also write what the backward needs (h, D, E, anchor norms)
+    WITH_GRAD: tl.constexpr,    # also write what the share kernels read (h, D, E, slot norms)
 ):
     """One (group, row block) against all K anchors: the sum of l(S_f - S_t) over its tiles,
     divided by ``G M K``, stored as the program's partial.  The program that draws the last
@@ -664,7 +665,7 @@ class _Plan(NamedTuple):
 
     nmb: int                # the forward's row blocks per group
     ws_fwd: int             # workspace elements of a forward alone (``_state``)
-    ws_grad: int            # and with the backward's state
+    ws_grad: int            # and with the gradient kernels' state
     h_in_grad: bool         # h lives in the gradient's buffer (``_state_layout``)
     inv_count: float        # 1 / (G M K)
     norm_grid: tuple
@@ -741,8 +742,8 @@ def _state_layout(cfg: dict, f_model: torch.Tensor, K: int) -> dict:
     group), ``h_in_grad`` (h can live in the gradient's buffer: it fits its rows, and the row
     kernel holds it on chip, so it may write the gradient over it), the anchor share's
     ``slot_blocks``, ``share_o`` and ``_share_split``'s values, ``n_tickets``, and ``ws_grad``
-    and ``ws_fwd`` (the workspace's elements with the backward's state, ``_state``, and
-    without it).  Sizes may be symbolic (the custom op's fake)."""
+    and ``ws_fwd`` (the workspace's elements with the gradient kernels' state, ``_state``, and
+    without it)."""
     G, M, C1 = f_model.shape
     nmb = _cdiv(M, cfg["fwd_m"])
     h_in_grad = K <= C1 and _row_tiles(cfg, f_model, K)[1]

@@ -200,6 +200,19 @@ def test_triton_wide_head_route(monkeypatch, interleaved, dtype):
     assert rotations == [(True, False)], f"rotation launches (with k, inverse): {rotations}"
 
 
+@pytest.mark.parametrize("D", [32, 256])
+def test_triton_empty_batch_matches_fake(D):
+    """B = 0 with Geo-RoPE, both rotation routes (prologue at D 32, q rotated first at D 256):
+    the launcher returns the shapes its fake promises, rotated q and k included."""
+    B, V, L, H = 0, 3, 5, 2
+    q = torch.randn(B, V * L, H, D, device=DEVICE, dtype=torch.float16)
+    geo = random_geometry(B, V * L, V, D)
+    got = cva.attention_forward(q, q, q, *geo, V, True, D ** -0.5, True)
+    fake = cva._attention_fake(q, q, q, *geo, V, True, D ** -0.5, True)
+    assert [tuple(t.shape) for t in got] == [tuple(t.shape) for t in fake], (
+        f"shapes {[tuple(t.shape) for t in got]} vs fake {[tuple(t.shape) for t in fake]}")
+
+
 def test_triton_tail_block_stays_in_its_batch():
     """NaN in batch 1's first key/value must not reach batch 0, whose last K block runs past S
     (on the descriptor path the hardware zero-fills those rows instead of reading batch 1)."""
