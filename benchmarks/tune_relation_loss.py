@@ -40,8 +40,8 @@ VARIANTS = {
     "share split 8 w8": {"cfg": {"share_split": 8, "share_warps": 8}},
     "row o64": {"row": {"BLOCK_O": 64}},
     "row m32 w4": {"row": {"BLOCK_M": 32, "num_warps": 4}},
-    "row m128 o64": {"row": {"BLOCK_M": 128, "BLOCK_O": 64}},
-    "row m128 o64 s3": {"row": {"BLOCK_M": 128, "BLOCK_O": 64, "num_stages": 3}},
+    "row s2": {"row": {"num_stages": 2}},
+    "row m64 o128 s2": {"row": {"BLOCK_M": 64, "BLOCK_O": 128, "num_stages": 2}},
     "jit launches": {"jit": True},
 }
 _CONFIG, _ROW_TILES, _INTERPRETING = rl._config, rl._row_tiles, _launch.interpreting

@@ -713,12 +713,11 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     which the forward is plain attention.
 
     Two paths, same math: without Geo-RoPE in the kernel, on compute capability 9+ with 16-bit
-    tokens, a
-    power-of-two head dim and 16-byte aligned q/k/v (base and strides), the kernel reads and
-    writes tokens through
-    4-D tensor descriptors (TMA copies; rows past S of a batch arrive as zeros, never another
-    batch's tokens); otherwise through pointer tiles (any D, float32, any alignment). The
-    Triton interpreter takes the descriptor path under the same conditions (bar the GPU).
+    tokens, a power-of-two head dim and 16-byte aligned q/k/v (base and strides), the kernel
+    reads and writes tokens through 4-D tensor descriptors (TMA copies; rows past S of a batch
+    arrive as zeros, never another batch's tokens); otherwise through pointer tiles (any D,
+    float32, any alignment). The Triton interpreter takes the descriptor path under the same
+    conditions (bar the GPU).
 
     Args:
         q, k, v: ``(B, S, H, D)`` float16/bfloat16/float32, one dtype, any strides.

@@ -169,7 +169,7 @@ def _anchor_block_products(f_g, t_g, norm_f_g, norm_t_g, anchor_g, rows, row_ok,
 
 @triton.jit
 def _state(ws_ptr, G, M, K, NMB):
-    """The fp32 state's places in the workspace (one allocation, ``_state_layout``): after the
+    """The fp32 state's places in the workspace (one allocation, ``_Plan.ws_grad``): after the
     ``G * NMB`` loss partials and their ticket (``_loss_ticket``) come the row norms of
     ``f_model`` and of ``f_teacher`` ``(G, M)`` each (without a gradient the workspace ends
     there), then ``D`` ``(G, M)``, the slot norms ``(G, K)``, the ``E`` partials
@@ -664,9 +664,9 @@ class _Plan(NamedTuple):
     """Everything about a call's launches that its shapes and dtypes fix (``_plan``)."""
 
     nmb: int                # the forward's row blocks per group
-    ws_fwd: int             # workspace elements of a forward alone (``_state``)
+    ws_fwd: int             # workspace elements of a loss without gradient (``_state``)
     ws_grad: int            # and with the gradient kernels' state
-    h_in_grad: bool         # h lives in the gradient's buffer (``_state_layout``)
+    h_in_grad: bool         # h lives in the gradient's buffer
     inv_count: float        # 1 / (G M K)
     norm_grid: tuple
     norm_meta: dict
@@ -737,36 +737,23 @@ def _share_split(cfg: dict, f_model: torch.Tensor, K: int, share_o: int, h_in_gr
     return split, part_row, part_col, part_chunks
 
 
-def _state_layout(cfg: dict, f_model: torch.Tensor, K: int) -> dict:
-    """The sizes that the state's layout depends on: ``nmb`` (the forward's row blocks per
-    group), ``h_in_grad`` (h can live in the gradient's buffer: it fits its rows, and the row
-    kernel holds it on chip, so it may write the gradient over it), the anchor share's
-    ``slot_blocks``, ``share_o`` and ``_share_split``'s values, ``n_tickets``, and ``ws_grad``
-    and ``ws_fwd`` (the workspace's elements with the gradient kernels' state, ``_state``, and
-    without it)."""
-    G, M, C1 = f_model.shape
-    nmb = _cdiv(M, cfg["fwd_m"])
-    h_in_grad = K <= C1 and _row_tiles(cfg, f_model, K)[1]
-    slot_blocks = _cdiv(K, cfg["share_a"])
-    share_o, (split, part_row, part_col, part_chunks) = _share_width(cfg, f_model, K, h_in_grad)
-    n_tickets = slot_blocks * _cdiv(C1, share_o) if split > 1 else 0
-    return dict(nmb=nmb, h_in_grad=h_in_grad, slot_blocks=slot_blocks, share_o=share_o,
-                split=split, parts=(part_row, part_col, part_chunks), n_tickets=n_tickets,
-                ws_fwd=G * (nmb + 2 * M) + 1,
-                ws_grad=G * (nmb * (K + 1) + 3 * M + K + n_tickets) + 1)
-
-
 def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan:
     G, M, C1 = f_model.shape
     cfg = _config(f_model, f_teacher)
-    layout = _state_layout(cfg, f_model, K)
-    nmb, split, share_o = layout["nmb"], layout["split"], layout["share_o"]
+    nmb = _cdiv(M, cfg["fwd_m"])  # the loss kernel's row blocks per group
     row_tiles, resident = _row_tiles(cfg, f_model, K)
+    # h can live in the gradient's buffer: it fits its rows, and the row kernel holds it on
+    # chip, so it may write the gradient over it.
+    h_in_grad = K <= C1 and resident
+    slot_blocks = _cdiv(K, cfg["share_a"])
+    share_o, (split, *parts) = _share_width(cfg, f_model, K, h_in_grad)
+    n_tickets = slot_blocks * _cdiv(C1, share_o) if split > 1 else 0
     split_rows = _cdiv(_cdiv(M, split), cfg["share_r"]) * cfg["share_r"]
     precision = _precision(f_model.dtype)
     return _Plan(
-        nmb=nmb, ws_fwd=layout["ws_fwd"], ws_grad=layout["ws_grad"],
-        h_in_grad=layout["h_in_grad"], inv_count=1.0 / (G * M * K),
+        nmb=nmb, ws_fwd=G * (nmb + 2 * M) + 1,
+        ws_grad=G * (nmb * (K + 1) + 3 * M + K + n_tickets) + 1,
+        h_in_grad=h_in_grad, inv_count=1.0 / (G * M * K),
         norm_grid=(G, _cdiv(M, cfg["norm_r"])),
         norm_meta=dict(BLOCK_R=cfg["norm_r"], BLOCK_C=cfg["norm_c"], num_warps=4),
         fwd_grid=(G, nmb),
@@ -775,11 +762,11 @@ def _build_plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int) -> _Plan
                             PRECISION_F=precision, PRECISION_T=_precision(f_teacher.dtype),
                             WITH_GRAD=with_grad, num_warps=cfg["fwd_warps"])
                        for with_grad in (False, True)),
-        share_grid=(G, layout["slot_blocks"], _cdiv(C1, share_o) * split),
+        share_grid=(G, slot_blocks, _cdiv(C1, share_o) * split),
         share_meta=dict(BLOCK_A=cfg["share_a"], BLOCK_O=share_o, BLOCK_R=cfg["share_r"],
                         SPLIT=split, NUM_STAGES=cfg["share_stages"], PRECISION=precision,
                         num_warps=cfg["share_warps"]),
-        share_sizes=(split_rows, *layout["parts"]), n_tickets=layout["n_tickets"],
+        share_sizes=(split_rows, *parts), n_tickets=n_tickets,
         row_grid=(G, _cdiv(M, row_tiles["BLOCK_M"])),
         row_meta=dict(RESIDENT=resident, PRECISION=precision, **row_tiles),
         norm_launch=LaunchCache(_row_norms_kernel),
