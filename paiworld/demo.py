@@ -642,7 +642,7 @@ def main(argv=None) -> dict | None:
 
     Under ``torchrun`` every rank calls it: it joins the process group from torchrun's
     environment (``paiworld.distributed.init_distributed``), trains and samples with the other
-    ranks, and destroys the group at the end.
+    ranks, and at the end meets them at a barrier and destroys the group.
 
     Returns:
         on rank 0 (the only rank in a plain run), the summary dict: ``final_loss``,
@@ -660,9 +660,12 @@ def main(argv=None) -> dict | None:
     env = pdist.init_distributed(args.device)
     try:
         _check_world_size(args, env.world_size)
-        return _run(args, env)
-    finally:
-        pdist.shutdown_distributed()
+        summary = _run(args, env)
+    except BaseException:
+        pdist.shutdown_distributed(wait=False)
+        raise
+    pdist.shutdown_distributed()
+    return summary
 
 
 def _run(args, env: pdist.DistributedEnv) -> dict | None:

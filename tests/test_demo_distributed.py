@@ -34,7 +34,8 @@ def _torchrun(argv, cwd) -> subprocess.CompletedProcess:
     """Run the demo on ``WORLD`` ranks with ``argv``; kill the whole launch on a timeout."""
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
            "--nproc-per-node", str(WORLD), "-m", "paiworld.demo", *argv]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    # a rank that crashes prints its Python stacks (faulthandler) for the failure message
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONFAULTHANDLER="1")
     proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:

@@ -1,6 +1,7 @@
 """Process-group set-up for ``torchrun --nproc-per-node N`` (and plain single-process runs)."""
 from __future__ import annotations
 
+import gc
 import os
 from dataclasses import dataclass
 
@@ -88,10 +89,25 @@ def init_distributed(device_type: str | None = None) -> DistributedEnv:
     return DistributedEnv(rank, world_size, local_rank, device, dist.get_backend())
 
 
-def shutdown_distributed() -> None:
-    """Destroy the default process group if one exists (end of a torchrun script)."""
-    if dist.is_available() and dist.is_initialized():
-        dist.destroy_process_group()
+def shutdown_distributed(*, wait: bool = True) -> None:
+    """Destroy the default process group if one exists (end of a torchrun script).
+
+    Args:
+        wait: first meet every rank at a barrier, so that all ranks tear down together and
+            none closes its connections while a peer still works (a gloo rank that left
+            early, while rank 0 still wrote its outputs, once aborted at exit). Pass False on
+            an error path, where a peer may be gone and the barrier would hang.
+
+    Before destroying the group it runs the garbage collector, so that objects caught in
+    reference cycles (modules and their hooks, a sharded model's pending collective handles)
+    are freed while the group and the interpreter are still whole, not at interpreter exit.
+    """
+    if not (dist.is_available() and dist.is_initialized()):
+        return
+    if wait:
+        dist.barrier()
+    gc.collect()
+    dist.destroy_process_group()
 
 
 def is_main_process(group: dist.ProcessGroup | None = None) -> bool:
