@@ -99,8 +99,8 @@ def shutdown_distributed(*, wait: bool = True) -> None:
             an error path, where a peer may be gone and the barrier would hang.
 
     Before destroying the group it runs the garbage collector, so that objects caught in
-    reference cycles (modules and their hooks, a sharded model's pending collective handles)
-    are freed while the group and the interpreter are still whole, not at interpreter exit.
+    reference cycles (modules and their hooks, and whatever tensors those hold) are freed
+    while the group and the interpreter are still whole, not at interpreter exit.
     """
     if not (dist.is_available() and dist.is_initialized()):
         return
