@@ -742,21 +742,19 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
         q_rot = torch.empty((B, S, H, D) if keep else (0,), dtype=q.dtype, device=q.device)
         return out, lse, q_rot, torch.empty_like(q_rot)
     # Wide heads: q arrives rotated like k, and the kernel runs as plain attention.
-    rotate_q_first = has_rope and d_pad > _ROPE_IN_KERNEL_MAX_D_PAD
-    q_rot = torch.empty((B, S, H, D) if keep and not rotate_q_first else (0,), dtype=q.dtype,
-                        device=q.device)
+    in_kernel_rope = has_rope and d_pad <= _ROPE_IN_KERNEL_MAX_D_PAD
+    store_q_rot = keep and in_kernel_rope
+    q_rot = torch.empty((B, S, H, D) if store_q_rot else (0,), dtype=q.dtype, device=q.device)
     with device_guard(q):
         q_in, k_in = q, k
-        if rotate_q_first:
+        if in_kernel_rope:
+            k_in = geo_rope_forward(k, None, rays, pose, ray_freqs, pose_freqs, num_views,
+                                    interleaved, False)[0]
+        elif has_rope:
             q_in, k_in = geo_rope_forward(q, k, rays, pose, ray_freqs, pose_freqs, num_views,
                                           interleaved, False)
             if keep:
                 q_rot = q_in
-        elif has_rope:
-            k_in = geo_rope_forward(k, None, rays, pose, ray_freqs, pose_freqs, num_views,
-                                    interleaved, False)[0]
-        in_kernel_rope = has_rope and not rotate_q_first
-        store_q_rot = keep and in_kernel_rope
         tma = _use_tma(q_in, k_in, v, in_kernel_rope)
         kernel, meta = _kernel("fwd_tma" if tma else "fwd")
         if tma:
