@@ -1,5 +1,5 @@
-"""CPU kernels (issue 6): the C++ backend against the eager reference and ``torch.compile`` of
-the reference, in the same groups. Runs only on CPU (``cases`` returns nothing elsewhere).
+"""CPU kernels: the C++ backend against the eager reference and ``torch.compile`` of the
+reference, in the same groups. Runs only on CPU (``cases`` returns nothing elsewhere).
 
 Shapes (quick and full alike; each call takes milliseconds):
 - Geo-RoPE of q and k, forward and forward+backward: B=2, S=3*16*16, H=8, D=64, float32,
@@ -8,8 +8,6 @@ Shapes (quick and full alike; each call takes milliseconds):
   forward because ``torch.compile``'s backward donates its buffers (no ``retain_graph``).
 - Relation loss, forward and forward+backward: G=1, M=4096, C1=C2=256, K=128, float32.
   TFLOP/s counts the relation matmuls, 2*M*K*(C1+C2) forward plus 4*M*K*C1 backward.
-Bar: Geo-RoPE at least 3x the eager reference and no slower than ``torch.compile``; relation
-loss forward+backward at least 2x the eager reference.
 """
 from __future__ import annotations
 
@@ -75,12 +73,12 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
                   ("torch.compile(reference)", torch.compile(reference.geo_rope_qk))]
     q, k, geo = _rope_inputs(B, V, L, H, D)
     tensor_bytes = 4.0 * q.numel() * q.element_size()  # q and k read and written
-    tag = f"B{B} S{V * L} H{H} D{D} float32"
+    shape = f"B{B} S{V * L} H{H} D{D}"
     for label, make, nbytes in (("fwd", _rope_forward, tensor_bytes),
                                 ("fwd+bwd", _rope_forward_backward, 2 * tensor_bytes)):
         for name, impl in rope_peers:
-            out.append(Case(f"cpu geo_rope_qk {label} {tag}", name, make(impl, q, k, geo, V),
-                            bytes=nbytes))
+            out.append(Case("cpu geo_rope_qk", label, shape, "float32", name,
+                            make(impl, q, k, geo, V), bytes=nbytes))
 
     G, M, C, K = 1, 4096, 256, 128
     loss_peers = [("cpp", _cpp.relation_loss), ("eager reference", reference.relation_loss),
@@ -88,10 +86,10 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     f_model, f_teacher = torch.randn(G, M, C), torch.randn(G, M, C)
     anchors = torch.stack([torch.randperm(M)[:K] for _ in range(G)])
     fwd_flops = 2.0 * G * M * K * (C + C)
-    tag = f"G{G} M{M} C{C} K{K} float32"
+    shape = f"G{G} M{M} C{C} K{K}"
     for label, make, flops in (("fwd", _loss_forward, fwd_flops),
                                ("fwd+bwd", _loss_forward_backward, fwd_flops + 4.0 * G * M * K * C)):
         for name, impl in loss_peers:
-            out.append(Case(f"cpu relation_loss {label} {tag}", name,
+            out.append(Case("cpu relation_loss", label, shape, "float32", name,
                             make(impl, f_model, f_teacher, anchors), flops=flops))
     return out

@@ -1,10 +1,10 @@
 """Cross-view attention with Geo-RoPE: the fused Triton kernels against SDPA, FlexAttention
 and the unfused pipelines, forward and forward+backward.
 
-Full shapes (bf16, the issue's): P1 B=8, H=40, S=3600 (3 views of 30x40 tokens), D=128 and
-P2 B=16, H=16, S=3072 (3 views of 32x32), D=64; and the other head dims the kernel is tuned
-for, at S=3600 with fewer peers (SDPA cuDNN and flash, the Triton paths, the compiled unfused
-pipeline): P3 B=4, H=16, D=256 and P4 B=8, H=40, D=32. FLOPs: ``4 B H S^2 D`` forward, 2.5x
+Full shapes, bf16: B 8, H 40, S 3600 (3 views of 30 x 40 tokens), D 128 and B 16, H 16,
+S 3072 (3 views of 32 x 32), D 64, with every peer; and the other head dims the kernels are
+tuned for, at S 3600 with fewer peers (SDPA cuDNN and flash, the Triton paths, the compiled
+unfused pipeline): B 4, H 16, D 256 and B 8, H 40, D 32. FLOPs: ``4 B H S^2 D`` forward, 2.5x
 that for the backward (forward+backward 3.5x). Tokens are ``(B, S, H, D)`` for every peer;
 SDPA and FlexAttention get the ``(B, H, S, D)`` views of the same tensors (no copies), as a
 user of this layout would call them. Peers without Geo-RoPE (SDPA backends, FlexAttention,
@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 
 import paiworld
-from benchmarks.harness import Case
+from benchmarks.harness import Case, dtype_name
 from paiworld import ops, reference
 
 
@@ -88,13 +88,13 @@ def _peers(device: torch.device, V: int, geometry):
     }
 
 
-# The peers timed at the extra head dims (P3, P4): the bar's reference and the Triton paths.
+# The peers timed at the extra head dims: SDPA, the Triton paths and the compiled pipeline.
 _HEAD_DIM_PEERS = ("sdpa cudnn (no rope)", "sdpa flash (no rope)", "triton plain (no rope)",
                    "triton fused + Geo-RoPE", "auto + Geo-RoPE",
                    "compiled ref Geo-RoPE + sdpa cudnn")
 
 
-def _shape_cases(device, label, B, V, L, H, D, dtype, peers=None):
+def _shape_cases(device, B, V, L, H, D, dtype, peers=None):
     S = V * L
     q, k, v = (torch.randn(B, S, H, D, device=device, dtype=dtype, requires_grad=True)
                for _ in range(3))
@@ -103,7 +103,7 @@ def _shape_cases(device, label, B, V, L, H, D, dtype, peers=None):
     pose = torch.randn(B, V, 12, device=device)
     rf, pf = paiworld.geo_rope_frequencies(D, device=device)
     flops = 4.0 * B * H * S * S * D
-    tag = f"{label} B{B} H{H} S{S} D{D} {str(dtype).replace('torch.', '')}"
+    shape = f"B{B} H{H} S{S} D{D}"
     cases = []
     for name, fn in _peers(device, V, (rays, pose, rf, pf)).items():
         if peers is not None and name not in peers:
@@ -115,9 +115,10 @@ def _shape_cases(device, label, B, V, L, H, D, dtype, peers=None):
         def fwd_bwd(fn=fn):
             return torch.autograd.grad(fn(q, k, v), (q, k, v), dout)
 
-        cases.append(Case(f"cross_view_attention fwd {tag}", name, fwd, flops=flops))
-        cases.append(Case(f"cross_view_attention fwd+bwd {tag}", name, fwd_bwd,
-                          flops=3.5 * flops, peak_memory=True))
+        cases.append(Case("cross_view_attention", "fwd", shape, dtype_name(dtype), name, fwd,
+                          flops=flops))
+        cases.append(Case("cross_view_attention", "fwd+bwd", shape, dtype_name(dtype), name,
+                          fwd_bwd, flops=3.5 * flops, peak_memory=True))
     cases.sort(key=lambda c: c.group)
     return cases
 
@@ -127,8 +128,8 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
         return []
     if quick:
         dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
-        return _shape_cases(device, "quick", 1, 3, 64, 2, 64, dtype)
-    return (_shape_cases(device, "P1", 8, 3, 1200, 40, 128, torch.bfloat16)
-            + _shape_cases(device, "P2", 16, 3, 1024, 16, 64, torch.bfloat16)
-            + _shape_cases(device, "P3", 4, 3, 1200, 16, 256, torch.bfloat16, _HEAD_DIM_PEERS)
-            + _shape_cases(device, "P4", 8, 3, 1200, 40, 32, torch.bfloat16, _HEAD_DIM_PEERS))
+        return _shape_cases(device, 1, 3, 64, 2, 64, dtype)
+    return (_shape_cases(device, 8, 3, 1200, 40, 128, torch.bfloat16)
+            + _shape_cases(device, 16, 3, 1024, 16, 64, torch.bfloat16)
+            + _shape_cases(device, 4, 3, 1200, 16, 256, torch.bfloat16, _HEAD_DIM_PEERS)
+            + _shape_cases(device, 8, 3, 1200, 40, 32, torch.bfloat16, _HEAD_DIM_PEERS))

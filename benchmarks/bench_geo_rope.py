@@ -1,17 +1,18 @@
-"""Geo-RoPE of q and k (issue 3): the Triton kernel against the eager reference and
-``torch.compile`` of the reference, forward and backward, in the same groups.
+"""Geo-RoPE of q and k: the Triton kernel against the eager reference and ``torch.compile``
+of the reference, forward and backward, in the same groups.
 
-Full shapes: B=8, S=3600 (3 views of 30x40 tokens), H=40, D=128, bfloat16. GB/s counts the
+Full shapes: B 8, S 3600 (3 views of 30 x 40 tokens), H 40, D 128, bfloat16. GB/s counts the
 bytes of q and k read and written (backward: the incoming gradients read, the token gradients
-written); geometry is a few KiB and not counted. Bar (H100): forward and backward each at least
-85% of the copy bandwidth of the same run and at least 2x faster than ``torch.compile``.
+written); geometry is a few KiB and not counted. The kernel's target is the copy bandwidth of
+the same run. The "triton" peer is the backend's function (``paiworld.kernels.geo_rope.op``),
+without ``paiworld.ops``'s validation.
 """
 from __future__ import annotations
 
 import torch
 
 import paiworld
-from benchmarks.harness import Case
+from benchmarks.harness import Case, dtype_name
 from paiworld import reference
 
 __all__ = ["cases"]
@@ -69,11 +70,11 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     peers = [("eager reference", reference.geo_rope_qk),
              ("torch.compile(reference)", _compiled_reference())]
     if device.type == "cuda":
-        from paiworld.kernels.geo_rope import geo_rope_qk
+        from paiworld.kernels.geo_rope.op import geo_rope_qk
 
         peers.insert(0, ("triton", geo_rope_qk))
     S = V * L
-    tag = f"B{B} S{S} H{H} D{D} {str(dtype).replace('torch.', '')}"
+    shape = f"B{B} S{S} H{H} D{D}"
     out = []
     variants = [("fwd", _forward_fn, True, False), ("bwd", _backward_fn, True, False)]
     if not quick:
@@ -84,7 +85,7 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
         nbytes = 4.0 * q.numel() * q.element_size()
         for name, impl in peers:
             fn = make(impl, q, k, geo, V, interleaved)
-            out.append(Case(f"geo_rope_qk {label} {tag}", name, fn, bytes=nbytes,
-                            peak_memory=label.startswith("fwd")))
+            out.append(Case("geo_rope_qk", label, shape, dtype_name(dtype), name, fn,
+                            bytes=nbytes, peak_memory=label.startswith("fwd")))
     return out
 

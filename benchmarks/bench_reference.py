@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 
 import paiworld
-from benchmarks.harness import Case
+from benchmarks.harness import Case, dtype_name
 from paiworld import reference
 
 
@@ -53,15 +53,17 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     def rel_fwd_bwd():
         reference.relation_loss(fm, ft, anchors).backward()
 
-    tag = f"B{B} S{S} H{H} D{D} {str(dtype).replace('torch.', '')}"
+    shape = f"B{B} S{S} H{H} D{D}"
+    dt = dtype_name(dtype)
     flops = _attention_flops(B, S, H, D)
     return [
-        Case(f"reference geo_rope_qk fwd {tag}", "eager reference", rope_fwd, bytes=rope_bytes),
-        Case(f"reference geo_rope_qk fwd+bwd {tag}", "eager reference", rope_fwd_bwd,
+        Case("reference geo_rope_qk", "fwd", shape, dt, "eager reference", rope_fwd,
+             bytes=rope_bytes),
+        Case("reference geo_rope_qk", "fwd+bwd", shape, dt, "eager reference", rope_fwd_bwd,
              bytes=2 * rope_bytes),
-        Case(f"reference attention fwd {tag}", "eager reference", attn_fwd, flops=flops),
-        Case(f"reference attention fwd+bwd {tag}", "eager reference", attn_fwd_bwd,
+        Case("reference attention", "fwd", shape, dt, "eager reference", attn_fwd, flops=flops),
+        Case("reference attention", "fwd+bwd", shape, dt, "eager reference", attn_fwd_bwd,
              flops=3.5 * flops),
-        Case(f"reference relation_loss fwd+bwd G{G} M{M} C{C} K{K}", "eager reference",
-             rel_fwd_bwd, flops=3 * 2.0 * G * M * K * 2 * C),
+        Case("reference relation_loss", "fwd+bwd", f"G{G} M{M} C{C} K{K}", dt,
+             "eager reference", rel_fwd_bwd, flops=3 * 2.0 * G * M * K * 2 * C),
     ]

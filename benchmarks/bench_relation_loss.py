@@ -1,5 +1,5 @@
-"""Anchor-sampled relation loss (Latent 3D-REPA, issue 5): the fused Triton kernels against the
-eager reference and ``torch.compile`` of the reference, forward + backward, in the same groups.
+"""Anchor-sampled relation loss (Latent 3D-REPA): the fused Triton kernels against the eager
+reference and ``torch.compile`` of the reference, forward + backward, in the same groups.
 
 Full shapes, bfloat16 (one training step's two terms):
   temporal: G=1 (a clip), M=28800 (8 frames x 3600 tokens), C1=C2=1024, K=512;
@@ -13,14 +13,15 @@ products ``sum_a h[i,a] u_a`` and ``sum_i h[i,a] u_i``, ``4 M K C1 G``.  The Tri
 recomputes the cosine tiles (another ``2 M K (C1 + C2) G``, not counted), so ``% matmul`` is
 the share of the bf16 matmul ceiling spent on that minimum.  Bytes: both inputs read once and
 the gradient written once.  ``peak MiB`` is the extra peak memory of one call and includes the
-returned gradient (``f_model``'s size); the issue's bar is on what comes on top of it
-(< 10% of ``f_model``), and on speed: >= 5x eager, >= 2x ``torch.compile``.
+returned gradient (``f_model``'s size). The "triton" peer is the backend's function
+(``paiworld.kernels.relation_loss.op``), without ``paiworld.ops``'s validation (whose anchor
+range check synchronises).
 """
 from __future__ import annotations
 
 import torch
 
-from benchmarks.harness import Case
+from benchmarks.harness import Case, dtype_name
 from paiworld import reference
 
 __all__ = ["cases"]
@@ -56,7 +57,7 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     peers = [("eager reference", reference.relation_loss),
              ("torch.compile(reference)", _compiled_reference())]
     if device.type == "cuda":
-        from paiworld.kernels.relation_loss import relation_loss
+        from paiworld.kernels.relation_loss.op import relation_loss
 
         peers.insert(0, ("triton", relation_loss))
     out = []
@@ -65,9 +66,9 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
         flops = 2.0 * M * K * (C1 + C2) * G + 4.0 * M * K * C1 * G
         nbytes = float(2 * f_model.numel() * f_model.element_size()
                        + f_teacher.numel() * f_teacher.element_size())
-        group = (f"relation_loss fwd+bwd {label} G{G} M{M} C{C1}/{C2} K{K} "
-                 f"{str(dtype).replace('torch.', '')}")
+        shape = f"{label} G{G} M{M} C{C1}/{C2} K{K}"
         for name, impl in peers:
-            out.append(Case(group, name, _fwd_bwd(impl, f_model, f_teacher, anchors),
-                            flops=flops, bytes=nbytes, peak_memory=True))
+            out.append(Case("relation_loss", "fwd+bwd", shape, dtype_name(dtype), name,
+                            _fwd_bwd(impl, f_model, f_teacher, anchors), flops=flops,
+                            bytes=nbytes, peak_memory=True))
     return out

@@ -1,11 +1,17 @@
 #!/usr/bin/env bash
-# One call on the GPU machine: install from the source tree, run the GPU tests and/or the
-# benchmarks, keep full logs under $OUT, print a short summary last.
+# One call on the GPU machine, run from the source tree (no install): the GPU tests and/or the
+# benchmarks, full logs and result files under $OUT, a short summary last.
 #
-#   bash benchmarks/gpu_check.sh all                  # tests, then every benchmark
-#   bash benchmarks/gpu_check.sh tests                # GPU tests only
-#   bash benchmarks/gpu_check.sh bench geo_rope ...   # benchmarks whose module names match
+#   bash benchmarks/gpu_check.sh all [MODULE...]          # tests, then the benchmarks
+#   bash benchmarks/gpu_check.sh tests                    # GPU tests only
+#   bash benchmarks/gpu_check.sh bench [MODULE...]        # benchmarks whose module names match
+#   bash benchmarks/gpu_check.sh compare TREE [MODULE...] # TREE's paiworld rows, then ours
 #   TESTS="tests/test_geo_rope_triton.py" bash benchmarks/gpu_check.sh all geo_rope
+#
+# compare: another source tree (e.g. `git archive` of an earlier commit) timed with its own
+# harness, then this tree, module by module (default geo_rope relation cross_view), the
+# paiworld peers and SDPA cuDNN only (PEERS, comma-separated substrings of peer names,
+# overrides), and the rows paired (benchmarks/compare.py).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/paiworld_gpu_check}
@@ -14,20 +20,16 @@ export PYTHONUNBUFFERED=1
 mode=${1:-all}
 shift || true
 
-# The device's Python environment is not writable, so run from the source tree: the package
-# maps kernels/ to paiworld.kernels, which a link reproduces in this throwaway copy.
-[[ -e paiworld/kernels ]] || ln -s ../kernels paiworld/kernels
-export PYTHONPATH=$PWD
-python -c "import paiworld.kernels" || exit 1
 { nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv
   python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
   git rev-parse --short HEAD 2>/dev/null; } | tee "$OUT/env.txt"
+python -c "import paiworld.kernels.attention.op" || exit 1
 
 status=0
 if [[ $mode == tests || $mode == all ]]; then
   # On a CUDA machine the triton-backend parity tests run on the GPU, plus the gpu-marked ones.
-  # Autotuning compiles every candidate config of each new shape key: with pytest-xdist (in
-  # the device image) the test files' compiles run in parallel worker processes.
+  # Autotuning compiles every candidate of each new shape key: with pytest-xdist (in the
+  # device image) the test files' compiles run in parallel worker processes.
   workers=()
   python -c "import xdist" 2>/dev/null && workers=(-n 8)
   # shellcheck disable=SC2086
@@ -45,5 +47,28 @@ if [[ $mode == bench || $mode == all ]]; then
   echo "=== summary ==="
   [[ $mode == all ]] && tail -n 3 "$OUT/gpu_tests.log"
   cat "$OUT/results.md" 2>/dev/null || tail -n 40 "$OUT/bench.log"
+fi
+if [[ $mode == compare ]]; then
+  tree=$1
+  shift
+  modules=("$@")
+  [[ ${#modules[@]} -eq 0 ]] && modules=(geo_rope relation cross_view)
+  IFS=',' read -r -a peers <<< "${PEERS:-triton,auto,sdpa cudnn (no rope)}"
+  # One module at a time, before then after, so what ran is kept if the call is cut short.
+  for module in "${modules[@]}"; do
+    for side in before after; do
+      dir=$tree
+      [[ $side == after ]] && dir=.
+      python benchmarks/compare.py run "$dir" --out "$OUT/${side}_$module.json" \
+        --only "$module" --peers "${peers[@]}" > "$OUT/compare_${side}_$module.log" 2>&1 \
+        || status=1
+      grep -E "Traceback|Error" "$OUT/compare_${side}_$module.log" | head -n 10
+    done
+  done
+  echo "=== summary ==="
+  for module in "${modules[@]}"; do
+    python benchmarks/compare.py diff "$OUT/before_$module.json" "$OUT/after_$module.json" \
+      || status=1
+  done
 fi
 exit $status

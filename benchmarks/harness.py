@@ -1,16 +1,23 @@
-"""Benchmark harness: time cases, measure the card's ceilings in the same run, tabulate.
+"""Benchmark harness: time cases, measure the card's ceilings in the same run, tabulate, save.
 
 Times are medians: ``triton.testing.do_bench`` (CUDA events) on CUDA, a ``perf_counter``
-loop on CPU. Ceilings measured here, not datasheet numbers: device copy bandwidth (bytes read
-plus written) and matmul throughput (bf16 on CUDA, float32 on CPU).
+loop on CPU. Ceilings are measured in the same run, not taken from datasheets: device copy
+bandwidth (bytes read plus written) and matmul throughput (bf16 on CUDA, float32 on CPU).
+
+A run's rows go to ``<out>/rows-<date>-<device>-<commit>.csv``, one row per (case, peer):
+op, variant, shape, dtype, peer, ms and rates, with the device, versions, commit, date and
+the run's ceilings on every row; the rows of one file that share op, variant, shape and dtype
+are the peers of one measurement. ``benchmarks/results/`` keeps the recorded runs.
 """
 from __future__ import annotations
 
+import csv
 import dataclasses
 import importlib
 import json
 import pkgutil
 import platform
+import re
 import statistics
 import subprocess
 import time
@@ -21,19 +28,37 @@ from typing import Any, Callable
 import torch
 
 __all__ = ["Case", "time_ms", "measure_ceilings", "collect_cases", "run_cases",
-           "format_markdown", "environment"]
+           "format_markdown", "environment", "save", "ROW_FIELDS"]
 
 
 @dataclasses.dataclass
 class Case:
-    """One timed callable. ``group`` names what is measured; ``name`` the peer within it."""
+    """One timed callable: ``op`` ``variant`` (e.g. "fwd", "fwd+bwd") at ``shape`` in ``dtype``
+    by ``peer``. ``flops`` and ``bytes`` give the rates; ``peak_memory`` also records the extra
+    peak CUDA memory of one call."""
 
-    group: str
-    name: str
+    op: str
+    variant: str
+    shape: str
+    dtype: str
+    peer: str
     fn: Callable[[], Any]
     flops: float = 0.0
     bytes: float = 0.0
     peak_memory: bool = False
+
+    @property
+    def group(self) -> str:
+        """What is measured: the peers of one group are compared."""
+        return " ".join(p for p in (self.op, self.variant, self.shape, self.dtype) if p)
+
+    @property
+    def name(self) -> str:
+        return self.peer
+
+
+def dtype_name(dtype: torch.dtype) -> str:
+    return str(dtype).replace("torch.", "")
 
 
 def synchronize(device: torch.device) -> None:
@@ -87,7 +112,7 @@ def measure_ceilings(device: torch.device, quick: bool) -> dict:
     t_mm = time_ms(lambda: a @ b, device)
     return {
         "copy_bytes": 2 * nbytes, "copy_ms": t_copy, "copy_gbps": 2 * nbytes / t_copy / 1e6,
-        "matmul_n": n, "matmul_dtype": str(mm_dtype).replace("torch.", ""),
+        "matmul_n": n, "matmul_dtype": dtype_name(mm_dtype),
         "matmul_ms": t_mm, "matmul_tflops": 2 * n ** 3 / t_mm / 1e9,
     }
 
@@ -111,7 +136,8 @@ def run_cases(cases: list[Case], device: torch.device, ceilings: dict, log=print
     """Time every case; a failing case is recorded with its error and the run goes on."""
     rows = []
     for case in cases:
-        row = {"group": case.group, "name": case.name}
+        row = {"op": case.op, "variant": case.variant, "shape": case.shape,
+               "dtype": case.dtype, "peer": case.peer, "group": case.group, "name": case.name}
         try:
             ms = time_ms(case.fn, device)
             row["ms"] = ms
@@ -126,7 +152,8 @@ def run_cases(cases: list[Case], device: torch.device, ceilings: dict, log=print
                 if peak is not None:
                     row["peak_mib"] = peak / 2 ** 20
         except Exception as err:  # a peer failing (compile error, OOM) must not stop the run
-            row["error"] = f"{type(err).__name__}: {str(err).splitlines()[0][:160] if str(err) else ''}"
+            first = str(err).splitlines()[0][:160] if str(err) else ""
+            row["error"] = f"{type(err).__name__}: {first}"
             log(traceback.format_exc())
         if device.type == "cuda":
             torch.cuda.empty_cache()
@@ -200,10 +227,34 @@ def environment(device: torch.device) -> dict:
             "commit": commit, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
 
 
-def save(out_dir: Path, rows: list[dict], ceilings: dict, meta: dict) -> tuple[Path, Path]:
+ROW_FIELDS = ("date", "commit", "device", "torch", "triton", "op", "variant", "shape", "dtype",
+              "peer", "ms", "tflops", "pct_matmul", "gbps", "pct_copy", "peak_mib", "error",
+              "copy_gbps", "matmul_tflops")
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "-", text).strip("-").lower()[:40]
+
+
+def save(out_dir: Path, rows: list[dict], ceilings: dict, meta: dict) -> list[Path]:
+    """Write ``results.json`` (the whole run), ``results.md`` (its tables) and the rows file
+    (``rows-<date>-<device>-<commit>.csv``) to ``out_dir``; returns their paths."""
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path = out_dir / "results.json"
     md_path = out_dir / "results.md"
     json_path.write_text(json.dumps({"meta": meta, "ceilings": ceilings, "rows": rows}, indent=2))
     md_path.write_text(format_markdown(rows, ceilings, meta))
-    return json_path, md_path
+    day = meta["date"].split()[0]
+    csv_path = out_dir / f"rows-{day}-{_slug(meta['device_name'])}-{meta['commit']}.csv"
+    run = {"date": meta["date"], "commit": meta["commit"], "device": meta["device_name"],
+           "torch": meta["torch"], "triton": meta["triton"],
+           "copy_gbps": f"{ceilings['copy_gbps']:.0f}",
+           "matmul_tflops": f"{ceilings['matmul_tflops']:.1f}"}
+    with open(csv_path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=ROW_FIELDS)
+        writer.writeheader()
+        for row in rows:
+            values = {k: (f"{v:.5g}" if isinstance(v, float) else v) for k, v in row.items()
+                      if k in ROW_FIELDS}
+            writer.writerow({**run, **values})
+    return [json_path, md_path, csv_path]

@@ -31,7 +31,7 @@ from benchmarks import bench_relation_loss
 
 
 def _relation_targets(device):
-    from paiworld.kernels.relation_loss import relation_loss
+    from paiworld.kernels.relation_loss.op import relation_loss
 
     out = {}
     for label, G, M, C, K in (("temporal", 1, 28800, 1024, 512), ("spatial", 8, 3600, 1024, 256)):
@@ -43,7 +43,7 @@ def _relation_targets(device):
 
 
 def _attention_targets(device):
-    from paiworld.kernels.cross_view_attention import cross_view_attention
+    from paiworld.kernels.attention.op import cross_view_attention
 
     B, S, H, D, V = 8, 3600, 40, 128, 3
     q, k, v = (torch.randn(B, S, H, D, device=device, dtype=torch.bfloat16, requires_grad=True)
@@ -58,7 +58,8 @@ def _attention_targets(device):
         out = cross_view_attention(q, k, v, num_views=V)
         return torch.autograd.grad(out, (q, k, v), dout)
 
-    return {"attention fwd P1": fwd, "attention fwd+bwd P1": fwd_bwd}
+    shape = f"B{B} H{H} S{S} D{D}"
+    return {f"attention fwd {shape}": fwd, f"attention fwd+bwd {shape}": fwd_bwd}
 
 
 TARGETS = {"relation_loss": _relation_targets, "attention": _attention_targets}

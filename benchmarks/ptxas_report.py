@@ -1,4 +1,4 @@
-"""Registers, spills and shared memory of the Triton kernels compiled for an H100 (sm_90), on a
+"""Registers, spills and shared memory of the Triton kernels compiled for sm_90 (Hopper), on a
 machine without a GPU.
 
     python -m benchmarks.ptxas_report relation_loss attention    # targets, all by default
@@ -9,21 +9,21 @@ Each target runs the launchers at a benchmark shape on CPU tensors with a stand-
 driver: every launch compiles for sm_90 and returns without running (no kernel executes,
 outputs stay unwritten), and ``ptxas -v`` reports each compiled kernel's registers per thread
 and spill bytes; shared memory is what Triton's allocator gave the kernel (a block may use
-227 KiB on the H100). Relation loss: the tiles ``_config`` / ``_row_tiles`` give on a GPU at
-the temporal and spatial shapes. Attention: every candidate of ``_CANDIDATES`` at each head
-dim of ``--head-dims``, with and without Geo-RoPE. A config that spills or does not fit shows
-here before it costs device time (the exit status is 1 when a kernel does not fit); whether a
-spill costs speed is for the GPU to say.
+227 KiB on sm_90). The tiles are the policies' for a GPU target of 132 multiprocessors:
+relation loss at the benchmark shapes (``relation_loss_tiles``), attention every candidate of
+``attention_tiles`` at each head dim of ``--head-dims``, with and without Geo-RoPE. A config
+that spills or does not fit shows here before it costs device time (the exit status is 1 when a
+kernel does not fit); whether a spill costs speed is for the GPU to say.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import re
 import subprocess
 import tempfile
-from unittest import mock
 
 import torch
 import triton
@@ -32,14 +32,18 @@ from triton.runtime import driver
 from triton.runtime.jit import JITFunction
 
 from paiworld.geometry import geo_rope_frequencies
-from paiworld.kernels import cross_view_attention as cva
-from paiworld.kernels import relation_loss as rl
+from paiworld.kernels._target import Target
+from paiworld.kernels.attention import launch as attention_launch
+from paiworld.kernels.attention.tiles import attention_tiles
+from paiworld.kernels.relation_loss.launch import relation_loss_forward
+from paiworld.kernels.relation_loss.tiles import relation_loss_tiles
 
 _TARGET = GPUTarget("cuda", 90, 32)
 _PTXAS = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
 _SMEM_LIMIT = 227 * 1024
-_H100_MULTIPROCESSORS = 132  # what ``rl._multiprocessors`` reads on the card
-_META_KEYS = ("BLOCK_M", "BLOCK_N", "num_warps", "num_stages")  # order of ``_CANDIDATES``
+# An sm_90 card as the tile policies see it (132 multiprocessors: an H100 SXM).
+_GPU = Target(gpu=True, tma=True, multiprocessors=132)
+_KINDS = ("fwd_tma", "fwd", "dkdv", "dq")  # the fields of AttentionTiles with candidates
 
 
 class _CompileOnlyDriver:
@@ -132,11 +136,10 @@ def relation_loss_report(shapes=RELATION_BENCH_SHAPES) -> int:
         f_model = torch.randn(G, M, C1).to(dtype)
         f_teacher = torch.randn(G, M, C2).to(dtype)
         anchors = torch.randint(0, M, (G, K))
+        tiles = relation_loss_tiles(G, M, C1, K, dtype, dtype, _GPU)
         compiled = []
-        with mock.patch.multiple(rl, _gpu_tiles=lambda t: True, _PLANS={},
-                                 _multiprocessors=lambda device: _H100_MULTIPROCESSORS), \
-                compile_only(compiled):
-            rl._forward(f_model, f_teacher, anchors, 1.0, True)
+        with compile_only(compiled):
+            relation_loss_forward(f_model, f_teacher, anchors, 1.0, True, tiles)
         over += report(label, compiled)
     return over
 
@@ -148,35 +151,38 @@ def _attention_inputs(S, H, D, V):
     return q, k, v, (rays, pose, *geo_rope_frequencies(D))
 
 
+def _one_kernel_tiles(tiles, kind: str, candidate: tuple):
+    """``tiles`` launching ``candidate`` for ``kind`` and the first candidate elsewhere (each
+    compiled once), on the forward path ``kind`` names."""
+    firsts = {k: getattr(tiles, k)[:1] for k in _KINDS if getattr(tiles, k)}
+    return dataclasses.replace(tiles, **{**firsts, kind: (candidate,)},
+                               tma=kind == "fwd_tma")
+
+
 def attention_report(head_dims) -> int:
-    """Every autotune candidate of the four attention kernels, bf16, S 3600 (3 views); returns
+    """Every candidate tile of the four attention kernels, bf16, S 3600 (3 views); returns
     the count of kernels over the shared-memory limit."""
     S, H, V = 3600, 40, 3
     over = 0
     for D in head_dims:
         q, k, v, geometry = _attention_inputs(S, H, D, V)
-        width = cva._width_class(D, q.dtype)
-        # The other kernels of a pass keep their first candidate (compiled once).
-        firsts = {kd: dict(zip(_META_KEYS, cva._CANDIDATES[kd][width][0])) for kd in cva._KERNELS}
-        for kind in ("fwd_tma", "fwd", "dkdv", "dq"):
+        for kind in _KINDS:
             for rope in ((False,) if kind == "fwd_tma" else (False, True)):
                 geo = geometry if rope else (None,) * 4
-                for candidate in cva._CANDIDATES[kind][width]:
-                    meta = dict(zip(_META_KEYS, candidate))
+                tiles = attention_tiles(D, q.dtype, rope, _GPU)
+                for candidate in getattr(tiles, kind):
+                    one = _one_kernel_tiles(tiles, kind, candidate)
                     compiled = []
-
-                    def kernel(kd, meta=meta, kind=kind, firsts=firsts):
-                        return cva._KERNELS[kd], (meta if kd == kind else firsts[kd])
-
-                    with mock.patch.multiple(cva, _kernel=kernel,
-                                             _use_tma=lambda *args, kind=kind: kind == "fwd_tma"), \
-                            compile_only(compiled):
+                    with compile_only(compiled):
                         if kind.startswith("fwd"):
-                            cva.attention_forward(q, k, v, *geo, V, True, D ** -0.5, rope)
+                            attention_launch.attention_forward(q, k, v, *geo, V, True,
+                                                               D ** -0.5, rope, one)
                         else:
-                            cva.attention_backward(q, None, q, k, v, q, torch.zeros(1, H, S),
-                                                   *geo, V, True, D ** -0.5)
-                    mine = [c for c in compiled if c[0] == cva._KERNELS[kind].fn.__name__]
+                            attention_launch.attention_backward(
+                                q, None, q, k, v, q, torch.zeros(1, H, S), *geo, V, True,
+                                D ** -0.5, one)
+                    name = attention_launch._KERNELS[kind].fn.__name__
+                    mine = [c for c in compiled if c[0] == name]
                     over += report(f"{kind} D{D}{' Geo-RoPE' if rope else ''}", mine)
     return over
 

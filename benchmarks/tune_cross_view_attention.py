@@ -1,27 +1,24 @@
 """Sweep the block shapes of the cross-view attention kernels on the GPU and print the table.
 
-    PYTHONPATH=. python benchmarks/tune_cross_view_attention.py [--phase all] [--jobs 8]
+    python -m benchmarks.tune_cross_view_attention [--phase all] [--jobs 8]
 
-``--phase compile`` compiles every candidate config in ``--jobs`` worker processes (they fill
-Triton's disk cache); ``--phase warm`` runs every case of bench_cross_view_attention once (filling
-the compile caches before ``python -m benchmarks.run``) and prints the autotuner's picks with
-the registers, spills and shared memory of each compiled variant; ``--phase time`` times the
-sweep one config after the other in one process: the forward kernel (on the path the
-launcher picks: TMA on an H100), the dK/dV kernel (dQ config fixed) and the dQ kernel (dK/dV
-at its best), at P1 (B 8, H 40, S 3600, D 128) and P2 (B 16, H 16, S 3072, D 64), bf16, next
-to SDPA cuDNN measured in the same run.
-The winners feed ``_CANDIDATES`` in ``kernels/cross_view_attention.py``.
-
-``--phase fwd_tma`` (one process after a parallel compile, 2-3 minutes on an H100) times
-the forward at P1 and P2: SDPA cuDNN, the pointer path at its best config and a sweep of
-tensor-descriptor (TMA) configs, each with its max abs error against a float32 reference on
-the same inputs; then Geo-RoPE on (with and without saving the rotated q) for the best of each
-path, and the TMA path on strided layouts (packed qkv, (B, H, S, D) transposed) and its pointer
-fallback (misaligned base). It prints one table per shape and writes ``fwd_tma.json``.
+``--phase compile`` compiles every candidate of the sweep in ``--jobs`` worker processes
+(they fill Triton's disk cache); ``--phase warm`` runs every case of
+``bench_cross_view_attention`` once (filling the compile caches before
+``python -m benchmarks.run``) and prints the autotuner's picks with the registers, spills and
+shared memory of each compiled variant; ``--phase time`` times the sweep one tile after the
+other in one process: the forward kernel (on the path the tile policy picks), the dK/dV kernel
+(dQ tile fixed) and the dQ kernel (dK/dV at its best), at B 8, H 40, S 3600, D 128 and B 16,
+H 16, S 3072, D 64, bf16, next to SDPA cuDNN and flash measured in the same run; then the
+fused kernels against Triton Geo-RoPE + SDPA (``backend="sdpa"``) at more shapes, which is
+what the ``"auto"`` rule of ``paiworld.ops`` decides on. ``--phase all`` is compile, then
+time. The winners feed ``kernels/attention/tiles.py``; ``benchmarks/tune_attention_paths.py``
+compares the forward's descriptor (TMA) and pointer paths.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -32,9 +29,18 @@ import torch
 import torch.nn.functional as F
 
 import paiworld
-from paiworld.kernels import cross_view_attention as cva
+from paiworld import ops
+from paiworld.kernels._target import target_of
+from paiworld.kernels.attention import launch
+from paiworld.kernels.attention.tiles import attention_tiles
+from paiworld.kernels.geo_rope.launch import geo_rope_forward
 
-SHAPES = {"P1": (8, 3, 1200, 40, 128), "P2": (16, 3, 1024, 16, 64)}
+# (B, V, L, H, D) by name.
+SHAPES = {"B8 H40 S3600 D128": (8, 3, 1200, 40, 128), "B16 H16 S3072 D64": (16, 3, 1024, 16, 64)}
+# Extra shapes for the routes (fused kernel vs Triton Geo-RoPE + SDPA), with geometry.
+ROUTE_SHAPES = {**SHAPES, "B8 H40 S1200 D128": (8, 3, 400, 40, 128),
+                "B4 H16 S3600 D256": (4, 3, 1200, 16, 256),
+                "B32 H16 S113 D64": (32, 1, 113, 16, 64)}
 # (BLOCK_M, BLOCK_N, num_warps, num_stages); for dkdv BLOCK_N is the program's key block.
 SWEEP = {
     "fwd": [(128, 128, 8, 2), (128, 128, 8, 3), (128, 64, 4, 3), (128, 64, 4, 4),
@@ -45,44 +51,20 @@ SWEEP = {
     "dq": [(128, 64, 8, 3), (128, 64, 8, 2), (128, 64, 8, 4), (64, 64, 4, 3), (128, 32, 4, 3),
            (128, 32, 8, 4), (128, 128, 8, 2), (64, 128, 4, 2), (64, 32, 4, 4)],
 }
-# Forward on the tensor-descriptor path: (BLOCK_M, BLOCK_N, num_warps, num_stages) per shape.
-# Pruned by cross-compiling for sm_90 (registers, local memory, shared memory): 128 x 128
-# tiles on 4 warps spill, 128 x 128 x D 128 tiles with 4 stages pass the 227 KB of shared
-# memory, and 8 warps run only 128-row tiles (one warpgroup per 64 rows).
-TMA_SWEEP = {
-    "P1": [(128, 128, 8, 2), (128, 128, 8, 3), (128, 64, 4, 2), (128, 64, 4, 3), (128, 64, 4, 4),
-           (128, 64, 8, 2), (128, 64, 8, 3), (128, 64, 8, 4), (64, 64, 4, 2), (64, 64, 4, 3),
-           (64, 64, 4, 4), (64, 128, 4, 2), (64, 128, 4, 3), (64, 128, 4, 4), (128, 32, 4, 3)],
-    "P2": [(128, 128, 8, 2), (128, 128, 8, 3), (128, 128, 8, 4), (128, 64, 4, 2), (128, 64, 4, 3),
-           (128, 64, 4, 4), (128, 64, 8, 3), (128, 64, 8, 4), (64, 64, 4, 2), (64, 64, 4, 3),
-           (64, 64, 4, 4), (64, 128, 4, 2), (64, 128, 4, 3), (64, 128, 4, 4), (128, 32, 4, 3)],
-}
-# The Geo-RoPE variants compiled for every TMA config (the best is only known after timing).
-TMA_VARIANTS = ("plain", "rope", "rope save")
-# Extra shapes for the auto rule (fused kernel vs Triton Geo-RoPE + SDPA), with geometry.
-ROUTE_SHAPES = {"P1": SHAPES["P1"], "P2": SHAPES["P2"], "M1": (8, 3, 400, 40, 128),
-                "M2": (4, 3, 1200, 16, 256), "M3": (32, 1, 113, 16, 64)}
-D256 = {"fwd": (128, 64, 8, 2), "dkdv": (64, 64, 8, 2), "dq": (64, 64, 8, 2)}
+# The tiles the other kernels of a pass keep while one kernel is swept.
 DEFAULT = {"fwd": (128, 64, 4, 3), "dkdv": (64, 128, 8, 3), "dq": (128, 64, 8, 3)}
 
 
-def use(configs: dict, tma: bool | None = None) -> None:
-    """Route the launchers to fixed configs ``{kind: (BM, BN, warps, stages)}`` (the forward's
-    TMA path takes "fwd_tma", else "fwd"); ``tma`` True/False forces the forward's path where
-    its inputs allow it (None: the launcher's own choice)."""
-    def kernel(kind):
-        key = "fwd" if kind == "fwd_tma" and kind not in configs else kind
-        bm, bn, w, s = configs[key]
-        return cva._KERNELS[kind], {"BLOCK_M": bm, "BLOCK_N": bn, "num_warps": w,
-                                    "num_stages": s}
-
-    cva._kernel = kernel
-    # Forcing the descriptor path applies with Geo-RoPE too (the launcher's rule would not).
-    cva._use_tma = _USE_TMA if tma is None else (
-        lambda q, k, v, has_rope: tma and _USE_TMA(q, k, v, False))
-
-
-_USE_TMA = cva._use_tma
+def tiles_for(x, picks: dict, tma: bool | None = None):
+    """The default tiles of ``x``'s problem with one fixed tile per kernel (``picks``: kind ->
+    tile; the forward's pick serves both of its paths); ``tma`` forces the forward's path where
+    the inputs allow it (Geo-RoPE included), None keeps the policy's."""
+    base = attention_tiles(x["q"].shape[-1], x["q"].dtype, x["geo"][0] is not None,
+                           target_of(x["q"].device))
+    fixed = {kind: (tile,) for kind, tile in picks.items()}
+    if "fwd" in picks:
+        fixed["fwd_tma"] = (picks["fwd"],)
+    return dataclasses.replace(base, **fixed, **({} if tma is None else {"tma": tma}))
 
 
 def inputs(name: str, geometry: bool, layout: str = "bshd"):
@@ -108,72 +90,50 @@ def inputs(name: str, geometry: bool, layout: str = "bshd"):
                 flops=4.0 * B * H * S * S * D)
 
 
-def fwd_call(x, save=False):
-    return lambda: cva.attention_forward(x["q"], x["k"], x["v"], *x["geo"], x["V"], True,
-                                         x["scale"], save)
+def fwd_call(x, tiles=None, save=False):
+    return lambda: launch.attention_forward(x["q"], x["k"], x["v"], *x["geo"], x["V"], True,
+                                            x["scale"], save, tiles)
 
 
-def bwd_call(x):
-    out, lse, q_rot, k_rot = cva.attention_forward(x["q"], x["k"], x["v"], *x["geo"], x["V"],
-                                                   True, x["scale"], True)
+def bwd_call(x, tiles=None):
+    out, lse, q_rot, k_rot = launch.attention_forward(x["q"], x["k"], x["v"], *x["geo"], x["V"],
+                                                      True, x["scale"], True, tiles)
     if x["geo"][0] is None:
         q_rot, k_rot = x["q"], x["k"]
-    return lambda: cva.attention_backward(x["do"], None, q_rot, k_rot, x["v"], out, lse,
-                                          *x["geo"], x["V"], True, x["scale"])
+    return lambda: launch.attention_backward(x["do"], None, q_rot, k_rot, x["v"], out, lse,
+                                             *x["geo"], x["V"], True, x["scale"], tiles)
+
+
+def run_one(x, kind, tile, best):
+    tiles = tiles_for(x, {**best, kind: tile})
+    return fwd_call(x, tiles) if kind == "fwd" else bwd_call(x, tiles)
 
 
 def jobs():
-    """Every (shape, kind, config) the timing phase runs, in a fixed order."""
-    out = []
-    for name in SHAPES:
-        for kind in ("fwd", "dkdv", "dq"):
-            out += [(name, kind, cfg) for cfg in SWEEP[kind]]
-    return out
+    """Every (shape, kind, tile) the timing phase runs, in a fixed order."""
+    return [(name, kind, tile) for name in SHAPES for kind in ("fwd", "dkdv", "dq")
+            for tile in SWEEP[kind]]
 
 
-def run_one(x, kind, cfg, best):
-    configs = dict(best)
-    configs[kind] = cfg
-    use(configs)
-    return fwd_call(x) if kind == "fwd" else bwd_call(x)
-
-
-def pointer_best(name: str) -> tuple:
-    """The pointer path's measured best forward config for a shape (first candidate)."""
-    return cva._CANDIDATES["fwd"][SHAPES[name][-1]][0]
-
-
-def tma_jobs():
-    """Every (shape, variant, path, config) that ``--phase fwd_tma`` times, in a fixed order."""
-    return [(name, variant, path, cfg) for name in SHAPES for variant in TMA_VARIANTS
-            for path, cfg in [("pointer", pointer_best(name))]
-            + [("tma", c) for c in TMA_SWEEP[name]]]
-
-
-def compile_part(part: int, parts: int, phase: str) -> None:
+def compile_part(part: int, parts: int) -> None:
     cache = {}
-    if phase == "fwd_tma":
-        for i, (name, variant, path, cfg) in enumerate(tma_jobs()):
-            if i % parts != part:
-                continue
-            x = cache.setdefault((name, variant != "plain"), inputs(name, variant != "plain"))
-            use({"fwd": cfg, "fwd_tma": cfg}, tma=path == "tma")
-            try:
-                fwd_call(x, variant == "rope save")()
-            except Exception as err:  # out of resources etc.: the timing phase reports it
-                print(f"compile {name} {path} {variant} {cfg}: {type(err).__name__}",
-                      flush=True)
-        torch.cuda.synchronize()
-        return
-    for i, (name, kind, cfg) in enumerate(jobs()):
+    for i, (name, kind, tile) in enumerate(jobs()):
         if i % parts != part:
             continue
         x = cache.setdefault(name, inputs(name, False))
         try:
-            run_one(x, kind, cfg, DEFAULT)()
+            run_one(x, kind, tile, DEFAULT)()
         except Exception as err:  # out of resources etc.: the timing phase reports it
-            print(f"compile {name} {kind} {cfg}: {type(err).__name__}", flush=True)
+            print(f"compile {name} {kind} {tile}: {type(err).__name__}", flush=True)
     torch.cuda.synchronize()
+
+
+def parallel_compile(phase_module: str, jobs_: int) -> None:
+    """``--compile-part i`` of ``phase_module`` in ``jobs_`` processes at once."""
+    procs = [subprocess.Popen([sys.executable, "-m", phase_module, "--jobs", str(jobs_),
+                               "--compile-part", str(i)]) for i in range(jobs_)]
+    for p in procs:
+        p.wait()
 
 
 def warm() -> None:
@@ -185,11 +145,14 @@ def warm() -> None:
         except Exception as err:
             print(f"{case.group} | {case.name}: {type(err).__name__} {str(err)[:120]}")
     torch.cuda.synchronize()
-    for kind in cva._KERNELS:
-        tuner, _ = cva._kernel(kind)
-        for key, cfg in getattr(tuner, "cache", {}).items():
-            print(f"{kind} autotune {key[:3]} -> {cfg}", flush=True)
-    for fn in {id(f): f for f in cva._KERNELS.values()}.values():
+    for name, (_, _, _, _, D) in ROUTE_SHAPES.items():
+        for rope in (False, True):
+            tiles = attention_tiles(D, torch.bfloat16, rope, target_of(torch.device("cuda")))
+            for kind in ("fwd", "fwd_tma", "dkdv", "dq"):
+                tuner, _ = launch._launchable(kind, getattr(tiles, kind))
+                for key, cfg in getattr(tuner, "cache", {}).items():
+                    print(f"{name} {kind} autotune {key[:3]} -> {cfg}", flush=True)
+    for fn in {id(f): f for f in launch._KERNELS.values()}.values():
         for cache in fn.device_caches.values():
             for key, compiled in cache[0].items():
                 print(f"{fn.__name__} warps {compiled.metadata.num_warps} stages "
@@ -219,201 +182,101 @@ def sdpa_ms(x, backend, backward):
     return ms(fn)
 
 
-def reference_out(x):
-    """float32 attention of the same inputs (Geo-RoPE by the reference in float32, SDPA's
-    memory-efficient backend in float32): what every config's error is measured against."""
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-
-    q, k, v = (t.float() for t in (x["q"], x["k"], x["v"]))
-    if x["geo"][0] is not None:
-        q, k = paiworld.reference.geo_rope_qk(q, k, *x["geo"], num_views=x["V"])
-    with sdpa_kernel([SDPBackend.EFFICIENT_ATTENTION]):
-        out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2),
-                                             v.transpose(1, 2), scale=x["scale"])
-    return out.transpose(1, 2)
-
-
-def max_err(out, ref) -> float:
-    return float(torch.nan_to_num((out.float() - ref).abs(), nan=float("inf")).max())
-
-
-def fwd_tma_phase(out_dir: str) -> dict:
-    """Time and check the forward's TMA configs against cuDNN and the pointer path."""
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-
-    results = {}
-    for name in SHAPES:
-        B, V, L, H, D = SHAPES[name]
-        x = inputs(name, False)
-        fl = x["flops"]
-        ref = reference_out(x)
-        with sdpa_kernel([SDPBackend.CUDNN_ATTENTION]):
-            cudnn_out = F.scaled_dot_product_attention(
-                x["q"].transpose(1, 2), x["k"].transpose(1, 2), x["v"].transpose(1, 2))
-        cudnn = sdpa_ms(x, "CUDNN_ATTENTION", False)
-        rows = [("sdpa cudnn", "", cudnn, max_err(cudnn_out.transpose(1, 2), ref))]
-        del cudnn_out
-        runs = [("pointer", pointer_best(name), False)] + [("tma", c, True)
-                                                            for c in TMA_SWEEP[name]]
+def sweep_shape(name: str) -> dict:
+    """Time every tile of ``SWEEP`` at ``name`` (each kernel with the others at their best so
+    far), the best tiles with and without Geo-RoPE, and SDPA in the same process."""
+    x = inputs(name, False)
+    fl = x["flops"]
+    row = {}
+    for be in ("CUDNN_ATTENTION", "FLASH_ATTENTION"):
+        row[f"sdpa {be} fwd"] = sdpa_ms(x, be, False)
+        row[f"sdpa {be} fwd+bwd"] = sdpa_ms(x, be, True)
+    print(name, {k: f"{v:.3f} ms" for k, v in row.items()}, flush=True)
+    best = dict(DEFAULT)
+    for kind in ("fwd", "dkdv", "dq"):
         timings = {}
-        for path, cfg, tma in runs:
-            use({"fwd": cfg, "fwd_tma": cfg}, tma=tma)
+        for tile in SWEEP[kind]:
             try:
-                err = max_err(fwd_call(x)()[0], ref)
-                timings[(path, cfg)] = ms(fwd_call(x))
-            except Exception as e:  # out of resources etc.
-                print(f"  {name} {path} {cfg}: {type(e).__name__} {str(e)[:100]}", flush=True)
+                timings[tile] = ms(run_one(x, kind, tile, best))
+            except Exception as err:
+                print(f"  {kind} {tile}: {type(err).__name__} {str(err)[:80]}", flush=True)
                 continue
-            rows.append((path, cfg, timings[(path, cfg)], err))
-        del ref
-        best = {p: min((k for k in timings if k[0] == p), key=timings.get, default=None)
-                for p in ("pointer", "tma")}
-        xg = inputs(name, True)
-        ref_g = reference_out(xg)
-        for path, key in best.items():
-            if key is None:
-                continue
-            use({"fwd": key[1], "fwd_tma": key[1]}, tma=path == "tma")
-            for save in (False, True):
-                label = f"{path} Geo-RoPE{' save' if save else ''}"
-                err = max_err(fwd_call(xg, save)()[0], ref_g)
-                rows.append((label, key[1], ms(fwd_call(xg, save)), err))
-        del ref_g, xg
-        print(f"\n{name}: B {B}, S {V * L}, H {H}, D {D}, bf16 forward; cuDNN {cudnn:.3f} ms; "
-              f"bar 0.85x cuDNN = {cudnn / 0.85:.3f} ms", flush=True)
-        print(f"  {'path':<22} {'BM, BN, warps, stages':<22} {'ms':>7} {'TFLOP/s':>8} "
-              f"{'x cuDNN':>8} {'max|err|':>9}")
-        for path, cfg, t, err in rows:
-            print(f"  {path:<22} {str(cfg):<22} {t:7.3f} {fl / t / 1e9:8.0f} {cudnn / t:8.3f} "
-                  f"{err:9.2e}", flush=True)
-        results[name] = {"cudnn ms": cudnn, "rows": [[p, list(c) if c else None, t, e]
-                                                     for p, c, t, e in rows],
-                         "best": {p: list(k[1]) for p, k in best.items() if k}}
-        if name == "P2" and best["tma"] is not None:
-            use({"fwd": best["tma"][1], "fwd_tma": best["tma"][1]}, tma=True)
-            checks = {}
-            for layout in ("packed", "bhsd"):
-                xl = inputs(name, True, layout)
-                checks[f"{layout} (tma {_USE_TMA(xl['q'], xl['k'], xl['v'])})"] = max_err(
-                    fwd_call(xl)()[0], reference_out(xl))
-            xm = inputs(name, True)
-            flat = torch.empty(xm["q"].numel() + 1, dtype=xm["q"].dtype, device=xm["q"].device)
-            xm["q"] = flat[1:].view_as(xm["q"]).copy_(xm["q"])
-            checks[f"misaligned q (tma {_USE_TMA(xm['q'], xm['k'], xm['v'])})"] = max_err(
-                fwd_call(xm)()[0], reference_out(xm))
-            print("  layouts, Geo-RoPE on, best TMA config: " + ", ".join(
-                f"{k} max|err| {v:.2e}" for k, v in checks.items()), flush=True)
-            results[name]["layouts"] = checks
-    with open(os.path.join(out_dir, "fwd_tma.json"), "w") as f:
-        json.dump(results, f, indent=1)
-    return results
+            rate = fl / timings[tile] / 1e9 * (1 if kind == "fwd" else 2.5)
+            print(f"  {name} {kind} {tile}: {timings[tile]:.3f} ms "
+                  f"({'fwd' if kind == 'fwd' else 'bwd'} {rate:.0f} TFLOP/s)", flush=True)
+        best[kind] = min(timings, key=timings.get)
+        row[f"sweep {kind}"] = {str(c): t for c, t in timings.items()}
+    row["best"] = {k: list(v) for k, v in best.items()}
+    xg = inputs(name, True)
+    plain, rope = tiles_for(x, best), tiles_for(xg, best)
+    row["triton plain fwd"] = ms(fwd_call(x, plain))
+    row["triton plain bwd"] = ms(bwd_call(x, plain))
+    row["triton rope fwd"] = ms(fwd_call(xg, rope))
+    row["triton rope fwd save"] = ms(fwd_call(xg, rope, True))
+    row["triton rope bwd"] = ms(bwd_call(xg, rope))
+    row["geo_rope k only"] = ms(lambda: geo_rope_forward(xg["k"], None, *xg["geo"], xg["V"],
+                                                         True, False))
+    row["geo_rope qk"] = ms(lambda: geo_rope_forward(xg["q"], xg["k"], *xg["geo"], xg["V"],
+                                                     True, False))
+    for key in [k for k in row if k.startswith(("triton", "geo_rope"))]:
+        mult = 2.5 if "bwd" in key else 1.0
+        extra = f" {fl * mult / row[key] / 1e9:.0f} TFLOP/s" if "triton" in key else ""
+        print(f"  {name} {key}: {row[key]:.3f} ms{extra}", flush=True)
+    print(f"  {name} best {best}", flush=True)
+    return row
+
+
+def route_shape(name: str) -> dict:
+    """The fused kernels (``backend="triton"``) against Triton Geo-RoPE + SDPA
+    (``backend="sdpa"``), both with their default tiles, forward and forward+backward."""
+    B, V, L, H, D = ROUTE_SHAPES[name]
+    x = inputs(name, True)
+    q, k, v = (t.detach().requires_grad_() for t in (x["q"], x["k"], x["v"]))
+    kw = dict(num_views=V, rays=x["geo"][0], pose=x["geo"][1])
+    row = {}
+    for route in ("triton", "sdpa"):
+        def f(route=route):
+            with torch.no_grad():
+                return ops.cross_view_attention(q, k, v, backend=route, **kw)
+
+        def fb(route=route):
+            return torch.autograd.grad(ops.cross_view_attention(q, k, v, backend=route, **kw),
+                                       (q, k, v), x["do"])
+
+        try:
+            row[f"route {route} fwd"] = ms(f)
+            row[f"route {route} fwd+bwd"] = ms(fb)
+        except Exception as err:
+            print(f"  {name} route {route}: {type(err).__name__} {str(err)[:120]}")
+    print(f"  route {name}: " + ", ".join(f"{key[6:]} {val:.3f}" for key, val in row.items()),
+          flush=True)
+    return row
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--phase", choices=("compile", "warm", "time", "all", "fwd_tma"),
-                        default="all")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--phase", choices=("compile", "warm", "time", "all"), default="all")
     parser.add_argument("--jobs", type=int, default=8)
     parser.add_argument("--compile-part", type=int, default=None)
     parser.add_argument("--out", default=os.environ.get("OUT", "/tmp"))
     args = parser.parse_args()
     if args.compile_part is not None:
-        compile_part(args.compile_part, args.jobs, args.phase)
+        compile_part(args.compile_part, args.jobs)
         return 0
     t0 = time.time()
     if args.phase == "warm":
         warm()
         print(f"# warm {time.time() - t0:.0f}s", flush=True)
         return 0
-    if args.phase in ("compile", "all", "fwd_tma"):
-        procs = [subprocess.Popen([sys.executable, __file__, "--jobs", str(args.jobs),
-                                   "--phase", args.phase, "--compile-part", str(i)])
-                 for i in range(args.jobs)]
-        for p in procs:
-            p.wait()
+    if args.phase in ("compile", "all"):
+        parallel_compile("benchmarks.tune_cross_view_attention", args.jobs)
         print(f"# parallel compile: {time.time() - t0:.0f}s", flush=True)
         if args.phase == "compile":
             return 0
-    if args.phase == "fwd_tma":
-        print(f"# device {torch.cuda.get_device_name()}", flush=True)
-        fwd_tma_phase(args.out)
-        print(f"# total {time.time() - t0:.0f}s")
-        return 0
     print(f"# device {torch.cuda.get_device_name()}", flush=True)
-    results = {}
-    for name in SHAPES:
-        x = inputs(name, False)
-        fl = x["flops"]
-        row = results[name] = {}
-        for be in ("CUDNN_ATTENTION", "FLASH_ATTENTION"):
-            row[f"sdpa {be} fwd"] = sdpa_ms(x, be, False)
-            row[f"sdpa {be} fwd+bwd"] = sdpa_ms(x, be, True)
-        print(name, {k: f"{v:.3f} ms" for k, v in row.items()}, flush=True)
-        best = dict(DEFAULT)
-        for kind in ("fwd", "dkdv", "dq"):
-            timings = {}
-            for cfg in SWEEP[kind]:
-                try:
-                    timings[cfg] = ms(run_one(x, kind, cfg, best))
-                except Exception as err:
-                    print(f"  {kind} {cfg}: {type(err).__name__} {str(err)[:80]}", flush=True)
-                    continue
-                rate = fl / timings[cfg] / 1e9 * (1 if kind == "fwd" else 2.5)
-                print(f"  {name} {kind} {cfg}: {timings[cfg]:.3f} ms "
-                      f"({'fwd' if kind == 'fwd' else 'bwd'} {rate:.0f} TFLOP/s)", flush=True)
-            best[kind] = min(timings, key=timings.get)
-            row[f"sweep {kind}"] = {str(c): t for c, t in timings.items()}
-        row["best"] = {k: list(v) for k, v in best.items()}
-        use(best)
-        xg = inputs(name, True)
-        row["triton plain fwd"] = ms(fwd_call(x))
-        row["triton plain bwd"] = ms(bwd_call(x))
-        row["triton rope fwd"] = ms(fwd_call(xg))
-        row["triton rope fwd save"] = ms(fwd_call(xg, True))
-        row["triton rope bwd"] = ms(bwd_call(xg))
-        from paiworld.kernels.geo_rope import geo_rope_forward
-
-        row["geo_rope k only"] = ms(lambda: geo_rope_forward(xg["k"], None, *xg["geo"], xg["V"],
-                                                             True, False))
-        row["geo_rope qk"] = ms(lambda: geo_rope_forward(xg["q"], xg["k"], *xg["geo"], xg["V"],
-                                                         True, False))
-        qt, kt, vt = (t.transpose(1, 2) for t in (x["q"], x["k"], x["v"]))
-        row["sdpa default choice"] = int(torch._fused_sdp_choice(qt, kt, vt))
-        for key in ("triton plain fwd", "triton plain bwd", "triton rope fwd",
-                    "triton rope fwd save", "triton rope bwd", "geo_rope k only",
-                    "geo_rope qk"):
-            mult = 2.5 if "bwd" in key else 1.0
-            extra = f" {fl * mult / row[key] / 1e9:.0f} TFLOP/s" if "triton" in key else ""
-            print(f"  {name} {key}: {row[key]:.3f} ms{extra}", flush=True)
-        print(f"  {name} best {best}; sdpa default backend id {row['sdpa default choice']}",
-              flush=True)
-    from paiworld import ops
-
-    bests = {D: results[n]["best"] for n, (_, _, _, _, D) in SHAPES.items()}
-    for name, (B, V, L, H, D) in ROUTE_SHAPES.items():
-        use({k: tuple(v) for k, v in bests.get(D, D256).items()} if D in bests else D256)
-        x = inputs(name, True)
-        q, k, v = (t.detach().requires_grad_() for t in (x["q"], x["k"], x["v"]))
-        kw = dict(num_views=V, rays=x["geo"][0], pose=x["geo"][1])
-        row = results.setdefault(name, {})
-        for route in ("triton", "sdpa"):
-            def f(route=route):
-                with torch.no_grad():
-                    return ops.cross_view_attention(q, k, v, backend=route, **kw)
-
-            def fb(route=route):
-                return torch.autograd.grad(ops.cross_view_attention(q, k, v, backend=route, **kw),
-                                           (q, k, v), x["do"])
-
-            try:
-                row[f"route {route} fwd"] = ms(f)
-                row[f"route {route} fwd+bwd"] = ms(fb)
-            except Exception as err:
-                print(f"  {name} route {route}: {type(err).__name__} {str(err)[:120]}")
-                continue
-        print(f"  route {name} B{B} S{V * L} H{H} D{D}: " + ", ".join(
-            f"{key[6:]} {val:.3f}" for key, val in row.items() if key.startswith("route")),
-            flush=True)
+    results = {name: sweep_shape(name) for name in SHAPES}
+    for name in ROUTE_SHAPES:
+        results.setdefault(name, {}).update(route_shape(name))
     with open(os.path.join(args.out, "tune_cross_view_attention.json"), "w") as f:
         json.dump(results, f, indent=1)
     print(f"# total {time.time() - t0:.0f}s")

@@ -9,12 +9,14 @@ runs forward + backward: median ms (``do_bench``), the host time to enqueue one 
 device time per kernel (``torch.profiler``) and the largest gradient difference to the first
 variant (a broken config shows there).  The eager reference and ``torch.compile`` of it are
 timed in the same run.  ``--smoke`` runs tiny shapes on the CPU interpreter to check the
-script itself.  The winner goes into ``_config``.
+script itself.  The winner goes into ``kernels/relation_loss/tiles.py``.
 """
 from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
+import functools
 import time
 
 import torch
@@ -22,44 +24,28 @@ import torch
 from benchmarks import bench_relation_loss
 from benchmarks.harness import measure_ceilings
 from paiworld import reference
-from paiworld.kernels import _launch, relation_loss as rl
+from paiworld.kernels._target import target_of
+from paiworld.kernels.relation_loss.op import relation_loss
+from paiworld.kernels.relation_loss.tiles import relation_loss_tiles
 
-# name -> overrides of ``_config`` ("cfg") and of the row kernel's launch tiles ("row");
-# "jit": every launch through Triton's JIT dispatch, none replayed by ``LaunchCache``.
+# name -> fields of the default ``RelationLossTiles`` replaced (``dataclasses.replace``).
 VARIANTS = {
     "base": {},
-    "fwd 128x64": {"cfg": {"fwd_k": 64}},
-    "fwd 64x64 w4": {"cfg": {"fwd_m": 64, "fwd_k": 64, "fwd_warps": 4}},
-    "share o64": {"cfg": {"share_o": 64}},
-    "share a128 w8": {"cfg": {"share_a": 128, "share_warps": 8}},
-    "norms c64": {"cfg": {"norm_c": 64}},
-    "norms c256": {"cfg": {"norm_c": 256}},
-    "norms r64": {"cfg": {"norm_r": 64}},
-    "share split 1": {"cfg": {"share_split": 1}},
-    "share split 2": {"cfg": {"share_split": 2}},
-    "share w8": {"cfg": {"share_warps": 8}},
-    "row o64": {"row": {"BLOCK_O": 64}},
-    "row m32 w4": {"row": {"BLOCK_M": 32, "num_warps": 4}},
-    "row s2": {"row": {"num_stages": 2}},
-    "row m64 o128 s2": {"row": {"BLOCK_M": 64, "BLOCK_O": 128, "num_stages": 2}},
-    "jit launches": {"jit": True},
+    "fwd 128x64": {"fwd_slots": 64},
+    "fwd 64x64 w4": {"fwd_rows": 64, "fwd_slots": 64, "fwd_warps": 4},
+    "share o64": {"share_cols": 64},
+    "share a128 w8": {"share_slots": 128, "share_warps": 8},
+    "norms c64": {"norm_cols": 64},
+    "norms c256": {"norm_cols": 256},
+    "norms r64": {"norm_rows": 64},
+    "share split 1": {"share_split": 1},
+    "share split 2": {"share_split": 2},
+    "share w8": {"share_warps": 8},
+    "row o64": {"row_cols": 64},
+    "row m32 w4": {"row_rows": 32, "row_warps": 4},
+    "row s2": {"row_stages": 2},
+    "row m64 o128 s2": {"row_rows": 64, "row_cols": 128, "row_stages": 2},
 }
-_CONFIG, _ROW_TILES, _INTERPRETING = rl._config, rl._row_tiles, _launch.interpreting
-
-
-def use(variant: dict) -> None:
-    """Route the launchers to ``_config`` / ``_row_tiles`` with a variant's overrides."""
-    def config(f_model, f_teacher):
-        return {**_CONFIG(f_model, f_teacher), **variant.get("cfg", {})}
-
-    def row_tiles(cfg, f_model, K):
-        tiles, resident = _ROW_TILES(cfg, f_model, K)
-        return {**tiles, **variant.get("row", {})}, resident
-
-    rl._config, rl._row_tiles = config, row_tiles
-    # LaunchCache caches nothing where it believes it interprets: each launch takes the JIT path.
-    _launch.interpreting = _INTERPRETING if not variant.get("jit") else (lambda: True)
-    rl._PLANS.clear()  # plans cached under the previous rules
 
 
 def _median_ms(fn, device):
@@ -129,9 +115,11 @@ def main() -> None:
             lines.append(f"{label:9s} {name:16s} {_median_ms(fn, device):8.3f} ms")
             print(lines[-1], flush=True)
         first = None
+        base = relation_loss_tiles(G, M, C, K, dtype, dtype, target_of(device))
         for name in names:
-            use(VARIANTS[name])
-            fn = bench_relation_loss._fwd_bwd(rl.relation_loss, f_model, f_teacher, anchors)
+            tiles = dataclasses.replace(base, **VARIANTS[name])
+            impl = functools.partial(relation_loss, tiles=tiles)
+            fn = bench_relation_loss._fwd_bwd(impl, f_model, f_teacher, anchors)
             try:
                 (grad,) = fn()
             except Exception as err:  # a config that does not compile must not stop the sweep

@@ -22,10 +22,9 @@ class LaunchCache:
     """Repeat launches of one ``@triton.jit`` kernel, sent straight to the compiled kernel.
 
     ``fn[grid](*args, **meta)`` binds and specialises every argument and builds Triton's cache
-    key on each call: about 17 us of host time for a no-op kernel of 27 arguments and 30 us for
-    each relation-loss kernel, measured on this project's 2-core CPU machine (Triton 3.6). A
-    launch whose ``key`` was seen before skips that and calls the compiled kernel's launcher
-    (under 1 us of Python).
+    key on each call, tens of microseconds of host time for a kernel of a few dozen arguments
+    (``python -m benchmarks.profile_ops --host`` measures it). A launch whose ``key`` was seen
+    before skips that and calls the compiled kernel's launcher directly.
 
     The caller's ``key`` must fix everything Triton specialises on that can change between its
     calls: the tensors' dtypes and 16-byte data alignment, and every integer argument's value as

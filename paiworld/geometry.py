@@ -1,6 +1,6 @@
 """Camera geometry for Geo-RoPE: per-token rays, per-view pose features, intrinsics.
 
-Conventions (``SPEC.md``): OpenCV camera axes, world-to-camera extrinsics
+Conventions (``docs/conventions.md``): OpenCV camera axes, world-to-camera extrinsics
 ``x_cam = R @ x_world + t``, intrinsics ``K`` in pixels of the grid they are used on.
 Every function is batched over any leading dims, differentiable, and keeps the dtype of its
 float32/float64 inputs.

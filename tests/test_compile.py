@@ -102,6 +102,7 @@ def test_training_step_has_no_graph_break(backend, learnable_rope_scale):
         f"{[str(r.reason).splitlines()[0] for r in explanation.break_reasons]}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("learnable_rope_scale", ROPE_SCALES)
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_compiled_training_step_matches_eager(backend, learnable_rope_scale):
@@ -225,6 +226,7 @@ def _op_name(op: torch._ops.OpOverload) -> str:
     return base if op._overloadname == "default" else f"{base}.{op._overloadname}"
 
 
+@pytest.mark.slow
 def test_opcheck_every_registered_op():
     recorder = _RecordPaiworldOps()
     ran, unavailable = [], []

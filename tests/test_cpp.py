@@ -1,4 +1,4 @@
-"""The cpp backend (csrc/ + paiworld/_cpp.py): build, cache and the no-compiler path; parity
+"""The cpp backend (``csrc/`` + ``paiworld._cpp``): build, cache and the no-compiler path; parity
 with paiworld.reference (float32 tight, half precision the flash-attn way), gradients,
 strided inputs, NaN propagation, determinism per thread count, torch.library registration.
 
@@ -80,6 +80,7 @@ def test_build_from_empty_cache_under_lock(cache_build):
                                 f"wait on the lock; compiled: {len(compiled)}")
 
 
+@pytest.mark.slow
 def test_cached_load_is_quiet(cache_build, cpp):
     code = ("import torch, paiworld\n"
             "from paiworld import _cpp\n"
@@ -118,6 +119,7 @@ torch.testing.assert_close(paiworld.ops.relation_loss(f, t, a), reference.relati
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cxx, expected", [("/nonexistent/bin/c++", "no C++ compiler found"),
                                            ("false", "build failed")])
 def test_no_usable_compiler_falls_back(tmp_path, cxx, expected):

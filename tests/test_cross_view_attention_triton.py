@@ -12,9 +12,19 @@ import math
 import pytest
 import torch
 
+import dataclasses
+import functools
+
+from torch._subclasses.fake_tensor import FakeTensorMode
+
 from paiworld import ops, reference
-from paiworld.kernels import cross_view_attention as cva
+from paiworld.kernels._target import target_of
+from paiworld.kernels.attention import launch
+from paiworld.kernels.attention.tiles import attention_tiles
+from paiworld.ops._backends import attention_auto_backend
 from tests.utils import DEVICE, assert_flash_close, poison_allocator, random_geometry
+
+cross_view_attention = functools.partial(ops.cross_view_attention, backend="triton")
 
 F64 = torch.float64
 
@@ -50,8 +60,17 @@ def _grads(out, lse, inputs, dout, dlse):
     return torch.autograd.grad(loss, inputs)
 
 
+def _public_op(q, k, v, geometry, V, interleaved, softmax_scale, dout, dlse):
+    """``(out, lse, dq, dk, dv)`` of the triton backend through ``paiworld.ops``."""
+    rays, pose, rf, pf = geometry
+    out, lse = cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose, ray_freqs=rf,
+                                    pose_freqs=pf, interleaved=interleaved,
+                                    softmax_scale=softmax_scale, return_lse=True)
+    return (out, lse, *_grads(out, lse, (q, k, v), dout, dlse))
+
+
 def _check_parity(q, k, v, geometry, V, interleaved, softmax_scale, *, lse_grad=False,
-                  fwd_factor=2.0, grad_factor=3.0):
+                  fwd_factor=2.0, grad_factor=3.0, run=_public_op):
     scale = 1.0 / math.sqrt(q.shape[-1]) if softmax_scale is None else softmax_scale
     B, S, H, _ = q.shape
     dout = torch.randn_like(q)
@@ -59,10 +78,7 @@ def _check_parity(q, k, v, geometry, V, interleaved, softmax_scale, *, lse_grad=
     rays, pose, rf, pf = geometry
 
     poison_allocator(q.device)
-    out, lse = cva.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose,
-                                        ray_freqs=rf, pose_freqs=pf, interleaved=interleaved,
-                                        softmax_scale=softmax_scale, return_lse=True)
-    got = (out, lse, *_grads(out, lse, (q, k, v), dout, dlse))
+    got = run(q, k, v, geometry, V, interleaved, softmax_scale, dout, dlse)
 
     q64, k64, v64 = (x.detach().to(F64).requires_grad_() for x in (q, k, v))
     ref_out, ref_lse = reference.cross_view_attention(
@@ -136,7 +152,7 @@ def test_triton_nan_in_nan_out(where):
     geometry = random_geometry(B, S, V, D)
     kw = dict(num_views=V, rays=geometry[0], pose=geometry[1], ray_freqs=geometry[2],
               pose_freqs=geometry[3])
-    out = cva.cross_view_attention(tensors["q"], tensors["k"], tensors["v"], **kw)
+    out = cross_view_attention(tensors["q"], tensors["k"], tensors["v"], **kw)
     ref = reference.cross_view_attention(tensors["q"].double(), tensors["k"].double(),
                                          tensors["v"].double(), **kw)
     assert bool(ref.isnan().any())
@@ -174,29 +190,50 @@ def test_triton_forward_paths(layout, tma):
     too), the pointer path for a misaligned base; out, lse and gradients match either way."""
     B, V, L, H, D = 1, 3, 13, 2, 32
     q, k, v = _layout(layout, B, V * L, H, D, torch.float16)
-    assert cva._use_tma(q, k, v, False) == (tma and _tma_capable()), f"{layout}: path"
-    assert not cva._use_tma(q, k, v, True), f"{layout}: Geo-RoPE takes the pointer path"
+    target = target_of(q.device)
+    plain, rotated = (attention_tiles(D, q.dtype, rope, target) for rope in (False, True))
+    assert launch.uses_tma(q, k, v, plain) == (tma and _tma_capable()), f"{layout}: path"
+    assert not launch.uses_tma(q, k, v, rotated), f"{layout}: Geo-RoPE takes the pointer path"
     for geo in (False, True):
         _check_parity(q, k, v, _geometry(B, V * L, V, D, geo), V, False, None)
 
 
+def _launchers(tiles):
+    """``_check_parity``'s ``run`` through the launchers with explicit ``tiles``."""
+    def run(q, k, v, geometry, V, interleaved, softmax_scale, dout, dlse):
+        scale = 1.0 / math.sqrt(q.shape[-1]) if softmax_scale is None else softmax_scale
+        out, lse, q_rot, k_rot = launch.attention_forward(q, k, v, *geometry, V, interleaved,
+                                                          scale, True, tiles)
+        if geometry[0] is None:
+            q_rot, k_rot = q, k
+        grads = launch.attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, *geometry, V,
+                                          interleaved, scale, tiles)
+        return (out, lse, *grads)
+
+    return run
+
+
 @pytest.mark.parametrize("interleaved,dtype", [(True, torch.float32), (False, torch.float16)])
 def test_triton_wide_head_route(monkeypatch, interleaved, dtype):
-    """Heads wider than ``_ROPE_IN_KERNEL_MAX_D_PAD`` get q rotated with k by the Geo-RoPE
-    kernel before a plain forward (forced here at D 32): one rotation launch for both, and out,
-    lse (with its gradient) and dq, dk, dv match."""
-    monkeypatch.setattr(cva, "_ROPE_IN_KERNEL_MAX_D_PAD", 16)
+    """Heads wider than the prologue's rotation handles get q rotated with k by the Geo-RoPE
+    kernel before a plain forward (forced here at D 32 through the tiles): one rotation launch
+    for both, and out, lse (with its gradient) and dq, dk, dv match."""
     rotations = []
-    real = cva.geo_rope_forward
+    real = launch.geo_rope_forward
 
     def spy(q, k, *args):
         rotations.append((k is not None, args[-1]))
         return real(q, k, *args)
 
-    monkeypatch.setattr(cva, "geo_rope_forward", spy)
+    monkeypatch.setattr(launch, "geo_rope_forward", spy)
     B, V, L, H, D = 1, 3, 13, 2, 32
     q, k, v = _tokens(B, V * L, H, D, dtype)
-    _check_parity(q, k, v, _geometry(B, V * L, V, D, True), V, interleaved, None, lse_grad=True)
+    target = target_of(q.device)
+    # The path a wide head takes: no rotation in the prologue, so the descriptor path is open.
+    tiles = dataclasses.replace(attention_tiles(D, dtype, True, target), rope_in_kernel=False,
+                                tma=attention_tiles(D, dtype, False, target).tma)
+    _check_parity(q, k, v, _geometry(B, V * L, V, D, True), V, interleaved, None, lse_grad=True,
+                  run=_launchers(tiles))
     assert rotations == [(True, False)], f"rotation launches (with k, inverse): {rotations}"
 
 
@@ -207,8 +244,10 @@ def test_triton_empty_batch_matches_fake(D):
     B, V, L, H = 0, 3, 5, 2
     q = torch.randn(B, V * L, H, D, device=DEVICE, dtype=torch.float16)
     geo = random_geometry(B, V * L, V, D)
-    got = cva.attention_forward(q, q, q, *geo, V, True, D ** -0.5, True)
-    fake = cva._attention_fake(q, q, q, *geo, V, True, D ** -0.5, True)
+    got = launch.attention_forward(q, q, q, *geo, V, True, D ** -0.5, True)
+    with FakeTensorMode() as mode:
+        fake = torch.ops.paiworld.cross_view_attention_triton(
+            *(mode.from_tensor(t) for t in (q, q, q, *geo)), V, True, D ** -0.5, True)
     assert [tuple(t.shape) for t in got] == [tuple(t.shape) for t in fake], (
         f"shapes {[tuple(t.shape) for t in got]} vs fake {[tuple(t.shape) for t in fake]}")
 
@@ -220,8 +259,9 @@ def test_triton_tail_block_stays_in_its_batch():
     S = V * L
     q, k, v = (torch.randn(B, S, H, D, device=DEVICE, dtype=torch.float16) for _ in range(3))
     k[1, 0], v[1, 0] = float("nan"), float("nan")
-    assert cva._use_tma(q, k, v, False) == _tma_capable()
-    out = cva.cross_view_attention(q, k, v, num_views=V)
+    tiles = attention_tiles(D, q.dtype, False, target_of(q.device))
+    assert launch.uses_tma(q, k, v, tiles) == _tma_capable()
+    out = cross_view_attention(q, k, v, num_views=V)
     ref = reference.cross_view_attention(q.double(), k.double(), v.double(), num_views=V)
     assert bool(ref[1].isnan().all()) and not bool(ref[0].isnan().any())
     assert torch.equal(out.isnan(), ref.isnan()), (
@@ -233,8 +273,8 @@ def test_triton_tail_block_stays_in_its_batch():
 
 def test_triton_rejects_float64():
     q = torch.randn(1, 4, 1, 8, device=DEVICE, dtype=F64)
-    with pytest.raises(TypeError, match="float64"):
-        cva.cross_view_attention(q, q, q, num_views=1)
+    with pytest.raises(TypeError, match="^q: .*float64"):
+        cross_view_attention(q, q, q, num_views=1)
 
 
 @pytest.mark.parametrize("geo", [True, False])
@@ -286,10 +326,9 @@ def test_triton_parity_gpu(B, V, L, H, D, dtype, interleaved, geo):
     (64, torch.float64, True, "reference"),
 ])
 def test_auto_backend_rule(D, dtype, return_lse, expected):
-    for has_geometry in (True, False):
-        choice = cva.auto_backend((2, 300, 4, D), dtype, has_geometry=has_geometry,
-                                  return_lse=return_lse)
-        assert choice == expected, (D, dtype, return_lse, has_geometry, choice)
+    """The rule on CUDA tensors (no GPU needed to ask it)."""
+    choice = attention_auto_backend(torch.device("cuda"), dtype, D, return_lse=return_lse)
+    assert choice == expected, (D, dtype, return_lse, choice)
 
 
 @pytest.mark.gpu
@@ -298,12 +337,10 @@ def test_auto_backend_is_usable():
     S = V * L
     q, k, v = (torch.randn(B, S, H, D, device=DEVICE, dtype=torch.bfloat16) for _ in range(3))
     rays, pose, rf, pf = random_geometry(B, S, V, D)
-    for has_geometry in (True, False):
-        for return_lse in (True, False):
-            choice = cva.auto_backend(q.shape, q.dtype, has_geometry=has_geometry,
-                                      return_lse=return_lse)
-            assert choice in ("triton", "sdpa")
-            assert choice == "triton" or not return_lse
+    for return_lse in (True, False):
+        choice = attention_auto_backend(q.device, q.dtype, D, return_lse=return_lse)
+        assert choice in ("triton", "sdpa")
+        assert choice == "triton" or not return_lse
     out = ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose)
     ref = reference.cross_view_attention(q.double(), k.double(), v.double(), num_views=V,
                                          rays=rays, pose=pose, ray_freqs=rf, pose_freqs=pf)

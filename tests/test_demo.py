@@ -55,7 +55,7 @@ def test_tiny_run_writes_checkpoint_metrics_and_plots(tmp_path):
 
 
 def test_ablation_run_without_cross_view_repa_or_matplotlib(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(demo, "_load_pyplot", lambda: None)  # as if matplotlib were missing
+    monkeypatch.setattr(demo.plots, "_load_pyplot", lambda: None)  # as if matplotlib were missing
     argv = [a for a in TINY if a != "--quiet"] + ["--no-cross-view", "--no-repa",
                                                   "--context-frames", "0",
                                                   "--out", str(tmp_path)]

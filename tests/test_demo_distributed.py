@@ -21,6 +21,8 @@ from paiworld import demo
 from paiworld.nn import MultiViewDiT, MultiViewDiTConfig
 from tests.utils import assert_close
 
+pytestmark = pytest.mark.slow  # each test launches torchrun and trains
+
 WORLD = 2
 LAUNCH_TIMEOUT_S = 240
 STEPS, LR = 2, 2e-3

@@ -1,4 +1,4 @@
-"""Triton Geo-RoPE (``kernels/geo_rope.py``) against the float64 reference.
+"""Triton Geo-RoPE (``paiworld.kernels.geo_rope``) against the float64 reference.
 
 On a machine without CUDA the kernels run through the Triton interpreter on CPU tensors
 (conftest sets ``TRITON_INTERPRET=1``), so shapes here are small; the ``gpu`` tests repeat the
@@ -6,12 +6,17 @@ parity at paper scale on the device with a poisoned allocator.
 """
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
 
 from paiworld import ops, reference
-from paiworld.kernels.geo_rope import geo_rope, geo_rope_forward, geo_rope_qk
+from paiworld.kernels.geo_rope.launch import geo_rope_forward
 from tests.utils import DEVICE, assert_close, assert_flash_close, poison_allocator, random_geometry
+
+geo_rope = functools.partial(ops.geo_rope, backend="triton")
+geo_rope_qk = functools.partial(ops.geo_rope_qk, backend="triton")
 
 # (B, S, H, D, V, interleaved, dtype): odd S and H, V = 1, 3, 5, D = 32, 80, 128, 256.
 CPU_CASES = [
@@ -229,7 +234,7 @@ def test_ops_dispatch_to_triton(interleaved):
     geo = random_geometry(B, S, V, D)
     q_out, k_out = ops.geo_rope_qk(q, k, *geo, num_views=V, interleaved=interleaved,
                                    backend="triton")
-    q_dir, k_dir = geo_rope_qk(q, k, *geo, num_views=V, interleaved=interleaved)
+    q_dir, k_dir = torch.ops.paiworld.geo_rope_qk_triton(q, k, *geo, V, interleaved, False)
     assert torch.equal(q_out, q_dir) and torch.equal(k_out, k_dir)
     x_out = ops.geo_rope(q, *geo, num_views=V, interleaved=interleaved, backend="triton")
     assert torch.equal(x_out, q_dir)
@@ -244,8 +249,8 @@ def test_float64_tokens_rejected():
         ops.geo_rope_qk(q, q, *geo, num_views=V, backend="triton")
     with pytest.raises(TypeError, match=r"^x: .*float64"):
         ops.geo_rope(q, *geo, num_views=V, backend="triton")
-    with pytest.raises(TypeError, match=r"^k: .*float64"):
-        geo_rope_forward(q.float(), q, *geo, V, True, False)
+    with pytest.raises(TypeError, match=r"^k\b.*float64"):
+        ops.geo_rope_qk(q.float(), q, *geo, num_views=V, backend="triton")
 
 
 @pytest.mark.parametrize("interleaved", [True, False])

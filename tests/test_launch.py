@@ -1,4 +1,4 @@
-"""The launch cache of the kernel modules (``kernels/_launch.py``), on the CPU: what Triton
+"""The launch cache of the kernel modules (``paiworld.kernels._launch``), on the CPU: what Triton
 specialises a tensor on (the relation loss keys its launches on it), and which launches the
 cache replays through a compiled kernel."""
 import types
@@ -10,8 +10,8 @@ from triton._C.libtriton import native_specialize_impl
 from triton.backends.nvidia.compiler import CUDABackend
 
 from paiworld.kernels import _launch
-from paiworld.kernels import relation_loss as rl
 from paiworld.kernels._launch import LaunchCache
+from paiworld.kernels.relation_loss.launch import _launch_key
 
 
 def _triton_spec(value):
@@ -35,10 +35,10 @@ def test_relation_launch_key_tells_layouts_and_alignment_apart():
     x = torch.zeros(2, 40, 16)
     transposed = x.transpose(1, 2).contiguous().transpose(1, 2)
     offset = torch.zeros(x.numel() + 1)[1:].view(2, 40, 16)  # 4 bytes past an aligned start
-    keys = {rl._launch_key(True, t, x, x) for t in (x, transposed, offset)}
-    keys.add(rl._launch_key(False, x, x, x))
+    keys = {_launch_key(True, t, x, x) for t in (x, transposed, offset)}
+    keys.add(_launch_key(False, x, x, x))
     assert len(keys) == 4
-    assert rl._launch_key(True, x, x, x) == rl._launch_key(True, x.clone(), x, x)
+    assert _launch_key(True, x, x, x) == _launch_key(True, x.clone(), x, x)
 
 
 class _Compiled:

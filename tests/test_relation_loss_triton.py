@@ -1,4 +1,4 @@
-"""Triton relation loss (Latent 3D-REPA, issue 5) against the float64 reference.
+"""Triton relation loss (Latent 3D-REPA) against the float64 reference.
 
 On CPU the kernels run through the Triton interpreter (tests/conftest.py), float32 and float16
 only (the interpreter's bfloat16 ``tl.dot`` is wrong). Accuracy follows flash-attn's rule: the
@@ -9,6 +9,7 @@ two, capped at 2**15, so it is exact in every dtype and no float16 base overflow
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import subprocess
@@ -20,10 +21,29 @@ import torch.nn.functional as F
 
 from benchmarks import ptxas_report
 from paiworld import ops, reference
+from paiworld.kernels._target import Target, target_of
+from paiworld.kernels.relation_loss.tiles import relation_loss_tiles
 from paiworld.reference.relation_loss import NORM_EPS
 from tests.utils import DEVICE, REPO, assert_close, assert_flash_close, poison_allocator
 
-kernels = pytest.importorskip("paiworld.kernels.relation_loss")
+pytest.importorskip("triton")
+
+
+def _kernel_loss(f_model, f_teacher, anchors, *, beta=1.0, tiles=None):
+    """The triton backend's function itself (``tiles`` passes other tiles than the default)."""
+    from paiworld.kernels.relation_loss.op import relation_loss
+
+    return relation_loss(f_model, f_teacher, anchors, beta=beta, tiles=tiles)
+
+
+def _triton_loss(f_model, f_teacher, anchors, *, beta=1.0):
+    return ops.relation_loss(f_model, f_teacher, anchors, beta=beta, backend="triton")
+
+
+def _tiles(f_model, K, target=None):
+    G, M, C1 = f_model.shape
+    return relation_loss_tiles(G, M, C1, K, f_model.dtype, f_model.dtype,
+                               target or target_of(f_model.device))
 
 
 def _features(G, M, C1, C2, dtype, *, device=DEVICE):
@@ -64,16 +84,20 @@ def _loss_and_grad(fn, f_model, f_teacher, anchors, beta):
     return loss.detach(), grad
 
 
-def _triton(f_model, f_teacher, anchors, beta):
+def _triton(f_model, f_teacher, anchors, beta, tiles=None):
     poison_allocator(f_model.device)
-    return _loss_and_grad(kernels.relation_loss, f_model, f_teacher, anchors, beta)
+    if tiles is None:
+        return _loss_and_grad(_triton_loss, f_model, f_teacher, anchors, beta)
+    return _loss_and_grad(functools.partial(_kernel_loss, tiles=tiles), f_model, f_teacher,
+                          anchors, beta)
 
 
-def _assert_repeats(first, f_model, f_teacher, anchors, beta, *, calls=1, label=""):
+def _assert_repeats(first, f_model, f_teacher, anchors, beta, *, calls=1, label="",
+                    tiles=None):
     """``calls`` more runs give the ``(loss, grad)`` of ``first`` bitwise."""
     loss_a, grad_a = first
     for _ in range(calls):
-        loss_b, grad_b = _triton(f_model, f_teacher, anchors, beta)
+        loss_b, grad_b = _triton(f_model, f_teacher, anchors, beta, tiles)
         assert torch.equal(loss_a, loss_b), (
             f"{label}loss differs: {loss_a.item()!r} vs {loss_b.item()!r}")
         assert torch.equal(grad_a, grad_b), (
@@ -81,9 +105,9 @@ def _assert_repeats(first, f_model, f_teacher, anchors, beta, *, calls=1, label=
             f"entries")
 
 
-def _check(f_model, f_teacher, anchors, beta, *, rows=None):
+def _check(f_model, f_teacher, anchors, beta, *, rows=None, tiles=None):
     """Loss and gradient of the kernel against float64, with PyTorch-in-dtype as the base."""
-    loss, grad = _triton(f_model, f_teacher, anchors, beta)
+    loss, grad = _triton(f_model, f_teacher, anchors, beta, tiles)
     ref_loss, ref_grad = _loss_and_grad(reference.relation_loss, f_model.double(),
                                         f_teacher.double(), anchors, beta)
     if f_model.dtype == torch.float32:
@@ -126,6 +150,7 @@ _INTERPRETER_SPLIT = pytest.mark.skipif(torch.cuda.is_available(),
                                         reason="the interpreter's split of small shapes")
 
 
+@pytest.mark.slow
 @_INTERPRETER_SPLIT
 @pytest.mark.parametrize("G,M,C1,C2,K,dtype,in_grad", [
     (1, 211, 80, 48, 7, torch.float32, True),
@@ -137,8 +162,8 @@ def test_anchor_share_split_over_rows(G, M, C1, C2, K, dtype, in_grad):
     buffer's free columns, the last program adding them): the plan splits, and loss and
     gradient match the reference and repeat bitwise."""
     f_model, f_teacher = _features(G, M, C1, C2, dtype)
-    plan = kernels._plan(f_model, f_teacher, K)
-    assert plan.share_meta["SPLIT"] == 2 and plan.h_in_grad == in_grad, plan
+    tiles = _tiles(f_model, K)
+    assert tiles.share_split == 2 and (K <= C1 and tiles.resident) == in_grad, tiles
     anchors = _anchors(G, M, K, repeat=True)
     _assert_repeats(_check(f_model, f_teacher, anchors, 0.5), f_model, f_teacher, anchors, 0.5)
 
@@ -183,7 +208,7 @@ def test_non_contiguous_inputs():
     _check(f_model, f_teacher, anchors, 0.5)
 
 
-@pytest.mark.parametrize("G,K", [(1, 7), (3, 64)])
+@pytest.mark.parametrize("G,K", [(1, 7), pytest.param(3, 64, marks=pytest.mark.slow)])
 def test_bitwise_deterministic(G, K):
     f_model, f_teacher = _features(G, 111, 80, 48, torch.float32)
     anchors = _anchors(G, 111, K, repeat=True)
@@ -203,20 +228,20 @@ def test_nan_in_gives_nan_out(side):
 
 def test_float64_is_rejected():
     f_model, f_teacher = _features(1, 8, 16, 16, torch.float64)
-    with pytest.raises(TypeError, match="float64"):
-        kernels.relation_loss(f_model, f_teacher, _anchors(1, 8, 2))
+    with pytest.raises(TypeError, match="^f_model: .*float64"):
+        _triton_loss(f_model, f_teacher, _anchors(1, 8, 2))
 
 
 def test_no_grad_mode_and_constant_teacher():
     f_model, f_teacher = _features(1, 37, 32, 24, torch.float32)
     anchors = _anchors(1, 37, 5)
     with torch.no_grad():
-        loss = kernels.relation_loss(f_model, f_teacher, anchors)
+        loss = _triton_loss(f_model, f_teacher, anchors)
     ref = reference.relation_loss(f_model.double(), f_teacher.double(), anchors)
     assert_close("loss under no_grad", loss, ref, atol=1e-6)
     f = f_model.clone().requires_grad_()
     t = f_teacher.clone().requires_grad_()
-    grad_f, grad_t = torch.autograd.grad(kernels.relation_loss(f, t, anchors), (f, t),
+    grad_f, grad_t = torch.autograd.grad(_kernel_loss(f, t, anchors), (f, t),
                                          allow_unused=True)
     assert grad_t is None, "the teacher is a constant and must get no gradient"
     assert grad_f is not None and torch.isfinite(grad_f).all()
@@ -243,14 +268,15 @@ def test_opcheck():
 # The second case splits the anchor share's rows (its state holds the split's tickets).
 @pytest.mark.parametrize("backend,dynamic,G,M,C1,K,split", [
     ("aot_eager", False, 2, 37, 32, 5, 1),
-    pytest.param("inductor", True, 1, 211, 80, 7, 2, marks=_INTERPRETER_SPLIT)])
+    pytest.param("inductor", True, 1, 211, 80, 7, 2,
+                 marks=[_INTERPRETER_SPLIT, pytest.mark.slow])])
 def test_compiles_as_one_opaque_op(backend, dynamic, G, M, C1, K, split):
     f_model, f_teacher = _features(G, M, C1, 24, torch.float32)
     anchors = _anchors(G, M, K)
-    assert kernels._plan(f_model, f_teacher, K).share_meta["SPLIT"] == split
+    assert _tiles(f_model, K).share_split == split
 
     def step(f, t, a):
-        return 3.0 * kernels.relation_loss(f, t, a, beta=0.5)
+        return 3.0 * _triton_loss(f, t, a, beta=0.5)
 
     compiled = torch.compile(step, backend=backend, fullgraph=True, dynamic=dynamic)
     f = f_model.clone().requires_grad_()
@@ -287,7 +313,7 @@ def test_no_gradient_sized_temporaries():
     anchors = _anchors(2, 37, 5)
     f = f_model.clone().requires_grad_()
     with Record() as rec:
-        loss = kernels.relation_loss(f, f_teacher, anchors)
+        loss = _triton_loss(f, f_teacher, anchors)
         torch.autograd.grad(loss, f)
     assert rec.big == ["aten.empty.memory_format"], f"f_model-sized tensors: {rec.big}"
     with Record() as rec:
@@ -301,12 +327,13 @@ def test_second_backward_raises():
     twice."""
     f_model, f_teacher = _features(1, 37, 32, 24, torch.float32)
     f = f_model.clone().requires_grad_()
-    loss = kernels.relation_loss(f, f_teacher, _anchors(1, 37, 5))
+    loss = _triton_loss(f, f_teacher, _anchors(1, 37, 5))
     torch.autograd.grad(loss, f, retain_graph=True)
     with pytest.raises(RuntimeError, match="runs once per forward"):
         torch.autograd.grad(loss, f)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target,shapes", [
     ("relation_loss", ptxas_report.RELATION_BENCH_SHAPES),
     ("relation_loss_edges", ptxas_report.RELATION_EDGE_SHAPES),
@@ -399,7 +426,7 @@ def test_gpu_extra_memory_under_a_tenth_of_f_model(G, M, K):
     torch.cuda.synchronize(device)
     torch.cuda.reset_peak_memory_stats(device)
     before = torch.cuda.memory_allocated(device)
-    loss = kernels.relation_loss(f, f_teacher, anchors)
+    loss = _triton_loss(f, f_teacher, anchors)
     (grad,) = torch.autograd.grad(loss, f)
     torch.cuda.synchronize(device)
     extra = torch.cuda.max_memory_allocated(device) - before - grad.numel() * grad.element_size()
@@ -419,17 +446,19 @@ def test_gpu_bitwise_deterministic():
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("G,M,K,forced", [(1, 28800, 512, False), (8, 3600, 256, True)])
-def test_gpu_anchor_share_split(G, M, K, forced, monkeypatch):
-    """The anchor share with its rows split over programs: the plan splits (the temporal shape
-    by default; the spatial one, 8 groups of tickets, where the rule is made to see 1024
+def test_gpu_anchor_share_split(G, M, K, forced):
+    """The anchor share with its rows split over programs: the tiles split (the temporal shape
+    by default; the spatial one, 8 groups of tickets, with tiles chosen for a GPU of 1024
     multiprocessors), the result matches float64 and repeats bitwise over 4 calls (the
     programs run concurrently here, unlike in the interpreter)."""
-    if forced:
-        monkeypatch.setattr(kernels, "_multiprocessors", lambda device: 1024)
-    monkeypatch.setattr(kernels, "_PLANS", {})
     device = torch.device("cuda")
     f_model, f_teacher = _features(G, M, 1024, 1024, torch.bfloat16, device=device)
-    assert kernels._plan(f_model, f_teacher, K).share_meta["SPLIT"] > 1
+    target = target_of(device)
+    if forced:
+        target = Target(gpu=True, tma=target.tma, multiprocessors=1024)
+    tiles = _tiles(f_model, K, target)
+    assert tiles.share_split > 1, tiles
     anchors = _anchors(G, M, K, repeat=True, device=device)
-    first = _check(f_model, f_teacher, anchors, 1.0)
-    _assert_repeats(first, f_model, f_teacher, anchors, 1.0, calls=3, label=f"G={G} K={K}: ")
+    first = _check(f_model, f_teacher, anchors, 1.0, tiles=tiles)
+    _assert_repeats(first, f_model, f_teacher, anchors, 1.0, calls=3, label=f"G={G} K={K}: ",
+                    tiles=tiles)

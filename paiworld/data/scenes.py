@@ -10,9 +10,9 @@ reach-and-close trajectory over ``T`` frames. Three pinhole cameras see it:
 - view 1, ``eye_to_hand``: fixed, beside the table;
 - view 2, ``wrist``: mounted behind and above the gripper, moving with it.
 
-Cameras follow ``SPEC.md``: OpenCV axes (x right, y down, z forward), world-to-camera
-``x_cam = R @ x_world + t``, ``K`` in pixels of the image. Every random draw comes from a
-``torch.Generator`` (on the CPU), so a seed reproduces a scene exactly.
+Cameras follow ``docs/conventions.md``: OpenCV axes (x right, y down, z forward),
+world-to-camera ``x_cam = R @ x_world + t``, ``K`` in pixels of the image. Every random draw
+comes from a ``torch.Generator`` (on the CPU), so a seed reproduces a scene exactly.
 """
 from __future__ import annotations
 

@@ -29,8 +29,8 @@ from torch import nn
 
 from paiworld import ops
 from paiworld.nn import Latent3DREPA, align_teacher_features
-from paiworld.ops._validation import TOKEN_DTYPES, check_int, check_same_device, check_tensor
-from paiworld.reference.geo_rope import compute_dtype
+from paiworld._dtypes import TOKEN_DTYPES, compute_dtype
+from paiworld.ops._validation import check_int, check_same_device, check_tensor
 from paiworld.reference.relation_loss import NORM_EPS, draw_anchors
 
 from .collectives import all_gather, all_reduce_sum, group_rank, group_size, halo_exchange
@@ -83,7 +83,7 @@ def anchor_relation_loss(f_model: torch.Tensor, f_teacher: torch.Tensor,
                          f"the rows {tuple(f_model.shape)} / {tuple(f_teacher.shape)}")
     G, M, _ = f_model.shape
     num_rows = M if num_rows is None else check_int("num_rows", num_rows, 1)
-    cd = compute_dtype(f_model)
+    cd = compute_dtype(f_model.dtype)
     s_model = (F.normalize(f_model.to(cd), dim=-1, eps=NORM_EPS)
                @ F.normalize(anchor_model.to(cd), dim=-1, eps=NORM_EPS).transpose(1, 2))
     s_teacher = (F.normalize(f_teacher.to(cd), dim=-1, eps=NORM_EPS)
@@ -115,7 +115,7 @@ def _gather_anchor_features(f_model, f_teacher, anchors, rows_per_rank, group):
     mine = (owner == r).nonzero().squeeze(1)
     b_mine = (mine // K).to(device)
     i_mine = (flat[mine] - r * rows_per_rank).to(device)
-    cd = compute_dtype(f_model)
+    cd = compute_dtype(f_model.dtype)
     rows = torch.cat([f_model[b_mine, i_mine].to(cd), f_teacher[b_mine, i_mine].to(cd)], -1)
     packed = torch.cat([rows, rows.new_zeros(m - rows.shape[0], rows.shape[1])])
     return all_gather(packed, group)[slot].view(B, K, -1)

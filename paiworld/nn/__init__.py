@@ -3,9 +3,9 @@
 Every module is plain ``torch.nn`` around the fused ops (``ops.geo_rope_qk``,
 ``ops.cross_view_attention``, ``ops.latent_3d_repa_loss``), so ``torch.compile`` sees the
 registered ``paiworld::`` ops of the triton/cpp backends as opaque ops and traces the
-``"reference"`` backend as plain PyTorch. Conventions follow ``SPEC.md``: OpenCV cameras,
-world-to-camera ``x_cam = R x_world + t``, intrinsics in pixels of the token grid; per frame,
-tokens are view-major and row-major over each view's ``(h, w)`` token grid.
+``"reference"`` backend as plain PyTorch. Conventions follow ``docs/conventions.md``: OpenCV
+cameras, world-to-camera ``x_cam = R x_world + t``, intrinsics in pixels of the token grid;
+per frame, tokens are view-major and row-major over each view's ``(h, w)`` token grid.
 
 Shapes: ``B`` batch, ``T`` latent frames, ``V`` views, ``(h, w)`` the latent grid,
 ``(h', w') = (h/p, w/p)`` the token grid (patch size ``p``), ``L = h' w'`` tokens per view,

@@ -11,6 +11,8 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
+from paiworld._dtypes import compute_dtype
+
 __all__ = ["flow_matching_loss", "euler_sample"]
 
 
@@ -56,7 +58,7 @@ def flow_matching_loss(model: Callable, z0: torch.Tensor, *, s: torch.Tensor | N
         velocity, features = model(z_s, s, return_features=True, **model_kwargs)
     else:
         velocity = model(z_s, s, **model_kwargs)
-    cd = torch.float64 if z0.dtype == torch.float64 else torch.float32
+    cd = compute_dtype(z0.dtype)
     loss = F.mse_loss(velocity.to(cd), target.to(cd))
     return (loss, features) if return_features else loss
 

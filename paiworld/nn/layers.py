@@ -6,6 +6,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from paiworld._dtypes import compute_dtype
+
 __all__ = ["HeadRMSNorm", "AdaLNModulation", "modulate", "QKVProjection", "FeedForward",
            "check_backend", "rope_backend"]
 
@@ -38,7 +40,7 @@ class HeadRMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(head_dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        cd = torch.float64 if x.dtype == torch.float64 else torch.float32
+        cd = compute_dtype(x.dtype)
         y = F.rms_norm(x.to(cd), (x.shape[-1],), self.weight.to(cd), self.eps)
         return y.to(x.dtype)
 

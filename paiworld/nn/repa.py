@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from paiworld._dtypes import compute_dtype
+
 from paiworld import ops
 
 __all__ = ["REPAProjector", "align_teacher_features", "Latent3DREPA"]
@@ -104,7 +106,7 @@ def align_teacher_features(feats: torch.Tensor, num_frames: int,
         raise ValueError(f"num_frames must be a positive int, got {num_frames!r}")
     h, w = grid_hw
     B, V, Tt, ht, wt, C = feats.shape
-    cd = torch.float64 if feats.dtype == torch.float64 else torch.float32
+    cd = compute_dtype(feats.dtype)
     x = feats.to(cd).permute(0, 1, 5, 2, 3, 4).reshape(B * V, C, Tt, ht, wt)
     for axis, size in ((2, num_frames), (3, h), (4, w)):
         x = _resize_axis(x, axis, size)

@@ -8,6 +8,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from paiworld._dtypes import compute_dtype
+
 from paiworld import ops
 from paiworld.geometry import geo_rope_frequencies
 
@@ -72,7 +74,7 @@ class _GeoRoPEWithFrequencyGrad(torch.autograd.Function):
                                          backend=ctx.backend)
         grad_ray = grad_pose = None
         if ctx.needs_input_grad[4] or ctx.needs_input_grad[5]:
-            cd = torch.float64 if q_rot.dtype == torch.float64 else torch.float32
+            cd = compute_dtype(q_rot.dtype)
             d_angle = (_angle_grad(q_rot, g_q, ctx.interleaved, cd)
                        + _angle_grad(k_rot, g_k, ctx.interleaved, cd))      # (B, S, D/2)
             n = ray_freqs.shape[0]
@@ -208,7 +210,7 @@ class Rope3D(nn.Module):
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Rotate ``q, k (N, T*h*w, H, D)`` (tokens ``(t, row, col)``); math in float32
         (float64 for float64), output in q's dtype."""
-        cd = torch.float64 if q.dtype == torch.float64 else torch.float32
+        cd = compute_dtype(q.dtype)
         angles = self.angles(num_frames, grid_hw, frame_offset=frame_offset, device=q.device,
                              dtype=cd)
         if q.shape[1] != angles.shape[0]:

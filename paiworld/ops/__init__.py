@@ -2,7 +2,9 @@
 
 Each op takes ``backend="auto"``; see ``paiworld.ops.available_backends``.
 """
-from ._backends import BackendUnavailableError, available_backends
+from paiworld.errors import BackendUnavailableError
+
+from ._backends import available_backends
 from .cross_view_attention import cross_view_attention
 from .geo_rope import geo_rope, geo_rope_qk
 from .relation_loss import latent_3d_repa_loss, relation_loss

@@ -1,11 +1,13 @@
-"""Backend resolution: which implementation runs an op, with a clear error when none can.
+"""Backend dispatch: the registry of which backend implements which op, where each runs, the
+``"auto"`` rules, and a clear error when a backend cannot run.
 
 Backends: ``"reference"`` (pure PyTorch, any device), ``"triton"`` (``paiworld.kernels``: CUDA
-tensors, or CPU tensors under ``TRITON_INTERPRET=1``), ``"cpp"`` (``paiworld._cpp``: CPU tensors,
-built on first use), and for attention ``"sdpa"``. Nothing here touches a GPU at import time.
+tensors, or CPU tensors under ``TRITON_INTERPRET=1``), ``"cpp"`` (``paiworld._cpp``: CPU
+tensors, built on first use), and for attention ``"sdpa"`` (Geo-RoPE, then PyTorch's
+``scaled_dot_product_attention``). Nothing here imports a backend or touches a GPU at import
+time.
 """
 from __future__ import annotations
-
 
 import importlib.util
 from types import ModuleType
@@ -13,30 +15,44 @@ from typing import Callable
 
 import torch
 
+from paiworld._dtypes import KERNEL_TOKEN_DTYPES, dtype_names
+from paiworld.errors import BackendUnavailableError
 from paiworld.kernels._interpreter import interpreting
 
-__all__ = ["BackendUnavailableError", "available_backends", "get_impl", "check_backend"]
+__all__ = ["BACKENDS", "available_backends", "check_backend", "get_impl", "default_backend",
+           "attention_auto_backend", "check_kernel_dtype"]
 
-_BACKENDS = {
-    "geo_rope": ("auto", "triton", "cpp", "reference"),
-    "geo_rope_qk": ("auto", "triton", "cpp", "reference"),
-    "cross_view_attention": ("auto", "triton", "cpp", "sdpa", "reference"),
-    "relation_loss": ("auto", "triton", "cpp", "reference"),
+# op -> the backends that implement it ("auto" picks one of them per call).
+BACKENDS: dict[str, tuple[str, ...]] = {
+    "geo_rope": ("triton", "cpp", "reference"),
+    "geo_rope_qk": ("triton", "cpp", "reference"),
+    "cross_view_attention": ("triton", "cpp", "sdpa", "reference"),
+    "relation_loss": ("triton", "cpp", "reference"),
 }
+# backend="auto" takes the fused attention kernels for 16-bit heads up to this width; wider
+# heads run Triton Geo-RoPE, then SDPA (cuDNN), which measures faster there
+# (``benchmarks/bench_cross_view_attention.py``; numbers in ``benchmarks/results/``).
+_FUSED_MAX_HEAD_DIM = 32
 
-
-class BackendUnavailableError(RuntimeError):
-    """The requested backend is not built, not installed, or not usable for the tensors' device."""
+_HAS_TRITON = importlib.util.find_spec("triton") is not None  # looks, does not import
 
 
 def check_backend(op: str, backend) -> None:
+    """``backend`` is ``"auto"`` or one of ``BACKENDS[op]`` (TypeError / ValueError)."""
     if not isinstance(backend, str):
         raise TypeError(f"backend must be a str, got {type(backend).__name__}")
-    if backend not in _BACKENDS[op]:
-        raise ValueError(f"backend must be one of {_BACKENDS[op]} for {op}, got {backend!r}")
+    choices = ("auto", *BACKENDS[op])
+    if backend not in choices:
+        raise ValueError(f"backend must be one of {choices} for {op}, got {backend!r}")
 
 
-_HAS_TRITON = importlib.util.find_spec("triton") is not None  # looks, does not import
+def check_kernel_dtype(op: str, backend: str, name: str, x: torch.Tensor) -> None:
+    """The Triton kernels compute in float32 and take 16/32-bit tokens: a TypeError naming
+    ``name`` for anything else (float64 runs on the ``"reference"`` and ``"cpp"`` backends)."""
+    if backend == "triton" and x.dtype not in KERNEL_TOKEN_DTYPES:
+        raise TypeError(f"{name}: the triton backend of {op} takes "
+                        f"{dtype_names(KERNEL_TOKEN_DTYPES)} tensors, got {x.dtype}; float64 "
+                        "runs on backend='reference' (or 'cpp' for CPU tensors)")
 
 
 def _triton_problem(device: torch.device) -> str | None:
@@ -58,21 +74,6 @@ def _cpp_problem(device: torch.device) -> str | None:
     return _cpp.unavailable_reason()
 
 
-def _module(backend: str, op: str) -> ModuleType:
-    # Plain import statements, not importlib: torch.compile traces them without a graph break.
-    if backend == "reference":
-        import paiworld.reference as reference
-
-        return reference
-    if backend == "triton":
-        from paiworld.kernels import op_module
-
-        return op_module(op)
-    from paiworld import _cpp
-
-    return _cpp.load()
-
-
 def _problem(backend: str, device: torch.device) -> str | None:
     if backend == "triton":
         return _triton_problem(device)
@@ -81,10 +82,33 @@ def _problem(backend: str, device: torch.device) -> str | None:
     return None
 
 
+def _triton_module(op: str) -> ModuleType:
+    # Plain import statements, not importlib: torch.compile traces them without a graph break.
+    if op in ("geo_rope", "geo_rope_qk"):
+        from paiworld.kernels.geo_rope import op as module
+    elif op == "cross_view_attention":
+        from paiworld.kernels.attention import op as module
+    else:
+        from paiworld.kernels.relation_loss import op as module
+    return module
+
+
+def _module(backend: str, op: str) -> ModuleType:
+    if backend == "reference":
+        import paiworld.reference as reference
+
+        return reference
+    if backend == "triton":
+        return _triton_module(op)
+    from paiworld import _cpp
+
+    return _cpp.load()
+
+
 def available_backends(op: str, device: torch.device | str) -> list[str]:
     """Backends (other than ``"auto"``) that can run ``op`` on tensors of ``device``."""
     device = torch.device(device)
-    return [b for b in _BACKENDS[op] if b != "auto" and _problem(b, device) is None]
+    return [b for b in BACKENDS[op] if _problem(b, device) is None]
 
 
 def get_impl(op: str, backend: str, device: torch.device) -> Callable:
@@ -103,11 +127,32 @@ def get_impl(op: str, backend: str, device: torch.device) -> Callable:
 
 
 def default_backend(op: str, device: torch.device, dtype: torch.dtype) -> str:
-    """The fastest correct backend for ``op`` on tensors of ``device`` and ``dtype``
-    (attention decides per shape). The Triton kernels take 16/32-bit floats: float64 on CUDA
-    runs the reference."""
+    """What ``"auto"`` runs for a Geo-RoPE or relation-loss op on tensors of ``device`` and
+    ``dtype``: the Triton kernels on CUDA (float64 runs the reference), the C++ kernels on CPU
+    where they build, else the reference."""
     if device.type == "cuda" and _triton_problem(device) is None and dtype != torch.float64:
         return "triton"
     if device.type == "cpu" and _cpp_problem(device) is None:
         return "cpp"
     return "reference"
+
+
+def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: int, *,
+                           return_lse: bool) -> str:
+    """What ``"auto"`` runs for ``cross_view_attention`` of tokens on ``device``.
+
+    CUDA (Triton installed, 16/32-bit tokens): ``"triton"`` (the fused kernels) when
+    ``return_lse`` (SDPA offers no lse) or for 16-bit heads of at most 32 channels, where the
+    fused kernel's single pass measures faster, with Geo-RoPE and without; else ``"sdpa"``
+    (Triton Geo-RoPE of q and k, then ``scaled_dot_product_attention``, which picks cuDNN
+    where it can). float32 tokens go to SDPA too: the fused kernel's float32 path uses exact
+    FMA dots. Elsewhere: ``"sdpa"``, or ``"reference"`` when ``return_lse`` (neither SDPA nor
+    the C++ backend returns lse).
+    """
+    if device.type != "cuda" or _triton_problem(device) is not None or dtype == torch.float64:
+        return "reference" if return_lse else "sdpa"
+    if return_lse:
+        return "triton"
+    if dtype in (torch.float16, torch.bfloat16) and head_dim <= _FUSED_MAX_HEAD_DIM:
+        return "triton"
+    return "sdpa"

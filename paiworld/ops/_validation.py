@@ -3,8 +3,12 @@ from __future__ import annotations
 
 import torch
 
-TOKEN_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
-GEOMETRY_DTYPES = (torch.float32, torch.float64)
+from paiworld._dtypes import GEOMETRY_DTYPES, TOKEN_DTYPES, dtype_names
+
+__all__ = ["MAX_HEAD_DIM", "check_tensor", "check_same_device", "check_int", "check_bool",
+           "check_tokens", "check_num_views", "check_like", "check_geometry",
+           "check_no_geometry_given", "check_anchor_range"]
+
 MAX_HEAD_DIM = 256
 
 
@@ -14,8 +18,7 @@ def check_tensor(name: str, x, ndim: int, dtypes, layout: str) -> None:
     if x.dim() != ndim:
         raise ValueError(f"{name} must have shape {layout} ({ndim} dims), got {tuple(x.shape)}")
     if x.dtype not in dtypes:
-        names = ", ".join(str(d).replace("torch.", "") for d in dtypes)
-        raise TypeError(f"{name} must have dtype in ({names}), got {x.dtype}")
+        raise TypeError(f"{name} must have dtype in ({dtype_names(dtypes)}), got {x.dtype}")
 
 
 def check_same_device(ref_name: str, ref: torch.Tensor, **others) -> None:

@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from paiworld.geometry import geo_rope_frequencies
 
-from ._backends import _triton_problem, check_backend, get_impl
+from ._backends import attention_auto_backend, check_backend, check_kernel_dtype, get_impl
 from ._validation import (
     check_bool,
     check_geometry,
@@ -20,14 +20,6 @@ from ._validation import (
 from .geo_rope import geo_rope_qk
 
 __all__ = ["cross_view_attention"]
-
-
-def _auto_backend(q: torch.Tensor, has_geometry: bool, return_lse: bool) -> str:
-    if q.device.type == "cuda" and _triton_problem(q.device) is None and q.dtype != torch.float64:
-        from paiworld.kernels.cross_view_attention import auto_backend
-
-        return auto_backend(q.shape, q.dtype, has_geometry=has_geometry, return_lse=return_lse)
-    return "reference" if return_lse else "sdpa"
 
 
 def _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs, interleaved,
@@ -105,7 +97,7 @@ def cross_view_attention(
         softmax_scale = float(softmax_scale)
     check_backend("cross_view_attention", backend)
     if backend == "auto":
-        backend = _auto_backend(q, rays is not None, return_lse)
+        backend = attention_auto_backend(q.device, q.dtype, q.shape[-1], return_lse=return_lse)
     if backend in ("sdpa", "cpp"):
         if return_lse:
             raise ValueError(f"return_lse=True is not supported by backend {backend!r}; use "
@@ -116,6 +108,7 @@ def cross_view_attention(
                                interleaved, softmax_scale,
                                "cpp" if backend == "cpp" else "auto")
     impl = get_impl("cross_view_attention", backend, q.device)
+    check_kernel_dtype("cross_view_attention", backend, "q", q)
     return impl(q, k, v, num_views=num_views, rays=rays, pose=pose, ray_freqs=ray_freqs,
                 pose_freqs=pose_freqs, interleaved=interleaved, softmax_scale=softmax_scale,
                 return_lse=return_lse)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from ._backends import check_backend, default_backend, get_impl
+from ._backends import check_backend, check_kernel_dtype, default_backend, get_impl
 from ._validation import check_bool, check_geometry, check_like, check_num_views, check_tokens
 
 __all__ = ["geo_rope", "geo_rope_qk"]
@@ -50,6 +50,7 @@ def geo_rope(
         return x
     check_geometry("x", x, rays, pose, ray_freqs, pose_freqs, num_views)
     impl = get_impl("geo_rope", backend, x.device)
+    check_kernel_dtype("geo_rope", backend, "x", x)
     return impl(x, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
                 interleaved=interleaved)
 
@@ -86,5 +87,6 @@ def geo_rope_qk(
         return q, k
     check_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)
     impl = get_impl("geo_rope_qk", backend, q.device)
+    check_kernel_dtype("geo_rope_qk", backend, "q", q)
     return impl(q, k, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
                 interleaved=interleaved)

@@ -5,10 +5,11 @@ import math
 
 import torch
 
+from paiworld._dtypes import TOKEN_DTYPES
 from paiworld.reference.relation_loss import draw_anchors
 
-from ._backends import check_backend, default_backend, get_impl
-from ._validation import TOKEN_DTYPES, check_anchor_range, check_int, check_same_device, check_tensor
+from ._backends import check_backend, check_kernel_dtype, default_backend, get_impl
+from ._validation import check_anchor_range, check_int, check_same_device, check_tensor
 
 __all__ = ["relation_loss", "latent_3d_repa_loss"]
 
@@ -37,6 +38,8 @@ def _relation_loss(f_model, f_teacher, anchors, beta, backend):
     if backend == "auto":
         backend = default_backend("relation_loss", f_model.device, f_model.dtype)
     impl = get_impl("relation_loss", backend, f_model.device)
+    check_kernel_dtype("relation_loss", backend, "f_model", f_model)
+    check_kernel_dtype("relation_loss", backend, "f_teacher", f_teacher)
     return impl(f_model, f_teacher, anchors, beta=float(beta))
 
 

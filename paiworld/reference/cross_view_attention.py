@@ -10,7 +10,9 @@ import math
 
 import torch
 
-from .geo_rope import compute_dtype, geo_rope_qk
+from paiworld._dtypes import compute_dtype
+
+from .geo_rope import geo_rope_qk
 
 __all__ = ["cross_view_attention"]
 
@@ -43,7 +45,7 @@ def cross_view_attention(
         ``out (B, S, H, D)`` in ``q.dtype``; with ``return_lse`` also ``lse (B, H, S)``,
         float32 (float64 for float64 inputs), natural log.
     """
-    cd = compute_dtype(q)
+    cd = compute_dtype(q.dtype)
     out_dtype = q.dtype
     if rays is not None:
         q, k = geo_rope_qk(q.to(cd), k.to(cd), rays, pose, ray_freqs, pose_freqs,

@@ -10,12 +10,9 @@ from __future__ import annotations
 
 import torch
 
+from paiworld._dtypes import compute_dtype
+
 __all__ = ["geo_rope", "geo_rope_qk", "geo_rope_angles", "apply_rotation"]
-
-
-def compute_dtype(x: torch.Tensor) -> torch.dtype:
-    """float64 for float64 tokens, float32 for every other token dtype."""
-    return torch.float64 if x.dtype == torch.float64 else torch.float32
 
 
 def geo_rope_angles(
@@ -89,7 +86,7 @@ def geo_rope(
     Returns:
         ``(B, S, H, D)`` rotated ``x`` in ``x.dtype`` (computed in float32, float64 for float64).
     """
-    cd = compute_dtype(x)
+    cd = compute_dtype(x.dtype)
     angles = geo_rope_angles(rays, pose, ray_freqs, pose_freqs, num_views, cd)
     return apply_rotation(x, angles, interleaved).to(x.dtype)
 
@@ -106,7 +103,7 @@ def geo_rope_qk(
     interleaved: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Geo-RoPE of q and k with the same geometry: ``(q_rot, k_rot)``, shapes as ``geo_rope``."""
-    cd = compute_dtype(q)
+    cd = compute_dtype(q.dtype)
     angles = geo_rope_angles(rays, pose, ray_freqs, pose_freqs, num_views, cd)
     return (
         apply_rotation(q, angles, interleaved).to(q.dtype),

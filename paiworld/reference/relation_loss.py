@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from paiworld._dtypes import compute_dtype
+
 __all__ = ["relation_loss", "latent_3d_repa_loss", "draw_anchors", "NORM_EPS"]
 
 NORM_EPS = 1e-12
@@ -38,7 +40,7 @@ def relation_loss(
     Returns:
         0-d loss, float32 (float64 when ``f_model`` is float64).
     """
-    dtype = torch.float64 if f_model.dtype == torch.float64 else torch.float32
+    dtype = compute_dtype(f_model.dtype)
     s_model = _relation(f_model, anchors, dtype)
     s_teacher = _relation(f_teacher.detach(), anchors, dtype)
     return F.smooth_l1_loss(s_model, s_teacher, beta=beta)

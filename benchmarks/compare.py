@@ -1,0 +1,92 @@
+"""Two source trees timed alike, and the two runs compared row by row.
+
+    python benchmarks/compare.py run TREE --out FILE.json [--only ...] [--peers ...] [--quick]
+    python benchmarks/compare.py diff BEFORE.json AFTER.json [--tolerance 0.05]
+
+``run`` times the suite's cases of the source tree ``TREE`` with that tree's own harness and
+bench modules (``collect_cases``, ``measure_ceilings``, ``run_cases``), keeping the cases whose
+peer names contain one of ``--peers``, and writes the run as JSON; run it as a script (by path)
+so that nothing of another tree is imported first. ``diff`` pairs the rows of two such runs
+(or ``results.json`` files of ``python -m benchmarks.run``) by group and peer, with shape
+labels that only one side has dropped, and prints after/before per row; it exits 1 when a row
+is slower than ``1 + tolerance`` times its before. Rows from different devices are refused.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+from pathlib import Path
+
+
+def _run(args) -> int:
+    tree = Path(args.tree).resolve()
+    os.chdir(tree)
+    sys.path.insert(0, str(tree))
+    import torch
+    from benchmarks import harness
+
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    meta = harness.environment(device)
+    meta["tree"] = str(tree)
+    ceilings = harness.measure_ceilings(device, args.quick)
+    rows = []
+    for _, cases in harness.collect_cases(device, args.quick, args.only):
+        if args.peers:
+            cases = [c for c in cases if any(p in c.name for p in args.peers)]
+        rows += harness.run_cases(cases, device, ceilings, log=lambda s: print(s, flush=True))
+    Path(args.out).write_text(json.dumps({"meta": meta, "ceilings": ceilings, "rows": rows},
+                                         indent=2))
+    return 1 if any("error" in r for r in rows) else 0
+
+
+def _key(row: dict) -> tuple:
+    # Group names with a shape label (a token like "P1" or "quick") match those without it.
+    group = " ".join(t for t in row["group"].split() if not re.fullmatch(r"P\d+|quick", t))
+    return group, row["name"]
+
+
+def _diff(args) -> int:
+    before, after = (json.loads(Path(p).read_text()) for p in (args.before, args.after))
+    if before["meta"]["device_name"] != after["meta"]["device_name"]:
+        print(f"refused: {before['meta']['device_name']} vs {after['meta']['device_name']}")
+        return 2
+    old = {_key(r): r for r in before["rows"] if "ms" in r}
+    slower = 0
+    print(f"{'group':<56} {'peer':<34} {'before':>9} {'after':>9} {'ratio':>6}")
+    for row in after["rows"]:
+        ref = old.get(_key(row))
+        if ref is None or "ms" not in row:
+            continue
+        ratio = row["ms"] / ref["ms"]
+        flag = " SLOWER" if ratio > 1 + args.tolerance else ""
+        slower += bool(flag)
+        print(f"{_key(row)[0]:<56} {row['name']:<34} {ref['ms']:9.3f} {row['ms']:9.3f} "
+              f"{ratio:6.3f}{flag}")
+    print(f"{slower} of the paired rows slower than {1 + args.tolerance:.2f}x; before "
+          f"{before['meta']['commit']}, after {after['meta']['commit']}, "
+          f"{after['meta']['device_name']}")
+    return 1 if slower else 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="time a tree's cases")
+    run.add_argument("tree")
+    run.add_argument("--out", required=True)
+    run.add_argument("--only", nargs="*")
+    run.add_argument("--peers", nargs="*")
+    run.add_argument("--quick", action="store_true")
+    diff = sub.add_parser("diff", help="compare two runs")
+    diff.add_argument("before")
+    diff.add_argument("after")
+    diff.add_argument("--tolerance", type=float, default=0.05)
+    args = parser.parse_args(argv)
+    return _run(args) if args.command == "run" else _diff(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,251 @@
+"""Launchers of the attention kernels: no autograd; inputs validated by ``paiworld.ops``.
+
+``attention_forward`` rotates what the tile policy says outside the kernel (k, or q and k for
+wide heads, by the Geo-RoPE kernel) and launches the forward on the descriptor (TMA) path or
+the pointer path; ``attention_backward`` launches delta, dK/dV and dQ. Both take an
+``AttentionTiles`` (default: ``attention_tiles`` for their inputs).
+"""
+from __future__ import annotations
+
+import functools
+
+import torch
+import triton
+from triton.tools.tensor_descriptor import TensorDescriptor
+
+from paiworld._dtypes import KERNEL_TOKEN_DTYPES
+
+from .._interpreter import patch_interpreter_loops
+from .._launch import device_guard
+from .._target import target_of
+from ..geo_rope.launch import geo_rope_forward
+from .backward import attention_delta_kernel, attention_dkdv_kernel, attention_dq_kernel
+from .forward import attention_fwd_kernel
+from .tiles import AttentionTiles, Tile, attention_tiles, tile_width
+
+__all__ = ["attention_forward", "attention_backward", "uses_tma"]
+
+_LOG2E = 1.4426950408889634
+_KERNELS = {"fwd": attention_fwd_kernel, "fwd_tma": attention_fwd_kernel,
+            "dkdv": attention_dkdv_kernel, "dq": attention_dq_kernel}
+# The forward's token arguments and the rows of their TMA boxes.
+_FWD_TMA_ROWS = {"q_src": "BLOCK_M", "k_src": "BLOCK_N", "v_src": "BLOCK_N",
+                 "out_dst": "BLOCK_M", "q_rot_dst": "BLOCK_M"}
+
+
+def _fwd_tma_pre_hook(nargs) -> None:
+    """Give the forward's descriptors the boxes of a tile: ``[1, rows, 1, D_PAD]``."""
+    for name, rows in _FWD_TMA_ROWS.items():
+        nargs[name].block_shape = [1, nargs[rows], 1, nargs["D_PAD"]]
+
+
+def _bench(fn, quantiles):
+    return triton.testing.do_bench(fn, warmup=10, rep=40, quantiles=quantiles)
+
+
+@functools.cache
+def _launchable(kind: str, candidates: tuple[Tile, ...]):
+    """``(kernel, fixed meta-parameters)`` of ``kind`` ("fwd", "fwd_tma", "dkdv", "dq"): the
+    raw kernel with its tile for one candidate, else an autotuner over the candidates (no
+    fixed meta). With fixed meta the launcher sets the TMA boxes itself."""
+    fn = _KERNELS[kind]
+    patch_interpreter_loops()
+    if len(candidates) == 1:
+        ((bm, bn, warps, stages),) = candidates
+        return fn, {"BLOCK_M": bm, "BLOCK_N": bn, "num_warps": warps, "num_stages": stages}
+    hook = _fwd_tma_pre_hook if kind == "fwd_tma" else None
+    configs = [triton.Config({"BLOCK_M": bm, "BLOCK_N": bn}, num_warps=w, num_stages=s,
+                             pre_hook=hook) for bm, bn, w, s in candidates]
+    # HAS_ROPE is in the key: the rotation's prologue/epilogue registers can change the winner.
+    # The autotuner adds the dtypes of tensor arguments; descriptors have none, so float16 and
+    # bfloat16 launches of the TMA path share one pick (same candidates, same speed).
+    return triton.autotune(configs, key=["S", "HEAD_DIM", "HAS_ROPE"], do_bench=_bench)(fn), {}
+
+
+def _dot_precision(dtype: torch.dtype) -> str:
+    # float32 tokens: exact IEEE products (TF32 would drop 13 mantissa bits); 16-bit: tensor cores.
+    return "ieee" if dtype == torch.float32 else "tf32"
+
+
+def _unit_last(x: torch.Tensor) -> torch.Tensor:
+    return x if x.stride(-1) == 1 else x.contiguous()
+
+
+def _geometry_args(rays, pose, ray_freqs, pose_freqs, like: torch.Tensor):
+    """Pointer and stride arguments of the geometry (dummies, never read, when it is None)."""
+    if rays is None:
+        return (like, like, like, like), (0,) * 8
+    return ((rays, pose, ray_freqs, pose_freqs),
+            (*rays.stride(), *pose.stride(), ray_freqs.stride(0), pose_freqs.stride(0)))
+
+
+def _tma_addressable(x: torch.Tensor) -> bool:
+    """The TMA unit can copy boxes of x: 16-byte aligned base and (nonzero) strides, last 1."""
+    size = x.element_size()
+    return (x.data_ptr() % 16 == 0 and x.stride(-1) == 1
+            and all(st > 0 and st * size % 16 == 0 for st in x.stride()[:-1]))
+
+
+def uses_tma(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, tiles: AttentionTiles) -> bool:
+    """Whether the forward of (rotated) q, k, v takes its tensor-descriptor path: the tiles
+    allow it (``AttentionTiles.tma``) and every token tensor is TMA-addressable."""
+    return tiles.tma and all(_tma_addressable(x) for x in (q, k, v))
+
+
+def _descriptor(x: torch.Tensor) -> TensorDescriptor:
+    """Descriptor of a (B, S, H, D) tensor; ``_fwd_tma_pre_hook`` sets its box per tile."""
+    return TensorDescriptor(x, list(x.shape), list(x.stride()), [1, 1, 1, x.shape[-1]])
+
+
+def _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                    tiles: AttentionTiles):
+    """``(q_in, k_in)`` as the forward reads them: k rotated by the Geo-RoPE kernel when the
+    forward rotates q itself, both rotated (one launch) when it does not; as given without
+    geometry."""
+    if rays is None:
+        return q, k
+    if tiles.rope_in_kernel:
+        return q, geo_rope_forward(k, None, rays, pose, ray_freqs, pose_freqs, num_views,
+                                   interleaved, False)[0]
+    return geo_rope_forward(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                            False)
+
+
+def _forward_tokens(q_in, k_in, v, out, q_rot, store_q_rot: bool, tma: bool,
+                    tiles: AttentionTiles, d_pad: int):
+    """``(token arguments, kernel, meta)`` of the forward launch: tensor descriptors on the
+    TMA path (one per argument: q, k, v may be one tensor, with boxes of their own; out
+    stands in for q_rot when that is not stored), else the tensors themselves."""
+    if not tma:
+        kernel, meta = _launchable("fwd", tiles.fwd)
+        return (q_in, k_in, v, out, q_rot if store_q_rot else out), kernel, meta
+    kernel, meta = _launchable("fwd_tma", tiles.fwd_tma)
+    o_desc = _descriptor(out)
+    tokens = (_descriptor(q_in), _descriptor(k_in), _descriptor(v), o_desc,
+              _descriptor(q_rot) if store_q_rot else o_desc)
+    if meta:  # a fixed tile: no autotuner runs the pre-hook
+        _fwd_tma_pre_hook({**dict(zip(_FWD_TMA_ROWS, tokens, strict=True)), **meta,
+                           "D_PAD": d_pad})
+    return tokens, kernel, meta
+
+
+def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
+                      interleaved: bool, softmax_scale: float, save_rotated: bool,
+                      tiles: AttentionTiles | None = None):
+    """Forward launches.
+
+    Args:
+        q, k, v: ``(B, S, H, D)`` float16/bfloat16/float32, one dtype, any strides.
+        rays ``(B, S, 3)``, pose ``(B, V, 12)``, ray_freqs/pose_freqs ``(D/4,)`` (float32/64),
+            or all None for plain attention.
+        num_views: ``V``. interleaved: Geo-RoPE pair layout. softmax_scale: ``c`` (any finite).
+        save_rotated: also return the rotated q and k (what the backward reads).
+        tiles: default ``attention_tiles(D, q.dtype, rays is not None, target_of(q.device))``.
+
+    Returns:
+        ``(out, lse, q_rot, k_rot)``: out ``(B, S, H, D)`` contiguous in q's dtype, lse
+        ``(B, H, S)`` float32 (natural log), q_rot/k_rot ``(B, S, H, D)`` contiguous when
+        ``save_rotated`` and geometry is given, else empty ``(0,)`` tensors.
+    """
+    assert q.dtype in KERNEL_TOKEN_DTYPES and k.dtype == v.dtype == q.dtype, q.dtype
+    B, S, H, D = q.shape
+    has_rope = rays is not None
+    if tiles is None:
+        tiles = attention_tiles(D, q.dtype, has_rope, target_of(q.device))
+    q, k, v = _unit_last(q), _unit_last(k), _unit_last(v)
+    out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
+    lse = torch.empty((B, H, S), dtype=torch.float32, device=q.device)
+    keep = has_rope and save_rotated
+    if B * S * H == 0:
+        q_rot = torch.empty((B, S, H, D) if keep else (0,), dtype=q.dtype, device=q.device)
+        return out, lse, q_rot, torch.empty_like(q_rot)
+    in_kernel_rope = has_rope and tiles.rope_in_kernel
+    store_q_rot = keep and in_kernel_rope
+    q_rot = torch.empty((B, S, H, D) if store_q_rot else (0,), dtype=q.dtype, device=q.device)
+    d_pad = tile_width(D)
+    with device_guard(q):
+        q_in, k_in = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views,
+                                     interleaved, tiles)
+        if keep and not in_kernel_rope:
+            q_rot = q_in
+        tma = uses_tma(q_in, k_in, v, tiles)
+        tokens, kernel, meta = _forward_tokens(q_in, k_in, v, out, q_rot, store_q_rot, tma,
+                                               tiles, d_pad)
+        geo = (rays, pose, ray_freqs, pose_freqs) if in_kernel_rope else (None,) * 4
+        geo_ptrs, geo_strides = _geometry_args(*geo, q)
+        grid = lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)  # noqa: E731
+        kernel[grid](
+            *tokens, lse, *geo_ptrs,
+            S, S // num_views,
+            q_in.stride(0), q_in.stride(1), q_in.stride(2),
+            k_in.stride(0), k_in.stride(1), k_in.stride(2),
+            v.stride(0), v.stride(1), v.stride(2),
+            out.stride(0), out.stride(1), out.stride(2),
+            *geo_strides,
+            abs(softmax_scale) * _LOG2E, -1.0 if softmax_scale < 0 else 1.0,
+            HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=in_kernel_rope, INTERLEAVED=interleaved,
+            SAVE_Q_ROT=store_q_rot, DOT_PRECISION=_dot_precision(q.dtype), USE_TMA=tma, **meta,
+        )
+    k_rot = k_in if keep else torch.empty((0,), dtype=q.dtype, device=q.device)
+    return out, lse, q_rot, k_rot
+
+
+def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
+                       pose_freqs, num_views: int, interleaved: bool, softmax_scale: float,
+                       tiles: AttentionTiles | None = None):
+    """Backward launches: delta, dK/dV, dQ.
+
+    Args:
+        dout: ``(B, S, H, D)`` gradient of out. dlse: ``(B, H, S)`` gradient of lse, or None.
+        q_rot, k_rot: the rotated q and k (``attention_forward(save_rotated=True)``; q and k
+            themselves for plain attention). v, out: as in the forward. lse: ``(B, H, S)``.
+        rays, pose, ray_freqs, pose_freqs, num_views, interleaved, softmax_scale: as forward.
+        tiles: default ``attention_tiles`` for these inputs, as the forward.
+
+    Returns:
+        ``(dq, dk, dv)``, contiguous ``(B, S, H, D)`` in the tokens' dtype (gradients with
+        respect to the unrotated q and k).
+    """
+    B, S, H, D = q_rot.shape
+    dq = torch.empty((B, S, H, D), dtype=q_rot.dtype, device=q_rot.device)
+    dk = torch.empty_like(dq)
+    dv = torch.empty_like(dq)
+    if B * S * H == 0:
+        return dq, dk, dv
+    dout, q_rot, k_rot, v = _unit_last(dout), _unit_last(q_rot), _unit_last(k_rot), _unit_last(v)
+    d_pad = tile_width(D)
+    has_rope = rays is not None
+    if tiles is None:
+        tiles = attention_tiles(D, q_rot.dtype, has_rope, target_of(q_rot.device))
+    delta = torch.empty((B, H, S), dtype=torch.float32, device=q_rot.device)
+    if dlse is not None:
+        dlse = dlse.to(torch.float32).contiguous()
+    geo_ptrs, geo_strides = _geometry_args(rays, pose, ray_freqs, pose_freqs, q_rot)
+    common = dict(HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=has_rope, INTERLEAVED=interleaved,
+                  DOT_PRECISION=_dot_precision(q_rot.dtype))
+    strides = (q_rot.stride(0), q_rot.stride(1), q_rot.stride(2),
+               k_rot.stride(0), k_rot.stride(1), k_rot.stride(2),
+               v.stride(0), v.stride(1), v.stride(2),
+               dout.stride(0), dout.stride(1), dout.stride(2),
+               dq.stride(0), dq.stride(1), dq.stride(2))
+    scales = (softmax_scale * _LOG2E, softmax_scale)
+    with device_guard(q_rot):
+        attention_delta_kernel[(triton.cdiv(S, tiles.delta_rows), H, B)](
+            out, dout, dlse if dlse is not None else delta, delta, S,
+            out.stride(0), out.stride(1), out.stride(2),
+            dout.stride(0), dout.stride(1), dout.stride(2),
+            HEAD_DIM=D, D_PAD=d_pad, BLOCK_M=tiles.delta_rows, HAS_DLSE=dlse is not None,
+            num_warps=4,
+        )
+        kernel, meta = _launchable("dkdv", tiles.dkdv)
+        kernel[lambda m: (triton.cdiv(S, m["BLOCK_N"]), H, B)](
+            q_rot, k_rot, v, dout, lse, delta, dk, dv, *geo_ptrs, S, S // num_views,
+            *strides, *geo_strides, *scales, **common, **meta,
+        )
+        kernel, meta = _launchable("dq", tiles.dq)
+        kernel[lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)](
+            q_rot, k_rot, v, dout, lse, delta, dq, *geo_ptrs, S, S // num_views,
+            *strides, *geo_strides, *scales, **common, **meta,
+        )
+    return dq, dk, dv
+

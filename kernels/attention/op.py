@@ -1,0 +1,129 @@
+"""The Triton cross-view attention as ``torch.library`` custom ops (opaque to
+``torch.compile``) with their fake and autograd, and the backend's entry point
+``cross_view_attention`` (the signature of ``paiworld.reference``; inputs validated by
+``paiworld.ops``).
+
+``paiworld::cross_view_attention_triton`` returns ``(out, lse, q_rot, k_rot)``; its backward
+runs ``paiworld::cross_view_attention_triton_backward`` on the rotated q and k it saved.
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+
+from .launch import attention_backward, attention_forward
+
+__all__ = ["cross_view_attention"]
+
+
+@torch.library.custom_op("paiworld::cross_view_attention_triton", mutates_args=())
+def _attention_op(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                  rays: Optional[torch.Tensor], pose: Optional[torch.Tensor],
+                  ray_freqs: Optional[torch.Tensor], pose_freqs: Optional[torch.Tensor],
+                  num_views: int, interleaved: bool, softmax_scale: float,
+                  save_rotated: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                               torch.Tensor]:
+    """``(out, lse, q_rot, k_rot)``; see ``attention_forward``."""
+    return attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                             softmax_scale, save_rotated)
+
+
+@_attention_op.register_fake
+def _attention_fake(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                    softmax_scale, save_rotated):
+    B, S, H, D = q.shape
+    rot_shape = (B, S, H, D) if (save_rotated and rays is not None) else (0,)
+    return (q.new_empty((B, S, H, D)), q.new_empty((B, H, S), dtype=torch.float32),
+            q.new_empty(rot_shape), q.new_empty(rot_shape))
+
+
+@torch.library.custom_op("paiworld::cross_view_attention_triton_backward", mutates_args=())
+def _attention_backward_op(dout: torch.Tensor, dlse: Optional[torch.Tensor],
+                           q_rot: torch.Tensor, k_rot: torch.Tensor, v: torch.Tensor,
+                           out: torch.Tensor, lse: torch.Tensor, rays: Optional[torch.Tensor],
+                           pose: Optional[torch.Tensor], ray_freqs: Optional[torch.Tensor],
+                           pose_freqs: Optional[torch.Tensor], num_views: int,
+                           interleaved: bool, softmax_scale: float
+                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(dq, dk, dv)``; see ``attention_backward``."""
+    return attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
+                              pose_freqs, num_views, interleaved, softmax_scale)
+
+
+@_attention_backward_op.register_fake
+def _attention_backward_fake(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
+                             pose_freqs, num_views, interleaved, softmax_scale):
+    shape = tuple(q_rot.shape)
+    return q_rot.new_empty(shape), q_rot.new_empty(shape), q_rot.new_empty(shape)
+
+
+def _setup_context(ctx, inputs, output):
+    q, k, v, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, softmax_scale, \
+        save_rotated = inputs
+    out, lse, q_rot, k_rot = output
+    # Unused outputs (lse, q_rot, k_rot) get grad None rather than materialised zeros.
+    ctx.set_materialize_grads(False)
+    ctx.has_rotated = rays is None or save_rotated
+    if rays is None:
+        q_rot, k_rot = q, k
+    ctx.save_for_backward(q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs)
+    ctx.num_views, ctx.interleaved, ctx.softmax_scale = num_views, interleaved, softmax_scale
+
+
+def _backward(ctx, dout, dlse, _dq_rot, _dk_rot):
+    if not ctx.has_rotated:
+        raise RuntimeError("paiworld::cross_view_attention_triton ran with save_rotated=False, "
+                           "so it kept no rotated q/k to differentiate through; call it with "
+                           "save_rotated=True (cross_view_attention does when grads are needed)")
+    q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs = ctx.saved_tensors
+    if dout is None:
+        dout = torch.zeros_like(out)
+    dq, dk, dv = _attention_backward_op(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose,
+                                        ray_freqs, pose_freqs, ctx.num_views, ctx.interleaved,
+                                        ctx.softmax_scale)
+    return dq, dk, dv, None, None, None, None, None, None, None, None
+
+
+_attention_op.register_autograd(_backward, setup_context=_setup_context)
+
+
+
+def cross_view_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    num_views: int,
+    rays: torch.Tensor | None = None,
+    pose: torch.Tensor | None = None,
+    ray_freqs: torch.Tensor | None = None,
+    pose_freqs: torch.Tensor | None = None,
+    interleaved: bool = True,
+    softmax_scale: float | None = None,
+    return_lse: bool = False,
+):
+    """Joint attention of all views of a frame with Geo-RoPE folded in (fused Triton kernels).
+
+    Args:
+        q, k, v: ``(B, S, H, D)`` float16/bfloat16/float32, one dtype, any strides (e.g.
+            slices of a packed qkv), ``S = num_views * L`` (any S), ``D % 4 == 0``,
+            ``D <= 256``.
+        num_views: ``V``.
+        rays ``(B, S, 3)``, pose ``(B, V, 12)``, ray_freqs/pose_freqs ``(D/4,)`` (float32/64),
+            or all None for plain attention.
+        interleaved: Geo-RoPE pair layout (``(2p, 2p+1)`` if True, else rotate-half).
+        softmax_scale: defaults to ``1/sqrt(D)``.
+        return_lse: also return the log-sum-exp.
+
+    Returns:
+        ``out (B, S, H, D)`` in q's dtype; with ``return_lse`` also ``lse (B, H, S)`` float32,
+        natural log (differentiable too). Gradients flow to q, k and v; the geometry gets none.
+    """
+    scale = 1.0 / math.sqrt(q.shape[-1]) if softmax_scale is None else float(softmax_scale)
+    save = (rays is not None and torch.is_grad_enabled()
+            and (q.requires_grad or k.requires_grad or v.requires_grad))
+    out, lse, _, _ = _attention_op(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views,
+                                   interleaved, scale, save)
+    return (out, lse) if return_lse else out

@@ -1,0 +1,65 @@
+"""Launcher of the Geo-RoPE kernel: no autograd; inputs validated by ``paiworld.ops``."""
+from __future__ import annotations
+
+import torch
+import triton
+
+from paiworld._dtypes import KERNEL_TOKEN_DTYPES
+
+from .._launch import device_guard
+from .kernel import geo_rope_kernel
+from .tiles import GeoRopeTiles, geo_rope_tiles
+
+__all__ = ["geo_rope_forward"]
+
+
+def geo_rope_forward(
+    q: torch.Tensor,
+    k: torch.Tensor | None,
+    rays: torch.Tensor,
+    pose: torch.Tensor,
+    ray_freqs: torch.Tensor,
+    pose_freqs: torch.Tensor,
+    num_views: int,
+    interleaved: bool,
+    inverse: bool,
+    tiles: GeoRopeTiles | None = None,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Launch the Geo-RoPE kernel once on q (and k).
+
+    Args:
+        q: ``(B, S, H, D)`` float16/bfloat16/float32, any strides, ``D % 4 == 0``, ``D <= 256``.
+        k: ``None`` or a tensor of q's shape and dtype (its own strides).
+        rays: ``(B, S, 3)`` float32/float64. pose: ``(B, num_views, 12)`` float32/float64.
+        ray_freqs, pose_freqs: ``(D/4,)`` float32/float64.
+        num_views: ``V`` with ``S % V == 0``.
+        interleaved: pair layout (``(2p, 2p+1)`` if True, rotate-half if False).
+        inverse: rotate by ``-theta`` (the backward: transposed rotation).
+        tiles: the launch shape; default ``geo_rope_tiles(H, D, q.element_size())``.
+
+    Returns:
+        ``(q_out, k_out)``: new contiguous ``(B, S, H, D)`` tensors in q's dtype (``k_out`` is
+        None when ``k`` is None). Math in float32.
+    """
+    assert q.dtype in KERNEL_TOKEN_DTYPES and (k is None or k.dtype == q.dtype), q.dtype
+    B, S, H, D = q.shape
+    q_out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
+    k_out = None if k is None else torch.empty((B, S, H, D), dtype=k.dtype, device=k.device)
+    n_tokens = B * S
+    if n_tokens == 0 or H == 0:
+        return q_out, k_out
+    if tiles is None:
+        tiles = geo_rope_tiles(H, D, q.element_size())
+    k_in, k_dst = (q, q_out) if k is None else (k, k_out)
+    grid = (triton.cdiv(n_tokens, tiles.block_t),)
+    with device_guard(q):
+        geo_rope_kernel[grid](
+            q, k_in, q_out, k_dst, rays, pose, ray_freqs, pose_freqs,
+            n_tokens, S, S // num_views, H,
+            *q.stride(), *k_in.stride(), *rays.stride(), *pose.stride(),
+            ray_freqs.stride(0), pose_freqs.stride(0),
+            HEAD_DIM=D, D_POW2=triton.next_power_of_2(D), BLOCK_T=tiles.block_t,
+            BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, HAS_K=k is not None,
+            INVERSE=inverse, num_warps=tiles.num_warps,
+        )
+    return q_out, k_out
