@@ -8,10 +8,10 @@
 #   bash benchmarks/gpu_check.sh compare TREE [MODULE...] # TREE's paiworld rows, then ours
 #   TESTS="tests/test_geo_rope_triton.py" bash benchmarks/gpu_check.sh all geo_rope
 #
-# compare: another source tree (e.g. `git archive` of an earlier commit) timed with its own
-# harness, then this tree, module by module (default geo_rope relation cross_view), the
-# paiworld peers and SDPA cuDNN only (PEERS, comma-separated substrings of peer names,
-# overrides), and the rows paired (benchmarks/compare.py).
+# compare: module by module (default geo_rope relation cross_view), another source tree (e.g.
+# `git archive` of an earlier commit) timed with its own harness for the paiworld peers and
+# SDPA cuDNN (PEERS, comma-separated substrings of peer names, overrides), then this tree's
+# whole suite for the module; the rows both have are paired (benchmarks/compare.py).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/paiworld_gpu_check}
@@ -54,21 +54,19 @@ if [[ $mode == compare ]]; then
   modules=("$@")
   [[ ${#modules[@]} -eq 0 ]] && modules=(geo_rope relation cross_view)
   IFS=',' read -r -a peers <<< "${PEERS:-triton,auto,sdpa cudnn (no rope)}"
-  # One module at a time, before then after, so what ran is kept if the call is cut short.
+  # Module by module, so what ran is kept if the call is cut short: TREE's paiworld rows,
+  # then this tree's whole suite for the module (rows file included).
   for module in "${modules[@]}"; do
-    for side in before after; do
-      dir=$tree
-      [[ $side == after ]] && dir=.
-      python benchmarks/compare.py run "$dir" --out "$OUT/${side}_$module.json" \
-        --only "$module" --peers "${peers[@]}" > "$OUT/compare_${side}_$module.log" 2>&1 \
-        || status=1
-      grep -E "Traceback|Error" "$OUT/compare_${side}_$module.log" | head -n 10
-    done
+    python benchmarks/compare.py run "$tree" --out "$OUT/before_$module.json" \
+      --only "$module" --peers "${peers[@]}" > "$OUT/before_$module.log" 2>&1 || status=1
+    python -m benchmarks.run --only "$module" --out "$OUT/after_$module" \
+      > "$OUT/after_$module.log" 2>&1 || status=1
+    grep -hE "Traceback|Error" "$OUT/before_$module.log" "$OUT/after_$module.log" | head -n 10
   done
   echo "=== summary ==="
   for module in "${modules[@]}"; do
-    python benchmarks/compare.py diff "$OUT/before_$module.json" "$OUT/after_$module.json" \
-      || status=1
+    python benchmarks/compare.py diff "$OUT/before_$module.json" \
+      "$OUT/after_$module/results.json" || status=1
   done
 fi
 exit $status
