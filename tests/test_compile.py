@@ -88,6 +88,7 @@ def _frames_in_paiworld_ops(reason) -> list[str]:
                                                                         + "reference")]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("learnable_rope_scale", ROPE_SCALES)
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_training_step_has_no_graph_break(backend, learnable_rope_scale):

@@ -277,6 +277,7 @@ def test_triton_rejects_float64():
         cross_view_attention(q, q, q, num_views=1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("geo", [True, False])
 def test_triton_opcheck(geo):
     B, V, L, H, D = 1, 2, 5, 2, 16

@@ -204,6 +204,7 @@ def _opcheck_args(B=1, S=6, H=3, D=32, V=3):
     return q, k, random_geometry(B, S, V, D), V
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("interleaved", [True, False])
 def test_opcheck(interleaved):
     q, k, geo, V = _opcheck_args()

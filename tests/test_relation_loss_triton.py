@@ -247,6 +247,7 @@ def test_no_grad_mode_and_constant_teacher():
     assert grad_f is not None and torch.isfinite(grad_f).all()
 
 
+@pytest.mark.slow
 def test_opcheck():
     f_model, f_teacher = _features(2, 37, 32, 24, torch.float32)
     anchors = _anchors(2, 37, 5, repeat=True)
