@@ -1,7 +1,7 @@
 """The pure-PyTorch references of every op, forward and forward+backward.
 
 They define the math rather than aim for speed; their rows are the baseline the kernels'
-own benchmark modules compare against at the issues' shapes.
+own benchmark modules compare against at the full shapes.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The benchmark cases under pytest-benchmark: ``pytest benchmarks --benchmark-only``.
 
-Quick shapes by default; set ``PAIWORLD_BENCH_FULL=1`` for the issues' full shapes. Each timed
+Quick shapes by default; set ``PAIWORLD_BENCH_FULL=1`` for the full shapes. Each timed
 call synchronises the device so the timings cover the work, not just the launch.
 """
 import os

@@ -1,7 +1,7 @@
 """Sweep the tile configs of the relation-loss kernels on the GPU and print the table.
 
-    PYTHONPATH=. python benchmarks/tune_relation_loss.py
-    TRITON_INTERPRET=1 PYTHONPATH=. python benchmarks/tune_relation_loss.py --smoke
+    python -m benchmarks.tune_relation_loss
+    TRITON_INTERPRET=1 python -m benchmarks.tune_relation_loss --smoke
 
 At the benchmark shapes (bf16; temporal G 1, M 28800, K 512; spatial G 8, M 3600, K 256;
 C1 = C2 = 1024) every variant of ``VARIANTS`` (overrides of the kernels' tile choices)

@@ -1,9 +1,9 @@
 """Triton cross-view attention (Geo-RoPE folded in) against the float64 reference.
 
 CPU runs the kernels through the Triton interpreter (conftest sets ``TRITON_INTERPRET=1``) at
-small shapes; the ``gpu`` tests run the compiled kernels at the issue's sequence lengths and head
-dims. Tolerance the flash-attn way: error against float64 at most 2x (3x for gradients) the
-error of PyTorch computing the same attention in the inputs' dtype.
+small shapes; the ``gpu`` tests run the compiled kernels at training sequence lengths (113 to
+4096) and head dims 16 to 256. Tolerance the flash-attn way: error against float64 at most 2x
+(3x for gradients) the error of PyTorch computing the same attention in the inputs' dtype.
 """
 from __future__ import annotations
 
@@ -296,7 +296,7 @@ def test_triton_opcheck(geo):
     torch.library.opcheck(torch.ops.paiworld.cross_view_attention_triton_backward.default, args)
 
 
-# GPU: the issue's sequence lengths and head dims, a curated list (not a product).
+# GPU: training sequence lengths and head dims, a curated list (not a product).
 GPU_CASES = [
     (2, 1, 113, 2, 64, torch.bfloat16, True, True),
     (1, 3, 400, 2, 128, torch.float16, False, True),

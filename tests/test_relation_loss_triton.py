@@ -292,7 +292,7 @@ def test_compiles_as_one_opaque_op(backend, dynamic, G, M, C1, K, split):
 def test_no_gradient_sized_temporaries():
     """Forward + backward allocate one f_model-sized tensor, the gradient (which holds h in
     between), and nothing else of that size (e.g. no zero gradients for state outputs), on the
-    eager path and through the custom ops: the memory bar's CPU check."""
+    eager path and through the custom ops: the CPU side of the memory check below."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
     class Record(TorchDispatchMode):
@@ -418,8 +418,8 @@ def test_gpu_matches_reference(G, M, C1, C2, K, dtype, beta):
 @pytest.mark.gpu
 @pytest.mark.parametrize("G,M,K", [(1, 28800, 512), (8, 3600, 256)])
 def test_gpu_extra_memory_under_a_tenth_of_f_model(G, M, K):
-    """The issue's bar at the benchmark shapes: forward + backward allocate, beyond the inputs
-    and the returned gradient, less than 10% of ``f_model``'s bytes."""
+    """At the benchmark shapes, forward + backward allocate, beyond the inputs and the
+    returned gradient, less than 10% of ``f_model``'s bytes."""
     device = torch.device("cuda")
     f_model, f_teacher = _features(G, M, 1024, 1024, torch.bfloat16, device=device)
     anchors = _anchors(G, M, K, device=device)
