@@ -1,12 +1,15 @@
 """Two source trees timed alike, and the two runs compared row by row.
 
-    python benchmarks/compare.py run TREE --out FILE.json [--only ...] [--peers ...] [--quick]
+    python benchmarks/compare.py run TREE --out FILE.json [--only ...] [--groups ...]
+                                      [--peers ...] [--quick] [--warm]
     python benchmarks/compare.py diff BEFORE.json AFTER.json [--tolerance 0.05]
 
 ``run`` times the suite's cases of the source tree ``TREE`` with that tree's own harness and
 bench modules (``collect_cases``, ``measure_ceilings``, ``run_cases``), keeping the cases whose
-peer names contain one of ``--peers``, and writes the run as JSON; run it as a script (by path)
-so that nothing of another tree is imported first. ``diff`` pairs the rows of two such runs
+peer names contain one of ``--peers`` (and group names one of ``--groups``), and writes the run
+as JSON; run it as a script (by path) so that nothing of another tree is imported first.
+``--warm`` calls every kept case once instead and times nothing: processes started side by side
+with it fill Triton's disk cache, so the timed runs after them compile nothing. ``diff`` pairs the rows of two such runs
 (or ``results.json`` files of ``python -m benchmarks.run``) by group and peer, with shape
 labels that only one side has dropped, and prints after/before per row; it exits 1 when a row
 is slower than ``1 + tolerance`` times its before. Rows from different devices are refused.
@@ -31,11 +34,17 @@ def _run(args) -> int:
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     meta = harness.environment(device)
     meta["tree"] = str(tree)
-    ceilings = harness.measure_ceilings(device, args.quick)
+    ceilings = {} if args.warm else harness.measure_ceilings(device, args.quick)
     rows = []
     for _, cases in harness.collect_cases(device, args.quick, args.only):
         if args.peers:
             cases = [c for c in cases if any(p in c.name for p in args.peers)]
+        if args.groups:
+            cases = [c for c in cases if any(g in c.group for g in args.groups)]
+        if args.warm:
+            for case in cases:
+                case.fn()
+            continue
         rows += harness.run_cases(cases, device, ceilings, log=lambda s: print(s, flush=True))
     Path(args.out).write_text(json.dumps({"meta": meta, "ceilings": ceilings, "rows": rows},
                                          indent=2))
@@ -79,7 +88,9 @@ def main(argv=None) -> int:
     run.add_argument("--out", required=True)
     run.add_argument("--only", nargs="*")
     run.add_argument("--peers", nargs="*")
+    run.add_argument("--groups", nargs="*")
     run.add_argument("--quick", action="store_true")
+    run.add_argument("--warm", action="store_true", help="call each case once, time nothing")
     diff = sub.add_parser("diff", help="compare two runs")
     diff.add_argument("before")
     diff.add_argument("after")

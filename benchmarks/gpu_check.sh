@@ -8,10 +8,10 @@
 #   bash benchmarks/gpu_check.sh compare TREE [MODULE...] # TREE's paiworld rows, then ours
 #   TESTS="tests/test_geo_rope_triton.py" bash benchmarks/gpu_check.sh all geo_rope
 #
-# compare: module by module (default geo_rope relation cross_view), another source tree (e.g.
-# `git archive` of an earlier commit) timed with its own harness for the paiworld peers and
-# SDPA cuDNN (PEERS, comma-separated substrings of peer names, overrides), then this tree's
-# whole suite for the module; the rows both have are paired (benchmarks/compare.py).
+# compare: another source tree (e.g. `git archive` of an earlier commit) timed with its own
+# harness, then this tree, module by module (default geo_rope relation cross_view), the
+# paiworld peers and SDPA cuDNN only (PEERS, comma-separated substrings of peer names,
+# overrides); the rows are paired (benchmarks/compare.py).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/paiworld_gpu_check}
@@ -54,12 +54,27 @@ if [[ $mode == compare ]]; then
   modules=("$@")
   [[ ${#modules[@]} -eq 0 ]] && modules=(geo_rope relation cross_view)
   IFS=',' read -r -a peers <<< "${PEERS:-triton,auto,sdpa cudnn (no rope)}"
-  # Module by module, so what ran is kept if the call is cut short: TREE's paiworld rows,
-  # then this tree's whole suite for the module (rows file included).
+  # Both trees' kernels compiled first, side by side (one process per tree, module and
+  # attention head dim), so that the timed runs find them in Triton's disk cache.
+  for dir in "$tree" .; do
+    for module in "${modules[@]}"; do
+      groups=("")
+      [[ $module == cross_view ]] && groups=(D128 D64 D256 D32)
+      for group in "${groups[@]}"; do
+        name="warm_$(basename "$dir")_${module}_${group}"
+        python benchmarks/compare.py run "$dir" --warm --out "$OUT/$name.json" \
+          --only "$module" --peers "${peers[@]}" ${group:+--groups "$group"} \
+          > "$OUT/$name.log" 2>&1 &
+      done
+    done
+  done
+  wait
+  # Then module by module, so what ran is kept if the call is cut short: TREE's rows, then
+  # this tree's, the same peers (this tree's rows file included).
   for module in "${modules[@]}"; do
     python benchmarks/compare.py run "$tree" --out "$OUT/before_$module.json" \
       --only "$module" --peers "${peers[@]}" > "$OUT/before_$module.log" 2>&1 || status=1
-    python -m benchmarks.run --only "$module" --out "$OUT/after_$module" \
+    python -m benchmarks.run --only "$module" --peers "${peers[@]}" --out "$OUT/after_$module" \
       > "$OUT/after_$module.log" 2>&1 || status=1
     grep -hE "Traceback|Error" "$OUT/before_$module.log" "$OUT/after_$module.log" | head -n 10
   done
