@@ -74,8 +74,10 @@ def _diff(args) -> int:
         slower += bool(flag)
         print(f"{_key(row)[0]:<56} {row['name']:<34} {ref['ms']:9.3f} {row['ms']:9.3f} "
               f"{ratio:6.3f}{flag}")
+    where = {side: run["meta"].get("tree", run["meta"]["commit"]) for side, run in
+             (("before", before), ("after", after))}
     print(f"{slower} of the paired rows slower than {1 + args.tolerance:.2f}x; before "
-          f"{before['meta']['commit']}, after {after['meta']['commit']}, "
+          f"{where['before']}, after {where['after']} (commit {after['meta']['commit']}), "
           f"{after['meta']['device_name']}")
     return 1 if slower else 0
 
