@@ -29,26 +29,14 @@ from torch import nn
 
 from paiworld import ops
 from paiworld.nn import Latent3DREPA, align_teacher_features
-from paiworld._dtypes import TOKEN_DTYPES, compute_dtype
-from paiworld.ops._validation import check_int, check_same_device, check_tensor
+from paiworld._dtypes import compute_dtype
+from paiworld.ops._validation import check_features, check_int
 from paiworld.reference.relation_loss import NORM_EPS, draw_anchors
 
 from .collectives import all_gather, all_reduce_sum, group_rank, group_size, halo_exchange
 from .frame_parallel import frame_range, shard_frames
 
 __all__ = ["anchor_relation_loss", "frame_parallel_repa_loss", "frame_parallel_repa"]
-
-
-def _check_teacher(f_model: torch.Tensor, f_teacher: torch.Tensor, layout: str) -> None:
-    check_tensor("f_model", f_model, 3, TOKEN_DTYPES, layout)
-    check_tensor("f_teacher", f_teacher, 3, TOKEN_DTYPES, layout)
-    if f_teacher.shape[:-1] != f_model.shape[:-1]:
-        raise ValueError(f"f_teacher must match f_model in all but the channel dim: "
-                         f"{tuple(f_teacher.shape)} vs {tuple(f_model.shape)}")
-    check_same_device("f_model", f_model, f_teacher=f_teacher)
-    if f_teacher.requires_grad:
-        raise ValueError("f_teacher requires grad: the teacher is a constant (frozen); pass "
-                         "f_teacher.detach() or compute it under torch.no_grad()")
 
 
 def anchor_relation_loss(f_model: torch.Tensor, f_teacher: torch.Tensor,
@@ -74,8 +62,8 @@ def anchor_relation_loss(f_model: torch.Tensor, f_teacher: torch.Tensor,
     Returns:
         0-d float32 (float64) tensor.
     """
-    _check_teacher(f_model, f_teacher, "(G, M, C)")
-    _check_teacher(anchor_model, anchor_teacher, "(G, K, C)")
+    check_features(f_model, f_teacher, 3, "(G, M, C)")
+    check_features(anchor_model, anchor_teacher, 3, "(G, K, C)")
     if anchor_model.shape[0] != f_model.shape[0] or anchor_model.shape[2] != f_model.shape[2] \
             or anchor_teacher.shape[2] != f_teacher.shape[2]:
         raise ValueError(f"anchor features {tuple(anchor_model.shape)} / "
@@ -159,7 +147,7 @@ def frame_parallel_repa_loss(
         ``(loss, {"spatial": l_s, "temporal": l_t})``, 0-d float32 (float64 for float64
         features), the same on every rank; ``loss = l_s + l_t``.
     """
-    _check_teacher(f_model, f_teacher, "(B, T_local*N, C)")
+    check_features(f_model, f_teacher, 3, "(B, T_local*N, C)")
     check_int("spatial_anchors", spatial_anchors, 1)
     check_int("temporal_anchors", temporal_anchors, 1)
     if not isinstance(generator, torch.Generator):

@@ -1,13 +1,15 @@
 """Input checks shared by the public ops: clear ``TypeError``/``ValueError`` naming the argument."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 from paiworld._dtypes import GEOMETRY_DTYPES, TOKEN_DTYPES, dtype_names
 
 __all__ = ["MAX_HEAD_DIM", "check_tensor", "check_same_device", "check_int", "check_bool",
            "check_tokens", "check_num_views", "check_like", "check_geometry",
-           "check_no_geometry_given", "check_anchor_range"]
+           "check_no_geometry_given", "check_anchor_range", "check_features", "check_beta"]
 
 MAX_HEAD_DIM = 256
 
@@ -106,3 +108,25 @@ def check_anchor_range(anchors: torch.Tensor, M: int) -> None:
     elif not bool(ok):
         raise ValueError(f"anchors must lie in [0, M={M}), got values in "
                          f"[{int(anchors.min())}, {int(anchors.max())}]")
+
+
+def check_features(f_model, f_teacher, ndim: int, layout: str) -> None:
+    """Relation-loss features: ``f_model`` and ``f_teacher`` of ``layout`` (``ndim`` dims), one
+    shape but the channel dim, one device; the teacher a constant (no grad)."""
+    check_tensor("f_model", f_model, ndim, TOKEN_DTYPES, layout)
+    check_tensor("f_teacher", f_teacher, ndim, TOKEN_DTYPES, layout)
+    if f_teacher.shape[:-1] != f_model.shape[:-1]:
+        raise ValueError(f"f_teacher must match f_model in all but the channel dim: "
+                         f"{tuple(f_teacher.shape)} vs {tuple(f_model.shape)}")
+    check_same_device("f_model", f_model, f_teacher=f_teacher)
+    if f_teacher.requires_grad:
+        raise ValueError("f_teacher requires grad: the teacher is a constant (frozen); pass "
+                         "f_teacher.detach() or compute it under torch.no_grad()")
+
+
+def check_beta(beta) -> None:
+    """The SmoothL1 threshold: a finite real ``>= 0``."""
+    if not isinstance(beta, (int, float)) or isinstance(beta, bool):
+        raise TypeError(f"beta must be a float, got {type(beta).__name__}")
+    if not (math.isfinite(beta) and beta >= 0):
+        raise ValueError(f"beta must be finite and >= 0, got {beta}")

@@ -1,36 +1,21 @@
 """Public relation-loss ops (Latent 3D-REPA): validate, pick a backend, run it."""
 from __future__ import annotations
 
-import math
-
 import torch
 
-from paiworld._dtypes import TOKEN_DTYPES
 from paiworld.reference.relation_loss import draw_anchors
 
 from ._backends import check_backend, check_kernel_dtype, default_backend, get_impl
-from ._validation import check_anchor_range, check_int, check_same_device, check_tensor
+from ._validation import (
+    check_anchor_range,
+    check_beta,
+    check_features,
+    check_int,
+    check_same_device,
+    check_tensor,
+)
 
 __all__ = ["relation_loss", "latent_3d_repa_loss"]
-
-
-def _check_beta(beta) -> None:
-    if not isinstance(beta, (int, float)) or isinstance(beta, bool):
-        raise TypeError(f"beta must be a float, got {type(beta).__name__}")
-    if not (math.isfinite(beta) and beta >= 0):
-        raise ValueError(f"beta must be finite and >= 0, got {beta}")
-
-
-def _check_features(f_model, f_teacher, ndim: int, layout: str) -> None:
-    check_tensor("f_model", f_model, ndim, TOKEN_DTYPES, layout)
-    check_tensor("f_teacher", f_teacher, ndim, TOKEN_DTYPES, layout)
-    if f_teacher.shape[:-1] != f_model.shape[:-1]:
-        raise ValueError(f"f_teacher must match f_model in all but the channel dim: "
-                         f"{tuple(f_teacher.shape)} vs {tuple(f_model.shape)}")
-    check_same_device("f_model", f_model, f_teacher=f_teacher)
-    if f_teacher.requires_grad:
-        raise ValueError("f_teacher requires grad: the teacher is a constant (frozen); pass "
-                         "f_teacher.detach() or compute it under torch.no_grad()")
 
 
 def _relation_loss(f_model, f_teacher, anchors, beta, backend):
@@ -67,7 +52,7 @@ def relation_loss(
     Returns:
         0-d float32 loss (float64 for float64 ``f_model``).
     """
-    _check_features(f_model, f_teacher, 3, "(G, M, C)")
+    check_features(f_model, f_teacher, 3, "(G, M, C)")
     check_tensor("anchors", anchors, 2, (torch.int64,), "(G, K)")
     if anchors.shape[0] != f_model.shape[0]:
         raise ValueError(f"anchors must have shape (G, K) with G={f_model.shape[0]}, "
@@ -75,7 +60,7 @@ def relation_loss(
     if anchors.shape[1] < 1:
         raise ValueError("anchors must hold at least one anchor per group (K >= 1)")
     check_same_device("f_model", f_model, anchors=anchors)
-    _check_beta(beta)
+    check_beta(beta)
     check_anchor_range(anchors, f_model.shape[1])
     return _relation_loss(f_model, f_teacher, anchors, beta, backend)
 
@@ -108,11 +93,11 @@ def latent_3d_repa_loss(
         ``(loss, {"spatial": l_s, "temporal": l_t})``, 0-d float32 tensors, ``loss = l_s + l_t``.
         The per-frame groups are views of ``f_model`` (no copy for contiguous features).
     """
-    _check_features(f_model, f_teacher, 3, "(B, T*N, C)")
+    check_features(f_model, f_teacher, 3, "(B, T*N, C)")
     check_int("num_frames", num_frames, 1)
     check_int("spatial_anchors", spatial_anchors, 1)
     check_int("temporal_anchors", temporal_anchors, 1)
-    _check_beta(beta)
+    check_beta(beta)
     if generator is not None and not isinstance(generator, torch.Generator):
         raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
     B, TN, _ = f_model.shape
