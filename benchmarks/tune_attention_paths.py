@@ -12,7 +12,6 @@ table per shape and writes ``attention_paths.json``.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -29,6 +28,7 @@ from benchmarks.tune_cross_view_attention import (
     parallel_compile,
     sdpa_ms,
     tiles_for,
+    tool_parser,
 )
 from paiworld.kernels._target import target_of
 from paiworld.kernels.attention import launch
@@ -169,11 +169,7 @@ def shape_report(name: str) -> dict:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--jobs", type=int, default=8)
-    parser.add_argument("--compile-part", type=int, default=None)
-    parser.add_argument("--out", default=os.environ.get("OUT", "/tmp"))
-    args = parser.parse_args()
+    args = tool_parser(__doc__).parse_args()
     if args.compile_part is not None:
         compile_part(args.compile_part, args.jobs)
         return 0

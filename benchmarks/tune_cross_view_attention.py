@@ -128,6 +128,16 @@ def compile_part(part: int, parts: int) -> None:
     torch.cuda.synchronize()
 
 
+def tool_parser(doc: str) -> argparse.ArgumentParser:
+    """The arguments both attention sweeps take: worker processes for the parallel compile,
+    the worker's part (set by the sweep for its workers), and the output directory."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--jobs", type=int, default=8)
+    parser.add_argument("--compile-part", type=int, default=None)
+    parser.add_argument("--out", default=os.environ.get("OUT", "/tmp"))
+    return parser
+
+
 def parallel_compile(phase_module: str, jobs_: int) -> None:
     """``--compile-part i`` of ``phase_module`` in ``jobs_`` processes at once."""
     procs = [subprocess.Popen([sys.executable, "-m", phase_module, "--jobs", str(jobs_),
@@ -254,11 +264,8 @@ def route_shape(name: str) -> dict:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = tool_parser(__doc__)
     parser.add_argument("--phase", choices=("compile", "warm", "time", "all"), default="all")
-    parser.add_argument("--jobs", type=int, default=8)
-    parser.add_argument("--compile-part", type=int, default=None)
-    parser.add_argument("--out", default=os.environ.get("OUT", "/tmp"))
     args = parser.parse_args()
     if args.compile_part is not None:
         compile_part(args.compile_part, args.jobs)
