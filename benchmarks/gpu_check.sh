@@ -9,6 +9,7 @@
 #   bash benchmarks/gpu_check.sh check TREE [MODULE...]   # the GPU tests and compare
 #   TESTS="tests/test_geo_rope_triton.py" bash benchmarks/gpu_check.sh all geo_rope
 #   QUICK=1 ...                                           # compare/check at the quick shapes
+#   HEAD_DIMS="D128 D64" ...                              # compare/check these attention groups
 #
 # compare: another source tree (e.g. `git archive` of an earlier commit) timed with its own
 # harness, then this tree, module by module (default geo_rope relation cross_view), the
@@ -41,6 +42,7 @@ run_tests() {
 }
 
 peers() { IFS=',' read -r -a PEER_LIST <<< "${PEERS:-triton,auto,sdpa cudnn (no rope)}"; }
+HEAD_DIMS=${HEAD_DIMS:-D128 D64 D256 D32}  # the attention groups compare times
 
 warm_trees() {  # TREE MODULE...: one process per tree, module and attention head dim
   local tree=$1 dir module group name pids=()
@@ -49,7 +51,7 @@ warm_trees() {  # TREE MODULE...: one process per tree, module and attention hea
   for dir in "$tree" .; do
     for module in "$@"; do
       local groups=("")
-      [[ $module == cross_view ]] && groups=(D128 D64 D256 D32)
+      [[ $module == cross_view ]] && read -r -a groups <<< "$HEAD_DIMS"
       for group in "${groups[@]}"; do
         name="warm_$(basename "$dir")_${module}_${group}"
         python benchmarks/compare.py run "$dir" --warm --out "$OUT/$name.json" ${QUICK:+--quick} \
@@ -67,10 +69,14 @@ time_trees() {  # TREE MODULE...: module by module, so what ran is kept if a cal
   shift
   peers
   for module in "$@"; do
+    local groups=()
+    [[ $module == cross_view ]] && read -r -a groups <<< "$HEAD_DIMS"
     python benchmarks/compare.py run "$tree" --out "$OUT/before_$module.json" ${QUICK:+--quick} \
-      --only "$module" --peers "${PEER_LIST[@]}" > "$OUT/before_$module.log" 2>&1 || status=1
+      --only "$module" --peers "${PEER_LIST[@]}" ${groups[0]:+--groups "${groups[@]}"} \
+      > "$OUT/before_$module.log" 2>&1 || status=1
     python -m benchmarks.run --only "$module" --peers "${PEER_LIST[@]}" ${QUICK:+--quick} \
-      --out "$OUT/after_$module" > "$OUT/after_$module.log" 2>&1 || status=1
+      ${groups[0]:+--groups "${groups[@]}"} --out "$OUT/after_$module" \
+      > "$OUT/after_$module.log" 2>&1 || status=1
     grep -hE "Traceback|Error" "$OUT/before_$module.log" "$OUT/after_$module.log" | head -n 10
   done
 }
