@@ -36,6 +36,7 @@ def _rope(x, geo, **kw):
     ([[1.0]], TypeError, "x must be a torch.Tensor"),
     (torch.randn(B, S, H, 18), ValueError, "multiple of 4"),
     (torch.randn(B, S, H, 260), ValueError, "<= 256"),
+    (torch.randn(B, S, H, 0), ValueError, "^x: head dim D must be a positive multiple of 4"),
 ])
 def test_token_tensor_rules(geo, x, exc, match):
     with pytest.raises(exc, match=match):
@@ -177,3 +178,35 @@ def test_repa_rules(features):
         ops.latent_3d_repa_loss(fm, ft, num_frames=2, generator=0)
     with pytest.raises(ValueError, match="f_teacher requires grad"):
         ops.latent_3d_repa_loss(fm, ft.clone().requires_grad_(), num_frames=2)
+
+
+def test_head_dim_zero_is_a_clear_error_on_every_op():
+    q = torch.randn(B, S, H, 0)
+    for name, call in (("q", lambda: ops.cross_view_attention(q, q, q, num_views=V)),
+                       ("q", lambda: ops.geo_rope_qk(q, q, None, None, None, None,
+                                                     num_views=V)),
+                       ("x", lambda: ops.geo_rope(q, None, None, None, None, num_views=V))):
+        with pytest.raises(ValueError, match=f"^{name}: head dim D must be a positive"):
+            call()
+
+
+@pytest.mark.parametrize("backend", ["reference", "cpp", "triton"])
+def test_empty_groups_give_the_mean_over_no_entries(backend):
+    """G = 0 groups: a NaN loss, as the reference's mean over no entries, and an empty
+    gradient; an empty batch in Latent 3D-REPA likewise."""
+    if backend not in ops.available_backends("relation_loss", "cpu"):
+        pytest.skip(f"backend {backend!r} unavailable here")
+    f = torch.randn(0, 5, 8, requires_grad=True)
+    loss = ops.relation_loss(f, torch.randn(0, 5, 4), torch.zeros(0, 2, dtype=torch.long),
+                             backend=backend)
+    assert loss.shape == () and bool(loss.isnan()), f"{backend}: {loss}"
+    (grad,) = torch.autograd.grad(loss, f)
+    assert grad.shape == f.shape
+    total, parts = ops.latent_3d_repa_loss(torch.randn(0, 6, 8), torch.randn(0, 6, 4),
+                                           num_frames=2, backend=backend)
+    assert bool(total.isnan()) and all(bool(p.isnan()) for p in parts.values()), parts
+
+
+def test_repa_without_tokens_is_a_clear_error():
+    with pytest.raises(ValueError, match="^f_model has no tokens"):
+        ops.latent_3d_repa_loss(torch.randn(2, 0, 8), torch.randn(2, 0, 4), num_frames=2)

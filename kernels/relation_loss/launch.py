@@ -147,6 +147,9 @@ def relation_loss_forward(f_model, f_teacher, anchors, beta: float, with_grad: b
     K = anchors.shape[1]
     device = f_model.device
     assert f_model.dtype in KERNEL_TOKEN_DTYPES and f_teacher.dtype in KERNEL_TOKEN_DTYPES
+    if G * M == 0:  # a mean over no entries, as the reference's; nothing to launch
+        grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device) if with_grad else None
+        return torch.full((), float("nan"), dtype=torch.float32, device=device), grad
     patch_interpreter_loops()
     plan = _plan(f_model, f_teacher, K, tiles)
     ws = torch.empty(plan.ws_grad if with_grad else plan.ws_fwd, dtype=torch.float32,
@@ -158,8 +161,6 @@ def relation_loss_forward(f_model, f_teacher, anchors, beta: float, with_grad: b
         grad = torch.empty(G, M, C1, dtype=f_model.dtype, device=device)
         h = (grad if plan.h_in_grad
              else torch.empty(G, M, K, dtype=f_model.dtype, device=device))
-    if G * M == 0:
-        return loss.fill_(float("nan")), grad
     h_strides = (h.stride(0), h.stride(1)) if with_grad else (0, 0)
     key = _launch_key(with_grad, f_model, f_teacher, anchors)
     _, fs, ts, as_ = key[:4]

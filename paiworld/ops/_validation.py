@@ -43,11 +43,11 @@ def check_bool(name: str, value) -> None:
 
 
 def check_tokens(name: str, x) -> None:
-    """``x`` is ``(B, S, H, D)`` of a token dtype with ``D % 4 == 0`` and ``D <= 256``."""
+    """``x`` is ``(B, S, H, D)`` of a token dtype with ``0 < D <= 256`` and ``D % 4 == 0``."""
     check_tensor(name, x, 4, TOKEN_DTYPES, "(B, S, H, D)")
     D = x.shape[-1]
-    if D % 4 != 0:
-        raise ValueError(f"{name}: head dim D must be a multiple of 4, got D={D}")
+    if D % 4 != 0 or D == 0:
+        raise ValueError(f"{name}: head dim D must be a positive multiple of 4, got D={D}")
     if D > MAX_HEAD_DIM:
         raise ValueError(f"{name}: head dim D must be <= {MAX_HEAD_DIM}, got D={D}")
 

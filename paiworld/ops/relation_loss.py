@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from paiworld.reference.relation_loss import draw_anchors
+from paiworld.reference.relation_loss import repa_groups
 
 from ._backends import check_backend, check_kernel_dtype, default_backend, get_impl
 from ._validation import (
@@ -90,7 +90,8 @@ def latent_3d_repa_loss(
         backend: as ``relation_loss``.
 
     Returns:
-        ``(loss, {"spatial": l_s, "temporal": l_t})``, 0-d float32 tensors, ``loss = l_s + l_t``.
+        ``(loss, {"spatial": l_s, "temporal": l_t})``, 0-d tensors (float32; float64 for float64
+        ``f_model``), ``loss = l_s + l_t``; NaN for an empty batch (means over no entries).
         The per-frame groups are views of ``f_model`` (no copy for contiguous features).
     """
     check_features(f_model, f_teacher, 3, "(B, T*N, C)")
@@ -100,14 +101,14 @@ def latent_3d_repa_loss(
     check_beta(beta)
     if generator is not None and not isinstance(generator, torch.Generator):
         raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
-    B, TN, _ = f_model.shape
+    TN = f_model.shape[1]
     if TN % num_frames != 0:
         raise ValueError(f"f_model has {TN} tokens, not a multiple of num_frames={num_frames}")
-    N = TN // num_frames
-    device = f_model.device
-    a_s = draw_anchors(B * num_frames, N, spatial_anchors, generator=generator, device=device)
-    a_t = draw_anchors(B, TN, temporal_anchors, generator=generator, device=device)
-    l_s = _relation_loss(f_model.reshape(B * num_frames, N, -1),
-                         f_teacher.reshape(B * num_frames, N, -1), a_s, beta, backend)
-    l_t = _relation_loss(f_model, f_teacher, a_t, beta, backend)
+    if TN == 0:
+        raise ValueError("f_model has no tokens (T*N = 0): there is nothing to relate")
+    spatial, temporal = repa_groups(f_model, f_teacher, num_frames=num_frames,
+                                    spatial_anchors=spatial_anchors,
+                                    temporal_anchors=temporal_anchors, generator=generator)
+    l_s = _relation_loss(*spatial, beta, backend)
+    l_t = _relation_loss(*temporal, beta, backend)
     return l_s + l_t, {"spatial": l_s, "temporal": l_t}

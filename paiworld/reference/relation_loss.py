@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from paiworld._dtypes import compute_dtype
 
-__all__ = ["relation_loss", "latent_3d_repa_loss", "draw_anchors", "NORM_EPS"]
+__all__ = ["relation_loss", "latent_3d_repa_loss", "repa_groups", "draw_anchors", "NORM_EPS"]
 
 NORM_EPS = 1e-12
 
@@ -65,6 +65,39 @@ def draw_anchors(
     return torch.topk(scores, k, dim=1).indices.to(device)
 
 
+def repa_groups(
+    f_model: torch.Tensor,
+    f_teacher: torch.Tensor,
+    *,
+    num_frames: int,
+    spatial_anchors: int,
+    temporal_anchors: int,
+    generator: torch.Generator | None = None,
+):
+    """The two relation-loss problems of Latent 3D-REPA, as ``(f_model, f_teacher, anchors)``
+    triples: ``spatial`` groups of one frame each (``(B*T, N, C)`` views of the inputs, anchors
+    ``(B*T, min(spatial_anchors, N))``), then ``temporal`` groups of one clip each (the inputs
+    themselves, anchors ``(B, min(temporal_anchors, T*N))``). The anchors are drawn in that
+    order from ``generator``.
+
+    Args:
+        f_model: ``(B, T*N, C1)``, frames contiguous. f_teacher: ``(B, T*N, C2)``.
+        num_frames: ``T``. spatial_anchors, temporal_anchors: anchors per group.
+        generator: draws the anchors.
+
+    Returns:
+        ``(spatial, temporal)``, each ``(f_model, f_teacher, anchors int64)``.
+    """
+    B, TN, C1 = f_model.shape
+    N = TN // num_frames
+    device = f_model.device
+    a_s = draw_anchors(B * num_frames, N, spatial_anchors, generator=generator, device=device)
+    a_t = draw_anchors(B, TN, temporal_anchors, generator=generator, device=device)
+    spatial = (f_model.reshape(B * num_frames, N, C1),
+               f_teacher.reshape(B * num_frames, N, f_teacher.shape[-1]), a_s)
+    return spatial, (f_model, f_teacher, a_t)
+
+
 def latent_3d_repa_loss(
     f_model: torch.Tensor,
     f_teacher: torch.Tensor,
@@ -85,14 +118,12 @@ def latent_3d_repa_loss(
         generator: draws the anchors, spatial groups first, then the temporal ones.
 
     Returns:
-        ``(loss, {"spatial": l_s, "temporal": l_t})`` with ``loss = l_s + l_t``.
+        ``(loss, {"spatial": l_s, "temporal": l_t})`` with ``loss = l_s + l_t``; NaN for an
+        empty batch (means over no entries).
     """
-    B, TN, _ = f_model.shape
-    N = TN // num_frames
-    device = f_model.device
-    a_s = draw_anchors(B * num_frames, N, spatial_anchors, generator=generator, device=device)
-    a_t = draw_anchors(B, TN, temporal_anchors, generator=generator, device=device)
-    l_s = relation_loss(f_model.reshape(B * num_frames, N, -1),
-                        f_teacher.reshape(B * num_frames, N, -1), a_s, beta=beta)
-    l_t = relation_loss(f_model, f_teacher, a_t, beta=beta)
+    spatial, temporal = repa_groups(f_model, f_teacher, num_frames=num_frames,
+                                    spatial_anchors=spatial_anchors,
+                                    temporal_anchors=temporal_anchors, generator=generator)
+    l_s = relation_loss(*spatial, beta=beta)
+    l_t = relation_loss(*temporal, beta=beta)
     return l_s + l_t, {"spatial": l_s, "temporal": l_t}
