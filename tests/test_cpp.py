@@ -94,6 +94,29 @@ def test_cached_load_is_quiet(cache_build, cpp):
     assert r.stdout == "" and r.stderr == "", f"cached load printed:\n{r.stdout}{r.stderr}"
 
 
+@pytest.mark.slow
+def test_truncated_cached_library_is_rebuilt(cache_build, tmp_path):
+    """A cached library cut short (a build killed while writing it, a full disk) is rebuilt
+    on the next use, under ``backend="auto"`` too, instead of crashing the importing process."""
+    cache = tmp_path / "cache"
+    shutil.copytree(cache_build.cache, cache)
+    (built,) = (cache / "cpp").glob("*/paiworld_cpp.so")
+    data = built.read_bytes()
+    built.write_bytes(data[: len(data) // 2])
+    code = ("import torch, paiworld\n"
+            "from tests.utils import random_geometry\n"
+            "x = torch.randn(1, 6, 2, 8)\n"
+            "g = random_geometry(1, 6, 2, 8, device='cpu')\n"
+            "out = paiworld.ops.geo_rope(x, *g, num_views=2)\n"
+            "ref = paiworld.reference.geo_rope(x, *g, num_views=2)\n"
+            "assert torch.allclose(out, ref, atol=1e-6)\n"
+            "assert paiworld._cpp.unavailable_reason() is None\n")
+    r = _run_python(["-c", code], {"PAIWORLD_CACHE_DIR": str(cache)}, 900)
+    assert r.returncode == 0, f"exit {r.returncode}:\n{r.stderr[-3000:]}"
+    assert "compiling" in r.stderr, "the truncated library was not rebuilt"
+    assert built.stat().st_size > len(data) // 2, "the library is still the truncated one"
+
+
 _FALLBACK_CHECK = """
 import torch, paiworld
 from paiworld import _cpp, reference

@@ -140,24 +140,41 @@ def _compile(directory: Path) -> ModuleType:
             message = "..." + message[-4000:]
         raise _Unavailable(f"build failed: {message}") from err
     tmp = directory / (_MARKER + ".tmp")
-    tmp.write_text(f"{_key()}\n")
+    tmp.write_text(f"{_key()} {_digest(directory / f'{_EXT_NAME}.so')}\n")
     os.replace(tmp, directory / _MARKER)
     return module
 
 
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _built(directory: Path) -> bool:
+    """The library is there and is the file its build finished: the marker, written last,
+    holds its digest. A build killed mid-write or a full disk can leave a truncated library,
+    which would crash the process on import."""
+    library, marker = directory / f"{_EXT_NAME}.so", directory / _MARKER
+    if not (marker.is_file() and library.is_file()):
+        return False
+    fields = marker.read_text().split()
+    return len(fields) == 2 and fields[1] == _digest(library)
+
+
 def _load_extension() -> ModuleType:
     directory = build_dir()
-    library = directory / f"{_EXT_NAME}.so"
-    marker = directory / _MARKER
-    if marker.is_file() and library.is_file():
-        return _import_library(library)
+    if _built(directory):
+        return _import_library(directory / f"{_EXT_NAME}.so")
     problem = _toolchain_problem()
     if problem is not None:
         raise _Unavailable(problem)
     directory.mkdir(parents=True, exist_ok=True)
     with _file_lock(directory.parent / f"{directory.name}.lock"):
-        if marker.is_file() and library.is_file():  # another process built it meanwhile
-            return _import_library(library)
+        if _built(directory):  # another process built it meanwhile
+            return _import_library(directory / f"{_EXT_NAME}.so")
+        # Whatever an unfinished build left (a truncated library, objects) goes: ninja would
+        # take a library newer than its objects for a finished one.
+        shutil.rmtree(directory)
+        directory.mkdir()
         return _compile(directory)
 
 
