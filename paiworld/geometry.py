@@ -157,7 +157,8 @@ def geo_rope_frequencies(
         raise TypeError(f"dtype must be float32 or float64, got {dtype}")
     for name, value in (("ray_max_freq", ray_max_freq), ("ray_min_freq", ray_min_freq),
                         ("pose_max_freq", pose_max_freq), ("pose_min_freq", pose_min_freq)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        # Comparisons, not math.isfinite: traceable by torch.compile (NaN fails them).
+        if not (isinstance(value, (int, float)) and 0 < value < math.inf):
             raise ValueError(f"{name} must be a positive finite number, got {value!r}")
     n = head_dim // 4
 

@@ -11,6 +11,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -20,7 +22,7 @@ import paiworld
 from paiworld import ops
 from paiworld.nn import Latent3DREPA, MultiViewDiT, MultiViewDiTConfig, flow_matching_loss
 from tests.test_nn import make_cameras, perturb_zero_inits
-from tests.utils import assert_close
+from tests.utils import REPO, assert_close
 
 # Everything torch.compile does short of code generation: dynamo capture (fullgraph, so any
 # graph break fails), fake-tensor propagation through the ops' fake kernels, AOTAutograd's
@@ -258,3 +260,54 @@ _ALL_OPCHECKS = ("test_schema", "test_autograd_registration", "test_faketensor",
 # output of the op to the caller, rejects that. Its compiled forward + backward is checked in
 # tests/test_relation_loss_triton.py::test_compiles_as_one_opaque_op (aot_eager, inductor).
 _OPCHECK_LIMITS = {"paiworld::relation_loss_fwd": _ALL_OPCHECKS[:3]}
+
+
+_FIRST_USE = """
+import torch
+from paiworld import ops
+from tests.utils import random_geometry
+x = torch.randn(1, 6, 2, 8)
+g = random_geometry(1, 6, 2, 8, device="cpu")
+for backend in ("cpp", "auto"):
+    step = torch.compile(lambda x: ops.geo_rope(x, *g, num_views=2, backend=backend),
+                         backend="aot_eager", fullgraph=True)
+    torch.testing.assert_close(step(x), ops.geo_rope(x, *g, num_views=2, backend="reference"))
+print("ok")
+"""
+
+
+def test_first_cpp_call_may_be_compiled():
+    """The process's first use of the cpp backend inside ``torch.compile(fullgraph=True)``
+    (the availability check builds or loads the extension while tracing)."""
+    if ops.available_backends("geo_rope", "cpu").count("cpp") == 0:
+        pytest.skip("cpp backend unavailable")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    run = subprocess.run([sys.executable, "-c", _FIRST_USE], cwd=REPO, env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0 and "ok" in run.stdout, run.stderr[-3000:]
+
+
+def test_dynamic_shapes_and_scalars_trace():
+    """``dynamic=True``: scalars (``beta``, ``softmax_scale``) and head dims arrive symbolic;
+    validation and the default frequency ladders trace, and a second shape reuses the graph's
+    code with the right results."""
+    def loss(f, t, a, beta):
+        return ops.relation_loss(f, t, a, beta=beta, backend="reference")
+
+    def attend(q, rays, pose, scale):
+        return ops.cross_view_attention(q, q, q, num_views=2, rays=rays, pose=pose,
+                                        softmax_scale=scale, backend="reference")
+
+    compiled_loss = torch.compile(loss, backend=COMPILE_BACKEND, dynamic=True, fullgraph=True)
+    compiled_attend = torch.compile(attend, backend=COMPILE_BACKEND, dynamic=True,
+                                    fullgraph=True)
+    for M, beta in ((7, 0.5), (9, 0.7)):
+        f, t, a = torch.randn(2, M, 8), torch.randn(2, M, 4), torch.randint(0, M, (2, 3))
+        assert_close(f"loss M={M}", compiled_loss(f, t, a, beta), loss(f, t, a, beta),
+                     atol=1e-6)
+    for S, scale in ((6, 0.3), (8, 0.4)):
+        q = torch.randn(1, S, 2, 8)
+        rays = torch.nn.functional.normalize(torch.randn(1, S, 3), dim=-1)
+        pose = torch.randn(1, 2, 12)
+        assert_close(f"attention S={S}", compiled_attend(q, rays, pose, scale),
+                     attend(q, rays, pose, scale), atol=1e-6)

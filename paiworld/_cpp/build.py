@@ -191,6 +191,9 @@ _state = _State()
 _state_lock = threading.Lock()
 
 
+# A constant for the life of the process: torch.compile calls it once while tracing (the
+# first call's build and lock run then, eagerly) and keeps the answer in the graph.
+@torch.compiler.assume_constant_result
 def unavailable_reason() -> str | None:
     """Why the cpp backend cannot run here, or None when it can.
 

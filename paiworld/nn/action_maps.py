@@ -43,7 +43,7 @@ def render_action_maps(points_world: torch.Tensor, gripper: torch.Tensor, camera
     cameras.check_points(points_world)
     if not isinstance(gripper, torch.Tensor) or gripper.shape != points_world.shape[:3]:
         raise ValueError(f"gripper must have shape (B, T, P) = {tuple(points_world.shape[:3])}")
-    if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
+    if not (isinstance(sigma, (int, float)) and 0 < sigma < math.inf):  # traceable, NaN fails
         raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
     h, w = cameras.grid_hw if out_hw is None else (int(out_hw[0]), int(out_hw[1]))
     K = cameras.K if (h, w) == cameras.grid_hw else scale_intrinsics(cameras.K,

@@ -128,5 +128,7 @@ def check_beta(beta) -> None:
     """The SmoothL1 threshold: a finite real ``>= 0``."""
     if not isinstance(beta, (int, float)) or isinstance(beta, bool):
         raise TypeError(f"beta must be a float, got {type(beta).__name__}")
-    if not (math.isfinite(beta) and beta >= 0):
+    # Comparisons, not math.isfinite: torch.compile folds them for constants and guards them
+    # for symbolic floats (dynamic=True); NaN fails both.
+    if not (-math.inf < beta < math.inf and beta >= 0):
         raise ValueError(f"beta must be finite and >= 0, got {beta}")

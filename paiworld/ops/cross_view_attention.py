@@ -92,7 +92,7 @@ def cross_view_attention(
         if not isinstance(softmax_scale, (int, float)) or isinstance(softmax_scale, bool):
             raise TypeError(f"softmax_scale must be a float or None, got "
                             f"{type(softmax_scale).__name__}")
-        if not math.isfinite(softmax_scale):
+        if not -math.inf < softmax_scale < math.inf:  # traceable, as check_beta
             raise ValueError(f"softmax_scale must be finite, got {softmax_scale}")
         softmax_scale = float(softmax_scale)
     check_backend("cross_view_attention", backend)
