@@ -210,3 +210,42 @@ def test_empty_groups_give_the_mean_over_no_entries(backend):
 def test_repa_without_tokens_is_a_clear_error():
     with pytest.raises(ValueError, match="^f_model has no tokens"):
         ops.latent_3d_repa_loss(torch.randn(2, 0, 8), torch.randn(2, 0, 4), num_frames=2)
+
+
+def _second_order(backend, op):
+    """``d/dx sum((dL/dx)^2)`` through ``backend``: a tensor, or the error it raises."""
+    if op == "relation_loss":
+        x = torch.randn(2, 9, 8, requires_grad=True)
+        loss = ops.relation_loss(x, torch.randn(2, 9, 4), torch.randint(0, 9, (2, 3)),
+                                 backend=backend)
+    elif op == "cross_view_attention":
+        x = torch.randn(1, S, H, D, requires_grad=True)
+        rays, pose, _, _ = random_geometry(1, S, V, D, device="cpu")
+        loss = ops.cross_view_attention(x, x, x, num_views=V, rays=rays, pose=pose,
+                                        backend=backend).pow(2).sum()
+    else:
+        x = torch.randn(1, S, H, D, requires_grad=True)
+        loss = ops.geo_rope(x, *random_geometry(1, S, V, D, device="cpu"), num_views=V,
+                            backend=backend).pow(3).sum()
+    (grad,) = torch.autograd.grad(loss, x, create_graph=True)
+    return torch.autograd.grad(grad.pow(2).sum(), x)[0]
+
+
+@pytest.mark.parametrize("op, backend", [
+    ("relation_loss", "cpp"), ("relation_loss", "triton"), ("cross_view_attention", "triton"),
+    ("geo_rope", "cpp"), ("geo_rope", "triton"),
+])
+def test_double_backward_is_computed_or_a_clear_error(op, backend):
+    """Second-order gradients: the Geo-RoPE backends compute them (as the reference does),
+    the fused relation loss and attention raise one clear error, never a silent zero."""
+    if backend not in ops.available_backends(op, "cpu"):
+        pytest.skip(f"backend {backend!r} unavailable here")
+    torch.manual_seed(0)
+    if op != "geo_rope":
+        with pytest.raises(RuntimeError, match=f"^{op}: double backward .* {backend} backend"):
+            _second_order(backend, op)
+        return
+    got = _second_order(backend, op)
+    torch.manual_seed(0)
+    want = _second_order("reference", op)
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)

@@ -13,6 +13,8 @@ from typing import Optional
 
 import torch
 
+from paiworld.errors import double_backward_error
+
 from .launch import attention_backward, attention_forward
 
 __all__ = ["cross_view_attention"]
@@ -86,7 +88,13 @@ def _backward(ctx, dout, dlse, _dq_rot, _dk_rot):
     return dq, dk, dv, None, None, None, None, None, None, None, None
 
 
+def _no_double_backward(ctx, *grads):
+    raise double_backward_error("cross_view_attention", "triton")
+
+
 _attention_op.register_autograd(_backward, setup_context=_setup_context)
+_attention_backward_op.register_autograd(_no_double_backward,
+                                         setup_context=lambda ctx, inputs, output: None)
 
 
 

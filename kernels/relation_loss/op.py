@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import torch
 
+from paiworld.errors import double_backward_error
+
 from .launch import relation_loss_forward, scale_gradient
 from .tiles import RelationLossTiles
 
@@ -39,7 +41,10 @@ def _relation_loss_bwd(grad_loss: torch.Tensor, grad: torch.Tensor) -> None:
 
 
 def _consume(ctx) -> None:
-    """The backward scales the forward's gradient in place: allow it once per forward."""
+    """The backward scales the forward's gradient in place: allow it once per forward, and not
+    under ``create_graph`` (the formed gradient is a constant: its own would be zero)."""
+    if torch.is_grad_enabled():
+        raise double_backward_error("relation_loss", "triton")
     if ctx.consumed:
         raise RuntimeError("the triton relation_loss backward scales the gradient its forward "
                            "formed in place, so it runs once per forward; for a second "

@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 
 from paiworld._dtypes import compute_dtype
+from paiworld.errors import double_backward_error
 
 from .build import extension
 
@@ -135,6 +136,8 @@ def _relation_loss_grad(ctx, grad_loss, _grad_of_grad):
     if not ctx.has_grad:
         raise RuntimeError("paiworld::relation_loss_cpp ran with compute_grad=False, so it has "
                            "no gradient; call paiworld._cpp.relation_loss with grad enabled")
+    if torch.is_grad_enabled():  # the saved gradient is a constant: its own would be zero
+        raise double_backward_error("relation_loss", "cpp")
     (grad_unit,) = ctx.saved_tensors
     return (grad_unit * grad_loss).to(ctx.dtype), None, None, None, None
 
