@@ -187,17 +187,6 @@ def test_single_tensor_gradient_and_double_backward():
     assert_close("double backward", dg, ref_dg, atol=1e-5)
 
 
-def test_geometry_gets_no_gradient():
-    B, S, H, D, V = 1, 6, 3, 32, 3
-    q = _tokens(B, S, H, D, torch.float32).requires_grad_()
-    k = _tokens(B, S, H, D, torch.float32).requires_grad_()
-    rays, pose, ray_freqs, pose_freqs = (t.requires_grad_() for t in random_geometry(B, S, V, D))
-    q_out, k_out = geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs, num_views=V)
-    (q_out.sum() + k_out.sum()).backward()
-    assert q.grad is not None and k.grad is not None
-    assert all(t.grad is None for t in (rays, pose, ray_freqs, pose_freqs))
-
-
 def _opcheck_args(B=1, S=6, H=3, D=32, V=3):
     q = _tokens(B, S, H, D, torch.float32).requires_grad_()
     k = _tokens(B, S, H, D, torch.float32).requires_grad_()

@@ -23,78 +23,14 @@ def _geometry(x: torch.Tensor) -> torch.Tensor:
     return x if x.dtype in (torch.float32, torch.float64) else x.float()
 
 
-def _split_pairs(x: torch.Tensor, interleaved: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(x1, x2)``, each ``(..., D/2)``, in Geo-RoPE pair order (ray pairs, then pose pairs)."""
-    if interleaved:
-        return x[..., 0::2], x[..., 1::2]
-    n = x.shape[-1] // 4
-    return (torch.cat([x[..., :n], x[..., 2 * n:3 * n]], dim=-1),
-            torch.cat([x[..., n:2 * n], x[..., 3 * n:]], dim=-1))
-
-
-def _angle_grad(y: torch.Tensor, g: torch.Tensor, interleaved: bool,
-                dtype: torch.dtype) -> torch.Tensor:
-    """``dL/da (B, S, D/2)`` of a rotated tensor ``y (B, S, H, D)`` with gradient ``g``.
-
-    ``y1 = x1 cos a - x2 sin a``, ``y2 = x1 sin a + x2 cos a`` give ``dy1/da = -y2`` and
-    ``dy2/da = y1``, so ``dL/da = sum_h (g2 y1 - g1 y2)``.
-    """
-    y1, y2 = _split_pairs(y.to(dtype), interleaved)
-    g1, g2 = _split_pairs(g.to(dtype), interleaved)
-    return (g2 * y1 - g1 * y2).sum(dim=2)
-
-
-class _GeoRoPEWithFrequencyGrad(torch.autograd.Function):
-    """``ops.geo_rope_qk`` that also differentiates the frequency ladders.
-
-    The op gives gradients to q and k only. Its transpose is the rotation by ``-angle``, i.e.
-    the same op with negated frequencies; the frequency gradient follows from the angle
-    gradient: ray pair ``j`` has ``a = rays[.., j % 3] * ray_freqs[j]``, pose pair ``j`` has
-    ``a = pose[.., view, j % 12] * pose_freqs[j]``.
-    """
-
-    @staticmethod
-    def forward(ctx, q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, backend):
-        q_rot, k_rot = ops.geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs,
-                                       num_views=num_views, interleaved=interleaved,
-                                       backend=backend)
-        ctx.save_for_backward(q_rot, k_rot, rays, pose, ray_freqs, pose_freqs)
-        ctx.num_views, ctx.interleaved, ctx.backend = num_views, interleaved, backend
-        return q_rot, k_rot
-
-    @staticmethod
-    def backward(ctx, g_q, g_k):
-        q_rot, k_rot, rays, pose, ray_freqs, pose_freqs = ctx.saved_tensors
-        if g_q is None:
-            g_q = torch.zeros_like(q_rot)
-        if g_k is None:
-            g_k = torch.zeros_like(k_rot)
-        grad_q, grad_k = ops.geo_rope_qk(g_q, g_k, rays, pose, -ray_freqs, -pose_freqs,
-                                         num_views=ctx.num_views, interleaved=ctx.interleaved,
-                                         backend=ctx.backend)
-        grad_ray = grad_pose = None
-        if ctx.needs_input_grad[4] or ctx.needs_input_grad[5]:
-            cd = compute_dtype(q_rot.dtype)
-            d_angle = (_angle_grad(q_rot, g_q, ctx.interleaved, cd)
-                       + _angle_grad(k_rot, g_k, ctx.interleaved, cd))      # (B, S, D/2)
-            n = ray_freqs.shape[0]
-            B, S = rays.shape[:2]
-            j = torch.arange(n, device=rays.device)
-            grad_ray = (d_angle[..., :n] * rays.to(cd)[..., j % 3]).sum(dim=(0, 1))
-            per_view = d_angle[..., n:].reshape(B, ctx.num_views, S // ctx.num_views, n).sum(2)
-            grad_pose = (per_view * pose.to(cd)[..., j % 12]).sum(dim=(0, 1))
-            grad_ray, grad_pose = grad_ray.to(ray_freqs.dtype), grad_pose.to(pose_freqs.dtype)
-        return grad_q, grad_k, None, None, grad_ray, grad_pose, None, None, None
-
-
 class GeoRoPE(nn.Module):
     """Geo-RoPE of q and k: ray half by each token's world ray, pose half by its view's pose.
 
     Args:
         head_dim: ``D``, a multiple of 4 in ``[4, 256]``.
         learnable_scale: learn a per-frequency log-scale ``(D/4,)`` of each ladder (zero at
-            init, so the ladders start at the defaults); it receives gradients through a
-            custom backward around ``ops.geo_rope_qk``.
+            init, so the ladders start at the defaults); ``ops.geo_rope_qk`` differentiates
+            the frequencies on every backend.
         interleaved: Geo-RoPE pair layout (see ``paiworld.ops.geo_rope``).
         backend: backend of ``ops.geo_rope_qk``.
         **frequency_kwargs: ``ray_max_freq``, ``ray_min_freq``, ``pose_max_freq``,
@@ -148,9 +84,6 @@ class GeoRoPE(nn.Module):
         elif rays is None or pose is None or num_views is None:
             raise ValueError("GeoRoPE needs cameras, or rays, pose and num_views")
         ray_freqs, pose_freqs = self.frequencies()
-        if self.learnable_scale:
-            return _GeoRoPEWithFrequencyGrad.apply(q, k, rays, pose, ray_freqs, pose_freqs,
-                                                   num_views, self.interleaved, self.backend)
         return ops.geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
                                interleaved=self.interleaved, backend=self.backend)
 

@@ -17,6 +17,7 @@ from ._validation import (
     check_num_views,
     check_tokens,
 )
+from ._geometry_grad import geometry_requires_grad
 from .geo_rope import geo_rope_qk
 
 __all__ = ["cross_view_attention"]
@@ -68,8 +69,9 @@ def cross_view_attention(
             then SDPA) or ``"reference"``.
 
     Returns:
-        ``out (B, S, H, D)`` in the input dtype; with ``return_lse`` also ``lse (B, H, S)``
-        float32, natural log.
+        ``out (B, S, H, D)`` in the input dtype; with ``return_lse`` also ``lse (B, H, S)``,
+        natural log, float32 (float64 for float64 inputs). Differentiable in q, k and v and in
+        whichever of rays, pose and the frequencies require grad, on every backend.
     """
     check_tokens("q", q)
     check_like("k", k, "q", q)
@@ -109,6 +111,12 @@ def cross_view_attention(
                                "cpp" if backend == "cpp" else "auto")
     impl = get_impl("cross_view_attention", backend, q.device)
     check_kernel_dtype("cross_view_attention", backend, "q", q)
+    if backend == "triton" and geometry_requires_grad(rays, pose, ray_freqs, pose_freqs):
+        # The fused kernel differentiates q, k and v only: rotate first (with the geometry's
+        # gradient), then attend without geometry.
+        q, k = geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
+                           interleaved=interleaved, backend="triton")
+        rays = pose = ray_freqs = pose_freqs = None
     return impl(q, k, v, num_views=num_views, rays=rays, pose=pose, ray_freqs=ray_freqs,
                 pose_freqs=pose_freqs, interleaved=interleaved, softmax_scale=softmax_scale,
                 return_lse=return_lse)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 
 from ._backends import check_backend, check_kernel_dtype, default_backend, get_impl
+from ._geometry_grad import geometry_requires_grad, rotate_with_geometry_grad
 from ._validation import check_bool, check_geometry, check_like, check_num_views, check_tokens
 
 __all__ = ["geo_rope", "geo_rope_qk"]
@@ -40,7 +41,9 @@ def geo_rope(
     Returns:
         ``(B, S, H, D)`` rotated tensor in ``x.dtype``; math in float32 (float64 for float64).
         With ``rays`` and ``pose`` both None (and no frequencies), ``x`` itself is returned.
-        Gradients flow to ``x`` only: rays, pose and frequencies get none.
+        Differentiable in ``x`` and in whichever of rays, pose and the frequencies require
+        grad, on every backend (the kernel backends then build the angles in PyTorch too and
+        keep ``x`` for the backward; see ``paiworld.ops._geometry_grad``).
     """
     check_tokens("x", x)
     check_num_views(num_views, x.shape[1])
@@ -51,6 +54,9 @@ def geo_rope(
     check_geometry("x", x, rays, pose, ray_freqs, pose_freqs, num_views)
     impl = get_impl("geo_rope", backend, x.device)
     check_kernel_dtype("geo_rope", backend, "x", x)
+    if backend != "reference" and geometry_requires_grad(rays, pose, ray_freqs, pose_freqs):
+        return rotate_with_geometry_grad(impl, (x,), rays, pose, ray_freqs, pose_freqs,
+                                         num_views=num_views, interleaved=interleaved)[0]
     return impl(x, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
                 interleaved=interleaved)
 
@@ -75,8 +81,8 @@ def geo_rope_qk(
         rays, pose, ray_freqs, pose_freqs, num_views, interleaved, backend: as ``geo_rope``.
 
     Returns:
-        ``(q_rot, k_rot)``, each ``(B, S, H, D)`` in the input dtype. Gradients flow to q and k
-        only. With no geometry, ``(q, k)`` themselves are returned.
+        ``(q_rot, k_rot)``, each ``(B, S, H, D)`` in the input dtype, differentiable as
+        ``geo_rope``. With no geometry, ``(q, k)`` themselves are returned.
     """
     check_tokens("q", q)
     check_like("k", k, "q", q)
@@ -88,5 +94,8 @@ def geo_rope_qk(
     check_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)
     impl = get_impl("geo_rope_qk", backend, q.device)
     check_kernel_dtype("geo_rope_qk", backend, "q", q)
+    if backend != "reference" and geometry_requires_grad(rays, pose, ray_freqs, pose_freqs):
+        return rotate_with_geometry_grad(impl, (q, k), rays, pose, ray_freqs, pose_freqs,
+                                         num_views=num_views, interleaved=interleaved)
     return impl(q, k, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
                 interleaved=interleaved)

@@ -4,7 +4,8 @@ Pair ``p`` of a head of width ``D`` has angle ``theta[b, s, p]``:
 ``p < D/4`` (ray half):  ``rays[b, s, p % 3] * ray_freqs[p]``,
 ``p >= D/4`` (pose half): ``pose[b, s // L, j % 12] * pose_freqs[j]`` with ``j = p - D/4``.
 A pair ``(x1, x2)`` becomes ``(x1 cos - x2 sin, x1 sin + x2 cos)``. Its derivative is the
-rotation by ``-theta`` (the transpose), applied to the incoming gradient.
+rotation by ``-theta`` (the transpose), applied to the incoming gradient; the angle's
+gradient is ``sum_h (g2 y1 - g1 y2)`` (``dy1/dtheta = -y2``, ``dy2/dtheta = y1``).
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import torch
 
 from paiworld._dtypes import compute_dtype
 
-__all__ = ["geo_rope", "geo_rope_qk", "geo_rope_angles", "apply_rotation"]
+__all__ = ["geo_rope", "geo_rope_qk", "geo_rope_angles", "apply_rotation", "rotation_angle_grad"]
 
 
 def geo_rope_angles(
@@ -63,6 +64,17 @@ def apply_rotation(x: torch.Tensor, angles: torch.Tensor, interleaved: bool) -> 
     sin = torch.sin(angles).unsqueeze(2)
     x1, x2 = _split_pairs(x.to(angles.dtype), interleaved)
     return _merge_pairs(x1 * cos - x2 * sin, x1 * sin + x2 * cos, interleaved)
+
+
+def rotation_angle_grad(x: torch.Tensor, angles: torch.Tensor, grad: torch.Tensor,
+                        interleaved: bool) -> torch.Tensor:
+    """``dL/d angles (B, S, D/2)`` in ``angles.dtype`` of ``y = apply_rotation(x, angles)``,
+    given ``grad = dL/dy (B, S, H, D)``: ``y1 = x1 cos - x2 sin`` and ``y2 = x1 sin + x2 cos``
+    give ``dy1/da = -y2`` and ``dy2/da = y1``, so ``dL/da = sum_h (g2 y1 - g1 y2)``.
+    Built from differentiable ops, so it has gradients of its own."""
+    y1, y2 = _split_pairs(apply_rotation(x, angles, interleaved), interleaved)
+    g1, g2 = _split_pairs(grad.to(angles.dtype), interleaved)
+    return (g2 * y1 - g1 * y2).sum(dim=2)
 
 
 def geo_rope(
