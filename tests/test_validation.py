@@ -233,11 +233,13 @@ def _second_order(backend, op):
 
 @pytest.mark.parametrize("op, backend", [
     ("relation_loss", "cpp"), ("relation_loss", "triton"), ("cross_view_attention", "triton"),
+    ("cross_view_attention", "sdpa"), ("cross_view_attention", "cpp"),
     ("geo_rope", "cpp"), ("geo_rope", "triton"),
 ])
 def test_double_backward_is_computed_or_a_clear_error(op, backend):
     """Second-order gradients: the Geo-RoPE backends compute them (as the reference does),
-    the fused relation loss and attention raise one clear error, never a silent zero."""
+    the fused relation loss and attention (and SDPA's kernels) raise one clear error, never
+    a silent zero or an error naming an ATen kernel."""
     if backend not in ops.available_backends(op, "cpu"):
         pytest.skip(f"backend {backend!r} unavailable here")
     torch.manual_seed(0)

@@ -17,6 +17,7 @@ from ._validation import (
     check_num_views,
     check_tokens,
 )
+from ._double_backward import guard_inputs
 from ._geometry_grad import geometry_requires_grad
 from .geo_rope import geo_rope_qk
 
@@ -24,13 +25,19 @@ __all__ = ["cross_view_attention"]
 
 
 def _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs, interleaved,
-                    softmax_scale, rope_backend):
+                    softmax_scale, rope_backend, backend):
+    q, k, v = guard_inputs("cross_view_attention", backend, q, k, v)
     if rays is not None:
         q, k = geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
                            interleaved=interleaved, backend=rope_backend)
     out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2),
-                                         v.transpose(1, 2), scale=softmax_scale)
-    return out.transpose(1, 2)
+                                         v.transpose(1, 2), scale=softmax_scale).transpose(1, 2)
+    if out.device.type == "cpu":
+        # PyTorch's CPU kernel returns zeros for a query row holding NaN or inf, where the
+        # definition gives NaN: 0 * (a non-finite row sum) is NaN exactly there, and adds
+        # nothing to the gradients.
+        out = out + q.sum(dim=-1, keepdim=True).to(out.dtype) * 0
+    return out
 
 
 def cross_view_attention(
@@ -108,7 +115,7 @@ def cross_view_attention(
             get_impl("geo_rope_qk", "cpp", q.device)
         return _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs,
                                interleaved, softmax_scale,
-                               "cpp" if backend == "cpp" else "auto")
+                               "cpp" if backend == "cpp" else "auto", backend)
     impl = get_impl("cross_view_attention", backend, q.device)
     check_kernel_dtype("cross_view_attention", backend, "q", q)
     if backend == "triton" and geometry_requires_grad(rays, pose, ray_freqs, pose_freqs):
