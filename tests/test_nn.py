@@ -25,6 +25,7 @@ from paiworld.nn import (
     euler_sample,
     flow_matching_loss,
     render_action_maps,
+    timestep_embedding,
 )
 from tests.utils import assert_close
 
@@ -499,3 +500,174 @@ def test_action_map_optical_axis_hits_principal_point():
     nan_points = points.clone()
     nan_points[0, 0, 0, 0] = float("nan")
     assert torch.isnan(render_action_maps(nan_points, grip, cams)[0, :, 0, 0]).all()
+
+
+# ----------------------------------------------------------------------------- argument checks
+
+def _singular_at(K: torch.Tensor, index, row: int | None = None) -> torch.Tensor:
+    """``K`` with the matrix at ``index`` made singular: ``row`` zeroed, or all of it."""
+    K = K.clone()
+    if row is None:
+        K[index] = 0.0
+    else:
+        K[index][row] = 0.0
+    return K
+
+
+@pytest.mark.parametrize("name,build", [
+    pytest.param("K", lambda c: Cameras(_singular_at(c.K, (0, 1, 2), row=0), c.R, c.t, (2, 3)),
+                 id="K-zero-focal-row"),
+    pytest.param("K", lambda c: Cameras(_singular_at(c.K, (0, 1, 2), row=2), c.R, c.t, (2, 3)),
+                 id="K-zero-homogeneous-row"),
+    pytest.param("K_img", lambda c: Cameras.from_image_intrinsics(
+        _singular_at(c.K, (0, 1, 2)), (8, 12), c.R, c.t, (2, 3)), id="K_img-zero-matrix"),
+])
+def test_cameras_reject_singular_intrinsics(name, build):
+    cams = make_cameras(1, 2, 3, (2, 3), dtype=torch.float64)
+    with pytest.raises(ValueError, match=rf"^{name} is singular at \(b, t, v\) = \(0, 1, 2\)"):
+        build(cams)
+    # NaN is not singular: NaN intrinsics give NaN rays of that view only.
+    K = cams.K.clone()
+    K[0, 1, 2, 0, 0] = float("nan")
+    rays = Cameras(K, cams.R, cams.t, (2, 3)).rays().view(1, 2, 3, 6, 3)
+    assert torch.isnan(rays[0, 1, 2]).all() and torch.isfinite(rays[0, :, :2]).all()
+
+
+def _channel_case(module: str):
+    """Call ``module`` with 16-channel inputs where 32 are due (or a 4-wide cond of 8)."""
+    hw, cams = (2, 2), make_cameras(1, 2, 3, (2, 2))
+    cond, x, x16 = torch.randn(1, 8), torch.randn(1, 2, 3, 4, 32), torch.randn(1, 2, 3, 4, 16)
+    if module == "spatial_concat":
+        return SpatialConcatAttention(32, 2, backend=BACKEND)(x16, cams)
+    if module == "temporal":
+        return TemporalAttention(32, 2, backend=BACKEND)(torch.randn(3, 2, 4, 16), hw)
+    if module in ("cross_view", "cross_view-cond"):
+        layer = CrossViewAttention(32, 2, 8, backend=BACKEND)
+        return layer(x16, cond, cams) if module == "cross_view" else layer(x, cond[:, :4], cams)
+    if module in ("block", "block-cond"):
+        block = MultiViewDiTBlock(32, 2, 8, cross_view=True, backend=BACKEND)
+        return block(x16, cond, cams) if module == "block" else block(x, cond[:, :4], cams)
+    if module == "dit":
+        config = MultiViewDiTConfig(**TINY)
+        latent, cams, text = tiny_inputs(config)
+        return MultiViewDiT(config)(latent.repeat(1, 1, 2, 1, 1, 1), torch.rand(2), text, cams)
+    feats = torch.randn(1, 2 * 3 * 4, 8)
+    if module == "repa_projector":
+        return REPAProjector(16, 5)(feats, num_frames=2, grid_hw=hw)
+    teacher = torch.randn(1, 3, 2, 2, 2, 5)
+    return Latent3DREPA(16, 5, backend=BACKEND)(feats, teacher, num_frames=2, grid_hw=hw)
+
+
+@pytest.mark.parametrize("module,match", [
+    pytest.param("spatial_concat", r"^x must have 32 channels \(the module's dim\), got 16$",
+                 id="spatial_concat-x"),
+    pytest.param("temporal", r"^x must have 32 channels \(the module's dim\), got 16$",
+                 id="temporal-x"),
+    pytest.param("cross_view", r"^x must have 32 channels \(the module's dim\), got 16$",
+                 id="cross_view-x"),
+    pytest.param("cross_view-cond", r"^cond must have shape \(B, cond_dim\) = \(1, 8\)",
+                 id="cross_view-cond"),
+    pytest.param("block", r"^x must have 32 channels \(the module's dim\), got 16$",
+                 id="block-x"),
+    pytest.param("block-cond", r"^cond must have shape \(B, cond_dim\) = \(1, 8\)",
+                 id="block-cond"),
+    pytest.param("dit", r"^latent must have 3 channels \(config.latent_channels\), got 6$",
+                 id="dit-latent"),
+    pytest.param("repa_projector", r"^features must have 16 channels \(the projector's "
+                 r"model_dim\), got 8$", id="repa_projector-features"),
+    pytest.param("latent_3d_repa", r"^features must have 16 channels \(the projector's "
+                 r"model_dim\), got 8$", id="latent_3d_repa-features"),
+])
+def test_wrong_channel_count_names_the_argument(module, match):
+    with pytest.raises(ValueError, match=match):
+        _channel_case(module)
+
+
+_REPA_ARGS = dict(model_dim=16, teacher_dim=4, spatial_anchors=4, temporal_anchors=8,
+                  backend=BACKEND)
+
+
+@pytest.mark.parametrize("changed,error,match", [
+    pytest.param(dict(backend="cudnn"), ValueError, r"^backend must be one of \('auto', "
+                 r"'triton', 'cpp', 'reference'\) for relation_loss, got 'cudnn'$",
+                 id="backend-unknown"),
+    pytest.param(dict(backend="sdpa"), ValueError, "^backend", id="backend-attention-only"),
+    pytest.param(dict(backend=None), TypeError, "^backend", id="backend-not-str"),
+    pytest.param(dict(spatial_anchors=0), ValueError, "^spatial_anchors", id="spatial-zero"),
+    pytest.param(dict(spatial_anchors=-3), ValueError, "^spatial_anchors", id="spatial-neg"),
+    pytest.param(dict(spatial_anchors=2.0), TypeError, "^spatial_anchors", id="spatial-float"),
+    pytest.param(dict(temporal_anchors=0), ValueError, "^temporal_anchors", id="temporal-zero"),
+    pytest.param(dict(temporal_anchors=True), TypeError, "^temporal_anchors",
+                 id="temporal-bool"),
+    pytest.param(dict(weight=-0.5), ValueError, "^weight", id="weight-negative"),
+    pytest.param(dict(weight=float("nan")), ValueError, "^weight", id="weight-nan"),
+    pytest.param(dict(weight="0.5"), TypeError, "^weight", id="weight-str"),
+    pytest.param(dict(beta=-1.0), ValueError, "^beta", id="beta-negative"),
+    pytest.param(dict(model_dim=0), ValueError, "^model_dim", id="model_dim-zero"),
+    pytest.param(dict(teacher_dim=0), ValueError, "^teacher_dim", id="teacher_dim-zero"),
+    pytest.param(dict(hidden_dim=0), ValueError, "^hidden_dim", id="hidden_dim-zero"),
+])
+def test_latent_3d_repa_rejects_bad_arguments_at_construction(changed, error, match):
+    with pytest.raises(error, match=match):
+        Latent3DREPA(**{**_REPA_ARGS, **changed})
+
+
+def _action_maps_out_hw():
+    cams = make_cameras(1, 2, 2, (2, 2))
+    render_action_maps(torch.randn(1, 2, 1, 3), torch.rand(1, 2, 1), cams, out_hw=(0, 4))
+
+
+@pytest.mark.parametrize("build,error,match", [
+    pytest.param(lambda: SpatialConcatAttention(32, 0), ValueError, "^num_heads",
+                 id="spatial_concat-num_heads-zero"),
+    pytest.param(lambda: SpatialConcatAttention(32, 2.0), TypeError, "^num_heads",
+                 id="spatial_concat-num_heads-float"),
+    pytest.param(lambda: SpatialConcatAttention(0, 4), ValueError, "^dim must be",
+                 id="spatial_concat-dim-zero"),
+    pytest.param(lambda: SpatialConcatAttention(24, 4), ValueError, r"^dim / num_heads = 6",
+                 id="spatial_concat-head_dim-6"),
+    pytest.param(lambda: TemporalAttention(24, 4), ValueError, r"^dim / num_heads = 6",
+                 id="temporal-head_dim-6"),
+    pytest.param(lambda: TemporalAttention(16, 4), ValueError, r"^dim / num_heads = 4",
+                 id="temporal-head_dim-4"),
+    pytest.param(lambda: TemporalAttention(1024, 2), ValueError, r"^dim / num_heads = 512",
+                 id="temporal-head_dim-512"),
+    pytest.param(lambda: TemporalAttention(32, 2, rope_theta=0.0), ValueError, "^rope_theta",
+                 id="temporal-rope_theta"),
+    pytest.param(lambda: CrossViewAttention(32, 2, 0), ValueError, "^cond_dim",
+                 id="cross_view-cond_dim"),
+    pytest.param(lambda: MultiViewDiTBlock(32, 2, -1), ValueError, "^cond_dim",
+                 id="block-cond_dim"),
+    pytest.param(lambda: MultiViewDiTBlock(32, 2, 8, mlp_ratio=0.0), ValueError, "^mlp_ratio",
+                 id="block-mlp_ratio-zero"),
+    pytest.param(lambda: MultiViewDiTBlock(32, 2, 8, mlp_ratio="4"), TypeError, "^mlp_ratio",
+                 id="block-mlp_ratio-str"),
+    pytest.param(lambda: MultiViewDiTConfig(**{**TINY, "rope_theta": 0.0}), ValueError,
+                 "^rope_theta", id="config-rope_theta"),
+    pytest.param(lambda: MultiViewDiTConfig(**{**TINY, "mlp_ratio": "2"}), TypeError,
+                 "^mlp_ratio", id="config-mlp_ratio-str"),
+    pytest.param(lambda: MultiViewDiTConfig(**{**TINY, "mlp_ratio": 0.01}), ValueError,
+                 "^mlp_ratio", id="config-mlp_ratio-no-hidden-width"),
+    pytest.param(lambda: MultiViewDiTConfig(**{**TINY, "spatial_concat_period": True}),
+                 ValueError, "^spatial_concat_period", id="config-spatial_concat_period-bool"),
+    pytest.param(lambda: MultiViewDiTConfig(**{**TINY, "repa_layer": True}), ValueError,
+                 "^repa_layer", id="config-repa_layer-bool"),
+    pytest.param(lambda: MultiViewDiTConfig(**{**TINY, "action_channels": True}), ValueError,
+                 "^action_channels", id="config-action_channels-bool"),
+    pytest.param(lambda: MultiViewDiTConfig(**{**TINY, "cross_view_layers": 1}), TypeError,
+                 "^cross_view_layers", id="config-cross_view_layers-int"),
+    pytest.param(lambda: MultiViewDiTConfig(**{**TINY, "cross_view_layers": (True,)}),
+                 ValueError, "^cross_view_layers", id="config-cross_view_layers-bool"),
+    pytest.param(lambda: REPAProjector(8, 4, kernel_size=3.0), TypeError, "^kernel_size",
+                 id="repa_projector-kernel_size-float"),
+    pytest.param(lambda: REPAProjector(8, 4, kernel_size=-1), ValueError, "^kernel_size",
+                 id="repa_projector-kernel_size-negative"),
+    pytest.param(lambda: timestep_embedding(torch.rand(2), 0), ValueError, "^dim",
+                 id="timestep_embedding-dim-zero"),
+    pytest.param(_action_maps_out_hw, ValueError, "^out_hw", id="render_action_maps-out_hw"),
+    pytest.param(lambda: flow_matching_loss(lambda z, s: z, torch.randn(2, 3), s=[0.1, 0.2]),
+                 TypeError, "^s must be", id="flow_matching_loss-s-list"),
+])
+def test_constructors_and_functions_reject_bad_arguments(build, error, match):
+    with pytest.raises(error, match=match):
+        build()

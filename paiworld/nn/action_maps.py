@@ -8,7 +8,7 @@ import torch
 
 from paiworld.geometry import scale_intrinsics
 
-from .cameras import Cameras, pinhole_project
+from .cameras import Cameras, _check_hw, pinhole_project
 
 __all__ = ["render_action_maps"]
 
@@ -45,7 +45,7 @@ def render_action_maps(points_world: torch.Tensor, gripper: torch.Tensor, camera
         raise ValueError(f"gripper must have shape (B, T, P) = {tuple(points_world.shape[:3])}")
     if not (isinstance(sigma, (int, float)) and 0 < sigma < math.inf):  # traceable, NaN fails
         raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
-    h, w = cameras.grid_hw if out_hw is None else (int(out_hw[0]), int(out_hw[1]))
+    h, w = cameras.grid_hw if out_hw is None else _check_hw("out_hw", out_hw)
     K = cameras.K if (h, w) == cameras.grid_hw else scale_intrinsics(cameras.K,
                                                                      cameras.grid_hw, (h, w))
     uv, depth = pinhole_project(K, cameras.R, cameras.t, points_world)    # (B,T,V,P,2), (..)

@@ -17,17 +17,15 @@ from torch import nn
 from paiworld import ops
 
 from .cameras import Cameras
-from .layers import AdaLNModulation, QKVProjection, check_backend, modulate, rope_backend
+from .layers import (AdaLNModulation, QKVProjection, check_backend, check_channels, check_cond,
+                     check_heads, check_positive_real, modulate, rope_backend)
 from .rope import GeoRoPE, Rope3D
 
 __all__ = ["SpatialConcatAttention", "TemporalAttention", "CrossViewAttention"]
 
 
 def _check_tokens(x: torch.Tensor, ndim: int, layout: str, dim: int) -> None:
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
-    if x.dim() != ndim or x.shape[-1] != dim:
-        raise ValueError(f"x must have shape {layout} with C={dim}, got {tuple(x.shape)}")
+    check_channels("x", x, ndim, layout, dim, "the module's dim")
 
 
 def _check_cameras(cameras, B: int, T: int, V: int, L: int) -> None:
@@ -60,6 +58,7 @@ class SpatialConcatAttention(nn.Module):
                  learnable_rope_scale: bool = False, backend: str = "auto"):
         super().__init__()
         self.backend = check_backend(backend)
+        check_heads(dim, num_heads)
         self.dim = dim
         self.qkv = QKVProjection(dim, num_heads, qk_norm=qk_norm)
         self.rope = GeoRoPE(self.qkv.head_dim, learnable_rope_scale,
@@ -105,9 +104,11 @@ class TemporalAttention(nn.Module):
                  rope_theta: float = 10000.0, backend: str = "auto"):
         super().__init__()
         self.backend = check_backend(backend)
+        # Rope3D's default axes need d_h = d_w = 2 * (D // 6) >= 2, so D >= 8.
+        check_heads(dim, num_heads, min_head_dim=8)
         self.dim = dim
         self.qkv = QKVProjection(dim, num_heads, qk_norm=qk_norm)
-        self.rope = Rope3D(self.qkv.head_dim, theta=rope_theta)
+        self.rope = Rope3D(self.qkv.head_dim, theta=check_positive_real("rope_theta", rope_theta))
         self.proj = nn.Linear(dim, dim)
 
     def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -149,6 +150,8 @@ class CrossViewAttention(nn.Module):
     def __init__(self, dim: int, num_heads: int, cond_dim: int, *, qk_norm: bool = True,
                  learnable_rope_scale: bool = False, backend: str = "auto"):
         super().__init__()
+        check_heads(dim, num_heads)
+        self.dim, self.cond_dim = dim, cond_dim
         self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.modulation = AdaLNModulation(cond_dim, dim, 3)
         self.attn = SpatialConcatAttention(dim, num_heads, qk_norm=qk_norm,
@@ -158,5 +161,7 @@ class CrossViewAttention(nn.Module):
     def forward(self, x: torch.Tensor, cond: torch.Tensor, cameras: Cameras) -> torch.Tensor:
         """``x (B, T, V, L, C)``, ``cond (B, cond_dim)``, ``cameras`` (``B, T, V``, ``h*w = L``)
         -> ``(B, T, V, L, C)``."""
+        _check_tokens(x, 5, "(B, T, V, L, C)", self.dim)
+        check_cond(cond, x.shape[0], self.cond_dim)
         shift, scale, gate = self.modulation(cond, 5)
         return x + gate * self.attn(modulate(self.norm(x), shift, scale), cameras)

@@ -28,6 +28,23 @@ def _check_float(name: str, x) -> None:
         raise TypeError(f"{name} must be float32 or float64, got {x.dtype}")
 
 
+def _check_shape(name: str, K: torch.Tensor) -> None:
+    if K.dim() != 5 or K.shape[-2:] != (3, 3):
+        raise ValueError(f"{name} must have shape (B, T, V, 3, 3), got {tuple(K.shape)}")
+
+
+def _check_invertible(name: str, K: torch.Tensor) -> None:
+    """Every matrix of ``K (B, T, V, 3, 3)`` is invertible."""
+    # Only exact singularity (a zero LU pivot, as linalg.inv): NaN K passes, giving NaN rays.
+    info = torch.linalg.inv_ex(K.detach()).info
+    if bool(info.any()):  # one host sync per Cameras, as torch.linalg.inv's own check
+        bad = info.nonzero()
+        b, t, v = bad[0].tolist()
+        raise ValueError(f"{name} is singular at (b, t, v) = ({b}, {t}, {v}) ({len(bad)} of "
+                         f"{info.numel()} matrices singular): intrinsics must be invertible "
+                         "to cast the token rays")
+
+
 def pinhole_project(K: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                     points_world: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``uv (B, T, V, P, 2)``, ``depth (B, T, V, P)`` of ``points_world (B, T, P, 3)`` seen by
@@ -61,8 +78,7 @@ class Cameras:
         _check_float("K", K)
         _check_float("R", R)
         _check_float("t", t)
-        if K.dim() != 5 or K.shape[-2:] != (3, 3):
-            raise ValueError(f"K must have shape (B, T, V, 3, 3), got {tuple(K.shape)}")
+        _check_shape("K", K)
         if R.shape != K.shape:
             raise ValueError(f"R must have K's shape {tuple(K.shape)}, got {tuple(R.shape)}")
         if tuple(t.shape) != tuple(K.shape[:3]) + (3,):
@@ -73,6 +89,7 @@ class Cameras:
         if R.device != K.device or t.device != K.device:
             raise ValueError(f"K, R and t must be on one device, got {K.device}, {R.device}, "
                              f"{t.device}")
+        _check_invertible("K", K)
         self.K, self.R, self.t = K, R, t
         self._grid_hw = _check_hw("grid_hw", grid_hw)
         B, T, V = K.shape[:3]
@@ -91,6 +108,8 @@ class Cameras:
             R, t, grid_hw: as the constructor.
         """
         _check_float("K_img", K_img)
+        _check_shape("K_img", K_img)
+        _check_invertible("K_img", K_img)
         return cls(scale_intrinsics(K_img, image_hw, grid_hw), R, t, grid_hw)
 
     @property

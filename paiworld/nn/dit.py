@@ -8,11 +8,19 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .attention import CrossViewAttention, SpatialConcatAttention, TemporalAttention
+from paiworld.ops._validation import MAX_HEAD_DIM
+
+from .attention import (CrossViewAttention, SpatialConcatAttention, TemporalAttention,
+                        _check_cameras)
 from .cameras import Cameras
-from .layers import AdaLNModulation, FeedForward, check_backend, modulate
+from .layers import (AdaLNModulation, FeedForward, check_backend, check_channels, check_cond,
+                     check_heads, check_hidden_width, check_positive_real, modulate)
 
 __all__ = ["MultiViewDiTConfig", "MultiViewDiTBlock", "MultiViewDiT", "timestep_embedding"]
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def timestep_embedding(s: torch.Tensor, dim: int, *, scale: float = 1000.0,
@@ -29,8 +37,10 @@ def timestep_embedding(s: torch.Tensor, dim: int, *, scale: float = 1000.0,
     Returns:
         ``(B, dim)`` float32.
     """
-    if dim % 2 != 0:
-        raise ValueError(f"dim must be even, got {dim}")
+    if not _is_int(dim):
+        raise TypeError(f"dim must be an int, got {type(dim).__name__}")
+    if dim < 2 or dim % 2 != 0:
+        raise ValueError(f"dim must be even and >= 2, got {dim}")
     half = dim // 2
     freqs = torch.exp(-math.log(max_period)
                       * torch.arange(half, device=s.device, dtype=torch.float32) / half)
@@ -39,8 +49,26 @@ def timestep_embedding(s: torch.Tensor, dim: int, *, scale: float = 1000.0,
 
 
 def _positive_int(name: str, value) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+    if not _is_int(value) or value < 1:
         raise ValueError(f"{name} must be a positive int, got {value!r}")
+
+
+def _check_block_indices(config: "MultiViewDiTConfig") -> tuple[int, ...]:
+    """``cross_view_layers`` as a tuple of distinct block indices; ``repa_layer`` one or None."""
+    depth = config.depth
+    try:
+        layers = tuple(config.cross_view_layers)
+    except TypeError:
+        raise TypeError(f"cross_view_layers must be a tuple of block indices, got "
+                        f"{config.cross_view_layers!r}") from None
+    if any(not _is_int(i) or not 0 <= i < depth for i in layers) or len(set(layers)) != len(layers):
+        raise ValueError(f"cross_view_layers must be distinct block indices in "
+                         f"[0, depth={depth}), got {config.cross_view_layers!r}")
+    repa = config.repa_layer
+    if repa is not None and not (_is_int(repa) and 0 <= repa < depth):
+        raise ValueError(f"repa_layer must be None or a block index in [0, {depth}), "
+                         f"got {repa!r}")
+    return layers
 
 
 @dataclass(frozen=True)
@@ -91,28 +119,19 @@ class MultiViewDiTConfig:
             _positive_int(name, getattr(self, name))
         if self.dim % self.num_heads != 0:
             raise ValueError(f"dim={self.dim} must be a multiple of num_heads={self.num_heads}")
-        if self.head_dim % 4 != 0 or self.head_dim < 8:
+        if self.head_dim % 4 != 0 or not 8 <= self.head_dim <= MAX_HEAD_DIM:
             raise ValueError(f"head dim dim/num_heads={self.head_dim} must be a multiple of 4 "
-                             "and >= 8 (Geo-RoPE halves, 3D RoPE axes)")
+                             f"in [8, {MAX_HEAD_DIM}] (Geo-RoPE halves, 3D RoPE axes, the "
+                             "attention op's widest head)")
         if self.time_embed_dim % 2 != 0:
             raise ValueError(f"time_embed_dim must be even, got {self.time_embed_dim}")
-        layers = tuple(self.cross_view_layers)
-        if any(not isinstance(i, int) or not 0 <= i < self.depth for i in layers) \
-                or len(set(layers)) != len(layers):
-            raise ValueError(f"cross_view_layers must be distinct block indices in "
-                             f"[0, depth={self.depth}), got {self.cross_view_layers!r}")
-        object.__setattr__(self, "cross_view_layers", layers)
-        if not isinstance(self.spatial_concat_period, int) or self.spatial_concat_period < 0:
-            raise ValueError(f"spatial_concat_period must be an int >= 0, got "
-                             f"{self.spatial_concat_period!r}")
-        if not isinstance(self.action_channels, int) or self.action_channels < 0:
-            raise ValueError(f"action_channels must be an int >= 0, got {self.action_channels!r}")
-        if self.repa_layer is not None and not (isinstance(self.repa_layer, int)
-                                                and 0 <= self.repa_layer < self.depth):
-            raise ValueError(f"repa_layer must be None or a block index in [0, {self.depth}), "
-                             f"got {self.repa_layer!r}")
-        if not self.mlp_ratio > 0:
-            raise ValueError(f"mlp_ratio must be positive, got {self.mlp_ratio}")
+        object.__setattr__(self, "cross_view_layers", _check_block_indices(self))
+        for name in ("spatial_concat_period", "action_channels"):
+            value = getattr(self, name)
+            if not _is_int(value) or value < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+        check_hidden_width(self.dim, self.mlp_ratio)
+        check_positive_real("rope_theta", self.rope_theta)
         check_backend(self.attention_backend)
 
     @property
@@ -150,6 +169,9 @@ class MultiViewDiTBlock(nn.Module):
                  learnable_rope_scale: bool = False, rope_theta: float = 10000.0,
                  backend: str = "auto"):
         super().__init__()
+        check_heads(dim, num_heads, min_head_dim=4 if spatial_concat else 8)
+        hidden = check_hidden_width(dim, mlp_ratio)
+        self.dim, self.cond_dim = dim, cond_dim
         self.spatial_concat = spatial_concat
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
@@ -164,13 +186,16 @@ class MultiViewDiTBlock(nn.Module):
         self.cross_view = (CrossViewAttention(dim, num_heads, cond_dim, qk_norm=qk_norm,
                                               learnable_rope_scale=learnable_rope_scale,
                                               backend=backend) if cross_view else None)
-        self.mlp = FeedForward(dim, int(dim * mlp_ratio))
+        self.mlp = FeedForward(dim, hidden)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, cameras: Cameras, *,
                 frame_offset: int = 0) -> torch.Tensor:
         """``x (B, T, V, L, C)``, ``cond (B, cond_dim)``, ``cameras`` on the token grid
         (``h*w = L``) -> ``(B, T, V, L, C)``. ``frame_offset``: see ``TemporalAttention``."""
+        check_channels("x", x, 5, "(B, T, V, L, C)", self.dim, "the module's dim")
         B, T, V, L, C = x.shape
+        check_cond(cond, B, self.cond_dim)
+        _check_cameras(cameras, B, T, V, L)
         shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(cond, 5)
         h = modulate(self.norm1(x), shift1, scale1)
         if self.spatial_concat:
@@ -243,9 +268,12 @@ class MultiViewDiT(nn.Module):
         c = self.config
         if not isinstance(latent, torch.Tensor):
             raise TypeError(f"latent must be a torch.Tensor, got {type(latent).__name__}")
-        if latent.dim() != 6 or latent.shape[2] != c.latent_channels:
-            raise ValueError(f"latent must have shape (B, V, C, T, h, w) with C="
-                             f"{c.latent_channels}, got {tuple(latent.shape)}")
+        if latent.dim() != 6:
+            raise ValueError(f"latent must have shape (B, V, C, T, h, w) (6 dims), got "
+                             f"{tuple(latent.shape)}")
+        if latent.shape[2] != c.latent_channels:
+            raise ValueError(f"latent must have {c.latent_channels} channels "
+                             f"(config.latent_channels), got {latent.shape[2]}")
         B, V, _, T, h, w = latent.shape
         p = c.patch_size
         if h % p or w % p:

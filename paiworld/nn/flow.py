@@ -44,11 +44,15 @@ def flow_matching_loss(model: Callable, z0: torch.Tensor, *, s: torch.Tensor | N
     gen_device = generator.device if generator is not None else z0.device
     if s is None:
         s = torch.rand(B, generator=generator, device=gen_device, dtype=z0.dtype).to(z0.device)
+    elif not isinstance(s, torch.Tensor):
+        raise TypeError(f"s must be a torch.Tensor or None, got {type(s).__name__}")
     elif tuple(s.shape) != (B,):
         raise ValueError(f"s must have shape (B,) = ({B},), got {tuple(s.shape)}")
     if noise is None:
         noise = torch.randn(z0.shape, generator=generator, device=gen_device,
                             dtype=z0.dtype).to(z0.device)
+    elif not isinstance(noise, torch.Tensor):
+        raise TypeError(f"noise must be a torch.Tensor or None, got {type(noise).__name__}")
     elif noise.shape != z0.shape:
         raise ValueError(f"noise must have z0's shape {tuple(z0.shape)}, got {tuple(noise.shape)}")
     s_b = s.to(z0.dtype).reshape(B, *([1] * (z0.dim() - 1)))

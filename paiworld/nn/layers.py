@@ -1,31 +1,88 @@
 """Small building blocks shared by the attention modules and the DiT: per-head RMSNorm, the
-AdaLN-Zero modulation, the qkv projection and the MLP."""
+AdaLN-Zero modulation, the qkv projection and the MLP, and the argument checks of their
+constructors and forwards (shapes and Python values only: no device sync)."""
 from __future__ import annotations
+
+import math
+import numbers
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from paiworld._dtypes import compute_dtype
+from paiworld.ops import _backends
+from paiworld.ops._validation import MAX_HEAD_DIM, check_int
 
 __all__ = ["HeadRMSNorm", "AdaLNModulation", "modulate", "QKVProjection", "FeedForward",
-           "check_backend", "rope_backend"]
-
-_ATTENTION_BACKENDS = ("auto", "triton", "cpp", "sdpa", "reference")
+           "check_backend", "rope_backend", "check_heads", "check_positive_real",
+           "check_hidden_width", "check_channels", "check_cond"]
 
 
 def check_backend(backend) -> str:
-    """Validate an attention backend name (one of ``paiworld.ops.cross_view_attention``'s)."""
-    if not isinstance(backend, str):
-        raise TypeError(f"backend must be a str, got {type(backend).__name__}")
-    if backend not in _ATTENTION_BACKENDS:
-        raise ValueError(f"backend must be one of {_ATTENTION_BACKENDS}, got {backend!r}")
+    """Validate an attention backend name (``"auto"`` or one of
+    ``paiworld.ops.cross_view_attention``'s in ``ops._backends.BACKENDS``)."""
+    _backends.check_backend("cross_view_attention", backend)
     return backend
 
 
 def rope_backend(attention_backend: str) -> str:
     """The ``ops.geo_rope_qk`` backend matching an attention backend (``sdpa`` has none)."""
     return "auto" if attention_backend == "sdpa" else attention_backend
+
+
+def check_heads(dim, num_heads, *, min_head_dim: int = 4) -> int:
+    """``dim`` and ``num_heads`` positive ints, ``num_heads`` dividing ``dim``, and the head dim
+    ``dim / num_heads`` a multiple of 4 in ``[min_head_dim, MAX_HEAD_DIM]`` (what the attention
+    op and Geo-RoPE take); returns the head dim."""
+    check_int("dim", dim, 1)
+    check_int("num_heads", num_heads, 1)
+    if dim % num_heads != 0:
+        raise ValueError(f"dim={dim} must be a multiple of num_heads={num_heads}")
+    head_dim = dim // num_heads
+    if head_dim % 4 != 0 or not min_head_dim <= head_dim <= MAX_HEAD_DIM:
+        raise ValueError(f"dim / num_heads = {head_dim} (the head dim, dim={dim}, num_heads="
+                         f"{num_heads}) must be a multiple of 4 in [{min_head_dim}, "
+                         f"{MAX_HEAD_DIM}]")
+    return head_dim
+
+
+def check_positive_real(name: str, value) -> float:
+    """A finite real ``> 0`` (a bool is no number here); returns it as a float."""
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
+    if not 0 < value < math.inf:  # NaN fails too
+        raise ValueError(f"{name} must be finite and > 0, got {value}")
+    return float(value)
+
+
+def check_hidden_width(dim: int, mlp_ratio) -> int:
+    """The MLP hidden width ``int(dim * mlp_ratio)``, at least 1."""
+    hidden = int(dim * check_positive_real("mlp_ratio", mlp_ratio))
+    if hidden < 1:
+        raise ValueError(f"mlp_ratio={mlp_ratio} gives an MLP hidden width "
+                         f"int(dim * mlp_ratio) = {hidden} for dim={dim}; it must be >= 1")
+    return hidden
+
+
+def check_channels(name: str, x, ndim: int, layout: str, channels: int, what: str) -> None:
+    """``x`` a tensor of ``ndim`` dims whose last dim is ``channels`` (``what`` says where
+    that number comes from); shapes only, so no device sync."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.dim() != ndim:
+        raise ValueError(f"{name} must have shape {layout} ({ndim} dims), got {tuple(x.shape)}")
+    if x.shape[-1] != channels:
+        raise ValueError(f"{name} must have {channels} channels ({what}), got {x.shape[-1]}")
+
+
+def check_cond(cond, batch: int, cond_dim: int) -> None:
+    """``cond`` is ``(batch, cond_dim)``, or ``(1, cond_dim)``, broadcast over the batch."""
+    if not isinstance(cond, torch.Tensor):
+        raise TypeError(f"cond must be a torch.Tensor, got {type(cond).__name__}")
+    if cond.dim() != 2 or cond.shape[0] not in (1, batch) or cond.shape[1] != cond_dim:
+        raise ValueError(f"cond must have shape (B, cond_dim) = {(batch, cond_dim)} or "
+                         f"{(1, cond_dim)}, got {tuple(cond.shape)}")
 
 
 class HeadRMSNorm(nn.Module):
@@ -61,6 +118,9 @@ class AdaLNModulation(nn.Module):
 
     def __init__(self, cond_dim: int, dim: int, num_chunks: int):
         super().__init__()
+        check_int("cond_dim", cond_dim, 1)
+        check_int("dim", dim, 1)
+        check_int("num_chunks", num_chunks, 1)
         self.num_chunks = num_chunks
         self.linear = nn.Linear(cond_dim, num_chunks * dim)
         nn.init.zeros_(self.linear.weight)
@@ -69,8 +129,10 @@ class AdaLNModulation(nn.Module):
     def forward(self, cond: torch.Tensor, ndim: int) -> tuple[torch.Tensor, ...]:
         """``num_chunks`` tensors of shape ``(B, 1, .., 1, dim)`` with ``ndim`` dims, to
         broadcast against an ``ndim``-dim activation ``(B, .., dim)``."""
-        if cond.dim() != 2:
-            raise ValueError(f"cond must have shape (B, cond_dim), got {tuple(cond.shape)}")
+        cond_dim = self.linear.in_features
+        if cond.dim() != 2 or cond.shape[1] != cond_dim:
+            raise ValueError(f"cond must have shape (B, cond_dim) with cond_dim={cond_dim}, "
+                             f"got {tuple(cond.shape)}")
         out = self.linear(F.silu(cond))
         out = out.view(cond.shape[0], *([1] * (ndim - 2)), out.shape[-1])
         return out.chunk(self.num_chunks, dim=-1)
@@ -85,10 +147,8 @@ class QKVProjection(nn.Module):
 
     def __init__(self, dim: int, num_heads: int, *, qk_norm: bool = True):
         super().__init__()
-        if dim % num_heads != 0:
-            raise ValueError(f"dim={dim} must be a multiple of num_heads={num_heads}")
         self.num_heads = num_heads
-        self.head_dim = dim // num_heads
+        self.head_dim = check_heads(dim, num_heads)
         self.qkv = nn.Linear(dim, 3 * dim)
         self.q_norm = HeadRMSNorm(self.head_dim) if qk_norm else nn.Identity()
         self.k_norm = HeadRMSNorm(self.head_dim) if qk_norm else nn.Identity()
@@ -104,6 +164,8 @@ class FeedForward(nn.Module):
 
     def __init__(self, dim: int, hidden_dim: int):
         super().__init__()
+        check_int("dim", dim, 1)
+        check_int("hidden_dim", hidden_dim, 1)
         self.fc1 = nn.Linear(dim, hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, dim)
 

@@ -2,6 +2,8 @@
 and the weighted spatial + temporal relation loss over ``ops.latent_3d_repa_loss``."""
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Sequence
 
 import torch
@@ -11,6 +13,8 @@ from torch import nn
 from paiworld._dtypes import compute_dtype
 
 from paiworld import ops
+from paiworld.ops._backends import check_backend
+from paiworld.ops._validation import check_beta, check_int
 
 __all__ = ["REPAProjector", "align_teacher_features", "Latent3DREPA"]
 
@@ -49,9 +53,12 @@ class REPAProjector(nn.Module):
     def __init__(self, model_dim: int, teacher_dim: int, *, hidden_dim: int | None = None,
                  kernel_size: int = 3):
         super().__init__()
-        if kernel_size % 2 != 1:
+        check_int("model_dim", model_dim, 1)
+        check_int("teacher_dim", teacher_dim, 1)
+        hidden = model_dim if hidden_dim is None else check_int("hidden_dim", hidden_dim, 1)
+        if check_int("kernel_size", kernel_size, 1) % 2 != 1:
             raise ValueError(f"kernel_size must be odd, got {kernel_size}")
-        hidden = model_dim if hidden_dim is None else hidden_dim
+        self.model_dim = model_dim
         self.conv1 = nn.Conv3d(model_dim, hidden, kernel_size, padding=kernel_size // 2)
         self.conv2 = nn.Conv3d(hidden, teacher_dim, 1)
 
@@ -60,6 +67,9 @@ class REPAProjector(nn.Module):
         """``features (B, T*V*h*w, model_dim)`` in DiT token order ``(t, v, row, col)`` ->
         ``(B, T*V*h*w, teacher_dim)`` in the same order."""
         V = _grid_tokens(features, num_frames, grid_hw)
+        if features.shape[-1] != self.model_dim:
+            raise ValueError(f"features must have {self.model_dim} channels (the projector's "
+                             f"model_dim), got {features.shape[-1]}")
         B, _, C = features.shape
         h, w = grid_hw
         x = features.reshape(B, num_frames, V, h, w, C).permute(0, 2, 5, 1, 3, 4)
@@ -114,6 +124,15 @@ def align_teacher_features(feats: torch.Tensor, num_frames: int,
     return x.reshape(B, num_frames * V * h * w, C).to(feats.dtype)
 
 
+def _check_weight(weight) -> float:
+    """The loss weight: a finite real ``>= 0`` (0 turns the loss off)."""
+    if not isinstance(weight, numbers.Real) or isinstance(weight, bool):
+        raise TypeError(f"weight must be a real number, got {type(weight).__name__}")
+    if not 0 <= weight < math.inf:  # NaN fails too
+        raise ValueError(f"weight must be finite and >= 0, got {weight}")
+    return float(weight)
+
+
 class Latent3DREPA(nn.Module):
     """Latent 3D-REPA loss ``weight * (L_spatial + L_temporal)`` of projected DiT features
     against a frozen 3D teacher.
@@ -138,12 +157,15 @@ class Latent3DREPA(nn.Module):
                  temporal_anchors: int = 1024, weight: float = 0.5, *, beta: float = 1.0,
                  hidden_dim: int | None = None, backend: str = "auto"):
         super().__init__()
-        self.projector = REPAProjector(model_dim, teacher_dim, hidden_dim=hidden_dim)
-        self.spatial_anchors = spatial_anchors
-        self.temporal_anchors = temporal_anchors
-        self.weight = float(weight)
+        # The arguments of ops.latent_3d_repa_loss, checked here as that op checks them.
+        self.spatial_anchors = check_int("spatial_anchors", spatial_anchors, 1)
+        self.temporal_anchors = check_int("temporal_anchors", temporal_anchors, 1)
+        check_beta(beta)
+        check_backend("relation_loss", backend)
+        self.weight = _check_weight(weight)
         self.beta = beta
         self.backend = backend
+        self.projector = REPAProjector(model_dim, teacher_dim, hidden_dim=hidden_dim)
 
     def forward(self, features: torch.Tensor, teacher_features: torch.Tensor, *,
                 num_frames: int, grid_hw: Sequence[int],
