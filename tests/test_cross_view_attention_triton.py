@@ -14,6 +14,7 @@ import torch
 
 import dataclasses
 import functools
+import importlib
 
 from torch._subclasses.fake_tensor import FakeTensorMode
 
@@ -347,3 +348,17 @@ def test_auto_backend_is_usable():
                                          rays=rays, pose=pose, ray_freqs=rf, pose_freqs=pf)
     base, _ = _torch_same_dtype(q, k, v, (rays, pose, rf, pf), V, True, 1 / math.sqrt(D))
     assert_flash_close("auto out", out, ref, base)
+
+
+def test_custom_op_called_without_saved_rotation_names_the_public_op():
+    """The registered op called directly with ``save_rotated=False`` keeps nothing for the
+    backward: differentiating it says which function to call instead."""
+    B, S, H, D, V = 1, 6, 2, 32, 2
+    q, k, v = (torch.randn(B, S, H, D, device=DEVICE, requires_grad=True) for _ in range(3))
+    rays, pose, rf, pf = random_geometry(B, S, V, D)
+    importlib.import_module("paiworld.kernels.attention.op")  # registers the op
+    out, *_ = torch.ops.paiworld.cross_view_attention_triton(q, k, v, rays, pose, rf, pf, V,
+                                                             True, D ** -0.5, False)
+    with pytest.raises(RuntimeError, match="differentiate through "
+                                           "paiworld.ops.cross_view_attention"):
+        out.sum().backward()

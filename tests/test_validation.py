@@ -251,3 +251,38 @@ def test_double_backward_is_computed_or_a_clear_error(op, backend):
     torch.manual_seed(0)
     want = _second_order("reference", op)
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+
+
+def _unused_output_grads(op, backend):
+    """The inputs' gradients when only the first output of ``op`` enters the loss."""
+    B_, S_, H_, D_, V_ = 1, 6, 2, 16, 2
+    geo = random_geometry(B_, S_, V_, D_, device="cpu")
+    tokens = [torch.randn(B_, S_, H_, D_, requires_grad=True) for _ in range(3)]
+    if op == "geo_rope_qk":
+        q_rot, _ = ops.geo_rope_qk(*tokens[:2], *geo, num_views=V_, backend=backend)
+        q_rot.sum().backward()
+        return {"q": tokens[0].grad, "k": tokens[1].grad}
+    _, lse = ops.cross_view_attention(*tokens, num_views=V_, rays=geo[0], pose=geo[1],
+                                      return_lse=True, backend=backend)
+    lse.sum().backward()
+    return dict(zip("qkv", (t.grad for t in tokens)))
+
+
+@pytest.mark.parametrize("op, backend", [
+    ("geo_rope_qk", "cpp"), ("geo_rope_qk", "triton"), ("cross_view_attention", "triton"),
+])
+def test_unused_output_gives_none_as_the_reference(op, backend):
+    """An input that reaches the loss only through an unused output gets grad None (not a
+    zero tensor), as autograd gives on the reference; the others get the reference's."""
+    if backend not in ops.available_backends(op, "cpu"):
+        pytest.skip(f"backend {backend!r} unavailable here")
+    torch.manual_seed(0)
+    got = _unused_output_grads(op, backend)
+    torch.manual_seed(0)
+    want = _unused_output_grads(op, "reference")
+    for name in want:
+        if want[name] is None:
+            assert got[name] is None, f"{name}: got a {tuple(got[name].shape)} gradient, not None"
+        else:
+            torch.testing.assert_close(got[name], want[name], rtol=1e-4, atol=1e-4,
+                                       msg=lambda m, n=name: f"d{n}: {m}")

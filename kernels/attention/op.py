@@ -76,16 +76,17 @@ def _setup_context(ctx, inputs, output):
 
 def _backward(ctx, dout, dlse, _dq_rot, _dk_rot):
     if not ctx.has_rotated:
-        raise RuntimeError("paiworld::cross_view_attention_triton ran with save_rotated=False, "
-                           "so it kept no rotated q/k to differentiate through; call it with "
-                           "save_rotated=True (cross_view_attention does when grads are needed)")
+        raise RuntimeError("paiworld::cross_view_attention_triton: this call kept no rotated q "
+                           "and k, so it cannot be differentiated; differentiate through "
+                           "paiworld.ops.cross_view_attention instead")
     q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs = ctx.saved_tensors
+    v_used = dout is not None  # v reaches lse through nothing: its grad is None without dout
     if dout is None:
         dout = torch.zeros_like(out)
     dq, dk, dv = _attention_backward_op(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose,
                                         ray_freqs, pose_freqs, ctx.num_views, ctx.interleaved,
                                         ctx.softmax_scale)
-    return dq, dk, dv, None, None, None, None, None, None, None, None
+    return dq, dk, dv if v_used else None, None, None, None, None, None, None, None, None
 
 
 def _no_double_backward(ctx, *grads):
@@ -127,11 +128,13 @@ def cross_view_attention(
 
     Returns:
         ``out (B, S, H, D)`` in q's dtype; with ``return_lse`` also ``lse (B, H, S)`` float32,
-        natural log (differentiable too). Gradients flow to q, k and v; the geometry gets none.
+        natural log (differentiable too). Gradients flow to q, k and v (v's is None when only
+        lse is used); the geometry gets none (``paiworld.ops`` rotates first when it needs one).
     """
     scale = 1.0 / math.sqrt(q.shape[-1]) if softmax_scale is None else float(softmax_scale)
     save = (rays is not None and torch.is_grad_enabled()
-            and (q.requires_grad or k.requires_grad or v.requires_grad))
+            and any(t is not None and t.requires_grad
+                    for t in (q, k, v, rays, pose, ray_freqs, pose_freqs)))
     out, lse, _, _ = _attention_op(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views,
                                    interleaved, scale, save)
     return (out, lse) if return_lse else out

@@ -90,20 +90,31 @@ def _geo_rope_qk_fake(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interl
 
 def _geo_rope_qk_setup(ctx, inputs, output):
     _, _, rays, pose, ray_freqs, pose_freqs, num_views, interleaved = inputs
+    # An output that takes no part in the loss gets grad None (as the reference gives), so
+    # only the used one is rotated back.
+    ctx.set_materialize_grads(False)
     ctx.save_for_backward(rays, pose, ray_freqs, pose_freqs)
     ctx.num_views, ctx.interleaved = num_views, interleaved
 
 
-def _geo_rope_qk_grad(ctx, grad_q, grad_k):
-    gq, gk = _geo_rope_qk_backward_op(grad_q, grad_k, *ctx.saved_tensors, ctx.num_views,
-                                      ctx.interleaved)
+def _rotate_pair(ctx, pair_op, single_op, grad_q, grad_k):
+    """``(grad_q, grad_k)`` rotated by ``pair_op`` in one pass, or by ``single_op`` where only
+    one of them is given (the other stays None)."""
+    args = (*ctx.saved_tensors, ctx.num_views, ctx.interleaved)
+    if grad_q is not None and grad_k is not None:
+        gq, gk = pair_op(grad_q, grad_k, *args)
+    else:
+        gq = None if grad_q is None else single_op(grad_q, *args)
+        gk = None if grad_k is None else single_op(grad_k, *args)
     return gq, gk, None, None, None, None, None, None
+
+
+def _geo_rope_qk_grad(ctx, grad_q, grad_k):
+    return _rotate_pair(ctx, _geo_rope_qk_backward_op, _geo_rope_backward_op, grad_q, grad_k)
 
 
 def _geo_rope_qk_backward_grad(ctx, grad_q, grad_k):
-    gq, gk = _geo_rope_qk_op(grad_q, grad_k, *ctx.saved_tensors, ctx.num_views,
-                             ctx.interleaved)
-    return gq, gk, None, None, None, None, None, None
+    return _rotate_pair(ctx, _geo_rope_qk_op, _geo_rope_op, grad_q, grad_k)
 
 
 _geo_rope_qk_op.register_autograd(_geo_rope_qk_grad, setup_context=_geo_rope_qk_setup)

@@ -40,6 +40,34 @@ def _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs, inter
     return out
 
 
+def _attention_geometry(q, rays, pose, ray_freqs, pose_freqs, num_views):
+    """Validated ``(ray_freqs, pose_freqs)``: the defaults for ``q``'s head dim when rays and
+    pose come without frequencies; None for plain attention."""
+    if rays is None and pose is None:
+        check_no_geometry_given(ray_freqs=ray_freqs, pose_freqs=pose_freqs)
+        return None, None
+    if rays is None or pose is None:
+        raise ValueError("rays and pose must be given together (or both left None)")
+    if ray_freqs is None and pose_freqs is None:
+        ray_freqs, pose_freqs = geo_rope_frequencies(q.shape[-1], device=q.device)
+    elif ray_freqs is None or pose_freqs is None:
+        raise ValueError("ray_freqs and pose_freqs must be given together (or both None for "
+                         "the defaults)")
+    check_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)
+    return ray_freqs, pose_freqs
+
+
+def _check_softmax_scale(softmax_scale) -> float | None:
+    if softmax_scale is None:
+        return None
+    if not isinstance(softmax_scale, (int, float)) or isinstance(softmax_scale, bool):
+        raise TypeError(f"softmax_scale must be a float or None, got "
+                        f"{type(softmax_scale).__name__}")
+    if not -math.inf < softmax_scale < math.inf:  # traceable, as check_beta
+        raise ValueError(f"softmax_scale must be finite, got {softmax_scale}")
+    return float(softmax_scale)
+
+
 def cross_view_attention(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -86,24 +114,8 @@ def cross_view_attention(
     check_num_views(num_views, q.shape[1])
     check_bool("interleaved", interleaved)
     check_bool("return_lse", return_lse)
-    if rays is None and pose is None:
-        check_no_geometry_given(ray_freqs=ray_freqs, pose_freqs=pose_freqs)
-    elif rays is None or pose is None:
-        raise ValueError("rays and pose must be given together (or both left None)")
-    else:
-        if ray_freqs is None and pose_freqs is None:
-            ray_freqs, pose_freqs = geo_rope_frequencies(q.shape[-1], device=q.device)
-        elif ray_freqs is None or pose_freqs is None:
-            raise ValueError("ray_freqs and pose_freqs must be given together (or both None "
-                             "for the defaults)")
-        check_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)
-    if softmax_scale is not None:
-        if not isinstance(softmax_scale, (int, float)) or isinstance(softmax_scale, bool):
-            raise TypeError(f"softmax_scale must be a float or None, got "
-                            f"{type(softmax_scale).__name__}")
-        if not -math.inf < softmax_scale < math.inf:  # traceable, as check_beta
-            raise ValueError(f"softmax_scale must be finite, got {softmax_scale}")
-        softmax_scale = float(softmax_scale)
+    ray_freqs, pose_freqs = _attention_geometry(q, rays, pose, ray_freqs, pose_freqs, num_views)
+    softmax_scale = _check_softmax_scale(softmax_scale)
     check_backend("cross_view_attention", backend)
     if backend == "auto":
         backend = attention_auto_backend(q.device, q.dtype, q.shape[-1], return_lse=return_lse)
