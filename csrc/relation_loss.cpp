@@ -20,28 +20,81 @@
 // the result by the upstream gradient.
 //
 // Work split: rows are cut into blocks of kBlockRows, so only kBlockRows x K of the relation
-// matrices exists at a time. Determinism: the loss is the sum of per-block partial sums in
-// block order; blocks are dealt to at most get_num_threads() chunks by index alone, each
-// chunk accumulates its own dA, and the chunks' dA are summed in chunk order before the
-// anchors' share is added to the rows in anchor order.
+// matrices exists at a time, and each group's blocks into a fixed number of chunks of
+// consecutive blocks (chunks_per_group: from G, M and K alone). A task is one chunk: it runs its
+// blocks in block order and accumulates its own dA = P^T Y_model partial (K x C1); tasks are
+// dealt to the threads by parallel_for, and which thread runs a task changes nothing it
+// computes. The loss is the sum of per-block partial sums in block order; an
+// anchor's dA is its chunks' partials summed in chunk order (one task per anchor row), pushed
+// through the anchor's normalisation and added to its row in anchor order (anchors may
+// repeat). Every row's own share is written by the one task that owns its block, and a task's
+// matmuls run on its own thread (SerialBlasGuard).
+// Determinism: loss and gradient are independent of the thread count (torch.set_num_threads)
+// and of the scheduling: bitwise identical for a given shape, dtype and build.
 #include "paiworld_cpu.h"
 
+#include <ATen/Config.h>
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
 #include <ATen/ops/mm.h>
 #include <ATen/ops/scalar_tensor.h>
-#include <ATen/ops/zeros.h>
 
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
+#if AT_MKL_ENABLED() && defined(__GNUC__) && !defined(_WIN32)
+// MKL's C entry point (mkl_service.h maps mkl_set_num_threads_local to it), exported by
+// libtorch_cpu in MKL builds; weak, so a library without it loads and the pin is skipped.
+extern "C" int MKL_Set_Num_Threads_Local(int) __attribute__((weak));
+#define PAIWORLD_PIN_MKL 1
+#endif
+
 namespace paiworld {
 namespace {
+
+// Runs the BLAS calls of one task on its own thread: MKL's result for a given shape changes
+// with the threads it may use (it splits a long reduction, e.g. P A_model over K, among them,
+// and differs again inside a parallel region), and that number follows torch.set_num_threads.
+// Pinned to one thread, a matmul's result depends on its shape alone. OpenBLAS divides only
+// the output among its threads (and runs one inside an OpenMP region).
+struct SerialBlasGuard {
+#ifdef PAIWORLD_PIN_MKL
+  int previous = -1;
+  SerialBlasGuard() {
+    if (&MKL_Set_Num_Threads_Local != nullptr) {
+      previous = MKL_Set_Num_Threads_Local(1);
+    }
+  }
+  ~SerialBlasGuard() {
+    if (previous >= 0) {
+      MKL_Set_Num_Threads_Local(previous);  // 0 restores the global setting
+    }
+  }
+#else
+  SerialBlasGuard() = default;
+#endif
+  SerialBlasGuard(const SerialBlasGuard&) = delete;
+  SerialBlasGuard& operator=(const SerialBlasGuard&) = delete;
+};
 
 constexpr double kNormEps = 1e-12;
 // Rows per block: a block's tiles (normalised rows, relations, dY) stay in a core's L2 for
 // channel counts up to ~1k, and M = 4096 still gives 32 blocks to share among threads.
 constexpr int64_t kBlockRows = 128;
+// Chunks (tasks) aimed for over all groups, where blocks allow: work for that many threads.
+constexpr int64_t kMinChunks = 8;
+
+// How many chunks of consecutive blocks each group's nblk blocks are cut into: from the shape
+// alone, never the thread count, since the chunks fix the order of dA's sums. At least
+// kMinChunks over all groups (where there are blocks enough), more while a chunk keeps at least
+// K rows, so the partials (K x C1 per chunk) stay within the size of df (G x M x C1) plus
+// kMinChunks K x C1 matrices.
+int64_t chunks_per_group(int64_t G, int64_t M, int64_t K, int64_t nblk) {
+  const int64_t want = std::max((kMinChunks + G - 1) / std::max<int64_t>(G, 1),
+                                M / std::max<int64_t>(K, 1));
+  return std::max<int64_t>(1, std::min(nblk, want));
+}
 
 // A (G, M, C) feature tensor of any token dtype, read by strides (in elements).
 struct Features {
@@ -114,8 +167,8 @@ RowNorm<acc_t> normalize_row(const Features& f, int64_t g, int64_t i, acc_t sign
   }
 }
 
-// df = or += (dy - <dy, y> y) / max(|f|, eps): the normalisation's backward for one row.
-template <typename acc_t, bool kAccumulate>
+// df = (dy - <dy, y> y) / max(|f|, eps): the normalisation's backward for one row.
+template <typename acc_t>
 inline void normalize_backward_row(const acc_t* __restrict__ dy, const acc_t* __restrict__ y,
                                    RowNorm<acc_t> rn, int64_t C, acc_t* __restrict__ df) {
   acc_t dot = 0;
@@ -125,8 +178,7 @@ inline void normalize_backward_row(const acc_t* __restrict__ dy, const acc_t* __
   }
   const acc_t proj = rn.through ? dot : acc_t(0);
   for (int64_t c = 0; c < C; ++c) {
-    const acc_t v = (dy[c] - proj * y[c]) * rn.inv;
-    df[c] = kAccumulate ? df[c] + v : v;
+    df[c] = (dy[c] - proj * y[c]) * rn.inv;
   }
 }
 
@@ -186,12 +238,12 @@ AnchorRows<acc_t> normalize_anchors(const Problem<acc_t>& p, const at::Tensor& a
   return a;
 }
 
-// Per-chunk partial sums of dA = P^T Y_model: chunk c covers groups first_group[c] ..
-// last_group[c].
+// Per-chunk partial sums of dA = P^T Y_model: grad (G * chunks, K, C1), chunk c of group g
+// at row g * chunks + c, covering blocks c * nblk / chunks .. (c + 1) * nblk / chunks - 1.
 template <typename acc_t>
 struct AnchorGradPartials {
-  std::vector<at::Tensor> grad;  // per chunk: (groups of the chunk, K, C1)
-  std::vector<int64_t> first_group, last_group;
+  at::Tensor grad;
+  int64_t chunks = 0;
 };
 
 // Runs every row block; returns the sum of all smooth_l1 terms. With kGrad it also writes the
@@ -202,34 +254,28 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
                   acc_t* df, AnchorGradPartials<acc_t>* partials) {
   const int64_t T = kBlockRows, K = p.K, C1 = p.C1, C = p.C1 + p.C2;
   const int64_t nblk = (p.M + T - 1) / T;
-  const int64_t ntasks = p.G * nblk;
-  const int64_t nchunks = std::min<int64_t>(ntasks, at::get_num_threads());
-  auto task_begin = [&](int64_t c) { return c * ntasks / nchunks; };
-  std::vector<double> task_loss(ntasks, 0.0);
+  const int64_t chunks = chunks_per_group(p.G, p.M, K, nblk);
+  std::vector<double> block_loss(p.G * nblk, 0.0);
   if constexpr (kGrad) {
-    partials->grad.resize(nchunks);
-    partials->first_group.resize(nchunks);
-    partials->last_group.resize(nchunks);
+    partials->chunks = chunks;
+    partials->grad = at::empty({p.G * chunks, K, C1}, p.opts);
   }
 
-  at::parallel_for(0, nchunks, 1, [&](int64_t c_begin, int64_t c_end) {
+  at::parallel_for(0, p.G * chunks, 1, [&](int64_t task_begin, int64_t task_end) {
+    const SerialBlasGuard serial_blas;
     at::Tensor x = at::empty({T, C}, p.opts);  // [Y_model | Y_teacher] of the block's rows
     at::Tensor d = at::empty({T, K}, p.opts);  // S_model - S_teacher, then P
     at::Tensor dy = kGrad ? at::empty({T, C1}, p.opts) : at::Tensor();
     std::vector<RowNorm<acc_t>> rn(T);
     acc_t* xp = x.template data_ptr<acc_t>();
     acc_t* dp = d.template data_ptr<acc_t>();
-    for (int64_t c = c_begin; c < c_end; ++c) {
-      const int64_t t0 = task_begin(c), t1 = task_begin(c + 1);
-      at::Tensor grad_anchor;
-      if constexpr (kGrad) {
-        partials->first_group[c] = t0 / nblk;
-        partials->last_group[c] = (t1 - 1) / nblk;
-        grad_anchor = at::zeros({(t1 - 1) / nblk - t0 / nblk + 1, K, C1}, p.opts);
-        partials->grad[c] = grad_anchor;
-      }
-      for (int64_t task = t0; task < t1; ++task) {
-        const int64_t g = task / nblk, i0 = (task % nblk) * T;
+    for (int64_t task = task_begin; task < task_end; ++task) {
+      const int64_t g = task / chunks, c = task % chunks;
+      const int64_t b0 = c * nblk / chunks, b1 = (c + 1) * nblk / chunks;
+      const at::Tensor b = anchors.rows.select(0, g);
+      at::Tensor grad_anchor = kGrad ? partials->grad.select(0, task) : at::Tensor();
+      for (int64_t blk = b0; blk < b1; ++blk) {
+        const int64_t i0 = blk * T;
         const int64_t rows = std::min(T, p.M - i0);
         for (int64_t r = 0; r < rows; ++r) {
           rn[r] = normalize_row(p.model, g, i0 + r, acc_t(1), xp + r * C);
@@ -237,7 +283,6 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
         }
         const at::Tensor x_v = x.narrow(0, 0, rows);
         at::Tensor d_v = d.narrow(0, 0, rows);
-        const at::Tensor b = anchors.rows.select(0, g);
         at::mm_out(d_v, x_v, b.t());
         double block_sum = 0.0;
         for (int64_t r = 0; r < rows; ++r) {
@@ -249,7 +294,7 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
           }
           block_sum += static_cast<double>(row_sum);
         }
-        task_loss[task] = block_sum;
+        block_loss[g * nblk + blk] = block_sum;
         if constexpr (kGrad) {
           for (int64_t e = 0; e < rows * K; ++e) {  // P overwrites the difference
             dp[e] = smooth_l1_grad(dp[e], p.beta) * grad_scale;
@@ -258,44 +303,66 @@ double run_blocks(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors, acc
           at::mm_out(dy_v, d_v, b.narrow(1, 0, C1));
           const acc_t* dyp = dy.template data_ptr<acc_t>();
           for (int64_t r = 0; r < rows; ++r) {
-            normalize_backward_row<acc_t, false>(dyp + r * C1, xp + r * C, rn[r], C1,
+            normalize_backward_row(dyp + r * C1, xp + r * C, rn[r], C1,
                                                  df + (g * p.M + i0 + r) * C1);
           }
-          grad_anchor.select(0, g - t0 / nblk).addmm_(d_v.t(), x_v.narrow(1, 0, C1));
+          if (blk == b0) {  // the chunk's first block initialises its partial
+            at::mm_out(grad_anchor, d_v.t(), x_v.narrow(1, 0, C1));
+          } else {
+            grad_anchor.addmm_(d_v.t(), x_v.narrow(1, 0, C1));
+          }
         }
       }
     }
   });
 
   double total = 0.0;
-  for (double v : task_loss) {
+  for (double v : block_loss) {
     total += v;
   }
   return total;
 }
 
-// The anchors' share of df: dA summed over the chunks in chunk order, then pushed through the
-// normalisation of each anchor row and added to that row in anchor order (anchors may repeat).
+// The anchors' share of df: each anchor's dA is its group's chunk partials summed in chunk
+// order and pushed through the anchor row's normalisation (one task per anchor, the result
+// left in the chunk-0 partial); then added to the rows in anchor order (anchors may repeat).
 template <typename acc_t>
 void add_anchor_share(const Problem<acc_t>& p, const AnchorRows<acc_t>& anchors,
                       const AnchorGradPartials<acc_t>& partials, acc_t* df) {
   const int64_t K = p.K, C1 = p.C1, C = p.C1 + p.C2;
-  const int64_t nchunks = static_cast<int64_t>(partials.grad.size());
-  at::parallel_for(0, p.G, 1, [&](int64_t g_begin, int64_t g_end) {
-    at::Tensor grad_anchor = at::empty({K, C1}, p.opts);
-    for (int64_t g = g_begin; g < g_end; ++g) {
-      grad_anchor.zero_();
-      for (int64_t c = 0; c < nchunks; ++c) {
-        if (partials.first_group[c] <= g && g <= partials.last_group[c]) {
-          grad_anchor.add_(partials.grad[c].select(0, g - partials.first_group[c]));
+  const int64_t chunks = partials.chunks;
+  acc_t* gp = partials.grad.template data_ptr<acc_t>();
+  const acc_t* ap = anchors.rows.template data_ptr<acc_t>();
+  const int64_t grain = std::max<int64_t>(1, 4096 / std::max<int64_t>(C1 * chunks, 1));
+  at::parallel_for(0, p.G * K, grain, [&](int64_t t_begin, int64_t t_end) {
+    // 64-byte aligned, as every other buffer the vectorised reductions read.
+    at::Tensor sum_buf = at::empty({C1}, p.opts);
+    acc_t* sum = sum_buf.template data_ptr<acc_t>();
+    for (int64_t t = t_begin; t < t_end; ++t) {
+      const int64_t g = t / K, k = t % K;
+      acc_t* first = gp + (g * chunks * K + k) * C1;  // chunk 0's row k
+      for (int64_t c = 0; c < C1; ++c) {
+        sum[c] = first[c];
+      }
+      for (int64_t ch = 1; ch < chunks; ++ch) {
+        const acc_t* row = first + ch * K * C1;
+#pragma omp simd
+        for (int64_t c = 0; c < C1; ++c) {
+          sum[c] += row[c];
         }
       }
-      const acc_t* dap = grad_anchor.template data_ptr<acc_t>();
-      const acc_t* ap = anchors.rows.template data_ptr<acc_t>() + g * K * C;
+      normalize_backward_row(sum, ap + t * C, anchors.norm[t], C1, first);
+    }
+  });
+  at::parallel_for(0, p.G, 1, [&](int64_t g_begin, int64_t g_end) {
+    for (int64_t g = g_begin; g < g_end; ++g) {
       for (int64_t k = 0; k < K; ++k) {
-        const int64_t t = g * K + k;
-        normalize_backward_row<acc_t, true>(dap + k * C1, ap + k * C, anchors.norm[t], C1,
-                                            df + (g * p.M + anchors.index[t]) * C1);
+        const acc_t* v = gp + (g * chunks * K + k) * C1;
+        acc_t* out = df + (g * p.M + anchors.index[g * K + k]) * C1;
+#pragma omp simd
+        for (int64_t c = 0; c < C1; ++c) {
+          out[c] += v[c];
+        }
       }
     }
   });

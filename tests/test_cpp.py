@@ -401,6 +401,33 @@ def test_bitwise_deterministic_per_thread_count(cpp, threads):
         torch.set_num_threads(previous)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=str)
+@pytest.mark.parametrize("shape", [(3, 3000, 64, 48, 96), (1, 4100, 40, 24, 300),
+                                   (2, 200, 16, 8, 2500), (1, 100, 16, 8, 40)],
+                         ids=lambda s: "G{}-M{}-C{}x{}-K{}".format(*s))
+def test_relation_loss_bitwise_independent_of_thread_count(cpp, shape, dtype):
+    """Loss and gradient are bitwise equal at 1, 2 and 3 threads: the reduction order depends
+    on the shape alone (many row blocks per group, several groups, K > M, a single block)."""
+    G, M, C1, C2, K = shape
+    f_model, f_teacher, anchors = _relation_inputs(G, M, C1, C2, K, dtype)
+    anchors[:, 1] = anchors[:, 0]  # repeated anchors add onto one row
+    previous = torch.get_num_threads()
+    results = {}
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            results[threads] = _loss_and_grad(_cpp_loss, f_model, f_teacher, anchors, 0.5)
+    finally:
+        torch.set_num_threads(previous)
+    loss1, grad1 = results[1]
+    for threads in (2, 3):
+        loss, grad = results[threads]
+        assert torch.equal(loss, loss1), f"loss differs between 1 and {threads} threads"
+        assert torch.equal(grad, grad1), (
+            f"grad differs between 1 and {threads} threads in "
+            f"{int((grad != grad1).sum())}/{grad.numel()} elements")
+
+
 def test_auto_picks_cpp_on_cpu(cpp):
     from paiworld.ops._backends import default_backend
 
