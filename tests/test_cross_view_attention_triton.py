@@ -362,3 +362,53 @@ def test_custom_op_called_without_saved_rotation_names_the_public_op():
     with pytest.raises(RuntimeError, match="differentiate through "
                                            "paiworld.ops.cross_view_attention"):
         out.sum().backward()
+
+
+def _chunked_vs_whole(monkeypatch, B, S, H, D, V):
+    """Forward (out, lse) and backward of one call with the batch cut into chunks of 2 (as
+    batches past the grid's 65535 are) and of the same call whole."""
+    qkv = [torch.randn(B, S, H, D, device=DEVICE, requires_grad=True) for _ in range(3)]
+    geo = random_geometry(B, S, V, D)
+    g_out = torch.randn(B, S, H, D, device=DEVICE)
+    results = []
+    for limit in (launch.MAX_GRID_YZ, 2):
+        monkeypatch.setattr(launch, "MAX_GRID_YZ", limit)
+        out, lse = cross_view_attention(*qkv, num_views=V, rays=geo[0], pose=geo[1],
+                                        return_lse=True)
+        grads = torch.autograd.grad((out, lse), qkv, (g_out, torch.ones_like(lse)))
+        results.append((out, lse, *grads))
+    return results
+
+
+def test_batch_past_the_grid_limit_runs_in_chunks(monkeypatch):
+    whole, chunked = _chunked_vs_whole(monkeypatch, 5, 6, 2, 32, 2)
+    for name, a, b in zip(("out", "lse", "dq", "dk", "dv"), chunked, whole):
+        assert torch.equal(a, b), f"{name}: chunked batch differs from the whole"
+
+
+def test_heads_past_the_grid_limit_are_a_clear_error():
+    q = torch.randn(1, 1, 65536, 4, device=DEVICE)
+    with pytest.raises(ValueError, match="^q: the triton attention takes at most 65535 heads"):
+        cross_view_attention(q, q, q, num_views=1)
+
+
+@pytest.mark.gpu
+def test_gpu_batch_past_the_grid_limit():
+    """B = 65537 (batch x frames past the grid's axis): forward and backward as the reference."""
+    B, S, H, D, V = 65537, 8, 1, 32, 2
+    qkv = [torch.randn(B, S, H, D, device=DEVICE, dtype=torch.bfloat16, requires_grad=True)
+           for _ in range(3)]
+    geo = random_geometry(B, S, V, D)
+    g_out = torch.randn(B, S, H, D, device=DEVICE, dtype=torch.bfloat16)
+    out = cross_view_attention(*qkv, num_views=V, rays=geo[0], pose=geo[1])
+    grads = torch.autograd.grad(out, qkv, g_out)
+    ref64 = [t.detach().double().requires_grad_() for t in qkv]
+    base = [t.detach().clone().requires_grad_() for t in qkv]
+    outs = {}
+    for key, inputs in (("ref", ref64), ("base", base)):
+        o = reference.cross_view_attention(*inputs, num_views=V, rays=geo[0], pose=geo[1])
+        outs[key] = (o, *torch.autograd.grad(o, inputs, g_out.to(o.dtype)))
+    for i, name in enumerate(("out", "dq", "dk", "dv")):
+        got = out if i == 0 else grads[i - 1]
+        assert_flash_close(name, got, outs["ref"][i], outs["base"][i],
+                           factor=2.0 if i == 0 else 3.0)

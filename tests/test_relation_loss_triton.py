@@ -463,3 +463,34 @@ def test_gpu_anchor_share_split(G, M, K, forced):
     first = _check(f_model, f_teacher, anchors, 1.0, tiles=tiles)
     _assert_repeats(first, f_model, f_teacher, anchors, 1.0, calls=3, label=f"G={G} K={K}: ",
                     tiles=tiles)
+
+
+def _most_rows(G, M, C, K, dtype):
+    """The row limit the launch grids give: 65535 programs of the smallest row block."""
+    t = relation_loss_tiles(G, M, C, K, dtype, dtype, target_of(torch.device(DEVICE)))
+    return 65535 * min(t.norm_rows, t.fwd_rows, t.row_rows)
+
+
+def test_rows_past_the_grid_limit_are_a_clear_error():
+    """More rows per group than the grids hold: a ValueError naming f_model, no launch."""
+    M = _most_rows(1, 1 << 21, 2, 4, torch.float32) + 1
+    f, t = torch.randn(1, M, 2, device=DEVICE), torch.randn(1, M, 2, device=DEVICE)
+    anchors = torch.zeros(1, 4, dtype=torch.long, device=DEVICE)
+    with pytest.raises(ValueError, match=r"^f_model: .* at most \d+ rows per group"):
+        ops.relation_loss(f, t, anchors, backend="triton")
+
+
+@pytest.mark.gpu
+def test_gpu_rows_at_the_grid_limit():
+    """The most rows the grids hold run, loss and gradient, as the reference."""
+    M = _most_rows(1, 1 << 21, 8, 4, torch.float32)
+    f = torch.randn(1, M, 8, device=DEVICE, requires_grad=True)
+    t = torch.randn(1, M, 8, device=DEVICE)
+    anchors = torch.randint(0, M, (1, 4), device=DEVICE)
+    loss = ops.relation_loss(f, t, anchors, backend="triton")
+    (grad,) = torch.autograd.grad(loss, f)
+    f64 = f.detach().double().requires_grad_()
+    ref = reference.relation_loss(f64, t.double(), anchors)
+    (ref_grad,) = torch.autograd.grad(ref, f64)
+    assert_close("loss", loss, ref, atol=1e-6, rtol=1e-4)
+    assert_close("grad", grad, ref_grad, atol=1e-9, rtol=1e-3)

@@ -26,6 +26,9 @@ from .tiles import AttentionTiles, Tile, attention_tiles, tile_width
 __all__ = ["attention_forward", "attention_backward", "uses_tma"]
 
 _LOG2E = 1.4426950408889634
+# CUDA caps grid axes 1 and 2 at 65535 programs: the launches put heads on axis 1 (a larger H
+# is refused) and the batch on axis 2 (a larger B runs in chunks of this many).
+MAX_GRID_YZ = 65535
 _KERNELS = {"fwd": attention_fwd_kernel, "fwd_tma": attention_fwd_kernel,
             "dkdv": attention_dkdv_kernel, "dq": attention_dq_kernel}
 # The forward's token arguments and the rows of their TMA boxes.
@@ -129,6 +132,25 @@ def _forward_tokens(q_in, k_in, v, out, q_rot, store_q_rot: bool, tma: bool,
     return tokens, kernel, meta
 
 
+def _check_heads(H: int) -> None:
+    if H > MAX_GRID_YZ:
+        raise ValueError(f"q: the triton attention takes at most {MAX_GRID_YZ} heads, got {H}")
+
+
+def _batch_chunks(B: int) -> list[slice]:
+    return [slice(b, min(b + MAX_GRID_YZ, B)) for b in range(0, B, MAX_GRID_YZ)]
+
+
+def _batch_slice(chunk: slice, tensors) -> list:
+    """The batch ``chunk`` of each tensor (None stays None; an empty rotated q/k stays empty)."""
+    return [t if t is None or t.dim() == 1 else t[chunk] for t in tensors]
+
+
+def _cat_batch(parts) -> torch.Tensor:
+    """The chunks' outputs along the batch (empty ``(0,)`` placeholders stay one)."""
+    return parts[0] if parts[0].dim() == 1 else torch.cat(parts)
+
+
 def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
                       interleaved: bool, softmax_scale: float, save_rotated: bool,
                       tiles: AttentionTiles | None = None):
@@ -149,6 +171,12 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     """
     assert q.dtype in KERNEL_TOKEN_DTYPES and k.dtype == v.dtype == q.dtype, q.dtype
     B, S, H, D = q.shape
+    _check_heads(H)
+    if B > MAX_GRID_YZ:
+        parts = [attention_forward(*_batch_slice(b, (q, k, v, rays, pose)), ray_freqs,
+                                   pose_freqs, num_views, interleaved, softmax_scale,
+                                   save_rotated, tiles) for b in _batch_chunks(B)]
+        return tuple(_cat_batch(p) for p in zip(*parts))
     has_rope = rays is not None
     if tiles is None:
         tiles = attention_tiles(D, q.dtype, has_rope, target_of(q.device))
@@ -207,6 +235,13 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
         respect to the unrotated q and k).
     """
     B, S, H, D = q_rot.shape
+    _check_heads(H)
+    if B > MAX_GRID_YZ:
+        parts = [attention_backward(*_batch_slice(b, (dout, dlse, q_rot, k_rot, v, out, lse,
+                                                      rays, pose)),
+                                    ray_freqs, pose_freqs, num_views, interleaved,
+                                    softmax_scale, tiles) for b in _batch_chunks(B)]
+        return tuple(torch.cat(p) for p in zip(*parts))
     dq = torch.empty((B, S, H, D), dtype=q_rot.dtype, device=q_rot.device)
     dk = torch.empty_like(dq)
     dv = torch.empty_like(dq)

@@ -118,7 +118,7 @@ def cross_view_attention(
     Args:
         q, k, v: ``(B, S, H, D)`` float16/bfloat16/float32, one dtype, any strides (e.g.
             slices of a packed qkv), ``S = num_views * L`` (any S), ``D % 4 == 0``,
-            ``D <= 256``.
+            ``D <= 256``; any ``B`` (past the grid's 65535, in chunks), ``H <= 65535``.
         num_views: ``V``.
         rays ``(B, S, 3)``, pose ``(B, V, 12)``, ray_freqs/pose_freqs ``(D/4,)`` (float32/64),
             or all None for plain attention.

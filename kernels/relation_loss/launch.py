@@ -60,6 +60,28 @@ class _Plan(NamedTuple):
 
 
 _PLANS: dict = {}
+# CUDA caps grid axes 1 and 2 at 65535 programs (row blocks and anchor blocks sit there), and
+# the loss's fp32 ticket counts its programs exactly up to 2^24.
+_MAX_GRID_YZ = 65535
+_MAX_TICKETS = 1 << 24
+
+
+def _check_grid(plan: _Plan, G: int, M: int, K: int) -> None:
+    """A ValueError naming the argument whose size the kernels' grids cannot hold."""
+    launches = (plan.norms, plan.loss[0], plan.share, plan.rows)
+    if any(n > _MAX_GRID_YZ for launch in launches for n in launch.grid[1:]):
+        t = plan.tiles
+        most_rows = _MAX_GRID_YZ * min(t.norm_rows, t.fwd_rows, t.row_rows)
+        if M > most_rows:
+            raise ValueError(f"f_model: the triton relation loss takes at most {most_rows} "
+                             f"rows per group here, got M = {M}; backend='reference' takes "
+                             "any M")
+        raise ValueError(f"anchors: the triton relation loss takes at most "
+                         f"{_MAX_GRID_YZ * t.share_slots} anchors per group here, got K = {K}")
+    if G * plan.nmb >= _MAX_TICKETS:
+        raise ValueError(f"f_model: the triton relation loss takes fewer than {_MAX_TICKETS} "
+                         f"row blocks of {plan.tiles.fwd_rows} in all, got G = {G} groups of "
+                         f"M = {M} rows; backend='reference' takes any size")
 
 
 def _precision(dtype: torch.dtype) -> str:
@@ -77,7 +99,9 @@ def _plan(f_model: torch.Tensor, f_teacher: torch.Tensor, K: int,
         if tiles is None:
             tiles = relation_loss_tiles(G, M, C1, K, f_model.dtype, f_teacher.dtype,
                                         target_of(f_model.device))
-        plan = _PLANS[key] = _build_plan(G, M, C1, K, f_model.dtype, f_teacher.dtype, tiles)
+        plan = _build_plan(G, M, C1, K, f_model.dtype, f_teacher.dtype, tiles)
+        _check_grid(plan, G, M, K)
+        _PLANS[key] = plan
     return plan
 
 

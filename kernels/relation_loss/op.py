@@ -111,7 +111,8 @@ def relation_loss(
 
     Args:
         f_model: ``(G, M, C1)`` float32/float16/bfloat16, any strides; receives the gradient
-            (anchor rows included).
+            (anchor rows included). ``M`` up to 65535 of the smallest row block of the tiles
+            (about a million rows; more is a ValueError naming f_model).
         f_teacher: ``(G, M, C2)`` float32/float16/bfloat16 (``C2`` may differ from ``C1``);
             treated as a constant, gets no gradient.
         anchors: ``(G, K)`` int64 in ``[0, M)``, ``K >= 1``, repeats allowed.
