@@ -101,7 +101,7 @@ def geo_rope(
     Returns:
         ``(B, S, H, D)`` contiguous, in ``x.dtype``; math in float32. Differentiable in ``x``
         only (the backward is the transposed rotation, by the same kernel): rays, pose and the
-        frequencies get no gradient.
+        frequencies get no gradient here (``paiworld.ops`` adds theirs where they need one).
     """
     return _geo_rope_op(x, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, False)
 
@@ -126,7 +126,7 @@ def geo_rope_qk(
 
     Returns:
         ``(q_rot, k_rot)``, contiguous ``(B, S, H, D)`` in the input dtype. Differentiable in q
-        and k only (rays, pose and frequencies get no gradient); when only one output is used,
+        and k only (``paiworld.ops`` adds the geometry's gradient); when only one output is used,
         the backward rotates just that gradient.
     """
     return _geo_rope_qk_op(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
