@@ -64,12 +64,16 @@ def _peers(device: torch.device, V: int, geometry):
             return F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2),
                                                   v.transpose(1, 2)).transpose(1, 2)
 
-        return {
+        peers = {
             "sdpa (no rope)": sdpa,
             "eager ref Geo-RoPE + sdpa": rope_then(sdpa),
             "eager reference": lambda q, k, v: reference.cross_view_attention(
                 q, k, v, num_views=V, **geo),
         }
+        if "cpp" in ops.available_backends("cross_view_attention", device):
+            peers["cpp + Geo-RoPE"] = lambda q, k, v: ops.cross_view_attention(
+                q, k, v, num_views=V, backend="cpp", **geo)
+        return peers
     cudnn = _sdpa("CUDNN_ATTENTION")
     return {
         "sdpa cudnn (no rope)": cudnn,

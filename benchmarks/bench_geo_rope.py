@@ -9,11 +9,13 @@ without ``paiworld.ops``'s validation.
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 
 import paiworld
 from benchmarks.harness import Case, dtype_name
-from paiworld import reference
+from paiworld import ops, reference
 
 __all__ = ["cases"]
 
@@ -73,6 +75,8 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
         from paiworld.kernels.geo_rope.op import geo_rope_qk
 
         peers.insert(0, ("triton", geo_rope_qk))
+    elif "cpp" in ops.available_backends("geo_rope_qk", device):
+        peers.insert(0, ("cpp", functools.partial(ops.geo_rope_qk, backend="cpp")))
     S = V * L
     shape = f"B{B} S{S} H{H} D{D}"
     out = []

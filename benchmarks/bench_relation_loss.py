@@ -19,10 +19,12 @@ range check synchronises).
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from benchmarks.harness import Case, dtype_name
-from paiworld import reference
+from paiworld import ops, reference
 
 __all__ = ["cases"]
 
@@ -60,6 +62,8 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
         from paiworld.kernels.relation_loss.op import relation_loss
 
         peers.insert(0, ("triton", relation_loss))
+    elif "cpp" in ops.available_backends("relation_loss", device):
+        peers.insert(0, ("cpp", functools.partial(ops.relation_loss, backend="cpp")))
     out = []
     for label, G, M, C1, C2, K in shapes:
         f_model, f_teacher, anchors = _inputs(G, M, C1, C2, K, dtype, device)

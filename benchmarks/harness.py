@@ -35,7 +35,9 @@ __all__ = ["Case", "time_ms", "measure_ceilings", "collect_cases", "run_cases",
 class Case:
     """One timed callable: ``op`` ``variant`` (e.g. "fwd", "fwd+bwd") at ``shape`` in ``dtype``
     by ``peer``. ``flops`` and ``bytes`` give the rates; ``peak_memory`` also records the extra
-    peak CUDA memory of one call."""
+    peak CUDA memory of one call. ``measure``, where given, times the case itself instead of
+    ``time_ms(fn)``: it returns the row's ``ms`` and any other fields (``peak_mib``, ``extra``,
+    ...), for cases that own their warm-up and state (a training step)."""
 
     op: str
     variant: str
@@ -46,6 +48,7 @@ class Case:
     flops: float = 0.0
     bytes: float = 0.0
     peak_memory: bool = False
+    measure: Callable[[], dict] | None = None
 
     @property
     def group(self) -> str:
@@ -139,15 +142,19 @@ def run_cases(cases: list[Case], device: torch.device, ceilings: dict, log=print
         row = {"op": case.op, "variant": case.variant, "shape": case.shape,
                "dtype": case.dtype, "peer": case.peer, "group": case.group, "name": case.name}
         try:
-            ms = time_ms(case.fn, device)
-            row["ms"] = ms
+            if case.measure is not None:
+                row.update(case.measure())
+                ms = row["ms"]
+            else:
+                ms = time_ms(case.fn, device)
+                row["ms"] = ms
             if case.flops:
                 row["tflops"] = case.flops / ms / 1e9
                 row["pct_matmul"] = 100 * row["tflops"] / ceilings["matmul_tflops"]
             if case.bytes:
                 row["gbps"] = case.bytes / ms / 1e6
                 row["pct_copy"] = 100 * row["gbps"] / ceilings["copy_gbps"]
-            if case.peak_memory:
+            if case.peak_memory and case.measure is None:
                 peak = peak_extra_bytes(case.fn, device)
                 if peak is not None:
                     row["peak_mib"] = peak / 2 ** 20
@@ -171,11 +178,30 @@ def _row_text(row: dict) -> str:
         return f"{row['group']:<44} {row['name']:<34} ERROR {row['error']}"
     rates = [f"{row[key]:8.3g} {unit}" for key, unit in (("tflops", "TFLOP/s"), ("gbps", "GB/s"))
              if key in row]
-    return f"{row['group']:<44} {row['name']:<34} {row['ms']:9.3f} ms " + " ".join(rates)
+    extra = f" | {row['extra']}" if row.get("extra") else ""
+    return f"{row['group']:<44} {row['name']:<34} {row['ms']:9.3f} ms " + " ".join(rates) + extra
+
+
+# The peers a group's speed-up is measured against, in order of preference: what a user
+# would write (the compiled reference, or compiled PyTorch pieces around SDPA).
+BASELINE_PEERS = ("torch.compile(reference)", "compiled ref Geo-RoPE + sdpa cudnn",
+                  "PyTorch compiled", "PyTorch eager", "eager ref Geo-RoPE + sdpa")
+
+
+def baseline_of(members: list[dict]) -> dict | None:
+    """The group's baseline row: the first of ``BASELINE_PEERS`` timed in it, else its
+    slowest peer; None when nothing was timed."""
+    timed = [r for r in members if "ms" in r]
+    for name in BASELINE_PEERS:
+        for r in timed:
+            if r["name"] == name:
+                return r
+    return max(timed, key=lambda r: r["ms"]) if timed else None
 
 
 def format_markdown(rows: list[dict], ceilings: dict, meta: dict) -> str:
-    """A markdown table per group, with speed-up against the group's slowest peer."""
+    """A markdown table per group, with speed-up against the group's baseline
+    (``baseline_of``), and each row's ``extra`` notes below it."""
     lines = [
         f"Device: {meta['device_name']}; torch {meta['torch']}, triton {meta['triton']}; "
         f"commit {meta['commit']}; {meta['date']}",
@@ -190,10 +216,10 @@ def format_markdown(rows: list[dict], ceilings: dict, meta: dict) -> str:
     for row in rows:
         groups.setdefault(row["group"], []).append(row)
     for group, members in groups.items():
-        times = [r["ms"] for r in members if "ms" in r]
-        slowest = max(times) if times else None
+        base = baseline_of(members)
         lines += [f"### {group}", "",
-                  "| peer | ms | TFLOP/s | % matmul | GB/s | % copy | peak MiB | speed-up |",
+                  "| peer | ms | TFLOP/s | % matmul | GB/s | % copy | peak MiB | "
+                  f"vs {base['name'] if base else '-'} |",
                   "|---|---:|---:|---:|---:|---:|---:|---:|"]
         for r in members:
             if "error" in r:
@@ -203,8 +229,11 @@ def format_markdown(rows: list[dict], ceilings: dict, meta: dict) -> str:
                 f"| {r['name']} | {r['ms']:.3f} | {_fmt(r, 'tflops', '.3g')} | "
                 f"{_fmt(r, 'pct_matmul', '.0f')} | {_fmt(r, 'gbps', '.0f')} | "
                 f"{_fmt(r, 'pct_copy', '.0f')} | {_fmt(r, 'peak_mib', '.0f')} | "
-                f"{slowest / r['ms']:.2f}x |")
+                f"{base['ms'] / r['ms']:.2f}x |")
         lines.append("")
+        lines += [f"- {r['name']}: {r['extra']}" for r in members if r.get("extra")]
+        if any(r.get("extra") for r in members):
+            lines.append("")
     return "\n".join(lines)
 
 
@@ -229,7 +258,7 @@ def environment(device: torch.device) -> dict:
 
 ROW_FIELDS = ("date", "commit", "device", "torch", "triton", "op", "variant", "shape", "dtype",
               "peer", "ms", "tflops", "pct_matmul", "gbps", "pct_copy", "peak_mib", "error",
-              "copy_gbps", "matmul_tflops")
+              "copy_gbps", "matmul_tflops", "extra")
 
 
 def _slug(text: str) -> str:

@@ -24,3 +24,4 @@ def test_case(benchmark, case):
     call()
     benchmark.group = case.group
     benchmark(call)
+

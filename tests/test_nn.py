@@ -319,6 +319,31 @@ def test_dit_action_maps_condition_the_output():
         model(latent, s, text, cams)
 
 
+@pytest.mark.parametrize("rope_backend", ["reference", "cpp"])
+def test_dit_rope_backend_rotates_before_sdpa(rope_backend):
+    """``rope_backend`` with ``attention_backend="sdpa"`` (Geo-RoPE first, then SDPA) gives the
+    reference model's output and gradients."""
+    if rope_backend not in paiworld.ops.available_backends("geo_rope_qk", "cpu"):
+        pytest.skip(f"{rope_backend} unavailable here")
+    ref_model = MultiViewDiT(MultiViewDiTConfig(**{**TINY, "attention_backend": "reference"}))
+    perturb_zero_inits(ref_model)
+    model = MultiViewDiT(MultiViewDiTConfig(**{**TINY, "attention_backend": "sdpa",
+                                               "rope_backend": rope_backend}))
+    model.load_state_dict(ref_model.state_dict())
+    assert all(b.cross_view.attn.rotate_first for b in model.blocks if b.cross_view)
+    latent, cams, text = tiny_inputs(MultiViewDiTConfig(**TINY))
+    s = torch.rand(latent.shape[0])
+    outs = [m(latent, s, text, cams) for m in (model, ref_model)]
+    torch.testing.assert_close(outs[0], outs[1], rtol=1e-4, atol=1e-5)
+    outs[0].square().sum().backward()
+    outs[1].square().sum().backward()
+    for (name, p), q in zip(model.named_parameters(), ref_model.parameters()):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-3, atol=1e-5,
+                                   msg=lambda m, n=name: f"{n}: {m}")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        MultiViewDiTConfig(**{**TINY, "rope_backend": "sdpa"})
+
+
 def test_dit_validation():
     with pytest.raises(ValueError, match="cross_view_layers"):
         MultiViewDiTConfig(**{**TINY, "cross_view_layers": (3,)})

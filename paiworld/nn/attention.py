@@ -18,7 +18,7 @@ from paiworld import ops
 
 from .cameras import Cameras
 from .layers import (AdaLNModulation, QKVProjection, check_backend, check_channels, check_cond,
-                     check_heads, check_positive_real, modulate, rope_backend)
+                     check_heads, check_positive_real, check_rope_backend, modulate)
 from .rope import GeoRoPE, Rope3D
 
 __all__ = ["SpatialConcatAttention", "TemporalAttention", "CrossViewAttention"]
@@ -41,9 +41,9 @@ class SpatialConcatAttention(nn.Module):
 
     ``qkv -> RMSNorm(q), RMSNorm(k) -> ops.cross_view_attention(Geo-RoPE from the cameras)
     -> output projection``; no norm, gate or residual (the caller adds them). With a fixed
-    frequency ladder the rotation runs inside the attention op (fused on the triton backend);
-    with ``learnable_rope_scale`` q and k are rotated first by ``GeoRoPE`` so the scale gets
-    its gradient.
+    frequency ladder and no ``rope_backend`` the rotation runs inside the attention op (fused
+    on the triton backend); otherwise q and k are rotated first by ``GeoRoPE``, then attend
+    without geometry.
 
     Args:
         dim: model width ``C``; ``num_heads`` must divide it, ``D = C / H`` a multiple of 4.
@@ -52,17 +52,22 @@ class SpatialConcatAttention(nn.Module):
         learnable_rope_scale: see ``GeoRoPE``.
         backend: ``ops.cross_view_attention`` backend (``"auto"``, ``"triton"``, ``"cpp"``,
             ``"sdpa"``, ``"reference"``).
+        rope_backend: an ``ops.geo_rope_qk`` backend to rotate q and k with before the
+            attention (e.g. ``"reference"`` with ``backend="sdpa"``: plain PyTorch Geo-RoPE,
+            then SDPA); None lets the attention op rotate them.
     """
 
     def __init__(self, dim: int, num_heads: int, *, qk_norm: bool = True,
-                 learnable_rope_scale: bool = False, backend: str = "auto"):
+                 learnable_rope_scale: bool = False, backend: str = "auto",
+                 rope_backend: str | None = None):
         super().__init__()
         self.backend = check_backend(backend)
         check_heads(dim, num_heads)
         self.dim = dim
         self.qkv = QKVProjection(dim, num_heads, qk_norm=qk_norm)
+        self.rotate_first = learnable_rope_scale or rope_backend is not None
         self.rope = GeoRoPE(self.qkv.head_dim, learnable_rope_scale,
-                            backend=rope_backend(backend))
+                            backend=check_rope_backend(rope_backend, backend))
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor, cameras: Cameras) -> torch.Tensor:
@@ -72,7 +77,7 @@ class SpatialConcatAttention(nn.Module):
         B, T, V, L, C = x.shape
         _check_cameras(cameras, B, T, V, L)
         q, k, v = self.qkv(x.reshape(B * T, V * L, C))
-        if self.rope.learnable_scale:
+        if self.rotate_first:
             q, k = self.rope(q, k, cameras)
             out = ops.cross_view_attention(q, k, v, num_views=V, backend=self.backend)
         else:
@@ -144,11 +149,12 @@ class CrossViewAttention(nn.Module):
         dim: model width ``C``; ``num_heads`` must divide it, ``D = C / H`` a multiple of 4.
         num_heads: ``H``.
         cond_dim: width of the conditioning vector ``cond (B, cond_dim)``.
-        qk_norm, learnable_rope_scale, backend: as ``SpatialConcatAttention``.
+        qk_norm, learnable_rope_scale, backend, rope_backend: as ``SpatialConcatAttention``.
     """
 
     def __init__(self, dim: int, num_heads: int, cond_dim: int, *, qk_norm: bool = True,
-                 learnable_rope_scale: bool = False, backend: str = "auto"):
+                 learnable_rope_scale: bool = False, backend: str = "auto",
+                 rope_backend: str | None = None):
         super().__init__()
         check_heads(dim, num_heads)
         self.dim, self.cond_dim = dim, cond_dim
@@ -156,7 +162,7 @@ class CrossViewAttention(nn.Module):
         self.modulation = AdaLNModulation(cond_dim, dim, 3)
         self.attn = SpatialConcatAttention(dim, num_heads, qk_norm=qk_norm,
                                            learnable_rope_scale=learnable_rope_scale,
-                                           backend=backend)
+                                           backend=backend, rope_backend=rope_backend)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, cameras: Cameras) -> torch.Tensor:
         """``x (B, T, V, L, C)``, ``cond (B, cond_dim)``, ``cameras`` (``B, T, V``, ``h*w = L``)

@@ -14,7 +14,8 @@ from .attention import (CrossViewAttention, SpatialConcatAttention, TemporalAtte
                         _check_cameras)
 from .cameras import Cameras
 from .layers import (AdaLNModulation, FeedForward, check_backend, check_channels, check_cond,
-                     check_heads, check_hidden_width, check_positive_real, modulate)
+                     check_heads, check_hidden_width, check_positive_real, check_rope_backend,
+                     modulate)
 
 __all__ = ["MultiViewDiTConfig", "MultiViewDiTBlock", "MultiViewDiT", "timestep_embedding"]
 
@@ -90,6 +91,9 @@ class MultiViewDiTConfig:
         mlp_ratio: MLP hidden width over ``dim``.
         attention_backend: ``ops.cross_view_attention`` backend of every attention layer
             (Geo-RoPE uses the matching ``ops.geo_rope_qk`` backend).
+        rope_backend: an ``ops.geo_rope_qk`` backend that rotates q and k before the
+            joint attention instead (``"reference"`` with ``attention_backend="sdpa"`` is the
+            model in plain PyTorch); None: the attention op applies Geo-RoPE itself.
         qk_norm: per-head RMSNorm of q and k.
         learnable_rope_scale: learned Geo-RoPE frequency scales (see ``GeoRoPE``).
         rope_theta: base of the temporal 3D RoPE.
@@ -108,6 +112,7 @@ class MultiViewDiTConfig:
     repa_layer: int | None = None
     mlp_ratio: float = 4.0
     attention_backend: str = "auto"
+    rope_backend: str | None = None
     qk_norm: bool = True
     learnable_rope_scale: bool = False
     rope_theta: float = 10000.0
@@ -133,6 +138,7 @@ class MultiViewDiTConfig:
         check_hidden_width(self.dim, self.mlp_ratio)
         check_positive_real("rope_theta", self.rope_theta)
         check_backend(self.attention_backend)
+        check_rope_backend(self.rope_backend, self.attention_backend)
 
     @property
     def head_dim(self) -> int:
@@ -160,14 +166,14 @@ class MultiViewDiTBlock(nn.Module):
         mlp_ratio: MLP hidden width over ``dim``.
         spatial_concat: spatial-concat attention instead of temporal attention.
         cross_view: add a ``CrossViewAttention`` layer.
-        qk_norm, learnable_rope_scale, backend: as ``SpatialConcatAttention``.
+        qk_norm, learnable_rope_scale, backend, rope_backend: as ``SpatialConcatAttention``.
         rope_theta: base of the temporal 3D RoPE.
     """
 
     def __init__(self, dim: int, num_heads: int, cond_dim: int, *, mlp_ratio: float = 4.0,
                  spatial_concat: bool = False, cross_view: bool = False, qk_norm: bool = True,
                  learnable_rope_scale: bool = False, rope_theta: float = 10000.0,
-                 backend: str = "auto"):
+                 backend: str = "auto", rope_backend: str | None = None):
         super().__init__()
         check_heads(dim, num_heads, min_head_dim=4 if spatial_concat else 8)
         hidden = check_hidden_width(dim, mlp_ratio)
@@ -179,13 +185,14 @@ class MultiViewDiTBlock(nn.Module):
         if spatial_concat:
             self.attn = SpatialConcatAttention(dim, num_heads, qk_norm=qk_norm,
                                                learnable_rope_scale=learnable_rope_scale,
-                                               backend=backend)
+                                               backend=backend, rope_backend=rope_backend)
         else:
             self.attn = TemporalAttention(dim, num_heads, qk_norm=qk_norm,
                                           rope_theta=rope_theta, backend=backend)
         self.cross_view = (CrossViewAttention(dim, num_heads, cond_dim, qk_norm=qk_norm,
                                               learnable_rope_scale=learnable_rope_scale,
-                                              backend=backend) if cross_view else None)
+                                              backend=backend, rope_backend=rope_backend)
+                           if cross_view else None)
         self.mlp = FeedForward(dim, hidden)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, cameras: Cameras, *,
@@ -240,7 +247,8 @@ class MultiViewDiT(nn.Module):
                               spatial_concat=c.uses_spatial_concat(i),
                               cross_view=i in c.cross_view_layers, qk_norm=c.qk_norm,
                               learnable_rope_scale=c.learnable_rope_scale,
-                              rope_theta=c.rope_theta, backend=c.attention_backend)
+                              rope_theta=c.rope_theta, backend=c.attention_backend,
+                              rope_backend=c.rope_backend)
             for i in range(c.depth))
         self.final_norm = nn.LayerNorm(c.dim, elementwise_affine=False, eps=1e-6)
         self.final_modulation = AdaLNModulation(c.dim, c.dim, 2)

@@ -15,7 +15,7 @@ from paiworld.ops import _backends
 from paiworld.ops._validation import MAX_HEAD_DIM, check_int
 
 __all__ = ["HeadRMSNorm", "AdaLNModulation", "modulate", "QKVProjection", "FeedForward",
-           "check_backend", "rope_backend", "check_heads", "check_positive_real",
+           "check_backend", "check_rope_backend", "check_heads", "check_positive_real",
            "check_hidden_width", "check_channels", "check_cond"]
 
 
@@ -26,9 +26,13 @@ def check_backend(backend) -> str:
     return backend
 
 
-def rope_backend(attention_backend: str) -> str:
-    """The ``ops.geo_rope_qk`` backend matching an attention backend (``sdpa`` has none)."""
-    return "auto" if attention_backend == "sdpa" else attention_backend
+def check_rope_backend(rope_backend, attention_backend: str) -> str:
+    """The ``ops.geo_rope_qk`` backend of a Geo-RoPE layer: ``rope_backend`` if given (checked),
+    else the one matching ``attention_backend`` (``"sdpa"`` has none: ``"auto"``)."""
+    if rope_backend is None:
+        return "auto" if attention_backend == "sdpa" else attention_backend
+    _backends.check_backend("geo_rope_qk", rope_backend)
+    return rope_backend
 
 
 def check_heads(dim, num_heads, *, min_head_dim: int = 4) -> int:

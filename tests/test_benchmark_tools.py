@@ -1,0 +1,64 @@
+"""The benchmark suite's own logic on the CPU: the speed-up baseline of a group, the training
+step's FLOP count and kernel breakdown rules, and one quick training-step case run."""
+import torch
+
+from benchmarks import bench_train_step
+from benchmarks.harness import baseline_of, format_markdown, run_cases
+
+
+
+def test_train_step_kernel_categories():
+    """The breakdown's name rules on kernel names the step launches."""
+    expected = {
+        "attention_fwd_kernel": "attention fwd", "attention_dkdv_kernel": "attention bwd",
+        "cudnn_generated_fort_native_sdpa_sm90_flash_fprop_wgmma_f16": "attention fwd",
+        "cudnn_generated_fort_native_sdpa_sm90_flash_bprop_wgmma_f16": "attention bwd",
+        "flash_bwd_dq_dk_dv_loop_seqk_parallel_kernel": "attention bwd",
+        "sm90_xmma_gemm_bf16bf16_bf16f32_f32_tn_n_tilesize128x128x64": "matmul",
+        "nvjet_tst_128x256_64x4_1x2_h_bz_coopA_TNT": "matmul",
+        "sm80_xmma_fprop_implicit_gemm_indexed_bf16": "REPA", "relation_loss_kernel": "REPA",
+        "geo_rope_kernel": "RoPE", "triton_poi_fused_cat_cos_mul_sin_stack_0": "RoPE",
+        "triton_red_fused__to_copy_mean_pow_rsqrt_1": "norms and modulation",
+        "multi_tensor_apply_kernel<FusedAdamW>": "optimizer",
+        "elementwise_kernel": "other",
+    }
+    got = {name: bench_train_step.kernel_category(name) for name in expected}
+    assert got == expected, {n: (got[n], expected[n]) for n in expected if got[n] != expected[n]}
+
+
+def test_speed_up_is_against_the_compiled_reference():
+    rows = [{"name": "triton", "ms": 1.0}, {"name": "torch.compile(reference)", "ms": 2.0},
+            {"name": "eager reference", "ms": 8.0}]
+    assert baseline_of(rows)["name"] == "torch.compile(reference)"
+    assert baseline_of(rows[:1] + rows[2:])["name"] == "eager reference"  # else the slowest
+    assert baseline_of([{"name": "x", "error": "E"}]) is None
+
+
+def test_step_flops_of_the_2b_like_stack():
+    """Written out for the 2B-like stack: blocks 0-2 temporal and block 3 joint, cross-view
+    (joint) layers at blocks 1 and 3, REPA's two relation terms."""
+    st = bench_train_step.STACKS[0]
+    N, C, L, D = st.tokens, 2048, 1200, 128
+    temporal = 4 * (2 * 3) * 16 * (4 * L) ** 2 * D            # groups: batch x views
+    joint = 4 * (2 * 4) * 16 * (3 * L) ** 2 * D               # groups: batch x frames
+    linear = (2 * N * (64 * C + C * 64)                         # patch embedding, final layer
+              + 6 * 2 * N * 4 * C * C + 4 * 2 * N * 2 * C * 4 * C
+              + 2 * N * (27 * C * C + C * 1024)
+              + 2 * 8 * 3600 * 256 * 2 * 1024 + 2 * 2 * 14400 * 1024 * 2 * 1024)
+    expected = 3 * linear + 3.5 * (3 * temporal + 3 * joint)
+    assert abs(bench_train_step.step_flops(st) - expected) <= 1e-9 * expected
+
+
+def test_quick_training_step_case_runs():
+    cases = bench_train_step.cases(torch.device("cpu"), quick=True)
+    assert [c.peer for c in cases] == list(bench_train_step.CPU_MODES)
+    rows = run_cases(cases, torch.device("cpu"), {"matmul_tflops": 1.0, "copy_gbps": 1.0},
+                     log=lambda _: None)
+    for row in rows:
+        assert "error" not in row, row
+        assert row["ms"] > 0 and row["tokens_per_s"] > 0 and "tokens/s" in row["extra"]
+    meta = {"device_name": "cpu", "torch": "", "triton": "", "commit": "", "date": ""}
+    table = format_markdown(rows, {"copy_gbps": 1, "copy_bytes": 1, "copy_ms": 1,
+                                   "matmul_dtype": "float32", "matmul_n": 1,
+                                   "matmul_tflops": 1.0}, meta)
+    assert "vs PyTorch eager" in table and "tokens/s" in table
