@@ -3,7 +3,8 @@
 ``geo_rope``, ``geo_rope_qk`` and ``cross_view_attention`` differentiate whichever geometry
 tensors require grad, on every backend, to the float64 reference's gradients (flash-attn's
 rule, PyTorch's same-dtype gradient as the base); ``paiworld.nn.GeoRoPE`` with a learnable
-scale trains to the same parameters on every backend.
+scale trains to the same parameters on every backend. Geometry with a batch of 1 broadcasts,
+and the frequencies default to ``geo_rope_frequencies(D)``.
 """
 from __future__ import annotations
 
@@ -187,3 +188,36 @@ def test_learnable_scale_trains_identically(backend):
     assert ref[0].abs().max() > 0.05, "the reference's scales did not move"
     for name, g, r, b in zip(("ray_log_scale", "pose_log_scale"), got, ref, base):
         assert_flash_close(name, g, r, b, factor=3.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", [pytest.param("reference"), *_rope_backends()])
+def test_broadcast_geometry_and_default_frequencies(backend):
+    """rays ``(1, S, 3)`` and pose ``(1, V, 12)`` act as their batch-wide copies (gradients
+    summed over the batch), and leaving both frequency tensors out means
+    ``geo_rope_frequencies(D)``."""
+    B, S, H, D, V = 3, 6, 2, 16, 3
+    q, k = (torch.randn(B, S, H, D, device=DEVICE) for _ in range(2))
+    rays, pose, rf, pf = random_geometry(1, S, V, D)
+    rays.requires_grad_()
+    got = ops.geo_rope_qk(q, k, rays, pose, num_views=V, backend=backend)
+    (g_rays,) = torch.autograd.grad(sum(t.square().sum() for t in got), rays)
+    wide = rays.detach().expand(B, S, 3).clone().requires_grad_()
+    want = ops.geo_rope_qk(q, k, wide, pose.expand(B, V, 12), rf, pf, num_views=V,
+                           backend="reference")
+    (g_wide,) = torch.autograd.grad(sum(t.square().sum() for t in want), wide)
+    for name, a, b in (("q_rot", got[0], want[0]), ("k_rot", got[1], want[1])):
+        assert_close(name, a, b, atol=1e-5, rtol=1e-5)
+    assert_close("d rays", g_rays, g_wide.sum(0, keepdim=True), atol=1e-3, rtol=1e-4)
+    x = ops.geo_rope(q, rays.detach(), pose, num_views=V, backend=backend)
+    assert_close("geo_rope", x, want[0], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("backend", [pytest.param("reference"), *_attention_backends()])
+def test_attention_broadcast_geometry(backend):
+    B, S, H, D, V = 2, 6, 2, 16, 2
+    qkv = [torch.randn(B, S, H, D, device=DEVICE) for _ in range(3)]
+    rays, pose, _, _ = random_geometry(1, S, V, D)
+    got = ops.cross_view_attention(*qkv, num_views=V, rays=rays, pose=pose, backend=backend)
+    want = ops.cross_view_attention(*qkv, num_views=V, rays=rays.expand(B, S, 3),
+                                    pose=pose.expand(B, V, 12), backend="reference")
+    assert_close("out", got, want, atol=1e-5, rtol=1e-4)

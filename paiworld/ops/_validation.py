@@ -6,9 +6,10 @@ import math
 import torch
 
 from paiworld._dtypes import GEOMETRY_DTYPES, TOKEN_DTYPES, dtype_names
+from paiworld.geometry import geo_rope_frequencies
 
 __all__ = ["MAX_HEAD_DIM", "check_tensor", "check_same_device", "check_int", "check_bool",
-           "check_tokens", "check_num_views", "check_like", "check_geometry",
+           "check_tokens", "check_num_views", "check_like", "check_geometry", "resolve_geometry",
            "check_no_geometry_given", "check_anchor_range", "check_features", "check_beta"]
 
 MAX_HEAD_DIM = 256
@@ -71,17 +72,17 @@ def check_like(name: str, x, ref_name: str, ref: torch.Tensor) -> None:
 
 def check_geometry(x_name: str, x: torch.Tensor, rays, pose, ray_freqs, pose_freqs,
                    num_views: int) -> None:
-    """Geo-RoPE geometry for tokens ``x (B, S, H, D)``: rays ``(B, S, 3)``, pose ``(B, V, 12)``,
-    frequencies ``(D/4,)``, float32/float64, on ``x``'s device."""
+    """Geo-RoPE geometry for tokens ``x (B, S, H, D)``: rays ``(B or 1, S, 3)``, pose
+    ``(B or 1, V, 12)``, frequencies ``(D/4,)``, float32/float64, on ``x``'s device."""
     B, S, _, D = x.shape
     check_tensor("rays", rays, 3, GEOMETRY_DTYPES, "(B, S, 3)")
-    if tuple(rays.shape) != (B, S, 3):
-        raise ValueError(f"rays must have shape (B, S, 3) = {(B, S, 3)} to match {x_name}, "
-                         f"got {tuple(rays.shape)}")
+    if rays.shape[0] not in (1, B) or tuple(rays.shape[1:]) != (S, 3):
+        raise ValueError(f"rays must have shape (B, S, 3) = {(B, S, 3)} or {(1, S, 3)} to match "
+                         f"{x_name}, got {tuple(rays.shape)}")
     check_tensor("pose", pose, 3, GEOMETRY_DTYPES, "(B, V, 12)")
-    if tuple(pose.shape) != (B, num_views, 12):
-        raise ValueError(f"pose must have shape (B, num_views, 12) = {(B, num_views, 12)}, "
-                         f"got {tuple(pose.shape)}")
+    if pose.shape[0] not in (1, B) or tuple(pose.shape[1:]) != (num_views, 12):
+        raise ValueError(f"pose must have shape (B, num_views, 12) = {(B, num_views, 12)} or "
+                         f"{(1, num_views, 12)}, got {tuple(pose.shape)}")
     for name, f in (("ray_freqs", ray_freqs), ("pose_freqs", pose_freqs)):
         check_tensor(name, f, 1, GEOMETRY_DTYPES, "(D/4,)")
         if f.shape[0] != D // 4:
@@ -89,6 +90,27 @@ def check_geometry(x_name: str, x: torch.Tensor, rays, pose, ray_freqs, pose_fre
                              f"got {tuple(f.shape)}")
     check_same_device(x_name, x, rays=rays, pose=pose, ray_freqs=ray_freqs,
                       pose_freqs=pose_freqs)
+
+
+def resolve_geometry(x_name: str, x: torch.Tensor, rays, pose, ray_freqs, pose_freqs,
+                     num_views: int):
+    """The geometry of a Geo-RoPE op on ``x (B, S, H, D)``, validated: None when all four are
+    None, else ``(rays (B, S, 3), pose (B, V, 12), ray_freqs, pose_freqs)`` with a batch of 1
+    broadcast to ``B`` (a stride-0 view, no copy) and, when both frequency tensors are None,
+    ``paiworld.geo_rope_frequencies(D)`` on ``x``'s device."""
+    if rays is None and pose is None:
+        check_no_geometry_given(ray_freqs=ray_freqs, pose_freqs=pose_freqs)
+        return None
+    if rays is None or pose is None:
+        raise ValueError("rays and pose must be given together (or both left None)")
+    if ray_freqs is None and pose_freqs is None:
+        ray_freqs, pose_freqs = geo_rope_frequencies(x.shape[-1], device=x.device)
+    elif ray_freqs is None or pose_freqs is None:
+        raise ValueError("ray_freqs and pose_freqs must be given together (or both None for "
+                         "the defaults)")
+    check_geometry(x_name, x, rays, pose, ray_freqs, pose_freqs, num_views)
+    B = x.shape[0]
+    return rays.expand(B, -1, -1), pose.expand(B, -1, -1), ray_freqs, pose_freqs
 
 
 def check_no_geometry_given(**given) -> None:

@@ -6,17 +6,8 @@ import math
 import torch
 import torch.nn.functional as F
 
-from paiworld.geometry import geo_rope_frequencies
-
 from ._backends import attention_auto_backend, check_backend, check_kernel_dtype, get_impl
-from ._validation import (
-    check_bool,
-    check_geometry,
-    check_like,
-    check_no_geometry_given,
-    check_num_views,
-    check_tokens,
-)
+from ._validation import check_bool, check_like, check_num_views, check_tokens, resolve_geometry
 from ._double_backward import guard_inputs
 from ._geometry_grad import geometry_requires_grad
 from .geo_rope import geo_rope_qk
@@ -38,23 +29,6 @@ def _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs, inter
         # nothing to the gradients.
         out = out + q.sum(dim=-1, keepdim=True).to(out.dtype) * 0
     return out
-
-
-def _attention_geometry(q, rays, pose, ray_freqs, pose_freqs, num_views):
-    """Validated ``(ray_freqs, pose_freqs)``: the defaults for ``q``'s head dim when rays and
-    pose come without frequencies; None for plain attention."""
-    if rays is None and pose is None:
-        check_no_geometry_given(ray_freqs=ray_freqs, pose_freqs=pose_freqs)
-        return None, None
-    if rays is None or pose is None:
-        raise ValueError("rays and pose must be given together (or both left None)")
-    if ray_freqs is None and pose_freqs is None:
-        ray_freqs, pose_freqs = geo_rope_frequencies(q.shape[-1], device=q.device)
-    elif ray_freqs is None or pose_freqs is None:
-        raise ValueError("ray_freqs and pose_freqs must be given together (or both None for "
-                         "the defaults)")
-    check_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)
-    return ray_freqs, pose_freqs
 
 
 def _check_softmax_scale(softmax_scale) -> float | None:
@@ -91,8 +65,8 @@ def cross_view_attention(
         q, k, v: ``(B, S, H, D)``, one shape and dtype (float16/bfloat16/float32/float64),
             ``B`` = batch x frames, ``S`` view-major. Any ``S``; ``D % 4 == 0``, ``D <= 256``.
         num_views: ``V``, dividing ``S``.
-        rays: ``(B, S, 3)`` and pose: ``(B, V, 12)`` (float32/float64), given together; both
-            None is plain attention.
+        rays: ``(B, S, 3)`` and pose: ``(B, V, 12)`` (float32/float64; a batch of 1 is
+            broadcast), given together; both None is plain attention.
         ray_freqs, pose_freqs: ``(D/4,)``; default ``paiworld.geo_rope_frequencies(D)`` when
             rays and pose are given.
         interleaved: the Geo-RoPE pair layout (see ``geo_rope``).
@@ -114,7 +88,8 @@ def cross_view_attention(
     check_num_views(num_views, q.shape[1])
     check_bool("interleaved", interleaved)
     check_bool("return_lse", return_lse)
-    ray_freqs, pose_freqs = _attention_geometry(q, rays, pose, ray_freqs, pose_freqs, num_views)
+    geometry = resolve_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)
+    rays, pose, ray_freqs, pose_freqs = (None,) * 4 if geometry is None else geometry
     softmax_scale = _check_softmax_scale(softmax_scale)
     check_backend("cross_view_attention", backend)
     if backend == "auto":

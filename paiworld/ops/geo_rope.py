@@ -5,7 +5,7 @@ import torch
 
 from ._backends import check_backend, check_kernel_dtype, default_backend, get_impl
 from ._geometry_grad import geometry_requires_grad, rotate_with_geometry_grad
-from ._validation import check_bool, check_geometry, check_like, check_num_views, check_tokens
+from ._validation import check_bool, check_like, check_num_views, check_tokens, resolve_geometry
 
 __all__ = ["geo_rope", "geo_rope_qk"]
 
@@ -19,8 +19,8 @@ def geo_rope(
     x: torch.Tensor,
     rays: torch.Tensor | None,
     pose: torch.Tensor | None,
-    ray_freqs: torch.Tensor | None,
-    pose_freqs: torch.Tensor | None,
+    ray_freqs: torch.Tensor | None = None,
+    pose_freqs: torch.Tensor | None = None,
     *,
     num_views: int,
     interleaved: bool = True,
@@ -30,9 +30,12 @@ def geo_rope(
 
     Args:
         x: ``(B, S, H, D)`` float16/bfloat16/float32/float64, ``S = num_views * L``, any strides.
-        rays: ``(B, S, 3)`` float32/float64 unit rays (``paiworld.camera_rays``).
-        pose: ``(B, num_views, 12)`` float32/float64 (``paiworld.pose_features``).
-        ray_freqs, pose_freqs: ``(D/4,)`` float32/float64 (``paiworld.geo_rope_frequencies``).
+        rays: ``(B, S, 3)`` float32/float64 unit rays (``paiworld.camera_rays``); a batch of 1
+            is broadcast (e.g. one rig for every frame).
+        pose: ``(B, num_views, 12)`` float32/float64 (``paiworld.pose_features``), or
+            ``(1, num_views, 12)``, broadcast.
+        ray_freqs, pose_freqs: ``(D/4,)`` float32/float64; both None (the default) for
+            ``paiworld.geo_rope_frequencies(D)``.
         num_views: ``V``.
         interleaved: pairs ``(2p, 2p+1)`` (RoFormer/Wan) if True, else rotate-half within each
             half (NeoX/Cosmos).
@@ -49,9 +52,10 @@ def geo_rope(
     check_num_views(num_views, x.shape[1])
     check_bool("interleaved", interleaved)
     backend = _resolve("geo_rope", backend, x)
-    if rays is None and pose is None and ray_freqs is None and pose_freqs is None:
+    geometry = resolve_geometry("x", x, rays, pose, ray_freqs, pose_freqs, num_views)
+    if geometry is None:
         return x
-    check_geometry("x", x, rays, pose, ray_freqs, pose_freqs, num_views)
+    rays, pose, ray_freqs, pose_freqs = geometry
     impl = get_impl("geo_rope", backend, x.device)
     check_kernel_dtype("geo_rope", backend, "x", x)
     if backend != "reference" and geometry_requires_grad(rays, pose, ray_freqs, pose_freqs):
@@ -66,8 +70,8 @@ def geo_rope_qk(
     k: torch.Tensor,
     rays: torch.Tensor | None,
     pose: torch.Tensor | None,
-    ray_freqs: torch.Tensor | None,
-    pose_freqs: torch.Tensor | None,
+    ray_freqs: torch.Tensor | None = None,
+    pose_freqs: torch.Tensor | None = None,
     *,
     num_views: int,
     interleaved: bool = True,
@@ -89,9 +93,10 @@ def geo_rope_qk(
     check_num_views(num_views, q.shape[1])
     check_bool("interleaved", interleaved)
     backend = _resolve("geo_rope_qk", backend, q)
-    if rays is None and pose is None and ray_freqs is None and pose_freqs is None:
+    geometry = resolve_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)
+    if geometry is None:
         return q, k
-    check_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)
+    rays, pose, ray_freqs, pose_freqs = geometry
     impl = get_impl("geo_rope_qk", backend, q.device)
     check_kernel_dtype("geo_rope_qk", backend, "q", q)
     if backend != "reference" and geometry_requires_grad(rays, pose, ray_freqs, pose_freqs):
