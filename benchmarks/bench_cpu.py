@@ -6,6 +6,9 @@ Shapes (quick and full alike; each call takes milliseconds):
   interleaved. GB/s counts q and k read and rotated q and k written, twice for forward+backward
   (the incoming gradients read, dq and dk written). The backward is timed together with its
   forward because ``torch.compile``'s backward donates its buffers (no ``retain_graph``).
+- RoPE of q and k from precomputed angles, forward and forward+backward: B=2, S=768, H=8,
+  D=64, angles (1, S, 32) (positions 0..S-1, base-10000 ladder, broadcast over B), float32,
+  interleaved; GB/s counted as for Geo-RoPE.
 - Relation loss, forward and forward+backward: G=1, M=4096, C1=C2=256, K=128, float32.
   TFLOP/s counts the relation matmuls, 2*M*K*(C1+C2) forward plus 4*M*K*C1 backward.
 """
@@ -30,22 +33,40 @@ def _rope_inputs(B, V, L, H, D):
     return q, k, (rays, pose, ray_freqs, pose_freqs)
 
 
-def _rope_forward(impl, q, k, geo, V):
+def _rope_forward(impl, q, k, *args, **kwargs):
     def fn():
         with torch.no_grad():
-            return impl(q, k, *geo, num_views=V)
+            return impl(q, k, *args, **kwargs)
     return fn
 
 
-def _rope_forward_backward(impl, q, k, geo, V):
+def _rope_forward_backward(impl, q, k, *args, **kwargs):
     q = q.detach().requires_grad_()
     k = k.detach().requires_grad_()
     g_q, g_k = torch.randn_like(q), torch.randn_like(k)
 
     def fn():
-        q_rot, k_rot = impl(q, k, *geo, num_views=V)
+        q_rot, k_rot = impl(q, k, *args, **kwargs)
         return torch.autograd.grad((q_rot, k_rot), (q, k), (g_q, g_k))
     return fn
+
+
+def _angle_rope_cases() -> list[Case]:
+    B, S, H, D = 2, 768, 8, 64
+    peers = [("cpp", _cpp.rope_qk), ("eager reference", reference.rope_qk),
+             ("torch.compile(reference)", torch.compile(reference.rope_qk))]
+    q, k = torch.randn(B, S, H, D), torch.randn(B, S, H, D)
+    inv_freq = 10000.0 ** (-torch.arange(0, D, 2, dtype=torch.float32) / D)
+    angles = (torch.arange(S, dtype=torch.float32)[:, None] * inv_freq)[None]  # (1, S, D/2)
+    tensor_bytes = 4.0 * q.numel() * q.element_size()  # q and k read and written
+    shape = f"B{B} S{S} H{H} D{D}"
+    out = []
+    for label, make, nbytes in (("fwd", _rope_forward, tensor_bytes),
+                                ("fwd+bwd", _rope_forward_backward, 2 * tensor_bytes)):
+        for name, impl in peers:
+            out.append(Case("cpu rope_qk", label, shape, "float32", name,
+                            make(impl, q, k, angles, interleaved=True), bytes=nbytes))
+    return out
 
 
 def _loss_forward(impl, f_model, f_teacher, anchors):
@@ -78,7 +99,8 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
                                 ("fwd+bwd", _rope_forward_backward, 2 * tensor_bytes)):
         for name, impl in rope_peers:
             out.append(Case("cpu geo_rope_qk", label, shape, "float32", name,
-                            make(impl, q, k, geo, V), bytes=nbytes))
+                            make(impl, q, k, *geo, num_views=V), bytes=nbytes))
+    out += _angle_rope_cases()
 
     G, M, C, K = 1, 4096, 256, 128
     loss_peers = [("cpp", _cpp.relation_loss), ("eager reference", reference.relation_loss),

@@ -1,4 +1,4 @@
-// pybind11 bindings of the C++ CPU kernels. paiworld/_cpp.py builds this extension and wraps
+// pybind11 bindings of the C++ CPU kernels. paiworld/_cpp builds this extension and wraps
 // the functions as torch.library custom ops (paiworld::*_cpp) with autograd and fake kernels.
 #include <torch/csrc/utils/pybind.h>
 
@@ -7,7 +7,7 @@
 namespace py = pybind11;
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.doc() = "paiworld C++ CPU kernels: Geo-RoPE and the relation loss, forward and backward";
+  m.doc() = "paiworld C++ CPU kernels: Geo-RoPE, RoPE and the relation loss, forward and backward";
   m.def("geo_rope", &paiworld::geo_rope, py::call_guard<py::gil_scoped_release>(),
         "Geo-RoPE of x (B, S, H, D); inverse=True rotates by -theta (the backward)",
         py::arg("x"), py::arg("rays"), py::arg("pose"), py::arg("ray_freqs"),
@@ -18,6 +18,15 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("q"), py::arg("k"), py::arg("rays"), py::arg("pose"), py::arg("ray_freqs"),
         py::arg("pose_freqs"), py::arg("num_views"), py::arg("interleaved"),
         py::arg("inverse"));
+  m.def("rope", &paiworld::rope, py::call_guard<py::gil_scoped_release>(),
+        "RoPE of x (B, S, H, D) by angles (B or 1, S, rotary_dim/2); inverse=True rotates by "
+        "-angle (the backward)",
+        py::arg("x"), py::arg("angles"), py::arg("interleaved"), py::arg("rotary_dim"),
+        py::arg("inverse"));
+  m.def("rope_qk", &paiworld::rope_qk, py::call_guard<py::gil_scoped_release>(),
+        "RoPE of q and k with one set of angles; inverse=True rotates by -angle",
+        py::arg("q"), py::arg("k"), py::arg("angles"), py::arg("interleaved"),
+        py::arg("rotary_dim"), py::arg("inverse"));
   m.def("relation_loss", &paiworld::relation_loss, py::call_guard<py::gil_scoped_release>(),
         "Relation loss of f_model (G, M, C1) against f_teacher (G, M, C2) at anchors (G, K); "
         "with compute_grad also d loss / d f_model, computed in the same pass",

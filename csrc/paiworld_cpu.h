@@ -30,6 +30,19 @@ std::tuple<at::Tensor, at::Tensor> geo_rope_qk(const at::Tensor& q, const at::Te
                                                int64_t num_views, bool interleaved,
                                                bool inverse);
 
+// Rotary embedding of one token tensor x (B, S, H, D) by precomputed angles (B or 1, S, R/2),
+// float32 or float64, R = rotary_dim (even, 2 <= R <= D): pair p turns by +angles[b, s, p]
+// (forward) or by -angles[b, s, p] (inverse = the backward pass); channels R .. D-1 are
+// copied. interleaved pairs channels (2p, 2p + 1), otherwise (p, p + R/2).
+at::Tensor rope(const at::Tensor& x, const at::Tensor& angles, bool interleaved,
+                int64_t rotary_dim, bool inverse);
+
+// Rotary embedding of q and k (same shape and dtype, strides may differ) by one set of
+// angles: each token's cos/sin are computed once and shared by both tensors and all heads.
+std::tuple<at::Tensor, at::Tensor> rope_qk(const at::Tensor& q, const at::Tensor& k,
+                                           const at::Tensor& angles, bool interleaved,
+                                           int64_t rotary_dim, bool inverse);
+
 // Relation loss: mean over (g, i, a) of smooth_l1(S_model - S_teacher, beta) with
 // S(f)[g, i, a] = cos(f[g, i], f[g, anchors[g, a]]). f_model (G, M, C1), f_teacher
 // (G, M, C2), anchors (G, K) int64. Returns (loss, grad): loss 0-d float32 (float64 for

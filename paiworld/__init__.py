@@ -9,6 +9,7 @@ Importing the package imports neither Triton nor the C++ backend and touches no 
 from . import nn, ops, reference
 from ._version import __version__
 from .geometry import camera_rays, geo_rope_frequencies, pose_features, scale_intrinsics
+from .rope_angles import rope_angles_from_complex, rope_angles_from_freqs
 
 __all__ = [
     "ops",
@@ -18,5 +19,7 @@ __all__ = [
     "pose_features",
     "scale_intrinsics",
     "geo_rope_frequencies",
+    "rope_angles_from_complex",
+    "rope_angles_from_freqs",
     "__version__",
 ]

@@ -163,7 +163,7 @@ class _RecordPaiworldOps(TorchDispatchMode):
 
 def _public_op_calls(backend: str) -> list[tuple[str, list]]:
     """``(op, [loss_fn, ..])``: calls of every public op on ``backend`` reduced to a scalar
-    (tiny shapes, both pair layouts, with and without geometry, with lse)."""
+    (tiny shapes, both pair layouts, with and without geometry, with lse, partial rotary)."""
     B, V, L, H, D = 2, 2, 3, 2, 16
     S = V * L
     rays, pose, rf, pf = _geometry(B, S, V, D)
@@ -187,6 +187,17 @@ def _public_op_calls(backend: str) -> list[tuple[str, list]]:
                                        return_lse=return_lse, backend=backend, **kw)
         return out[0].square().sum() + out[1].sum() if return_lse else out.square().sum()
 
+    angles = torch.randn(1, S, D // 4)
+
+    def rope(interleaved):
+        return ops.rope(leaf(B, S, H, D), angles, interleaved=interleaved, rotary_dim=D // 2,
+                        backend=backend).square().sum()
+
+    def rope_qk(interleaved):
+        qr, kr = ops.rope_qk(leaf(B, S, H, D), leaf(B, S, H, D), angles,
+                             interleaved=interleaved, rotary_dim=D // 2, backend=backend)
+        return qr.sum() + kr.square().sum()
+
     def relation_loss():
         return ops.relation_loss(leaf(3, 7, 5), torch.randn(3, 7, 4),
                                  torch.randint(0, 7, (3, 4)), backend=backend)
@@ -203,6 +214,8 @@ def _public_op_calls(backend: str) -> list[tuple[str, list]]:
         attention_calls.append(lambda: attention(True, return_lse=True))
     return [("geo_rope", [lambda: geo_rope(True), lambda: geo_rope(False)]),
             ("geo_rope_qk", [lambda: geo_rope_qk(True), lambda: geo_rope_qk(False)]),
+            ("rope", [lambda: rope(True), lambda: rope(False)]),
+            ("rope_qk", [lambda: rope_qk(True), lambda: rope_qk(False)]),
             ("cross_view_attention", attention_calls),
             ("relation_loss", [relation_loss] + ([relation_loss_ops] if backend == "triton"
                                                   else []))]

@@ -1,11 +1,13 @@
 """The cpp backend (``csrc/`` + ``paiworld._cpp``): build, cache and the no-compiler path; parity
-with paiworld.reference (float32 tight, half precision the flash-attn way), gradients,
-strided inputs, NaN propagation, determinism per thread count, torch.library registration.
+with paiworld.reference (float32 or float64 tight, half precision the flash-attn way) for
+Geo-RoPE, RoPE from precomputed angles and the relation loss, gradients, strided inputs and
+broadcast angles, NaN propagation, determinism per thread count, torch.library registration.
 
 One real build per session: two processes build into one empty cache at once (the file lock
 lets one compile while the other waits), and the in-process tests load that build.
 """
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -269,6 +271,238 @@ def test_geo_rope_nan_in_nan_out(cpp):
                                                        num_views=V).isnan())
 
 
+# ------------------------------------------------------------------------------------ RoPE
+
+
+# (B, S, H, D, R, interleaved): odd S and H, D = 32/80/128/256, R < D and R = D (None: the
+# default), R = 2, both layouts.
+ROPE_CASES = [
+    (2, 113, 3, 32, None, True),
+    (1, 37, 5, 80, 32, False),
+    (2, 41, 4, 128, None, False),
+    (1, 19, 3, 256, 128, True),
+    (2, 23, 1, 80, 32, True),
+    (1, 17, 2, 256, 256, False),
+    (2, 9, 3, 32, 2, False),
+]
+
+
+def _rope_id(case):
+    B, S, H, D, R, il = case
+    return f"B{B}-S{S}-H{H}-D{D}-R{D if R is None else R}-{'inter' if il else 'half'}"
+
+
+def _rope_angles(B, S, R, dtype=torch.float32):
+    """``(B, S, R/2)`` angles of random positions in ``[0, 4S)`` and the usual base-10000
+    ladder, so they reach thousands of radians as long sequences do."""
+    inv_freq = 10000.0 ** (-torch.arange(0, R, 2, dtype=torch.float64) / R)
+    pos = torch.randint(0, 4 * S, (B, S, 1)).double()
+    return (pos * inv_freq).to(dtype)
+
+
+def _rope_kwargs(case):
+    *_, R, il = case
+    return dict(interleaved=il, rotary_dim=R)
+
+
+@pytest.mark.parametrize("case", ROPE_CASES, ids=_rope_id)
+def test_rope_qk_float64(cpp, case):
+    B, S, H, D, R, il = case
+    kw = _rope_kwargs(case)
+    q = torch.randn(B, S, H, D, dtype=torch.float64, requires_grad=True)
+    k = torch.randn(B, S, H, D, dtype=torch.float64, requires_grad=True)
+    angles = _rope_angles(B, S, D if R is None else R, torch.float64)
+    q_out, k_out = cpp.rope_qk(q, k, angles, **kw)
+    q_ref, k_ref = reference.rope_qk(q, k, angles, **kw)
+    assert q_out.dtype == torch.float64 and q_out.is_contiguous()
+    assert_close("q_rot", q_out, q_ref, atol=1e-12, rtol=1e-12)
+    assert_close("k_rot", k_out, k_ref, atol=1e-12, rtol=1e-12)
+    wq, wk = torch.randn_like(q_ref), torch.randn_like(k_ref)
+    grads = torch.autograd.grad((q_out * wq).sum() + (k_out * wk).sum(), (q, k))
+    grads_ref = torch.autograd.grad((q_ref * wq).sum() + (k_ref * wk).sum(), (q, k))
+    for name, a, e in zip(("dq", "dk"), grads, grads_ref):
+        assert_close(name, a, e, atol=1e-12, rtol=1e-12)
+    assert torch.equal(cpp.rope(q, angles, **kw), q_out), "rope and rope_qk disagree on q"
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32], ids=str)
+@pytest.mark.parametrize("case", ROPE_CASES[:5], ids=_rope_id)
+def test_rope_flash_style(cpp, case, dtype):
+    B, S, H, D, R, il = case
+    kw = _rope_kwargs(case)
+    x = torch.randn(B, S, H, D).to(dtype).requires_grad_()
+    angles = _rope_angles(B, S, D if R is None else R)
+    x64 = x.detach().double().requires_grad_()
+    out = cpp.rope(x, angles, **kw)
+    base = reference.rope(x, angles, **kw)
+    ref64 = reference.rope(x64, angles.double(), **kw)
+    assert out.dtype == dtype and out.shape == x.shape
+    assert_flash_close("x_rot", out, ref64, base)
+    w = torch.randn(out.shape, dtype=torch.float64)
+    (dx,) = torch.autograd.grad((out.double() * w).sum(), x)
+    (dx_base,) = torch.autograd.grad((base.double() * w).sum(), x)
+    (dx_ref,) = torch.autograd.grad((ref64 * w).sum(), x64)
+    assert_flash_close("dx", dx, dx_ref, dx_base, factor=3.0)
+    q_out, k_out = cpp.rope_qk(x, x.detach().flip(1), angles, **kw)
+    assert torch.equal(q_out, out)
+    assert_flash_close("k_rot", k_out, reference.rope(x64.detach().flip(1), angles.double(), **kw),
+                       reference.rope(x.detach().flip(1), angles, **kw))
+
+
+@pytest.mark.parametrize("il", [True, False], ids=["inter", "half"])
+def test_rope_strided_inputs_and_broadcast_angles(cpp, il):
+    B, S, H, D, R = 2, 29, 3, 80, 32
+    kw = dict(interleaved=il, rotary_dim=R)
+    qkv = torch.randn(B, S, 3, H, D)
+    q, k = qkv[:, :, 0], qkv[:, :, 1]                             # slices of a packed qkv
+    a1 = _rope_angles(1, S, R)
+    a_strided = torch.cat([a1, torch.randn(1, S, 5)], -1)[..., :R // 2]  # sliced last dim
+    a_strided = a_strided.transpose(1, 2).contiguous().transpose(1, 2)   # pair stride S
+    expanded = a1.expand(B, S, R // 2)                                # batch stride 0
+    assert expanded.stride(0) == 0
+    q_c, k_c = cpp.rope_qk(q.contiguous(), k.contiguous(), expanded.contiguous(), **kw)
+    for angles in (a1, expanded, a_strided.expand(B, S, R // 2)):
+        q_out, k_out = cpp.rope_qk(q, k, angles, **kw)
+        assert torch.equal(q_out, q_c) and torch.equal(k_out, k_c), "strided inputs differ"
+    assert_close("q_rot vs reference", q_c, reference.rope(q, a1, **kw), atol=1e-5, rtol=1e-5)
+    # channel stride != 1 (D is not the innermost dimension in memory)
+    x = torch.randn(B, S, D, H).transpose(2, 3).requires_grad_()
+    y = cpp.rope(x, expanded, **kw)
+    assert torch.equal(y, cpp.rope(x.detach().contiguous(), expanded.contiguous(), **kw))
+    grad_out = torch.randn(B, S, D, H).transpose(2, 3)  # non-contiguous incoming gradient
+    (dx,) = torch.autograd.grad(y, x, grad_out)
+    (dx_ref,) = torch.autograd.grad(reference.rope(x, a1, **kw), x, grad_out)
+    assert_close("dx (strided)", dx, dx_ref, atol=1e-5, rtol=1e-5)
+
+
+def test_rope_mixed_token_and_angle_dtypes(cpp):
+    B, S, H, D = 2, 11, 3, 32
+    angles32 = _rope_angles(B, S, D)
+    x64 = torch.randn(B, S, H, D, dtype=torch.float64)
+    assert_close("f64 tokens, f32 angles", cpp.rope(x64, angles32),
+                 reference.rope(x64, angles32), atol=1e-12, rtol=1e-12)
+    x = torch.randn(B, S, H, D)
+    out = cpp.rope(x, angles32.double(), interleaved=False)
+    assert out.dtype == torch.float32
+    assert_close("f32 tokens, f64 angles", out,
+                 reference.rope(x, angles32.double(), interleaved=False), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("il", [True, False], ids=["inter", "half"])
+@pytest.mark.parametrize("R", [16, 32], ids=lambda r: f"R{r}")
+def test_rope_gradcheck_float64(cpp, il, R):
+    B, S, H, D = 2, 5, 3, 32
+    angles = _rope_angles(1, S, R, torch.float64)
+    x = torch.randn(B, S, H, D, dtype=torch.float64, requires_grad=True)
+    y = torch.randn(B, S, H, D, dtype=torch.float64, requires_grad=True)
+    fn = lambda t: cpp.rope(t, angles, interleaved=il, rotary_dim=R)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (x,))
+    assert torch.autograd.gradgradcheck(fn, (x,))
+    fn_qk = lambda a, b: cpp.rope_qk(a, b, angles, interleaved=il, rotary_dim=R)  # noqa: E731
+    assert torch.autograd.gradcheck(fn_qk, (x, y))
+    assert torch.autograd.gradgradcheck(fn_qk, (x, y))
+
+
+@pytest.mark.parametrize("used", ["q", "k"])
+def test_rope_qk_unused_output_gets_no_gradient(cpp, used):
+    B, S, H, D = 1, 7, 3, 32
+    angles = _rope_angles(B, S, D)
+    q = torch.randn(B, S, H, D, requires_grad=True)
+    k = torch.randn(B, S, H, D, requires_grad=True)
+    q_out, k_out = cpp.rope_qk(q, k, angles)
+    out, x, other = (q_out, q, k) if used == "q" else (k_out, k, q)
+    w = torch.randn_like(out)
+    g_used, g_other = torch.autograd.grad((out * w).sum(), (x, other), allow_unused=True)
+    assert g_other is None, "the unused output's input got a gradient"
+    (g_ref,) = torch.autograd.grad((reference.rope(x, angles) * w).sum(), x)
+    assert_close(f"d{used}", g_used, g_ref, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("il", [True, False], ids=["inter", "half"])
+def test_rope_nan_locality_and_exact_pass_through(cpp, il):
+    B, S, H, D, R = 1, 6, 2, 80, 32
+    angles = _rope_angles(B, S, R)
+    x = torch.randn(B, S, H, D)
+    x[0, 2, 1, 5] = float("nan")   # a rotated channel: only its pair goes NaN
+    x[0, 4, 0, 50] = float("nan")  # a pass-through channel: stays where it is
+    out = cpp.rope(x, angles, interleaved=il, rotary_dim=R)
+    expected = torch.zeros_like(out, dtype=torch.bool)
+    expected[0, 2, 1, [4, 5] if il else [5, 5 + R // 2]] = True
+    expected[0, 4, 0, 50] = True
+    assert torch.equal(out.isnan(), expected), "NaN spread beyond (or vanished from) its pair"
+    assert torch.equal(out.isnan(), reference.rope(x, angles, interleaved=il,
+                                                   rotary_dim=R).isnan())
+    bad = angles.clone()
+    bad[0, 3, 7] = float("nan")    # a NaN angle: pair 7 of token 3, every head
+    out = cpp.rope(torch.randn(B, S, H, D), bad, interleaved=il, rotary_dim=R)
+    assert torch.equal(out.isnan(), reference.rope(torch.randn(B, S, H, D), bad, interleaved=il,
+                                                   rotary_dim=R).isnan())
+    assert int(out.isnan().sum()) == 2 * H
+    # Pass-through channels are copied as stored: any bit pattern (NaN payloads, subnormals).
+    for dtype, int_dtype in ((torch.float16, torch.int16), (torch.bfloat16, torch.int16),
+                             (torch.float32, torch.int32)):
+        bits = torch.randint(-2 ** 15, 2 ** 15, (B, S, H, 2 * D), dtype=torch.int16)
+        raw = bits.view(dtype)[..., :D]  # strided when 2-byte
+        y = cpp.rope(raw, angles, interleaved=il, rotary_dim=R)
+        assert torch.equal(y[..., R:].view(int_dtype), raw[..., R:].view(int_dtype)), (
+            f"pass-through channels changed ({dtype})")
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_rope_bitwise_independent_of_thread_count(cpp, threads):
+    B, S, H, D = 2, 301, 4, 64
+    gen = torch.Generator().manual_seed(0)
+    q, k = (torch.randn(B, S, H, D, generator=gen) for _ in range(2))
+    angles = _rope_angles(1, S, D)
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        expected = cpp.rope_qk(q, k, angles, interleaved=False)
+        torch.set_num_threads(threads)
+        got = cpp.rope_qk(q, k, angles, interleaved=False)
+    finally:
+        torch.set_num_threads(previous)
+    assert all(torch.equal(a, b) for a, b in zip(got, expected))
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(rotary_dim=31), "rotary_dim must be even"),
+    (dict(rotary_dim=34), "rotary_dim must be even"),
+    (dict(rotary_dim=0), "rotary_dim must be even"),
+    (dict(angles=torch.zeros(1, 5, 8)), "angles must be"),
+    (dict(angles=torch.zeros(3, 6, 16)), "angles must be"),
+    (dict(angles=torch.zeros(1, 6, 16, dtype=torch.float16)), "float32 or float64"),
+    (dict(x=torch.zeros(2, 6, 2, 32, dtype=torch.int32)), "tokens must be float16"),
+    (dict(x=torch.zeros(2, 6, 32)), "tokens must be (B, S, H, D)"),
+], ids=["R-odd", "R-over-D", "R-zero", "angles-S", "angles-B", "angles-f16", "x-int", "x-3d"])
+def test_rope_rejects_bad_inputs(cpp, bad, message):
+    args = dict(x=torch.zeros(2, 6, 2, 32), angles=torch.zeros(1, 6, 16), rotary_dim=None)
+    args.update(bad)
+    with pytest.raises(RuntimeError, match=re.escape(message)):
+        cpp.rope(args["x"], args["angles"], rotary_dim=args["rotary_dim"])
+
+
+def test_rope_torch_compile_fullgraph(cpp):
+    B, S, H, D, R = 1, 9, 2, 80, 32
+    angles = _rope_angles(1, S, R)
+    q = torch.randn(B, S, H, D, requires_grad=True)
+    k = torch.randn(B, S, H, D, requires_grad=True)
+
+    def step(q, k):
+        qr, kr = cpp.rope_qk(q, k, angles, interleaved=False, rotary_dim=R)
+        return (qr * kr).sum() + cpp.rope(q, angles, rotary_dim=R).square().sum()
+
+    compiled = torch.compile(step, backend="aot_eager", fullgraph=True)
+    eager_out = step(q, k)
+    eager_grads = torch.autograd.grad(eager_out, (q, k))
+    out = compiled(q, k)
+    grads = torch.autograd.grad(out, (q, k))
+    assert torch.equal(out, eager_out)
+    for name, a, b in zip(("dq", "dk"), grads, eager_grads):
+        assert torch.equal(a, b), f"compiled {name} differs from eager"
+
+
+
 # ---------------------------------------------------------------------------- relation loss
 
 
@@ -451,11 +685,16 @@ def _opcheck_cases():
     y = torch.randn(B, S, H, D, requires_grad=True)
     f_model = torch.randn(2, 20, 8, requires_grad=True)
     f_teacher, anchors = torch.randn(2, 20, 6), torch.randint(0, 20, (2, 5))
+    angles = torch.randn(1, S, 6)
     return {
         "geo_rope_cpp": (x, *g, V, True),
         "geo_rope_backward_cpp": (x, *g, V, False),
         "geo_rope_qk_cpp": (x, y, *g, V, False),
         "geo_rope_qk_backward_cpp": (x, y, *g, V, True),
+        "rope_cpp": (x, angles, True, 12),
+        "rope_backward_cpp": (x, angles.expand(B, S, 6), False, 12),
+        "rope_qk_cpp": (x, y, angles, False, 12),
+        "rope_qk_backward_cpp": (x, y, angles, True, 12),
         "relation_loss_cpp": (f_model, f_teacher, anchors, 0.5, True),
         "relation_loss_cpp (no grad)": (f_model.detach(), f_teacher, anchors, 0.5, False),
     }

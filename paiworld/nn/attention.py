@@ -103,17 +103,21 @@ class TemporalAttention(nn.Module):
     Args:
         dim, num_heads, qk_norm, backend: as ``SpatialConcatAttention``.
         rope_theta: base of the 3D RoPE.
+        rope_backend: the ``ops.rope_qk`` backend of the 3D RoPE (None: the one matching
+            ``backend``).
     """
 
     def __init__(self, dim: int, num_heads: int, *, qk_norm: bool = True,
-                 rope_theta: float = 10000.0, backend: str = "auto"):
+                 rope_theta: float = 10000.0, backend: str = "auto",
+                 rope_backend: str | None = None):
         super().__init__()
         self.backend = check_backend(backend)
         # Rope3D's default axes need d_h = d_w = 2 * (D // 6) >= 2, so D >= 8.
         check_heads(dim, num_heads, min_head_dim=8)
         self.dim = dim
         self.qkv = QKVProjection(dim, num_heads, qk_norm=qk_norm)
-        self.rope = Rope3D(self.qkv.head_dim, theta=check_positive_real("rope_theta", rope_theta))
+        self.rope = Rope3D(self.qkv.head_dim, theta=check_positive_real("rope_theta", rope_theta),
+                           backend=check_rope_backend(rope_backend, backend))
         self.proj = nn.Linear(dim, dim)
 
     def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

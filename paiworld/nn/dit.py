@@ -91,9 +91,10 @@ class MultiViewDiTConfig:
         mlp_ratio: MLP hidden width over ``dim``.
         attention_backend: ``ops.cross_view_attention`` backend of every attention layer
             (Geo-RoPE uses the matching ``ops.geo_rope_qk`` backend).
-        rope_backend: an ``ops.geo_rope_qk`` backend that rotates q and k before the
-            joint attention instead (``"reference"`` with ``attention_backend="sdpa"`` is the
-            model in plain PyTorch); None: the attention op applies Geo-RoPE itself.
+        rope_backend: the backend of the rotary embeddings (``ops.geo_rope_qk`` before the
+            joint attention instead of inside it, ``ops.rope_qk`` for the 3D RoPE);
+            ``"reference"`` with ``attention_backend="sdpa"`` is the model in plain PyTorch.
+            None: the attention op applies Geo-RoPE itself, the 3D RoPE the matching backend.
         qk_norm: per-head RMSNorm of q and k.
         learnable_rope_scale: learned Geo-RoPE frequency scales (see ``GeoRoPE``).
         rope_theta: base of the temporal 3D RoPE.
@@ -188,7 +189,8 @@ class MultiViewDiTBlock(nn.Module):
                                                backend=backend, rope_backend=rope_backend)
         else:
             self.attn = TemporalAttention(dim, num_heads, qk_norm=qk_norm,
-                                          rope_theta=rope_theta, backend=backend)
+                                          rope_theta=rope_theta, backend=backend,
+                                          rope_backend=rope_backend)
         self.cross_view = (CrossViewAttention(dim, num_heads, cond_dim, qk_norm=qk_norm,
                                               learnable_rope_scale=learnable_rope_scale,
                                               backend=backend, rope_backend=rope_backend)

@@ -1,5 +1,6 @@
 """Rotary embeddings of the DiT: Geo-RoPE (camera geometry, through ``ops.geo_rope_qk``) for
-the cross-view layers and a standard 3D ``(t, h, w)`` RoPE (plain torch) for temporal attention.
+the cross-view layers and a standard 3D ``(t, h, w)`` RoPE (its angles through ``ops.rope_qk``)
+for temporal attention.
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from paiworld._dtypes import compute_dtype
 
 from paiworld import ops
 from paiworld.geometry import geo_rope_frequencies
+from paiworld.ops._backends import check_backend
 
 from .cameras import Cameras
 
@@ -105,11 +107,14 @@ class Rope3D(nn.Module):
         theta: the RoPE base.
         axes_dims: ``(d_t, d_h, d_w)``, even, summing to ``D``; default
             ``d_h = d_w = 2 * (D // 6)``, ``d_t = D - d_h - d_w``.
+        backend: ``ops.rope_qk`` backend.
     """
 
     def __init__(self, head_dim: int, *, theta: float = 10000.0,
-                 axes_dims: Sequence[int] | None = None):
+                 axes_dims: Sequence[int] | None = None, backend: str = "auto"):
         super().__init__()
+        check_backend("rope_qk", backend)
+        self.backend = backend
         if axes_dims is None:
             d_hw = 2 * (head_dim // 6)
             axes_dims = (head_dim - 2 * d_hw, d_hw, d_hw)
@@ -141,22 +146,14 @@ class Rope3D(nn.Module):
     def forward(self, q: torch.Tensor, k: torch.Tensor, num_frames: int,
                 grid_hw: Sequence[int], *, frame_offset: int = 0
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rotate ``q, k (N, T*h*w, H, D)`` (tokens ``(t, row, col)``); math in float32
-        (float64 for float64), output in q's dtype."""
-        cd = compute_dtype(q.dtype)
+        """Rotate ``q, k (N, T*h*w, H, D)`` (tokens ``(t, row, col)``) by ``ops.rope_qk``;
+        math in float32 (float64 for float64), output in q's dtype."""
         angles = self.angles(num_frames, grid_hw, frame_offset=frame_offset, device=q.device,
-                             dtype=cd)
+                             dtype=compute_dtype(q.dtype))
         if q.shape[1] != angles.shape[0]:
             raise ValueError(f"q has {q.shape[1]} tokens, expected T*h*w = {angles.shape[0]}")
-        cos = angles.cos()[None, :, None, :]
-        sin = angles.sin()[None, :, None, :]
-        return self._rotate(q, cos, sin), self._rotate(k, cos, sin)
-
-    @staticmethod
-    def _rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-        x1, x2 = x[..., 0::2].to(cos.dtype), x[..., 1::2].to(cos.dtype)
-        y = torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
-        return y.flatten(-2).to(x.dtype)
+        return ops.rope_qk(q, k, angles.unsqueeze(0), interleaved=True, backend=self.backend)
 
     def extra_repr(self) -> str:
-        return f"head_dim={self.head_dim}, theta={self.theta}, axes_dims={self.axes_dims}"
+        return (f"head_dim={self.head_dim}, theta={self.theta}, axes_dims={self.axes_dims}, "
+                f"backend={self.backend!r}")

@@ -8,10 +8,13 @@ from ._backends import available_backends
 from .cross_view_attention import cross_view_attention
 from .geo_rope import geo_rope, geo_rope_qk
 from .relation_loss import latent_3d_repa_loss, relation_loss
+from .rope import rope, rope_qk
 
 __all__ = [
     "geo_rope",
     "geo_rope_qk",
+    "rope",
+    "rope_qk",
     "cross_view_attention",
     "relation_loss",
     "latent_3d_repa_loss",

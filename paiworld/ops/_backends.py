@@ -26,6 +26,8 @@ __all__ = ["BACKENDS", "available_backends", "check_backend", "get_impl", "defau
 BACKENDS: dict[str, tuple[str, ...]] = {
     "geo_rope": ("triton", "cpp", "reference"),
     "geo_rope_qk": ("triton", "cpp", "reference"),
+    "rope": ("triton", "cpp", "reference"),
+    "rope_qk": ("triton", "cpp", "reference"),
     "cross_view_attention": ("triton", "cpp", "sdpa", "reference"),
     "relation_loss": ("triton", "cpp", "reference"),
 }
@@ -86,6 +88,8 @@ def _triton_module(op: str) -> ModuleType:
     # Plain import statements, not importlib: torch.compile traces them without a graph break.
     if op in ("geo_rope", "geo_rope_qk"):
         from paiworld.kernels.geo_rope import op as module
+    elif op in ("rope", "rope_qk"):
+        from paiworld.kernels.rope import op as module
     elif op == "cross_view_attention":
         from paiworld.kernels.attention import op as module
     else:
@@ -127,7 +131,7 @@ def get_impl(op: str, backend: str, device: torch.device) -> Callable:
 
 
 def default_backend(op: str, device: torch.device, dtype: torch.dtype) -> str:
-    """What ``"auto"`` runs for a Geo-RoPE or relation-loss op on tensors of ``device`` and
+    """What ``"auto"`` runs for a (Geo-)RoPE or relation-loss op on tensors of ``device`` and
     ``dtype``: the Triton kernels on CUDA (float64 runs the reference), the C++ kernels on CPU
     where they build, else the reference."""
     if device.type == "cuda" and _triton_problem(device) is None and dtype != torch.float64:

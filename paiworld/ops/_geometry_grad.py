@@ -1,4 +1,5 @@
-"""Gradients of the geometry (rays, pose, frequency ladders) for the kernel backends.
+"""Gradients of the geometry (rays, pose, frequency ladders, or precomputed angles) for the
+kernel backends.
 
 The Triton and C++ Geo-RoPE kernels differentiate the tokens only. When a geometry tensor
 requires grad, the kernel still rotates the tokens (and its backward still rotates their
@@ -17,8 +18,9 @@ import torch
 
 from paiworld._dtypes import compute_dtype
 from paiworld.reference.geo_rope import geo_rope_angles, rotation_angle_grad
+from paiworld.reference.rope import rope_angle_grad
 
-__all__ = ["geometry_requires_grad", "rotate_with_geometry_grad"]
+__all__ = ["geometry_requires_grad", "rotate_with_geometry_grad", "rotate_with_angle_grad"]
 
 
 def geometry_requires_grad(*geometry: torch.Tensor | None) -> bool:
@@ -27,18 +29,20 @@ def geometry_requires_grad(*geometry: torch.Tensor | None) -> bool:
 
 
 class _AngleGradient(torch.autograd.Function):
-    """``(angles, interleaved, x_1..x_n, y_1..y_n) -> (y_1..y_n)`` unchanged, where ``y_i``
-    is ``x_i`` rotated by ``angles``; the backward passes each ``dL/dy_i`` through to ``y_i``
-    (whose own backward, the kernel's, gives ``dL/dx_i``) and adds up the angles' gradient.
-    The angle gradient is recomputed from the saved inputs in the compute dtype rather than
-    from the rounded outputs, so 16-bit tokens get the reference's accuracy."""
+    """``(angles, interleaved, rotary_dim, x_1..x_n, y_1..y_n) -> (y_1..y_n)`` unchanged,
+    where ``y_i`` is ``x_i`` rotated by ``angles``; the backward passes each ``dL/dy_i``
+    through to ``y_i`` (whose own backward, the kernel's, gives ``dL/dx_i``) and adds up the
+    angles' gradient. ``rotary_dim`` None is Geo-RoPE's pair layout, an int the angle RoPE's
+    (``paiworld.reference.rope``). The angle gradient is recomputed from the saved inputs in
+    the compute dtype rather than from the rounded outputs, so 16-bit tokens get the
+    reference's accuracy."""
 
     @staticmethod
-    def forward(ctx, angles, interleaved, *tokens_and_rotated):
+    def forward(ctx, angles, interleaved, rotary_dim, *tokens_and_rotated):
         n = len(tokens_and_rotated) // 2
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(angles, *tokens_and_rotated[:n])
-        ctx.interleaved = interleaved
+        ctx.interleaved, ctx.rotary_dim = interleaved, rotary_dim
         return tuple(y.view_as(y) for y in tokens_and_rotated[n:])
 
     @staticmethod
@@ -46,10 +50,12 @@ class _AngleGradient(torch.autograd.Function):
         angles, *tokens = ctx.saved_tensors
         d_angles = None
         for x, g in zip(tokens, grads):
-            if g is not None:
-                d = rotation_angle_grad(x, angles, g, ctx.interleaved)
-                d_angles = d if d_angles is None else d_angles + d
-        return (d_angles, None, *(None for _ in tokens), *grads)
+            if g is None:
+                continue
+            d = (rotation_angle_grad(x, angles, g, ctx.interleaved) if ctx.rotary_dim is None
+                 else rope_angle_grad(x, angles, g, ctx.interleaved, ctx.rotary_dim))
+            d_angles = d if d_angles is None else d_angles + d
+        return (d_angles, None, None, *(None for _ in tokens), *grads)
 
 
 def rotate_with_geometry_grad(
@@ -72,4 +78,21 @@ def rotate_with_geometry_grad(
     rotated = rotated if isinstance(rotated, tuple) else (rotated,)
     angles = geo_rope_angles(rays, pose, ray_freqs, pose_freqs, num_views,
                              compute_dtype(tokens[0].dtype))
-    return _AngleGradient.apply(angles, interleaved, *tokens, *rotated)
+    return _AngleGradient.apply(angles, interleaved, None, *tokens, *rotated)
+
+
+def rotate_with_angle_grad(
+    impl: Callable,
+    tokens: tuple[torch.Tensor, ...],
+    angles: torch.Tensor,
+    *,
+    interleaved: bool,
+    rotary_dim: int,
+) -> tuple[torch.Tensor, ...]:
+    """``impl(*tokens, angles, ...)`` (a kernel backend's ``rope`` or ``rope_qk``,
+    differentiable in the tokens) with the gradient of ``angles (B, S, R/2)``, which requires
+    grad. Returns the rotated tokens as a tuple, each ``(B, S, H, D)`` in the tokens' dtype."""
+    rotated = impl(*tokens, angles.detach(), interleaved=interleaved, rotary_dim=rotary_dim)
+    rotated = rotated if isinstance(rotated, tuple) else (rotated,)
+    angles = angles.to(compute_dtype(tokens[0].dtype))
+    return _AngleGradient.apply(angles, interleaved, rotary_dim, *tokens, *rotated)
