@@ -10,7 +10,7 @@ from .._launch import device_guard
 from .kernel import geo_rope_kernel
 from .tiles import GeoRopeTiles, geo_rope_tiles
 
-__all__ = ["geo_rope_forward"]
+__all__ = ["geo_rope_forward", "rotary_outputs"]
 
 
 def geo_rope_forward(
@@ -41,16 +41,13 @@ def geo_rope_forward(
         ``(q_out, k_out)``: new contiguous ``(B, S, H, D)`` tensors in q's dtype (``k_out`` is
         None when ``k`` is None). Math in float32.
     """
-    assert q.dtype in KERNEL_TOKEN_DTYPES and (k is None or k.dtype == q.dtype), q.dtype
+    q_out, k_out, k_in, k_dst = rotary_outputs(q, k)
     B, S, H, D = q.shape
-    q_out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
-    k_out = None if k is None else torch.empty((B, S, H, D), dtype=k.dtype, device=k.device)
     n_tokens = B * S
     if n_tokens == 0 or H == 0:
         return q_out, k_out
     if tiles is None:
         tiles = geo_rope_tiles(H, D, q.element_size())
-    k_in, k_dst = (q, q_out) if k is None else (k, k_out)
     grid = (triton.cdiv(n_tokens, tiles.block_t),)
     with device_guard(q):
         geo_rope_kernel[grid](
@@ -63,3 +60,14 @@ def geo_rope_forward(
             INVERSE=inverse, num_warps=tiles.num_warps,
         )
     return q_out, k_out
+
+
+def rotary_outputs(q: torch.Tensor, k: torch.Tensor | None):
+    """``(q_out, k_out, k_in, k_dst)`` of a rotary launch on q (and k): new contiguous outputs
+    (``k_out`` None without k), and the k arguments of the kernel (q's stand in without k,
+    never read or written then: ``HAS_K`` is False)."""
+    assert q.dtype in KERNEL_TOKEN_DTYPES and (k is None or k.dtype == q.dtype), q.dtype
+    q_out = torch.empty(q.shape, dtype=q.dtype, device=q.device)
+    k_out = None if k is None else torch.empty(k.shape, dtype=k.dtype, device=k.device)
+    k_in, k_dst = (q, q_out) if k is None else (k, k_out)
+    return q_out, k_out, k_in, k_dst

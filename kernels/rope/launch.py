@@ -8,9 +8,8 @@ from __future__ import annotations
 import torch
 import triton
 
-from paiworld._dtypes import KERNEL_TOKEN_DTYPES
-
 from .._launch import device_guard
+from ..geo_rope.launch import rotary_outputs
 from ..geo_rope.tiles import GeoRopeTiles, geo_rope_tiles
 from .kernel import rope_kernel
 
@@ -41,16 +40,13 @@ def rope_forward(
         ``(q_out, k_out)``: new contiguous ``(B, S, H, D)`` tensors in q's dtype (``k_out`` is
         None when ``k`` is None). Math in float32.
     """
-    assert q.dtype in KERNEL_TOKEN_DTYPES and (k is None or k.dtype == q.dtype), q.dtype
+    q_out, k_out, k_in, k_dst = rotary_outputs(q, k)
     B, S, H, D = q.shape
-    q_out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
-    k_out = None if k is None else torch.empty((B, S, H, D), dtype=k.dtype, device=k.device)
     n_tokens = B * S
     if n_tokens == 0 or H == 0:
         return q_out, k_out
     if tiles is None:
         tiles = geo_rope_tiles(H, D, q.element_size())
-    k_in, k_dst = (q, q_out) if k is None else (k, k_out)
     tail = D - rotary_dim
     grid = (triton.cdiv(n_tokens, tiles.block_t),)
     with device_guard(q):
