@@ -19,15 +19,17 @@ from tests.utils import DEVICE, assert_flash_close, random_geometry
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
-OPS = ("geo_rope", "geo_rope_qk", "cross_view_attention", "relation_loss")
+OPS = ("geo_rope", "geo_rope_qk", "cross_view_attention", "relation_loss", "rope", "rope_qk")
 BACKENDS = {"geo_rope": ("reference", "cpp", "triton"),
             "geo_rope_qk": ("reference", "cpp", "triton"),
+            "rope": ("reference", "cpp", "triton"),
+            "rope_qk": ("reference", "cpp", "triton"),
             "cross_view_attention": ("reference", "cpp", "sdpa", "triton"),
             "relation_loss": ("reference", "cpp", "triton")}
 DTYPES = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
 LAYOUTS = ("contiguous", "transposed", "sliced", "expanded")
 EXPECTED_ERRORS = (ValueError, TypeError, BackendUnavailableError)
-N_CASES = 160
+N_CASES = 192
 
 
 def _layout(shape, layout, dtype, rng_torch):
@@ -48,10 +50,11 @@ def _case(seed: int) -> dict:
     rng = random.Random(seed)
     op = OPS[seed % len(OPS)]
     backend = rng.choice(BACKENDS[op])
-    # The Triton interpreter's bfloat16 tl.dot is wrong (a known limit), so the dot kernels
-    # draw no bfloat16 there.
-    dot_kernel = backend == "triton" and op in ("cross_view_attention", "relation_loss")
-    dtypes = [d for d in DTYPES if not (dot_kernel and d == torch.bfloat16)]
+    # The Triton interpreter's bfloat16 is not the GPU's (tl.dot is wrong, and float32 ->
+    # bfloat16 casts truncate instead of rounding, doubling the rounding error), so the
+    # triton backend draws no bfloat16 there; its bfloat16 parity is a GPU test.
+    interpreted = backend == "triton" and DEVICE == "cpu"
+    dtypes = [d for d in DTYPES if not (interpreted and d == torch.bfloat16)]
     return dict(op=op, backend=backend, dtype=rng.choice(dtypes),
                 layout=rng.choice(LAYOUTS), B=rng.choice((0, 1, 2)), V=rng.choice((1, 2, 3)),
                 L=rng.choice((1, 2, 5)), H=rng.choice((1, 3)), D=rng.choice((4, 8, 12, 32)),
@@ -79,8 +82,18 @@ def _grads(outputs, inputs, seed):
 def _token_call(c, rng_torch):
     """``(fn(backend, tensors, geometry), tensors, geometry)`` of a Geo-RoPE or attention case."""
     B, V, L, H, D = c["B"], c["V"], c["L"], c["H"], c["D"]
-    n = {"geo_rope": 1, "geo_rope_qk": 2, "cross_view_attention": 3}[c["op"]]
+    n = {"geo_rope": 1, "geo_rope_qk": 2, "cross_view_attention": 3, "rope": 1,
+         "rope_qk": 2}[c["op"]]
     tensors = [_layout((B, V * L, H, D), c["layout"], c["dtype"], rng_torch) for _ in range(n)]
+    if c["op"] in ("rope", "rope_qk"):
+        R = D // 2 if c["geometry_grad"] else D     # a partial rotary width in some cases
+        angles = torch.randn(1 if c["V"] == 2 else B, V * L, R // 2, generator=rng_torch)
+
+        def rotate(backend, ts, geo):
+            out = getattr(ops, c["op"])(*ts, geo[0], rotary_dim=R, interleaved=c["L"] != 2,
+                                        backend=backend)
+            return out if isinstance(out, tuple) else (out,)
+        return rotate, tensors, [angles.to(DEVICE)]
     rays, pose, rf, pf = random_geometry(B, V * L, V, D)
 
     def fn(backend, ts, geo):

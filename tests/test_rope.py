@@ -40,6 +40,8 @@ def _angles(B, S, R, dtype=torch.float32):
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("B,S,H,D,R,interleaved,dtype", CASES, ids=_ids(CASES))
 def test_parity_and_gradients(backend, B, S, H, D, R, interleaved, dtype):
+    if backend == "triton" and DEVICE == "cpu" and dtype == torch.bfloat16:
+        pytest.skip("the Triton interpreter's float32 -> bfloat16 casts truncate (a GPU test)")
     q, k = (torch.randn(B, S, H, D, device=DEVICE).to(dtype).requires_grad_() for _ in range(2))
     angles = _angles(1, S, R).requires_grad_()
     kw = dict(interleaved=interleaved, rotary_dim=R)
