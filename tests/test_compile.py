@@ -289,6 +289,7 @@ print("ok")
 """
 
 
+@pytest.mark.slow
 def test_first_cpp_call_may_be_compiled():
     """The process's first use of the cpp backend inside ``torch.compile(fullgraph=True)``
     (the availability check builds or loads the extension while tracing)."""
@@ -300,6 +301,7 @@ def test_first_cpp_call_may_be_compiled():
     assert run.returncode == 0 and "ok" in run.stdout, run.stderr[-3000:]
 
 
+@pytest.mark.slow
 def test_dynamic_shapes_and_scalars_trace():
     """``dynamic=True``: scalars (``beta``, ``softmax_scale``) and head dims arrive symbolic;
     validation and the default frequency ladders trace, and a second shape reuses the graph's

@@ -3,8 +3,9 @@ with paiworld.reference (float32 or float64 tight, half precision the flash-attn
 Geo-RoPE, RoPE from precomputed angles and the relation loss, gradients, strided inputs and
 broadcast angles, NaN propagation, determinism per thread count, torch.library registration.
 
-One real build per session: two processes build into one empty cache at once (the file lock
-lets one compile while the other waits), and the in-process tests load that build.
+The build tests (slow) build twice into an empty cache at once (the file lock lets one
+compile while the other waits); the in-process tests load the default cache's build, made on
+first use as a user's first call makes it.
 """
 import os
 import re
@@ -47,20 +48,14 @@ def cache_build(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def cpp(cache_build):
-    """The cpp backend loaded in this process (from the session's build unless already
-    loaded by an earlier test module)."""
+def cpp():
+    """The cpp backend loaded in this process from the default cache (built there on first
+    use, as a user's first call builds it; the build tests use a cache of their own)."""
     from paiworld import _cpp
 
-    old = os.environ.get("PAIWORLD_CACHE_DIR")
-    os.environ["PAIWORLD_CACHE_DIR"] = str(cache_build.cache)
-    try:
-        reason = _cpp.unavailable_reason()
-    finally:
-        if old is None:
-            del os.environ["PAIWORLD_CACHE_DIR"]
-        else:
-            os.environ["PAIWORLD_CACHE_DIR"] = old
+    reason = _cpp.unavailable_reason()
+    if reason is not None and reason.startswith(("no C++ compiler", "ninja is not installed")):
+        pytest.skip(reason)
     assert reason is None, reason
     return _cpp.load()
 
@@ -68,6 +63,7 @@ def cpp(cache_build):
 # ---------------------------------------------------------------------------- build & cache
 
 
+@pytest.mark.slow
 def test_build_from_empty_cache_under_lock(cache_build):
     for r in cache_build.results:
         assert r.rc == 0, f"build failed (rc={r.rc}):\n{r.err[-3000:]}"
@@ -389,9 +385,9 @@ def test_rope_mixed_token_and_angle_dtypes(cpp):
 
 
 @pytest.mark.parametrize("il", [True, False], ids=["inter", "half"])
-@pytest.mark.parametrize("R", [16, 32], ids=lambda r: f"R{r}")
+@pytest.mark.parametrize("R", [8, 16], ids=lambda r: f"R{r}")
 def test_rope_gradcheck_float64(cpp, il, R):
-    B, S, H, D = 2, 5, 3, 32
+    B, S, H, D = 1, 3, 2, 16  # small: gradcheck calls the op twice per input element
     angles = _rope_angles(1, S, R, torch.float64)
     x = torch.randn(B, S, H, D, dtype=torch.float64, requires_grad=True)
     y = torch.randn(B, S, H, D, dtype=torch.float64, requires_grad=True)
