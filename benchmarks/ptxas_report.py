@@ -4,6 +4,7 @@ machine without a GPU.
     python -m benchmarks.ptxas_report relation_loss attention    # targets, all by default
     python -m benchmarks.ptxas_report relation_loss_edges        # the other tile paths
     python -m benchmarks.ptxas_report attention --head-dims 256
+    python -m benchmarks.ptxas_report rope                        # the angle RoPE
 
 Each target runs the launchers at a benchmark shape on CPU tensors with a stand-in Triton
 driver: every launch compiles for sm_90 and returns without running (no kernel executes,
@@ -187,7 +188,29 @@ def attention_report(head_dims) -> int:
     return over
 
 
-TARGETS = ("relation_loss", "relation_loss_edges", "attention")
+def rope_report() -> int:
+    """The angle-RoPE kernel at the benchmark shape (B 8, S 3600, H 40, D 128), forward and
+    inverse, q and k, both layouts, full and half rotary width, bf16 and float32."""
+    from paiworld.kernels.rope.launch import rope_forward
+
+    B, S, H, D = 8, 3600, 40, 128
+    over = 0
+    for dtype in (torch.bfloat16, torch.float32):
+        q = torch.empty(B, S, H, D, dtype=dtype)
+        for R in (D, D // 2):
+            angles = torch.empty(1, S, R // 2).expand(B, -1, -1)
+            for interleaved in (True, False):
+                for inverse in (False, True):
+                    compiled = []
+                    with compile_only(compiled):
+                        rope_forward(q, q, angles, R, interleaved, inverse)
+                    label = (f"rope {str(dtype)[6:]} R{R} {'il' if interleaved else 'half'}"
+                             f"{' inv' if inverse else ''}")
+                    over += report(label, compiled)
+    return over
+
+
+TARGETS = ("relation_loss", "relation_loss_edges", "attention", "rope")
 
 
 def main() -> int:
@@ -210,6 +233,8 @@ def main() -> int:
         over += relation_loss_report(RELATION_EDGE_SHAPES)
     if "attention" in targets:
         over += attention_report(args.head_dims)
+    if "rope" in targets:
+        over += rope_report()
     return 1 if over else 0
 
 
