@@ -12,10 +12,9 @@
 // Work split: one task per token (b, s). The ray angles' cos/sin are computed once per token
 // and the pose angles' once per (b, view); every head of every tensor (q and k) reuses them.
 #include "paiworld_cpu.h"
+#include "rotary.h"
 
-#include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
-#include <ATen/ops/empty.h>
 
 #include <array>
 #include <cmath>
@@ -27,13 +26,7 @@ namespace {
 constexpr int64_t kMaxPairs = 128;        // D <= 256, so at most 128 pairs per head
 constexpr int64_t kGrainElements = 32768;  // elements per parallel task (ATen's GRAIN_SIZE)
 
-// One tensor to rotate: input read by strides (elements), output contiguous (B, S, H, D).
-template <typename scalar_t>
-struct TokenTensor {
-  const scalar_t* in;
-  scalar_t* out;
-  int64_t stride_b, stride_s, stride_h, stride_d;
-};
+using rotary::TokenTensor;
 
 // Rotates one head: y = R(theta) x with cos table c and (signed) sin table s, one entry per
 // pair, ray pairs first. kUnitStride lets the compiler vectorise the common stride_d == 1 case.
@@ -117,20 +110,11 @@ void rotate_tokens(const std::vector<TokenTensor<scalar_t>>& tensors, const at::
         c[n + j] = pose_cos[bv * n + j];
         s[n + j] = pose_sin[bv * n + j];
       }
-      for (const auto& tt : tensors) {
-        const scalar_t* xin = tt.in + b * tt.stride_b + tok * tt.stride_s;
-        scalar_t* yout = tt.out + t * H * D;
-        for (int64_t h = 0; h < H; ++h) {
-          if (tt.stride_d == 1) {
-            rotate_head<scalar_t, acc_t, true>(xin + h * tt.stride_h, 1, yout + h * D,
-                                               c.data(), s.data(), n, interleaved);
-          } else {
-            rotate_head<scalar_t, acc_t, false>(xin + h * tt.stride_h, tt.stride_d,
-                                                yout + h * D, c.data(), s.data(), n,
-                                                interleaved);
-          }
-        }
-      }
+      rotary::for_each_head(tensors, t, b, tok, H, D,
+                            [&](auto unit, const scalar_t* x, int64_t sd, scalar_t* y) {
+        rotate_head<scalar_t, acc_t, decltype(unit)::value>(x, sd, y, c.data(), s.data(), n,
+                                                            interleaved);
+      });
     }
   });
 }
@@ -168,29 +152,12 @@ std::vector<at::Tensor> rotate(const std::vector<at::Tensor>& xs, const at::Tens
                                bool interleaved, bool inverse) {
   const at::Tensor& x0 = xs.front();
   check_inputs(x0, rays, pose, ray_freqs, pose_freqs, num_views);
-  for (const auto& x : xs) {
-    TORCH_CHECK(x.sizes() == x0.sizes() && x.scalar_type() == x0.scalar_type() &&
-                    x.device() == x0.device(),
-                "geo_rope_qk (cpp): q and k must share shape, dtype and device");
-  }
   const int64_t B = x0.size(0), S = x0.size(1), H = x0.size(2), D = x0.size(3);
-  std::vector<at::Tensor> outs;
-  for (const auto& x : xs) {
-    outs.push_back(at::empty(x.sizes(), x.options().memory_format(at::MemoryFormat::Contiguous)));
-  }
-  if (x0.numel() == 0) {
-    return outs;
-  }
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x0.scalar_type(), "geo_rope_cpp", [&] {
-    std::vector<TokenTensor<scalar_t>> tensors;
-    for (size_t i = 0; i < xs.size(); ++i) {
-      tensors.push_back({xs[i].data_ptr<scalar_t>(), outs[i].data_ptr<scalar_t>(),
-                         xs[i].stride(0), xs[i].stride(1), xs[i].stride(2), xs[i].stride(3)});
-    }
+  return rotary::rotate_tensors(xs, "geo_rope", [&](const auto& tensors) {
+    using scalar_t = typename std::decay_t<decltype(tensors)>::value_type::scalar;
     rotate_tokens<scalar_t>(tensors, rays, pose, ray_freqs, pose_freqs, B, S, H, D,
                             num_views, interleaved, inverse);
   });
-  return outs;
 }
 
 }  // namespace

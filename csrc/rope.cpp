@@ -14,10 +14,9 @@
 // head of every tensor (q and k) reuses them; every output element is written by exactly one
 // task from its own inputs, so results do not depend on the thread count.
 #include "paiworld_cpu.h"
+#include "rotary.h"
 
-#include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
-#include <ATen/ops/empty.h>
 
 #include <cmath>
 #include <vector>
@@ -27,13 +26,7 @@ namespace {
 
 constexpr int64_t kGrainElements = 32768;  // elements per parallel task (ATen's GRAIN_SIZE)
 
-// One tensor to rotate: input read by strides (elements), output contiguous (B, S, H, D).
-template <typename scalar_t>
-struct TokenTensor {
-  const scalar_t* in;
-  scalar_t* out;
-  int64_t stride_b, stride_s, stride_h, stride_d;
-};
+using rotary::TokenTensor;
 
 // Rotates one head: y = R(angle) x on the first R = 2 * half channels with cos table c and
 // (signed) sin table s, one entry per pair; copies channels R .. D-1. kUnitStride lets the
@@ -90,20 +83,11 @@ void rotate_tokens(const std::vector<TokenTensor<scalar_t>>& tensors, const at::
         c[p] = std::cos(angle);
         s[p] = sign * std::sin(angle);
       }
-      for (const auto& tt : tensors) {
-        const scalar_t* xin = tt.in + b * tt.stride_b + tok * tt.stride_s;
-        scalar_t* yout = tt.out + t * H * D;
-        for (int64_t h = 0; h < H; ++h) {
-          if (tt.stride_d == 1) {
-            rotate_head<scalar_t, acc_t, true>(xin + h * tt.stride_h, 1, yout + h * D,
-                                               c.data(), s.data(), half, D, interleaved);
-          } else {
-            rotate_head<scalar_t, acc_t, false>(xin + h * tt.stride_h, tt.stride_d,
-                                                yout + h * D, c.data(), s.data(), half, D,
-                                                interleaved);
-          }
-        }
-      }
+      rotary::for_each_head(tensors, t, b, tok, H, D,
+                            [&](auto unit, const scalar_t* x, int64_t sd, scalar_t* y) {
+        rotate_head<scalar_t, acc_t, decltype(unit)::value>(x, sd, y, c.data(), s.data(),
+                                                            half, D, interleaved);
+      });
     }
   });
 }
@@ -132,28 +116,11 @@ std::vector<at::Tensor> rotate(const std::vector<at::Tensor>& xs, const at::Tens
                                bool interleaved, int64_t rotary_dim, bool inverse) {
   const at::Tensor& x0 = xs.front();
   check_inputs(x0, angles, rotary_dim);
-  for (const auto& x : xs) {
-    TORCH_CHECK(x.sizes() == x0.sizes() && x.scalar_type() == x0.scalar_type() &&
-                    x.device() == x0.device(),
-                "rope_qk (cpp): q and k must share shape, dtype and device");
-  }
   const int64_t B = x0.size(0), S = x0.size(1), H = x0.size(2), D = x0.size(3);
-  std::vector<at::Tensor> outs;
-  for (const auto& x : xs) {
-    outs.push_back(at::empty(x.sizes(), x.options().memory_format(at::MemoryFormat::Contiguous)));
-  }
-  if (x0.numel() == 0) {
-    return outs;
-  }
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x0.scalar_type(), "rope_cpp", [&] {
-    std::vector<TokenTensor<scalar_t>> tensors;
-    for (size_t i = 0; i < xs.size(); ++i) {
-      tensors.push_back({xs[i].data_ptr<scalar_t>(), outs[i].data_ptr<scalar_t>(),
-                         xs[i].stride(0), xs[i].stride(1), xs[i].stride(2), xs[i].stride(3)});
-    }
+  return rotary::rotate_tensors(xs, "rope", [&](const auto& tensors) {
+    using scalar_t = typename std::decay_t<decltype(tensors)>::value_type::scalar;
     rotate_tokens<scalar_t>(tensors, angles, B, S, H, D, rotary_dim, interleaved, inverse);
   });
-  return outs;
 }
 
 }  // namespace

@@ -21,6 +21,7 @@ from .rotation import (
     geo_rope_token_rows,
     rotate_interleaved,
     rotate_pairs,
+    token_block,
 )
 
 __all__ = ["geo_rope_kernel"]
@@ -130,15 +131,8 @@ def geo_rope_kernel(
     # One program = BLOCK_T consecutive flat tokens n = b * S + s, all H heads of q (and k).
     # Outputs are contiguous (B, S, H, D); int64 offsets throughout (B S H D passes 2^31).
     N: tl.constexpr = HEAD_DIM // 4
-    pid = tl.program_id(0).to(tl.int64)
-    offs_n = pid * BLOCK_T + tl.arange(0, BLOCK_T).to(tl.int64)
-    tok_mask = offs_n < n_tokens
-    b = offs_n // S
-    s = offs_n - b * S
-    q_rows = (b * stride_qb + s * stride_qs)[:, None, None]
-    k_rows = (b * stride_kb + s * stride_ks)[:, None, None]
-    out_rows = (offs_n * H * HEAD_DIM)[:, None, None]
-    tmask = tok_mask[:, None, None]
+    offs_n, tok_mask, b, s, q_rows, k_rows, out_rows, tmask = token_block(
+        n_tokens, S, H, stride_qb, stride_qs, stride_kb, stride_ks, HEAD_DIM, BLOCK_T)
     if INTERLEAVED:
         cos, sin = geo_rope_cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, offs_n,
                                     tok_mask, S, L, N, stride_rb, stride_rs, stride_rc,

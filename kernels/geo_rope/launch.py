@@ -41,13 +41,11 @@ def geo_rope_forward(
         ``(q_out, k_out)``: new contiguous ``(B, S, H, D)`` tensors in q's dtype (``k_out`` is
         None when ``k`` is None). Math in float32.
     """
-    q_out, k_out, k_in, k_dst = rotary_outputs(q, k)
+    q_out, k_out, k_in, k_dst, tiles = rotary_outputs(q, k, tiles)
+    if tiles is None:
+        return q_out, k_out
     B, S, H, D = q.shape
     n_tokens = B * S
-    if n_tokens == 0 or H == 0:
-        return q_out, k_out
-    if tiles is None:
-        tiles = geo_rope_tiles(H, D, q.element_size())
     grid = (triton.cdiv(n_tokens, tiles.block_t),)
     with device_guard(q):
         geo_rope_kernel[grid](
@@ -62,12 +60,18 @@ def geo_rope_forward(
     return q_out, k_out
 
 
-def rotary_outputs(q: torch.Tensor, k: torch.Tensor | None):
-    """``(q_out, k_out, k_in, k_dst)`` of a rotary launch on q (and k): new contiguous outputs
-    (``k_out`` None without k), and the k arguments of the kernel (q's stand in without k,
-    never read or written then: ``HAS_K`` is False)."""
+def rotary_outputs(q: torch.Tensor, k: torch.Tensor | None, tiles: GeoRopeTiles | None):
+    """What a rotary launch on q (and k) needs: ``(q_out, k_out, k_in, k_dst, tiles)`` with new
+    contiguous outputs (``k_out`` None without k), the kernel's k arguments (q's stand in
+    without k, never read or written then: ``HAS_K`` is False) and the tiles (default
+    ``geo_rope_tiles``), None when there is nothing to launch (no tokens or no heads)."""
     assert q.dtype in KERNEL_TOKEN_DTYPES and (k is None or k.dtype == q.dtype), q.dtype
     q_out = torch.empty(q.shape, dtype=q.dtype, device=q.device)
     k_out = None if k is None else torch.empty(k.shape, dtype=k.dtype, device=k.device)
     k_in, k_dst = (q, q_out) if k is None else (k, k_out)
-    return q_out, k_out, k_in, k_dst
+    B, S, H, D = q.shape
+    if B * S == 0 or H == 0:
+        tiles = None
+    elif tiles is None:
+        tiles = geo_rope_tiles(H, D, q.element_size())
+    return q_out, k_out, k_in, k_dst, tiles

@@ -27,6 +27,7 @@ __all__ = [
     "geo_rope_cos_sin",
     "rotate_pairs",
     "rotate_interleaved",
+    "token_block",
 ]
 
 
@@ -164,3 +165,21 @@ def rotate_interleaved(x, cos, sin):
     y1, y2 = rotate_pairs(x1, x2, cos, sin)
     return tl.reshape(tl.join(y1, y2), x.shape)
 
+
+
+@triton.jit
+def token_block(n_tokens, S, H, stride_qb, stride_qs, stride_kb, stride_ks,
+                HEAD_DIM: tl.constexpr, BLOCK_T: tl.constexpr):
+    """The rotary kernels' block of ``BLOCK_T`` flat tokens ``n = b * S + s`` for this program,
+    int64: ``(offs_n, tok_mask, b, s, q_rows, k_rows, out_rows, tmask)`` with the row offsets
+    of q and k (by their strides) and of the contiguous ``(B, S, H, D)`` outputs, and the
+    token mask, shaped ``[BLOCK_T, 1, 1]`` for ``[token, head, channel]`` tiles."""
+    pid = tl.program_id(0).to(tl.int64)
+    offs_n = pid * BLOCK_T + tl.arange(0, BLOCK_T).to(tl.int64)
+    tok_mask = offs_n < n_tokens
+    b = offs_n // S
+    s = offs_n - b * S
+    q_rows = (b * stride_qb + s * stride_qs)[:, None, None]
+    k_rows = (b * stride_kb + s * stride_ks)[:, None, None]
+    out_rows = (offs_n * H * HEAD_DIM)[:, None, None]
+    return offs_n, tok_mask, b, s, q_rows, k_rows, out_rows, tok_mask[:, None, None]

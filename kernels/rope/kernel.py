@@ -9,7 +9,7 @@ and k. Pair layouts (``paiworld.reference.rope``): ``INTERLEAVED`` pairs channel
 import triton
 import triton.language as tl
 
-from ..geo_rope.rotation import rotate_interleaved, rotate_pairs
+from ..geo_rope.rotation import rotate_interleaved, rotate_pairs, token_block
 
 __all__ = ["rope_kernel"]
 
@@ -100,15 +100,8 @@ def rope_kernel(
 ):
     # One program = BLOCK_T consecutive flat tokens n = b * S + s, all H heads of q (and k).
     # Outputs are contiguous (B, S, H, D); int64 offsets throughout (B S H D passes 2^31).
-    pid = tl.program_id(0).to(tl.int64)
-    offs_n = pid * BLOCK_T + tl.arange(0, BLOCK_T).to(tl.int64)
-    tok_mask = offs_n < n_tokens
-    b = offs_n // S
-    s = offs_n - b * S
-    q_rows = (b * stride_qb + s * stride_qs)[:, None, None]
-    k_rows = (b * stride_kb + s * stride_ks)[:, None, None]
-    out_rows = (offs_n * H * HEAD_DIM)[:, None, None]
-    tmask = tok_mask[:, None, None]
+    _, tok_mask, b, s, q_rows, k_rows, out_rows, tmask = token_block(
+        n_tokens, S, H, stride_qb, stride_qs, stride_kb, stride_ks, HEAD_DIM, BLOCK_T)
     a_rows = b * stride_ab + s * stride_as
     if INTERLEAVED:
         cos, sin = _load_cos_sin(angles_ptr, a_rows, tok_mask, ROTARY_DIM // 2, D_POW2 // 2,

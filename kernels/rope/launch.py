@@ -10,7 +10,7 @@ import triton
 
 from .._launch import device_guard
 from ..geo_rope.launch import rotary_outputs
-from ..geo_rope.tiles import GeoRopeTiles, geo_rope_tiles
+from ..geo_rope.tiles import GeoRopeTiles
 from .kernel import rope_kernel
 
 __all__ = ["rope_forward"]
@@ -40,13 +40,11 @@ def rope_forward(
         ``(q_out, k_out)``: new contiguous ``(B, S, H, D)`` tensors in q's dtype (``k_out`` is
         None when ``k`` is None). Math in float32.
     """
-    q_out, k_out, k_in, k_dst = rotary_outputs(q, k)
+    q_out, k_out, k_in, k_dst, tiles = rotary_outputs(q, k, tiles)
+    if tiles is None:
+        return q_out, k_out
     B, S, H, D = q.shape
     n_tokens = B * S
-    if n_tokens == 0 or H == 0:
-        return q_out, k_out
-    if tiles is None:
-        tiles = geo_rope_tiles(H, D, q.element_size())
     tail = D - rotary_dim
     grid = (triton.cdiv(n_tokens, tiles.block_t),)
     with device_guard(q):

@@ -31,7 +31,7 @@ __all__ = ["unavailable_reason", "extension", "build_dir", "main"]
 
 _EXT_NAME = "paiworld_cpp"
 _SOURCES = ("geo_rope.cpp", "rope.cpp", "relation_loss.cpp", "bindings.cpp")
-_HEADERS = ("paiworld_cpu.h",)
+_HEADERS = ("paiworld_cpu.h", "rotary.h")
 _MARKER = "build.ok"
 
 

@@ -60,8 +60,8 @@ def check_num_views(num_views, S: int) -> None:
 
 
 def check_like(name: str, x, ref_name: str, ref: torch.Tensor) -> None:
-    """``x`` has the shape and dtype of ``ref``."""
-    check_tokens(name, x)
+    """``x`` is a token tensor with the shape, dtype and device of ``ref`` (checked already)."""
+    check_tensor(name, x, 4, TOKEN_DTYPES, "(B, S, H, D)")
     if x.shape != ref.shape:
         raise ValueError(f"{name} must have the shape of {ref_name} {tuple(ref.shape)}, "
                          f"got {tuple(x.shape)}")

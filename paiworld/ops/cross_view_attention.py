@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from ._backends import attention_auto_backend, check_backend, check_kernel_dtype, get_impl
 from ._validation import check_bool, check_like, check_num_views, check_tokens, resolve_geometry
 from ._double_backward import guard_inputs
-from ._geometry_grad import geometry_requires_grad
+from ._geometry_grad import geometry_requires_grad, rotate_with_geometry_grad
 from .geo_rope import geo_rope_qk
 
 __all__ = ["cross_view_attention"]
@@ -108,8 +108,9 @@ def cross_view_attention(
     if backend == "triton" and geometry_requires_grad(rays, pose, ray_freqs, pose_freqs):
         # The fused kernel differentiates q, k and v only: rotate first (with the geometry's
         # gradient), then attend without geometry.
-        q, k = geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
-                           interleaved=interleaved, backend="triton")
+        q, k = rotate_with_geometry_grad(get_impl("geo_rope_qk", "triton", q.device), (q, k),
+                                         rays, pose, ray_freqs, pose_freqs,
+                                         num_views=num_views, interleaved=interleaved)
         rays = pose = ray_freqs = pose_freqs = None
     return impl(q, k, v, num_views=num_views, rays=rays, pose=pose, ray_freqs=ray_freqs,
                 pose_freqs=pose_freqs, interleaved=interleaved, softmax_scale=softmax_scale,

@@ -7,7 +7,8 @@ from paiworld._dtypes import GEOMETRY_DTYPES, TOKEN_DTYPES
 
 from ._backends import check_backend, check_kernel_dtype, default_backend, get_impl
 from ._geometry_grad import geometry_requires_grad, rotate_with_angle_grad
-from ._validation import MAX_HEAD_DIM, check_bool, check_int, check_same_device, check_tensor
+from ._validation import (MAX_HEAD_DIM, check_bool, check_int, check_like, check_same_device,
+                          check_tensor)
 
 __all__ = ["rope", "rope_qk"]
 
@@ -83,10 +84,5 @@ def rope_qk(q: torch.Tensor, k: torch.Tensor, angles: torch.Tensor, *,
         ``(q_rot, k_rot)``, each ``(B, S, H, D)`` in the input dtype, differentiable as ``rope``.
     """
     R, angles = _check("q", q, angles, interleaved, rotary_dim)
-    check_tensor("k", k, 4, TOKEN_DTYPES, "(B, S, H, D)")
-    if k.shape != q.shape:
-        raise ValueError(f"k must have the shape of q {tuple(q.shape)}, got {tuple(k.shape)}")
-    if k.dtype != q.dtype:
-        raise TypeError(f"k must have the dtype of q ({q.dtype}), got {k.dtype}")
-    check_same_device("q", q, k=k)
+    check_like("k", k, "q", q)
     return _run("rope_qk", (q, k), angles, interleaved, R, backend)

@@ -13,6 +13,8 @@ import torch
 
 from paiworld._dtypes import compute_dtype
 
+from .rope import pair_angle_grad
+
 __all__ = ["geo_rope", "geo_rope_qk", "geo_rope_angles", "apply_rotation", "rotation_angle_grad"]
 
 
@@ -68,13 +70,10 @@ def apply_rotation(x: torch.Tensor, angles: torch.Tensor, interleaved: bool) -> 
 
 def rotation_angle_grad(x: torch.Tensor, angles: torch.Tensor, grad: torch.Tensor,
                         interleaved: bool) -> torch.Tensor:
-    """``dL/d angles (B, S, D/2)`` in ``angles.dtype`` of ``y = apply_rotation(x, angles)``,
-    given ``grad = dL/dy (B, S, H, D)``: ``y1 = x1 cos - x2 sin`` and ``y2 = x1 sin + x2 cos``
-    give ``dy1/da = -y2`` and ``dy2/da = y1``, so ``dL/da = sum_h (g2 y1 - g1 y2)``.
-    Built from differentiable ops, so it has gradients of its own."""
-    y1, y2 = _split_pairs(apply_rotation(x, angles, interleaved), interleaved)
-    g1, g2 = _split_pairs(grad.to(angles.dtype), interleaved)
-    return (g2 * y1 - g1 * y2).sum(dim=2)
+    """``dL/d angles (B, S, D/2)`` in ``angles.dtype`` of ``y = apply_rotation(x, angles)``
+    given ``grad = dL/dy (B, S, H, D)`` (``pair_angle_grad`` of the Geo-RoPE pairs)."""
+    return pair_angle_grad(*_split_pairs(x, interleaved), *_split_pairs(grad, interleaved),
+                           angles)
 
 
 def geo_rope(

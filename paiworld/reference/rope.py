@@ -13,7 +13,7 @@ import torch
 
 from paiworld._dtypes import compute_dtype
 
-__all__ = ["rope", "rope_qk", "rope_pairs", "rope_angle_grad"]
+__all__ = ["rope", "rope_qk", "rope_pairs", "pair_angle_grad", "rope_angle_grad"]
 
 
 def rope_pairs(x: torch.Tensor, rotary_dim: int, interleaved: bool):
@@ -56,13 +56,22 @@ def rope_qk(q: torch.Tensor, k: torch.Tensor, angles: torch.Tensor, *,
             rope(k, angles, interleaved=interleaved, rotary_dim=rotary_dim))
 
 
-def rope_angle_grad(x: torch.Tensor, angles: torch.Tensor, grad: torch.Tensor,
-                    interleaved: bool, rotary_dim: int) -> torch.Tensor:
-    """``dL/d angles (B, S, R/2)`` in ``angles.dtype`` of ``y = rope(x, angles)``, given
-    ``grad = dL/dy (B, S, H, D)``: ``dy1/da = -y2``, ``dy2/da = y1``, so
-    ``dL/da = sum_h (g2 y1 - g1 y2)``. Built from differentiable ops."""
+def pair_angle_grad(x1: torch.Tensor, x2: torch.Tensor, g1: torch.Tensor, g2: torch.Tensor,
+                    angles: torch.Tensor) -> torch.Tensor:
+    """``dL/d angles (B, S, P)`` in ``angles.dtype`` of pairs ``(x1, x2)`` ``(B, S, H, P)``
+    rotated by ``angles``, given the gradients ``(g1, g2)`` of the rotated pairs:
+    ``y1 = x1 cos - x2 sin`` and ``y2 = x1 sin + x2 cos`` give ``dy1/da = -y2`` and
+    ``dy2/da = y1``, so ``dL/da = sum_h (g2 y1 - g1 y2)``. Built from differentiable ops."""
     a = angles.unsqueeze(2)
     cos, sin = torch.cos(a), torch.sin(a)
-    x1, x2, _ = rope_pairs(x.to(angles.dtype), rotary_dim, interleaved)
-    g1, g2, _ = rope_pairs(grad.to(angles.dtype), rotary_dim, interleaved)
+    x1, x2, g1, g2 = (t.to(angles.dtype) for t in (x1, x2, g1, g2))
     return (g2 * (x1 * cos - x2 * sin) - g1 * (x1 * sin + x2 * cos)).sum(dim=2)
+
+
+def rope_angle_grad(x: torch.Tensor, angles: torch.Tensor, grad: torch.Tensor,
+                    interleaved: bool, rotary_dim: int) -> torch.Tensor:
+    """``dL/d angles (B, S, R/2)`` of ``y = rope(x, angles)`` given ``grad = dL/dy``
+    ``(B, S, H, D)`` (``pair_angle_grad`` of the rotated pairs)."""
+    x1, x2, _ = rope_pairs(x, rotary_dim, interleaved)
+    g1, g2, _ = rope_pairs(grad, rotary_dim, interleaved)
+    return pair_angle_grad(x1, x2, g1, g2, angles)
