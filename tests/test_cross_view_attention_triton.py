@@ -20,7 +20,7 @@ from torch._subclasses.fake_tensor import FakeTensorMode
 
 from paiworld import ops, reference
 from paiworld.kernels._target import target_of
-from paiworld.kernels.attention import launch
+from paiworld.kernels.attention import launch, op as _registers_attention_ops  # noqa: F401
 from paiworld.kernels.attention.tiles import attention_tiles
 from paiworld.ops._backends import attention_auto_backend
 from tests.utils import DEVICE, assert_flash_close, poison_allocator, random_geometry

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from paiworld import ops, reference
+from paiworld.kernels.geo_rope import op as _registers_geo_rope_ops  # noqa: F401
 from paiworld.kernels.geo_rope.launch import geo_rope_forward
 from tests.utils import DEVICE, assert_close, assert_flash_close, poison_allocator, random_geometry
 

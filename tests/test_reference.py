@@ -218,6 +218,8 @@ def test_ops_default_frequencies_and_no_geometry_identity():
     expected = reference.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose,
                                               ray_freqs=rf, pose_freqs=pf)
     assert_close("default freqs", out, expected, atol=0)
+    bare = reference.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose)
+    assert_close("reference default freqs", bare, expected, atol=0)
     qr, kr = ops.geo_rope_qk(q, k, None, None, None, None, num_views=V)
     assert qr is q and kr is k
 

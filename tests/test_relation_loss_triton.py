@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from benchmarks import ptxas_report
 from paiworld import ops, reference
 from paiworld.kernels._target import Target, target_of
+from paiworld.kernels.relation_loss import op as _registers_relation_ops  # noqa: F401
 from paiworld.kernels.relation_loss.tiles import relation_loss_tiles
 from paiworld.reference.relation_loss import NORM_EPS
 from tests.utils import DEVICE, REPO, assert_close, assert_flash_close, poison_allocator
@@ -492,5 +493,9 @@ def test_gpu_rows_at_the_grid_limit():
     f64 = f.detach().double().requires_grad_()
     ref = reference.relation_loss(f64, t.double(), anchors)
     (ref_grad,) = torch.autograd.grad(ref, f64)
-    assert_close("loss", loss, ref, atol=1e-6, rtol=1e-4)
-    assert_close("grad", grad, ref_grad, atol=1e-9, rtol=1e-3)
+    f32 = f.detach().clone().requires_grad_()
+    base = reference.relation_loss(f32, t, anchors)
+    (base_grad,) = torch.autograd.grad(base, f32)
+    assert_flash_close("loss", loss, ref, base, factor=2.0, atol=1e-7)
+    # Each row's gradient is about 1/M: the absolute slack is scaled to it.
+    assert_flash_close("grad", grad, ref_grad, base_grad, factor=3.0, atol=1e-3 / M)

@@ -11,6 +11,7 @@ import math
 import torch
 
 from paiworld._dtypes import compute_dtype
+from paiworld.geometry import geo_rope_frequencies
 
 from .geo_rope import geo_rope_qk
 
@@ -36,8 +37,9 @@ def cross_view_attention(
     Args:
         q, k, v: ``(B, S, H, D)`` float16/bfloat16/float32/float64, one dtype.
         num_views: ``V``; ``S % V == 0``.
-        rays: ``(B, S, 3)``, pose: ``(B, V, 12)``, ray_freqs/pose_freqs: ``(D/4,)``, or all
-            ``None`` for plain attention.
+        rays: ``(B, S, 3)``, pose: ``(B, V, 12)``, ray_freqs/pose_freqs: ``(D/4,)`` (both
+            ``None``: ``paiworld.geo_rope_frequencies(D)``), or all ``None`` for plain
+            attention.
         softmax_scale: defaults to ``1/sqrt(D)``.
         return_lse: also return the log-sum-exp.
 
@@ -48,6 +50,8 @@ def cross_view_attention(
     cd = compute_dtype(q.dtype)
     out_dtype = q.dtype
     if rays is not None:
+        if ray_freqs is None and pose_freqs is None:
+            ray_freqs, pose_freqs = geo_rope_frequencies(q.shape[-1], device=q.device)
         q, k = geo_rope_qk(q.to(cd), k.to(cd), rays, pose, ray_freqs, pose_freqs,
                            num_views=num_views, interleaved=interleaved)
     scale = 1.0 / math.sqrt(q.shape[-1]) if softmax_scale is None else softmax_scale
