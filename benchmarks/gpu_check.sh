@@ -10,6 +10,7 @@
 #   TESTS="tests/test_geo_rope_triton.py" bash benchmarks/gpu_check.sh all geo_rope
 #   QUICK=1 ...                                           # compare/check at the quick shapes
 #   HEAD_DIMS="D128 D64" ...                              # compare/check these attention groups
+#   PAIWORLD_COMMIT=abc1234 ...                           # the commit of a tree without .git
 #
 # compare: another source tree (e.g. `git archive` of an earlier commit) timed with its own
 # harness, then this tree, module by module (default geo_rope relation cross_view), the
@@ -27,7 +28,7 @@ status=0
 
 { nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv
   python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
-  git rev-parse --short HEAD 2>/dev/null; } | tee "$OUT/env.txt"
+  echo "commit ${PAIWORLD_COMMIT:-$(git rev-parse --short HEAD 2>/dev/null)}"; } | tee "$OUT/env.txt"
 python -c "import paiworld.kernels.attention.op" || exit 1
 
 run_tests() {

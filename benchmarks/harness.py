@@ -15,6 +15,7 @@ import csv
 import dataclasses
 import importlib
 import json
+import os
 import pkgutil
 import platform
 import re
@@ -244,9 +245,13 @@ def environment(device: torch.device) -> dict:
         triton_version = triton.__version__
     except ImportError:
         triton_version = "not installed"
+    # PAIWORLD_COMMIT names the commit of a tree that is not a checkout (a `git archive`),
+    # where git would answer for whatever repository encloses it.
+    commit = os.environ.get("PAIWORLD_COMMIT", "")
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, cwd=Path(__file__).parent).stdout.strip() or "unknown"
+        commit = commit or subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+            cwd=Path(__file__).parent).stdout.strip() or "unknown"
     except OSError:
         commit = "unknown"
     name = (torch.cuda.get_device_name(device) if device.type == "cuda"

@@ -396,19 +396,6 @@ def test_heads_past_the_grid_limit_are_a_clear_error():
 def test_gpu_batch_past_the_grid_limit():
     """B = 65537 (batch x frames past the grid's axis): forward and backward as the reference."""
     B, S, H, D, V = 65537, 8, 1, 32, 2
-    qkv = [torch.randn(B, S, H, D, device=DEVICE, dtype=torch.bfloat16, requires_grad=True)
-           for _ in range(3)]
-    geo = random_geometry(B, S, V, D)
-    g_out = torch.randn(B, S, H, D, device=DEVICE, dtype=torch.bfloat16)
-    out = cross_view_attention(*qkv, num_views=V, rays=geo[0], pose=geo[1])
-    grads = torch.autograd.grad(out, qkv, g_out)
-    ref64 = [t.detach().double().requires_grad_() for t in qkv]
-    base = [t.detach().clone().requires_grad_() for t in qkv]
-    outs = {}
-    for key, inputs in (("ref", ref64), ("base", base)):
-        o = reference.cross_view_attention(*inputs, num_views=V, rays=geo[0], pose=geo[1])
-        outs[key] = (o, *torch.autograd.grad(o, inputs, g_out.to(o.dtype)))
-    for i, name in enumerate(("out", "dq", "dk", "dv")):
-        got = out if i == 0 else grads[i - 1]
-        assert_flash_close(name, got, outs["ref"][i], outs["base"][i],
-                           factor=2.0 if i == 0 else 3.0)
+    q, k, v = (torch.randn(B, S, H, D, device=DEVICE, dtype=torch.bfloat16, requires_grad=True)
+               for _ in range(3))
+    _check_parity(q, k, v, random_geometry(B, S, V, D), V, True, None)

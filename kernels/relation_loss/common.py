@@ -13,6 +13,7 @@ __all__ = [
     "smooth_l1_grad",
     "rows_dot",
     "sum_squares",
+    "compensated_add",
     "state_layout",
     "loss_ticket",
     "share_tickets",
@@ -61,6 +62,18 @@ def rows_dot(base_ptr, x_rows, x_ok, y_rows, y_ok, C, stride_m, stride_c,
         b = tl.load(y_base + cc[:, None] * stride_c, mask=c_ok[:, None] & y_ok[None, :], other=0.0)
         acc = tl.dot(a, b, acc, input_precision=PRECISION)
     return acc
+
+
+@triton.jit
+def compensated_add(total, carry, x):
+    """Kahan's step: ``(total + x, carry)`` with the rounding error of the sum kept in
+    ``carry`` (start at 0).  The anchor shares are sums over every row of a group, taken one
+    block at a time, and their tangential part is a small difference of two such sums: plain
+    fp32 running sums lose about ``blocks * eps`` of the larger one, compensated ones about
+    ``eps`` (the block products themselves are short sums)."""
+    y = x - carry
+    t = total + y
+    return t, (t - total) - y
 
 
 @triton.jit

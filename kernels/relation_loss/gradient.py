@@ -20,7 +20,7 @@ scale).
 import triton
 import triton.language as tl
 
-from .common import EPS, clamp_norm, share_tickets, state_layout
+from .common import EPS, clamp_norm, compensated_add, share_tickets, state_layout
 
 __all__ = ["anchor_share_kernel", "row_share_kernel"]
 
@@ -44,8 +44,11 @@ def _share_epilogue(acc, f_g, anchor_g, anchor_norm_ptr, radial_part_ptr, share_
     ``acc = sum_i h[i, a] u_i`` (all rows)."""
     # E_a from the forward's per-row-block partials, in a fixed order.
     radial = tl.zeros([BLOCK_A], dtype=tl.float32)
+    carry = tl.zeros([BLOCK_A], dtype=tl.float32)
     for mb in range(NMB):
-        radial += tl.load(radial_part_ptr + (g * NMB + mb) * K + slots, mask=slot_ok, other=0.0)
+        radial, carry = compensated_add(
+            radial, carry,
+            tl.load(radial_part_ptr + (g * NMB + mb) * K + slots, mask=slot_ok, other=0.0))
     # Repeats: how many slots name this slot's row, and whether an earlier one does.
     x_rows = tl.load(anchor_g + slots * stride_ak, mask=slot_ok, other=-1)
     repeats = tl.zeros([BLOCK_A], dtype=tl.int32)
@@ -77,6 +80,7 @@ def _share_product(h_g, f_g, norm_g, slots, slot_ok, offs_o, o_ok, r_start, M, s
     """``A = sum_i h[i, a] u_i`` over rows ``r_start .. r_start + split_rows`` (clipped to M):
     a (slots x rows) @ (rows x channels) product, ``[BLOCK_A, BLOCK_O]`` fp32."""
     acc = tl.zeros([BLOCK_A, BLOCK_O], dtype=tl.float32)
+    carry = tl.zeros([BLOCK_A, BLOCK_O], dtype=tl.float32)
     offs_r = tl.arange(0, BLOCK_R)
     r_end = tl.minimum(r_start + split_rows, M)
     for r0 in tl.range(r_start, r_end, BLOCK_R, num_stages=NUM_STAGES):
@@ -90,7 +94,7 @@ def _share_product(h_g, f_g, norm_g, slots, slot_ok, offs_o, o_ok, r_start, M, s
         # h[i, a] / n_i times the raw rows: the (rows x slots) scaling is half the size of the
         # (rows x channels) one, and the feature tile goes to the dot as loaded.
         h_t = (h_t.to(tl.float32) * rn[None, :]).to(f_rows.dtype)
-        acc = tl.dot(h_t, f_rows, acc, input_precision=PRECISION)
+        acc, carry = compensated_add(acc, carry, tl.dot(h_t, f_rows, input_precision=PRECISION))
     return acc
 
 
