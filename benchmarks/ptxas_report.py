@@ -118,13 +118,14 @@ RELATION_BENCH_SHAPES = (
 )
 # The tile paths the benchmark shapes do not take: a few slots (a tl.dot reduction under 16
 # does not compile), h in a buffer of its own (K > C1), h streamed in anchor blocks (K past the
-# resident limit), for each feature dtype.
+# resident limit), for each feature dtype; compensated anchor-share sums (long fp32 rows).
 RELATION_EDGE_SHAPES = (
     ("K1 fp16", 1, 111, 40, 96, 1, torch.float16),
     ("K7 fp32", 3, 111, 80, 48, 7, torch.float32),
     ("K20 > C1 bf16", 2, 50, 16, 24, 20, torch.bfloat16),
     ("K300 streamed fp32", 1, 1111, 256, 384, 300, torch.float32),
     ("K1500 streamed bf16", 1, 4099, 256, 128, 1500, torch.bfloat16),
+    ("M8192 compensated fp32", 1, 8192, 256, 128, 16, torch.float32),
 )
 
 

@@ -9,6 +9,7 @@ two, capped at 2**15, so it is exact in every dtype and no float16 base overflow
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import os
@@ -167,6 +168,33 @@ def test_anchor_share_split_over_rows(G, M, C1, C2, K, dtype, in_grad):
     assert tiles.share_split == 2 and (K <= C1 and tiles.resident) == in_grad, tiles
     anchors = _anchors(G, M, K, repeat=True)
     _assert_repeats(_check(f_model, f_teacher, anchors, 0.5), f_model, f_teacher, anchors, 0.5)
+
+
+@pytest.mark.parametrize("G,M,K,dtype", [(1, 211, 7, torch.float32), (2, 300, 5, torch.float16)],
+                         ids=["fp32-split", "fp16-split"])
+def test_compensated_anchor_share(G, M, K, dtype):
+    """The anchor share's Kahan-compensated row sum (what long row ranges take) on a small
+    shape: loss and gradient as the reference, and repeats bitwise."""
+    f_model, f_teacher = _features(G, M, 80, 48, dtype)
+    tiles = dataclasses.replace(_tiles(f_model, K), share_compensated=True)
+    anchors = _anchors(G, M, K, repeat=True)
+    first = _check(f_model, f_teacher, anchors, 0.5, tiles=tiles)
+    _assert_repeats(first, f_model, f_teacher, anchors, 0.5, calls=1, tiles=tiles)
+
+
+def test_long_row_ranges_are_compensated():
+    """The tiles compensate the anchor share's sums for fp32 features whose sums run over more
+    than 64 steps (the most rows the grids hold), not for short ones, nor for 16-bit features
+    (the benchmark shapes, the most rows)."""
+    gpu = Target(gpu=True, tma=True, multiprocessors=132)
+
+    def compensated(G, M, C, K, dtype):
+        return relation_loss_tiles(G, M, C, K, dtype, dtype, gpu).share_compensated
+
+    assert compensated(1, 1 << 21, 8, 4, torch.float32)
+    assert not compensated(8, 2048, 64, 4, torch.float32)
+    for G, M, C, K in [(1, 28800, 1024, 512), (8, 3600, 1024, 256), (1, 1 << 21, 8, 4)]:
+        assert not compensated(G, M, C, K, torch.bfloat16), (G, M, C, K)
 
 
 def test_heavily_repeated_anchors():

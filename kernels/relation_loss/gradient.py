@@ -39,16 +39,18 @@ def _partial_at(part_ptr, tile, split, part_row, part_col, part_chunks, SPLIT: t
 @triton.jit
 def _share_epilogue(acc, f_g, anchor_g, anchor_norm_ptr, radial_part_ptr, share_ptr, g, slots,
                     slot_ok, offs_o, o_ok, K, C1, NMB, inv_count, stride_fm, stride_fc,
-                    stride_ak, BLOCK_A: tl.constexpr):
+                    stride_ak, BLOCK_A: tl.constexpr, COMPENSATED: tl.constexpr):
     """The finished share of each first slot, per unit upstream gradient, from
     ``acc = sum_i h[i, a] u_i`` (all rows)."""
     # E_a from the forward's per-row-block partials, in a fixed order.
     radial = tl.zeros([BLOCK_A], dtype=tl.float32)
     carry = tl.zeros([BLOCK_A], dtype=tl.float32)
     for mb in range(NMB):
-        radial, carry = compensated_add(
-            radial, carry,
-            tl.load(radial_part_ptr + (g * NMB + mb) * K + slots, mask=slot_ok, other=0.0))
+        part = tl.load(radial_part_ptr + (g * NMB + mb) * K + slots, mask=slot_ok, other=0.0)
+        if COMPENSATED:
+            radial, carry = compensated_add(radial, carry, part)
+        else:
+            radial += part
     # Repeats: how many slots name this slot's row, and whether an earlier one does.
     x_rows = tl.load(anchor_g + slots * stride_ak, mask=slot_ok, other=-1)
     repeats = tl.zeros([BLOCK_A], dtype=tl.int32)
@@ -76,9 +78,10 @@ def _share_epilogue(acc, f_g, anchor_g, anchor_norm_ptr, radial_part_ptr, share_
 def _share_product(h_g, f_g, norm_g, slots, slot_ok, offs_o, o_ok, r_start, M, split_rows,
                    stride_fm, stride_fc, stride_hm, BLOCK_A: tl.constexpr,
                    BLOCK_O: tl.constexpr, BLOCK_R: tl.constexpr, NUM_STAGES: tl.constexpr,
-                   PRECISION: tl.constexpr):
+                   COMPENSATED: tl.constexpr, PRECISION: tl.constexpr):
     """``A = sum_i h[i, a] u_i`` over rows ``r_start .. r_start + split_rows`` (clipped to M):
-    a (slots x rows) @ (rows x channels) product, ``[BLOCK_A, BLOCK_O]`` fp32."""
+    a (slots x rows) @ (rows x channels) product, ``[BLOCK_A, BLOCK_O]`` fp32; with
+    ``COMPENSATED`` the row steps' products are added with Kahan's compensation."""
     acc = tl.zeros([BLOCK_A, BLOCK_O], dtype=tl.float32)
     carry = tl.zeros([BLOCK_A, BLOCK_O], dtype=tl.float32)
     offs_r = tl.arange(0, BLOCK_R)
@@ -94,7 +97,11 @@ def _share_product(h_g, f_g, norm_g, slots, slot_ok, offs_o, o_ok, r_start, M, s
         # h[i, a] / n_i times the raw rows: the (rows x slots) scaling is half the size of the
         # (rows x channels) one, and the feature tile goes to the dot as loaded.
         h_t = (h_t.to(tl.float32) * rn[None, :]).to(f_rows.dtype)
-        acc, carry = compensated_add(acc, carry, tl.dot(h_t, f_rows, input_precision=PRECISION))
+        if COMPENSATED:
+            acc, carry = compensated_add(acc, carry,
+                                         tl.dot(h_t, f_rows, input_precision=PRECISION))
+        else:
+            acc = tl.dot(h_t, f_rows, acc, input_precision=PRECISION)
     return acc
 
 
@@ -120,6 +127,8 @@ def anchor_share_kernel(
     BLOCK_O: tl.constexpr,      # output channels per program
     BLOCK_R: tl.constexpr,      # rows per tl.dot step
     SPLIT: tl.constexpr,        # programs per (slot block, channel block), each over a row range
+    COMPENSATED: tl.constexpr,  # Kahan-compensated row sum: long row ranges only (it costs
+                                # a second accumulator tile of registers)
     NUM_STAGES: tl.constexpr,   # software-pipelining depth of the row loop
     PRECISION: tl.constexpr,    # tl.dot input precision ("ieee" for fp32 features)
 ):
@@ -145,11 +154,12 @@ def anchor_share_kernel(
     f_g = f_ptr + g * stride_fg
     acc = _share_product(h_ptr + g * stride_hg, f_g, norm_ptr + g * M, slots, slot_ok, offs_o,
                          o_ok, split * split_rows, M, split_rows, stride_fm, stride_fc,
-                         stride_hm, BLOCK_A, BLOCK_O, BLOCK_R, NUM_STAGES, PRECISION)
+                         stride_hm, BLOCK_A, BLOCK_O, BLOCK_R, NUM_STAGES, COMPENSATED,
+                         PRECISION)
     if SPLIT == 1:
         _share_epilogue(acc, f_g, anchor_ptr + g * stride_ag, anchor_norm_ptr, radial_part_ptr,
                         share_ptr, g, slots, slot_ok, offs_o, o_ok, K, C1, NMB, inv_count,
-                        stride_fm, stride_fc, stride_ak, BLOCK_A)
+                        stride_fm, stride_fc, stride_ak, BLOCK_A, COMPENSATED)
     else:
         tile = (g * tl.num_programs(1) + slot_block) * (tl.num_programs(2) // SPLIT) + o_block
         tl.store(_partial_at(part_ptr, tile, split, part_row, part_col, part_chunks, SPLIT,
@@ -166,7 +176,7 @@ def anchor_share_kernel(
                                            SPLIT, BLOCK_A, BLOCK_O), cache_modifier=".cg")
             _share_epilogue(acc, f_g, anchor_ptr + g * stride_ag, anchor_norm_ptr,
                             radial_part_ptr, share_ptr, g, slots, slot_ok, offs_o, o_ok, K, C1,
-                            NMB, inv_count, stride_fm, stride_fc, stride_ak, BLOCK_A)
+                            NMB, inv_count, stride_fm, stride_fc, stride_ak, BLOCK_A, COMPENSATED)
 
 
 @triton.jit

@@ -43,6 +43,7 @@ class RelationLossTiles:
     share_stages: int
     share_warps: int
     share_split: int        # ... programs per (slot block, channel block) (SPLIT)
+    share_compensated: bool  # ... Kahan-compensated sums over the rows (long fp32 sums)
     row_rows: int           # row_share_kernel: rows per program (BLOCK_M)
     row_cols: int           # ... output channels per step (BLOCK_O)
     row_slots: int          # ... slots per step (BLOCK_K): next_pow2(K) when resident
@@ -60,6 +61,16 @@ _BASE = {
     "gpu fp32": (32, 64, 64, 64, 32, 2, 4, 64, 64, 32, 2, 4, 1, 256),
     "gpu 16-bit": (32, 128, 128, 128, 64, 3, 8, 64, 128, 64, 3, 4, 8, 1024),
 }
+
+
+# The anchor share is a small difference of two sums over every row of a group: the product
+# sum, in steps of ``share_rows`` rows per program, and the radial sum over the forward's row
+# blocks. A plain fp32 running sum loses about ``steps * eps`` of its magnitude. Up to this
+# many steps that stays within twice PyTorch's fp32 error (its GEMMs sum in short chains); past
+# it, fp32 features get Kahan-compensated sums, whose second accumulator tile costs registers
+# (spills at the 16-bit tile's 64 x 128). 16-bit features skip it: their products' rounding
+# (2^-9 relative and more) outweighs a running sum's loss at any row count the grids hold.
+_PLAIN_SUM_STEPS = 64
 
 
 def cdiv(a: int, b: int) -> int:
@@ -169,5 +180,7 @@ def relation_loss_tiles(G: int, M: int, C1: int, K: int, model_dtype: torch.dtyp
         norm_rows=norm_r, norm_cols=norm_c, fwd_rows=fwd_m, fwd_slots=fwd_k, channels=chans,
         fwd_stages=fwd_s, fwd_warps=fwd_w, share_slots=share_a, share_cols=width,
         share_rows=share_r, share_stages=share_s, share_warps=share_w, share_split=split,
+        share_compensated=(model_dtype == torch.float32 and max(
+            cdiv(cdiv(M, split), share_r), cdiv(M, fwd_m)) > _PLAIN_SUM_STEPS),
         row_rows=row_m, row_cols=row_o, row_slots=row_k, row_compare=min(row_k, 64),
         row_warps=row_w, row_stages=row_s, resident=resident)
