@@ -25,6 +25,14 @@ TABLE = [
      ["triton", "torch.compile(reference)", "eager reference"]),
     (("relation_loss", "fwd+bwd", "spatial", "bfloat16"),
      ["triton", "torch.compile(reference)", "eager reference"]),
+    (("rope_qk", "fwd interleaved", "B8 S3600 H40 D128", "bfloat16"),
+     ["triton", "torch.compile(reference)", "eager reference"]),
+    (("rope_qk", "fwd+bwd interleaved", "B8 S3600 H40 D128", "bfloat16"),
+     ["triton", "torch.compile(reference)", "eager reference"]),
+    (("train_step", "fwd+bwd+AdamW", "2B-like", "bfloat16"),
+     ["paiworld", "PyTorch compiled", "PyTorch eager"]),
+    (("train_step", "fwd+bwd+AdamW", "14B-like", "bfloat16"),
+     ["paiworld", "PyTorch compiled", "PyTorch eager"]),
 ]
 _HEAD = ("paiworld", "what a user writes: compiled", "plain: cuDNN or eager")
 

@@ -487,6 +487,33 @@ def test_latent_3d_repa_weighted_and_teacher_frozen():
         repa(feats, teacher[:, :1], num_frames=T, grid_hw=hw)
 
 
+@pytest.mark.parametrize("features_dtype,teacher_dtype,expected", [
+    pytest.param(torch.bfloat16, torch.float32, torch.bfloat16, id="bf16-features"),
+    pytest.param(torch.float32, torch.float32, torch.float32, id="fp32-features"),
+    pytest.param(torch.float32, torch.bfloat16, torch.bfloat16, id="bf16-teacher"),
+])
+def test_latent_3d_repa_teacher_in_the_projected_dtype(monkeypatch, features_dtype,
+                                                       teacher_dtype, expected):
+    """16-bit projected features (as autocast gives) take the teacher in their dtype; float32
+    ones leave it as given."""
+    B, T, V, hw, C = 1, 2, 2, (2, 3), 16
+    repa = Latent3DREPA(C, 4, spatial_anchors=5, temporal_anchors=9, backend=BACKEND)
+    repa.to(features_dtype)
+    seen = {}
+    real = ops.latent_3d_repa_loss
+
+    def spy(projected, teacher, **kwargs):
+        seen["projected"], seen["teacher"] = projected.dtype, teacher.dtype
+        return real(projected, teacher, **kwargs)
+
+    monkeypatch.setattr(ops, "latent_3d_repa_loss", spy)
+    feats = torch.randn(B, T * V * 6, C, dtype=features_dtype)
+    teacher = torch.randn(B, V, T, *hw, 4, dtype=teacher_dtype)
+    loss, _ = repa(feats, teacher, num_frames=T, grid_hw=hw)
+    assert seen == {"projected": features_dtype, "teacher": expected}, seen
+    assert torch.isfinite(loss)
+
+
 # ----------------------------------------------------------------------------- action maps
 
 def test_action_map_optical_axis_hits_principal_point():

@@ -140,7 +140,11 @@ class Latent3DREPA(nn.Module):
     ``g_phi`` (``REPAProjector``) maps DiT features to the teacher width; the teacher
     features are aligned to the token grid (``align_teacher_features``) and detached, so no
     gradient reaches the teacher. The relation terms are ``ops.latent_3d_repa_loss``: spatial
-    anchors per frame (all views of the frame), temporal anchors over the clip.
+    anchors per frame (all views of the frame), temporal anchors over the clip. When the
+    projected features are 16-bit (bf16 autocast), the aligned teacher features are rounded to
+    that dtype too, as autocast rounds the inputs of the relation matmuls in PyTorch's form:
+    both sides then take the 16-bit kernels (a float32 side would put the relation loss on
+    its slower float32 tiles).
 
     Args:
         model_dim: DiT feature width.
@@ -190,6 +194,8 @@ class Latent3DREPA(nn.Module):
         with torch.no_grad():
             teacher = align_teacher_features(teacher_features.detach(), num_frames, grid_hw)
         projected = self.projector(features, num_frames=num_frames, grid_hw=grid_hw)
+        if projected.dtype in (torch.float16, torch.bfloat16):
+            teacher = teacher.to(projected.dtype)
         loss, parts = ops.latent_3d_repa_loss(projected, teacher, num_frames=num_frames,
                                               spatial_anchors=self.spatial_anchors,
                                               temporal_anchors=self.temporal_anchors,
