@@ -168,7 +168,7 @@ _CATEGORIES = (
                        "fmha_bwd", "cutlassb", "bprop", "attention_backward")),
     ("attention fwd", ("attention_fwd", "flash_fwd", "fmha", "sdpa", "flash_attn", "fprop",
                        "attention")),
-    ("RoPE", ("geo_rope", "cos", "sin")),
+    ("RoPE", ("rope", "cos", "sin")),
     ("matmul", ("gemm", "xmma", "cutlass", "nvjet", "matmul", "mm_")),
     ("norms and modulation", ("norm", "rsqrt", "silu", "mean", "var")),
 )

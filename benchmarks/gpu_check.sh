@@ -10,12 +10,14 @@
 #   TESTS="tests/test_geo_rope_triton.py" bash benchmarks/gpu_check.sh all geo_rope
 #   QUICK=1 ...                                           # compare/check at the quick shapes
 #   HEAD_DIMS="D128 D64" ...                              # compare/check these attention groups
+#   ROUNDS=3 ...                                          # compare/check rounds (default 2)
 #   PAIWORLD_COMMIT=abc1234 ...                           # the commit of a tree without .git
 #
 # compare: another source tree (e.g. `git archive` of an earlier commit) timed with its own
 # harness, then this tree, module by module (default geo_rope relation cross_view), the
 # paiworld peers and SDPA cuDNN only (PEERS, comma-separated substrings of peer names,
-# overrides); the rows are paired (benchmarks/compare.py). Both trees' kernels are compiled
+# overrides), the two trees alternately ROUNDS times; the rows are paired, each at its fastest
+# round (benchmarks/compare.py). Both trees' kernels are compiled
 # first, side by side (with the GPU tests in `check`), so the timed runs compile nothing.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -44,6 +46,7 @@ run_tests() {
 
 peers() { IFS=',' read -r -a PEER_LIST <<< "${PEERS:-triton,auto,sdpa cudnn (no rope)}"; }
 HEAD_DIMS=${HEAD_DIMS:-D128 D64 D256 D32}  # the attention groups compare times
+ROUNDS=${ROUNDS:-2}  # compare: the two trees timed alternately this many times
 
 warm_trees() {  # TREE MODULE...: one process per tree, module and attention head dim
   local tree=$1 dir module group name pids=()
@@ -65,20 +68,23 @@ warm_trees() {  # TREE MODULE...: one process per tree, module and attention hea
   wait "${pids[@]}"
 }
 
-time_trees() {  # TREE MODULE...: module by module, so what ran is kept if a call is cut short
-  local tree=$1 module
+time_trees() {  # TREE MODULE...: module by module, so what ran is kept if a call is cut short;
+  # each module's two trees alternately, ROUNDS times (diff takes each row's fastest round)
+  local tree=$1 module round
   shift
   peers
   for module in "$@"; do
     local groups=()
     [[ $module == cross_view ]] && read -r -a groups <<< "$HEAD_DIMS"
-    python benchmarks/compare.py run "$tree" --out "$OUT/before_$module.json" ${QUICK:+--quick} \
-      --only "$module" --peers "${PEER_LIST[@]}" ${groups[0]:+--groups "${groups[@]}"} \
-      > "$OUT/before_$module.log" 2>&1 || status=1
-    python -m benchmarks.run --only "$module" --peers "${PEER_LIST[@]}" ${QUICK:+--quick} \
-      ${groups[0]:+--groups "${groups[@]}"} --out "$OUT/after_$module" \
-      > "$OUT/after_$module.log" 2>&1 || status=1
-    grep -hE "Traceback|Error" "$OUT/before_$module.log" "$OUT/after_$module.log" | head -n 10
+    for round in $(seq "$ROUNDS"); do
+      python benchmarks/compare.py run "$tree" --out "$OUT/before_$module.$round.json" \
+        ${QUICK:+--quick} --only "$module" --peers "${PEER_LIST[@]}" \
+        ${groups[0]:+--groups "${groups[@]}"} > "$OUT/before_$module.$round.log" 2>&1 || status=1
+      python -m benchmarks.run --only "$module" --peers "${PEER_LIST[@]}" ${QUICK:+--quick} \
+        ${groups[0]:+--groups "${groups[@]}"} --out "$OUT/after_$module.$round" \
+        > "$OUT/after_$module.$round.log" 2>&1 || status=1
+    done
+    grep -hE "Traceback|Error" "$OUT/before_$module".*.log "$OUT/after_$module".*.log | head -n 10
   done
 }
 
@@ -113,8 +119,13 @@ if [[ $mode == compare || $mode == check ]]; then
   echo "=== summary ==="
   [[ $mode == check ]] && grep -E "passed|failed|error" "$OUT/gpu_tests.log" | tail -n 15
   for module in "${modules[@]}"; do
-    python benchmarks/compare.py diff "$OUT/before_$module.json" \
-      "$OUT/after_$module/results.json" || status=1
+    befores=() afters=()
+    for round in $(seq "$ROUNDS"); do
+      befores+=("$OUT/before_$module.$round.json")
+      afters+=("$OUT/after_$module.$round/results.json")
+    done
+    python benchmarks/compare.py diff "$(IFS=,; echo "${befores[*]}")" \
+      "$(IFS=,; echo "${afters[*]}")" || status=1
   done
 fi
 exit $status

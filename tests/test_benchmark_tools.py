@@ -1,8 +1,11 @@
 """The benchmark suite's own logic on the CPU: the speed-up baseline of a group, the training
-step's FLOP count and kernel breakdown rules, and one quick training-step case run."""
+step's FLOP count and kernel breakdown rules, one quick training-step case run, and the
+two-tree comparison's pairing of rounds."""
+import json
+
 import torch
 
-from benchmarks import bench_train_step
+from benchmarks import bench_train_step, compare
 from benchmarks.harness import baseline_of, format_markdown, run_cases
 
 
@@ -17,7 +20,8 @@ def test_train_step_kernel_categories():
         "sm90_xmma_gemm_bf16bf16_bf16f32_f32_tn_n_tilesize128x128x64": "matmul",
         "nvjet_tst_128x256_64x4_1x2_h_bz_coopA_TNT": "matmul",
         "sm80_xmma_fprop_implicit_gemm_indexed_bf16": "REPA", "relation_loss_kernel": "REPA",
-        "geo_rope_kernel": "RoPE", "triton_poi_fused_cat_cos_mul_sin_stack_0": "RoPE",
+        "geo_rope_kernel": "RoPE", "rope_kernel": "RoPE",
+        "triton_poi_fused_cat_cos_mul_sin_stack_0": "RoPE",
         "triton_red_fused__to_copy_mean_pow_rsqrt_1": "norms and modulation",
         "multi_tensor_apply_kernel<FusedAdamW>": "optimizer",
         "elementwise_kernel": "other",
@@ -62,3 +66,36 @@ def test_quick_training_step_case_runs():
                                    "matmul_dtype": "float32", "matmul_n": 1,
                                    "matmul_tflops": 1.0}, meta)
     assert "vs PyTorch eager" in table and "tokens/s" in table
+
+
+def _run_file(path, device, rows):
+    path.write_text(json.dumps({"meta": {"device_name": device, "commit": "c"},
+                                "rows": [{"group": g, "name": n, "ms": ms} for g, n, ms in rows]}))
+    return str(path)
+
+
+def test_compare_takes_each_rows_fastest_round(tmp_path, capsys):
+    """Rounds of each side: a row's fastest counts, so one disturbed round does not flag it;
+    a row slower in every round does."""
+    def run(name, fwd, bwd):
+        return _run_file(tmp_path / name, "GPU", [("op fwd", "triton", fwd),
+                                                  ("op bwd", "triton", bwd)])
+
+    b1, b2 = run("b1.json", 1.0, 2.0), run("b2.json", 1.2, 2.1)
+    a1, a2 = run("a1.json", 1.3, 2.3), run("a2.json", 1.01, 2.2)
+    assert compare.main(["diff", f"{b1},{b2}", f"{a1},{a2}"]) == 1
+    out = capsys.readouterr().out
+    lines = {line.split()[1]: line for line in out.splitlines() if line.startswith("op ")}
+    assert "1.010" in lines["fwd"] and "SLOWER" not in lines["fwd"], out
+    assert "1.100 SLOWER" in lines["bwd"], out
+    assert "1 of the paired rows slower" in out and "fastest of 2 / 2 rounds" in out, out
+    assert compare.main(["diff", b2, a2]) == 0  # one round each: 2.2 / 2.1 passes
+
+
+def test_compare_refuses_runs_from_different_devices(tmp_path, capsys):
+    b1 = _run_file(tmp_path / "b1.json", "GPU A", [("op fwd", "triton", 1.0)])
+    b2 = _run_file(tmp_path / "b2.json", "GPU B", [("op fwd", "triton", 1.0)])
+    a1 = _run_file(tmp_path / "a1.json", "GPU A", [("op fwd", "triton", 1.0)])
+    assert compare.main(["diff", f"{b1},{b2}", a1]) == 2
+    assert compare.main(["diff", b1, _run_file(tmp_path / "a2.json", "GPU B", [])]) == 2
+    assert "refused" in capsys.readouterr().out

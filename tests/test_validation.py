@@ -90,7 +90,7 @@ def test_attention_geometry_rules(qkv, geo):
         ops.cross_view_attention(*qkv, num_views=V, ray_freqs=rf, pose_freqs=pf)
     with pytest.raises(ValueError, match="ray_freqs and pose_freqs must be given together"):
         ops.cross_view_attention(*qkv, num_views=V, rays=rays, pose=pose, ray_freqs=rf)
-    with pytest.raises(ValueError, match="v must have the shape of q"):
+    with pytest.raises(ValueError, match="v must have the shape of k"):
         ops.cross_view_attention(qkv[0], qkv[1], qkv[2][:, :, :1], num_views=V)
     with pytest.raises(TypeError, match="softmax_scale must be a float"):
         ops.cross_view_attention(*qkv, num_views=V, softmax_scale="0.1")

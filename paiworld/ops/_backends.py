@@ -142,7 +142,7 @@ def default_backend(op: str, device: torch.device, dtype: torch.dtype) -> str:
 
 
 def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: int, *,
-                           return_lse: bool) -> str:
+                           return_lse: bool, grouped: bool = False) -> str:
     """What ``"auto"`` runs for ``cross_view_attention`` of tokens on ``device``.
 
     CUDA (Triton installed, 16/32-bit tokens): ``"triton"`` (the fused kernels) when
@@ -151,9 +151,11 @@ def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: i
     (Triton Geo-RoPE of q and k, then ``scaled_dot_product_attention``, which picks cuDNN
     where it can). float32 tokens go to SDPA too: the fused kernel's float32 path uses exact
     FMA dots. Elsewhere: ``"sdpa"``, or ``"reference"`` when ``return_lse`` (neither SDPA nor
-    the C++ backend returns lse).
+    the C++ backend returns lse). ``grouped`` (a group mask or GQA, which the fused kernels do
+    not take): ``"sdpa"``, or ``"reference"`` when ``return_lse``.
     """
-    if device.type != "cuda" or _triton_problem(device) is not None or dtype == torch.float64:
+    if (grouped or device.type != "cuda" or _triton_problem(device) is not None
+            or dtype == torch.float64):
         return "reference" if return_lse else "sdpa"
     if return_lse:
         return "triton"

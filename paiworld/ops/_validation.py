@@ -9,7 +9,8 @@ from paiworld._dtypes import GEOMETRY_DTYPES, TOKEN_DTYPES, dtype_names
 from paiworld.geometry import geo_rope_frequencies
 
 __all__ = ["MAX_HEAD_DIM", "check_tensor", "check_same_device", "check_int", "check_bool",
-           "check_tokens", "check_num_views", "check_like", "check_geometry", "resolve_geometry",
+           "check_tokens", "check_num_views", "check_like", "check_kv", "check_groups",
+           "check_geometry", "resolve_geometry",
            "check_no_geometry_given", "check_anchor_range", "check_features", "check_beta"]
 
 MAX_HEAD_DIM = 256
@@ -68,6 +69,53 @@ def check_like(name: str, x, ref_name: str, ref: torch.Tensor) -> None:
     if x.dtype != ref.dtype:
         raise TypeError(f"{name} must have the dtype of {ref_name} ({ref.dtype}), got {x.dtype}")
     check_same_device(ref_name, ref, **{name: x})
+
+
+def check_kv(k, v, q: torch.Tensor) -> None:
+    """k and v are ``(B, S, H_kv, D)`` token tensors of one shape, q's dtype and device, with
+    ``H_kv`` dividing q's ``H`` (GQA/MQA; ``H_kv = H`` is plain multi-head)."""
+    for name, x in (("k", k), ("v", v)):
+        check_tensor(name, x, 4, TOKEN_DTYPES, "(B, S, H_kv, D)")
+        B, S, H, D = q.shape
+        if (x.shape[0], x.shape[1], x.shape[3]) != (B, S, D) or x.shape[2] == 0 \
+                or H % x.shape[2] != 0:
+            raise ValueError(f"{name} must have shape (B, S, H_kv, D) with B, S, D of q "
+                             f"{tuple(q.shape)} and H_kv dividing H={H}, got {tuple(x.shape)}")
+        if x.dtype != q.dtype:
+            raise TypeError(f"{name} must have the dtype of q ({q.dtype}), got {x.dtype}")
+        check_same_device("q", q, **{name: x})
+    if v.shape != k.shape:
+        raise ValueError(f"v must have the shape of k {tuple(k.shape)}, got {tuple(v.shape)}")
+
+
+def check_groups(group_size, group_mask, causal_groups, q: torch.Tensor) -> bool:
+    """The group mask of attention over ``q (B, S, H, D)``: ``group_size`` None or an int
+    dividing S (needed by ``group_mask`` and ``causal_groups``), ``group_mask`` None or bool
+    ``(G, G)`` / ``(B, G, G)`` on q's device, ``causal_groups`` a bool. True when anything is
+    masked."""
+    check_bool("causal_groups", causal_groups)
+    masked = group_mask is not None or causal_groups
+    if group_size is None:
+        if masked:
+            raise ValueError("group_mask and causal_groups need group_size (tokens per group)")
+        return False
+    B, S = q.shape[:2]
+    check_int("group_size", group_size, 1)
+    if S % group_size != 0:
+        raise ValueError(f"group_size={group_size} must divide S={S}")
+    if group_mask is None:
+        return masked
+    G = S // group_size
+    if not isinstance(group_mask, torch.Tensor):
+        raise TypeError(f"group_mask must be a torch.Tensor, got {type(group_mask).__name__}")
+    if group_mask.dtype != torch.bool:
+        raise TypeError(f"group_mask must have dtype torch.bool, got {group_mask.dtype}")
+    if tuple(group_mask.shape) not in ((G, G), (B, G, G)):
+        raise ValueError(f"group_mask must have shape (G, G) = {(G, G)} or (B, G, G) = "
+                         f"{(B, G, G)} for S={S} and group_size={group_size}, got "
+                         f"{tuple(group_mask.shape)}")
+    check_same_device("q", q, group_mask=group_mask)
+    return True
 
 
 def check_geometry(x_name: str, x: torch.Tensor, rays, pose, ray_freqs, pose_freqs,

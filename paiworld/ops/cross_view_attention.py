@@ -6,23 +6,50 @@ import math
 import torch
 import torch.nn.functional as F
 
+from paiworld.reference.cross_view_attention import token_mask
+
 from ._backends import attention_auto_backend, check_backend, check_kernel_dtype, get_impl
-from ._validation import check_bool, check_like, check_num_views, check_tokens, resolve_geometry
+from ._validation import check_bool, check_groups, check_kv, check_num_views, check_tokens, \
+    resolve_geometry
 from ._double_backward import guard_inputs
 from ._geometry_grad import geometry_requires_grad, rotate_with_geometry_grad
-from .geo_rope import geo_rope_qk
+from .geo_rope import geo_rope, geo_rope_qk
 
 __all__ = ["cross_view_attention"]
 
 
+def _rope(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, backend):
+    """Geo-RoPE of q and k: one launch when they have the same heads, else one each (GQA)."""
+    if rays is None:
+        return q, k
+    geo = (rays, pose, ray_freqs, pose_freqs)
+    if k.shape == q.shape:
+        return geo_rope_qk(q, k, *geo, num_views=num_views, interleaved=interleaved,
+                           backend=backend)
+    return tuple(geo_rope(x, *geo, num_views=num_views, interleaved=interleaved,
+                          backend=backend) for x in (q, k))
+
+
+def _sdpa(q, k, v, allowed, softmax_scale):
+    """SDPA over ``(B, S, H, D)`` tokens (k, v with ``H_kv`` heads) and the token mask
+    ``allowed (B or 1, S, S)`` or None. A query with no allowed key gets a zero row: SDPA
+    sees it unmasked (a finite softmax) and the row is replaced, so it sends no gradient."""
+    qh, kh, vh = (x.transpose(1, 2) for x in (q, k, v))
+    gqa = k.shape[2] != q.shape[2]
+    if allowed is None:
+        return F.scaled_dot_product_attention(qh, kh, vh, scale=softmax_scale,
+                                              enable_gqa=gqa).transpose(1, 2)
+    empty = ~allowed.any(dim=-1, keepdim=True)  # (B or 1, S, 1)
+    out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=(allowed | empty).unsqueeze(1),
+                                         scale=softmax_scale, enable_gqa=gqa)
+    return torch.where(empty.unsqueeze(1), 0.0, out).transpose(1, 2)
+
+
 def _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs, interleaved,
-                    softmax_scale, rope_backend, backend):
+                    softmax_scale, allowed, rope_backend, backend):
     q, k, v = guard_inputs("cross_view_attention", backend, q, k, v)
-    if rays is not None:
-        q, k = geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
-                           interleaved=interleaved, backend=rope_backend)
-    out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2),
-                                         v.transpose(1, 2), scale=softmax_scale).transpose(1, 2)
+    q, k = _rope(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, rope_backend)
+    out = _sdpa(q, k, v, allowed, softmax_scale)
     if out.device.type == "cpu":
         # PyTorch's CPU kernel returns zeros for a query row holding NaN or inf, where the
         # definition gives NaN: 0 * (a non-finite row sum) is NaN exactly there, and adds
@@ -55,15 +82,21 @@ def cross_view_attention(
     interleaved: bool = True,
     softmax_scale: float | None = None,
     return_lse: bool = False,
+    group_size: int | None = None,
+    group_mask: torch.Tensor | None = None,
+    causal_groups: bool = False,
     backend: str = "auto",
 ):
-    """Joint (non-causal) attention of every view of a frame, with Geo-RoPE on q and k.
+    """Joint attention of every view of a frame, with Geo-RoPE on q and k.
 
-    ``out = softmax(scale * GeoRoPE(q) GeoRoPE(k)^T) v`` over all ``S = V * L`` tokens.
+    ``out = softmax(scale * GeoRoPE(q) GeoRoPE(k)^T + mask) v`` over all ``S = V * L`` tokens;
+    no mask by default (every token attends to every token).
 
     Args:
-        q, k, v: ``(B, S, H, D)``, one shape and dtype (float16/bfloat16/float32/float64),
-            ``B`` = batch x frames, ``S`` view-major. Any ``S``; ``D % 4 == 0``, ``D <= 256``.
+        q: ``(B, S, H, D)`` float16/bfloat16/float32/float64, ``B`` = batch x frames, ``S``
+            view-major. Any ``S``; ``D % 4 == 0``, ``D <= 256``.
+        k, v: ``(B, S, H_kv, D)`` in q's dtype, ``H_kv`` dividing ``H`` (GQA/MQA: query head
+            ``h`` reads kv head ``h // (H / H_kv)``; ``H_kv = H`` is plain multi-head).
         num_views: ``V``, dividing ``S``.
         rays: ``(B, S, 3)`` and pose: ``(B, V, 12)`` (float32/float64; a batch of 1 is
             broadcast), given together; both None is plain attention.
@@ -72,6 +105,16 @@ def cross_view_attention(
         interleaved: the Geo-RoPE pair layout (see ``geo_rope``).
         softmax_scale: defaults to ``1/sqrt(D)``.
         return_lse: also return the log-sum-exp (not offered by ``"sdpa"``/``"cpp"``).
+        group_size: ``L`` tokens per group (a view of a frame, or a frame of a clip), dividing
+            ``S``; ``G = S / L`` groups. Needed by ``group_mask`` and ``causal_groups``.
+        group_mask: ``(G, G)`` or ``(B, G, G)`` bool, True where the queries of group ``i``
+            may attend to the keys of group ``j``.
+        causal_groups: group ``i`` attends to groups ``j <= i`` only (AND ``group_mask``).
+            A query whose keys are all masked gets a zero output and ``lse = -inf``, and sends
+            no gradient. Masks and GQA run on ``"sdpa"``, ``"cpp"`` and ``"reference"``
+            (``"auto"`` picks SDPA, or the reference for ``return_lse``). A NaN in a masked
+            key stays out of the reference's output; SDPA adds the mask to the scores, so on
+            the SDPA routes it reaches every query of its batch entry.
         backend: ``"auto"`` (CUDA: fused Triton kernel or Triton Geo-RoPE + SDPA, chosen per
             shape; CPU: Geo-RoPE + SDPA, or the reference when ``return_lse``), ``"triton"``,
             ``"sdpa"`` (fastest Geo-RoPE backend, then PyTorch SDPA), ``"cpp"`` (cpp Geo-RoPE,
@@ -83,25 +126,49 @@ def cross_view_attention(
         whichever of rays, pose and the frequencies require grad, on every backend.
     """
     check_tokens("q", q)
-    check_like("k", k, "q", q)
-    check_like("v", v, "q", q)
+    check_kv(k, v, q)
     check_num_views(num_views, q.shape[1])
+    masked = check_groups(group_size, group_mask, causal_groups, q)
     check_bool("interleaved", interleaved)
     check_bool("return_lse", return_lse)
     geometry = resolve_geometry("q", q, rays, pose, ray_freqs, pose_freqs, num_views)
     rays, pose, ray_freqs, pose_freqs = (None,) * 4 if geometry is None else geometry
     softmax_scale = _check_softmax_scale(softmax_scale)
     check_backend("cross_view_attention", backend)
+    groups = (group_size, group_mask, causal_groups) if masked else None
+    return _dispatch(backend, q, k, v, num_views, (rays, pose, ray_freqs, pose_freqs),
+                     interleaved, softmax_scale, return_lse, groups)
+
+
+def _dispatch(backend, q, k, v, num_views, geometry, interleaved, softmax_scale, return_lse,
+              groups):
+    """Run validated inputs on ``backend`` (``"auto"`` resolved here); ``groups`` is
+    ``(group_size, group_mask, causal_groups)`` or None when nothing is masked."""
+    rays, pose, ray_freqs, pose_freqs = geometry
+    grouped = groups is not None or k.shape[2] != q.shape[2]
     if backend == "auto":
-        backend = attention_auto_backend(q.device, q.dtype, q.shape[-1], return_lse=return_lse)
+        backend = attention_auto_backend(q.device, q.dtype, q.shape[-1], return_lse=return_lse,
+                                         grouped=grouped)
+    if grouped and backend == "triton":
+        raise ValueError("group masks and GQA (k, v with fewer heads than q) run on backends "
+                         "'sdpa', 'cpp' and 'reference'; the triton attention kernels do not "
+                         "take them")
+    if backend == "reference" and grouped:
+        group_size, group_mask, causal_groups = groups or (None, None, False)
+        return get_impl("cross_view_attention", backend, q.device)(
+            q, k, v, num_views=num_views, rays=rays, pose=pose, ray_freqs=ray_freqs,
+            pose_freqs=pose_freqs, interleaved=interleaved, softmax_scale=softmax_scale,
+            return_lse=return_lse, group_size=group_size, group_mask=group_mask,
+            causal_groups=causal_groups)
     if backend in ("sdpa", "cpp"):
         if return_lse:
             raise ValueError(f"return_lse=True is not supported by backend {backend!r}; use "
                              "'triton' (CUDA) or 'reference'")
         if backend == "cpp":
             get_impl("geo_rope_qk", "cpp", q.device)
+        allowed = None if groups is None else token_mask(q.shape[1], *groups, q.device)
         return _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs,
-                               interleaved, softmax_scale,
+                               interleaved, softmax_scale, allowed,
                                "cpp" if backend == "cpp" else "auto", backend)
     impl = get_impl("cross_view_attention", backend, q.device)
     check_kernel_dtype("cross_view_attention", backend, "q", q)

@@ -1,0 +1,226 @@
+"""Group masks, causal groups and GQA of ``ops.cross_view_attention`` on the backends that take
+them (reference, sdpa, cpp): the float64 reference against an independent masked SDPA, every
+backend against the reference by flash-attn's rule (outputs and gradients, with Geo-RoPE),
+queries with no key, ``torch.compile``, and clear errors for bad masks and head counts."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from paiworld import ops, reference
+from tests.utils import DEVICE, assert_close, assert_flash_close, random_geometry
+
+F64 = torch.float64
+
+
+def _backends():
+    return [pytest.param(b, marks=pytest.mark.skipif(
+        b not in ops.available_backends("cross_view_attention", DEVICE),
+        reason=f"{b} backend unavailable on {DEVICE}")) for b in ("sdpa", "cpp")]
+
+
+def _tokens(B, S, H, H_kv, D, dtype):
+    shapes = ((B, S, H, D), (B, S, H_kv, D), (B, S, H_kv, D))
+    return [torch.randn(s, device=DEVICE, dtype=dtype, requires_grad=True) for s in shapes]
+
+
+def _group_mask(B, G, *, batched, empty_row):
+    mask = torch.rand((B, G, G) if batched else (G, G), device=DEVICE) < 0.5
+    if empty_row:
+        mask[..., G - 1, :] = False  # the last group's queries see no key
+    return mask
+
+
+# (B, S, H, H_kv, D, V, group_size, mask kind, causal): V = 1, 3, 5; GQA 1, 2, 8; groups of one
+# view, of several views, one group; a batched mask; an empty query group.
+CASES = [
+    pytest.param(2, 12, 2, 2, 16, 3, 4, "shared", False, id="V3-views-mask"),
+    pytest.param(1, 15, 4, 2, 32, 5, 3, "batched-empty", False, id="V5-gqa2-empty-group"),
+    pytest.param(2, 16, 8, 1, 16, 1, 4, None, True, id="V1-mqa8-causal"),
+    pytest.param(1, 18, 4, 4, 32, 3, 6, "shared", True, id="V3-mask-and-causal"),
+    pytest.param(2, 10, 4, 2, 16, 2, 10, "shared", False, id="one-group-gqa2"),
+    pytest.param(1, 12, 4, 1, 16, 3, None, None, False, id="gqa4-no-mask"),
+]
+
+
+def _mask(kind, B, S, group_size):
+    if kind is None:
+        return None
+    G = S // group_size
+    return _group_mask(B, G, batched=kind.startswith("batched"), empty_row="empty" in kind)
+
+
+def _independent(q, k, v, geo, V, group_size, group_mask, causal):
+    """Masked attention written with PyTorch's SDPA in float64 (math path), kv heads repeated,
+    empty rows set to zero by hand."""
+    q, k = reference.geo_rope_qk(q, k, *geo, num_views=V)
+    per_kv = q.shape[2] // k.shape[2]
+    qh = q.transpose(1, 2)
+    kh, vh = (x.transpose(1, 2).repeat_interleave(per_kv, dim=1) for x in (k, v))
+    S = q.shape[1]
+    if group_size is None:
+        return F.scaled_dot_product_attention(qh, kh, vh).transpose(1, 2)
+    G = S // group_size
+    gi = torch.arange(S, device=q.device) // group_size
+    allowed = torch.ones(q.shape[0], S, S, dtype=torch.bool, device=q.device)
+    if group_mask is not None:
+        gm = group_mask if group_mask.dim() == 3 else group_mask.expand(q.shape[0], G, G)
+        allowed &= gm[:, gi][:, :, gi]
+    if causal:
+        allowed &= gi[:, None] >= gi[None, :]
+    empty = ~allowed.any(-1)
+    out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=(allowed | empty[..., None])[:, None])
+    return out.masked_fill(empty[:, None, :, None], 0.0).transpose(1, 2)
+
+
+def _in_dtype(q, k, v, *, num_views, rays, pose, ray_freqs, pose_freqs, group_size, group_mask,
+              causal_groups):
+    """PyTorch in the tokens' dtype: rotated tokens rounded to it, then masked SDPA."""
+    return _independent(q, k, v, (rays, pose, ray_freqs, pose_freqs), num_views, group_size,
+                        group_mask, causal_groups)
+
+
+@pytest.mark.parametrize("B,S,H,H_kv,D,V,group_size,kind,causal", CASES)
+def test_reference_is_masked_softmax_attention(B, S, H, H_kv, D, V, group_size, kind, causal):
+    q, k, v = (t.detach() for t in _tokens(B, S, H, H_kv, D, F64))
+    geo = random_geometry(B, S, V, D, dtype=F64)
+    mask = _mask(kind, B, S, group_size)
+    got = reference.cross_view_attention(q, k, v, num_views=V, rays=geo[0], pose=geo[1],
+                                         ray_freqs=geo[2], pose_freqs=geo[3],
+                                         group_size=group_size, group_mask=mask,
+                                         causal_groups=causal)
+    want = _independent(q, k, v, geo, V, group_size, mask, causal)
+    assert_close("out", got, want, atol=1e-12, rtol=1e-10)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16], ids=["fp32", "fp16"])
+@pytest.mark.parametrize("B,S,H,H_kv,D,V,group_size,kind,causal", CASES)
+@pytest.mark.parametrize("backend", _backends())
+def test_backend_matches_reference(backend, B, S, H, H_kv, D, V, group_size, kind, causal,
+                                   dtype):
+    """Outputs and gradients of q, k, v and the rays by flash-attn's rule (float64 reference,
+    PyTorch's masked SDPA in the dtype as the base); zero rows and gradients where no key is
+    allowed."""
+    if backend == "cpp" and dtype == torch.float16:
+        pytest.skip("the cpp backend takes float32/float64 tokens")
+    q, k, v = _tokens(B, S, H, H_kv, D, dtype)
+    rays, pose, rf, pf = random_geometry(B, S, V, D)
+    rays.requires_grad_()
+    mask = _mask(kind, B, S, group_size)
+    dout = torch.randn(B, S, H, D, device=DEVICE, dtype=dtype)
+
+    def run(fn, tokens, rays):
+        out = fn(*tokens, num_views=V, rays=rays, pose=pose, ray_freqs=rf, pose_freqs=pf,
+                 group_size=group_size, group_mask=mask, causal_groups=causal)
+        return (out, *torch.autograd.grad(out, (*tokens, rays), dout.to(out.dtype)))
+
+    got = run(lambda *t, **kw: ops.cross_view_attention(*t, **kw, backend=backend),
+              (q, k, v), rays)
+    ref = run(reference.cross_view_attention,
+              [t.detach().to(F64).requires_grad_() for t in (q, k, v)],
+              rays.detach().to(F64).requires_grad_())
+    base = run(_in_dtype, [t.detach().requires_grad_() for t in (q, k, v)],
+               rays.detach().requires_grad_())
+    for i, name in enumerate(("out", "dq", "dk", "dv", "drays")):
+        assert got[i].dtype == (rays.dtype if name == "drays" else dtype), (name, got[i].dtype)
+        assert_flash_close(name, got[i], ref[i], base[i], factor=2.0 if i == 0 else 3.0,
+                           atol=1e-5 if dtype == torch.float32 else 1e-3)
+    if kind is not None and "empty" in kind:
+        rows = slice(S - group_size, S)
+        assert torch.equal(got[0][:, rows], torch.zeros_like(got[0][:, rows])), "empty rows"
+        assert torch.equal(got[1][:, rows], torch.zeros_like(got[1][:, rows])), "their dq"
+
+
+def test_empty_rows_give_zero_and_minus_inf_lse():
+    """Every key masked for group 0: out 0, lse -inf, finite zero gradients, through lse too."""
+    B, S, H, D, L = 1, 8, 2, 16, 4
+    q, k, v = _tokens(B, S, H, H, D, torch.float32)
+    mask = torch.tensor([[False, False], [True, True]], device=DEVICE)
+    out, lse = ops.cross_view_attention(q, k, v, num_views=2, group_size=L, group_mask=mask,
+                                        return_lse=True)
+    assert torch.equal(out[:, :L], torch.zeros_like(out[:, :L]))
+    assert torch.isneginf(lse[..., :L]).all() and torch.isfinite(lse[..., L:]).all()
+    loss = out.sum() + lse[..., L:].sum() + torch.where(torch.isfinite(lse), lse, 0.0).sum()
+    dq, dk, dv = torch.autograd.grad(loss, (q, k, v))
+    assert torch.isfinite(dq).all() and torch.isfinite(dk).all() and torch.isfinite(dv).all()
+    assert torch.equal(dq[:, :L], torch.zeros_like(dq[:, :L]))
+
+
+def test_nan_in_nan_out_with_a_mask():
+    """A NaN key reaches the queries that attend to it on every backend. The reference keeps
+    it from the queries that mask it; PyTorch's SDPA adds the mask to the scores, so on the
+    SDPA routes it reaches those too (more NaN, never less)."""
+    B, S, H, D, L = 1, 8, 2, 16, 4
+    q, k, v = (t.detach() for t in _tokens(B, S, H, H, D, torch.float32))
+    k[0, 5, 0, 3] = float("nan")  # a key of group 1
+    mask = torch.tensor([[True, False], [True, True]], device=DEVICE)
+    for backend in ("reference", *ops.available_backends("cross_view_attention", DEVICE)):
+        if backend == "triton":
+            continue
+        out = ops.cross_view_attention(q, k, v, num_views=2, group_size=L, group_mask=mask,
+                                       backend=backend)
+        assert out[0, L:, 0].isnan().all(), f"{backend}: group 1 attends to the NaN key"
+        if backend == "reference":
+            assert not out[0, :L].isnan().any(), "reference: group 0 masks the NaN key"
+
+
+@pytest.mark.parametrize("backend", _backends())
+def test_compiles_with_a_mask_and_gqa(backend):
+    B, S, H, D, V = 1, 12, 4, 16, 3
+    q, k, v = (t.detach() for t in _tokens(B, S, H, 2, D, torch.float32))
+    geo = random_geometry(B, S, V, D)
+    mask = torch.rand(V, V, device=DEVICE) < 0.7
+
+    def f(q, k, v, mask):
+        return ops.cross_view_attention(q, k, v, num_views=V, rays=geo[0], pose=geo[1],
+                                        group_size=S // V, group_mask=mask, causal_groups=True,
+                                        backend=backend)
+
+    compiled = torch.compile(f, backend="aot_eager", fullgraph=True)
+    assert_close("compiled", compiled(q, k, v, mask), f(q, k, v, mask), atol=1e-6)
+
+
+@pytest.mark.parametrize("kwargs,error,match", [
+    pytest.param(dict(group_mask=torch.ones(3, 3, dtype=torch.bool)), ValueError,
+                 "^group_mask and causal_groups need group_size", id="mask-without-size"),
+    pytest.param(dict(causal_groups=True), ValueError, "need group_size", id="causal-without-size"),
+    pytest.param(dict(group_size=5), ValueError, "^group_size=5 must divide S=12",
+                 id="size-not-dividing"),
+    pytest.param(dict(group_size=0), ValueError, "^group_size must be >= 1", id="size-zero"),
+    pytest.param(dict(group_size=4, group_mask=torch.ones(3, 3)), TypeError,
+                 "^group_mask must have dtype torch.bool", id="mask-not-bool"),
+    pytest.param(dict(group_size=4, group_mask=torch.ones(4, 4, dtype=torch.bool)), ValueError,
+                 r"^group_mask must have shape \(G, G\) = \(3, 3\)", id="mask-wrong-shape"),
+    pytest.param(dict(group_size=4, group_mask=[[True]]), TypeError,
+                 "^group_mask must be a torch.Tensor", id="mask-not-tensor"),
+    pytest.param(dict(group_size=4, causal_groups=1), TypeError,
+                 "^causal_groups must be a bool", id="causal-not-bool"),
+])
+def test_bad_masks_are_clear_errors(kwargs, error, match):
+    q, k, v = (t.detach() for t in _tokens(2, 12, 4, 4, 16, torch.float32))
+    with pytest.raises(error, match=match):
+        ops.cross_view_attention(q, k, v, num_views=3, **kwargs)
+
+
+@pytest.mark.parametrize("k_heads,v_heads,match", [
+    pytest.param(3, 3, r"^k must have shape \(B, S, H_kv, D\) .* H_kv dividing H=4", id="3-of-4"),
+    pytest.param(2, 1, r"^v must have the shape of k", id="k-v-differ"),
+])
+def test_bad_kv_heads_are_clear_errors(k_heads, v_heads, match):
+    q = torch.randn(1, 6, 4, 16, device=DEVICE)
+    k, v = torch.randn(1, 6, k_heads, 16, device=DEVICE), torch.randn(1, 6, v_heads, 16,
+                                                                     device=DEVICE)
+    with pytest.raises(ValueError, match=match):
+        ops.cross_view_attention(q, k, v, num_views=2)
+
+
+def test_triton_backend_refuses_masks_and_gqa():
+    if "triton" not in ops.available_backends("cross_view_attention", DEVICE):
+        pytest.skip("triton backend unavailable")
+    q, k, v = (t.detach() for t in _tokens(1, 8, 4, 2, 16, torch.float32))
+    with pytest.raises(ValueError, match="^group masks and GQA .* run on backends 'sdpa'"):
+        ops.cross_view_attention(q, k, v, num_views=2, backend="triton")
+    with pytest.raises(ValueError, match="^group masks and GQA"):
+        ops.cross_view_attention(q, q, q, num_views=2, group_size=4, causal_groups=True,
+                                 backend="triton")
