@@ -70,7 +70,8 @@ def _independent(q, k, v, geo, V, group_size, group_mask, causal):
     if causal:
         allowed &= gi[:, None] >= gi[None, :]
     empty = ~allowed.any(-1)
-    out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=(allowed | empty[..., None])[:, None])
+    out = F.scaled_dot_product_attention(qh, kh, vh,
+                                         attn_mask=(allowed | empty[..., None])[:, None])
     return out.masked_fill(empty[:, None, :, None], 0.0).transpose(1, 2)
 
 

@@ -218,8 +218,8 @@ def test_temporal_attention_shapes_and_frame_offset():
 def test_temporal_attention_attend_is_the_seam():
     """A subclass that overrides ``attend`` changes only the attention core."""
     class ScaledCore(TemporalAttention):
-        def attend(self, q, k, v):
-            return 2.0 * super().attend(q, k, v)
+        def attend(self, q, k, v, frame_tokens):
+            return 2.0 * super().attend(q, k, v, frame_tokens)
 
     base = TemporalAttention(32, 2, backend=BACKEND)
     other = ScaledCore(32, 2, backend=BACKEND)

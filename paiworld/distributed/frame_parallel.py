@@ -11,6 +11,7 @@ global frame index (``frame_offset``), so positions match the unsharded model.
 from __future__ import annotations
 
 import copy
+import functools
 from typing import Callable
 
 import torch
@@ -165,8 +166,12 @@ class UlyssesAttend:
         self.attend = attend
         self.group = group
 
-    def __call__(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        return ulysses_attention(q, k, v, self.attend, group=self.group)
+    def __call__(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                 frame_tokens: int) -> torch.Tensor:
+        # After the exchange each rank holds whole frames of all ranks: frame_tokens holds.
+        return ulysses_attention(q, k, v, functools.partial(self.attend,
+                                                            frame_tokens=frame_tokens),
+                                 group=self.group)
 
     def __deepcopy__(self, memo):
         # A copied model (e.g. an EMA copy) gets its own bound attend but the same group: a

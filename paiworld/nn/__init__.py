@@ -35,21 +35,25 @@ Rotary embeddings (``rope.py``)
     ``(N, T*h'*w', H, D)``; ``.angles(...) -> (T*h'*w', D/2)``.
 
 Attention (``attention.py``; ``C = dim``, ``D = dim / num_heads``, ``D % 4 == 0``)
+    Every attention module also takes ``num_kv_heads`` (GQA/MQA), ``fused_qkv`` (one qkv
+    linear, or ``q_proj``/``k_proj``/``v_proj``) and ``qkv_bias``.
     ``SpatialConcatAttention(dim, num_heads, *, qk_norm=True, learnable_rope_scale=False,
     backend="auto")``: joint self-attention over all ``V*L`` tokens of each frame (the views
     concatenated), Geo-RoPE from the cameras (fused into ``ops.cross_view_attention``);
-    ``forward(x (B, T, V, L, C), cameras) -> (B, T, V, L, C)`` (no norm, gate or residual).
-    ``TemporalAttention(dim, num_heads, *, qk_norm=True, rope_theta=10000.0,
+    ``forward(x (B, T, V, L, C), cameras, view_mask=None) -> (B, T, V, L, C)`` (no norm, gate
+    or residual; ``view_mask`` bool ``(V, V)`` or ``(B, V, V)``: which views see which).
+    ``TemporalAttention(dim, num_heads, *, qk_norm=True, rope_theta=10000.0, causal=False,
     backend="auto")``: per-view self-attention over the ``T*L`` tokens of one view's clip with
-    a 3D RoPE; ``forward(x (B*V, T, L, C), grid_hw, *, frame_offset=0) -> (B*V, T, L, C)``;
-    the attention itself is the overridable method ``attend(q, k, v)`` on
-    ``(B*V, T*L, H, D)`` (the seam for sequence-parallel frame sharding; ``frame_offset`` is
-    the global index of the first local frame).
+    a 3D RoPE, block-causal over frames with ``causal``; ``forward(x (B*V, T, L, C), grid_hw,
+    *, frame_offset=0) -> (B*V, T, L, C)``; the attention itself is the overridable method
+    ``attend(q, k, v, frame_tokens)`` on ``(B*V, T*L, H, D)`` (the seam for sequence-parallel
+    frame sharding; ``frame_offset`` is the global index of the first local frame).
     ``CrossViewAttention(dim, num_heads, cond_dim, *, qk_norm=True,
     learnable_rope_scale=False, backend="auto")``: LayerNorm, AdaLN-Zero modulation from
     ``cond (B, cond_dim)``, qkv, per-head RMSNorm of q and k, Geo-RoPE inside
     ``ops.cross_view_attention``, output projection, gated residual;
-    ``forward(x (B, T, V, L, C), cond, cameras) -> (B, T, V, L, C)``, exactly ``x`` at init.
+    ``forward(x (B, T, V, L, C), cond, cameras, view_mask=None) -> (B, T, V, L, C)``, exactly
+    ``x`` at init.
 
 DiT (``dit.py``)
     ``MultiViewDiTConfig`` (frozen dataclass): ``latent_channels, patch_size, dim, depth,

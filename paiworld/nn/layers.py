@@ -142,24 +142,58 @@ class AdaLNModulation(nn.Module):
         return out.chunk(self.num_chunks, dim=-1)
 
 
-class QKVProjection(nn.Module):
-    """Fused qkv projection with optional per-head RMSNorm of q and k.
+def check_kv_heads(num_heads: int, num_kv_heads) -> int:
+    """``num_kv_heads`` (None: ``num_heads``) a positive int dividing ``num_heads``."""
+    if num_kv_heads is None:
+        return num_heads
+    check_int("num_kv_heads", num_kv_heads, 1)
+    if num_heads % num_kv_heads != 0:
+        raise ValueError(f"num_kv_heads={num_kv_heads} must divide num_heads={num_heads}")
+    return num_kv_heads
 
-    Maps ``x (N, S, C)`` to ``q, k, v``, each ``(N, S, H, D)`` with ``D = C / H`` (v is a
-    strided view of the packed projection).
+
+class QKVProjection(nn.Module):
+    """The q, k, v projections, with optional per-head RMSNorm of q and k.
+
+    Maps ``x (N, S, C)`` to ``q (N, S, H, D)`` and ``k, v (N, S, H_kv, D)`` with ``D = C / H``
+    (GQA/MQA when ``H_kv < H``). ``fused``: one ``qkv`` linear of ``C + 2 H_kv D`` outputs (q
+    rows, then k, then v; q, k, v are strided views of its output); else ``q_proj``,
+    ``k_proj``, ``v_proj``, as checkpoints with separate projections store them.
+
+    Args:
+        dim: ``C``. num_heads: ``H``. num_kv_heads: ``H_kv`` (None: ``H``).
+        qk_norm: per-head RMSNorm of q and k. fused: one linear or three. bias: linear biases.
     """
 
-    def __init__(self, dim: int, num_heads: int, *, qk_norm: bool = True):
+    def __init__(self, dim: int, num_heads: int, *, num_kv_heads: int | None = None,
+                 qk_norm: bool = True, fused: bool = True, bias: bool = True):
         super().__init__()
         self.num_heads = num_heads
         self.head_dim = check_heads(dim, num_heads)
-        self.qkv = nn.Linear(dim, 3 * dim)
+        self.num_kv_heads = check_kv_heads(num_heads, num_kv_heads)
+        for name, value in (("qk_norm", qk_norm), ("fused", fused), ("bias", bias)):
+            if not isinstance(value, bool):
+                raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+        self.fused = fused
+        kv = self.num_kv_heads * self.head_dim
+        self.widths = (dim, kv, kv)
+        if fused:
+            self.qkv = nn.Linear(dim, dim + 2 * kv, bias=bias)
+        else:
+            self.q_proj = nn.Linear(dim, dim, bias=bias)
+            self.k_proj = nn.Linear(dim, kv, bias=bias)
+            self.v_proj = nn.Linear(dim, kv, bias=bias)
         self.q_norm = HeadRMSNorm(self.head_dim) if qk_norm else nn.Identity()
         self.k_norm = HeadRMSNorm(self.head_dim) if qk_norm else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         N, S, _ = x.shape
-        q, k, v = self.qkv(x).view(N, S, 3, self.num_heads, self.head_dim).unbind(2)
+        if self.fused:
+            q, k, v = self.qkv(x).split(self.widths, dim=-1)
+        else:
+            q, k, v = self.q_proj(x), self.k_proj(x), self.v_proj(x)
+        D = self.head_dim
+        q, k, v = (t.view(N, S, t.shape[-1] // D, D) for t in (q, k, v))
         return self.q_norm(q), self.k_norm(k), v
 
 

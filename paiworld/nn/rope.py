@@ -85,8 +85,12 @@ class GeoRoPE(nn.Module):
             rays, pose, num_views = cameras.rays(), cameras.pose(), cameras.V
         elif rays is None or pose is None or num_views is None:
             raise ValueError("GeoRoPE needs cameras, or rays, pose and num_views")
-        ray_freqs, pose_freqs = self.frequencies()
-        return ops.geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs, num_views=num_views,
+        geometry = (rays, pose, *self.frequencies())
+        if k.shape[2] != q.shape[2]:  # GQA: k has heads of its own count
+            return tuple(ops.geo_rope(x, *geometry, num_views=num_views,
+                                      interleaved=self.interleaved, backend=self.backend)
+                         for x in (q, k))
+        return ops.geo_rope_qk(q, k, *geometry, num_views=num_views,
                                interleaved=self.interleaved, backend=self.backend)
 
     def extra_repr(self) -> str:
@@ -152,6 +156,9 @@ class Rope3D(nn.Module):
                              dtype=compute_dtype(q.dtype))
         if q.shape[1] != angles.shape[0]:
             raise ValueError(f"q has {q.shape[1]} tokens, expected T*h*w = {angles.shape[0]}")
+        if k.shape[2] != q.shape[2]:  # GQA: k has heads of its own count
+            return tuple(ops.rope(x, angles.unsqueeze(0), interleaved=True, backend=self.backend)
+                         for x in (q, k))
         return ops.rope_qk(q, k, angles.unsqueeze(0), interleaved=True, backend=self.backend)
 
     def extra_repr(self) -> str:

@@ -1,0 +1,142 @@
+"""The attention modules' options for multi-view world-model code: view masks, causal frames,
+GQA heads, fused or separate q/k/v projections with or without bias; each checked by what
+must (not) change in the output, on the CPU backends that take masks and GQA."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from paiworld.nn import CrossViewAttention, SpatialConcatAttention, TemporalAttention
+from paiworld.nn.layers import QKVProjection
+from tests.test_nn import make_cameras
+from tests.utils import assert_close
+
+BACKENDS = ["reference", "sdpa"]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_causal_frames_ignore_later_frames(backend):
+    """causal=True: changing the last frame leaves every earlier frame's output as it was;
+    causal=False: it does not."""
+    N, T, hw, C = 2, 3, (2, 3), 32
+    x = torch.randn(N, T, 6, C, dtype=torch.float64)
+    later = x.clone()
+    later[:, -1] += 1.0
+    for causal in (True, False):
+        attn = TemporalAttention(C, 4, causal=causal, backend=backend).double()
+        a, b = attn(x, hw), attn(later, hw)
+        same = torch.allclose(a[:, :-1], b[:, :-1], atol=1e-12, rtol=0)
+        assert same == causal, f"causal={causal}: earlier frames changed: {not same}"
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("per_sample", [False, True], ids=["shared", "per-sample"])
+def test_view_mask_keeps_views_apart(backend, per_sample):
+    """View 0 attends to itself only: perturbing views 1 and 2 leaves its output unchanged,
+    while view 1 (which sees view 2) changes; an absent view (row and column False) gives a
+    zero attention output."""
+    B, T, V, hw, C = 2, 2, 3, (2, 3), 32
+    attn = SpatialConcatAttention(C, 4, backend=backend).double()
+    cams = make_cameras(B, T, V, hw, dtype=torch.float64)
+    mask = torch.tensor([[True, False, False], [False, True, True], [False, True, True]])
+    if per_sample:
+        mask = mask.expand(B, V, V).clone()
+        mask[1, 0] = True  # sample 1: view 0 sees every view
+    x = torch.randn(B, T, V, 6, C, dtype=torch.float64)
+    bumped = x.clone()
+    bumped[:, :, 2] += 1.0
+    a, b = attn(x, cams, mask), attn(bumped, cams, mask)
+    view0_same = torch.allclose(a[:, :, 0], b[:, :, 0], atol=1e-12, rtol=0)
+    if per_sample:
+        assert torch.allclose(a[0, :, 0], b[0, :, 0], atol=1e-12, rtol=0), "sample 0, view 0"
+        assert not torch.allclose(a[1, :, 0], b[1, :, 0]), "sample 1's view 0 sees view 2"
+    else:
+        assert view0_same, "view 0 must not see views 1 and 2"
+    assert not torch.allclose(a[:, :, 1], b[:, :, 1]), "view 1 sees view 2"
+    absent = torch.tensor([[True, True, False], [True, True, False], [False, False, False]])
+    out = attn(x, cams, absent)
+    assert_close("absent view", out[:, :, 2], attn.proj.bias.expand_as(out[:, :, 2]), atol=1e-12)
+
+
+def test_cross_view_attention_passes_the_view_mask():
+    B, T, V, hw, C = 1, 2, 2, (2, 2), 32
+    layer = CrossViewAttention(C, 4, 8, backend="sdpa")
+    torch.nn.init.normal_(layer.modulation.linear.weight)
+    cams = make_cameras(B, T, V, hw)
+    x, cond = torch.randn(B, T, V, 4, C), torch.randn(B, 8)
+    eye = torch.eye(V, dtype=torch.bool)
+    own = layer(x, cond, cams, eye)
+    bumped = x.clone()
+    bumped[:, :, 1] += 1.0
+    assert_close("view 0 with its own view only", layer(bumped, cond, cams, eye)[:, :, 0],
+                 own[:, :, 0], atol=1e-6)
+    assert not torch.allclose(layer(bumped, cond, cams)[:, :, 0], layer(x, cond, cams)[:, :, 0])
+
+
+@pytest.mark.parametrize("bad,error,match", [
+    pytest.param(torch.ones(3, 3), ValueError, r"^view_mask must be bool of shape \(V, V\)",
+                 id="not-bool"),
+    pytest.param(torch.ones(2, 2, dtype=torch.bool), ValueError, r"= \(3, 3\)", id="wrong-V"),
+    pytest.param([[True]], TypeError, "^view_mask must be a torch.Tensor", id="list"),
+])
+def test_bad_view_masks(bad, error, match):
+    attn = SpatialConcatAttention(32, 4, backend="reference")
+    with pytest.raises(error, match=match):
+        attn(torch.randn(1, 1, 3, 4, 32), make_cameras(1, 1, 3, (2, 2)), bad)
+
+
+@pytest.mark.parametrize("kv_heads", [4, 2, 1], ids=["mha", "gqa2", "mqa"])
+def test_fused_and_separate_projections_agree(kv_heads):
+    """The fused linear's rows are q, then k, then v: split into the three separate
+    projections, they give the same q, k, v."""
+    fused = QKVProjection(32, 4, num_kv_heads=kv_heads)
+    separate = QKVProjection(32, 4, num_kv_heads=kv_heads, fused=False)
+    with torch.no_grad():
+        parts = zip(fused.qkv.weight.split(fused.widths), fused.qkv.bias.split(fused.widths))
+        for proj, (weight, bias) in zip((separate.q_proj, separate.k_proj, separate.v_proj),
+                                        parts):
+            proj.weight.copy_(weight)
+            proj.bias.copy_(bias)
+    x = torch.randn(2, 5, 32)
+    for name, a, b in zip("qkv", fused(x), separate(x)):
+        assert a.shape == b.shape == ((2, 5, 4, 8) if name == "q" else (2, 5, kv_heads, 8))
+        assert_close(name, a, b, atol=1e-6)
+    no_bias = QKVProjection(32, 4, fused=False, bias=False)
+    assert all(p.bias is None for p in (no_bias.q_proj, no_bias.k_proj, no_bias.v_proj))
+
+
+@pytest.mark.parametrize("module", ["spatial", "spatial-rotate-first", "temporal"])
+def test_gqa_equals_repeated_kv_heads(module):
+    """A GQA layer equals the multi-head layer whose k and v projections repeat each kv head
+    for its query heads."""
+    C, H, H_kv = 32, 4, 2
+    kwargs = dict(learnable_rope_scale=True) if module == "spatial-rotate-first" else {}
+    cls = TemporalAttention if module == "temporal" else SpatialConcatAttention
+    gqa = cls(C, H, num_kv_heads=H_kv, fused_qkv=False, backend="sdpa", **kwargs).double()
+    mha = cls(C, H, fused_qkv=False, backend="reference", **kwargs).double()
+    state = gqa.state_dict()
+    for name in ("k_proj", "v_proj"):
+        for part in ("weight", "bias"):
+            t = state[f"qkv.{name}.{part}"]
+            state[f"qkv.{name}.{part}"] = t.view(H_kv, C // H, *t.shape[1:]).repeat_interleave(
+                H // H_kv, dim=0).reshape(C, *t.shape[1:])
+    mha.load_state_dict(state)
+    if module == "temporal":
+        x = torch.randn(2, 2, 6, C, dtype=torch.float64)
+        got, want = gqa(x, (2, 3)), mha(x, (2, 3))
+    else:
+        cams = make_cameras(1, 2, 3, (2, 2), dtype=torch.float64)
+        x = torch.randn(1, 2, 3, 4, C, dtype=torch.float64)
+        got, want = gqa(x, cams), mha(x, cams)
+    assert_close("GQA vs repeated heads", got, want, atol=1e-10)
+
+
+def test_bad_head_options():
+    with pytest.raises(ValueError, match="^num_kv_heads=3 must divide num_heads=4"):
+        QKVProjection(32, 4, num_kv_heads=3)
+    with pytest.raises(ValueError, match="^num_kv_heads must be >= 1"):
+        TemporalAttention(32, 4, num_kv_heads=0)
+    with pytest.raises(TypeError, match="^fused must be a bool"):
+        QKVProjection(32, 4, fused=1)
+    with pytest.raises(TypeError, match="^causal must be a bool"):
+        TemporalAttention(32, 4, causal="yes")
