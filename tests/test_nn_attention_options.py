@@ -1,14 +1,16 @@
 """The attention modules' options for multi-view world-model code: view masks, causal frames,
-GQA heads, fused or separate q/k/v projections with or without bias; each checked by what
-must (not) change in the output, on the CPU backends that take masks and GQA."""
+GQA heads, fused or separate q/k/v projections with or without bias, conditioning per frame;
+each checked by what must (not) change in the output, on the CPU backends that take masks and
+GQA."""
 from __future__ import annotations
 
 import pytest
 import torch
 
-from paiworld.nn import CrossViewAttention, SpatialConcatAttention, TemporalAttention
+from paiworld.nn import (CrossViewAttention, MultiViewDiT, MultiViewDiTConfig,
+                         SpatialConcatAttention, TemporalAttention)
 from paiworld.nn.layers import QKVProjection
-from tests.test_nn import make_cameras
+from tests.test_nn import TINY, make_cameras, perturb_zero_inits, tiny_inputs
 from tests.utils import assert_close
 
 BACKENDS = ["reference", "sdpa"]
@@ -140,3 +142,40 @@ def test_bad_head_options():
         QKVProjection(32, 4, fused=1)
     with pytest.raises(TypeError, match="^causal must be a bool"):
         TemporalAttention(32, 4, causal="yes")
+
+
+def test_cross_view_attention_conditioned_per_frame():
+    """cond (B, T, cond_dim): frame t is modulated by cond[:, t] alone; equal rows give the
+    per-sample result."""
+    B, T, V, hw, C = 2, 3, 2, (2, 2), 32
+    layer = CrossViewAttention(C, 4, 8, backend="reference").double()
+    perturb_zero_inits(layer)
+    cams = make_cameras(B, T, V, hw, dtype=torch.float64)
+    x = torch.randn(B, T, V, 4, C, dtype=torch.float64)
+    cond = torch.randn(B, 8, dtype=torch.float64)
+    per_frame = cond[:, None].expand(B, T, 8).clone()
+    assert_close("equal frames", layer(x, per_frame, cams), layer(x, cond, cams), atol=1e-12)
+    changed = per_frame.clone()
+    changed[:, 1] += 1.0
+    a, b = layer(x, per_frame, cams), layer(x, changed, cams)
+    assert_close("other frames", b[:, [0, 2]], a[:, [0, 2]], atol=1e-12)
+    assert not torch.allclose(b[:, 1], a[:, 1])
+    with pytest.raises(ValueError, match=r"or \(B, T, cond_dim\) = \(2, 3, 8\)"):
+        layer(x, per_frame[:, :2], cams)
+
+
+def test_dit_takes_flow_time_per_frame():
+    config = MultiViewDiTConfig(**TINY)
+    model = MultiViewDiT(config).double()
+    perturb_zero_inits(model)
+    latent, cams, text = tiny_inputs(config)
+    latent, text = latent.double(), text.double()
+    B, T = latent.shape[0], latent.shape[3]
+    s = torch.rand(B, dtype=torch.float64)
+    same = model(latent, s[:, None].expand(B, T), text, cams)
+    assert_close("equal per-frame times", same, model(latent, s, text, cams), atol=1e-10)
+    differ = model(latent, torch.rand(B, T, dtype=torch.float64), text, cams)
+    assert differ.shape == same.shape and not torch.allclose(differ, same)
+    with pytest.raises(ValueError, match=r"^s must have shape \(B,\) = \(2,\) or, per frame"):
+        model(latent, torch.rand(B, T + 1), text, cams)
+

@@ -189,7 +189,8 @@ class CrossViewAttention(nn.Module):
     Args:
         dim: model width ``C``; ``num_heads`` must divide it, ``D = C / H`` a multiple of 4.
         num_heads: ``H``.
-        cond_dim: width of the conditioning vector ``cond (B, cond_dim)``.
+        cond_dim: width of the conditioning vector ``cond (B, cond_dim)`` (or per frame
+            ``(B, T, cond_dim)``).
         qk_norm, learnable_rope_scale, backend, rope_backend, num_kv_heads, fused_qkv,
             qkv_bias: as ``SpatialConcatAttention``.
     """
@@ -211,9 +212,10 @@ class CrossViewAttention(nn.Module):
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, cameras: Cameras,
                 view_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """``x (B, T, V, L, C)``, ``cond (B, cond_dim)``, ``cameras`` (``B, T, V``, ``h*w = L``),
-        ``view_mask`` (see ``SpatialConcatAttention.forward``) -> ``(B, T, V, L, C)``."""
+        """``x (B, T, V, L, C)``, ``cond (B, cond_dim)`` or ``(B, T, cond_dim)``, ``cameras``
+        (``B, T, V``, ``h*w = L``), ``view_mask`` (see ``SpatialConcatAttention.forward``)
+        -> ``(B, T, V, L, C)``."""
         _check_tokens(x, 5, "(B, T, V, L, C)", self.dim)
-        check_cond(cond, x.shape[0], self.cond_dim)
+        check_cond(cond, x.shape[0], self.cond_dim, frames=x.shape[1])
         shift, scale, gate = self.modulation(cond, 5)
         return x + gate * self.attn(modulate(self.norm(x), shift, scale), cameras, view_mask)

@@ -32,11 +32,11 @@ def timestep_embedding(s: torch.Tensor, dim: int, *, scale: float = 1000.0,
     ``[0, 1000]`` diffusion-step range.
 
     Args:
-        s: ``(B,)`` flow time.
+        s: ``(B,)`` flow time (any shape: ``(B, T)`` per frame).
         dim: even embedding width.
 
     Returns:
-        ``(B, dim)`` float32.
+        ``(*s.shape, dim)`` float32.
     """
     if not _is_int(dim):
         raise TypeError(f"dim must be an int, got {type(dim).__name__}")
@@ -45,7 +45,7 @@ def timestep_embedding(s: torch.Tensor, dim: int, *, scale: float = 1000.0,
     half = dim // 2
     freqs = torch.exp(-math.log(max_period)
                       * torch.arange(half, device=s.device, dtype=torch.float32) / half)
-    args = (s.float() * scale)[:, None] * freqs
+    args = (s.float() * scale)[..., None] * freqs
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
 
@@ -163,7 +163,7 @@ class MultiViewDiTBlock(nn.Module):
 
     Args:
         dim, num_heads: width and heads.
-        cond_dim: width of ``cond (B, cond_dim)``.
+        cond_dim: width of ``cond (B, cond_dim)``, or ``(B, T, cond_dim)`` per frame.
         mlp_ratio: MLP hidden width over ``dim``.
         spatial_concat: spatial-concat attention instead of temporal attention.
         cross_view: add a ``CrossViewAttention`` layer.
@@ -199,11 +199,12 @@ class MultiViewDiTBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, cameras: Cameras, *,
                 frame_offset: int = 0) -> torch.Tensor:
-        """``x (B, T, V, L, C)``, ``cond (B, cond_dim)``, ``cameras`` on the token grid
-        (``h*w = L``) -> ``(B, T, V, L, C)``. ``frame_offset``: see ``TemporalAttention``."""
+        """``x (B, T, V, L, C)``, ``cond (B, cond_dim)`` or ``(B, T, cond_dim)``, ``cameras`` on
+        the token grid (``h*w = L``) -> ``(B, T, V, L, C)``. ``frame_offset``: see
+        ``TemporalAttention``."""
         check_channels("x", x, 5, "(B, T, V, L, C)", self.dim, "the module's dim")
         B, T, V, L, C = x.shape
-        check_cond(cond, B, self.cond_dim)
+        check_cond(cond, B, self.cond_dim, frames=T)
         _check_cameras(cameras, B, T, V, L)
         shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(cond, 5)
         h = modulate(self.norm1(x), shift1, scale1)
@@ -299,8 +300,9 @@ class MultiViewDiT(nn.Module):
             raise TypeError(f"s must be a torch.Tensor, got {type(s).__name__}")
         if s.dim() == 0:
             s = s.expand(B)
-        if tuple(s.shape) != (B,):
-            raise ValueError(f"s must have shape (B,) = ({B},), got {tuple(s.shape)}")
+        if tuple(s.shape) not in ((B,), (B, T)):
+            raise ValueError(f"s must have shape (B,) = ({B},) or, per frame, (B, T) = "
+                             f"{(B, T)}, got {tuple(s.shape)}")
         if not isinstance(text, torch.Tensor) or tuple(text.shape) != (B, c.text_dim):
             raise ValueError(f"text must have shape (B, text_dim) = {(B, c.text_dim)}, got "
                              f"{tuple(text.shape) if isinstance(text, torch.Tensor) else text!r}")
@@ -321,7 +323,8 @@ class MultiViewDiT(nn.Module):
 
         Args:
             latent: ``(B, V, C, T, h, w)`` noisy latent ``z_s``.
-            s: ``(B,)`` (or 0-d) flow time in ``[0, 1]`` (1 is pure noise).
+            s: ``(B,)`` (or 0-d) flow time in ``[0, 1]`` (1 is pure noise), or ``(B, T)``, one
+                per frame (the AdaLN conditioning is then per frame).
             text: ``(B, text_dim)`` pooled text embedding.
             cameras: ``Cameras`` with ``B, T, V`` of the latent on the token grid
                 ``(h/p, w/p)``.
@@ -348,8 +351,9 @@ class MultiViewDiT(nn.Module):
         if action_maps is not None:
             x = torch.cat([x, action_maps.to(dtype)], 2)
         x = self.patch_embed(self.patchify(x))
-        cond = (self.time_embed(timestep_embedding(s, c.time_embed_dim).to(x.dtype))
-                + self.text_embed(text.to(x.dtype)))
+        text_cond = self.text_embed(text.to(x.dtype))
+        cond = self.time_embed(timestep_embedding(s, c.time_embed_dim).to(x.dtype))
+        cond = cond + (text_cond if s.dim() == 1 else text_cond.unsqueeze(1))
         features = None
         for i, block in enumerate(self.blocks):
             x = block(x, cond, cameras, frame_offset=frame_offset)

@@ -80,13 +80,18 @@ def check_channels(name: str, x, ndim: int, layout: str, channels: int, what: st
         raise ValueError(f"{name} must have {channels} channels ({what}), got {x.shape[-1]}")
 
 
-def check_cond(cond, batch: int, cond_dim: int) -> None:
-    """``cond`` is ``(batch, cond_dim)``, or ``(1, cond_dim)``, broadcast over the batch."""
+def check_cond(cond, batch: int, cond_dim: int, *, frames: int | None = None) -> None:
+    """``cond`` is ``(batch, cond_dim)`` or ``(1, cond_dim)`` (broadcast over the batch), or,
+    where the activation has ``frames`` frames, per frame ``(batch or 1, frames, cond_dim)``."""
     if not isinstance(cond, torch.Tensor):
         raise TypeError(f"cond must be a torch.Tensor, got {type(cond).__name__}")
-    if cond.dim() != 2 or cond.shape[0] not in (1, batch) or cond.shape[1] != cond_dim:
+    per_sample = cond.dim() == 2 and cond.shape[0] in (1, batch) and cond.shape[1] == cond_dim
+    per_frame = (frames is not None and cond.dim() == 3 and cond.shape[0] in (1, batch)
+                 and tuple(cond.shape[1:]) == (frames, cond_dim))
+    if not (per_sample or per_frame):
+        also = f" or (B, T, cond_dim) = {(batch, frames, cond_dim)}" if frames else ""
         raise ValueError(f"cond must have shape (B, cond_dim) = {(batch, cond_dim)} or "
-                         f"{(1, cond_dim)}, got {tuple(cond.shape)}")
+                         f"{(1, cond_dim)}{also}, got {tuple(cond.shape)}")
 
 
 class HeadRMSNorm(nn.Module):
@@ -115,7 +120,8 @@ class AdaLNModulation(nn.Module):
     """``num_chunks`` per-sample vectors ``Linear(SiLU(cond))``, zero at init (AdaLN-Zero).
 
     Args:
-        cond_dim: width of the conditioning vector ``cond (B, cond_dim)``.
+        cond_dim: width of the conditioning vector ``cond (B, cond_dim)`` (or per frame
+            ``(B, T, cond_dim)``).
         dim: width of each produced vector.
         num_chunks: how many vectors (e.g. shift, scale, gate).
     """
@@ -131,14 +137,15 @@ class AdaLNModulation(nn.Module):
         nn.init.zeros_(self.linear.bias)
 
     def forward(self, cond: torch.Tensor, ndim: int) -> tuple[torch.Tensor, ...]:
-        """``num_chunks`` tensors of shape ``(B, 1, .., 1, dim)`` with ``ndim`` dims, to
-        broadcast against an ``ndim``-dim activation ``(B, .., dim)``."""
+        """``num_chunks`` tensors of shape ``(B, 1, .., 1, dim)`` (``cond (B, cond_dim)``) or
+        ``(B, T, 1, .., 1, dim)`` (``cond (B, T, cond_dim)``) with ``ndim`` dims, to broadcast
+        against an ``ndim``-dim activation ``(B, T, .., dim)``."""
         cond_dim = self.linear.in_features
-        if cond.dim() != 2 or cond.shape[1] != cond_dim:
-            raise ValueError(f"cond must have shape (B, cond_dim) with cond_dim={cond_dim}, "
-                             f"got {tuple(cond.shape)}")
+        if cond.dim() not in (2, 3) or cond.shape[-1] != cond_dim or cond.dim() > ndim - 1:
+            raise ValueError(f"cond must have shape (B, cond_dim) or (B, T, cond_dim) with "
+                             f"cond_dim={cond_dim}, got {tuple(cond.shape)}")
         out = self.linear(F.silu(cond))
-        out = out.view(cond.shape[0], *([1] * (ndim - 2)), out.shape[-1])
+        out = out.view(*cond.shape[:-1], *([1] * (ndim - cond.dim())), out.shape[-1])
         return out.chunk(self.num_chunks, dim=-1)
 
 
