@@ -179,3 +179,27 @@ def test_dit_takes_flow_time_per_frame():
     with pytest.raises(ValueError, match=r"^s must have shape \(B,\) = \(2,\) or, per frame"):
         model(latent, torch.rand(B, T + 1), text, cams)
 
+
+def test_dit_config_reaches_every_attention_layer():
+    """GQA, separate bias-free projections and causal frames from the config; a view mask
+    through the forward."""
+    config = MultiViewDiTConfig(**{**TINY, "num_heads": 4, "num_kv_heads": 2,
+                                   "fused_qkv": False, "qkv_bias": False,
+                                   "causal_frames": True, "attention_backend": "sdpa"})
+    model = MultiViewDiT(config)
+    perturb_zero_inits(model)
+    projections = [m for m in model.modules() if isinstance(m, QKVProjection)]
+    assert projections and all(p.num_kv_heads == 2 and not p.fused and p.k_proj.bias is None
+                               for p in projections)
+    temporal = [m for m in model.modules() if isinstance(m, TemporalAttention)]
+    assert temporal and all(m.causal for m in temporal)
+    latent, cams, text = tiny_inputs(config)
+    s = torch.rand(latent.shape[0])
+    eye = torch.eye(latent.shape[1], dtype=torch.bool)
+    out = model(latent, s, text, cams, view_mask=eye)
+    assert out.shape == latent.shape and not torch.allclose(out, model(latent, s, text, cams))
+    with pytest.raises(ValueError, match="^num_kv_heads=3 must divide num_heads=4"):
+        MultiViewDiTConfig(**{**TINY, "num_heads": 4, "num_kv_heads": 3})
+    with pytest.raises(TypeError, match="^causal_frames must be a bool"):
+        MultiViewDiTConfig(**{**TINY, "causal_frames": 1})
+

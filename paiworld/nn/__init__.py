@@ -61,7 +61,8 @@ DiT (``dit.py``)
     uses spatial-concat attention instead of temporal attention when
     (i + 1) % period == 0; 0 never), text_dim, action_channels (0: no action maps),
     repa_layer (block index whose output is the REPA feature, or None), mlp_ratio,
-    attention_backend, qk_norm, learnable_rope_scale, rope_theta, time_embed_dim``.
+    attention_backend, qk_norm, learnable_rope_scale, rope_theta, time_embed_dim,
+    num_kv_heads, fused_qkv, qkv_bias, causal_frames``.
     ``MultiViewDiTBlock(dim, num_heads, cond_dim, *, mlp_ratio=4.0, spatial_concat=False,
     cross_view=False, qk_norm=True, learnable_rope_scale=False, rope_theta=10000.0,
     backend="auto")``: AdaLN-Zero [temporal | spatial-concat] attention, optional
@@ -69,10 +70,11 @@ DiT (``dit.py``)
     cameras, *, frame_offset=0)``; identity at init. ``block.attn`` is the
     ``TemporalAttention`` (or ``SpatialConcatAttention``), ``block.cross_view`` the
     ``CrossViewAttention`` or None.
-    ``MultiViewDiT(config)``: ``forward(latent (B, V, C, T, h, w), s (B,), text (B, text_dim),
-    cameras, *, action_maps=None (B, V, A, T, h, w), return_features=False,
-    frame_offset=0) -> velocity (B, V, C, T, h, w)`` (and ``features (B, T*N, dim)``, frames
-    contiguous, with ``return_features=True``). ``cameras.grid_hw`` must be the token grid.
+    ``MultiViewDiT(config)``: ``forward(latent (B, V, C, T, h, w), s (B,) or (B, T), text
+    (B, text_dim), cameras, *, action_maps=None (B, V, A, T, h, w), return_features=False,
+    frame_offset=0, view_mask=None) -> velocity (B, V, C, T, h, w)`` (and ``features (B, T*N,
+    dim)``, frames contiguous, with ``return_features=True``). ``cameras.grid_hw`` must be
+    the token grid.
     ``timestep_embedding(s, dim)``: sinusoidal embedding of flow time ``s in [0, 1]``.
 
 Flow matching (``flow.py``; ``s = 1`` is noise, ``s = 0`` data)

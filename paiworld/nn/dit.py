@@ -14,8 +14,8 @@ from .attention import (CrossViewAttention, SpatialConcatAttention, TemporalAtte
                         _check_cameras)
 from .cameras import Cameras
 from .layers import (AdaLNModulation, FeedForward, check_backend, check_channels, check_cond,
-                     check_heads, check_hidden_width, check_positive_real, check_rope_backend,
-                     modulate)
+                     check_heads, check_hidden_width, check_kv_heads, check_positive_real,
+                     check_rope_backend, modulate)
 
 __all__ = ["MultiViewDiTConfig", "MultiViewDiTBlock", "MultiViewDiT", "timestep_embedding"]
 
@@ -99,6 +99,9 @@ class MultiViewDiTConfig:
         learnable_rope_scale: learned Geo-RoPE frequency scales (see ``GeoRoPE``).
         rope_theta: base of the temporal 3D RoPE.
         time_embed_dim: width of the sinusoidal flow-time embedding.
+        num_kv_heads, fused_qkv, qkv_bias: every attention layer's projections (GQA; one qkv
+            linear or three; biases), as ``SpatialConcatAttention``.
+        causal_frames: the temporal attention is block-causal over frames.
     """
 
     latent_channels: int = 16
@@ -118,6 +121,10 @@ class MultiViewDiTConfig:
     learnable_rope_scale: bool = False
     rope_theta: float = 10000.0
     time_embed_dim: int = 256
+    num_kv_heads: int | None = None
+    fused_qkv: bool = True
+    qkv_bias: bool = True
+    causal_frames: bool = False
 
     def __post_init__(self):
         for name in ("latent_channels", "patch_size", "dim", "depth", "num_heads", "text_dim",
@@ -140,6 +147,15 @@ class MultiViewDiTConfig:
         check_positive_real("rope_theta", self.rope_theta)
         check_backend(self.attention_backend)
         check_rope_backend(self.rope_backend, self.attention_backend)
+        check_kv_heads(self.num_heads, self.num_kv_heads)
+        for name in ("fused_qkv", "qkv_bias", "causal_frames"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+
+    def projections(self) -> dict:
+        """The keyword arguments every attention layer's projections take."""
+        return dict(num_kv_heads=self.num_kv_heads, fused_qkv=self.fused_qkv,
+                    qkv_bias=self.qkv_bias)
 
     @property
     def head_dim(self) -> int:
@@ -169,12 +185,15 @@ class MultiViewDiTBlock(nn.Module):
         cross_view: add a ``CrossViewAttention`` layer.
         qk_norm, learnable_rope_scale, backend, rope_backend: as ``SpatialConcatAttention``.
         rope_theta: base of the temporal 3D RoPE.
+        causal_frames: block-causal temporal attention (``TemporalAttention(causal=True)``).
+        projections: ``num_kv_heads``/``fused_qkv``/``qkv_bias`` of every attention layer.
     """
 
     def __init__(self, dim: int, num_heads: int, cond_dim: int, *, mlp_ratio: float = 4.0,
                  spatial_concat: bool = False, cross_view: bool = False, qk_norm: bool = True,
                  learnable_rope_scale: bool = False, rope_theta: float = 10000.0,
-                 backend: str = "auto", rope_backend: str | None = None):
+                 backend: str = "auto", rope_backend: str | None = None,
+                 causal_frames: bool = False, projections: dict | None = None):
         super().__init__()
         check_heads(dim, num_heads, min_head_dim=4 if spatial_concat else 8)
         hidden = check_hidden_width(dim, mlp_ratio)
@@ -183,25 +202,30 @@ class MultiViewDiTBlock(nn.Module):
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.modulation = AdaLNModulation(cond_dim, dim, 6)
+        proj = projections or {}
         if spatial_concat:
             self.attn = SpatialConcatAttention(dim, num_heads, qk_norm=qk_norm,
                                                learnable_rope_scale=learnable_rope_scale,
-                                               backend=backend, rope_backend=rope_backend)
+                                               backend=backend, rope_backend=rope_backend,
+                                               **proj)
         else:
             self.attn = TemporalAttention(dim, num_heads, qk_norm=qk_norm,
                                           rope_theta=rope_theta, backend=backend,
-                                          rope_backend=rope_backend)
+                                          rope_backend=rope_backend, causal=causal_frames,
+                                          **proj)
         self.cross_view = (CrossViewAttention(dim, num_heads, cond_dim, qk_norm=qk_norm,
                                               learnable_rope_scale=learnable_rope_scale,
-                                              backend=backend, rope_backend=rope_backend)
+                                              backend=backend, rope_backend=rope_backend,
+                                              **proj)
                            if cross_view else None)
         self.mlp = FeedForward(dim, hidden)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, cameras: Cameras, *,
-                frame_offset: int = 0) -> torch.Tensor:
+                frame_offset: int = 0, view_mask: torch.Tensor | None = None) -> torch.Tensor:
         """``x (B, T, V, L, C)``, ``cond (B, cond_dim)`` or ``(B, T, cond_dim)``, ``cameras`` on
         the token grid (``h*w = L``) -> ``(B, T, V, L, C)``. ``frame_offset``: see
-        ``TemporalAttention``."""
+        ``TemporalAttention``; ``view_mask``: see ``SpatialConcatAttention.forward`` (the
+        joint attention and the cross-view layer)."""
         check_channels("x", x, 5, "(B, T, V, L, C)", self.dim, "the module's dim")
         B, T, V, L, C = x.shape
         check_cond(cond, B, self.cond_dim, frames=T)
@@ -209,14 +233,14 @@ class MultiViewDiTBlock(nn.Module):
         shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(cond, 5)
         h = modulate(self.norm1(x), shift1, scale1)
         if self.spatial_concat:
-            h = self.attn(h, cameras)
+            h = self.attn(h, cameras, view_mask)
         else:
             per_view = h.permute(0, 2, 1, 3, 4).reshape(B * V, T, L, C)
             per_view = self.attn(per_view, cameras.grid_hw, frame_offset=frame_offset)
             h = per_view.reshape(B, V, T, L, C).permute(0, 2, 1, 3, 4)
         x = x + gate1 * h
         if self.cross_view is not None:
-            x = self.cross_view(x, cond, cameras)
+            x = self.cross_view(x, cond, cameras, view_mask)
         return x + gate2 * self.mlp(modulate(self.norm2(x), shift2, scale2))
 
 
@@ -251,7 +275,8 @@ class MultiViewDiT(nn.Module):
                               cross_view=i in c.cross_view_layers, qk_norm=c.qk_norm,
                               learnable_rope_scale=c.learnable_rope_scale,
                               rope_theta=c.rope_theta, backend=c.attention_backend,
-                              rope_backend=c.rope_backend)
+                              rope_backend=c.rope_backend, causal_frames=c.causal_frames,
+                              projections=c.projections())
             for i in range(c.depth))
         self.final_norm = nn.LayerNorm(c.dim, elementwise_affine=False, eps=1e-6)
         self.final_modulation = AdaLNModulation(c.dim, c.dim, 2)
@@ -318,7 +343,8 @@ class MultiViewDiT(nn.Module):
 
     def forward(self, latent: torch.Tensor, s: torch.Tensor, text: torch.Tensor,
                 cameras: Cameras, *, action_maps: torch.Tensor | None = None,
-                return_features: bool = False, frame_offset: int = 0):
+                return_features: bool = False, frame_offset: int = 0,
+                view_mask: torch.Tensor | None = None):
         """Predict the flow velocity.
 
         Args:
@@ -333,6 +359,8 @@ class MultiViewDiT(nn.Module):
             return_features: also return block ``config.repa_layer``'s output.
             frame_offset: global index of the first frame (frame sharding; see
                 ``TemporalAttention``).
+            view_mask: bool ``(V, V)`` or ``(B, V, V)``, which views see which in the joint
+                and cross-view attention (None: all; see ``SpatialConcatAttention.forward``).
 
         Returns:
             velocity ``(B, V, C, T, h, w)`` in the parameters' dtype (the inputs are cast
@@ -356,7 +384,7 @@ class MultiViewDiT(nn.Module):
         cond = cond + (text_cond if s.dim() == 1 else text_cond.unsqueeze(1))
         features = None
         for i, block in enumerate(self.blocks):
-            x = block(x, cond, cameras, frame_offset=frame_offset)
+            x = block(x, cond, cameras, frame_offset=frame_offset, view_mask=view_mask)
             if return_features and i == c.repa_layer:
                 features = x.reshape(B, -1, c.dim)
         shift, scale = self.final_modulation(cond, 5)
