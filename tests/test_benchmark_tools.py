@@ -1,11 +1,11 @@
 """The benchmark suite's own logic on the CPU: the speed-up baseline of a group, the training
-step's FLOP count and kernel breakdown rules, one quick training-step case run, and the
-two-tree comparison's pairing of rounds."""
+step's FLOP count and kernel breakdown rules, one quick training-step case run, the masked
+attention peers computing one thing, and the two-tree comparison's pairing of rounds."""
 import json
 
 import torch
 
-from benchmarks import bench_train_step, compare
+from benchmarks import bench_attention_masks, bench_train_step, compare
 from benchmarks.harness import baseline_of, format_markdown, run_cases
 
 
@@ -99,3 +99,20 @@ def test_compare_refuses_runs_from_different_devices(tmp_path, capsys):
     assert compare.main(["diff", f"{b1},{b2}", a1]) == 2
     assert compare.main(["diff", b1, _run_file(tmp_path / "a2.json", "GPU B", [])]) == 2
     assert "refused" in capsys.readouterr().out
+
+
+def test_masked_attention_peers_agree():
+    """The masked-attention group's peers compute the same masked attention (the full one
+    aside), so its speed-ups compare like with like."""
+    device = torch.device("cpu")
+    for name, group, size, causal in (("views", bench_attention_masks._NEIGHBOURS, 32, False),
+                                      ("causal", torch.ones(3, 3, dtype=torch.bool).tril(), 32,
+                                       True)):
+        peers = bench_attention_masks._peers(device, 3 * size, size, group, causal)
+        q = torch.randn(2, 3 * size, 4, 16)
+        k, v = torch.randn(2, 3 * size, 2, 16), torch.randn(2, 3 * size, 2, 16)
+        want = peers["sdpa dense bool mask"](q, k, v)
+        got = peers["paiworld auto (masked)"](q, k, v)
+        assert torch.allclose(got, want, atol=1e-5), (name, (got - want).abs().max())
+        assert not torch.allclose(peers["paiworld auto (full, for scale)"](q, k, v), want)
+

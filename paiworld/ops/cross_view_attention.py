@@ -6,7 +6,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from paiworld.reference.cross_view_attention import token_mask
+from paiworld.reference.cross_view_attention import allowed_groups
 
 from ._backends import attention_auto_backend, check_backend, check_kernel_dtype, get_impl
 from ._validation import check_bool, check_groups, check_kv, check_num_views, check_tokens, \
@@ -30,26 +30,31 @@ def _rope(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, backe
                           backend=backend) for x in (q, k))
 
 
-def _sdpa(q, k, v, allowed, softmax_scale):
-    """SDPA over ``(B, S, H, D)`` tokens (k, v with ``H_kv`` heads) and the token mask
-    ``allowed (B or 1, S, S)`` or None. A query with no allowed key gets a zero row: SDPA
-    sees it unmasked (a finite softmax) and the row is replaced, so it sends no gradient."""
+def _sdpa(q, k, v, groups, softmax_scale):
+    """SDPA over ``(B, S, H, D)`` tokens (k, v with ``H_kv`` heads) with the group mask of
+    ``groups`` (``(group_size, group_mask, causal_groups)``, or None: none), given to SDPA as
+    a dense bool ``(B or 1, 1, S, S)``. A query group with no allowed key gets zero rows: SDPA
+    sees it unmasked (a finite softmax), then the rows are replaced, so they send no
+    gradient. The tables are built at group level and expanded once."""
     qh, kh, vh = (x.transpose(1, 2) for x in (q, k, v))
     gqa = k.shape[2] != q.shape[2]
-    if allowed is None:
+    if groups is None:
         return F.scaled_dot_product_attention(qh, kh, vh, scale=softmax_scale,
                                               enable_gqa=gqa).transpose(1, 2)
-    empty = ~allowed.any(dim=-1, keepdim=True)  # (B or 1, S, 1)
-    out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=(allowed | empty).unsqueeze(1),
+    L = groups[0]
+    allowed = allowed_groups(q.shape[1], *groups, q.device)
+    empty = ~allowed.any(dim=-1, keepdim=True)  # (B or 1, G, 1)
+    mask = (allowed | empty).repeat_interleave(L, 1).repeat_interleave(L, 2)
+    out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=mask.unsqueeze(1),
                                          scale=softmax_scale, enable_gqa=gqa)
-    return torch.where(empty.unsqueeze(1), 0.0, out).transpose(1, 2)
+    return torch.where(empty.repeat_interleave(L, 1).unsqueeze(1), 0.0, out).transpose(1, 2)
 
 
 def _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs, interleaved,
-                    softmax_scale, allowed, rope_backend, backend):
+                    softmax_scale, groups, rope_backend, backend):
     q, k, v = guard_inputs("cross_view_attention", backend, q, k, v)
     q, k = _rope(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, rope_backend)
-    out = _sdpa(q, k, v, allowed, softmax_scale)
+    out = _sdpa(q, k, v, groups, softmax_scale)
     if out.device.type == "cpu":
         # PyTorch's CPU kernel returns zeros for a query row holding NaN or inf, where the
         # definition gives NaN: 0 * (a non-finite row sum) is NaN exactly there, and adds
@@ -166,9 +171,8 @@ def _dispatch(backend, q, k, v, num_views, geometry, interleaved, softmax_scale,
                              "'triton' (CUDA) or 'reference'")
         if backend == "cpp":
             get_impl("geo_rope_qk", "cpp", q.device)
-        allowed = None if groups is None else token_mask(q.shape[1], *groups, q.device)
         return _rope_then_sdpa(q, k, v, num_views, rays, pose, ray_freqs, pose_freqs,
-                               interleaved, softmax_scale, allowed,
+                               interleaved, softmax_scale, groups,
                                "cpp" if backend == "cpp" else "auto", backend)
     impl = get_impl("cross_view_attention", backend, q.device)
     check_kernel_dtype("cross_view_attention", backend, "q", q)

@@ -19,27 +19,30 @@ from paiworld.geometry import geo_rope_frequencies
 
 from .geo_rope import geo_rope_qk
 
-__all__ = ["cross_view_attention", "token_mask"]
+__all__ = ["cross_view_attention", "token_mask", "allowed_groups"]
 
 
-def token_mask(S: int, group_size: int | None, group_mask: torch.Tensor | None,
-               causal_groups: bool, device) -> torch.Tensor | None:
-    """Which query token may attend to which key token: bool ``(B or 1, S, S)``, or None
-    when nothing is masked.
-
-    Args:
-        S: tokens per batch entry, ``G * group_size``.
-        group_mask: ``(G, G)`` or ``(B, G, G)`` bool, True where group i attends to group j.
-        causal_groups: also require ``j <= i``.
-    """
-    if group_mask is None and not causal_groups:
-        return None
+def allowed_groups(S: int, group_size: int, group_mask: torch.Tensor | None,
+                   causal_groups: bool, device) -> torch.Tensor:
+    """Which group may attend to which: bool ``(B or 1, G, G)``, ``G = S / group_size``,
+    from ``group_mask`` (``(G, G)`` or ``(B, G, G)``, or None: all) and ``causal_groups``
+    (``j <= i``)."""
     G = S // group_size
     allowed = torch.ones(1, G, G, dtype=torch.bool, device=device)
     if group_mask is not None:
         allowed = allowed & (group_mask if group_mask.dim() == 3 else group_mask.unsqueeze(0))
     if causal_groups:
         allowed = allowed & torch.ones(G, G, dtype=torch.bool, device=device).tril()
+    return allowed
+
+
+def token_mask(S: int, group_size: int | None, group_mask: torch.Tensor | None,
+               causal_groups: bool, device) -> torch.Tensor | None:
+    """Which query token may attend to which key token: bool ``(B or 1, S, S)``, or None
+    when nothing is masked (see ``allowed_groups``)."""
+    if group_mask is None and not causal_groups:
+        return None
+    allowed = allowed_groups(S, group_size, group_mask, causal_groups, device)
     return allowed.repeat_interleave(group_size, 1).repeat_interleave(group_size, 2)
 
 
