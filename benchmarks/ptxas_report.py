@@ -4,6 +4,7 @@ machine without a GPU.
     python -m benchmarks.ptxas_report relation_loss attention    # targets, all by default
     python -m benchmarks.ptxas_report relation_loss_edges        # the other tile paths
     python -m benchmarks.ptxas_report attention --head-dims 256
+    python -m benchmarks.ptxas_report attention_masked --head-dims 128   # group mask + GQA
     python -m benchmarks.ptxas_report rope                        # the angle RoPE
 
 Each target runs the launchers at a benchmark shape on CPU tensors with a stand-in Triton
@@ -161,13 +162,17 @@ def _one_kernel_tiles(tiles, kind: str, candidate: tuple):
                                tma=kind == "fwd_tma")
 
 
-def attention_report(head_dims) -> int:
-    """Every candidate tile of the four attention kernels, bf16, S 3600 (3 views); returns
-    the count of kernels over the shared-memory limit."""
+def attention_report(head_dims, masked: bool = False) -> int:
+    """Every candidate tile of the four attention kernels, bf16, S 3600 (3 views); with
+    ``masked`` a per-view group mask and GQA (8 kv heads for 40); returns the count of
+    kernels over the shared-memory limit."""
     S, H, V = 3600, 40, 3
     over = 0
+    groups = (torch.ones(1, V, V, dtype=torch.int8), S // V) if masked else None
     for D in head_dims:
         q, k, v, geometry = _attention_inputs(S, H, D, V)
+        if masked:
+            k, v = k[:, :, :8], v[:, :, :8]
         for kind in _KINDS:
             for rope in ((False,) if kind == "fwd_tma" else (False, True)):
                 geo = geometry if rope else (None,) * 4
@@ -178,14 +183,16 @@ def attention_report(head_dims) -> int:
                     with compile_only(compiled):
                         if kind.startswith("fwd"):
                             attention_launch.attention_forward(q, k, v, *geo, V, True,
-                                                               D ** -0.5, rope, one)
+                                                               D ** -0.5, rope, one, groups)
                         else:
                             attention_launch.attention_backward(
                                 q, None, q, k, v, q, torch.zeros(1, H, S), *geo, V, True,
-                                D ** -0.5, one)
+                                D ** -0.5, one, groups)
                     name = attention_launch._KERNELS[kind].fn.__name__
                     mine = [c for c in compiled if c[0] == name]
-                    over += report(f"{kind} D{D}{' Geo-RoPE' if rope else ''}", mine)
+                    label = (f"{kind} D{D}{' Geo-RoPE' if rope else ''}"
+                             f"{' mask GQA' if masked else ''}")
+                    over += report(label, mine)
     return over
 
 
@@ -211,7 +218,7 @@ def rope_report() -> int:
     return over
 
 
-TARGETS = ("relation_loss", "relation_loss_edges", "attention", "rope")
+TARGETS = ("relation_loss", "relation_loss_edges", "attention", "attention_masked", "rope")
 
 
 def main() -> int:
@@ -234,6 +241,8 @@ def main() -> int:
         over += relation_loss_report(RELATION_EDGE_SHAPES)
     if "attention" in targets:
         over += attention_report(args.head_dims)
+    if "attention_masked" in targets:
+        over += attention_report(args.head_dims, masked=True)
     if "rope" in targets:
         over += rope_report()
     return 1 if over else 0

@@ -1,6 +1,7 @@
-"""Group masks, causal groups and GQA of ``ops.cross_view_attention`` on the backends that take
-them (reference, sdpa, cpp): the float64 reference against an independent masked SDPA, every
-backend against the reference by flash-attn's rule (outputs and gradients, with Geo-RoPE),
+"""Group masks, causal groups and GQA of ``ops.cross_view_attention`` on every backend: the
+float64 reference against an independent masked SDPA, every backend against the reference by
+flash-attn's rule (outputs and gradients, with Geo-RoPE; on the triton backend with block pairs
+skipped, fully allowed and partly masked, and groups that do not align with the tiles),
 queries with no key, ``torch.compile``, and clear errors for bad masks and head counts."""
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ F64 = torch.float64
 def _backends():
     return [pytest.param(b, marks=pytest.mark.skipif(
         b not in ops.available_backends("cross_view_attention", DEVICE),
-        reason=f"{b} backend unavailable on {DEVICE}")) for b in ("sdpa", "cpp")]
+        reason=f"{b} backend unavailable on {DEVICE}")) for b in ("triton", "sdpa", "cpp")]
 
 
 def _tokens(B, S, H, H_kv, D, dtype):
@@ -41,6 +42,10 @@ CASES = [
     pytest.param(1, 18, 4, 4, 32, 3, 6, "shared", True, id="V3-mask-and-causal"),
     pytest.param(2, 10, 4, 2, 16, 2, 10, "shared", False, id="one-group-gqa2"),
     pytest.param(1, 12, 4, 1, 16, 3, None, None, False, id="gqa4-no-mask"),
+    # Wider than the tiles (32 and 64 rows under the interpreter): whole block pairs skipped
+    # and fully allowed, groups of 24 cutting tiles, an empty group.
+    pytest.param(1, 160, 2, 1, 16, 1, 32, None, True, id="causal-blocks-skipped"),
+    pytest.param(2, 120, 4, 2, 32, 5, 24, "batched-empty", False, id="L24-gqa2-empty-group"),
 ]
 
 
@@ -100,11 +105,17 @@ def test_reference_is_masked_softmax_attention(B, S, H, H_kv, D, V, group_size, 
 @pytest.mark.parametrize("backend", _backends())
 def test_backend_matches_reference(backend, B, S, H, H_kv, D, V, group_size, kind, causal,
                                    dtype):
+    if backend == "cpp" and dtype == torch.float16:
+        pytest.skip("the cpp backend takes float32/float64 tokens")
+    if backend == "triton" and DEVICE == "cpu" and S > 100 and dtype == torch.float16:
+        pytest.skip("the long interpreted cases run in float32 only")
+    _check_backend(backend, B, S, H, H_kv, D, V, group_size, kind, causal, dtype)
+
+
+def _check_backend(backend, B, S, H, H_kv, D, V, group_size, kind, causal, dtype):
     """Outputs and gradients of q, k, v and the rays by flash-attn's rule (float64 reference,
     PyTorch's masked SDPA in the dtype as the base); zero rows and gradients where no key is
     allowed."""
-    if backend == "cpp" and dtype == torch.float16:
-        pytest.skip("the cpp backend takes float32/float64 tokens")
     q, k, v = _tokens(B, S, H, H_kv, D, dtype)
     rays, pose, rf, pf = random_geometry(B, S, V, D)
     rays.requires_grad_()
@@ -133,6 +144,18 @@ def test_backend_matches_reference(backend, B, S, H, H_kv, D, V, group_size, kin
         assert torch.equal(got[1][:, rows], torch.zeros_like(got[1][:, rows])), "their dq"
 
 
+@pytest.mark.gpu
+@pytest.mark.parametrize("S,group_size,kind,causal,H_kv", [
+    pytest.param(3600, 1200, "shared", False, 2, id="3-views-x-1200-gqa4"),
+    pytest.param(3600, 900, None, True, 8, id="4-causal-frames-x-900"),
+    pytest.param(3600, 1000, "batched-empty", False, 1, id="L1000-cuts-tiles-mqa"),
+])
+def test_gpu_masked_attention_at_training_lengths(S, group_size, kind, causal, H_kv):
+    """bf16 at training lengths on the triton backend, outputs and gradients by flash-attn's
+    rule against PyTorch's masked SDPA in bf16."""
+    _check_backend("triton", 1, S, 8, H_kv, 128, 3, group_size, kind, causal, torch.bfloat16)
+
+
 def test_empty_rows_give_zero_and_minus_inf_lse():
     """Every key masked for group 0: out 0, lse -inf, finite zero gradients, through lse too."""
     B, S, H, D, L = 1, 8, 2, 16, 4
@@ -149,21 +172,19 @@ def test_empty_rows_give_zero_and_minus_inf_lse():
 
 
 def test_nan_in_nan_out_with_a_mask():
-    """A NaN key reaches the queries that attend to it on every backend. The reference keeps
-    it from the queries that mask it; PyTorch's SDPA adds the mask to the scores, so on the
-    SDPA routes it reaches those too (more NaN, never less)."""
+    """A NaN key reaches the queries that attend to it on every backend. The reference and
+    the triton kernels keep it from the queries that mask it; PyTorch's SDPA adds the mask to
+    the scores, so on the SDPA routes it reaches those too (more NaN, never less)."""
     B, S, H, D, L = 1, 8, 2, 16, 4
     q, k, v = (t.detach() for t in _tokens(B, S, H, H, D, torch.float32))
     k[0, 5, 0, 3] = float("nan")  # a key of group 1
     mask = torch.tensor([[True, False], [True, True]], device=DEVICE)
     for backend in ("reference", *ops.available_backends("cross_view_attention", DEVICE)):
-        if backend == "triton":
-            continue
         out = ops.cross_view_attention(q, k, v, num_views=2, group_size=L, group_mask=mask,
                                        backend=backend)
         assert out[0, L:, 0].isnan().all(), f"{backend}: group 1 attends to the NaN key"
-        if backend == "reference":
-            assert not out[0, :L].isnan().any(), "reference: group 0 masks the NaN key"
+        if backend in ("reference", "triton"):
+            assert not out[0, :L].isnan().any(), f"{backend}: group 0 masks the NaN key"
 
 
 @pytest.mark.parametrize("backend", _backends())
@@ -214,14 +235,3 @@ def test_bad_kv_heads_are_clear_errors(k_heads, v_heads, match):
                                                                      device=DEVICE)
     with pytest.raises(ValueError, match=match):
         ops.cross_view_attention(q, k, v, num_views=2)
-
-
-def test_triton_backend_refuses_masks_and_gqa():
-    if "triton" not in ops.available_backends("cross_view_attention", DEVICE):
-        pytest.skip("triton backend unavailable")
-    q, k, v = (t.detach() for t in _tokens(1, 8, 4, 2, 16, torch.float32))
-    with pytest.raises(ValueError, match="^group masks and GQA .* run on backends 'sdpa'"):
-        ops.cross_view_attention(q, k, v, num_views=2, backend="triton")
-    with pytest.raises(ValueError, match="^group masks and GQA"):
-        ops.cross_view_attention(q, q, q, num_views=2, group_size=4, causal_groups=True,
-                                 backend="triton")

@@ -248,7 +248,7 @@ def test_triton_empty_batch_matches_fake(D):
     got = launch.attention_forward(q, q, q, *geo, V, True, D ** -0.5, True)
     with FakeTensorMode() as mode:
         fake = torch.ops.paiworld.cross_view_attention_triton(
-            *(mode.from_tensor(t) for t in (q, q, q, *geo)), V, True, D ** -0.5, True)
+            *(mode.from_tensor(t) for t in (q, q, q, *geo)), V, True, D ** -0.5, True, None, 0)
     assert [tuple(t.shape) for t in got] == [tuple(t.shape) for t in fake], (
         f"shapes {[tuple(t.shape) for t in got]} vs fake {[tuple(t.shape) for t in fake]}")
 
@@ -279,21 +279,28 @@ def test_triton_rejects_float64():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("geo", [True, False])
-def test_triton_opcheck(geo):
+@pytest.mark.parametrize("geo,masked", [(True, False), (False, False), (True, True)],
+                         ids=["geo", "plain", "geo-mask-gqa"])
+def test_triton_opcheck(geo, masked):
     B, V, L, H, D = 1, 2, 5, 2, 16
     S = V * L
-    q, k, v = (torch.randn(B, S, H, D, device=DEVICE, requires_grad=True) for _ in range(3))
+    H_kv = 1 if masked else H
+    q = torch.randn(B, S, H, D, device=DEVICE, requires_grad=True)
+    k, v = (torch.randn(B, S, H_kv, D, device=DEVICE, requires_grad=True) for _ in range(2))
     geometry = _geometry(B, S, V, D, geo)
+    mask = torch.tensor([[True, False], [True, True]], device=DEVICE) if masked else None
+    table = mask.to(torch.int8)[None] if masked else None
     torch.library.opcheck(torch.ops.paiworld.cross_view_attention_triton.default,
-                          (q, k, v, *geometry, V, True, 0.3, geo))
+                          (q, k, v, *geometry, V, True, 0.3, geo, table, L if masked else 0))
     q_rot, k_rot = ((q, k) if not geo else reference.geo_rope_qk(q, k, *geometry, num_views=V))
     out, lse = reference.cross_view_attention(q, k, v, num_views=V, rays=geometry[0],
                                               pose=geometry[1], ray_freqs=geometry[2],
                                               pose_freqs=geometry[3], softmax_scale=0.3,
-                                              return_lse=True)
+                                              return_lse=True, group_size=L if masked else None,
+                                              group_mask=mask)
     args = (torch.randn_like(out), torch.randn_like(lse), q_rot.detach(), k_rot.detach(),
-            v.detach(), out.detach(), lse.detach(), *geometry, V, True, 0.3)
+            v.detach(), out.detach(), lse.detach(), *geometry, V, True, 0.3, table,
+            L if masked else 0)
     torch.library.opcheck(torch.ops.paiworld.cross_view_attention_triton_backward.default, args)
 
 
@@ -358,7 +365,7 @@ def test_custom_op_called_without_saved_rotation_names_the_public_op():
     rays, pose, rf, pf = random_geometry(B, S, V, D)
     importlib.import_module("paiworld.kernels.attention.op")  # registers the op
     out, *_ = torch.ops.paiworld.cross_view_attention_triton(q, k, v, rays, pose, rf, pf, V,
-                                                             True, D ** -0.5, False)
+                                                             True, D ** -0.5, False, None, 0)
     with pytest.raises(RuntimeError, match="differentiate through "
                                            "paiworld.ops.cross_view_attention"):
         out.sum().backward()

@@ -7,8 +7,11 @@ With ``g = dL/d out`` and ``dlse = dL/d lse`` (when lse is used downstream):
     dv = p^T g,  dp = g v^T,  ds = p * (dp - delta)
     dq = c * R(theta)^T (ds k_r),  dk = c * R(theta)^T (ds^T q_r)
 
-The dK/dV kernel runs one program per K block looping over Q blocks, the dQ kernel one per Q
-block looping over K blocks. Both read the rotated q and k that the forward saved; the
+The dK/dV kernel runs one program per K block (of a kv head) looping over Q blocks (of every
+query head that reads that kv head: GQA sums there, without atomics), the dQ kernel one per
+Q block looping over K blocks. With a group mask both skip the block pairs the table
+forbids and mask the partial ones pair by pair (``p = 0`` there, so a query with no key,
+``lse = -inf``, adds nothing). Both read the rotated q and k that the forward saved; the
 transposed rotation ``R(-theta)`` of dk and dq happens in their epilogues, on the float32
 accumulators, so there is no extra pass over dq/dk. Padding rows and keys load as zeros and
 add exactly zero to the gradients, so only loads are masked in the loops.
@@ -16,7 +19,8 @@ add exactly zero to the gradients, so only loads are masked in the loops.
 import triton
 import triton.language as tl
 
-from .tile_ops import columns, grad_epilogue, load_tile, rows_at, store_tile
+from .tile_ops import (block_state, columns, grad_epilogue, load_tile, pair_allowed, rows_at,
+                       store_tile)
 
 __all__ = ["attention_delta_kernel", "attention_dkdv_kernel", "attention_dq_kernel"]
 
@@ -80,12 +84,72 @@ def _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_m, S, c
 
 
 @triton.jit
+def _dkdv_block_masked(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_m, offs_n,
+                       n_ok, S, col_ok, qk_scale, table, GROUP_L, G, PAIR_MASK: tl.constexpr,
+                       MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+    # _dkdv_block with p^T = 0 on forbidden pairs (and padding queries).
+    m_ok = offs_m < S
+    q = load_tile(q_ptrs, m_ok, col_ok, True, MASK_COLS)
+    g = load_tile(g_ptrs, m_ok, col_ok, True, MASK_COLS)
+    lse2 = tl.load(lse_ptrs, mask=m_ok, other=0.0) * 1.4426950408889634
+    delta = tl.load(delta_ptrs, mask=m_ok, other=0.0)
+    if PAIR_MASK:
+        ok = tl.trans(pair_allowed(table, offs_m, m_ok, offs_n, n_ok, GROUP_L, G))
+    else:
+        ok = n_ok[:, None] & m_ok[None, :]
+    s_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
+    p_t = tl.where(ok, tl.exp2(s_t * qk_scale - lse2[None, :]), 0.0)
+    dv = tl.dot(p_t.to(g.dtype), g, dv, input_precision=DOT_PRECISION)
+    dp_t = tl.dot(v, tl.trans(g), input_precision=DOT_PRECISION)
+    ds_t = p_t * (dp_t - delta[None, :])
+    dk = tl.dot(ds_t.to(q.dtype), q, dk, input_precision=DOT_PRECISION)
+    return dk, dv
+
+
+@triton.jit
+def _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, b, h, pid_n, offs_m,
+                  offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, stride_qb, stride_qs, stride_qh,
+                  stride_gb, stride_gs, stride_gh, qk_scale, BLOCK_M: tl.constexpr,
+                  BLOCK_N: tl.constexpr, HAS_MASK: tl.constexpr, KV_GROUP: tl.constexpr,
+                  MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+    """dK/dV of kv head ``h`` over the Q blocks of its ``KV_GROUP`` query heads that the
+    group table allows (all of them without a mask)."""
+    n_last = tl.minimum(pid_n * BLOCK_N + BLOCK_N, S) - 1
+    for j in range(KV_GROUP):
+        hq = h * KV_GROUP + j
+        stats = (b.to(tl.int64) * H + hq) * S
+        for start_m in range(0, S, BLOCK_M):
+            rows = start_m + offs_m
+            q_ptrs = rows_at(q_ptr, b, hq, rows, cols, stride_qb, stride_qs, stride_qh, False)
+            g_ptrs = rows_at(dout_ptr, b, hq, rows, cols, stride_gb, stride_gs, stride_gh,
+                             False)
+            if HAS_MASK:
+                seen, every = block_state(table, start_m, tl.minimum(start_m + BLOCK_M, S) - 1,
+                                          pid_n * BLOCK_N, n_last, GROUP_L, G)
+            else:
+                seen, every = True, True
+            if seen:
+                if every:
+                    dk, dv = _dkdv_block_masked(
+                        dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
+                        delta_ptr + stats + rows, rows, offs_n, n_ok, S, col_ok, qk_scale,
+                        table, GROUP_L, G, False, MASK_COLS, DOT_PRECISION)
+                else:
+                    dk, dv = _dkdv_block_masked(
+                        dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
+                        delta_ptr + stats + rows, rows, offs_n, n_ok, S, col_ok, qk_scale,
+                        table, GROUP_L, G, True, MASK_COLS, DOT_PRECISION)
+    return dk, dv
+
+
+@triton.jit
 def attention_dkdv_kernel(
     # pointers (q and k rotated)
     q_ptr, k_ptr, v_ptr, dout_ptr, lse_ptr, delta_ptr, dk_ptr, dv_ptr,
     rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
-    # sizes
-    S, L,
+    mask_ptr,                          # HAS_MASK: int8 group table (B or 1, G, G)
+    # sizes (L: tokens per view; GROUP_L: tokens per mask group, G: groups)
+    S, L, GROUP_L, G,
     # strides
     stride_qb, stride_qs, stride_qh,
     stride_kb, stride_ks, stride_kh,
@@ -94,7 +158,7 @@ def attention_dkdv_kernel(
     stride_db, stride_ds, stride_dh,   # dk and dv (allocated alike)
     stride_rb, stride_rs, stride_rc,
     stride_pb, stride_pv, stride_pc,
-    stride_rf, stride_pf,
+    stride_rf, stride_pf, stride_mb,   # stride_mb: the table's batch stride (0: shared)
     # scalars
     qk_scale,       # softmax_scale * log2(e) (signed)
     softmax_scale,  # c, applied to dk in the epilogue
@@ -106,11 +170,13 @@ def attention_dkdv_kernel(
     HAS_ROPE: tl.constexpr,       # rotate dk back by -theta in the epilogue
     INTERLEAVED: tl.constexpr,    # Geo-RoPE pair layout
     DOT_PRECISION: tl.constexpr,  # "ieee" for float32 tokens, else "tf32"
+    HAS_MASK: tl.constexpr,       # a group mask: skip, or mask, Q blocks by the table
+    KV_GROUP: tl.constexpr,       # query heads per kv head (GQA; 1: multi-head)
 ):
     pid_n = tl.program_id(0)
-    h = tl.program_id(1).to(tl.int64)
+    h = tl.program_id(1).to(tl.int64)  # the kv head
     b = tl.program_id(2)
-    H = tl.num_programs(1)
+    H = tl.num_programs(1) * KV_GROUP  # query heads
     MASK_COLS: tl.constexpr = HEAD_DIM != D_PAD
     cols, col_ok = columns(HEAD_DIM, D_PAD, INTERLEAVED)
     offs_n = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
@@ -123,20 +189,29 @@ def attention_dkdv_kernel(
     dv = tl.zeros([BLOCK_N, D_PAD], dtype=tl.float32)
 
     offs_m = tl.arange(0, BLOCK_M)
-    q_ptrs = rows_at(q_ptr, b, h, offs_m, cols, stride_qb, stride_qs, stride_qh, False)
-    g_ptrs = rows_at(dout_ptr, b, h, offs_m, cols, stride_gb, stride_gs, stride_gh, False)
-    stats = (b.to(tl.int64) * H + h) * S
-    m_full = S - S % BLOCK_M
-    for start_m in range(0, m_full, BLOCK_M):
-        dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + start_m + offs_m,
-                             delta_ptr + stats + start_m + offs_m, start_m + offs_m, S, col_ok,
-                             qk_scale, False, MASK_COLS, DOT_PRECISION)
-        q_ptrs += BLOCK_M * stride_qs
-        g_ptrs += BLOCK_M * stride_gs
-    if m_full < S:
-        dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + m_full + offs_m,
-                             delta_ptr + stats + m_full + offs_m, m_full + offs_m, S, col_ok,
-                             qk_scale, True, MASK_COLS, DOT_PRECISION)
+    if HAS_MASK or KV_GROUP > 1:
+        dk, dv = _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr,
+                               mask_ptr + b.to(tl.int64) * stride_mb, b, h, pid_n, offs_m,
+                               offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, stride_qb,
+                               stride_qs, stride_qh, stride_gb, stride_gs, stride_gh, qk_scale,
+                               BLOCK_M, BLOCK_N, HAS_MASK, KV_GROUP, MASK_COLS, DOT_PRECISION)
+    else:
+        q_ptrs = rows_at(q_ptr, b, h, offs_m, cols, stride_qb, stride_qs, stride_qh, False)
+        g_ptrs = rows_at(dout_ptr, b, h, offs_m, cols, stride_gb, stride_gs, stride_gh, False)
+        stats = (b.to(tl.int64) * H + h) * S
+        m_full = S - S % BLOCK_M
+        for start_m in range(0, m_full, BLOCK_M):
+            dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs,
+                                 lse_ptr + stats + start_m + offs_m,
+                                 delta_ptr + stats + start_m + offs_m, start_m + offs_m, S,
+                                 col_ok, qk_scale, False, MASK_COLS, DOT_PRECISION)
+            q_ptrs += BLOCK_M * stride_qs
+            g_ptrs += BLOCK_M * stride_gs
+        if m_full < S:
+            dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs,
+                                 lse_ptr + stats + m_full + offs_m,
+                                 delta_ptr + stats + m_full + offs_m, m_full + offs_m, S,
+                                 col_ok, qk_scale, True, MASK_COLS, DOT_PRECISION)
 
     # dv first, so its registers are free for the rotation of dk.
     store_tile(rows_at(dv_ptr, b, h, offs_n, cols, stride_db, stride_ds, stride_dh, False),
@@ -167,12 +242,58 @@ def _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_n, S, col_ok, qk_scale
 
 
 @triton.jit
+def _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, offs_n, S, col_ok,
+                     qk_scale, table, GROUP_L, G, PAIR_MASK: tl.constexpr,
+                     MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+    # _dq_block with p = 0 on forbidden pairs (and padding keys).
+    n_ok = offs_n < S
+    k = load_tile(k_ptrs, n_ok, col_ok, True, MASK_COLS)
+    v = load_tile(v_ptrs, n_ok, col_ok, True, MASK_COLS)
+    if PAIR_MASK:
+        ok = pair_allowed(table, offs_m, m_ok, offs_n, n_ok, GROUP_L, G)
+    else:
+        ok = (offs_m >= 0)[:, None] & n_ok[None, :]
+    s = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
+    p = tl.where(ok, tl.exp2(s * qk_scale - lse2[:, None]), 0.0)
+    dp = tl.dot(g, tl.trans(v), input_precision=DOT_PRECISION)
+    ds = p * (dp - delta[:, None])
+    dq = tl.dot(ds.to(k.dtype), k, dq, input_precision=DOT_PRECISION)
+    return dq
+
+
+@triton.jit
+def _dq_masked(dq, q, g, lse2, delta, k_ptr, v_ptr, table, b, h_kv, pid_m, offs_m, m_ok, offs_n,
+               cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks, stride_kh, stride_vb,
+               stride_vs, stride_vh, qk_scale, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
+               MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+    """dQ over the K blocks the group table allows for this Q block."""
+    m_last = tl.minimum(pid_m * BLOCK_M + BLOCK_M, S) - 1
+    for start_n in range(0, S, BLOCK_N):
+        keys = start_n + offs_n
+        k_ptrs = rows_at(k_ptr, b, h_kv, keys, cols, stride_kb, stride_ks, stride_kh, False)
+        v_ptrs = rows_at(v_ptr, b, h_kv, keys, cols, stride_vb, stride_vs, stride_vh, False)
+        seen, every = block_state(table, pid_m * BLOCK_M, m_last, start_n,
+                                  tl.minimum(start_n + BLOCK_N, S) - 1, GROUP_L, G)
+        if seen:
+            if every:
+                dq = _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, keys,
+                                      S, col_ok, qk_scale, table, GROUP_L, G, False, MASK_COLS,
+                                      DOT_PRECISION)
+            else:
+                dq = _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, keys,
+                                      S, col_ok, qk_scale, table, GROUP_L, G, True, MASK_COLS,
+                                      DOT_PRECISION)
+    return dq
+
+
+@triton.jit
 def attention_dq_kernel(
     # pointers (q and k rotated)
     q_ptr, k_ptr, v_ptr, dout_ptr, lse_ptr, delta_ptr, dq_ptr,
     rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
-    # sizes
-    S, L,
+    mask_ptr,                          # HAS_MASK: int8 group table (B or 1, G, G)
+    # sizes (L: tokens per view; GROUP_L: tokens per mask group, G: groups)
+    S, L, GROUP_L, G,
     # strides
     stride_qb, stride_qs, stride_qh,
     stride_kb, stride_ks, stride_kh,
@@ -181,7 +302,7 @@ def attention_dq_kernel(
     stride_db, stride_ds, stride_dh,   # dq
     stride_rb, stride_rs, stride_rc,
     stride_pb, stride_pv, stride_pc,
-    stride_rf, stride_pf,
+    stride_rf, stride_pf, stride_mb,   # stride_mb: the table's batch stride (0: shared)
     # scalars
     qk_scale,       # softmax_scale * log2(e) (signed)
     softmax_scale,  # c, applied to dq in the epilogue
@@ -193,6 +314,8 @@ def attention_dq_kernel(
     HAS_ROPE: tl.constexpr,       # rotate dq back by -theta in the epilogue
     INTERLEAVED: tl.constexpr,    # Geo-RoPE pair layout
     DOT_PRECISION: tl.constexpr,  # "ieee" for float32 tokens, else "tf32"
+    HAS_MASK: tl.constexpr,       # a group mask: skip, or mask, K blocks by the table
+    KV_GROUP: tl.constexpr,       # query heads per kv head (GQA; 1: multi-head)
 ):
     pid_m = tl.program_id(0)
     h = tl.program_id(1).to(tl.int64)
@@ -212,17 +335,24 @@ def attention_dq_kernel(
     dq = tl.zeros([BLOCK_M, D_PAD], dtype=tl.float32)
 
     offs_n = tl.arange(0, BLOCK_N)
-    k_ptrs = rows_at(k_ptr, b, h, offs_n, cols, stride_kb, stride_ks, stride_kh, False)
-    v_ptrs = rows_at(v_ptr, b, h, offs_n, cols, stride_vb, stride_vs, stride_vh, False)
-    n_full = S - S % BLOCK_N
-    for start_n in range(0, n_full, BLOCK_N):
-        dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, start_n + offs_n, S, col_ok,
-                       qk_scale, False, MASK_COLS, DOT_PRECISION)
-        k_ptrs += BLOCK_N * stride_ks
-        v_ptrs += BLOCK_N * stride_vs
-    if n_full < S:
-        dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, n_full + offs_n, S, col_ok,
-                       qk_scale, True, MASK_COLS, DOT_PRECISION)
+    h_kv = h // KV_GROUP
+    if HAS_MASK:
+        dq = _dq_masked(dq, q, g, lse2, delta, k_ptr, v_ptr, mask_ptr + b.to(tl.int64) * stride_mb,
+                        b, h_kv, pid_m, offs_m, m_ok, offs_n, cols, col_ok, S, GROUP_L, G,
+                        stride_kb, stride_ks, stride_kh, stride_vb, stride_vs, stride_vh,
+                        qk_scale, BLOCK_M, BLOCK_N, MASK_COLS, DOT_PRECISION)
+    else:
+        k_ptrs = rows_at(k_ptr, b, h_kv, offs_n, cols, stride_kb, stride_ks, stride_kh, False)
+        v_ptrs = rows_at(v_ptr, b, h_kv, offs_n, cols, stride_vb, stride_vs, stride_vh, False)
+        n_full = S - S % BLOCK_N
+        for start_n in range(0, n_full, BLOCK_N):
+            dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, start_n + offs_n, S, col_ok,
+                           qk_scale, False, MASK_COLS, DOT_PRECISION)
+            k_ptrs += BLOCK_N * stride_ks
+            v_ptrs += BLOCK_N * stride_vs
+        if n_full < S:
+            dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, n_full + offs_n, S, col_ok,
+                           qk_scale, True, MASK_COLS, DOT_PRECISION)
 
     # dq = c R(theta)^T (ds k_r).
     dq = grad_epilogue(dq, softmax_scale, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b,

@@ -1,11 +1,16 @@
 """The attention forward kernel: online softmax over all keys of the group, Geo-RoPE of the
 Q tile in its prologue.
 
-Math per batch-frame ``b`` and head ``h``, over all ``S = V * L`` tokens (no mask):
+Math per batch-frame ``b`` and head ``h`` (kv head ``h // KV_GROUP``: GQA), over all
+``S = V * L`` tokens:
 
     q_r = R(theta) q,  k_r = R(theta) k          (Geo-RoPE, ``..geo_rope``)
-    s   = c * q_r k_r^T                           (c = softmax_scale)
+    s   = c * q_r k_r^T  (-inf where masked)     (c = softmax_scale)
     lse = logsumexp(s, -1),  p = exp(s - lse),  out = p v
+
+With ``HAS_MASK`` a ``(G, G)`` int8 table says which group of ``GROUP_L`` tokens attends to
+which: K blocks with no allowed pair are skipped, fully allowed ones run unmasked, the rest
+mask pair by pair; a query with no allowed key gets ``out = 0`` and ``lse = -inf``.
 
 One program per (Q block, head, batch). The Q tile is loaded once, rotated in registers and
 kept; k arrives rotated (by the Geo-RoPE kernel, in the launcher), so the inner loop is plain
@@ -26,7 +31,8 @@ the loop) or leaves the loop as it was.
 import triton
 import triton.language as tl
 
-from .tile_ops import columns, load_rows, rotate_tile, rows_at, store_rows, tile_cos_sin
+from .tile_ops import (block_state, columns, load_rows, pair_allowed, rotate_tile, rows_at,
+                       store_rows, tile_cos_sin)
 
 __all__ = ["attention_fwd_kernel"]
 
@@ -53,6 +59,86 @@ def _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_n, S, col_ok, q
     acc = acc * alpha[:, None]
     acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
     return acc, l_i, m_new
+
+
+@triton.jit
+def _fwd_block_masked(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_m, m_ok, offs_n, S,
+                      col_ok, qk_scale, table, GROUP_L, G, BLOCK_N: tl.constexpr,
+                      D_PAD: tl.constexpr, PAIR_MASK: tl.constexpr, MASK_COLS: tl.constexpr,
+                      DOT_PRECISION: tl.constexpr, USE_TMA: tl.constexpr):
+    # As _fwd_block on t = qk_scale * s set to -inf where a pair is masked (after the scale,
+    # so qk_scale = 0 stays exact); a row with no allowed key yet keeps m = -inf, and its
+    # update uses 0 in place of m so that nothing turns into -inf - -inf.
+    n_ok = start_n + offs_n < S
+    k = load_rows(k_at, b, h, start_n, n_ok, col_ok, BLOCK_N, D_PAD, True, MASK_COLS, USE_TMA)
+    t = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION) * qk_scale
+    if PAIR_MASK:
+        ok = pair_allowed(table, offs_m, m_ok, start_n + offs_n, n_ok, GROUP_L, G)
+    else:
+        ok = (offs_m >= 0)[:, None] & n_ok[None, :]
+    t = tl.where(ok, t, float("-inf"))
+    m_new = tl.maximum(m_i, tl.max(t, 1))
+    m_use = tl.where(m_new == float("-inf"), 0.0, m_new)
+    p = tl.where(ok, tl.exp2(t - m_use[:, None]), 0.0)
+    alpha = tl.exp2(m_i - m_use)
+    l_i = l_i * alpha + tl.sum(p, 1)
+    v = load_rows(v_at, b, h, start_n, n_ok, col_ok, BLOCK_N, D_PAD, True, MASK_COLS, USE_TMA)
+    acc = acc * alpha[:, None]
+    acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
+    return acc, l_i, m_new
+
+
+@triton.jit
+def _all_keys(acc, l_i, m_i, q, k_src, v_src, b, h_kv, offs_n, cols, col_ok, S, stride_kb,
+              stride_ks, stride_kh, stride_vb, stride_vs, stride_vh, qk_scale,
+              BLOCK_N: tl.constexpr, D_PAD: tl.constexpr, MASK_COLS: tl.constexpr,
+              DOT_PRECISION: tl.constexpr, USE_TMA: tl.constexpr):
+    """The online softmax over every K block: full blocks unmasked, the tail one masked."""
+    k_at = rows_at(k_src, b, h_kv, offs_n, cols, stride_kb, stride_ks, stride_kh, USE_TMA)
+    v_at = rows_at(v_src, b, h_kv, offs_n, cols, stride_vb, stride_vs, stride_vh, USE_TMA)
+    n_full = S - S % BLOCK_N
+    for start_n in range(0, n_full, BLOCK_N):
+        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_n, S,
+                                   col_ok, qk_scale, BLOCK_N, D_PAD, False, MASK_COLS,
+                                   DOT_PRECISION, USE_TMA)
+        if not USE_TMA:
+            k_at += BLOCK_N * stride_ks
+            v_at += BLOCK_N * stride_vs
+    if n_full < S:
+        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h_kv, n_full, offs_n, S,
+                                   col_ok, qk_scale, BLOCK_N, D_PAD, True, MASK_COLS,
+                                   DOT_PRECISION, USE_TMA)
+    return acc, l_i, m_i
+
+
+@triton.jit
+def _masked_keys(acc, l_i, m_i, q, k_src, v_src, table, b, h_kv, start_m, offs_m, m_ok, offs_n,
+                 cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks, stride_kh, stride_vb,
+                 stride_vs, stride_vh, qk_scale, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
+                 D_PAD: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr,
+                 USE_TMA: tl.constexpr):
+    """The online softmax over the K blocks the group table allows for this Q block: none
+    allowed, skipped; all, unmasked; some, masked pair by pair."""
+    q_last = tl.minimum(start_m + BLOCK_M, S) - 1
+    for start_n in range(0, S, BLOCK_N):
+        k_at = rows_at(k_src, b, h_kv, start_n + offs_n, cols, stride_kb, stride_ks, stride_kh,
+                       USE_TMA)
+        v_at = rows_at(v_src, b, h_kv, start_n + offs_n, cols, stride_vb, stride_vs, stride_vh,
+                       USE_TMA)
+        seen, every = block_state(table, start_m, q_last, start_n,
+                                  tl.minimum(start_n + BLOCK_N, S) - 1, GROUP_L, G)
+        if seen:
+            if every:
+                acc, l_i, m_i = _fwd_block_masked(
+                    acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_m, m_ok, offs_n, S,
+                    col_ok, qk_scale, table, GROUP_L, G, BLOCK_N, D_PAD, False, MASK_COLS,
+                    DOT_PRECISION, USE_TMA)
+            else:
+                acc, l_i, m_i = _fwd_block_masked(
+                    acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_m, m_ok, offs_n, S,
+                    col_ok, qk_scale, table, GROUP_L, G, BLOCK_N, D_PAD, True, MASK_COLS,
+                    DOT_PRECISION, USE_TMA)
+    return acc, l_i, m_i
 
 
 @triton.jit
@@ -92,8 +178,9 @@ def attention_fwd_kernel(
     q_src, k_src, v_src, out_dst, q_rot_dst,
     # pointers
     lse_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
-    # sizes
-    S, L,
+    mask_ptr,                          # HAS_MASK: int8 group table (B or 1, G, G)
+    # sizes (L: tokens per view; GROUP_L: tokens per mask group, G: groups)
+    S, L, GROUP_L, G,
     # strides (elements; the last dim of q, k, v, out, q_rot is contiguous; unused with USE_TMA)
     stride_qb, stride_qs, stride_qh,
     stride_kb, stride_ks, stride_kh,
@@ -101,7 +188,7 @@ def attention_fwd_kernel(
     stride_ob, stride_os, stride_oh,   # out and q_rot (allocated alike)
     stride_rb, stride_rs, stride_rc,
     stride_pb, stride_pv, stride_pc,
-    stride_rf, stride_pf,
+    stride_rf, stride_pf, stride_mb,   # stride_mb: the table's batch stride (0: shared)
     # scalars
     qk_scale,  # |softmax_scale| * log2(e)
     q_sign,    # sign of softmax_scale, folded into q so the running max stays a row max
@@ -115,6 +202,8 @@ def attention_fwd_kernel(
     SAVE_Q_ROT: tl.constexpr,       # also store the rotated Q tile (for the backward)
     DOT_PRECISION: tl.constexpr,    # "ieee" for float32 tokens (exact fp32 dots), else "tf32"
     USE_TMA: tl.constexpr,          # token tensors are descriptors: TMA copies, no pointer tiles
+    HAS_MASK: tl.constexpr,         # a group mask: skip, or mask, K blocks by the table
+    KV_GROUP: tl.constexpr,         # query heads per kv head (GQA; 1: multi-head)
 ):
     pid_m = tl.program_id(0)
     h = tl.program_id(1)
@@ -137,23 +226,27 @@ def attention_fwd_kernel(
     l_i = tl.zeros([BLOCK_M], dtype=tl.float32)
     acc = tl.zeros([BLOCK_M, D_PAD], dtype=tl.float32)
     offs_n = tl.arange(0, BLOCK_N)
-    k_at = rows_at(k_src, b, h, offs_n, cols, stride_kb, stride_ks, stride_kh, USE_TMA)
-    v_at = rows_at(v_src, b, h, offs_n, cols, stride_vb, stride_vs, stride_vh, USE_TMA)
-    n_full = S - S % BLOCK_N
-    for start_n in range(0, n_full, BLOCK_N):
-        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_n, S,
-                                   col_ok, qk_scale, BLOCK_N, D_PAD, False, MASK_COLS,
-                                   DOT_PRECISION, USE_TMA)
-        if not USE_TMA:
-            k_at += BLOCK_N * stride_ks
-            v_at += BLOCK_N * stride_vs
-    if n_full < S:
-        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h, n_full, offs_n, S,
-                                   col_ok, qk_scale, BLOCK_N, D_PAD, True, MASK_COLS,
-                                   DOT_PRECISION, USE_TMA)
+    h_kv = h // KV_GROUP
+    if HAS_MASK:
+        acc, l_i, m_i = _masked_keys(
+            acc, l_i, m_i, q, k_src, v_src, mask_ptr + b.to(tl.int64) * stride_mb, b, h_kv,
+            start_m, offs_m, m_ok, offs_n, cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks,
+            stride_kh, stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_M, BLOCK_N, D_PAD,
+            MASK_COLS, DOT_PRECISION, USE_TMA)
+    else:
+        acc, l_i, m_i = _all_keys(acc, l_i, m_i, q, k_src, v_src, b, h_kv, offs_n, cols, col_ok,
+                                  S, stride_kb, stride_ks, stride_kh, stride_vb, stride_vs,
+                                  stride_vh, qk_scale, BLOCK_N, D_PAD, MASK_COLS,
+                                  DOT_PRECISION, USE_TMA)
 
-    # lse = ln(sum exp(c s)) = ln2 * (m + log2 l); out = acc / l.
-    lse = (m_i + tl.log2(l_i)) * 0.6931471805599453
+    # lse = ln(sum exp(c s)) = ln2 * (m + log2 l); out = acc / l. A row with no allowed key
+    # (l = 0, masks only) gets out = 0 and lse = -inf.
+    if HAS_MASK:
+        empty = l_i == 0.0
+        l_i = tl.where(empty, 1.0, l_i)
+        lse = tl.where(empty, float("-inf"), (m_i + tl.log2(l_i)) * 0.6931471805599453)
+    else:
+        lse = (m_i + tl.log2(l_i)) * 0.6931471805599453
     tl.store(lse_ptr + (b.to(tl.int64) * H + h) * S + offs_m, lse, mask=m_ok)
     out = acc / l_i[:, None]
     o_at = rows_at(out_dst, b, h, offs_m, cols, stride_ob, stride_os, stride_oh, USE_TMA)

@@ -59,10 +59,12 @@ def _launchable(kind: str, candidates: tuple[Tile, ...]):
     hook = _fwd_tma_pre_hook if kind == "fwd_tma" else None
     configs = [triton.Config({"BLOCK_M": bm, "BLOCK_N": bn}, num_warps=w, num_stages=s,
                              pre_hook=hook) for bm, bn, w, s in candidates]
-    # HAS_ROPE is in the key: the rotation's prologue/epilogue registers can change the winner.
+    # HAS_ROPE is in the key: the rotation's prologue/epilogue registers can change the winner;
+    # so are the mask and the GQA ratio (skipped blocks, the dK/dV loop over query heads).
     # The autotuner adds the dtypes of tensor arguments; descriptors have none, so float16 and
     # bfloat16 launches of the TMA path share one pick (same candidates, same speed).
-    return triton.autotune(configs, key=["S", "HEAD_DIM", "HAS_ROPE"], do_bench=_bench)(fn), {}
+    return triton.autotune(configs, key=["S", "HEAD_DIM", "HAS_ROPE", "HAS_MASK", "KV_GROUP"],
+                           do_bench=_bench)(fn), {}
 
 
 def _dot_precision(dtype: torch.dtype) -> str:
@@ -103,15 +105,17 @@ def _descriptor(x: torch.Tensor) -> TensorDescriptor:
 def _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
                     tiles: AttentionTiles):
     """``(q_in, k_in)`` as the forward reads them: k rotated by the Geo-RoPE kernel when the
-    forward rotates q itself, both rotated (one launch) when it does not; as given without
-    geometry."""
+    forward rotates q itself, both rotated (one launch; two for GQA) when it does not; as
+    given without geometry."""
     if rays is None:
         return q, k
+    geo = (rays, pose, ray_freqs, pose_freqs, num_views, interleaved, False)
     if tiles.rope_in_kernel:
-        return q, geo_rope_forward(k, None, rays, pose, ray_freqs, pose_freqs, num_views,
-                                   interleaved, False)[0]
-    return geo_rope_forward(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
-                            False)
+        return q, geo_rope_forward(k, None, *geo)[0]
+    if k.shape == q.shape:
+        return geo_rope_forward(q, k, *geo)
+    # GQA: k has heads of its own count, so q and k rotate apart.
+    return geo_rope_forward(q, None, *geo)[0], geo_rope_forward(k, None, *geo)[0]
 
 
 def _forward_tokens(q_in, k_in, v, out, q_rot, store_q_rot: bool, tma: bool,
@@ -132,6 +136,16 @@ def _forward_tokens(q_in, k_in, v, out, q_rot, store_q_rot: bool, tma: bool,
     return tokens, kernel, meta
 
 
+def _mask_args(groups, like: torch.Tensor):
+    """``(table, (group_size, G), batch stride)`` of the kernels' group mask: ``groups`` is
+    ``(table (B or 1, G, G) int8 contiguous, group_size)``, or None (a dummy, never read)."""
+    if groups is None:
+        return like, (1, 1), 0
+    table, group_size = groups
+    G = table.shape[-1]
+    return table, (group_size, G), (G * G if table.shape[0] > 1 else 0)
+
+
 def _check_heads(H: int) -> None:
     if H > MAX_GRID_YZ:
         raise ValueError(f"q: the triton attention takes at most {MAX_GRID_YZ} heads, got {H}")
@@ -146,6 +160,13 @@ def _batch_slice(chunk: slice, tensors) -> list:
     return [t if t is None or t.dim() == 1 else t[chunk] for t in tensors]
 
 
+def _groups_slice(chunk: slice, groups):
+    """The batch ``chunk`` of a group mask (one shared table stays whole)."""
+    if groups is None or groups[0].shape[0] == 1:
+        return groups
+    return groups[0][chunk], groups[1]
+
+
 def _cat_batch(parts) -> torch.Tensor:
     """The chunks' outputs along the batch (empty ``(0,)`` placeholders stay one)."""
     return parts[0] if parts[0].dim() == 1 else torch.cat(parts)
@@ -153,21 +174,25 @@ def _cat_batch(parts) -> torch.Tensor:
 
 def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
                       interleaved: bool, softmax_scale: float, save_rotated: bool,
-                      tiles: AttentionTiles | None = None):
+                      tiles: AttentionTiles | None = None, groups=None):
     """Forward launches.
 
     Args:
-        q, k, v: ``(B, S, H, D)`` float16/bfloat16/float32, one dtype, any strides.
+        q: ``(B, S, H, D)``; k, v: ``(B, S, H_kv, D)`` with ``H_kv`` dividing ``H`` (GQA);
+            float16/bfloat16/float32, one dtype, any strides.
         rays ``(B, S, 3)``, pose ``(B, V, 12)``, ray_freqs/pose_freqs ``(D/4,)`` (float32/64),
             or all None for plain attention.
         num_views: ``V``. interleaved: Geo-RoPE pair layout. softmax_scale: ``c`` (any finite).
         save_rotated: also return the rotated q and k (what the backward reads).
         tiles: default ``attention_tiles(D, q.dtype, rays is not None, target_of(q.device))``.
+        groups: ``(table, group_size)``: the int8 ``(B or 1, G, G)`` contiguous table of
+            which group of ``group_size`` tokens attends to which; None: no mask.
 
     Returns:
         ``(out, lse, q_rot, k_rot)``: out ``(B, S, H, D)`` contiguous in q's dtype, lse
-        ``(B, H, S)`` float32 (natural log), q_rot/k_rot ``(B, S, H, D)`` contiguous when
-        ``save_rotated`` and geometry is given, else empty ``(0,)`` tensors.
+        ``(B, H, S)`` float32 (natural log; -inf where a query has no allowed key, whose out
+        is 0), q_rot/k_rot (shapes of q and k) contiguous when ``save_rotated`` and geometry
+        is given, else empty ``(0,)`` tensors.
     """
     assert q.dtype in KERNEL_TOKEN_DTYPES and k.dtype == v.dtype == q.dtype, q.dtype
     B, S, H, D = q.shape
@@ -175,7 +200,8 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     if B > MAX_GRID_YZ:
         parts = [attention_forward(*_batch_slice(b, (q, k, v, rays, pose)), ray_freqs,
                                    pose_freqs, num_views, interleaved, softmax_scale,
-                                   save_rotated, tiles) for b in _batch_chunks(B)]
+                                   save_rotated, tiles, _groups_slice(b, groups))
+                 for b in _batch_chunks(B)]
         return tuple(_cat_batch(p) for p in zip(*parts))
     has_rope = rays is not None
     if tiles is None:
@@ -185,8 +211,9 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     lse = torch.empty((B, H, S), dtype=torch.float32, device=q.device)
     keep = has_rope and save_rotated
     if B * S * H == 0:
-        q_rot = torch.empty((B, S, H, D) if keep else (0,), dtype=q.dtype, device=q.device)
-        return out, lse, q_rot, torch.empty_like(q_rot)
+        def empty(x):
+            return torch.empty(x.shape if keep else (0,), dtype=q.dtype, device=q.device)
+        return out, lse, empty(q), empty(k)
     in_kernel_rope = has_rope and tiles.rope_in_kernel
     store_q_rot = keep and in_kernel_rope
     q_rot = torch.empty((B, S, H, D) if store_q_rot else (0,), dtype=q.dtype, device=q.device)
@@ -201,18 +228,20 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
                                                tiles, d_pad)
         geo = (rays, pose, ray_freqs, pose_freqs) if in_kernel_rope else (None,) * 4
         geo_ptrs, geo_strides = _geometry_args(*geo, q)
+        table, mask_sizes, stride_mb = _mask_args(groups, q)
         grid = lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)  # noqa: E731
         kernel[grid](
-            *tokens, lse, *geo_ptrs,
-            S, S // num_views,
+            *tokens, lse, *geo_ptrs, table,
+            S, S // num_views, *mask_sizes,
             q_in.stride(0), q_in.stride(1), q_in.stride(2),
             k_in.stride(0), k_in.stride(1), k_in.stride(2),
             v.stride(0), v.stride(1), v.stride(2),
             out.stride(0), out.stride(1), out.stride(2),
-            *geo_strides,
+            *geo_strides, stride_mb,
             abs(softmax_scale) * _LOG2E, -1.0 if softmax_scale < 0 else 1.0,
             HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=in_kernel_rope, INTERLEAVED=interleaved,
-            SAVE_Q_ROT=store_q_rot, DOT_PRECISION=_dot_precision(q.dtype), USE_TMA=tma, **meta,
+            SAVE_Q_ROT=store_q_rot, DOT_PRECISION=_dot_precision(q.dtype), USE_TMA=tma,
+            HAS_MASK=groups is not None, KV_GROUP=H // k.shape[2], **meta,
         )
     k_rot = k_in if keep else torch.empty((0,), dtype=q.dtype, device=q.device)
     return out, lse, q_rot, k_rot
@@ -220,7 +249,7 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
 
 def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
                        pose_freqs, num_views: int, interleaved: bool, softmax_scale: float,
-                       tiles: AttentionTiles | None = None):
+                       tiles: AttentionTiles | None = None, groups=None):
     """Backward launches: delta, dK/dV, dQ.
 
     Args:
@@ -229,9 +258,10 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
             themselves for plain attention). v, out: as in the forward. lse: ``(B, H, S)``.
         rays, pose, ray_freqs, pose_freqs, num_views, interleaved, softmax_scale: as forward.
         tiles: default ``attention_tiles`` for these inputs, as the forward.
+        groups: the forward's group mask, or None.
 
     Returns:
-        ``(dq, dk, dv)``, contiguous ``(B, S, H, D)`` in the tokens' dtype (gradients with
+        ``(dq, dk, dv)``, contiguous, shapes of q, k, v, in the tokens' dtype (gradients with
         respect to the unrotated q and k).
     """
     B, S, H, D = q_rot.shape
@@ -240,11 +270,13 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
         parts = [attention_backward(*_batch_slice(b, (dout, dlse, q_rot, k_rot, v, out, lse,
                                                       rays, pose)),
                                     ray_freqs, pose_freqs, num_views, interleaved,
-                                    softmax_scale, tiles) for b in _batch_chunks(B)]
+                                    softmax_scale, tiles, _groups_slice(b, groups))
+                 for b in _batch_chunks(B)]
         return tuple(torch.cat(p) for p in zip(*parts))
+    H_kv = k_rot.shape[2]
     dq = torch.empty((B, S, H, D), dtype=q_rot.dtype, device=q_rot.device)
-    dk = torch.empty_like(dq)
-    dv = torch.empty_like(dq)
+    dk = torch.empty((B, S, H_kv, D), dtype=q_rot.dtype, device=q_rot.device)
+    dv = torch.empty_like(dk)
     if B * S * H == 0:
         return dq, dk, dv
     dout, q_rot, k_rot, v = _unit_last(dout), _unit_last(q_rot), _unit_last(k_rot), _unit_last(v)
@@ -256,13 +288,14 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
     if dlse is not None:
         dlse = dlse.to(torch.float32).contiguous()
     geo_ptrs, geo_strides = _geometry_args(rays, pose, ray_freqs, pose_freqs, q_rot)
+    table, mask_sizes, stride_mb = _mask_args(groups, q_rot)
     common = dict(HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=has_rope, INTERLEAVED=interleaved,
-                  DOT_PRECISION=_dot_precision(q_rot.dtype))
+                  DOT_PRECISION=_dot_precision(q_rot.dtype), HAS_MASK=groups is not None,
+                  KV_GROUP=H // H_kv)
     strides = (q_rot.stride(0), q_rot.stride(1), q_rot.stride(2),
                k_rot.stride(0), k_rot.stride(1), k_rot.stride(2),
                v.stride(0), v.stride(1), v.stride(2),
-               dout.stride(0), dout.stride(1), dout.stride(2),
-               dq.stride(0), dq.stride(1), dq.stride(2))
+               dout.stride(0), dout.stride(1), dout.stride(2))
     scales = (softmax_scale * _LOG2E, softmax_scale)
     with device_guard(q_rot):
         attention_delta_kernel[(triton.cdiv(S, tiles.delta_rows), H, B)](
@@ -273,14 +306,16 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
             num_warps=4,
         )
         kernel, meta = _launchable("dkdv", tiles.dkdv)
-        kernel[lambda m: (triton.cdiv(S, m["BLOCK_N"]), H, B)](
-            q_rot, k_rot, v, dout, lse, delta, dk, dv, *geo_ptrs, S, S // num_views,
-            *strides, *geo_strides, *scales, **common, **meta,
+        kernel[lambda m: (triton.cdiv(S, m["BLOCK_N"]), H_kv, B)](
+            q_rot, k_rot, v, dout, lse, delta, dk, dv, *geo_ptrs, table, S, S // num_views,
+            *mask_sizes, *strides, dk.stride(0), dk.stride(1), dk.stride(2), *geo_strides,
+            stride_mb, *scales, **common, **meta,
         )
         kernel, meta = _launchable("dq", tiles.dq)
         kernel[lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)](
-            q_rot, k_rot, v, dout, lse, delta, dq, *geo_ptrs, S, S // num_views,
-            *strides, *geo_strides, *scales, **common, **meta,
+            q_rot, k_rot, v, dout, lse, delta, dq, *geo_ptrs, table, S, S // num_views,
+            *mask_sizes, *strides, dq.stride(0), dq.stride(1), dq.stride(2), *geo_strides,
+            stride_mb, *scales, **common, **meta,
         )
     return dq, dk, dv
 

@@ -1,5 +1,6 @@
 """``@triton.jit`` helpers of the attention kernels: the column map of a tile, tile loads and
-stores (pointer tiles or TMA boxes of a tensor descriptor), and Geo-RoPE of a tile.
+stores (pointer tiles or TMA boxes of a tensor descriptor), Geo-RoPE of a tile, and the group
+mask of a pair of tiles.
 
 Tiles are ``D_PAD = next_pow2(max(D, 16))`` columns wide. Rotate-half heads with ``D < D_PAD``
 load channels through a column map that keeps each quarter at a fixed quarter of the tile, so
@@ -25,6 +26,8 @@ __all__ = [
     "rotate_tile",
     "tile_cos_sin",
     "grad_epilogue",
+    "block_state",
+    "pair_allowed",
 ]
 
 
@@ -162,3 +165,30 @@ def grad_epilogue(acc, softmax_scale, rays_ptr, pose_ptr, ray_freqs_ptr, pose_fr
                                 stride_pc, stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
         acc = rotate_tile(acc, cos, -sin, ROWS, D_PAD, INTERLEAVED)
     return acc
+
+
+@triton.jit
+def block_state(table, q_first, q_last, k_first, k_last, GROUP_L, G):
+    """Whether any and whether every (query, key) pair of the tokens ``q_first..q_last`` x
+    ``k_first..k_last`` (inclusive) is allowed by the ``(G, G)`` int8 group table ``table``
+    (groups of ``GROUP_L`` tokens): the groups a tile pair spans, read as scalars (a tile of
+    at most ``BLOCK`` tokens spans at most ``BLOCK / GROUP_L + 1`` groups)."""
+    seen = tl.full([], 0, tl.int32)
+    every = tl.full([], 1, tl.int32)
+    for gi in range(q_first // GROUP_L, q_last // GROUP_L + 1):
+        for gj in range(k_first // GROUP_L, k_last // GROUP_L + 1):
+            a = tl.load(table + gi * G + gj).to(tl.int32)
+            seen = seen | a
+            every = every & a
+    return seen != 0, every != 0
+
+
+@triton.jit
+def pair_allowed(table, offs_q, q_ok, offs_k, k_ok, GROUP_L, G):
+    """``[Q, K]`` bool: query token ``offs_q[i]`` may attend to key token ``offs_k[j]`` (its
+    group pair is allowed in ``table`` and both are tokens of the sequence)."""
+    ok = q_ok[:, None] & k_ok[None, :]
+    a = tl.load(table + (offs_q // GROUP_L)[:, None] * G + (offs_k // GROUP_L)[None, :],
+                mask=ok, other=0)
+    return ok & (a != 0)
+

@@ -151,14 +151,16 @@ def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: i
     (Triton Geo-RoPE of q and k, then ``scaled_dot_product_attention``, which picks cuDNN
     where it can). float32 tokens go to SDPA too: the fused kernel's float32 path uses exact
     FMA dots. Elsewhere: ``"sdpa"``, or ``"reference"`` when ``return_lse`` (neither SDPA nor
-    the C++ backend returns lse). ``grouped`` (a group mask or GQA, which the fused kernels do
-    not take): ``"sdpa"``, or ``"reference"`` when ``return_lse``.
+    the C++ backend returns lse). ``grouped`` (a group mask or GQA): SDPA, or with
+    ``return_lse`` the Triton kernels (CUDA) or the reference, until the masked kernels have
+    been measured against SDPA's.
     """
-    if (grouped or device.type != "cuda" or _triton_problem(device) is not None
-            or dtype == torch.float64):
+    if device.type != "cuda" or _triton_problem(device) is not None or dtype == torch.float64:
         return "reference" if return_lse else "sdpa"
     if return_lse:
         return "triton"
+    if grouped:
+        return "sdpa"
     if dtype in (torch.float16, torch.bfloat16) and head_dim <= _FUSED_MAX_HEAD_DIM:
         return "triton"
     return "sdpa"

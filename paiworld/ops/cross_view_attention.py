@@ -116,10 +116,11 @@ def cross_view_attention(
             may attend to the keys of group ``j``.
         causal_groups: group ``i`` attends to groups ``j <= i`` only (AND ``group_mask``).
             A query whose keys are all masked gets a zero output and ``lse = -inf``, and sends
-            no gradient. Masks and GQA run on ``"sdpa"``, ``"cpp"`` and ``"reference"``
-            (``"auto"`` picks SDPA, or the reference for ``return_lse``). A NaN in a masked
-            key stays out of the reference's output; SDPA adds the mask to the scores, so on
-            the SDPA routes it reaches every query of its batch entry.
+            no gradient. Every backend takes masks and GQA; the triton kernels skip the
+            block pairs the mask forbids (``"auto"`` picks SDPA for them, or the triton
+            kernels for ``return_lse`` on CUDA). A NaN in a masked key stays out of the
+            reference's and the triton kernels' output; SDPA adds the mask to the scores, so
+            on the SDPA routes it reaches every query of its batch entry.
         backend: ``"auto"`` (CUDA: fused Triton kernel or Triton Geo-RoPE + SDPA, chosen per
             shape; CPU: Geo-RoPE + SDPA, or the reference when ``return_lse``), ``"triton"``,
             ``"sdpa"`` (fastest Geo-RoPE backend, then PyTorch SDPA), ``"cpp"`` (cpp Geo-RoPE,
@@ -154,17 +155,6 @@ def _dispatch(backend, q, k, v, num_views, geometry, interleaved, softmax_scale,
     if backend == "auto":
         backend = attention_auto_backend(q.device, q.dtype, q.shape[-1], return_lse=return_lse,
                                          grouped=grouped)
-    if grouped and backend == "triton":
-        raise ValueError("group masks and GQA (k, v with fewer heads than q) run on backends "
-                         "'sdpa', 'cpp' and 'reference'; the triton attention kernels do not "
-                         "take them")
-    if backend == "reference" and grouped:
-        group_size, group_mask, causal_groups = groups or (None, None, False)
-        return get_impl("cross_view_attention", backend, q.device)(
-            q, k, v, num_views=num_views, rays=rays, pose=pose, ray_freqs=ray_freqs,
-            pose_freqs=pose_freqs, interleaved=interleaved, softmax_scale=softmax_scale,
-            return_lse=return_lse, group_size=group_size, group_mask=group_mask,
-            causal_groups=causal_groups)
     if backend in ("sdpa", "cpp"):
         if return_lse:
             raise ValueError(f"return_lse=True is not supported by backend {backend!r}; use "
@@ -179,10 +169,18 @@ def _dispatch(backend, q, k, v, num_views, geometry, interleaved, softmax_scale,
     if backend == "triton" and geometry_requires_grad(rays, pose, ray_freqs, pose_freqs):
         # The fused kernel differentiates q, k and v only: rotate first (with the geometry's
         # gradient), then attend without geometry.
-        q, k = rotate_with_geometry_grad(get_impl("geo_rope_qk", "triton", q.device), (q, k),
-                                         rays, pose, ray_freqs, pose_freqs,
-                                         num_views=num_views, interleaved=interleaved)
+        geo = (rays, pose, ray_freqs, pose_freqs)
+        if k.shape == q.shape:
+            q, k = rotate_with_geometry_grad(get_impl("geo_rope_qk", "triton", q.device),
+                                             (q, k), *geo, num_views=num_views,
+                                             interleaved=interleaved)
+        else:  # GQA: q and k rotate apart
+            (q,), (k,) = (rotate_with_geometry_grad(
+                get_impl("geo_rope", "triton", q.device), (x,), *geo, num_views=num_views,
+                interleaved=interleaved) for x in (q, k))
         rays = pose = ray_freqs = pose_freqs = None
+    group_size, group_mask, causal_groups = groups or (None, None, False)
     return impl(q, k, v, num_views=num_views, rays=rays, pose=pose, ray_freqs=ray_freqs,
                 pose_freqs=pose_freqs, interleaved=interleaved, softmax_scale=softmax_scale,
-                return_lse=return_lse)
+                return_lse=return_lse, group_size=group_size, group_mask=group_mask,
+                causal_groups=causal_groups)
