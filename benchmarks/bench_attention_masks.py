@@ -1,7 +1,8 @@
 """Masked and GQA attention (``ops.cross_view_attention`` with ``group_mask`` / ``causal_groups``
-and k, v of fewer heads) against what a user would write: SDPA with the dense bool mask and
-FlexAttention (compiled) with the equivalent block mask, and the same op unmasked for scale;
-forward and forward+backward, no Geo-RoPE (the attention core alone).
+and k, v of fewer heads; ``auto`` and, on CUDA, the Triton kernels that skip forbidden block
+pairs) against what a user would write: SDPA with the dense bool mask and FlexAttention
+(compiled) with the equivalent block mask, and the same ops unmasked for scale; forward and
+forward+backward, no Geo-RoPE (the attention core alone).
 
 Full shapes, bf16, H 40 / H_kv 8, D 128:
 
@@ -66,6 +67,10 @@ def _peers(device, S: int, group_size: int, allowed_groups: torch.Tensor, causal
             S, group_size, None if causal else allowed_groups.to(device), causal, device)),
     }
     if device.type == "cuda":
+        peers["triton (masked)"] = functools.partial(ops.cross_view_attention, num_views=1,
+                                                     backend="triton", **mask)
+        peers["triton (full, for scale)"] = functools.partial(ops.cross_view_attention,
+                                                              num_views=1, backend="triton")
         peers["flex_attention compiled + block mask"] = _flex(group_size, allowed_groups, S,
                                                               device)
     return peers
