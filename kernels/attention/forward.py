@@ -89,26 +89,16 @@ def _fwd_block_masked(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_m, m_ok,
 
 
 @triton.jit
-def _all_keys(acc, l_i, m_i, q, k_src, v_src, b, h_kv, offs_n, cols, col_ok, S, stride_kb,
-              stride_ks, stride_kh, stride_vb, stride_vs, stride_vh, qk_scale,
-              BLOCK_N: tl.constexpr, D_PAD: tl.constexpr, MASK_COLS: tl.constexpr,
-              DOT_PRECISION: tl.constexpr, USE_TMA: tl.constexpr):
-    """The online softmax over every K block: full blocks unmasked, the tail one masked."""
-    k_at = rows_at(k_src, b, h_kv, offs_n, cols, stride_kb, stride_ks, stride_kh, USE_TMA)
-    v_at = rows_at(v_src, b, h_kv, offs_n, cols, stride_vb, stride_vs, stride_vh, USE_TMA)
-    n_full = S - S % BLOCK_N
-    for start_n in range(0, n_full, BLOCK_N):
-        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_n, S,
-                                   col_ok, qk_scale, BLOCK_N, D_PAD, False, MASK_COLS,
-                                   DOT_PRECISION, USE_TMA)
-        if not USE_TMA:
-            k_at += BLOCK_N * stride_ks
-            v_at += BLOCK_N * stride_vs
-    if n_full < S:
-        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h_kv, n_full, offs_n, S,
-                                   col_ok, qk_scale, BLOCK_N, D_PAD, True, MASK_COLS,
-                                   DOT_PRECISION, USE_TMA)
-    return acc, l_i, m_i
+def _row_stats(m_i, l_i, HAS_MASK: tl.constexpr):
+    """``(lse, l)``: lse = ln(sum exp(c s)) = ln2 * (m + log2 l), and the divisor of out =
+    acc / l; a row with no allowed key (l = 0, masks only) gets lse = -inf and out = 0."""
+    if HAS_MASK:
+        empty = l_i == 0.0
+        l_i = tl.where(empty, 1.0, l_i)
+        lse = tl.where(empty, float("-inf"), (m_i + tl.log2(l_i)) * 0.6931471805599453)
+    else:
+        lse = (m_i + tl.log2(l_i)) * 0.6931471805599453
+    return lse, l_i
 
 
 @triton.jit
@@ -214,7 +204,6 @@ def attention_fwd_kernel(
     start_m = pid_m * BLOCK_M
     offs_m = start_m + tl.arange(0, BLOCK_M)
     m_ok = offs_m < S
-
     q = _q_tile(q_src, q_rot_dst, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, b, h,
                 start_m, offs_m, m_ok, cols, col_ok, S, L, stride_qb, stride_qs, stride_qh,
                 stride_ob, stride_os, stride_oh, stride_rb, stride_rs, stride_rc, stride_pb,
@@ -234,19 +223,21 @@ def attention_fwd_kernel(
             stride_kh, stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_M, BLOCK_N, D_PAD,
             MASK_COLS, DOT_PRECISION, USE_TMA)
     else:
-        acc, l_i, m_i = _all_keys(acc, l_i, m_i, q, k_src, v_src, b, h_kv, offs_n, cols, col_ok,
-                                  S, stride_kb, stride_ks, stride_kh, stride_vb, stride_vs,
-                                  stride_vh, qk_scale, BLOCK_N, D_PAD, MASK_COLS,
-                                  DOT_PRECISION, USE_TMA)
-
-    # lse = ln(sum exp(c s)) = ln2 * (m + log2 l); out = acc / l. A row with no allowed key
-    # (l = 0, masks only) gets out = 0 and lse = -inf.
-    if HAS_MASK:
-        empty = l_i == 0.0
-        l_i = tl.where(empty, 1.0, l_i)
-        lse = tl.where(empty, float("-inf"), (m_i + tl.log2(l_i)) * 0.6931471805599453)
-    else:
-        lse = (m_i + tl.log2(l_i)) * 0.6931471805599453
+        k_at = rows_at(k_src, b, h_kv, offs_n, cols, stride_kb, stride_ks, stride_kh, USE_TMA)
+        v_at = rows_at(v_src, b, h_kv, offs_n, cols, stride_vb, stride_vs, stride_vh, USE_TMA)
+        n_full = S - S % BLOCK_N
+        for start_n in range(0, n_full, BLOCK_N):
+            acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_n,
+                                       S, col_ok, qk_scale, BLOCK_N, D_PAD, False, MASK_COLS,
+                                       DOT_PRECISION, USE_TMA)
+            if not USE_TMA:
+                k_at += BLOCK_N * stride_ks
+                v_at += BLOCK_N * stride_vs
+        if n_full < S:
+            acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h_kv, n_full, offs_n,
+                                       S, col_ok, qk_scale, BLOCK_N, D_PAD, True, MASK_COLS,
+                                       DOT_PRECISION, USE_TMA)
+    lse, l_i = _row_stats(m_i, l_i, HAS_MASK)
     tl.store(lse_ptr + (b.to(tl.int64) * H + h) * S + offs_m, lse, mask=m_ok)
     out = acc / l_i[:, None]
     o_at = rows_at(out_dst, b, h, offs_m, cols, stride_ob, stride_os, stride_oh, USE_TMA)
