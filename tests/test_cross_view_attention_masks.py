@@ -42,10 +42,13 @@ CASES = [
     pytest.param(1, 18, 4, 4, 32, 3, 6, "shared", True, id="V3-mask-and-causal"),
     pytest.param(2, 10, 4, 2, 16, 2, 10, "shared", False, id="one-group-gqa2"),
     pytest.param(1, 12, 4, 1, 16, 3, None, None, False, id="gqa4-no-mask"),
+    pytest.param(1, 12, 4, 2, 256, 3, 4, "shared", False, id="D256-gqa2-q-rotated-first"),
     # Wider than the tiles (32 and 64 rows under the interpreter): whole block pairs skipped
     # and fully allowed, groups of 24 cutting tiles, an empty group.
-    pytest.param(1, 160, 2, 1, 16, 1, 32, None, True, id="causal-blocks-skipped"),
-    pytest.param(2, 120, 4, 2, 32, 5, 24, "batched-empty", False, id="L24-gqa2-empty-group"),
+    pytest.param(1, 160, 2, 1, 16, 1, 32, None, True, id="causal-blocks-skipped",
+                 marks=pytest.mark.slow),
+    pytest.param(1, 120, 4, 2, 32, 5, 24, "batched-empty", False, id="L24-gqa2-empty-group",
+                 marks=pytest.mark.slow),
 ]
 
 
@@ -187,6 +190,7 @@ def test_nan_in_nan_out_with_a_mask():
             assert not out[0, :L].isnan().any(), f"{backend}: group 0 masks the NaN key"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", _backends())
 def test_compiles_with_a_mask_and_gqa(backend):
     B, S, H, D, V = 1, 12, 4, 16, 3

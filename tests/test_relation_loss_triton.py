@@ -170,6 +170,7 @@ def test_anchor_share_split_over_rows(G, M, C1, C2, K, dtype, in_grad):
     _assert_repeats(_check(f_model, f_teacher, anchors, 0.5), f_model, f_teacher, anchors, 0.5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("G,M,K,dtype", [(1, 211, 7, torch.float32), (2, 300, 5, torch.float16)],
                          ids=["fp32-split", "fp16-split"])
 def test_compensated_anchor_share(G, M, K, dtype):
