@@ -85,18 +85,15 @@ def _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_m, S, c
 
 @triton.jit
 def _dkdv_block_masked(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_m, offs_n,
-                       n_ok, S, col_ok, qk_scale, table, GROUP_L, G, PAIR_MASK: tl.constexpr,
-                       MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
-    # _dkdv_block with p^T = 0 on forbidden pairs (and padding queries).
+                       n_ok, S, col_ok, qk_scale, table, GROUP_L, G, MASK_COLS: tl.constexpr,
+                       DOT_PRECISION: tl.constexpr):
+    # _dkdv_block with p^T = 0 on the pairs the group table forbids (and padding queries).
     m_ok = offs_m < S
     q = load_tile(q_ptrs, m_ok, col_ok, True, MASK_COLS)
     g = load_tile(g_ptrs, m_ok, col_ok, True, MASK_COLS)
     lse2 = tl.load(lse_ptrs, mask=m_ok, other=0.0) * 1.4426950408889634
     delta = tl.load(delta_ptrs, mask=m_ok, other=0.0)
-    if PAIR_MASK:
-        ok = tl.trans(pair_allowed(table, offs_m, m_ok, offs_n, n_ok, GROUP_L, G))
-    else:
-        ok = n_ok[:, None] & m_ok[None, :]
+    ok = tl.trans(pair_allowed(table, offs_m, m_ok, offs_n, n_ok, GROUP_L, G))
     s_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
     p_t = tl.where(ok, tl.exp2(s_t * qk_scale - lse2[None, :]), 0.0)
     dv = tl.dot(p_t.to(g.dtype), g, dv, input_precision=DOT_PRECISION)
@@ -113,7 +110,8 @@ def _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, b, h
                   BLOCK_N: tl.constexpr, HAS_MASK: tl.constexpr, KV_GROUP: tl.constexpr,
                   MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
     """dK/dV of kv head ``h`` over the Q blocks of its ``KV_GROUP`` query heads that the
-    group table allows (all of them without a mask)."""
+    group table allows (all of them without a mask): fully allowed blocks as the unmasked
+    loop's tail block, partial ones masked pair by pair."""
     n_last = tl.minimum(pid_n * BLOCK_N + BLOCK_N, S) - 1
     for j in range(KV_GROUP):
         hq = h * KV_GROUP + j
@@ -128,17 +126,15 @@ def _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, b, h
                                           pid_n * BLOCK_N, n_last, GROUP_L, G)
             else:
                 seen, every = True, True
-            if seen:
-                if every:
-                    dk, dv = _dkdv_block_masked(
-                        dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
-                        delta_ptr + stats + rows, rows, offs_n, n_ok, S, col_ok, qk_scale,
-                        table, GROUP_L, G, False, MASK_COLS, DOT_PRECISION)
-                else:
-                    dk, dv = _dkdv_block_masked(
-                        dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
-                        delta_ptr + stats + rows, rows, offs_n, n_ok, S, col_ok, qk_scale,
-                        table, GROUP_L, G, True, MASK_COLS, DOT_PRECISION)
+            if every:
+                dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
+                                     delta_ptr + stats + rows, rows, S, col_ok, qk_scale, True,
+                                     MASK_COLS, DOT_PRECISION)
+            elif seen:
+                dk, dv = _dkdv_block_masked(
+                    dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
+                    delta_ptr + stats + rows, rows, offs_n, n_ok, S, col_ok, qk_scale, table,
+                    GROUP_L, G, MASK_COLS, DOT_PRECISION)
     return dk, dv
 
 
@@ -243,16 +239,14 @@ def _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_n, S, col_ok, qk_scale
 
 @triton.jit
 def _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, offs_n, S, col_ok,
-                     qk_scale, table, GROUP_L, G, PAIR_MASK: tl.constexpr,
-                     MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
-    # _dq_block with p = 0 on forbidden pairs (and padding keys).
+                     qk_scale, table, GROUP_L, G, MASK_COLS: tl.constexpr,
+                     DOT_PRECISION: tl.constexpr):
+    # _dq_block with p = 0 on the pairs the group table forbids (and padding keys); a query
+    # with no key (lse = -inf) has none allowed, so its inf never leaves the where.
     n_ok = offs_n < S
     k = load_tile(k_ptrs, n_ok, col_ok, True, MASK_COLS)
     v = load_tile(v_ptrs, n_ok, col_ok, True, MASK_COLS)
-    if PAIR_MASK:
-        ok = pair_allowed(table, offs_m, m_ok, offs_n, n_ok, GROUP_L, G)
-    else:
-        ok = (offs_m >= 0)[:, None] & n_ok[None, :]
+    ok = pair_allowed(table, offs_m, m_ok, offs_n, n_ok, GROUP_L, G)
     s = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
     p = tl.where(ok, tl.exp2(s * qk_scale - lse2[:, None]), 0.0)
     dp = tl.dot(g, tl.trans(v), input_precision=DOT_PRECISION)
@@ -266,7 +260,8 @@ def _dq_masked(dq, q, g, lse2, delta, k_ptr, v_ptr, table, b, h_kv, pid_m, offs_
                cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks, stride_kh, stride_vb,
                stride_vs, stride_vh, qk_scale, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
                MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
-    """dQ over the K blocks the group table allows for this Q block."""
+    """dQ over the K blocks the group table allows for this Q block: fully allowed ones as
+    the unmasked loop's tail block, partial ones masked pair by pair."""
     m_last = tl.minimum(pid_m * BLOCK_M + BLOCK_M, S) - 1
     for start_n in range(0, S, BLOCK_N):
         keys = start_n + offs_n
@@ -274,15 +269,12 @@ def _dq_masked(dq, q, g, lse2, delta, k_ptr, v_ptr, table, b, h_kv, pid_m, offs_
         v_ptrs = rows_at(v_ptr, b, h_kv, keys, cols, stride_vb, stride_vs, stride_vh, False)
         seen, every = block_state(table, pid_m * BLOCK_M, m_last, start_n,
                                   tl.minimum(start_n + BLOCK_N, S) - 1, GROUP_L, G)
-        if seen:
-            if every:
-                dq = _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, keys,
-                                      S, col_ok, qk_scale, table, GROUP_L, G, False, MASK_COLS,
-                                      DOT_PRECISION)
-            else:
-                dq = _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, keys,
-                                      S, col_ok, qk_scale, table, GROUP_L, G, True, MASK_COLS,
-                                      DOT_PRECISION)
+        if every:
+            dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, keys, S, col_ok, qk_scale,
+                           True, MASK_COLS, DOT_PRECISION)
+        elif seen:
+            dq = _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, keys, S,
+                                  col_ok, qk_scale, table, GROUP_L, G, MASK_COLS, DOT_PRECISION)
     return dq
 
 

@@ -64,18 +64,15 @@ def _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_n, S, col_ok, q
 @triton.jit
 def _fwd_block_masked(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_m, m_ok, offs_n, S,
                       col_ok, qk_scale, table, GROUP_L, G, BLOCK_N: tl.constexpr,
-                      D_PAD: tl.constexpr, PAIR_MASK: tl.constexpr, MASK_COLS: tl.constexpr,
-                      DOT_PRECISION: tl.constexpr, USE_TMA: tl.constexpr):
-    # As _fwd_block on t = qk_scale * s set to -inf where a pair is masked (after the scale,
-    # so qk_scale = 0 stays exact); a row with no allowed key yet keeps m = -inf, and its
-    # update uses 0 in place of m so that nothing turns into -inf - -inf.
+                      D_PAD: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr,
+                      USE_TMA: tl.constexpr):
+    # As _fwd_block on t = qk_scale * s set to -inf where the group table forbids a pair
+    # (after the scale, so qk_scale = 0 stays exact); a row with no allowed key yet keeps
+    # m = -inf, and its update uses 0 in place of m so that nothing turns into -inf - -inf.
     n_ok = start_n + offs_n < S
     k = load_rows(k_at, b, h, start_n, n_ok, col_ok, BLOCK_N, D_PAD, True, MASK_COLS, USE_TMA)
     t = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION) * qk_scale
-    if PAIR_MASK:
-        ok = pair_allowed(table, offs_m, m_ok, start_n + offs_n, n_ok, GROUP_L, G)
-    else:
-        ok = (offs_m >= 0)[:, None] & n_ok[None, :]
+    ok = pair_allowed(table, offs_m, m_ok, start_n + offs_n, n_ok, GROUP_L, G)
     t = tl.where(ok, t, float("-inf"))
     m_new = tl.maximum(m_i, tl.max(t, 1))
     m_use = tl.where(m_new == float("-inf"), 0.0, m_new)
@@ -108,7 +105,8 @@ def _masked_keys(acc, l_i, m_i, q, k_src, v_src, table, b, h_kv, start_m, offs_m
                  D_PAD: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr,
                  USE_TMA: tl.constexpr):
     """The online softmax over the K blocks the group table allows for this Q block: none
-    allowed, skipped; all, unmasked; some, masked pair by pair."""
+    allowed, skipped; all, as the unmasked loop's tail block (every query then has a key);
+    some, masked pair by pair."""
     q_last = tl.minimum(start_m + BLOCK_M, S) - 1
     for start_n in range(0, S, BLOCK_N):
         k_at = rows_at(k_src, b, h_kv, start_n + offs_n, cols, stride_kb, stride_ks, stride_kh,
@@ -117,17 +115,15 @@ def _masked_keys(acc, l_i, m_i, q, k_src, v_src, table, b, h_kv, start_m, offs_m
                        USE_TMA)
         seen, every = block_state(table, start_m, q_last, start_n,
                                   tl.minimum(start_n + BLOCK_N, S) - 1, GROUP_L, G)
-        if seen:
-            if every:
-                acc, l_i, m_i = _fwd_block_masked(
-                    acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_m, m_ok, offs_n, S,
-                    col_ok, qk_scale, table, GROUP_L, G, BLOCK_N, D_PAD, False, MASK_COLS,
-                    DOT_PRECISION, USE_TMA)
-            else:
-                acc, l_i, m_i = _fwd_block_masked(
-                    acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_m, m_ok, offs_n, S,
-                    col_ok, qk_scale, table, GROUP_L, G, BLOCK_N, D_PAD, True, MASK_COLS,
-                    DOT_PRECISION, USE_TMA)
+        if every:
+            acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_n,
+                                       S, col_ok, qk_scale, BLOCK_N, D_PAD, True, MASK_COLS,
+                                       DOT_PRECISION, USE_TMA)
+        elif seen:
+            acc, l_i, m_i = _fwd_block_masked(
+                acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_m, m_ok, offs_n, S,
+                col_ok, qk_scale, table, GROUP_L, G, BLOCK_N, D_PAD, MASK_COLS, DOT_PRECISION,
+                USE_TMA)
     return acc, l_i, m_i
 
 

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from paiworld import ops
+from paiworld.ops._validation import check_bool
 
 from .cameras import Cameras
 from .layers import (AdaLNModulation, QKVProjection, check_backend, check_channels, check_cond,
@@ -145,8 +146,7 @@ class TemporalAttention(nn.Module):
         self.backend = check_backend(backend)
         # Rope3D's default axes need d_h = d_w = 2 * (D // 6) >= 2, so D >= 8.
         check_heads(dim, num_heads, min_head_dim=8)
-        if not isinstance(causal, bool):
-            raise TypeError(f"causal must be a bool, got {type(causal).__name__}")
+        check_bool("causal", causal)
         self.dim, self.causal = dim, causal
         self.qkv = QKVProjection(dim, num_heads, num_kv_heads=num_kv_heads, qk_norm=qk_norm,
                                  fused=fused_qkv, bias=qkv_bias)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from paiworld.ops._validation import MAX_HEAD_DIM
+from paiworld.ops._validation import MAX_HEAD_DIM, check_bool
 
 from .attention import (CrossViewAttention, SpatialConcatAttention, TemporalAttention,
                         _check_cameras)
@@ -149,8 +149,7 @@ class MultiViewDiTConfig:
         check_rope_backend(self.rope_backend, self.attention_backend)
         check_kv_heads(self.num_heads, self.num_kv_heads)
         for name in ("fused_qkv", "qkv_bias", "causal_frames"):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+            check_bool(name, getattr(self, name))
 
     def projections(self) -> dict:
         """The keyword arguments every attention layer's projections take."""

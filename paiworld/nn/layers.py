@@ -12,7 +12,7 @@ from torch import nn
 
 from paiworld._dtypes import compute_dtype
 from paiworld.ops import _backends
-from paiworld.ops._validation import MAX_HEAD_DIM, check_int
+from paiworld.ops._validation import MAX_HEAD_DIM, check_bool, check_int
 
 __all__ = ["HeadRMSNorm", "AdaLNModulation", "modulate", "QKVProjection", "FeedForward",
            "check_backend", "check_rope_backend", "check_heads", "check_positive_real",
@@ -179,8 +179,7 @@ class QKVProjection(nn.Module):
         self.head_dim = check_heads(dim, num_heads)
         self.num_kv_heads = check_kv_heads(num_heads, num_kv_heads)
         for name, value in (("qk_norm", qk_norm), ("fused", fused), ("bias", bias)):
-            if not isinstance(value, bool):
-                raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+            check_bool(name, value)
         self.fused = fused
         kv = self.num_kv_heads * self.head_dim
         self.widths = (dim, kv, kv)

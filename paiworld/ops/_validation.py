@@ -74,9 +74,9 @@ def check_like(name: str, x, ref_name: str, ref: torch.Tensor) -> None:
 def check_kv(k, v, q: torch.Tensor) -> None:
     """k and v are ``(B, S, H_kv, D)`` token tensors of one shape, q's dtype and device, with
     ``H_kv`` dividing q's ``H`` (GQA/MQA; ``H_kv = H`` is plain multi-head)."""
+    B, S, H, D = q.shape
     for name, x in (("k", k), ("v", v)):
         check_tensor(name, x, 4, TOKEN_DTYPES, "(B, S, H_kv, D)")
-        B, S, H, D = q.shape
         if (x.shape[0], x.shape[1], x.shape[3]) != (B, S, D) or x.shape[2] == 0 \
                 or H % x.shape[2] != 0:
             raise ValueError(f"{name} must have shape (B, S, H_kv, D) with B, S, D of q "
