@@ -147,11 +147,62 @@ def _check_backend(backend, B, S, H, H_kv, D, V, group_size, kind, causal, dtype
         assert torch.equal(got[1][:, rows], torch.zeros_like(got[1][:, rows])), "their dq"
 
 
+@pytest.mark.parametrize("S,group_size,row_block,col_block,rows_are_keys,batched", [
+    pytest.param(100, 10, 32, 16, False, False, id="tails-both-axes"),
+    pytest.param(96, 24, 32, 32, True, True, id="keys-on-rows-batched"),
+    pytest.param(64, 64, 16, 32, False, False, id="one-group"),
+])
+def test_block_map_lists_the_blocks_a_program_visits(S, group_size, row_block, col_block,
+                                                      rows_are_keys, batched):
+    """The triton kernels' block map against the token mask, block pair by block pair: kind 0
+    where every pair is allowed (never the loop's tail block), kind 1 where some are, no entry
+    where none are; indices ascending."""
+    from paiworld.kernels.attention.blocks import block_map
+
+    G = S // group_size
+    groups = torch.rand(2 if batched else 1, G, G) < 0.5
+    got = block_map(groups.to(torch.int8), group_size, S, row_block, col_block, rows_are_keys)
+    for b in range(groups.shape[0]):
+        tokens = groups[b].repeat_interleave(group_size, 0).repeat_interleave(group_size, 1)
+        if rows_are_keys:
+            tokens = tokens.T
+        for r, r0 in enumerate(range(0, S, row_block)):
+            expect = ([], [])
+            for c, c0 in enumerate(range(0, S, col_block)):
+                pairs = tokens[r0:r0 + row_block, c0:c0 + col_block]
+                if pairs.all() and c0 + col_block <= S:
+                    expect[0].append(c)
+                elif pairs.any():
+                    expect[1].append(c)
+            for kind in (0, 1):
+                n = int(got[b, r, kind, 0])
+                listed = got[b, r, kind, 1:1 + n].tolist()
+                assert listed == expect[kind], f"batch {b} row block {r} kind {kind}"
+
+
+def test_forbidden_blocks_are_never_read():
+    """NaN in every value of the key blocks a query block may not attend to: the triton kernels
+    skip those blocks (a masked visit would multiply p = 0 by NaN), so its output and dq stay
+    finite, as the reference's."""
+    if "triton" not in ops.available_backends("cross_view_attention", DEVICE):
+        pytest.skip(f"triton backend unavailable on {DEVICE}")
+    B, S, H, D, L = 1, 384, 2, 16, 64  # groups aligned with the tiles: no partial block
+    q, k, v = _tokens(B, S, H, H, D, torch.float32)
+    with torch.no_grad():
+        v[:, 3 * L:] = float("nan")  # the last three groups; groups 0-2 see groups 0-2 only
+    out = ops.cross_view_attention(q, k, v, num_views=1, group_size=L, causal_groups=True,
+                                   backend="triton")
+    dq, = torch.autograd.grad(out[:, :2 * L].sum(), (q,))
+    assert torch.isfinite(out[:, :3 * L]).all(), "queries of groups 0-2 read a forbidden block"
+    assert torch.isfinite(dq[:, :3 * L]).all(), "dq read a forbidden block"
+    assert out[:, 3 * L:].isnan().all(), "the NaN values reach the queries allowed to see them"
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("S,group_size,kind,causal,H_kv", [
     pytest.param(3600, 1200, "shared", False, 2, id="3-views-x-1200-gqa4"),
     pytest.param(3600, 900, None, True, 8, id="4-causal-frames-x-900"),
-    pytest.param(3600, 1000, "batched-empty", False, 1, id="L1000-cuts-tiles-mqa"),
+    pytest.param(3600, 720, "batched-empty", False, 1, id="L720-cuts-tiles-mqa"),
 ])
 def test_gpu_masked_attention_at_training_lengths(S, group_size, kind, causal, H_kv):
     """bf16 at training lengths on the triton backend, outputs and gradients by flash-attn's

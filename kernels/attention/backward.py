@@ -9,8 +9,9 @@ With ``g = dL/d out`` and ``dlse = dL/d lse`` (when lse is used downstream):
 
 The dK/dV kernel runs one program per K block (of a kv head) looping over Q blocks (of every
 query head that reads that kv head: GQA sums there, without atomics), the dQ kernel one per
-Q block looping over K blocks. With a group mask both skip the block pairs the table
-forbids and mask the partial ones pair by pair (``p = 0`` there, so a query with no key,
+Q block looping over K blocks. With a group mask both loop over the blocks their row of the
+block map lists (``..blocks``, built for their own tile): fully allowed pairs unmasked, partial
+ones masked pair by pair, forbidden ones never visited (``p = 0`` there, so a query with no key,
 ``lse = -inf``, adds nothing). Both read the rotated q and k that the forward saved; the
 transposed rotation ``R(-theta)`` of dk and dq happens in their epilogues, on the float32
 accumulators, so there is no extra pass over dq/dk. Padding rows and keys load as zeros and
@@ -19,8 +20,7 @@ add exactly zero to the gradients, so only loads are masked in the loops.
 import triton
 import triton.language as tl
 
-from .tile_ops import (block_state, columns, grad_epilogue, load_tile, pair_allowed, rows_at,
-                       store_tile)
+from .tile_ops import columns, grad_epilogue, load_tile, pair_allowed, rows_at, store_tile
 
 __all__ = ["attention_delta_kernel", "attention_dkdv_kernel", "attention_dq_kernel"]
 
@@ -104,37 +104,59 @@ def _dkdv_block_masked(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_
 
 
 @triton.jit
-def _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, b, h, pid_n, offs_m,
-                  offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, stride_qb, stride_qs, stride_qh,
-                  stride_gb, stride_gs, stride_gh, qk_scale, BLOCK_M: tl.constexpr,
-                  BLOCK_N: tl.constexpr, HAS_MASK: tl.constexpr, KV_GROUP: tl.constexpr,
-                  MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
-    """dK/dV of kv head ``h`` over the Q blocks of its ``KV_GROUP`` query heads that the
-    group table allows (all of them without a mask): fully allowed blocks as the unmasked
-    loop's tail block, partial ones masked pair by pair."""
-    n_last = tl.minimum(pid_n * BLOCK_N + BLOCK_N, S) - 1
+def _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks, b, hq,
+                 offs_m, offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, stride_qb, stride_qs,
+                 stride_qh, stride_gb, stride_gs, stride_gh, qk_scale, BLOCK_M: tl.constexpr,
+                 MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+    """dK/dV over the Q blocks of query head ``hq`` that this K block's row of the block map
+    lists (``blocks``, see ``..blocks``): fully allowed ones unmasked, then partly allowed ones
+    masked pair by pair; the rest are never visited."""
+    stats = (b.to(tl.int64) * H + hq) * S
+    some = blocks + 1 + tl.cdiv(S, BLOCK_M)
+    for i in range(tl.load(blocks)):
+        rows = tl.load(blocks + 1 + i) * BLOCK_M + offs_m
+        q_ptrs = rows_at(q_ptr, b, hq, rows, cols, stride_qb, stride_qs, stride_qh, False)
+        g_ptrs = rows_at(dout_ptr, b, hq, rows, cols, stride_gb, stride_gs, stride_gh, False)
+        dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
+                             delta_ptr + stats + rows, rows, S, col_ok, qk_scale, False,
+                             MASK_COLS, DOT_PRECISION)
+    for i in range(tl.load(some)):
+        rows = tl.load(some + 1 + i) * BLOCK_M + offs_m
+        q_ptrs = rows_at(q_ptr, b, hq, rows, cols, stride_qb, stride_qs, stride_qh, False)
+        g_ptrs = rows_at(dout_ptr, b, hq, rows, cols, stride_gb, stride_gs, stride_gh, False)
+        dk, dv = _dkdv_block_masked(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
+                                    delta_ptr + stats + rows, rows, offs_n, n_ok, S, col_ok,
+                                    qk_scale, table, GROUP_L, G, MASK_COLS, DOT_PRECISION)
+    return dk, dv
+
+
+@triton.jit
+def _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks, b, h,
+                  offs_m, offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, stride_qb, stride_qs,
+                  stride_qh, stride_gb, stride_gs, stride_gh, qk_scale, BLOCK_M: tl.constexpr,
+                  HAS_MASK: tl.constexpr, KV_GROUP: tl.constexpr, MASK_COLS: tl.constexpr,
+                  DOT_PRECISION: tl.constexpr):
+    """dK/dV of kv head ``h`` over its ``KV_GROUP`` query heads: the Q blocks the block map
+    lists with a mask, every Q block without."""
     for j in range(KV_GROUP):
         hq = h * KV_GROUP + j
-        stats = (b.to(tl.int64) * H + hq) * S
-        for start_m in range(0, S, BLOCK_M):
-            rows = start_m + offs_m
-            q_ptrs = rows_at(q_ptr, b, hq, rows, cols, stride_qb, stride_qs, stride_qh, False)
-            g_ptrs = rows_at(dout_ptr, b, hq, rows, cols, stride_gb, stride_gs, stride_gh,
-                             False)
-            if HAS_MASK:
-                seen, every = block_state(table, start_m, tl.minimum(start_m + BLOCK_M, S) - 1,
-                                          pid_n * BLOCK_N, n_last, GROUP_L, G)
-            else:
-                seen, every = True, True
-            if every:
+        if HAS_MASK:
+            dk, dv = _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table,
+                                  blocks, b, hq, offs_m, offs_n, n_ok, cols, col_ok, S, H,
+                                  GROUP_L, G, stride_qb, stride_qs, stride_qh, stride_gb,
+                                  stride_gs, stride_gh, qk_scale, BLOCK_M, MASK_COLS,
+                                  DOT_PRECISION)
+        else:
+            stats = (b.to(tl.int64) * H + hq) * S
+            for start_m in range(0, S, BLOCK_M):
+                rows = start_m + offs_m
+                q_ptrs = rows_at(q_ptr, b, hq, rows, cols, stride_qb, stride_qs, stride_qh,
+                                 False)
+                g_ptrs = rows_at(dout_ptr, b, hq, rows, cols, stride_gb, stride_gs, stride_gh,
+                                 False)
                 dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
                                      delta_ptr + stats + rows, rows, S, col_ok, qk_scale, True,
                                      MASK_COLS, DOT_PRECISION)
-            elif seen:
-                dk, dv = _dkdv_block_masked(
-                    dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
-                    delta_ptr + stats + rows, rows, offs_n, n_ok, S, col_ok, qk_scale, table,
-                    GROUP_L, G, MASK_COLS, DOT_PRECISION)
     return dk, dv
 
 
@@ -144,6 +166,7 @@ def attention_dkdv_kernel(
     q_ptr, k_ptr, v_ptr, dout_ptr, lse_ptr, delta_ptr, dk_ptr, dv_ptr,
     rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
     mask_ptr,                          # HAS_MASK: int8 group table (B or 1, G, G)
+    block_map_ptr,                     # HAS_MASK: int32 block map of the table for this tile
     # sizes (L: tokens per view; GROUP_L: tokens per mask group, G: groups)
     S, L, GROUP_L, G,
     # strides
@@ -154,7 +177,8 @@ def attention_dkdv_kernel(
     stride_db, stride_ds, stride_dh,   # dk and dv (allocated alike)
     stride_rb, stride_rs, stride_rc,
     stride_pb, stride_pv, stride_pc,
-    stride_rf, stride_pf, stride_mb,   # stride_mb: the table's batch stride (0: shared)
+    stride_rf, stride_pf,
+    stride_mb, stride_bb,              # the table's and the block map's batch (0: shared)
     # scalars
     qk_scale,       # softmax_scale * log2(e) (signed)
     softmax_scale,  # c, applied to dk in the epilogue
@@ -166,7 +190,7 @@ def attention_dkdv_kernel(
     HAS_ROPE: tl.constexpr,       # rotate dk back by -theta in the epilogue
     INTERLEAVED: tl.constexpr,    # Geo-RoPE pair layout
     DOT_PRECISION: tl.constexpr,  # "ieee" for float32 tokens, else "tf32"
-    HAS_MASK: tl.constexpr,       # a group mask: skip, or mask, Q blocks by the table
+    HAS_MASK: tl.constexpr,       # a group mask: the Q blocks its block map lists
     KV_GROUP: tl.constexpr,       # query heads per kv head (GQA; 1: multi-head)
 ):
     pid_n = tl.program_id(0)
@@ -186,11 +210,13 @@ def attention_dkdv_kernel(
 
     offs_m = tl.arange(0, BLOCK_M)
     if HAS_MASK or KV_GROUP > 1:
+        blocks = (block_map_ptr + b.to(tl.int64) * stride_bb
+                  + pid_n * 2 * (1 + tl.cdiv(S, BLOCK_M)))
         dk, dv = _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr,
-                               mask_ptr + b.to(tl.int64) * stride_mb, b, h, pid_n, offs_m,
+                               mask_ptr + b.to(tl.int64) * stride_mb, blocks, b, h, offs_m,
                                offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, stride_qb,
                                stride_qs, stride_qh, stride_gb, stride_gs, stride_gh, qk_scale,
-                               BLOCK_M, BLOCK_N, HAS_MASK, KV_GROUP, MASK_COLS, DOT_PRECISION)
+                               BLOCK_M, HAS_MASK, KV_GROUP, MASK_COLS, DOT_PRECISION)
     else:
         q_ptrs = rows_at(q_ptr, b, h, offs_m, cols, stride_qb, stride_qs, stride_qh, False)
         g_ptrs = rows_at(dout_ptr, b, h, offs_m, cols, stride_gb, stride_gs, stride_gh, False)
@@ -256,25 +282,26 @@ def _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, offs_n
 
 
 @triton.jit
-def _dq_masked(dq, q, g, lse2, delta, k_ptr, v_ptr, table, b, h_kv, pid_m, offs_m, m_ok, offs_n,
-               cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks, stride_kh, stride_vb,
-               stride_vs, stride_vh, qk_scale, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
-               MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
-    """dQ over the K blocks the group table allows for this Q block: fully allowed ones as
-    the unmasked loop's tail block, partial ones masked pair by pair."""
-    m_last = tl.minimum(pid_m * BLOCK_M + BLOCK_M, S) - 1
-    for start_n in range(0, S, BLOCK_N):
-        keys = start_n + offs_n
+def _dq_listed(dq, q, g, lse2, delta, k_ptr, v_ptr, table, blocks, b, h_kv, offs_m, m_ok,
+               offs_n, cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks, stride_kh, stride_vb,
+               stride_vs, stride_vh, qk_scale, BLOCK_N: tl.constexpr, MASK_COLS: tl.constexpr,
+               DOT_PRECISION: tl.constexpr):
+    """dQ over the K blocks that this Q block's row of the block map lists (``blocks``, see
+    ``..blocks``): fully allowed ones unmasked, then partly allowed ones masked pair by pair;
+    the rest are never visited."""
+    some = blocks + 1 + tl.cdiv(S, BLOCK_N)
+    for i in range(tl.load(blocks)):
+        keys = tl.load(blocks + 1 + i) * BLOCK_N + offs_n
         k_ptrs = rows_at(k_ptr, b, h_kv, keys, cols, stride_kb, stride_ks, stride_kh, False)
         v_ptrs = rows_at(v_ptr, b, h_kv, keys, cols, stride_vb, stride_vs, stride_vh, False)
-        seen, every = block_state(table, pid_m * BLOCK_M, m_last, start_n,
-                                  tl.minimum(start_n + BLOCK_N, S) - 1, GROUP_L, G)
-        if every:
-            dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, keys, S, col_ok, qk_scale,
-                           True, MASK_COLS, DOT_PRECISION)
-        elif seen:
-            dq = _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, keys, S,
-                                  col_ok, qk_scale, table, GROUP_L, G, MASK_COLS, DOT_PRECISION)
+        dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, keys, S, col_ok, qk_scale, False,
+                       MASK_COLS, DOT_PRECISION)
+    for i in range(tl.load(some)):
+        keys = tl.load(some + 1 + i) * BLOCK_N + offs_n
+        k_ptrs = rows_at(k_ptr, b, h_kv, keys, cols, stride_kb, stride_ks, stride_kh, False)
+        v_ptrs = rows_at(v_ptr, b, h_kv, keys, cols, stride_vb, stride_vs, stride_vh, False)
+        dq = _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, keys, S,
+                              col_ok, qk_scale, table, GROUP_L, G, MASK_COLS, DOT_PRECISION)
     return dq
 
 
@@ -284,6 +311,7 @@ def attention_dq_kernel(
     q_ptr, k_ptr, v_ptr, dout_ptr, lse_ptr, delta_ptr, dq_ptr,
     rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
     mask_ptr,                          # HAS_MASK: int8 group table (B or 1, G, G)
+    block_map_ptr,                     # HAS_MASK: int32 block map of the table for this tile
     # sizes (L: tokens per view; GROUP_L: tokens per mask group, G: groups)
     S, L, GROUP_L, G,
     # strides
@@ -294,7 +322,8 @@ def attention_dq_kernel(
     stride_db, stride_ds, stride_dh,   # dq
     stride_rb, stride_rs, stride_rc,
     stride_pb, stride_pv, stride_pc,
-    stride_rf, stride_pf, stride_mb,   # stride_mb: the table's batch stride (0: shared)
+    stride_rf, stride_pf,
+    stride_mb, stride_bb,              # the table's and the block map's batch (0: shared)
     # scalars
     qk_scale,       # softmax_scale * log2(e) (signed)
     softmax_scale,  # c, applied to dq in the epilogue
@@ -306,7 +335,7 @@ def attention_dq_kernel(
     HAS_ROPE: tl.constexpr,       # rotate dq back by -theta in the epilogue
     INTERLEAVED: tl.constexpr,    # Geo-RoPE pair layout
     DOT_PRECISION: tl.constexpr,  # "ieee" for float32 tokens, else "tf32"
-    HAS_MASK: tl.constexpr,       # a group mask: skip, or mask, K blocks by the table
+    HAS_MASK: tl.constexpr,       # a group mask: the K blocks its block map lists
     KV_GROUP: tl.constexpr,       # query heads per kv head (GQA; 1: multi-head)
 ):
     pid_m = tl.program_id(0)
@@ -329,10 +358,12 @@ def attention_dq_kernel(
     offs_n = tl.arange(0, BLOCK_N)
     h_kv = h // KV_GROUP
     if HAS_MASK:
-        dq = _dq_masked(dq, q, g, lse2, delta, k_ptr, v_ptr, mask_ptr + b.to(tl.int64) * stride_mb,
-                        b, h_kv, pid_m, offs_m, m_ok, offs_n, cols, col_ok, S, GROUP_L, G,
+        blocks = (block_map_ptr + b.to(tl.int64) * stride_bb
+                  + pid_m * 2 * (1 + tl.cdiv(S, BLOCK_N)))
+        dq = _dq_listed(dq, q, g, lse2, delta, k_ptr, v_ptr, mask_ptr + b.to(tl.int64) * stride_mb,
+                        blocks, b, h_kv, offs_m, m_ok, offs_n, cols, col_ok, S, GROUP_L, G,
                         stride_kb, stride_ks, stride_kh, stride_vb, stride_vs, stride_vh,
-                        qk_scale, BLOCK_M, BLOCK_N, MASK_COLS, DOT_PRECISION)
+                        qk_scale, BLOCK_N, MASK_COLS, DOT_PRECISION)
     else:
         k_ptrs = rows_at(k_ptr, b, h_kv, offs_n, cols, stride_kb, stride_ks, stride_kh, False)
         v_ptrs = rows_at(v_ptr, b, h_kv, offs_n, cols, stride_vb, stride_vs, stride_vh, False)

@@ -9,8 +9,9 @@ Math per batch-frame ``b`` and head ``h`` (kv head ``h // KV_GROUP``: GQA), over
     lse = logsumexp(s, -1),  p = exp(s - lse),  out = p v
 
 With ``HAS_MASK`` a ``(G, G)`` int8 table says which group of ``GROUP_L`` tokens attends to
-which: K blocks with no allowed pair are skipped, fully allowed ones run unmasked, the rest
-mask pair by pair; a query with no allowed key gets ``out = 0`` and ``lse = -inf``.
+which, and its block map (``..blocks``) lists the K blocks of each Q block: fully allowed ones
+run unmasked, partly allowed ones mask pair by pair, the rest are never visited; a query with
+no allowed key gets ``out = 0`` and ``lse = -inf``.
 
 One program per (Q block, head, batch). The Q tile is loaded once, rotated in registers and
 kept; k arrives rotated (by the Geo-RoPE kernel, in the launcher), so the inner loop is plain
@@ -31,8 +32,8 @@ the loop) or leaves the loop as it was.
 import triton
 import triton.language as tl
 
-from .tile_ops import (block_state, columns, load_rows, pair_allowed, rotate_tile, rows_at,
-                       store_rows, tile_cos_sin)
+from .tile_ops import (columns, load_rows, pair_allowed, rotate_tile, rows_at, store_rows,
+                       tile_cos_sin)
 
 __all__ = ["attention_fwd_kernel"]
 
@@ -99,31 +100,32 @@ def _row_stats(m_i, l_i, HAS_MASK: tl.constexpr):
 
 
 @triton.jit
-def _masked_keys(acc, l_i, m_i, q, k_src, v_src, table, b, h_kv, start_m, offs_m, m_ok, offs_n,
+def _listed_keys(acc, l_i, m_i, q, k_src, v_src, table, blocks, b, h_kv, offs_m, m_ok, offs_n,
                  cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks, stride_kh, stride_vb,
-                 stride_vs, stride_vh, qk_scale, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
-                 D_PAD: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr,
-                 USE_TMA: tl.constexpr):
-    """The online softmax over the K blocks the group table allows for this Q block: none
-    allowed, skipped; all, as the unmasked loop's tail block (every query then has a key);
-    some, masked pair by pair."""
-    q_last = tl.minimum(start_m + BLOCK_M, S) - 1
-    for start_n in range(0, S, BLOCK_N):
+                 stride_vs, stride_vh, qk_scale, BLOCK_N: tl.constexpr, D_PAD: tl.constexpr,
+                 MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr, USE_TMA: tl.constexpr):
+    """The online softmax over the K blocks that this Q block's row of the block map lists
+    (``blocks``, see ``..blocks``): those with every pair allowed as the unmasked loop's
+    blocks, then those with some masked pair by pair; the rest are never visited."""
+    some = blocks + 1 + tl.cdiv(S, BLOCK_N)
+    for i in range(tl.load(blocks)):
+        start_n = tl.load(blocks + 1 + i) * BLOCK_N
         k_at = rows_at(k_src, b, h_kv, start_n + offs_n, cols, stride_kb, stride_ks, stride_kh,
                        USE_TMA)
         v_at = rows_at(v_src, b, h_kv, start_n + offs_n, cols, stride_vb, stride_vs, stride_vh,
                        USE_TMA)
-        seen, every = block_state(table, start_m, q_last, start_n,
-                                  tl.minimum(start_n + BLOCK_N, S) - 1, GROUP_L, G)
-        if every:
-            acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_n,
-                                       S, col_ok, qk_scale, BLOCK_N, D_PAD, True, MASK_COLS,
-                                       DOT_PRECISION, USE_TMA)
-        elif seen:
-            acc, l_i, m_i = _fwd_block_masked(
-                acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_m, m_ok, offs_n, S,
-                col_ok, qk_scale, table, GROUP_L, G, BLOCK_N, D_PAD, MASK_COLS, DOT_PRECISION,
-                USE_TMA)
+        acc, l_i, m_i = _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_n, S,
+                                   col_ok, qk_scale, BLOCK_N, D_PAD, False, MASK_COLS,
+                                   DOT_PRECISION, USE_TMA)
+    for i in range(tl.load(some)):
+        start_n = tl.load(some + 1 + i) * BLOCK_N
+        k_at = rows_at(k_src, b, h_kv, start_n + offs_n, cols, stride_kb, stride_ks, stride_kh,
+                       USE_TMA)
+        v_at = rows_at(v_src, b, h_kv, start_n + offs_n, cols, stride_vb, stride_vs, stride_vh,
+                       USE_TMA)
+        acc, l_i, m_i = _fwd_block_masked(
+            acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_m, m_ok, offs_n, S, col_ok,
+            qk_scale, table, GROUP_L, G, BLOCK_N, D_PAD, MASK_COLS, DOT_PRECISION, USE_TMA)
     return acc, l_i, m_i
 
 
@@ -165,6 +167,7 @@ def attention_fwd_kernel(
     # pointers
     lse_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
     mask_ptr,                          # HAS_MASK: int8 group table (B or 1, G, G)
+    block_map_ptr,                     # HAS_MASK: int32 block map of the table for this tile
     # sizes (L: tokens per view; GROUP_L: tokens per mask group, G: groups)
     S, L, GROUP_L, G,
     # strides (elements; the last dim of q, k, v, out, q_rot is contiguous; unused with USE_TMA)
@@ -174,7 +177,8 @@ def attention_fwd_kernel(
     stride_ob, stride_os, stride_oh,   # out and q_rot (allocated alike)
     stride_rb, stride_rs, stride_rc,
     stride_pb, stride_pv, stride_pc,
-    stride_rf, stride_pf, stride_mb,   # stride_mb: the table's batch stride (0: shared)
+    stride_rf, stride_pf,
+    stride_mb, stride_bb,              # the table's and the block map's batch (0: shared)
     # scalars
     qk_scale,  # |softmax_scale| * log2(e)
     q_sign,    # sign of softmax_scale, folded into q so the running max stays a row max
@@ -188,7 +192,7 @@ def attention_fwd_kernel(
     SAVE_Q_ROT: tl.constexpr,       # also store the rotated Q tile (for the backward)
     DOT_PRECISION: tl.constexpr,    # "ieee" for float32 tokens (exact fp32 dots), else "tf32"
     USE_TMA: tl.constexpr,          # token tensors are descriptors: TMA copies, no pointer tiles
-    HAS_MASK: tl.constexpr,         # a group mask: skip, or mask, K blocks by the table
+    HAS_MASK: tl.constexpr,         # a group mask: the K blocks its block map lists
     KV_GROUP: tl.constexpr,         # query heads per kv head (GQA; 1: multi-head)
 ):
     pid_m = tl.program_id(0)
@@ -213,11 +217,13 @@ def attention_fwd_kernel(
     offs_n = tl.arange(0, BLOCK_N)
     h_kv = h // KV_GROUP
     if HAS_MASK:
-        acc, l_i, m_i = _masked_keys(
-            acc, l_i, m_i, q, k_src, v_src, mask_ptr + b.to(tl.int64) * stride_mb, b, h_kv,
-            start_m, offs_m, m_ok, offs_n, cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks,
-            stride_kh, stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_M, BLOCK_N, D_PAD,
-            MASK_COLS, DOT_PRECISION, USE_TMA)
+        blocks = (block_map_ptr + b.to(tl.int64) * stride_bb
+                  + pid_m * 2 * (1 + tl.cdiv(S, BLOCK_N)))
+        acc, l_i, m_i = _listed_keys(
+            acc, l_i, m_i, q, k_src, v_src, mask_ptr + b.to(tl.int64) * stride_mb, blocks, b,
+            h_kv, offs_m, m_ok, offs_n, cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks,
+            stride_kh, stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_N, D_PAD, MASK_COLS,
+            DOT_PRECISION, USE_TMA)
     else:
         k_at = rows_at(k_src, b, h_kv, offs_n, cols, stride_kb, stride_ks, stride_kh, USE_TMA)
         v_at = rows_at(v_src, b, h_kv, offs_n, cols, stride_vb, stride_vs, stride_vh, USE_TMA)

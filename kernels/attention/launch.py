@@ -19,6 +19,7 @@ from .._interpreter import patch_interpreter_loops
 from .._launch import device_guard
 from .._target import target_of
 from ..geo_rope.launch import geo_rope_forward
+from .blocks import block_map
 from .backward import attention_delta_kernel, attention_dkdv_kernel, attention_dq_kernel
 from .forward import attention_fwd_kernel
 from .tiles import AttentionTiles, Tile, attention_tiles, tile_width
@@ -136,14 +137,19 @@ def _forward_tokens(q_in, k_in, v, out, q_rot, store_q_rot: bool, tma: bool,
     return tokens, kernel, meta
 
 
-def _mask_args(groups, like: torch.Tensor):
-    """``(table, (group_size, G), batch stride)`` of the kernels' group mask: ``groups`` is
-    ``(table (B or 1, G, G) int8 contiguous, group_size)``, or None (a dummy, never read)."""
+def _mask_args(groups, like: torch.Tensor, S: int, meta: dict, rows: str, cols: str,
+               rows_are_keys: bool = False):
+    """``(pointers, (group_size, G), batch strides)`` of a kernel's group mask: the table and
+    its block map for the kernel's tile (``meta[rows]`` x ``meta[cols]`` tokens). ``groups``
+    is ``(table (B or 1, G, G) int8 contiguous, group_size)``, or None (``like`` stands in,
+    never read)."""
     if groups is None:
-        return like, (1, 1), 0
+        return (like, like), (1, 1), (0, 0)
     table, group_size = groups
-    G = table.shape[-1]
-    return table, (group_size, G), (G * G if table.shape[0] > 1 else 0)
+    blocks = block_map(table, group_size, S, meta[rows], meta[cols], rows_are_keys)
+    shared = table.shape[0] == 1
+    return ((table, blocks), (group_size, table.shape[-1]),
+            (0, 0) if shared else (table.stride(0), blocks.stride(0)))
 
 
 def _check_heads(H: int) -> None:
@@ -206,6 +212,8 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     has_rope = rays is not None
     if tiles is None:
         tiles = attention_tiles(D, q.dtype, has_rope, target_of(q.device))
+    if groups is not None:
+        tiles = tiles.first_candidates()
     q, k, v = _unit_last(q), _unit_last(k), _unit_last(v)
     out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, S), dtype=torch.float32, device=q.device)
@@ -228,16 +236,16 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
                                                tiles, d_pad)
         geo = (rays, pose, ray_freqs, pose_freqs) if in_kernel_rope else (None,) * 4
         geo_ptrs, geo_strides = _geometry_args(*geo, q)
-        table, mask_sizes, stride_mb = _mask_args(groups, q)
+        mask_ptrs, mask_sizes, mask_strides = _mask_args(groups, q, S, meta, "BLOCK_M", "BLOCK_N")
         grid = lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)  # noqa: E731
         kernel[grid](
-            *tokens, lse, *geo_ptrs, table,
+            *tokens, lse, *geo_ptrs, *mask_ptrs,
             S, S // num_views, *mask_sizes,
             q_in.stride(0), q_in.stride(1), q_in.stride(2),
             k_in.stride(0), k_in.stride(1), k_in.stride(2),
             v.stride(0), v.stride(1), v.stride(2),
             out.stride(0), out.stride(1), out.stride(2),
-            *geo_strides, stride_mb,
+            *geo_strides, *mask_strides,
             abs(softmax_scale) * _LOG2E, -1.0 if softmax_scale < 0 else 1.0,
             HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=in_kernel_rope, INTERLEAVED=interleaved,
             SAVE_Q_ROT=store_q_rot, DOT_PRECISION=_dot_precision(q.dtype), USE_TMA=tma,
@@ -284,11 +292,12 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
     has_rope = rays is not None
     if tiles is None:
         tiles = attention_tiles(D, q_rot.dtype, has_rope, target_of(q_rot.device))
+    if groups is not None:
+        tiles = tiles.first_candidates()
     delta = torch.empty((B, H, S), dtype=torch.float32, device=q_rot.device)
     if dlse is not None:
         dlse = dlse.to(torch.float32).contiguous()
     geo_ptrs, geo_strides = _geometry_args(rays, pose, ray_freqs, pose_freqs, q_rot)
-    table, mask_sizes, stride_mb = _mask_args(groups, q_rot)
     common = dict(HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=has_rope, INTERLEAVED=interleaved,
                   DOT_PRECISION=_dot_precision(q_rot.dtype), HAS_MASK=groups is not None,
                   KV_GROUP=H // H_kv)
@@ -306,16 +315,20 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
             num_warps=4,
         )
         kernel, meta = _launchable("dkdv", tiles.dkdv)
+        mask_ptrs, mask_sizes, mask_strides = _mask_args(groups, q_rot, S, meta, "BLOCK_N",
+                                                         "BLOCK_M", rows_are_keys=True)
         kernel[lambda m: (triton.cdiv(S, m["BLOCK_N"]), H_kv, B)](
-            q_rot, k_rot, v, dout, lse, delta, dk, dv, *geo_ptrs, table, S, S // num_views,
+            q_rot, k_rot, v, dout, lse, delta, dk, dv, *geo_ptrs, *mask_ptrs, S, S // num_views,
             *mask_sizes, *strides, dk.stride(0), dk.stride(1), dk.stride(2), *geo_strides,
-            stride_mb, *scales, **common, **meta,
+            *mask_strides, *scales, **common, **meta,
         )
         kernel, meta = _launchable("dq", tiles.dq)
+        mask_ptrs, mask_sizes, mask_strides = _mask_args(groups, q_rot, S, meta, "BLOCK_M",
+                                                         "BLOCK_N")
         kernel[lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)](
-            q_rot, k_rot, v, dout, lse, delta, dq, *geo_ptrs, table, S, S // num_views,
+            q_rot, k_rot, v, dout, lse, delta, dq, *geo_ptrs, *mask_ptrs, S, S // num_views,
             *mask_sizes, *strides, dq.stride(0), dq.stride(1), dq.stride(2), *geo_strides,
-            stride_mb, *scales, **common, **meta,
+            *mask_strides, *scales, **common, **meta,
         )
     return dq, dk, dv
 

@@ -26,7 +26,6 @@ __all__ = [
     "rotate_tile",
     "tile_cos_sin",
     "grad_epilogue",
-    "block_state",
     "pair_allowed",
 ]
 
@@ -165,22 +164,6 @@ def grad_epilogue(acc, softmax_scale, rays_ptr, pose_ptr, ray_freqs_ptr, pose_fr
                                 stride_pc, stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
         acc = rotate_tile(acc, cos, -sin, ROWS, D_PAD, INTERLEAVED)
     return acc
-
-
-@triton.jit
-def block_state(table, q_first, q_last, k_first, k_last, GROUP_L, G):
-    """Whether any and whether every (query, key) pair of the tokens ``q_first..q_last`` x
-    ``k_first..k_last`` (inclusive) is allowed by the ``(G, G)`` int8 group table ``table``
-    (groups of ``GROUP_L`` tokens): the groups a tile pair spans, read as scalars (a tile of
-    at most ``BLOCK`` tokens spans at most ``BLOCK / GROUP_L + 1`` groups)."""
-    seen = tl.full([], 0, tl.int32)
-    every = tl.full([], 1, tl.int32)
-    for gi in range(q_first // GROUP_L, q_last // GROUP_L + 1):
-        for gj in range(k_first // GROUP_L, k_last // GROUP_L + 1):
-            a = tl.load(table + gi * G + gj).to(tl.int32)
-            seen = seen | a
-            every = every & a
-    return seen != 0, every != 0
 
 
 @triton.jit

@@ -7,7 +7,8 @@ for their inputs), so tuning and report tools pass their own instead.
 
 Each kernel gets a tuple of candidate tiles ``(BLOCK_M, BLOCK_N, num_warps, num_stages)``
 (for dK/dV, ``BLOCK_N`` is the program's key block): one candidate is launched as it is;
-several are autotuned at the first launch per (S, D, Geo-RoPE on/off, dtype).
+several are autotuned at the first launch per (S, D, Geo-RoPE on/off, dtype). Launches with a
+group mask take the first candidate (``AttentionTiles.first_candidates``).
 
 Candidates, per kernel and tile width:
 - 16-bit tokens, ``D_PAD <= 128``: the three fastest of ``benchmarks/tune_cross_view_attention.py``
@@ -72,6 +73,12 @@ class AttentionTiles:
     tma: bool                   # the forward may take its descriptor path (16-bit tokens, a
                                 # power-of-two head, no rotation in the prologue, a TMA target;
                                 # the launcher also needs TMA-addressable q, k, v)
+
+    def first_candidates(self) -> "AttentionTiles":
+        """This policy with each kernel's first candidate only: a group mask's block map is
+        built for one tile, so masked launches are not autotuned."""
+        return dataclasses.replace(self, fwd=self.fwd[:1], fwd_tma=self.fwd_tma[:1],
+                                   dkdv=self.dkdv[:1], dq=self.dq[:1])
 
 
 def tile_width(D: int) -> int:
