@@ -328,16 +328,26 @@ def test_triton_parity_gpu(B, V, L, H, D, dtype, interleaved, geo):
     _check_parity(q, k, v, _geometry(B, V * L, V, D, geo), V, interleaved, None)
 
 
-@pytest.mark.parametrize("D,dtype,return_lse,expected", [
-    (32, torch.bfloat16, False, "triton"), (16, torch.float16, False, "triton"),
-    (64, torch.bfloat16, False, "sdpa"), (256, torch.float16, False, "sdpa"),
-    (32, torch.float32, False, "sdpa"), (64, torch.bfloat16, True, "triton"),
-    (64, torch.float64, True, "reference"),
+@pytest.mark.parametrize("D,dtype,return_lse,masked,gqa,expected", [
+    (32, torch.bfloat16, False, False, False, "triton"),
+    (16, torch.float16, False, False, False, "triton"),
+    (64, torch.bfloat16, False, False, False, "sdpa"),
+    (256, torch.float16, False, False, False, "sdpa"),
+    (32, torch.float32, False, False, False, "sdpa"),
+    (64, torch.bfloat16, True, False, False, "triton"),
+    (64, torch.float64, True, False, False, "reference"),
+    (128, torch.bfloat16, False, True, True, "triton"),
+    (256, torch.float16, False, True, False, "triton"),
+    (128, torch.float32, False, True, False, "sdpa"),
+    (128, torch.bfloat16, False, False, True, "sdpa"),
+    (32, torch.bfloat16, False, False, True, "sdpa"),
+    (128, torch.bfloat16, True, False, True, "triton"),
 ])
-def test_auto_backend_rule(D, dtype, return_lse, expected):
+def test_auto_backend_rule(D, dtype, return_lse, masked, gqa, expected):
     """The rule on CUDA tensors (no GPU needed to ask it)."""
-    choice = attention_auto_backend(torch.device("cuda"), dtype, D, return_lse=return_lse)
-    assert choice == expected, (D, dtype, return_lse, choice)
+    choice = attention_auto_backend(torch.device("cuda"), dtype, D, return_lse=return_lse,
+                                    masked=masked, gqa=gqa)
+    assert choice == expected, (D, dtype, return_lse, masked, gqa, choice)
 
 
 @pytest.mark.gpu

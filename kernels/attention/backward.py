@@ -84,16 +84,16 @@ def _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_m, S, c
 
 
 @triton.jit
-def _dkdv_block_masked(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_m, offs_n,
-                       n_ok, S, col_ok, qk_scale, table, GROUP_L, G, MASK_COLS: tl.constexpr,
-                       DOT_PRECISION: tl.constexpr):
+def _dkdv_block_masked(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_m, offs_n, n_ok, S,
+                       col_ok, qk_scale, table, GROUP_L, G, WIDE_GROUPS: tl.constexpr,
+                       MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
     # _dkdv_block with p^T = 0 on the pairs the group table forbids (and padding queries).
     m_ok = offs_m < S
     q = load_tile(q_ptrs, m_ok, col_ok, True, MASK_COLS)
     g = load_tile(g_ptrs, m_ok, col_ok, True, MASK_COLS)
     lse2 = tl.load(lse_ptrs, mask=m_ok, other=0.0) * 1.4426950408889634
     delta = tl.load(delta_ptrs, mask=m_ok, other=0.0)
-    ok = tl.trans(pair_allowed(table, offs_m, m_ok, offs_n, n_ok, GROUP_L, G))
+    ok = tl.trans(pair_allowed(table, offs_m, m_ok, offs_n, n_ok, GROUP_L, G, WIDE_GROUPS))
     s_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
     p_t = tl.where(ok, tl.exp2(s_t * qk_scale - lse2[None, :]), 0.0)
     dv = tl.dot(p_t.to(g.dtype), g, dv, input_precision=DOT_PRECISION)
@@ -104,10 +104,10 @@ def _dkdv_block_masked(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_
 
 
 @triton.jit
-def _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks, b, hq,
-                 offs_m, offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, stride_qb, stride_qs,
-                 stride_qh, stride_gb, stride_gs, stride_gh, qk_scale, BLOCK_M: tl.constexpr,
-                 MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+def _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks, b, hq, offs_m,
+                 offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, WIDE_GROUPS: tl.constexpr, stride_qb,
+                 stride_qs, stride_qh, stride_gb, stride_gs, stride_gh, qk_scale,
+                 BLOCK_M: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
     """dK/dV over the Q blocks of query head ``hq`` that this K block's row of the block map
     lists (``blocks``, see ``..blocks``): fully allowed ones unmasked, then partly allowed ones
     masked pair by pair; the rest are never visited."""
@@ -126,24 +126,25 @@ def _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, block
         g_ptrs = rows_at(dout_ptr, b, hq, rows, cols, stride_gb, stride_gs, stride_gh, False)
         dk, dv = _dkdv_block_masked(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
                                     delta_ptr + stats + rows, rows, offs_n, n_ok, S, col_ok,
-                                    qk_scale, table, GROUP_L, G, MASK_COLS, DOT_PRECISION)
+                                    qk_scale, table, GROUP_L, G, WIDE_GROUPS, MASK_COLS,
+                                    DOT_PRECISION)
     return dk, dv
 
 
 @triton.jit
-def _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks, b, h,
-                  offs_m, offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, stride_qb, stride_qs,
-                  stride_qh, stride_gb, stride_gs, stride_gh, qk_scale, BLOCK_M: tl.constexpr,
-                  HAS_MASK: tl.constexpr, KV_GROUP: tl.constexpr, MASK_COLS: tl.constexpr,
-                  DOT_PRECISION: tl.constexpr):
+def _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks, b, h, offs_m,
+                  offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, WIDE_GROUPS: tl.constexpr,
+                  stride_qb, stride_qs, stride_qh, stride_gb, stride_gs, stride_gh, qk_scale,
+                  BLOCK_M: tl.constexpr, HAS_MASK: tl.constexpr, KV_GROUP: tl.constexpr,
+                  MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
     """dK/dV of kv head ``h`` over its ``KV_GROUP`` query heads: the Q blocks the block map
     lists with a mask, every Q block without."""
     for j in range(KV_GROUP):
         hq = h * KV_GROUP + j
         if HAS_MASK:
-            dk, dv = _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table,
-                                  blocks, b, hq, offs_m, offs_n, n_ok, cols, col_ok, S, H,
-                                  GROUP_L, G, stride_qb, stride_qs, stride_qh, stride_gb,
+            dk, dv = _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks,
+                                  b, hq, offs_m, offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G,
+                                  WIDE_GROUPS, stride_qb, stride_qs, stride_qh, stride_gb,
                                   stride_gs, stride_gh, qk_scale, BLOCK_M, MASK_COLS,
                                   DOT_PRECISION)
         else:
@@ -192,6 +193,7 @@ def attention_dkdv_kernel(
     DOT_PRECISION: tl.constexpr,  # "ieee" for float32 tokens, else "tf32"
     HAS_MASK: tl.constexpr,       # a group mask: the Q blocks its block map lists
     KV_GROUP: tl.constexpr,       # query heads per kv head (GQA; 1: multi-head)
+    WIDE_GROUPS: tl.constexpr,    # HAS_MASK: GROUP_L >= BLOCK_N, a K tile spans <= 2 groups
 ):
     pid_n = tl.program_id(0)
     h = tl.program_id(1).to(tl.int64)  # the kv head
@@ -214,7 +216,7 @@ def attention_dkdv_kernel(
                   + pid_n * 2 * (1 + tl.cdiv(S, BLOCK_M)))
         dk, dv = _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr,
                                mask_ptr + b.to(tl.int64) * stride_mb, blocks, b, h, offs_m,
-                               offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, stride_qb,
+                               offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, WIDE_GROUPS, stride_qb,
                                stride_qs, stride_qh, stride_gb, stride_gs, stride_gh, qk_scale,
                                BLOCK_M, HAS_MASK, KV_GROUP, MASK_COLS, DOT_PRECISION)
     else:
@@ -265,14 +267,14 @@ def _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_n, S, col_ok, qk_scale
 
 @triton.jit
 def _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, offs_n, S, col_ok,
-                     qk_scale, table, GROUP_L, G, MASK_COLS: tl.constexpr,
-                     DOT_PRECISION: tl.constexpr):
+                     qk_scale, table, GROUP_L, G, WIDE_GROUPS: tl.constexpr,
+                     MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
     # _dq_block with p = 0 on the pairs the group table forbids (and padding keys); a query
     # with no key (lse = -inf) has none allowed, so its inf never leaves the where.
     n_ok = offs_n < S
     k = load_tile(k_ptrs, n_ok, col_ok, True, MASK_COLS)
     v = load_tile(v_ptrs, n_ok, col_ok, True, MASK_COLS)
-    ok = pair_allowed(table, offs_m, m_ok, offs_n, n_ok, GROUP_L, G)
+    ok = pair_allowed(table, offs_m, m_ok, offs_n, n_ok, GROUP_L, G, WIDE_GROUPS)
     s = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
     p = tl.where(ok, tl.exp2(s * qk_scale - lse2[:, None]), 0.0)
     dp = tl.dot(g, tl.trans(v), input_precision=DOT_PRECISION)
@@ -282,10 +284,10 @@ def _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, offs_n
 
 
 @triton.jit
-def _dq_listed(dq, q, g, lse2, delta, k_ptr, v_ptr, table, blocks, b, h_kv, offs_m, m_ok,
-               offs_n, cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks, stride_kh, stride_vb,
-               stride_vs, stride_vh, qk_scale, BLOCK_N: tl.constexpr, MASK_COLS: tl.constexpr,
-               DOT_PRECISION: tl.constexpr):
+def _dq_listed(dq, q, g, lse2, delta, k_ptr, v_ptr, table, blocks, b, h_kv, offs_m, m_ok, offs_n,
+               cols, col_ok, S, GROUP_L, G, WIDE_GROUPS: tl.constexpr, stride_kb, stride_ks,
+               stride_kh, stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_N: tl.constexpr,
+               MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
     """dQ over the K blocks that this Q block's row of the block map lists (``blocks``, see
     ``..blocks``): fully allowed ones unmasked, then partly allowed ones masked pair by pair;
     the rest are never visited."""
@@ -300,8 +302,8 @@ def _dq_listed(dq, q, g, lse2, delta, k_ptr, v_ptr, table, blocks, b, h_kv, offs
         keys = tl.load(some + 1 + i) * BLOCK_N + offs_n
         k_ptrs = rows_at(k_ptr, b, h_kv, keys, cols, stride_kb, stride_ks, stride_kh, False)
         v_ptrs = rows_at(v_ptr, b, h_kv, keys, cols, stride_vb, stride_vs, stride_vh, False)
-        dq = _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, keys, S,
-                              col_ok, qk_scale, table, GROUP_L, G, MASK_COLS, DOT_PRECISION)
+        dq = _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, keys, S, col_ok,
+                              qk_scale, table, GROUP_L, G, WIDE_GROUPS, MASK_COLS, DOT_PRECISION)
     return dq
 
 
@@ -337,6 +339,7 @@ def attention_dq_kernel(
     DOT_PRECISION: tl.constexpr,  # "ieee" for float32 tokens, else "tf32"
     HAS_MASK: tl.constexpr,       # a group mask: the K blocks its block map lists
     KV_GROUP: tl.constexpr,       # query heads per kv head (GQA; 1: multi-head)
+    WIDE_GROUPS: tl.constexpr,    # HAS_MASK: GROUP_L >= BLOCK_N, a K tile spans <= 2 groups
 ):
     pid_m = tl.program_id(0)
     h = tl.program_id(1).to(tl.int64)
@@ -362,8 +365,8 @@ def attention_dq_kernel(
                   + pid_m * 2 * (1 + tl.cdiv(S, BLOCK_N)))
         dq = _dq_listed(dq, q, g, lse2, delta, k_ptr, v_ptr, mask_ptr + b.to(tl.int64) * stride_mb,
                         blocks, b, h_kv, offs_m, m_ok, offs_n, cols, col_ok, S, GROUP_L, G,
-                        stride_kb, stride_ks, stride_kh, stride_vb, stride_vs, stride_vh,
-                        qk_scale, BLOCK_N, MASK_COLS, DOT_PRECISION)
+                        WIDE_GROUPS, stride_kb, stride_ks, stride_kh, stride_vb, stride_vs,
+                        stride_vh, qk_scale, BLOCK_N, MASK_COLS, DOT_PRECISION)
     else:
         k_ptrs = rows_at(k_ptr, b, h_kv, offs_n, cols, stride_kb, stride_ks, stride_kh, False)
         v_ptrs = rows_at(v_ptr, b, h_kv, offs_n, cols, stride_vb, stride_vs, stride_vh, False)

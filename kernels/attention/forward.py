@@ -63,8 +63,8 @@ def _fwd_block(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_n, S, col_ok, q
 
 
 @triton.jit
-def _fwd_block_masked(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_m, m_ok, offs_n, S,
-                      col_ok, qk_scale, table, GROUP_L, G, BLOCK_N: tl.constexpr,
+def _fwd_block_masked(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_m, m_ok, offs_n, S, col_ok,
+                      qk_scale, table, GROUP_L, G, WIDE_GROUPS: tl.constexpr, BLOCK_N: tl.constexpr,
                       D_PAD: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr,
                       USE_TMA: tl.constexpr):
     # As _fwd_block on t = qk_scale * s set to -inf where the group table forbids a pair
@@ -73,7 +73,7 @@ def _fwd_block_masked(acc, l_i, m_i, q, k_at, v_at, b, h, start_n, offs_m, m_ok,
     n_ok = start_n + offs_n < S
     k = load_rows(k_at, b, h, start_n, n_ok, col_ok, BLOCK_N, D_PAD, True, MASK_COLS, USE_TMA)
     t = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION) * qk_scale
-    ok = pair_allowed(table, offs_m, m_ok, start_n + offs_n, n_ok, GROUP_L, G)
+    ok = pair_allowed(table, offs_m, m_ok, start_n + offs_n, n_ok, GROUP_L, G, WIDE_GROUPS)
     t = tl.where(ok, t, float("-inf"))
     m_new = tl.maximum(m_i, tl.max(t, 1))
     m_use = tl.where(m_new == float("-inf"), 0.0, m_new)
@@ -100,10 +100,11 @@ def _row_stats(m_i, l_i, HAS_MASK: tl.constexpr):
 
 
 @triton.jit
-def _listed_keys(acc, l_i, m_i, q, k_src, v_src, table, blocks, b, h_kv, offs_m, m_ok, offs_n,
-                 cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks, stride_kh, stride_vb,
-                 stride_vs, stride_vh, qk_scale, BLOCK_N: tl.constexpr, D_PAD: tl.constexpr,
-                 MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr, USE_TMA: tl.constexpr):
+def _listed_keys(acc, l_i, m_i, q, k_src, v_src, table, blocks, b, h_kv, offs_m, m_ok, offs_n, cols,
+                 col_ok, S, GROUP_L, G, WIDE_GROUPS: tl.constexpr, stride_kb, stride_ks, stride_kh,
+                 stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_N: tl.constexpr,
+                 D_PAD: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr,
+                 USE_TMA: tl.constexpr):
     """The online softmax over the K blocks that this Q block's row of the block map lists
     (``blocks``, see ``..blocks``): those with every pair allowed as the unmasked loop's
     blocks, then those with some masked pair by pair; the rest are never visited."""
@@ -123,9 +124,10 @@ def _listed_keys(acc, l_i, m_i, q, k_src, v_src, table, blocks, b, h_kv, offs_m,
                        USE_TMA)
         v_at = rows_at(v_src, b, h_kv, start_n + offs_n, cols, stride_vb, stride_vs, stride_vh,
                        USE_TMA)
-        acc, l_i, m_i = _fwd_block_masked(
-            acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_m, m_ok, offs_n, S, col_ok,
-            qk_scale, table, GROUP_L, G, BLOCK_N, D_PAD, MASK_COLS, DOT_PRECISION, USE_TMA)
+        acc, l_i, m_i = _fwd_block_masked(acc, l_i, m_i, q, k_at, v_at, b, h_kv, start_n, offs_m,
+                                          m_ok, offs_n, S, col_ok, qk_scale, table, GROUP_L, G,
+                                          WIDE_GROUPS, BLOCK_N, D_PAD, MASK_COLS, DOT_PRECISION,
+                                          USE_TMA)
     return acc, l_i, m_i
 
 
@@ -194,6 +196,7 @@ def attention_fwd_kernel(
     USE_TMA: tl.constexpr,          # token tensors are descriptors: TMA copies, no pointer tiles
     HAS_MASK: tl.constexpr,         # a group mask: the K blocks its block map lists
     KV_GROUP: tl.constexpr,         # query heads per kv head (GQA; 1: multi-head)
+    WIDE_GROUPS: tl.constexpr,      # HAS_MASK: GROUP_L >= BLOCK_N, a K tile spans <= 2 groups
 ):
     pid_m = tl.program_id(0)
     h = tl.program_id(1)
@@ -219,11 +222,12 @@ def attention_fwd_kernel(
     if HAS_MASK:
         blocks = (block_map_ptr + b.to(tl.int64) * stride_bb
                   + pid_m * 2 * (1 + tl.cdiv(S, BLOCK_N)))
-        acc, l_i, m_i = _listed_keys(
-            acc, l_i, m_i, q, k_src, v_src, mask_ptr + b.to(tl.int64) * stride_mb, blocks, b,
-            h_kv, offs_m, m_ok, offs_n, cols, col_ok, S, GROUP_L, G, stride_kb, stride_ks,
-            stride_kh, stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_N, D_PAD, MASK_COLS,
-            DOT_PRECISION, USE_TMA)
+        acc, l_i, m_i = _listed_keys(acc, l_i, m_i, q, k_src, v_src,
+                                     mask_ptr + b.to(tl.int64) * stride_mb, blocks, b, h_kv, offs_m,
+                                     m_ok, offs_n, cols, col_ok, S, GROUP_L, G, WIDE_GROUPS,
+                                     stride_kb, stride_ks, stride_kh, stride_vb, stride_vs,
+                                     stride_vh, qk_scale, BLOCK_N, D_PAD, MASK_COLS, DOT_PRECISION,
+                                     USE_TMA)
     else:
         k_at = rows_at(k_src, b, h_kv, offs_n, cols, stride_kb, stride_ks, stride_kh, USE_TMA)
         v_at = rows_at(v_src, b, h_kv, offs_n, cols, stride_vb, stride_vs, stride_vh, USE_TMA)

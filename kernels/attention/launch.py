@@ -139,17 +139,18 @@ def _forward_tokens(q_in, k_in, v, out, q_rot, store_q_rot: bool, tma: bool,
 
 def _mask_args(groups, like: torch.Tensor, S: int, meta: dict, rows: str, cols: str,
                rows_are_keys: bool = False):
-    """``(pointers, (group_size, G), batch strides)`` of a kernel's group mask: the table and
-    its block map for the kernel's tile (``meta[rows]`` x ``meta[cols]`` tokens). ``groups``
-    is ``(table (B or 1, G, G) int8 contiguous, group_size)``, or None (``like`` stands in,
-    never read)."""
+    """``(pointers, (group_size, G), batch strides, WIDE_GROUPS)`` of a kernel's group mask:
+    the table and its block map for the kernel's tile (``meta[rows]`` x ``meta[cols]``
+    tokens; keys ``meta["BLOCK_N"]``). ``groups`` is ``(table (B or 1, G, G) int8 contiguous,
+    group_size)``, or None (``like`` stands in, never read)."""
     if groups is None:
-        return (like, like), (1, 1), (0, 0)
+        return (like, like), (1, 1), (0, 0), False
     table, group_size = groups
     blocks = block_map(table, group_size, S, meta[rows], meta[cols], rows_are_keys)
     shared = table.shape[0] == 1
     return ((table, blocks), (group_size, table.shape[-1]),
-            (0, 0) if shared else (table.stride(0), blocks.stride(0)))
+            (0, 0) if shared else (table.stride(0), blocks.stride(0)),
+            group_size >= meta["BLOCK_N"])
 
 
 def _check_heads(H: int) -> None:
@@ -236,7 +237,8 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
                                                tiles, d_pad)
         geo = (rays, pose, ray_freqs, pose_freqs) if in_kernel_rope else (None,) * 4
         geo_ptrs, geo_strides = _geometry_args(*geo, q)
-        mask_ptrs, mask_sizes, mask_strides = _mask_args(groups, q, S, meta, "BLOCK_M", "BLOCK_N")
+        mask_ptrs, mask_sizes, mask_strides, wide = _mask_args(groups, q, S, meta, "BLOCK_M",
+                                                               "BLOCK_N")
         grid = lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)  # noqa: E731
         kernel[grid](
             *tokens, lse, *geo_ptrs, *mask_ptrs,
@@ -249,7 +251,7 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
             abs(softmax_scale) * _LOG2E, -1.0 if softmax_scale < 0 else 1.0,
             HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=in_kernel_rope, INTERLEAVED=interleaved,
             SAVE_Q_ROT=store_q_rot, DOT_PRECISION=_dot_precision(q.dtype), USE_TMA=tma,
-            HAS_MASK=groups is not None, KV_GROUP=H // k.shape[2], **meta,
+            HAS_MASK=groups is not None, KV_GROUP=H // k.shape[2], WIDE_GROUPS=wide, **meta,
         )
     k_rot = k_in if keep else torch.empty((0,), dtype=q.dtype, device=q.device)
     return out, lse, q_rot, k_rot
@@ -315,20 +317,20 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
             num_warps=4,
         )
         kernel, meta = _launchable("dkdv", tiles.dkdv)
-        mask_ptrs, mask_sizes, mask_strides = _mask_args(groups, q_rot, S, meta, "BLOCK_N",
+        mask_ptrs, mask_sizes, mask_strides, wide = _mask_args(groups, q_rot, S, meta, "BLOCK_N",
                                                          "BLOCK_M", rows_are_keys=True)
         kernel[lambda m: (triton.cdiv(S, m["BLOCK_N"]), H_kv, B)](
             q_rot, k_rot, v, dout, lse, delta, dk, dv, *geo_ptrs, *mask_ptrs, S, S // num_views,
             *mask_sizes, *strides, dk.stride(0), dk.stride(1), dk.stride(2), *geo_strides,
-            *mask_strides, *scales, **common, **meta,
+            *mask_strides, *scales, WIDE_GROUPS=wide, **common, **meta,
         )
         kernel, meta = _launchable("dq", tiles.dq)
-        mask_ptrs, mask_sizes, mask_strides = _mask_args(groups, q_rot, S, meta, "BLOCK_M",
+        mask_ptrs, mask_sizes, mask_strides, wide = _mask_args(groups, q_rot, S, meta, "BLOCK_M",
                                                          "BLOCK_N")
         kernel[lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)](
             q_rot, k_rot, v, dout, lse, delta, dq, *geo_ptrs, *mask_ptrs, S, S // num_views,
             *mask_sizes, *strides, dq.stride(0), dq.stride(1), dq.stride(2), *geo_strides,
-            *mask_strides, *scales, **common, **meta,
+            *mask_strides, *scales, WIDE_GROUPS=wide, **common, **meta,
         )
     return dq, dk, dv
 

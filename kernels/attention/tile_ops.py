@@ -167,11 +167,24 @@ def grad_epilogue(acc, softmax_scale, rays_ptr, pose_ptr, ray_freqs_ptr, pose_fr
 
 
 @triton.jit
-def pair_allowed(table, offs_q, q_ok, offs_k, k_ok, GROUP_L, G):
+def pair_allowed(table, offs_q, q_ok, offs_k, k_ok, GROUP_L, G, WIDE_GROUPS: tl.constexpr):
     """``[Q, K]`` bool: query token ``offs_q[i]`` may attend to key token ``offs_k[j]`` (its
-    group pair is allowed in ``table`` and both are tokens of the sequence)."""
-    ok = q_ok[:, None] & k_ok[None, :]
-    a = tl.load(table + (offs_q // GROUP_L)[:, None] * G + (offs_k // GROUP_L)[None, :],
-                mask=ok, other=0)
-    return ok & (a != 0)
+    group pair is allowed in ``table`` and both are tokens of the sequence).
 
+    ``WIDE_GROUPS`` (groups at least as wide as the K tile, which then spans one or two key
+    groups): two ``[Q]`` columns of the table, selected per key, with no loop that would stop
+    the caller's loop from pipelining. Otherwise a ``[Q, K]`` gather of the table.
+    """
+    g_q = offs_q // GROUP_L
+    g_k = offs_k // GROUP_L
+    if WIDE_GROUPS:
+        first = tl.min(g_k, 0)
+        a0 = tl.load(table + g_q * G + first, mask=q_ok, other=0)
+        a1 = tl.load(table + g_q * G + first + 1, mask=q_ok & (first + 1 < G), other=0)
+        a = tl.where((g_k == first)[None, :], a0[:, None], a1[:, None])
+        ok = (a != 0) & k_ok[None, :]
+    else:
+        ok = q_ok[:, None] & k_ok[None, :]
+        a = tl.load(table + g_q[:, None] * G + g_k[None, :], mask=ok, other=0)
+        ok = ok & (a != 0)
+    return ok

@@ -142,7 +142,7 @@ def default_backend(op: str, device: torch.device, dtype: torch.dtype) -> str:
 
 
 def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: int, *,
-                           return_lse: bool, grouped: bool = False) -> str:
+                           return_lse: bool, masked: bool = False, gqa: bool = False) -> str:
     """What ``"auto"`` runs for ``cross_view_attention`` of tokens on ``device``.
 
     CUDA (Triton installed, 16/32-bit tokens): ``"triton"`` (the fused kernels) when
@@ -151,15 +151,19 @@ def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: i
     (Triton Geo-RoPE of q and k, then ``scaled_dot_product_attention``, which picks cuDNN
     where it can). float32 tokens go to SDPA too: the fused kernel's float32 path uses exact
     FMA dots. Elsewhere: ``"sdpa"``, or ``"reference"`` when ``return_lse`` (neither SDPA nor
-    the C++ backend returns lse). ``grouped`` (a group mask or GQA): SDPA, or with
-    ``return_lse`` the Triton kernels (CUDA) or the reference, until the masked kernels have
-    been measured against SDPA's.
+    the C++ backend returns lse). ``masked`` (a group mask) with 16-bit tokens on CUDA: the
+    Triton kernels, which skip forbidden block pairs where SDPA computes every score under a
+    dense mask (they measure faster at the view and causal-frame masks of
+    ``benchmarks/bench_attention_masks.py``). ``gqa`` (k/v with fewer heads, no mask): SDPA
+    (``enable_gqa``), which measures faster than the fused kernel there.
     """
     if device.type != "cuda" or _triton_problem(device) is not None or dtype == torch.float64:
         return "reference" if return_lse else "sdpa"
     if return_lse:
         return "triton"
-    if grouped:
+    if masked:
+        return "triton" if dtype in (torch.float16, torch.bfloat16) else "sdpa"
+    if gqa:
         return "sdpa"
     if dtype in (torch.float16, torch.bfloat16) and head_dim <= _FUSED_MAX_HEAD_DIM:
         return "triton"

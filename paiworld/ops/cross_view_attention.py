@@ -151,10 +151,10 @@ def _dispatch(backend, q, k, v, num_views, geometry, interleaved, softmax_scale,
     """Run validated inputs on ``backend`` (``"auto"`` resolved here); ``groups`` is
     ``(group_size, group_mask, causal_groups)`` or None when nothing is masked."""
     rays, pose, ray_freqs, pose_freqs = geometry
-    grouped = groups is not None or k.shape[2] != q.shape[2]
     if backend == "auto":
         backend = attention_auto_backend(q.device, q.dtype, q.shape[-1], return_lse=return_lse,
-                                         grouped=grouped)
+                                         masked=groups is not None,
+                                         gqa=k.shape[2] != q.shape[2])
     if backend in ("sdpa", "cpp"):
         if return_lse:
             raise ValueError(f"return_lse=True is not supported by backend {backend!r}; use "
