@@ -8,7 +8,9 @@ for their inputs), so tuning and report tools pass their own instead.
 Each kernel gets a tuple of candidate tiles ``(BLOCK_M, BLOCK_N, num_warps, num_stages)``
 (for dK/dV, ``BLOCK_N`` is the program's key block): one candidate is launched as it is;
 several are autotuned at the first launch per (S, D, Geo-RoPE on/off, dtype). Launches with a
-group mask take the first candidate (``AttentionTiles.first_candidates``).
+group mask take the first candidate (``AttentionTiles.first_candidates``), so each list starts
+with the tile that measures fastest with a mask (for dQ at D 128 the 8-warp 128 x 64 tile,
+which compiles without spills where the 4-warp 128 x 32 one spills with the mask's lookups).
 
 Candidates, per kernel and tile width:
 - 16-bit tokens, ``D_PAD <= 128``: the three fastest of ``benchmarks/tune_cross_view_attention.py``
@@ -45,7 +47,7 @@ _CANDIDATES: dict[str, dict[object, tuple[Tile, ...]]] = {
              256: ((32, 64, 8, 2), (64, 64, 8, 2), (32, 32, 8, 2)),
              "fp32": ((32, 32, 4, 1), (16, 32, 4, 1))},
     "dq": {64: ((64, 64, 4, 3), (128, 64, 8, 3), (64, 32, 4, 4)),
-           128: ((128, 32, 4, 3), (128, 64, 8, 3), (64, 64, 4, 3)),
+           128: ((128, 64, 8, 3), (128, 32, 4, 3), (64, 64, 4, 3)),
            256: ((64, 64, 8, 2), (64, 32, 8, 2), (64, 32, 4, 2)),
            "fp32": ((32, 32, 4, 1), (32, 16, 4, 1))},
 }
