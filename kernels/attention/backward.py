@@ -132,13 +132,14 @@ def _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, block
 
 
 @triton.jit
-def _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks, b, h, offs_m,
-                  offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, WIDE_GROUPS: tl.constexpr,
+def _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks, row, b, h,
+                  offs_m, offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, WIDE_GROUPS: tl.constexpr,
                   stride_qb, stride_qs, stride_qh, stride_gb, stride_gs, stride_gh, qk_scale,
                   BLOCK_M: tl.constexpr, HAS_MASK: tl.constexpr, KV_GROUP: tl.constexpr,
                   MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
-    """dK/dV of kv head ``h`` over its ``KV_GROUP`` query heads: the Q blocks the block map
-    lists with a mask, every Q block without."""
+    """dK/dV of kv head ``h`` over its ``KV_GROUP`` query heads: the Q blocks that row ``row``
+    (this K block) of the batch's block map ``blocks`` lists with a mask, all without."""
+    blocks += row * 2 * (1 + tl.cdiv(S, BLOCK_M))
     for j in range(KV_GROUP):
         hq = h * KV_GROUP + j
         if HAS_MASK:
@@ -166,8 +167,7 @@ def attention_dkdv_kernel(
     # pointers (q and k rotated)
     q_ptr, k_ptr, v_ptr, dout_ptr, lse_ptr, delta_ptr, dk_ptr, dv_ptr,
     rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
-    mask_ptr,                          # HAS_MASK: int8 group table (B or 1, G, G)
-    block_map_ptr,                     # HAS_MASK: int32 block map of the table for this tile
+    mask_ptr, block_map_ptr,           # HAS_MASK: int8 group table (B or 1, G, G), block map
     # sizes (L: tokens per view; GROUP_L: tokens per mask group, G: groups)
     S, L, GROUP_L, G,
     # strides
@@ -178,14 +178,12 @@ def attention_dkdv_kernel(
     stride_db, stride_ds, stride_dh,   # dk and dv (allocated alike)
     stride_rb, stride_rs, stride_rc,
     stride_pb, stride_pv, stride_pc,
-    stride_rf, stride_pf,
-    stride_mb, stride_bb,              # the table's and the block map's batch (0: shared)
+    stride_rf, stride_pf, stride_mb, stride_bb,  # mb, bb: table, block map batch (0: shared)
     # scalars
     qk_scale,       # softmax_scale * log2(e) (signed)
     softmax_scale,  # c, applied to dk in the epilogue
     # meta-parameters
-    HEAD_DIM: tl.constexpr,       # D
-    D_PAD: tl.constexpr,          # tile width
+    HEAD_DIM: tl.constexpr, D_PAD: tl.constexpr,  # D and the tile width
     BLOCK_M: tl.constexpr,        # queries per inner-loop step
     BLOCK_N: tl.constexpr,        # keys per program (rows of dk/dv accumulated here)
     HAS_ROPE: tl.constexpr,       # rotate dk back by -theta in the epilogue
@@ -209,16 +207,14 @@ def attention_dkdv_kernel(
                   n_ok, col_ok, True, MASK_COLS)
     dk = tl.zeros([BLOCK_N, D_PAD], dtype=tl.float32)
     dv = tl.zeros([BLOCK_N, D_PAD], dtype=tl.float32)
-
     offs_m = tl.arange(0, BLOCK_M)
     if HAS_MASK or KV_GROUP > 1:
-        blocks = (block_map_ptr + b.to(tl.int64) * stride_bb
-                  + pid_n * 2 * (1 + tl.cdiv(S, BLOCK_M)))
         dk, dv = _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr,
-                               mask_ptr + b.to(tl.int64) * stride_mb, blocks, b, h, offs_m,
-                               offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, WIDE_GROUPS, stride_qb,
-                               stride_qs, stride_qh, stride_gb, stride_gs, stride_gh, qk_scale,
-                               BLOCK_M, HAS_MASK, KV_GROUP, MASK_COLS, DOT_PRECISION)
+                               mask_ptr + b.to(tl.int64) * stride_mb,
+                               block_map_ptr + b.to(tl.int64) * stride_bb, pid_n, b, h, offs_m,
+                               offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, WIDE_GROUPS,
+                               stride_qb, stride_qs, stride_qh, stride_gb, stride_gs, stride_gh,
+                               qk_scale, BLOCK_M, HAS_MASK, KV_GROUP, MASK_COLS, DOT_PRECISION)
     else:
         q_ptrs = rows_at(q_ptr, b, h, offs_m, cols, stride_qb, stride_qs, stride_qh, False)
         g_ptrs = rows_at(dout_ptr, b, h, offs_m, cols, stride_gb, stride_gs, stride_gh, False)
@@ -284,13 +280,14 @@ def _dq_block_masked(dq, q, g, lse2, delta, k_ptrs, v_ptrs, offs_m, m_ok, offs_n
 
 
 @triton.jit
-def _dq_listed(dq, q, g, lse2, delta, k_ptr, v_ptr, table, blocks, b, h_kv, offs_m, m_ok, offs_n,
-               cols, col_ok, S, GROUP_L, G, WIDE_GROUPS: tl.constexpr, stride_kb, stride_ks,
-               stride_kh, stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_N: tl.constexpr,
-               MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
-    """dQ over the K blocks that this Q block's row of the block map lists (``blocks``, see
-    ``..blocks``): fully allowed ones unmasked, then partly allowed ones masked pair by pair;
-    the rest are never visited."""
+def _dq_listed(dq, q, g, lse2, delta, k_ptr, v_ptr, table, blocks, row, b, h_kv, offs_m, m_ok,
+               offs_n, cols, col_ok, S, GROUP_L, G, WIDE_GROUPS: tl.constexpr, stride_kb,
+               stride_ks, stride_kh, stride_vb, stride_vs, stride_vh, qk_scale,
+               BLOCK_N: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
+    """dQ over the K blocks that row ``row`` (this Q block) of the batch's block map ``blocks``
+    lists (see ``..blocks``): fully allowed ones unmasked, then partly allowed ones masked pair
+    by pair; the rest are never visited."""
+    blocks += row * 2 * (1 + tl.cdiv(S, BLOCK_N))
     some = blocks + 1 + tl.cdiv(S, BLOCK_N)
     for i in range(tl.load(blocks)):
         keys = tl.load(blocks + 1 + i) * BLOCK_N + offs_n
@@ -312,8 +309,7 @@ def attention_dq_kernel(
     # pointers (q and k rotated)
     q_ptr, k_ptr, v_ptr, dout_ptr, lse_ptr, delta_ptr, dq_ptr,
     rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
-    mask_ptr,                          # HAS_MASK: int8 group table (B or 1, G, G)
-    block_map_ptr,                     # HAS_MASK: int32 block map of the table for this tile
+    mask_ptr, block_map_ptr,           # HAS_MASK: int8 group table (B or 1, G, G), block map
     # sizes (L: tokens per view; GROUP_L: tokens per mask group, G: groups)
     S, L, GROUP_L, G,
     # strides
@@ -324,8 +320,7 @@ def attention_dq_kernel(
     stride_db, stride_ds, stride_dh,   # dq
     stride_rb, stride_rs, stride_rc,
     stride_pb, stride_pv, stride_pc,
-    stride_rf, stride_pf,
-    stride_mb, stride_bb,              # the table's and the block map's batch (0: shared)
+    stride_rf, stride_pf, stride_mb, stride_bb,  # mb, bb: table, block map batch (0: shared)
     # scalars
     qk_scale,       # softmax_scale * log2(e) (signed)
     softmax_scale,  # c, applied to dq in the epilogue
@@ -361,12 +356,11 @@ def attention_dq_kernel(
     offs_n = tl.arange(0, BLOCK_N)
     h_kv = h // KV_GROUP
     if HAS_MASK:
-        blocks = (block_map_ptr + b.to(tl.int64) * stride_bb
-                  + pid_m * 2 * (1 + tl.cdiv(S, BLOCK_N)))
         dq = _dq_listed(dq, q, g, lse2, delta, k_ptr, v_ptr, mask_ptr + b.to(tl.int64) * stride_mb,
-                        blocks, b, h_kv, offs_m, m_ok, offs_n, cols, col_ok, S, GROUP_L, G,
-                        WIDE_GROUPS, stride_kb, stride_ks, stride_kh, stride_vb, stride_vs,
-                        stride_vh, qk_scale, BLOCK_N, MASK_COLS, DOT_PRECISION)
+                        block_map_ptr + b.to(tl.int64) * stride_bb, pid_m, b, h_kv, offs_m, m_ok,
+                        offs_n, cols, col_ok, S, GROUP_L, G, WIDE_GROUPS, stride_kb, stride_ks,
+                        stride_kh, stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_N, MASK_COLS,
+                        DOT_PRECISION)
     else:
         k_ptrs = rows_at(k_ptr, b, h_kv, offs_n, cols, stride_kb, stride_ks, stride_kh, False)
         v_ptrs = rows_at(v_ptr, b, h_kv, offs_n, cols, stride_vb, stride_vs, stride_vh, False)

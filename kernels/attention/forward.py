@@ -100,14 +100,16 @@ def _row_stats(m_i, l_i, HAS_MASK: tl.constexpr):
 
 
 @triton.jit
-def _listed_keys(acc, l_i, m_i, q, k_src, v_src, table, blocks, b, h_kv, offs_m, m_ok, offs_n, cols,
-                 col_ok, S, GROUP_L, G, WIDE_GROUPS: tl.constexpr, stride_kb, stride_ks, stride_kh,
-                 stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_N: tl.constexpr,
+def _listed_keys(acc, l_i, m_i, q, k_src, v_src, table, blocks, row, b, h_kv, offs_m, m_ok, offs_n,
+                 cols, col_ok, S, GROUP_L, G, WIDE_GROUPS: tl.constexpr, stride_kb, stride_ks,
+                 stride_kh, stride_vb, stride_vs, stride_vh, qk_scale, BLOCK_N: tl.constexpr,
                  D_PAD: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr,
                  USE_TMA: tl.constexpr):
     """The online softmax over the K blocks that this Q block's row of the block map lists
-    (``blocks``, see ``..blocks``): those with every pair allowed as the unmasked loop's
-    blocks, then those with some masked pair by pair; the rest are never visited."""
+    (``blocks``: the batch's map, see ``..blocks``; ``row``: the Q block): those with every
+    pair allowed as the unmasked loop's blocks, then those with some masked pair by pair; the
+    rest are never visited."""
+    blocks += row * 2 * (1 + tl.cdiv(S, BLOCK_N))
     some = blocks + 1 + tl.cdiv(S, BLOCK_N)
     for i in range(tl.load(blocks)):
         start_n = tl.load(blocks + 1 + i) * BLOCK_N
@@ -168,8 +170,7 @@ def attention_fwd_kernel(
     q_src, k_src, v_src, out_dst, q_rot_dst,
     # pointers
     lse_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
-    mask_ptr,                          # HAS_MASK: int8 group table (B or 1, G, G)
-    block_map_ptr,                     # HAS_MASK: int32 block map of the table for this tile
+    mask_ptr, block_map_ptr,           # HAS_MASK: int8 group table (B or 1, G, G), block map
     # sizes (L: tokens per view; GROUP_L: tokens per mask group, G: groups)
     S, L, GROUP_L, G,
     # strides (elements; the last dim of q, k, v, out, q_rot is contiguous; unused with USE_TMA)
@@ -179,8 +180,7 @@ def attention_fwd_kernel(
     stride_ob, stride_os, stride_oh,   # out and q_rot (allocated alike)
     stride_rb, stride_rs, stride_rc,
     stride_pb, stride_pv, stride_pc,
-    stride_rf, stride_pf,
-    stride_mb, stride_bb,              # the table's and the block map's batch (0: shared)
+    stride_rf, stride_pf, stride_mb, stride_bb,  # mb, bb: table, block map batch (0: shared)
     # scalars
     qk_scale,  # |softmax_scale| * log2(e)
     q_sign,    # sign of softmax_scale, folded into q so the running max stays a row max
@@ -213,21 +213,17 @@ def attention_fwd_kernel(
                 stride_pv, stride_pc, stride_rf, stride_pf, q_sign, HEAD_DIM, D_PAD, BLOCK_M,
                 HAS_ROPE, INTERLEAVED, SAVE_Q_ROT, USE_TMA)
     dtype = q.dtype
-
     m_i = tl.full([BLOCK_M], float("-inf"), tl.float32)
     l_i = tl.zeros([BLOCK_M], dtype=tl.float32)
     acc = tl.zeros([BLOCK_M, D_PAD], dtype=tl.float32)
     offs_n = tl.arange(0, BLOCK_N)
     h_kv = h // KV_GROUP
     if HAS_MASK:
-        blocks = (block_map_ptr + b.to(tl.int64) * stride_bb
-                  + pid_m * 2 * (1 + tl.cdiv(S, BLOCK_N)))
-        acc, l_i, m_i = _listed_keys(acc, l_i, m_i, q, k_src, v_src,
-                                     mask_ptr + b.to(tl.int64) * stride_mb, blocks, b, h_kv, offs_m,
-                                     m_ok, offs_n, cols, col_ok, S, GROUP_L, G, WIDE_GROUPS,
-                                     stride_kb, stride_ks, stride_kh, stride_vb, stride_vs,
-                                     stride_vh, qk_scale, BLOCK_N, D_PAD, MASK_COLS, DOT_PRECISION,
-                                     USE_TMA)
+        acc, l_i, m_i = _listed_keys(
+            acc, l_i, m_i, q, k_src, v_src, mask_ptr + b.to(tl.int64) * stride_mb,
+            block_map_ptr + b.to(tl.int64) * stride_bb, pid_m, b, h_kv, offs_m, m_ok, offs_n, cols,
+            col_ok, S, GROUP_L, G, WIDE_GROUPS, stride_kb, stride_ks, stride_kh, stride_vb,
+            stride_vs, stride_vh, qk_scale, BLOCK_N, D_PAD, MASK_COLS, DOT_PRECISION, USE_TMA)
     else:
         k_at = rows_at(k_src, b, h_kv, offs_n, cols, stride_kb, stride_ks, stride_kh, USE_TMA)
         v_at = rows_at(v_src, b, h_kv, offs_n, cols, stride_vb, stride_vs, stride_vh, USE_TMA)
