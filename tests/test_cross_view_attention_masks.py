@@ -182,6 +182,7 @@ def test_block_map_lists_the_blocks_a_program_visits(S, group_size, row_block, c
                 assert listed == expect[kind], f"batch {b} row block {r} kind {kind}"
 
 
+@pytest.mark.slow
 def test_forbidden_blocks_are_never_read():
     """NaN in every value of the key blocks a query block may not attend to: the triton kernels
     skip those blocks (a masked visit would multiply p = 0 by NaN), so its output and dq stay
