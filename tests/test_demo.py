@@ -85,6 +85,8 @@ def test_ablation_run_without_cross_view_repa_or_matplotlib(tmp_path, capsys, mo
     (["--frames", "2", "--context-frames", "2"], "at least one frame"),
     (["--lr", "-1"], "--lr: must be a positive"),
     (["--device", "tpu"], "invalid choice"),
+    (["--preset", "tpu"], "--preset: invalid choice"),
+    (["--preset", "gpu", "--context-frames", "8"], "at least one frame"),
     (["--no-such-flag"], "unrecognized arguments"),
 ])
 def test_bad_flags_exit_with_a_message(argv, message, capsys):
@@ -109,6 +111,20 @@ def test_default_device_and_run_dir(tmp_path, monkeypatch):
     first, second = demo._run_dir(None), demo._run_dir(None)
     assert first != second and all(os.path.isdir(p) for p in (first, second))
     assert os.path.dirname(first) == "runs"
+
+
+def test_presets_set_sizes_and_explicit_flags_win():
+    """``--preset gpu`` sets its sizes (and passes the cross-checks); a flag given explicitly
+    overrides the preset, in either order; ``cpu`` is the parser's defaults."""
+    from paiworld.demo.cli import PRESETS
+
+    assert vars(demo.parse_args(["--preset", "cpu"])) == vars(demo.parse_args([]))
+    gpu = demo.parse_args(["--preset", "gpu"])
+    for name, value in PRESETS["gpu"].items():
+        assert getattr(gpu, name) == value, f"--preset gpu: {name} = {getattr(gpu, name)}"
+    for argv in (["--preset", "gpu", "--steps", "7"], ["--steps", "7", "--preset", "gpu"]):
+        args = demo.parse_args(argv)
+        assert args.steps == 7 and args.dim == PRESETS["gpu"]["dim"], argv
 
 
 def test_lr_schedule_warms_up_then_decays():

@@ -10,7 +10,18 @@ import math
 
 import torch
 
-__all__ = ["build_parser", "parse_args", "_check_world_size"]
+__all__ = ["PRESETS", "build_parser", "parse_args", "_check_world_size"]
+
+# Sizes of a run, by where it runs; flags given on the command line override them. "cpu" is
+# the parser's defaults (minutes on two cores). "gpu" is sized for one H100/H200: 4x the
+# pixels per view, twice the frames, a 3x wider and twice as deep model, 8x the training
+# clips and 10x the steps.
+PRESETS: dict[str, dict[str, object]] = {
+    "cpu": {},
+    "gpu": {"steps": 3000, "batch_size": 16, "frames": 8, "context_frames": 2, "image_size": 64,
+            "train_clips": 1024, "eval_clips": 4, "dim": 384, "depth": 8, "heads": 6,
+            "lr": 1e-3, "warmup": 200, "sample_steps": 30},
+}
 
 
 def _int_at_least(minimum: int):
@@ -44,6 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train a small multi-view world-model DiT (flow matching + 0.5 x Latent "
                     "3D-REPA) on generated three-camera robot scenes, then sample it and score "
                     "the cross-view consistency of the samples.")
+    p.add_argument("--preset", choices=tuple(PRESETS), default="cpu",
+                   help="run size: 'cpu' (these defaults) or 'gpu' (one H100/H200: "
+                        + ", ".join(f"{k.replace('_', '-')} {v}" for k, v in PRESETS["gpu"].items())
+                        + "); flags given explicitly override it")
     size = p.add_argument_group("data and model size")
     size.add_argument("--steps", type=_int_at_least(1), default=300, help="training steps")
     size.add_argument("--batch-size", type=_int_at_least(1), default=4, help="clips per step")
@@ -84,6 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_args(argv=None) -> argparse.Namespace:
     """Parse and cross-check the flags; problems exit through ``parser.error`` (SystemExit 2)."""
     parser = build_parser()
+    preset, _ = parser.parse_known_args(argv)
+    parser.set_defaults(**PRESETS[preset.preset])
     args = parser.parse_args(argv)
     if args.image_size % 8 != 0:
         parser.error(f"--image-size must be a multiple of 8 (4-pixel codec patches, then DiT "
