@@ -185,7 +185,8 @@ def _row_text(row: dict) -> str:
 
 # The peers a group's speed-up is measured against, in order of preference: what a user
 # would write (the compiled reference, or compiled PyTorch pieces around SDPA).
-BASELINE_PEERS = ("torch.compile(reference)", "compiled ref Geo-RoPE + sdpa cudnn",
+BASELINE_PEERS = ("torch.compile(reference)", "torch.compile(RMSNorm + reference RoPE)",
+                  "compiled ref Geo-RoPE + sdpa cudnn",
                   "PyTorch compiled", "PyTorch eager", "eager ref Geo-RoPE + sdpa",
                   "sdpa dense bool mask")
 

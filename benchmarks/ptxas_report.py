@@ -6,6 +6,7 @@ machine without a GPU.
     python -m benchmarks.ptxas_report attention --head-dims 256
     python -m benchmarks.ptxas_report attention_masked --head-dims 128   # group mask + GQA
     python -m benchmarks.ptxas_report rope                        # the angle RoPE
+    python -m benchmarks.ptxas_report qk_norm_rope                # fused RMSNorm + RoPE
 
 Each target runs the launchers at a benchmark shape on CPU tensors with a stand-in Triton
 driver: every launch compiles for sm_90 and returns without running (no kernel executes,
@@ -218,7 +219,30 @@ def rope_report() -> int:
     return over
 
 
-TARGETS = ("relation_loss", "relation_loss_edges", "attention", "attention_masked", "rope")
+def qk_norm_rope_report() -> int:
+    """The fused RMSNorm + rotary kernels at the benchmark shape (B 8, S 3600, H 40, D 128),
+    forward and backward, angles and Geo-RoPE geometry, both layouts, bf16."""
+    from paiworld.kernels.qk_norm_rope.launch import qk_norm_rope_backward, qk_norm_rope_forward
+
+    B, S, H, D, V = 8, 3600, 40, 128, 3
+    q = torch.empty(B, S, H, D, dtype=torch.bfloat16)
+    w = torch.empty(D)
+    rotations = {"angles": (torch.empty(1, S, D // 2).expand(B, -1, -1), None),
+                 "geo": (None, (torch.empty(B, S, 3), torch.empty(B, V, 12),
+                                *geo_rope_frequencies(D), V))}
+    over = 0
+    for name, (angles, geometry) in rotations.items():
+        for interleaved in (True, False):
+            compiled = []
+            with compile_only(compiled):
+                qk_norm_rope_forward(q, q, w, w, 1e-6, angles, geometry, interleaved)
+                qk_norm_rope_backward(q, q, q, q, w, w, 1e-6, angles, geometry, interleaved)
+            over += report(f"qk_norm_rope {name} {'il' if interleaved else 'half'}", compiled)
+    return over
+
+
+TARGETS = ("relation_loss", "relation_loss_edges", "attention", "attention_masked", "rope",
+           "qk_norm_rope")
 
 
 def main() -> int:
@@ -245,6 +269,8 @@ def main() -> int:
         over += attention_report(args.head_dims, masked=True)
     if "rope" in targets:
         over += rope_report()
+    if "qk_norm_rope" in targets:
+        over += qk_norm_rope_report()
     return 1 if over else 0
 
 

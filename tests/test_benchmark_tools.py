@@ -1,11 +1,12 @@
 """The benchmark suite's own logic on the CPU: the speed-up baseline of a group, the training
 step's FLOP count and kernel breakdown rules, one quick training-step case run, the masked
-attention peers computing one thing, and the two-tree comparison's pairing of rounds."""
+attention and RMSNorm + RoPE peers computing one thing each, and the two-tree comparison's
+pairing of rounds."""
 import json
 
 import torch
 
-from benchmarks import bench_attention_masks, bench_train_step, compare
+from benchmarks import bench_attention_masks, bench_qk_norm_rope, bench_train_step, compare
 from benchmarks.harness import baseline_of, format_markdown, run_cases
 
 
@@ -116,3 +117,20 @@ def test_masked_attention_peers_agree():
         assert torch.allclose(got, want, atol=1e-5), (name, (got - want).abs().max())
         assert not torch.allclose(peers["paiworld auto (full, for scale)"](q, k, v), want)
 
+
+
+def test_qk_norm_rope_peers_agree():
+    """The fused op, paiworld unfused and the user's form (``F.rms_norm`` + the reference
+    rotation) compute the same thing, for both rotations, so the group compares like with
+    like."""
+    device = torch.device("cpu")
+    B, S, H, D = 1, 6, 2, 16
+    q, k = torch.randn(B, S, H, D), torch.randn(B, S, H, D)
+    wq, wk = 1 + 0.1 * torch.randn(D), 1 + 0.1 * torch.randn(D)
+    for name, rotation in bench_qk_norm_rope._rotations(B, S, D, device).items():
+        want = bench_qk_norm_rope._user(q, k, wq, wk, rotation)
+        for peer in (bench_qk_norm_rope._fused, bench_qk_norm_rope._unfused):
+            got = peer(q, k, wq, wk, rotation)
+            for a, b in zip(got, want):
+                assert torch.allclose(a, b, atol=1e-5), (name, peer.__name__,
+                                                         (a - b).abs().max())

@@ -20,6 +20,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 import paiworld
 from paiworld import ops
+from paiworld.ops._backends import BACKENDS as OP_BACKENDS
 from paiworld.nn import Latent3DREPA, MultiViewDiT, MultiViewDiTConfig, flow_matching_loss
 from tests.test_nn import make_cameras, perturb_zero_inits
 from tests.utils import REPO, assert_close
@@ -208,6 +209,13 @@ def _public_op_calls(backend: str) -> list[tuple[str, list]]:
         return torch.ops.paiworld.relation_loss_fwd(leaf(3, 7, 5), torch.randn(3, 7, 4),
                                                     torch.randint(0, 7, (3, 4)), 1.0, True)[0]
 
+    def qk_norm_rope(geometry, interleaved):
+        rotation = (dict(rays=rays, pose=pose, ray_freqs=rf, pose_freqs=pf, num_views=V)
+                    if geometry else dict(angles=torch.randn(1, S, D // 2)))
+        qr, kr = ops.qk_norm_rope(leaf(B, S, H, D), leaf(B, S, 1, D), leaf(D), leaf(D),
+                                  interleaved=interleaved, backend=backend, **rotation)
+        return qr.sum() + kr.square().sum()
+
     attention_calls = [lambda: attention(True), lambda: attention(True, interleaved=False),
                        lambda: attention(False)]
     if backend != "cpp":
@@ -218,7 +226,10 @@ def _public_op_calls(backend: str) -> list[tuple[str, list]]:
             ("rope_qk", [lambda: rope_qk(True), lambda: rope_qk(False)]),
             ("cross_view_attention", attention_calls),
             ("relation_loss", [relation_loss] + ([relation_loss_ops] if backend == "triton"
-                                                  else []))]
+                                                  else [])),
+            *([("qk_norm_rope", [lambda: qk_norm_rope(True, True),
+                                 lambda: qk_norm_rope(False, False)])]
+              if backend in OP_BACKENDS["qk_norm_rope"] else [])]
 
 
 def _geometry(B, S, V, D):

@@ -215,6 +215,44 @@ def test_temporal_attention_shapes_and_frame_offset():
         attn(x, (3, 3))
 
 
+@pytest.mark.parametrize("layer", ["spatial-concat", "temporal"])
+def test_fused_head_norms_match_the_layers_apart(layer, monkeypatch):
+    """With ``qk_norm`` the attention layers hand the head norms to the rotation
+    (``ops.qk_norm_rope``); in float64 that gives the output and every parameter's gradient
+    (the norm weights included) of the norms, rotation and attention run one by one."""
+    import paiworld.nn.rope as nn_rope
+
+    B, T, V, hw, C = 1, 2, 3, (2, 2), 32
+    if layer == "spatial-concat":
+        attn = SpatialConcatAttention(C, 2, backend=BACKEND).double()
+        cams = make_cameras(B, T, V, hw, dtype=torch.float64)
+        x = torch.randn(B, T, V, 4, C, dtype=torch.float64)
+        run = lambda: attn(x, cams)  # noqa: E731
+    else:
+        attn = TemporalAttention(C, 2, backend=BACKEND).double()
+        x = torch.randn(B * V, T, 4, C, dtype=torch.float64)
+        run = lambda: attn(x, hw, frame_offset=1)  # noqa: E731
+    with torch.no_grad():
+        for norm in attn.qkv.norms():
+            norm.weight.uniform_(0.5, 1.5)
+    calls = []
+    original = ops.qk_norm_rope
+    monkeypatch.setattr(ops, "qk_norm_rope", lambda *a, **kw: calls.append(1) or original(*a, **kw))
+
+    def output_and_grads():
+        attn.zero_grad()
+        out = run()
+        out.square().sum().backward()
+        return out, {n: p.grad.clone() for n, p in attn.named_parameters()}
+    fused, fused_grads = output_and_grads()
+    assert calls, "the layer did not fuse its head norms with the rotation"
+    monkeypatch.setattr(nn_rope, "_fused_norm_backend", lambda *a: None)
+    apart, apart_grads = output_and_grads()
+    assert_close("output", fused, apart, atol=1e-12)
+    for name, g in fused_grads.items():
+        assert_close(f"grad of {name}", g, apart_grads[name], atol=1e-10)
+
+
 def test_temporal_attention_attend_is_the_seam():
     """A subclass that overrides ``attend`` changes only the attention core."""
     class ScaledCore(TemporalAttention):

@@ -13,7 +13,7 @@ import torch
 __all__ = ["PRESETS", "build_parser", "parse_args", "_check_world_size"]
 
 # Sizes of a run, by where it runs; flags given on the command line override them. "cpu" is
-# the parser's defaults (minutes on two cores). "gpu" is sized for one H100/H200: 4x the
+# the parser's defaults (minutes on two cores). "gpu" is sized for one data-centre GPU: 4x the
 # pixels per view, twice the frames, a 3x wider and twice as deep model, 8x the training
 # clips and 10x the steps.
 PRESETS: dict[str, dict[str, object]] = {
@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "3D-REPA) on generated three-camera robot scenes, then sample it and score "
                     "the cross-view consistency of the samples.")
     p.add_argument("--preset", choices=tuple(PRESETS), default="cpu",
-                   help="run size: 'cpu' (these defaults) or 'gpu' (one H100/H200: "
+                   help="run size: 'cpu' (these defaults) or 'gpu' (one data-centre GPU: "
                         + ", ".join(f"{k.replace('_', '-')} {v}" for k, v in PRESETS["gpu"].items())
                         + "); flags given explicitly override it")
     size = p.add_argument_group("data and model size")

@@ -54,10 +54,12 @@ class SpatialConcatAttention(nn.Module):
     """Joint self-attention over the ``V * L`` tokens of each frame, with Geo-RoPE.
 
     ``qkv -> RMSNorm(q), RMSNorm(k) -> ops.cross_view_attention(Geo-RoPE from the cameras)
-    -> output projection``; no norm, gate or residual (the caller adds them). With a fixed
-    frequency ladder and no ``rope_backend`` the rotation runs inside the attention op (fused
-    on the triton backend); otherwise q and k are rotated first by ``GeoRoPE``, then attend
-    without geometry.
+    -> output projection``; no norm, gate or residual (the caller adds them). With ``qk_norm``
+    the head norms and Geo-RoPE run as one op (``ops.qk_norm_rope``) where the rotation's
+    backend has it (triton, reference), then the tokens attend without geometry. Otherwise,
+    with a fixed frequency ladder and no ``rope_backend``, the rotation runs inside the
+    attention op (fused on the triton backend); else q and k are rotated first by
+    ``GeoRoPE``.
 
     Args:
         dim: model width ``C``; ``num_heads`` must divide it, ``D = C / H`` a multiple of 4.
@@ -101,12 +103,15 @@ class SpatialConcatAttention(nn.Module):
         B, T, V, L, C = x.shape
         _check_cameras(cameras, B, T, V, L)
         mask = _frame_view_mask(view_mask, B, T, V)
-        q, k, v = self.qkv(x.reshape(B * T, V * L, C))
+        q, k, v = self.qkv.project(x.reshape(B * T, V * L, C))
         groups = dict(group_size=L, group_mask=mask) if mask is not None else {}
-        if self.rotate_first:
-            q, k = self.rope(q, k, cameras)
+        norms = self.qkv.norms()
+        if self.rotate_first or (norms is not None and self.rope.fused_norm_backend(q)):
+            q, k = self.rope(q, k, cameras, norms=norms)
             out = ops.cross_view_attention(q, k, v, num_views=V, backend=self.backend, **groups)
         else:
+            if norms is not None:
+                q, k = norms[0](q), norms[1](k)
             ray_freqs, pose_freqs = self.rope.frequencies()
             out = ops.cross_view_attention(q, k, v, num_views=V, rays=cameras.rays(),
                                            pose=cameras.pose(), ray_freqs=ray_freqs,
@@ -173,8 +178,8 @@ class TemporalAttention(nn.Module):
         if L != grid_hw[0] * grid_hw[1]:
             raise ValueError(f"x has L={L} tokens per frame, grid_hw={tuple(grid_hw)} has "
                              f"{grid_hw[0] * grid_hw[1]}")
-        q, k, v = self.qkv(x.reshape(N, T * L, C))
-        q, k = self.rope(q, k, T, grid_hw, frame_offset=frame_offset)
+        q, k, v = self.qkv.project(x.reshape(N, T * L, C))
+        q, k = self.rope(q, k, T, grid_hw, frame_offset=frame_offset, norms=self.qkv.norms())
         out = self.attend(q, k, v, L)
         return self.proj(out.reshape(N, T, L, C))
 

@@ -192,14 +192,23 @@ class QKVProjection(nn.Module):
         self.q_norm = HeadRMSNorm(self.head_dim) if qk_norm else nn.Identity()
         self.k_norm = HeadRMSNorm(self.head_dim) if qk_norm else nn.Identity()
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def project(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(q, k, v)`` before the norms (views of the fused projection's output)."""
         N, S, _ = x.shape
         if self.fused:
             q, k, v = self.qkv(x).split(self.widths, dim=-1)
         else:
             q, k, v = self.q_proj(x), self.k_proj(x), self.v_proj(x)
         D = self.head_dim
-        q, k, v = (t.view(N, S, t.shape[-1] // D, D) for t in (q, k, v))
+        return tuple(t.view(N, S, t.shape[-1] // D, D) for t in (q, k, v))
+
+    def norms(self) -> tuple[HeadRMSNorm, HeadRMSNorm] | None:
+        """The q and k norms, for a rotary layer that fuses them (``GeoRoPE``, ``Rope3D``);
+        None without ``qk_norm``."""
+        return (self.q_norm, self.k_norm) if isinstance(self.q_norm, HeadRMSNorm) else None
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q, k, v = self.project(x)
         return self.q_norm(q), self.k_norm(k), v
 
 

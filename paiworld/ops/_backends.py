@@ -30,6 +30,7 @@ BACKENDS: dict[str, tuple[str, ...]] = {
     "rope_qk": ("triton", "cpp", "reference"),
     "cross_view_attention": ("triton", "cpp", "sdpa", "reference"),
     "relation_loss": ("triton", "cpp", "reference"),
+    "qk_norm_rope": ("triton", "reference"),
 }
 # backend="auto" takes the fused attention kernels for 16-bit heads up to this width; wider
 # heads run Triton Geo-RoPE, then SDPA (cuDNN), which measures faster there
@@ -92,6 +93,8 @@ def _triton_module(op: str) -> ModuleType:
         from paiworld.kernels.rope import op as module
     elif op == "cross_view_attention":
         from paiworld.kernels.attention import op as module
+    elif op == "qk_norm_rope":
+        from paiworld.kernels.qk_norm_rope import op as module
     else:
         from paiworld.kernels.relation_loss import op as module
     return module
@@ -131,12 +134,12 @@ def get_impl(op: str, backend: str, device: torch.device) -> Callable:
 
 
 def default_backend(op: str, device: torch.device, dtype: torch.dtype) -> str:
-    """What ``"auto"`` runs for a (Geo-)RoPE or relation-loss op on tensors of ``device`` and
-    ``dtype``: the Triton kernels on CUDA (float64 runs the reference), the C++ kernels on CPU
-    where they build, else the reference."""
+    """What ``"auto"`` runs for a (Geo-)RoPE, RMSNorm + RoPE or relation-loss op on tensors of
+    ``device`` and ``dtype``: the Triton kernels on CUDA (float64 runs the reference), the C++
+    kernels on CPU where the op has them and they build, else the reference."""
     if device.type == "cuda" and _triton_problem(device) is None and dtype != torch.float64:
         return "triton"
-    if device.type == "cpu" and _cpp_problem(device) is None:
+    if device.type == "cpu" and "cpp" in BACKENDS[op] and _cpp_problem(device) is None:
         return "cpp"
     return "reference"
 

@@ -10,14 +10,14 @@ from ._geometry_grad import geometry_requires_grad, rotate_with_angle_grad
 from ._validation import (MAX_HEAD_DIM, check_bool, check_int, check_like, check_same_device,
                           check_tensor)
 
-__all__ = ["rope", "rope_qk"]
+__all__ = ["rope", "rope_qk", "check_angles"]
 
 
 def _check(name: str, x, angles, interleaved, rotary_dim) -> tuple[int, torch.Tensor]:
     """``(R, angles)`` for tokens ``x (B, S, H, D)``: the rotary width, and the angles with a
     batch of 1 broadcast to ``B`` (a stride-0 view)."""
     check_tensor(name, x, 4, TOKEN_DTYPES, "(B, S, H, D)")
-    B, S, _, D = x.shape
+    D = x.shape[-1]
     if not 0 < D <= MAX_HEAD_DIM:
         raise ValueError(f"{name}: head dim D must be in [1, {MAX_HEAD_DIM}], got D={D}")
     check_bool("interleaved", interleaved)
@@ -25,6 +25,13 @@ def _check(name: str, x, angles, interleaved, rotary_dim) -> tuple[int, torch.Te
     if R % 2 or R > D:
         raise ValueError(f"rotary_dim must be even and <= D={D}"
                          f"{' (it defaults to D)' if rotary_dim is None else ''}, got {R}")
+    return check_angles(name, x, angles, R)
+
+
+def check_angles(name: str, x, angles, R: int) -> tuple[int, torch.Tensor]:
+    """``(R, angles)``: ``angles`` of ``R/2`` pairs for tokens ``x (B, S, H, D)``, float32/64,
+    ``(B, S, R/2)`` or ``(1, S, R/2)`` (broadcast to ``B`` as a stride-0 view)."""
+    B, S = x.shape[:2]
     check_tensor("angles", angles, 3, GEOMETRY_DTYPES, "(B, S, rotary_dim / 2)")
     if angles.shape[0] not in (1, B) or tuple(angles.shape[1:]) != (S, R // 2):
         raise ValueError(f"angles must have shape (B, S, rotary_dim / 2) = {(B, S, R // 2)} "

@@ -1,0 +1,93 @@
+"""Per-head RMSNorm + rotary embedding of q and k (``ops.qk_norm_rope``): the fused Triton
+kernels against what a user writes (``F.rms_norm`` then the reference rotation, eager and
+under ``torch.compile``) and against paiworld unfused (``F.rms_norm`` then the Triton rotary
+kernel), forward and forward + backward, in the same groups.
+
+Full shapes: B 8, S 3600, H 40, D 128, bfloat16, weights float32, rotation from angles
+``(1, S, 64)`` (interleaved) or from Geo-RoPE geometry (3 views, interleaved). GB/s counts q
+and k read and written forward (4 tensors), and forward + backward also q, k and their
+incoming gradients read and dq, dk written (10 tensors); weights, angles and geometry are a
+small fraction and not counted. The fused kernels' target is the copy bandwidth of the run.
+"""
+from __future__ import annotations
+
+
+import torch
+import torch.nn.functional as F
+
+from benchmarks.harness import Case, dtype_name
+from paiworld import geo_rope_frequencies, ops, reference
+
+__all__ = ["cases"]
+
+EPS = 1e-6
+
+
+def _user(q, k, wq, wk, rotation):
+    """RMSNorm (PyTorch's) then the reference rotation: the unfused form a user writes."""
+    nq, nk = F.rms_norm(q, (q.shape[-1],), wq, EPS), F.rms_norm(k, (k.shape[-1],), wk, EPS)
+    if "angles" in rotation:
+        return reference.rope_qk(nq, nk, rotation["angles"].expand(q.shape[0], -1, -1))
+    return reference.geo_rope_qk(nq, nk, **rotation)
+
+
+def _unfused(q, k, wq, wk, rotation):
+    """RMSNorm (PyTorch's) then paiworld's Triton rotary kernel."""
+    nq, nk = F.rms_norm(q, (q.shape[-1],), wq, EPS), F.rms_norm(k, (k.shape[-1],), wk, EPS)
+    if "angles" in rotation:
+        return ops.rope_qk(nq, nk, rotation["angles"], backend="triton")
+    return ops.geo_rope_qk(nq, nk, backend="triton", **rotation)
+
+
+def _fused(q, k, wq, wk, rotation):
+    return ops.qk_norm_rope(q, k, wq, wk, eps=EPS, backend="triton", **rotation)
+
+
+def _fwd(impl, q, k, wq, wk, rotation):
+    def fn():
+        with torch.no_grad():
+            return impl(q, k, wq, wk, rotation)
+    return fn
+
+
+def _fwd_bwd(impl, q, k, wq, wk, rotation):
+    leaves = [t.detach().requires_grad_() for t in (q, k, wq, wk)]
+    grads = [torch.randn_like(q), torch.randn_like(k)]
+
+    def fn():
+        return torch.autograd.grad(impl(*leaves, rotation), leaves, grads)
+    return fn
+
+
+def _rotations(B, S, D, device):
+    V = 3
+    rays = F.normalize(torch.randn(1, S, 3, device=device), dim=-1).expand(B, -1, -1)
+    pose = torch.randn(B, V, 12, device=device)
+    ray_freqs, pose_freqs = geo_rope_frequencies(D, device=device)
+    return {"angles": dict(angles=torch.randn(1, S, D // 2, device=device)),
+            "Geo-RoPE": dict(rays=rays, pose=pose, ray_freqs=ray_freqs, pose_freqs=pose_freqs,
+                             num_views=V)}
+
+
+def cases(device: torch.device, quick: bool) -> list[Case]:
+    B, S, H, D = (1, 48, 2, 32) if quick else (8, 3600, 40, 128)
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    peers = [("eager RMSNorm + reference RoPE", _user),
+             ("torch.compile(RMSNorm + reference RoPE)", torch.compile(_user))]
+    if "triton" in ops.available_backends("qk_norm_rope", device) and device.type == "cuda":
+        peers = [("triton fused", _fused), ("RMSNorm + triton RoPE (unfused)", _unfused),
+                 *peers]
+    q, k = (torch.randn(B, S, H, D, device=device, dtype=dtype) for _ in range(2))
+    wq, wk = (1 + 0.1 * torch.randn(D, device=device) for _ in range(2))
+    tensor_bytes = q.numel() * q.element_size()
+    shape = f"B{B} S{S} H{H} D{D}"
+    out = []
+    for rotation_name, rotation in _rotations(B, S, D, device).items():
+        for variant, make, nbytes in (("fwd", _fwd, 4.0 * tensor_bytes),
+                                      ("fwd+bwd", _fwd_bwd, 10.0 * tensor_bytes)):
+            for name, impl in peers:
+                out.append(Case("qk_norm_rope", f"{variant} {rotation_name}", shape,
+                                dtype_name(dtype), name,
+                                make(impl, q, k, wq, wk, rotation), bytes=nbytes,
+                                peak_memory=variant == "fwd"))
+    return out
