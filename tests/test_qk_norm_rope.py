@@ -24,10 +24,11 @@ BACKENDS = [pytest.param(b, marks=pytest.mark.skipif(
 CASES = [
     pytest.param(2, 9, 3, 3, 32, "angles", True, torch.float32, False, id="D32-angles-il"),
     pytest.param(1, 113, 2, 1, 80, "geo", False, torch.float16, True,
-                 id="S113-D80-geo-half-mqa-packed"),
+                 id="S113-D80-geo-half-mqa-packed", marks=pytest.mark.slow),
     pytest.param(1, 7, 5, 5, 128, "angles", False, torch.float32, True,
                  id="D128-angles-half-packed"),
-    pytest.param(2, 5, 4, 2, 256, "geo", True, torch.float16, False, id="D256-geo-il-gqa2"),
+    pytest.param(2, 5, 4, 2, 256, "geo", True, torch.float16, False, id="D256-geo-il-gqa2",
+                 marks=pytest.mark.slow),
     pytest.param(1, 6, 4, 2, 12, "geo", False, torch.float32, False, id="D12-geo-half"),
     pytest.param(1, 6, 2, 2, 10, "angles", True, torch.float32, False, id="D10-angles-il"),
     pytest.param(2, 30, 8, 1, 64, "angles", False, torch.bfloat16, False,
