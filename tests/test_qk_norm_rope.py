@@ -69,7 +69,10 @@ def test_parity_and_gradients(backend, B, S, H, H_k, D, kind, interleaved, dtype
     if backend == "triton" and DEVICE == "cpu" and dtype == torch.bfloat16:
         pytest.skip("the Triton interpreter's float32 -> bfloat16 casts truncate (a GPU test)")
     q, k = _tokens(B, S, H, H_k, D, dtype, packed)
-    wq, wk = (torch.randn(D, device=DEVICE).requires_grad_() for _ in range(2))
+    wq = torch.randn(D, device=DEVICE).requires_grad_()
+    # k's weight a strided view when q and k are packed (a weight slice of a larger table).
+    wk = (torch.randn(2 * D, device=DEVICE)[::2] if packed
+          else torch.randn(D, device=DEVICE)).requires_grad_()
     rotation = _rotation(B, S, D, kind)
     poison_allocator(DEVICE)
     out = ops.qk_norm_rope(q, k, wq, wk, interleaved=interleaved, backend=backend, **rotation)
@@ -83,6 +86,16 @@ def test_parity_and_gradients(backend, B, S, H, H_k, D, kind, interleaved, dtype
     for name, o, r, b in zip(("dq", "dk", "dq_weight", "dk_weight"), grads, ref_grads,
                              base_grads):
         assert_flash_close(name, o, r, b.float(), factor=3.0, atol=1e-4)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("kind,interleaved", [("angles", True), ("angles", False),
+                                              ("geo", True), ("geo", False)])
+def test_gpu_training_shape_bf16(kind, interleaved):
+    """bf16 at a training shape (S 3600, H 40, D 128; GQA k of 8 heads) on the triton
+    backend, by flash-attn's rule against the float64 reference."""
+    test_parity_and_gradients("triton", 2, 3600, 40, 8, 128, kind, interleaved, torch.bfloat16,
+                              True)
 
 
 def test_reference_is_rms_norm_then_the_rotation():

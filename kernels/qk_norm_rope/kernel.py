@@ -93,6 +93,20 @@ def _out_rows(offs_n, h0, H, HEAD_DIM: tl.constexpr, BLOCK_H: tl.constexpr):
 
 
 @triton.jit
+def _pair_weights(w_ptr, c1, c2, pair_ok):
+    """The norm weight at each pair's two channels, ``[1, 1, P_POW2]`` float32 each."""
+    w1 = tl.load(w_ptr + c1, mask=pair_ok, other=0.0).to(tl.float32)
+    w2 = tl.load(w_ptr + c2, mask=pair_ok, other=0.0).to(tl.float32)
+    return w1[None, None, :], w2[None, None, :]
+
+
+@triton.jit
+def _head_mask(tok_mask, h0, H, BLOCK_H: tl.constexpr):
+    """``[T, BLOCK_H, 1]``: real tokens and heads ``h0 .. h0 + BLOCK_H`` that exist."""
+    return tok_mask[:, None, None] & ((h0 + tl.arange(0, BLOCK_H)) < H)[None, :, None]
+
+
+@triton.jit
 def _load_pairs(ptr, rows, c1, c2, stride_d, th_mask, pair_ok, HEAD_DIM: tl.constexpr,
                 P_POW2: tl.constexpr, INTERLEAVED: tl.constexpr):
     """``(x1, x2)``, each ``[T, BLOCK_H, P_POW2]`` float32 (0 where masked). Interleaved: one
@@ -141,14 +155,12 @@ def _norm_rotate_heads(x_ptr, w_ptr, out_ptr, offs_n, tok_mask, c1, c2, pair_ok,
                        INTERLEAVED: tl.constexpr):
     """Forward over every head of one tensor: ``y = R(theta) (w x r)`` into the contiguous
     ``(B, S, H, D)`` output."""
-    w1 = tl.load(w_ptr + c1, mask=pair_ok, other=0.0).to(tl.float32)[None, None, :]
-    w2 = tl.load(w_ptr + c2, mask=pair_ok, other=0.0).to(tl.float32)[None, None, :]
+    w1, w2 = _pair_weights(w_ptr, c1, c2, pair_ok)
     h0 = 0
     while h0 < H:  # a runtime bound: the Triton 3.6 interpreter rejects it in range()
         x_rows = _head_rows(offs_n, S, h0, stride_xb, stride_xs, stride_xh, BLOCK_H)
         o_rows = _out_rows(offs_n, h0, H, HEAD_DIM, BLOCK_H)
-        offs_h = h0 + tl.arange(0, BLOCK_H)
-        th_mask = tok_mask[:, None, None] & (offs_h < H)[None, :, None]
+        th_mask = _head_mask(tok_mask, h0, H, BLOCK_H)
         x1, x2 = _load_pairs(x_ptr, x_rows, c1, c2, stride_xd, th_mask, pair_ok, HEAD_DIM,
                              P_POW2, INTERLEAVED)
         r = _inv_rms(x1, x2, eps, HEAD_DIM)
@@ -205,8 +217,7 @@ def _norm_rotate_heads_bwd(x_ptr, w_ptr, g_ptr, dx_ptr, dw_ptr, offs_n, tok_mask
                            BLOCK_H: tl.constexpr, INTERLEAVED: tl.constexpr):
     """Backward over every head of one tensor: dx into the contiguous ``(B, S, H, D)`` output,
     and this program's row of the weight gradient at ``dw_ptr`` (``(D,)`` float32)."""
-    w1 = tl.load(w_ptr + c1, mask=pair_ok, other=0.0).to(tl.float32)[None, None, :]
-    w2 = tl.load(w_ptr + c2, mask=pair_ok, other=0.0).to(tl.float32)[None, None, :]
+    w1, w2 = _pair_weights(w_ptr, c1, c2, pair_ok)
     dw1 = tl.zeros([P_POW2], dtype=tl.float32)
     dw2 = tl.zeros([P_POW2], dtype=tl.float32)
     h0 = 0
@@ -214,8 +225,7 @@ def _norm_rotate_heads_bwd(x_ptr, w_ptr, g_ptr, dx_ptr, dw_ptr, offs_n, tok_mask
         x_rows = _head_rows(offs_n, S, h0, stride_xb, stride_xs, stride_xh, BLOCK_H)
         g_rows = _head_rows(offs_n, S, h0, stride_gb, stride_gs, stride_gh, BLOCK_H)
         o_rows = _out_rows(offs_n, h0, H, HEAD_DIM, BLOCK_H)
-        offs_h = h0 + tl.arange(0, BLOCK_H)
-        th_mask = tok_mask[:, None, None] & (offs_h < H)[None, :, None]
+        th_mask = _head_mask(tok_mask, h0, H, BLOCK_H)
         g1, g2 = _load_pairs(g_ptr, g_rows, c1, c2, stride_gd, th_mask, pair_ok, HEAD_DIM,
                              P_POW2, INTERLEAVED)
         dn1, dn2 = rotate_pairs(g1, g2, cos, -sin)

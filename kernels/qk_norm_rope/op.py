@@ -88,7 +88,7 @@ def qk_norm_rope(q: Tensor, k: Tensor, q_weight: Tensor, k_weight: Tensor, *, ep
     Args:
         q: ``(B, S, H, D)``, k: ``(B, S, H_k, D)``, float16/bfloat16/float32, one dtype, any
             strides (slices of a packed qkv are read in place).
-        q_weight, k_weight: ``(D,)`` contiguous. eps: the norm's epsilon.
+        q_weight, k_weight: ``(D,)``, any stride. eps: the norm's epsilon.
         angles: ``(B, S, D/2)`` float32/float64 (batch may be a stride-0 broadcast), or None.
         rays ``(B, S, 3)``, pose ``(B, V, 12)``, ray_freqs / pose_freqs ``(D/4,)``, num_views:
             the geometry when ``angles`` is None.
@@ -98,6 +98,7 @@ def qk_norm_rope(q: Tensor, k: Tensor, q_weight: Tensor, k_weight: Tensor, *, ep
         ``(q_out, k_out)``, contiguous, in q's dtype; differentiable in q, k and the weights
         (float32 accumulation of the weight gradients, deterministic).
     """
-    return _qk_norm_rope_op(q, k, q_weight, k_weight, float(eps), angles, rays, pose,
-                            ray_freqs, pose_freqs, 1 if num_views is None else num_views,
-                            interleaved)
+    # The kernels read the weights as contiguous (D,) rows; a strided one is copied (D values).
+    return _qk_norm_rope_op(q, k, q_weight.contiguous(), k_weight.contiguous(), float(eps),
+                            angles, rays, pose, ray_freqs, pose_freqs,
+                            1 if num_views is None else num_views, interleaved)
