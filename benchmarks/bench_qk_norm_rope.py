@@ -1,5 +1,5 @@
 """Per-head RMSNorm + rotary embedding of q and k (``ops.qk_norm_rope``): the fused Triton
-kernels against what a user writes (``F.rms_norm`` then the reference rotation, eager and
+kernels (on CPU the C++ ones) against what a user writes (``F.rms_norm`` then the reference rotation, eager and
 under ``torch.compile``) and against paiworld unfused (``F.rms_norm`` then the Triton rotary
 kernel), forward and forward + backward, in the same groups.
 
@@ -39,8 +39,10 @@ def _unfused(q, k, wq, wk, rotation):
     return ops.geo_rope_qk(nq, nk, backend="triton", **rotation)
 
 
-def _fused(q, k, wq, wk, rotation):
-    return ops.qk_norm_rope(q, k, wq, wk, eps=EPS, backend="triton", **rotation)
+def _fused(backend: str):
+    def run(q, k, wq, wk, rotation):
+        return ops.qk_norm_rope(q, k, wq, wk, eps=EPS, backend=backend, **rotation)
+    return run
 
 
 def _fwd(impl, q, k, wq, wk, rotation):
@@ -74,9 +76,11 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     peers = [("eager RMSNorm + reference RoPE", _user),
              ("torch.compile(RMSNorm + reference RoPE)", torch.compile(_user))]
-    if "triton" in ops.available_backends("qk_norm_rope", device) and device.type == "cuda":
-        peers = [("triton fused", _fused), ("RMSNorm + triton RoPE (unfused)", _unfused),
-                 *peers]
+    own = "triton" if device.type == "cuda" else "cpp"
+    if own in ops.available_backends("qk_norm_rope", device):
+        peers.insert(0, (f"{own} fused", _fused(own)))
+    if device.type == "cuda":
+        peers.insert(1, ("RMSNorm + triton RoPE (unfused)", _unfused))
     q, k = (torch.randn(B, S, H, D, device=device, dtype=dtype) for _ in range(2))
     wq, wk = (1 + 0.1 * torch.randn(D, device=device) for _ in range(2))
     tensor_bytes = q.numel() * q.element_size()

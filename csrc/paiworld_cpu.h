@@ -7,6 +7,7 @@
 
 #include <tuple>
 #include <type_traits>
+#include <vector>
 
 namespace paiworld {
 
@@ -42,6 +43,23 @@ at::Tensor rope(const at::Tensor& x, const at::Tensor& angles, bool interleaved,
 std::tuple<at::Tensor, at::Tensor> rope_qk(const at::Tensor& q, const at::Tensor& k,
                                            const at::Tensor& angles, bool interleaved,
                                            int64_t rotary_dim, bool inverse);
+
+// Per-head RMSNorm then rotary embedding of q (B, S, H, D) and k (B, S, H_k, D), one dtype,
+// any strides: x -> R(angles) (w x / sqrt(mean(x^2) + eps)) with weights (D,) and angles
+// (B or 1, S, D/2) float32/float64; layout 0 interleaved pairs, 1 rotate-half (p, p + D/2),
+// 2 Geo-RoPE's rotate-half within each half. Outputs contiguous, in the tokens' dtype.
+std::tuple<at::Tensor, at::Tensor> qk_norm_rope(const at::Tensor& q, const at::Tensor& k,
+                                                const at::Tensor& q_weight,
+                                                const at::Tensor& k_weight, double eps,
+                                                const at::Tensor& angles, int64_t layout);
+
+// Its backward given the outputs' gradients: {dq, dk, dq_weight, dk_weight}, the weight
+// gradients (D,) in float32 (float64 for float64 tokens), deterministic.
+std::vector<at::Tensor> qk_norm_rope_backward(const at::Tensor& grad_q,
+                                              const at::Tensor& grad_k, const at::Tensor& q,
+                                              const at::Tensor& k, const at::Tensor& q_weight,
+                                              const at::Tensor& k_weight, double eps,
+                                              const at::Tensor& angles, int64_t layout);
 
 // Relation loss: mean over (g, i, a) of smooth_l1(S_model - S_teacher, beta) with
 // S(f)[g, i, a] = cos(f[g, i], f[g, anchors[g, a]]). f_model (G, M, C1), f_teacher

@@ -129,8 +129,8 @@ def test_qk_norm_rope_peers_agree():
     wq, wk = 1 + 0.1 * torch.randn(D), 1 + 0.1 * torch.randn(D)
     for name, rotation in bench_qk_norm_rope._rotations(B, S, D, device).items():
         want = bench_qk_norm_rope._user(q, k, wq, wk, rotation)
-        for peer in (bench_qk_norm_rope._fused, bench_qk_norm_rope._unfused):
+        for peer in (bench_qk_norm_rope._fused("triton"), bench_qk_norm_rope._fused("cpp"),
+                     bench_qk_norm_rope._unfused):
             got = peer(q, k, wq, wk, rotation)
             for a, b in zip(got, want):
-                assert torch.allclose(a, b, atol=1e-5), (name, peer.__name__,
-                                                         (a - b).abs().max())
+                assert torch.allclose(a, b, atol=1e-5), (name, (a - b).abs().max())

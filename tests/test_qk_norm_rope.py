@@ -16,7 +16,7 @@ from tests.utils import DEVICE, assert_close, assert_flash_close, poison_allocat
 
 BACKENDS = [pytest.param(b, marks=pytest.mark.skipif(
     b not in ops.available_backends("qk_norm_rope", DEVICE),
-    reason=f"{b} unavailable on {DEVICE}")) for b in ("triton",)]
+    reason=f"{b} unavailable on {DEVICE}")) for b in ("triton", "cpp")]
 
 # (B, S, H, H_k, D, rotation, interleaved, dtype, packed): odd S and head counts, GQA,
 # D = 10 .. 256 (powers of two and not), both rotations and layouts, q/k sliced from a packed
@@ -217,8 +217,8 @@ def _bad(**over):
                  id="angles-shape"),
     pytest.param(_bad(interleaved=1), TypeError, "^interleaved must be a bool",
                  id="interleaved-int"),
-    pytest.param(_bad(backend="cpp"), ValueError, "^backend must be one of",
-                 id="no-cpp-backend"),
+    pytest.param(_bad(backend="flash"), ValueError, "^backend must be one of",
+                 id="unknown-backend"),
 ])
 def test_bad_input_is_a_clear_error(kwargs, error, match):
     with pytest.raises(error, match=match):

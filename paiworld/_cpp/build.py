@@ -30,7 +30,8 @@ from paiworld.errors import BackendUnavailableError
 __all__ = ["unavailable_reason", "extension", "build_dir", "main"]
 
 _EXT_NAME = "paiworld_cpp"
-_SOURCES = ("geo_rope.cpp", "rope.cpp", "relation_loss.cpp", "bindings.cpp")
+_SOURCES = ("geo_rope.cpp", "rope.cpp", "qk_norm_rope.cpp", "relation_loss.cpp",
+            "bindings.cpp")
 _HEADERS = ("paiworld_cpu.h", "rotary.h")
 _MARKER = "build.ok"
 

@@ -19,8 +19,9 @@ from paiworld._dtypes import compute_dtype
 from paiworld.errors import double_backward_error
 
 from .build import extension
+from .qk_norm_rope import qk_norm_rope
 
-__all__ = ["geo_rope", "geo_rope_qk", "rope", "rope_qk", "relation_loss"]
+__all__ = ["geo_rope", "geo_rope_qk", "rope", "rope_qk", "relation_loss", "qk_norm_rope"]
 
 
 @torch.library.custom_op("paiworld::geo_rope_cpp", mutates_args=(), device_types="cpu")

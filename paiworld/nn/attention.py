@@ -55,8 +55,8 @@ class SpatialConcatAttention(nn.Module):
 
     ``qkv -> RMSNorm(q), RMSNorm(k) -> ops.cross_view_attention(Geo-RoPE from the cameras)
     -> output projection``; no norm, gate or residual (the caller adds them). With ``qk_norm``
-    the head norms and Geo-RoPE run as one op (``ops.qk_norm_rope``) where the rotation's
-    backend has it (triton, reference), then the tokens attend without geometry. Otherwise,
+    the head norms and Geo-RoPE run as one op (``ops.qk_norm_rope``, on the rotation's
+    backend; not with learnable frequencies), then the tokens attend without geometry. Else,
     with a fixed frequency ladder and no ``rope_backend``, the rotation runs inside the
     attention op (fused on the triton backend); else q and k are rotated first by
     ``GeoRoPE``.

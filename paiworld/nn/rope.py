@@ -27,9 +27,8 @@ def _geometry(x: torch.Tensor) -> torch.Tensor:
 
 def _fused_norm_backend(rope_op: str, backend: str, x: torch.Tensor) -> str | None:
     """The ``ops.qk_norm_rope`` backend that replaces the head norms + ``rope_op`` with
-    ``backend`` on tokens like ``x``: the same backend where qk_norm_rope has it (triton,
-    reference); None (keep them apart) where the rotation runs on the C++ kernels, which
-    have no fused form."""
+    ``backend`` on tokens like ``x``: the same backend where qk_norm_rope has it; None (keep
+    them apart) otherwise."""
     if backend == "auto":
         backend = default_backend(rope_op, x.device, x.dtype)
     return backend if backend in BACKENDS["qk_norm_rope"] else None
@@ -82,8 +81,8 @@ class GeoRoPE(nn.Module):
 
     def fused_norm_backend(self, x: torch.Tensor) -> str | None:
         """The ``ops.qk_norm_rope`` backend that fuses head norms with this rotation of tokens
-        like ``x``; None where they stay apart (the C++ kernels, or learnable frequencies,
-        whose gradient ``qk_norm_rope``'s kernels do not give)."""
+        like ``x``; None where they stay apart (learnable frequencies, whose gradient
+        ``qk_norm_rope``'s kernels do not give)."""
         if self.learnable_scale:
             return None
         return _fused_norm_backend("geo_rope_qk", self.backend, x)

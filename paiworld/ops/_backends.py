@@ -30,7 +30,7 @@ BACKENDS: dict[str, tuple[str, ...]] = {
     "rope_qk": ("triton", "cpp", "reference"),
     "cross_view_attention": ("triton", "cpp", "sdpa", "reference"),
     "relation_loss": ("triton", "cpp", "reference"),
-    "qk_norm_rope": ("triton", "reference"),
+    "qk_norm_rope": ("triton", "cpp", "reference"),
 }
 # backend="auto" takes the fused attention kernels for 16-bit heads up to this width; wider
 # heads run Triton Geo-RoPE, then SDPA (cuDNN), which measures faster there

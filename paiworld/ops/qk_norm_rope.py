@@ -81,13 +81,13 @@ def qk_norm_rope(
             (frequencies default to ``paiworld.geo_rope_frequencies(D)``), or all None.
         interleaved: pairs ``(2p, 2p+1)`` if True, else the rotation's rotate-half layout
             (``(p, p + D/2)`` with angles, within each half with geometry).
-        backend: ``"auto"``, ``"triton"`` or ``"reference"``.
+        backend: ``"auto"``, ``"triton"``, ``"cpp"`` or ``"reference"``.
 
     Returns:
         ``(q_out, k_out)`` in q's dtype, shapes of q and k; computed in float32 (float64 for
         float64) and rounded once. Differentiable in q, k and both weights on every backend;
-        in the angles or geometry on the reference backend (elsewhere a ValueError asks to
-        detach them).
+        in the angles or geometry on the reference backend (the kernel backends raise a
+        ValueError asking to detach them).
     """
     _check_tokens(q, k)
     _check_weight("q_weight", q_weight, q)
