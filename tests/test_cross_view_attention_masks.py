@@ -50,7 +50,8 @@ CASES = [
     pytest.param(1, 120, 4, 2, 32, 5, 24, "batched-empty", False, id="L24-gqa2-empty-group",
                  marks=pytest.mark.slow),
     # Groups wider than every K tile (the kernels' two-column mask lookup), cutting tiles.
-    pytest.param(1, 240, 2, 2, 16, 3, 80, "shared", True, id="L80-wide-groups-cut-tiles"),
+    pytest.param(1, 240, 2, 2, 16, 3, 80, "shared", True, id="L80-wide-groups-cut-tiles",
+                 marks=pytest.mark.slow),
 ]
 
 

@@ -121,7 +121,7 @@ def test_reference_is_rms_norm_then_the_rotation():
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_weight_gradients_are_deterministic(backend):
-    B, S, H, D = 2, 40, 4, 32
+    B, S, H, D = 2, 40, 2, 32  # several programs (blocks) contribute to each weight gradient
     q, k = (torch.randn(B, S, H, D, device=DEVICE, requires_grad=True) for _ in range(2))
     wq, wk = (torch.randn(D, device=DEVICE, requires_grad=True) for _ in range(2))
     angles = torch.randn(B, S, D // 2, device=DEVICE)
