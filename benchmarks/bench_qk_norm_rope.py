@@ -23,20 +23,29 @@ __all__ = ["cases"]
 EPS = 1e-6
 
 
-def _user(q, k, wq, wk, rotation):
-    """RMSNorm (PyTorch's) then the reference rotation: the unfused form a user writes."""
-    nq, nk = F.rms_norm(q, (q.shape[-1],), wq, EPS), F.rms_norm(k, (k.shape[-1],), wk, EPS)
-    if "angles" in rotation:
-        return reference.rope_qk(nq, nk, rotation["angles"].expand(q.shape[0], -1, -1))
-    return reference.geo_rope_qk(nq, nk, **rotation)
+def _norms_then(rotate_qk):
+    """``F.rms_norm`` (PyTorch's) of q and k, then ``rotate_qk(nq, nk, rotation)``: the head
+    norms and the rotation apart."""
+    def run(q, k, wq, wk, rotation):
+        D = q.shape[-1]
+        return rotate_qk(F.rms_norm(q, (D,), wq, EPS), F.rms_norm(k, (D,), wk, EPS), rotation)
+    return run
 
 
-def _unfused(q, k, wq, wk, rotation):
-    """RMSNorm (PyTorch's) then paiworld's Triton rotary kernel."""
-    nq, nk = F.rms_norm(q, (q.shape[-1],), wq, EPS), F.rms_norm(k, (k.shape[-1],), wk, EPS)
+def _reference_rotation(q, k, rotation):
     if "angles" in rotation:
-        return ops.rope_qk(nq, nk, rotation["angles"], backend="triton")
-    return ops.geo_rope_qk(nq, nk, backend="triton", **rotation)
+        return reference.rope_qk(q, k, rotation["angles"].expand(q.shape[0], -1, -1))
+    return reference.geo_rope_qk(q, k, **rotation)
+
+
+def _triton_rotation(q, k, rotation):
+    if "angles" in rotation:
+        return ops.rope_qk(q, k, rotation["angles"], backend="triton")
+    return ops.geo_rope_qk(q, k, backend="triton", **rotation)
+
+
+_user = _norms_then(_reference_rotation)       # the unfused form a user writes
+_unfused = _norms_then(_triton_rotation)       # paiworld's rotary kernel after PyTorch's norm
 
 
 def _fused(backend: str):

@@ -246,7 +246,8 @@ def test_fused_head_norms_match_the_layers_apart(layer, monkeypatch):
         return out, {n: p.grad.clone() for n, p in attn.named_parameters()}
     fused, fused_grads = output_and_grads()
     assert calls, "the layer did not fuse its head norms with the rotation"
-    monkeypatch.setattr(nn_rope, "_fused_norm_backend", lambda *a: None)
+    for rope_type in (nn_rope.GeoRoPE, nn_rope.Rope3D):
+        monkeypatch.setattr(rope_type, "fuses_norms", lambda self: False)
     apart, apart_grads = output_and_grads()
     assert_close("output", fused, apart, atol=1e-12)
     for name, g in fused_grads.items():

@@ -20,7 +20,8 @@ add exactly zero to the gradients, so only loads are masked in the loops.
 import triton
 import triton.language as tl
 
-from .tile_ops import columns, grad_epilogue, load_tile, pair_allowed, rows_at, store_tile
+from .tile_ops import (columns, grad_epilogue, listed_blocks, load_tile, pair_allowed, rows_at,
+                       store_tile)
 
 __all__ = ["attention_delta_kernel", "attention_dkdv_kernel", "attention_dq_kernel"]
 
@@ -104,17 +105,16 @@ def _dkdv_block_masked(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptrs, delta_ptrs, offs_
 
 
 @triton.jit
-def _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks, b, hq, offs_m,
-                 offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, WIDE_GROUPS: tl.constexpr, stride_qb,
-                 stride_qs, stride_qh, stride_gb, stride_gs, stride_gh, qk_scale,
+def _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, every, some, b, hq,
+                 offs_m, offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G, WIDE_GROUPS: tl.constexpr,
+                 stride_qb, stride_qs, stride_qh, stride_gb, stride_gs, stride_gh, qk_scale,
                  BLOCK_M: tl.constexpr, MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
     """dK/dV over the Q blocks of query head ``hq`` that this K block's row of the block map
-    lists (``blocks``, see ``..blocks``): fully allowed ones unmasked, then partly allowed ones
-    masked pair by pair; the rest are never visited."""
+    lists (``every``, ``some``: ``listed_blocks``): fully allowed ones unmasked, then partly
+    allowed ones masked pair by pair; the rest are never visited."""
     stats = (b.to(tl.int64) * H + hq) * S
-    some = blocks + 1 + tl.cdiv(S, BLOCK_M)
-    for i in range(tl.load(blocks)):
-        rows = tl.load(blocks + 1 + i) * BLOCK_M + offs_m
+    for i in range(tl.load(every)):
+        rows = tl.load(every + 1 + i) * BLOCK_M + offs_m
         q_ptrs = rows_at(q_ptr, b, hq, rows, cols, stride_qb, stride_qs, stride_qh, False)
         g_ptrs = rows_at(dout_ptr, b, hq, rows, cols, stride_gb, stride_gs, stride_gh, False)
         dk, dv = _dkdv_block(dk, dv, k, v, q_ptrs, g_ptrs, lse_ptr + stats + rows,
@@ -139,13 +139,13 @@ def _dkdv_grouped(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, bloc
                   MASK_COLS: tl.constexpr, DOT_PRECISION: tl.constexpr):
     """dK/dV of kv head ``h`` over its ``KV_GROUP`` query heads: the Q blocks that row ``row``
     (this K block) of the batch's block map ``blocks`` lists with a mask, all without."""
-    blocks += row * 2 * (1 + tl.cdiv(S, BLOCK_M))
+    every, some = listed_blocks(blocks, row, S, BLOCK_M)
     for j in range(KV_GROUP):
         hq = h * KV_GROUP + j
         if HAS_MASK:
-            dk, dv = _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, blocks,
-                                  b, hq, offs_m, offs_n, n_ok, cols, col_ok, S, H, GROUP_L, G,
-                                  WIDE_GROUPS, stride_qb, stride_qs, stride_qh, stride_gb,
+            dk, dv = _dkdv_listed(dk, dv, k, v, q_ptr, dout_ptr, lse_ptr, delta_ptr, table, every,
+                                  some, b, hq, offs_m, offs_n, n_ok, cols, col_ok, S, H, GROUP_L,
+                                  G, WIDE_GROUPS, stride_qb, stride_qs, stride_qh, stride_gb,
                                   stride_gs, stride_gh, qk_scale, BLOCK_M, MASK_COLS,
                                   DOT_PRECISION)
         else:
@@ -287,10 +287,9 @@ def _dq_listed(dq, q, g, lse2, delta, k_ptr, v_ptr, table, blocks, row, b, h_kv,
     """dQ over the K blocks that row ``row`` (this Q block) of the batch's block map ``blocks``
     lists (see ``..blocks``): fully allowed ones unmasked, then partly allowed ones masked pair
     by pair; the rest are never visited."""
-    blocks += row * 2 * (1 + tl.cdiv(S, BLOCK_N))
-    some = blocks + 1 + tl.cdiv(S, BLOCK_N)
-    for i in range(tl.load(blocks)):
-        keys = tl.load(blocks + 1 + i) * BLOCK_N + offs_n
+    every, some = listed_blocks(blocks, row, S, BLOCK_N)
+    for i in range(tl.load(every)):
+        keys = tl.load(every + 1 + i) * BLOCK_N + offs_n
         k_ptrs = rows_at(k_ptr, b, h_kv, keys, cols, stride_kb, stride_ks, stride_kh, False)
         v_ptrs = rows_at(v_ptr, b, h_kv, keys, cols, stride_vb, stride_vs, stride_vh, False)
         dq = _dq_block(dq, q, g, lse2, delta, k_ptrs, v_ptrs, keys, S, col_ok, qk_scale, False,

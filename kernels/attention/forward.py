@@ -32,8 +32,8 @@ the loop) or leaves the loop as it was.
 import triton
 import triton.language as tl
 
-from .tile_ops import (columns, load_rows, pair_allowed, rotate_tile, rows_at, store_rows,
-                       tile_cos_sin)
+from .tile_ops import (columns, listed_blocks, load_rows, pair_allowed, rotate_tile, rows_at,
+                       store_rows, tile_cos_sin)
 
 __all__ = ["attention_fwd_kernel"]
 
@@ -109,10 +109,9 @@ def _listed_keys(acc, l_i, m_i, q, k_src, v_src, table, blocks, row, b, h_kv, of
     (``blocks``: the batch's map, see ``..blocks``; ``row``: the Q block): those with every
     pair allowed as the unmasked loop's blocks, then those with some masked pair by pair; the
     rest are never visited."""
-    blocks += row * 2 * (1 + tl.cdiv(S, BLOCK_N))
-    some = blocks + 1 + tl.cdiv(S, BLOCK_N)
-    for i in range(tl.load(blocks)):
-        start_n = tl.load(blocks + 1 + i) * BLOCK_N
+    every, some = listed_blocks(blocks, row, S, BLOCK_N)
+    for i in range(tl.load(every)):
+        start_n = tl.load(every + 1 + i) * BLOCK_N
         k_at = rows_at(k_src, b, h_kv, start_n + offs_n, cols, stride_kb, stride_ks, stride_kh,
                        USE_TMA)
         v_at = rows_at(v_src, b, h_kv, start_n + offs_n, cols, stride_vb, stride_vs, stride_vh,

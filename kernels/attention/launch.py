@@ -61,10 +61,11 @@ def _launchable(kind: str, candidates: tuple[Tile, ...]):
     configs = [triton.Config({"BLOCK_M": bm, "BLOCK_N": bn}, num_warps=w, num_stages=s,
                              pre_hook=hook) for bm, bn, w, s in candidates]
     # HAS_ROPE is in the key: the rotation's prologue/epilogue registers can change the winner;
-    # so are the mask and the GQA ratio (skipped blocks, the dK/dV loop over query heads).
+    # so is the GQA ratio (the dK/dV loop over query heads). Masked launches take one tile
+    # (``AttentionTiles.first_candidates``), so the mask needs no key.
     # The autotuner adds the dtypes of tensor arguments; descriptors have none, so float16 and
     # bfloat16 launches of the TMA path share one pick (same candidates, same speed).
-    return triton.autotune(configs, key=["S", "HEAD_DIM", "HAS_ROPE", "HAS_MASK", "KV_GROUP"],
+    return triton.autotune(configs, key=["S", "HEAD_DIM", "HAS_ROPE", "KV_GROUP"],
                            do_bench=_bench)(fn), {}
 
 

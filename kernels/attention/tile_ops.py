@@ -1,6 +1,6 @@
 """``@triton.jit`` helpers of the attention kernels: the column map of a tile, tile loads and
 stores (pointer tiles or TMA boxes of a tensor descriptor), Geo-RoPE of a tile, and the group
-mask of a pair of tiles.
+mask of a pair of tiles (its block map's lists, its allowed pairs).
 
 Tiles are ``D_PAD = next_pow2(max(D, 16))`` columns wide. Rotate-half heads with ``D < D_PAD``
 load channels through a column map that keeps each quarter at a fixed quarter of the tile, so
@@ -26,6 +26,7 @@ __all__ = [
     "rotate_tile",
     "tile_cos_sin",
     "grad_epilogue",
+    "listed_blocks",
     "pair_allowed",
 ]
 
@@ -164,6 +165,17 @@ def grad_epilogue(acc, softmax_scale, rays_ptr, pose_ptr, ray_freqs_ptr, pose_fr
                                 stride_pc, stride_rf, stride_pf, HEAD_DIM, D_PAD, INTERLEAVED)
         acc = rotate_tile(acc, cos, -sin, ROWS, D_PAD, INTERLEAVED)
     return acc
+
+
+@triton.jit
+def listed_blocks(block_map, row, S, BLOCK: tl.constexpr):
+    """``(every, some)``: where row ``row`` of a batch's block map (``..blocks``) keeps its two
+    lists, for a loop over blocks of ``BLOCK`` tokens. A row is ``2 * (1 + cdiv(S, BLOCK))``
+    int32: each list its length, then its block indices; ``tl.load(lst)`` is the length and
+    ``tl.load(lst + 1 + i)`` the i-th block."""
+    width = 1 + tl.cdiv(S, BLOCK)
+    every = block_map + row * 2 * width
+    return every, every + width
 
 
 @triton.jit

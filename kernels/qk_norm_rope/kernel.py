@@ -68,28 +68,25 @@ def _token_cos_sin(angles_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr
                                      ray_rows, pose_rows, p, tok_mask, HEAD_DIM // 4, stride_rc,
                                      stride_pc, stride_rf, stride_pf)
     else:
-        b = offs_n // S
-        rows = b * stride_ab + (offs_n - b * S) * stride_as
+        rows = _token_rows(offs_n, S, stride_ab, stride_as)
         theta = tl.load(angles_ptr + rows[:, None] + p.to(tl.int64)[None, :] * stride_ap,
                         mask=tok_mask[:, None] & pair_ok[None, :], other=0.0).to(tl.float32)
     return tl.cos(theta)[:, None, :], tl.sin(theta)[:, None, :]
 
 
 @triton.jit
-def _head_rows(offs_n, S, h0, stride_b, stride_s, stride_h, BLOCK_H: tl.constexpr):
-    """``[T, BLOCK_H, 1]`` int64 offsets of heads ``h0 ..`` of the block's tokens."""
+def _token_rows(offs_n, S, stride_b, stride_s):
+    """``[T]`` int64 offsets of the block's flat tokens ``n = b S + s`` in a tensor of batch
+    stride ``stride_b`` and token stride ``stride_s`` (computed once, outside the head loops)."""
     b = offs_n // S
-    rows = b * stride_b + (offs_n - b * S) * stride_s
-    offs_h = (h0 + tl.arange(0, BLOCK_H)).to(tl.int64)
-    return rows[:, None, None] + offs_h[None, :, None] * stride_h
+    return b * stride_b + (offs_n - b * S) * stride_s
 
 
 @triton.jit
-def _out_rows(offs_n, h0, H, HEAD_DIM: tl.constexpr, BLOCK_H: tl.constexpr):
-    """``[T, BLOCK_H, 1]`` int64 offsets of heads ``h0 ..`` in a contiguous ``(B, S, H, D)``
-    output (flat token ``n`` starts at ``n H D``)."""
+def _head_rows(token_rows, h0, stride_h, BLOCK_H: tl.constexpr):
+    """``[T, BLOCK_H, 1]`` int64 offsets of heads ``h0 ..`` of the block's tokens."""
     offs_h = (h0 + tl.arange(0, BLOCK_H)).to(tl.int64)
-    return (offs_n * H * HEAD_DIM)[:, None, None] + offs_h[None, :, None] * HEAD_DIM
+    return token_rows[:, None, None] + offs_h[None, :, None] * stride_h
 
 
 @triton.jit
@@ -98,6 +95,25 @@ def _pair_weights(w_ptr, c1, c2, pair_ok):
     w1 = tl.load(w_ptr + c1, mask=pair_ok, other=0.0).to(tl.float32)
     w2 = tl.load(w_ptr + c2, mask=pair_ok, other=0.0).to(tl.float32)
     return w1[None, None, :], w2[None, None, :]
+
+
+@triton.jit
+def _token_block(angles_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, n_tokens, S, L,
+                 stride_ab, stride_as, stride_ap, stride_rb, stride_rs, stride_rc, stride_pb,
+                 stride_pv, stride_pc, stride_rf, stride_pf, HEAD_DIM: tl.constexpr,
+                 P_POW2: tl.constexpr, BLOCK_T: tl.constexpr, INTERLEAVED: tl.constexpr,
+                 GEO: tl.constexpr):
+    """What both kernels start from: ``(offs_n, tok_mask, c1, c2, pair_ok, cos, sin)``, the
+    program's ``BLOCK_T`` flat tokens (int64) and which are real, the pair channels
+    (``_pair_channels``) and the tokens' cos/sin (``_token_cos_sin``)."""
+    offs_n = tl.program_id(0).to(tl.int64) * BLOCK_T + tl.arange(0, BLOCK_T).to(tl.int64)
+    tok_mask = offs_n < n_tokens
+    c1, c2, pair_ok = _pair_channels(HEAD_DIM, P_POW2, INTERLEAVED, GEO)
+    cos, sin = _token_cos_sin(angles_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
+                              offs_n, tok_mask, pair_ok, S, L, stride_ab, stride_as, stride_ap,
+                              stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc,
+                              stride_rf, stride_pf, HEAD_DIM, P_POW2, GEO)
+    return offs_n, tok_mask, c1, c2, pair_ok, cos, sin
 
 
 @triton.jit
@@ -156,10 +172,12 @@ def _norm_rotate_heads(x_ptr, w_ptr, out_ptr, offs_n, tok_mask, c1, c2, pair_ok,
     """Forward over every head of one tensor: ``y = R(theta) (w x r)`` into the contiguous
     ``(B, S, H, D)`` output."""
     w1, w2 = _pair_weights(w_ptr, c1, c2, pair_ok)
+    x_tokens = _token_rows(offs_n, S, stride_xb, stride_xs)
+    o_tokens = offs_n * H * HEAD_DIM  # the contiguous output
     h0 = 0
     while h0 < H:  # a runtime bound: the Triton 3.6 interpreter rejects it in range()
-        x_rows = _head_rows(offs_n, S, h0, stride_xb, stride_xs, stride_xh, BLOCK_H)
-        o_rows = _out_rows(offs_n, h0, H, HEAD_DIM, BLOCK_H)
+        x_rows = _head_rows(x_tokens, h0, stride_xh, BLOCK_H)
+        o_rows = _head_rows(o_tokens, h0, HEAD_DIM, BLOCK_H)
         th_mask = _head_mask(tok_mask, h0, H, BLOCK_H)
         x1, x2 = _load_pairs(x_ptr, x_rows, c1, c2, stride_xd, th_mask, pair_ok, HEAD_DIM,
                              P_POW2, INTERLEAVED)
@@ -194,13 +212,10 @@ def qk_norm_rope_fwd_kernel(
     INTERLEAVED: tl.constexpr,  # pair layout: (2p, 2p+1), else the rotation's rotate-half
     GEO: tl.constexpr,          # angles from the geometry (Geo-RoPE), else from angles_ptr
 ):
-    offs_n = tl.program_id(0).to(tl.int64) * BLOCK_T + tl.arange(0, BLOCK_T).to(tl.int64)
-    tok_mask = offs_n < n_tokens
-    c1, c2, pair_ok = _pair_channels(HEAD_DIM, P_POW2, INTERLEAVED, GEO)
-    cos, sin = _token_cos_sin(angles_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
-                              offs_n, tok_mask, pair_ok, S, L, stride_ab, stride_as, stride_ap,
-                              stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc,
-                              stride_rf, stride_pf, HEAD_DIM, P_POW2, GEO)
+    offs_n, tok_mask, c1, c2, pair_ok, cos, sin = _token_block(
+        angles_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, n_tokens, S, L, stride_ab,
+        stride_as, stride_ap, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc,
+        stride_rf, stride_pf, HEAD_DIM, P_POW2, BLOCK_T, INTERLEAVED, GEO)
     _norm_rotate_heads(q_ptr, q_w_ptr, q_out_ptr, offs_n, tok_mask, c1, c2, pair_ok, cos, sin,
                        S, H_q, stride_qb, stride_qs, stride_qh, stride_qd, eps, HEAD_DIM,
                        P_POW2, BLOCK_H, INTERLEAVED)
@@ -220,11 +235,14 @@ def _norm_rotate_heads_bwd(x_ptr, w_ptr, g_ptr, dx_ptr, dw_ptr, offs_n, tok_mask
     w1, w2 = _pair_weights(w_ptr, c1, c2, pair_ok)
     dw1 = tl.zeros([P_POW2], dtype=tl.float32)
     dw2 = tl.zeros([P_POW2], dtype=tl.float32)
+    x_tokens = _token_rows(offs_n, S, stride_xb, stride_xs)
+    g_tokens = _token_rows(offs_n, S, stride_gb, stride_gs)
+    o_tokens = offs_n * H * HEAD_DIM  # the contiguous dx
     h0 = 0
     while h0 < H:
-        x_rows = _head_rows(offs_n, S, h0, stride_xb, stride_xs, stride_xh, BLOCK_H)
-        g_rows = _head_rows(offs_n, S, h0, stride_gb, stride_gs, stride_gh, BLOCK_H)
-        o_rows = _out_rows(offs_n, h0, H, HEAD_DIM, BLOCK_H)
+        x_rows = _head_rows(x_tokens, h0, stride_xh, BLOCK_H)
+        g_rows = _head_rows(g_tokens, h0, stride_gh, BLOCK_H)
+        o_rows = _head_rows(o_tokens, h0, HEAD_DIM, BLOCK_H)
         th_mask = _head_mask(tok_mask, h0, H, BLOCK_H)
         g1, g2 = _load_pairs(g_ptr, g_rows, c1, c2, stride_gd, th_mask, pair_ok, HEAD_DIM,
                              P_POW2, INTERLEAVED)
@@ -266,14 +284,11 @@ def qk_norm_rope_bwd_kernel(
     HEAD_DIM: tl.constexpr, P_POW2: tl.constexpr, BLOCK_T: tl.constexpr,
     BLOCK_H: tl.constexpr, INTERLEAVED: tl.constexpr, GEO: tl.constexpr,
 ):
-    pid = tl.program_id(0).to(tl.int64)
-    offs_n = pid * BLOCK_T + tl.arange(0, BLOCK_T).to(tl.int64)
-    tok_mask = offs_n < n_tokens
-    c1, c2, pair_ok = _pair_channels(HEAD_DIM, P_POW2, INTERLEAVED, GEO)
-    cos, sin = _token_cos_sin(angles_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr,
-                              offs_n, tok_mask, pair_ok, S, L, stride_ab, stride_as, stride_ap,
-                              stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc,
-                              stride_rf, stride_pf, HEAD_DIM, P_POW2, GEO)
+    offs_n, tok_mask, c1, c2, pair_ok, cos, sin = _token_block(
+        angles_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, n_tokens, S, L, stride_ab,
+        stride_as, stride_ap, stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc,
+        stride_rf, stride_pf, HEAD_DIM, P_POW2, BLOCK_T, INTERLEAVED, GEO)
+    pid = tl.program_id(0).to(tl.int64)  # this program's row of the weight gradients
     _norm_rotate_heads_bwd(q_ptr, q_w_ptr, gq_ptr, dq_ptr, dq_w_ptr + pid * HEAD_DIM, offs_n,
                            tok_mask, c1, c2, pair_ok, cos, sin, S, H_q, stride_qb, stride_qs,
                            stride_qh, stride_qd, stride_gqb, stride_gqs, stride_gqh, stride_gqd,

@@ -106,12 +106,11 @@ class SpatialConcatAttention(nn.Module):
         q, k, v = self.qkv.project(x.reshape(B * T, V * L, C))
         groups = dict(group_size=L, group_mask=mask) if mask is not None else {}
         norms = self.qkv.norms()
-        if self.rotate_first or (norms is not None and self.rope.fused_norm_backend(q)):
+        if self.rotate_first or (norms is not None and self.rope.fuses_norms()):
             q, k = self.rope(q, k, cameras, norms=norms)
             out = ops.cross_view_attention(q, k, v, num_views=V, backend=self.backend, **groups)
         else:
-            if norms is not None:
-                q, k = norms[0](q), norms[1](k)
+            q, k = self.qkv.q_norm(q), self.qkv.k_norm(k)  # Identity without qk_norm
             ray_freqs, pose_freqs = self.rope.frequencies()
             out = ops.cross_view_attention(q, k, v, num_views=V, rays=cameras.rays(),
                                            pose=cameras.pose(), ray_freqs=ray_freqs,

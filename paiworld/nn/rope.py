@@ -13,7 +13,7 @@ from paiworld._dtypes import compute_dtype
 
 from paiworld import ops
 from paiworld.geometry import geo_rope_frequencies
-from paiworld.ops._backends import BACKENDS, check_backend, default_backend
+from paiworld.ops._backends import check_backend
 
 from .cameras import Cameras
 
@@ -23,15 +23,6 @@ __all__ = ["GeoRoPE", "Rope3D"]
 def _geometry(x: torch.Tensor) -> torch.Tensor:
     """``x`` in a geometry dtype: float32/float64 kept, half types upcast to float32."""
     return x if x.dtype in (torch.float32, torch.float64) else x.float()
-
-
-def _fused_norm_backend(rope_op: str, backend: str, x: torch.Tensor) -> str | None:
-    """The ``ops.qk_norm_rope`` backend that replaces the head norms + ``rope_op`` with
-    ``backend`` on tokens like ``x``: the same backend where qk_norm_rope has it; None (keep
-    them apart) otherwise."""
-    if backend == "auto":
-        backend = default_backend(rope_op, x.device, x.dtype)
-    return backend if backend in BACKENDS["qk_norm_rope"] else None
 
 
 def _normalized(q: torch.Tensor, k: torch.Tensor, norms) -> tuple[torch.Tensor, torch.Tensor]:
@@ -79,13 +70,11 @@ class GeoRoPE(nn.Module):
             pose_freqs = pose_freqs * _geometry(self.pose_log_scale).exp()
         return ray_freqs, pose_freqs
 
-    def fused_norm_backend(self, x: torch.Tensor) -> str | None:
-        """The ``ops.qk_norm_rope`` backend that fuses head norms with this rotation of tokens
-        like ``x``; None where they stay apart (learnable frequencies, whose gradient
-        ``qk_norm_rope``'s kernels do not give)."""
-        if self.learnable_scale:
-            return None
-        return _fused_norm_backend("geo_rope_qk", self.backend, x)
+    def fuses_norms(self) -> bool:
+        """Whether ``forward(norms=...)`` runs the head norms and this rotation as one op
+        (``ops.qk_norm_rope``, on this module's backend): yes unless the frequencies are
+        learnable, whose gradient ``qk_norm_rope``'s kernels do not give."""
+        return not self.learnable_scale
 
     def forward(self, q: torch.Tensor, k: torch.Tensor, cameras: Cameras | None = None, *,
                 rays: torch.Tensor | None = None, pose: torch.Tensor | None = None,
@@ -97,8 +86,7 @@ class GeoRoPE(nn.Module):
             cameras: the clip's ``Cameras`` (gives rays, pose and ``V``); or instead
             rays: ``(B*T, V*L, 3)``, pose: ``(B*T, V, 12)``, num_views: ``V``.
             norms: None, or the ``(q_norm, k_norm)`` ``HeadRMSNorm`` pair to apply first,
-                fused with the rotation (``ops.qk_norm_rope``) where the backend has it and
-                the frequencies are fixed.
+                fused with the rotation (``ops.qk_norm_rope``) when ``fuses_norms()``.
 
         Returns:
             ``(q_rot, k_rot)``, shapes and dtype of q.
@@ -110,13 +98,12 @@ class GeoRoPE(nn.Module):
         elif rays is None or pose is None or num_views is None:
             raise ValueError("GeoRoPE needs cameras, or rays, pose and num_views")
         geometry = (rays, pose, *self.frequencies())
-        fused = None if norms is None else self.fused_norm_backend(q)
-        if fused is not None:
+        if norms is not None and self.fuses_norms():
             q_norm, k_norm = norms
             return ops.qk_norm_rope(q, k, q_norm.weight, k_norm.weight, eps=q_norm.eps,
                                     rays=rays, pose=pose, ray_freqs=geometry[2],
                                     pose_freqs=geometry[3], num_views=num_views,
-                                    interleaved=self.interleaved, backend=fused)
+                                    interleaved=self.interleaved, backend=self.backend)
         q, k = _normalized(q, k, norms)
         if k.shape[2] != q.shape[2]:  # GQA: k has heads of its own count
             return tuple(ops.geo_rope(x, *geometry, num_views=num_views,
@@ -179,23 +166,27 @@ class Rope3D(nn.Module):
             parts.append(pos.reshape(-1, 1).to(dtype) * inv_freq)
         return torch.cat(parts, dim=-1)
 
+    def fuses_norms(self) -> bool:
+        """Whether ``forward(norms=...)`` runs the head norms and this rotation as one op
+        (``ops.qk_norm_rope``, on this module's backend): always (the angles are fixed)."""
+        return True
+
     def forward(self, q: torch.Tensor, k: torch.Tensor, num_frames: int,
                 grid_hw: Sequence[int], *, frame_offset: int = 0, norms=None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Rotate ``q, k (N, T*h*w, H, D)`` (tokens ``(t, row, col)``) by ``ops.rope_qk``;
         math in float32 (float64 for float64), output in q's dtype. ``norms``: None, or the
         ``(q_norm, k_norm)`` ``HeadRMSNorm`` pair to apply first, fused with the rotation
-        (``ops.qk_norm_rope``) where the backend has it."""
+        (``ops.qk_norm_rope``) when ``fuses_norms()``."""
         angles = self.angles(num_frames, grid_hw, frame_offset=frame_offset, device=q.device,
                              dtype=compute_dtype(q.dtype))
         if q.shape[1] != angles.shape[0]:
             raise ValueError(f"q has {q.shape[1]} tokens, expected T*h*w = {angles.shape[0]}")
-        fused = None if norms is None else _fused_norm_backend("rope_qk", self.backend, q)
-        if fused is not None:
+        if norms is not None and self.fuses_norms():
             q_norm, k_norm = norms
             return ops.qk_norm_rope(q, k, q_norm.weight, k_norm.weight, eps=q_norm.eps,
                                     angles=angles.unsqueeze(0), interleaved=True,
-                                    backend=fused)
+                                    backend=self.backend)
         q, k = _normalized(q, k, norms)
         if k.shape[2] != q.shape[2]:  # GQA: k has heads of its own count
             return tuple(ops.rope(x, angles.unsqueeze(0), interleaved=True, backend=self.backend)
