@@ -1,4 +1,5 @@
-"""paiworld.data: scene generator and ray caster, patch codec, offline teacher, consistency."""
+"""paiworld.data: scene generator and ray caster, patch codec, offline teacher, consistency,
+image metrics."""
 from __future__ import annotations
 
 import math
@@ -20,9 +21,12 @@ from paiworld.data import (
     cross_view_consistency,
     dct_matrix,
     generate_clips,
+    pairwise_consistency,
     project,
+    psnr,
     render,
     sample_scenes,
+    ssim,
     warp_view,
 )
 from paiworld.data.scenes import BOX, CYLINDER, SPHERE
@@ -152,6 +156,46 @@ def test_consistency_frames_and_errors(clips):
         cross_view_consistency(rgb, depth, K, R, t, frames=[CONFIG.frames])
     with pytest.raises(ValueError, match="two views"):
         cross_view_consistency(rgb[:, :1], depth[:, :1], K[:, :, :1], R[:, :, :1], t[:, :, :1])
+
+
+def test_pairwise_consistency_sums_to_the_overall_score(clips):
+    """The (V, V) pair sums give cross_view_consistency's score; a view replaced by another
+    scene's raises exactly its own row and column."""
+    rgb, depth, K, R, t = (clips[k] for k in ("rgb", "depth", "K", "R", "t"))
+    error_sum, pixels = pairwise_consistency(rgb, depth, K, R, t, frames=[0, 2])
+    overall = cross_view_consistency(rgb, depth, K, R, t, frames=[0, 2])
+    assert error_sum.shape == pixels.shape == (3, 3)
+    assert torch.all(error_sum.diagonal() == 0) and torch.all(pixels.diagonal() == 0)
+    assert math.isclose(float(error_sum.sum() / pixels.sum()), overall.error, rel_tol=1e-9)
+    bad = rgb.clone()
+    bad[:, 2] = rgb.roll(1, 0)[:, 2]
+    bad_sum, bad_pixels = pairwise_consistency(bad, depth, K, R, t, frames=[0, 2])
+    assert torch.equal(bad_pixels, pixels), "the pixels counted follow the geometry only"
+    assert torch.allclose(bad_sum[:2, :2], error_sum[:2, :2], rtol=1e-12, atol=0)
+    mean = bad_sum / pixels.clamp_min(1)
+    assert mean[2, 0] > 5 * mean[1, 0] and mean[0, 2] > 5 * mean[0, 1]
+
+
+def test_psnr_and_ssim_known_values():
+    """PSNR of a 0.1 offset is 20 dB; SSIM of two constant images is the luminance term
+    (2ab + C1) / (a^2 + b^2 + C1); identical images give inf and 1."""
+    a = torch.full((2, 3, 16, 16), 0.5)
+    b = torch.full((2, 3, 16, 16), 0.4)
+    torch.testing.assert_close(psnr(b, a), torch.full((2,), 20.0, dtype=torch.float64))
+    c1 = 0.01 ** 2
+    want = (2 * 0.5 * 0.4 + c1) / (0.5 ** 2 + 0.4 ** 2 + c1)
+    torch.testing.assert_close(ssim(b, a), torch.full((2,), want, dtype=torch.float64))
+    x = torch.rand(4, 3, 20, 24)
+    assert torch.all(psnr(x, x) == math.inf)
+    torch.testing.assert_close(ssim(x, x), torch.ones(4, dtype=torch.float64))
+    noisy = (x + 0.2 * torch.randn_like(x)).clamp(0, 1)
+    assert torch.all(ssim(noisy, x) < 0.9) and torch.all(psnr(noisy, x) < 20)
+    with pytest.raises(ValueError, match="smaller than the 11x11 SSIM window"):
+        ssim(x[..., :8, :8], x[..., :8, :8])
+    with pytest.raises(ValueError, match="must have one shape"):
+        psnr(x, x[:1])
+    with pytest.raises(TypeError, match="^pred must be a torch.Tensor"):
+        ssim([1.0], x)
 
 
 def test_warp_view_of_identical_cameras_is_identity(clips):

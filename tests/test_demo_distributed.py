@@ -18,6 +18,7 @@ import pytest
 import torch
 
 from paiworld import demo
+from paiworld.data import VIEW_NAMES
 from paiworld.nn import MultiViewDiT, MultiViewDiTConfig
 from tests.utils import assert_close
 
@@ -29,7 +30,8 @@ STEPS, LR = 2, 2e-3
 TINY = ["--steps", str(STEPS), "--lr", str(LR), "--batch-size", "2", "--image-size", "16",
         "--dim", "32", "--depth", "2", "--heads", "2", "--train-clips", "3", "--eval-clips", "1",
         "--sample-steps", "2", "--warmup", "1", "--device", "cpu"]
-PLOTS = {"loss.png", "samples.png"} if importlib.util.find_spec("matplotlib") else set()
+PLOTS = ({"loss.png", "samples.png"} | {f"samples_{view}.gif" for view in VIEW_NAMES}
+         if importlib.util.find_spec("matplotlib") else set())
 
 
 def _torchrun(argv, cwd) -> subprocess.CompletedProcess:

@@ -1,14 +1,14 @@
 """The attention modules' options for multi-view world-model code: view masks, causal frames,
-GQA heads, fused or separate q/k/v projections with or without bias, conditioning per frame;
-each checked by what must (not) change in the output, on the CPU backends that take masks and
-GQA."""
+flat multi-view concatenation, GQA heads, fused or separate q/k/v projections with or without
+bias, conditioning per frame; each checked by what must (not) change in the output, on the CPU
+backends that take masks and GQA."""
 from __future__ import annotations
 
 import pytest
 import torch
 
-from paiworld.nn import (CrossViewAttention, MultiViewDiT, MultiViewDiTConfig,
-                         SpatialConcatAttention, TemporalAttention)
+from paiworld.nn import (CrossViewAttention, MultiViewDiT, MultiViewDiTBlock,
+                         MultiViewDiTConfig, SpatialConcatAttention, TemporalAttention)
 from paiworld.nn.layers import QKVProjection
 from tests.test_nn import TINY, make_cameras, perturb_zero_inits, tiny_inputs
 from tests.utils import assert_close
@@ -203,3 +203,60 @@ def test_dit_config_reaches_every_attention_layer():
     with pytest.raises(TypeError, match="^causal_frames must be a bool"):
         MultiViewDiTConfig(**{**TINY, "causal_frames": 1})
 
+
+
+# ----------------------------------------------------------------------------- flat views
+
+def test_flat_views_attend_across_views_with_shared_positions():
+    """flat_views: the temporal attention over every view's tokens equals one attention over
+    the concatenated sequence whose views repeat the (t, row, col) positions; view 0 then
+    sees view 1 (per-view temporal attention does not), and with one view it is the
+    per-view attention."""
+    B, T, V, hw, C = 1, 2, 2, (2, 2), 32
+    cams = make_cameras(B, T, V, hw, dtype=torch.float64)
+    x = torch.randn(B, T, V, 4, C, dtype=torch.float64)
+    bumped = x.clone()
+    bumped[:, :, 1] += torch.randn_like(bumped[:, :, 1])
+    cond = torch.randn(B, 16, dtype=torch.float64)
+    flat = MultiViewDiTBlock(C, 2, 16, flat_views=True, backend="reference").double()
+    perturb_zero_inits(flat)
+    per_view = MultiViewDiTBlock(C, 2, 16, backend="reference").double()
+    per_view.load_state_dict(flat.state_dict())
+    assert not torch.allclose(flat(x, cond, cams)[:, :, 0], flat(bumped, cond, cams)[:, :, 0])
+    assert_close("per-view block ignores view 1", per_view(bumped, cond, cams)[:, :, 0],
+                 per_view(x, cond, cams)[:, :, 0], atol=1e-12)
+    one = make_cameras(B, T, 1, hw, dtype=torch.float64)
+    assert_close("one view", flat(x[:, :, :1], cond, one), per_view(x[:, :, :1], cond, one),
+                 atol=1e-12)
+    rope = flat.attn.rope
+    angles = rope.angles(T, hw, num_views=V, dtype=torch.float64).view(T, V, 4, -1)
+    single = rope.angles(T, hw, dtype=torch.float64).view(T, 4, -1)
+    for v in range(V):
+        assert_close(f"view {v}'s positions", angles[:, v], single, atol=0)
+
+
+def test_flat_views_dit_embeds_views_and_keeps_causal_frames():
+    """The learned view embedding tells identical views apart; causal frames stay causal
+    over the flat sequence; too many views or a non-bool flag are clear errors."""
+    config = MultiViewDiTConfig(**{**TINY, "flat_views": True, "cross_view_layers": (),
+                                   "spatial_concat_period": 0, "causal_frames": True,
+                                   "max_views": 3})
+    model = MultiViewDiT(config).double()
+    perturb_zero_inits(model)
+    latent, cams, text = tiny_inputs(config, T=3)
+    latent, text = latent.double(), text.double()
+    latent[:, 1] = latent[:, 0]
+    s = torch.rand(latent.shape[0], dtype=torch.float64)
+    out = model(latent, s, text, cams)
+    assert not torch.allclose(out[:, 0], out[:, 1]), "identical views must differ by embedding"
+    later = latent.clone()
+    later[:, :, :, -1] += 1.0
+    assert_close("earlier frames", model(later, s, text, cams)[:, :, :, :-1],
+                 out[:, :, :, :-1], atol=1e-10)
+    with pytest.raises(ValueError, match=r"V=4 views, more than config.max_views=3"):
+        latent4, cams4, text4 = tiny_inputs(config, V=4)
+        model(latent4.double(), s, text4.double(), cams4)
+    with pytest.raises(TypeError, match="^flat_views must be a bool"):
+        MultiViewDiTConfig(**{**TINY, "flat_views": 1})
+    with pytest.raises(ValueError, match="^max_views must be a positive int"):
+        MultiViewDiTConfig(**{**TINY, "max_views": 0})

@@ -6,7 +6,8 @@
 - ``dataset``: clips as dicts of tensors (``generate_clips``, ``SceneDataset``);
 - ``codec``: ``PatchCodec``, the fixed invertible patch-DCT "latent" encoding (no VAE);
 - ``teacher``: the ``Teacher`` interface of Latent 3D-REPA and the offline ``GeometryTeacher``;
-- ``consistency``: depth-warping cross-view consistency score.
+- ``consistency``: depth-warping cross-view consistency score (overall and per view pair);
+- ``metrics``: PSNR and SSIM against the ground truth.
 
 Layouts: images ``(B, V, 3, T, H, W)``, depth ``(B, V, T, H, W)``, cameras
 ``K, R (B, T, V, 3, 3)``, ``t (B, T, V, 3)`` (OpenCV, world-to-camera, ``K`` in image pixels),
@@ -17,11 +18,13 @@ from .consistency import (
     ConsistencyScore,
     backproject,
     cross_view_consistency,
+    pairwise_consistency,
     project,
     smooth_surface_mask,
     warp_view,
 )
 from .dataset import CLIP_KEYS, SceneDataset, generate_clips
+from .metrics import psnr, ssim
 from .render import render
 from .scenes import (
     TRAJECTORY_POINTS,
@@ -58,4 +61,7 @@ __all__ = [
     "warp_view",
     "ConsistencyScore",
     "cross_view_consistency",
+    "pairwise_consistency",
+    "psnr",
+    "ssim",
 ]

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 __all__ = ["backproject", "project", "smooth_surface_mask", "warp_view", "ConsistencyScore",
-           "cross_view_consistency"]
+           "cross_view_consistency", "pairwise_consistency"]
 
 
 def _pixel_grid(H: int, W: int, like: torch.Tensor) -> torch.Tensor:
@@ -119,21 +119,8 @@ class ConsistencyScore(NamedTuple):
     coverage: float
 
 
-def cross_view_consistency(rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
-                           R: torch.Tensor, t: torch.Tensor, *, frames=None,
-                           depth_tol: float = 0.02) -> ConsistencyScore:
-    """Warp every view into every other with known depth and cameras; score the mismatch.
-
-    Args:
-        rgb: ``(B, V, 3, T, H, W)`` images to score (generated or ground truth), ``[0, 1]``.
-        depth: ``(B, V, T, H, W)`` the scene's depth (ground truth), 0 where none.
-        K, R: ``(B, T, V, 3, 3)``; t: ``(B, T, V, 3)`` cameras (image pixels, world-to-camera).
-        frames: optional sequence of frame indices to score (default all).
-        depth_tol: relative depth tolerance of the visibility test.
-
-    Returns:
-        ``ConsistencyScore(error, coverage)`` over all ordered pairs ``a != b``.
-    """
+def _check_scored(rgb, depth, K, R, t, frames, depth_tol) -> list[int]:
+    """The frames to score, after the shape and argument checks of ``cross_view_consistency``."""
     if rgb.dim() != 6 or rgb.shape[2] != 3:
         raise ValueError(f"rgb must have shape (B, V, 3, T, H, W), got {tuple(rgb.shape)}")
     B, V, _, T, H, W = rgb.shape
@@ -150,26 +137,65 @@ def cross_view_consistency(rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tens
     idx = list(range(T)) if frames is None else [int(f) for f in frames]
     if not idx or any(not 0 <= f < T for f in idx):
         raise ValueError(f"frames must be a non-empty list of indices in [0, {T}), got {frames!r}")
+    return idx
+
+
+def pairwise_consistency(rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
+                         R: torch.Tensor, t: torch.Tensor, *, frames=None,
+                         depth_tol: float = 0.02) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per ordered view pair: the summed photometric error and the counted pixels.
+
+    Arguments as ``cross_view_consistency``. Returns ``(error_sum, pixels)``, both ``(V, V)``
+    float64: entry ``[a, b]`` sums ``|I_a - warp(I_b)|`` (mean over colour channels) over the
+    pixels of view ``a`` counted against view ``b``, over the scored frames and the batch;
+    the diagonal is 0. ``error_sum / pixels`` is the pair's mean error.
+    """
+    idx = _check_scored(rgb, depth, K, R, t, frames, depth_tol)
+    V = rgb.shape[1]
     f = torch.tensor(idx, device=rgb.device)
     img = rgb.float().index_select(3, f).permute(0, 3, 1, 2, 4, 5)  # (B, T', V, 3, H, W)
     dep = depth.float().index_select(2, f).permute(0, 2, 1, 3, 4)  # (B, T', V, H, W)
     cams = [x.float().index_select(1, f) for x in (K, R, t)]
-    total_err = torch.zeros((), dtype=torch.float64, device=rgb.device)
-    total_px = 0
+    error_sum = torch.zeros(V, V, dtype=torch.float64)
+    pixels = torch.zeros(V, V, dtype=torch.float64)
+
+    def flat(x, view):
+        return x[:, :, view].reshape(-1, *x.shape[3:])
+
     for a in range(V):
         for b in range(V):
             if a == b:
                 continue
-
-            def flat(x, view):
-                return x[:, :, view].reshape(-1, *x.shape[3:])
-
             warped, mask = warp_view(flat(img, b), flat(dep, a), flat(dep, b),
                                      tuple(flat(c, a) for c in cams),
                                      tuple(flat(c, b) for c in cams), depth_tol=depth_tol)
             diff = (flat(img, a) - warped).abs().mean(1)
-            total_err += (diff * mask).sum().double()
-            total_px += int(mask.sum())
-    count = V * (V - 1) * len(idx) * B * H * W
-    error = float(total_err / total_px) if total_px else float("nan")
+            error_sum[a, b] = float((diff * mask).sum().double())
+            pixels[a, b] = float(mask.sum())
+    return error_sum, pixels
+
+
+def cross_view_consistency(rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
+                           R: torch.Tensor, t: torch.Tensor, *, frames=None,
+                           depth_tol: float = 0.02) -> ConsistencyScore:
+    """Warp every view into every other with known depth and cameras; score the mismatch.
+
+    Args:
+        rgb: ``(B, V, 3, T, H, W)`` images to score (generated or ground truth), ``[0, 1]``.
+        depth: ``(B, V, T, H, W)`` the scene's depth (ground truth), 0 where none.
+        K, R: ``(B, T, V, 3, 3)``; t: ``(B, T, V, 3)`` cameras (image pixels, world-to-camera).
+        frames: optional sequence of frame indices to score (default all).
+        depth_tol: relative depth tolerance of the visibility test.
+
+    Returns:
+        ``ConsistencyScore(error, coverage)`` over all ordered pairs ``a != b``.
+    """
+    frames = None if frames is None else [int(f) for f in frames]
+    error_sum, pixels = pairwise_consistency(rgb, depth, K, R, t, frames=frames,
+                                             depth_tol=depth_tol)
+    B, V, _, T, H, W = rgb.shape
+    scored = T if frames is None else len(frames)
+    total_px = float(pixels.sum())
+    count = V * (V - 1) * scored * B * H * W
+    error = float(error_sum.sum() / total_px) if total_px else float("nan")
     return ConsistencyScore(error=error, coverage=total_px / count)

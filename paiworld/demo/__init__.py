@@ -1,7 +1,9 @@
 """The main job: train the small multi-view world model end to end on generated scenes.
 
     python -m paiworld.demo [--steps N] [--device cuda] [--no-cross-view] [--no-repa] ...
-    torchrun --nproc-per-node N -m paiworld.demo [the same flags]
+    python -m paiworld.demo --resume RUN_DIR --steps N     # continue a run to N steps
+    python -m paiworld.demo sample RUN_DIR [--clips N] [--sample-steps K] [--seed S]
+    torchrun --nproc-per-node N -m paiworld.demo [the training flags]
 
 What a run does:
 
@@ -9,10 +11,15 @@ What a run does:
    cameras: egocentric, eye-to-hand, wrist; a gripper reaching for an object), encodes the
    frames with the fixed patch-DCT ``PatchCodec`` (4 x 4 pixel patches, no VAE), the
    trajectory as action maps (``paiworld.nn.render_action_maps`` on the latent grid) and the
-   rendered geometry with the offline ``GeometryTeacher``.
+   rendered geometry with the offline ``GeometryTeacher``. The rendered clips and the
+   teacher's features are cached on disk (``--cache-dir``, default
+   ``$PAIWORLD_CACHE_DIR/demo`` or ``~/.cache/paiworld/demo``; ``--no-cache``), keyed by every
+   setting that changes them: a second run with the same data settings loads them.
 2. Trains ``paiworld.nn.MultiViewDiT`` (text = the scene caption vector, Geo-RoPE cameras,
    action maps) with rectified flow matching plus ``0.5 x`` Latent 3D-REPA, AdamW with
-   linear warm-up and cosine decay, a plain-text progress bar (loss parts, tokens/s).
+   linear warm-up (default 5% of ``--steps``) and cosine decay, a tqdm progress bar (loss
+   parts, learning rate, tokens/s; tqdm is optional, as are the bars of rendering and
+   sampling).
    The first ``--context-frames`` latent frames of every view are given clean (the world
    model predicts the rest from them and the actions): they are left un-noised at every
    flow time and out of the loss (with ``--context-frames 0`` the loss is exactly
@@ -25,11 +32,17 @@ What a run does:
    better) over the generated frames.
 
 The run directory (``--out``, default ``runs/<timestamp>``) gets ``checkpoint.pt`` (model,
-REPA projector, optimizer, scheduler, configs), ``metrics.json`` (loss history and summary),
-``loss.png`` and ``samples.png`` (sampled frames under the ground truth). The PNGs need
-matplotlib (the ``demo`` extra: ``pip install 'paiworld[demo]'``); without it they are
-skipped with a note. ``--device cuda`` runs every op with ``backend="auto"``, i.e. the Triton
-kernels; on CPU ``"auto"`` picks the C++ backend when built, else PyTorch.
+REPA projector, optimizer, scheduler, the step and index generators, the loss history,
+configs), ``metrics.json`` (loss history and summary), ``loss.png``, ``samples.png``
+(sampled frames under the ground truth) and ``samples_<view>.gif`` (per view, ground truth
+and sample side by side, frame by frame). The PNGs need matplotlib (the ``demo`` extra:
+``pip install 'paiworld[demo]'``), the GIFs PIL (which matplotlib brings); without them they
+are skipped with a note. ``--resume RUN_DIR`` continues such a run (one process) from its
+step to ``--steps`` with the checkpoint's flags (model and data flags given must match); the
+steps it runs are those the uninterrupted run would have run, up to float rounding.
+``python -m paiworld.demo sample RUN_DIR`` samples a saved run again (``paiworld.demo.sample``).
+``--device cuda`` runs every op with ``backend="auto"``, i.e. the Triton kernels; on CPU
+``"auto"`` picks the C++ backend when built, else PyTorch.
 
 Under ``torchrun --nproc-per-node N`` (``paiworld.distributed``; NCCL on GPUs, gloo on CPU)
 the ranks train one model together on the same clips: every clip's frames are split over
@@ -42,9 +55,11 @@ writes the run directory.
 
 The package, one layer per module, each importing only the modules listed before it:
 
+- ``cache``: the on-disk data cache (keys, checksums, atomic writes);
+- ``checkpoint``: finding, reading and restoring ``checkpoint.pt`` (``--resume``, ``sample``);
 - ``cli``: the flags and their checks (``build_parser``, ``parse_args``, the world-size
-  check);
-- ``console``: what rank 0 prints (log lines, the progress bar, the closing report);
+  check, ``--resume`` against its checkpoint, the ``sample`` flags);
+- ``console``: what rank 0 prints (log lines, the tqdm progress bars, the closing report);
 - ``clips``: rendering, encoding and conditioning the clips; the DiT's inputs for this
   rank's frames;
 - ``model``: the DiT and Latent 3D-REPA built from the flags, and their frame-parallel,
@@ -52,28 +67,37 @@ The package, one layer per module, each importing only the modules listed before
 - ``training``: the learning-rate schedule, the context-frame flow loss, the training loop
   and the checkpoint state;
 - ``evaluation``: sampling the held-out clips and scoring the samples;
-- ``plots``: ``loss.png`` and ``samples.png`` (matplotlib is imported only when plotting);
+- ``plots``: ``loss.png``, ``samples.png`` (matplotlib is imported only when plotting) and
+  ``samples_<view>.gif`` (PIL);
 - ``run``: ``main``, the run it drives and the run directory's files;
-- ``__main__``: the ``python -m paiworld.demo`` / ``torchrun -m paiworld.demo`` entry point.
+- ``sample``: the ``sample`` sub-command (``sample.main``);
+- ``__main__``: the ``python -m paiworld.demo`` / ``torchrun -m paiworld.demo`` entry point
+  (``entry``: ``sample`` as the first argument selects the sub-command).
 
-``main(argv)`` runs the demo and returns its summary dict (also used by the tests). The
+``main(argv)`` runs the training demo and returns its summary dict (also used by the
+tests); ``sample_main(argv)`` runs the ``sample`` sub-command and returns its summary. The
 underscore names below are re-exported for the tests; a test that replaces one of them
 (``monkeypatch``) patches the module that defines it (e.g. ``paiworld.demo.plots``), since
 the other modules look it up there.
 """
 from __future__ import annotations
 
-from .cli import _check_world_size, build_parser, parse_args
-from .clips import CODEC_PATCH
+from . import cache, clips, console, plots
+from .cli import _check_world_size, build_parser, build_sample_parser, default_warmup, parse_args
+from .clips import CODEC_PATCH, _build_data
 from .console import ProgressBar
 from .model import REPA_WEIGHT
-from .plots import _load_pyplot
+from .plots import _load_pil_image, _load_pyplot
 from .run import _run_dir, main
+from .sample import main as sample_main
 from .training import context_flow_loss, lr_factor
 
 __all__ = [
     "build_parser",
+    "build_sample_parser",
     "parse_args",
+    "default_warmup",
+    "sample_main",
     "context_flow_loss",
     "lr_factor",
     "main",
@@ -82,5 +106,11 @@ __all__ = [
     "REPA_WEIGHT",
     "_check_world_size",
     "_run_dir",
+    "_build_data",
     "_load_pyplot",
+    "_load_pil_image",
+    "cache",
+    "clips",
+    "console",
+    "plots",
 ]

@@ -1,7 +1,8 @@
-"""Evaluation on the held-out clips: Euler samples with the context frames fixed to the ground
-truth (all ranks together, frame-parallel), decoded to pixels and scored on the generated
-frames by cross-view consistency (samples and ground truth) and by their mean abs error to
-the ground truth.
+"""Evaluation on the held-out clips: Euler samples with the context (frames, and with
+``--task view`` a whole view) fixed to the ground truth (all ranks together,
+frame-parallel), decoded to pixels and scored on the generated frames by cross-view
+consistency (samples and ground truth), by their mean abs error to the ground truth and per
+view (``_scores``: consistency with the other views and the context view, PSNR, SSIM).
 """
 from __future__ import annotations
 
@@ -12,22 +13,24 @@ from paiworld.data import cross_view_consistency
 from paiworld.nn import euler_sample
 
 from .clips import _model_inputs
+from .console import CountingCalls, _bars_enabled, progress
+from .scores import view_scores
 from .training import _context_mask
 
-__all__ = ["_evaluate", "_sample", "_sample_held_out"]
+__all__ = ["_evaluate", "_sample", "_sample_held_out", "_scores"]
 
 
 @torch.no_grad()
 def _sample(model, batch: dict, image_hw, token_grid, context_frames: int, steps: int,
-            generator: torch.Generator) -> torch.Tensor:
-    """Euler samples of ``batch``'s latents, context frames fixed to the ground truth.
+            generator: torch.Generator, context_view: int | None = None) -> torch.Tensor:
+    """Euler samples of ``batch``'s latents, the context (the first ``context_frames``
+    frames, and view ``context_view``'s whole clip unless None) fixed to the ground truth.
 
     Every rank draws the whole clip's noise and integrates its own frames (the ranks run the
     frame-parallel model in lockstep); returns the whole clip on every rank.
     """
     z0 = batch["latent"]
-    T = z0.shape[3]
-    mask = _context_mask(T, context_frames, z0.device)
+    mask = _context_mask(z0.shape[1], z0.shape[3], context_frames, context_view, z0.device)
     noise = torch.randn(z0.shape, generator=generator, device=generator.device,
                         dtype=z0.dtype).to(z0.device)
     start, mask = pdist.shard_frames(torch.where(mask, z0, noise), 3), pdist.shard_frames(mask, 3)
@@ -40,11 +43,14 @@ def _sample(model, batch: dict, image_hw, token_grid, context_frames: int, steps
 
 
 def _sample_held_out(args, model, data, device) -> torch.Tensor:
-    """Latent samples ``(B, V, C, T, h, w)`` of the held-out clips (all ranks together)."""
+    """Latent samples ``(B, V, C, T, h, w)`` of the held-out clips (all ranks together), with
+    a progress bar of the Euler steps (one model call each) on rank 0."""
     model.eval()
-    return _sample(model, data["held_out"], data["image_hw"], data["token_grid"],
-                   args.context_frames, args.sample_steps,
-                   torch.Generator(device=device).manual_seed(args.seed + 3))
+    with progress(args.sample_steps, _bars_enabled(args), "sample", "step") as bar:
+        return _sample(CountingCalls(model, bar), data["held_out"], data["image_hw"],
+                       data["token_grid"], args.context_frames, args.sample_steps,
+                       torch.Generator(device=device).manual_seed(args.seed + 3),
+                       context_view=args.context_view)
 
 
 def _evaluate(args, latents, data):
@@ -58,3 +64,15 @@ def _evaluate(args, latents, data):
                                       frames=generated)
     l1 = float((samples - held_out["rgb"])[:, :, :, args.context_frames:].abs().mean())
     return samples, score, score_gt, l1
+
+
+def _scores(args, samples, data) -> dict:
+    """Per-view scores (``paiworld.demo.scores.view_scores``) of the samples and of the ground
+    truth itself on the generated frames: ``{"samples": ..., "ground_truth": ...}``."""
+    held_out = data["held_out"]
+    truth = held_out["rgb"]
+    geometry = (held_out["depth"], held_out["K"], held_out["R"], held_out["t"])
+    frames = list(range(args.context_frames, args.frames))
+    return {name: view_scores(images, truth, *geometry, frames=frames,
+                              context_view=args.context_view)
+            for name, images in (("samples", samples), ("ground_truth", truth))}

@@ -31,6 +31,7 @@ def _model_config(args, latent_channels: int, text_dim: int, action_channels: in
         text_dim=text_dim,
         action_channels=action_channels,
         repa_layer=max(depth // 2 - 1, 0) if args.repa else None,
+        flat_views=args.backbone == "flat",
         mlp_ratio=4.0,
         attention_backend="auto",
         time_embed_dim=128,

@@ -9,14 +9,14 @@ import math
 import time
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from paiworld import distributed as pdist
 from paiworld.data import VIEW_NAMES
 
+from .checkpoint import _restore_training
 from .clips import _model_inputs, _select
-from .console import ProgressBar
+from .console import ProgressBar, _bars_enabled
 
 __all__ = ["context_flow_loss", "lr_factor", "_checkpoint_state", "_context_mask",
            "_repa_loss", "_train"]
@@ -32,21 +32,27 @@ def lr_factor(step: int, warmup: int, total: int, final: float = 0.1) -> float:
     return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-def _context_mask(num_frames: int, context_frames: int, device) -> torch.Tensor:
-    """``(1, 1, 1, T, 1, 1)`` bool, True on the clean context frames."""
-    mask = torch.arange(num_frames, device=device) < context_frames
-    return mask.view(1, 1, 1, num_frames, 1, 1)
+def _context_mask(num_views: int, num_frames: int, context_frames: int,
+                  context_view: int | None, device) -> torch.Tensor:
+    """``(1, V, 1, T, 1, 1)`` bool, True on the clean context: the first ``context_frames``
+    frames of every view and, unless None, every frame of view ``context_view``."""
+    mask = (torch.arange(num_frames, device=device) < context_frames).expand(num_views, -1)
+    if context_view is not None:
+        mask = mask.clone()
+        mask[context_view] = True
+    return mask.view(1, num_views, 1, num_frames, 1, 1)
 
 
 def context_flow_loss(model, z0: torch.Tensor, *, context_frames: int,
-                      generator: torch.Generator | None = None, return_features: bool = False,
-                      **model_kwargs):
-    """Rectified-flow loss with clean context frames (``paiworld.nn.flow_matching_loss`` when
-    ``context_frames == 0``), frame-parallel under ``torchrun``.
+                      context_view: int | None = None, generator: torch.Generator | None = None,
+                      return_features: bool = False, **model_kwargs):
+    """Rectified-flow loss with a clean context (``paiworld.nn.flow_matching_loss`` when
+    there is none), frame-parallel under ``torchrun``.
 
     ``s ~ U[0, 1)``, ``eps ~ N(0, 1)`` drawn from ``generator`` (``s`` first) for the whole
-    clip; ``z_s = (1 - s) z0 + s eps`` except on the first ``context_frames`` frames, which
-    stay ``z0``; loss ``mean((model(z_s, s) - (eps - z0))^2)`` over the other frames.
+    clip; ``z_s = (1 - s) z0 + s eps`` except on the context (the first ``context_frames``
+    frames of every view and, with ``context_view``, that view's whole clip), which stays
+    ``z0``; loss ``mean((model(z_s, s) - (eps - z0))^2)`` over the rest.
 
     With several ranks (``paiworld.distributed``'s default group) the model is frame-parallel
     (``paiworld.distributed.make_frame_parallel``): every rank passes the whole clip ``z0``
@@ -59,6 +65,8 @@ def context_flow_loss(model, z0: torch.Tensor, *, context_frames: int,
         model: ``MultiViewDiT`` (or any ``model(z, s, **kw)``).
         z0: ``(B, V, C, T, h, w)`` clean latents of the whole clip.
         context_frames: leading frames kept clean, ``0 <= context_frames < T``.
+        context_view: None, or a view index ``< V`` whose every frame is kept clean (the
+            other views' frames past ``context_frames`` are generated; ``V >= 2``).
         generator: source of ``s`` and ``eps``.
         return_features: also return the model's REPA features (this rank's frames).
         model_kwargs: the model's other inputs for this rank's frames (see ``_model_inputs``).
@@ -66,23 +74,24 @@ def context_flow_loss(model, z0: torch.Tensor, *, context_frames: int,
     Returns:
         ``loss`` (0-d float32) or ``(loss, features)``.
     """
-    B, T = z0.shape[0], z0.shape[3]
+    B, V, T = z0.shape[0], z0.shape[1], z0.shape[3]
     gen_device = generator.device if generator is not None else z0.device
     s = torch.rand(B, generator=generator, device=gen_device, dtype=z0.dtype).to(z0.device)
     noise = torch.randn(z0.shape, generator=generator, device=gen_device,
                         dtype=z0.dtype).to(z0.device)
     s_b = s.view(B, 1, 1, 1, 1, 1)
     z_s = (1 - s_b) * z0 + s_b * noise
-    if context_frames:
-        z_s = torch.where(_context_mask(T, context_frames, z0.device), z0, z_s)
+    context = _context_mask(V, T, context_frames, context_view, z0.device)
+    z_s = torch.where(context, z0, z_s)
     z_s, target = pdist.shard_frames(z_s, 3), pdist.shard_frames(noise - z0, 3)
     out = model(z_s, s, return_features=return_features, **model_kwargs)
     velocity, features = out if return_features else (out, None)
-    # This rank's first frame in the loss (past its block when all its frames are context).
-    first = max(context_frames - pdist.frame_range(T)[0], 0)
-    sq_err = F.mse_loss(velocity[:, :, :, first:].float(), target[:, :, :, first:].float(),
-                        reduction="sum")
-    loss = pdist.all_reduce_sum(sq_err / z0[:, :, :, context_frames:].numel())
+    # This rank's squared errors off the context, over the whole clip's count of generated
+    # elements (ranks hold unequal shares of the context).
+    generated = ~pdist.shard_frames(context, 3)
+    sq_err = (velocity.float() - target.float()).square().mul(generated).sum()
+    count = int((~context).sum()) * z0[:, :1, :, :1].numel()
+    loss = pdist.all_reduce_sum(sq_err / count)
     return (loss, features) if return_features else loss
 
 
@@ -107,25 +116,34 @@ def _checkpoint_state(model, repa, optimizer) -> dict:
             "optimizer": pdist.full_optimizer_state_dict(modules, optimizer)}
 
 
-def _train(args, model, repa, data, device):
-    """The training loop; returns ``(history, optimizer, scheduler, seconds)``."""
+def _train(args, model, repa, data, device, resume: dict | None = None):
+    """The training loop over steps ``1..args.steps``, or, given ``resume`` (a checkpoint
+    dict whose weights the modules already hold), over the steps after its ``step``, with its
+    optimizer state, generator states and history restored and the schedule of
+    ``args.steps``; returns ``(history, optimizer, scheduler, seconds, rng)``, ``rng`` the
+    ``step`` and ``index`` generators' states after the last step."""
     train, image_hw, token_grid = data["train"], data["image_hw"], data["token_grid"]
     params = list(model.parameters()) + (list(repa.parameters()) if repa is not None else [])
     optimizer = torch.optim.AdamW(params, lr=args.lr, betas=(0.9, 0.99), weight_decay=0.01)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: lr_factor(step, args.warmup, args.steps))
     step_gen = torch.Generator(device=device).manual_seed(args.seed + 1)
     index_gen = torch.Generator().manual_seed(args.seed + 2)
     history = {"step": [], "lr": [], "loss": [], "flow": []}
     if repa is not None:
         history.update(repa_spatial=[], repa_temporal=[])
+    start = 0 if resume is None else _restore_training(
+        resume, model, repa, optimizer, {"step": step_gen, "index": index_gen}, history)
+    for group in optimizer.param_groups:
+        group["initial_lr"] = args.lr   # the schedule's base: this run's --lr
+    # last_epoch = start - 1: the first step runs at lr_factor(start) of this run's schedule.
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: lr_factor(step, args.warmup, args.steps), last_epoch=start - 1)
     tokens_per_step = (args.batch_size * args.frames * len(VIEW_NAMES)
                        * token_grid[0] * token_grid[1])
-    bar = ProgressBar(args.steps, enabled=not args.quiet and pdist.is_main_process())
+    bar = ProgressBar(args.steps, enabled=_bars_enabled(args), initial=start)
     recent = []
     model.train()
     t_train = time.perf_counter()
-    for step in range(1, args.steps + 1):
+    for step in range(start + 1, args.steps + 1):
         t_step = time.perf_counter()
         idx = torch.randint(args.train_clips, (args.batch_size,), generator=index_gen)
         batch = _select(train, idx.to(device))
@@ -134,6 +152,7 @@ def _train(args, model, repa, data, device):
         if repa is not None:
             flow, features = context_flow_loss(model, batch["latent"],
                                                context_frames=args.context_frames,
+                                               context_view=args.context_view,
                                                generator=step_gen, return_features=True,
                                                **inputs)
             repa_loss, parts = _repa_loss(repa, features, batch["teacher"],
@@ -144,7 +163,8 @@ def _train(args, model, repa, data, device):
                           repa_temporal=parts["temporal"].item())
         else:
             flow = context_flow_loss(model, batch["latent"], context_frames=args.context_frames,
-                                     generator=step_gen, **inputs)
+                                     context_view=args.context_view, generator=step_gen,
+                                     **inputs)
             loss = flow
         values = {"loss": loss.item(), "flow": flow.item(), **values}
         if not math.isfinite(values["loss"]):
@@ -162,4 +182,5 @@ def _train(args, model, repa, data, device):
             history[k].append(v)
         recent = (recent + [time.perf_counter() - t_step])[-20:]
         bar.update(step, values, tokens_per_step * len(recent) / sum(recent), lr)
-    return history, optimizer, scheduler, time.perf_counter() - t_train
+    rng = {"step": step_gen.get_state(), "index": index_gen.get_state()}
+    return history, optimizer, scheduler, time.perf_counter() - t_train, rng

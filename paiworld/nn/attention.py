@@ -165,20 +165,24 @@ class TemporalAttention(nn.Module):
         groups = dict(group_size=frame_tokens, causal_groups=True) if self.causal else {}
         return ops.cross_view_attention(q, k, v, num_views=1, backend=self.backend, **groups)
 
-    def forward(self, x: torch.Tensor, grid_hw: Sequence[int], *,
-                frame_offset: int = 0) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, grid_hw: Sequence[int], *, frame_offset: int = 0,
+                num_views: int = 1) -> torch.Tensor:
         """``x (B*V, T, L, C)`` with ``L = h*w`` of ``grid_hw`` -> ``(B*V, T, L, C)``.
 
         ``frame_offset``: global index of the first frame of ``x`` (0 unless frames are
-        sharded), used for the temporal RoPE positions.
+        sharded), used for the temporal RoPE positions. ``num_views``: with ``V > 1`` a row
+        holds the ``L = V*h*w`` tokens of all views of each frame (view-major: flat multi-view
+        concatenation), every view at the same ``(t, row, col)`` positions.
         """
         _check_tokens(x, 4, "(B*V, T, L, C)", self.dim)
         N, T, L, C = x.shape
-        if L != grid_hw[0] * grid_hw[1]:
-            raise ValueError(f"x has L={L} tokens per frame, grid_hw={tuple(grid_hw)} has "
-                             f"{grid_hw[0] * grid_hw[1]}")
+        expected = num_views * grid_hw[0] * grid_hw[1]
+        if L != expected:
+            raise ValueError(f"x has L={L} tokens per frame, num_views={num_views} views of "
+                             f"grid_hw={tuple(grid_hw)} have {expected}")
         q, k, v = self.qkv.project(x.reshape(N, T * L, C))
-        q, k = self.rope(q, k, T, grid_hw, frame_offset=frame_offset, norms=self.qkv.norms())
+        q, k = self.rope(q, k, T, grid_hw, frame_offset=frame_offset, num_views=num_views,
+                         norms=self.qkv.norms())
         out = self.attend(q, k, v, L)
         return self.proj(out.reshape(N, T, L, C))
 

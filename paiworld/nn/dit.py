@@ -1,27 +1,21 @@
 """A small configurable multi-view flow-matching DiT: patchify, AdaLN time/text conditioning,
-temporal / spatial-concat / cross-view attention blocks, unpatchify."""
+temporal / spatial-concat / cross-view attention blocks (or, with ``flat_views``, attention
+over all views' tokens), unpatchify."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from paiworld.ops._validation import MAX_HEAD_DIM, check_bool
-
 from .attention import (CrossViewAttention, SpatialConcatAttention, TemporalAttention,
                         _check_cameras)
 from .cameras import Cameras
-from .layers import (AdaLNModulation, FeedForward, check_backend, check_channels, check_cond,
-                     check_heads, check_hidden_width, check_kv_heads, check_positive_real,
-                     check_rope_backend, modulate)
+from .dit_config import MultiViewDiTConfig, _is_int
+from .layers import (AdaLNModulation, FeedForward, check_channels, check_cond, check_heads,
+                     check_hidden_width, modulate)
 
 __all__ = ["MultiViewDiTConfig", "MultiViewDiTBlock", "MultiViewDiT", "timestep_embedding"]
-
-
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def timestep_embedding(s: torch.Tensor, dim: int, *, scale: float = 1000.0,
@@ -49,130 +43,15 @@ def timestep_embedding(s: torch.Tensor, dim: int, *, scale: float = 1000.0,
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
 
-def _positive_int(name: str, value) -> None:
-    if not _is_int(value) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
-
-
-def _check_block_indices(config: "MultiViewDiTConfig") -> tuple[int, ...]:
-    """``cross_view_layers`` as a tuple of distinct block indices; ``repa_layer`` one or None."""
-    depth = config.depth
-    try:
-        layers = tuple(config.cross_view_layers)
-    except TypeError:
-        raise TypeError(f"cross_view_layers must be a tuple of block indices, got "
-                        f"{config.cross_view_layers!r}") from None
-    if any(not _is_int(i) or not 0 <= i < depth for i in layers) or len(set(layers)) != len(layers):
-        raise ValueError(f"cross_view_layers must be distinct block indices in "
-                         f"[0, depth={depth}), got {config.cross_view_layers!r}")
-    repa = config.repa_layer
-    if repa is not None and not (_is_int(repa) and 0 <= repa < depth):
-        raise ValueError(f"repa_layer must be None or a block index in [0, {depth}), "
-                         f"got {repa!r}")
-    return layers
-
-
-@dataclass(frozen=True)
-class MultiViewDiTConfig:
-    """Configuration of ``MultiViewDiT``.
-
-    Attributes:
-        latent_channels: ``C`` of the VAE latent ``(B, V, C, T, h, w)``.
-        patch_size: spatial patch ``p`` (frames are not patched; ``h, w`` divisible by ``p``).
-        dim: model width; ``dim / num_heads`` must be a multiple of 4 and at least 8.
-        depth: number of blocks.
-        num_heads: attention heads.
-        cross_view_layers: indices of the blocks that get a ``CrossViewAttention`` layer.
-        spatial_concat_period: block ``i`` uses spatial-concat (joint over views) attention
-            instead of per-view temporal attention when ``(i + 1) % period == 0``; 0 never.
-        text_dim: width of the pooled text embedding ``(B, text_dim)``.
-        action_channels: ``A`` channels of action maps concatenated to the latent (0: none).
-        repa_layer: block whose output ``return_features=True`` returns (None: no features).
-        mlp_ratio: MLP hidden width over ``dim``.
-        attention_backend: ``ops.cross_view_attention`` backend of every attention layer
-            (Geo-RoPE uses the matching ``ops.geo_rope_qk`` backend).
-        rope_backend: the backend of the rotary embeddings (``ops.geo_rope_qk`` before the
-            joint attention instead of inside it, ``ops.rope_qk`` for the 3D RoPE);
-            ``"reference"`` with ``attention_backend="sdpa"`` is the model in plain PyTorch.
-            None: the attention op applies Geo-RoPE itself, the 3D RoPE the matching backend.
-        qk_norm: per-head RMSNorm of q and k.
-        learnable_rope_scale: learned Geo-RoPE frequency scales (see ``GeoRoPE``).
-        rope_theta: base of the temporal 3D RoPE.
-        time_embed_dim: width of the sinusoidal flow-time embedding.
-        num_kv_heads, fused_qkv, qkv_bias: every attention layer's projections (GQA; one qkv
-            linear or three; biases), as ``SpatialConcatAttention``.
-        causal_frames: the temporal attention is block-causal over frames.
-    """
-
-    latent_channels: int = 16
-    patch_size: int = 2
-    dim: int = 384
-    depth: int = 8
-    num_heads: int = 6
-    cross_view_layers: tuple[int, ...] = (1, 3, 5, 7)
-    spatial_concat_period: int = 4
-    text_dim: int = 512
-    action_channels: int = 0
-    repa_layer: int | None = None
-    mlp_ratio: float = 4.0
-    attention_backend: str = "auto"
-    rope_backend: str | None = None
-    qk_norm: bool = True
-    learnable_rope_scale: bool = False
-    rope_theta: float = 10000.0
-    time_embed_dim: int = 256
-    num_kv_heads: int | None = None
-    fused_qkv: bool = True
-    qkv_bias: bool = True
-    causal_frames: bool = False
-
-    def __post_init__(self):
-        for name in ("latent_channels", "patch_size", "dim", "depth", "num_heads", "text_dim",
-                     "time_embed_dim"):
-            _positive_int(name, getattr(self, name))
-        if self.dim % self.num_heads != 0:
-            raise ValueError(f"dim={self.dim} must be a multiple of num_heads={self.num_heads}")
-        if self.head_dim % 4 != 0 or not 8 <= self.head_dim <= MAX_HEAD_DIM:
-            raise ValueError(f"head dim dim/num_heads={self.head_dim} must be a multiple of 4 "
-                             f"in [8, {MAX_HEAD_DIM}] (Geo-RoPE halves, 3D RoPE axes, the "
-                             "attention op's widest head)")
-        if self.time_embed_dim % 2 != 0:
-            raise ValueError(f"time_embed_dim must be even, got {self.time_embed_dim}")
-        object.__setattr__(self, "cross_view_layers", _check_block_indices(self))
-        for name in ("spatial_concat_period", "action_channels"):
-            value = getattr(self, name)
-            if not _is_int(value) or value < 0:
-                raise ValueError(f"{name} must be an int >= 0, got {value!r}")
-        check_hidden_width(self.dim, self.mlp_ratio)
-        check_positive_real("rope_theta", self.rope_theta)
-        check_backend(self.attention_backend)
-        check_rope_backend(self.rope_backend, self.attention_backend)
-        check_kv_heads(self.num_heads, self.num_kv_heads)
-        for name in ("fused_qkv", "qkv_bias", "causal_frames"):
-            check_bool(name, getattr(self, name))
-
-    def projections(self) -> dict:
-        """The keyword arguments every attention layer's projections take."""
-        return dict(num_kv_heads=self.num_kv_heads, fused_qkv=self.fused_qkv,
-                    qkv_bias=self.qkv_bias)
-
-    @property
-    def head_dim(self) -> int:
-        return self.dim // self.num_heads
-
-    def uses_spatial_concat(self, block: int) -> bool:
-        """Whether block ``block`` runs spatial-concat instead of temporal attention."""
-        period = self.spatial_concat_period
-        return period > 0 and (block + 1) % period == 0
-
-
 class MultiViewDiTBlock(nn.Module):
     """One multi-view DiT block on tokens ``(B, T, V, L, C)``.
 
     ``x += g1 * attn(modulate(LN(x)))`` where ``attn`` is per-view ``TemporalAttention``
     (tokens regrouped to ``(B*V, T, L, C)``) or, with ``spatial_concat``, the joint
     ``SpatialConcatAttention`` over the views of each frame; then, with ``cross_view``, a
-    ``CrossViewAttention`` layer; then ``x += g2 * MLP(modulate(LN(x)))``. All
+    ``CrossViewAttention`` layer; then ``x += g2 * MLP(modulate(LN(x)))``. With
+    ``flat_views`` the temporal attention spans all views of the clip (tokens regrouped to
+    ``(B, T, V*L, C)``, flat multi-view concatenation) instead of one view at a time. All
     shift/scale/gate vectors come from zero-initialised linears of ``cond``: the block is the
     identity at init.
 
@@ -185,6 +64,7 @@ class MultiViewDiTBlock(nn.Module):
         qk_norm, learnable_rope_scale, backend, rope_backend: as ``SpatialConcatAttention``.
         rope_theta: base of the temporal 3D RoPE.
         causal_frames: block-causal temporal attention (``TemporalAttention(causal=True)``).
+        flat_views: the temporal attention over all views' tokens at once.
         projections: ``num_kv_heads``/``fused_qkv``/``qkv_bias`` of every attention layer.
     """
 
@@ -192,12 +72,13 @@ class MultiViewDiTBlock(nn.Module):
                  spatial_concat: bool = False, cross_view: bool = False, qk_norm: bool = True,
                  learnable_rope_scale: bool = False, rope_theta: float = 10000.0,
                  backend: str = "auto", rope_backend: str | None = None,
-                 causal_frames: bool = False, projections: dict | None = None):
+                 causal_frames: bool = False, flat_views: bool = False,
+                 projections: dict | None = None):
         super().__init__()
         check_heads(dim, num_heads, min_head_dim=4 if spatial_concat else 8)
         hidden = check_hidden_width(dim, mlp_ratio)
         self.dim, self.cond_dim = dim, cond_dim
-        self.spatial_concat = spatial_concat
+        self.spatial_concat, self.flat_views = spatial_concat, flat_views
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.modulation = AdaLNModulation(cond_dim, dim, 6)
@@ -233,6 +114,10 @@ class MultiViewDiTBlock(nn.Module):
         h = modulate(self.norm1(x), shift1, scale1)
         if self.spatial_concat:
             h = self.attn(h, cameras, view_mask)
+        elif self.flat_views:
+            flat = self.attn(h.reshape(B, T, V * L, C), cameras.grid_hw,
+                             frame_offset=frame_offset, num_views=V)
+            h = flat.reshape(B, T, V, L, C)
         else:
             per_view = h.permute(0, 2, 1, 3, 4).reshape(B * V, T, L, C)
             per_view = self.attn(per_view, cameras.grid_hw, frame_offset=frame_offset)
@@ -275,8 +160,11 @@ class MultiViewDiT(nn.Module):
                               learnable_rope_scale=c.learnable_rope_scale,
                               rope_theta=c.rope_theta, backend=c.attention_backend,
                               rope_backend=c.rope_backend, causal_frames=c.causal_frames,
-                              projections=c.projections())
+                              flat_views=c.flat_views, projections=c.projections())
             for i in range(c.depth))
+        # flat_views: each view's identity, N(0, 0.02) as ViT position embeddings start.
+        self.view_embed = (nn.Parameter(torch.randn(c.max_views, c.dim) * 0.02)
+                           if c.flat_views else None)
         self.final_norm = nn.LayerNorm(c.dim, elementwise_affine=False, eps=1e-6)
         self.final_modulation = AdaLNModulation(c.dim, c.dim, 2)
         self.final_linear = nn.Linear(c.dim, p2 * c.latent_channels)
@@ -310,6 +198,9 @@ class MultiViewDiT(nn.Module):
             raise ValueError(f"latent must have {c.latent_channels} channels "
                              f"(config.latent_channels), got {latent.shape[2]}")
         B, V, _, T, h, w = latent.shape
+        if c.flat_views and V > c.max_views:
+            raise ValueError(f"latent has V={V} views, more than config.max_views="
+                             f"{c.max_views} (the rows of the flat_views view embedding)")
         p = c.patch_size
         if h % p or w % p:
             raise ValueError(f"latent grid (h, w)=({h}, {w}) must be divisible by "
@@ -378,6 +269,8 @@ class MultiViewDiT(nn.Module):
         if action_maps is not None:
             x = torch.cat([x, action_maps.to(dtype)], 2)
         x = self.patch_embed(self.patchify(x))
+        if self.view_embed is not None:
+            x = x + self.view_embed[:V].to(x.dtype)[:, None, :]
         text_cond = self.text_embed(text.to(x.dtype))
         cond = self.time_embed(timestep_embedding(s, c.time_embed_dim).to(x.dtype))
         cond = cond + (text_cond if s.dim() == 1 else text_cond.unsqueeze(1))

@@ -153,9 +153,11 @@ class Rope3D(nn.Module):
         self.axes_dims = axes_dims
 
     def angles(self, num_frames: int, grid_hw: Sequence[int], *, frame_offset: int = 0,
-               device: torch.device | str | None = None,
+               num_views: int = 1, device: torch.device | str | None = None,
                dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        """``(T*h*w, D/2)`` angles of ``dtype``, tokens ordered ``(t, row, col)``."""
+        """``(T*V*h*w, D/2)`` angles of ``dtype``, tokens ordered ``(t, view, row, col)``;
+        the ``V = num_views`` views of a frame share their positions (``(T*h*w, D/2)``,
+        tokens ``(t, row, col)``, for one view)."""
         h, w = grid_hw
         positions = [torch.arange(frame_offset, frame_offset + num_frames, device=device),
                      torch.arange(h, device=device), torch.arange(w, device=device)]
@@ -164,7 +166,11 @@ class Rope3D(nn.Module):
         for pos, d in zip(grid, self.axes_dims):
             inv_freq = self.theta ** (-torch.arange(0, d, 2, device=device, dtype=dtype) / d)
             parts.append(pos.reshape(-1, 1).to(dtype) * inv_freq)
-        return torch.cat(parts, dim=-1)
+        angles = torch.cat(parts, dim=-1)
+        if num_views == 1:
+            return angles
+        per_frame = angles.view(num_frames, 1, h * w, -1)
+        return per_frame.expand(-1, num_views, -1, -1).reshape(num_frames * num_views * h * w, -1)
 
     def fuses_norms(self) -> bool:
         """Whether ``forward(norms=...)`` runs the head norms and this rotation as one op
@@ -172,16 +178,17 @@ class Rope3D(nn.Module):
         return True
 
     def forward(self, q: torch.Tensor, k: torch.Tensor, num_frames: int,
-                grid_hw: Sequence[int], *, frame_offset: int = 0, norms=None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rotate ``q, k (N, T*h*w, H, D)`` (tokens ``(t, row, col)``) by ``ops.rope_qk``;
-        math in float32 (float64 for float64), output in q's dtype. ``norms``: None, or the
-        ``(q_norm, k_norm)`` ``HeadRMSNorm`` pair to apply first, fused with the rotation
-        (``ops.qk_norm_rope``) when ``fuses_norms()``."""
-        angles = self.angles(num_frames, grid_hw, frame_offset=frame_offset, device=q.device,
-                             dtype=compute_dtype(q.dtype))
+                grid_hw: Sequence[int], *, frame_offset: int = 0, num_views: int = 1,
+                norms=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rotate ``q, k (N, T*V*h*w, H, D)`` (tokens ``(t, view, row, col)``, ``V =
+        num_views``) by ``ops.rope_qk``; math in float32 (float64 for float64), output in q's
+        dtype. ``norms``: None, or the ``(q_norm, k_norm)`` ``HeadRMSNorm`` pair to apply
+        first, fused with the rotation (``ops.qk_norm_rope``) when ``fuses_norms()``."""
+        angles = self.angles(num_frames, grid_hw, frame_offset=frame_offset,
+                             num_views=num_views, device=q.device, dtype=compute_dtype(q.dtype))
         if q.shape[1] != angles.shape[0]:
-            raise ValueError(f"q has {q.shape[1]} tokens, expected T*h*w = {angles.shape[0]}")
+            raise ValueError(f"q has {q.shape[1]} tokens, expected T*V*h*w = "
+                             f"{angles.shape[0]}")
         if norms is not None and self.fuses_norms():
             q_norm, k_norm = norms
             return ops.qk_norm_rope(q, k, q_norm.weight, k_norm.weight, eps=q_norm.eps,
