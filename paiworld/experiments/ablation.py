@@ -54,13 +54,13 @@ _TASK = ("--backbone", "flat", "--task", "view", "--context-frames", "1")
 
 # Demo flags per preset. "cpu" is a smoke size (seconds a run on two cores: it checks the
 # pipeline, its numbers say nothing); "gpu" is sized so the 12 runs of three seeds finish in
-# about ten minutes on one data-centre GPU.
+# a few minutes on one data-centre GPU.
 PRESETS: dict[str, tuple[str, ...]] = {
     "cpu": ("--steps", "30", "--batch-size", "2", "--frames", "3", "--image-size", "32",
             "--train-clips", "8", "--eval-clips", "1", "--dim", "32", "--depth", "4",
             "--heads", "2", "--sample-steps", "4", "--lr", "2e-3"),
-    "gpu": ("--steps", "400", "--batch-size", "8", "--frames", "4", "--image-size", "32",
-            "--train-clips", "128", "--eval-clips", "8", "--dim", "256", "--depth", "6",
+    "gpu": ("--steps", "300", "--batch-size", "8", "--frames", "4", "--image-size", "32",
+            "--train-clips", "96", "--eval-clips", "8", "--dim", "256", "--depth", "4",
             "--heads", "4", "--sample-steps", "16", "--lr", "1e-3"),
 }
 
