@@ -9,6 +9,11 @@ Shapes (quick and full alike; each call takes milliseconds):
 - RoPE of q and k from precomputed angles, forward and forward+backward: B=2, S=768, H=8,
   D=64, angles (1, S, 32) (positions 0..S-1, base-10000 ladder, broadcast over B), float32,
   interleaved; GB/s counted as for Geo-RoPE.
+- Per-head RMSNorm + rotary embedding of q and k (``ops.qk_norm_rope``), forward and
+  forward+backward (dq, dk and both weights' gradients), from angles (1, S, 32) and from Geo-RoPE
+  geometry (default frequencies): B=2, S=3*16*16, H=8, D=64, float32, interleaved; the cpp
+  backend against ``backend="reference"`` and ``torch.compile`` of ``reference.qk_norm_rope``.
+  GB/s counted as for Geo-RoPE.
 - Relation loss, forward and forward+backward: G=1, M=4096, C1=C2=256, K=128, float32.
   TFLOP/s counts the relation matmuls, 2*M*K*(C1+C2) forward plus 4*M*K*C1 backward.
 """
@@ -18,7 +23,7 @@ import torch
 
 import paiworld
 from benchmarks.harness import Case
-from paiworld import _cpp, reference
+from paiworld import _cpp, ops, reference
 
 __all__ = ["cases"]
 
@@ -69,6 +74,45 @@ def _angle_rope_cases() -> list[Case]:
     return out
 
 
+def _qk_norm_rope_backend(backend):
+    def run(q, k, wq, wk, **rotation):
+        return ops.qk_norm_rope(q, k, wq, wk, backend=backend, **rotation)
+    return run
+
+
+def _qk_norm_rope_forward_backward(impl, q, k, wq, wk, **rotation):
+    leaves = [t.detach().requires_grad_() for t in (q, k, wq, wk)]
+    grads = [torch.randn_like(q), torch.randn_like(k)]
+
+    def fn():
+        return torch.autograd.grad(impl(*leaves, **rotation), leaves, grads)
+    return fn
+
+
+def _qk_norm_rope_cases() -> list[Case]:
+    B, V, L, H, D = 2, 3, 16 * 16, 8, 64
+    q, k, (rays, pose, ray_freqs, pose_freqs) = _rope_inputs(B, V, L, H, D)
+    wq, wk = 1 + 0.1 * torch.randn(D), 1 + 0.1 * torch.randn(D)
+    rotations = {  # batch-sized geometry and angles, as the reference takes them
+        "angles": dict(angles=torch.randn(1, V * L, D // 2).expand(B, -1, -1)),
+        "Geo-RoPE": dict(rays=rays, pose=pose, ray_freqs=ray_freqs, pose_freqs=pose_freqs,
+                         num_views=V)}
+    peers = [("cpp", _qk_norm_rope_backend("cpp")),
+             ("eager reference", _qk_norm_rope_backend("reference")),
+             ("torch.compile(reference)", torch.compile(reference.qk_norm_rope))]
+    tensor_bytes = 4.0 * q.numel() * q.element_size()  # q and k read and written
+    out = []
+    for rotation_name, rotation in rotations.items():
+        for label, make, nbytes in (("fwd", _rope_forward, tensor_bytes),
+                                    ("fwd+bwd", _qk_norm_rope_forward_backward,
+                                     2 * tensor_bytes)):
+            for name, impl in peers:
+                out.append(Case("cpu qk_norm_rope", f"{label} {rotation_name}",
+                                f"B{B} S{V * L} H{H} D{D}", "float32", name,
+                                make(impl, q, k, wq, wk, **rotation), bytes=nbytes))
+    return out
+
+
 def _loss_forward(impl, f_model, f_teacher, anchors):
     def fn():
         with torch.no_grad():
@@ -101,6 +145,7 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
             out.append(Case("cpu geo_rope_qk", label, shape, "float32", name,
                             make(impl, q, k, *geo, num_views=V), bytes=nbytes))
     out += _angle_rope_cases()
+    out += _qk_norm_rope_cases()
 
     G, M, C, K = 1, 4096, 256, 128
     loss_peers = [("cpp", _cpp.relation_loss), ("eager reference", reference.relation_loss),
