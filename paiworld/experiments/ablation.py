@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="The 2 x 2 ablation over cross-view attention and Latent 3D-REPA on a flat "
                     "multi-view backbone, over several seeds.")
     p.add_argument("--preset", choices=tuple(PRESETS), default="cpu",
-                   help="run size: 'cpu' (a smoke test) or 'gpu' (one data-centre GPU, ~10 min)")
+                   help="run size: 'cpu' (a smoke test) or 'gpu' (sized for one data-centre GPU)")
     p.add_argument("--seeds", type=int, default=3, help="seeds per row (0, 1, ...)")
     p.add_argument("--out", default=None, help="output directory; unset: runs/ablation-<stamp>")
     p.add_argument("--device", choices=("cpu", "cuda"), default=None,
