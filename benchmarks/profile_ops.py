@@ -1,6 +1,6 @@
 """Where an op's time goes on the GPU: per-kernel device time, host launch time, and the median.
 
-    python -m benchmarks.profile_ops relation_loss attention   # targets, all by default
+    python -m benchmarks.profile_ops relation_loss attention rotary  # targets, all by default
     python -m benchmarks.profile_ops --host relation_loss      # + the host side in detail
 
 For each target (a fwd+bwd call at the benchmark shape) it prints the median time from
@@ -27,7 +27,7 @@ from torch.profiler import ProfilerActivity, profile
 from triton.runtime.jit import JITFunction
 from triton.testing import do_bench
 
-from benchmarks import bench_relation_loss
+from benchmarks import bench_geo_rope, bench_relation_loss
 
 
 def _relation_targets(device):
@@ -62,7 +62,30 @@ def _attention_targets(device):
     return {f"attention fwd {shape}": fwd, f"attention fwd+bwd {shape}": fwd_bwd}
 
 
-TARGETS = {"relation_loss": _relation_targets, "attention": _attention_targets}
+def _rotary_targets(device):
+    """The rotary benchmarks' backward cases: the Geo-RoPE q+k backward alone (one graph
+    replayed, as ``bench_geo_rope`` times it) and the fused RMSNorm + RoPE forward+backward."""
+    from paiworld import ops
+    from paiworld.kernels.geo_rope.op import geo_rope_qk
+
+    q, k, geo = bench_geo_rope._inputs(8, 3, 1200, 40, 128, torch.bfloat16, device, False)
+    geo_bwd = bench_geo_rope._backward_fn(geo_rope_qk, q, k, geo, 3, True)
+    q, k = (x.detach().requires_grad_() for x in (q, k))
+    weights = [torch.ones(128, device=device, requires_grad=True) for _ in range(2)]
+    grads = [torch.randn_like(q) for _ in range(2)]
+
+    def norm_rope_fwd_bwd():
+        out = ops.qk_norm_rope(q, k, *weights, rays=geo[0], pose=geo[1], num_views=3,
+                               backend="triton")
+        return torch.autograd.grad(out, (q, k, *weights), grads)
+
+    shape = "B8 S3600 H40 D128"
+    return {f"geo_rope_qk bwd {shape}": geo_bwd,
+            f"qk_norm_rope Geo-RoPE fwd+bwd {shape}": norm_rope_fwd_bwd}
+
+
+TARGETS = {"relation_loss": _relation_targets, "attention": _attention_targets,
+           "rotary": _rotary_targets}
 
 
 def host_ms(fn, iters: int = 10) -> float:
