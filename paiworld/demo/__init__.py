@@ -25,7 +25,9 @@ What a run does:
    flow time and out of the loss (with ``--context-frames 0`` the loss is exactly
    ``paiworld.nn.flow_matching_loss``), and the last of them is also concatenated on
    channels to every frame, next to the action maps, through the DiT's action-map input
-   (as image-to-video models concatenate their conditioning latent).
+   (as image-to-video models concatenate their conditioning latent). With ``--task view``
+   view 0's whole clip is context too, so the other views' motion is seen only through it;
+   ``--backbone flat`` attends over all views' tokens at once (the paper's baseline).
 3. Samples the held-out clips (Euler), and prints the cross-view consistency score of the
    samples and of the ground truth (``paiworld.data.cross_view_consistency``: warp each view
    into the others with the known depth and cameras; mean abs photometric error, lower is
@@ -66,6 +68,8 @@ The package, one layer per module, each importing only the modules listed before
   FSDP2-sharded form under ``torchrun``;
 - ``training``: the learning-rate schedule, the context-frame flow loss, the training loop
   and the checkpoint state;
+- ``scores``: the per-view scores of a run's samples (consistency with the other views and
+  the context view, PSNR, SSIM);
 - ``evaluation``: sampling the held-out clips and scoring the samples;
 - ``plots``: ``loss.png``, ``samples.png`` (matplotlib is imported only when plotting) and
   ``samples_<view>.gif`` (PIL);
