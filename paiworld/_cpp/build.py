@@ -24,6 +24,7 @@ from types import ModuleType
 
 import torch
 
+from paiworld._paths import cache_root
 from paiworld._version import __version__
 from paiworld.errors import BackendUnavailableError
 
@@ -75,12 +76,7 @@ def _key() -> str:
 
 def build_dir() -> Path:
     """Where this paiworld, torch and source version's extension is (or will be) built."""
-    root = os.environ.get("PAIWORLD_CACHE_DIR")
-    if root:
-        base = Path(root).expanduser()
-    else:
-        base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "paiworld"
-    return base / "cpp" / _key()
+    return cache_root() / "cpp" / _key()
 
 
 def _toolchain_problem() -> str | None:

@@ -3,8 +3,8 @@ autograd, and the ``"cpp"`` backend's ``qk_norm_rope`` (the signature of
 ``paiworld.reference.qk_norm_rope``; inputs validated by ``paiworld.ops``).
 
 ``paiworld::qk_norm_rope_cpp`` rotates by angles; for Geo-RoPE the wrapper builds the angles
-from the geometry first (``_geo_angles``: the values of ``paiworld.reference.geo_rope_angles``,
-``(B, S, D/2)`` in the compute dtype) and passes Geo-RoPE's pair layout. Its backward,
+from the geometry first (``paiworld.reference.geo_rope_angles``, ``(B, S, D/2)`` in the
+compute dtype) and passes Geo-RoPE's pair layout. Its backward,
 ``paiworld::qk_norm_rope_backward_cpp``, gives dq, dk and both weights' gradients and is not
 differentiable again.
 """
@@ -13,6 +13,7 @@ from __future__ import annotations
 import torch
 
 from paiworld._dtypes import compute_dtype
+from paiworld.reference.geo_rope import geo_rope_angles
 
 from .build import extension
 
@@ -68,18 +69,6 @@ def _grad(ctx, grad_q, grad_k):
 _op.register_autograd(_grad, setup_context=_setup)
 
 
-def _geo_angles(rays: Tensor, pose: Tensor, ray_freqs: Tensor, pose_freqs: Tensor,
-                num_views: int, dtype: torch.dtype) -> Tensor:
-    """Geo-RoPE's pair angles ``(B, S, D/2)``, ray pairs then pose pairs, as
-    ``paiworld.reference.geo_rope_angles`` computes them (one product per angle) in fewer ops:
-    the pose angles are formed per view, then repeated over the view's tokens."""
-    n, L = ray_freqs.shape[0], rays.shape[1] // num_views
-    j = torch.arange(n, device=rays.device)
-    ray = rays.to(dtype).index_select(-1, j % 3) * ray_freqs.to(dtype)
-    per_view = pose.to(dtype).index_select(-1, j % 12) * pose_freqs.to(dtype)
-    return torch.cat([ray, per_view.repeat_interleave(L, dim=1)], dim=-1)
-
-
 def qk_norm_rope(q: Tensor, k: Tensor, q_weight: Tensor, k_weight: Tensor, *, eps: float = 1e-6,
                  angles: Tensor | None = None, rays: Tensor | None = None,
                  pose: Tensor | None = None, ray_freqs: Tensor | None = None,
@@ -98,8 +87,8 @@ def qk_norm_rope(q: Tensor, k: Tensor, q_weight: Tensor, k_weight: Tensor, *, ep
         ``(q_out, k_out)``, contiguous, in q's dtype; differentiable in q, k and the weights.
     """
     if angles is None:
-        angles = _geo_angles(rays, pose, ray_freqs, pose_freqs, num_views,
-                             compute_dtype(q.dtype))
+        angles = geo_rope_angles(rays, pose, ray_freqs, pose_freqs, num_views,
+                                 compute_dtype(q.dtype))
         layout = _INTERLEAVED if interleaved else _GEO_HALVES
     else:
         layout = _INTERLEAVED if interleaved else _ROTATE_HALF

@@ -118,6 +118,15 @@ class ConsistencyScore(NamedTuple):
     error: float
     coverage: float
 
+    @classmethod
+    def from_pairs(cls, error_sum: torch.Tensor, pixels: torch.Tensor,
+                   compared: int) -> "ConsistencyScore":
+        """The score over all pairs of ``pairwise_consistency``'s ``(error_sum, pixels)``;
+        ``compared``: the (pair, frame, pixel) triples there were, ``V (V-1) T' B H W``."""
+        total_px = float(pixels.sum())
+        error = float(error_sum.sum() / total_px) if total_px else float("nan")
+        return cls(error=error, coverage=total_px / compared)
+
 
 def _check_scored(rgb, depth, K, R, t, frames, depth_tol) -> list[int]:
     """The frames to score, after the shape and argument checks of ``cross_view_consistency``."""
@@ -195,7 +204,4 @@ def cross_view_consistency(rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tens
                                              depth_tol=depth_tol)
     B, V, _, T, H, W = rgb.shape
     scored = T if frames is None else len(frames)
-    total_px = float(pixels.sum())
-    count = V * (V - 1) * scored * B * H * W
-    error = float(error_sum.sum() / total_px) if total_px else float("nan")
-    return ConsistencyScore(error=error, coverage=total_px / count)
+    return ConsistencyScore.from_pairs(error_sum, pixels, V * (V - 1) * scored * B * H * W)

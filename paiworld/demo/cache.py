@@ -21,6 +21,7 @@ from typing import Callable
 
 import torch
 
+from paiworld._paths import cache_root
 from paiworld._version import __version__
 
 __all__ = ["FORMAT", "_brief", "atomic_save", "cache_key", "default_cache_dir", "load_or_build"]
@@ -31,11 +32,7 @@ FORMAT = 1  # layout of a cache file; part of every key
 def default_cache_dir() -> str:
     """``$PAIWORLD_CACHE_DIR/demo`` (the root the C++ build cache also uses), else
     ``$XDG_CACHE_HOME/paiworld/demo``, else ``~/.cache/paiworld/demo``."""
-    root = os.environ.get("PAIWORLD_CACHE_DIR")
-    if root:
-        return os.path.join(os.path.expanduser(root), "demo")
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "paiworld", "demo")
+    return str(cache_root() / "demo")
 
 
 def cache_key(kind: str, settings: dict) -> str:

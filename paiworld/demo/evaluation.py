@@ -2,22 +2,22 @@
 ``--task view`` a whole view) fixed to the ground truth (all ranks together,
 frame-parallel), decoded to pixels and scored on the generated frames by cross-view
 consistency (samples and ground truth), by their mean abs error to the ground truth and per
-view (``_scores``: consistency with the other views and the context view, PSNR, SSIM).
+view (consistency with the other views and the context view, PSNR, SSIM).
 """
 from __future__ import annotations
 
 import torch
 
 from paiworld import distributed as pdist
-from paiworld.data import cross_view_consistency
+from paiworld.data import ConsistencyScore, pairwise_consistency
 from paiworld.nn import euler_sample
 
 from .clips import _model_inputs
 from .console import CountingCalls, _bars_enabled, progress
-from .scores import view_scores
+from .scores import view_scores_of_pairs
 from .training import _context_mask
 
-__all__ = ["_evaluate", "_sample", "_sample_held_out", "_scores"]
+__all__ = ["_evaluate", "_sample", "_sample_held_out"]
 
 
 @torch.no_grad()
@@ -54,25 +54,26 @@ def _sample_held_out(args, model, data, device) -> torch.Tensor:
 
 
 def _evaluate(args, latents, data):
-    """Decode and score the samples; ``(samples (B, V, 3, T, H, W), score, score_gt, l1)``."""
-    held_out = data["held_out"]
-    samples = data["codec"].decode(latents).clamp(0, 1)
-    generated = list(range(args.context_frames, args.frames))
-    cams = (held_out["K"], held_out["R"], held_out["t"])
-    score = cross_view_consistency(samples, held_out["depth"], *cams, frames=generated)
-    score_gt = cross_view_consistency(held_out["rgb"], held_out["depth"], *cams,
-                                      frames=generated)
-    l1 = float((samples - held_out["rgb"])[:, :, :, args.context_frames:].abs().mean())
-    return samples, score, score_gt, l1
+    """Decode and score the samples on the generated frames.
 
-
-def _scores(args, samples, data) -> dict:
-    """Per-view scores (``paiworld.demo.scores.view_scores``) of the samples and of the ground
-    truth itself on the generated frames: ``{"samples": ..., "ground_truth": ...}``."""
+    Returns ``(samples (B, V, 3, T, H, W), score, score_gt, l1, view_scores)``: the
+    cross-view consistency (``ConsistencyScore``) of the samples and of the ground truth, the
+    samples' mean abs error to the ground truth, and the per-view scores
+    (``paiworld.demo.scores.view_scores``) ``{"samples": ..., "ground_truth": ...}``; each
+    image set is warped once for both consistency scores.
+    """
     held_out = data["held_out"]
     truth = held_out["rgb"]
+    samples = data["codec"].decode(latents).clamp(0, 1)
+    generated = list(range(args.context_frames, args.frames))
     geometry = (held_out["depth"], held_out["K"], held_out["R"], held_out["t"])
-    frames = list(range(args.context_frames, args.frames))
-    return {name: view_scores(images, truth, *geometry, frames=frames,
-                              context_view=args.context_view)
-            for name, images in (("samples", samples), ("ground_truth", truth))}
+    B, V, _, _, H, W = truth.shape
+    compared = V * (V - 1) * len(generated) * B * H * W
+    overall, per_view = {}, {}
+    for name, images in (("samples", samples), ("ground_truth", truth)):
+        pairs = pairwise_consistency(images, *geometry, frames=generated)
+        overall[name] = ConsistencyScore.from_pairs(*pairs, compared)
+        per_view[name] = view_scores_of_pairs(images, truth, pairs, frames=generated,
+                                              context_view=args.context_view)
+    l1 = float((samples - truth)[:, :, :, args.context_frames:].abs().mean())
+    return samples, overall["samples"], overall["ground_truth"], l1, per_view

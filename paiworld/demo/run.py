@@ -21,7 +21,7 @@ from .checkpoint import CHECKPOINT, _restore_weights, read_checkpoint
 from .cli import _check_world_size, parse_args
 from .clips import _build_data
 from .console import _log, _report
-from .evaluation import _evaluate, _sample_held_out, _scores
+from .evaluation import _evaluate, _sample_held_out
 from .model import _build_model, _distribute
 from .plots import _write_gifs, _write_plots
 from .training import _checkpoint_state, _train
@@ -134,7 +134,7 @@ def _run(args, env: pdist.DistributedEnv) -> dict | None:
     state = _checkpoint_state(model, repa, optimizer)
     if not main_process:
         return None
-    samples, score, score_gt, sample_l1 = _evaluate(args, latents, data)
+    samples, score, score_gt, sample_l1, view_scores = _evaluate(args, latents, data)
 
     checkpoint = _save_checkpoint(args, out_dir, {**state, "history": history, "rng": rng},
                                   scheduler, config, data)
@@ -150,7 +150,7 @@ def _run(args, env: pdist.DistributedEnv) -> dict | None:
         "consistency_ground_truth": score_gt.error,
         "consistency_coverage": score.coverage,
         "sample_l1": sample_l1,
-        "view_scores": _scores(args, samples, data),
+        "view_scores": view_scores,
         "tokens_per_second": tokens * (args.steps - start) / train_seconds,
         "data_seconds": data_seconds,
         "train_seconds": train_seconds,

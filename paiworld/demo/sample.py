@@ -28,7 +28,7 @@ from .checkpoint import read_checkpoint
 from .cli import build_sample_parser, parse_sample_args
 from .clips import _grids, _held_out_clips, _prepare
 from .console import _bars_enabled, _log, _report_scores, progress
-from .evaluation import _evaluate, _sample_held_out, _scores
+from .evaluation import _evaluate, _sample_held_out
 from .plots import _write_gifs, _write_samples_plot
 from .run import _run_dir
 
@@ -92,14 +92,14 @@ def main(argv=None) -> dict:
               f"{run.sample_steps} Euler steps on {device} from {args.checkpoint} (step "
               f"{ckpt.get('step')})")
     latents = _sample_held_out(run, model, data, device)
-    samples, score, score_gt, sample_l1 = _evaluate(run, latents, data)
+    samples, score, score_gt, sample_l1, view_scores = _evaluate(run, latents, data)
     truth = data["held_out"]["rgb"]
     summary = {
         "consistency_samples": score.error,
         "consistency_ground_truth": score_gt.error,
         "consistency_coverage": score.coverage,
         "sample_l1": sample_l1,
-        "view_scores": _scores(run, samples, data),
+        "view_scores": view_scores,
         "clips": run.eval_clips,
         "sample_steps": run.sample_steps,
         "seed": run.seed,

@@ -11,7 +11,7 @@ import torch
 
 from paiworld.data import pairwise_consistency, psnr, ssim
 
-__all__ = ["view_scores"]
+__all__ = ["view_scores", "view_scores_of_pairs"]
 
 
 def _summary(per_view: list[float]) -> dict:
@@ -43,9 +43,18 @@ def view_scores(images: torch.Tensor, truth: torch.Tensor, depth: torch.Tensor, 
         ``context_consistency`` is None without a context view. Consistency is the mean
         absolute photometric error of depth-warped pixel pairs (lower is better).
     """
+    pairs = pairwise_consistency(images, depth, K, R, t, frames=frames)
+    return view_scores_of_pairs(images, truth, pairs, frames=frames, context_view=context_view)
+
+
+def view_scores_of_pairs(images: torch.Tensor, truth: torch.Tensor,
+                         pairs: tuple[torch.Tensor, torch.Tensor], *, frames,
+                         context_view: int | None) -> dict:
+    """``view_scores`` from the ``(error_sum, pixels)`` of ``pairwise_consistency`` of the
+    same images and frames (for a caller that also needs them otherwise)."""
     V = images.shape[1]
     views = [v for v in range(V) if v != context_view]
-    error_sum, pixels = pairwise_consistency(images, depth, K, R, t, frames=frames)
+    error_sum, pixels = pairs
     f = torch.tensor(list(frames), device=images.device)
     picked = images.index_select(3, f).transpose(2, 3)  # (B, V, T', 3, H, W)
     ground = truth.index_select(3, f).transpose(2, 3)

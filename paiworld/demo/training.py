@@ -90,7 +90,7 @@ def context_flow_loss(model, z0: torch.Tensor, *, context_frames: int,
     # elements (ranks hold unequal shares of the context).
     generated = ~pdist.shard_frames(context, 3)
     sq_err = (velocity.float() - target.float()).square().mul(generated).sum()
-    count = int((~context).sum()) * z0[:, :1, :, :1].numel()
+    count = (~context).sum() * z0[:, :1, :, :1].numel()  # a tensor: no device sync
     loss = pdist.all_reduce_sum(sq_err / count)
     return (loss, features) if return_features else loss
 

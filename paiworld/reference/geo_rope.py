@@ -32,15 +32,15 @@ def geo_rope_angles(
         rays: ``(B, S, 3)`` unit rays. pose: ``(B, V, 12)`` with ``V = num_views``.
         ray_freqs, pose_freqs: ``(D/4,)`` each.
         dtype: the dtype the angles are computed in (float32 or float64).
+
+    One product per angle; the pose angles are formed once per view, then repeated over the
+    view's ``L = S / V`` tokens.
     """
-    n = ray_freqs.shape[0]
-    S = rays.shape[1]
-    L = S // num_views
+    n, L = ray_freqs.shape[0], rays.shape[1] // num_views
     j = torch.arange(n, device=rays.device)
-    ray_angle = rays.to(dtype)[..., j % 3] * ray_freqs.to(dtype)
-    pose_tok = pose.to(dtype).repeat_interleave(L, dim=1)
-    pose_angle = pose_tok[..., j % 12] * pose_freqs.to(dtype)
-    return torch.cat([ray_angle, pose_angle], dim=-1)
+    ray_angle = rays.to(dtype).index_select(-1, j % 3) * ray_freqs.to(dtype)
+    per_view = pose.to(dtype).index_select(-1, j % 12) * pose_freqs.to(dtype)
+    return torch.cat([ray_angle, per_view.repeat_interleave(L, dim=1)], dim=-1)
 
 
 def _split_pairs(x: torch.Tensor, interleaved: bool) -> tuple[torch.Tensor, torch.Tensor]:
