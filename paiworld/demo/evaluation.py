@@ -56,11 +56,12 @@ def _sample_held_out(args, model, data, device) -> torch.Tensor:
 def _evaluate(args, latents, data):
     """Decode and score the samples on the generated frames.
 
-    Returns ``(samples (B, V, 3, T, H, W), score, score_gt, l1, view_scores)``: the
-    cross-view consistency (``ConsistencyScore``) of the samples and of the ground truth, the
-    samples' mean abs error to the ground truth, and the per-view scores
-    (``paiworld.demo.scores.view_scores``) ``{"samples": ..., "ground_truth": ...}``; each
-    image set is warped once for both consistency scores.
+    Returns ``(samples (B, V, 3, T, H, W), scores)``, ``scores`` the summary's entries:
+    ``consistency_samples`` and ``consistency_ground_truth`` (the cross-view consistency
+    error of the samples and of the ground truth), ``consistency_coverage`` (the samples'
+    fraction of pixel pairs counted), ``sample_l1`` (the samples' mean abs error to the ground
+    truth) and ``view_scores`` (``paiworld.demo.scores.view_scores`` of ``{"samples",
+    "ground_truth"}``); each image set is warped once for both consistency scores.
     """
     held_out = data["held_out"]
     truth = held_out["rgb"]
@@ -76,4 +77,7 @@ def _evaluate(args, latents, data):
         per_view[name] = view_scores_of_pairs(images, truth, pairs, frames=generated,
                                               context_view=args.context_view)
     l1 = float((samples - truth)[:, :, :, args.context_frames:].abs().mean())
-    return samples, overall["samples"], overall["ground_truth"], l1, per_view
+    return samples, {"consistency_samples": overall["samples"].error,
+                     "consistency_ground_truth": overall["ground_truth"].error,
+                     "consistency_coverage": overall["samples"].coverage,
+                     "sample_l1": l1, "view_scores": per_view}

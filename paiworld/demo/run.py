@@ -134,7 +134,7 @@ def _run(args, env: pdist.DistributedEnv) -> dict | None:
     state = _checkpoint_state(model, repa, optimizer)
     if not main_process:
         return None
-    samples, score, score_gt, sample_l1, view_scores = _evaluate(args, latents, data)
+    samples, scores = _evaluate(args, latents, data)
 
     checkpoint = _save_checkpoint(args, out_dir, {**state, "history": history, "rng": rng},
                                   scheduler, config, data)
@@ -146,11 +146,7 @@ def _run(args, env: pdist.DistributedEnv) -> dict | None:
               * data["token_grid"][1])
     summary = {
         **_final_losses(history, args.steps),
-        "consistency_samples": score.error,
-        "consistency_ground_truth": score_gt.error,
-        "consistency_coverage": score.coverage,
-        "sample_l1": sample_l1,
-        "view_scores": view_scores,
+        **scores,
         "tokens_per_second": tokens * (args.steps - start) / train_seconds,
         "data_seconds": data_seconds,
         "train_seconds": train_seconds,

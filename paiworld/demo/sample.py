@@ -92,14 +92,10 @@ def main(argv=None) -> dict:
               f"{run.sample_steps} Euler steps on {device} from {args.checkpoint} (step "
               f"{ckpt.get('step')})")
     latents = _sample_held_out(run, model, data, device)
-    samples, score, score_gt, sample_l1, view_scores = _evaluate(run, latents, data)
+    samples, scores = _evaluate(run, latents, data)
     truth = data["held_out"]["rgb"]
     summary = {
-        "consistency_samples": score.error,
-        "consistency_ground_truth": score_gt.error,
-        "consistency_coverage": score.coverage,
-        "sample_l1": sample_l1,
-        "view_scores": view_scores,
+        **scores,
         "clips": run.eval_clips,
         "sample_steps": run.sample_steps,
         "seed": run.seed,
