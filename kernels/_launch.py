@@ -9,13 +9,24 @@ from triton.runtime import driver
 
 from ._interpreter import interpreting
 
-__all__ = ["device_guard", "LaunchCache"]
+__all__ = ["device_guard", "direct_backward", "LaunchCache"]
 
 
 def device_guard(t: torch.Tensor) -> contextlib.AbstractContextManager:
     """Make ``t``'s GPU current for a launch (Triton launches on the current device, which may
     be another one); a no-op for CPU tensors (the interpreter)."""
     return torch.cuda.device(t.device) if t.device.type == "cuda" else contextlib.nullcontext()
+
+
+def direct_backward(*grads: torch.Tensor | None) -> bool:
+    """A custom op's backward may call its launchers directly instead of the (differentiable,
+    traceable) custom ops: no graph is being recorded for a higher-order gradient
+    (``create_graph`` is off, so grad mode is off inside the backward), nothing is being traced
+    (``torch.compile``'s Dynamo, or AOTAutograd, whose ``grads`` are fake or functional tensor
+    subclasses) and every incoming gradient is a plain tensor. The direct call skips the custom
+    op's dispatch, a large part of a small backward's host time."""
+    return (not torch.is_grad_enabled() and not torch.compiler.is_compiling()
+            and all(g is None or type(g) is torch.Tensor for g in grads))
 
 
 class LaunchCache:

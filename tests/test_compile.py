@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import warnings
 
 import pytest
 import torch
@@ -152,14 +153,18 @@ class _RecordPaiworldOps(TorchDispatchMode):
                 (args, kwargs))
         return func(*args, **kwargs)
 
-    def run(self, loss_fn) -> None:
-        """Record the forward of ``loss_fn()`` and then its backward."""
+    def run(self, loss_fn, create_graph: bool) -> None:
+        """Record the forward of ``loss_fn()`` and then its backward, recording a graph if
+        ``create_graph`` (as ``torch.compile`` does: without one the rotary kernels' backward
+        calls their launchers, not their custom ops)."""
         self.differentiable = True
         with self:
             loss = loss_fn()
         self.differentiable = False
-        with self:
-            loss.backward()
+        with self, warnings.catch_warnings():
+            # The leaves' .grad referencing their own graph: these leaves die with the call.
+            warnings.filterwarnings("ignore", "Using backward\\(\\) with create_graph")
+            torch.autograd.backward(loss, create_graph=create_graph)
 
 
 def _public_op_calls(backend: str) -> list[tuple[str, list]]:
@@ -260,8 +265,8 @@ def test_opcheck_every_registered_op():
     for backend in _cpu_op_backends():
         for op, loss_fns in _public_op_calls(backend):
             try:
-                for loss_fn in loss_fns:
-                    recorder.run(loss_fn)
+                for loss_fn in loss_fns:  # the relation loss has no double backward
+                    recorder.run(loss_fn, create_graph=op != "relation_loss")
                 ran.append(f"{op}/{backend}")
             except ops.BackendUnavailableError:
                 unavailable.append(f"{op}/{backend}")

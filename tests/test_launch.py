@@ -1,6 +1,6 @@
-"""The launch cache of the kernel modules (``paiworld.kernels._launch``), on the CPU: what Triton
-specialises a tensor on (the relation loss keys its launches on it), and which launches the
-cache replays through a compiled kernel."""
+"""The launch helpers of the kernel modules (``paiworld.kernels._launch``), on the CPU: what
+Triton specialises a tensor on (the relation loss keys its launches on it), which launches the
+cache replays through a compiled kernel, and when a backward may skip its custom ops."""
 import types
 
 import pytest
@@ -10,7 +10,7 @@ from triton._C.libtriton import native_specialize_impl
 from triton.backends.nvidia.compiler import CUDABackend
 
 from paiworld.kernels import _launch
-from paiworld.kernels._launch import LaunchCache
+from paiworld.kernels._launch import LaunchCache, direct_backward
 from paiworld.kernels.relation_loss.launch import _launch_key
 
 
@@ -123,3 +123,16 @@ def test_launch_cache_caches_nothing_when_interpreting(monkeypatch):
     for n in (1, 2):
         launch("a", (1,), (torch.zeros(2), n), {"BLOCK": 16, "MODE": 0})
     assert len(fn.launches) == 2 and not fn.compiled.launches
+
+
+def test_direct_backward_only_outside_graph_recording_and_tracing():
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    g = torch.zeros(3)
+    with torch.no_grad():
+        assert direct_backward(g, None), "plain gradients, no graph recorded"
+        with FakeTensorMode() as fake:
+            fake_g = fake.from_tensor(g)
+        assert not direct_backward(g, fake_g), "a fake gradient is being traced"
+    with torch.enable_grad():
+        assert not direct_backward(g), "create_graph records the backward: keep the custom op"

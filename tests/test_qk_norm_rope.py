@@ -12,7 +12,8 @@ import torch
 
 from paiworld import ops, reference
 from paiworld.reference.qk_norm_rope import rms_norm_heads
-from tests.utils import DEVICE, assert_close, assert_flash_close, poison_allocator, random_geometry
+from tests.utils import (DEVICE, PaiworldOpCalls, assert_close, assert_flash_close,
+                         poison_allocator, random_geometry)
 
 BACKENDS = [pytest.param(b, marks=pytest.mark.skipif(
     b not in ops.available_backends("qk_norm_rope", DEVICE),
@@ -132,6 +133,25 @@ def test_weight_gradients_are_deterministic(backend):
         return torch.autograd.grad(out, (wq, wk), g)
     first, second = grads(), grads()
     assert all(torch.equal(a, b) for a, b in zip(first, second)), "weight gradients differ"
+
+
+def test_triton_backward_calls_the_launcher_unless_a_graph_is_recorded():
+    # Eagerly the backward skips its custom op's dispatch; with create_graph it runs the
+    # custom op (as under torch.compile). Both give the same bits.
+    if "triton" not in ops.available_backends("qk_norm_rope", DEVICE):
+        pytest.skip(f"triton unavailable on {DEVICE}")
+    q, k = (torch.randn(1, 6, 2, 32, device=DEVICE, requires_grad=True) for _ in range(2))
+    wq, wk = (torch.randn(32, device=DEVICE, requires_grad=True) for _ in range(2))
+    g = [torch.randn_like(q) for _ in range(2)]
+    rotation = _rotation(1, 6, 32, "geo")
+    results = []
+    for create_graph in (False, True):
+        out = ops.qk_norm_rope(q, k, wq, wk, **rotation, backend="triton")
+        with PaiworldOpCalls() as calls:
+            results.append(torch.autograd.grad(out, (q, k, wq, wk), g, create_graph=create_graph))
+        assert bool(calls.names) == create_graph, f"create_graph={create_graph}: {calls.names}"
+    for name, eager, recorded in zip(("dq", "dk", "dq_weight", "dk_weight"), *results):
+        assert torch.equal(eager, recorded), f"{name}: the two backward paths differ"
 
 
 @pytest.mark.parametrize("backend", [*BACKENDS, "reference"])

@@ -11,7 +11,7 @@ import torch
 
 import paiworld
 from paiworld import ops, reference
-from tests.utils import DEVICE, assert_close, assert_flash_close, poison_allocator
+from tests.utils import DEVICE, PaiworldOpCalls, assert_close, assert_flash_close, poison_allocator
 
 BACKENDS = [pytest.param(b, marks=pytest.mark.skipif(
     b not in ops.available_backends("rope_qk", DEVICE), reason=f"{b} unavailable on {DEVICE}"))
@@ -91,6 +91,26 @@ def test_strided_inputs_and_one_output(backend):
     assert_close("q_rot", q_rot, reference.rope(q.double(), angles.double()), atol=1e-5)
     (dqkv,) = torch.autograd.grad(q_rot.sum(), qkv)
     assert not dqkv[:, :, 1:].any(), "k and v slices got gradient"
+
+
+@pytest.mark.parametrize("pair", [True, False], ids=["qk", "single"])
+def test_triton_backward_calls_the_launcher_unless_a_graph_is_recorded(pair):
+    # Eagerly the backward skips the custom op's dispatch; with create_graph it runs the
+    # (differentiable) custom op. Both give the same bits.
+    if "triton" not in ops.available_backends("rope_qk", DEVICE):
+        pytest.skip(f"triton unavailable on {DEVICE}")
+    inputs = [torch.randn(1, 6, 3, 32, device=DEVICE, requires_grad=True) for _ in range(1 + pair)]
+    grads = [torch.randn_like(x) for x in inputs]
+    angles = _angles(1, 6, 24)
+    results = []
+    for create_graph in (False, True):
+        outs = (ops.rope_qk(*inputs, angles, rotary_dim=24, backend="triton") if pair
+                else ops.rope(*inputs, angles, rotary_dim=24, backend="triton"))
+        with PaiworldOpCalls() as calls:
+            results.append(torch.autograd.grad(outs, inputs, grads, create_graph=create_graph))
+        assert bool(calls.names) == create_graph, f"create_graph={create_graph}: {calls.names}"
+    for name, eager, recorded in zip("qk", *results):
+        assert torch.equal(eager, recorded), f"d{name}: the two backward paths differ"
 
 
 @pytest.mark.parametrize("backend", [pytest.param("reference"), *BACKENDS])

@@ -5,6 +5,7 @@ import math
 from pathlib import Path
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import paiworld
 
@@ -64,3 +65,17 @@ def poison_allocator(device: str | torch.device, nbytes: int = 1 << 26) -> None:
         return
     block = torch.full((nbytes // 4,), float("nan"), device=device)
     del block
+
+
+class PaiworldOpCalls(TorchDispatchMode):
+    """Within the ``with`` block, ``names`` collects the ``paiworld::`` custom ops dispatched
+    (the backward too, where autograd runs it on this thread, as on the CPU)."""
+
+    def __init__(self):
+        super().__init__()
+        self.names: set[str] = set()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.namespace == "paiworld":
+            self.names.add(func._opname)
+        return func(*args, **(kwargs or {}))

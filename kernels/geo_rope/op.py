@@ -4,12 +4,14 @@ signatures of ``paiworld.reference``; inputs validated by ``paiworld.ops``).
 
 ``paiworld::geo_rope_triton`` and ``paiworld::geo_rope_qk_triton`` take ``inverse``: the
 backward of either is the same op with the opposite rotation, so it is differentiable again
-(twice and more).
+(twice and more). Where no higher-order graph is recorded and nothing is traced
+(``direct_backward``), the backward calls the launcher itself, with the same result.
 """
 from __future__ import annotations
 
 import torch
 
+from .._launch import direct_backward
 from .launch import geo_rope_forward
 
 __all__ = ["geo_rope", "geo_rope_qk"]
@@ -56,9 +58,10 @@ def _transposed(ctx, grad: torch.Tensor | None) -> torch.Tensor | None:
     """``R(theta)^T grad``: the same op with the opposite rotation (itself differentiable)."""
     if grad is None:
         return None
-    rays, pose, ray_freqs, pose_freqs = ctx.saved_tensors
-    return _geo_rope_op(grad, rays, pose, ray_freqs, pose_freqs, ctx.num_views,
-                        ctx.interleaved, not ctx.inverse)
+    args = (*ctx.saved_tensors, ctx.num_views, ctx.interleaved, not ctx.inverse)
+    if direct_backward(grad):
+        return geo_rope_forward(grad, None, *args)[0]
+    return _geo_rope_op(grad, *args)
 
 
 def _geo_rope_backward(ctx, grad_out):
@@ -67,9 +70,9 @@ def _geo_rope_backward(ctx, grad_out):
 
 def _geo_rope_qk_backward(ctx, grad_q, grad_k):
     if grad_q is not None and grad_k is not None:
-        rays, pose, ray_freqs, pose_freqs = ctx.saved_tensors
-        dq, dk = _geo_rope_qk_op(grad_q, grad_k, rays, pose, ray_freqs, pose_freqs,
-                                 ctx.num_views, ctx.interleaved, not ctx.inverse)
+        args = (*ctx.saved_tensors, ctx.num_views, ctx.interleaved, not ctx.inverse)
+        run = geo_rope_forward if direct_backward(grad_q, grad_k) else _geo_rope_qk_op
+        dq, dk = run(grad_q, grad_k, *args)
     else:
         dq, dk = _transposed(ctx, grad_q), _transposed(ctx, grad_k)
     return dq, dk, None, None, None, None, None, None, None

@@ -5,7 +5,8 @@
 
 ``paiworld::qk_norm_rope_triton`` saves its inputs (not the normalized tokens: the backward
 recomputes the norm, so the forward writes only its outputs); its backward is the op
-``paiworld::qk_norm_rope_triton_backward``, which is not differentiable again.
+``paiworld::qk_norm_rope_triton_backward``, which is not differentiable again; where nothing
+is traced (``direct_backward``), the backward calls its launcher instead, with the same result.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from typing import Optional
 
 import torch
 
+from .._launch import direct_backward
 from .launch import qk_norm_rope_backward, qk_norm_rope_forward
 
 __all__ = ["qk_norm_rope"]
@@ -40,6 +42,14 @@ def _qk_norm_rope_fake(q, k, q_weight, k_weight, eps, angles, rays, pose, ray_fr
     return q.new_empty(q.shape), k.new_empty(k.shape)
 
 
+def _launch_backward(grad_q, grad_k, q, k, q_weight, k_weight, eps, angles, rays, pose,
+                     ray_freqs, pose_freqs, num_views, interleaved):
+    dq, dk, dq_w, dk_w = qk_norm_rope_backward(
+        grad_q, grad_k, q, k, q_weight, k_weight, eps, angles,
+        _geometry(rays, pose, ray_freqs, pose_freqs, num_views), interleaved)
+    return dq, dk, dq_w.to(q_weight.dtype), dk_w.to(k_weight.dtype)
+
+
 @torch.library.custom_op("paiworld::qk_norm_rope_triton_backward", mutates_args=())
 def _qk_norm_rope_backward_op(grad_q: Tensor, grad_k: Tensor, q: Tensor, k: Tensor,
                               q_weight: Tensor, k_weight: Tensor, eps: float,
@@ -47,10 +57,8 @@ def _qk_norm_rope_backward_op(grad_q: Tensor, grad_k: Tensor, q: Tensor, k: Tens
                               pose: Optional[Tensor], ray_freqs: Optional[Tensor],
                               pose_freqs: Optional[Tensor], num_views: int,
                               interleaved: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    dq, dk, dq_w, dk_w = qk_norm_rope_backward(
-        grad_q, grad_k, q, k, q_weight, k_weight, eps, angles,
-        _geometry(rays, pose, ray_freqs, pose_freqs, num_views), interleaved)
-    return dq, dk, dq_w.to(q_weight.dtype), dk_w.to(k_weight.dtype)
+    return _launch_backward(grad_q, grad_k, q, k, q_weight, k_weight, eps, angles, rays, pose,
+                            ray_freqs, pose_freqs, num_views, interleaved)
 
 
 @_qk_norm_rope_backward_op.register_fake
@@ -69,9 +77,9 @@ def _setup_context(ctx, inputs, output):
 
 def _backward(ctx, grad_q, grad_k):
     q, k, q_weight, k_weight, angles, rays, pose, ray_freqs, pose_freqs = ctx.saved_tensors
-    dq, dk, dq_w, dk_w = _qk_norm_rope_backward_op(
-        grad_q, grad_k, q, k, q_weight, k_weight, ctx.eps, angles, rays, pose, ray_freqs,
-        pose_freqs, ctx.num_views, ctx.interleaved)
+    run = _launch_backward if direct_backward(grad_q, grad_k) else _qk_norm_rope_backward_op
+    dq, dk, dq_w, dk_w = run(grad_q, grad_k, q, k, q_weight, k_weight, ctx.eps, angles, rays,
+                             pose, ray_freqs, pose_freqs, ctx.num_views, ctx.interleaved)
     return dq, dk, dq_w, dk_w, None, None, None, None, None, None, None, None
 
 

@@ -3,12 +3,15 @@ their fake and autograd, and the backend's entry points ``rope`` / ``rope_qk`` (
 of ``paiworld.reference.rope``; inputs validated by ``paiworld.ops``).
 
 ``paiworld::rope_triton`` and ``paiworld::rope_qk_triton`` take ``inverse``: the backward of
-either is the same op with the opposite rotation, so it is differentiable again.
+either is the same op with the opposite rotation, so it is differentiable again. Where no
+higher-order graph is recorded and nothing is traced (``direct_backward``), the backward calls
+the launcher itself, with the same result.
 """
 from __future__ import annotations
 
 import torch
 
+from .._launch import direct_backward
 from .launch import rope_forward
 
 __all__ = ["rope", "rope_qk"]
@@ -49,8 +52,10 @@ def _transposed(ctx, grad: torch.Tensor | None) -> torch.Tensor | None:
     """``R(a)^T grad``: the same op with the opposite rotation (itself differentiable)."""
     if grad is None:
         return None
-    (angles,) = ctx.saved_tensors
-    return _rope_op(grad, angles, ctx.rotary_dim, ctx.interleaved, not ctx.inverse)
+    args = (*ctx.saved_tensors, ctx.rotary_dim, ctx.interleaved, not ctx.inverse)
+    if direct_backward(grad):
+        return rope_forward(grad, None, *args)[0]
+    return _rope_op(grad, *args)
 
 
 def _rope_backward(ctx, grad_out):
@@ -59,9 +64,9 @@ def _rope_backward(ctx, grad_out):
 
 def _rope_qk_backward(ctx, grad_q, grad_k):
     if grad_q is not None and grad_k is not None:
-        (angles,) = ctx.saved_tensors
-        dq, dk = _rope_qk_op(grad_q, grad_k, angles, ctx.rotary_dim, ctx.interleaved,
-                             not ctx.inverse)
+        args = (*ctx.saved_tensors, ctx.rotary_dim, ctx.interleaved, not ctx.inverse)
+        run = rope_forward if direct_backward(grad_q, grad_k) else _rope_qk_op
+        dq, dk = run(grad_q, grad_k, *args)
     else:
         dq, dk = _transposed(ctx, grad_q), _transposed(ctx, grad_k)
     return dq, dk, None, None, None, None

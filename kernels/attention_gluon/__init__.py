@@ -1,0 +1,1 @@
+"""Gluon attention forward for sm_90: ``forward`` (kernels), ``tiles`` (policy), ``launch``."""

@@ -1,0 +1,344 @@
+"""Gluon attention forward kernels for sm_90: TMA loads into mbarrier-guarded shared-memory
+rings, wgmma (``warpgroup_mma``) for both products, FlashAttention-3's intra-warpgroup overlap.
+
+Math per batch ``b`` and head ``h`` over ``S`` tokens (q and k arrive rotated by Geo-RoPE, so
+this is plain full softmax attention):
+
+    s   = c q k^T                       (c = softmax_scale > 0)
+    lse = logsumexp(s, -1)              (natural log, float32, ``(B, H, S)``)
+    out = exp(s - lse) v
+
+Online softmax over key blocks in base 2, with ``qk_scale = c log2(e)``:
+
+    m' = max(m, qk_scale * rowmax(q k^T)),   p = 2^(qk_scale q k^T - m'),
+    alpha = 2^(m - m'),   l' = alpha l + rowsum(p),   o' = alpha o + p v,
+
+then ``out = o / l`` and ``lse = ln(2) (m + log2(l))``. The row max is taken before the scale
+(valid because c > 0), so each score costs one FMA and one exp2. Accumulators are float32; p is
+rounded to the token dtype as the register A operand of the P V wgmma.
+
+Token I/O: 4-D TMA descriptors over the ``(B, S, H, D)`` tensors (any batch/sequence/head
+strides), each tile one box ``[1, rows, 1, D]``. Rows past S are zero-filled on load and dropped
+on store by the hardware per batch, so a tail block never reads or writes another batch's
+tokens; key columns past S get ``s = -inf`` in the last block only (a uniform branch), and zero
+V rows add nothing. The output tile goes out through the Q tile's shared memory (its last
+reader, the final Q K^T wgmma, has completed) with one TMA store.
+
+Per warpgroup of 64 query rows the key loop is software-pipelined across the two products:
+
+    iteration j:  issue S_j = Q K_j^T (async);  issue O += P_{j-1} V_{j-1} (async);
+                  wait until only the newer wgmma is in flight (S_j done);
+                  softmax of S_j (P_j, alpha_j) while the tensor cores run P_{j-1} V_{j-1};
+                  wait for O (P_{j-1} stays live until then: it is a register operand);
+                  O *= alpha_j.
+
+Block 0 is peeled before the loop and the last P V after it. K and V have separate barriers so
+that S_j starts as soon as K_j lands.
+
+Two kernels share that loop:
+
+- ``attention_fwd_pipelined_kernel``: one partition of ``num_warps`` warps (warpgroups stacked
+  along the rows, 64 rows each). The same warps issue the TMA loads: K and V rings of
+  ``STAGES`` slots with one "ready" mbarrier per slot (``expect`` counts the bytes of one box).
+  A slot is refilled as soon as its last reader is done: K_j's slot right after S_j completes,
+  V_{j-1}'s after O completes; a CTA barrier first, since each warpgroup waits only for its own
+  wgmmas and the TMA is issued by one thread.
+- ``attention_fwd_ws_kernel``: ``gl.warp_specialize`` with ``CONSUMERS`` consumer warpgroups
+  (the default partition and ``CONSUMERS - 1`` workers, 4 warps each, one 64-row Q tile each)
+  and a 1-warp producer that loads the Q tiles and streams K and V through the rings. Each slot
+  has a "ready" barrier (count 1: the producer's ``expect``) and an "empty" barrier (count
+  ``CONSUMERS``: every consumer arrives once per use, after the wgmma reading it completed).
+  The producer waits "empty" with the flipped phase, so the first pass over the ring does not
+  block (a fresh barrier's previous phase counts as complete). Register budgets move to the
+  consumers with ``setmaxnreg`` (``CONSUMER_REGS``, ``PRODUCER_REGS``; the launch's ``maxnreg``
+  sets the total the default partition's share is derived from).
+"""
+from triton.experimental import gluon
+from triton.experimental.gluon import language as gl
+from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared, mbarrier,
+                                                              tma, warpgroup_mma,
+                                                              warpgroup_mma_wait)
+
+__all__ = ["attention_fwd_pipelined_kernel", "attention_fwd_ws_kernel"]
+
+_LN2 = gl.constexpr(0.6931471805599453)
+
+
+@gluon.constexpr_function
+def _mma_layout(num_warps, n):
+    """The wgmma accumulator layout of a tile ``n`` columns wide: warps stacked along the rows,
+    16 rows each (so 4 warps, a warpgroup, per 64 rows), one instruction spanning all columns."""
+    return gl.NVMMADistributedLayout(version=[3, 0], warps_per_cta=[num_warps, 1],
+                                     instr_shape=[16, n, 16])
+
+
+@gluon.jit
+def _tile(box):
+    """The ``[rows, D]`` view of a ``[1, rows, 1, D]`` TMA box in shared memory."""
+    return box.reshape([box.shape[1], box.shape[3]])
+
+
+@gluon.jit
+def _load_box(desc, box, bar, b, row, h, pred=True):
+    """TMA copy of the box at token ``row`` of batch ``b``, head ``h``; ``bar`` completes when
+    its bytes have landed (``expect`` is this phase's one arrival)."""
+    mbarrier.expect(bar, desc.block_type.nbytes, pred)
+    tma.async_copy_global_to_shared(desc, [b, row, h, 0], bar, box, pred)
+
+
+@gluon.jit
+def _softmax_step(s, m_i, l_i, qk_scale, start_n, S, s_layout: gl.constexpr,
+                  o_layout: gl.constexpr, dtype: gl.constexpr):
+    """One key block of the online softmax: ``(p, alpha, m', l')`` for raw scores ``s``
+    (q k^T, float32), with p in the token dtype as the A operand of the P V wgmma and alpha in
+    the rows of the O accumulator. Keys at or past S get -inf (only the last block has any)."""
+    BLOCK_N: gl.constexpr = s.shape[1]
+    if start_n + BLOCK_N > S:
+        cols = start_n + gl.arange(0, BLOCK_N, layout=gl.SliceLayout(0, s_layout))
+        s = gl.where(gl.expand_dims(cols < S, 0), s, float("-inf"))
+    m_new = gl.maximum(m_i, gl.max(s, axis=1) * qk_scale)
+    p = gl.exp2(s * qk_scale - gl.expand_dims(m_new, 1))
+    alpha = gl.exp2(m_i - m_new)
+    l_new = l_i * alpha + gl.sum(p, axis=1)
+    p = gl.convert_layout(p.to(dtype), gl.DotOperandLayout(operand_index=0, parent=o_layout,
+                                                            k_width=2))
+    alpha = gl.convert_layout(alpha, gl.SliceLayout(1, o_layout))
+    return p, alpha, m_new, l_new
+
+
+@gluon.jit
+def _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S,
+              s_layout: gl.constexpr, o_layout: gl.constexpr):
+    """lse of the rows below S, and out = o / l through the Q box's shared memory and one TMA
+    store (rows past S are dropped by the hardware)."""
+    ROWS: gl.constexpr = q_box.shape[1]
+    rows = row0 + gl.arange(0, ROWS, layout=gl.SliceLayout(1, s_layout))
+    lse = (m_i + gl.log2(l_i)) * _LN2
+    gl.store(lse_ptr + (b.to(gl.int64) * H + h) * S + rows, lse, mask=rows < S)
+    inv_l = gl.convert_layout(1.0 / l_i, gl.SliceLayout(1, o_layout))
+    out = o * gl.expand_dims(inv_l, 1)
+    _tile(q_box).store(out.to(o_desc.dtype))
+    fence_async_shared()
+    tma.async_copy_shared_to_global(o_desc, [b, row0, h, 0], q_box)
+    tma.store_wait(0)
+
+
+@gluon.jit
+def _issue_scores(q, k_box, s_layout: gl.constexpr):
+    """Issue S = Q K^T (async, fresh accumulator) for the K box ``k_box``; returns its token."""
+    ROWS: gl.constexpr = q.shape[0]
+    COLS: gl.constexpr = k_box.shape[1]
+    s = gl.zeros([ROWS, COLS], gl.float32, s_layout)
+    return warpgroup_mma(q, _tile(k_box).permute((1, 0)), s, use_acc=False, is_async=True)
+
+
+@gluon.jit
+def attention_fwd_pipelined_kernel(
+    # TMA descriptors over (B, S, H, D): boxes [1, BLOCK_M, 1, D] (q, out), [1, BLOCK_N, 1, D]
+    q_desc, k_desc, v_desc, o_desc,
+    # pointers
+    lse_ptr,              # (B, H, S) float32, contiguous
+    # sizes
+    S,                    # tokens per sequence (keys and queries)
+    # scalars
+    qk_scale,             # softmax_scale * log2(e), > 0
+    # meta-parameters
+    STAGES: gl.constexpr,     # slots of the K and V rings (shared memory per slot: 2 boxes)
+    num_warps: gl.constexpr,  # 4 per 64 query rows: fixes the wgmma layouts' warp split
+):
+    BLOCK_M: gl.constexpr = q_desc.block_type.shape[1]
+    BLOCK_N: gl.constexpr = k_desc.block_type.shape[1]
+    HEAD_DIM: gl.constexpr = q_desc.block_type.shape[3]
+    dtype: gl.constexpr = q_desc.dtype
+    s_layout: gl.constexpr = _mma_layout(num_warps, BLOCK_N)
+    o_layout: gl.constexpr = _mma_layout(num_warps, HEAD_DIM)
+    h = gl.program_id(1)
+    b = gl.program_id(2)
+    start_m = gl.program_id(0) * BLOCK_M
+    q_box = gl.allocate_shared_memory(dtype, q_desc.block_type.shape, q_desc.layout)
+    k_ring = gl.allocate_shared_memory(dtype, [STAGES] + k_desc.block_type.shape, k_desc.layout)
+    v_ring = gl.allocate_shared_memory(dtype, [STAGES] + v_desc.block_type.shape, v_desc.layout)
+    q_bar = gl.allocate_shared_memory(gl.int64, [1], mbarrier.MBarrierLayout())
+    k_bars = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+    v_bars = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+    mbarrier.init(q_bar, count=1)
+    for i in gl.static_range(STAGES):
+        mbarrier.init(k_bars.index(i), count=1)
+        mbarrier.init(v_bars.index(i), count=1)
+    n_blocks = gl.cdiv(S, BLOCK_N)
+    _load_box(q_desc, q_box, q_bar, b, start_m, h)
+    for i in gl.static_range(STAGES):
+        _load_box(k_desc, k_ring.index(i), k_bars.index(i), b, i * BLOCK_N, h, i < n_blocks)
+        _load_box(v_desc, v_ring.index(i), v_bars.index(i), b, i * BLOCK_N, h, i < n_blocks)
+    q = _tile(q_box)
+    mbarrier.wait(q_bar, 0)
+    mbarrier.wait(k_bars.index(0), 0)
+    s = warpgroup_mma_wait(0, deps=[_issue_scores(q, k_ring.index(0), s_layout)])
+    gl.thread_barrier()
+    _load_box(k_desc, k_ring.index(0), k_bars.index(0), b, STAGES * BLOCK_N, h,
+              STAGES < n_blocks)
+    m_i = gl.full([BLOCK_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
+    l_i = gl.zeros([BLOCK_M], gl.float32, gl.SliceLayout(1, s_layout))
+    p, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, 0, S, s_layout, o_layout, dtype)
+    o = gl.zeros([BLOCK_M, HEAD_DIM], gl.float32, o_layout)
+    for j in range(1, n_blocks):
+        slot = j % STAGES
+        prev = (j - 1) % STAGES
+        mbarrier.wait(k_bars.index(slot), (j // STAGES) & 1)
+        s = _issue_scores(q, k_ring.index(slot), s_layout)
+        mbarrier.wait(v_bars.index(prev), ((j - 1) // STAGES) & 1)
+        o = warpgroup_mma(p, _tile(v_ring.index(prev)), o, is_async=True)
+        s = warpgroup_mma_wait(1, deps=[s])
+        gl.thread_barrier()
+        _load_box(k_desc, k_ring.index(slot), k_bars.index(slot), b, (j + STAGES) * BLOCK_N,
+                  h, j + STAGES < n_blocks)
+        p_next, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, j * BLOCK_N, S,
+                                                s_layout, o_layout, dtype)
+        o, p = warpgroup_mma_wait(0, deps=[o, p])
+        gl.thread_barrier()
+        _load_box(v_desc, v_ring.index(prev), v_bars.index(prev),
+                  b, (j - 1 + STAGES) * BLOCK_N, h, j - 1 + STAGES < n_blocks)
+        o = o * gl.expand_dims(alpha, 1)
+        p = p_next
+    last = n_blocks - 1
+    mbarrier.wait(v_bars.index(last % STAGES), (last // STAGES) & 1)
+    o = warpgroup_mma(p, _tile(v_ring.index(last % STAGES)), o, is_async=True)
+    o, p = warpgroup_mma_wait(0, deps=[o, p])
+    _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, gl.num_programs(1), start_m, S,
+              s_layout, o_layout)
+
+
+@gluon.jit
+def _ws_producer(descs, rings, bars, b, h, start_m, n_blocks):
+    """The producer warp: the consumers' Q tiles on one barrier, then K_j and V_j for every key
+    block through the rings, each slot once its previous use is released by all consumers."""
+    q_desc, k_desc, v_desc = descs
+    q_boxes, k_ring, v_ring = rings
+    q_bar, k_ready, k_empty, v_ready, v_empty = bars
+    CONSUMERS: gl.constexpr = q_boxes.shape[0]
+    STAGES: gl.constexpr = k_ring.shape[0]
+    SUB_M: gl.constexpr = q_boxes.shape[2]
+    BLOCK_N: gl.constexpr = k_ring.shape[2]
+    Q_BYTES: gl.constexpr = CONSUMERS * q_desc.block_type.nbytes
+    mbarrier.expect(q_bar, Q_BYTES)
+    for c in gl.static_range(CONSUMERS):
+        tma.async_copy_global_to_shared(q_desc, [b, start_m + c * SUB_M, h, 0], q_bar,
+                                        q_boxes.index(c))
+    for j in range(n_blocks):
+        slot = j % STAGES
+        phase = (j // STAGES) & 1
+        mbarrier.wait(k_empty.index(slot), phase ^ 1)
+        _load_box(k_desc, k_ring.index(slot), k_ready.index(slot), b, j * BLOCK_N, h)
+        mbarrier.wait(v_empty.index(slot), phase ^ 1)
+        _load_box(v_desc, v_ring.index(slot), v_ready.index(slot), b, j * BLOCK_N, h)
+
+
+@gluon.jit
+def _ws_consumer(c: gl.constexpr, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
+                 qk_scale):
+    """Consumer warpgroup ``c``: the 64 query rows ``start_m + 64 c`` through the pipelined key
+    loop (module docstring), releasing each K slot once S_j is done and each V slot once
+    O += P V is done, then its epilogue."""
+    q_boxes, k_ring, v_ring = rings
+    q_bar, k_ready, k_empty, v_ready, v_empty = bars
+    STAGES: gl.constexpr = k_ring.shape[0]
+    SUB_M: gl.constexpr = q_boxes.shape[2]
+    BLOCK_N: gl.constexpr = k_ring.shape[2]
+    HEAD_DIM: gl.constexpr = q_boxes.shape[4]
+    dtype: gl.constexpr = o_desc.dtype
+    s_layout: gl.constexpr = _mma_layout(gl.num_warps(), BLOCK_N)
+    o_layout: gl.constexpr = _mma_layout(gl.num_warps(), HEAD_DIM)
+    q_box = q_boxes.index(c)
+    q = _tile(q_box)
+    mbarrier.wait(q_bar, 0)
+    mbarrier.wait(k_ready.index(0), 0)
+    s = warpgroup_mma_wait(0, deps=[_issue_scores(q, k_ring.index(0), s_layout)])
+    mbarrier.arrive(k_empty.index(0), count=1)
+    m_i = gl.full([SUB_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
+    l_i = gl.zeros([SUB_M], gl.float32, gl.SliceLayout(1, s_layout))
+    p, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, 0, S, s_layout, o_layout, dtype)
+    o = gl.zeros([SUB_M, HEAD_DIM], gl.float32, o_layout)
+    for j in range(1, n_blocks):
+        slot = j % STAGES
+        prev = (j - 1) % STAGES
+        mbarrier.wait(k_ready.index(slot), (j // STAGES) & 1)
+        s = _issue_scores(q, k_ring.index(slot), s_layout)
+        mbarrier.wait(v_ready.index(prev), ((j - 1) // STAGES) & 1)
+        o = warpgroup_mma(p, _tile(v_ring.index(prev)), o, is_async=True)
+        s = warpgroup_mma_wait(1, deps=[s])
+        mbarrier.arrive(k_empty.index(slot), count=1)
+        p_next, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, j * BLOCK_N, S,
+                                                s_layout, o_layout, dtype)
+        o, p = warpgroup_mma_wait(0, deps=[o, p])
+        mbarrier.arrive(v_empty.index(prev), count=1)
+        o = o * gl.expand_dims(alpha, 1)
+        p = p_next
+    last = (n_blocks - 1) % STAGES
+    mbarrier.wait(v_ready.index(last), ((n_blocks - 1) // STAGES) & 1)
+    o = warpgroup_mma(p, _tile(v_ring.index(last)), o, is_async=True)
+    o, p = warpgroup_mma_wait(0, deps=[o, p])
+    _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, start_m + c * SUB_M, S,
+              s_layout, o_layout)
+
+
+@gluon.jit
+def attention_fwd_ws_kernel(
+    # TMA descriptors over (B, S, H, D): boxes [1, 64, 1, D] (q, out), [1, BLOCK_N, 1, D]
+    q_desc, k_desc, v_desc, o_desc,
+    # pointers
+    lse_ptr,                      # (B, H, S) float32, contiguous
+    # sizes
+    S,                            # tokens per sequence (keys and queries)
+    # scalars
+    qk_scale,                     # softmax_scale * log2(e), > 0
+    # meta-parameters
+    STAGES: gl.constexpr,         # slots of the K and V rings
+    CONSUMERS: gl.constexpr,      # consumer warpgroups (2 or 3), 64 query rows each
+    CONSUMER_REGS: gl.constexpr,  # registers per thread of each worker consumer (setmaxnreg)
+    PRODUCER_REGS: gl.constexpr,  # registers per thread of the producer warp (setmaxnreg)
+    num_warps: gl.constexpr,      # 4: the default partition is one consumer warpgroup
+):
+    gl.static_assert(num_warps == 4, "the default partition is one consumer warpgroup")
+    SUB_M: gl.constexpr = q_desc.block_type.shape[1]
+    dtype: gl.constexpr = q_desc.dtype
+    h = gl.program_id(1)
+    b = gl.program_id(2)
+    start_m = gl.program_id(0) * (CONSUMERS * SUB_M)
+    q_boxes = gl.allocate_shared_memory(dtype, [CONSUMERS] + q_desc.block_type.shape,
+                                        q_desc.layout)
+    k_ring = gl.allocate_shared_memory(dtype, [STAGES] + k_desc.block_type.shape, k_desc.layout)
+    v_ring = gl.allocate_shared_memory(dtype, [STAGES] + v_desc.block_type.shape, v_desc.layout)
+    q_bar = gl.allocate_shared_memory(gl.int64, [1], mbarrier.MBarrierLayout())
+    k_ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+    k_empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+    v_ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+    v_empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+    mbarrier.init(q_bar, count=1)
+    for i in gl.static_range(STAGES):
+        mbarrier.init(k_ready.index(i), count=1)
+        mbarrier.init(v_ready.index(i), count=1)
+        mbarrier.init(k_empty.index(i), count=CONSUMERS)
+        mbarrier.init(v_empty.index(i), count=CONSUMERS)
+    n_blocks = gl.cdiv(S, k_desc.block_type.shape[1])
+    H = gl.num_programs(1)
+    rings = (q_boxes, k_ring, v_ring)
+    bars = (q_bar, k_ready, k_empty, v_ready, v_empty)
+    producer_args = ((q_desc, k_desc, v_desc), rings, bars, b, h, start_m, n_blocks)
+    if CONSUMERS == 2:
+        gl.warp_specialize([
+            (_ws_consumer, (0, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
+                            qk_scale)),
+            (_ws_consumer, (1, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
+                            qk_scale)),
+            (_ws_producer, producer_args)], [4, 1], [CONSUMER_REGS, PRODUCER_REGS])
+    else:
+        gl.static_assert(CONSUMERS == 3, "2 or 3 consumer warpgroups")
+        gl.warp_specialize([
+            (_ws_consumer, (0, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
+                            qk_scale)),
+            (_ws_consumer, (1, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
+                            qk_scale)),
+            (_ws_consumer, (2, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
+                            qk_scale)),
+            (_ws_producer, producer_args)], [4, 4, 1],
+            [CONSUMER_REGS, CONSUMER_REGS, PRODUCER_REGS])

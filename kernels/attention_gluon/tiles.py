@@ -1,0 +1,97 @@
+"""Tile policy of the Gluon attention forward: which kernel, block shapes, ring depth, warps and
+register budgets, for one problem.
+
+``gluon_attention_tiles`` builds a ``GluonAttentionTiles`` from the head dim, the token dtype
+and the sequence length; the launcher takes it as an argument (default: built for its inputs),
+so tuning and report tools pass their own.
+
+Constraints the numbers follow (sm_90: 227 KiB of shared memory and 64 K registers per block):
+
+- Each consumer warpgroup owns 64 query rows (one m64 wgmma row block per warp quad), so its
+  S tile costs ``BLOCK_N / 2`` float32 registers per thread, the O accumulator ``D / 2``, and
+  P (16-bit, register operand) ``BLOCK_N / 4`` twice over (the one in flight and the next).
+- Gluon tensors have power-of-two shapes, so ``BLOCK_N`` is 64 or 128 (not 176).
+- Shared memory: the Q tiles plus ``stages`` K and V boxes; the ring holds no more slots than
+  there are key blocks (short sequences then fit two programs per multiprocessor).
+- Warp specialisation: warps and registers are handed out per warpgroup, so the 1-warp
+  producer takes a whole warpgroup's registers at ``producer_regs``; the consumers share the
+  rest, in multiples of 8 per thread; ``maxnreg`` is the launch's per-thread budget over all
+  warpgroups, from which the default partition (consumer 0) gets what the workers leave.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+__all__ = ["GluonAttentionTiles", "gluon_attention_tiles", "KERNELS"]
+
+KERNELS = ("ws", "pipelined")
+_REGISTERS = 64 * 1024  # per block on sm_90
+_SMEM = 227 * 1024      # per block on sm_90
+ROWS_PER_WARPGROUP = 64
+
+
+@dataclasses.dataclass(frozen=True)
+class GluonAttentionTiles:
+    """Launch choices of the Gluon attention forward (see the module docstring)."""
+
+    kernel: str          # "ws": producer warp + consumer warpgroups; "pipelined": one partition
+    consumers: int       # warpgroups computing (64 query rows each)
+    block_n: int         # keys per step of the loop (the S tile's columns)
+    stages: int          # slots of the K and V rings
+    producer_regs: int   # ws: registers per thread of the producer warpgroup (setmaxnreg)
+    consumer_regs: int   # ws: registers per thread of each consumer warpgroup (setmaxnreg)
+
+    @property
+    def block_m(self) -> int:
+        """Query rows per program."""
+        return ROWS_PER_WARPGROUP * self.consumers
+
+    @property
+    def num_warps(self) -> int:
+        """The launch's ``num_warps``: the default partition (ws: one consumer warpgroup)."""
+        return 4 if self.kernel == "ws" else 4 * self.consumers
+
+    @property
+    def q_rows(self) -> int:
+        """Rows of a Q (and out) TMA box: one consumer's in ws, the program's otherwise."""
+        return ROWS_PER_WARPGROUP if self.kernel == "ws" else self.block_m
+
+    @property
+    def maxnreg(self) -> int | None:
+        """ws: the per-thread register budget over all warpgroups (consumers + producer)."""
+        if self.kernel != "ws":
+            return None
+        return (self.producer_regs + self.consumers * self.consumer_regs) // (self.consumers + 1)
+
+    def smem_bytes(self, D: int, itemsize: int) -> int:
+        """Shared memory of the tiles: Q boxes, K and V rings (barriers not counted)."""
+        return (self.block_m + 2 * self.stages * self.block_n) * D * itemsize
+
+
+def _register_split(consumers: int) -> tuple[int, int]:
+    """``(producer_regs, consumer_regs)``: the producer at the minimum that holds its loop, the
+    consumers at the most that 64 K registers leave, a multiple of 8."""
+    producer = 24 if consumers == 2 else 32
+    per_warpgroup = _REGISTERS // 128
+    consumer = (per_warpgroup - producer) // consumers // 8 * 8
+    return producer, consumer
+
+
+def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int,
+                          kernel: str = "ws") -> GluonAttentionTiles:
+    """The tiles for heads of width ``D`` (64 or 128), ``dtype`` tokens (bfloat16 or float16)
+    and sequences of ``S`` tokens, for ``kernel`` (``KERNELS``)."""
+    assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
+    assert kernel in KERNELS, kernel
+    block_n = 128
+    consumers = 2
+    stages = 2 if D == 128 else 4
+    n_blocks = max(1, -(-S // block_n))
+    stages = min(stages, n_blocks)
+    producer, consumer = _register_split(consumers)
+    tiles = GluonAttentionTiles(kernel=kernel, consumers=consumers, block_n=block_n,
+                                stages=stages, producer_regs=producer, consumer_regs=consumer)
+    assert tiles.smem_bytes(D, 2) <= _SMEM, tiles
+    return tiles
