@@ -1,6 +1,6 @@
 """Where an op's time goes on the GPU: per-kernel device time, host launch time, and the median.
 
-    python -m benchmarks.profile_ops relation_loss attention rotary  # targets, all by default
+    python -m benchmarks.profile_ops relation_loss attention rotary attention_masked  # all: default
     python -m benchmarks.profile_ops --host relation_loss      # + the host side in detail
 
 For each target (a fwd+bwd call at the benchmark shape) it prints the median time from
@@ -84,8 +84,30 @@ def _rotary_targets(device):
             f"qk_norm_rope Geo-RoPE fwd+bwd {shape}": norm_rope_fwd_bwd}
 
 
+def _masked_attention_targets(device):
+    """Block-causal frames (the masks benchmark's shape: B 1, 8 frames x 3600 tokens, H 40 /
+    H_kv 8, D 128), forward+backward, masked and full: which kernel loses the density."""
+    from paiworld.kernels.attention.op import cross_view_attention
+
+    S, H, H_kv, D = 8 * 3600, 40, 8, 128
+    q = torch.randn(1, S, H, D, device=device, dtype=torch.bfloat16, requires_grad=True)
+    k, v = (torch.randn(1, S, H_kv, D, device=device, dtype=torch.bfloat16, requires_grad=True)
+            for _ in range(2))
+    dout = torch.randn_like(q)
+
+    def fwd_bwd(**mask):
+        def run():
+            out = cross_view_attention(q, k, v, num_views=1, **mask)
+            return torch.autograd.grad(out, (q, k, v), dout)
+        return run
+
+    shape = f"B1 H{H}/{H_kv} S{S} D{D}"
+    return {f"causal frames fwd+bwd {shape}": fwd_bwd(group_size=3600, causal_groups=True),
+            f"full fwd+bwd {shape}": fwd_bwd()}
+
+
 TARGETS = {"relation_loss": _relation_targets, "attention": _attention_targets,
-           "rotary": _rotary_targets}
+           "rotary": _rotary_targets, "attention_masked": _masked_attention_targets}
 
 
 def host_ms(fn, iters: int = 10) -> float:
