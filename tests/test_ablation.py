@@ -114,3 +114,32 @@ def test_cpu_preset_runs_the_grid_and_writes_the_report(tmp_path, capsys):
     assert "| +CVA+REPA |" in capsys.readouterr().out
     for name in ("chart", "samples"):
         assert result["files"][name] is not None and (tmp_path / f"{name}.png").exists()
+
+
+def test_a_grid_cut_short_continues_where_it_stopped(tmp_path, monkeypatch):
+    """Runs already in records.jsonl are kept, not rerun; runs of another preset there are an
+    error that names the file."""
+    trained = []
+
+    def fake_demo(argv):
+        seed, out = argv[argv.index("--seed") + 1], argv[argv.index("--out") + 1]
+        trained.append((out, seed))
+        if len(trained) == 5:
+            raise KeyboardInterrupt  # the grid cut short during its fifth run
+        score = {key: {"mean": float(len(trained)), "per_view": [1.0]}
+                 for key, _, _ in report.METRICS}
+        return {"view_scores": {"samples": score, "ground_truth": score},
+                "train_seconds": 1.0, "final_flow": 0.5, "out_dir": out}
+
+    monkeypatch.setattr(ablation.demo, "main", fake_demo)
+    with pytest.raises(KeyboardInterrupt):
+        ablation.run_grid("cpu", 2, str(tmp_path), log=lambda *a: None)
+    assert len((tmp_path / "records.jsonl").read_text().splitlines()) == 4
+    records, truth = ablation.run_grid("cpu", 2, str(tmp_path), log=lambda *a: None)
+    assert len(trained) == 5 + 4, "only the four unfinished runs train again"
+    assert [(r["row"], r["seed"]) for r in records] == [
+        (row, seed) for seed in range(2) for row, _, _ in ablation.ROWS]
+    assert [r["consistency"] for r in records[:4]] == [1.0, 2.0, 3.0, 4.0]
+    assert truth["consistency"] == 1.0
+    with pytest.raises(ValueError, match="records.jsonl holds runs of preset"):
+        ablation.run_grid("gpu", 2, str(tmp_path))

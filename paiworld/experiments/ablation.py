@@ -21,7 +21,8 @@ truth (higher is better).
 
 The output directory gets one demo run directory per row and seed (``<row>/seed<k>``:
 ``flat``, ``cva``, ``repa``, ``cva-repa``),
-``records.jsonl`` (a line per finished run, written as it finishes), ``results.json`` (every
+``records.jsonl`` (a line per finished run, written as it finishes: a grid cut short and run
+again with the same ``--out`` keeps those runs and trains only the rest), ``results.json`` (every
 run's scores and settings), ``table.md`` (mean and spread per row),
 ``chart.png`` (bars of the means with each seed's value as a dot) and ``samples.png``
 (the rows' samples of the same held-out clip, side by side).
@@ -88,10 +89,13 @@ def _demo_argv(preset: str, flags: tuple[str, ...], seed: int, out: str,
     return argv + (["--device", device] if device else [])
 
 
-def _run_record(row: str, seed: int, summary: dict) -> dict:
-    scores = summary["view_scores"]["samples"]
-    record = {"row": row, "seed": seed, "train_seconds": summary["train_seconds"],
-              "final_flow": summary["final_flow"], "out_dir": summary["out_dir"]}
+def _run_record(preset: str, row: str, seed: int, summary: dict) -> dict:
+    scores, truth = summary["view_scores"]["samples"], summary["view_scores"]["ground_truth"]
+    record = {"row": row, "seed": seed, "preset": preset,
+              "train_seconds": summary["train_seconds"], "final_flow": summary["final_flow"],
+              "out_dir": summary["out_dir"],
+              "ground_truth": {key: truth[key]["mean"] if truth[key] is not None else None
+                               for key, _, _ in METRICS}}
     for key, _, _ in METRICS:
         record[key] = scores[key]["mean"] if scores[key] is not None else None
         record[f"{key}_per_view"] = (scores[key]["per_view"] if scores[key] is not None
@@ -107,23 +111,38 @@ def run_grid(preset: str, seeds: int, out: str, device: str | None = None,
     ``METRICS`` and their per-view lists, training seconds, final flow loss, run directory)
     and the ground truth's own scores (the floor of the consistency scores).
     """
-    records, ground_truth = [], None
+    path = os.path.join(out, "records.jsonl")
+    done = {(r["row"], r["seed"]): r for r in _finished_runs(path, preset)}
+    records = []
     for seed in range(seeds):
         for row, name, flags in ROWS:
+            if (row, seed) in done:
+                records.append(done[row, seed])
+                continue
             run_dir = os.path.join(out, name, f"seed{seed}")
             t0 = time.perf_counter()
             summary = demo.main(_demo_argv(preset, flags, seed, run_dir, device))
-            records.append(_run_record(row, seed, summary))
-            with open(os.path.join(out, "records.jsonl"), "a") as f:  # kept if cut short
+            records.append(_run_record(preset, row, seed, summary))
+            with open(path, "a") as f:  # kept if cut short
                 f.write(json.dumps(records[-1]) + "\n")
-            if ground_truth is None:
-                truth = summary["view_scores"]["ground_truth"]
-                ground_truth = {key: truth[key]["mean"] if truth[key] is not None else None
-                                for key, _, _ in METRICS}
             log(f"{row:>10} seed {seed}: " + ", ".join(
                 f"{key} {records[-1][key]:.4f}" for key, _, _ in METRICS
                 if records[-1][key] is not None) + f" ({time.perf_counter() - t0:.0f}s)")
-    return records, ground_truth
+    return records, records[0]["ground_truth"]
+
+
+def _finished_runs(path: str, preset: str) -> list[dict]:
+    """The runs ``records.jsonl`` at ``path`` holds (none if it does not exist); a ``ValueError``
+    if they were run at another preset."""
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        runs = [json.loads(line) for line in f if line.strip()]
+    other = {r.get("preset") for r in runs} - {preset}
+    if other:
+        raise ValueError(f"{path} holds runs of preset {sorted(map(str, other))}, not "
+                         f"{preset!r}: use another --out")
+    return runs
 
 
 def summarize(records: list[dict]) -> dict:
