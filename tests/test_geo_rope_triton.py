@@ -11,7 +11,7 @@ import functools
 import pytest
 import torch
 
-from paiworld import ops, reference
+from paiworld import geo_rope_frequencies, ops, reference
 from paiworld.kernels.geo_rope import op as _registers_geo_rope_ops  # noqa: F401
 from paiworld.kernels.geo_rope.launch import geo_rope_forward
 from tests.utils import (DEVICE, PaiworldOpCalls, assert_close, assert_flash_close,
@@ -364,3 +364,27 @@ def test_gpu_auto_backend_is_triton():
     q_auto, _ = ops.geo_rope_qk(q, q, *geo, num_views=V)
     q_trit, _ = geo_rope_qk(q, q, *geo, num_views=V)
     assert torch.equal(q_auto, q_trit)
+
+
+def test_default_frequencies_are_built_once_and_serve_a_later_backward():
+    # Built under inference mode first, the cached defaults must still be savable for a later
+    # training call's backward; every call gets the same values as geo_rope_frequencies.
+    from paiworld.ops._validation import resolve_geometry
+
+    B, S, H, D, V = 1, 6, 2, 32, 3
+    rays, pose, _, _ = random_geometry(B, S, V, D)
+    x = _tokens(B, S, H, D, torch.float32)
+    with torch.inference_mode():
+        geo_rope(x, rays, pose, num_views=V)
+    first = resolve_geometry("x", x, rays, pose, None, None, V)[2:]
+    assert all(a is b for a, b in zip(first, resolve_geometry("x", x, rays, pose, None, None,
+                                                              V)[2:])), "rebuilt per call"
+    for got, want in zip(first, geo_rope_frequencies(D, device=DEVICE)):
+        assert torch.equal(got, want)
+    x.requires_grad_()
+    (dx,) = torch.autograd.grad(geo_rope(x, rays, pose, num_views=V).sum(), x)
+    ref = x.detach().double().requires_grad_()
+    (ref_dx,) = torch.autograd.grad(reference.geo_rope(
+        ref, rays.double(), pose.double(), *(f.double() for f in geo_rope_frequencies(D, device=DEVICE)),
+        num_views=V).sum(), ref)
+    assert_close("dx", dx, ref_dx, atol=1e-5)

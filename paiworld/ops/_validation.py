@@ -1,6 +1,7 @@
 """Input checks shared by the public ops: clear ``TypeError``/``ValueError`` naming the argument."""
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -152,13 +153,26 @@ def resolve_geometry(x_name: str, x: torch.Tensor, rays, pose, ray_freqs, pose_f
     if rays is None or pose is None:
         raise ValueError("rays and pose must be given together (or both left None)")
     if ray_freqs is None and pose_freqs is None:
-        ray_freqs, pose_freqs = geo_rope_frequencies(x.shape[-1], device=x.device)
+        ray_freqs, pose_freqs = (geo_rope_frequencies(x.shape[-1], device=x.device)
+                                 if torch.compiler.is_compiling()
+                                 else _default_frequencies(x.shape[-1], x.device))
     elif ray_freqs is None or pose_freqs is None:
         raise ValueError("ray_freqs and pose_freqs must be given together (or both None for "
                          "the defaults)")
     check_geometry(x_name, x, rays, pose, ray_freqs, pose_freqs, num_views)
     B = x.shape[0]
     return rays.expand(B, -1, -1), pose.expand(B, -1, -1), ray_freqs, pose_freqs
+
+
+@functools.lru_cache(maxsize=64)
+def _default_frequencies(head_dim: int, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """``geo_rope_frequencies(head_dim)`` on ``device``, built once per head dim and device:
+    building them copies from the host, which waits for the device's queued work, so each
+    call would leave the GPU idle until the host caught up. Built as ordinary tensors (outside
+    inference mode and autograd) so any later call may save them for its backward; nothing
+    writes to them (the ops only read their frequencies)."""
+    with torch.inference_mode(False), torch.no_grad():
+        return geo_rope_frequencies(head_dim, device=device)
 
 
 def check_no_geometry_given(**given) -> None:
