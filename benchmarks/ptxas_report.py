@@ -7,6 +7,7 @@ machine without a GPU.
     python -m benchmarks.ptxas_report attention_masked --head-dims 128   # group mask + GQA
     python -m benchmarks.ptxas_report rope                        # the angle RoPE
     python -m benchmarks.ptxas_report qk_norm_rope                # fused RMSNorm + RoPE
+    python -m benchmarks.ptxas_report attention_gluon             # the Gluon forward (sm_90)
 
 Each target runs the launchers at a benchmark shape on CPU tensors with a stand-in Triton
 driver: every launch compiles for sm_90 and returns without running (no kernel executes,
@@ -241,8 +242,37 @@ def qk_norm_rope_report() -> int:
     return over
 
 
+def compile_gluon_attention(D: int, dtype: torch.dtype, S: int, tiles) -> list:
+    """``[(kernel name, options, compiled)]`` of the Gluon attention forward with ``tiles`` at
+    B 1, H 2 and ``S`` tokens (its kernels compile through the same stand-in driver)."""
+    from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
+
+    q = torch.empty(1, S, 2, D, dtype=dtype)
+    compiled = []
+    with compile_only(compiled):
+        gluon_attention_forward(q, q, q, D ** -0.5, tiles)
+    return compiled
+
+
+def attention_gluon_report(head_dims) -> int:
+    """Both Gluon forward kernels (warp-specialised, pipelined) with their default tiles at S
+    3600, bf16, each head dim of ``head_dims`` the kernels take (64, 128); returns the count
+    of kernels over the shared-memory limit."""
+    from paiworld.kernels.attention_gluon.tiles import KERNELS, gluon_attention_tiles
+
+    over = 0
+    for D in (d for d in head_dims if d in (64, 128)):
+        for kernel in KERNELS:
+            tiles = gluon_attention_tiles(D, torch.bfloat16, 3600, kernel)
+            compiled = compile_gluon_attention(D, torch.bfloat16, 3600, tiles)
+            meta = {"BLOCK_M": tiles.block_m, "BLOCK_N": tiles.block_n,
+                    "num_warps": tiles.num_warps, "num_stages": tiles.stages}
+            over += report(f"gluon {kernel} D{D}", [(n, meta, c) for n, _, c in compiled])
+    return over
+
+
 TARGETS = ("relation_loss", "relation_loss_edges", "attention", "attention_masked", "rope",
-           "qk_norm_rope")
+           "qk_norm_rope", "attention_gluon")
 
 
 def main() -> int:
@@ -271,6 +301,8 @@ def main() -> int:
         over += rope_report()
     if "qk_norm_rope" in targets:
         over += qk_norm_rope_report()
+    if "attention_gluon" in targets:
+        over += attention_gluon_report(args.head_dims)
     return 1 if over else 0
 
 
