@@ -228,13 +228,16 @@ def qk_norm_rope_fwd_kernel(
 def _norm_rotate_heads_bwd(x_ptr, w_ptr, g_ptr, dx_ptr, dw_ptr, offs_n, tok_mask, c1, c2,
                            pair_ok, cos, sin, S, H, stride_xb, stride_xs, stride_xh, stride_xd,
                            stride_gb, stride_gs, stride_gh, stride_gd, eps,
-                           HEAD_DIM: tl.constexpr, P_POW2: tl.constexpr,
+                           HEAD_DIM: tl.constexpr, P_POW2: tl.constexpr, BLOCK_T: tl.constexpr,
                            BLOCK_H: tl.constexpr, INTERLEAVED: tl.constexpr):
     """Backward over every head of one tensor: dx into the contiguous ``(B, S, H, D)`` output,
     and this program's row of the weight gradient at ``dw_ptr`` (``(D,)`` float32)."""
     w1, w2 = _pair_weights(w_ptr, c1, c2, pair_ok)
-    dw1 = tl.zeros([P_POW2], dtype=tl.float32)
-    dw2 = tl.zeros([P_POW2], dtype=tl.float32)
+    # The weight gradient accumulates elementwise over the head steps and is reduced over the
+    # tile's tokens and heads once, after the loop: a reduction across the tile's warps costs a
+    # shared-memory round trip and barriers, once per program rather than once per step.
+    dw1 = tl.zeros([BLOCK_T, BLOCK_H, P_POW2], dtype=tl.float32)
+    dw2 = tl.zeros([BLOCK_T, BLOCK_H, P_POW2], dtype=tl.float32)
     x_tokens = _token_rows(offs_n, S, stride_xb, stride_xs)
     g_tokens = _token_rows(offs_n, S, stride_gb, stride_gs)
     o_tokens = offs_n * H * HEAD_DIM  # the contiguous dx
@@ -255,11 +258,11 @@ def _norm_rotate_heads_bwd(x_ptr, w_ptr, g_ptr, dx_ptr, dw_ptr, offs_n, tok_mask
         r3 = r * r * r
         _store_pairs(dx_ptr, o_rows, r * u1 - r3 * x1 * ux, r * u2 - r3 * x2 * ux, c1, c2,
                      th_mask, pair_ok, HEAD_DIM, P_POW2, INTERLEAVED)
-        dw1 += tl.sum(tl.sum(dn1 * x1 * r, 0), 0)
-        dw2 += tl.sum(tl.sum(dn2 * x2 * r, 0), 0)
+        dw1 += dn1 * x1 * r
+        dw2 += dn2 * x2 * r
         h0 += BLOCK_H
-    tl.store(dw_ptr + c1, dw1, mask=pair_ok)
-    tl.store(dw_ptr + c2, dw2, mask=pair_ok)
+    tl.store(dw_ptr + c1, tl.sum(tl.sum(dw1, 0), 0), mask=pair_ok)
+    tl.store(dw_ptr + c2, tl.sum(tl.sum(dw2, 0), 0), mask=pair_ok)
 
 
 @triton.jit
@@ -292,8 +295,8 @@ def qk_norm_rope_bwd_kernel(
     _norm_rotate_heads_bwd(q_ptr, q_w_ptr, gq_ptr, dq_ptr, dq_w_ptr + pid * HEAD_DIM, offs_n,
                            tok_mask, c1, c2, pair_ok, cos, sin, S, H_q, stride_qb, stride_qs,
                            stride_qh, stride_qd, stride_gqb, stride_gqs, stride_gqh, stride_gqd,
-                           eps, HEAD_DIM, P_POW2, BLOCK_H, INTERLEAVED)
+                           eps, HEAD_DIM, P_POW2, BLOCK_T, BLOCK_H, INTERLEAVED)
     _norm_rotate_heads_bwd(k_ptr, k_w_ptr, gk_ptr, dk_ptr, dk_w_ptr + pid * HEAD_DIM, offs_n,
                            tok_mask, c1, c2, pair_ok, cos, sin, S, H_k, stride_kb, stride_ks,
                            stride_kh, stride_kd, stride_gkb, stride_gks, stride_gkh, stride_gkd,
-                           eps, HEAD_DIM, P_POW2, BLOCK_H, INTERLEAVED)
+                           eps, HEAD_DIM, P_POW2, BLOCK_T, BLOCK_H, INTERLEAVED)
