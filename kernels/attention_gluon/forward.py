@@ -20,11 +20,11 @@ rounded to the token dtype as the register A operand of the P V wgmma.
 Token I/O: 4-D TMA descriptors over the ``(B, S, H, D)`` tensors (any batch/sequence/head
 strides), each tile one box ``[1, rows, 1, D]``. Rows past S are zero-filled on load and dropped
 on store by the hardware per batch, so a tail block never reads or writes another batch's
-tokens; key columns past S get ``s = -inf`` in the last block only (a uniform branch), and zero
-V rows add nothing. The output tile goes out through the Q tile's shared memory (its last
-reader, the final Q K^T wgmma, has completed) with one TMA store.
+tokens; key columns past S get ``s = -inf`` (block 0 and a partial last block, both peeled off
+the loop), and zero V rows add nothing. The output tile goes out through the Q tile's shared
+memory (its last reader, the final Q K^T wgmma, has completed) with one TMA store.
 
-Per warpgroup of 64 query rows the key loop is software-pipelined across the two products:
+Per warpgroup of 64 query rows the key loop is pipelined across the two products:
 
     iteration j:  issue S_j = Q K_j^T (async);  issue O += P_{j-1} V_{j-1} (async);
                   wait until only the newer wgmma is in flight (S_j done);
@@ -32,10 +32,7 @@ Per warpgroup of 64 query rows the key loop is software-pipelined across the two
                   wait for O (P_{j-1} stays live until then: it is a register operand);
                   O *= alpha_j.
 
-Block 0 is peeled before the loop and the last P V after it. K and V have separate barriers so
-that S_j starts as soon as K_j lands.
-
-Two kernels share that loop:
+K and V have separate barriers (S_j starts once K_j lands). Two kernels share that loop:
 
 - ``attention_fwd_pipelined_kernel``: one partition of ``num_warps`` warps (warpgroups stacked
   along the rows, 64 rows each). The same warps issue the TMA loads: K and V rings of
@@ -50,8 +47,8 @@ Two kernels share that loop:
   ``CONSUMERS``: every consumer arrives once per use, after the wgmma reading it completed).
   The producer waits "empty" with the flipped phase, so the first pass over the ring does not
   block (a fresh barrier's previous phase counts as complete). Register budgets move to the
-  consumers with ``setmaxnreg`` (``CONSUMER_REGS``, ``PRODUCER_REGS``; the launch's ``maxnreg``
-  sets the total the default partition's share is derived from).
+  consumers with ``setmaxnreg`` (the launch's ``maxnreg`` sets the total). With ``PINGPONG``
+  the consumers issue their wgmmas in turn (``_ws_step``).
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
@@ -87,13 +84,14 @@ def _load_box(desc, box, bar, b, row, h, pred=True):
 
 
 @gluon.jit
-def _softmax_step(s, m_i, l_i, qk_scale, start_n, S, s_layout: gl.constexpr,
-                  o_layout: gl.constexpr, dtype: gl.constexpr):
+def _softmax_step(s, m_i, l_i, qk_scale, start_n, S, MASKED: gl.constexpr,
+                  s_layout: gl.constexpr, o_layout: gl.constexpr, dtype: gl.constexpr):
     """One key block of the online softmax: ``(p, alpha, m', l')`` for raw scores ``s``
     (q k^T, float32), with p in the token dtype as the A operand of the P V wgmma and alpha in
-    the rows of the O accumulator. Keys at or past S get -inf (only the last block has any)."""
+    the rows of the O accumulator. ``MASKED``: keys at or past S get -inf (block 0 and a
+    partial last block; full blocks skip the compare and select)."""
     BLOCK_N: gl.constexpr = s.shape[1]
-    if start_n + BLOCK_N > S:
+    if MASKED:
         cols = start_n + gl.arange(0, BLOCK_N, layout=gl.SliceLayout(0, s_layout))
         s = gl.where(gl.expand_dims(cols < S, 0), s, float("-inf"))
     m_new = gl.maximum(m_i, gl.max(s, axis=1) * qk_scale)
@@ -133,8 +131,40 @@ def _issue_scores(q, k_box, s_layout: gl.constexpr):
 
 
 @gluon.jit
+def _pipelined_step(j, q, p, o, m_i, l_i, qk_scale, S, descs, rings, bars, b, h, n_blocks,
+                    MASKED: gl.constexpr, s_layout: gl.constexpr, o_layout: gl.constexpr,
+                    dtype: gl.constexpr):
+    """Key block ``j >= 1`` of the single-partition kernel (module docstring): refills K_j's
+    slot with K_{j+STAGES} once S_j is done and V_{j-1}'s with V_{j-1+STAGES} once O is."""
+    k_desc, v_desc = descs
+    k_ring, v_ring = rings
+    k_bars, v_bars = bars
+    STAGES: gl.constexpr = k_ring.shape[0]
+    BLOCK_N: gl.constexpr = k_ring.shape[2]
+    slot = j % STAGES
+    prev = (j - 1) % STAGES
+    mbarrier.wait(k_bars.index(slot), (j // STAGES) & 1)
+    s = _issue_scores(q, k_ring.index(slot), s_layout)
+    mbarrier.wait(v_bars.index(prev), ((j - 1) // STAGES) & 1)
+    o = warpgroup_mma(p, _tile(v_ring.index(prev)), o, is_async=True)
+    s = warpgroup_mma_wait(1, deps=[s])
+    gl.thread_barrier()
+    _load_box(k_desc, k_ring.index(slot), k_bars.index(slot), b, (j + STAGES) * BLOCK_N, h,
+              j + STAGES < n_blocks)
+    p_next, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, j * BLOCK_N, S, MASKED,
+                                            s_layout, o_layout, dtype)
+    o, p = warpgroup_mma_wait(0, deps=[o, p])
+    gl.thread_barrier()
+    _load_box(v_desc, v_ring.index(prev), v_bars.index(prev), b, (j - 1 + STAGES) * BLOCK_N,
+              h, j - 1 + STAGES < n_blocks)
+    o = o * gl.expand_dims(alpha, 1)
+    return p_next, o, m_i, l_i
+
+
+@gluon.jit
 def attention_fwd_pipelined_kernel(
-    # TMA descriptors over (B, S, H, D): boxes [1, BLOCK_M, 1, D] (q, out), [1, BLOCK_N, 1, D]
+    # TMA descriptors over q, k, v, out (B, S, H, D) 16-bit: boxes [1, BLOCK_M, 1, D] (q,
+    # out), [1, BLOCK_N, 1, D] (k, v); one program per (Q block, head, batch)
     q_desc, k_desc, v_desc, o_desc,
     # pointers
     lse_ptr,              # (B, H, S) float32, contiguous
@@ -166,6 +196,7 @@ def attention_fwd_pipelined_kernel(
         mbarrier.init(k_bars.index(i), count=1)
         mbarrier.init(v_bars.index(i), count=1)
     n_blocks = gl.cdiv(S, BLOCK_N)
+    n_full = S // BLOCK_N
     _load_box(q_desc, q_box, q_bar, b, start_m, h)
     for i in gl.static_range(STAGES):
         _load_box(k_desc, k_ring.index(i), k_bars.index(i), b, i * BLOCK_N, h, i < n_blocks)
@@ -179,27 +210,18 @@ def attention_fwd_pipelined_kernel(
               STAGES < n_blocks)
     m_i = gl.full([BLOCK_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
     l_i = gl.zeros([BLOCK_M], gl.float32, gl.SliceLayout(1, s_layout))
-    p, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, 0, S, s_layout, o_layout, dtype)
+    p, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, 0, S, True, s_layout, o_layout,
+                                       dtype)
     o = gl.zeros([BLOCK_M, HEAD_DIM], gl.float32, o_layout)
-    for j in range(1, n_blocks):
-        slot = j % STAGES
-        prev = (j - 1) % STAGES
-        mbarrier.wait(k_bars.index(slot), (j // STAGES) & 1)
-        s = _issue_scores(q, k_ring.index(slot), s_layout)
-        mbarrier.wait(v_bars.index(prev), ((j - 1) // STAGES) & 1)
-        o = warpgroup_mma(p, _tile(v_ring.index(prev)), o, is_async=True)
-        s = warpgroup_mma_wait(1, deps=[s])
-        gl.thread_barrier()
-        _load_box(k_desc, k_ring.index(slot), k_bars.index(slot), b, (j + STAGES) * BLOCK_N,
-                  h, j + STAGES < n_blocks)
-        p_next, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, j * BLOCK_N, S,
-                                                s_layout, o_layout, dtype)
-        o, p = warpgroup_mma_wait(0, deps=[o, p])
-        gl.thread_barrier()
-        _load_box(v_desc, v_ring.index(prev), v_bars.index(prev),
-                  b, (j - 1 + STAGES) * BLOCK_N, h, j - 1 + STAGES < n_blocks)
-        o = o * gl.expand_dims(alpha, 1)
-        p = p_next
+    descs = (k_desc, v_desc)
+    rings = (k_ring, v_ring)
+    bars = (k_bars, v_bars)
+    for j in range(1, n_full):
+        p, o, m_i, l_i = _pipelined_step(j, q, p, o, m_i, l_i, qk_scale, S, descs, rings, bars,
+                                         b, h, n_blocks, False, s_layout, o_layout, dtype)
+    if (n_full > 0) & (n_full < n_blocks):
+        p, o, m_i, l_i = _pipelined_step(n_full, q, p, o, m_i, l_i, qk_scale, S, descs, rings,
+                                         bars, b, h, n_blocks, True, s_layout, o_layout, dtype)
     last = n_blocks - 1
     mbarrier.wait(v_bars.index(last % STAGES), (last // STAGES) & 1)
     o = warpgroup_mma(p, _tile(v_ring.index(last % STAGES)), o, is_async=True)
@@ -214,7 +236,7 @@ def _ws_producer(descs, rings, bars, b, h, start_m, n_blocks):
     block through the rings, each slot once its previous use is released by all consumers."""
     q_desc, k_desc, v_desc = descs
     q_boxes, k_ring, v_ring = rings
-    q_bar, k_ready, k_empty, v_ready, v_empty = bars
+    q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars
     CONSUMERS: gl.constexpr = q_boxes.shape[0]
     STAGES: gl.constexpr = k_ring.shape[0]
     SUB_M: gl.constexpr = q_boxes.shape[2]
@@ -234,13 +256,48 @@ def _ws_producer(descs, rings, bars, b, h, start_m, n_blocks):
 
 
 @gluon.jit
-def _ws_consumer(c: gl.constexpr, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                 qk_scale):
-    """Consumer warpgroup ``c``: the 64 query rows ``start_m + 64 c`` through the pipelined key
-    loop (module docstring), releasing each K slot once S_j is done and each V slot once
-    O += P V is done, then its epilogue."""
+def _ws_step(j, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, rings, bars,
+             MASKED: gl.constexpr, PINGPONG: gl.constexpr, s_layout: gl.constexpr,
+             o_layout: gl.constexpr, dtype: gl.constexpr):
+    """Key block ``j >= 1`` of consumer ``c``: releases K_j's slot once S_j is done and
+    V_{j-1}'s once O is. ``PINGPONG``: the consumers issue their two wgmmas in turn (c waits
+    for its turn barrier, then passes the turn to c + 1), so one's softmax overlaps the
+    others' products; consumer 0 goes first (its first wait passes on the fresh barrier)."""
     q_boxes, k_ring, v_ring = rings
-    q_bar, k_ready, k_empty, v_ready, v_empty = bars
+    q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars
+    CONSUMERS: gl.constexpr = q_boxes.shape[0]
+    STAGES: gl.constexpr = k_ring.shape[0]
+    BLOCK_N: gl.constexpr = k_ring.shape[2]
+    FIRST: gl.constexpr = 1 if c == 0 else 0
+    NEXT: gl.constexpr = (c + 1) % CONSUMERS
+    slot = j % STAGES
+    prev = (j - 1) % STAGES
+    mbarrier.wait(k_ready.index(slot), (j // STAGES) & 1)
+    if PINGPONG:
+        mbarrier.wait(turns.index(c), (j - 1 + FIRST) & 1)
+    s = _issue_scores(q, k_ring.index(slot), s_layout)
+    mbarrier.wait(v_ready.index(prev), ((j - 1) // STAGES) & 1)
+    o = warpgroup_mma(p, _tile(v_ring.index(prev)), o, is_async=True)
+    if PINGPONG:
+        mbarrier.arrive(turns.index(NEXT), count=1)
+    s = warpgroup_mma_wait(1, deps=[s])
+    mbarrier.arrive(k_empty.index(slot), count=1)
+    p_next, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, j * BLOCK_N, S, MASKED,
+                                            s_layout, o_layout, dtype)
+    o, p = warpgroup_mma_wait(0, deps=[o, p])
+    mbarrier.arrive(v_empty.index(prev), count=1)
+    o = o * gl.expand_dims(alpha, 1)
+    return p_next, o, m_i, l_i
+
+
+@gluon.jit
+def _ws_consumer(c: gl.constexpr, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
+                 qk_scale, PINGPONG: gl.constexpr):
+    """Consumer warpgroup ``c``: the 64 query rows ``start_m + 64 c`` through the pipelined key
+    loop (module docstring; block 0 and a partial last block masked), then its epilogue."""
+    q_boxes, k_ring, v_ring = rings
+    q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars
+    gl.static_assert(c < q_boxes.shape[0], "consumer index")
     STAGES: gl.constexpr = k_ring.shape[0]
     SUB_M: gl.constexpr = q_boxes.shape[2]
     BLOCK_N: gl.constexpr = k_ring.shape[2]
@@ -256,23 +313,16 @@ def _ws_consumer(c: gl.constexpr, rings, bars, o_desc, lse_ptr, b, h, H, start_m
     mbarrier.arrive(k_empty.index(0), count=1)
     m_i = gl.full([SUB_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
     l_i = gl.zeros([SUB_M], gl.float32, gl.SliceLayout(1, s_layout))
-    p, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, 0, S, s_layout, o_layout, dtype)
+    p, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, 0, S, True, s_layout, o_layout,
+                                       dtype)
     o = gl.zeros([SUB_M, HEAD_DIM], gl.float32, o_layout)
-    for j in range(1, n_blocks):
-        slot = j % STAGES
-        prev = (j - 1) % STAGES
-        mbarrier.wait(k_ready.index(slot), (j // STAGES) & 1)
-        s = _issue_scores(q, k_ring.index(slot), s_layout)
-        mbarrier.wait(v_ready.index(prev), ((j - 1) // STAGES) & 1)
-        o = warpgroup_mma(p, _tile(v_ring.index(prev)), o, is_async=True)
-        s = warpgroup_mma_wait(1, deps=[s])
-        mbarrier.arrive(k_empty.index(slot), count=1)
-        p_next, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, j * BLOCK_N, S,
-                                                s_layout, o_layout, dtype)
-        o, p = warpgroup_mma_wait(0, deps=[o, p])
-        mbarrier.arrive(v_empty.index(prev), count=1)
-        o = o * gl.expand_dims(alpha, 1)
-        p = p_next
+    n_full = S // BLOCK_N
+    for j in range(1, n_full):
+        p, o, m_i, l_i = _ws_step(j, c, q, p, o, m_i, l_i, qk_scale, S, rings, bars, False,
+                                  PINGPONG, s_layout, o_layout, dtype)
+    if (n_full > 0) & (n_full < n_blocks):
+        p, o, m_i, l_i = _ws_step(n_full, c, q, p, o, m_i, l_i, qk_scale, S, rings, bars, True,
+                                  PINGPONG, s_layout, o_layout, dtype)
     last = (n_blocks - 1) % STAGES
     mbarrier.wait(v_ready.index(last), ((n_blocks - 1) // STAGES) & 1)
     o = warpgroup_mma(p, _tile(v_ring.index(last)), o, is_async=True)
@@ -283,7 +333,8 @@ def _ws_consumer(c: gl.constexpr, rings, bars, o_desc, lse_ptr, b, h, H, start_m
 
 @gluon.jit
 def attention_fwd_ws_kernel(
-    # TMA descriptors over (B, S, H, D): boxes [1, 64, 1, D] (q, out), [1, BLOCK_N, 1, D]
+    # TMA descriptors over q, k, v, out (B, S, H, D) 16-bit: boxes [1, 64, 1, D] (q, out),
+    # [1, BLOCK_N, 1, D] (k, v); one program per (64 CONSUMERS query rows, head, batch)
     q_desc, k_desc, v_desc, o_desc,
     # pointers
     lse_ptr,                      # (B, H, S) float32, contiguous
@@ -294,6 +345,7 @@ def attention_fwd_ws_kernel(
     # meta-parameters
     STAGES: gl.constexpr,         # slots of the K and V rings
     CONSUMERS: gl.constexpr,      # consumer warpgroups (2 or 3), 64 query rows each
+    PINGPONG: gl.constexpr,       # consumers take turns issuing their wgmmas (_ws_step)
     CONSUMER_REGS: gl.constexpr,  # registers per thread of each worker consumer (setmaxnreg)
     PRODUCER_REGS: gl.constexpr,  # registers per thread of the producer warp (setmaxnreg)
     num_warps: gl.constexpr,      # 4: the default partition is one consumer warpgroup
@@ -308,37 +360,41 @@ def attention_fwd_ws_kernel(
                                         q_desc.layout)
     k_ring = gl.allocate_shared_memory(dtype, [STAGES] + k_desc.block_type.shape, k_desc.layout)
     v_ring = gl.allocate_shared_memory(dtype, [STAGES] + v_desc.block_type.shape, v_desc.layout)
-    q_bar = gl.allocate_shared_memory(gl.int64, [1], mbarrier.MBarrierLayout())
-    k_ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
-    k_empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
-    v_ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
-    v_empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+    bar_layout: gl.constexpr = mbarrier.MBarrierLayout()
+    q_bar = gl.allocate_shared_memory(gl.int64, [1], bar_layout)
+    k_ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], bar_layout)
+    k_empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], bar_layout)
+    v_ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], bar_layout)
+    v_empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], bar_layout)
+    turns = gl.allocate_shared_memory(gl.int64, [CONSUMERS, 1], bar_layout)
     mbarrier.init(q_bar, count=1)
     for i in gl.static_range(STAGES):
         mbarrier.init(k_ready.index(i), count=1)
         mbarrier.init(v_ready.index(i), count=1)
         mbarrier.init(k_empty.index(i), count=CONSUMERS)
         mbarrier.init(v_empty.index(i), count=CONSUMERS)
+    for i in gl.static_range(CONSUMERS):
+        mbarrier.init(turns.index(i), count=1)
     n_blocks = gl.cdiv(S, k_desc.block_type.shape[1])
     H = gl.num_programs(1)
     rings = (q_boxes, k_ring, v_ring)
-    bars = (q_bar, k_ready, k_empty, v_ready, v_empty)
-    producer_args = ((q_desc, k_desc, v_desc), rings, bars, b, h, start_m, n_blocks)
+    bars = (q_bar, k_ready, k_empty, v_ready, v_empty, turns)
     if CONSUMERS == 2:
         gl.warp_specialize([
             (_ws_consumer, (0, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                            qk_scale)),
+                            qk_scale, PINGPONG)),
             (_ws_consumer, (1, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                            qk_scale)),
-            (_ws_producer, producer_args)], [4, 1], [CONSUMER_REGS, PRODUCER_REGS])
+                            qk_scale, PINGPONG)),
+            (_ws_producer, ((q_desc, k_desc, v_desc), rings, bars, b, h, start_m, n_blocks))],
+            [4, 1], [CONSUMER_REGS, PRODUCER_REGS])
     else:
         gl.static_assert(CONSUMERS == 3, "2 or 3 consumer warpgroups")
         gl.warp_specialize([
             (_ws_consumer, (0, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                            qk_scale)),
+                            qk_scale, PINGPONG)),
             (_ws_consumer, (1, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                            qk_scale)),
+                            qk_scale, PINGPONG)),
             (_ws_consumer, (2, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                            qk_scale)),
-            (_ws_producer, producer_args)], [4, 4, 1],
-            [CONSUMER_REGS, CONSUMER_REGS, PRODUCER_REGS])
+                            qk_scale, PINGPONG)),
+            (_ws_producer, ((q_desc, k_desc, v_desc), rings, bars, b, h, start_m, n_blocks))],
+            [4, 4, 1], [CONSUMER_REGS, CONSUMER_REGS, PRODUCER_REGS])

@@ -86,8 +86,9 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
         if tiles.kernel == "ws":
             attention_fwd_ws_kernel[grid](
                 *descs, lse, S, qk_scale, STAGES=tiles.stages, CONSUMERS=tiles.consumers,
-                CONSUMER_REGS=tiles.consumer_regs, PRODUCER_REGS=tiles.producer_regs,
-                num_warps=tiles.num_warps, maxnreg=tiles.maxnreg)
+                PINGPONG=tiles.pingpong, CONSUMER_REGS=tiles.consumer_regs,
+                PRODUCER_REGS=tiles.producer_regs, num_warps=tiles.num_warps,
+                maxnreg=tiles.maxnreg)
         else:
             attention_fwd_pipelined_kernel[grid](*descs, lse, S, qk_scale, STAGES=tiles.stages,
                                                  num_warps=tiles.num_warps)

@@ -17,6 +17,13 @@ Constraints the numbers follow (sm_90: 227 KiB of shared memory and 64 K registe
   producer takes a whole warpgroup's registers at ``producer_regs``; the consumers share the
   rest, in multiples of 8 per thread; ``maxnreg`` is the launch's per-thread budget over all
   warpgroups, from which the default partition (consumer 0) gets what the workers leave.
+
+Choices (bf16 at B 8, H 40, S 3600, D 128 and B 16, H 16, S 3072, D 64, the fastest of the
+candidates measured on sm_90: ring depth 2-4, ping-pong on/off, 2 or 3 consumers, BLOCK_N
+64/128): D 128 takes 2 consumers at 240 registers with a 2-slot ring and ping-pong (a third
+consumer would spill at 160); D 64 takes 3 consumers at 160 registers with a 3-slot ring and
+ping-pong (softmax-heavier per product, so three warpgroups hide it better than two). The
+single-partition kernel keeps a power-of-two Q box (2 warpgroups) and a 2-slot ring.
 """
 from __future__ import annotations
 
@@ -29,7 +36,7 @@ __all__ = ["GluonAttentionTiles", "gluon_attention_tiles", "KERNELS"]
 KERNELS = ("ws", "pipelined")
 _REGISTERS = 64 * 1024  # per block on sm_90
 _SMEM = 227 * 1024      # per block on sm_90
-ROWS_PER_WARPGROUP = 64
+_ROWS_PER_WARPGROUP = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,13 +47,14 @@ class GluonAttentionTiles:
     consumers: int       # warpgroups computing (64 query rows each)
     block_n: int         # keys per step of the loop (the S tile's columns)
     stages: int          # slots of the K and V rings
+    pingpong: bool       # ws: consumers take turns issuing their wgmmas
     producer_regs: int   # ws: registers per thread of the producer warpgroup (setmaxnreg)
     consumer_regs: int   # ws: registers per thread of each consumer warpgroup (setmaxnreg)
 
     @property
     def block_m(self) -> int:
         """Query rows per program."""
-        return ROWS_PER_WARPGROUP * self.consumers
+        return _ROWS_PER_WARPGROUP * self.consumers
 
     @property
     def num_warps(self) -> int:
@@ -56,7 +64,7 @@ class GluonAttentionTiles:
     @property
     def q_rows(self) -> int:
         """Rows of a Q (and out) TMA box: one consumer's in ws, the program's otherwise."""
-        return ROWS_PER_WARPGROUP if self.kernel == "ws" else self.block_m
+        return _ROWS_PER_WARPGROUP if self.kernel == "ws" else self.block_m
 
     @property
     def maxnreg(self) -> int | None:
@@ -73,7 +81,7 @@ class GluonAttentionTiles:
 def _register_split(consumers: int) -> tuple[int, int]:
     """``(producer_regs, consumer_regs)``: the producer at the minimum that holds its loop, the
     consumers at the most that 64 K registers leave, a multiple of 8."""
-    producer = 24 if consumers == 2 else 32
+    producer = 24
     per_warpgroup = _REGISTERS // 128
     consumer = (per_warpgroup - producer) // consumers // 8 * 8
     return producer, consumer
@@ -86,12 +94,17 @@ def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int,
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     assert kernel in KERNELS, kernel
     block_n = 128
-    consumers = 2
-    stages = 2 if D == 128 else 4
+    if kernel == "pipelined":  # a power-of-two Q box: 2 warpgroups
+        consumers, stages, pingpong = 2, 2, False
+    elif D == 128:
+        consumers, stages, pingpong = 2, 2, True
+    else:
+        consumers, stages, pingpong = 3, 3, True
     n_blocks = max(1, -(-S // block_n))
     stages = min(stages, n_blocks)
     producer, consumer = _register_split(consumers)
     tiles = GluonAttentionTiles(kernel=kernel, consumers=consumers, block_n=block_n,
-                                stages=stages, producer_regs=producer, consumer_regs=consumer)
+                                stages=stages, pingpong=pingpong, producer_regs=producer,
+                                consumer_regs=consumer)
     assert tiles.smem_bytes(D, 2) <= _SMEM, tiles
     return tiles
