@@ -89,15 +89,18 @@ def write_samples(out: str, records: list[dict], rows: list[str], seed: int = 0)
     images = [(row, path) for row, path in images if os.path.exists(path)]
     if not images:
         return None
-    fig, axes = plt.subplots(1, len(images), figsize=(5 * len(images), 7), squeeze=False)
-    for ax, (row, path) in zip(axes[0], images):
-        ax.imshow(plt.imread(path))
+    pictures = [plt.imread(path) for _, path in images]
+    height, width = pictures[0].shape[:2]  # every row's grid has the same layout
+    fig, axes = plt.subplots(1, len(images), squeeze=False,
+                             figsize=(5 * len(images), 5 * height / width + 0.8))
+    for ax, (row, _), picture in zip(axes[0], images, pictures):
+        ax.imshow(picture)
         ax.set_title(row, fontsize=11)
         ax.axis("off")
     fig.suptitle(f"held-out samples, seed {seed} (each: ground truth over sample per view)",
                  fontsize=10)
     fig.tight_layout()
     path = os.path.join(out, "samples.png")
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=150)
     plt.close(fig)
     return path
