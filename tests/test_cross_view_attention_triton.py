@@ -238,6 +238,53 @@ def test_triton_wide_head_route(monkeypatch, interleaved, dtype):
     assert rotations == [(True, False)], f"rotation launches (with k, inverse): {rotations}"
 
 
+def _stand_in_gluon(calls):
+    """The Gluon forward's contract in PyTorch (float32 math): ``(out, lse)`` of plain
+    attention on the tokens it is given; records each call's inputs."""
+    def forward(q, k, v, softmax_scale):
+        calls.append((q.detach().clone(), k.detach().clone()))
+        qh, kh, vh = (x.transpose(1, 2).float() for x in (q, k, v))
+        s = (qh @ kh.transpose(-1, -2)) * softmax_scale
+        out = torch.softmax(s, dim=-1) @ vh
+        return out.transpose(1, 2).to(q.dtype).contiguous(), torch.logsumexp(s, dim=-1)
+    return forward
+
+
+@pytest.mark.parametrize("geo", [True, False], ids=["geo-rope", "plain"])
+def test_triton_route_to_the_gluon_forward(monkeypatch, geo):
+    """Where the Gluon forward reads the tokens (an sm_90 GPU; stood in for here), the triton
+    backend runs it on q and k rotated by the Geo-RoPE kernel, and the Triton backward on what
+    it returns: out, lse and every gradient match. Explicit tiles, a mask, GQA or a negative
+    scale keep the Triton forward."""
+    from paiworld.kernels.attention_gluon import launch as gluon_launch
+
+    calls = []
+    monkeypatch.setattr(launch, "_gluon_reads", lambda q, k, v: True)
+    monkeypatch.setattr(gluon_launch, "gluon_attention_forward", _stand_in_gluon(calls))
+    B, V, L, H, D = 1, 3, 13, 2, 32
+    q, k, v = _tokens(B, V * L, H, D, torch.float32)
+    geometry = _geometry(B, V * L, V, D, geo)
+    _check_parity(q, k, v, geometry, V, True, None, lse_grad=True)
+    assert len(calls) == 1, f"{len(calls)} Gluon forward calls"
+    want = (reference.geo_rope_qk(q, k, *geometry, num_views=V) if geo else (q, k))
+    for name, got, ref in zip("qk", calls[0], want):
+        assert torch.allclose(got, ref.detach(), atol=1e-5), f"{name}: not rotated as Geo-RoPE"
+    target = target_of(q.device)
+    table = torch.ones(1, V, V, dtype=torch.int8)
+    for label, args in {
+            "tiles": dict(tiles=attention_tiles(D, q.dtype, geo, target)),
+            "mask": dict(groups=(table, L)),
+            "negative scale": dict(softmax_scale=-0.2)}.items():
+        kwargs = {"tiles": None, "groups": None, "softmax_scale": 0.2, **args}
+        launch.attention_forward(q.detach(), k.detach(), v.detach(), *geometry, V, True,
+                                 kwargs["softmax_scale"], False, kwargs["tiles"],
+                                 kwargs["groups"])
+        assert len(calls) == 1, f"{label}: took the Gluon forward"
+    launch.attention_forward(q.detach(), k[:, :, :1].detach(), v[:, :, :1].detach(), *geometry,
+                             V, True, 0.2, False)
+    assert len(calls) == 1, "GQA: took the Gluon forward"
+
+
 @pytest.mark.parametrize("D", [32, 256])
 def test_triton_empty_batch_matches_fake(D):
     """B = 0 with Geo-RoPE, both rotation routes (prologue at D 32, q rotated first at D 256):
@@ -326,6 +373,17 @@ GPU_CASES = [
 def test_triton_parity_gpu(B, V, L, H, D, dtype, interleaved, geo):
     q, k, v = _tokens(B, V * L, H, D, dtype, packed=(D == 128))
     _check_parity(q, k, v, _geometry(B, V * L, V, D, geo), V, interleaved, None)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("D,dtype", [(64, torch.bfloat16), (128, torch.float16)])
+def test_triton_kernel_parity_gpu_with_explicit_tiles(D, dtype):
+    """The Triton forward itself where the default routes to the Gluon kernel (sm_90)."""
+    B, V, L, H = 1, 3, 400, 2
+    q, k, v = _tokens(B, V * L, H, D, dtype)
+    tiles = attention_tiles(D, dtype, True, target_of(q.device))
+    _check_parity(q, k, v, _geometry(B, V * L, V, D, True), V, True, None,
+                  run=_launchers(tiles))
 
 
 @pytest.mark.parametrize("D,dtype,return_lse,masked,gqa,expected", [

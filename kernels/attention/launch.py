@@ -3,7 +3,11 @@
 ``attention_forward`` rotates what the tile policy says outside the kernel (k, or q and k for
 wide heads, by the Geo-RoPE kernel) and launches the forward on the descriptor (TMA) path or
 the pointer path; ``attention_backward`` launches delta, dK/dV and dQ. Both take an
-``AttentionTiles`` (default: ``attention_tiles`` for their inputs).
+``AttentionTiles`` (default: ``attention_tiles`` for their inputs). Where the Gluon forward
+for sm_90 exists for the call (``..attention_gluon``: full attention of q's head count,
+bfloat16/float16, D 64 or 128, a positive scale, TMA-addressable tokens, default tiles), the
+forward runs it on q and k rotated by the Geo-RoPE kernel instead; its out and lse are those
+the backward reads.
 """
 from __future__ import annotations
 
@@ -180,6 +184,40 @@ def _cat_batch(parts) -> torch.Tensor:
     return parts[0] if parts[0].dim() == 1 else torch.cat(parts)
 
 
+def _gluon_applies(q, k, v, softmax_scale: float, tiles, groups) -> bool:
+    """The Gluon forward takes the call: the default tiles, no mask, k and v of q's shape, a
+    positive scale and tokens it can read."""
+    return (tiles is None and groups is None and k.shape == v.shape == q.shape
+            and softmax_scale > 0 and _gluon_reads(q, k, v))
+
+
+def _gluon_reads(q, k, v) -> bool:
+    """q, k and v are CUDA tensors the Gluon forward reads (``attention_gluon.launch.
+    supported``); other devices never import Gluon."""
+    if q.device.type != "cuda":
+        return False
+    from ..attention_gluon.launch import supported
+
+    return all(supported(x) for x in (q, k, v))
+
+
+def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
+                   interleaved: bool, softmax_scale: float, keep: bool):
+    """``attention_forward`` by the Gluon kernel: q and k rotated first (one Geo-RoPE launch),
+    then plain attention; the rotated q and k are kept when ``keep``."""
+    from ..attention_gluon.launch import gluon_attention_forward
+
+    with device_guard(q):
+        if rays is not None:
+            q, k = geo_rope_forward(q, k, rays, pose, ray_freqs, pose_freqs, num_views,
+                                    interleaved, False)
+        out, lse = gluon_attention_forward(q, k, v, softmax_scale)
+    if keep:
+        return out, lse, q, k
+    empty = torch.empty((0,), dtype=q.dtype, device=q.device)
+    return out, lse, empty, empty.clone()
+
+
 def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
                       interleaved: bool, softmax_scale: float, save_rotated: bool,
                       tiles: AttentionTiles | None = None, groups=None):
@@ -192,7 +230,8 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
             or all None for plain attention.
         num_views: ``V``. interleaved: Geo-RoPE pair layout. softmax_scale: ``c`` (any finite).
         save_rotated: also return the rotated q and k (what the backward reads).
-        tiles: default ``attention_tiles(D, q.dtype, rays is not None, target_of(q.device))``.
+        tiles: default: the Gluon forward where it applies (module docstring), else
+            ``attention_tiles(D, q.dtype, rays is not None, target_of(q.device))``.
         groups: ``(table, group_size)``: the int8 ``(B or 1, G, G)`` contiguous table of
             which group of ``group_size`` tokens attends to which; None: no mask.
 
@@ -212,6 +251,10 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
                  for b in _batch_chunks(B)]
         return tuple(_cat_batch(p) for p in zip(*parts))
     has_rope = rays is not None
+    keep = has_rope and save_rotated
+    if _gluon_applies(q, k, v, softmax_scale, tiles, groups):
+        return _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views,
+                              interleaved, softmax_scale, keep)
     if tiles is None:
         tiles = attention_tiles(D, q.dtype, has_rope, target_of(q.device))
     if groups is not None:
@@ -219,7 +262,6 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     q, k, v = _unit_last(q), _unit_last(k), _unit_last(v)
     out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, S), dtype=torch.float32, device=q.device)
-    keep = has_rope and save_rotated
     if B * S * H == 0:
         def empty(x):
             return torch.empty(x.shape if keep else (0,), dtype=q.dtype, device=q.device)
