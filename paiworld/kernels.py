@@ -4,6 +4,10 @@
   module holds the ``@triton.jit`` angle and rotation helpers the attention kernels reuse.
 - ``attention``: flash-style cross-view attention with Geo-RoPE folded in, forward and
   backward.
+- ``attention_gluon``: the attention forward for sm_90 in Gluon (TMA, mbarrier rings,
+  warpgroup MMA, warp specialisation), which ``attention``'s launcher runs where it applies.
+- ``rope``, ``qk_norm_rope``: rotary embedding from precomputed angles, and the per-head
+  RMSNorm fused with either rotation.
 - ``relation_loss``: the anchor-sampled relation loss with its gradient.
 
 Each subpackage reads top-down in layers, one file each: ``kernel``/``forward``/``backward``
