@@ -4,6 +4,7 @@ attention and RMSNorm + RoPE peers computing one thing each, and the two-tree co
 pairing of rounds."""
 import json
 
+import pytest
 import torch
 
 from benchmarks import bench_attention_masks, bench_qk_norm_rope, bench_train_step, compare
@@ -134,3 +135,16 @@ def test_qk_norm_rope_peers_agree():
             got = peer(q, k, wq, wk, rotation)
             for a, b in zip(got, want):
                 assert torch.allclose(a, b, atol=1e-5), (name, (a - b).abs().max())
+
+
+@pytest.mark.slow
+def test_qk_norm_rope_tile_sweep_runs_on_the_interpreter(capsys):
+    """The fused RMSNorm + RoPE tile sweep at its smoke size: every candidate's backward gives
+    the first one's dq (the table's difference column reads 0 or rounding)."""
+    from benchmarks import tune_qk_norm_rope
+
+    tune_qk_norm_rope.main(["--smoke"])
+    table = capsys.readouterr().out.split("=== qk_norm_rope tile sweep ===")[1]
+    rows = [line for line in table.splitlines() if line.startswith("bwd")]
+    assert len(rows) == len(tune_qk_norm_rope.CANDIDATES)
+    assert all(float(line.rsplit(" ", 1)[1]) < 1e-4 for line in rows), table

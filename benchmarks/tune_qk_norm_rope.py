@@ -1,0 +1,99 @@
+"""Sweep the tiles of the fused RMSNorm + rotary kernels on the GPU and print the table.
+
+    python -m benchmarks.tune_qk_norm_rope
+    TRITON_INTERPRET=1 python -m benchmarks.tune_qk_norm_rope --smoke
+
+At the benchmark shape (bf16, B 8, S 3600 as 3 views, H 40, D 128, Geo-RoPE, interleaved)
+every tile of ``CANDIDATES`` (tokens per program, heads per step, warps) runs the backward
+launcher alone, then the forward's: median ms (``do_bench``), GB/s for the bytes each moves
+(backward: q, k, their gradients read, dq, dk written; forward: q, k read, outputs written)
+and the share of the copy ceiling measured in the same run, and the largest difference of dq
+to the first candidate's (a broken tile shows there). ``--smoke`` runs a tiny shape on the
+CPU interpreter to check the script itself. The winner goes into
+``kernels/qk_norm_rope/tiles.py``.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from benchmarks.harness import measure_ceilings
+from paiworld import geo_rope_frequencies
+from paiworld.kernels.geo_rope.tiles import GeoRopeTiles
+from paiworld.kernels.qk_norm_rope.launch import qk_norm_rope_backward, qk_norm_rope_forward
+from paiworld.kernels.qk_norm_rope.tiles import qk_norm_rope_tiles
+
+# (tokens per program, heads per loop step, warps)
+CANDIDATES = ((2, 8, 4), (4, 4, 4), (4, 8, 4), (8, 4, 4), (16, 2, 4), (2, 4, 4), (1, 8, 4),
+              (8, 2, 4), (4, 8, 8), (2, 8, 8))
+
+
+def _median_ms(fn, device) -> float:
+    if device.type == "cuda":
+        from triton.testing import do_bench
+
+        return do_bench(fn, warmup=25, rep=200, return_mode="median")
+    fn()
+    t0 = time.perf_counter()
+    fn()
+    return (time.perf_counter() - t0) * 1e3
+
+
+def _inputs(B, V, L, H, D, dtype, device):
+    S = V * L
+    q, k, g_q, g_k = (torch.randn(B, S, H, D, device=device, dtype=dtype) for _ in range(4))
+    weights = [torch.randn(D, device=device) for _ in range(2)]
+    rays = torch.nn.functional.normalize(torch.randn(1, S, 3, device=device), dim=-1)
+    pose = torch.randn(1, V, 12, device=device)
+    geometry = (rays.expand(B, -1, -1), pose.expand(B, -1, -1),
+                *geo_rope_frequencies(D, device=device), V)
+    return q, k, g_q, g_k, weights, geometry
+
+
+def _row(kind, tiles, ms, nbytes, copy_gbps, diff="") -> str:
+    gbps = nbytes / ms / 1e6
+    return (f"{kind} t{tiles.block_t:<2d} h{tiles.block_h:<2d} w{tiles.num_warps}: {ms:7.3f} ms "
+            f"{gbps:6.0f} GB/s {gbps / copy_gbps:4.0%} of copy {diff}")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--smoke", action="store_true", help="a tiny shape on the CPU")
+    args = parser.parse_args(argv)
+    device = torch.device("cpu" if args.smoke else "cuda")
+    dtype = torch.float32 if args.smoke else torch.bfloat16
+    B, V, L, H, D = (1, 3, 4, 3, 32) if args.smoke else (8, 3, 1200, 40, 128)
+    q, k, g_q, g_k, (w_q, w_k), geometry = _inputs(B, V, L, H, D, dtype, device)
+    copy_gbps = measure_ceilings(device, quick=args.smoke)["copy_gbps"]
+    lines = [f"B {B}, S {V * L}, H {H}, D {D}, {dtype}; copy {copy_gbps:.0f} GB/s; policy: "
+             f"forward {qk_norm_rope_tiles(H, D, q.element_size(), False)}, "
+             f"backward {qk_norm_rope_tiles(H, D, q.element_size(), True)}"]
+    print(lines[-1], flush=True)
+    token_bytes = q.numel() * q.element_size()
+    first = None
+    for bt, bh, warps in CANDIDATES:
+        tiles = GeoRopeTiles(block_t=bt, block_h=bh, num_warps=warps)
+
+        def backward():
+            return qk_norm_rope_backward(g_q, g_k, q, k, w_q, w_k, 1e-6, None, geometry, True,
+                                         tiles)
+        dq = backward()[0].float()
+        first = dq if first is None else first
+        diff = f"max |dq - first| {(dq - first).abs().max().item():.1e}"
+        lines.append(_row("bwd", tiles, _median_ms(backward, device), 6 * token_bytes,
+                          copy_gbps, diff))
+        print(lines[-1], flush=True)
+    for bt, bh, warps in CANDIDATES:
+        tiles = GeoRopeTiles(block_t=bt, block_h=bh, num_warps=warps)
+        ms = _median_ms(lambda: qk_norm_rope_forward(q, k, w_q, w_k, 1e-6, None, geometry,
+                                                     True, tiles), device)
+        lines.append(_row("fwd", tiles, ms, 4 * token_bytes, copy_gbps))
+        print(lines[-1], flush=True)
+    print("\n=== qk_norm_rope tile sweep ===")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
