@@ -69,7 +69,8 @@ def test_cross_view_attention_passes_the_view_mask():
     eye = torch.eye(V, dtype=torch.bool)
     own = layer(x, cond, cams, eye)
     bumped = x.clone()
-    bumped[:, :, 1] += 1.0
+    # Noise, not a constant: the layer's norm removes a constant added to every channel.
+    bumped[:, :, 1] += torch.randn_like(bumped[:, :, 1])
     assert_close("view 0 with its own view only", layer(bumped, cond, cams, eye)[:, :, 0],
                  own[:, :, 0], atol=1e-6)
     assert not torch.allclose(layer(bumped, cond, cams)[:, :, 0], layer(x, cond, cams)[:, :, 0])
