@@ -9,7 +9,11 @@ that for the backward (forward+backward 3.5x). Tokens are ``(B, S, H, D)`` for e
 SDPA and FlexAttention get the ``(B, H, S, D)`` views of the same tensors (no copies), as a
 user of this layout would call them. Peers without Geo-RoPE (SDPA backends, FlexAttention,
 Triton plain) are the ceiling the fused kernel is measured against; the ``+ Geo-RoPE`` rows
-compute the op.
+compute the op. On a compute capability 9.0 GPU the D 128 and D 64 shapes (and the quick one)
+also time the Gluon forward (``kernels/attention_gluon``; no autograd, so forward cases only):
+on the tokens as given ("gluon (no rope)", next to SDPA cuDNN's) and with Geo-RoPE ("gluon +
+Geo-RoPE": k by the Geo-RoPE kernel, q in the attention kernel). They are left out (and Gluon
+is not imported) on any other device.
 """
 from __future__ import annotations
 
@@ -92,6 +96,24 @@ def _peers(device: torch.device, V: int, geometry):
     }
 
 
+def _gluon_peers(q: torch.Tensor, V: int, geometry):
+    """``{name: fn(q, k, v) -> out}``: the Gluon forward where ``supported(q)`` holds (a
+    compute capability 9.0 GPU; imported only there), else nothing."""
+    if q.device.type != "cuda" or torch.cuda.get_device_capability(q.device) != (9, 0):
+        return {}
+    from paiworld.kernels.attention_gluon.launch import gluon_attention_forward, supported
+
+    if not supported(q):
+        return {}
+    scale = q.shape[-1] ** -0.5
+    geo = (*geometry, V, True)
+    return {
+        "gluon (no rope)": lambda q, k, v: gluon_attention_forward(q, k, v, scale)[0],
+        "gluon + Geo-RoPE": lambda q, k, v: gluon_attention_forward(q, k, v, scale,
+                                                                    geometry=geo)[0],
+    }
+
+
 # The peers timed at the extra head dims: SDPA, the Triton paths and the compiled pipeline.
 _HEAD_DIM_PEERS = ("sdpa cudnn (no rope)", "sdpa flash (no rope)", "triton plain (no rope)",
                    "triton fused + Geo-RoPE", "auto + Geo-RoPE",
@@ -123,6 +145,13 @@ def _shape_cases(device, B, V, L, H, D, dtype, peers=None):
                           flops=flops))
         cases.append(Case("cross_view_attention", "fwd+bwd", shape, dtype_name(dtype), name,
                           fwd_bwd, flops=3.5 * flops, peak_memory=True))
+    for name, fn in (_gluon_peers(q, V, (rays, pose, rf, pf)) if peers is None else {}).items():
+        def fwd(fn=fn):
+            with torch.no_grad():
+                return fn(q, k, v)
+
+        cases.append(Case("cross_view_attention", "fwd", shape, dtype_name(dtype), name, fwd,
+                          flops=flops))
     cases.sort(key=lambda c: c.group)
     return cases
 

@@ -7,7 +7,7 @@ machine without a GPU.
     python -m benchmarks.ptxas_report attention_masked --head-dims 128   # group mask + GQA
     python -m benchmarks.ptxas_report rope                        # the angle RoPE
     python -m benchmarks.ptxas_report qk_norm_rope                # fused RMSNorm + RoPE
-    python -m benchmarks.ptxas_report attention_gluon             # the Gluon forward (sm_90)
+    python -m benchmarks.ptxas_report attention_gluon    # the Gluon forward (sm_90), + Geo-RoPE
 
 Each target runs the launchers at a benchmark shape on CPU tensors with a stand-in Triton
 driver: every launch compiles for sm_90 and returns without running (no kernel executes,
@@ -242,32 +242,48 @@ def qk_norm_rope_report() -> int:
     return over
 
 
-def compile_gluon_attention(D: int, dtype: torch.dtype, S: int, tiles) -> list:
+def compile_gluon_attention(D: int, dtype: torch.dtype, S: int, tiles, rope: str = "",
+                            save_rotated: bool = False) -> list:
     """``[(kernel name, options, compiled)]`` of the Gluon attention forward with ``tiles`` at
-    B 1, H 2 and ``S`` tokens (its kernels compile through the same stand-in driver)."""
+    B 1, H 2 and ``S`` tokens (its kernels compile through the same stand-in driver): plain
+    attention, or with ``rope`` "il" or "half" Geo-RoPE of that pair layout over 3 views (Q in
+    the kernel, K by the Geo-RoPE kernel, whose compile is left out), storing the rotated q
+    with ``save_rotated``."""
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
 
     q = torch.empty(1, S, 2, D, dtype=dtype)
+    geometry = None
+    if rope:
+        V = 3
+        geometry = (torch.empty(1, S, 3), torch.empty(1, V, 12), *geo_rope_frequencies(D), V,
+                    rope == "il")
     compiled = []
     with compile_only(compiled):
-        gluon_attention_forward(q, q, q, D ** -0.5, tiles)
-    return compiled
+        gluon_attention_forward(q, q, q, D ** -0.5, tiles, geometry, save_rotated)
+    return [c for c in compiled if c[0] == "attention_fwd_ws_kernel"]
+
+
+# (label suffix, rope layout, save_rotated) of the Gluon forward's variants.
+GLUON_VARIANTS = (("", "", False), (" rope il", "il", False), (" rope half", "half", False),
+                  (" rope il q_rot", "il", True))
 
 
 def attention_gluon_report(head_dims) -> int:
-    """Both Gluon forward kernels (warp-specialised, pipelined) with their default tiles at S
-    3600, bf16, each head dim of ``head_dims`` the kernels take (64, 128); returns the count
-    of kernels over the shared-memory limit."""
-    from paiworld.kernels.attention_gluon.tiles import KERNELS, gluon_attention_tiles
+    """The Gluon forward (warp-specialised) with its default tiles at S 3600, bf16, each head dim
+    of ``head_dims`` the kernel takes (64, 128): plain, with Geo-RoPE of Q in either pair
+    layout, and storing the rotated q; returns the count of kernels over the shared-memory
+    limit."""
+    from paiworld.kernels.attention_gluon.tiles import gluon_attention_tiles
 
     over = 0
     for D in (d for d in head_dims if d in (64, 128)):
-        for kernel in KERNELS:
-            tiles = gluon_attention_tiles(D, torch.bfloat16, 3600, kernel)
-            compiled = compile_gluon_attention(D, torch.bfloat16, 3600, tiles)
-            meta = {"BLOCK_M": tiles.block_m, "BLOCK_N": tiles.block_n,
-                    "num_warps": tiles.num_warps, "num_stages": tiles.stages}
-            over += report(f"gluon {kernel} D{D}", [(n, meta, c) for n, _, c in compiled])
+        tiles = gluon_attention_tiles(D, torch.bfloat16, 3600)
+        meta = {"BLOCK_M": tiles.block_m, "BLOCK_N": tiles.block_n,
+                "num_warps": tiles.num_warps, "num_stages": tiles.stages}
+        for suffix, rope, save_rotated in GLUON_VARIANTS:
+            compiled = compile_gluon_attention(D, torch.bfloat16, 3600, tiles, rope,
+                                               save_rotated)
+            over += report(f"gluon ws D{D}{suffix}", [(n, meta, c) for n, _, c in compiled])
     return over
 
 

@@ -1,10 +1,11 @@
 """The Gluon attention forward (sm_90) against the float64 reference.
 
-The ``gpu`` tests run the kernels on a compute capability 9.0 device (skipped elsewhere) for both
-kernels of ``kernels/attention_gluon`` (warp-specialised and single-partition pipelined):
-tolerance the flash-attn way, error against float64 at most 2x the error of PyTorch computing
-the same attention in the inputs' dtype, plus 1e-3. The CPU test compiles both kernels for
-sm_90 (Triton's bundled ptxas, nothing run) and checks registers and shared memory.
+The ``gpu`` tests run the warp-specialised kernel of ``kernels/attention_gluon`` on a compute
+capability 9.0 device (skipped elsewhere), on rotated q and k and with Geo-RoPE (k by the
+Geo-RoPE kernel, q in the attention kernel): tolerance the flash-attn way, error against
+float64 at most 2x the error of PyTorch computing the same attention (and rotation) in the
+inputs' dtype, plus 1e-3. The CPU test compiles every variant for sm_90 (Triton's bundled
+ptxas, nothing run) and checks registers and shared memory.
 """
 from __future__ import annotations
 
@@ -16,10 +17,10 @@ import sys
 import pytest
 import torch
 
-from tests.utils import REPO, assert_flash_close, poison_allocator
+from paiworld import reference
+from tests.utils import REPO, assert_flash_close, poison_allocator, random_geometry
 
 F64 = torch.float64
-KERNELS = ("ws", "pipelined")
 
 
 def _hopper() -> bool:
@@ -30,12 +31,10 @@ def _hopper() -> bool:
 hopper_only = pytest.mark.skipif(not _hopper(), reason="needs a compute capability 9.0 GPU")
 
 
-def _forward(q, k, v, scale, kernel):
+def _forward(q, k, v, scale, geometry=None, save_rotated=False):
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
-    from paiworld.kernels.attention_gluon.tiles import gluon_attention_tiles
 
-    B, S, H, D = q.shape
-    return gluon_attention_forward(q, k, v, scale, gluon_attention_tiles(D, q.dtype, S, kernel))
+    return gluon_attention_forward(q, k, v, scale, None, geometry, save_rotated)
 
 
 def _reference(q, k, v, scale):
@@ -54,21 +53,44 @@ def _same_dtype(q, k, v, scale):
     return (p @ vh).transpose(1, 2), torch.logsumexp(s.float(), -1)
 
 
-def _check(q, k, v, kernel, scale=None):
+def _rotated(q, k, geometry):
+    """``(q_r, k_r)``: the reference Geo-RoPE in the tokens' dtype (float32 math, rounded)."""
+    rays, pose, ray_freqs, pose_freqs, V, interleaved = geometry
+    return reference.geo_rope_qk(q, k, rays, pose, ray_freqs, pose_freqs, num_views=V,
+                                 interleaved=interleaved)
+
+
+def _expected(q, k, v, scale, geometry):
+    """``(float64 reference, PyTorch in q's dtype)``, each ``(out, lse)``."""
+    if geometry is None:
+        return _reference(q, k, v, scale), _same_dtype(q, k, v, scale)
+    rays, pose, ray_freqs, pose_freqs, V, interleaved = geometry
+    ref = reference.cross_view_attention(
+        q.to(F64), k.to(F64), v.to(F64), num_views=V, rays=rays, pose=pose,
+        ray_freqs=ray_freqs, pose_freqs=pose_freqs, interleaved=interleaved,
+        softmax_scale=scale, return_lse=True)
+    return ref, _same_dtype(*_rotated(q, k, geometry), v, scale)
+
+
+def _check(q, k, v, scale=None, geometry=None):
     scale = q.shape[-1] ** -0.5 if scale is None else scale
     poison_allocator(q.device)
-    out, lse = _forward(q, k, v, scale, kernel)
+    out, lse = _forward(q, k, v, scale, geometry)
     B, S, H, D = q.shape
     assert out.shape == (B, S, H, D) and out.dtype == q.dtype and out.is_contiguous()
     assert lse.shape == (B, H, S) and lse.dtype == torch.float32 and lse.is_contiguous()
-    ref_out, ref_lse = _reference(q, k, v, scale)
-    base_out, base_lse = _same_dtype(q, k, v, scale)
+    (ref_out, ref_lse), (base_out, base_lse) = _expected(q, k, v, scale, geometry)
     assert_flash_close("out", out, ref_out, base_out, atol=1e-3)
     assert_flash_close("lse", lse, ref_lse, base_lse, atol=1e-3)
 
 
 def _tokens(B, S, H, D, dtype):
     return [torch.randn(B, S, H, D, device="cuda", dtype=dtype) for _ in range(3)]
+
+
+def _geometry(B, S, V, D, interleaved):
+    """``(rays, pose, ray_freqs, pose_freqs, V, interleaved)``: random cameras, float32."""
+    return (*random_geometry(B, S, V, D, device="cuda"), V, interleaved)
 
 
 # (B, S, H, D, dtype): tails of every kind (S below, at and past one block; partial Q tiles).
@@ -82,57 +104,105 @@ SHAPES = {
     "S1-D128-bf16": (2, 1, 2, 128, torch.bfloat16),
     "S257-D128-fp16": (1, 257, 3, 128, torch.float16),
 }
+# (B, S, H, D, dtype, V) with Geo-RoPE: 1, 3 and 5 views, partial key blocks and Q tiles
+# (a single one below 128 tokens; 3600 = 28 blocks of 128 + 16, and 18 Q tiles of 192 + 144).
+ROPE_SHAPES = {
+    "S113-V1-D64-bf16": (2, 113, 3, 64, torch.bfloat16, 1),
+    "S111-V3-D128-fp16": (2, 111, 2, 128, torch.float16, 3),
+    "S115-V5-D64-fp16": (1, 115, 2, 64, torch.float16, 5),
+    "S3600-V3-D128-bf16": (1, 3600, 2, 128, torch.bfloat16, 3),
+    "S3600-V5-D64-bf16": (1, 3600, 3, 64, torch.bfloat16, 5),
+    "S3600-V1-D128-fp16": (1, 3600, 1, 128, torch.float16, 1),
+}
+LAYOUTS = {"interleaved": True, "rotate-half": False}
 
 
 @pytest.mark.gpu
 @hopper_only
-@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("shape", list(SHAPES), ids=list(SHAPES))
-def test_gluon_parity(shape, kernel):
-    _check(*_tokens(*SHAPES[shape]), kernel)
+def test_gluon_parity(shape):
+    _check(*_tokens(*SHAPES[shape]))
 
 
 @pytest.mark.gpu
 @hopper_only
-@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+@pytest.mark.parametrize("shape", list(ROPE_SHAPES), ids=list(ROPE_SHAPES))
+def test_gluon_geo_rope_parity(shape, layout):
+    B, S, H, D, dtype, V = ROPE_SHAPES[shape]
+    _check(*_tokens(B, S, H, D, dtype), geometry=_geometry(B, S, V, D, LAYOUTS[layout]))
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("layout", list(LAYOUTS))
 @pytest.mark.parametrize("D", [64, 128])
-def test_gluon_strided_inputs(D, kernel):
+def test_gluon_geo_rope_saves_rotated(D, layout):
+    """Strided q, k, v (slices of a packed qkv) and strided geometry; the rotated q and k
+    returned are the reference Geo-RoPE's (every row of the last, partial Q tile written), and
+    attention of the saved q_rot, k_rot without geometry gives the same bits."""
+    B, S, H, V = 2, 300, 3, 3
+    q, k, v = torch.randn(B, S, 3, H, D, device="cuda", dtype=torch.bfloat16).unbind(2)
+    rays, pose, ray_freqs, pose_freqs = random_geometry(B, S, V, D, device="cuda")
+    rays = torch.cat([rays, rays[..., :1]], -1)[..., :3]
+    pose = pose.transpose(1, 2).contiguous().transpose(1, 2)
+    ray_freqs = ray_freqs.repeat_interleave(2)[::2]
+    geometry = (rays, pose, ray_freqs, pose_freqs, V, LAYOUTS[layout])
+    assert not (q.is_contiguous() or rays.is_contiguous() or pose.is_contiguous())
+    _check(q, k, v, geometry=geometry)
+    poison_allocator("cuda")
+    out, lse, q_rot, k_rot = _forward(q, k, v, D ** -0.5, geometry, save_rotated=True)
+    assert q_rot.shape == k_rot.shape == q.shape and q_rot.is_contiguous()
+    assert bool(torch.isfinite(q_rot).all()), "q_rot not all written"
+    ref = reference.geo_rope_qk(q.to(F64), k.to(F64), *geometry[:4], num_views=V,
+                                interleaved=LAYOUTS[layout])
+    for name, mine, exact, base in zip(("q_rot", "k_rot"), (q_rot, k_rot), ref,
+                                       _rotated(q, k, geometry)):
+        assert_flash_close(name, mine, exact, base, atol=1e-3)
+    plain_out, plain_lse = _forward(q_rot, k_rot, v, D ** -0.5)
+    assert torch.equal(out, plain_out) and torch.equal(lse, plain_lse)
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("D", [64, 128])
+def test_gluon_strided_inputs(D):
     """q, k, v as slices of a packed (B, S, 3, H, D) qkv, and as (B, H, S, D) transposes."""
     B, S, H = 2, 300, 3
     qkv = torch.randn(B, S, 3, H, D, device="cuda", dtype=torch.bfloat16)
     q, k, v = qkv.unbind(2)
     assert not q.is_contiguous()
-    _check(q, k, v, kernel)
+    _check(q, k, v)
     q, k, v = (torch.randn(B, H, S, D, device="cuda", dtype=torch.float16).transpose(1, 2)
                for _ in range(3))
-    _check(q, k, v, kernel, scale=0.3)
+    _check(q, k, v, scale=0.3)
 
 
 @pytest.mark.gpu
 @hopper_only
-@pytest.mark.parametrize("kernel", KERNELS)
-def test_gluon_poisoned_outputs_are_all_written(kernel):
+@pytest.mark.parametrize("rope", [False, True])
+def test_gluon_poisoned_outputs_are_all_written(rope):
     """Outputs come from torch.empty on NaN-poisoned memory: every element, the rows of the
     last (partial) Q tile included, is written and finite."""
     for B, S, H, D in ((3, 77, 2, 128), (2, 200, 3, 64), (1, 129, 1, 128)):
         q, k, v = _tokens(B, S, H, D, torch.bfloat16)
+        geometry = _geometry(B, S, 1, D, True) if rope else None
         poison_allocator("cuda")
-        out, lse = _forward(q, k, v, D ** -0.5, kernel)
+        out, lse = _forward(q, k, v, D ** -0.5, geometry)
         assert bool(torch.isfinite(out).all()), f"B{B} S{S}: out not all written"
         assert bool(torch.isfinite(lse).all()), f"B{B} S{S}: lse not all written"
 
 
 @pytest.mark.gpu
 @hopper_only
-@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("where", ["q", "k", "v"])
-def test_gluon_nan_in_nan_out(where, kernel):
+def test_gluon_nan_in_nan_out(where):
     """A NaN in q poisons its query's row (out and lse), in k its head's every row, in v one
     channel of its head: the same pattern as the float64 reference, the rest finite."""
     B, S, H, D = 2, 150, 2, 64
     tensors = dict(zip("qkv", _tokens(B, S, H, D, torch.bfloat16)))
     tensors[where][1, 5, 1, 3] = float("nan")
-    out, lse = _forward(tensors["q"], tensors["k"], tensors["v"], D ** -0.5, kernel)
+    out, lse = _forward(tensors["q"], tensors["k"], tensors["v"], D ** -0.5)
     ref_out, ref_lse = _reference(tensors["q"], tensors["k"], tensors["v"], D ** -0.5)
     assert bool(ref_out.isnan().any())
     assert torch.equal(out.isnan(), ref_out.isnan()), (
@@ -143,30 +213,41 @@ def test_gluon_nan_in_nan_out(where, kernel):
 
 @pytest.mark.gpu
 @hopper_only
-def test_gluon_lse_feeds_the_triton_backward():
-    """The Triton backward, given the Gluon forward's out and lse, gives the gradients it gives
-    from its own forward's."""
+@pytest.mark.parametrize("rope", [False, True])
+def test_gluon_lse_feeds_the_triton_backward(rope):
+    """The Triton backward, given the Gluon forward's out and lse (and with Geo-RoPE its saved
+    rotated q and k), gives the gradients it gives from its own forward's."""
     from paiworld.kernels.attention import launch
 
-    B, S, H, D = 1, 333, 2, 128
+    B, S, H, D, V = 1, 333, 2, 128, 3
     q, k, v = _tokens(B, S, H, D, torch.bfloat16)
     dout = torch.randn_like(q)
-    out, lse = _forward(q, k, v, D ** -0.5, "ws")
-    mine = launch.attention_backward(dout, None, q, k, v, out, lse, None, None, None, None, 1,
-                                     False, D ** -0.5)
-    ref_out, ref_lse, _, _ = launch.attention_forward(q, k, v, None, None, None, None, 1, False,
-                                                      D ** -0.5, False)
-    theirs = launch.attention_backward(dout, None, q, k, v, ref_out, ref_lse, None, None, None,
-                                       None, 1, False, D ** -0.5)
+    geo = (None,) * 4
+    if rope:
+        geometry = _geometry(B, S, V, D, False)
+        geo = geometry[:4]
+        out, lse, q_rot, k_rot = _forward(q, k, v, D ** -0.5, geometry, save_rotated=True)
+    else:
+        out, lse = _forward(q, k, v, D ** -0.5)
+        q_rot, k_rot = q, k
+    mine = launch.attention_backward(dout, None, q_rot, k_rot, v, out, lse, *geo, V, False,
+                                     D ** -0.5)
+    ref_out, ref_lse, ref_q, ref_k = launch.attention_forward(q, k, v, *geo, V, False,
+                                                              D ** -0.5, rope)
+    if not rope:
+        ref_q, ref_k = q, k
+    theirs = launch.attention_backward(dout, None, ref_q, ref_k, v, ref_out, ref_lse, *geo, V,
+                                       False, D ** -0.5)
     for name, a, b in zip(("dq", "dk", "dv"), mine, theirs):
         assert torch.allclose(a.float(), b.float(), atol=2e-2, rtol=2e-2), name
 
 
-def test_gluon_kernels_compile_for_sm90():
-    """Both kernels with their default tiles at D 64 and 128 compile for sm_90 (the stand-in
-    driver of ``benchmarks.ptxas_report``, Triton's bundled ptxas; nothing runs): no register
-    spills, shared memory within a block's 227 KiB. A subprocess without the interpreter,
-    which would otherwise take over the jit functions Gluon borrows from Triton."""
+def test_gluon_kernel_compiles_for_sm90():
+    """The kernel with its default tiles at D 64 and 128, plain and with Geo-RoPE of Q (both
+    pair layouts, and storing the rotated q), compiles for sm_90 (the stand-in driver of
+    ``benchmarks.ptxas_report``, Triton's bundled ptxas; nothing runs): no register spills,
+    shared memory within a block's 227 KiB. A subprocess without the interpreter, which would
+    otherwise take over the jit functions Gluon borrows from Triton."""
     from benchmarks import ptxas_report
 
     if not os.path.exists(ptxas_report._PTXAS):
@@ -176,8 +257,11 @@ def test_gluon_kernels_compile_for_sm90():
                           "--head-dims", "64", "128"], env=env, capture_output=True,
                          text=True, timeout=600, cwd=REPO)
     lines = [line for line in run.stdout.splitlines() if "smem" in line]
-    assert run.returncode == 0 and len(lines) == 2 * len(KERNELS), (
+    assert run.returncode == 0 and len(lines) == 2 * len(ptxas_report.GLUON_VARIANTS), (
         run.stdout + run.stderr[-4000:])
+    assert sum("rope" in line for line in lines) == 2 * (len(ptxas_report.GLUON_VARIANTS) - 1)
     for line in lines:
         spill = re.search(r"spill\s+(\d+) B", line)
+        smem = re.search(r"smem\s+([\d.]+) KiB", line)
         assert spill and int(spill.group(1)) == 0, line
+        assert smem and float(smem.group(1)) <= 227, line

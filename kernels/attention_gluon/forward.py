@@ -1,8 +1,10 @@
-"""Gluon attention forward kernels for sm_90: TMA loads into mbarrier-guarded shared-memory
-rings, wgmma (``warpgroup_mma``) for both products, FlashAttention-3's intra-warpgroup overlap.
+"""Gluon attention forward kernel for sm_90: TMA loads into mbarrier-guarded shared-memory
+rings, wgmma (``warpgroup_mma``) for both products, FlashAttention-3's intra-warpgroup overlap,
+warp specialisation (a TMA producer warp, consumer warpgroups).
 
-Math per batch ``b`` and head ``h`` over ``S`` tokens (q and k arrive rotated by Geo-RoPE, so
-this is plain full softmax attention):
+Math per batch ``b`` and head ``h`` over ``S`` tokens (k arrives rotated by Geo-RoPE; q too,
+or with ``HAS_ROPE`` each consumer rotates its Q tile, ``rotation.py``; then this is plain
+full softmax attention):
 
     s   = c q k^T                       (c = softmax_scale > 0)
     lse = logsumexp(s, -1)              (natural log, float32, ``(B, H, S)``)
@@ -32,23 +34,21 @@ Per warpgroup of 64 query rows the key loop is pipelined across the two products
                   wait for O (P_{j-1} stays live until then: it is a register operand);
                   O *= alpha_j.
 
-K and V have separate barriers (S_j starts once K_j lands). Two kernels share that loop:
+``gl.warp_specialize`` runs ``CONSUMERS`` consumer warpgroups (the default partition and
+``CONSUMERS - 1`` workers, 4 warps each, one 64-row Q tile each) and a 1-warp producer that
+loads the Q tiles and streams K and V through rings of ``STAGES`` slots. K and V have separate
+barriers (S_j starts once K_j lands). Each slot has a "ready" barrier (count 1: the producer's
+``expect`` counts the bytes of one box) and an "empty" barrier (count ``CONSUMERS``: every
+consumer arrives once per use, after the wgmma reading it completed). The producer waits
+"empty" with the flipped phase, so the first pass over the ring does not block (a fresh
+barrier's previous phase counts as complete). Register budgets move to the consumers with
+``setmaxnreg`` (the launch's ``maxnreg`` sets the total). With ``PINGPONG`` the consumers issue
+their wgmmas in turn (``_ws_step``).
 
-- ``attention_fwd_pipelined_kernel``: one partition of ``num_warps`` warps (warpgroups stacked
-  along the rows, 64 rows each). The same warps issue the TMA loads: K and V rings of
-  ``STAGES`` slots with one "ready" mbarrier per slot (``expect`` counts the bytes of one box).
-  A slot is refilled as soon as its last reader is done: K_j's slot right after S_j completes,
-  V_{j-1}'s after O completes; a CTA barrier first, since each warpgroup waits only for its own
-  wgmmas and the TMA is issued by one thread.
-- ``attention_fwd_ws_kernel``: ``gl.warp_specialize`` with ``CONSUMERS`` consumer warpgroups
-  (the default partition and ``CONSUMERS - 1`` workers, 4 warps each, one 64-row Q tile each)
-  and a 1-warp producer that loads the Q tiles and streams K and V through the rings. Each slot
-  has a "ready" barrier (count 1: the producer's ``expect``) and an "empty" barrier (count
-  ``CONSUMERS``: every consumer arrives once per use, after the wgmma reading it completed).
-  The producer waits "empty" with the flipped phase, so the first pass over the ring does not
-  block (a fresh barrier's previous phase counts as complete). Register budgets move to the
-  consumers with ``setmaxnreg`` (the launch's ``maxnreg`` sets the total). With ``PINGPONG``
-  the consumers issue their wgmmas in turn (``_ws_step``).
+With ``HAS_ROPE`` a consumer rotates its Q tile in shared memory between the Q barrier and its
+first wgmma (the other consumers' tiles and the K/V loads are not held up); with
+``SAVE_Q_ROT`` it also stores the rotated tile (one TMA store, waited for before the epilogue
+reuses the tile's shared memory) for a backward that reads rotated q.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
@@ -56,7 +56,9 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
                                                               tma, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
-__all__ = ["attention_fwd_pipelined_kernel", "attention_fwd_ws_kernel"]
+from .rotation import rotate_q_tile
+
+__all__ = ["attention_fwd_ws_kernel"]
 
 _LN2 = gl.constexpr(0.6931471805599453)
 
@@ -76,11 +78,11 @@ def _tile(box):
 
 
 @gluon.jit
-def _load_box(desc, box, bar, b, row, h, pred=True):
+def _load_box(desc, box, bar, b, row, h):
     """TMA copy of the box at token ``row`` of batch ``b``, head ``h``; ``bar`` completes when
     its bytes have landed (``expect`` is this phase's one arrival)."""
-    mbarrier.expect(bar, desc.block_type.nbytes, pred)
-    tma.async_copy_global_to_shared(desc, [b, row, h, 0], bar, box, pred)
+    mbarrier.expect(bar, desc.block_type.nbytes)
+    tma.async_copy_global_to_shared(desc, [b, row, h, 0], bar, box)
 
 
 @gluon.jit
@@ -128,106 +130,6 @@ def _issue_scores(q, k_box, s_layout: gl.constexpr):
     COLS: gl.constexpr = k_box.shape[1]
     s = gl.zeros([ROWS, COLS], gl.float32, s_layout)
     return warpgroup_mma(q, _tile(k_box).permute((1, 0)), s, use_acc=False, is_async=True)
-
-
-@gluon.jit
-def _pipelined_step(j, q, p, o, m_i, l_i, qk_scale, S, descs, rings, bars, b, h, n_blocks,
-                    MASKED: gl.constexpr, s_layout: gl.constexpr, o_layout: gl.constexpr,
-                    dtype: gl.constexpr):
-    """Key block ``j >= 1`` of the single-partition kernel (module docstring): refills K_j's
-    slot with K_{j+STAGES} once S_j is done and V_{j-1}'s with V_{j-1+STAGES} once O is."""
-    k_desc, v_desc = descs
-    k_ring, v_ring = rings
-    k_bars, v_bars = bars
-    STAGES: gl.constexpr = k_ring.shape[0]
-    BLOCK_N: gl.constexpr = k_ring.shape[2]
-    slot = j % STAGES
-    prev = (j - 1) % STAGES
-    mbarrier.wait(k_bars.index(slot), (j // STAGES) & 1)
-    s = _issue_scores(q, k_ring.index(slot), s_layout)
-    mbarrier.wait(v_bars.index(prev), ((j - 1) // STAGES) & 1)
-    o = warpgroup_mma(p, _tile(v_ring.index(prev)), o, is_async=True)
-    s = warpgroup_mma_wait(1, deps=[s])
-    gl.thread_barrier()
-    _load_box(k_desc, k_ring.index(slot), k_bars.index(slot), b, (j + STAGES) * BLOCK_N, h,
-              j + STAGES < n_blocks)
-    p_next, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, j * BLOCK_N, S, MASKED,
-                                            s_layout, o_layout, dtype)
-    o, p = warpgroup_mma_wait(0, deps=[o, p])
-    gl.thread_barrier()
-    _load_box(v_desc, v_ring.index(prev), v_bars.index(prev), b, (j - 1 + STAGES) * BLOCK_N,
-              h, j - 1 + STAGES < n_blocks)
-    o = o * gl.expand_dims(alpha, 1)
-    return p_next, o, m_i, l_i
-
-
-@gluon.jit
-def attention_fwd_pipelined_kernel(
-    # TMA descriptors over q, k, v, out (B, S, H, D) 16-bit: boxes [1, BLOCK_M, 1, D] (q,
-    # out), [1, BLOCK_N, 1, D] (k, v); one program per (Q block, head, batch)
-    q_desc, k_desc, v_desc, o_desc,
-    # pointers
-    lse_ptr,              # (B, H, S) float32, contiguous
-    # sizes
-    S,                    # tokens per sequence (keys and queries)
-    # scalars
-    qk_scale,             # softmax_scale * log2(e), > 0
-    # meta-parameters
-    STAGES: gl.constexpr,     # slots of the K and V rings (shared memory per slot: 2 boxes)
-    num_warps: gl.constexpr,  # 4 per 64 query rows: fixes the wgmma layouts' warp split
-):
-    BLOCK_M: gl.constexpr = q_desc.block_type.shape[1]
-    BLOCK_N: gl.constexpr = k_desc.block_type.shape[1]
-    HEAD_DIM: gl.constexpr = q_desc.block_type.shape[3]
-    dtype: gl.constexpr = q_desc.dtype
-    s_layout: gl.constexpr = _mma_layout(num_warps, BLOCK_N)
-    o_layout: gl.constexpr = _mma_layout(num_warps, HEAD_DIM)
-    h = gl.program_id(1)
-    b = gl.program_id(2)
-    start_m = gl.program_id(0) * BLOCK_M
-    q_box = gl.allocate_shared_memory(dtype, q_desc.block_type.shape, q_desc.layout)
-    k_ring = gl.allocate_shared_memory(dtype, [STAGES] + k_desc.block_type.shape, k_desc.layout)
-    v_ring = gl.allocate_shared_memory(dtype, [STAGES] + v_desc.block_type.shape, v_desc.layout)
-    q_bar = gl.allocate_shared_memory(gl.int64, [1], mbarrier.MBarrierLayout())
-    k_bars = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
-    v_bars = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
-    mbarrier.init(q_bar, count=1)
-    for i in gl.static_range(STAGES):
-        mbarrier.init(k_bars.index(i), count=1)
-        mbarrier.init(v_bars.index(i), count=1)
-    n_blocks = gl.cdiv(S, BLOCK_N)
-    n_full = S // BLOCK_N
-    _load_box(q_desc, q_box, q_bar, b, start_m, h)
-    for i in gl.static_range(STAGES):
-        _load_box(k_desc, k_ring.index(i), k_bars.index(i), b, i * BLOCK_N, h, i < n_blocks)
-        _load_box(v_desc, v_ring.index(i), v_bars.index(i), b, i * BLOCK_N, h, i < n_blocks)
-    q = _tile(q_box)
-    mbarrier.wait(q_bar, 0)
-    mbarrier.wait(k_bars.index(0), 0)
-    s = warpgroup_mma_wait(0, deps=[_issue_scores(q, k_ring.index(0), s_layout)])
-    gl.thread_barrier()
-    _load_box(k_desc, k_ring.index(0), k_bars.index(0), b, STAGES * BLOCK_N, h,
-              STAGES < n_blocks)
-    m_i = gl.full([BLOCK_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
-    l_i = gl.zeros([BLOCK_M], gl.float32, gl.SliceLayout(1, s_layout))
-    p, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, 0, S, True, s_layout, o_layout,
-                                       dtype)
-    o = gl.zeros([BLOCK_M, HEAD_DIM], gl.float32, o_layout)
-    descs = (k_desc, v_desc)
-    rings = (k_ring, v_ring)
-    bars = (k_bars, v_bars)
-    for j in range(1, n_full):
-        p, o, m_i, l_i = _pipelined_step(j, q, p, o, m_i, l_i, qk_scale, S, descs, rings, bars,
-                                         b, h, n_blocks, False, s_layout, o_layout, dtype)
-    if (n_full > 0) & (n_full < n_blocks):
-        p, o, m_i, l_i = _pipelined_step(n_full, q, p, o, m_i, l_i, qk_scale, S, descs, rings,
-                                         bars, b, h, n_blocks, True, s_layout, o_layout, dtype)
-    last = n_blocks - 1
-    mbarrier.wait(v_bars.index(last % STAGES), (last // STAGES) & 1)
-    o = warpgroup_mma(p, _tile(v_ring.index(last % STAGES)), o, is_async=True)
-    o, p = warpgroup_mma_wait(0, deps=[o, p])
-    _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, gl.num_programs(1), start_m, S,
-              s_layout, o_layout)
 
 
 @gluon.jit
@@ -291,13 +193,17 @@ def _ws_step(j, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, rings, bars,
 
 
 @gluon.jit
-def _ws_consumer(c: gl.constexpr, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                 qk_scale, PINGPONG: gl.constexpr):
-    """Consumer warpgroup ``c``: the 64 query rows ``start_m + 64 c`` through the pipelined key
-    loop (module docstring; block 0 and a partial last block masked), then its epilogue."""
+def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.constexpr,
+                 INTERLEAVED: gl.constexpr, SAVE_Q_ROT: gl.constexpr):
+    """Consumer warpgroup ``c``: the 64 query rows ``start_m + 64 c`` (rotated in shared memory
+    first with ``HAS_ROPE``) through the pipelined key loop (module docstring; block 0 and a
+    partial last block masked), then its epilogue."""
+    rings, bars, outs, geo, b, h, H, start_m, S, n_blocks, qk_scale = common
     q_boxes, k_ring, v_ring = rings
     q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars
+    o_desc, q_rot_desc, lse_ptr = outs
     gl.static_assert(c < q_boxes.shape[0], "consumer index")
+    gl.static_assert(HAS_ROPE or not SAVE_Q_ROT, "SAVE_Q_ROT stores the rotated Q tile")
     STAGES: gl.constexpr = k_ring.shape[0]
     SUB_M: gl.constexpr = q_boxes.shape[2]
     BLOCK_N: gl.constexpr = k_ring.shape[2]
@@ -305,9 +211,14 @@ def _ws_consumer(c: gl.constexpr, rings, bars, o_desc, lse_ptr, b, h, H, start_m
     dtype: gl.constexpr = o_desc.dtype
     s_layout: gl.constexpr = _mma_layout(gl.num_warps(), BLOCK_N)
     o_layout: gl.constexpr = _mma_layout(gl.num_warps(), HEAD_DIM)
+    row0 = start_m + c * SUB_M
     q_box = q_boxes.index(c)
     q = _tile(q_box)
     mbarrier.wait(q_bar, 0)
+    if HAS_ROPE:
+        rotate_q_tile(q, geo, b, row0, S, INTERLEAVED)
+        if SAVE_Q_ROT:
+            tma.async_copy_shared_to_global(q_rot_desc, [b, row0, h, 0], q_box)
     mbarrier.wait(k_ready.index(0), 0)
     s = warpgroup_mma_wait(0, deps=[_issue_scores(q, k_ring.index(0), s_layout)])
     mbarrier.arrive(k_empty.index(0), count=1)
@@ -327,25 +238,39 @@ def _ws_consumer(c: gl.constexpr, rings, bars, o_desc, lse_ptr, b, h, H, start_m
     mbarrier.wait(v_ready.index(last), ((n_blocks - 1) // STAGES) & 1)
     o = warpgroup_mma(p, _tile(v_ring.index(last)), o, is_async=True)
     o, p = warpgroup_mma_wait(0, deps=[o, p])
-    _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, start_m + c * SUB_M, S,
-              s_layout, o_layout)
+    if SAVE_Q_ROT:  # the epilogue overwrites the tile that the q_rot store reads
+        tma.store_wait(0)
+    _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S, s_layout, o_layout)
 
 
 @gluon.jit
 def attention_fwd_ws_kernel(
-    # TMA descriptors over q, k, v, out (B, S, H, D) 16-bit: boxes [1, 64, 1, D] (q, out),
-    # [1, BLOCK_N, 1, D] (k, v); one program per (64 CONSUMERS query rows, head, batch)
+    # TMA descriptors over q, k, v, out, q_rot (B, S, H, D) 16-bit: boxes [1, 64, 1, D] (q, out,
+    # q_rot), [1, BLOCK_N, 1, D] (k, v); one program per (64 CONSUMERS query rows, head, batch)
     q_desc, k_desc, v_desc, o_desc,
-    # pointers
+    q_rot_desc,                   # SAVE_Q_ROT: the rotated q's (else out's, never stored to)
+    # pointers (HAS_ROPE: the geometry, float32/float64; else any pointer, never read)
     lse_ptr,                      # (B, H, S) float32, contiguous
+    rays_ptr, pose_ptr,           # (B, S, 3) unit rays, (B, V, 12) view poses
+    ray_freqs_ptr, pose_freqs_ptr,  # (D/4,) each
     # sizes
     S,                            # tokens per sequence (keys and queries)
+    L,                            # HAS_ROPE: tokens per view, S / V
+    # strides (elements) of rays (b, s, component), pose (b, view, feature), the frequencies
+    stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc, stride_rf, stride_pf,
     # scalars
     qk_scale,                     # softmax_scale * log2(e), > 0
     # meta-parameters
     STAGES: gl.constexpr,         # slots of the K and V rings
     CONSUMERS: gl.constexpr,      # consumer warpgroups (2 or 3), 64 query rows each
     PINGPONG: gl.constexpr,       # consumers take turns issuing their wgmmas (_ws_step)
+    # HAS_ROPE: each consumer rotates its Q tile by Geo-RoPE where the tile already sits in
+    # shared memory, so q needs no pass through the Geo-RoPE kernel (a read and a write of all
+    # of q); k still takes that pass, in the launcher, because every Q block reads every K
+    # tile and rotating K here would repeat the work once per Q block.
+    HAS_ROPE: gl.constexpr,
+    INTERLEAVED: gl.constexpr,    # HAS_ROPE: pairs (2p, 2p+1), else rotate-half
+    SAVE_Q_ROT: gl.constexpr,     # HAS_ROPE: also store the rotated Q tiles (for a backward)
     CONSUMER_REGS: gl.constexpr,  # registers per thread of each worker consumer (setmaxnreg)
     PRODUCER_REGS: gl.constexpr,  # registers per thread of the producer warp (setmaxnreg)
     num_warps: gl.constexpr,      # 4: the default partition is one consumer warpgroup
@@ -376,25 +301,23 @@ def attention_fwd_ws_kernel(
     for i in gl.static_range(CONSUMERS):
         mbarrier.init(turns.index(i), count=1)
     n_blocks = gl.cdiv(S, k_desc.block_type.shape[1])
-    H = gl.num_programs(1)
     rings = (q_boxes, k_ring, v_ring)
     bars = (q_bar, k_ready, k_empty, v_ready, v_empty, turns)
+    geo = (rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, L, stride_rb, stride_rs, stride_rc,
+           stride_pb, stride_pv, stride_pc, stride_rf, stride_pf)
+    common = (rings, bars, (o_desc, q_rot_desc, lse_ptr), geo, b, h, gl.num_programs(1),
+              start_m, S, n_blocks, qk_scale)
+    producer_args = ((q_desc, k_desc, v_desc), rings, bars, b, h, start_m, n_blocks)
     if CONSUMERS == 2:
         gl.warp_specialize([
-            (_ws_consumer, (0, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                            qk_scale, PINGPONG)),
-            (_ws_consumer, (1, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                            qk_scale, PINGPONG)),
-            (_ws_producer, ((q_desc, k_desc, v_desc), rings, bars, b, h, start_m, n_blocks))],
-            [4, 1], [CONSUMER_REGS, PRODUCER_REGS])
+            (_ws_consumer, (0, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),
+            (_ws_consumer, (1, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),
+            (_ws_producer, producer_args)], [4, 1], [CONSUMER_REGS, PRODUCER_REGS])
     else:
         gl.static_assert(CONSUMERS == 3, "2 or 3 consumer warpgroups")
         gl.warp_specialize([
-            (_ws_consumer, (0, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                            qk_scale, PINGPONG)),
-            (_ws_consumer, (1, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                            qk_scale, PINGPONG)),
-            (_ws_consumer, (2, rings, bars, o_desc, lse_ptr, b, h, H, start_m, S, n_blocks,
-                            qk_scale, PINGPONG)),
-            (_ws_producer, ((q_desc, k_desc, v_desc), rings, bars, b, h, start_m, n_blocks))],
-            [4, 4, 1], [CONSUMER_REGS, CONSUMER_REGS, PRODUCER_REGS])
+            (_ws_consumer, (0, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),
+            (_ws_consumer, (1, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),
+            (_ws_consumer, (2, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),
+            (_ws_producer, producer_args)], [4, 4, 1],
+            [CONSUMER_REGS, CONSUMER_REGS, PRODUCER_REGS])

@@ -1,9 +1,11 @@
 """Launcher of the Gluon attention forward (sm_90): no autograd; inputs validated with asserts
 (``supported`` says whether a tensor can take this path at all).
 
-The outputs match ``..attention.launch.attention_forward`` for plain attention: out
-``(B, S, H, D)`` contiguous in the tokens' dtype and lse ``(B, H, S)`` float32 contiguous
-(natural log), so the Triton backward can consume them.
+The outputs match ``..attention.launch.attention_forward``: out ``(B, S, H, D)`` contiguous in
+the tokens' dtype and lse ``(B, H, S)`` float32 contiguous (natural log), and with geometry the
+rotated q and k where asked, so the Triton backward can consume them. With geometry k goes
+through the Geo-RoPE kernel (``..geo_rope.launch.geo_rope_forward``) and the attention kernel
+rotates each Q tile itself (``HAS_ROPE``).
 """
 from __future__ import annotations
 
@@ -15,13 +17,15 @@ from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.nvidia.hopper import TensorDescriptor
 
 from .._launch import device_guard
-from .forward import attention_fwd_pipelined_kernel, attention_fwd_ws_kernel
+from ..geo_rope.launch import geo_rope_forward
+from .forward import attention_fwd_ws_kernel
 from .tiles import GluonAttentionTiles, gluon_attention_tiles
 
 __all__ = ["gluon_attention_forward", "supported"]
 
 _LOG2E = 1.4426950408889634
 _GL_DTYPES = {torch.bfloat16: gl.bfloat16, torch.float16: gl.float16}
+_GEOMETRY_DTYPES = (torch.float32, torch.float64)
 # CUDA caps grid axes 1 and 2 (heads, batch) at 65535 programs.
 _MAX_GRID_YZ = 65535
 
@@ -49,21 +53,8 @@ def _descriptor(x: torch.Tensor, rows: int) -> TensorDescriptor:
     return TensorDescriptor(x, list(x.shape), list(x.stride()), box, layout)
 
 
-def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-                            softmax_scale: float, tiles: GluonAttentionTiles | None = None):
-    """Plain full softmax attention forward (q and k already rotated).
-
-    Args:
-        q, k, v: ``(B, S, H, D)``, one shape and dtype (bfloat16 or float16), D 64 or 128, any
-            batch/sequence/head strides with the last dim contiguous and 16-byte aligned
-            strides and base (``supported``).
-        softmax_scale: ``c`` in ``softmax(c q k^T)``, finite and > 0.
-        tiles: default ``gluon_attention_tiles(D, q.dtype, S)``.
-
-    Returns:
-        ``(out, lse)``: out ``(B, S, H, D)`` contiguous in q's dtype, lse ``(B, H, S)`` float32
-        contiguous, ``lse = logsumexp(c q k^T, -1)`` (natural log).
-    """
+def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:
+    """Asserts on the arguments of ``gluon_attention_forward`` (TMA addressing aside)."""
     assert q.dim() == 4 and q.shape == k.shape == v.shape, (q.shape, k.shape, v.shape)
     assert q.dtype in _GL_DTYPES and k.dtype == v.dtype == q.dtype, (q.dtype, k.dtype, v.dtype)
     assert q.device == k.device == v.device, (q.device, k.device, v.device)
@@ -71,25 +62,85 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     B, S, H, D = q.shape
     assert D in (64, 128), D
     assert B <= _MAX_GRID_YZ and H <= _MAX_GRID_YZ, (B, H)
+    assert geometry is not None or not save_rotated, "save_rotated: rotated by what geometry?"
+    if geometry is None:
+        return
+    rays, pose, ray_freqs, pose_freqs, num_views, interleaved = geometry
+    assert isinstance(num_views, int) and num_views > 0 and S % num_views == 0, (S, num_views)
+    assert isinstance(interleaved, bool), interleaved
+    assert rays.shape == (B, S, 3) and pose.shape == (B, num_views, 12), (rays.shape, pose.shape)
+    assert ray_freqs.shape == pose_freqs.shape == (D // 4,), (ray_freqs.shape, pose_freqs.shape)
+    for g in (rays, pose, ray_freqs, pose_freqs):
+        assert g.dtype in _GEOMETRY_DTYPES and g.device == q.device, (g.dtype, g.device)
+
+
+def _geometry_args(geometry, S: int, like: torch.Tensor):
+    """``(pointers, L, strides, INTERLEAVED)`` of the kernel's Geo-RoPE arguments (``like``
+    and zeros stand in, never read, without geometry)."""
+    if geometry is None:
+        return (like,) * 4, 1, (0,) * 8, True
+    rays, pose, ray_freqs, pose_freqs, num_views, interleaved = geometry
+    return ((rays, pose, ray_freqs, pose_freqs), S // num_views,
+            (*rays.stride(), *pose.stride(), ray_freqs.stride(0), pose_freqs.stride(0)),
+            interleaved)
+
+
+def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentionTiles,
+            geometry) -> None:
+    """One launch of the kernel on TMA-addressable q, k, v (k rotated where geometry is given);
+    ``q_rot`` None: the rotated Q tiles are not stored."""
+    B, S, H, D = q.shape
+    rows = tiles.q_rows
+    o_desc = _descriptor(out, rows)
+    descs = (_descriptor(q, rows), _descriptor(k, tiles.block_n), _descriptor(v, tiles.block_n),
+             o_desc, o_desc if q_rot is None else _descriptor(q_rot, rows))
+    geo_ptrs, L, geo_strides, interleaved = _geometry_args(geometry, S, lse)
+    grid = (triton.cdiv(S, tiles.block_m), H, B)
+    attention_fwd_ws_kernel[grid](
+        *descs, lse, *geo_ptrs, S, L, *geo_strides, softmax_scale * _LOG2E,
+        STAGES=tiles.stages, CONSUMERS=tiles.consumers, PINGPONG=tiles.pingpong,
+        HAS_ROPE=geometry is not None, INTERLEAVED=interleaved, SAVE_Q_ROT=q_rot is not None,
+        CONSUMER_REGS=tiles.consumer_regs, PRODUCER_REGS=tiles.producer_regs,
+        num_warps=tiles.num_warps, maxnreg=tiles.maxnreg)
+
+
+def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                            softmax_scale: float, tiles: GluonAttentionTiles | None = None,
+                            geometry=None, save_rotated: bool = False):
+    """Full softmax attention forward of q and k as given, or rotated by Geo-RoPE.
+
+    Args:
+        q, k, v: ``(B, S, H, D)``, one shape and dtype (bfloat16 or float16), D 64 or 128, any
+            batch/sequence/head strides with the last dim contiguous and 16-byte aligned
+            strides and base (``supported``; k need not be with geometry: it is rotated into
+            a new contiguous tensor).
+        softmax_scale: ``c`` in ``softmax(c q k^T)``, finite and > 0.
+        tiles: default ``gluon_attention_tiles(D, q.dtype, S)``.
+        geometry: ``(rays, pose, ray_freqs, pose_freqs, num_views, interleaved)``: rotate q and
+            k by Geo-RoPE (``paiworld.reference.geo_rope``) with rays ``(B, S, 3)``, pose
+            ``(B, V, 12)`` (``V = num_views`` dividing S), ray_freqs and pose_freqs
+            ``(D/4,)``, float32/float64 on q's device, any strides; ``interleaved`` (bool): the
+            pair layout. k goes through the Geo-RoPE kernel, q is rotated in the attention
+            kernel. None: q and k arrive rotated.
+        save_rotated: also return the rotated q and k (needs geometry).
+
+    Returns:
+        ``(out, lse)``: out ``(B, S, H, D)`` contiguous in q's dtype, lse ``(B, H, S)`` float32
+        contiguous, ``lse = logsumexp(c q_r k_r^T, -1)`` (natural log; q_r, k_r the rotated
+        q and k, or q and k themselves without geometry). With ``save_rotated``
+        ``(out, lse, q_rot, k_rot)``: q_rot and k_rot ``(B, S, H, D)`` contiguous in q's dtype.
+    """
+    _check_inputs(q, k, v, softmax_scale, geometry, save_rotated)
+    B, S, H, D = q.shape
     out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, S), dtype=torch.float32, device=q.device)
+    q_rot = torch.empty_like(out) if save_rotated else None
     if B * S * H == 0:
-        return out, lse
-    assert all(_tma_addressable(x) for x in (q, k, v)), "q, k, v: not TMA-addressable"
-    if tiles is None:
-        tiles = gluon_attention_tiles(D, q.dtype, S)
-    descs = (_descriptor(q, tiles.q_rows), _descriptor(k, tiles.block_n),
-             _descriptor(v, tiles.block_n), _descriptor(out, tiles.q_rows))
-    grid = (triton.cdiv(S, tiles.block_m), H, B)
-    qk_scale = softmax_scale * _LOG2E
+        return (out, lse, q_rot, torch.empty_like(out)) if save_rotated else (out, lse)
     with device_guard(q):
-        if tiles.kernel == "ws":
-            attention_fwd_ws_kernel[grid](
-                *descs, lse, S, qk_scale, STAGES=tiles.stages, CONSUMERS=tiles.consumers,
-                PINGPONG=tiles.pingpong, CONSUMER_REGS=tiles.consumer_regs,
-                PRODUCER_REGS=tiles.producer_regs, num_warps=tiles.num_warps,
-                maxnreg=tiles.maxnreg)
-        else:
-            attention_fwd_pipelined_kernel[grid](*descs, lse, S, qk_scale, STAGES=tiles.stages,
-                                                 num_warps=tiles.num_warps)
-    return out, lse
+        if geometry is not None:
+            k = geo_rope_forward(k, None, *geometry, False)[0]
+        assert all(_tma_addressable(x) for x in (q, k, v)), "q, k, v: not TMA-addressable"
+        _launch(q, k, v, out, lse, q_rot, softmax_scale,
+                gluon_attention_tiles(D, q.dtype, S) if tiles is None else tiles, geometry)
+    return (out, lse, q_rot, k) if save_rotated else (out, lse)

@@ -1,5 +1,5 @@
-"""Tile policy of the Gluon attention forward: which kernel, block shapes, ring depth, warps and
-register budgets, for one problem.
+"""Tile policy of the Gluon attention forward: block shapes, ring depth, warps and register
+budgets, for one problem.
 
 ``gluon_attention_tiles`` builds a ``GluonAttentionTiles`` from the head dim, the token dtype
 and the sequence length; the launcher takes it as an argument (default: built for its inputs),
@@ -23,7 +23,9 @@ candidates measured on sm_90: ring depth 2-4, ping-pong on/off, 2 or 3 consumers
 64/128): D 128 takes 2 consumers at 240 registers with a 2-slot ring and ping-pong (a third
 consumer would spill at 160); D 64 takes 3 consumers at 160 registers with a 3-slot ring and
 ping-pong (softmax-heavier per product, so three warpgroups hide it better than two). The
-single-partition kernel keeps a power-of-two Q box (2 warpgroups) and a 2-slot ring.
+Geo-RoPE of the Q tiles (``HAS_ROPE``) takes the same tiles: its registers are live only
+before the key loop, which sets the budget (ptxas starts to spill at the same consumer budget
+with and without it).
 """
 from __future__ import annotations
 
@@ -31,9 +33,8 @@ import dataclasses
 
 import torch
 
-__all__ = ["GluonAttentionTiles", "gluon_attention_tiles", "KERNELS"]
+__all__ = ["GluonAttentionTiles", "gluon_attention_tiles"]
 
-KERNELS = ("ws", "pipelined")
 _REGISTERS = 64 * 1024  # per block on sm_90
 _SMEM = 227 * 1024      # per block on sm_90
 _ROWS_PER_WARPGROUP = 64
@@ -43,13 +44,12 @@ _ROWS_PER_WARPGROUP = 64
 class GluonAttentionTiles:
     """Launch choices of the Gluon attention forward (see the module docstring)."""
 
-    kernel: str          # "ws": producer warp + consumer warpgroups; "pipelined": one partition
     consumers: int       # warpgroups computing (64 query rows each)
     block_n: int         # keys per step of the loop (the S tile's columns)
     stages: int          # slots of the K and V rings
-    pingpong: bool       # ws: consumers take turns issuing their wgmmas
-    producer_regs: int   # ws: registers per thread of the producer warpgroup (setmaxnreg)
-    consumer_regs: int   # ws: registers per thread of each consumer warpgroup (setmaxnreg)
+    pingpong: bool       # consumers take turns issuing their wgmmas
+    producer_regs: int   # registers per thread of the producer warpgroup (setmaxnreg)
+    consumer_regs: int   # registers per thread of each consumer warpgroup (setmaxnreg)
 
     @property
     def block_m(self) -> int:
@@ -58,19 +58,17 @@ class GluonAttentionTiles:
 
     @property
     def num_warps(self) -> int:
-        """The launch's ``num_warps``: the default partition (ws: one consumer warpgroup)."""
-        return 4 if self.kernel == "ws" else 4 * self.consumers
+        """The launch's ``num_warps``: the default partition, one consumer warpgroup."""
+        return 4
 
     @property
     def q_rows(self) -> int:
-        """Rows of a Q (and out) TMA box: one consumer's in ws, the program's otherwise."""
-        return _ROWS_PER_WARPGROUP if self.kernel == "ws" else self.block_m
+        """Rows of a Q (and out, q_rot) TMA box: one consumer's."""
+        return _ROWS_PER_WARPGROUP
 
     @property
-    def maxnreg(self) -> int | None:
-        """ws: the per-thread register budget over all warpgroups (consumers + producer)."""
-        if self.kernel != "ws":
-            return None
+    def maxnreg(self) -> int:
+        """The per-thread register budget over all warpgroups (consumers + producer)."""
         return (self.producer_regs + self.consumers * self.consumer_regs) // (self.consumers + 1)
 
     def smem_bytes(self, D: int, itemsize: int) -> int:
@@ -87,24 +85,20 @@ def _register_split(consumers: int) -> tuple[int, int]:
     return producer, consumer
 
 
-def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int,
-                          kernel: str = "ws") -> GluonAttentionTiles:
+def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int) -> GluonAttentionTiles:
     """The tiles for heads of width ``D`` (64 or 128), ``dtype`` tokens (bfloat16 or float16)
-    and sequences of ``S`` tokens, for ``kernel`` (``KERNELS``)."""
+    and sequences of ``S`` tokens."""
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
-    assert kernel in KERNELS, kernel
     block_n = 128
-    if kernel == "pipelined":  # a power-of-two Q box: 2 warpgroups
-        consumers, stages, pingpong = 2, 2, False
-    elif D == 128:
+    if D == 128:
         consumers, stages, pingpong = 2, 2, True
     else:
         consumers, stages, pingpong = 3, 3, True
     n_blocks = max(1, -(-S // block_n))
     stages = min(stages, n_blocks)
     producer, consumer = _register_split(consumers)
-    tiles = GluonAttentionTiles(kernel=kernel, consumers=consumers, block_n=block_n,
-                                stages=stages, pingpong=pingpong, producer_regs=producer,
+    tiles = GluonAttentionTiles(consumers=consumers, block_n=block_n, stages=stages,
+                                pingpong=pingpong, producer_regs=producer,
                                 consumer_regs=consumer)
     assert tiles.smem_bytes(D, 2) <= _SMEM, tiles
     return tiles
