@@ -242,6 +242,7 @@ def test_gluon_lse_feeds_the_triton_backward(rope):
         assert torch.allclose(a.float(), b.float(), atol=2e-2, rtol=2e-2), name
 
 
+@pytest.mark.slow
 def test_gluon_kernel_compiles_for_sm90():
     """The kernel with its default tiles at D 64 and 128, plain and with Geo-RoPE of Q (both
     pair layouts, and storing the rotated q), compiles for sm_90 (the stand-in driver of

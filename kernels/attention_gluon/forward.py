@@ -56,6 +56,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
                                                               tma, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
+from .layouts import box_tile, mma_layout
 from .rotation import rotate_q_tile
 
 __all__ = ["attention_fwd_ws_kernel"]
@@ -63,18 +64,6 @@ __all__ = ["attention_fwd_ws_kernel"]
 _LN2 = gl.constexpr(0.6931471805599453)
 
 
-@gluon.constexpr_function
-def _mma_layout(num_warps, n):
-    """The wgmma accumulator layout of a tile ``n`` columns wide: warps stacked along the rows,
-    16 rows each (so 4 warps, a warpgroup, per 64 rows), one instruction spanning all columns."""
-    return gl.NVMMADistributedLayout(version=[3, 0], warps_per_cta=[num_warps, 1],
-                                     instr_shape=[16, n, 16])
-
-
-@gluon.jit
-def _tile(box):
-    """The ``[rows, D]`` view of a ``[1, rows, 1, D]`` TMA box in shared memory."""
-    return box.reshape([box.shape[1], box.shape[3]])
 
 
 @gluon.jit
@@ -117,7 +106,7 @@ def _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S,
     gl.store(lse_ptr + (b.to(gl.int64) * H + h) * S + rows, lse, mask=rows < S)
     inv_l = gl.convert_layout(1.0 / l_i, gl.SliceLayout(1, o_layout))
     out = o * gl.expand_dims(inv_l, 1)
-    _tile(q_box).store(out.to(o_desc.dtype))
+    box_tile(q_box).store(out.to(o_desc.dtype))
     fence_async_shared()
     tma.async_copy_shared_to_global(o_desc, [b, row0, h, 0], q_box)
     tma.store_wait(0)
@@ -129,7 +118,7 @@ def _issue_scores(q, k_box, s_layout: gl.constexpr):
     ROWS: gl.constexpr = q.shape[0]
     COLS: gl.constexpr = k_box.shape[1]
     s = gl.zeros([ROWS, COLS], gl.float32, s_layout)
-    return warpgroup_mma(q, _tile(k_box).permute((1, 0)), s, use_acc=False, is_async=True)
+    return warpgroup_mma(q, box_tile(k_box).permute((1, 0)), s, use_acc=False, is_async=True)
 
 
 @gluon.jit
@@ -179,7 +168,7 @@ def _ws_step(j, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, rings, bars,
         mbarrier.wait(turns.index(c), (j - 1 + FIRST) & 1)
     s = _issue_scores(q, k_ring.index(slot), s_layout)
     mbarrier.wait(v_ready.index(prev), ((j - 1) // STAGES) & 1)
-    o = warpgroup_mma(p, _tile(v_ring.index(prev)), o, is_async=True)
+    o = warpgroup_mma(p, box_tile(v_ring.index(prev)), o, is_async=True)
     if PINGPONG:
         mbarrier.arrive(turns.index(NEXT), count=1)
     s = warpgroup_mma_wait(1, deps=[s])
@@ -209,11 +198,11 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
     BLOCK_N: gl.constexpr = k_ring.shape[2]
     HEAD_DIM: gl.constexpr = q_boxes.shape[4]
     dtype: gl.constexpr = o_desc.dtype
-    s_layout: gl.constexpr = _mma_layout(gl.num_warps(), BLOCK_N)
-    o_layout: gl.constexpr = _mma_layout(gl.num_warps(), HEAD_DIM)
+    s_layout: gl.constexpr = mma_layout(gl.num_warps(), BLOCK_N)
+    o_layout: gl.constexpr = mma_layout(gl.num_warps(), HEAD_DIM)
     row0 = start_m + c * SUB_M
     q_box = q_boxes.index(c)
-    q = _tile(q_box)
+    q = box_tile(q_box)
     mbarrier.wait(q_bar, 0)
     if HAS_ROPE:
         rotate_q_tile(q, geo, b, row0, S, INTERLEAVED)
@@ -236,7 +225,7 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
                                   PINGPONG, s_layout, o_layout, dtype)
     last = (n_blocks - 1) % STAGES
     mbarrier.wait(v_ready.index(last), ((n_blocks - 1) // STAGES) & 1)
-    o = warpgroup_mma(p, _tile(v_ring.index(last)), o, is_async=True)
+    o = warpgroup_mma(p, box_tile(v_ring.index(last)), o, is_async=True)
     o, p = warpgroup_mma_wait(0, deps=[o, p])
     if SAVE_Q_ROT:  # the epilogue overwrites the tile that the q_rot store reads
         tma.store_wait(0)

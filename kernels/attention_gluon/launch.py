@@ -13,50 +13,28 @@ import math
 
 import torch
 import triton
-from triton.experimental.gluon import language as gl
-from triton.experimental.gluon.nvidia.hopper import TensorDescriptor
 
 from .._launch import device_guard
 from ..geo_rope.launch import geo_rope_forward
 from .forward import attention_fwd_ws_kernel
 from .tiles import GluonAttentionTiles, gluon_attention_tiles
+from .tokens import GL_DTYPES, supported, tma_addressable, token_descriptor
 
 __all__ = ["gluon_attention_forward", "supported"]
 
 _LOG2E = 1.4426950408889634
-_GL_DTYPES = {torch.bfloat16: gl.bfloat16, torch.float16: gl.float16}
 _GEOMETRY_DTYPES = (torch.float32, torch.float64)
 # CUDA caps grid axes 1 and 2 (heads, batch) at 65535 programs.
 _MAX_GRID_YZ = 65535
 
 
-def _tma_addressable(x: torch.Tensor) -> bool:
-    """16-byte aligned base and strides, last dim contiguous (what a TMA descriptor needs)."""
-    size = x.element_size()
-    return (x.data_ptr() % 16 == 0 and x.stride(-1) == 1
-            and all(st > 0 and st * size % 16 == 0 for st in x.stride()[:-1]))
 
-
-def supported(q: torch.Tensor) -> bool:
-    """Whether tokens like ``q`` (``(B, S, H, D)``) can take the Gluon forward: a CUDA tensor on
-    a compute capability 9.0 device, bfloat16 or float16, D 64 or 128, TMA-addressable."""
-    return (q.dim() == 4 and q.device.type == "cuda" and q.dtype in _GL_DTYPES
-            and q.shape[-1] in (64, 128) and torch.version.hip is None
-            and torch.cuda.get_device_capability(q.device) == (9, 0)
-            and (q.numel() == 0 or _tma_addressable(q)))
-
-
-def _descriptor(x: torch.Tensor, rows: int) -> TensorDescriptor:
-    """4-D descriptor of a ``(B, S, H, D)`` tensor with boxes ``[1, rows, 1, D]``."""
-    box = [1, rows, 1, x.shape[-1]]
-    layout = gl.NVMMASharedLayout.get_default_for(box, _GL_DTYPES[x.dtype])
-    return TensorDescriptor(x, list(x.shape), list(x.stride()), box, layout)
 
 
 def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:
     """Asserts on the arguments of ``gluon_attention_forward`` (TMA addressing aside)."""
     assert q.dim() == 4 and q.shape == k.shape == v.shape, (q.shape, k.shape, v.shape)
-    assert q.dtype in _GL_DTYPES and k.dtype == v.dtype == q.dtype, (q.dtype, k.dtype, v.dtype)
+    assert q.dtype in GL_DTYPES and k.dtype == v.dtype == q.dtype, (q.dtype, k.dtype, v.dtype)
     assert q.device == k.device == v.device, (q.device, k.device, v.device)
     assert math.isfinite(softmax_scale) and softmax_scale > 0, softmax_scale
     B, S, H, D = q.shape
@@ -91,9 +69,9 @@ def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentio
     ``q_rot`` None: the rotated Q tiles are not stored."""
     B, S, H, D = q.shape
     rows = tiles.q_rows
-    o_desc = _descriptor(out, rows)
-    descs = (_descriptor(q, rows), _descriptor(k, tiles.block_n), _descriptor(v, tiles.block_n),
-             o_desc, o_desc if q_rot is None else _descriptor(q_rot, rows))
+    o_desc = token_descriptor(out, rows)
+    descs = (token_descriptor(q, rows), token_descriptor(k, tiles.block_n), token_descriptor(v, tiles.block_n),
+             o_desc, o_desc if q_rot is None else token_descriptor(q_rot, rows))
     geo_ptrs, L, geo_strides, interleaved = _geometry_args(geometry, S, lse)
     grid = (triton.cdiv(S, tiles.block_m), H, B)
     attention_fwd_ws_kernel[grid](
@@ -140,7 +118,7 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     with device_guard(q):
         if geometry is not None:
             k = geo_rope_forward(k, None, *geometry, False)[0]
-        assert all(_tma_addressable(x) for x in (q, k, v)), "q, k, v: not TMA-addressable"
+        assert all(tma_addressable(x) for x in (q, k, v)), "q, k, v: not TMA-addressable"
         _launch(q, k, v, out, lse, q_rot, softmax_scale,
                 gluon_attention_tiles(D, q.dtype, S) if tiles is None else tiles, geometry)
     return (out, lse, q_rot, k) if save_rotated else (out, lse)

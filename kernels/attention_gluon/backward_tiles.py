@@ -1,0 +1,137 @@
+"""Tile policy of the Gluon attention backward: which kernel mode, block shapes, ring depths,
+warps and register budgets of its dK/dV and dQ kernels, for one problem.
+
+``gluon_backward_tiles`` builds a ``GluonBackwardTiles`` from the head dim, the token dtype and
+the sequence length; the launcher takes it as an argument (default: built for its inputs), so
+tuning and report tools pass their own.
+
+Constraints the numbers follow (sm_90: 227 KiB of shared memory and 64 K registers per block):
+
+- Accumulator rows: a warpgroup (4 warps, one m64 wgmma row block) per 64 rows. One
+  partition ("pipelined"): ``dkdv_block_n / 16`` and ``dq_block_m / 16`` warps, at most 8
+  (255 registers per thread). Warp-specialised ("ws"): 2 consumer warpgroups of 64 rows each
+  (so both blocks are 128) and a 1-warp producer; warps and registers are handed out per
+  warpgroup, so the producer takes a whole warpgroup's registers at ``producer_regs`` and the
+  consumers share the rest in multiples of 8 (``consumer_regs``, at most 255); ``maxnreg`` is
+  the launch's per-thread budget over the three warpgroups.
+- Registers per thread of a warpgroup of the dK/dV kernel (64 key rows): dK and dV ``D / 2``
+  float32 each, S^T (then P^T) and dP^T ``dkdv_block_m / 2`` each, P^T and dS^T (16-bit
+  register operands) ``dkdv_block_m / 4`` each, lse2 and delta ``dkdv_block_m / 4`` each: 64
+  queries per step (at D 128, 128 would need 64 more for S^T and dP^T beside 128 for dK, dV).
+- Registers per thread of a warpgroup of the dQ kernel (64 query rows): dQ ``D / 2``, S (then
+  P) and dP ``dq_block_n / 2`` each, dS ``dq_block_n / 4``: at D 128, 64 keys per step.
+- Gluon tensors have power-of-two shapes and a wgmma's K is a multiple of 16, so every block
+  is a power of two from 16; a TMA box has at most 256 rows.
+- Shared memory: the dK/dV kernel holds K and V (``dkdv_block_n`` rows each) and
+  ``dkdv_stages`` Q and dO boxes (``dkdv_block_m`` rows each); the dQ kernel holds Q and dO
+  (``dq_block_m`` rows each) and ``dq_stages`` K and V boxes (``dq_block_n`` rows each). The
+  rings keep their slots on short sequences (slots past the last block stay unused): the
+  register file already holds one program per multiprocessor.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+__all__ = ["GluonBackwardTiles", "gluon_backward_tiles", "BACKWARD_KERNELS"]
+
+BACKWARD_KERNELS = ("ws", "pipelined")
+
+_REGISTERS = 64 * 1024  # per block on sm_90
+_SMEM = 227 * 1024       # per block on sm_90
+_ROWS_PER_WARPGROUP = 64
+_MAX_WARPS = 8           # 255 registers per thread at most (64 K per block / 256 threads)
+
+
+@dataclasses.dataclass(frozen=True)
+class GluonBackwardTiles:
+    """Launch choices of the Gluon attention backward (see the module docstring)."""
+
+    kernel: str         # "ws": producer warp + 2 consumer warpgroups; "pipelined": one partition
+    dkdv_block_n: int   # keys per dK/dV program (rows of its dK and dV accumulators)
+    dkdv_block_m: int   # queries per step of its loop (columns of S^T and dP^T)
+    dkdv_stages: int    # slots of its Q/dO ring
+    dq_block_m: int     # queries per dQ program (rows of its dQ accumulator)
+    dq_block_n: int     # keys per step of its loop (columns of S and dP)
+    dq_stages: int      # slots of its K and V rings
+    delta_rows: int     # queries per program of the stats kernel (lse2, delta)
+    producer_regs: int  # ws: registers per thread of the producer warpgroup (setmaxnreg)
+    consumer_regs: int  # ws: registers per thread of each consumer warpgroup (setmaxnreg)
+
+    @property
+    def parts(self) -> int:
+        """Consumer warpgroups per program, each with its own resident boxes (1: one partition
+        of all the program's warps)."""
+        return 2 if self.kernel == "ws" else 1
+
+    @property
+    def dkdv_warps(self) -> int:
+        """``num_warps`` of the dK/dV kernel: a warpgroup per 64 key rows (ws: consumer 0)."""
+        return 4 if self.kernel == "ws" else 4 * self.dkdv_block_n // _ROWS_PER_WARPGROUP
+
+    @property
+    def dq_warps(self) -> int:
+        """``num_warps`` of the dQ kernel: a warpgroup per 64 query rows (ws: consumer 0)."""
+        return 4 if self.kernel == "ws" else 4 * self.dq_block_m // _ROWS_PER_WARPGROUP
+
+    @property
+    def maxnreg(self) -> int | None:
+        """ws: the per-thread register budget over the three warpgroups."""
+        if self.kernel != "ws":
+            return None
+        return (self.producer_regs + self.parts * self.consumer_regs) // (self.parts + 1)
+
+    def dkdv_smem_bytes(self, D: int, itemsize: int) -> int:
+        """Shared memory of the dK/dV kernel's tiles: K, V, the Q/dO ring (barriers aside)."""
+        return 2 * (self.dkdv_block_n + self.dkdv_stages * self.dkdv_block_m) * D * itemsize
+
+    def dq_smem_bytes(self, D: int, itemsize: int) -> int:
+        """Shared memory of the dQ kernel's tiles: Q, dO, the K and V rings (barriers aside)."""
+        return 2 * (self.dq_block_m + self.dq_stages * self.dq_block_n) * D * itemsize
+
+    def check(self, D: int, itemsize: int) -> None:
+        """Assert the constraints of the module docstring."""
+        for rows in (self.dkdv_block_n, self.dkdv_block_m, self.dq_block_m, self.dq_block_n):
+            assert 16 <= rows <= 256 and rows & (rows - 1) == 0, self
+        assert self.kernel in BACKWARD_KERNELS, self
+        assert self.dkdv_block_n % (_ROWS_PER_WARPGROUP * self.parts) == 0, self
+        assert self.dq_block_m % (_ROWS_PER_WARPGROUP * self.parts) == 0, self
+        assert max(self.dkdv_warps, self.dq_warps) <= _MAX_WARPS, self
+        if self.kernel == "ws":
+            assert self.dkdv_block_n == self.dq_block_m == 128, self
+            assert self.consumer_regs <= 255 and self.consumer_regs % 8 == 0, self
+            used = (self.producer_regs + self.parts * self.consumer_regs) * 128
+            assert used <= _REGISTERS, self
+        assert min(self.dkdv_stages, self.dq_stages) >= 1, self
+        assert self.dkdv_smem_bytes(D, itemsize) <= _SMEM, self
+        assert self.dq_smem_bytes(D, itemsize) <= _SMEM, self
+
+
+def _register_split(parts: int) -> tuple[int, int]:
+    """``(producer_regs, consumer_regs)``: the producer at the minimum that holds its loop, the
+    consumers at the most that 64 K registers leave, a multiple of 8."""
+    producer = 24
+    return producer, (_REGISTERS // 128 - producer) // parts // 8 * 8
+
+
+def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int,
+                         kernel: str = "ws") -> GluonBackwardTiles:
+    """The tiles for heads of width ``D`` (64 or 128), ``dtype`` tokens (bfloat16 or float16),
+    sequences of ``S`` tokens (no choice depends on it: the rings keep their slots) and
+    ``kernel`` (``BACKWARD_KERNELS``).
+
+    dK/dV: 128 keys per program (two warpgroups share each Q/dO tile), 64 queries per step
+    (registers), a 2-slot ring. dQ: 128 queries per program, 64 keys per step at D 128 (128
+    spill there when S is not a multiple of 16) and 128 at D 64, a 2-slot ring.
+    """
+    assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
+    assert kernel in BACKWARD_KERNELS, kernel
+    dkdv_m, dq_n, stages = 64, (64 if D == 128 else 128), 2
+    producer, consumer = _register_split(2)
+    tiles = GluonBackwardTiles(
+        kernel=kernel, dkdv_block_n=128, dkdv_block_m=dkdv_m,
+        dkdv_stages=stages, dq_block_m=128, dq_block_n=dq_n, dq_stages=stages,
+        delta_rows=64, producer_regs=producer, consumer_regs=consumer)
+    tiles.check(D, torch.empty((), dtype=dtype).element_size())
+    return tiles

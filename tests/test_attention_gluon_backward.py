@@ -1,0 +1,241 @@
+"""The Gluon attention backward (sm_90) against the float64 reference.
+
+The ``gpu`` tests run both modes of ``kernels/attention_gluon/backward.py`` (warp-specialised and
+single-partition) on a compute capability 9.0 device (skipped elsewhere). Tolerance the
+flash-attn way: each gradient's error against float64 autograd at most 3x the error of PyTorch's
+own autograd through the same attention computed in the inputs' dtype, plus 1e-3. The backward
+takes out and lse from the float64 reference (rounded as a forward would store them), so these
+tests do not depend on a forward kernel; one test chains the Gluon forward. The CPU test compiles
+every kernel for sm_90 (Triton's bundled ptxas, nothing run) and checks registers, spills, wgmma
+serialisation and shared memory.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from tests.utils import REPO, assert_flash_close, poison_allocator
+
+F64 = torch.float64
+KERNELS = ("ws", "pipelined")
+
+
+def _hopper() -> bool:
+    return (torch.cuda.is_available() and torch.version.hip is None
+            and torch.cuda.get_device_capability() == (9, 0))
+
+
+hopper_only = pytest.mark.skipif(not _hopper(), reason="needs a compute capability 9.0 GPU")
+
+
+def _backward(dout, q, k, v, out, lse, scale, dlse=None, kernel="ws", **tiles):
+    from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
+    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+
+    B, S, H, D = q.shape
+    policy = dataclasses.replace(gluon_backward_tiles(D, q.dtype, S, kernel), **tiles)
+    return gluon_attention_backward(dout, q, k, v, out, lse, scale, dlse, policy)
+
+
+def _attention(q, k, v, scale, upcast: bool):
+    """``(out (B, S, H, D), lse (B, H, S))``: in float64 (``upcast``), or as PyTorch computes
+    it in q's dtype (scores in the dtype, softmax in float32 rounded back: flash-attn's
+    ``attention_ref`` without upcast)."""
+    qh, kh, vh = (x.to(F64) if upcast else x for x in (q, k, v))
+    qh, kh, vh = (x.transpose(1, 2) for x in (qh, kh, vh))
+    s = (qh @ kh.transpose(-1, -2)) * scale
+    if upcast:
+        return (torch.softmax(s, -1) @ vh).transpose(1, 2), torch.logsumexp(s, -1)
+    p = torch.softmax(s.float(), -1).to(q.dtype)
+    return (p @ vh).transpose(1, 2), torch.logsumexp(s.float(), -1)
+
+
+def _autograd(q, k, v, dout, dlse, scale, upcast: bool):
+    """``((dq, dk, dv), out, lse)`` by autograd through ``_attention``."""
+    leaves = [x.detach().clone().requires_grad_() for x in (q, k, v)]
+    out, lse = _attention(*leaves, scale, upcast)
+    outputs, grads = [out], [dout.to(out.dtype)]
+    if dlse is not None:
+        outputs.append(lse)
+        grads.append(dlse.to(lse.dtype))
+    return torch.autograd.grad(outputs, leaves, grads), out.detach(), lse.detach()
+
+
+def _check(q, k, v, dout, dlse=None, scale=None, kernel="ws", out=None, **tiles):
+    """The kernel's gradients against float64 under the flash-attn rule; ``out`` (a tensor to
+    write the forward's out into, any layout) default contiguous."""
+    scale = q.shape[-1] ** -0.5 if scale is None else scale
+    ref, ref_out, ref_lse = _autograd(q, k, v, dout, dlse, scale, upcast=True)
+    base, _, _ = _autograd(q, k, v, dout, dlse, scale, upcast=False)
+    out = torch.empty_like(q) if out is None else out
+    out.copy_(ref_out)
+    poison_allocator(q.device)
+    grads = _backward(dout, q, k, v, out, ref_lse.float().contiguous(), scale, dlse, kernel,
+                      **tiles)
+    for name, grad, r, b in zip(("dq", "dk", "dv"), grads, ref, base):
+        assert grad.shape == q.shape and grad.dtype == q.dtype and grad.is_contiguous(), name
+        assert_flash_close(name, grad, r, b, factor=3.0, atol=1e-3)
+
+
+def _tokens(B, S, H, D, dtype, n=4):
+    return [torch.randn(B, S, H, D, device="cuda", dtype=dtype) for _ in range(n)]
+
+
+# (B, S, H, D, dtype): tails of every kind (S below, at and past one block; partial Q tiles).
+SHAPES = {
+    "S113-D64-bf16": (2, 113, 3, 64, torch.bfloat16),
+    "S113-D128-fp16": (1, 113, 2, 128, torch.float16),
+    "S128-D128-bf16": (1, 128, 2, 128, torch.bfloat16),
+    "S128-D64-fp16": (2, 128, 1, 64, torch.float16),
+    "S1000-D128-bf16": (2, 1000, 1, 128, torch.bfloat16),
+    "S1000-D64-fp16": (1, 1000, 2, 64, torch.float16),
+    "S3600-D128-bf16": (1, 3600, 2, 128, torch.bfloat16),
+    "S3600-D64-fp16": (1, 3600, 3, 64, torch.float16),
+    "S1-D128-bf16": (2, 1, 2, 128, torch.bfloat16),
+    "S257-D64-bf16": (1, 257, 2, 64, torch.bfloat16),
+}
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("with_dlse", [False, True], ids=["no-dlse", "dlse"])
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("shape", list(SHAPES), ids=list(SHAPES))
+def test_gluon_backward_parity(shape, kernel, with_dlse):
+    B, S, H, D, dtype = SHAPES[shape]
+    q, k, v, dout = _tokens(B, S, H, D, dtype)
+    dlse = torch.randn(B, H, S, device="cuda") if with_dlse else None
+    _check(q, k, v, dout, dlse, kernel=kernel)
+
+
+# Other tiles: ring depths 1 and 3 (slot reuse and barrier phases wrapping many times),
+# narrower steps (more blocks per loop).
+VARIANTS = {
+    "stages1": dict(dkdv_stages=1, dq_stages=1),
+    "stages3": dict(dkdv_stages=3, dq_stages=3),
+    "narrow": dict(dkdv_block_m=32, dq_block_n=64),
+}
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("D", [64, 128])
+def test_gluon_backward_tile_variants(D, kernel, variant):
+    q, k, v, dout = _tokens(1, 1000, 2, D, torch.bfloat16)
+    _check(q, k, v, dout, torch.randn(1, 2, 1000, device="cuda"), kernel=kernel,
+           **VARIANTS[variant])
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("D", [64, 128])
+def test_gluon_backward_strided_inputs(D, kernel):
+    """q, k, v as slices of a packed (B, S, 3, H, D) qkv; dout and out as (B, H, S, D)
+    transposes."""
+    B, S, H = 2, 300, 3
+    qkv = torch.randn(B, S, 3, H, D, device="cuda", dtype=torch.bfloat16)
+    q, k, v = qkv.unbind(2)
+    assert not q.is_contiguous()
+    dout = torch.randn(B, H, S, D, device="cuda", dtype=torch.bfloat16).transpose(1, 2)
+    out = torch.empty(B, H, S, D, device="cuda", dtype=torch.bfloat16).transpose(1, 2)
+    _check(q, k, v, dout, kernel=kernel, out=out, scale=0.3)
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_gluon_backward_poisoned_outputs_are_all_written(kernel):
+    """dq, dk, dv come from torch.empty on NaN-poisoned memory: every element, the rows of the
+    last (partial) tiles included, is written and finite; two runs agree bit for bit."""
+    for B, S, H, D in ((3, 77, 2, 128), (2, 200, 3, 64), (1, 129, 1, 128)):
+        q, k, v, dout = _tokens(B, S, H, D, torch.bfloat16)
+        out, lse = _attention(q, k, v, D ** -0.5, upcast=True)
+        out, lse = out.to(q.dtype).contiguous(), lse.float().contiguous()
+        poison_allocator("cuda")
+        first = _backward(dout, q, k, v, out, lse, D ** -0.5, kernel=kernel)
+        for name, grad in zip(("dq", "dk", "dv"), first):
+            assert bool(torch.isfinite(grad).all()), f"B{B} S{S}: {name} not all written"
+        poison_allocator("cuda")
+        again = _backward(dout, q, k, v, out, lse, D ** -0.5, kernel=kernel)
+        assert all(torch.equal(a, b) for a, b in zip(first, again)), "not deterministic"
+
+
+@pytest.mark.gpu
+@hopper_only
+def test_gluon_backward_after_gluon_forward():
+    """Given the Gluon forward's out and lse, the gradients match the Triton backward's."""
+    from paiworld.kernels.attention import launch
+    from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
+
+    B, S, H, D = 1, 333, 2, 128
+    q, k, v, dout = _tokens(B, S, H, D, torch.bfloat16)
+    out, lse = gluon_attention_forward(q, k, v, D ** -0.5)
+    mine = _backward(dout, q, k, v, out, lse, D ** -0.5)
+    theirs = launch.attention_backward(dout, None, q, k, v, out, lse, None, None, None, None, 1,
+                                       False, D ** -0.5)
+    for name, a, b in zip(("dq", "dk", "dv"), mine, theirs):
+        assert torch.allclose(a.float(), b.float(), atol=2e-2, rtol=2e-2), name
+
+
+# Compiles every kernel of the backward with the stand-in driver of benchmarks.ptxas_report
+# and prints one line per kernel: mode, head dim, S, name, registers, spill bytes, shared
+# memory bytes, and whether ptxas serialised or waited on wgmmas.
+_COMPILE = """
+import subprocess, torch
+from benchmarks.ptxas_report import _PTXAS, compile_only, ptxas_usage
+from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
+from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+for kernel, D, S in [(m, d, s) for m in ("ws", "pipelined") for d in (64, 128)
+                     for s in ((113, 3600) if m == "ws" else (3600,))]:
+    q = torch.empty(1, S, 2, D, dtype=torch.bfloat16)
+    compiled = []
+    with compile_only(compiled):
+        gluon_attention_backward(q, q, q, q, q, torch.empty(1, 2, S), D ** -0.5,
+                                 tiles=gluon_backward_tiles(D, q.dtype, S, kernel))
+    for name, _, c in compiled:
+        regs, spills = ptxas_usage(c.asm["ptx"])
+        with open("kernel.ptx", "w") as f:
+            f.write(c.asm["ptx"])
+        log = subprocess.run([_PTXAS, "-v", "--gpu-name=sm_90a", "kernel.ptx", "-o", "k.o"],
+                             capture_output=True, text=True).stderr
+        serial = "C7517" in log or "C7510" in log or "serialized" in log
+        print(f"{kernel} D{D} S{S} {name} regs {regs} spill {spills} smem {c.metadata.shared}"
+              f" serial {int(serial)}")
+"""
+
+
+@pytest.mark.slow
+def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
+    """Every backward kernel with its default tiles at D 64 and 128 (both modes) compiles for
+    sm_90 (the stand-in driver of ``benchmarks.ptxas_report``, Triton's bundled ptxas; nothing
+    runs): no register spills, no serialised or waited-on wgmma, shared memory within a
+    block's 227 KiB. A subprocess without the interpreter, which would otherwise take over the
+    jit functions Gluon borrows from Triton."""
+    from benchmarks import ptxas_report
+
+    if not os.path.exists(ptxas_report._PTXAS):
+        pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
+    run = subprocess.run([sys.executable, "-c", _COMPILE], env=env, capture_output=True,
+                         text=True, timeout=900, cwd=tmp_path)
+    lines = [line for line in run.stdout.splitlines() if " regs " in line]
+    # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims) x (stats, dK/dV, dQ)
+    assert run.returncode == 0 and len(lines) == 6 * 3, run.stdout + run.stderr[-4000:]
+    names = {line.split()[3] for line in lines}
+    assert names == {"attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel",
+                     "attention_bwd_dq_kernel"}, names
+    for line in lines:
+        fields = dict(re.findall(r"(regs|spill|smem|serial) (\d+)", line))
+        assert int(fields["spill"]) == 0, line
+        assert int(fields["serial"]) == 0, line
+        assert int(fields["smem"]) <= 227 * 1024, line
