@@ -1,0 +1,84 @@
+"""Time the Gluon attention backward's modes and tiles against the Triton backward and cuDNN on
+an sm_90 GPU, and print the table.
+
+    python -m benchmarks.tune_attention_gluon_backward
+
+At B 8, H 40, S 3600, D 128 and B 16, H 16, S 3072, D 64 (bf16, plain attention: q and k
+given rotated), from one Gluon forward's out and lse: the Gluon backward in its
+warp-specialised and single-partition modes with a few tile variants of
+``gluon_backward_tiles``, the Triton backward (``attention_backward``) and SDPA cuDNN's
+backward through autograd, as medians of ``do_bench``; each row's largest difference of dq, dk
+and dv to the Triton backward's, relative to its largest value (a broken tile shows there).
+Not part of ``python -m benchmarks.run``: a hang of a new kernel would stop the whole run.
+The winner goes into ``kernels/attention_gluon/backward_tiles.py``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import torch
+
+from paiworld.kernels.attention import launch as triton_launch
+
+# name -> fields of the default ``GluonBackwardTiles`` replaced (``dataclasses.replace``).
+VARIANTS = {"": {}, " 3 stages": {"dkdv_stages": 3, "dq_stages": 3},
+            " dq 128 keys": {"dq_block_n": 128}, " dq 64 keys": {"dq_block_n": 64}}
+SHAPES = ((8, 3600, 40, 128), (16, 3072, 16, 64))
+
+
+def _rel_diff(got, want) -> float:
+    return max(((a.float() - b.float()).abs().max() / b.float().abs().max()).item()
+               for a, b in zip(got, want))
+
+
+def _cudnn_backward(q, k, v, dout, scale):
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    qh, kh, vh = (x.transpose(1, 2).detach().requires_grad_() for x in (q, k, v))
+    with sdpa_kernel([SDPBackend.CUDNN_ATTENTION]):
+        out = torch.nn.functional.scaled_dot_product_attention(qh, kh, vh, scale=scale)
+    g = dout.transpose(1, 2)
+    return lambda: torch.autograd.grad(out, (qh, kh, vh), g, retain_graph=True)
+
+
+def main(argv=None) -> None:
+    from triton.testing import do_bench
+
+    from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
+    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+    from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
+
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)
+    lines = [torch.cuda.get_device_name()]
+    for B, S, H, D in SHAPES:
+        q, k, v, dout = (torch.randn(B, S, H, D, device="cuda", dtype=torch.bfloat16)
+                         for _ in range(4))
+        scale = D ** -0.5
+        out, lse = gluon_attention_forward(q, k, v, scale)
+        triton_bwd = lambda: triton_launch.attention_backward(  # noqa: E731
+            dout, None, q, k, v, out, lse, None, None, None, None, 1, False, scale)
+        want = triton_bwd()
+        rows = {"triton": (triton_bwd, 0.0), "cudnn": (_cudnn_backward(q, k, v, dout, scale),
+                                                       None)}
+        for mode in ("ws", "pipelined"):
+            base = gluon_backward_tiles(D, q.dtype, S, mode)
+            for name, fields in VARIANTS.items():
+                tiles = dataclasses.replace(base, **fields)
+
+                def gluon_bwd(tiles=tiles):
+                    return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
+                rows[mode + name] = (gluon_bwd, _rel_diff(gluon_bwd(), want))
+        times = {name: do_bench(fn, warmup=50, rep=300, return_mode="median")
+                 for name, (fn, _) in rows.items()}
+        for name, (_, diff) in rows.items():
+            diff_text = "" if diff is None else f"  rel. diff to triton {diff:.1e}"
+            lines.append(f"B{B} S{S} H{H} D{D} {name:22s} {times[name]:8.3f} ms  "
+                         f"{times['cudnn'] / times[name]:5.2f}x cuDNN{diff_text}")
+            print(lines[-1], flush=True)
+    print("\n=== Gluon attention backward ===")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
