@@ -12,6 +12,7 @@
 #   HEAD_DIMS="D128 D64" ...                              # compare/check these attention groups
 #   ROUNDS=3 ...                                          # compare/check rounds (default 2)
 #   PAIWORLD_COMMIT=abc1234 ...                           # the commit of a tree without .git
+#   NEW_KERNEL_TESTS="tests/a.py" NEW_KERNEL_S=300 ...    # run alone first, under a timeout
 #
 # compare: another source tree (e.g. `git archive` of an earlier commit) timed with its own
 # harness, then this tree, module by module (default geo_rope relation cross_view), the
@@ -33,15 +34,26 @@ status=0
   echo "commit ${PAIWORLD_COMMIT:-$(git rev-parse --short HEAD 2>/dev/null)}"; } | tee "$OUT/env.txt"
 python -c "import paiworld.kernels.attention.op" || exit 1
 
+NEW_KERNEL_TESTS=${NEW_KERNEL_TESTS:-tests/test_attention_gluon_backward.py}
 run_tests() {
   # On a CUDA machine the triton-backend parity tests run on the GPU, plus the gpu-marked ones.
   # Autotuning compiles every candidate of each new shape key: with pytest-xdist (in the
   # device image) the test files' compiles run in parallel worker processes.
-  local workers=()
+  # NEW_KERNEL_TESTS (kernels not yet run on a GPU, which may hang on a barrier) run first on
+  # their own, under NEW_KERNEL_S seconds, so a hang costs that much and the rest still runs.
+  local workers=() ignore=() file status=0
   python -c "import xdist" 2>/dev/null && workers=(-n 8)
+  for file in $NEW_KERNEL_TESTS; do
+    ignore+=(--ignore "$file")
+    [[ -z ${TESTS:-} || " ${TESTS} " == *" $file "* ]] || continue
+    timeout "${NEW_KERNEL_S:-300}" python -m pytest "$file" -q -x -rs -p no:cacheprovider \
+      > "$OUT/gpu_tests_$(basename "$file" .py).log" 2>&1 || status=1
+    tail -n 3 "$OUT/gpu_tests_$(basename "$file" .py).log"
+  done
   # shellcheck disable=SC2086
-  python -m pytest ${TESTS:-tests} -q -rs -p no:cacheprovider "${workers[@]}" \
-    -k "triton or gpu or cuda" > "$OUT/gpu_tests.log" 2>&1
+  python -m pytest ${TESTS:-tests} "${ignore[@]}" -q -rs -p no:cacheprovider "${workers[@]}" \
+    -k "triton or gpu or cuda" > "$OUT/gpu_tests.log" 2>&1 || status=1
+  return $status
 }
 
 peers() { IFS=',' read -r -a PEER_LIST <<< "${PEERS:-triton,auto,sdpa cudnn (no rope)}"; }
