@@ -133,6 +133,34 @@ def test_gluon_geo_rope_parity(shape, layout):
     _check(*_tokens(B, S, H, D, dtype), geometry=_geometry(B, S, V, D, LAYOUTS[layout]))
 
 
+# (B, S, H, H_kv, D, dtype, V or None): GQA ratios 2 and 8, with and without Geo-RoPE.
+GQA_SHAPES = {
+    "S1000-H4-KV2-D128-bf16": (1, 1000, 4, 2, 128, torch.bfloat16, None),
+    "S113-H8-KV1-D64-fp16": (2, 113, 8, 1, 64, torch.float16, None),
+    "S3600-H4-KV2-V3-D128-bf16-rope": (1, 3600, 4, 2, 128, torch.bfloat16, 3),
+    "S333-H8-KV1-V3-D64-bf16-rope": (1, 333, 8, 1, 64, torch.bfloat16, 3),
+}
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("shape", list(GQA_SHAPES), ids=list(GQA_SHAPES))
+def test_gluon_gqa_parity(shape):
+    """k and v with fewer heads: query head h reads kv head h // (H / H_kv), as expanding k
+    and v to H heads would give."""
+    B, S, H, H_kv, D, dtype, V = GQA_SHAPES[shape]
+    q = torch.randn(B, S, H, D, device="cuda", dtype=dtype)
+    k, v = (torch.randn(B, S, H_kv, D, device="cuda", dtype=dtype) for _ in range(2))
+    geometry = None if V is None else _geometry(B, S, V, D, True)
+    scale = D ** -0.5
+    poison_allocator("cuda")
+    out, lse = _forward(q, k, v, scale, geometry)
+    k_all, v_all = (x.repeat_interleave(H // H_kv, dim=2) for x in (k, v))
+    (ref_out, ref_lse), (base_out, base_lse) = _expected(q, k_all, v_all, scale, geometry)
+    assert_flash_close("out", out, ref_out, base_out, atol=1e-3)
+    assert_flash_close("lse", lse, ref_lse, base_lse, atol=1e-3)
+
+
 @pytest.mark.gpu
 @hopper_only
 @pytest.mark.parametrize("layout", list(LAYOUTS))

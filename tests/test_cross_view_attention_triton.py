@@ -240,9 +240,12 @@ def test_triton_wide_head_route(monkeypatch, interleaved, dtype):
 
 def _stand_in_gluon(calls):
     """The Gluon forward's contract in PyTorch (float32 math): ``(out, lse)`` of plain
-    attention on the tokens it is given; records each call's inputs."""
+    attention on the tokens it is given (GQA: each kv head serves a group of query heads);
+    records each call's inputs."""
     def forward(q, k, v, softmax_scale):
         calls.append((q.detach().clone(), k.detach().clone()))
+        group = q.shape[2] // k.shape[2]
+        k, v = (x.repeat_interleave(group, dim=2) for x in (k, v))
         qh, kh, vh = (x.transpose(1, 2).float() for x in (q, k, v))
         s = (qh @ kh.transpose(-1, -2)) * softmax_scale
         out = torch.softmax(s, dim=-1) @ vh
@@ -250,23 +253,26 @@ def _stand_in_gluon(calls):
     return forward
 
 
-@pytest.mark.parametrize("geo", [True, False], ids=["geo-rope", "plain"])
-def test_triton_route_to_the_gluon_forward(monkeypatch, geo):
+@pytest.mark.parametrize("geo,H_kv", [(True, 2), (False, 2), (True, 1)],
+                         ids=["geo-rope", "plain", "geo-rope-gqa"])
+def test_triton_route_to_the_gluon_forward(monkeypatch, geo, H_kv):
     """Where the Gluon forward reads the tokens (an sm_90 GPU; stood in for here), the triton
-    backend runs it on q and k rotated by the Geo-RoPE kernel, and the Triton backward on what
-    it returns: out, lse and every gradient match. Explicit tiles, a mask, GQA or a negative
-    scale keep the Triton forward."""
+    backend runs it on q and k rotated by the Geo-RoPE kernel (k with fewer heads too: GQA),
+    and the Triton backward on what it returns: out, lse and every gradient match. Explicit
+    tiles, a mask or a negative scale keep the Triton forward."""
     from paiworld.kernels.attention_gluon import launch as gluon_launch
 
     calls = []
     monkeypatch.setattr(launch, "_gluon_reads", lambda q, k, v: True)
     monkeypatch.setattr(gluon_launch, "gluon_attention_forward", _stand_in_gluon(calls))
     B, V, L, H, D = 1, 3, 13, 2, 32
-    q, k, v = _tokens(B, V * L, H, D, torch.float32)
+    q = _tokens(B, V * L, H, D, torch.float32)[0]
+    k, v = _tokens(B, V * L, H_kv, D, torch.float32)[:2]
     geometry = _geometry(B, V * L, V, D, geo)
     _check_parity(q, k, v, geometry, V, True, None, lse_grad=True)
     assert len(calls) == 1, f"{len(calls)} Gluon forward calls"
-    want = (reference.geo_rope_qk(q, k, *geometry, num_views=V) if geo else (q, k))
+    want = ((reference.geo_rope(q, *geometry, num_views=V),
+             reference.geo_rope(k, *geometry, num_views=V)) if geo else (q, k))
     for name, got, ref in zip("qk", calls[0], want):
         assert torch.allclose(got, ref.detach(), atol=1e-5), f"{name}: not rotated as Geo-RoPE"
     target = target_of(q.device)
@@ -280,9 +286,6 @@ def test_triton_route_to_the_gluon_forward(monkeypatch, geo):
                                  kwargs["softmax_scale"], False, kwargs["tiles"],
                                  kwargs["groups"])
         assert len(calls) == 1, f"{label}: took the Gluon forward"
-    launch.attention_forward(q.detach(), k[:, :, :1].detach(), v[:, :, :1].detach(), *geometry,
-                             V, True, 0.2, False)
-    assert len(calls) == 1, "GQA: took the Gluon forward"
 
 
 @pytest.mark.parametrize("D", [32, 256])

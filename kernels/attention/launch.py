@@ -4,7 +4,7 @@
 wide heads, by the Geo-RoPE kernel) and launches the forward on the descriptor (TMA) path or
 the pointer path; ``attention_backward`` launches delta, dK/dV and dQ. Both take an
 ``AttentionTiles`` (default: ``attention_tiles`` for their inputs). Where the Gluon forward
-for sm_90 exists for the call (``..attention_gluon``: full attention of q's head count,
+for sm_90 exists for the call (``..attention_gluon``: full attention, GQA included,
 bfloat16/float16, D 64 or 128, a positive scale, TMA-addressable tokens, default tiles), the
 forward runs it on q and k rotated by the Geo-RoPE kernel instead; its out and lse are those
 the backward reads.
@@ -109,14 +109,14 @@ def _descriptor(x: torch.Tensor) -> TensorDescriptor:
 
 
 def _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
-                    tiles: AttentionTiles):
-    """``(q_in, k_in)`` as the forward reads them: k rotated by the Geo-RoPE kernel when the
-    forward rotates q itself, both rotated (one launch; two for GQA) when it does not; as
+                    rotate_q: bool):
+    """``(q_in, k_in)`` as the forward reads them: k rotated by the Geo-RoPE kernel, and q with
+    it (one launch; two for GQA) when ``rotate_q`` (the forward does not rotate q itself); as
     given without geometry."""
     if rays is None:
         return q, k
     geo = (rays, pose, ray_freqs, pose_freqs, num_views, interleaved, False)
-    if tiles.rope_in_kernel:
+    if not rotate_q:
         return q, geo_rope_forward(k, None, *geo)[0]
     if k.shape == q.shape:
         return geo_rope_forward(q, k, *geo)
@@ -185,10 +185,10 @@ def _cat_batch(parts) -> torch.Tensor:
 
 
 def _gluon_applies(q, k, v, softmax_scale: float, tiles, groups) -> bool:
-    """The Gluon forward takes the call: the default tiles, no mask, k and v of q's shape, a
-    positive scale and tokens it can read."""
-    return (tiles is None and groups is None and k.shape == v.shape == q.shape
-            and softmax_scale > 0 and _gluon_reads(q, k, v))
+    """The Gluon forward takes the call: the default tiles, no mask, a positive scale and tokens
+    it can read (k and v of one shape, q's or with fewer heads: GQA)."""
+    return (tiles is None and groups is None and k.shape == v.shape and softmax_scale > 0
+            and _gluon_reads(q, k, v))
 
 
 def _gluon_reads(q, k, v) -> bool:
@@ -203,14 +203,14 @@ def _gluon_reads(q, k, v) -> bool:
 
 def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
                    interleaved: bool, softmax_scale: float, keep: bool):
-    """``attention_forward`` by the Gluon kernel: q and k rotated first (one Geo-RoPE launch),
-    then plain attention; the rotated q and k are kept when ``keep``."""
+    """``attention_forward`` by the Gluon kernel: q and k rotated first by the Geo-RoPE kernel
+    (as the forward's wide-head route does), then plain attention; the rotated q and k are kept
+    when ``keep``."""
     from ..attention_gluon.launch import gluon_attention_forward
 
     with device_guard(q):
-        if rays is not None:
-            q, k = geo_rope_forward(q, k, rays, pose, ray_freqs, pose_freqs, num_views,
-                                    interleaved, False)
+        q, k = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                               True)
         out, lse = gluon_attention_forward(q, k, v, softmax_scale)
     if keep:
         return out, lse, q, k
@@ -272,7 +272,7 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
     d_pad = tile_width(D)
     with device_guard(q):
         q_in, k_in = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views,
-                                     interleaved, tiles)
+                                     interleaved, not tiles.rope_in_kernel)
         if keep and not in_kernel_rope:
             q_rot = q_in
         tma = uses_tma(q_in, k_in, v, tiles)

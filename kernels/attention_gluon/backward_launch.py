@@ -98,12 +98,12 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
                   PRODUCER_REGS=tiles.producer_regs, maxnreg=tiles.maxnreg)
         m, n = tiles.dkdv_block_m, tiles.dkdv_block_n // tiles.parts
         attention_bwd_dkdv_kernel[(triton.cdiv(S, tiles.dkdv_block_n), H, B)](
-            token_descriptor(k, n), token_descriptor(v, n), token_descriptor(dk, n), token_descriptor(dv, n),
+            *(token_descriptor(x, n) for x in (k, v, dk, dv)),
             token_descriptor(q, m), token_descriptor(dout, m), lse2, delta, S, s_pad, *scales,
             STAGES=tiles.dkdv_stages, num_warps=tiles.dkdv_warps, **ws)
         m, n = tiles.dq_block_m // tiles.parts, tiles.dq_block_n
         attention_bwd_dq_kernel[(triton.cdiv(S, tiles.dq_block_m), H, B)](
-            token_descriptor(q, m), token_descriptor(dout, m), token_descriptor(dq, m), token_descriptor(k, n),
-            token_descriptor(v, n), lse2, delta, S, s_pad, *scales,
+            *(token_descriptor(x, m) for x in (q, dout, dq)),
+            token_descriptor(k, n), token_descriptor(v, n), lse2, delta, S, s_pad, *scales,
             STAGES=tiles.dq_stages, num_warps=tiles.dq_warps, **ws)
     return dq, dk, dv

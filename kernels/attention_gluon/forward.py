@@ -122,9 +122,10 @@ def _issue_scores(q, k_box, s_layout: gl.constexpr):
 
 
 @gluon.jit
-def _ws_producer(descs, rings, bars, b, h, start_m, n_blocks):
-    """The producer warp: the consumers' Q tiles on one barrier, then K_j and V_j for every key
-    block through the rings, each slot once its previous use is released by all consumers."""
+def _ws_producer(descs, rings, bars, b, h, h_kv, start_m, n_blocks):
+    """The producer warp: the consumers' Q tiles (head ``h``) on one barrier, then K_j and V_j
+    (head ``h_kv``) for every key block through the rings, each slot once its previous use is
+    released by all consumers."""
     q_desc, k_desc, v_desc = descs
     q_boxes, k_ring, v_ring = rings
     q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars
@@ -141,9 +142,9 @@ def _ws_producer(descs, rings, bars, b, h, start_m, n_blocks):
         slot = j % STAGES
         phase = (j // STAGES) & 1
         mbarrier.wait(k_empty.index(slot), phase ^ 1)
-        _load_box(k_desc, k_ring.index(slot), k_ready.index(slot), b, j * BLOCK_N, h)
+        _load_box(k_desc, k_ring.index(slot), k_ready.index(slot), b, j * BLOCK_N, h_kv)
         mbarrier.wait(v_empty.index(slot), phase ^ 1)
-        _load_box(v_desc, v_ring.index(slot), v_ready.index(slot), b, j * BLOCK_N, h)
+        _load_box(v_desc, v_ring.index(slot), v_ready.index(slot), b, j * BLOCK_N, h_kv)
 
 
 @gluon.jit
@@ -252,6 +253,7 @@ def attention_fwd_ws_kernel(
     # meta-parameters
     STAGES: gl.constexpr,         # slots of the K and V rings
     CONSUMERS: gl.constexpr,      # consumer warpgroups (2 or 3), 64 query rows each
+    KV_GROUP: gl.constexpr,       # query heads per kv head (GQA): K, V of head h // KV_GROUP
     PINGPONG: gl.constexpr,       # consumers take turns issuing their wgmmas (_ws_step)
     # HAS_ROPE: each consumer rotates its Q tile by Geo-RoPE where the tile already sits in
     # shared memory, so q needs no pass through the Geo-RoPE kernel (a read and a write of all
@@ -296,7 +298,8 @@ def attention_fwd_ws_kernel(
            stride_pb, stride_pv, stride_pc, stride_rf, stride_pf)
     common = (rings, bars, (o_desc, q_rot_desc, lse_ptr), geo, b, h, gl.num_programs(1),
               start_m, S, n_blocks, qk_scale)
-    producer_args = ((q_desc, k_desc, v_desc), rings, bars, b, h, start_m, n_blocks)
+    producer_args = ((q_desc, k_desc, v_desc), rings, bars, b, h, h // KV_GROUP, start_m,
+                     n_blocks)
     if CONSUMERS == 2:
         gl.warp_specialize([
             (_ws_consumer, (0, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),

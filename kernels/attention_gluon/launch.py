@@ -33,7 +33,9 @@ _MAX_GRID_YZ = 65535
 
 def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:
     """Asserts on the arguments of ``gluon_attention_forward`` (TMA addressing aside)."""
-    assert q.dim() == 4 and q.shape == k.shape == v.shape, (q.shape, k.shape, v.shape)
+    assert q.dim() == 4 and k.shape == v.shape, (q.shape, k.shape, v.shape)
+    assert k.dim() == 4 and k.shape[:2] == q.shape[:2] and k.shape[3] == q.shape[3], k.shape
+    assert q.shape[2] % max(k.shape[2], 1) == 0, (q.shape, k.shape)  # GQA: whole groups
     assert q.dtype in GL_DTYPES and k.dtype == v.dtype == q.dtype, (q.dtype, k.dtype, v.dtype)
     assert q.device == k.device == v.device, (q.device, k.device, v.device)
     assert math.isfinite(softmax_scale) and softmax_scale > 0, softmax_scale
@@ -70,13 +72,15 @@ def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentio
     B, S, H, D = q.shape
     rows = tiles.q_rows
     o_desc = token_descriptor(out, rows)
-    descs = (token_descriptor(q, rows), token_descriptor(k, tiles.block_n), token_descriptor(v, tiles.block_n),
-             o_desc, o_desc if q_rot is None else token_descriptor(q_rot, rows))
+    descs = (token_descriptor(q, rows), token_descriptor(k, tiles.block_n),
+             token_descriptor(v, tiles.block_n), o_desc,
+             o_desc if q_rot is None else token_descriptor(q_rot, rows))
     geo_ptrs, L, geo_strides, interleaved = _geometry_args(geometry, S, lse)
     grid = (triton.cdiv(S, tiles.block_m), H, B)
     attention_fwd_ws_kernel[grid](
         *descs, lse, *geo_ptrs, S, L, *geo_strides, softmax_scale * _LOG2E,
-        STAGES=tiles.stages, CONSUMERS=tiles.consumers, PINGPONG=tiles.pingpong,
+        STAGES=tiles.stages, CONSUMERS=tiles.consumers, KV_GROUP=H // k.shape[2],
+        PINGPONG=tiles.pingpong,
         HAS_ROPE=geometry is not None, INTERLEAVED=interleaved, SAVE_Q_ROT=q_rot is not None,
         CONSUMER_REGS=tiles.consumer_regs, PRODUCER_REGS=tiles.producer_regs,
         num_warps=tiles.num_warps, maxnreg=tiles.maxnreg)
@@ -88,10 +92,11 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     """Full softmax attention forward of q and k as given, or rotated by Geo-RoPE.
 
     Args:
-        q, k, v: ``(B, S, H, D)``, one shape and dtype (bfloat16 or float16), D 64 or 128, any
-            batch/sequence/head strides with the last dim contiguous and 16-byte aligned
-            strides and base (``supported``; k need not be with geometry: it is rotated into
-            a new contiguous tensor).
+        q: ``(B, S, H, D)``; k, v: ``(B, S, H_kv, D)`` with ``H_kv`` dividing ``H`` (GQA:
+            query head h reads kv head ``h // (H / H_kv)``); one dtype (bfloat16 or float16),
+            D 64 or 128, any batch/sequence/head strides with the last dim contiguous and
+            16-byte aligned strides and base (``supported``; k need not be with geometry: it
+            is rotated into a new contiguous tensor).
         softmax_scale: ``c`` in ``softmax(c q k^T)``, finite and > 0.
         tiles: default ``gluon_attention_tiles(D, q.dtype, S)``.
         geometry: ``(rays, pose, ray_freqs, pose_freqs, num_views, interleaved)``: rotate q and
@@ -106,7 +111,8 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
         ``(out, lse)``: out ``(B, S, H, D)`` contiguous in q's dtype, lse ``(B, H, S)`` float32
         contiguous, ``lse = logsumexp(c q_r k_r^T, -1)`` (natural log; q_r, k_r the rotated
         q and k, or q and k themselves without geometry). With ``save_rotated``
-        ``(out, lse, q_rot, k_rot)``: q_rot and k_rot ``(B, S, H, D)`` contiguous in q's dtype.
+        ``(out, lse, q_rot, k_rot)``: q_rot and k_rot (shapes of q and k) contiguous in q's
+        dtype.
     """
     _check_inputs(q, k, v, softmax_scale, geometry, save_rotated)
     B, S, H, D = q.shape
@@ -114,7 +120,8 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     lse = torch.empty((B, H, S), dtype=torch.float32, device=q.device)
     q_rot = torch.empty_like(out) if save_rotated else None
     if B * S * H == 0:
-        return (out, lse, q_rot, torch.empty_like(out)) if save_rotated else (out, lse)
+        k_rot = torch.empty(k.shape, dtype=q.dtype, device=q.device)
+        return (out, lse, q_rot, k_rot) if save_rotated else (out, lse)
     with device_guard(q):
         if geometry is not None:
             k = geo_rope_forward(k, None, *geometry, False)[0]
