@@ -50,8 +50,6 @@ __all__ = ["attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel", "attention
 _LOG2E = gl.constexpr(1.4426950408889634)
 
 
-
-
 @gluon.jit
 def _load_block(io, j, slot, b, h):
     """Streamed block ``j`` (both boxes) into ring slot ``slot`` by TMA, on its "ready" barrier:

@@ -26,9 +26,6 @@ _LOG2E = 1.4426950408889634
 _MAX_GRID_YZ = 65535
 
 
-
-
-
 def _stats(dout, out, lse, dlse, rows: int, pad: int):
     """``(lse2, delta, S_PAD)``: ``lse log2(e)`` and ``rowsum(dout * out) - dlse``, ``(B, H,
     S_PAD)`` float32 with S rounded up to a multiple of ``pad`` (padding: +inf and 0)."""

@@ -64,8 +64,6 @@ __all__ = ["attention_fwd_ws_kernel"]
 _LN2 = gl.constexpr(0.6931471805599453)
 
 
-
-
 @gluon.jit
 def _load_box(desc, box, bar, b, row, h):
     """TMA copy of the box at token ``row`` of batch ``b``, head ``h``; ``bar`` completes when

@@ -28,9 +28,6 @@ _GEOMETRY_DTYPES = (torch.float32, torch.float64)
 _MAX_GRID_YZ = 65535
 
 
-
-
-
 def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:
     """Asserts on the arguments of ``gluon_attention_forward`` (TMA addressing aside)."""
     assert q.dim() == 4 and k.shape == v.shape, (q.shape, k.shape, v.shape)
