@@ -7,8 +7,9 @@ At B 8, H 40, S 3600, D 128 and B 16, H 16, S 3072, D 64 (bf16, plain attention:
 given rotated), from one Gluon forward's out and lse: the Gluon backward in its
 warp-specialised and single-partition modes with a few tile variants of
 ``gluon_backward_tiles``, the Triton backward (``attention_backward``) and SDPA cuDNN's
-backward through autograd, as medians of ``do_bench``; each row's largest difference of dq, dk
-and dv to the Triton backward's, relative to its largest value (a broken tile shows there).
+backward through autograd, as medians (``benchmarks.harness.time_ms``); each row's largest
+difference of dq, dk and dv to the Triton backward's, relative to its largest value (a broken
+tile shows there).
 Not part of ``python -m benchmarks.run``: a hang of a new kernel would stop the whole run.
 The winner goes into ``kernels/attention_gluon/backward_tiles.py``.
 """
@@ -19,6 +20,7 @@ import dataclasses
 
 import torch
 
+from benchmarks.harness import time_ms
 from paiworld.kernels.attention import launch as triton_launch
 
 # name -> fields of the default ``GluonBackwardTiles`` replaced (``dataclasses.replace``).
@@ -43,8 +45,6 @@ def _cudnn_backward(q, k, v, dout, scale):
 
 
 def main(argv=None) -> None:
-    from triton.testing import do_bench
-
     from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
@@ -69,8 +69,7 @@ def main(argv=None) -> None:
                 def gluon_bwd(tiles=tiles):
                     return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
                 rows[mode + name] = (gluon_bwd, _rel_diff(gluon_bwd(), want))
-        times = {name: do_bench(fn, warmup=50, rep=300, return_mode="median")
-                 for name, (fn, _) in rows.items()}
+        times = {name: time_ms(fn, q.device) for name, (fn, _) in rows.items()}
         for name, (_, diff) in rows.items():
             diff_text = "" if diff is None else f"  rel. diff to triton {diff:.1e}"
             lines.append(f"B{B} S{S} H{H} D{D} {name:22s} {times[name]:8.3f} ms  "

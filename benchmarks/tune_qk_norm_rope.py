@@ -5,22 +5,21 @@
 
 At the benchmark shape (bf16, B 8, S 3600 as 3 views, H 40, D 128, Geo-RoPE, interleaved)
 every tile of ``CANDIDATES`` (tokens per program, heads per step, warps) runs the backward
-launcher alone, then the forward's: median ms (``do_bench``), GB/s for the bytes each moves
-(backward: q, k, their gradients read, dq, dk written; forward: q, k read, outputs written)
-and the share of the copy ceiling measured in the same run, and the largest difference of dq
-to the first candidate's (a broken tile shows there). ``--smoke`` runs a tiny shape on the
+launcher alone, then the forward's: median ms (``benchmarks.harness.time_ms``), GB/s for
+the bytes each moves (backward: q, k, their gradients read, dq, dk written; forward: q, k
+read, outputs written) and the share of the copy ceiling measured in the same run, and the
+largest difference of dq to the first candidate's (a broken tile shows there). ``--smoke`` runs a tiny shape on the
 CPU interpreter to check the script itself. The winner goes into
 ``kernels/qk_norm_rope/tiles.py``.
 """
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 
-from benchmarks.harness import measure_ceilings
-from paiworld import geo_rope_frequencies
+from benchmarks import bench_geo_rope
+from benchmarks.harness import measure_ceilings, time_ms
 from paiworld.kernels.geo_rope.tiles import GeoRopeTiles
 from paiworld.kernels.qk_norm_rope.launch import qk_norm_rope_backward, qk_norm_rope_forward
 from paiworld.kernels.qk_norm_rope.tiles import qk_norm_rope_tiles
@@ -30,26 +29,13 @@ CANDIDATES = ((2, 8, 4), (4, 4, 4), (4, 8, 4), (8, 4, 4), (16, 2, 4), (2, 4, 4),
               (8, 2, 4), (4, 8, 8), (2, 8, 8))
 
 
-def _median_ms(fn, device) -> float:
-    if device.type == "cuda":
-        from triton.testing import do_bench
-
-        return do_bench(fn, warmup=25, rep=200, return_mode="median")
-    fn()
-    t0 = time.perf_counter()
-    fn()
-    return (time.perf_counter() - t0) * 1e3
-
-
 def _inputs(B, V, L, H, D, dtype, device):
-    S = V * L
-    q, k, g_q, g_k = (torch.randn(B, S, H, D, device=device, dtype=dtype) for _ in range(4))
+    """q, k and their incoming gradients, weights and the geometry of the Geo-RoPE benchmark."""
+    q, k, (rays, pose, ray_freqs, pose_freqs) = bench_geo_rope._inputs(B, V, L, H, D, dtype,
+                                                                       device, False)
+    g_q, g_k = torch.randn_like(q), torch.randn_like(k)
     weights = [torch.randn(D, device=device) for _ in range(2)]
-    rays = torch.nn.functional.normalize(torch.randn(1, S, 3, device=device), dim=-1)
-    pose = torch.randn(1, V, 12, device=device)
-    geometry = (rays.expand(B, -1, -1), pose.expand(B, -1, -1),
-                *geo_rope_frequencies(D, device=device), V)
-    return q, k, g_q, g_k, weights, geometry
+    return q, k, g_q, g_k, weights, (rays, pose, ray_freqs, pose_freqs, V)
 
 
 def _row(kind, tiles, ms, nbytes, copy_gbps, diff="") -> str:
@@ -82,13 +68,13 @@ def main(argv=None) -> None:
         dq = backward()[0].float()
         first = dq if first is None else first
         diff = f"max |dq - first| {(dq - first).abs().max().item():.1e}"
-        lines.append(_row("bwd", tiles, _median_ms(backward, device), 6 * token_bytes,
+        lines.append(_row("bwd", tiles, time_ms(backward, device), 6 * token_bytes,
                           copy_gbps, diff))
         print(lines[-1], flush=True)
     for bt, bh, warps in CANDIDATES:
         tiles = GeoRopeTiles(block_t=bt, block_h=bh, num_warps=warps)
-        ms = _median_ms(lambda: qk_norm_rope_forward(q, k, w_q, w_k, 1e-6, None, geometry,
-                                                     True, tiles), device)
+        ms = time_ms(lambda: qk_norm_rope_forward(q, k, w_q, w_k, 1e-6, None, geometry, True,
+                                                  tiles), device)
         lines.append(_row("fwd", tiles, ms, 4 * token_bytes, copy_gbps))
         print(lines[-1], flush=True)
     print("\n=== qk_norm_rope tile sweep ===")

@@ -9,13 +9,23 @@ from triton.runtime import driver
 
 from ._interpreter import interpreting
 
-__all__ = ["device_guard", "direct_backward", "LaunchCache"]
+__all__ = ["MAX_GRID_YZ", "device_guard", "direct_backward", "tma_addressable", "LaunchCache"]
+
+# CUDA caps grid axes 1 and 2 at 65535 programs.
+MAX_GRID_YZ = 65535
 
 
 def device_guard(t: torch.Tensor) -> contextlib.AbstractContextManager:
     """Make ``t``'s GPU current for a launch (Triton launches on the current device, which may
     be another one); a no-op for CPU tensors (the interpreter)."""
     return torch.cuda.device(t.device) if t.device.type == "cuda" else contextlib.nullcontext()
+
+
+def tma_addressable(x: torch.Tensor) -> bool:
+    """The TMA unit can copy boxes of x: 16-byte aligned base and (nonzero) strides, last 1."""
+    size = x.element_size()
+    return (x.data_ptr() % 16 == 0 and x.stride(-1) == 1
+            and all(st > 0 and st * size % 16 == 0 for st in x.stride()[:-1]))
 
 
 def direct_backward(*grads: torch.Tensor | None) -> bool:

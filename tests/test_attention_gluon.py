@@ -18,17 +18,9 @@ import pytest
 import torch
 
 from paiworld import reference
-from tests.utils import REPO, assert_flash_close, poison_allocator, random_geometry
+from tests.utils import REPO, assert_flash_close, hopper_only, poison_allocator, random_geometry
 
 F64 = torch.float64
-
-
-def _hopper() -> bool:
-    return (torch.cuda.is_available() and torch.version.hip is None
-            and torch.cuda.get_device_capability() == (9, 0))
-
-
-hopper_only = pytest.mark.skipif(not _hopper(), reason="needs a compute capability 9.0 GPU")
 
 
 def _forward(q, k, v, scale, geometry=None, save_rotated=False):

@@ -20,18 +20,10 @@ import sys
 import pytest
 import torch
 
-from tests.utils import REPO, assert_flash_close, poison_allocator
+from tests.utils import REPO, assert_flash_close, hopper_only, poison_allocator
 
 F64 = torch.float64
 KERNELS = ("ws", "pipelined")
-
-
-def _hopper() -> bool:
-    return (torch.cuda.is_available() and torch.version.hip is None
-            and torch.cuda.get_device_capability() == (9, 0))
-
-
-hopper_only = pytest.mark.skipif(not _hopper(), reason="needs a compute capability 9.0 GPU")
 
 
 def _backward(dout, q, k, v, out, lse, scale, dlse=None, kernel="ws", **tiles):

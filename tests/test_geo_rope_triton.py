@@ -14,8 +14,8 @@ import torch
 from paiworld import geo_rope_frequencies, ops, reference
 from paiworld.kernels.geo_rope import op as _registers_geo_rope_ops  # noqa: F401
 from paiworld.kernels.geo_rope.launch import geo_rope_forward
-from tests.utils import (DEVICE, PaiworldOpCalls, assert_close, assert_flash_close,
-                         poison_allocator, random_geometry)
+from tests.utils import (DEVICE, assert_backward_paths_agree, assert_close,
+                         assert_flash_close, poison_allocator, random_geometry)
 
 geo_rope = functools.partial(ops.geo_rope, backend="triton")
 geo_rope_qk = functools.partial(ops.geo_rope_qk, backend="triton")
@@ -197,15 +197,9 @@ def test_backward_calls_the_launcher_unless_a_graph_is_recorded(pair):
     inputs = [_tokens(B, S, H, D, torch.float32).requires_grad_() for _ in range(1 + pair)]
     grads = [_tokens(B, S, H, D, torch.float32) for _ in inputs]
     geo = random_geometry(B, S, V, D)
-    results = []
-    for create_graph in (False, True):
-        outs = geo_rope_qk(*inputs, *geo, num_views=V) if pair else geo_rope(*inputs, *geo,
-                                                                             num_views=V)
-        with PaiworldOpCalls() as calls:
-            results.append(torch.autograd.grad(outs, inputs, grads, create_graph=create_graph))
-        assert bool(calls.names) == create_graph, f"create_graph={create_graph}: {calls.names}"
-    for name, eager, recorded in zip("qk", *results):
-        assert torch.equal(eager, recorded), f"d{name}: the two backward paths differ"
+    op = geo_rope_qk if pair else geo_rope
+    assert_backward_paths_agree(lambda: op(*inputs, *geo, num_views=V), inputs, grads,
+                                ("dq", "dk"))
 
 
 def _opcheck_args(B=1, S=6, H=3, D=32, V=3):

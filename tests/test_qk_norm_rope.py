@@ -12,8 +12,8 @@ import torch
 
 from paiworld import ops, reference
 from paiworld.reference.qk_norm_rope import rms_norm_heads
-from tests.utils import (DEVICE, PaiworldOpCalls, assert_close, assert_flash_close,
-                         poison_allocator, random_geometry)
+from tests.utils import (DEVICE, assert_backward_paths_agree, assert_close,
+                         assert_flash_close, poison_allocator, random_geometry)
 
 BACKENDS = [pytest.param(b, marks=pytest.mark.skipif(
     b not in ops.available_backends("qk_norm_rope", DEVICE),
@@ -144,14 +144,9 @@ def test_triton_backward_calls_the_launcher_unless_a_graph_is_recorded():
     wq, wk = (torch.randn(32, device=DEVICE, requires_grad=True) for _ in range(2))
     g = [torch.randn_like(q) for _ in range(2)]
     rotation = _rotation(1, 6, 32, "geo")
-    results = []
-    for create_graph in (False, True):
-        out = ops.qk_norm_rope(q, k, wq, wk, **rotation, backend="triton")
-        with PaiworldOpCalls() as calls:
-            results.append(torch.autograd.grad(out, (q, k, wq, wk), g, create_graph=create_graph))
-        assert bool(calls.names) == create_graph, f"create_graph={create_graph}: {calls.names}"
-    for name, eager, recorded in zip(("dq", "dk", "dq_weight", "dk_weight"), *results):
-        assert torch.equal(eager, recorded), f"{name}: the two backward paths differ"
+    assert_backward_paths_agree(
+        lambda: ops.qk_norm_rope(q, k, wq, wk, **rotation, backend="triton"), (q, k, wq, wk), g,
+        ("dq", "dk", "dq_weight", "dk_weight"))
 
 
 @pytest.mark.parametrize("backend", [*BACKENDS, "reference"])

@@ -11,7 +11,8 @@ import torch
 
 import paiworld
 from paiworld import ops, reference
-from tests.utils import DEVICE, PaiworldOpCalls, assert_close, assert_flash_close, poison_allocator
+from tests.utils import (DEVICE, assert_backward_paths_agree, assert_close, assert_flash_close,
+                         poison_allocator)
 
 BACKENDS = [pytest.param(b, marks=pytest.mark.skipif(
     b not in ops.available_backends("rope_qk", DEVICE), reason=f"{b} unavailable on {DEVICE}"))
@@ -102,15 +103,9 @@ def test_triton_backward_calls_the_launcher_unless_a_graph_is_recorded(pair):
     inputs = [torch.randn(1, 6, 3, 32, device=DEVICE, requires_grad=True) for _ in range(1 + pair)]
     grads = [torch.randn_like(x) for x in inputs]
     angles = _angles(1, 6, 24)
-    results = []
-    for create_graph in (False, True):
-        outs = (ops.rope_qk(*inputs, angles, rotary_dim=24, backend="triton") if pair
-                else ops.rope(*inputs, angles, rotary_dim=24, backend="triton"))
-        with PaiworldOpCalls() as calls:
-            results.append(torch.autograd.grad(outs, inputs, grads, create_graph=create_graph))
-        assert bool(calls.names) == create_graph, f"create_graph={create_graph}: {calls.names}"
-    for name, eager, recorded in zip("qk", *results):
-        assert torch.equal(eager, recorded), f"d{name}: the two backward paths differ"
+    op = ops.rope_qk if pair else ops.rope
+    assert_backward_paths_agree(lambda: op(*inputs, angles, rotary_dim=24, backend="triton"),
+                                inputs, grads, ("dq", "dk"))
 
 
 @pytest.mark.parametrize("backend", [pytest.param("reference"), *BACKENDS])

@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
@@ -11,6 +12,15 @@ import paiworld
 
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
 REPO = Path(__file__).resolve().parents[1]  # the repository root, for subprocesses
+
+
+def _hopper() -> bool:
+    return (torch.cuda.is_available() and torch.version.hip is None
+            and torch.cuda.get_device_capability() == (9, 0))
+
+
+# The Gluon kernels' GPU tests: they run on a compute capability 9.0 GPU only.
+hopper_only = pytest.mark.skipif(not _hopper(), reason="needs a compute capability 9.0 GPU")
 
 
 def random_geometry(B: int, S: int, V: int, D: int, *, dtype=torch.float32, device=DEVICE):
@@ -79,3 +89,18 @@ class PaiworldOpCalls(TorchDispatchMode):
         if func.namespace == "paiworld":
             self.names.add(func._opname)
         return func(*args, **(kwargs or {}))
+
+
+def assert_backward_paths_agree(forward, inputs, grads, names) -> None:
+    """The gradients of ``forward()``'s outputs w.r.t. ``inputs`` (incoming ``grads``) taken
+    eagerly, where the kernel backends' backward calls their launchers (no ``paiworld::`` op
+    dispatched), and with ``create_graph`` (through the custom ops), equal bit for bit;
+    ``names`` label the inputs' gradients in the messages."""
+    results = []
+    for create_graph in (False, True):
+        outs = forward()
+        with PaiworldOpCalls() as calls:
+            results.append(torch.autograd.grad(outs, inputs, grads, create_graph=create_graph))
+        assert bool(calls.names) == create_graph, f"create_graph={create_graph}: {calls.names}"
+    for name, eager, recorded in zip(names, *results):
+        assert torch.equal(eager, recorded), f"{name}: the two backward paths differ"

@@ -20,7 +20,7 @@ from triton.tools.tensor_descriptor import TensorDescriptor
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
 from .._interpreter import patch_interpreter_loops
-from .._launch import device_guard
+from .._launch import MAX_GRID_YZ, device_guard, tma_addressable
 from .._target import target_of
 from ..geo_rope.launch import geo_rope_forward
 from .blocks import block_map
@@ -31,9 +31,6 @@ from .tiles import AttentionTiles, Tile, attention_tiles, tile_width
 __all__ = ["attention_forward", "attention_backward", "uses_tma"]
 
 _LOG2E = 1.4426950408889634
-# CUDA caps grid axes 1 and 2 at 65535 programs: the launches put heads on axis 1 (a larger H
-# is refused) and the batch on axis 2 (a larger B runs in chunks of this many).
-MAX_GRID_YZ = 65535
 _KERNELS = {"fwd": attention_fwd_kernel, "fwd_tma": attention_fwd_kernel,
             "dkdv": attention_dkdv_kernel, "dq": attention_dq_kernel}
 # The forward's token arguments and the rows of their TMA boxes.
@@ -90,17 +87,10 @@ def _geometry_args(rays, pose, ray_freqs, pose_freqs, like: torch.Tensor):
             (*rays.stride(), *pose.stride(), ray_freqs.stride(0), pose_freqs.stride(0)))
 
 
-def _tma_addressable(x: torch.Tensor) -> bool:
-    """The TMA unit can copy boxes of x: 16-byte aligned base and (nonzero) strides, last 1."""
-    size = x.element_size()
-    return (x.data_ptr() % 16 == 0 and x.stride(-1) == 1
-            and all(st > 0 and st * size % 16 == 0 for st in x.stride()[:-1]))
-
-
 def uses_tma(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, tiles: AttentionTiles) -> bool:
     """Whether the forward of (rotated) q, k, v takes its tensor-descriptor path: the tiles
     allow it (``AttentionTiles.tma``) and every token tensor is TMA-addressable."""
-    return tiles.tma and all(_tma_addressable(x) for x in (q, k, v))
+    return tiles.tma and all(tma_addressable(x) for x in (q, k, v))
 
 
 def _descriptor(x: torch.Tensor) -> TensorDescriptor:
@@ -158,6 +148,8 @@ def _mask_args(groups, like: torch.Tensor, S: int, meta: dict, rows: str, cols: 
             group_size >= meta["BLOCK_N"])
 
 
+# The launches put heads on grid axis 1 (more than MAX_GRID_YZ are refused) and the batch on
+# axis 2 (a larger B runs in chunks of MAX_GRID_YZ).
 def _check_heads(H: int) -> None:
     if H > MAX_GRID_YZ:
         raise ValueError(f"q: the triton attention takes at most {MAX_GRID_YZ} heads, got {H}")
@@ -193,12 +185,13 @@ def _gluon_applies(q, k, v, softmax_scale: float, tiles, groups) -> bool:
 
 def _gluon_reads(q, k, v) -> bool:
     """q, k and v are CUDA tensors the Gluon forward reads (``attention_gluon.launch.
-    supported``); other devices never import Gluon."""
+    supported`` for q, whose device, dtype and head dim ``paiworld.ops`` made k's and v's;
+    k and v TMA-addressable); other devices never import Gluon."""
     if q.device.type != "cuda":
         return False
     from ..attention_gluon.launch import supported
 
-    return all(supported(x) for x in (q, k, v))
+    return supported(q) and tma_addressable(k) and tma_addressable(v)
 
 
 def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,

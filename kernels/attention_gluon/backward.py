@@ -43,7 +43,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
                                                               tma, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
-from .layouts import box_tile, mma_layout
+from .tile_ops import box_tile, issue_nt, mma_layout
 
 __all__ = ["attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
 
@@ -142,15 +142,6 @@ def _stats_rows(stats, b, h):
 
 
 @gluon.jit
-def _issue_nt(a, b_box, layout: gl.constexpr):
-    """Issue ``a tile(b_box)^T`` (``a``: shared memory; async, fresh float32 accumulator)."""
-    ROWS: gl.constexpr = a.shape[0]
-    COLS: gl.constexpr = b_box.shape[1]
-    acc = gl.zeros([ROWS, COLS], gl.float32, layout)
-    return warpgroup_mma(a, box_tile(b_box).permute((1, 0)), acc, use_acc=False, is_async=True)
-
-
-@gluon.jit
 def _operand(x, acc_layout: gl.constexpr, dtype: gl.constexpr):
     """Float32 tile ``x`` in ``dtype`` as the register A operand of a wgmma into ``acc_layout``."""
     layout: gl.constexpr = gl.DotOperandLayout(operand_index=0, parent=acc_layout, k_width=2)
@@ -192,7 +183,7 @@ def _dkdv_step(j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, h, n_blocks
     mbarrier.wait(ready.index(slot), (j // STAGES) & 1)
     acc = gl.zeros([ROWS, BLOCK_M], gl.float32, st_layout) - gl.expand_dims(delta, 0)
     dpt = warpgroup_mma(v, box_tile(g_box).permute((1, 0)), acc, is_async=True)
-    st = _issue_nt(k, q_box, st_layout)
+    st = issue_nt(k, q_box, st_layout)
     dpt, st = warpgroup_mma_wait(0, deps=[dpt, st])
     pt = gl.exp2(st * qk_scale - gl.expand_dims(lse2, 0))
     dst_op = _operand(pt * dpt, kv_layout, q_ring.dtype)
@@ -244,8 +235,8 @@ def _dq_step(j, q, g, dq, lse2, delta, qk_scale, S, io, b, h, n_blocks, MASKED: 
     slot = j % STAGES
     k_box = k_ring.index(slot)
     mbarrier.wait(ready.index(slot), (j // STAGES) & 1)
-    s = _issue_nt(q, k_box, s_layout)
-    dp = _issue_nt(g, v_ring.index(slot), s_layout)
+    s = issue_nt(q, k_box, s_layout)
+    dp = issue_nt(g, v_ring.index(slot), s_layout)
     s = warpgroup_mma_wait(1, deps=[s])
     if MASKED:
         cols = j * BLOCK_N + gl.arange(0, BLOCK_N, layout=gl.SliceLayout(0, s_layout))

@@ -13,17 +13,15 @@ import math
 import torch
 import triton
 
-from .._launch import device_guard
+from .._launch import MAX_GRID_YZ, device_guard, tma_addressable
 from .backward import (attention_bwd_dkdv_kernel, attention_bwd_dq_kernel,
                        attention_bwd_stats_kernel)
 from .backward_tiles import GluonBackwardTiles, gluon_backward_tiles
-from .tokens import GL_DTYPES, tma_addressable, token_descriptor
+from .tokens import GL_DTYPES, token_descriptor
 
 __all__ = ["gluon_attention_backward"]
 
 _LOG2E = 1.4426950408889634
-# CUDA caps grid axes 1 and 2 (heads, batch) at 65535 programs.
-_MAX_GRID_YZ = 65535
 
 
 def _stats(dout, out, lse, dlse, rows: int, pad: int):
@@ -50,7 +48,7 @@ def _check(dout, q, k, v, out, lse, softmax_scale, dlse) -> None:
     assert math.isfinite(softmax_scale) and softmax_scale > 0, softmax_scale
     B, S, H, D = q.shape
     assert D in (64, 128), D
-    assert B <= _MAX_GRID_YZ and H <= _MAX_GRID_YZ, (B, H)
+    assert B <= MAX_GRID_YZ and H <= MAX_GRID_YZ, (B, H)
     assert lse.shape == (B, H, S) and lse.dtype == torch.float32 and lse.is_contiguous(), (
         lse.shape, lse.dtype, lse.stride())
     assert dlse is None or (dlse.shape == (B, H, S) and dlse.device == q.device), dlse

@@ -56,7 +56,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
                                                               tma, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
-from .layouts import box_tile, mma_layout
+from .tile_ops import box_tile, issue_nt, mma_layout
 from .rotation import rotate_q_tile
 
 __all__ = ["attention_fwd_ws_kernel"]
@@ -111,15 +111,6 @@ def _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S,
 
 
 @gluon.jit
-def _issue_scores(q, k_box, s_layout: gl.constexpr):
-    """Issue S = Q K^T (async, fresh accumulator) for the K box ``k_box``; returns its token."""
-    ROWS: gl.constexpr = q.shape[0]
-    COLS: gl.constexpr = k_box.shape[1]
-    s = gl.zeros([ROWS, COLS], gl.float32, s_layout)
-    return warpgroup_mma(q, box_tile(k_box).permute((1, 0)), s, use_acc=False, is_async=True)
-
-
-@gluon.jit
 def _ws_producer(descs, rings, bars, b, h, h_kv, start_m, n_blocks):
     """The producer warp: the consumers' Q tiles (head ``h``) on one barrier, then K_j and V_j
     (head ``h_kv``) for every key block through the rings, each slot once its previous use is
@@ -165,7 +156,7 @@ def _ws_step(j, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, rings, bars,
     mbarrier.wait(k_ready.index(slot), (j // STAGES) & 1)
     if PINGPONG:
         mbarrier.wait(turns.index(c), (j - 1 + FIRST) & 1)
-    s = _issue_scores(q, k_ring.index(slot), s_layout)
+    s = issue_nt(q, k_ring.index(slot), s_layout)
     mbarrier.wait(v_ready.index(prev), ((j - 1) // STAGES) & 1)
     o = warpgroup_mma(p, box_tile(v_ring.index(prev)), o, is_async=True)
     if PINGPONG:
@@ -208,7 +199,7 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
         if SAVE_Q_ROT:
             tma.async_copy_shared_to_global(q_rot_desc, [b, row0, h, 0], q_box)
     mbarrier.wait(k_ready.index(0), 0)
-    s = warpgroup_mma_wait(0, deps=[_issue_scores(q, k_ring.index(0), s_layout)])
+    s = warpgroup_mma_wait(0, deps=[issue_nt(q, k_ring.index(0), s_layout)])
     mbarrier.arrive(k_empty.index(0), count=1)
     m_i = gl.full([SUB_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
     l_i = gl.zeros([SUB_M], gl.float32, gl.SliceLayout(1, s_layout))

@@ -14,18 +14,17 @@ import math
 import torch
 import triton
 
-from .._launch import device_guard
+from paiworld._dtypes import GEOMETRY_DTYPES
+
+from .._launch import MAX_GRID_YZ, device_guard, tma_addressable
 from ..geo_rope.launch import geo_rope_forward
 from .forward import attention_fwd_ws_kernel
 from .tiles import GluonAttentionTiles, gluon_attention_tiles
-from .tokens import GL_DTYPES, supported, tma_addressable, token_descriptor
+from .tokens import GL_DTYPES, supported, token_descriptor
 
 __all__ = ["gluon_attention_forward", "supported"]
 
 _LOG2E = 1.4426950408889634
-_GEOMETRY_DTYPES = (torch.float32, torch.float64)
-# CUDA caps grid axes 1 and 2 (heads, batch) at 65535 programs.
-_MAX_GRID_YZ = 65535
 
 
 def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:
@@ -38,7 +37,7 @@ def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -
     assert math.isfinite(softmax_scale) and softmax_scale > 0, softmax_scale
     B, S, H, D = q.shape
     assert D in (64, 128), D
-    assert B <= _MAX_GRID_YZ and H <= _MAX_GRID_YZ, (B, H)
+    assert B <= MAX_GRID_YZ and H <= MAX_GRID_YZ, (B, H)
     assert geometry is not None or not save_rotated, "save_rotated: rotated by what geometry?"
     if geometry is None:
         return
@@ -48,7 +47,7 @@ def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -
     assert rays.shape == (B, S, 3) and pose.shape == (B, num_views, 12), (rays.shape, pose.shape)
     assert ray_freqs.shape == pose_freqs.shape == (D // 4,), (ray_freqs.shape, pose_freqs.shape)
     for g in (rays, pose, ray_freqs, pose_freqs):
-        assert g.dtype in _GEOMETRY_DTYPES and g.device == q.device, (g.dtype, g.device)
+        assert g.dtype in GEOMETRY_DTYPES and g.device == q.device, (g.dtype, g.device)
 
 
 def _geometry_args(geometry, S: int, like: torch.Tensor):

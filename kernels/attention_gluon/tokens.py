@@ -6,16 +6,11 @@ import torch
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.nvidia.hopper import TensorDescriptor
 
-__all__ = ["GL_DTYPES", "supported", "tma_addressable", "token_descriptor"]
+from .._launch import tma_addressable
+
+__all__ = ["GL_DTYPES", "supported", "token_descriptor"]
 
 GL_DTYPES = {torch.bfloat16: gl.bfloat16, torch.float16: gl.float16}
-
-
-def tma_addressable(x: torch.Tensor) -> bool:
-    """16-byte aligned base and strides, last dim contiguous (what a TMA descriptor needs)."""
-    size = x.element_size()
-    return (x.data_ptr() % 16 == 0 and x.stride(-1) == 1
-            and all(st > 0 and st * size % 16 == 0 for st in x.stride()[:-1]))
 
 
 def supported(q: torch.Tensor) -> bool:

@@ -1,0 +1,31 @@
+"""Tile helpers the Gluon attention kernels share: the wgmma accumulator layout, the 2-D view
+of a TMA box in shared memory and the ``A B^T`` product of a tile with a box."""
+from triton.experimental import gluon
+from triton.experimental.gluon import language as gl
+from triton.experimental.gluon.language.nvidia.hopper import warpgroup_mma
+
+__all__ = ["mma_layout", "box_tile", "issue_nt"]
+
+
+@gluon.constexpr_function
+def mma_layout(num_warps, n):
+    """The wgmma accumulator layout of a tile ``n`` columns wide: warps stacked along the rows,
+    16 rows each (4 warps, a warpgroup, per 64 rows), one instruction spanning all columns."""
+    return gl.NVMMADistributedLayout(version=[3, 0], warps_per_cta=[num_warps, 1],
+                                     instr_shape=[16, n, 16])
+
+
+@gluon.jit
+def box_tile(box):
+    """The ``[rows, D]`` view of a ``[1, rows, 1, D]`` TMA box in shared memory."""
+    return box.reshape([box.shape[1], box.shape[3]])
+
+
+@gluon.jit
+def issue_nt(a, b_box, layout: gl.constexpr):
+    """Issue ``a box_tile(b_box)^T`` (``a``: a ``[rows, D]`` shared-memory tile; async, a fresh
+    float32 accumulator in ``layout``), e.g. the scores ``S = Q K^T``; returns its token."""
+    ROWS: gl.constexpr = a.shape[0]
+    COLS: gl.constexpr = b_box.shape[1]
+    acc = gl.zeros([ROWS, COLS], gl.float32, layout)
+    return warpgroup_mma(a, box_tile(b_box).permute((1, 0)), acc, use_acc=False, is_async=True)
