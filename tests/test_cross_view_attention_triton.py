@@ -253,24 +253,48 @@ def _stand_in_gluon(calls):
     return forward
 
 
-@pytest.mark.parametrize("geo,H_kv", [(True, 2), (False, 2), (True, 1)],
-                         ids=["geo-rope", "plain", "geo-rope-gqa"])
-def test_triton_route_to_the_gluon_forward(monkeypatch, geo, H_kv):
-    """Where the Gluon forward reads the tokens (an sm_90 GPU; stood in for here), the triton
-    backend runs it on q and k rotated by the Geo-RoPE kernel (k with fewer heads too: GQA),
-    and the Triton backward on what it returns: out, lse and every gradient match. Explicit
-    tiles, a mask or a negative scale keep the Triton forward."""
-    from paiworld.kernels.attention_gluon import launch as gluon_launch
+def _stand_in_gluon_backward(calls):
+    """The Gluon backward's contract in PyTorch (float32 math): ``(dq, dk, dv)`` of plain
+    attention on the (rotated) tokens it is given; records each call. With P = softmax(c q
+    k^T): dv = P^T dout, ds = P (dout v^T - rowsum(dout out) + dlse), dq = c ds k,
+    dk = c ds^T q."""
+    def backward(dout, dlse, q, k, v, out, lse, softmax_scale):
+        calls.append(q.shape)
+        qh, kh, vh, oh, gh = (x.transpose(1, 2).float() for x in (q, k, v, out, dout))
+        p = torch.softmax((qh @ kh.transpose(-1, -2)) * softmax_scale, dim=-1)
+        row = (gh * oh).sum(-1) - (0 if dlse is None else dlse.float())
+        ds = p * (gh @ vh.transpose(-1, -2) - row[..., None])
+        grads = (softmax_scale * ds @ kh, softmax_scale * ds.transpose(-1, -2) @ qh,
+                 p.transpose(-1, -2) @ gh)
+        return tuple(g.transpose(1, 2).to(dout.dtype).contiguous() for g in grads)
+    return backward
 
-    calls = []
-    monkeypatch.setattr(launch, "_gluon_reads", lambda q, k, v: True)
-    monkeypatch.setattr(gluon_launch, "gluon_attention_forward", _stand_in_gluon(calls))
+
+@pytest.mark.parametrize("geo,H_kv,gluon_backward",
+                         [(True, 2, False), (False, 2, False), (True, 1, False),
+                          (True, 2, True), (False, 2, True)],
+                         ids=["geo-rope", "plain", "geo-rope-gqa", "geo-rope-gluon-backward",
+                              "plain-gluon-backward"])
+def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backward):
+    """Where the Gluon kernels read the tokens (an sm_90 GPU; stood in for here), the triton
+    backend runs the Gluon forward on q and k rotated by the Geo-RoPE kernel (k with fewer
+    heads too: GQA), and the Gluon backward where it reads them (else the Triton backward),
+    whose dq and dk are rotated back: out, lse and every gradient match. Explicit tiles, a
+    mask or a negative scale keep the Triton kernels."""
+    from paiworld.kernels.attention import gluon_route
+
+    calls, backward_calls = [], []
+    monkeypatch.setattr(gluon_route, "forward_reads", lambda q, k, v: True)
+    monkeypatch.setattr(gluon_route, "backward_reads", lambda *tokens: gluon_backward)
+    monkeypatch.setattr(gluon_route, "forward", _stand_in_gluon(calls))
+    monkeypatch.setattr(gluon_route, "backward", _stand_in_gluon_backward(backward_calls))
     B, V, L, H, D = 1, 3, 13, 2, 32
     q = _tokens(B, V * L, H, D, torch.float32)[0]
     k, v = _tokens(B, V * L, H_kv, D, torch.float32)[:2]
     geometry = _geometry(B, V * L, V, D, geo)
     _check_parity(q, k, v, geometry, V, True, None, lse_grad=True)
     assert len(calls) == 1, f"{len(calls)} Gluon forward calls"
+    assert len(backward_calls) == gluon_backward, f"{len(backward_calls)} Gluon backward calls"
     want = ((reference.geo_rope(q, *geometry, num_views=V),
              reference.geo_rope(k, *geometry, num_views=V)) if geo else (q, k))
     for name, got, ref in zip("qk", calls[0], want):
@@ -282,10 +306,15 @@ def test_triton_route_to_the_gluon_forward(monkeypatch, geo, H_kv):
             "mask": dict(groups=(table, L)),
             "negative scale": dict(softmax_scale=-0.2)}.items():
         kwargs = {"tiles": None, "groups": None, "softmax_scale": 0.2, **args}
-        launch.attention_forward(q.detach(), k.detach(), v.detach(), *geometry, V, True,
-                                 kwargs["softmax_scale"], False, kwargs["tiles"],
-                                 kwargs["groups"])
+        out, lse, q_rot, k_rot = launch.attention_forward(
+            q.detach(), k.detach(), v.detach(), *geometry, V, True, kwargs["softmax_scale"],
+            True, kwargs["tiles"], kwargs["groups"])
+        q_rot, k_rot = (q, k) if not geo else (q_rot, k_rot)
+        launch.attention_backward(torch.ones_like(out), None, q_rot.detach(), k_rot.detach(),
+                                  v.detach(), out, lse, *geometry, V, True,
+                                  kwargs["softmax_scale"], kwargs["tiles"], kwargs["groups"])
         assert len(calls) == 1, f"{label}: took the Gluon forward"
+        assert len(backward_calls) == gluon_backward, f"{label}: took the Gluon backward"
 
 
 @pytest.mark.parametrize("D", [32, 256])
@@ -389,26 +418,29 @@ def test_triton_kernel_parity_gpu_with_explicit_tiles(D, dtype):
                   run=_launchers(tiles))
 
 
-@pytest.mark.parametrize("D,dtype,return_lse,masked,gqa,expected", [
-    (32, torch.bfloat16, False, False, False, "triton"),
-    (16, torch.float16, False, False, False, "triton"),
-    (64, torch.bfloat16, False, False, False, "sdpa"),
-    (256, torch.float16, False, False, False, "sdpa"),
-    (32, torch.float32, False, False, False, "sdpa"),
-    (64, torch.bfloat16, True, False, False, "triton"),
-    (64, torch.float64, True, False, False, "reference"),
-    (128, torch.bfloat16, False, True, True, "triton"),
-    (256, torch.float16, False, True, False, "triton"),
-    (128, torch.float32, False, True, False, "sdpa"),
-    (128, torch.bfloat16, False, False, True, "sdpa"),
-    (32, torch.bfloat16, False, False, True, "sdpa"),
-    (128, torch.bfloat16, True, False, True, "triton"),
+@pytest.mark.parametrize("D,dtype,return_lse,masked,gqa,gluon,expected", [
+    (32, torch.bfloat16, False, False, False, False, "triton"),
+    (16, torch.float16, False, False, False, False, "triton"),
+    (64, torch.bfloat16, False, False, False, False, "sdpa"),
+    (256, torch.float16, False, False, False, False, "sdpa"),
+    (32, torch.float32, False, False, False, False, "sdpa"),
+    (64, torch.bfloat16, True, False, False, False, "triton"),
+    (64, torch.float64, True, False, False, False, "reference"),
+    (128, torch.bfloat16, False, True, True, False, "triton"),
+    (256, torch.float16, False, True, False, False, "triton"),
+    (128, torch.float32, False, True, False, False, "sdpa"),
+    (128, torch.bfloat16, False, False, True, False, "sdpa"),
+    (32, torch.bfloat16, False, False, True, False, "sdpa"),
+    (128, torch.bfloat16, True, False, True, False, "triton"),
+    (128, torch.bfloat16, False, False, False, True, "triton"),
+    (64, torch.float16, False, False, False, True, "triton"),
+    (128, torch.bfloat16, False, False, True, True, "sdpa"),
 ])
-def test_auto_backend_rule(D, dtype, return_lse, masked, gqa, expected):
+def test_auto_backend_rule(D, dtype, return_lse, masked, gqa, gluon, expected):
     """The rule on CUDA tensors (no GPU needed to ask it)."""
     choice = attention_auto_backend(torch.device("cuda"), dtype, D, return_lse=return_lse,
-                                    masked=masked, gqa=gqa)
-    assert choice == expected, (D, dtype, return_lse, masked, gqa, choice)
+                                    masked=masked, gqa=gqa, gluon_inference=gluon)
+    assert choice == expected, (D, dtype, return_lse, masked, gqa, gluon, choice)
 
 
 @pytest.mark.gpu

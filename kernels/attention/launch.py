@@ -3,11 +3,11 @@
 ``attention_forward`` rotates what the tile policy says outside the kernel (k, or q and k for
 wide heads, by the Geo-RoPE kernel) and launches the forward on the descriptor (TMA) path or
 the pointer path; ``attention_backward`` launches delta, dK/dV and dQ. Both take an
-``AttentionTiles`` (default: ``attention_tiles`` for their inputs). Where the Gluon forward
-for sm_90 exists for the call (``..attention_gluon``: full attention, GQA included,
-bfloat16/float16, D 64 or 128, a positive scale, TMA-addressable tokens, default tiles), the
-forward runs it on q and k rotated by the Geo-RoPE kernel instead; its out and lse are those
-the backward reads.
+``AttentionTiles`` (default: ``attention_tiles`` for their inputs). Where the Gluon kernels
+for sm_90 take the call (``.gluon_route``; default tiles, no mask, a positive scale), the
+forward runs the Gluon forward on q and k rotated by the Geo-RoPE kernel, and the backward the
+Gluon backward, whose dq and dk the Geo-RoPE kernel then rotates back; each side's outputs
+are what the other reads.
 """
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ from .._interpreter import patch_interpreter_loops
 from .._launch import MAX_GRID_YZ, device_guard, tma_addressable
 from .._target import target_of
 from ..geo_rope.launch import geo_rope_forward
+from . import gluon_route
 from .blocks import block_map
 from .backward import attention_delta_kernel, attention_dkdv_kernel, attention_dq_kernel
 from .forward import attention_fwd_kernel
@@ -180,18 +181,7 @@ def _gluon_applies(q, k, v, softmax_scale: float, tiles, groups) -> bool:
     """The Gluon forward takes the call: the default tiles, no mask, a positive scale and tokens
     it can read (k and v of one shape, q's or with fewer heads: GQA)."""
     return (tiles is None and groups is None and k.shape == v.shape and softmax_scale > 0
-            and _gluon_reads(q, k, v))
-
-
-def _gluon_reads(q, k, v) -> bool:
-    """q, k and v are CUDA tensors the Gluon forward reads (``attention_gluon.launch.
-    supported`` for q, whose device, dtype and head dim ``paiworld.ops`` made k's and v's;
-    k and v TMA-addressable); other devices never import Gluon."""
-    if q.device.type != "cuda":
-        return False
-    from ..attention_gluon.launch import supported
-
-    return supported(q) and tma_addressable(k) and tma_addressable(v)
+            and gluon_route.forward_reads(q, k, v))
 
 
 def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
@@ -199,16 +189,26 @@ def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
     """``attention_forward`` by the Gluon kernel: q and k rotated first by the Geo-RoPE kernel
     (as the forward's wide-head route does), then plain attention; the rotated q and k are kept
     when ``keep``."""
-    from ..attention_gluon.launch import gluon_attention_forward
-
     with device_guard(q):
         q, k = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
                                True)
-        out, lse = gluon_attention_forward(q, k, v, softmax_scale)
+    out, lse = gluon_route.forward(q, k, v, softmax_scale)
     if keep:
         return out, lse, q, k
     empty = torch.empty((0,), dtype=q.dtype, device=q.device)
     return out, lse, empty, empty.clone()
+
+
+def _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs,
+                    num_views: int, interleaved: bool, softmax_scale: float):
+    """``attention_backward`` by the Gluon kernel: the gradients with respect to the rotated q
+    and k, which the Geo-RoPE kernel then rotates back (the transposed rotation)."""
+    dq, dk, dv = gluon_route.backward(dout, dlse, q_rot, k_rot, v, out, lse, softmax_scale)
+    if rays is not None:
+        with device_guard(q_rot):
+            dq, dk = geo_rope_forward(dq, dk, rays, pose, ray_freqs, pose_freqs, num_views,
+                                      interleaved, True)
+    return dq, dk, dv
 
 
 def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
@@ -303,7 +303,7 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
         q_rot, k_rot: the rotated q and k (``attention_forward(save_rotated=True)``; q and k
             themselves for plain attention). v, out: as in the forward. lse: ``(B, H, S)``.
         rays, pose, ray_freqs, pose_freqs, num_views, interleaved, softmax_scale: as forward.
-        tiles: default ``attention_tiles`` for these inputs, as the forward.
+        tiles: default: the Gluon backward where it applies (module docstring), else as forward.
         groups: the forward's group mask, or None.
 
     Returns:
@@ -325,9 +325,13 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
     dv = torch.empty_like(dk)
     if B * S * H == 0:
         return dq, dk, dv
+    if (tiles is None and groups is None and softmax_scale > 0
+            and gluon_route.backward_reads(dout, q_rot, k_rot, v, out)):
+        return _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
+                               pose_freqs, num_views, interleaved, softmax_scale)
+    has_rope = rays is not None
     dout, q_rot, k_rot, v = _unit_last(dout), _unit_last(q_rot), _unit_last(k_rot), _unit_last(v)
     d_pad = tile_width(D)
-    has_rope = rays is not None
     if tiles is None:
         tiles = attention_tiles(D, q_rot.dtype, has_rope, target_of(q_rot.device))
     if groups is not None:

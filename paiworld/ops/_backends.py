@@ -145,7 +145,8 @@ def default_backend(op: str, device: torch.device, dtype: torch.dtype) -> str:
 
 
 def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: int, *,
-                           return_lse: bool, masked: bool = False, gqa: bool = False) -> str:
+                           return_lse: bool, masked: bool = False, gqa: bool = False,
+                           gluon_inference: bool = False) -> str:
     """What ``"auto"`` runs for ``cross_view_attention`` of tokens on ``device``.
 
     CUDA (Triton installed, 16/32-bit tokens): ``"triton"`` (the fused kernels) when
@@ -158,7 +159,10 @@ def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: i
     Triton kernels, which skip forbidden block pairs where SDPA computes every score under a
     dense mask (they measure faster at the view and causal-frame masks of
     ``benchmarks/bench_attention_masks.py``). ``gqa`` (k/v with fewer heads, no mask): SDPA
-    (``enable_gqa``), which measures faster than the fused kernel there.
+    (``enable_gqa``), which measures faster than the fused kernel there. ``gluon_inference``
+    (no gradient is needed and the Gluon forward exists for the card, dtype and head dim:
+    ``cross_view_attention``): ``"triton"``, whose Geo-RoPE kernel + Gluon forward measures
+    faster than Geo-RoPE + cuDNN; with gradients cuDNN's backward is the faster one.
     """
     if device.type != "cuda" or _triton_problem(device) is not None or dtype == torch.float64:
         return "reference" if return_lse else "sdpa"
@@ -168,6 +172,8 @@ def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: i
         return "triton" if dtype in (torch.float16, torch.bfloat16) else "sdpa"
     if gqa:
         return "sdpa"
+    if gluon_inference:
+        return "triton"
     if dtype in (torch.float16, torch.bfloat16) and head_dim <= _FUSED_MAX_HEAD_DIM:
         return "triton"
     return "sdpa"

@@ -122,7 +122,7 @@ def cross_view_attention(
             reference's and the triton kernels' output; SDPA adds the mask to the scores, so
             on the SDPA routes it reaches every query of its batch entry.
         backend: ``"auto"`` (CUDA: fused Triton kernel or Triton Geo-RoPE + SDPA, chosen per
-            shape; CPU: Geo-RoPE + SDPA, or the reference when ``return_lse``), ``"triton"``,
+            shape, and without gradients on sm_90 the triton backend's Gluon forward; CPU: Geo-RoPE + SDPA, or the reference when ``return_lse``), ``"triton"``,
             ``"sdpa"`` (fastest Geo-RoPE backend, then PyTorch SDPA), ``"cpp"`` (cpp Geo-RoPE,
             then SDPA) or ``"reference"``.
 
@@ -146,6 +146,18 @@ def cross_view_attention(
                      interleaved, softmax_scale, return_lse, groups)
 
 
+def _gluon_inference(q, k, v, geometry) -> bool:
+    """No gradient is needed and the Gluon forward of the triton backend exists for q's card,
+    dtype and head dim (``kernels/attention/gluon_route.py``: sm_90, 16-bit, D 64 or 128)."""
+    if (q.device.type != "cuda" or torch.version.hip is not None or q.shape[-1] not in (64, 128)
+            or q.dtype not in (torch.float16, torch.bfloat16)):
+        return False
+    if torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad
+                                       for t in (q, k, v, *geometry)):
+        return False
+    return torch.cuda.get_device_capability(q.device) == (9, 0)
+
+
 def _dispatch(backend, q, k, v, num_views, geometry, interleaved, softmax_scale, return_lse,
               groups):
     """Run validated inputs on ``backend`` (``"auto"`` resolved here); ``groups`` is
@@ -154,7 +166,8 @@ def _dispatch(backend, q, k, v, num_views, geometry, interleaved, softmax_scale,
     if backend == "auto":
         backend = attention_auto_backend(q.device, q.dtype, q.shape[-1], return_lse=return_lse,
                                          masked=groups is not None,
-                                         gqa=k.shape[2] != q.shape[2])
+                                         gqa=k.shape[2] != q.shape[2],
+                                         gluon_inference=_gluon_inference(q, k, v, geometry))
     if backend in ("sdpa", "cpp"):
         if return_lse:
             raise ValueError(f"return_lse=True is not supported by backend {backend!r}; use "
