@@ -162,10 +162,10 @@ class _Trainer:
 # Kernel-name patterns of the breakdown, first match wins (lower-case substrings).
 _CATEGORIES = (
     ("optimizer", ("adam", "multi_tensor", "foreach")),
-    ("REPA", ("relation", "row_norms", "anchor_share", "row_share", "conv", "implicit", "dgrad",
-              "wgrad")),
-    ("attention bwd", ("attention_dkdv", "attention_dq", "attention_delta", "flash_bwd",
-                       "fmha_bwd", "cutlassb", "bprop", "attention_backward")),
+    ("REPA relation loss", ("relation", "row_norms", "anchor_share", "row_share")),
+    ("REPA projector conv", ("conv", "implicit", "dgrad", "wgrad")),
+    ("attention bwd", ("attention_bwd", "attention_dkdv", "attention_dq", "attention_delta",
+                       "flash_bwd", "fmha_bwd", "cutlassb", "bprop", "attention_backward")),
     ("attention fwd", ("attention_fwd", "flash_fwd", "fmha", "sdpa", "flash_attn", "fprop",
                        "attention")),
     ("RoPE", ("rope", "cos", "sin")),

@@ -300,7 +300,7 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
     for name, got, ref in zip("qk", calls[0], want):
         assert torch.allclose(got, ref.detach(), atol=1e-5), f"{name}: not rotated as Geo-RoPE"
     target = target_of(q.device)
-    table = torch.ones(1, V, V, dtype=torch.int8)
+    table = torch.ones(1, V, V, dtype=torch.int8, device=q.device)
     for label, args in {
             "tiles": dict(tiles=attention_tiles(D, q.dtype, geo, target)),
             "mask": dict(groups=(table, L)),

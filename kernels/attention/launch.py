@@ -202,12 +202,12 @@ def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
 def _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs,
                     num_views: int, interleaved: bool, softmax_scale: float):
     """``attention_backward`` by the Gluon kernel: the gradients with respect to the rotated q
-    and k, which the Geo-RoPE kernel then rotates back (the transposed rotation)."""
+    and k, which the Geo-RoPE kernel then rotates back in place (the transposed rotation)."""
     dq, dk, dv = gluon_route.backward(dout, dlse, q_rot, k_rot, v, out, lse, softmax_scale)
     if rays is not None:
         with device_guard(q_rot):
-            dq, dk = geo_rope_forward(dq, dk, rays, pose, ray_freqs, pose_freqs, num_views,
-                                      interleaved, True)
+            geo_rope_forward(dq, dk, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                             True, in_place=True)
     return dq, dk, dv
 
 
@@ -319,16 +319,16 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
                                     softmax_scale, tiles, _groups_slice(b, groups))
                  for b in _batch_chunks(B)]
         return tuple(torch.cat(p) for p in zip(*parts))
+    if (tiles is None and groups is None and softmax_scale > 0
+            and gluon_route.backward_reads(dout, q_rot, k_rot, v, out)):
+        return _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
+                               pose_freqs, num_views, interleaved, softmax_scale)
     H_kv = k_rot.shape[2]
     dq = torch.empty((B, S, H, D), dtype=q_rot.dtype, device=q_rot.device)
     dk = torch.empty((B, S, H_kv, D), dtype=q_rot.dtype, device=q_rot.device)
     dv = torch.empty_like(dk)
     if B * S * H == 0:
         return dq, dk, dv
-    if (tiles is None and groups is None and softmax_scale > 0
-            and gluon_route.backward_reads(dout, q_rot, k_rot, v, out)):
-        return _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
-                               pose_freqs, num_views, interleaved, softmax_scale)
     has_rope = rays is not None
     dout, q_rot, k_rot, v = _unit_last(dout), _unit_last(q_rot), _unit_last(k_rot), _unit_last(v)
     d_pad = tile_width(D)

@@ -24,6 +24,7 @@ def geo_rope_forward(
     interleaved: bool,
     inverse: bool,
     tiles: GeoRopeTiles | None = None,
+    in_place: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Launch the Geo-RoPE kernel once on q (and k).
 
@@ -36,12 +37,14 @@ def geo_rope_forward(
         interleaved: pair layout (``(2p, 2p+1)`` if True, rotate-half if False).
         inverse: rotate by ``-theta`` (the backward: transposed rotation).
         tiles: the launch shape; default ``geo_rope_tiles(H, D, q.element_size())``.
+        in_place: write over q and k (contiguous; each program reads its elements before it
+            writes them) instead of new tensors.
 
     Returns:
-        ``(q_out, k_out)``: new contiguous ``(B, S, H, D)`` tensors in q's dtype (``k_out`` is
-        None when ``k`` is None). Math in float32.
+        ``(q_out, k_out)``: contiguous ``(B, S, H, D)`` tensors in q's dtype, new or q and k
+        themselves (``k_out`` is None when ``k`` is None). Math in float32.
     """
-    q_out, k_out, k_in, k_dst, tiles = rotary_outputs(q, k, tiles)
+    q_out, k_out, k_in, k_dst, tiles = rotary_outputs(q, k, tiles, in_place)
     if tiles is None:
         return q_out, k_out
     B, S, H, D = q.shape
@@ -60,14 +63,20 @@ def geo_rope_forward(
     return q_out, k_out
 
 
-def rotary_outputs(q: torch.Tensor, k: torch.Tensor | None, tiles: GeoRopeTiles | None):
-    """What a rotary launch on q (and k) needs: ``(q_out, k_out, k_in, k_dst, tiles)`` with new
-    contiguous outputs (``k_out`` None without k), the kernel's k arguments (q's stand in
-    without k, never read or written then: ``HAS_K`` is False) and the tiles (default
-    ``geo_rope_tiles``), None when there is nothing to launch (no tokens or no heads)."""
+def rotary_outputs(q: torch.Tensor, k: torch.Tensor | None, tiles: GeoRopeTiles | None,
+                   in_place: bool = False):
+    """What a rotary launch on q (and k) needs: ``(q_out, k_out, k_in, k_dst, tiles)`` with
+    contiguous outputs, new or (``in_place``) q and k themselves (``k_out`` None without k), the
+    kernel's k arguments (q's stand in without k, never read or written then: ``HAS_K`` is
+    False) and the tiles (default ``geo_rope_tiles``), None when there is nothing to launch (no
+    tokens or no heads)."""
     assert q.dtype in KERNEL_TOKEN_DTYPES and (k is None or k.dtype == q.dtype), q.dtype
-    q_out = torch.empty(q.shape, dtype=q.dtype, device=q.device)
-    k_out = None if k is None else torch.empty(k.shape, dtype=k.dtype, device=k.device)
+    if in_place:
+        assert q.is_contiguous() and (k is None or k.is_contiguous()), "in place: contiguous"
+        q_out, k_out = q, k
+    else:
+        q_out = torch.empty(q.shape, dtype=q.dtype, device=q.device)
+        k_out = None if k is None else torch.empty(k.shape, dtype=k.dtype, device=k.device)
     k_in, k_dst = (q, q_out) if k is None else (k, k_out)
     B, S, H, D = q.shape
     if B * S == 0 or H == 0:
