@@ -9,7 +9,9 @@ warp-specialised and single-partition modes with a few tile variants of
 ``gluon_backward_tiles``, the Triton backward (``attention_backward``) and SDPA cuDNN's
 backward through autograd, as medians (``benchmarks.harness.time_ms``); each row's largest
 difference of dq, dk and dv to the Triton backward's, relative to its largest value (a broken
-tile shows there).
+tile shows there). With Geo-RoPE (3 views, q and k given rotated): the warp-specialised
+backward turning dq and dk back in its epilogues, against the plain one followed by the
+Geo-RoPE kernel's inverse rotation in place (the difference is to the latter).
 Not part of ``python -m benchmarks.run``: a hang of a new kernel would stop the whole run.
 The winner goes into ``kernels/attention_gluon/backward_tiles.py``.
 """
@@ -20,6 +22,7 @@ import dataclasses
 
 import torch
 
+from benchmarks import bench_geo_rope
 from benchmarks.harness import time_ms
 from paiworld.kernels.attention import launch as triton_launch
 
@@ -42,6 +45,27 @@ def _cudnn_backward(q, k, v, dout, scale):
         out = torch.nn.functional.scaled_dot_product_attention(qh, kh, vh, scale=scale)
     g = dout.transpose(1, 2)
     return lambda: torch.autograd.grad(out, (qh, kh, vh), g, retain_graph=True)
+
+
+def _geo_rope_rows(q, k, v, dout, out, lse, scale):
+    """``{name: (fn, rel. diff)}``: the Geo-RoPE backward in the epilogues and as a pass after."""
+    from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
+    from paiworld.kernels.geo_rope.launch import geo_rope_forward
+
+    B, S, H, D = q.shape
+    V = 3
+    geo = bench_geo_rope._inputs(B, V, S // V, 1, D, q.dtype, q.device, packed=False)[2]
+    geometry = (*geo, V, True)
+
+    def epilogue():
+        return gluon_attention_backward(dout, q, k, v, out, lse, scale, geometry=geometry)
+
+    def rotation_pass():
+        dq, dk, dv = gluon_attention_backward(dout, q, k, v, out, lse, scale)
+        geo_rope_forward(dq, dk, *geometry, True, in_place=True)
+        return dq, dk, dv
+    return {"ws + Geo-RoPE, epilogue": (epilogue, _rel_diff(epilogue(), rotation_pass())),
+            "ws, then Geo-RoPE kernel": (rotation_pass, None)}
 
 
 def main(argv=None) -> None:
@@ -69,10 +93,12 @@ def main(argv=None) -> None:
                 def gluon_bwd(tiles=tiles):
                     return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
                 rows[mode + name] = (gluon_bwd, _rel_diff(gluon_bwd(), want))
+        rows.update(_geo_rope_rows(q, k, v, dout, out, lse, scale))
         times = {name: time_ms(fn, q.device) for name, (fn, _) in rows.items()}
         for name, (_, diff) in rows.items():
-            diff_text = "" if diff is None else f"  rel. diff to triton {diff:.1e}"
-            lines.append(f"B{B} S{S} H{H} D{D} {name:22s} {times[name]:8.3f} ms  "
+            against = "the pass" if "epilogue" in name else "triton"
+            diff_text = "" if diff is None else f"  rel. diff to {against} {diff:.1e}"
+            lines.append(f"B{B} S{S} H{H} D{D} {name:26s} {times[name]:8.3f} ms  "
                          f"{times['cudnn'] / times[name]:5.2f}x cuDNN{diff_text}")
             print(lines[-1], flush=True)
     print("\n=== Gluon attention backward ===")

@@ -5,9 +5,11 @@ single-partition) on a compute capability 9.0 device (skipped elsewhere). Tolera
 flash-attn way: each gradient's error against float64 autograd at most 3x the error of PyTorch's
 own autograd through the same attention computed in the inputs' dtype, plus 1e-3. The backward
 takes out and lse from the float64 reference (rounded as a forward would store them), so these
-tests do not depend on a forward kernel; one test chains the Gluon forward. The CPU test compiles
-every kernel for sm_90 (Triton's bundled ptxas, nothing run) and checks registers, spills, wgmma
-serialisation and shared memory.
+tests do not depend on a forward kernel; one test chains the Gluon forward. With Geo-RoPE the
+kernel takes q and k rotated (the float64 rotation, rounded) and returns the gradients with
+respect to the unrotated q and k, compared with autograd through the rotation and the attention.
+The CPU test compiles every kernel for sm_90 (Triton's bundled ptxas, nothing run) and checks
+registers, spills, wgmma serialisation and shared memory.
 """
 from __future__ import annotations
 
@@ -20,19 +22,20 @@ import sys
 import pytest
 import torch
 
-from tests.utils import REPO, assert_flash_close, hopper_only, poison_allocator
+from paiworld import reference
+from tests.utils import REPO, assert_flash_close, hopper_only, poison_allocator, random_geometry
 
 F64 = torch.float64
 KERNELS = ("ws", "pipelined")
 
 
-def _backward(dout, q, k, v, out, lse, scale, dlse=None, kernel="ws", **tiles):
+def _backward(dout, q, k, v, out, lse, scale, dlse=None, kernel="ws", geometry=None, **tiles):
     from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
     B, S, H, D = q.shape
     policy = dataclasses.replace(gluon_backward_tiles(D, q.dtype, S, kernel), **tiles)
-    return gluon_attention_backward(dout, q, k, v, out, lse, scale, dlse, policy)
+    return gluon_attention_backward(dout, q, k, v, out, lse, scale, dlse, policy, geometry)
 
 
 def _attention(q, k, v, scale, upcast: bool):
@@ -48,10 +51,22 @@ def _attention(q, k, v, scale, upcast: bool):
     return (p @ vh).transpose(1, 2), torch.logsumexp(s.float(), -1)
 
 
-def _autograd(q, k, v, dout, dlse, scale, upcast: bool):
-    """``((dq, dk, dv), out, lse)`` by autograd through ``_attention``."""
+def _rotate(x, geometry):
+    """``x`` rotated by Geo-RoPE (``geometry``: rays, pose, ray_freqs, pose_freqs, V,
+    interleaved), or as given without geometry."""
+    if geometry is None:
+        return x
+    rays, pose, ray_freqs, pose_freqs, V, interleaved = geometry
+    return reference.geo_rope(x, rays, pose, ray_freqs, pose_freqs, num_views=V,
+                              interleaved=interleaved)
+
+
+def _autograd(q, k, v, dout, dlse, scale, upcast: bool, geometry=None):
+    """``((dq, dk, dv), out, lse)`` by autograd through Geo-RoPE of q and k (with
+    ``geometry``; in float64 when ``upcast``) and ``_attention``."""
     leaves = [x.detach().clone().requires_grad_() for x in (q, k, v)]
-    out, lse = _attention(*leaves, scale, upcast)
+    q_in, k_in = (_rotate(x.to(F64) if upcast else x, geometry) for x in leaves[:2])
+    out, lse = _attention(q_in, k_in, leaves[2], scale, upcast)
     outputs, grads = [out], [dout.to(out.dtype)]
     if dlse is not None:
         outputs.append(lse)
@@ -59,17 +74,21 @@ def _autograd(q, k, v, dout, dlse, scale, upcast: bool):
     return torch.autograd.grad(outputs, leaves, grads), out.detach(), lse.detach()
 
 
-def _check(q, k, v, dout, dlse=None, scale=None, kernel="ws", out=None, **tiles):
+def _check(q, k, v, dout, dlse=None, scale=None, kernel="ws", out=None, geometry=None,
+           **tiles):
     """The kernel's gradients against float64 under the flash-attn rule; ``out`` (a tensor to
-    write the forward's out into, any layout) default contiguous."""
+    write the forward's out into, any layout) default contiguous; with ``geometry`` the kernel
+    reads q and k rotated in float64 and rounded, as a forward saves them."""
     scale = q.shape[-1] ** -0.5 if scale is None else scale
-    ref, ref_out, ref_lse = _autograd(q, k, v, dout, dlse, scale, upcast=True)
-    base, _, _ = _autograd(q, k, v, dout, dlse, scale, upcast=False)
+    ref, ref_out, ref_lse = _autograd(q, k, v, dout, dlse, scale, True, geometry)
+    base, _, _ = _autograd(q, k, v, dout, dlse, scale, False, geometry)
     out = torch.empty_like(q) if out is None else out
     out.copy_(ref_out)
+    q_in, k_in = (q, k) if geometry is None else (
+        _rotate(x.to(F64), geometry).to(q.dtype) for x in (q, k))
     poison_allocator(q.device)
-    grads = _backward(dout, q, k, v, out, ref_lse.float().contiguous(), scale, dlse, kernel,
-                      **tiles)
+    grads = _backward(dout, q_in, k_in, v, out, ref_lse.float().contiguous(), scale, dlse, kernel,
+                      geometry, **tiles)
     for name, grad, r, b in zip(("dq", "dk", "dv"), grads, ref, base):
         assert grad.shape == q.shape and grad.dtype == q.dtype and grad.is_contiguous(), name
         assert_flash_close(name, grad, r, b, factor=3.0, atol=1e-3)
@@ -104,6 +123,50 @@ def test_gluon_backward_parity(shape, kernel, with_dlse):
     q, k, v, dout = _tokens(B, S, H, D, dtype)
     dlse = torch.randn(B, H, S, device="cuda") if with_dlse else None
     _check(q, k, v, dout, dlse, kernel=kernel)
+
+
+# (B, S, H, D, dtype, V, interleaved): odd S and partial tiles, 1 to 5 views, both layouts.
+ROPE_SHAPES = {
+    "S113-D64-bf16-V1-interleaved": (2, 113, 2, 64, torch.bfloat16, 1, True),
+    "S333-D128-fp16-V3-rotate-half": (1, 333, 2, 128, torch.float16, 3, False),
+    "S1000-D128-bf16-V5-interleaved": (1, 1000, 2, 128, torch.bfloat16, 5, True),
+    "S3600-D128-bf16-V3-interleaved": (1, 3600, 2, 128, torch.bfloat16, 3, True),
+    "S3072-D64-bf16-V3-rotate-half": (1, 3072, 2, 64, torch.bfloat16, 3, False),
+}
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("shape", list(ROPE_SHAPES), ids=list(ROPE_SHAPES))
+def test_gluon_backward_geo_rope_parity(shape, kernel):
+    """The epilogues turn dq and dk back by Geo-RoPE: the gradients with respect to the
+    unrotated q and k (and dv) match autograd through the rotation, with an lse gradient."""
+    B, S, H, D, dtype, V, interleaved = ROPE_SHAPES[shape]
+    q, k, v, dout = _tokens(B, S, H, D, dtype)
+    geometry = (*random_geometry(B, S, V, D, device="cuda"), V, interleaved)
+    _check(q, k, v, dout, torch.randn(B, H, S, device="cuda"), kernel=kernel, geometry=geometry)
+
+
+@pytest.mark.gpu
+@hopper_only
+def test_gluon_backward_geo_rope_matches_the_rotation_pass():
+    """Rotating in the epilogues gives what the plain backward followed by the Geo-RoPE
+    kernel's inverse rotation gives, to one rounding of the 16-bit gradients (both round
+    before they rotate)."""
+    from paiworld.kernels.geo_rope.launch import geo_rope_forward
+
+    B, S, H, D, V = 2, 600, 2, 128, 3
+    q, k, v, dout = _tokens(B, S, H, D, torch.bfloat16)
+    geometry = (*random_geometry(B, S, V, D, device="cuda"), V, True)
+    out, lse = _attention(q, k, v, D ** -0.5, upcast=True)
+    out, lse = out.to(q.dtype).contiguous(), lse.float().contiguous()
+    fused = _backward(dout, q, k, v, out, lse, D ** -0.5, geometry=geometry)
+    dq, dk, dv = _backward(dout, q, k, v, out, lse, D ** -0.5)
+    dq, dk = geo_rope_forward(dq, dk, *geometry, True)
+    for name, a, b in zip(("dq", "dk", "dv"), fused, (dq, dk, dv)):
+        tol = 2 ** -7 * b.float().abs().max().item()
+        assert (a.float() - b.float()).abs().max().item() <= tol, name
 
 
 # Other tiles: ring depths 1 and 3 (slot reuse and barrier phases wrapping many times),
@@ -181,18 +244,29 @@ def test_gluon_backward_after_gluon_forward():
 # Compiles every kernel of the backward with the stand-in driver of benchmarks.ptxas_report
 # and prints one line per kernel: mode, head dim, S, name, registers, spill bytes, shared
 # memory bytes, and whether ptxas serialised or waited on wgmmas.
+# Compiles every kernel of the backward with the stand-in driver of benchmarks.ptxas_report
+# and prints one line per kernel: mode, head dim, S, Geo-RoPE, name, registers, spill bytes,
+# shared memory bytes, and whether ptxas serialised or waited on wgmmas.
 _COMPILE = """
 import subprocess, torch
+import paiworld
 from benchmarks.ptxas_report import _PTXAS, compile_only, ptxas_usage
 from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
 from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
-for kernel, D, S in [(m, d, s) for m in ("ws", "pipelined") for d in (64, 128)
-                     for s in ((113, 3600) if m == "ws" else (3600,))]:
+cases = [(m, d, s, False) for m in ("ws", "pipelined") for d in (64, 128)
+         for s in ((113, 3600) if m == "ws" else (3600,))]
+cases += [(m, d, 3600, True) for m in ("ws", "pipelined") for d in (64, 128)]
+for kernel, D, S, rope in cases:
     q = torch.empty(1, S, 2, D, dtype=torch.bfloat16)
+    geometry = None
+    if rope:
+        geometry = (torch.empty(1, S, 3), torch.empty(1, 3, 12),
+                    *paiworld.geo_rope_frequencies(D), 3, True)
     compiled = []
     with compile_only(compiled):
         gluon_attention_backward(q, q, q, q, q, torch.empty(1, 2, S), D ** -0.5,
-                                 tiles=gluon_backward_tiles(D, q.dtype, S, kernel))
+                                 tiles=gluon_backward_tiles(D, q.dtype, S, kernel),
+                                 geometry=geometry)
     for name, _, c in compiled:
         regs, spills = ptxas_usage(c.asm["ptx"])
         with open("kernel.ptx", "w") as f:
@@ -200,16 +274,22 @@ for kernel, D, S in [(m, d, s) for m in ("ws", "pipelined") for d in (64, 128)
         log = subprocess.run([_PTXAS, "-v", "--gpu-name=sm_90a", "kernel.ptx", "-o", "k.o"],
                              capture_output=True, text=True).stderr
         serial = "C7517" in log or "C7510" in log or "serialized" in log
-        print(f"{kernel} D{D} S{S} {name} regs {regs} spill {spills} smem {c.metadata.shared}"
-              f" serial {int(serial)}")
+        print(f"{kernel} D{D} S{S} rope {int(rope)} {name} regs {regs} spill {spills} smem "
+              f"{c.metadata.shared} serial {int(serial)}")
 """
+
+# Spill bytes a Geo-RoPE epilogue may add: values its rotation needs (geometry offsets) kept
+# in local memory across the key loop, stored once and loaded once per program; the loop
+# itself spills nothing (no kernel without Geo-RoPE may spill at all).
+_ROPE_EPILOGUE_SPILL = 64
 
 
 @pytest.mark.slow
 def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
-    """Every backward kernel with its default tiles at D 64 and 128 (both modes) compiles for
-    sm_90 (the stand-in driver of ``benchmarks.ptxas_report``, Triton's bundled ptxas; nothing
-    runs): no register spills, no serialised or waited-on wgmma, shared memory within a
+    """Every backward kernel with its default tiles at D 64 and 128 (both modes, with and
+    without Geo-RoPE) compiles for sm_90 (the stand-in driver of ``benchmarks.ptxas_report``,
+    Triton's bundled ptxas; nothing runs): no register spills (Geo-RoPE: at most
+    ``_ROPE_EPILOGUE_SPILL`` bytes), no serialised or waited-on wgmma, shared memory within a
     block's 227 KiB. A subprocess without the interpreter, which would otherwise take over the
     jit functions Gluon borrows from Triton."""
     from benchmarks import ptxas_report
@@ -221,13 +301,15 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     run = subprocess.run([sys.executable, "-c", _COMPILE], env=env, capture_output=True,
                          text=True, timeout=900, cwd=tmp_path)
     lines = [line for line in run.stdout.splitlines() if " regs " in line]
-    # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims) x (stats, dK/dV, dQ)
-    assert run.returncode == 0 and len(lines) == 6 * 3, run.stdout + run.stderr[-4000:]
-    names = {line.split()[3] for line in lines}
+    # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims)
+    # x (stats, dK/dV, dQ)
+    assert run.returncode == 0 and len(lines) == 10 * 3, run.stdout + run.stderr[-4000:]
+    names = {line.split()[5] for line in lines}
     assert names == {"attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel",
                      "attention_bwd_dq_kernel"}, names
     for line in lines:
-        fields = dict(re.findall(r"(regs|spill|smem|serial) (\d+)", line))
-        assert int(fields["spill"]) == 0, line
+        fields = dict(re.findall(r"(rope|regs|spill|smem|serial) (\d+)", line))
+        allowed = _ROPE_EPILOGUE_SPILL if fields["rope"] == "1" else 0
+        assert int(fields["spill"]) <= allowed, line
         assert int(fields["serial"]) == 0, line
         assert int(fields["smem"]) <= 227 * 1024, line

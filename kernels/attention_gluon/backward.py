@@ -2,7 +2,7 @@
 rings, wgmma (``warpgroup_mma``) with float32 accumulators for every product, no atomics.
 
 Per batch and head (q, k rotated: plain full softmax attention), with ``g = dL/d out``,
-``c = softmax_scale``, ``qk_scale = c log2(e)`` and, from ``attention_bwd_stats_kernel``,
+``c = softmax_scale``, ``qk_scale = c log2(e)`` and, from ``.backward_stats``,
 ``lse2 = lse log2(e)``, ``delta = rowsum(g * out) - dlse``:
 
     p = 2^(qk_scale q k^T - lse2),  dv = p^T g,  dp = g v^T,  ds = p (dp - delta),
@@ -35,7 +35,11 @@ Token I/O: 4-D TMA descriptors over ``(B, S, H, D)``, boxes ``[1, rows, 1, D]``:
 are zero-filled on load and dropped on store per batch. Padding adds exactly nothing: queries
 past S have ``lse2 = +inf`` (p = 0), keys past S get ``s = -inf`` in the dQ kernel's partial
 last block, the dK/dV kernel's padding keys are accumulator rows the store drops. Epilogues
-scale dK, dQ by c and store through the resident tiles (their last readers are done).
+scale dK, dQ by c and store through the resident tiles (their last readers are done). With
+``HAS_ROPE`` (q and k were rotated by Geo-RoPE before the forward) the epilogues turn the dQ
+and dK tiles back in shared memory before the store (``rotation.rotate_tile``, by -theta: the
+transposed rotation), so the kernels return the gradients with respect to the unrotated q and
+k and no rotation pass over dq and dk follows.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
@@ -43,12 +47,10 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
                                                               tma, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
+from .rotation import rotate_tile
 from .tile_ops import box_tile, issue_nt, mma_layout
 
-__all__ = ["attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
-
-_LOG2E = gl.constexpr(1.4426950408889634)
-
+__all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
 
 @gluon.jit
 def _load_block(io, j, slot, b, h):
@@ -97,43 +99,6 @@ def _release(j, io, b, h, n_blocks, PRODUCER: gl.constexpr):
 
 
 @gluon.jit
-def attention_bwd_stats_kernel(
-    # pointers
-    out_ptr, dout_ptr,    # (B, S, H, D) 16-bit, unit last stride
-    lse_ptr, dlse_ptr,    # (B, H, S) float32, contiguous (dlse: HAS_DLSE only)
-    lse2_ptr, delta_ptr,  # (B, H, S_PAD) float32 outputs
-    # sizes
-    S, S_PAD,             # tokens per sequence; the outputs' row length (ROWS | S_PAD)
-    # strides (b, s, h) of out and dout
-    stride_ob, stride_os, stride_oh,
-    stride_gb, stride_gs, stride_gh,
-    # meta-parameters
-    HEAD_DIM: gl.constexpr,   # D: the channels reduced
-    ROWS: gl.constexpr,       # queries per program
-    HAS_DLSE: gl.constexpr,   # lse is used downstream: subtract its gradient
-    num_warps: gl.constexpr,  # fixes the load layout's warp split
-):
-    # lse2 = lse log2(e), delta = rowsum(dout * out) - dlse, padded to S_PAD rows with
-    # lse2 = +inf (p = 0 there) and delta = 0, so the gradient kernels load them unmasked.
-    layout: gl.constexpr = gl.BlockedLayout([1, 8], [4, 8], [num_warps, 1], [1, 0])
-    h = gl.program_id(1).to(gl.int64)
-    b = gl.program_id(2).to(gl.int64)
-    rows = gl.program_id(0) * ROWS + gl.arange(0, ROWS, layout=gl.SliceLayout(1, layout))
-    d = gl.expand_dims(gl.arange(0, HEAD_DIM, layout=gl.SliceLayout(0, layout)), 0)
-    ok = rows < S
-    at, mask = gl.expand_dims(rows.to(gl.int64), 1), gl.expand_dims(ok, 1)
-    o = gl.load(out_ptr + b * stride_ob + h * stride_oh + at * stride_os + d, mask, 0.0)
-    g = gl.load(dout_ptr + b * stride_gb + h * stride_gh + at * stride_gs + d, mask, 0.0)
-    delta = gl.sum(o.to(gl.float32) * g.to(gl.float32), axis=1)
-    row = b * gl.num_programs(1) + h
-    if HAS_DLSE:
-        delta -= gl.load(dlse_ptr + row * S + rows, mask=ok, other=0.0)
-    lse2 = gl.load(lse_ptr + row * S + rows, mask=ok, other=float("inf")) * _LOG2E
-    gl.store(lse2_ptr + row * S_PAD + rows, lse2)
-    gl.store(delta_ptr + row * S_PAD + rows, delta)
-
-
-@gluon.jit
 def _stats_rows(stats, b, h):
     """The (b, h) rows of the ``(B, H, S_PAD)`` lse2 and delta (int64 offset)."""
     lse2_ptr, delta_ptr, S_PAD = stats
@@ -149,10 +114,17 @@ def _operand(x, acc_layout: gl.constexpr, dtype: gl.constexpr):
 
 
 @gluon.jit
-def _grads_out(grads, boxes, descs, b, row, h):
-    """Float32 tiles ``grads`` out through the resident ``boxes``, one TMA store each."""
+def _grads_out(grads, boxes, descs, b, row, h, rope, ROTATE: gl.constexpr,
+               INTERLEAVED: gl.constexpr):
+    """Float32 tiles ``grads`` out through the resident ``boxes``, one TMA store each; tile
+    ``ROTATE`` (-1: none) turned back by Geo-RoPE in its box first (``rope``: ``(geo, S)``;
+    tokens ``row ..`` of batch ``b``)."""
     for i in gl.static_range(len(grads)):
         box_tile(boxes[i]).store(grads[i].to(descs[i].dtype))
+    if ROTATE >= 0:
+        geo, S = rope
+        gl.thread_barrier()  # the rotation's threads read rows that other threads stored
+        rotate_tile(box_tile(boxes[ROTATE]), geo, b, row, S, INTERLEAVED, True)
     fence_async_shared()
     for i in gl.static_range(len(grads)):
         tma.async_copy_shared_to_global(descs[i], [b, row, h, 0], boxes[i])
@@ -198,8 +170,10 @@ def _dkdv_step(j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, h, n_blocks
 
 @gluon.jit
 def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, start_n, S,
-               n_blocks, qk_scale, softmax_scale, PRODUCER: gl.constexpr):
-    """Part ``c``'s keys (resident K, V boxes) over all query blocks; dK, dV out through them."""
+               n_blocks, qk_scale, softmax_scale, rope, PRODUCER: gl.constexpr,
+               HAS_ROPE: gl.constexpr, INTERLEAVED: gl.constexpr):
+    """Part ``c``'s keys (resident K, V boxes) over all query blocks; dK, dV out through them
+    (dK turned back by Geo-RoPE with ``HAS_ROPE``)."""
     k_boxes, v_boxes = res_boxes
     dk_desc, dv_desc = out_descs
     ROWS: gl.constexpr = k_boxes.shape[2]
@@ -220,7 +194,7 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
                                          qk_scale, stats, io, b, h, n_blocks, PRODUCER,
                                          st_layout, kv_layout)
     _grads_out((dv, dk * softmax_scale), (v_box, k_box), (dv_desc, dk_desc), b,
-               start_n + c * ROWS, h)
+               start_n + c * ROWS, h, rope, 1 if HAS_ROPE else -1, INTERLEAVED)
 
 
 @gluon.jit
@@ -252,8 +226,10 @@ def _dq_step(j, q, g, dq, lse2, delta, qk_scale, S, io, b, h, n_blocks, MASKED: 
 
 @gluon.jit
 def _dq_part(c: gl.constexpr, res_boxes, res_bar, outs, io, stats, b, h, start_m, S, n_blocks,
-             qk_scale, softmax_scale, PRODUCER: gl.constexpr):
-    """Part ``c``'s queries (resident Q, dO) over all key blocks; dQ out through the Q box."""
+             qk_scale, softmax_scale, rope, PRODUCER: gl.constexpr, HAS_ROPE: gl.constexpr,
+             INTERLEAVED: gl.constexpr):
+    """Part ``c``'s queries (resident Q, dO) over all key blocks; dQ out through the Q box
+    (turned back by Geo-RoPE with ``HAS_ROPE``)."""
     q_boxes, g_boxes = res_boxes
     lse2_ptr, delta_ptr = _stats_rows(stats, b, h)
     ROWS: gl.constexpr = q_boxes.shape[2]
@@ -278,7 +254,8 @@ def _dq_part(c: gl.constexpr, res_boxes, res_bar, outs, io, stats, b, h, start_m
     if n_full < n_blocks:
         dq = _dq_step(n_full, q, g, dq, lse2, delta, qk_scale, S, io, b, h, n_blocks, True,
                       PRODUCER, s_layout, dq_layout)
-    _grads_out((dq * softmax_scale,), (q_boxes.index(c),), outs, b, row0, h)
+    _grads_out((dq * softmax_scale,), (q_boxes.index(c),), outs, b, row0, h, rope,
+               0 if HAS_ROPE else -1, INTERLEAVED)
 
 
 @gluon.jit
@@ -303,9 +280,9 @@ def _allocate(res_descs, descs, PARTS: gl.constexpr, STAGES: gl.constexpr):
 
 
 @gluon.jit
-def _run(res_descs, descs, outs, stats, S, qk_scale, softmax_scale, DKDV: gl.constexpr,
+def _run(res_descs, descs, outs, stats, S, qk_scale, softmax_scale, rope, DKDV: gl.constexpr,
          STAGES: gl.constexpr, WARP_SPECIALIZE: gl.constexpr, CONSUMER_REGS: gl.constexpr,
-         PRODUCER_REGS: gl.constexpr):
+         PRODUCER_REGS: gl.constexpr, HAS_ROPE: gl.constexpr, INTERLEAVED: gl.constexpr):
     """A kernel: ``_part`` over its resident rows, in one partition or 2 beside a producer."""
     PARTS: gl.constexpr = 2 if WARP_SPECIALIZE else 1
     h = gl.program_id(1)
@@ -316,19 +293,22 @@ def _run(res_descs, descs, outs, stats, S, qk_scale, softmax_scale, DKDV: gl.con
     if WARP_SPECIALIZE:
         gl.warp_specialize([
             (_dkdv_part if DKDV else _dq_part, (0, res, res_bar, outs, io, stats, b, h, start,
-                                                S, n_blocks, qk_scale, softmax_scale, True)),
+                                                S, n_blocks, qk_scale, softmax_scale, rope,
+                                                True, HAS_ROPE, INTERLEAVED)),
             (_dkdv_part if DKDV else _dq_part, (1, res, res_bar, outs, io, stats, b, h, start,
-                                                S, n_blocks, qk_scale, softmax_scale, True)),
+                                                S, n_blocks, qk_scale, softmax_scale, rope,
+                                                True, HAS_ROPE, INTERLEAVED)),
             (_feed, (res_descs, res, res_bar, io, b, h, start, n_blocks, True))],
             [4, 1], [CONSUMER_REGS, PRODUCER_REGS])
     else:
         _feed(res_descs, res, res_bar, io, b, h, start, n_blocks, False)
+        # constexpr arguments go by name: a tuple would carry them as runtime values
         args = (0, res, res_bar, outs, io, stats, b, h, start, S, n_blocks, qk_scale,
-                softmax_scale, False)
+                softmax_scale, rope)
         if DKDV:
-            _dkdv_part(*args)
+            _dkdv_part(*args, PRODUCER=False, HAS_ROPE=HAS_ROPE, INTERLEAVED=INTERLEAVED)
         else:
-            _dq_part(*args)
+            _dq_part(*args, PRODUCER=False, HAS_ROPE=HAS_ROPE, INTERLEAVED=INTERLEAVED)
 
 
 @gluon.jit
@@ -338,8 +318,13 @@ def attention_bwd_dkdv_kernel(
     k_desc, v_desc, dk_desc, dv_desc, q_desc, g_desc,
     # pointers
     lse2_ptr, delta_ptr,            # (B, H, S_PAD) float32: attention_bwd_stats_kernel's
+    rays_ptr, pose_ptr,             # HAS_ROPE: (B, S, 3) rays, (B, V, 12) poses (float32/64)
+    ray_freqs_ptr, pose_freqs_ptr,  # HAS_ROPE: (D/4,) each (else any pointers, never read)
     # sizes
     S, S_PAD,                       # tokens per sequence; the stats' row length
+    L,                              # HAS_ROPE: tokens per view, S / V
+    # strides (elements) of rays (b, s, component), pose (b, view, feature), the frequencies
+    stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc, stride_rf, stride_pf,
     # scalars
     qk_scale,                       # softmax_scale * log2(e), > 0
     softmax_scale,                  # c, applied to dk in the epilogue
@@ -348,11 +333,17 @@ def attention_bwd_dkdv_kernel(
     WARP_SPECIALIZE: gl.constexpr,  # a producer warp and 2 consumer warpgroups (PARTS = 2)
     CONSUMER_REGS: gl.constexpr,    # ws: registers per thread of the worker consumer
     PRODUCER_REGS: gl.constexpr,    # ws: registers per thread of the producer warp
+    # HAS_ROPE: q and k were rotated by Geo-RoPE; the epilogue turns dK back by -theta, where
+    # the tile already sits in shared memory, instead of a pass over all of dk afterwards.
+    HAS_ROPE: gl.constexpr,
+    INTERLEAVED: gl.constexpr,      # HAS_ROPE: pairs (2p, 2p+1), else rotate-half
     num_warps: gl.constexpr,        # one partition: BLOCK_N / 16; ws: 4 (consumer 0)
 ):
+    geo = (rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, L, stride_rb, stride_rs, stride_rc,
+           stride_pb, stride_pv, stride_pc, stride_rf, stride_pf)
     _run((k_desc, v_desc), (q_desc, g_desc), (dk_desc, dv_desc), (lse2_ptr, delta_ptr, S_PAD),
-         S, qk_scale, softmax_scale, True, STAGES, WARP_SPECIALIZE, CONSUMER_REGS,
-         PRODUCER_REGS)
+         S, qk_scale, softmax_scale, (geo, S), True, STAGES, WARP_SPECIALIZE, CONSUMER_REGS,
+         PRODUCER_REGS, HAS_ROPE, INTERLEAVED)
 
 
 @gluon.jit
@@ -362,8 +353,13 @@ def attention_bwd_dq_kernel(
     q_desc, g_desc, dq_desc, k_desc, v_desc,
     # pointers
     lse2_ptr, delta_ptr,            # (B, H, S_PAD) float32: attention_bwd_stats_kernel's
+    rays_ptr, pose_ptr,             # HAS_ROPE: (B, S, 3) rays, (B, V, 12) poses (float32/64)
+    ray_freqs_ptr, pose_freqs_ptr,  # HAS_ROPE: (D/4,) each (else any pointers, never read)
     # sizes
     S, S_PAD,                       # tokens per sequence; the stats' row length
+    L,                              # HAS_ROPE: tokens per view, S / V
+    # strides (elements) of rays (b, s, component), pose (b, view, feature), the frequencies
+    stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc, stride_rf, stride_pf,
     # scalars
     qk_scale,                       # softmax_scale * log2(e), > 0
     softmax_scale,                  # c, applied to dq in the epilogue
@@ -372,7 +368,12 @@ def attention_bwd_dq_kernel(
     WARP_SPECIALIZE: gl.constexpr,  # a producer warp and 2 consumer warpgroups (PARTS = 2)
     CONSUMER_REGS: gl.constexpr,    # ws: registers per thread of the worker consumer
     PRODUCER_REGS: gl.constexpr,    # ws: registers per thread of the producer warp
+    HAS_ROPE: gl.constexpr,         # as the dK/dV kernel's, for dQ
+    INTERLEAVED: gl.constexpr,      # HAS_ROPE: pairs (2p, 2p+1), else rotate-half
     num_warps: gl.constexpr,        # one partition: BLOCK_M / 16; ws: 4 (consumer 0)
 ):
+    geo = (rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, L, stride_rb, stride_rs, stride_rc,
+           stride_pb, stride_pv, stride_pc, stride_rf, stride_pf)
     _run((q_desc, g_desc), (k_desc, v_desc), (dq_desc,), (lse2_ptr, delta_ptr, S_PAD), S,
-         qk_scale, softmax_scale, False, STAGES, WARP_SPECIALIZE, CONSUMER_REGS, PRODUCER_REGS)
+         qk_scale, softmax_scale, (geo, S), False, STAGES, WARP_SPECIALIZE, CONSUMER_REGS,
+         PRODUCER_REGS, HAS_ROPE, INTERLEAVED)

@@ -1,10 +1,10 @@
 """Launcher of the Gluon attention backward (sm_90): no autograd; inputs validated with asserts
 (``.tokens.supported`` says whether a tensor can take this path at all).
 
-Three launches of the kernels of ``.backward``: the row statistics (lse2, delta, padded), then
-dK/dV and dQ. The gradients match
-``..attention.launch.attention_backward`` for plain attention: ``(dq, dk, dv)`` contiguous
-``(B, S, H, D)`` in the tokens' dtype.
+Three launches: the row statistics (``.backward_stats``: lse2, delta, padded), then dK/dV and
+dQ (``.backward``). The gradients match ``..attention.launch.attention_backward``: ``(dq, dk,
+dv)`` contiguous ``(B, S, H, D)`` in the tokens' dtype, with geometry with respect to the
+unrotated q and k (the epilogues turn dq and dk back).
 """
 from __future__ import annotations
 
@@ -14,9 +14,10 @@ import torch
 import triton
 
 from .._launch import MAX_GRID_YZ, device_guard, tma_addressable
-from .backward import (attention_bwd_dkdv_kernel, attention_bwd_dq_kernel,
-                       attention_bwd_stats_kernel)
+from .backward import attention_bwd_dkdv_kernel, attention_bwd_dq_kernel
+from .backward_stats import attention_bwd_stats_kernel
 from .backward_tiles import GluonBackwardTiles, gluon_backward_tiles
+from .geometry import check_geometry, geometry_args
 from .tokens import GL_DTYPES, token_descriptor
 
 __all__ = ["gluon_attention_backward"]
@@ -39,7 +40,7 @@ def _stats(dout, out, lse, dlse, rows: int, pad: int):
     return lse2, delta, s_pad
 
 
-def _check(dout, q, k, v, out, lse, softmax_scale, dlse) -> None:
+def _check(dout, q, k, v, out, lse, softmax_scale, dlse, geometry) -> None:
     assert q.dim() == 4 and q.shape == k.shape == v.shape == out.shape == dout.shape, (
         q.shape, k.shape, v.shape, out.shape, dout.shape)
     assert q.dtype in GL_DTYPES, q.dtype
@@ -52,13 +53,14 @@ def _check(dout, q, k, v, out, lse, softmax_scale, dlse) -> None:
     assert lse.shape == (B, H, S) and lse.dtype == torch.float32 and lse.is_contiguous(), (
         lse.shape, lse.dtype, lse.stride())
     assert dlse is None or (dlse.shape == (B, H, S) and dlse.device == q.device), dlse
+    check_geometry(q, geometry)
 
 
 def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tensor,
                              v: torch.Tensor, out: torch.Tensor, lse: torch.Tensor,
                              softmax_scale: float, dlse: torch.Tensor | None = None,
-                             tiles: GluonBackwardTiles | None = None):
-    """Gradients of plain full softmax attention (q and k as the forward used them, rotated).
+                             tiles: GluonBackwardTiles | None = None, geometry=None):
+    """Gradients of full softmax attention (q and k as the forward used them, rotated).
 
     Args:
         dout: ``(B, S, H, D)`` gradient of out.
@@ -70,11 +72,14 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
         softmax_scale: ``c`` in ``softmax(c q k^T)``, finite and > 0.
         dlse: ``(B, H, S)`` gradient of lse (any float dtype), or None (lse not used).
         tiles: default ``gluon_backward_tiles(D, q.dtype, S)``.
+        geometry: ``(rays, pose, ray_freqs, pose_freqs, num_views, interleaved)`` by which q
+            and k were rotated (``paiworld.reference.geo_rope``; ``.geometry``): dq and dk are
+            then the gradients with respect to the unrotated q and k. None: plain attention.
 
     Returns:
         ``(dq, dk, dv)``: ``(B, S, H, D)`` contiguous in q's dtype.
     """
-    _check(dout, q, k, v, out, lse, softmax_scale, dlse)
+    _check(dout, q, k, v, out, lse, softmax_scale, dlse, geometry)
     B, S, H, D = q.shape
     dq, dk, dv = (torch.empty((B, S, H, D), dtype=q.dtype, device=q.device) for _ in range(3))
     if B * S * H == 0:
@@ -89,16 +94,19 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
     with device_guard(q):
         pad = max(tiles.dkdv_block_m, tiles.dq_block_m, tiles.delta_rows)
         lse2, delta, s_pad = _stats(dout, out, lse, dlse, tiles.delta_rows, pad)
+        geo_ptrs, L, geo_strides, interleaved = geometry_args(geometry, S, lse)
+        common = (*geo_ptrs, S, s_pad, L, *geo_strides, *scales)
         ws = dict(WARP_SPECIALIZE=tiles.kernel == "ws", CONSUMER_REGS=tiles.consumer_regs,
-                  PRODUCER_REGS=tiles.producer_regs, maxnreg=tiles.maxnreg)
+                  PRODUCER_REGS=tiles.producer_regs, HAS_ROPE=geometry is not None,
+                  INTERLEAVED=interleaved, maxnreg=tiles.maxnreg)
         m, n = tiles.dkdv_block_m, tiles.dkdv_block_n // tiles.parts
         attention_bwd_dkdv_kernel[(triton.cdiv(S, tiles.dkdv_block_n), H, B)](
             *(token_descriptor(x, n) for x in (k, v, dk, dv)),
-            token_descriptor(q, m), token_descriptor(dout, m), lse2, delta, S, s_pad, *scales,
+            token_descriptor(q, m), token_descriptor(dout, m), lse2, delta, *common,
             STAGES=tiles.dkdv_stages, num_warps=tiles.dkdv_warps, **ws)
         m, n = tiles.dq_block_m // tiles.parts, tiles.dq_block_n
         attention_bwd_dq_kernel[(triton.cdiv(S, tiles.dq_block_m), H, B)](
             *(token_descriptor(x, m) for x in (q, dout, dq)),
-            token_descriptor(k, n), token_descriptor(v, n), lse2, delta, S, s_pad, *scales,
+            token_descriptor(k, n), token_descriptor(v, n), lse2, delta, *common,
             STAGES=tiles.dq_stages, num_warps=tiles.dq_warps, **ws)
     return dq, dk, dv

@@ -57,7 +57,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
                                                               warpgroup_mma_wait)
 
 from .tile_ops import box_tile, issue_nt, mma_layout
-from .rotation import rotate_q_tile
+from .rotation import rotate_tile
 
 __all__ = ["attention_fwd_ws_kernel"]
 
@@ -195,7 +195,7 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
     q = box_tile(q_box)
     mbarrier.wait(q_bar, 0)
     if HAS_ROPE:
-        rotate_q_tile(q, geo, b, row0, S, INTERLEAVED)
+        rotate_tile(q, geo, b, row0, S, INTERLEAVED, False)
         if SAVE_Q_ROT:
             tma.async_copy_shared_to_global(q_rot_desc, [b, row0, h, 0], q_box)
     mbarrier.wait(k_ready.index(0), 0)

@@ -14,11 +14,10 @@ import math
 import torch
 import triton
 
-from paiworld._dtypes import GEOMETRY_DTYPES
-
 from .._launch import MAX_GRID_YZ, device_guard, tma_addressable
 from ..geo_rope.launch import geo_rope_forward
 from .forward import attention_fwd_ws_kernel
+from .geometry import check_geometry, geometry_args
 from .tiles import GluonAttentionTiles, gluon_attention_tiles
 from .tokens import GL_DTYPES, supported, token_descriptor
 
@@ -39,26 +38,7 @@ def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -
     assert D in (64, 128), D
     assert B <= MAX_GRID_YZ and H <= MAX_GRID_YZ, (B, H)
     assert geometry is not None or not save_rotated, "save_rotated: rotated by what geometry?"
-    if geometry is None:
-        return
-    rays, pose, ray_freqs, pose_freqs, num_views, interleaved = geometry
-    assert isinstance(num_views, int) and num_views > 0 and S % num_views == 0, (S, num_views)
-    assert isinstance(interleaved, bool), interleaved
-    assert rays.shape == (B, S, 3) and pose.shape == (B, num_views, 12), (rays.shape, pose.shape)
-    assert ray_freqs.shape == pose_freqs.shape == (D // 4,), (ray_freqs.shape, pose_freqs.shape)
-    for g in (rays, pose, ray_freqs, pose_freqs):
-        assert g.dtype in GEOMETRY_DTYPES and g.device == q.device, (g.dtype, g.device)
-
-
-def _geometry_args(geometry, S: int, like: torch.Tensor):
-    """``(pointers, L, strides, INTERLEAVED)`` of the kernel's Geo-RoPE arguments (``like``
-    and zeros stand in, never read, without geometry)."""
-    if geometry is None:
-        return (like,) * 4, 1, (0,) * 8, True
-    rays, pose, ray_freqs, pose_freqs, num_views, interleaved = geometry
-    return ((rays, pose, ray_freqs, pose_freqs), S // num_views,
-            (*rays.stride(), *pose.stride(), ray_freqs.stride(0), pose_freqs.stride(0)),
-            interleaved)
+    check_geometry(q, geometry)
 
 
 def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentionTiles,
@@ -71,7 +51,7 @@ def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentio
     descs = (token_descriptor(q, rows), token_descriptor(k, tiles.block_n),
              token_descriptor(v, tiles.block_n), o_desc,
              o_desc if q_rot is None else token_descriptor(q_rot, rows))
-    geo_ptrs, L, geo_strides, interleaved = _geometry_args(geometry, S, lse)
+    geo_ptrs, L, geo_strides, interleaved = geometry_args(geometry, S, lse)
     grid = (triton.cdiv(S, tiles.block_m), H, B)
     attention_fwd_ws_kernel[grid](
         *descs, lse, *geo_ptrs, S, L, *geo_strides, softmax_scale * _LOG2E,

@@ -1,15 +1,18 @@
-"""Geo-RoPE of a Q tile in shared memory, for the Gluon attention forward (sm_90).
+"""Geo-RoPE of a token tile in shared memory, for the Gluon attention kernels (sm_90).
 
-A consumer warpgroup rotates its ``[rows, D]`` Q tile in place once the tile's TMA copy has
-landed: shared memory to registers (float32), each pair turned by its token's angle, back to
-shared memory in the token dtype, then ``fence_async_shared`` and a warpgroup barrier, so the
-wgmmas (async proxy, reading the whole tile) see every thread's rotated rows.
+The forward's consumer warpgroup rotates its ``[rows, D]`` Q tile in place once the tile's TMA
+copy has landed; the backward's epilogues turn their dQ and dK tiles back (``INVERSE``: by
+``-theta``, the transposed rotation, which maps the gradient with respect to the rotated
+tokens to the gradient with respect to the tokens) before the TMA store. Shared memory to
+registers (float32), each pair turned by its token's angle, back to shared memory in the token
+dtype, then ``fence_async_shared`` and a barrier of the partition's warps, so the async proxy
+(wgmma, TMA store, reading the whole tile) sees every thread's rotated rows.
 
 Angles as ``paiworld.reference.geo_rope`` and ``kernels/geo_rope/rotation.py``: a head of
 width D has ``N = D/4`` pairs per half; ray pair ``j`` of token ``s`` turns by
 ``rays[b, s, j % 3] * ray_freqs[j]``, pose pair ``j`` by ``pose[b, s // L, j % 12] *
 pose_freqs[j]``, built in float32 from the geometry (float32 or float64); a pair ``(x1, x2)``
-becomes ``(x1 cos - x2 sin, x1 sin + x2 cos)``. Channel ``c`` of the tile, by layout:
+becomes ``(x1 cos - x2 sin, x1 sin + x2 cos)`` (``sin`` negated for ``-theta``). Channel ``c`` of the tile, by layout:
 
     interleaved:  c = half * 2N + 2 j + e    (pair j of the half is channels 2j, 2j+1)
     rotate-half:  c = half * 2N + e N + j    (quarters x1 ray | x2 ray | x1 pose | x2 pose)
@@ -26,7 +29,7 @@ from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import fence_async_shared
 
-__all__ = ["rotate_q_tile"]
+__all__ = ["rotate_tile"]
 
 
 @gluon.constexpr_function
@@ -54,9 +57,10 @@ def _cyclic_angles(coord_ptr, freqs_ptr, rows, rows_ok, j, stride_c, stride_f,
 
 
 @gluon.jit
-def _rotate_halves(x, geo, b, row0, S):
+def _rotate_halves(x, geo, b, row0, S, INVERSE: gl.constexpr):
     """Rotate ``x`` ``[T, N, 2, 2]`` float32 (token, pair, e, half; see the module docstring)
-    by the angles of tokens ``row0 .. row0 + T`` of batch ``b``; same shape and layout."""
+    by the angles of tokens ``row0 .. row0 + T`` of batch ``b`` (their negatives with
+    ``INVERSE``); same shape and layout."""
     (rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, L, stride_rb, stride_rs, stride_rc,
      stride_pb, stride_pv, stride_pc, stride_rf, stride_pf) = geo
     ray, pose = gl.split(x)
@@ -74,20 +78,25 @@ def _rotate_halves(x, geo, b, row0, S):
     theta = _cyclic_angles(rays_ptr, ray_freqs_ptr, ray_rows, s_ok, j, stride_rc, stride_rf, 3)
     cos = gl.cos(theta)
     sin = gl.sin(theta)
+    if INVERSE:
+        sin = -sin
     ray = gl.join(x1r * cos - x2r * sin, x1r * sin + x2r * cos)
     theta = _cyclic_angles(pose_ptr, pose_freqs_ptr, pose_rows, s_ok, j, stride_pc, stride_pf,
                            12)
     cos = gl.cos(theta)
     sin = gl.sin(theta)
+    if INVERSE:
+        sin = -sin
     pose = gl.join(x1p * cos - x2p * sin, x1p * sin + x2p * cos)
     return gl.join(ray, pose)
 
 
 @gluon.jit
-def rotate_q_tile(q, geo, b, row0, S, INTERLEAVED: gl.constexpr):
-    """Geo-RoPE of the Q tile ``q`` (a ``[T, D]`` shared-memory view, 16-bit, D 64 or 128) in
-    place: rows ``row0 .. row0 + T`` of batch ``b`` (those at or past S stay zero), then a
-    fence and a warpgroup barrier, after which wgmmas may read it.
+def rotate_tile(q, geo, b, row0, S, INTERLEAVED: gl.constexpr, INVERSE: gl.constexpr):
+    """Geo-RoPE of the token tile ``q`` (a ``[T, D]`` shared-memory view, 16-bit, D 64 or 128,
+    ``T = 16 num_warps``) in place: rows ``row0 .. row0 + T`` of batch ``b`` (those at or past
+    S are left as they are: angle 0), by ``-theta`` with ``INVERSE``; then a fence and a barrier
+    of the partition's warps, after which wgmmas or TMA stores may read it.
 
     ``geo``: ``(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, L, stride_rb, stride_rs,
     stride_rc, stride_pb, stride_pv, stride_pc, stride_rf, stride_pf)``: rays ``(B, S, 3)``,
@@ -101,10 +110,10 @@ def rotate_q_tile(q, geo, b, row0, S, INTERLEAVED: gl.constexpr):
     x = q.load(_load_layout(gl.num_warps())).to(gl.float32)
     if INTERLEAVED:  # (token, half, pair, e) -> (token, pair, e, half)
         x = gl.permute(x.reshape([T, 2, N, 2]), (0, 2, 3, 1))
-        y = gl.permute(_rotate_halves(x, geo, b, row0, S), (0, 3, 1, 2))
+        y = gl.permute(_rotate_halves(x, geo, b, row0, S, INVERSE), (0, 3, 1, 2))
     else:  # (token, half, e, pair) -> (token, pair, e, half)
         x = gl.permute(x.reshape([T, 2, 2, N]), (0, 3, 2, 1))
-        y = gl.permute(_rotate_halves(x, geo, b, row0, S), (0, 3, 2, 1))
+        y = gl.permute(_rotate_halves(x, geo, b, row0, S, INVERSE), (0, 3, 2, 1))
     q.store(y.reshape([T, D]).to(q.dtype))
     fence_async_shared()
     gl.thread_barrier()
