@@ -278,19 +278,12 @@ for kernel, D, S, rope in cases:
               f"{c.metadata.shared} serial {int(serial)}")
 """
 
-# Spill bytes a Geo-RoPE epilogue may add: values its rotation needs (geometry offsets) kept
-# in local memory across the key loop, stored once and loaded once per program; the loop
-# itself spills nothing (no kernel without Geo-RoPE may spill at all).
-_ROPE_EPILOGUE_SPILL = 64
-
-
 @pytest.mark.slow
 def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     """Every backward kernel with its default tiles at D 64 and 128 (both modes, with and
     without Geo-RoPE) compiles for sm_90 (the stand-in driver of ``benchmarks.ptxas_report``,
-    Triton's bundled ptxas; nothing runs): no register spills (Geo-RoPE: at most
-    ``_ROPE_EPILOGUE_SPILL`` bytes), no serialised or waited-on wgmma, shared memory within a
-    block's 227 KiB. A subprocess without the interpreter, which would otherwise take over the
+    Triton's bundled ptxas; nothing runs): no register spills, no serialised or waited-on
+    wgmma, shared memory within a block's 227 KiB. A subprocess without the interpreter, which would otherwise take over the
     jit functions Gluon borrows from Triton."""
     from benchmarks import ptxas_report
 
@@ -309,7 +302,6 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
                      "attention_bwd_dq_kernel"}, names
     for line in lines:
         fields = dict(re.findall(r"(rope|regs|spill|smem|serial) (\d+)", line))
-        allowed = _ROPE_EPILOGUE_SPILL if fields["rope"] == "1" else 0
-        assert int(fields["spill"]) <= allowed, line
+        assert int(fields["spill"]) == 0, line
         assert int(fields["serial"]) == 0, line
         assert int(fields["smem"]) <= 227 * 1024, line

@@ -117,14 +117,14 @@ def _operand(x, acc_layout: gl.constexpr, dtype: gl.constexpr):
 def _grads_out(grads, boxes, descs, b, row, h, rope, ROTATE: gl.constexpr,
                INTERLEAVED: gl.constexpr):
     """Float32 tiles ``grads`` out through the resident ``boxes``, one TMA store each; tile
-    ``ROTATE`` (-1: none) turned back by Geo-RoPE in its box first (``rope``: ``(geo, S)``;
+    ``ROTATE`` (-1: none) turned back by Geo-RoPE in its box first (``rope``: ``(table, S)``;
     tokens ``row ..`` of batch ``b``)."""
     for i in gl.static_range(len(grads)):
         box_tile(boxes[i]).store(grads[i].to(descs[i].dtype))
     if ROTATE >= 0:
-        geo, S = rope
+        table, S = rope
         gl.thread_barrier()  # the rotation's threads read rows that other threads stored
-        rotate_tile(box_tile(boxes[ROTATE]), geo, b, row, S, INTERLEAVED, True)
+        rotate_tile(box_tile(boxes[ROTATE]), table, b, row, S, INTERLEAVED, True)
     fence_async_shared()
     for i in gl.static_range(len(grads)):
         tma.async_copy_shared_to_global(descs[i], [b, row, h, 0], boxes[i])
@@ -318,13 +318,12 @@ def attention_bwd_dkdv_kernel(
     k_desc, v_desc, dk_desc, dv_desc, q_desc, g_desc,
     # pointers
     lse2_ptr, delta_ptr,            # (B, H, S_PAD) float32: attention_bwd_stats_kernel's
-    rays_ptr, pose_ptr,             # HAS_ROPE: (B, S, 3) rays, (B, V, 12) poses (float32/64)
-    ray_freqs_ptr, pose_freqs_ptr,  # HAS_ROPE: (D/4,) each (else any pointers, never read)
+    cos_ptr, sin_ptr,               # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit
+                                    # pair stride; else any pointers, never read
     # sizes
     S, S_PAD,                       # tokens per sequence; the stats' row length
-    L,                              # HAS_ROPE: tokens per view, S / V
-    # strides (elements) of rays (b, s, component), pose (b, view, feature), the frequencies
-    stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc, stride_rf, stride_pf,
+    # strides (elements) of the tables: batch, token
+    stride_tb, stride_ts,
     # scalars
     qk_scale,                       # softmax_scale * log2(e), > 0
     softmax_scale,                  # c, applied to dk in the epilogue
@@ -339,10 +338,9 @@ def attention_bwd_dkdv_kernel(
     INTERLEAVED: gl.constexpr,      # HAS_ROPE: pairs (2p, 2p+1), else rotate-half
     num_warps: gl.constexpr,        # one partition: BLOCK_N / 16; ws: 4 (consumer 0)
 ):
-    geo = (rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, L, stride_rb, stride_rs, stride_rc,
-           stride_pb, stride_pv, stride_pc, stride_rf, stride_pf)
+    table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
     _run((k_desc, v_desc), (q_desc, g_desc), (dk_desc, dv_desc), (lse2_ptr, delta_ptr, S_PAD),
-         S, qk_scale, softmax_scale, (geo, S), True, STAGES, WARP_SPECIALIZE, CONSUMER_REGS,
+         S, qk_scale, softmax_scale, (table, S), True, STAGES, WARP_SPECIALIZE, CONSUMER_REGS,
          PRODUCER_REGS, HAS_ROPE, INTERLEAVED)
 
 
@@ -353,13 +351,12 @@ def attention_bwd_dq_kernel(
     q_desc, g_desc, dq_desc, k_desc, v_desc,
     # pointers
     lse2_ptr, delta_ptr,            # (B, H, S_PAD) float32: attention_bwd_stats_kernel's
-    rays_ptr, pose_ptr,             # HAS_ROPE: (B, S, 3) rays, (B, V, 12) poses (float32/64)
-    ray_freqs_ptr, pose_freqs_ptr,  # HAS_ROPE: (D/4,) each (else any pointers, never read)
+    cos_ptr, sin_ptr,               # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit
+                                    # pair stride; else any pointers, never read
     # sizes
     S, S_PAD,                       # tokens per sequence; the stats' row length
-    L,                              # HAS_ROPE: tokens per view, S / V
-    # strides (elements) of rays (b, s, component), pose (b, view, feature), the frequencies
-    stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc, stride_rf, stride_pf,
+    # strides (elements) of the tables: batch, token
+    stride_tb, stride_ts,
     # scalars
     qk_scale,                       # softmax_scale * log2(e), > 0
     softmax_scale,                  # c, applied to dq in the epilogue
@@ -372,8 +369,7 @@ def attention_bwd_dq_kernel(
     INTERLEAVED: gl.constexpr,      # HAS_ROPE: pairs (2p, 2p+1), else rotate-half
     num_warps: gl.constexpr,        # one partition: BLOCK_M / 16; ws: 4 (consumer 0)
 ):
-    geo = (rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, L, stride_rb, stride_rs, stride_rc,
-           stride_pb, stride_pv, stride_pc, stride_rf, stride_pf)
+    table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
     _run((q_desc, g_desc), (k_desc, v_desc), (dq_desc,), (lse2_ptr, delta_ptr, S_PAD), S,
-         qk_scale, softmax_scale, (geo, S), False, STAGES, WARP_SPECIALIZE, CONSUMER_REGS,
+         qk_scale, softmax_scale, (table, S), False, STAGES, WARP_SPECIALIZE, CONSUMER_REGS,
          PRODUCER_REGS, HAS_ROPE, INTERLEAVED)

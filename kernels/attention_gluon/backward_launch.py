@@ -94,8 +94,8 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
     with device_guard(q):
         pad = max(tiles.dkdv_block_m, tiles.dq_block_m, tiles.delta_rows)
         lse2, delta, s_pad = _stats(dout, out, lse, dlse, tiles.delta_rows, pad)
-        geo_ptrs, L, geo_strides, interleaved = geometry_args(geometry, S, lse)
-        common = (*geo_ptrs, S, s_pad, L, *geo_strides, *scales)
+        cos, sin, stride_tb, stride_ts, interleaved = geometry_args(geometry, lse)
+        common = (cos, sin, S, s_pad, stride_tb, stride_ts, *scales)
         ws = dict(WARP_SPECIALIZE=tiles.kernel == "ws", CONSUMER_REGS=tiles.consumer_regs,
                   PRODUCER_REGS=tiles.producer_regs, HAS_ROPE=geometry is not None,
                   INTERLEAVED=interleaved, maxnreg=tiles.maxnreg)

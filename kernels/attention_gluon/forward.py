@@ -177,7 +177,7 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
     """Consumer warpgroup ``c``: the 64 query rows ``start_m + 64 c`` (rotated in shared memory
     first with ``HAS_ROPE``) through the pipelined key loop (module docstring; block 0 and a
     partial last block masked), then its epilogue."""
-    rings, bars, outs, geo, b, h, H, start_m, S, n_blocks, qk_scale = common
+    rings, bars, outs, table, b, h, H, start_m, S, n_blocks, qk_scale = common
     q_boxes, k_ring, v_ring = rings
     q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars
     o_desc, q_rot_desc, lse_ptr = outs
@@ -195,7 +195,7 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
     q = box_tile(q_box)
     mbarrier.wait(q_bar, 0)
     if HAS_ROPE:
-        rotate_tile(q, geo, b, row0, S, INTERLEAVED, False)
+        rotate_tile(q, table, b, row0, S, INTERLEAVED, False)
         if SAVE_Q_ROT:
             tma.async_copy_shared_to_global(q_rot_desc, [b, row0, h, 0], q_box)
     mbarrier.wait(k_ready.index(0), 0)
@@ -228,15 +228,14 @@ def attention_fwd_ws_kernel(
     # q_rot), [1, BLOCK_N, 1, D] (k, v); one program per (64 CONSUMERS query rows, head, batch)
     q_desc, k_desc, v_desc, o_desc,
     q_rot_desc,                   # SAVE_Q_ROT: the rotated q's (else out's, never stored to)
-    # pointers (HAS_ROPE: the geometry, float32/float64; else any pointer, never read)
+    # pointers
     lse_ptr,                      # (B, H, S) float32, contiguous
-    rays_ptr, pose_ptr,           # (B, S, 3) unit rays, (B, V, 12) view poses
-    ray_freqs_ptr, pose_freqs_ptr,  # (D/4,) each
+    cos_ptr, sin_ptr,             # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit
+                                  # pair stride; else any pointers, never read
     # sizes
     S,                            # tokens per sequence (keys and queries)
-    L,                            # HAS_ROPE: tokens per view, S / V
-    # strides (elements) of rays (b, s, component), pose (b, view, feature), the frequencies
-    stride_rb, stride_rs, stride_rc, stride_pb, stride_pv, stride_pc, stride_rf, stride_pf,
+    # strides (elements) of the tables: batch, token
+    stride_tb, stride_ts,
     # scalars
     qk_scale,                     # softmax_scale * log2(e), > 0
     # meta-parameters
@@ -283,9 +282,8 @@ def attention_fwd_ws_kernel(
     n_blocks = gl.cdiv(S, k_desc.block_type.shape[1])
     rings = (q_boxes, k_ring, v_ring)
     bars = (q_bar, k_ready, k_empty, v_ready, v_empty, turns)
-    geo = (rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, L, stride_rb, stride_rs, stride_rc,
-           stride_pb, stride_pv, stride_pc, stride_rf, stride_pf)
-    common = (rings, bars, (o_desc, q_rot_desc, lse_ptr), geo, b, h, gl.num_programs(1),
+    table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
+    common = (rings, bars, (o_desc, q_rot_desc, lse_ptr), table, b, h, gl.num_programs(1),
               start_m, S, n_blocks, qk_scale)
     producer_args = ((q_desc, k_desc, v_desc), rings, bars, b, h, h // KV_GROUP, start_m,
                      n_blocks)

@@ -1,5 +1,5 @@
-"""The Geo-RoPE geometry arguments of the Gluon attention kernels (``rotation.py`` reads them):
-the launchers' asserts and the kernels' pointer, size and stride arguments.
+"""The Geo-RoPE geometry arguments of the Gluon attention kernels: the launchers' asserts, the
+cosine and sine tables ``rotation.py`` reads, and the kernels' table arguments.
 
 ``geometry`` is ``(rays, pose, ray_freqs, pose_freqs, num_views, interleaved)``: rays
 ``(B, S, 3)``, pose ``(B, V, 12)`` (``V = num_views`` dividing S), ray_freqs and pose_freqs
@@ -11,8 +11,9 @@ from __future__ import annotations
 import torch
 
 from paiworld._dtypes import GEOMETRY_DTYPES
+from paiworld.reference.geo_rope import geo_rope_angles
 
-__all__ = ["check_geometry", "geometry_args"]
+__all__ = ["check_geometry", "rotation_table", "geometry_args"]
 
 
 def check_geometry(q: torch.Tensor, geometry) -> None:
@@ -29,12 +30,20 @@ def check_geometry(q: torch.Tensor, geometry) -> None:
         assert g.dtype in GEOMETRY_DTYPES and g.device == q.device, (g.dtype, g.device)
 
 
-def geometry_args(geometry, S: int, like: torch.Tensor):
-    """``(pointers, L, strides, INTERLEAVED)`` of a kernel's Geo-RoPE arguments (``like``
-    and zeros stand in, never read, without geometry)."""
+def rotation_table(geometry) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(cos, sin)`` of every token's pair angles: ``(B, S, D/2)`` float32 contiguous each, ray
+    pairs then pose pairs (``paiworld.reference.geo_rope_angles`` in float32: one product of
+    float32 factors per angle, as the Geo-RoPE kernel forms them)."""
+    rays, pose, ray_freqs, pose_freqs, num_views, _ = geometry
+    with torch.no_grad():
+        angles = geo_rope_angles(rays, pose, ray_freqs, pose_freqs, num_views, torch.float32)
+        return angles.cos(), angles.sin()
+
+
+def geometry_args(geometry, like: torch.Tensor):
+    """``(cos, sin, stride_tb, stride_ts, INTERLEAVED)``: a kernel's Geo-RoPE arguments, the
+    tables of ``rotation_table`` (``like`` and zeros stand in, never read, without geometry)."""
     if geometry is None:
-        return (like,) * 4, 1, (0,) * 8, True
-    rays, pose, ray_freqs, pose_freqs, num_views, interleaved = geometry
-    return ((rays, pose, ray_freqs, pose_freqs), S // num_views,
-            (*rays.stride(), *pose.stride(), ray_freqs.stride(0), pose_freqs.stride(0)),
-            interleaved)
+        return like, like, 0, 0, True
+    cos, sin = rotation_table(geometry)
+    return cos, sin, cos.stride(0), cos.stride(1), geometry[5]

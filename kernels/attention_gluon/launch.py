@@ -51,10 +51,10 @@ def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentio
     descs = (token_descriptor(q, rows), token_descriptor(k, tiles.block_n),
              token_descriptor(v, tiles.block_n), o_desc,
              o_desc if q_rot is None else token_descriptor(q_rot, rows))
-    geo_ptrs, L, geo_strides, interleaved = geometry_args(geometry, S, lse)
+    cos, sin, stride_tb, stride_ts, interleaved = geometry_args(geometry, lse)
     grid = (triton.cdiv(S, tiles.block_m), H, B)
     attention_fwd_ws_kernel[grid](
-        *descs, lse, *geo_ptrs, S, L, *geo_strides, softmax_scale * _LOG2E,
+        *descs, lse, cos, sin, S, stride_tb, stride_ts, softmax_scale * _LOG2E,
         STAGES=tiles.stages, CONSUMERS=tiles.consumers, KV_GROUP=H // k.shape[2],
         PINGPONG=tiles.pingpong,
         HAS_ROPE=geometry is not None, INTERLEAVED=interleaved, SAVE_Q_ROT=q_rot is not None,

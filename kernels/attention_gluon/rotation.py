@@ -8,22 +8,25 @@ registers (float32), each pair turned by its token's angle, back to shared memor
 dtype, then ``fence_async_shared`` and a barrier of the partition's warps, so the async proxy
 (wgmma, TMA store, reading the whole tile) sees every thread's rotated rows.
 
-Angles as ``paiworld.reference.geo_rope`` and ``kernels/geo_rope/rotation.py``: a head of
-width D has ``N = D/4`` pairs per half; ray pair ``j`` of token ``s`` turns by
-``rays[b, s, j % 3] * ray_freqs[j]``, pose pair ``j`` by ``pose[b, s // L, j % 12] *
-pose_freqs[j]``, built in float32 from the geometry (float32 or float64); a pair ``(x1, x2)``
-becomes ``(x1 cos - x2 sin, x1 sin + x2 cos)`` (``sin`` negated for ``-theta``). Channel ``c`` of the tile, by layout:
+The angles are those of ``paiworld.reference.geo_rope_angles``, but the kernels read their
+cosines and sines from a table built once per call (``.geometry.rotation_table``: ``(B, S,
+D/2)`` float32 each, a head of width D has ``N = D/4`` ray pairs then N pose pairs per token):
+the angles depend on the token and the pair only, and computing them in the kernel would
+repeat every sine and cosine once per head, on the critical path of a compute-bound kernel. A
+pair ``(x1, x2)`` becomes ``(x1 cos - x2 sin, x1 sin + x2 cos)`` (``sin`` negated for
+``-theta``). Channel ``c`` of the tile, by layout:
 
     interleaved:  c = half * 2N + 2 j + e    (pair j of the half is channels 2j, 2j+1)
     rotate-half:  c = half * 2N + e N + j    (quarters x1 ray | x2 ray | x1 pose | x2 pose)
 
 with ``half`` 0 for ray pairs, 1 for pose pairs, and ``e`` 0 for x1, 1 for x2. The tile is
 reshaped to 4-D along those digits and permuted to ``[rows, N, e, half]``; two splits give the
-four ``[rows, N]`` operands (x1 and x2 of each half), so each half's angles are built without a
-select. A split takes its size-2 axis from a thread's own registers: the load layout gives each
+four ``[rows, N]`` operands (x1 and x2 of each half), so each half's table entries are read
+without a select. A split takes its size-2 axis from a thread's own registers: the load layout gives each
 thread 8 contiguous channels and repeats every 16 columns, so channels ``c``, ``c ^ 1``,
 ``c + N`` and ``c + 2N`` (N = 16 or 32 for D 64 or 128) sit in one thread and no value crosses
-threads. Rows past S (zero-filled by the TMA copy) get angle 0 and stay zero.
+threads. Rows past S (zero-filled by the TMA copy, or accumulator rows the store drops) get
+cos 1 and sin 0: left as they are.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
@@ -41,28 +44,33 @@ def _load_layout(num_warps):
 
 
 @gluon.jit
-def _cyclic_angles(coord_ptr, freqs_ptr, rows, rows_ok, j, stride_c, stride_f,
-                   PERIOD: gl.constexpr):
-    """``coord[row, j % PERIOD] * freqs[j]`` in float32, ``[T, J]`` (0 for rows not ok).
+def _table(ptr, rows, rows_ok, cols, other: gl.constexpr):
+    """``ptr[row, col]`` float32 ``[T, J]`` (``other`` where the row is not ok).
 
     Args:
-        rows: ``[T]`` int64 element offsets of each token's coordinate row; rows_ok: ``[T]``.
-        j: ``[J]`` int32 pair indices in ``[0, N)``. PERIOD: components the half cycles
-            through (3 ray components, 12 pose features), constexpr so ``j % PERIOD`` folds.
+        rows: ``[T]`` int64 element offsets of each token's table row; rows_ok: ``[T]``.
+        cols: ``[J]`` int32 pair indices of the half.
     """
-    offs = gl.expand_dims(rows, 1) + gl.expand_dims((j % PERIOD) * stride_c, 0)
-    c = gl.load(coord_ptr + offs, mask=gl.expand_dims(rows_ok, 1), other=0.0)
-    f = gl.load(freqs_ptr + j * stride_f)
-    return c.to(gl.float32) * gl.expand_dims(f.to(gl.float32), 0)
+    offs = gl.expand_dims(rows, 1) + gl.expand_dims(cols, 0)
+    return gl.load(ptr + offs, mask=gl.expand_dims(rows_ok, 1), other=other)
 
 
 @gluon.jit
-def _rotate_halves(x, geo, b, row0, S, INVERSE: gl.constexpr):
+def _turn(x1, x2, table, rows, rows_ok, cols, INVERSE: gl.constexpr):
+    """``(x1 cos - x2 sin, x1 sin + x2 cos)`` with the table's cos and sin at ``cols`` (sin
+    negated with ``INVERSE``), joined along a new last axis."""
+    cos = _table(table[0], rows, rows_ok, cols, 1.0)
+    sin = _table(table[1], rows, rows_ok, cols, 0.0)
+    if INVERSE:
+        sin = -sin
+    return gl.join(x1 * cos - x2 * sin, x1 * sin + x2 * cos)
+
+
+@gluon.jit
+def _rotate_halves(x, table, b, row0, S, INVERSE: gl.constexpr):
     """Rotate ``x`` ``[T, N, 2, 2]`` float32 (token, pair, e, half; see the module docstring)
     by the angles of tokens ``row0 .. row0 + T`` of batch ``b`` (their negatives with
     ``INVERSE``); same shape and layout."""
-    (rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, L, stride_rb, stride_rs, stride_rc,
-     stride_pb, stride_pv, stride_pc, stride_rf, stride_pf) = geo
     ray, pose = gl.split(x)
     x1r, x2r = gl.split(ray)
     x1p, x2p = gl.split(pose)
@@ -71,37 +79,23 @@ def _rotate_halves(x, geo, b, row0, S, INVERSE: gl.constexpr):
     N: gl.constexpr = x1r.shape[1]
     s = row0 + gl.arange(0, T, layout=gl.SliceLayout(1, layout))
     s_ok = s < S
-    b64 = b.to(gl.int64)
-    ray_rows = b64 * stride_rb + s.to(gl.int64) * stride_rs
-    pose_rows = b64 * stride_pb + (s // L).to(gl.int64) * stride_pv
+    rows = b.to(gl.int64) * table[2] + s.to(gl.int64) * table[3]  # batch, token strides
     j = gl.arange(0, N, layout=gl.SliceLayout(0, layout))
-    theta = _cyclic_angles(rays_ptr, ray_freqs_ptr, ray_rows, s_ok, j, stride_rc, stride_rf, 3)
-    cos = gl.cos(theta)
-    sin = gl.sin(theta)
-    if INVERSE:
-        sin = -sin
-    ray = gl.join(x1r * cos - x2r * sin, x1r * sin + x2r * cos)
-    theta = _cyclic_angles(pose_ptr, pose_freqs_ptr, pose_rows, s_ok, j, stride_pc, stride_pf,
-                           12)
-    cos = gl.cos(theta)
-    sin = gl.sin(theta)
-    if INVERSE:
-        sin = -sin
-    pose = gl.join(x1p * cos - x2p * sin, x1p * sin + x2p * cos)
+    ray = _turn(x1r, x2r, table, rows, s_ok, j, INVERSE)
+    pose = _turn(x1p, x2p, table, rows, s_ok, j + N, INVERSE)
     return gl.join(ray, pose)
 
 
 @gluon.jit
-def rotate_tile(q, geo, b, row0, S, INTERLEAVED: gl.constexpr, INVERSE: gl.constexpr):
+def rotate_tile(q, table, b, row0, S, INTERLEAVED: gl.constexpr, INVERSE: gl.constexpr):
     """Geo-RoPE of the token tile ``q`` (a ``[T, D]`` shared-memory view, 16-bit, D 64 or 128,
     ``T = 16 num_warps``) in place: rows ``row0 .. row0 + T`` of batch ``b`` (those at or past
     S are left as they are: angle 0), by ``-theta`` with ``INVERSE``; then a fence and a barrier
     of the partition's warps, after which wgmmas or TMA stores may read it.
 
-    ``geo``: ``(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, L, stride_rb, stride_rs,
-    stride_rc, stride_pb, stride_pv, stride_pc, stride_rf, stride_pf)``: rays ``(B, S, 3)``,
-    pose ``(B, V, 12)``, ray_freqs and pose_freqs ``(D/4,)`` (float32/float64), L = S / V
-    tokens per view, strides in elements. ``INTERLEAVED``: the pair layout.
+    ``table``: ``(cos_ptr, sin_ptr, stride_tb, stride_ts)``: the ``(B, S, D/2)`` float32
+    tables of ``.geometry.rotation_table`` and their batch and token strides in elements
+    (unit pair stride). ``INTERLEAVED``: the pair layout.
     """
     T: gl.constexpr = q.shape[0]
     D: gl.constexpr = q.shape[1]
@@ -110,10 +104,10 @@ def rotate_tile(q, geo, b, row0, S, INTERLEAVED: gl.constexpr, INVERSE: gl.const
     x = q.load(_load_layout(gl.num_warps())).to(gl.float32)
     if INTERLEAVED:  # (token, half, pair, e) -> (token, pair, e, half)
         x = gl.permute(x.reshape([T, 2, N, 2]), (0, 2, 3, 1))
-        y = gl.permute(_rotate_halves(x, geo, b, row0, S, INVERSE), (0, 3, 1, 2))
+        y = gl.permute(_rotate_halves(x, table, b, row0, S, INVERSE), (0, 3, 1, 2))
     else:  # (token, half, e, pair) -> (token, pair, e, half)
         x = gl.permute(x.reshape([T, 2, 2, N]), (0, 3, 2, 1))
-        y = gl.permute(_rotate_halves(x, geo, b, row0, S, INVERSE), (0, 3, 2, 1))
+        y = gl.permute(_rotate_halves(x, table, b, row0, S, INVERSE), (0, 3, 2, 1))
     q.store(y.reshape([T, D]).to(q.dtype))
     fence_async_shared()
     gl.thread_barrier()
