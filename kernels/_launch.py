@@ -9,7 +9,8 @@ from triton.runtime import driver
 
 from ._interpreter import interpreting
 
-__all__ = ["MAX_GRID_YZ", "device_guard", "direct_backward", "tma_addressable", "LaunchCache"]
+__all__ = ["MAX_GRID_YZ", "device_guard", "direct_backward", "direct_forward", "tma_addressable",
+           "autograd_function", "call_op", "LaunchCache"]
 
 # CUDA caps grid axes 1 and 2 at 65535 programs.
 MAX_GRID_YZ = 65535
@@ -37,6 +38,44 @@ def direct_backward(*grads: torch.Tensor | None) -> bool:
     op's dispatch, a large part of a small backward's host time."""
     return (not torch.is_grad_enabled() and not torch.compiler.is_compiling()
             and all(g is None or type(g) is torch.Tensor for g in grads))
+
+
+def direct_forward(*tensors: torch.Tensor | None) -> bool:
+    """An op's entry point may skip its custom op (for an ``autograd.Function``, or the launcher
+    itself when no gradient is needed): nothing is being traced (``torch.compile``'s Dynamo, or
+    a dispatch mode such as FakeTensor's or ``make_fx``'s proxies), no functorch transform
+    (``vmap``, ``grad``) is active, and every tensor is a plain tensor (no subclass such as
+    DTensor or a functional tensor). The custom op's dispatch is most of a small op's host time;
+    the direct path computes the same thing."""
+    from torch.utils._python_dispatch import _get_current_dispatch_mode
+
+    return (not torch.compiler.is_compiling() and _get_current_dispatch_mode() is None
+            and not torch._C._are_functorch_transforms_active()
+            and all(t is None or type(t) is torch.Tensor for t in tensors))
+
+
+def autograd_function(name: str, launch, setup_context, backward) -> type:
+    """An ``autograd.Function`` doing what a custom op with ``register_autograd(backward,
+    setup_context=setup_context)`` over ``launch`` does: ``launch(*inputs)``, then
+    ``setup_context(ctx, inputs, output)``; ``backward(ctx, *grads)``."""
+    def forward(ctx, *inputs):
+        output = launch(*inputs)
+        setup_context(ctx, inputs, output)
+        return output
+    return type(name, (torch.autograd.Function,),
+                {"forward": staticmethod(forward), "backward": staticmethod(backward)})
+
+
+def call_op(op, function: type, launch, inputs: tuple):
+    """``op(*inputs)`` (a custom op), or where ``direct_forward`` allows the same without the
+    op's dispatch: ``function`` (its ``autograd_function``) when a tensor input requires grad
+    and grad mode is on, else ``launch(*inputs)``."""
+    tensors = [t for t in inputs if isinstance(t, torch.Tensor)]
+    if not direct_forward(*tensors):
+        return op(*inputs)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return function.apply(*inputs)
+    return launch(*inputs)
 
 
 class LaunchCache:

@@ -1,6 +1,7 @@
 """The launch helpers of the kernel modules (``paiworld.kernels._launch``), on the CPU: what
 Triton specialises a tensor on (the relation loss keys its launches on it), which launches the
-cache replays through a compiled kernel, and when a backward may skip its custom ops."""
+cache replays through a compiled kernel, and when a forward or a backward may skip its custom
+ops."""
 import types
 
 import pytest
@@ -10,7 +11,8 @@ from triton._C.libtriton import native_specialize_impl
 from triton.backends.nvidia.compiler import CUDABackend
 
 from paiworld.kernels import _launch
-from paiworld.kernels._launch import LaunchCache, direct_backward
+from paiworld.kernels._launch import (LaunchCache, autograd_function, call_op, direct_backward,
+                                      direct_forward)
 from paiworld.kernels.relation_loss.launch import _launch_key
 
 
@@ -136,3 +138,52 @@ def test_direct_backward_only_outside_graph_recording_and_tracing():
         assert not direct_backward(g, fake_g), "a fake gradient is being traced"
     with torch.enable_grad():
         assert not direct_backward(g), "create_graph records the backward: keep the custom op"
+
+
+def _doubling(calls):
+    """``(op, function, launch)`` of a stand-in op computing ``2 x``, recording which ran."""
+    def op(x):
+        calls.append("op")
+        return x * 2
+
+    def launch(x):
+        calls.append("launch")
+        return x.detach() * 2
+
+    def backward(ctx, grad):
+        calls.append("backward")
+        return grad * 2
+    return op, autograd_function("_Doubling", launch, lambda ctx, inputs, out: None,
+                                 backward), launch
+
+
+def test_call_op_skips_the_custom_op_only_where_nothing_is_traced():
+    """Eager calls run the launcher (through the autograd Function when a gradient is
+    needed, which then flows); fake tensors, a dispatch mode and vmap keep the custom op."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    calls = []
+    op, function, launch = _doubling(calls)
+    x = torch.ones(3, requires_grad=True)
+    y = call_op(op, function, launch, (x,))
+    (grad,) = torch.autograd.grad(y.sum(), x)
+    assert calls == ["launch", "backward"] and torch.equal(grad, torch.full((3,), 2.0)), calls
+    calls.clear()
+    with torch.no_grad():
+        assert call_op(op, function, launch, (x,)).grad_fn is None
+    assert calls == ["launch"], calls
+
+    class Passthrough(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            return func(*args, **(kwargs or {}))
+
+    with FakeTensorMode() as fake:
+        fake_x = fake.from_tensor(x)
+    assert not direct_forward(fake_x), "a fake tensor is being traced"
+    with Passthrough():
+        assert not direct_forward(x), "a dispatch mode sees every op"
+    assert direct_forward(x, None)
+    calls.clear()
+    torch.func.vmap(lambda t: call_op(op, function, launch, (t,)))(torch.ones(2, 3))
+    assert calls == ["op"], calls

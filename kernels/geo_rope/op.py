@@ -5,13 +5,16 @@ signatures of ``paiworld.reference``; inputs validated by ``paiworld.ops``).
 ``paiworld::geo_rope_triton`` and ``paiworld::geo_rope_qk_triton`` take ``inverse``: the
 backward of either is the same op with the opposite rotation, so it is differentiable again
 (twice and more). Where no higher-order graph is recorded and nothing is traced
-(``direct_backward``), the backward calls the launcher itself, with the same result.
+(``direct_backward``), the backward calls the launcher itself, with the same result; where
+nothing is traced, the entry points skip the custom op's dispatch (``call_op``: an
+``autograd.Function`` with the same forward and backward, or the launcher when no gradient
+is needed).
 """
 from __future__ import annotations
 
 import torch
 
-from .._launch import direct_backward
+from .._launch import autograd_function, call_op, direct_backward
 from .launch import geo_rope_forward
 
 __all__ = ["geo_rope", "geo_rope_qk"]
@@ -21,8 +24,7 @@ __all__ = ["geo_rope", "geo_rope_qk"]
 def _geo_rope_op(x: torch.Tensor, rays: torch.Tensor, pose: torch.Tensor,
                  ray_freqs: torch.Tensor, pose_freqs: torch.Tensor, num_views: int,
                  interleaved: bool, inverse: bool) -> torch.Tensor:
-    return geo_rope_forward(x, None, rays, pose, ray_freqs, pose_freqs, num_views,
-                            interleaved, inverse)[0]
+    return _launch(x, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, inverse)
 
 
 @_geo_rope_op.register_fake
@@ -82,6 +84,16 @@ _geo_rope_op.register_autograd(_geo_rope_backward, setup_context=_setup_context)
 _geo_rope_qk_op.register_autograd(_geo_rope_qk_backward, setup_context=_setup_context)
 
 
+def _launch(x, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, inverse):
+    return geo_rope_forward(x, None, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                            inverse)[0]
+
+
+_GeoRope = autograd_function("_GeoRope", _launch, _setup_context, _geo_rope_backward)
+_GeoRopeQK = autograd_function("_GeoRopeQK", geo_rope_forward, _setup_context,
+                               _geo_rope_qk_backward)
+
+
 def geo_rope(
     x: torch.Tensor,
     rays: torch.Tensor,
@@ -106,7 +118,8 @@ def geo_rope(
         only (the backward is the transposed rotation, by the same kernel): rays, pose and the
         frequencies get no gradient here (``paiworld.ops`` adds theirs where they need one).
     """
-    return _geo_rope_op(x, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, False)
+    return call_op(_geo_rope_op, _GeoRope, _launch,
+                   (x, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, False))
 
 
 def geo_rope_qk(
@@ -132,5 +145,5 @@ def geo_rope_qk(
         and k only (``paiworld.ops`` adds the geometry's gradient); when only one output is used,
         the backward rotates just that gradient.
     """
-    return _geo_rope_qk_op(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
-                           False)
+    return call_op(_geo_rope_qk_op, _GeoRopeQK, geo_rope_forward,
+                   (q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, False))

@@ -6,7 +6,8 @@
 ``paiworld::qk_norm_rope_triton`` saves its inputs (not the normalized tokens: the backward
 recomputes the norm, so the forward writes only its outputs); its backward is the op
 ``paiworld::qk_norm_rope_triton_backward``, which is not differentiable again; where nothing
-is traced (``direct_backward``), the backward calls its launcher instead, with the same result.
+is traced (``direct_backward``), the backward calls its launcher instead, with the same result;
+where nothing is traced, the entry point skips the custom op's dispatch (``call_op``).
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from typing import Optional
 
 import torch
 
-from .._launch import direct_backward
+from .._launch import autograd_function, call_op, direct_backward
 from .launch import qk_norm_rope_backward, qk_norm_rope_forward
 
 __all__ = ["qk_norm_rope"]
@@ -31,6 +32,12 @@ def _qk_norm_rope_op(q: Tensor, k: Tensor, q_weight: Tensor, k_weight: Tensor, e
                      angles: Optional[Tensor], rays: Optional[Tensor], pose: Optional[Tensor],
                      ray_freqs: Optional[Tensor], pose_freqs: Optional[Tensor],
                      num_views: int, interleaved: bool) -> tuple[Tensor, Tensor]:
+    return _launch(q, k, q_weight, k_weight, eps, angles, rays, pose, ray_freqs, pose_freqs,
+                   num_views, interleaved)
+
+
+def _launch(q, k, q_weight, k_weight, eps, angles, rays, pose, ray_freqs, pose_freqs,
+            num_views, interleaved):
     return qk_norm_rope_forward(q, k, q_weight, k_weight, eps, angles,
                                 _geometry(rays, pose, ray_freqs, pose_freqs, num_views),
                                 interleaved)
@@ -84,6 +91,7 @@ def _backward(ctx, grad_q, grad_k):
 
 
 _qk_norm_rope_op.register_autograd(_backward, setup_context=_setup_context)
+_QkNormRope = autograd_function("_QkNormRope", _launch, _setup_context, _backward)
 
 
 def qk_norm_rope(q: Tensor, k: Tensor, q_weight: Tensor, k_weight: Tensor, *, eps: float = 1e-6,
@@ -107,6 +115,7 @@ def qk_norm_rope(q: Tensor, k: Tensor, q_weight: Tensor, k_weight: Tensor, *, ep
         (float32 accumulation of the weight gradients, deterministic).
     """
     # The kernels read the weights as contiguous (D,) rows; a strided one is copied (D values).
-    return _qk_norm_rope_op(q, k, q_weight.contiguous(), k_weight.contiguous(), float(eps),
-                            angles, rays, pose, ray_freqs, pose_freqs,
-                            1 if num_views is None else num_views, interleaved)
+    return call_op(_qk_norm_rope_op, _QkNormRope, _launch,
+                   (q, k, q_weight.contiguous(), k_weight.contiguous(), float(eps), angles, rays,
+                    pose, ray_freqs, pose_freqs, 1 if num_views is None else num_views,
+                    interleaved))

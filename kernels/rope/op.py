@@ -5,13 +5,14 @@ of ``paiworld.reference.rope``; inputs validated by ``paiworld.ops``).
 ``paiworld::rope_triton`` and ``paiworld::rope_qk_triton`` take ``inverse``: the backward of
 either is the same op with the opposite rotation, so it is differentiable again. Where no
 higher-order graph is recorded and nothing is traced (``direct_backward``), the backward calls
-the launcher itself, with the same result.
+the launcher itself, with the same result; where nothing is traced, the entry points skip the
+custom op's dispatch (``call_op``).
 """
 from __future__ import annotations
 
 import torch
 
-from .._launch import direct_backward
+from .._launch import autograd_function, call_op, direct_backward
 from .launch import rope_forward
 
 __all__ = ["rope", "rope_qk"]
@@ -20,6 +21,10 @@ __all__ = ["rope", "rope_qk"]
 @torch.library.custom_op("paiworld::rope_triton", mutates_args=())
 def _rope_op(x: torch.Tensor, angles: torch.Tensor, rotary_dim: int, interleaved: bool,
              inverse: bool) -> torch.Tensor:
+    return _launch(x, angles, rotary_dim, interleaved, inverse)
+
+
+def _launch(x, angles, rotary_dim, interleaved, inverse):
     return rope_forward(x, None, angles, rotary_dim, interleaved, inverse)[0]
 
 
@@ -74,6 +79,8 @@ def _rope_qk_backward(ctx, grad_q, grad_k):
 
 _rope_op.register_autograd(_rope_backward, setup_context=_setup_context)
 _rope_qk_op.register_autograd(_rope_qk_backward, setup_context=_setup_context)
+_Rope = autograd_function("_Rope", _launch, _setup_context, _rope_backward)
+_RopeQK = autograd_function("_RopeQK", rope_forward, _setup_context, _rope_qk_backward)
 
 
 def rope(x: torch.Tensor, angles: torch.Tensor, *, interleaved: bool = True,
@@ -92,7 +99,7 @@ def rope(x: torch.Tensor, angles: torch.Tensor, *, interleaved: bool = True,
         (``paiworld.ops`` adds theirs where they need one).
     """
     R = x.shape[-1] if rotary_dim is None else rotary_dim
-    return _rope_op(x, angles, R, interleaved, False)
+    return call_op(_rope_op, _Rope, _launch, (x, angles, R, interleaved, False))
 
 
 def rope_qk(q: torch.Tensor, k: torch.Tensor, angles: torch.Tensor, *, interleaved: bool = True,
@@ -102,4 +109,4 @@ def rope_qk(q: torch.Tensor, k: torch.Tensor, angles: torch.Tensor, *, interleav
     any strides. Differentiable as ``rope``; when only one output is used, the backward rotates
     just that gradient."""
     R = q.shape[-1] if rotary_dim is None else rotary_dim
-    return _rope_qk_op(q, k, angles, R, interleaved, False)
+    return call_op(_rope_qk_op, _RopeQK, rope_forward, (q, k, angles, R, interleaved, False))
