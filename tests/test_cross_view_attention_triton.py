@@ -460,6 +460,23 @@ def test_auto_backend_is_usable():
     assert_flash_close("auto out", out, ref, base)
 
 
+@pytest.mark.gpu
+def test_auto_without_gradients_compiles_into_one_graph():
+    """``auto``'s rule without gradients (which asks for the card) traces into one graph under
+    ``torch.compile(fullgraph=True)`` and gives the eager call's output."""
+    B, V, L, H, D = 1, 3, 100, 2, 64
+    q, k, v = (torch.randn(B, V * L, H, D, device=DEVICE, dtype=torch.bfloat16)
+               for _ in range(3))
+    rays, pose, _, _ = random_geometry(B, V * L, V, D)
+
+    def attend(q, k, v):
+        return ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose)
+    with torch.no_grad():
+        compiled = torch.compile(attend, fullgraph=True, backend="aot_eager")(q, k, v)
+        eager = attend(q, k, v)
+    assert torch.equal(compiled, eager), (compiled.float() - eager.float()).abs().max()
+
+
 def test_custom_op_called_without_saved_rotation_names_the_public_op():
     """The registered op called directly with ``save_rotated=False`` keeps nothing for the
     backward: differentiating it says which function to call instead."""

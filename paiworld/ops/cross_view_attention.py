@@ -155,7 +155,9 @@ def _gluon_inference(q, k, v, geometry) -> bool:
     if torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad
                                        for t in (q, k, v, *geometry)):
         return False
-    return torch.cuda.get_device_capability(q.device) == (9, 0)
+    # get_device_properties, not get_device_capability: torch.compile folds it to a constant.
+    props = torch.cuda.get_device_properties(q.device)
+    return (props.major, props.minor) == (9, 0)
 
 
 def _dispatch(backend, q, k, v, num_views, geometry, interleaved, softmax_scale, return_lse,
