@@ -477,6 +477,21 @@ def test_auto_without_gradients_compiles_into_one_graph():
     assert torch.equal(compiled, eager), (compiled.float() - eager.float()).abs().max()
 
 
+@pytest.mark.parametrize("geo", [False, True], ids=["plain", "geo-rope"])
+def test_triton_second_order_gradient_is_a_clear_error(geo):
+    """A first-order gradient with ``create_graph=True`` works (the backward runs as a custom
+    op, recorded); differentiating it again raises the backend's clear error."""
+    B, V, L, H, D = 1, 3, 13, 2, 32
+    q, k, v = _tokens(B, V * L, H, D, torch.float32)
+    rays, pose, rf, pf = _geometry(B, V * L, V, D, geo)
+    out = cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose, ray_freqs=rf,
+                               pose_freqs=pf)
+    (dq,) = torch.autograd.grad(out.sum(), q, create_graph=True)
+    assert dq.requires_grad, "create_graph recorded no graph"
+    with pytest.raises(RuntimeError, match="double backward"):
+        torch.autograd.grad(dq.sum(), q)
+
+
 def test_custom_op_called_without_saved_rotation_names_the_public_op():
     """The registered op called directly with ``save_rotated=False`` keeps nothing for the
     backward: differentiating it says which function to call instead."""

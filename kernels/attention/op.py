@@ -4,7 +4,9 @@
 ``paiworld.ops``).
 
 ``paiworld::cross_view_attention_triton`` returns ``(out, lse, q_rot, k_rot)``; its backward
-runs ``paiworld::cross_view_attention_triton_backward`` on the rotated q and k it saved.
+runs ``paiworld::cross_view_attention_triton_backward`` on the rotated q and k it saved. Where
+nothing is traced, the entry point skips the custom op's dispatch (``call_op``) and the
+backward calls its launcher (``direct_backward``), with the same results.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import torch
 from paiworld.errors import double_backward_error
 from paiworld.reference.cross_view_attention import allowed_groups
 
+from .._launch import autograd_function, call_op, direct_backward
 from .launch import attention_backward, attention_forward
 
 __all__ = ["cross_view_attention"]
@@ -31,6 +34,12 @@ def _attention_op(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
                                             torch.Tensor]:
     """``(out, lse, q_rot, k_rot)``; see ``attention_forward`` (``group_table`` None: no
     mask)."""
+    return _launch(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                   softmax_scale, save_rotated, group_table, group_size)
+
+
+def _launch(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, softmax_scale,
+            save_rotated, group_table, group_size):
     groups = None if group_table is None else (group_table, group_size)
     return attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
                              softmax_scale, save_rotated, None, groups)
@@ -55,6 +64,13 @@ def _attention_backward_op(dout: torch.Tensor, dlse: Optional[torch.Tensor],
                            group_table: Optional[torch.Tensor], group_size: int
                            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(dq, dk, dv)``; see ``attention_backward``."""
+    return _launch_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
+                            pose_freqs, num_views, interleaved, softmax_scale, group_table,
+                            group_size)
+
+
+def _launch_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs,
+                     num_views, interleaved, softmax_scale, group_table, group_size):
     groups = None if group_table is None else (group_table, group_size)
     return attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
                               pose_freqs, num_views, interleaved, softmax_scale, None, groups)
@@ -91,9 +107,9 @@ def _backward(ctx, dout, dlse, _dq_rot, _dk_rot):
     v_used = dout is not None  # v reaches lse through nothing: its grad is None without dout
     if dout is None:
         dout = torch.zeros_like(out)
-    dq, dk, dv = _attention_backward_op(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose,
-                                        ray_freqs, pose_freqs, ctx.num_views, ctx.interleaved,
-                                        ctx.softmax_scale, table, ctx.group_size)
+    run = _launch_backward if direct_backward(dout, dlse) else _attention_backward_op
+    dq, dk, dv = run(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs,
+                     ctx.num_views, ctx.interleaved, ctx.softmax_scale, table, ctx.group_size)
     return (dq, dk, dv if v_used else None, *[None] * 10)
 
 
@@ -104,7 +120,7 @@ def _no_double_backward(ctx, *grads):
 _attention_op.register_autograd(_backward, setup_context=_setup_context)
 _attention_backward_op.register_autograd(_no_double_backward,
                                          setup_context=lambda ctx, inputs, output: None)
-
+_Attention = autograd_function("_Attention", _launch, _setup_context, _backward)
 
 
 def cross_view_attention(
@@ -153,7 +169,7 @@ def cross_view_attention(
     if group_mask is not None or causal_groups:
         table = allowed_groups(q.shape[1], group_size, group_mask, causal_groups,
                                q.device).to(torch.int8).contiguous()
-    out, lse, _, _ = _attention_op(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views,
-                                   interleaved, scale, save, table,
-                                   0 if group_size is None else group_size)
+    out, lse, _, _ = call_op(_attention_op, _Attention, _launch,
+                             (q, k, v, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                              scale, save, table, 0 if group_size is None else group_size))
     return (out, lse) if return_lse else out
