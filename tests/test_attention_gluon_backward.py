@@ -242,26 +242,24 @@ def test_gluon_backward_after_gluon_forward():
 
 
 # Compiles every kernel of the backward with the stand-in driver of benchmarks.ptxas_report
-# and prints one line per kernel: mode, head dim, S, name, registers, spill bytes, shared
-# memory bytes, and whether ptxas serialised or waited on wgmmas.
-# Compiles every kernel of the backward with the stand-in driver of benchmarks.ptxas_report
-# and prints one line per kernel: mode, head dim, S, Geo-RoPE, name, registers, spill bytes,
-# shared memory bytes, and whether ptxas serialised or waited on wgmmas.
+# and prints one line per kernel: mode, head dim, S, Geo-RoPE (0, or 1 interleaved / 2
+# rotate-half), name, registers, spill bytes, shared memory bytes, and whether ptxas
+# serialised or waited on wgmmas.
 _COMPILE = """
 import subprocess, torch
 import paiworld
 from benchmarks.ptxas_report import _PTXAS, compile_only, ptxas_usage
 from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
 from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
-cases = [(m, d, s, False) for m in ("ws", "pipelined") for d in (64, 128)
+cases = [(m, d, s, 0) for m in ("ws", "pipelined") for d in (64, 128)
          for s in ((113, 3600) if m == "ws" else (3600,))]
-cases += [(m, d, 3600, True) for m in ("ws", "pipelined") for d in (64, 128)]
+cases += [(m, d, 3600, r) for m in ("ws", "pipelined") for d in (64, 128) for r in (1, 2)]
 for kernel, D, S, rope in cases:
     q = torch.empty(1, S, 2, D, dtype=torch.bfloat16)
     geometry = None
     if rope:
         geometry = (torch.empty(1, S, 3), torch.empty(1, 3, 12),
-                    *paiworld.geo_rope_frequencies(D), 3, True)
+                    *paiworld.geo_rope_frequencies(D), 3, rope == 1)
     compiled = []
     with compile_only(compiled):
         gluon_attention_backward(q, q, q, q, q, torch.empty(1, 2, S), D ** -0.5,
@@ -277,6 +275,7 @@ for kernel, D, S, rope in cases:
         print(f"{kernel} D{D} S{S} rope {int(rope)} {name} regs {regs} spill {spills} smem "
               f"{c.metadata.shared} serial {int(serial)}")
 """
+
 
 @pytest.mark.slow
 def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
@@ -294,9 +293,9 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     run = subprocess.run([sys.executable, "-c", _COMPILE], env=env, capture_output=True,
                          text=True, timeout=900, cwd=tmp_path)
     lines = [line for line in run.stdout.splitlines() if " regs " in line]
-    # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims)
-    # x (stats, dK/dV, dQ)
-    assert run.returncode == 0 and len(lines) == 10 * 3, run.stdout + run.stderr[-4000:]
+    # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x
+    # 2 pair layouts) x (stats, dK/dV, dQ)
+    assert run.returncode == 0 and len(lines) == 14 * 3, run.stdout + run.stderr[-4000:]
     names = {line.split()[5] for line in lines}
     assert names == {"attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel",
                      "attention_bwd_dq_kernel"}, names

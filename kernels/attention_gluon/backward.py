@@ -52,6 +52,7 @@ from .tile_ops import box_tile, issue_nt, mma_layout
 
 __all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
 
+
 @gluon.jit
 def _load_block(io, j, slot, b, h):
     """Streamed block ``j`` (both boxes) into ring slot ``slot`` by TMA, on its "ready" barrier:

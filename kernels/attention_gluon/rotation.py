@@ -37,8 +37,9 @@ __all__ = ["rotate_tile"]
 
 @gluon.constexpr_function
 def _load_layout(num_warps):
-    """Registers of a ``[64, D]`` tile: 8 contiguous channels per thread (16-byte shared loads),
-    16 rows x 2 column groups per warp, so the layout repeats every 16 columns."""
+    """Registers of a ``[16 num_warps, D]`` tile: 8 contiguous channels per thread (16-byte
+    shared loads), 16 rows x 2 column groups per warp, so the layout repeats every 16
+    columns."""
     return gl.BlockedLayout(size_per_thread=[1, 8], threads_per_warp=[16, 2],
                             warps_per_cta=[num_warps, 1], order=[1, 0])
 
