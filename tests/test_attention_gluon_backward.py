@@ -152,8 +152,8 @@ def test_gluon_backward_geo_rope_parity(shape, kernel):
 @hopper_only
 def test_gluon_backward_geo_rope_matches_the_rotation_pass():
     """Rotating in the epilogues gives what the plain backward followed by the Geo-RoPE
-    kernel's inverse rotation gives, to one rounding of the 16-bit gradients (both round
-    before they rotate)."""
+    kernel's inverse rotation gives, to the 16-bit rounding the pass adds (it rounds dq and dk
+    before rotating them, the epilogues after)."""
     from paiworld.kernels.geo_rope.launch import geo_rope_forward
 
     B, S, H, D, V = 2, 600, 2, 128, 3

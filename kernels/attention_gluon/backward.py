@@ -37,9 +37,10 @@ past S have ``lse2 = +inf`` (p = 0), keys past S get ``s = -inf`` in the dQ kern
 last block, the dK/dV kernel's padding keys are accumulator rows the store drops. Epilogues
 scale dK, dQ by c and store through the resident tiles (their last readers are done). With
 ``HAS_ROPE`` (q and k were rotated by Geo-RoPE before the forward) the epilogues turn the dQ
-and dK tiles back in shared memory before the store (``rotation.rotate_tile``, by -theta: the
-transposed rotation), so the kernels return the gradients with respect to the unrotated q and
-k and no rotation pass over dq and dk follows.
+and dK accumulators back in registers, in float32 before the 16-bit store
+(``rotation.rotate_values``, by -theta: the transposed rotation; the accumulator layout keeps
+each pair and both halves in one thread, so no value moves), and the kernels return the
+gradients with respect to the unrotated q and k: no rotation pass over dq and dk follows.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
@@ -47,7 +48,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
                                                               tma, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
-from .rotation import rotate_tile
+from .rotation import rotate_values
 from .tile_ops import box_tile, issue_nt, mma_layout
 
 __all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
@@ -118,14 +119,14 @@ def _operand(x, acc_layout: gl.constexpr, dtype: gl.constexpr):
 def _grads_out(grads, boxes, descs, b, row, h, rope, ROTATE: gl.constexpr,
                INTERLEAVED: gl.constexpr):
     """Float32 tiles ``grads`` out through the resident ``boxes``, one TMA store each; tile
-    ``ROTATE`` (-1: none) turned back by Geo-RoPE in its box first (``rope``: ``(table, S)``;
-    tokens ``row ..`` of batch ``b``)."""
+    ``ROTATE`` (-1: none) turned back by Geo-RoPE first (``rope``: ``(table, S)``; tokens
+    ``row ..`` of batch ``b``)."""
     for i in gl.static_range(len(grads)):
-        box_tile(boxes[i]).store(grads[i].to(descs[i].dtype))
-    if ROTATE >= 0:
-        table, S = rope
-        gl.thread_barrier()  # the rotation's threads read rows that other threads stored
-        rotate_tile(box_tile(boxes[ROTATE]), table, b, row, S, INTERLEAVED, True)
+        grad = grads[i]
+        if i == ROTATE:
+            table, S = rope
+            grad = rotate_values(grad, table, b, row, S, INTERLEAVED, True)
+        box_tile(boxes[i]).store(grad.to(descs[i].dtype))
     fence_async_shared()
     for i in gl.static_range(len(grads)):
         tma.async_copy_shared_to_global(descs[i], [b, row, h, 0], boxes[i])

@@ -1,12 +1,13 @@
-"""Geo-RoPE of a token tile in shared memory, for the Gluon attention kernels (sm_90).
+"""Geo-RoPE of a token tile, for the Gluon attention kernels (sm_90).
 
-The forward's consumer warpgroup rotates its ``[rows, D]`` Q tile in place once the tile's TMA
-copy has landed; the backward's epilogues turn their dQ and dK tiles back (``INVERSE``: by
+The forward's consumer warpgroup rotates its ``[rows, D]`` Q tile in shared memory once the
+tile's TMA copy has landed (``rotate_tile``): shared memory to registers (float32), each pair
+turned by its token's angle, back to shared memory in the token dtype, then
+``fence_async_shared`` and a barrier of the partition's warps, so the wgmmas (async proxy,
+reading the whole tile) see every thread's rotated rows. The backward's epilogues turn their
+float32 dQ and dK accumulators back in registers (``rotate_values`` with ``INVERSE``: by
 ``-theta``, the transposed rotation, which maps the gradient with respect to the rotated
-tokens to the gradient with respect to the tokens) before the TMA store. Shared memory to
-registers (float32), each pair turned by its token's angle, back to shared memory in the token
-dtype, then ``fence_async_shared`` and a barrier of the partition's warps, so the async proxy
-(wgmma, TMA store, reading the whole tile) sees every thread's rotated rows.
+tokens to the gradient with respect to the tokens) before the 16-bit store.
 
 The angles are those of ``paiworld.reference.geo_rope_angles``, but the kernels read their
 cosines and sines from a table built once per call (``.geometry.rotation_table``: ``(B, S,
@@ -23,16 +24,17 @@ with ``half`` 0 for ray pairs, 1 for pose pairs, and ``e`` 0 for x1, 1 for x2. T
 reshaped to 4-D along those digits and permuted to ``[rows, N, e, half]``; two splits give the
 four ``[rows, N]`` operands (x1 and x2 of each half), so each half's table entries are read
 without a select. A split takes its size-2 axis from a thread's own registers: the load layout gives each
-thread 8 contiguous channels and repeats every 16 columns, so channels ``c``, ``c ^ 1``,
-``c + N`` and ``c + 2N`` (N = 16 or 32 for D 64 or 128) sit in one thread and no value crosses
-threads. Rows past S (zero-filled by the TMA copy, or accumulator rows the store drops) get
+thread 8 contiguous channels and repeats every 16 columns, and a wgmma accumulator gives each
+thread channel pairs ``(2t, 2t + 1)`` repeating every 8 columns, so in either channels ``c``,
+``c ^ 1``, ``c + N`` and ``c + 2N`` (N = 16 or 32 for D 64 or 128) sit in one thread and no
+value crosses threads. Rows past S (zero-filled by the TMA copy, or accumulator rows the store drops) get
 cos 1 and sin 0: left as they are.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import fence_async_shared
 
-__all__ = ["rotate_tile"]
+__all__ = ["rotate_tile", "rotate_values"]
 
 
 @gluon.constexpr_function
@@ -88,6 +90,23 @@ def _rotate_halves(x, table, b, row0, S, INVERSE: gl.constexpr):
 
 
 @gluon.jit
+def rotate_values(x, table, b, row0, S, INTERLEAVED: gl.constexpr, INVERSE: gl.constexpr):
+    """Geo-RoPE of the float32 ``[T, D]`` tile ``x`` (registers, any layout that keeps
+    channels ``c``, ``c ^ 1``, ``c + N`` and ``c + 2N`` in one thread): rows ``row0 .. row0 +
+    T`` of batch ``b``, by ``-theta`` with ``INVERSE``; returns float32 ``[T, D]``."""
+    T: gl.constexpr = x.shape[0]
+    D: gl.constexpr = x.shape[1]
+    N: gl.constexpr = D // 4
+    if INTERLEAVED:  # (token, half, pair, e) -> (token, pair, e, half)
+        x = gl.permute(x.reshape([T, 2, N, 2]), (0, 2, 3, 1))
+        y = gl.permute(_rotate_halves(x, table, b, row0, S, INVERSE), (0, 3, 1, 2))
+    else:  # (token, half, e, pair) -> (token, pair, e, half)
+        x = gl.permute(x.reshape([T, 2, 2, N]), (0, 3, 2, 1))
+        y = gl.permute(_rotate_halves(x, table, b, row0, S, INVERSE), (0, 3, 2, 1))
+    return y.reshape([T, D])
+
+
+@gluon.jit
 def rotate_tile(q, table, b, row0, S, INTERLEAVED: gl.constexpr, INVERSE: gl.constexpr):
     """Geo-RoPE of the token tile ``q`` (a ``[T, D]`` shared-memory view, 16-bit, D 64 or 128,
     ``T = 16 num_warps``) in place: rows ``row0 .. row0 + T`` of batch ``b`` (those at or past
@@ -98,17 +117,8 @@ def rotate_tile(q, table, b, row0, S, INTERLEAVED: gl.constexpr, INVERSE: gl.con
     tables of ``.geometry.rotation_table`` and their batch and token strides in elements
     (unit pair stride). ``INTERLEAVED``: the pair layout.
     """
-    T: gl.constexpr = q.shape[0]
-    D: gl.constexpr = q.shape[1]
-    N: gl.constexpr = D // 4
-    gl.static_assert(N % 16 == 0, "c and c + N in one thread: N a multiple of 16")
+    gl.static_assert(q.shape[1] % 64 == 0, "c and c + N in one thread: N a multiple of 16")
     x = q.load(_load_layout(gl.num_warps())).to(gl.float32)
-    if INTERLEAVED:  # (token, half, pair, e) -> (token, pair, e, half)
-        x = gl.permute(x.reshape([T, 2, N, 2]), (0, 2, 3, 1))
-        y = gl.permute(_rotate_halves(x, table, b, row0, S, INVERSE), (0, 3, 1, 2))
-    else:  # (token, half, e, pair) -> (token, pair, e, half)
-        x = gl.permute(x.reshape([T, 2, 2, N]), (0, 3, 2, 1))
-        y = gl.permute(_rotate_halves(x, table, b, row0, S, INVERSE), (0, 3, 2, 1))
-    q.store(y.reshape([T, D]).to(q.dtype))
+    q.store(rotate_values(x, table, b, row0, S, INTERLEAVED, INVERSE).to(q.dtype))
     fence_async_shared()
     gl.thread_barrier()
