@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 
 import torch
+from torch.utils._python_dispatch import _get_current_dispatch_mode
 from triton import knobs
 from triton.runtime import driver
 
@@ -47,8 +48,6 @@ def direct_forward(*tensors: torch.Tensor | None) -> bool:
     (``vmap``, ``grad``) is active, and every tensor is a plain tensor (no subclass such as
     DTensor or a functional tensor). The custom op's dispatch is most of a small op's host time;
     the direct path computes the same thing."""
-    from torch.utils._python_dispatch import _get_current_dispatch_mode
-
     return (not torch.compiler.is_compiling() and _get_current_dispatch_mode() is None
             and not torch._C._are_functorch_transforms_active()
             and all(t is None or type(t) is torch.Tensor for t in tensors))
