@@ -10,11 +10,23 @@ from triton.runtime import driver
 
 from ._interpreter import interpreting
 
-__all__ = ["MAX_GRID_YZ", "device_guard", "direct_backward", "direct_forward", "tma_addressable",
-           "autograd_function", "call_op", "LaunchCache"]
+__all__ = ["MAX_GRID_YZ", "cdiv", "next_power_of_2", "device_guard", "direct_backward",
+           "direct_forward", "tma_addressable", "autograd_function", "call_op", "LaunchCache"]
 
 # CUDA caps grid axes 1 and 2 at 65535 programs.
 MAX_GRID_YZ = 65535
+
+
+# Host-side integer helpers in plain Python: triton.cdiv and triton.next_power_of_2 are
+# constexpr functions, whose host calls cost microseconds each on a launch's critical path.
+def cdiv(a: int, b: int) -> int:
+    """``ceil(a / b)`` for positive ``b``."""
+    return -(-a // b)
+
+
+def next_power_of_2(n: int) -> int:
+    """The smallest power of two ``>= n`` (1 for ``n <= 1``)."""
+    return 1 << max(0, n - 1).bit_length()
 
 
 def device_guard(t: torch.Tensor) -> contextlib.AbstractContextManager:

@@ -11,8 +11,8 @@ from triton._C.libtriton import native_specialize_impl
 from triton.backends.nvidia.compiler import CUDABackend
 
 from paiworld.kernels import _launch
-from paiworld.kernels._launch import (LaunchCache, autograd_function, call_op, direct_backward,
-                                      direct_forward)
+from paiworld.kernels._launch import (LaunchCache, autograd_function, call_op, cdiv,
+                                      direct_backward, direct_forward, next_power_of_2)
 from paiworld.kernels.relation_loss.launch import _launch_key
 
 
@@ -187,3 +187,14 @@ def test_call_op_skips_the_custom_op_only_where_nothing_is_traced():
     calls.clear()
     torch.func.vmap(lambda t: call_op(op, function, launch, (t,)))(torch.ones(2, 3))
     assert calls == ["op"], calls
+
+
+def test_host_integer_helpers_match_triton():
+    """``cdiv`` and ``next_power_of_2`` give Triton's answers (without its constexpr call)."""
+    import triton
+
+    for a in range(1, 300):
+        assert next_power_of_2(a) == triton.next_power_of_2(a), a
+        for b in (1, 3, 16, 64, 128):
+            assert cdiv(a, b) == triton.cdiv(a, b), (a, b)
+    assert cdiv(0, 64) == 0

@@ -15,7 +15,8 @@ loop's tail (S not a multiple of its size) is never kind 0, so kind 0 needs no b
 from __future__ import annotations
 
 import torch
-import triton
+
+from .._launch import cdiv
 
 __all__ = ["block_map"]
 
@@ -56,7 +57,7 @@ def block_map(table: torch.Tensor, group_size: int, S: int, row_block: int, col_
     if S % col_block:
         every[..., -1] = False
     some = (count > 0) & ~every
-    n_cols = triton.cdiv(S, col_block)
+    n_cols = cdiv(S, col_block)
     out = torch.empty((*count.shape[:2], 2, 1 + n_cols), dtype=torch.int32, device=table.device)
     for kind, listed in enumerate((every, some)):
         out[:, :, kind, 0] = listed.sum(-1, dtype=torch.int32)

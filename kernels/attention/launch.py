@@ -20,7 +20,7 @@ from triton.tools.tensor_descriptor import TensorDescriptor
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
 from .._interpreter import patch_interpreter_loops
-from .._launch import MAX_GRID_YZ, device_guard, tma_addressable
+from .._launch import MAX_GRID_YZ, cdiv, device_guard, tma_addressable
 from .._target import target_of
 from ..geo_rope.launch import geo_rope_forward
 from . import gluon_route
@@ -275,7 +275,7 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
         geo_ptrs, geo_strides = _geometry_args(*geo, q)
         mask_ptrs, mask_sizes, mask_strides, wide = _mask_args(groups, q, S, meta, "BLOCK_M",
                                                                "BLOCK_N")
-        grid = lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)  # noqa: E731
+        grid = lambda m: (cdiv(S, m["BLOCK_M"]), H, B)  # noqa: E731
         kernel[grid](
             *tokens, lse, *geo_ptrs, *mask_ptrs,
             S, S // num_views, *mask_sizes,
@@ -349,7 +349,7 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
                dout.stride(0), dout.stride(1), dout.stride(2))
     scales = (softmax_scale * _LOG2E, softmax_scale)
     with device_guard(q_rot):
-        attention_delta_kernel[(triton.cdiv(S, tiles.delta_rows), H, B)](
+        attention_delta_kernel[(cdiv(S, tiles.delta_rows), H, B)](
             out, dout, dlse if dlse is not None else delta, delta, S,
             out.stride(0), out.stride(1), out.stride(2),
             dout.stride(0), dout.stride(1), dout.stride(2),
@@ -359,7 +359,7 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
         kernel, meta = _launchable("dkdv", tiles.dkdv)
         mask_ptrs, mask_sizes, mask_strides, wide = _mask_args(groups, q_rot, S, meta, "BLOCK_N",
                                                          "BLOCK_M", rows_are_keys=True)
-        kernel[lambda m: (triton.cdiv(S, m["BLOCK_N"]), H_kv, B)](
+        kernel[lambda m: (cdiv(S, m["BLOCK_N"]), H_kv, B)](
             q_rot, k_rot, v, dout, lse, delta, dk, dv, *geo_ptrs, *mask_ptrs, S, S // num_views,
             *mask_sizes, *strides, dk.stride(0), dk.stride(1), dk.stride(2), *geo_strides,
             *mask_strides, *scales, WIDE_GROUPS=wide, **common, **meta,
@@ -367,7 +367,7 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
         kernel, meta = _launchable("dq", tiles.dq)
         mask_ptrs, mask_sizes, mask_strides, wide = _mask_args(groups, q_rot, S, meta, "BLOCK_M",
                                                          "BLOCK_N")
-        kernel[lambda m: (triton.cdiv(S, m["BLOCK_M"]), H, B)](
+        kernel[lambda m: (cdiv(S, m["BLOCK_M"]), H, B)](
             q_rot, k_rot, v, dout, lse, delta, dq, *geo_ptrs, *mask_ptrs, S, S // num_views,
             *mask_sizes, *strides, dq.stride(0), dq.stride(1), dq.stride(2), *geo_strides,
             *mask_strides, *scales, WIDE_GROUPS=wide, **common, **meta,

@@ -11,9 +11,8 @@ from __future__ import annotations
 import math
 
 import torch
-import triton
 
-from .._launch import MAX_GRID_YZ, device_guard, tma_addressable
+from .._launch import MAX_GRID_YZ, cdiv, device_guard, tma_addressable
 from .backward import attention_bwd_dkdv_kernel, attention_bwd_dq_kernel
 from .backward_stats import attention_bwd_stats_kernel
 from .backward_tiles import GluonBackwardTiles, gluon_backward_tiles
@@ -29,7 +28,7 @@ def _stats(dout, out, lse, dlse, rows: int, pad: int):
     """``(lse2, delta, S_PAD)``: ``lse log2(e)`` and ``rowsum(dout * out) - dlse``, ``(B, H,
     S_PAD)`` float32 with S rounded up to a multiple of ``pad`` (padding: +inf and 0)."""
     B, S, H, D = out.shape
-    s_pad = triton.cdiv(S, pad) * pad
+    s_pad = cdiv(S, pad) * pad
     lse2, delta = (torch.empty((B, H, s_pad), dtype=torch.float32, device=out.device)
                    for _ in range(2))
     attention_bwd_stats_kernel[(s_pad // rows, H, B)](
@@ -100,12 +99,12 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
                   PRODUCER_REGS=tiles.producer_regs, HAS_ROPE=geometry is not None,
                   INTERLEAVED=interleaved, maxnreg=tiles.maxnreg)
         m, n = tiles.dkdv_block_m, tiles.dkdv_block_n // tiles.parts
-        attention_bwd_dkdv_kernel[(triton.cdiv(S, tiles.dkdv_block_n), H, B)](
+        attention_bwd_dkdv_kernel[(cdiv(S, tiles.dkdv_block_n), H, B)](
             *(token_descriptor(x, n) for x in (k, v, dk, dv)),
             token_descriptor(q, m), token_descriptor(dout, m), lse2, delta, *common,
             STAGES=tiles.dkdv_stages, num_warps=tiles.dkdv_warps, **ws)
         m, n = tiles.dq_block_m // tiles.parts, tiles.dq_block_n
-        attention_bwd_dq_kernel[(triton.cdiv(S, tiles.dq_block_m), H, B)](
+        attention_bwd_dq_kernel[(cdiv(S, tiles.dq_block_m), H, B)](
             *(token_descriptor(x, m) for x in (q, dout, dq)),
             token_descriptor(k, n), token_descriptor(v, n), lse2, delta, *common,
             STAGES=tiles.dq_stages, num_warps=tiles.dq_warps, **ws)

@@ -12,9 +12,8 @@ from __future__ import annotations
 import math
 
 import torch
-import triton
 
-from .._launch import MAX_GRID_YZ, device_guard, tma_addressable
+from .._launch import MAX_GRID_YZ, cdiv, device_guard, tma_addressable
 from ..geo_rope.launch import geo_rope_forward
 from .forward import attention_fwd_ws_kernel
 from .geometry import check_geometry, geometry_args
@@ -52,7 +51,7 @@ def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentio
              token_descriptor(v, tiles.block_n), o_desc,
              o_desc if q_rot is None else token_descriptor(q_rot, rows))
     cos, sin, stride_tb, stride_ts, interleaved = geometry_args(geometry, lse)
-    grid = (triton.cdiv(S, tiles.block_m), H, B)
+    grid = (cdiv(S, tiles.block_m), H, B)
     attention_fwd_ws_kernel[grid](
         *descs, lse, cos, sin, S, stride_tb, stride_ts, softmax_scale * _LOG2E,
         STAGES=tiles.stages, CONSUMERS=tiles.consumers, KV_GROUP=H // k.shape[2],

@@ -2,11 +2,10 @@
 from __future__ import annotations
 
 import torch
-import triton
 
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
-from .._launch import device_guard
+from .._launch import cdiv, device_guard, next_power_of_2
 from .kernel import geo_rope_kernel
 from .tiles import GeoRopeTiles, geo_rope_tiles
 
@@ -49,14 +48,14 @@ def geo_rope_forward(
         return q_out, k_out
     B, S, H, D = q.shape
     n_tokens = B * S
-    grid = (triton.cdiv(n_tokens, tiles.block_t),)
+    grid = (cdiv(n_tokens, tiles.block_t),)
     with device_guard(q):
         geo_rope_kernel[grid](
             q, k_in, q_out, k_dst, rays, pose, ray_freqs, pose_freqs,
             n_tokens, S, S // num_views, H,
             *q.stride(), *k_in.stride(), *rays.stride(), *pose.stride(),
             ray_freqs.stride(0), pose_freqs.stride(0),
-            HEAD_DIM=D, D_POW2=triton.next_power_of_2(D), BLOCK_T=tiles.block_t,
+            HEAD_DIM=D, D_POW2=next_power_of_2(D), BLOCK_T=tiles.block_t,
             BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, HAS_K=k is not None,
             INVERSE=inverse, num_warps=tiles.num_warps,
         )

@@ -4,7 +4,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import triton
+from .._launch import cdiv, next_power_of_2
 
 __all__ = ["GeoRopeTiles", "geo_rope_tiles"]
 
@@ -27,10 +27,10 @@ def geo_rope_tiles(H: int, D: int, element_size: int) -> GeoRopeTiles:
     float32), at most 1024 elements per token so several tokens share it and their cos/sin;
     ``block_h`` is the power of two that pads ``H`` least (ties: the larger).
     """
-    d_pow2 = triton.next_power_of_2(D)
+    d_pow2 = next_power_of_2(D)
     tile = 8192 // element_size
-    cap = min(triton.next_power_of_2(H), max(1, 1024 // d_pow2))
+    cap = min(next_power_of_2(H), max(1, 1024 // d_pow2))
     options = [1 << i for i in range(cap.bit_length()) if (1 << i) <= cap]
-    block_h = min(options, key=lambda bh: (triton.cdiv(H, bh) * bh, -bh))
+    block_h = min(options, key=lambda bh: (cdiv(H, bh) * bh, -bh))
     block_t = max(1, min(64, tile // (block_h * d_pow2)))
     return GeoRopeTiles(block_t=block_t, block_h=block_h)

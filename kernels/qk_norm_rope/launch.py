@@ -4,11 +4,10 @@
 from __future__ import annotations
 
 import torch
-import triton
 
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
-from .._launch import device_guard
+from .._launch import cdiv, device_guard, next_power_of_2
 from ..geo_rope.tiles import GeoRopeTiles
 from .kernel import qk_norm_rope_bwd_kernel, qk_norm_rope_fwd_kernel
 from .tiles import qk_norm_rope_tiles
@@ -60,12 +59,12 @@ def qk_norm_rope_forward(q, k, q_weight, k_weight, eps: float, angles, geometry,
     B, S, H, D = q.shape
     ptrs, strides, L, geo = _rotation_args(angles, geometry, q)
     with device_guard(q):
-        qk_norm_rope_fwd_kernel[(triton.cdiv(n_tokens, tiles.block_t),)](
+        qk_norm_rope_fwd_kernel[(cdiv(n_tokens, tiles.block_t),)](
             q, k, q_weight, k_weight, q_out, k_out, *ptrs,
             n_tokens, S, L, H, k.shape[2],
             *q.stride(), *k.stride(), *strides,
             eps,
-            HEAD_DIM=D, P_POW2=triton.next_power_of_2(D // 2), BLOCK_T=tiles.block_t,
+            HEAD_DIM=D, P_POW2=next_power_of_2(D // 2), BLOCK_T=tiles.block_t,
             BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, GEO=geo, num_warps=tiles.num_warps,
         )
     return q_out, k_out
@@ -85,7 +84,7 @@ def qk_norm_rope_backward(grad_q, grad_k, q, k, q_weight, k_weight, eps: float, 
     if n_tokens == 0:
         zeros = torch.zeros(D, dtype=torch.float32, device=q.device)
         return dq, dk, zeros, zeros.clone()
-    programs = triton.cdiv(n_tokens, tiles.block_t)
+    programs = cdiv(n_tokens, tiles.block_t)
     rows_q = torch.empty((programs, D), dtype=torch.float32, device=q.device)
     rows_k = torch.empty_like(rows_q)
     ptrs, strides, L, geo = _rotation_args(angles, geometry, q)
@@ -95,7 +94,7 @@ def qk_norm_rope_backward(grad_q, grad_k, q, k, q_weight, k_weight, eps: float, 
             n_tokens, S, L, H, k.shape[2],
             *q.stride(), *k.stride(), *grad_q.stride(), *grad_k.stride(), *strides,
             eps,
-            HEAD_DIM=D, P_POW2=triton.next_power_of_2(D // 2), BLOCK_T=tiles.block_t,
+            HEAD_DIM=D, P_POW2=next_power_of_2(D // 2), BLOCK_T=tiles.block_t,
             BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, GEO=geo, num_warps=tiles.num_warps,
         )
     return dq, dk, rows_q.sum(0), rows_k.sum(0)

@@ -27,11 +27,11 @@ import torch
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
 from .._interpreter import patch_interpreter_loops
-from .._launch import LaunchCache, device_guard
+from .._launch import LaunchCache, cdiv, device_guard
 from .._target import target_of
 from .forward import relation_loss_kernel, row_norms_kernel
 from .gradient import anchor_share_kernel, row_share_kernel
-from .tiles import RelationLossTiles, cdiv, relation_loss_tiles, share_partials, split_fits
+from .tiles import RelationLossTiles, relation_loss_tiles, share_partials, split_fits
 
 __all__ = ["relation_loss_forward", "scale_gradient"]
 

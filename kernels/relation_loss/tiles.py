@@ -19,9 +19,10 @@ import dataclasses
 
 import torch
 
+from .._launch import cdiv, next_power_of_2
 from .._target import Target
 
-__all__ = ["RelationLossTiles", "relation_loss_tiles", "share_partials", "split_fits", "cdiv"]
+__all__ = ["RelationLossTiles", "relation_loss_tiles", "share_partials", "split_fits"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,15 +72,6 @@ _BASE = {
 # (spills at the 16-bit tile's 64 x 128). 16-bit features skip it: their products' rounding
 # (2^-9 relative and more) outweighs a running sum's loss at any row count the grids hold.
 _PLAIN_SUM_STEPS = 64
-
-
-def cdiv(a: int, b: int) -> int:
-    # Plain Python (triton.cdiv is a constexpr function, slower on the host's critical path).
-    return -(-a // b)
-
-
-def _next_pow2(n: int) -> int:
-    return 1 << max(0, n - 1).bit_length()
 
 
 def share_partials(C1: int, K: int, element_size: int, h_in_grad: bool, share_cols: int):
@@ -163,7 +155,7 @@ def relation_loss_tiles(G: int, M: int, C1: int, K: int, model_dtype: torch.dtyp
         kind = "gpu 16-bit"
     (norm_r, norm_c, fwd_m, fwd_k, chans, fwd_s, fwd_w, share_a, width, share_r, share_s,
      share_w, most, resident_k) = _BASE[kind]
-    k_pad = max(16, _next_pow2(K))  # tl.dot needs a reduction width of 16 when compiled
+    k_pad = max(16, next_power_of_2(K))  # tl.dot needs a reduction width of 16 when compiled
     resident = k_pad <= resident_k
     h_in_grad = K <= C1 and resident
     size = model_dtype.itemsize

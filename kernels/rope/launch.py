@@ -6,9 +6,8 @@ shared by its heads), so the tiles are Geo-RoPE's tile policy (``geo_rope_tiles`
 from __future__ import annotations
 
 import torch
-import triton
 
-from .._launch import device_guard
+from .._launch import cdiv, device_guard, next_power_of_2
 from ..geo_rope.launch import rotary_outputs
 from ..geo_rope.tiles import GeoRopeTiles
 from .kernel import rope_kernel
@@ -46,15 +45,15 @@ def rope_forward(
     B, S, H, D = q.shape
     n_tokens = B * S
     tail = D - rotary_dim
-    grid = (triton.cdiv(n_tokens, tiles.block_t),)
+    grid = (cdiv(n_tokens, tiles.block_t),)
     with device_guard(q):
         rope_kernel[grid](
             q, k_in, q_out, k_dst, angles,
             n_tokens, S, H,
             *q.stride(), *k_in.stride(), *angles.stride(),
-            HEAD_DIM=D, D_POW2=triton.next_power_of_2(D), ROTARY_DIM=rotary_dim,
-            HALF_POW2=triton.next_power_of_2(rotary_dim // 2),
-            TAIL_POW2=triton.next_power_of_2(tail) if tail else 0, BLOCK_T=tiles.block_t,
+            HEAD_DIM=D, D_POW2=next_power_of_2(D), ROTARY_DIM=rotary_dim,
+            HALF_POW2=next_power_of_2(rotary_dim // 2),
+            TAIL_POW2=next_power_of_2(tail) if tail else 0, BLOCK_T=tiles.block_t,
             BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, HAS_K=k is not None,
             INVERSE=inverse, num_warps=tiles.num_warps,
         )
