@@ -198,3 +198,32 @@ def test_host_integer_helpers_match_triton():
         for b in (1, 3, 16, 64, 128):
             assert cdiv(a, b) == triton.cdiv(a, b), (a, b)
     assert cdiv(0, 64) == 0
+
+
+def test_geo_rope_launch_key_tells_specialisations_apart(monkeypatch):
+    """The Geo-RoPE launcher's cache key changes with what Triton specialises on (a pointer's
+    16-byte alignment, strides, dtypes, the flags) and stays equal for a repeat call."""
+    import paiworld
+    from paiworld.kernels.geo_rope import launch as geo_launch
+
+    keys = []
+    monkeypatch.setattr(geo_launch, "_LAUNCH", lambda key, grid, args, meta: keys.append(key))
+    B, S, H, D, V = 1, 6, 2, 16, 3
+    rays, pose = torch.randn(B, S, 3), torch.randn(B, V, 12)
+    freqs = paiworld.geo_rope_frequencies(D)
+    base = torch.randn(B * S * H * D + 8)
+    q = base[:B * S * H * D].view(B, S, H, D)
+    calls = {
+        "repeat": (q, False),
+        "unaligned": (base[1:B * S * H * D + 1].view(B, S, H, D), False),
+        "strided": (torch.randn(B, S, 2 * H, D)[:, :, ::2], False),
+        "half": (q.half(), False),
+        "inverse": (q, True),
+    }
+    geo_launch.geo_rope_forward(q, None, rays, pose, *freqs, V, True, False)
+    for x, inverse in calls.values():
+        geo_launch.geo_rope_forward(x, None, rays, pose, *freqs, V, True, inverse)
+    first, *rest = keys
+    assert rest[0] == first, "a repeat call must hit the cache"
+    for name, key in zip(list(calls)[1:], rest[1:]):
+        assert key != first, f"{name}: same key as the first call"

@@ -1,15 +1,22 @@
-"""Launcher of the Geo-RoPE kernel: no autograd; inputs validated by ``paiworld.ops``."""
+"""Launcher of the Geo-RoPE kernel: no autograd; inputs validated by ``paiworld.ops``.
+
+Repeat launches go straight to the compiled kernel (``LaunchCache``): a rotation is a few
+hundred microseconds of GPU time, and Triton's argument binding would add tens of microseconds
+of host time to each.
+"""
 from __future__ import annotations
 
 import torch
 
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
-from .._launch import cdiv, device_guard, next_power_of_2
+from .._launch import LaunchCache, cdiv, device_guard, next_power_of_2
 from .kernel import geo_rope_kernel
 from .tiles import GeoRopeTiles, geo_rope_tiles
 
 __all__ = ["geo_rope_forward", "rotary_outputs"]
+
+_LAUNCH = LaunchCache(geo_rope_kernel)
 
 
 def geo_rope_forward(
@@ -49,16 +56,20 @@ def geo_rope_forward(
     B, S, H, D = q.shape
     n_tokens = B * S
     grid = (cdiv(n_tokens, tiles.block_t),)
+    pointers = (q, k_in, q_out, k_dst, rays, pose, ray_freqs, pose_freqs)
+    sizes = (n_tokens, S, S // num_views, H, *q.stride(), *k_in.stride(), *rays.stride(),
+             *pose.stride(), ray_freqs.stride(0), pose_freqs.stride(0))
+    meta = dict(HEAD_DIM=D, D_POW2=next_power_of_2(D), BLOCK_T=tiles.block_t,
+                BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, HAS_K=k is not None,
+                INVERSE=inverse, num_warps=tiles.num_warps)
+    # Everything Triton specialises on: the dtypes, every pointer's 16-byte alignment, every
+    # integer argument (their values), the meta-parameters (from D, the tiles and the flags);
+    # and the device, whose compiled kernel the launch runs.
+    key = (q.device, q.dtype, rays.dtype, pose.dtype, ray_freqs.dtype, pose_freqs.dtype, sizes,
+           tuple(t.data_ptr() % 16 == 0 for t in pointers), D, tiles, interleaved,
+           k is None, inverse)
     with device_guard(q):
-        geo_rope_kernel[grid](
-            q, k_in, q_out, k_dst, rays, pose, ray_freqs, pose_freqs,
-            n_tokens, S, S // num_views, H,
-            *q.stride(), *k_in.stride(), *rays.stride(), *pose.stride(),
-            ray_freqs.stride(0), pose_freqs.stride(0),
-            HEAD_DIM=D, D_POW2=next_power_of_2(D), BLOCK_T=tiles.block_t,
-            BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, HAS_K=k is not None,
-            INVERSE=inverse, num_warps=tiles.num_warps,
-        )
+        _LAUNCH(key, grid, (*pointers, *sizes), meta)
     return q_out, k_out
 
 
