@@ -11,7 +11,8 @@ from triton.runtime import driver
 from ._interpreter import interpreting
 
 __all__ = ["MAX_GRID_YZ", "cdiv", "next_power_of_2", "device_guard", "direct_backward",
-           "direct_forward", "tma_addressable", "autograd_function", "call_op", "LaunchCache"]
+           "direct_forward", "tma_addressable", "autograd_function", "call_op", "LaunchCache",
+           "launch_key"]
 
 # CUDA caps grid axes 1 and 2 at 65535 programs.
 MAX_GRID_YZ = 65535
@@ -126,6 +127,14 @@ class LaunchCache:
         stream = driver.active.get_current_stream(driver.active.get_current_device())
         kernel.run(g0, g1, g2, stream, kernel.function, kernel.packed_metadata, None, None, None,
                    *args, *consts)
+
+
+def launch_key(pointers: tuple, ints: tuple, *fixed) -> tuple:
+    """A ``LaunchCache`` key: the device of ``pointers[0]``, every pointer argument's dtype and
+    16-byte alignment, the integer arguments' values and ``fixed`` (whatever sets the
+    meta-parameters and the grid: shapes, tiles, flags). Float arguments need no entry."""
+    return (pointers[0].device, tuple((t.dtype, t.data_ptr() % 16 == 0) for t in pointers),
+            ints, fixed)
 
 
 def _hooks_idle() -> bool:

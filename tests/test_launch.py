@@ -227,3 +227,36 @@ def test_geo_rope_launch_key_tells_specialisations_apart(monkeypatch):
     assert rest[0] == first, "a repeat call must hit the cache"
     for name, key in zip(list(calls)[1:], rest[1:]):
         assert key != first, f"{name}: same key as the first call"
+
+
+def test_rotary_launch_caches_record_every_constexpr(monkeypatch):
+    """On a GPU the first launch of a key records the kernel's constexpr values for replay:
+    every one of each rotary kernel's constexprs is among the launcher's meta-parameters (a
+    missing one would fail only there). Run here with the interpreter standing in."""
+    import paiworld
+    from paiworld.kernels.geo_rope import launch as geo_launch
+    from paiworld.kernels.qk_norm_rope import launch as norm_launch
+    from paiworld.kernels.rope import launch as rope_launch
+
+    monkeypatch.setattr(_launch, "interpreting", lambda: False)
+    caches = (geo_launch._LAUNCH, rope_launch._LAUNCH, norm_launch._FORWARD,
+              norm_launch._BACKWARD)
+    for cache in caches:
+        monkeypatch.setattr(cache, "_compiled", {})
+    B, S, H, D, V = 1, 6, 2, 16, 3
+    q, k = torch.randn(B, S, H, D), torch.randn(B, S, H, D)
+    geometry = (torch.randn(B, S, 3), torch.randn(B, V, 12), *paiworld.geo_rope_frequencies(D))
+    w = torch.ones(D)
+    geo_launch.geo_rope_forward(q, k, *geometry, V, True, False)
+    rope_launch.rope_forward(q, k, torch.randn(B, S, D // 2), D, True, False)
+    norm_launch.qk_norm_rope_forward(q, k, w, w, 1e-6, None, (*geometry, V), True)
+    norm_launch.qk_norm_rope_backward(q, k, q, k, w, w, 1e-6, None, (*geometry, V), True)
+    import inspect
+
+    from triton.language import constexpr
+
+    for cache in caches:
+        ((_, _, consts),) = cache._compiled.values()
+        params = inspect.signature(cache._fn.fn).parameters.values()
+        names = [p.name for p in params if p.annotation is constexpr]
+        assert len(consts) == len(names), (names, consts)

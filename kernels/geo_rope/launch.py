@@ -10,7 +10,7 @@ import torch
 
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
-from .._launch import LaunchCache, cdiv, device_guard, next_power_of_2
+from .._launch import LaunchCache, cdiv, device_guard, launch_key, next_power_of_2
 from .kernel import geo_rope_kernel
 from .tiles import GeoRopeTiles, geo_rope_tiles
 
@@ -62,12 +62,7 @@ def geo_rope_forward(
     meta = dict(HEAD_DIM=D, D_POW2=next_power_of_2(D), BLOCK_T=tiles.block_t,
                 BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, HAS_K=k is not None,
                 INVERSE=inverse, num_warps=tiles.num_warps)
-    # Everything Triton specialises on: the dtypes, every pointer's 16-byte alignment, every
-    # integer argument (their values), the meta-parameters (from D, the tiles and the flags);
-    # and the device, whose compiled kernel the launch runs.
-    key = (q.device, q.dtype, rays.dtype, pose.dtype, ray_freqs.dtype, pose_freqs.dtype, sizes,
-           tuple(t.data_ptr() % 16 == 0 for t in pointers), D, tiles, interleaved,
-           k is None, inverse)
+    key = launch_key(pointers, sizes, D, tiles, interleaved, k is None, inverse)
     with device_guard(q):
         _LAUNCH(key, grid, (*pointers, *sizes), meta)
     return q_out, k_out

@@ -7,12 +7,16 @@ import torch
 
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
-from .._launch import cdiv, device_guard, next_power_of_2
+from .._launch import LaunchCache, cdiv, device_guard, launch_key, next_power_of_2
 from ..geo_rope.tiles import GeoRopeTiles
 from .kernel import qk_norm_rope_bwd_kernel, qk_norm_rope_fwd_kernel
 from .tiles import qk_norm_rope_tiles
 
 __all__ = ["qk_norm_rope_forward", "qk_norm_rope_backward"]
+
+# Repeat launches skip Triton's argument binding (host time; see ``LaunchCache``).
+_FORWARD = LaunchCache(qk_norm_rope_fwd_kernel)
+_BACKWARD = LaunchCache(qk_norm_rope_bwd_kernel)
 
 
 def _rotation_args(angles, geometry, like: torch.Tensor):
@@ -58,15 +62,14 @@ def qk_norm_rope_forward(q, k, q_weight, k_weight, eps: float, angles, geometry,
         return q_out, k_out
     B, S, H, D = q.shape
     ptrs, strides, L, geo = _rotation_args(angles, geometry, q)
+    pointers = (q, k, q_weight, k_weight, q_out, k_out, *ptrs)
+    sizes = (n_tokens, S, L, H, k.shape[2], *q.stride(), *k.stride(), *strides)
+    meta = dict(HEAD_DIM=D, P_POW2=next_power_of_2(D // 2), BLOCK_T=tiles.block_t,
+                BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, GEO=geo,
+                num_warps=tiles.num_warps)
+    key = launch_key(pointers, sizes, D, tiles, interleaved, geo)
     with device_guard(q):
-        qk_norm_rope_fwd_kernel[(cdiv(n_tokens, tiles.block_t),)](
-            q, k, q_weight, k_weight, q_out, k_out, *ptrs,
-            n_tokens, S, L, H, k.shape[2],
-            *q.stride(), *k.stride(), *strides,
-            eps,
-            HEAD_DIM=D, P_POW2=next_power_of_2(D // 2), BLOCK_T=tiles.block_t,
-            BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, GEO=geo, num_warps=tiles.num_warps,
-        )
+        _FORWARD(key, (cdiv(n_tokens, tiles.block_t),), (*pointers, *sizes, eps), meta)
     return q_out, k_out
 
 
@@ -88,13 +91,13 @@ def qk_norm_rope_backward(grad_q, grad_k, q, k, q_weight, k_weight, eps: float, 
     rows_q = torch.empty((programs, D), dtype=torch.float32, device=q.device)
     rows_k = torch.empty_like(rows_q)
     ptrs, strides, L, geo = _rotation_args(angles, geometry, q)
+    pointers = (q, k, q_weight, k_weight, grad_q, grad_k, dq, dk, rows_q, rows_k, *ptrs)
+    sizes = (n_tokens, S, L, H, k.shape[2], *q.stride(), *k.stride(), *grad_q.stride(),
+             *grad_k.stride(), *strides)
+    meta = dict(HEAD_DIM=D, P_POW2=next_power_of_2(D // 2), BLOCK_T=tiles.block_t,
+                BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, GEO=geo,
+                num_warps=tiles.num_warps)
+    key = launch_key(pointers, sizes, D, tiles, interleaved, geo)
     with device_guard(q):
-        qk_norm_rope_bwd_kernel[(programs,)](
-            q, k, q_weight, k_weight, grad_q, grad_k, dq, dk, rows_q, rows_k, *ptrs,
-            n_tokens, S, L, H, k.shape[2],
-            *q.stride(), *k.stride(), *grad_q.stride(), *grad_k.stride(), *strides,
-            eps,
-            HEAD_DIM=D, P_POW2=next_power_of_2(D // 2), BLOCK_T=tiles.block_t,
-            BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, GEO=geo, num_warps=tiles.num_warps,
-        )
+        _BACKWARD(key, (programs,), (*pointers, *sizes, eps), meta)
     return dq, dk, rows_q.sum(0), rows_k.sum(0)

@@ -7,12 +7,15 @@ from __future__ import annotations
 
 import torch
 
-from .._launch import cdiv, device_guard, next_power_of_2
+from .._launch import LaunchCache, cdiv, device_guard, launch_key, next_power_of_2
 from ..geo_rope.launch import rotary_outputs
 from ..geo_rope.tiles import GeoRopeTiles
 from .kernel import rope_kernel
 
 __all__ = ["rope_forward"]
+
+# Repeat launches skip Triton's argument binding (host time; see ``LaunchCache``).
+_LAUNCH = LaunchCache(rope_kernel)
 
 
 def rope_forward(
@@ -46,15 +49,14 @@ def rope_forward(
     n_tokens = B * S
     tail = D - rotary_dim
     grid = (cdiv(n_tokens, tiles.block_t),)
+    pointers = (q, k_in, q_out, k_dst, angles)
+    sizes = (n_tokens, S, H, *q.stride(), *k_in.stride(), *angles.stride())
+    meta = dict(HEAD_DIM=D, D_POW2=next_power_of_2(D), ROTARY_DIM=rotary_dim,
+                HALF_POW2=next_power_of_2(rotary_dim // 2),
+                TAIL_POW2=next_power_of_2(tail) if tail else 0, BLOCK_T=tiles.block_t,
+                BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, HAS_K=k is not None,
+                INVERSE=inverse, num_warps=tiles.num_warps)
+    key = launch_key(pointers, sizes, D, rotary_dim, tiles, interleaved, k is None, inverse)
     with device_guard(q):
-        rope_kernel[grid](
-            q, k_in, q_out, k_dst, angles,
-            n_tokens, S, H,
-            *q.stride(), *k_in.stride(), *angles.stride(),
-            HEAD_DIM=D, D_POW2=next_power_of_2(D), ROTARY_DIM=rotary_dim,
-            HALF_POW2=next_power_of_2(rotary_dim // 2),
-            TAIL_POW2=next_power_of_2(tail) if tail else 0, BLOCK_T=tiles.block_t,
-            BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, HAS_K=k is not None,
-            INVERSE=inverse, num_warps=tiles.num_warps,
-        )
+        _LAUNCH(key, grid, (*pointers, *sizes), meta)
     return q_out, k_out
