@@ -36,6 +36,7 @@ from triton.runtime import driver
 from triton.runtime.jit import JITFunction
 
 from paiworld.geometry import geo_rope_frequencies
+from paiworld.kernels import _launch
 from paiworld.kernels._target import Target
 from paiworld.kernels.attention import launch as attention_launch
 from paiworld.kernels.attention.tiles import attention_tiles
@@ -65,8 +66,10 @@ class _CompileOnlyDriver:
 
 @contextlib.contextmanager
 def compile_only(compiled: list):
-    """Launches inside compile for sm_90 and append ``(kernel name, options, compiled)``."""
+    """Launches inside compile for sm_90 and append ``(kernel name, options, compiled)``; every
+    launch goes through Triton's JIT (a launch cache's replay would run the compiled kernel)."""
     run = JITFunction.run
+    hooks_idle = _launch._hooks_idle
 
     def compile_run(self, *args, grid, warmup, **kwargs):
         kernel = run(self, *args, grid=grid, warmup=True, **kwargs)
@@ -78,11 +81,13 @@ def compile_only(compiled: list):
     active = driver._active  # None on a machine without a GPU driver
     driver.set_active(_CompileOnlyDriver())
     JITFunction.run = compile_run
+    _launch._hooks_idle = lambda: False
     try:
         yield
     finally:
         JITFunction.run = run
         driver._active = active
+        _launch._hooks_idle = hooks_idle
 
 
 def ptxas_usage(ptx: str) -> tuple[int, int]:
