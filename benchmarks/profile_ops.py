@@ -123,13 +123,18 @@ def host_ms(fn, iters: int = 10) -> float:
 
 @contextlib.contextmanager
 def triton_launches_stubbed():
-    """Every Triton JIT launch returns at once, enqueueing nothing (outputs stay unwritten)."""
-    run = JITFunction.run
+    """Every Triton launch returns at once, enqueueing nothing (outputs stay unwritten): the JIT
+    path, and the launch caches' replays, which take the JIT path meanwhile."""
+    from paiworld.kernels import _launch
+
+    run, hooks_idle = JITFunction.run, _launch._hooks_idle
     JITFunction.run = lambda self, *args, grid, warmup, **kwargs: None
+    _launch._hooks_idle = lambda: False
     try:
         yield
     finally:
         JITFunction.run = run
+        _launch._hooks_idle = hooks_idle
 
 
 def host_profile(name, fn, iters: int = 20, top: int = 25) -> None:

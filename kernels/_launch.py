@@ -115,7 +115,7 @@ class LaunchCache:
         entry = self._compiled.get(key)
         if entry is None or not _hooks_idle():
             kernel = self._fn[grid](*args, **meta)
-            if entry is None and not interpreting():
+            if entry is None and kernel is not None and not interpreting():
                 if hasattr(kernel, "result"):  # an asynchronous compile's future
                     kernel = kernel.result()
                 # The launcher takes every parameter positionally, constexprs included (it skips

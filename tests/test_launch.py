@@ -118,6 +118,16 @@ def test_launch_cache_yields_to_hooks(cache_on_gpu):
     assert len(fn.compiled.launches) == 1
 
 
+def test_launch_cache_caches_no_missing_kernel(cache_on_gpu):
+    """A launch that returns no compiled kernel (a stubbed JIT, as the host profile uses) is
+    not cached: the next launch of its key takes the JIT path again."""
+    fn, launch = cache_on_gpu
+    fn.compiled = None
+    for _ in range(2):
+        launch("a", (1,), (torch.zeros(2),), {"BLOCK": 16, "MODE": 0})
+    assert len(fn.launches) == 2
+
+
 def test_launch_cache_caches_nothing_when_interpreting(monkeypatch):
     monkeypatch.setattr(_launch, "interpreting", lambda: True)
     fn = _JitFunction()
@@ -238,11 +248,24 @@ def test_rotary_launch_caches_record_every_constexpr(monkeypatch):
     from paiworld.kernels.qk_norm_rope import launch as norm_launch
     from paiworld.kernels.rope import launch as rope_launch
 
+    class Compiling:
+        """The kernel run by the interpreter, returning a stand-in for the compiled kernel."""
+
+        def __init__(self, fn):
+            self._real, self.arg_names, self.fn = fn, fn.arg_names, fn.fn
+
+        def __getitem__(self, grid):
+            def launch(*args, **meta):
+                self._real[grid](*args, **meta)
+                return types.SimpleNamespace()
+            return launch
+
     monkeypatch.setattr(_launch, "interpreting", lambda: False)
     caches = (geo_launch._LAUNCH, rope_launch._LAUNCH, norm_launch._FORWARD,
               norm_launch._BACKWARD)
     for cache in caches:
         monkeypatch.setattr(cache, "_compiled", {})
+        monkeypatch.setattr(cache, "_fn", Compiling(cache._fn))
     B, S, H, D, V = 1, 6, 2, 16, 3
     q, k = torch.randn(B, S, H, D), torch.randn(B, S, H, D)
     geometry = (torch.randn(B, S, 3), torch.randn(B, V, 12), *paiworld.geo_rope_frequencies(D))
