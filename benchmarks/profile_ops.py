@@ -127,14 +127,13 @@ def triton_launches_stubbed():
     path, and the launch caches' replays, which take the JIT path meanwhile."""
     from paiworld.kernels import _launch
 
-    run, hooks_idle = JITFunction.run, _launch._hooks_idle
+    run = JITFunction.run
     JITFunction.run = lambda self, *args, grid, warmup, **kwargs: None
-    _launch._hooks_idle = lambda: False
     try:
-        yield
+        with _launch.jit_launches_only():
+            yield
     finally:
         JITFunction.run = run
-        _launch._hooks_idle = hooks_idle
 
 
 def host_profile(name, fn, iters: int = 20, top: int = 25) -> None:

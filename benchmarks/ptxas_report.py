@@ -69,7 +69,6 @@ def compile_only(compiled: list):
     """Launches inside compile for sm_90 and append ``(kernel name, options, compiled)``; every
     launch goes through Triton's JIT (a launch cache's replay would run the compiled kernel)."""
     run = JITFunction.run
-    hooks_idle = _launch._hooks_idle
 
     def compile_run(self, *args, grid, warmup, **kwargs):
         kernel = run(self, *args, grid=grid, warmup=True, **kwargs)
@@ -81,13 +80,12 @@ def compile_only(compiled: list):
     active = driver._active  # None on a machine without a GPU driver
     driver.set_active(_CompileOnlyDriver())
     JITFunction.run = compile_run
-    _launch._hooks_idle = lambda: False
     try:
-        yield
+        with _launch.jit_launches_only():
+            yield
     finally:
         JITFunction.run = run
         driver._active = active
-        _launch._hooks_idle = hooks_idle
 
 
 def ptxas_usage(ptx: str) -> tuple[int, int]:

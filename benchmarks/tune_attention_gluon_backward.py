@@ -32,9 +32,11 @@ VARIANTS = {"": {}, " 3 stages": {"dkdv_stages": 3, "dq_stages": 3},
 SHAPES = ((8, 3600, 40, 128), (16, 3072, 16, 64))
 
 
-def _rel_diff(got, want) -> float:
-    return max(((a.float() - b.float()).abs().max() / b.float().abs().max()).item()
+def _versus(got, want, against: str) -> str:
+    """The largest difference of dq, dk and dv to ``want``'s, relative to its largest value."""
+    diff = max(((a.float() - b.float()).abs().max() / b.float().abs().max()).item()
                for a, b in zip(got, want))
+    return f"  rel. diff to {against} {diff:.1e}"
 
 
 def _cudnn_backward(q, k, v, dout, scale):
@@ -48,7 +50,8 @@ def _cudnn_backward(q, k, v, dout, scale):
 
 
 def _geo_rope_rows(q, k, v, dout, out, lse, scale):
-    """``{name: (fn, rel. diff)}``: the Geo-RoPE backward in the epilogues and as a pass after."""
+    """``{name: (fn, difference text)}``: the Geo-RoPE backward in the epilogues and as a pass
+    after it."""
     from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
     from paiworld.kernels.geo_rope.launch import geo_rope_forward
 
@@ -64,8 +67,9 @@ def _geo_rope_rows(q, k, v, dout, out, lse, scale):
         dq, dk, dv = gluon_attention_backward(dout, q, k, v, out, lse, scale)
         geo_rope_forward(dq, dk, *geometry, True, in_place=True)
         return dq, dk, dv
-    return {"ws + Geo-RoPE, epilogue": (epilogue, _rel_diff(epilogue(), rotation_pass())),
-            "ws, then Geo-RoPE kernel": (rotation_pass, None)}
+    return {"ws + Geo-RoPE, epilogue": (epilogue, _versus(epilogue(), rotation_pass(),
+                                                          "the pass")),
+            "ws, then Geo-RoPE kernel": (rotation_pass, "")}
 
 
 def main(argv=None) -> None:
@@ -83,8 +87,8 @@ def main(argv=None) -> None:
         triton_bwd = lambda: triton_launch.attention_backward(  # noqa: E731
             dout, None, q, k, v, out, lse, None, None, None, None, 1, False, scale)
         want = triton_bwd()
-        rows = {"triton": (triton_bwd, 0.0), "cudnn": (_cudnn_backward(q, k, v, dout, scale),
-                                                       None)}
+        rows = {"triton": (triton_bwd, _versus(want, want, "triton")),
+                "cudnn": (_cudnn_backward(q, k, v, dout, scale), "")}
         for mode in ("ws", "pipelined"):
             base = gluon_backward_tiles(D, q.dtype, S, mode)
             for name, fields in VARIANTS.items():
@@ -92,12 +96,10 @@ def main(argv=None) -> None:
 
                 def gluon_bwd(tiles=tiles):
                     return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
-                rows[mode + name] = (gluon_bwd, _rel_diff(gluon_bwd(), want))
+                rows[mode + name] = (gluon_bwd, _versus(gluon_bwd(), want, "triton"))
         rows.update(_geo_rope_rows(q, k, v, dout, out, lse, scale))
         times = {name: time_ms(fn, q.device) for name, (fn, _) in rows.items()}
-        for name, (_, diff) in rows.items():
-            against = "the pass" if "epilogue" in name else "triton"
-            diff_text = "" if diff is None else f"  rel. diff to {against} {diff:.1e}"
+        for name, (_, diff_text) in rows.items():
             lines.append(f"B{B} S{S} H{H} D{D} {name:26s} {times[name]:8.3f} ms  "
                          f"{times['cudnn'] / times[name]:5.2f}x cuDNN{diff_text}")
             print(lines[-1], flush=True)

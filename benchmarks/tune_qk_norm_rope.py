@@ -8,8 +8,8 @@ every tile of ``CANDIDATES`` (tokens per program, heads per step, warps) runs th
 launcher alone, then the forward's: median ms (``benchmarks.harness.time_ms``), GB/s for
 the bytes each moves (backward: q, k, their gradients read, dq, dk written; forward: q, k
 read, outputs written) and the share of the copy ceiling measured in the same run, and the
-largest difference of dq to the first candidate's (a broken tile shows there). ``--smoke`` runs a tiny shape on the
-CPU interpreter to check the script itself. The winner goes into
+largest difference of dq to the first candidate's (a broken tile shows there). ``--smoke``
+runs a tiny shape on the CPU interpreter to check the script itself. The winner goes into
 ``kernels/qk_norm_rope/tiles.py``.
 """
 from __future__ import annotations

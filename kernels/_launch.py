@@ -10,12 +10,14 @@ from triton.runtime import driver
 
 from ._interpreter import interpreting
 
-__all__ = ["MAX_GRID_YZ", "cdiv", "next_power_of_2", "device_guard", "direct_backward",
+__all__ = ["MAX_GRID_YZ", "LOG2E", "cdiv", "next_power_of_2", "device_guard", "direct_backward",
            "direct_forward", "tma_addressable", "autograd_function", "call_op", "LaunchCache",
-           "launch_key"]
+           "launch_key", "jit_launches_only"]
 
 # CUDA caps grid axes 1 and 2 at 65535 programs.
 MAX_GRID_YZ = 65535
+# log2(e): the attention kernels' softmax runs in base 2 (exp(x) = 2^(x log2 e)).
+LOG2E = 1.4426950408889634
 
 
 # Host-side integer helpers in plain Python: triton.cdiv and triton.next_power_of_2 are
@@ -43,6 +45,18 @@ def tma_addressable(x: torch.Tensor) -> bool:
             and all(st > 0 and st * size % 16 == 0 for st in x.stride()[:-1]))
 
 
+def direct_forward(*tensors: torch.Tensor | None) -> bool:
+    """An op may skip its custom op (for an ``autograd.Function``, or the launcher itself when
+    no gradient is needed): nothing is being traced (``torch.compile``'s Dynamo, or a dispatch
+    mode such as FakeTensor's or ``make_fx``'s proxies), no functorch transform (``vmap``,
+    ``grad``) is active, and every tensor is a plain tensor (no subclass such as DTensor or a
+    functional tensor). The custom op's dispatch is most of a small op's host time; the direct
+    path computes the same thing."""
+    return (not torch.compiler.is_compiling() and _get_current_dispatch_mode() is None
+            and not torch._C._are_functorch_transforms_active()
+            and all(t is None or type(t) is torch.Tensor for t in tensors))
+
+
 def direct_backward(*grads: torch.Tensor | None) -> bool:
     """A custom op's backward may call its launchers directly instead of the (differentiable,
     traceable) custom ops: no graph is being recorded for a higher-order gradient
@@ -52,18 +66,6 @@ def direct_backward(*grads: torch.Tensor | None) -> bool:
     op's dispatch, a large part of a small backward's host time."""
     return (not torch.is_grad_enabled() and not torch.compiler.is_compiling()
             and all(g is None or type(g) is torch.Tensor for g in grads))
-
-
-def direct_forward(*tensors: torch.Tensor | None) -> bool:
-    """An op's entry point may skip its custom op (for an ``autograd.Function``, or the launcher
-    itself when no gradient is needed): nothing is being traced (``torch.compile``'s Dynamo, or
-    a dispatch mode such as FakeTensor's or ``make_fx``'s proxies), no functorch transform
-    (``vmap``, ``grad``) is active, and every tensor is a plain tensor (no subclass such as
-    DTensor or a functional tensor). The custom op's dispatch is most of a small op's host time;
-    the direct path computes the same thing."""
-    return (not torch.compiler.is_compiling() and _get_current_dispatch_mode() is None
-            and not torch._C._are_functorch_transforms_active()
-            and all(t is None or type(t) is torch.Tensor for t in tensors))
 
 
 def autograd_function(name: str, launch, setup_context, backward) -> type:
@@ -101,8 +103,9 @@ class LaunchCache:
     The caller's ``key`` must fix everything Triton specialises on that can change between its
     calls: the tensors' dtypes and 16-byte data alignment, and every integer argument's value as
     far as ``== 1`` and ``% 16 == 0`` (the values themselves will do), plus the grid and
-    ``meta``. Launches while a launch hook is installed (profilers) and in the
-    interpreter take the JIT path, with nothing cached for the interpreter.
+    ``meta``. Launches while a launch hook is installed (profilers), inside
+    ``jit_launches_only`` and in the interpreter take the JIT path, with nothing cached for the
+    interpreter or for a launch that returns no compiled kernel.
     """
 
     def __init__(self, fn):
@@ -113,7 +116,7 @@ class LaunchCache:
         """Launch ``fn[grid](*args, **meta)``; ``args`` are positional, in signature order,
         and ``meta`` holds the constexpr parameters that follow them (plus launch options)."""
         entry = self._compiled.get(key)
-        if entry is None or not _hooks_idle():
+        if entry is None or _jit_only or not _hooks_idle():
             kernel = self._fn[grid](*args, **meta)
             if entry is None and kernel is not None and not interpreting():
                 if hasattr(kernel, "result"):  # an asynchronous compile's future
@@ -135,6 +138,22 @@ def launch_key(pointers: tuple, ints: tuple, *fixed) -> tuple:
     meta-parameters and the grid: shapes, tiles, flags). Float arguments need no entry."""
     return (pointers[0].device, tuple((t.dtype, t.data_ptr() % 16 == 0) for t in pointers),
             ints, fixed)
+
+
+_jit_only = 0  # open jit_launches_only blocks
+
+
+@contextlib.contextmanager
+def jit_launches_only():
+    """Within the block every ``LaunchCache`` launch goes through ``fn[grid]`` (Triton's JIT), so
+    tools that replace ``JITFunction.run`` (compile-only reports, stubbed host timing) see every
+    launch, replays included."""
+    global _jit_only
+    _jit_only += 1
+    try:
+        yield
+    finally:
+        _jit_only -= 1
 
 
 def _hooks_idle() -> bool:

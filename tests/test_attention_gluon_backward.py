@@ -282,8 +282,8 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     """Every backward kernel with its default tiles at D 64 and 128 (both modes, with and
     without Geo-RoPE) compiles for sm_90 (the stand-in driver of ``benchmarks.ptxas_report``,
     Triton's bundled ptxas; nothing runs): no register spills, no serialised or waited-on
-    wgmma, shared memory within a block's 227 KiB. A subprocess without the interpreter, which would otherwise take over the
-    jit functions Gluon borrows from Triton."""
+    wgmma, shared memory within a block's 227 KiB. A subprocess without the interpreter, which
+    would otherwise take over the jit functions Gluon borrows from Triton."""
     from benchmarks import ptxas_report
 
     if not os.path.exists(ptxas_report._PTXAS):

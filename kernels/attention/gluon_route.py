@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from .._launch import device_guard, tma_addressable
+from .._launch import tma_addressable
 
 __all__ = ["forward_reads", "backward_reads", "forward", "backward"]
 
@@ -43,8 +43,7 @@ def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, softmax_scale: fl
     float32 (natural log)."""
     from ..attention_gluon.launch import gluon_attention_forward
 
-    with device_guard(q):
-        return gluon_attention_forward(q, k, v, softmax_scale)
+    return gluon_attention_forward(q, k, v, softmax_scale)
 
 
 def backward(dout, dlse, q, k, v, out, lse, softmax_scale: float):

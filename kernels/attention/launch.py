@@ -20,7 +20,7 @@ from triton.tools.tensor_descriptor import TensorDescriptor
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
 from .._interpreter import patch_interpreter_loops
-from .._launch import MAX_GRID_YZ, cdiv, device_guard, tma_addressable
+from .._launch import LOG2E, MAX_GRID_YZ, cdiv, device_guard, tma_addressable
 from .._target import target_of
 from ..geo_rope.launch import geo_rope_forward
 from . import gluon_route
@@ -31,7 +31,6 @@ from .tiles import AttentionTiles, Tile, attention_tiles, tile_width
 
 __all__ = ["attention_forward", "attention_backward", "uses_tma"]
 
-_LOG2E = 1.4426950408889634
 _KERNELS = {"fwd": attention_fwd_kernel, "fwd_tma": attention_fwd_kernel,
             "dkdv": attention_dkdv_kernel, "dq": attention_dq_kernel}
 # The forward's token arguments and the rows of their TMA boxes.
@@ -177,11 +176,10 @@ def _cat_batch(parts) -> torch.Tensor:
     return parts[0] if parts[0].dim() == 1 else torch.cat(parts)
 
 
-def _gluon_applies(q, k, v, softmax_scale: float, tiles, groups) -> bool:
-    """The Gluon forward takes the call: the default tiles, no mask, a positive scale and tokens
-    it can read (k and v of one shape, q's or with fewer heads: GQA)."""
-    return (tiles is None and groups is None and k.shape == v.shape and softmax_scale > 0
-            and gluon_route.forward_reads(q, k, v))
+def _gluon_may(softmax_scale: float, tiles, groups) -> bool:
+    """A call the Gluon kernels may take, tokens aside: the default tiles, no mask, a positive
+    scale (``gluon_route`` says which tokens)."""
+    return tiles is None and groups is None and softmax_scale > 0
 
 
 def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
@@ -189,9 +187,7 @@ def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
     """``attention_forward`` by the Gluon kernel: q and k rotated first by the Geo-RoPE kernel
     (as the forward's wide-head route does), then plain attention; the rotated q and k are kept
     when ``keep``."""
-    with device_guard(q):
-        q, k = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
-                               True)
+    q, k = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, True)
     out, lse = gluon_route.forward(q, k, v, softmax_scale)
     if keep:
         return out, lse, q, k
@@ -205,9 +201,8 @@ def _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs
     and k, which the Geo-RoPE kernel then rotates back in place (the transposed rotation)."""
     dq, dk, dv = gluon_route.backward(dout, dlse, q_rot, k_rot, v, out, lse, softmax_scale)
     if rays is not None:
-        with device_guard(q_rot):
-            geo_rope_forward(dq, dk, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
-                             True, in_place=True)
+        geo_rope_forward(dq, dk, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, True,
+                         in_place=True)
     return dq, dk, dv
 
 
@@ -245,7 +240,7 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
         return tuple(_cat_batch(p) for p in zip(*parts))
     has_rope = rays is not None
     keep = has_rope and save_rotated
-    if _gluon_applies(q, k, v, softmax_scale, tiles, groups):
+    if _gluon_may(softmax_scale, tiles, groups) and gluon_route.forward_reads(q, k, v):
         return _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views,
                               interleaved, softmax_scale, keep)
     if tiles is None:
@@ -284,7 +279,7 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
             v.stride(0), v.stride(1), v.stride(2),
             out.stride(0), out.stride(1), out.stride(2),
             *geo_strides, *mask_strides,
-            abs(softmax_scale) * _LOG2E, -1.0 if softmax_scale < 0 else 1.0,
+            abs(softmax_scale) * LOG2E, -1.0 if softmax_scale < 0 else 1.0,
             HEAD_DIM=D, D_PAD=d_pad, HAS_ROPE=in_kernel_rope, INTERLEAVED=interleaved,
             SAVE_Q_ROT=store_q_rot, DOT_PRECISION=_dot_precision(q.dtype), USE_TMA=tma,
             HAS_MASK=groups is not None, KV_GROUP=H // k.shape[2], WIDE_GROUPS=wide, **meta,
@@ -319,7 +314,7 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
                                     softmax_scale, tiles, _groups_slice(b, groups))
                  for b in _batch_chunks(B)]
         return tuple(torch.cat(p) for p in zip(*parts))
-    if (tiles is None and groups is None and softmax_scale > 0
+    if (_gluon_may(softmax_scale, tiles, groups)
             and gluon_route.backward_reads(dout, q_rot, k_rot, v, out)):
         return _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
                                pose_freqs, num_views, interleaved, softmax_scale)
@@ -347,7 +342,7 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
                k_rot.stride(0), k_rot.stride(1), k_rot.stride(2),
                v.stride(0), v.stride(1), v.stride(2),
                dout.stride(0), dout.stride(1), dout.stride(2))
-    scales = (softmax_scale * _LOG2E, softmax_scale)
+    scales = (softmax_scale * LOG2E, softmax_scale)
     with device_guard(q_rot):
         attention_delta_kernel[(cdiv(S, tiles.delta_rows), H, B)](
             out, dout, dlse if dlse is not None else delta, delta, S,

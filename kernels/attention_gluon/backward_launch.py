@@ -12,7 +12,7 @@ import math
 
 import torch
 
-from .._launch import MAX_GRID_YZ, cdiv, device_guard, tma_addressable
+from .._launch import LOG2E, MAX_GRID_YZ, cdiv, device_guard, tma_addressable
 from .backward import attention_bwd_dkdv_kernel, attention_bwd_dq_kernel
 from .backward_stats import attention_bwd_stats_kernel
 from .backward_tiles import GluonBackwardTiles, gluon_backward_tiles
@@ -20,8 +20,6 @@ from .geometry import check_geometry, geometry_args
 from .tokens import GL_DTYPES, token_descriptor
 
 __all__ = ["gluon_attention_backward"]
-
-_LOG2E = 1.4426950408889634
 
 
 def _stats(dout, out, lse, dlse, rows: int, pad: int):
@@ -89,7 +87,7 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
     tiles.check(D, q.element_size())
     if dlse is not None:
         dlse = dlse.to(torch.float32).contiguous()
-    scales = (softmax_scale * _LOG2E, softmax_scale)
+    scales = (softmax_scale * LOG2E, softmax_scale)
     with device_guard(q):
         pad = max(tiles.dkdv_block_m, tiles.dq_block_m, tiles.delta_rows)
         lse2, delta, s_pad = _stats(dout, out, lse, dlse, tiles.delta_rows, pad)

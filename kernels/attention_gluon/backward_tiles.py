@@ -34,13 +34,12 @@ import dataclasses
 
 import torch
 
+from .tiles import REGISTERS, ROWS_PER_WARPGROUP, SMEM, maxnreg, register_split
+
 __all__ = ["GluonBackwardTiles", "gluon_backward_tiles", "BACKWARD_KERNELS"]
 
 BACKWARD_KERNELS = ("ws", "pipelined")
 
-_REGISTERS = 64 * 1024  # per block on sm_90
-_SMEM = 227 * 1024       # per block on sm_90
-_ROWS_PER_WARPGROUP = 64
 _MAX_WARPS = 8           # 255 registers per thread at most (64 K per block / 256 threads)
 
 
@@ -68,19 +67,19 @@ class GluonBackwardTiles:
     @property
     def dkdv_warps(self) -> int:
         """``num_warps`` of the dK/dV kernel: a warpgroup per 64 key rows (ws: consumer 0)."""
-        return 4 if self.kernel == "ws" else 4 * self.dkdv_block_n // _ROWS_PER_WARPGROUP
+        return 4 if self.kernel == "ws" else 4 * self.dkdv_block_n // ROWS_PER_WARPGROUP
 
     @property
     def dq_warps(self) -> int:
         """``num_warps`` of the dQ kernel: a warpgroup per 64 query rows (ws: consumer 0)."""
-        return 4 if self.kernel == "ws" else 4 * self.dq_block_m // _ROWS_PER_WARPGROUP
+        return 4 if self.kernel == "ws" else 4 * self.dq_block_m // ROWS_PER_WARPGROUP
 
     @property
     def maxnreg(self) -> int | None:
         """ws: the per-thread register budget over the three warpgroups."""
         if self.kernel != "ws":
             return None
-        return (self.producer_regs + self.parts * self.consumer_regs) // (self.parts + 1)
+        return maxnreg(self.producer_regs, self.consumer_regs, self.parts)
 
     def dkdv_smem_bytes(self, D: int, itemsize: int) -> int:
         """Shared memory of the dK/dV kernel's tiles: K, V, the Q/dO ring (barriers aside)."""
@@ -95,24 +94,17 @@ class GluonBackwardTiles:
         for rows in (self.dkdv_block_n, self.dkdv_block_m, self.dq_block_m, self.dq_block_n):
             assert 16 <= rows <= 256 and rows & (rows - 1) == 0, self
         assert self.kernel in BACKWARD_KERNELS, self
-        assert self.dkdv_block_n % (_ROWS_PER_WARPGROUP * self.parts) == 0, self
-        assert self.dq_block_m % (_ROWS_PER_WARPGROUP * self.parts) == 0, self
+        assert self.dkdv_block_n % (ROWS_PER_WARPGROUP * self.parts) == 0, self
+        assert self.dq_block_m % (ROWS_PER_WARPGROUP * self.parts) == 0, self
         assert max(self.dkdv_warps, self.dq_warps) <= _MAX_WARPS, self
         if self.kernel == "ws":
             assert self.dkdv_block_n == self.dq_block_m == 128, self
             assert self.consumer_regs <= 255 and self.consumer_regs % 8 == 0, self
             used = (self.producer_regs + self.parts * self.consumer_regs) * 128
-            assert used <= _REGISTERS, self
+            assert used <= REGISTERS, self
         assert min(self.dkdv_stages, self.dq_stages) >= 1, self
-        assert self.dkdv_smem_bytes(D, itemsize) <= _SMEM, self
-        assert self.dq_smem_bytes(D, itemsize) <= _SMEM, self
-
-
-def _register_split(parts: int) -> tuple[int, int]:
-    """``(producer_regs, consumer_regs)``: the producer at the minimum that holds its loop, the
-    consumers at the most that 64 K registers leave, a multiple of 8."""
-    producer = 24
-    return producer, (_REGISTERS // 128 - producer) // parts // 8 * 8
+        assert self.dkdv_smem_bytes(D, itemsize) <= SMEM, self
+        assert self.dq_smem_bytes(D, itemsize) <= SMEM, self
 
 
 def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int,
@@ -128,7 +120,7 @@ def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int,
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     assert kernel in BACKWARD_KERNELS, kernel
     dkdv_m, dq_n, stages = 64, (64 if D == 128 else 128), 2
-    producer, consumer = _register_split(2)
+    producer, consumer = register_split(2)
     tiles = GluonBackwardTiles(
         kernel=kernel, dkdv_block_n=128, dkdv_block_m=dkdv_m,
         dkdv_stages=stages, dq_block_m=128, dq_block_n=dq_n, dq_stages=stages,

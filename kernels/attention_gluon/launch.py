@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from .._launch import MAX_GRID_YZ, cdiv, device_guard, tma_addressable
+from .._launch import LOG2E, MAX_GRID_YZ, cdiv, device_guard, tma_addressable
 from ..geo_rope.launch import geo_rope_forward
 from .forward import attention_fwd_ws_kernel
 from .geometry import check_geometry, geometry_args
@@ -21,8 +21,6 @@ from .tiles import GluonAttentionTiles, gluon_attention_tiles
 from .tokens import GL_DTYPES, supported, token_descriptor
 
 __all__ = ["gluon_attention_forward", "supported"]
-
-_LOG2E = 1.4426950408889634
 
 
 def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:
@@ -53,7 +51,7 @@ def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentio
     cos, sin, stride_tb, stride_ts, interleaved = geometry_args(geometry, lse)
     grid = (cdiv(S, tiles.block_m), H, B)
     attention_fwd_ws_kernel[grid](
-        *descs, lse, cos, sin, S, stride_tb, stride_ts, softmax_scale * _LOG2E,
+        *descs, lse, cos, sin, S, stride_tb, stride_ts, softmax_scale * LOG2E,
         STAGES=tiles.stages, CONSUMERS=tiles.consumers, KV_GROUP=H // k.shape[2],
         PINGPONG=tiles.pingpong,
         HAS_ROPE=geometry is not None, INTERLEAVED=interleaved, SAVE_Q_ROT=q_rot is not None,

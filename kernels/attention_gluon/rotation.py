@@ -23,12 +23,12 @@ pair ``(x1, x2)`` becomes ``(x1 cos - x2 sin, x1 sin + x2 cos)`` (``sin`` negate
 with ``half`` 0 for ray pairs, 1 for pose pairs, and ``e`` 0 for x1, 1 for x2. The tile is
 reshaped to 4-D along those digits and permuted to ``[rows, N, e, half]``; two splits give the
 four ``[rows, N]`` operands (x1 and x2 of each half), so each half's table entries are read
-without a select. A split takes its size-2 axis from a thread's own registers: the load layout gives each
-thread 8 contiguous channels and repeats every 16 columns, and a wgmma accumulator gives each
-thread channel pairs ``(2t, 2t + 1)`` repeating every 8 columns, so in either channels ``c``,
-``c ^ 1``, ``c + N`` and ``c + 2N`` (N = 16 or 32 for D 64 or 128) sit in one thread and no
-value crosses threads. Rows past S (zero-filled by the TMA copy, or accumulator rows the store drops) get
-cos 1 and sin 0: left as they are.
+without a select. A split takes its size-2 axis from a thread's own registers: the load layout
+gives each thread 8 contiguous channels and repeats every 16 columns, and a wgmma accumulator
+gives each thread channel pairs ``(2t, 2t + 1)`` repeating every 8 columns, so in either
+channels ``c``, ``c ^ 1``, ``c + N`` and ``c + 2N`` (N = 16 or 32 for D 64 or 128) sit in one
+thread and no value crosses threads. Rows past S (zero-filled by the TMA copy, or accumulator
+rows the store drops) get cos 1 and sin 0: left as they are.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl

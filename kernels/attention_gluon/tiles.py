@@ -33,11 +33,15 @@ import dataclasses
 
 import torch
 
-__all__ = ["GluonAttentionTiles", "gluon_attention_tiles"]
+from .._launch import cdiv
 
-_REGISTERS = 64 * 1024  # per block on sm_90
-_SMEM = 227 * 1024      # per block on sm_90
-_ROWS_PER_WARPGROUP = 64
+__all__ = ["GluonAttentionTiles", "gluon_attention_tiles", "REGISTERS", "SMEM",
+           "ROWS_PER_WARPGROUP", "register_split", "maxnreg"]
+
+# The sm_90 budgets both Gluon tile policies (forward, backward) follow.
+REGISTERS = 64 * 1024  # per block
+SMEM = 227 * 1024      # per block
+ROWS_PER_WARPGROUP = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,7 +58,7 @@ class GluonAttentionTiles:
     @property
     def block_m(self) -> int:
         """Query rows per program."""
-        return _ROWS_PER_WARPGROUP * self.consumers
+        return ROWS_PER_WARPGROUP * self.consumers
 
     @property
     def num_warps(self) -> int:
@@ -64,25 +68,29 @@ class GluonAttentionTiles:
     @property
     def q_rows(self) -> int:
         """Rows of a Q (and out, q_rot) TMA box: one consumer's."""
-        return _ROWS_PER_WARPGROUP
+        return ROWS_PER_WARPGROUP
 
     @property
     def maxnreg(self) -> int:
         """The per-thread register budget over all warpgroups (consumers + producer)."""
-        return (self.producer_regs + self.consumers * self.consumer_regs) // (self.consumers + 1)
+        return maxnreg(self.producer_regs, self.consumer_regs, self.consumers)
 
     def smem_bytes(self, D: int, itemsize: int) -> int:
         """Shared memory of the tiles: Q boxes, K and V rings (barriers not counted)."""
         return (self.block_m + 2 * self.stages * self.block_n) * D * itemsize
 
 
-def _register_split(consumers: int) -> tuple[int, int]:
-    """``(producer_regs, consumer_regs)``: the producer at the minimum that holds its loop, the
-    consumers at the most that 64 K registers leave, a multiple of 8."""
+def register_split(consumers: int) -> tuple[int, int]:
+    """``(producer_regs, consumer_regs)`` of a warp-specialised kernel with ``consumers``
+    consumer warpgroups: the producer at the minimum that holds its loop, the consumers at the
+    most that 64 K registers leave, a multiple of 8."""
     producer = 24
-    per_warpgroup = _REGISTERS // 128
-    consumer = (per_warpgroup - producer) // consumers // 8 * 8
-    return producer, consumer
+    return producer, (REGISTERS // 128 - producer) // consumers // 8 * 8
+
+
+def maxnreg(producer_regs: int, consumer_regs: int, consumers: int) -> int:
+    """The launch's per-thread register budget over the consumer and producer warpgroups."""
+    return (producer_regs + consumers * consumer_regs) // (consumers + 1)
 
 
 def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int) -> GluonAttentionTiles:
@@ -94,11 +102,11 @@ def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int) -> GluonAttentionT
         consumers, stages, pingpong = 2, 2, True
     else:
         consumers, stages, pingpong = 3, 3, True
-    n_blocks = max(1, -(-S // block_n))
+    n_blocks = max(1, cdiv(S, block_n))
     stages = min(stages, n_blocks)
-    producer, consumer = _register_split(consumers)
+    producer, consumer = register_split(consumers)
     tiles = GluonAttentionTiles(consumers=consumers, block_n=block_n, stages=stages,
                                 pingpong=pingpong, producer_regs=producer,
                                 consumer_regs=consumer)
-    assert tiles.smem_bytes(D, 2) <= _SMEM, tiles
+    assert tiles.smem_bytes(D, 2) <= SMEM, tiles
     return tiles

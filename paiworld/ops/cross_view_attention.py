@@ -122,9 +122,10 @@ def cross_view_attention(
             reference's and the triton kernels' output; SDPA adds the mask to the scores, so
             on the SDPA routes it reaches every query of its batch entry.
         backend: ``"auto"`` (CUDA: fused Triton kernel or Triton Geo-RoPE + SDPA, chosen per
-            shape, and without gradients on sm_90 the triton backend's Gluon forward; CPU: Geo-RoPE + SDPA, or the reference when ``return_lse``), ``"triton"``,
-            ``"sdpa"`` (fastest Geo-RoPE backend, then PyTorch SDPA), ``"cpp"`` (cpp Geo-RoPE,
-            then SDPA) or ``"reference"``.
+            shape, and without gradients on sm_90 the triton backend's Gluon forward; CPU:
+            Geo-RoPE + SDPA, or the reference when ``return_lse``), ``"triton"``, ``"sdpa"``
+            (fastest Geo-RoPE backend, then PyTorch SDPA), ``"cpp"`` (cpp Geo-RoPE, then SDPA)
+            or ``"reference"``.
 
     Returns:
         ``out (B, S, H, D)`` in the input dtype; with ``return_lse`` also ``lse (B, H, S)``,
