@@ -3,9 +3,10 @@ of the reference, forward and backward, in the same groups.
 
 Full shapes: B 8, S 3600 (3 views of 30 x 40 tokens), H 40, D 128, bfloat16. GB/s counts the
 bytes of q and k read and written (backward: the incoming gradients read, the token gradients
-written); geometry is a few KiB and not counted. The kernel's target is the copy bandwidth of
-the same run. The "triton" peer is the backend's function (``paiworld.kernels.geo_rope.op``),
-without ``paiworld.ops``'s validation.
+written; "fwd+bwd", the forward with gradients and one ``autograd.grad``: both); geometry is a
+few KiB and not counted. The kernel's target is the copy bandwidth of the same run. The
+"triton" peer is the backend's function (``paiworld.kernels.geo_rope.op``), without
+``paiworld.ops``'s validation; "fwd+bwd" also times the call through ``paiworld.ops``.
 """
 from __future__ import annotations
 
@@ -63,6 +64,19 @@ def _backward_fn(impl, q, k, geo, V, interleaved):
     return fn
 
 
+def _round_trip_fn(impl, q, k, geo, V, interleaved):
+    """The forward with gradients and one backward through autograd from contiguous incoming
+    gradients, what a training step runs."""
+    q = q.detach().requires_grad_()
+    k = k.detach().requires_grad_()
+    g_q, g_k = torch.randn_like(q), torch.randn_like(k)
+
+    def fn():
+        q_rot, k_rot = impl(q, k, *geo, num_views=V, interleaved=interleaved)
+        return torch.autograd.grad((q_rot, k_rot), (q, k), (g_q, g_k))
+    return fn
+
+
 def cases(device: torch.device, quick: bool) -> list[Case]:
     if quick:
         B, V, L, H, D = 1, 3, 16, 2, 32
@@ -75,19 +89,24 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
         from paiworld.kernels.geo_rope.op import geo_rope_qk
 
         peers.insert(0, ("triton", geo_rope_qk))
+        peers.insert(1, ("ops.geo_rope_qk (triton)",
+                         functools.partial(ops.geo_rope_qk, backend="triton")))
     elif "cpp" in ops.available_backends("geo_rope_qk", device):
         peers.insert(0, ("cpp", functools.partial(ops.geo_rope_qk, backend="cpp")))
     S = V * L
     shape = f"B{B} S{S} H{H} D{D}"
     out = []
-    variants = [("fwd", _forward_fn, True, False), ("bwd", _backward_fn, True, False)]
+    variants = [("fwd", _forward_fn, True, False), ("bwd", _backward_fn, True, False),
+                ("fwd+bwd", _round_trip_fn, True, False)]
     if not quick:
         variants += [("fwd rotate-half", _forward_fn, False, False),
                      ("fwd qkv-slices", _forward_fn, True, True)]
     for label, make, interleaved, packed in variants:
         q, k, geo = _inputs(B, V, L, H, D, dtype, device, packed)
-        nbytes = 4.0 * q.numel() * q.element_size()
+        nbytes = (8.0 if label == "fwd+bwd" else 4.0) * q.numel() * q.element_size()
         for name, impl in peers:
+            if name.startswith("ops.") and label != "fwd+bwd":
+                continue
             fn = make(impl, q, k, geo, V, interleaved)
             out.append(Case("geo_rope_qk", label, shape, dtype_name(dtype), name, fn,
                             bytes=nbytes, peak_memory=label.startswith("fwd")))

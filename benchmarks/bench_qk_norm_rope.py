@@ -1,13 +1,14 @@
 """Per-head RMSNorm + rotary embedding of q and k (``ops.qk_norm_rope``): the fused Triton
-kernels (on CPU the C++ ones) against what a user writes (``F.rms_norm`` then the reference rotation, eager and
-under ``torch.compile``) and against paiworld unfused (``F.rms_norm`` then the Triton rotary
-kernel), forward and forward + backward, in the same groups.
+kernels (on CPU the C++ ones) against what a user writes (``F.rms_norm`` then the reference
+rotation, eager and under ``torch.compile``) and against paiworld unfused (``F.rms_norm`` then
+the Triton rotary kernel), forward, backward and forward + backward, in the same groups.
 
 Full shapes: B 8, S 3600, H 40, D 128, bfloat16, weights float32, rotation from angles
 ``(1, S, 64)`` (interleaved) or from Geo-RoPE geometry (3 views, interleaved). GB/s counts q
-and k read and written forward (4 tensors), and forward + backward also q, k and their
-incoming gradients read and dq, dk written (10 tensors); weights, angles and geometry are a
-small fraction and not counted. The fused kernels' target is the copy bandwidth of the run.
+and k read and written forward (4 tensors), the backward alone (from a graph built once) q, k
+and their incoming gradients read and dq, dk written (6 tensors), forward + backward both
+(10 tensors); weights, angles and geometry are a small fraction and not counted. The fused
+kernels' target is the copy bandwidth of the run.
 """
 from __future__ import annotations
 
@@ -70,6 +71,16 @@ def _fwd_bwd(impl, q, k, wq, wk, rotation):
     return fn
 
 
+def _bwd(impl, q, k, wq, wk, rotation):
+    leaves = [t.detach().requires_grad_() for t in (q, k, wq, wk)]
+    outs = impl(*leaves, rotation)
+    grads = [torch.randn_like(q), torch.randn_like(k)]
+
+    def fn():
+        return torch.autograd.grad(outs, leaves, grads, retain_graph=True)
+    return fn
+
+
 def _rotations(B, S, D, device):
     V = 3
     rays = F.normalize(torch.randn(1, S, 3, device=device), dim=-1).expand(B, -1, -1)
@@ -97,6 +108,7 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     out = []
     for rotation_name, rotation in _rotations(B, S, D, device).items():
         for variant, make, nbytes in (("fwd", _fwd, 4.0 * tensor_bytes),
+                                      ("bwd", _bwd, 6.0 * tensor_bytes),
                                       ("fwd+bwd", _fwd_bwd, 10.0 * tensor_bytes)):
             for name, impl in peers:
                 out.append(Case("qk_norm_rope", f"{variant} {rotation_name}", shape,

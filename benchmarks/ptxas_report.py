@@ -88,18 +88,33 @@ def compile_only(compiled: list):
         driver._active = active
 
 
-def ptxas_usage(ptx: str) -> tuple[int, int]:
-    """``(registers per thread, spill store bytes)`` of a PTX kernel from ``ptxas -v``."""
+def ptxas_log(ptx: str) -> str:
+    """``ptxas -v``'s report (its stderr) on a PTX kernel, for the target the PTX names."""
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "kernel.ptx")
         with open(path, "w") as f:
             f.write(ptx)
         arch = re.search(r"\.target\s+(\w+)", ptx).group(1)
-        out = subprocess.run([_PTXAS, "-v", f"--gpu-name={arch}", path, "-o", os.devnull],
-                             capture_output=True, text=True, check=True).stderr
-    regs = int(re.search(r"Used (\d+) registers", out).group(1))
-    spills = int(re.search(r"(\d+) bytes spill stores", out).group(1))
+        return subprocess.run([_PTXAS, "-v", f"--gpu-name={arch}", path, "-o", os.devnull],
+                              capture_output=True, text=True, check=True).stderr
+
+
+def log_usage(log: str) -> tuple[int, int]:
+    """``(registers per thread, spill store bytes)`` from a ``ptxas_log`` report."""
+    regs = int(re.search(r"Used (\d+) registers", log).group(1))
+    spills = int(re.search(r"(\d+) bytes spill stores", log).group(1))
     return regs, spills
+
+
+def serialised_wgmma(log: str) -> bool:
+    """Whether a ``ptxas_log`` report says ptxas serialised (or waited on) the kernel's wgmma
+    (warnings C7510, C7517)."""
+    return "C7517" in log or "C7510" in log or "serialized" in log
+
+
+def ptxas_usage(ptx: str) -> tuple[int, int]:
+    """``(registers per thread, spill store bytes)`` of a PTX kernel from ``ptxas -v``."""
+    return log_usage(ptxas_log(ptx))
 
 
 def report(label: str, compiled: list) -> int:

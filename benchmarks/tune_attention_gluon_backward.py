@@ -24,7 +24,9 @@ import torch
 
 from benchmarks import bench_geo_rope
 from benchmarks.harness import time_ms
+from paiworld.kernels._target import target_of
 from paiworld.kernels.attention import launch as triton_launch
+from paiworld.kernels.attention.tiles import attention_tiles
 
 # name -> fields of the default ``GluonBackwardTiles`` replaced (``dataclasses.replace``).
 VARIANTS = {"": {}, " 3 stages": {"dkdv_stages": 3, "dq_stages": 3},
@@ -84,8 +86,11 @@ def main(argv=None) -> None:
                          for _ in range(4))
         scale = D ** -0.5
         out, lse = gluon_attention_forward(q, k, v, scale)
+        # Explicit tiles keep the Triton kernels (the default routes to the Gluon backward).
+        triton_tiles = attention_tiles(D, q.dtype, False, target_of(q.device))
         triton_bwd = lambda: triton_launch.attention_backward(  # noqa: E731
-            dout, None, q, k, v, out, lse, None, None, None, None, 1, False, scale)
+            dout, None, q, k, v, out, lse, None, None, None, None, 1, False, scale,
+            triton_tiles)
         want = triton_bwd()
         rows = {"triton": (triton_bwd, _versus(want, want, "triton")),
                 "cudnn": (_cudnn_backward(q, k, v, dout, scale), "")}

@@ -9,6 +9,7 @@ ptxas, nothing run) and checks registers and shared memory.
 """
 from __future__ import annotations
 
+import math
 import os
 import re
 import subprocess
@@ -18,7 +19,9 @@ import pytest
 import torch
 
 from paiworld import reference
-from tests.utils import REPO, assert_flash_close, hopper_only, poison_allocator, random_geometry
+from paiworld.reference.cross_view_attention import token_mask
+from tests.utils import (REPO, assert_flash_close, hopper_only, poison_allocator, random_geometry,
+                         sm90_compile_lines)
 
 F64 = torch.float64
 
@@ -286,3 +289,235 @@ def test_gluon_kernel_compiles_for_sm90():
         smem = re.search(r"smem\s+([\d.]+) KiB", line)
         assert spill and int(spill.group(1)) == 0, line
         assert smem and float(smem.group(1)) <= 227, line
+
+
+# Group masks: ``groups = (table, group_size)``, the int8 (B or 1, G, G) table of which group of
+# ``group_size`` tokens attends to which; the float64 reference is
+# ``reference.cross_view_attention`` with the same bool mask.
+def _masked_forward(q, k, v, scale, groups, geometry=None, save_rotated=False):
+    from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
+
+    return gluon_attention_forward(q, k, v, scale, None, geometry, save_rotated, groups)
+
+
+def _group_table(kind, B, G, seed=0):
+    """bool ``(B or 1, G, G)`` group table of ``kind``: "rand[-batched]" (about half the pairs,
+    the last query group seeing nothing), "causal", "one" (all allowed), "empty" (nothing)."""
+    gen = torch.Generator(device="cuda").manual_seed(seed)
+    rows = B if kind.endswith("batched") else 1
+    if kind.startswith("rand"):
+        table = torch.rand(rows, G, G, device="cuda", generator=gen) < 0.5
+        table[:, G - 1] = False
+        table[:, 0, 0] = True
+    elif kind == "causal":
+        table = torch.ones(1, G, G, dtype=torch.bool, device="cuda").tril()
+    else:
+        table = torch.full((1, G, G), kind == "one", dtype=torch.bool, device="cuda")
+    return table
+
+
+def _masked_same_dtype(q, k, v, scale, allowed):
+    """PyTorch in q's dtype (``_same_dtype``) with the token mask ``allowed`` (B or 1, S, S):
+    rows with no allowed key get out 0 and lse -inf."""
+    qh, kh, vh = (x.transpose(1, 2) for x in (q, k, v))
+    s = ((qh @ kh.transpose(-1, -2)) * scale).float().masked_fill(~allowed[:, None], -math.inf)
+    empty = ~allowed.any(-1)[:, None, :, None]
+    p = torch.softmax(s.masked_fill(empty, 0.0), -1).masked_fill(empty, 0.0).to(q.dtype)
+    return (p @ vh).transpose(1, 2), torch.logsumexp(s, -1)
+
+
+def _check_masked(q, k, v, table, group_size, geometry=None, scale=None):
+    """The masked kernel against the float64 reference by the flash-attn rule: kv heads
+    repeated for GQA, rows with no allowed key exactly out 0 and lse -inf, poisoned outputs
+    all written."""
+    B, S, H, D = q.shape
+    scale = D ** -0.5 if scale is None else scale
+    poison_allocator(q.device)
+    out, lse = _masked_forward(q, k, v, scale, (table.to(torch.int8), group_size), geometry)
+    assert out.shape == (B, S, H, D) and out.dtype == q.dtype and out.is_contiguous()
+    assert lse.shape == (B, H, S) and lse.dtype == torch.float32 and lse.is_contiguous()
+    k_all, v_all = (x.repeat_interleave(H // k.shape[2], dim=2) for x in (k, v))
+    V = 1 if geometry is None else geometry[4]
+    geo = {} if geometry is None else dict(zip(("rays", "pose", "ray_freqs", "pose_freqs"),
+                                               geometry[:4]), interleaved=geometry[5])
+    ref_out, ref_lse = reference.cross_view_attention(
+        q.to(F64), k_all.to(F64), v_all.to(F64), num_views=V, softmax_scale=scale,
+        return_lse=True, group_size=group_size, group_mask=table, **geo)
+    q_in, k_in = (q, k_all) if geometry is None else _rotated(q, k_all, geometry)
+    allowed = token_mask(S, group_size, table, False, q.device)
+    base_out, base_lse = _masked_same_dtype(q_in, k_in, v_all, scale, allowed)
+    empty = ref_lse == -math.inf
+    assert bool(torch.isfinite(out).all()) and not bool(lse.isnan().any())
+    assert torch.equal(lse == -math.inf, empty), "rows with no allowed key: lse -inf there only"
+    assert not bool(out.transpose(1, 2)[empty].any()), "rows with no allowed key: out 0"
+    assert_flash_close("out", out, ref_out, base_out, atol=1e-3)
+    finite = [x.masked_fill(empty, 0.0) for x in (lse, ref_lse, base_lse)]
+    assert_flash_close("lse", *finite, atol=1e-3)
+
+
+# (B, S, H, H_kv, D, dtype, group_size, table kind): group sizes below one key block (100,
+# 37, 16: the walk over 3 groups unrolled, and the looped walk), above it (300, 1200, 3600),
+# odd tails (1001 = 7 x 143, 333 = 9 x 37, 1040 = 65 x 16), one group, GQA ratios 2 and 8.
+MASKED_SHAPES = {
+    "S1000-G100-rand-D128-bf16": (2, 1000, 2, 2, 128, torch.bfloat16, 100, "rand"),
+    "S1000-G100-rand-batched-D64-fp16": (2, 1000, 3, 3, 64, torch.float16, 100, "rand-batched"),
+    "S3600-G300-rand-D64-bf16": (1, 3600, 2, 2, 64, torch.bfloat16, 300, "rand"),
+    "S3600-G300-causal-D128-fp16": (1, 3600, 2, 1, 128, torch.float16, 300, "causal"),
+    "S7200-G1200-rand-D128-bf16": (1, 7200, 2, 2, 128, torch.bfloat16, 1200, "rand"),
+    "S7200-G3600-causal-D64-bf16": (1, 7200, 2, 2, 64, torch.bfloat16, 3600, "causal"),
+    "S7200-G3600-rand-D128-fp16": (1, 7200, 1, 1, 128, torch.float16, 3600, "rand"),
+    "S1001-G143-causal-D128-bf16": (1, 1001, 2, 2, 128, torch.bfloat16, 143, "causal"),
+    "S333-G37-rand-D64-bf16": (2, 333, 2, 2, 64, torch.bfloat16, 37, "rand"),
+    "S1040-G16-rand-D128-fp16": (1, 1040, 2, 2, 128, torch.float16, 16, "rand"),
+    "S1000-G1000-one-D128-bf16": (1, 1000, 2, 2, 128, torch.bfloat16, 1000, "one"),
+    "S333-G111-empty-D64-fp16": (2, 333, 2, 2, 64, torch.float16, 111, "empty"),
+    "S113-G113-empty-D128-bf16": (1, 113, 2, 2, 128, torch.bfloat16, 113, "empty"),
+    "S1000-H4-KV2-G100-rand-D128-bf16": (1, 1000, 4, 2, 128, torch.bfloat16, 100, "rand"),
+    "S3600-H8-KV1-G1200-causal-D64-fp16": (1, 3600, 8, 1, 64, torch.float16, 1200, "causal"),
+    "S999-H8-KV1-G37-rand-D128-bf16": (1, 999, 8, 1, 128, torch.bfloat16, 37, "rand"),
+}
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("shape", list(MASKED_SHAPES), ids=list(MASKED_SHAPES))
+def test_gluon_masked_parity(shape):
+    B, S, H, H_kv, D, dtype, group_size, kind = MASKED_SHAPES[shape]
+    q = torch.randn(B, S, H, D, device="cuda", dtype=dtype)
+    k, v = (torch.randn(B, S, H_kv, D, device="cuda", dtype=dtype) for _ in range(2))
+    _check_masked(q, k, v, _group_table(kind, B, S // group_size), group_size)
+
+
+# (B, S, H, H_kv, D, dtype, V, group_size, table kind) with Geo-RoPE of 1 and 5 views.
+MASKED_ROPE_SHAPES = {
+    "S1000-V5-G200-rand-D128-bf16": (2, 1000, 2, 2, 128, torch.bfloat16, 5, 200, "rand"),
+    "S3600-V1-G100-causal-D64-fp16": (1, 3600, 2, 2, 64, torch.float16, 1, 100, "causal"),
+    "S3000-V5-H4-KV2-G600-rand-D128-bf16": (1, 3000, 4, 2, 128, torch.bfloat16, 5, 600,
+                                            "rand-batched"),
+    "S335-V5-H8-KV1-G67-rand-D64-bf16": (1, 335, 8, 1, 64, torch.bfloat16, 5, 67, "rand"),
+}
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+@pytest.mark.parametrize("shape", list(MASKED_ROPE_SHAPES), ids=list(MASKED_ROPE_SHAPES))
+def test_gluon_masked_geo_rope_parity(shape, layout):
+    B, S, H, H_kv, D, dtype, V, group_size, kind = MASKED_ROPE_SHAPES[shape]
+    q = torch.randn(B, S, H, D, device="cuda", dtype=dtype)
+    k, v = (torch.randn(B, S, H_kv, D, device="cuda", dtype=dtype) for _ in range(2))
+    _check_masked(q, k, v, _group_table(kind, B, S // group_size), group_size,
+                  geometry=_geometry(B, S, V, D, LAYOUTS[layout]))
+
+
+@pytest.mark.gpu
+@hopper_only
+def test_gluon_one_group_mask_is_full_attention():
+    """A single allowed group gives the unmasked kernel's outputs (a masked first block and
+    unmasked ones: the same scores, to rounding of the order of the blocks)."""
+    B, S, H, D = 2, 1000, 2, 128
+    q, k, v = _tokens(B, S, H, D, torch.bfloat16)
+    out, lse = _masked_forward(q, k, v, D ** -0.5,
+                               (torch.ones(1, 1, 1, dtype=torch.int8, device="cuda"), S))
+    full_out, full_lse = _forward(q, k, v, D ** -0.5)
+    assert torch.allclose(out.float(), full_out.float(), atol=1e-2, rtol=0)
+    assert torch.allclose(lse, full_lse, atol=1e-4, rtol=0)
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("where", ["q", "k", "v"])
+def test_gluon_masked_nan_in_nan_out(where):
+    """A NaN in q poisons its query's row if it may attend to any key; in k, the rows allowed
+    to attend to that key (as the float64 reference, which masks forbidden scores first); in
+    v, at least the channel of the rows allowed to attend to it (the kernel also multiplies
+    forbidden pairs of visited blocks by 0, the reference those of every block)."""
+    B, S, H, D, group_size = 1, 600, 2, 64, 100
+    tensors = dict(zip("qkv", _tokens(B, S, H, D, torch.bfloat16)))
+    table = _group_table("rand", B, S // group_size, seed=3)
+    token = 250
+    tensors[where][0, token, 1, 3] = float("nan")
+    out, lse = _masked_forward(tensors["q"], tensors["k"], tensors["v"], D ** -0.5,
+                               (table.to(torch.int8), group_size))
+    ref_out, ref_lse = reference.cross_view_attention(
+        *(tensors[x].to(F64) for x in "qkv"), num_views=1, softmax_scale=D ** -0.5,
+        return_lse=True, group_size=group_size, group_mask=table)
+    allowed = token_mask(S, group_size, table, False, "cuda")[0]
+    if where == "v":
+        sees = allowed[:, token]
+        assert bool(sees.any()) and bool(out[0, sees, 1, 3].isnan().all())
+        assert not bool(out[0, :, 0].isnan().any()) and not bool(lse.isnan().any())
+        return
+    assert bool(ref_out.isnan().any())
+    assert torch.equal(out.isnan(), ref_out.isnan()), (
+        f"out: {int(out.isnan().sum())} NaN vs the reference's {int(ref_out.isnan().sum())}")
+    assert torch.equal(lse.isnan(), ref_lse.isnan()), (
+        f"lse: {int(lse.isnan().sum())} NaN vs the reference's {int(ref_lse.isnan().sum())}")
+
+
+@pytest.mark.gpu
+@hopper_only
+def test_gluon_masked_saves_rotated_and_feeds_itself():
+    """With a mask and ``save_rotated`` the rotated q and k are returned (every row of the last
+    Q tile, an empty-row tile's too), and the masked kernel on them without geometry gives the
+    same bits."""
+    B, S, H, D, V, group_size = 1, 1000, 2, 128, 5, 100
+    q, k, v = _tokens(B, S, H, D, torch.bfloat16)
+    geometry = _geometry(B, S, V, D, True)
+    groups = (_group_table("rand", B, S // group_size).to(torch.int8), group_size)
+    poison_allocator("cuda")
+    out, lse, q_rot, k_rot = _masked_forward(q, k, v, D ** -0.5, groups, geometry, True)
+    assert bool(torch.isfinite(q_rot).all()) and bool(torch.isfinite(out).all())
+    plain_out, plain_lse = _masked_forward(q_rot, k_rot, v, D ** -0.5, groups)
+    assert torch.equal(out, plain_out) and torch.equal(lse, plain_lse)
+
+
+_MASKED_COMPILE = """
+import dataclasses, torch
+import paiworld
+from benchmarks.ptxas_report import compile_only, log_usage, ptxas_log, serialised_wgmma
+from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
+from paiworld.kernels.attention_gluon.tiles import gluon_attention_tiles
+S = 3600
+for D in (64, 128):
+    for dtype, group_size, rope, kv, pingpong in (
+            (torch.bfloat16, 1200, "", 2, True), (torch.float16, 100, "il", 1, True),
+            (torch.bfloat16, 16, "half", 1, False), (torch.float16, 3600, "", 8, False)):
+        q = torch.empty(1, S, 8, D, dtype=dtype)
+        k = torch.empty(1, S, 8 // kv, D, dtype=dtype)
+        geometry = None
+        if rope:
+            geometry = (torch.empty(1, S, 3), torch.empty(1, 3, 12),
+                        *paiworld.geo_rope_frequencies(D), 3, rope == "il")
+        G = S // group_size
+        groups = (torch.ones(1, G, G, dtype=torch.int8), group_size)
+        tiles = dataclasses.replace(gluon_attention_tiles(D, dtype, S, group_size),
+                                    pingpong=pingpong)
+        compiled = []
+        with compile_only(compiled):
+            gluon_attention_forward(q, k, k, D ** -0.5, tiles, geometry, bool(rope), groups)
+        for name, _, c in compiled:
+            if name != "attention_fwd_ws_kernel":
+                continue
+            log = ptxas_log(c.asm["ptx"])
+            regs, spills = log_usage(log)
+            serial = serialised_wgmma(log)
+            stack = "0 bytes stack frame" not in log
+            print(f"D{D} {str(dtype)[6:]} G{group_size} rope {rope or '-'} gqa {kv} "
+                  f"pingpong {int(pingpong)} regs {regs} spill {spills} stack {int(stack)} "
+                  f"smem {c.metadata.shared} serial {int(serial)}")
+"""
+
+
+@pytest.mark.slow
+def test_gluon_masked_kernel_compiles_for_sm90(tmp_path):
+    """The masked kernel at D 64 and 128, bf16 and fp16, groups wider than a key block and
+    narrower (the unrolled and the looped walk of ``masks.py``), with and without GQA and
+    Geo-RoPE (storing the rotated q), ping-pong on and off, compiles for sm_90 (stand-in
+    driver, Triton's bundled ptxas; nothing runs): no spills, no stack frame, no serialised
+    wgmma, shared memory within a block's 227 KiB."""
+    for line in sm90_compile_lines(_MASKED_COMPILE, tmp_path, 8):
+        fields = dict(re.findall(r"(regs|spill|stack|smem|serial) (\d+)", line))
+        assert int(fields["spill"]) == 0 and int(fields["stack"]) == 0, line
+        assert int(fields["serial"]) == 0, line
+        assert int(fields["smem"]) <= 227 * 1024, line

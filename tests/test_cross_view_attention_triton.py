@@ -239,17 +239,22 @@ def test_triton_wide_head_route(monkeypatch, interleaved, dtype):
 
 
 def _stand_in_gluon(calls):
-    """The Gluon forward's contract in PyTorch (float32 math): ``(out, lse)`` of plain
-    attention on the tokens it is given (GQA: each kv head serves a group of query heads);
-    records each call's inputs."""
-    def forward(q, k, v, softmax_scale):
-        calls.append((q.detach().clone(), k.detach().clone()))
+    """The Gluon forward's contract in PyTorch (float32 math): ``(out, lse)`` of attention on
+    the tokens it is given, rotated by Geo-RoPE first where ``geometry`` is given (GQA: each kv
+    head serves a group of query heads); records each call's rotated q and k and whether it
+    rotated them."""
+    def forward(q, k, v, softmax_scale, geometry=None):
+        if geometry is not None:
+            *geo, V, interleaved = geometry
+            q, k = (reference.geo_rope(x, *geo, num_views=V, interleaved=interleaved).to(x.dtype)
+                    for x in (q, k))
+        calls.append((q.detach().clone(), k.detach().clone(), geometry is not None))
         group = q.shape[2] // k.shape[2]
-        k, v = (x.repeat_interleave(group, dim=2) for x in (k, v))
-        qh, kh, vh = (x.transpose(1, 2).float() for x in (q, k, v))
+        kh, vh = (x.repeat_interleave(group, dim=2).transpose(1, 2).float() for x in (k, v))
+        qh = q.transpose(1, 2).float()
         s = (qh @ kh.transpose(-1, -2)) * softmax_scale
-        out = torch.softmax(s, dim=-1) @ vh
-        return out.transpose(1, 2).to(q.dtype).contiguous(), torch.logsumexp(s, dim=-1)
+        out = (torch.softmax(s, dim=-1) @ vh).transpose(1, 2).to(q.dtype).contiguous()
+        return out, torch.logsumexp(s, dim=-1)
     return forward
 
 
@@ -270,17 +275,20 @@ def _stand_in_gluon_backward(calls):
     return backward
 
 
-@pytest.mark.parametrize("geo,H_kv,gluon_backward",
-                         [(True, 2, False), (False, 2, False), (True, 1, False),
-                          (True, 2, True), (False, 2, True)],
+@pytest.mark.parametrize("geo,H_kv,gluon_backward,D",
+                         [(True, 2, False, 32), (False, 2, False, 32), (True, 1, False, 32),
+                          (True, 2, True, 32), (False, 2, True, 32), (True, 1, False, 128),
+                          (True, 2, True, 128)],
                          ids=["geo-rope", "plain", "geo-rope-gqa", "geo-rope-gluon-backward",
-                              "plain-gluon-backward"])
-def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backward):
+                              "plain-gluon-backward", "q-rotated-in-kernel-gqa",
+                              "q-rotated-in-kernel-gluon-backward"])
+def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backward, D):
     """Where the Gluon kernels read the tokens (an sm_90 GPU; stood in for here), the triton
-    backend runs the Gluon forward on q and k rotated by the Geo-RoPE kernel (k with fewer
-    heads too: GQA), and the Gluon backward where it reads them (else the Triton backward),
-    whose dq and dk are rotated back: out, lse and every gradient match. Explicit tiles, a
-    mask or a negative scale keep the Triton kernels."""
+    backend runs the Gluon forward on q and k rotated by Geo-RoPE (k with fewer heads too:
+    GQA; q by the Geo-RoPE kernel with k where the backward reads the rotated q, else by the
+    Gluon kernel itself at D 128), and the Gluon backward where it reads them (else the Triton
+    backward), whose dq and dk are rotated back: out, lse and every gradient match. Explicit
+    tiles, a mask or a negative scale keep the Triton kernels."""
     from paiworld.kernels.attention import gluon_route
 
     calls, backward_calls = [], []
@@ -288,17 +296,26 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
     monkeypatch.setattr(gluon_route, "backward_reads", lambda *tokens: gluon_backward)
     monkeypatch.setattr(gluon_route, "forward", _stand_in_gluon(calls))
     monkeypatch.setattr(gluon_route, "backward", _stand_in_gluon_backward(backward_calls))
-    B, V, L, H, D = 1, 3, 13, 2, 32
+    B, V, L, H = 1, 3, 13, 2
     q = _tokens(B, V * L, H, D, torch.float32)[0]
     k, v = _tokens(B, V * L, H_kv, D, torch.float32)[:2]
     geometry = _geometry(B, V * L, V, D, geo)
     _check_parity(q, k, v, geometry, V, True, None, lse_grad=True)
     assert len(calls) == 1, f"{len(calls)} Gluon forward calls"
     assert len(backward_calls) == gluon_backward, f"{len(backward_calls)} Gluon backward calls"
+    assert not calls[0][2], "the Gluon kernel rotated q, which the backward reads rotated"
     want = ((reference.geo_rope(q, *geometry, num_views=V),
              reference.geo_rope(k, *geometry, num_views=V)) if geo else (q, k))
-    for name, got, ref in zip("qk", calls[0], want):
+    for name, got, ref in zip("qk", calls[0][:2], want):
         assert torch.allclose(got, ref.detach(), atol=1e-5), f"{name}: not rotated as Geo-RoPE"
+    out = launch.attention_forward(q.detach(), k.detach(), v.detach(), *geometry, V, True,
+                                   D ** -0.5, False)[0]
+    assert calls[-1][2] == (geo and D == 128), f"without a backward, q rotated in the kernel: {D}"
+    ref = reference.cross_view_attention(*(x.detach().double() for x in (q, k, v)), num_views=V,
+                                         **dict(zip(("rays", "pose", "ray_freqs", "pose_freqs"),
+                                                    geometry)))
+    torch.testing.assert_close(out.double(), ref, atol=1e-4, rtol=1e-4)
+    taken = len(calls)
     target = target_of(q.device)
     table = torch.ones(1, V, V, dtype=torch.int8, device=q.device)
     for label, args in {
@@ -313,7 +330,7 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
         launch.attention_backward(torch.ones_like(out), None, q_rot.detach(), k_rot.detach(),
                                   v.detach(), out, lse, *geometry, V, True,
                                   kwargs["softmax_scale"], kwargs["tiles"], kwargs["groups"])
-        assert len(calls) == 1, f"{label}: took the Gluon forward"
+        assert len(calls) == taken, f"{label}: took the Gluon forward"
         assert len(backward_calls) == gluon_backward, f"{label}: took the Gluon backward"
 
 

@@ -612,3 +612,21 @@ def test_warmup_is_5_percent_of_the_steps_unless_given(argv, warmup, auto):
     assert (args.warmup, args.auto_warmup) == (warmup, auto)
     assert demo.default_warmup(args.steps) == max(1, args.steps // 20)
     assert "warmup" not in demo_cli.PRESETS["gpu"]
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_clips_render_on_cuda_and_return_to_the_cpu():
+    from paiworld.data import SceneConfig
+
+    cfg = SceneConfig(image_size=16, frames=2)
+    on_cuda = demo.clips._held_out_clips(2, cfg, 0, torch.device("cuda"))
+    on_cpu = demo.clips._held_out_clips(2, cfg, 0, torch.device("cpu"))
+    for key, want in on_cpu.items():
+        got = on_cuda[key]
+        assert got.device.type == "cpu", key
+        if want.is_floating_point():
+            # A ray grazing an edge may hit another primitive on either device.
+            off = ((got - want).abs() > 1e-4).float().mean().item()
+            assert off < 0.01, f"{key}: {off:.2%} of the values differ by more than 1e-4"
+        else:
+            assert torch.equal(got, want), key

@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -104,3 +107,21 @@ def assert_backward_paths_agree(forward, inputs, grads, names) -> None:
         assert bool(calls.names) == create_graph, f"create_graph={create_graph}: {calls.names}"
     for name, eager, recorded in zip(names, *results):
         assert torch.equal(eager, recorded), f"{name}: the two backward paths differ"
+
+
+def sm90_compile_lines(script: str, cwd, count: int) -> list[str]:
+    """The `` regs `` lines that the compile-only ``script`` (Python source) prints, run in a
+    subprocess without the Triton interpreter (which would take over the jit functions Gluon
+    borrows from Triton), from ``cwd``; skips when Triton's bundled ptxas is missing, fails
+    unless the script exits cleanly with ``count`` such lines."""
+    from benchmarks import ptxas_report
+
+    if not os.path.exists(ptxas_report._PTXAS):
+        pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
+    run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                         text=True, timeout=900, cwd=cwd)
+    lines = [line for line in run.stdout.splitlines() if " regs " in line]
+    assert run.returncode == 0 and len(lines) == count, run.stdout + run.stderr[-4000:]
+    return lines

@@ -2,10 +2,18 @@
 (``..attention_gluon``), and the calls themselves on tokens already rotated.
 
 Forward: full attention (GQA included), bfloat16/float16, D 64 or 128, TMA-addressable tokens.
-Backward: the same without GQA and at D 128 only: at D 64 the Triton backward is as fast
-(``benchmarks/tune_attention_gluon_backward.py``; numbers in ``benchmarks/results/``). Both
-return what the Triton launchers return for plain attention, so either side can pair with
-the other. Other devices never import Gluon: the predicates answer False before any import.
+With Geo-RoPE k is rotated by the Geo-RoPE kernel, and q by the attention kernel itself (each Q
+tile after its load) where ``rotates_q`` says so: at a head dim of ``ROTATING_HEAD_DIMS`` when
+the rotated q is not kept for a backward; elsewhere q goes through the Geo-RoPE kernel with k.
+The in-kernel rotation saves the pass over q and, at D 128, measured faster than it
+(``benchmarks/bench_cross_view_attention.py``: "gluon + Geo-RoPE" against "triton fused +
+Geo-RoPE"); at D 64 the pass is faster, and the variant that also stores the rotated Q tiles
+for the backward has not been timed against it.
+Backward: the same without GQA and at D 128 only: at D 64 the Triton backward is as
+fast (``benchmarks/tune_attention_gluon_backward.py``; numbers in ``benchmarks/results/``).
+Both return what the Triton launchers return for plain attention, so either side can pair
+with the other. Other devices never import Gluon: the predicates answer False before any
+import.
 """
 from __future__ import annotations
 
@@ -13,9 +21,11 @@ import torch
 
 from .._launch import tma_addressable
 
-__all__ = ["forward_reads", "backward_reads", "forward", "backward"]
+__all__ = ["forward_reads", "backward_reads", "rotates_q", "forward", "backward"]
 
-# The head dims the Gluon backward takes (module docstring).
+# The head dims at which the Gluon forward may rotate Q itself, and those the Gluon backward
+# takes (module docstring).
+ROTATING_HEAD_DIMS = (128,)
 BACKWARD_HEAD_DIMS = (128,)
 
 
@@ -37,13 +47,21 @@ def backward_reads(dout, q, k, v, out) -> bool:
             and forward_reads(q, k, v) and tma_addressable(dout) and tma_addressable(out))
 
 
-def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, softmax_scale: float):
-    """``(out, lse)`` of plain attention by the Gluon forward: q ``(B, S, H, D)``, k and v
-    ``(B, S, H_kv, D)``; out ``(B, S, H, D)`` contiguous in q's dtype, lse ``(B, H, S)``
-    float32 (natural log)."""
+def rotates_q(q, keep_rotated: bool) -> bool:
+    """The Gluon forward rotates q itself (given geometry) for tokens like ``q``, the rotated
+    q kept for a backward (``keep_rotated``) or not."""
+    return q.shape[-1] in ROTATING_HEAD_DIMS and not keep_rotated
+
+
+def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, softmax_scale: float,
+            geometry=None):
+    """``(out, lse)`` of attention by the Gluon forward: q ``(B, S, H, D)``, k and v
+    ``(B, S, H_kv, D)``, rotated by ``geometry`` (``attention_gluon.launch``; None: q and k
+    arrive rotated); out ``(B, S, H, D)`` contiguous in q's dtype, lse ``(B, H, S)`` float32
+    (natural log)."""
     from ..attention_gluon.launch import gluon_attention_forward
 
-    return gluon_attention_forward(q, k, v, softmax_scale)
+    return gluon_attention_forward(q, k, v, softmax_scale, geometry=geometry)
 
 
 def backward(dout, dlse, q, k, v, out, lse, softmax_scale: float):

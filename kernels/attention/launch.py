@@ -5,9 +5,10 @@ wide heads, by the Geo-RoPE kernel) and launches the forward on the descriptor (
 the pointer path; ``attention_backward`` launches delta, dK/dV and dQ. Both take an
 ``AttentionTiles`` (default: ``attention_tiles`` for their inputs). Where the Gluon kernels
 for sm_90 take the call (``.gluon_route``; default tiles, no mask, a positive scale), the
-forward runs the Gluon forward on q and k rotated by the Geo-RoPE kernel, and the backward the
-Gluon backward, whose dq and dk the Geo-RoPE kernel then rotates back; each side's outputs
-are what the other reads.
+forward runs the Gluon forward (Geo-RoPE: k rotated by the Geo-RoPE kernel, q by the Gluon
+kernel or with k, as ``gluon_route.rotates_q`` says), and the backward the Gluon backward,
+whose dq and dk the Geo-RoPE kernel then rotates back; each side's outputs are what the other
+reads.
 """
 from __future__ import annotations
 
@@ -184,14 +185,17 @@ def _gluon_may(softmax_scale: float, tiles, groups) -> bool:
 
 def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
                    interleaved: bool, softmax_scale: float, keep: bool):
-    """``attention_forward`` by the Gluon kernel: q and k rotated first by the Geo-RoPE kernel
-    (as the forward's wide-head route does), then plain attention; the rotated q and k are kept
-    when ``keep``."""
+    """``attention_forward`` by the Gluon kernel: with geometry, k rotated by the Geo-RoPE
+    kernel and q by the attention kernel where ``gluon_route.rotates_q``, else both by the
+    Geo-RoPE kernel first; the rotated q and k are kept when ``keep``."""
+    empty = torch.empty((0,), dtype=q.dtype, device=q.device)
+    if rays is not None and gluon_route.rotates_q(q, keep):
+        geometry = (rays, pose, ray_freqs, pose_freqs, num_views, interleaved)
+        return (*gluon_route.forward(q, k, v, softmax_scale, geometry), empty, empty.clone())
     q, k = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, True)
     out, lse = gluon_route.forward(q, k, v, softmax_scale)
     if keep:
         return out, lse, q, k
-    empty = torch.empty((0,), dtype=q.dtype, device=q.device)
     return out, lse, empty, empty.clone()
 
 

@@ -1,22 +1,34 @@
 """Gluon attention backward kernels for sm_90: TMA loads into mbarrier-guarded shared-memory
 rings, wgmma (``warpgroup_mma``) with float32 accumulators for every product, no atomics.
 
-Per batch and head (q, k rotated: plain full softmax attention), with ``g = dL/d out``,
+Per batch and query head (q, k rotated: softmax attention, full or under a group mask), with
+``g = dL/d out``,
 ``c = softmax_scale``, ``qk_scale = c log2(e)`` and, from ``.backward_stats``,
 ``lse2 = lse log2(e)``, ``delta = rowsum(g * out) - dlse``:
 
     p = 2^(qk_scale q k^T - lse2),  dv = p^T g,  dp = g v^T,  ds = p (dp - delta),
     dq = c ds k,  dk = c ds^T q
 
-- ``attention_bwd_dkdv_kernel``, one program per ``BLOCK_N`` keys: K, V resident in shared
-  memory, Q, dO streamed over the query blocks. Keys on the rows, so P^T and dS^T leave their
+- ``attention_bwd_dkdv_kernel``, one program per ``BLOCK_N`` keys of a kv head: K, V resident
+  in shared memory, Q, dO streamed over the query blocks of its ``KV_GROUP`` query heads (GQA:
+  query head ``h`` reads kv head ``h // KV_GROUP``), dK and dV summed over all of them in
+  registers (no atomics: deterministic). Keys on the rows, so P^T and dS^T leave their
   wgmmas in the layout of the next one's register A operand: ``S^T = K Q^T,
   P^T = 2^(qk_scale S^T - lse2), dP^T - delta = V dO^T + (-delta)`` (the accumulator starts
   at -delta: no delta live beside P^T, dP^T), ``dS^T = P^T (dP^T - delta), dV += P^T dO,
   dK += dS^T Q``.
-- ``attention_bwd_dq_kernel``, one program per ``BLOCK_M`` queries: Q, dO resident, K, V
-  streamed: ``S = Q K^T, P = 2^(qk_scale S - lse2), dP = dO V^T, dS = P (dP - delta),
-  dQ += dS K``.
+- ``attention_bwd_dq_kernel`` (``.backward_dq``), one program per ``BLOCK_M`` queries: Q, dO
+  resident, K, V streamed: ``S = Q K^T, P = 2^(qk_scale S - lse2), dP = dO V^T,
+  dS = P (dP - delta), dQ += dS K``.
+
+What a program streams is its walk (``.backward_ring``): every loop block, or with a group mask
+(``HAS_MASK``) the blocks its row of the block map lists (``..attention.blocks``, built for the
+kernel's own tile): the fully allowed ones unmasked, then the partly allowed ones with p = 0 on
+the pairs the table forbids (``.masks.mask_tile``), never the rest. Producer and consumers walk
+the same list, so the ring's phases hold for any length; a program with none stores dK = dV = 0
+(or dQ = 0). A query with no allowed key has lse = -inf: it is in no fully allowed block, and the
+select (on p, not on s: 2^(-inf + inf) would be NaN) keeps its +inf exponent out, so it adds
+exactly 0 and gets dq = 0.
 
 The streamed pair goes through ``STAGES`` slots with a "ready" barrier each (``expect``: both
 boxes' bytes), the resident pair has its own. A step issues its two independent products back
@@ -44,138 +56,83 @@ gradients with respect to the unrotated q and k: no rotation pass over dq and dk
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
-from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared, mbarrier,
-                                                              tma, warpgroup_mma,
+from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
-from .rotation import rotate_values
+from .backward_dq import dq_part
+from .backward_ring import (allocate, feed, grads_out, operand, release, stats_cols, stats_rows,
+                            walk_block, walk_of)
+from .masks import mask_tile
 from .tile_ops import box_tile, issue_nt, mma_layout
 
 __all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
 
 
 @gluon.jit
-def _load_block(io, j, slot, b, h):
-    """Streamed block ``j`` (both boxes) into ring slot ``slot`` by TMA, on its "ready" barrier:
-    ``expect`` (this phase's one arrival) counts the bytes of the two boxes."""
-    descs, rings, ready, empty = io
-    ROWS: gl.constexpr = rings[0].shape[2]
-    bar = ready.index(slot)
-    mbarrier.expect(bar, descs[0].block_type.nbytes + descs[1].block_type.nbytes)
-    for i in gl.static_range(2):
-        tma.async_copy_global_to_shared(descs[i], [b, j * ROWS, h, 0], bar, rings[i].index(slot))
-
-
-@gluon.jit
-def _feed(res_descs, res_boxes, res_bar, io, b, h, start, n_blocks, PRODUCER: gl.constexpr):
-    """The resident pair of every part (``[PARTS, 1, rows, 1, D]`` boxes, part ``c`` at token
-    ``start + c rows``; one ``expect`` of all their bytes), then the streamed blocks: all, each
-    once both consumers released its slot (``PRODUCER``: the producer warp), or the first
-    ``STAGES`` (one partition: ``_release`` loads the rest)."""
-    STAGES: gl.constexpr = io[1][0].shape[0]
-    PARTS: gl.constexpr = res_boxes[0].shape[0]
-    ROWS: gl.constexpr = res_boxes[0].shape[2]
-    mbarrier.expect(res_bar, PARTS * (res_descs[0].block_type.nbytes
-                                      + res_descs[1].block_type.nbytes))
-    for c in gl.static_range(PARTS):
-        for i in gl.static_range(2):
-            tma.async_copy_global_to_shared(res_descs[i], [b, start + c * ROWS, h, 0], res_bar,
-                                            res_boxes[i].index(c))
-    for j in range(n_blocks if PRODUCER else gl.minimum(n_blocks, STAGES)):
-        if PRODUCER:
-            mbarrier.wait(io[3].index(j % STAGES), ((j // STAGES) & 1) ^ 1)
-        _load_block(io, j, j % STAGES, b, h)
-
-
-@gluon.jit
-def _release(j, io, b, h, n_blocks, PRODUCER: gl.constexpr):
-    """Slot ``j % STAGES`` is read no more by this partition: arrive on its "empty" barrier
-    (``PRODUCER``), or refill it with block ``j + STAGES`` behind a CTA barrier."""
-    STAGES: gl.constexpr = io[1][0].shape[0]
-    if PRODUCER:
-        mbarrier.arrive(io[3].index(j % STAGES), count=1)
-    else:
-        gl.thread_barrier()
-        if j + STAGES < n_blocks:
-            _load_block(io, j + STAGES, j % STAGES, b, h)
-
-
-@gluon.jit
-def _stats_rows(stats, b, h):
-    """The (b, h) rows of the ``(B, H, S_PAD)`` lse2 and delta (int64 offset)."""
+def _next_stats(stats, g, i, walk, BLOCK_M: gl.constexpr, layout: gl.constexpr,
+                KV_GROUP: gl.constexpr, HAS_MASK: gl.constexpr):
+    """``(lse2, delta)`` of the item after position ``i`` of query head ``g`` of the dK/dV walk,
+    along the columns of ``layout``: the next position, the next head's first (its rows are
+    ``S_PAD`` further), or past the last item the last position again (read, never used).
+    ``stats``: ``(lse2, delta, S_PAD)`` with the rows of head ``g``."""
     lse2_ptr, delta_ptr, S_PAD = stats
-    base = (b.to(gl.int64) * gl.num_programs(1) + h) * S_PAD
-    return lse2_ptr + base, delta_ptr + base
+    n_per = walk[1]
+    i1 = gl.minimum(i + 1, n_per - 1)
+    if KV_GROUP > 1:
+        wrap = ((i + 1 >= n_per) & (g + 1 < KV_GROUP)).to(gl.int32)
+        i1 = i1 * (1 - wrap)
+        lse2_ptr += wrap * S_PAD
+        delta_ptr += wrap * S_PAD
+    return stats_cols((lse2_ptr, delta_ptr), walk_block(i1, walk, HAS_MASK), BLOCK_M, layout)
 
 
 @gluon.jit
-def _operand(x, acc_layout: gl.constexpr, dtype: gl.constexpr):
-    """Float32 tile ``x`` in ``dtype`` as the register A operand of a wgmma into ``acc_layout``."""
-    layout: gl.constexpr = gl.DotOperandLayout(operand_index=0, parent=acc_layout, k_width=2)
-    return gl.convert_layout(x.to(dtype), layout)
-
-
-@gluon.jit
-def _grads_out(grads, boxes, descs, b, row, h, rope, ROTATE: gl.constexpr,
-               INTERLEAVED: gl.constexpr):
-    """Float32 tiles ``grads`` out through the resident ``boxes``, one TMA store each; tile
-    ``ROTATE`` (-1: none) turned back by Geo-RoPE first (``rope``: ``(table, S)``; tokens
-    ``row ..`` of batch ``b``)."""
-    for i in gl.static_range(len(grads)):
-        grad = grads[i]
-        if i == ROTATE:
-            table, S = rope
-            grad = rotate_values(grad, table, b, row, S, INTERLEAVED, True)
-        box_tile(boxes[i]).store(grad.to(descs[i].dtype))
-    fence_async_shared()
-    for i in gl.static_range(len(grads)):
-        tma.async_copy_shared_to_global(descs[i], [b, row, h, 0], boxes[i])
-    tma.store_wait(0)
-
-
-@gluon.jit
-def _stats_cols(stats, j, BLOCK_M: gl.constexpr, layout: gl.constexpr):
-    """``(lse2, delta)`` of query block ``j`` along the columns of ``layout`` (padded rows)."""
-    lse2_ptr, delta_ptr = stats
-    cols = j * BLOCK_M + gl.arange(0, BLOCK_M, layout=gl.SliceLayout(0, layout))
-    return gl.load(lse2_ptr + cols), gl.load(delta_ptr + cols)
-
-
-@gluon.jit
-def _dkdv_step(j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, h, n_blocks,
-               PRODUCER: gl.constexpr, st_layout: gl.constexpr, kv_layout: gl.constexpr):
-    """Query block ``j`` (its ``lse2``, ``delta`` given), then its slot released; returns dK,
-    dV and the next block's stats, loaded while the accumulating wgmmas run."""
+def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, walk, n_items,
+               groups, row0, PAIRS: gl.constexpr, SPAN: gl.constexpr, KV_GROUP: gl.constexpr,
+               HAS_MASK: gl.constexpr, PRODUCER: gl.constexpr, st_layout: gl.constexpr,
+               kv_layout: gl.constexpr):
+    """Item ``t`` of the walk (position ``i`` of query head ``g``, query block ``j``; its
+    ``lse2``, ``delta`` given), then its slot released; returns dK, dV and the next item's
+    stats, loaded while the accumulating wgmmas run (``stats``: the rows of head ``g``, with
+    ``S_PAD`` beside a GQA or masked walk). ``PAIRS``: p = 0 where the group mask ``groups``
+    (``(table, GROUP_L, G)``) forbids the pair of key ``row0 ..`` and query."""
     descs, rings, ready, empty = io
     q_ring, g_ring = rings
     STAGES: gl.constexpr = q_ring.shape[0]
     BLOCK_M: gl.constexpr = q_ring.shape[2]
     ROWS: gl.constexpr = k.shape[0]
-    slot = j % STAGES
+    slot = t % STAGES
     q_box = q_ring.index(slot)
     g_box = g_ring.index(slot)
-    mbarrier.wait(ready.index(slot), (j // STAGES) & 1)
+    mbarrier.wait(ready.index(slot), (t // STAGES) & 1)
     acc = gl.zeros([ROWS, BLOCK_M], gl.float32, st_layout) - gl.expand_dims(delta, 0)
     dpt = warpgroup_mma(v, box_tile(g_box).permute((1, 0)), acc, is_async=True)
     st = issue_nt(k, q_box, st_layout)
     dpt, st = warpgroup_mma_wait(0, deps=[dpt, st])
     pt = gl.exp2(st * qk_scale - gl.expand_dims(lse2, 0))
-    dst_op = _operand(pt * dpt, kv_layout, q_ring.dtype)
-    pt_op = _operand(pt, kv_layout, q_ring.dtype)
+    if PAIRS:
+        pt = mask_tile(pt, groups, row0, j * BLOCK_M, 0.0, SPAN, True)
+    dst_op = operand(pt * dpt, kv_layout, q_ring.dtype)
+    pt_op = operand(pt, kv_layout, q_ring.dtype)
     dv = warpgroup_mma(pt_op, box_tile(g_box), dv, is_async=True)
     dk = warpgroup_mma(dst_op, box_tile(q_box), dk, is_async=True)
-    lse2, delta = _stats_cols(stats, gl.minimum(j + 1, n_blocks - 1), BLOCK_M, st_layout)
+    if KV_GROUP == 1 and not HAS_MASK:
+        lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
+    else:
+        lse2, delta = _next_stats(stats, g, i, walk, BLOCK_M, st_layout, KV_GROUP, HAS_MASK)
     dk, dv, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, pt_op, dst_op])
-    _release(j, io, b, h, n_blocks, PRODUCER)
+    release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
     return dk, dv, lse2, delta
 
 
 @gluon.jit
 def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, start_n, S,
-               n_blocks, qk_scale, softmax_scale, rope, PRODUCER: gl.constexpr,
-               HAS_ROPE: gl.constexpr, INTERLEAVED: gl.constexpr):
-    """Part ``c``'s keys (resident K, V boxes) over all query blocks; dK, dV out through them
-    (dK turned back by Geo-RoPE with ``HAS_ROPE``)."""
+               n_blocks, qk_scale, softmax_scale, rope, mask, PRODUCER: gl.constexpr,
+               HAS_ROPE: gl.constexpr, INTERLEAVED: gl.constexpr, KV_GROUP: gl.constexpr,
+               HAS_MASK: gl.constexpr, SPAN: gl.constexpr):
+    """Part ``c``'s keys (resident K, V boxes of kv head ``h``) over the walk's query blocks;
+    dK, dV out through them (dK turned back by Geo-RoPE with ``HAS_ROPE``). ``mask``:
+    ``(table, lists, GROUP_L, G)`` with ``HAS_MASK``."""
     k_boxes, v_boxes = res_boxes
     dk_desc, dv_desc = out_descs
     ROWS: gl.constexpr = k_boxes.shape[2]
@@ -186,146 +143,136 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
     gl.static_assert(ROWS == 16 * gl.num_warps(), "4 warps per 64 key rows")
     k_box = k_boxes.index(c)
     v_box = v_boxes.index(c)
-    stats = _stats_rows(stats, b, h)
-    lse2, delta = _stats_cols(stats, 0, BLOCK_M, st_layout)
+    table, lists, GROUP_L, G = mask
+    walk, n_items = walk_of(lists, h if KV_GROUP == 1 else h * KV_GROUP, n_blocks, KV_GROUP,
+                            HAS_MASK)
+    PLAIN: gl.constexpr = KV_GROUP == 1 and not HAS_MASK
+    if PLAIN:
+        stats = stats_rows(stats, b, h, 1)
+        lse2, delta = stats_cols(stats, 0, BLOCK_M, st_layout)
+    else:
+        lse2_ptr, delta_ptr = stats_rows(stats, b, walk[0], KV_GROUP)
+        S_PAD = stats[2]
+        lse2, delta = stats_cols((lse2_ptr, delta_ptr), walk_block(0, walk, HAS_MASK), BLOCK_M,
+                                 st_layout)
     dk = gl.zeros([ROWS, HEAD_DIM], gl.float32, kv_layout)
     dv = gl.zeros([ROWS, HEAD_DIM], gl.float32, kv_layout)
     mbarrier.wait(res_bar, 0)
-    for j in range(n_blocks):
-        dk, dv, lse2, delta = _dkdv_step(j, box_tile(k_box), box_tile(v_box), dk, dv, lse2, delta,
-                                         qk_scale, stats, io, b, h, n_blocks, PRODUCER,
-                                         st_layout, kv_layout)
-    _grads_out((dv, dk * softmax_scale), (v_box, k_box), (dv_desc, dk_desc), b,
-               start_n + c * ROWS, h, rope, 1 if HAS_ROPE else -1, INTERLEAVED)
+    row0 = start_n + c * ROWS
+    groups = (table, GROUP_L, G)
+    n_per = walk[1]
+    n_every = walk[2]
+    if PLAIN:
+        for t in range(n_items):
+            dk, dv, lse2, delta = _dkdv_step(t, 0, t, t, box_tile(k_box), box_tile(v_box), dk,
+                                             dv, lse2, delta, qk_scale, stats, io, b, walk,
+                                             n_items, groups, row0, False, SPAN, KV_GROUP,
+                                             HAS_MASK, PRODUCER, st_layout, kv_layout)
+    else:
+        for g in range(KV_GROUP):
+            # the rows of query head g; with a mask: the fully allowed blocks (positions
+            # < n_every) unmasked, then the rest
+            stats = (lse2_ptr + g * S_PAD, delta_ptr + g * S_PAD, S_PAD)
+            for i in range(n_every):
+                dk, dv, lse2, delta = _dkdv_step(
+                    g * n_per + i, g, i, walk_block(i, walk, HAS_MASK), box_tile(k_box),
+                    box_tile(v_box), dk, dv, lse2, delta, qk_scale, stats, io, b, walk, n_items,
+                    groups, row0, False, SPAN, KV_GROUP, HAS_MASK, PRODUCER, st_layout,
+                    kv_layout)
+            if HAS_MASK:
+                for i in range(n_every, n_per):
+                    dk, dv, lse2, delta = _dkdv_step(
+                        g * n_per + i, g, i, walk_block(i, walk, HAS_MASK), box_tile(k_box),
+                        box_tile(v_box), dk, dv, lse2, delta, qk_scale, stats, io, b, walk,
+                        n_items, groups, row0, True, SPAN, KV_GROUP, HAS_MASK, PRODUCER,
+                        st_layout, kv_layout)
+    grads_out((dv, dk * softmax_scale), (v_box, k_box), (dv_desc, dk_desc), b, row0, h, rope,
+              1 if HAS_ROPE else -1, INTERLEAVED)
 
 
 @gluon.jit
-def _dq_step(j, q, g, dq, lse2, delta, qk_scale, S, io, b, h, n_blocks, MASKED: gl.constexpr,
-             PRODUCER: gl.constexpr, s_layout: gl.constexpr, dq_layout: gl.constexpr):
-    """Key block ``j`` of the dQ kernel (module docstring), then its slot released.
-    ``MASKED``: keys at or past S get s = -inf (the partial last block)."""
-    descs, rings, ready, empty = io
-    k_ring, v_ring = rings
-    STAGES: gl.constexpr = k_ring.shape[0]
-    BLOCK_N: gl.constexpr = k_ring.shape[2]
-    slot = j % STAGES
-    k_box = k_ring.index(slot)
-    mbarrier.wait(ready.index(slot), (j // STAGES) & 1)
-    s = issue_nt(q, k_box, s_layout)
-    dp = issue_nt(g, v_ring.index(slot), s_layout)
-    s = warpgroup_mma_wait(1, deps=[s])
-    if MASKED:
-        cols = j * BLOCK_N + gl.arange(0, BLOCK_N, layout=gl.SliceLayout(0, s_layout))
-        s = gl.where(gl.expand_dims(cols < S, 0), s, float("-inf"))
-    p = gl.exp2(s * qk_scale - gl.expand_dims(lse2, 1))
-    dp = warpgroup_mma_wait(0, deps=[dp])
-    ds_op = _operand(p * (dp - gl.expand_dims(delta, 1)), dq_layout, k_ring.dtype)
-    dq = warpgroup_mma(ds_op, box_tile(k_box), dq, is_async=True)
-    dq, ds_op = warpgroup_mma_wait(0, deps=[dq, ds_op])
-    _release(j, io, b, h, n_blocks, PRODUCER)
-    return dq
+def _stream(res_descs, res_boxes, res_bar, io, b, h, start, n_blocks, mask,
+            PRODUCER: gl.constexpr, DKDV: gl.constexpr, KV_GROUP: gl.constexpr,
+            HAS_MASK: gl.constexpr):
+    """``feed`` of the kernel's walk: the dK/dV kernel's over the query heads of kv head ``h``,
+    the dQ kernel's over the kv head of query head ``h``."""
+    HEADS: gl.constexpr = KV_GROUP if DKDV else 1
+    if KV_GROUP == 1:
+        h0 = h
+    elif DKDV:
+        h0 = h * KV_GROUP
+    else:
+        h0 = h // KV_GROUP
+    walk, n_items = walk_of(mask[1], h0, n_blocks, HEADS, HAS_MASK)
+    feed(res_descs, res_boxes, res_bar, io, b, h, start, walk, n_items, PRODUCER, HEADS,
+         HAS_MASK)
 
 
 @gluon.jit
-def _dq_part(c: gl.constexpr, res_boxes, res_bar, outs, io, stats, b, h, start_m, S, n_blocks,
-             qk_scale, softmax_scale, rope, PRODUCER: gl.constexpr, HAS_ROPE: gl.constexpr,
-             INTERLEAVED: gl.constexpr):
-    """Part ``c``'s queries (resident Q, dO) over all key blocks; dQ out through the Q box
-    (turned back by Geo-RoPE with ``HAS_ROPE``)."""
-    q_boxes, g_boxes = res_boxes
-    lse2_ptr, delta_ptr = _stats_rows(stats, b, h)
-    ROWS: gl.constexpr = q_boxes.shape[2]
-    HEAD_DIM: gl.constexpr = q_boxes.shape[4]
-    k_ring = io[1][0]
-    BLOCK_N: gl.constexpr = k_ring.shape[2]
-    s_layout: gl.constexpr = mma_layout(gl.num_warps(), BLOCK_N)
-    dq_layout: gl.constexpr = mma_layout(gl.num_warps(), HEAD_DIM)
-    gl.static_assert(ROWS == 16 * gl.num_warps(), "4 warps per 64 query rows")
-    row0 = start_m + c * ROWS
-    rows = row0 + gl.arange(0, ROWS, layout=gl.SliceLayout(1, s_layout))
-    lse2 = gl.load(lse2_ptr + rows)
-    delta = gl.load(delta_ptr + rows)
-    q = box_tile(q_boxes.index(c))
-    g = box_tile(g_boxes.index(c))
-    dq = gl.zeros([ROWS, HEAD_DIM], gl.float32, dq_layout)
-    mbarrier.wait(res_bar, 0)
-    n_full = S // BLOCK_N
-    for j in range(n_full):
-        dq = _dq_step(j, q, g, dq, lse2, delta, qk_scale, S, io, b, h, n_blocks, False,
-                      PRODUCER, s_layout, dq_layout)
-    if n_full < n_blocks:
-        dq = _dq_step(n_full, q, g, dq, lse2, delta, qk_scale, S, io, b, h, n_blocks, True,
-                      PRODUCER, s_layout, dq_layout)
-    _grads_out((dq * softmax_scale,), (q_boxes.index(c),), outs, b, row0, h, rope,
-               0 if HAS_ROPE else -1, INTERLEAVED)
-
-
-@gluon.jit
-def _allocate(res_descs, descs, PARTS: gl.constexpr, STAGES: gl.constexpr):
-    """``(resident boxes [PARTS, 1, rows, 1, D], io, resident barrier)`` in shared memory; io:
-    the streamed pair's descriptors, ring of ``STAGES`` slots, "ready" and "empty" barriers."""
-    a, b = res_descs
-    c, d = descs
-    res = (gl.allocate_shared_memory(a.dtype, [PARTS] + a.block_type.shape, a.layout),
-           gl.allocate_shared_memory(b.dtype, [PARTS] + b.block_type.shape, b.layout))
-    ring = (gl.allocate_shared_memory(c.dtype, [STAGES] + c.block_type.shape, c.layout),
-            gl.allocate_shared_memory(d.dtype, [STAGES] + d.block_type.shape, d.layout))
-    layout: gl.constexpr = mbarrier.MBarrierLayout()
-    res_bar = gl.allocate_shared_memory(gl.int64, [1], layout)
-    ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], layout)
-    empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], layout)
-    mbarrier.init(res_bar, count=1)
-    for i in gl.static_range(STAGES):
-        mbarrier.init(ready.index(i), count=1)
-        mbarrier.init(empty.index(i), count=PARTS)
-    return res, (descs, ring, ready, empty), res_bar
-
-
-@gluon.jit
-def _run(res_descs, descs, outs, stats, S, qk_scale, softmax_scale, rope, DKDV: gl.constexpr,
-         STAGES: gl.constexpr, WARP_SPECIALIZE: gl.constexpr, CONSUMER_REGS: gl.constexpr,
-         PRODUCER_REGS: gl.constexpr, HAS_ROPE: gl.constexpr, INTERLEAVED: gl.constexpr):
+def _run(res_descs, descs, outs, stats, S, qk_scale, softmax_scale, rope, mask_args,
+         DKDV: gl.constexpr, STAGES: gl.constexpr, WARP_SPECIALIZE: gl.constexpr,
+         CONSUMER_REGS: gl.constexpr, PRODUCER_REGS: gl.constexpr, HAS_ROPE: gl.constexpr,
+         INTERLEAVED: gl.constexpr, KV_GROUP: gl.constexpr, HAS_MASK: gl.constexpr,
+         SPAN: gl.constexpr):
     """A kernel: ``_part`` over its resident rows, in one partition or 2 beside a producer."""
     PARTS: gl.constexpr = 2 if WARP_SPECIALIZE else 1
     h = gl.program_id(1)
     b = gl.program_id(2)
     start = gl.program_id(0) * (PARTS * res_descs[0].block_type.shape[1])
-    res, io, res_bar = _allocate(res_descs, descs, PARTS, STAGES)
+    res, io, res_bar = allocate(res_descs, descs, PARTS, STAGES)
     n_blocks = gl.cdiv(S, descs[0].block_type.shape[1])
+    table, maps, GROUP_L, G, stride_mb, stride_mapb = mask_args
+    if HAS_MASK:
+        # the batch's table; the program's row of its block map, 2 lists of 1 + n_blocks each
+        mask = (table + b.to(gl.int64) * stride_mb,
+                maps + b.to(gl.int64) * stride_mapb + gl.program_id(0) * (2 + 2 * n_blocks),
+                GROUP_L, G)
+    else:
+        mask = (table, maps, GROUP_L, G)
     if WARP_SPECIALIZE:
         gl.warp_specialize([
-            (_dkdv_part if DKDV else _dq_part, (0, res, res_bar, outs, io, stats, b, h, start,
-                                                S, n_blocks, qk_scale, softmax_scale, rope,
-                                                True, HAS_ROPE, INTERLEAVED)),
-            (_dkdv_part if DKDV else _dq_part, (1, res, res_bar, outs, io, stats, b, h, start,
-                                                S, n_blocks, qk_scale, softmax_scale, rope,
-                                                True, HAS_ROPE, INTERLEAVED)),
-            (_feed, (res_descs, res, res_bar, io, b, h, start, n_blocks, True))],
+            (_dkdv_part if DKDV else dq_part, (0, res, res_bar, outs, io, stats, b, h, start, S,
+                                               n_blocks, qk_scale, softmax_scale, rope, mask,
+                                               True, HAS_ROPE, INTERLEAVED, KV_GROUP, HAS_MASK,
+                                               SPAN)),
+            (_dkdv_part if DKDV else dq_part, (1, res, res_bar, outs, io, stats, b, h, start, S,
+                                               n_blocks, qk_scale, softmax_scale, rope, mask,
+                                               True, HAS_ROPE, INTERLEAVED, KV_GROUP, HAS_MASK,
+                                               SPAN)),
+            (_stream, (res_descs, res, res_bar, io, b, h, start, n_blocks, mask, True, DKDV,
+                       KV_GROUP, HAS_MASK))],
             [4, 1], [CONSUMER_REGS, PRODUCER_REGS])
     else:
-        _feed(res_descs, res, res_bar, io, b, h, start, n_blocks, False)
+        _stream(res_descs, res, res_bar, io, b, h, start, n_blocks, mask, False, DKDV, KV_GROUP,
+                HAS_MASK)
         # constexpr arguments go by name: a tuple would carry them as runtime values
         args = (0, res, res_bar, outs, io, stats, b, h, start, S, n_blocks, qk_scale,
-                softmax_scale, rope)
+                softmax_scale, rope, mask)
         if DKDV:
-            _dkdv_part(*args, PRODUCER=False, HAS_ROPE=HAS_ROPE, INTERLEAVED=INTERLEAVED)
+            _dkdv_part(*args, PRODUCER=False, HAS_ROPE=HAS_ROPE, INTERLEAVED=INTERLEAVED,
+                       KV_GROUP=KV_GROUP, HAS_MASK=HAS_MASK, SPAN=SPAN)
         else:
-            _dq_part(*args, PRODUCER=False, HAS_ROPE=HAS_ROPE, INTERLEAVED=INTERLEAVED)
+            dq_part(*args, PRODUCER=False, HAS_ROPE=HAS_ROPE, INTERLEAVED=INTERLEAVED,
+                    KV_GROUP=KV_GROUP, HAS_MASK=HAS_MASK, SPAN=SPAN)
 
 
 @gluon.jit
 def attention_bwd_dkdv_kernel(
-    # TMA descriptors over (B, S, H, D) 16-bit tensors, boxes [1, BLOCK_N / PARTS, 1, D] (k,
-    # v, dk, dv), [1, BLOCK_M, 1, D] (q, dout); a program per (BLOCK_N keys, head, batch)
+    # TMA descriptors over (B, S, H_kv, D) 16-bit tensors (k, v, dk, dv; boxes [1, BLOCK_N /
+    # PARTS, 1, D]) and (B, S, H, D) ones (q, dout; [1, BLOCK_M, 1, D]); a program per
+    # (BLOCK_N keys, kv head, batch)
     k_desc, v_desc, dk_desc, dv_desc, q_desc, g_desc,
     # pointers
     lse2_ptr, delta_ptr,            # (B, H, S_PAD) float32: attention_bwd_stats_kernel's
     cos_ptr, sin_ptr,               # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit
                                     # pair stride; else any pointers, never read
+    mask_ptr, map_ptr,              # HAS_MASK: int8 (B or 1, G, G) table, int32 block map of
+                                    # this tile with keys on the rows (..attention.blocks)
     # sizes
     S, S_PAD,                       # tokens per sequence; the stats' row length
-    # strides (elements) of the tables: batch, token
-    stride_tb, stride_ts,
+    GROUP_L, G,                     # HAS_MASK: tokens per group, groups (G GROUP_L = S)
+    # strides (elements) of the tables: batch, token; of the mask's table and map: batch
+    stride_tb, stride_ts, stride_mb, stride_mapb,
     # scalars
     qk_scale,                       # softmax_scale * log2(e), > 0
     softmax_scale,                  # c, applied to dk in the epilogue
@@ -338,27 +285,36 @@ def attention_bwd_dkdv_kernel(
     # the tile already sits in shared memory, instead of a pass over all of dk afterwards.
     HAS_ROPE: gl.constexpr,
     INTERLEAVED: gl.constexpr,      # HAS_ROPE: pairs (2p, 2p+1), else rotate-half
+    KV_GROUP: gl.constexpr,         # query heads per kv head (H / H_kv)
+    HAS_MASK: gl.constexpr,         # a group mask: the query blocks of the block map's row
+    SPAN: gl.constexpr,             # HAS_MASK: masks.column_span(GROUP_L, BLOCK_M)
     num_warps: gl.constexpr,        # one partition: BLOCK_N / 16; ws: 4 (consumer 0)
 ):
     table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
     _run((k_desc, v_desc), (q_desc, g_desc), (dk_desc, dv_desc), (lse2_ptr, delta_ptr, S_PAD),
-         S, qk_scale, softmax_scale, (table, S), True, STAGES, WARP_SPECIALIZE, CONSUMER_REGS,
-         PRODUCER_REGS, HAS_ROPE, INTERLEAVED)
+         S, qk_scale, softmax_scale, (table, S),
+         (mask_ptr, map_ptr, GROUP_L, G, stride_mb, stride_mapb), True, STAGES,
+         WARP_SPECIALIZE, CONSUMER_REGS, PRODUCER_REGS, HAS_ROPE, INTERLEAVED, KV_GROUP,
+         HAS_MASK, SPAN)
 
 
 @gluon.jit
 def attention_bwd_dq_kernel(
-    # TMA descriptors over (B, S, H, D) 16-bit tensors, boxes [1, BLOCK_M / PARTS, 1, D] (q,
-    # dout, dq), [1, BLOCK_N, 1, D] (k, v); a program per (BLOCK_M queries, head, batch)
+    # TMA descriptors over (B, S, H, D) 16-bit tensors (q, dout, dq; boxes [1, BLOCK_M /
+    # PARTS, 1, D]) and (B, S, H_kv, D) ones (k, v; [1, BLOCK_N, 1, D]); a program per
+    # (BLOCK_M queries, head, batch)
     q_desc, g_desc, dq_desc, k_desc, v_desc,
     # pointers
     lse2_ptr, delta_ptr,            # (B, H, S_PAD) float32: attention_bwd_stats_kernel's
     cos_ptr, sin_ptr,               # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit
                                     # pair stride; else any pointers, never read
+    mask_ptr, map_ptr,              # HAS_MASK: int8 (B or 1, G, G) table, int32 block map of
+                                    # this tile (..attention.blocks)
     # sizes
     S, S_PAD,                       # tokens per sequence; the stats' row length
-    # strides (elements) of the tables: batch, token
-    stride_tb, stride_ts,
+    GROUP_L, G,                     # HAS_MASK: tokens per group, groups (G GROUP_L = S)
+    # strides (elements) of the tables: batch, token; of the mask's table and map: batch
+    stride_tb, stride_ts, stride_mb, stride_mapb,
     # scalars
     qk_scale,                       # softmax_scale * log2(e), > 0
     softmax_scale,                  # c, applied to dq in the epilogue
@@ -369,9 +325,14 @@ def attention_bwd_dq_kernel(
     PRODUCER_REGS: gl.constexpr,    # ws: registers per thread of the producer warp
     HAS_ROPE: gl.constexpr,         # as the dK/dV kernel's, for dQ
     INTERLEAVED: gl.constexpr,      # HAS_ROPE: pairs (2p, 2p+1), else rotate-half
+    KV_GROUP: gl.constexpr,         # query heads per kv head: K, V of head h // KV_GROUP
+    HAS_MASK: gl.constexpr,         # a group mask: the key blocks of the block map's row
+    SPAN: gl.constexpr,             # HAS_MASK: masks.column_span(GROUP_L, BLOCK_N)
     num_warps: gl.constexpr,        # one partition: BLOCK_M / 16; ws: 4 (consumer 0)
 ):
     table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
     _run((q_desc, g_desc), (k_desc, v_desc), (dq_desc,), (lse2_ptr, delta_ptr, S_PAD), S,
-         qk_scale, softmax_scale, (table, S), False, STAGES, WARP_SPECIALIZE, CONSUMER_REGS,
-         PRODUCER_REGS, HAS_ROPE, INTERLEAVED)
+         qk_scale, softmax_scale, (table, S),
+         (mask_ptr, map_ptr, GROUP_L, G, stride_mb, stride_mapb), False, STAGES,
+         WARP_SPECIALIZE, CONSUMER_REGS, PRODUCER_REGS, HAS_ROPE, INTERLEAVED, KV_GROUP,
+         HAS_MASK, SPAN)

@@ -1,10 +1,11 @@
 """Launcher of the Gluon attention backward (sm_90): no autograd; inputs validated with asserts
 (``.tokens.supported`` says whether a tensor can take this path at all).
 
-Three launches: the row statistics (``.backward_stats``: lse2, delta, padded), then dK/dV and
-dQ (``.backward``). The gradients match ``..attention.launch.attention_backward``: ``(dq, dk,
-dv)`` contiguous ``(B, S, H, D)`` in the tokens' dtype, with geometry with respect to the
-unrotated q and k (the epilogues turn dq and dk back).
+Three launches: the row statistics (``.backward_stats``: lse2, delta, padded, per query head),
+then dK/dV and dQ (``.backward``), each with the block map of its own tile under a group mask
+(``..attention.blocks``). The gradients match ``..attention.launch.attention_backward``:
+``(dq, dk, dv)`` contiguous, shapes of q, k, v (GQA: k, v with ``H_kv`` heads), in the tokens'
+dtype, with geometry with respect to the unrotated q and k (the epilogues turn dq and dk back).
 """
 from __future__ import annotations
 
@@ -12,10 +13,12 @@ import math
 
 import torch
 
+from ..attention.blocks import block_map
 from .._launch import LOG2E, MAX_GRID_YZ, cdiv, device_guard, tma_addressable
 from .backward import attention_bwd_dkdv_kernel, attention_bwd_dq_kernel
 from .backward_stats import attention_bwd_stats_kernel
 from .backward_tiles import GluonBackwardTiles, gluon_backward_tiles
+from .masks import column_span
 from .geometry import check_geometry, geometry_args
 from .tokens import GL_DTYPES, token_descriptor
 
@@ -37,73 +40,117 @@ def _stats(dout, out, lse, dlse, rows: int, pad: int):
     return lse2, delta, s_pad
 
 
-def _check(dout, q, k, v, out, lse, softmax_scale, dlse, geometry) -> None:
-    assert q.dim() == 4 and q.shape == k.shape == v.shape == out.shape == dout.shape, (
-        q.shape, k.shape, v.shape, out.shape, dout.shape)
+def _check(dout, q, k, v, out, lse, softmax_scale, dlse, geometry, groups) -> None:
+    assert q.dim() == 4 and q.shape == out.shape == dout.shape, (q.shape, out.shape, dout.shape)
+    assert k.dim() == 4 and k.shape == v.shape, (k.shape, v.shape)
+    B, S, H, D = q.shape
+    H_kv = k.shape[2]
+    assert k.shape == (B, S, H_kv, D) and H_kv > 0 and H % H_kv == 0, (q.shape, k.shape)
     assert q.dtype in GL_DTYPES, q.dtype
     assert all(x.dtype == q.dtype for x in (k, v, out, dout)), "one token dtype"
     assert all(x.device == q.device for x in (k, v, out, dout, lse)), "one device"
     assert math.isfinite(softmax_scale) and softmax_scale > 0, softmax_scale
-    B, S, H, D = q.shape
     assert D in (64, 128), D
     assert B <= MAX_GRID_YZ and H <= MAX_GRID_YZ, (B, H)
     assert lse.shape == (B, H, S) and lse.dtype == torch.float32 and lse.is_contiguous(), (
         lse.shape, lse.dtype, lse.stride())
     assert dlse is None or (dlse.shape == (B, H, S) and dlse.device == q.device), dlse
     check_geometry(q, geometry)
+    if groups is not None:
+        table, group_size = groups
+        assert table.dtype == torch.int8 and table.is_contiguous() and table.dim() == 3, (
+            table.dtype, table.stride())
+        G = table.shape[-1]
+        assert table.shape[0] in (1, B) and table.shape[1] == G, (table.shape, B)
+        assert table.device == q.device and group_size > 0 and G * group_size == S, (
+            table.device, G, group_size, S)
+
+
+def _mask_args(groups, S: int, rows: int, cols: int, rows_are_keys: bool):
+    """``(mask_ptr, map_ptr, GROUP_L, G, stride_mb, stride_mapb)`` and ``SPAN`` of a kernel
+    whose programs own ``rows`` tokens and loop over blocks of ``cols``: the table and its
+    block map (batch strides 0 for one shared table); all None (constexpr, no argument of the
+    compiled kernel) without a mask."""
+    if groups is None:
+        return (None,) * 6, 0
+    table, group_size = groups
+    blocks = block_map(table, group_size, S, rows, cols, rows_are_keys)
+    shared = table.shape[0] == 1
+    strides = (0, 0) if shared else (table.stride(0), blocks.stride(0))
+    return (table, blocks, group_size, table.shape[-1], *strides), column_span(group_size, cols)
 
 
 def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tensor,
                              v: torch.Tensor, out: torch.Tensor, lse: torch.Tensor,
                              softmax_scale: float, dlse: torch.Tensor | None = None,
-                             tiles: GluonBackwardTiles | None = None, geometry=None):
-    """Gradients of full softmax attention (q and k as the forward used them, rotated).
+                             tiles: GluonBackwardTiles | None = None, geometry=None,
+                             groups=None):
+    """Gradients of softmax attention (q and k as the forward used them, rotated), full or
+    under a group mask.
 
     Args:
         dout: ``(B, S, H, D)`` gradient of out.
-        q, k, v: ``(B, S, H, D)``, one shape and dtype (bfloat16 or float16), D 64 or 128, any
-            batch/sequence/head strides with the last dim contiguous and 16-byte aligned
-            strides and base (``.tokens.supported``); dout and out likewise.
+        q: ``(B, S, H, D)``; k, v: ``(B, S, H_kv, D)`` with ``H_kv`` dividing H (GQA: query
+            head h reads kv head ``h // (H / H_kv)``); one dtype (bfloat16 or float16), D 64 or
+            128, any batch/sequence/head strides with the last dim contiguous and 16-byte
+            aligned strides and base (``.tokens.supported``); dout and out likewise.
         out: ``(B, S, H, D)`` the forward's output. lse: ``(B, H, S)`` float32 contiguous, the
-            forward's ``logsumexp(c q k^T, -1)`` (natural log).
+            forward's ``logsumexp(c q k^T, -1)`` over the allowed keys (natural log; -inf for
+            a query with none, whose gradients are then 0).
         softmax_scale: ``c`` in ``softmax(c q k^T)``, finite and > 0.
         dlse: ``(B, H, S)`` gradient of lse (any float dtype), or None (lse not used).
-        tiles: default ``gluon_backward_tiles(D, q.dtype, S)``.
+        tiles: default ``gluon_backward_tiles(D, q.dtype, S, masked=groups is not None)``.
         geometry: ``(rays, pose, ray_freqs, pose_freqs, num_views, interleaved)`` by which q
             and k were rotated (``paiworld.reference.geo_rope``; ``.geometry``): dq and dk are
             then the gradients with respect to the unrotated q and k. None: plain attention.
+        groups: ``(table, group_size)``: int8 ``(B or 1, G, G)`` contiguous on q's device,
+            ``G * group_size == S``, ``table[b, i, j]`` nonzero when the queries of group i
+            may attend to the keys of group j (the forward's mask); None: full attention.
 
     Returns:
-        ``(dq, dk, dv)``: ``(B, S, H, D)`` contiguous in q's dtype.
+        ``(dq, dk, dv)``: dq ``(B, S, H, D)``, dk and dv ``(B, S, H_kv, D)``, contiguous in q's
+        dtype.
     """
-    _check(dout, q, k, v, out, lse, softmax_scale, dlse, geometry)
+    _check(dout, q, k, v, out, lse, softmax_scale, dlse, geometry, groups)
     B, S, H, D = q.shape
-    dq, dk, dv = (torch.empty((B, S, H, D), dtype=q.dtype, device=q.device) for _ in range(3))
+    H_kv = k.shape[2]
+    dq = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
+    dk, dv = (torch.empty((B, S, H_kv, D), dtype=q.dtype, device=q.device) for _ in range(2))
     if B * S * H == 0:
         return dq, dk, dv
     assert all(tma_addressable(x) for x in (dout, q, k, v, out)), "not TMA-addressable"
     if tiles is None:
-        tiles = gluon_backward_tiles(D, q.dtype, S)
+        tiles = gluon_backward_tiles(D, q.dtype, S, masked=groups is not None)
     tiles.check(D, q.element_size())
     if dlse is not None:
         dlse = dlse.to(torch.float32).contiguous()
-    scales = (softmax_scale * LOG2E, softmax_scale)
     with device_guard(q):
         pad = max(tiles.dkdv_block_m, tiles.dq_block_m, tiles.delta_rows)
         lse2, delta, s_pad = _stats(dout, out, lse, dlse, tiles.delta_rows, pad)
         cos, sin, stride_tb, stride_ts, interleaved = geometry_args(geometry, lse)
-        common = (cos, sin, S, s_pad, stride_tb, stride_ts, *scales)
-        ws = dict(WARP_SPECIALIZE=tiles.kernel == "ws", CONSUMER_REGS=tiles.consumer_regs,
-                  PRODUCER_REGS=tiles.producer_regs, HAS_ROPE=geometry is not None,
-                  INTERLEAVED=interleaved, maxnreg=tiles.maxnreg)
+        meta = dict(WARP_SPECIALIZE=tiles.kernel == "ws", CONSUMER_REGS=tiles.consumer_regs,
+                    PRODUCER_REGS=tiles.producer_regs, HAS_ROPE=geometry is not None,
+                    INTERLEAVED=interleaved, KV_GROUP=H // H_kv, HAS_MASK=groups is not None,
+                    maxnreg=tiles.maxnreg)
+
+        def args(rows: int, cols: int, rows_are_keys: bool):
+            """The kernels' arguments after the descriptors, and their meta-parameters."""
+            (table, blocks, group_l, G, stride_mb, stride_mapb), span = _mask_args(
+                groups, S, rows, cols, rows_are_keys)
+            return (lse2, delta, cos, sin, table, blocks, S, s_pad, group_l, G, stride_tb,
+                    stride_ts, stride_mb, stride_mapb, softmax_scale * LOG2E,
+                    softmax_scale), dict(meta, SPAN=span)
+
         m, n = tiles.dkdv_block_m, tiles.dkdv_block_n // tiles.parts
-        attention_bwd_dkdv_kernel[(cdiv(S, tiles.dkdv_block_n), H, B)](
+        rest, kw = args(tiles.dkdv_block_n, tiles.dkdv_block_m, True)
+        attention_bwd_dkdv_kernel[(cdiv(S, tiles.dkdv_block_n), H_kv, B)](
             *(token_descriptor(x, n) for x in (k, v, dk, dv)),
-            token_descriptor(q, m), token_descriptor(dout, m), lse2, delta, *common,
-            STAGES=tiles.dkdv_stages, num_warps=tiles.dkdv_warps, **ws)
+            token_descriptor(q, m), token_descriptor(dout, m), *rest,
+            STAGES=tiles.dkdv_stages, num_warps=tiles.dkdv_warps, **kw)
         m, n = tiles.dq_block_m // tiles.parts, tiles.dq_block_n
+        rest, kw = args(tiles.dq_block_m, tiles.dq_block_n, False)
         attention_bwd_dq_kernel[(cdiv(S, tiles.dq_block_m), H, B)](
             *(token_descriptor(x, m) for x in (q, dout, dq)),
-            token_descriptor(k, n), token_descriptor(v, n), lse2, delta, *common,
-            STAGES=tiles.dq_stages, num_warps=tiles.dq_warps, **ws)
+            token_descriptor(k, n), token_descriptor(v, n), *rest,
+            STAGES=tiles.dq_stages, num_warps=tiles.dq_warps, **kw)
     return dq, dk, dv

@@ -3,14 +3,12 @@ rings, wgmma (``warpgroup_mma``) for both products, FlashAttention-3's intra-war
 warp specialisation (a TMA producer warp, consumer warpgroups).
 
 Math per batch ``b`` and head ``h`` over ``S`` tokens (k arrives rotated by Geo-RoPE; q too,
-or with ``HAS_ROPE`` each consumer rotates its Q tile, ``rotation.py``; then this is plain
-full softmax attention):
+or with ``HAS_ROPE`` each consumer rotates its Q tile, ``rotation.py``):
 
-    s   = c q k^T                       (c = softmax_scale > 0)
-    lse = logsumexp(s, -1)              (natural log, float32, ``(B, H, S)``)
-    out = exp(s - lse) v
+    s = c q k^T  (c = softmax_scale > 0),  lse = logsumexp(s, -1),  out = exp(s - lse) v
 
-Online softmax over key blocks in base 2, with ``qk_scale = c log2(e)``:
+(lse natural log, float32, ``(B, H, S)``). Online softmax over key blocks in base 2, with
+``qk_scale = c log2(e)``:
 
     m' = max(m, qk_scale * rowmax(q k^T)),   p = 2^(qk_scale q k^T - m'),
     alpha = 2^(m - m'),   l' = alpha l + rowsum(p),   o' = alpha o + p v,
@@ -26,6 +24,11 @@ tokens; key columns past S get ``s = -inf`` (block 0 and a partial last block, b
 the loop), and zero V rows add nothing. The output tile goes out through the Q tile's shared
 memory (its last reader, the final Q K^T wgmma, has completed) with one TMA store.
 
+With ``HAS_MASK`` a group table (``masks.py``) and its block map for this tile
+(``..attention.blocks``) set the loop: producer and consumers walk the program's key blocks,
+every pair allowed then some, as one sequence of ring uses (their phases agree however long it
+is; an empty row uses none: out = 0, lse = -inf), masking the first and the partly allowed.
+
 Per warpgroup of 64 query rows the key loop is pipelined across the two products:
 
     iteration j:  issue S_j = Q K_j^T (async);  issue O += P_{j-1} V_{j-1} (async);
@@ -35,20 +38,17 @@ Per warpgroup of 64 query rows the key loop is pipelined across the two products
                   O *= alpha_j.
 
 ``gl.warp_specialize`` runs ``CONSUMERS`` consumer warpgroups (the default partition and
-``CONSUMERS - 1`` workers, 4 warps each, one 64-row Q tile each) and a 1-warp producer that
-loads the Q tiles and streams K and V through rings of ``STAGES`` slots. K and V have separate
-barriers (S_j starts once K_j lands). Each slot has a "ready" barrier (count 1: the producer's
-``expect`` counts the bytes of one box) and an "empty" barrier (count ``CONSUMERS``: every
-consumer arrives once per use, after the wgmma reading it completed). The producer waits
-"empty" with the flipped phase, so the first pass over the ring does not block (a fresh
-barrier's previous phase counts as complete). Register budgets move to the consumers with
-``setmaxnreg`` (the launch's ``maxnreg`` sets the total). With ``PINGPONG`` the consumers issue
-their wgmmas in turn (``_ws_step``).
+``CONSUMERS - 1`` workers, one 64-row Q tile each) and a 1-warp producer that loads the Q tiles
+and streams K and V through rings of ``STAGES`` slots, with separate barriers (S_j starts once
+K_j lands): per slot a "ready" barrier (count 1: the producer's ``expect`` counts one box's
+bytes) and an "empty" one (count ``CONSUMERS``: each consumer arrives once per use, after the
+wgmma reading it completed), which the producer waits with the flipped phase, so the first pass
+over the ring does not block. ``setmaxnreg`` moves registers to the consumers (the launch's
+``maxnreg`` sets the total). With ``PINGPONG`` the consumers issue their wgmmas in turn.
 
 With ``HAS_ROPE`` a consumer rotates its Q tile in shared memory between the Q barrier and its
-first wgmma (the other consumers' tiles and the K/V loads are not held up); with
-``SAVE_Q_ROT`` it also stores the rotated tile (one TMA store, waited for before the epilogue
-reuses the tile's shared memory) for a backward that reads rotated q.
+first wgmma (the other tiles and the K/V loads are not held up); with ``SAVE_Q_ROT`` it also
+stores it (one TMA store, waited for before the epilogue reuses the tile) for the backward.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
@@ -56,36 +56,40 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
                                                               tma, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
+from .masks import finite_max, listed_block, listed_row, mask_scores, row_stats
 from .tile_ops import box_tile, issue_nt, mma_layout
 from .rotation import rotate_tile
 
 __all__ = ["attention_fwd_ws_kernel"]
 
 _LN2 = gl.constexpr(0.6931471805599453)
+# _softmax_step's masks: none, keys past S, or (_PAIRS + SPAN) masks.py's pair test.
+_ALL, _TAIL, _PAIRS = gl.constexpr(0), gl.constexpr(1), gl.constexpr(2)
 
 
 @gluon.jit
-def _load_box(desc, box, bar, b, row, h):
-    """TMA copy of the box at token ``row`` of batch ``b``, head ``h``; ``bar`` completes when
-    its bytes have landed (``expect`` is this phase's one arrival)."""
-    mbarrier.expect(bar, desc.block_type.nbytes)
-    tma.async_copy_global_to_shared(desc, [b, row, h, 0], bar, box)
-
-
-@gluon.jit
-def _softmax_step(s, m_i, l_i, qk_scale, start_n, S, MASKED: gl.constexpr,
+def _softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED: gl.constexpr,
                   s_layout: gl.constexpr, o_layout: gl.constexpr, dtype: gl.constexpr):
     """One key block of the online softmax: ``(p, alpha, m', l')`` for raw scores ``s``
     (q k^T, float32), with p in the token dtype as the A operand of the P V wgmma and alpha in
-    the rows of the O accumulator. ``MASKED``: keys at or past S get -inf (block 0 and a
-    partial last block; full blocks skip the compare and select)."""
+    the rows of the O accumulator. ``MASKED``: ``_TAIL``: keys at or past S get -inf (block 0
+    and a partial last block; full blocks, ``_ALL``, skip the compare and select); ``_PAIRS +
+    SPAN``: so do the pairs the mask forbids (``mask``: ``(groups, row0)``, ``masks.py``), and
+    rows with no allowed key yet subtract 0, not their -inf max."""
     BLOCK_N: gl.constexpr = s.shape[1]
-    if MASKED:
-        cols = start_n + gl.arange(0, BLOCK_N, layout=gl.SliceLayout(0, s_layout))
-        s = gl.where(gl.expand_dims(cols < S, 0), s, float("-inf"))
-    m_new = gl.maximum(m_i, gl.max(s, axis=1) * qk_scale)
-    p = gl.exp2(s * qk_scale - gl.expand_dims(m_new, 1))
-    alpha = gl.exp2(m_i - m_new)
+    if MASKED >= _PAIRS:
+        groups, row0 = mask
+        s = mask_scores(s, groups, row0, start_n, MASKED - _PAIRS, False)
+        m_new = gl.maximum(m_i, gl.max(s, axis=1) * qk_scale)
+        m_use = finite_max(m_new)
+    else:
+        if MASKED == _TAIL:
+            cols = start_n + gl.arange(0, BLOCK_N, layout=gl.SliceLayout(0, s_layout))
+            s = gl.where(gl.expand_dims(cols < S, 0), s, float("-inf"))
+        m_new = gl.maximum(m_i, gl.max(s, axis=1) * qk_scale)
+        m_use = m_new
+    p = gl.exp2(s * qk_scale - gl.expand_dims(m_use, 1))
+    alpha = gl.exp2(m_i - m_use)
     l_new = l_i * alpha + gl.sum(p, axis=1)
     p = gl.convert_layout(p.to(dtype), gl.DotOperandLayout(operand_index=0, parent=o_layout,
                                                             k_width=2))
@@ -95,12 +99,15 @@ def _softmax_step(s, m_i, l_i, qk_scale, start_n, S, MASKED: gl.constexpr,
 
 @gluon.jit
 def _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S,
-              s_layout: gl.constexpr, o_layout: gl.constexpr):
+              s_layout: gl.constexpr, o_layout: gl.constexpr, HAS_MASK: gl.constexpr):
     """lse of the rows below S, and out = o / l through the Q box's shared memory and one TMA
-    store (rows past S are dropped by the hardware)."""
+    store (rows past S dropped by the hardware); ``HAS_MASK``: ``masks.row_stats``."""
     ROWS: gl.constexpr = q_box.shape[1]
     rows = row0 + gl.arange(0, ROWS, layout=gl.SliceLayout(1, s_layout))
-    lse = (m_i + gl.log2(l_i)) * _LN2
+    if HAS_MASK:
+        lse, l_i = row_stats(m_i, l_i)
+    else:
+        lse = (m_i + gl.log2(l_i)) * _LN2
     gl.store(lse_ptr + (b.to(gl.int64) * H + h) * S + rows, lse, mask=rows < S)
     inv_l = gl.convert_layout(1.0 / l_i, gl.SliceLayout(1, o_layout))
     out = o * gl.expand_dims(inv_l, 1)
@@ -111,44 +118,55 @@ def _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S,
 
 
 @gluon.jit
-def _ws_producer(descs, rings, bars, b, h, h_kv, start_m, n_blocks):
-    """The producer warp: the consumers' Q tiles (head ``h``) on one barrier, then K_j and V_j
-    (head ``h_kv``) for every key block through the rings, each slot once its previous use is
-    released by all consumers."""
-    q_desc, k_desc, v_desc = descs
-    q_boxes, k_ring, v_ring = rings
-    q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars
-    CONSUMERS: gl.constexpr = q_boxes.shape[0]
-    STAGES: gl.constexpr = k_ring.shape[0]
-    SUB_M: gl.constexpr = q_boxes.shape[2]
-    BLOCK_N: gl.constexpr = k_ring.shape[2]
-    Q_BYTES: gl.constexpr = CONSUMERS * q_desc.block_type.nbytes
-    mbarrier.expect(q_bar, Q_BYTES)
-    for c in gl.static_range(CONSUMERS):
-        tma.async_copy_global_to_shared(q_desc, [b, start_m + c * SUB_M, h, 0], q_bar,
-                                        q_boxes.index(c))
-    for j in range(n_blocks):
-        slot = j % STAGES
-        phase = (j // STAGES) & 1
-        mbarrier.wait(k_empty.index(slot), phase ^ 1)
-        _load_box(k_desc, k_ring.index(slot), k_ready.index(slot), b, j * BLOCK_N, h_kv)
-        mbarrier.wait(v_empty.index(slot), phase ^ 1)
-        _load_box(v_desc, v_ring.index(slot), v_ready.index(slot), b, j * BLOCK_N, h_kv)
+def _load_kv(j, start_n, descs, rings, bars, b, h_kv):
+    """Ring use ``j`` (slot ``j % STAGES``, whose use ``j // STAGES`` sets the phases): K, then
+    V, of keys ``start_n ..`` by TMA once all consumers released the slot; its "ready" barrier
+    completes when the box has landed (``expect``: the phase's one arrival)."""
+    STAGES: gl.constexpr = rings[1].shape[0]
+    slot = j % STAGES
+    phase = (j // STAGES) & 1
+    for i in gl.static_range(1, 3):  # K (descs, rings 1, bars 1-2), then V (2, 3-4)
+        mbarrier.wait(bars[2 * i].index(slot), phase ^ 1)
+        bar = bars[2 * i - 1].index(slot)
+        mbarrier.expect(bar, descs[i].block_type.nbytes)
+        tma.async_copy_global_to_shared(descs[i], [b, start_n, h_kv, 0], bar,
+                                        rings[i].index(slot))
 
 
 @gluon.jit
-def _ws_step(j, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, rings, bars,
+def _ws_producer(descs, rings, bars, b, h, h_kv, start_m, n_blocks, walk,
+                 HAS_MASK: gl.constexpr):
+    """The producer warp: the Q tiles (head ``h``) on one barrier, then K and V (head ``h_kv``)
+    of every key block (``HAS_MASK``: those ``walk`` lists) through the rings (``_load_kv``)."""
+    q_boxes = rings[0]
+    CONSUMERS: gl.constexpr = q_boxes.shape[0]
+    SUB_M: gl.constexpr = q_boxes.shape[2]
+    BLOCK_N: gl.constexpr = rings[1].shape[2]
+    mbarrier.expect(bars[0], CONSUMERS * descs[0].block_type.nbytes)
+    for c in gl.static_range(CONSUMERS):
+        tma.async_copy_global_to_shared(descs[0], [b, start_m + c * SUB_M, h, 0], bars[0],
+                                        q_boxes.index(c))
+    if HAS_MASK:
+        lists, n_every, n = walk
+        for j in range(n):
+            _load_kv(j, listed_block(lists, n_every, j) * BLOCK_N, descs, rings, bars, b, h_kv)
+    else:
+        for j in range(n_blocks):
+            _load_kv(j, j * BLOCK_N, descs, rings, bars, b, h_kv)
+
+
+@gluon.jit
+def _ws_step(j, start_n, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, mask, rings, bars,
              MASKED: gl.constexpr, PINGPONG: gl.constexpr, s_layout: gl.constexpr,
              o_layout: gl.constexpr, dtype: gl.constexpr):
-    """Key block ``j >= 1`` of consumer ``c``: releases K_j's slot once S_j is done and
-    V_{j-1}'s once O is. ``PINGPONG``: the consumers issue their two wgmmas in turn (c waits
-    for its turn barrier, then passes the turn to c + 1), so one's softmax overlaps the
-    others' products; consumer 0 goes first (its first wait passes on the fresh barrier)."""
+    """Ring use ``j >= 1`` (keys ``start_n ..``; ``MASKED``, ``mask``: ``_softmax_step``) of
+    consumer ``c``: frees K_j's slot once S_j is done, V_{j-1}'s once O is. ``PINGPONG``: the
+    consumers issue their two wgmmas in turn (c waits for its turn barrier, then passes it to
+    c + 1), so one's softmax overlaps the others' products; consumer 0 goes first."""
     q_boxes, k_ring, v_ring = rings
     q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars
     CONSUMERS: gl.constexpr = q_boxes.shape[0]
     STAGES: gl.constexpr = k_ring.shape[0]
-    BLOCK_N: gl.constexpr = k_ring.shape[2]
     FIRST: gl.constexpr = 1 if c == 0 else 0
     NEXT: gl.constexpr = (c + 1) % CONSUMERS
     slot = j % STAGES
@@ -163,7 +181,7 @@ def _ws_step(j, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, rings, bars,
         mbarrier.arrive(turns.index(NEXT), count=1)
     s = warpgroup_mma_wait(1, deps=[s])
     mbarrier.arrive(k_empty.index(slot), count=1)
-    p_next, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, j * BLOCK_N, S, MASKED,
+    p_next, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED,
                                             s_layout, o_layout, dtype)
     o, p = warpgroup_mma_wait(0, deps=[o, p])
     mbarrier.arrive(v_empty.index(prev), count=1)
@@ -172,18 +190,95 @@ def _ws_step(j, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, rings, bars,
 
 
 @gluon.jit
+def _ws_first(q, S, start_n, mask, qk_scale, rings, bars, MASKED: gl.constexpr,
+              s_layout: gl.constexpr, o_layout: gl.constexpr, dtype: gl.constexpr):
+    """Ring use 0 (keys ``start_n ..``): ``(p, m, l)`` of S_0 = Q K_0^T from m = -inf, l = 0."""
+    SUB_M: gl.constexpr = q.shape[0]
+    mbarrier.wait(bars[1].index(0), 0)
+    s = warpgroup_mma_wait(0, deps=[issue_nt(q, rings[1].index(0), s_layout)])
+    mbarrier.arrive(bars[2].index(0), count=1)
+    m_i = gl.full([SUB_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
+    l_i = gl.zeros([SUB_M], gl.float32, gl.SliceLayout(1, s_layout))
+    p, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED,
+                                       s_layout, o_layout, dtype)
+    return p, m_i, l_i
+
+
+@gluon.jit
+def _ws_last(p, o, n, rings, bars):
+    """O += P V of the last ring use ``n - 1``, waited for."""
+    STAGES: gl.constexpr = rings[2].shape[0]
+    last = (n - 1) % STAGES
+    mbarrier.wait(bars[3].index(last), ((n - 1) // STAGES) & 1)
+    o = warpgroup_mma(p, box_tile(rings[2].index(last)), o, is_async=True)
+    o, p = warpgroup_mma_wait(0, deps=[o, p])
+    return o
+
+
+@gluon.jit
+def _ws_all_keys(c: gl.constexpr, q, S, n_blocks, qk_scale, rings, bars, PINGPONG: gl.constexpr,
+                 s_layout: gl.constexpr, o_layout: gl.constexpr, dtype: gl.constexpr):
+    """``(o, m, l)`` of consumer ``c`` over every key block (ring use j: block j), block 0 and
+    a partial last block masked by S."""
+    SUB_M: gl.constexpr = q.shape[0]
+    HEAD_DIM: gl.constexpr = q.shape[1]
+    BLOCK_N: gl.constexpr = rings[1].shape[2]
+    p, m_i, l_i = _ws_first(q, S, 0, None, qk_scale, rings, bars, _TAIL, s_layout, o_layout,
+                            dtype)
+    o = gl.zeros([SUB_M, HEAD_DIM], gl.float32, o_layout)
+    n_full = S // BLOCK_N
+    for j in range(1, n_full):
+        p, o, m_i, l_i = _ws_step(j, j * BLOCK_N, c, q, p, o, m_i, l_i, qk_scale, S, None,
+                                  rings, bars, _ALL, PINGPONG, s_layout, o_layout, dtype)
+    if (n_full > 0) & (n_full < n_blocks):
+        p, o, m_i, l_i = _ws_step(n_full, n_full * BLOCK_N, c, q, p, o, m_i, l_i, qk_scale, S,
+                                  None, rings, bars, _TAIL, PINGPONG, s_layout, o_layout, dtype)
+    return _ws_last(p, o, n_blocks, rings, bars), m_i, l_i
+
+
+@gluon.jit
+def _ws_listed_keys(c: gl.constexpr, q, S, walk, mask, qk_scale, rings, bars,
+                    PAIRS: gl.constexpr, PINGPONG: gl.constexpr, s_layout: gl.constexpr,
+                    o_layout: gl.constexpr, dtype: gl.constexpr):
+    """``(o, m, l)`` of consumer ``c`` over the blocks of the program's block-map row (``walk``:
+    ``masks.listed_row``): ring use j is its item j (kind 0 first), as the producer counts.
+    The first block is masked pair by pair whatever its kind
+    (``mask``, ``PAIRS``: ``_softmax_step``), the other kind-0 blocks run unmasked. An empty
+    row touches no ring barrier: ``o = 0, m = -inf, l = 0``."""
+    SUB_M: gl.constexpr = q.shape[0]
+    HEAD_DIM: gl.constexpr = q.shape[1]
+    BLOCK_N: gl.constexpr = rings[1].shape[2]
+    lists, n_every, n = walk
+    m_i = gl.full([SUB_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
+    l_i = gl.zeros([SUB_M], gl.float32, gl.SliceLayout(1, s_layout))
+    o = gl.zeros([SUB_M, HEAD_DIM], gl.float32, o_layout)
+    if n > 0:
+        first = listed_block(lists, n_every, 0) * BLOCK_N
+        p, m_i, l_i = _ws_first(q, S, first, mask, qk_scale, rings, bars, PAIRS, s_layout,
+                                o_layout, dtype)
+        for j in range(1, n_every):
+            p, o, m_i, l_i = _ws_step(j, 0, c, q, p, o, m_i, l_i, qk_scale, S, mask, rings,
+                                      bars, _ALL, PINGPONG, s_layout, o_layout, dtype)
+        for j in range(gl.maximum(n_every, 1), n):
+            start_n = listed_block(lists, n_every, j) * BLOCK_N
+            p, o, m_i, l_i = _ws_step(j, start_n, c, q, p, o, m_i, l_i, qk_scale, S, mask,
+                                      rings, bars, PAIRS, PINGPONG, s_layout, o_layout, dtype)
+        o = _ws_last(p, o, n, rings, bars)
+    return o, m_i, l_i
+
+
+@gluon.jit
 def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.constexpr,
-                 INTERLEAVED: gl.constexpr, SAVE_Q_ROT: gl.constexpr):
+                 INTERLEAVED: gl.constexpr, SAVE_Q_ROT: gl.constexpr, PAIRS: gl.constexpr):
     """Consumer warpgroup ``c``: the 64 query rows ``start_m + 64 c`` (rotated in shared memory
-    first with ``HAS_ROPE``) through the pipelined key loop (module docstring; block 0 and a
-    partial last block masked), then its epilogue."""
-    rings, bars, outs, table, b, h, H, start_m, S, n_blocks, qk_scale = common
-    q_boxes, k_ring, v_ring = rings
-    q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars
+    first with ``HAS_ROPE``) through the pipelined key loop (module docstring; every key
+    block, or with a mask, ``PAIRS`` its ``_softmax_step`` mode, those its block-map row
+    lists), then its epilogue."""
+    rings, bars, outs, table, groups, walk, b, h, H, start_m, S, n_blocks, qk_scale = common
+    q_boxes, k_ring = rings[0], rings[1]
     o_desc, q_rot_desc, lse_ptr = outs
     gl.static_assert(c < q_boxes.shape[0], "consumer index")
     gl.static_assert(HAS_ROPE or not SAVE_Q_ROT, "SAVE_Q_ROT stores the rotated Q tile")
-    STAGES: gl.constexpr = k_ring.shape[0]
     SUB_M: gl.constexpr = q_boxes.shape[2]
     BLOCK_N: gl.constexpr = k_ring.shape[2]
     HEAD_DIM: gl.constexpr = q_boxes.shape[4]
@@ -193,73 +288,28 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
     row0 = start_m + c * SUB_M
     q_box = q_boxes.index(c)
     q = box_tile(q_box)
-    mbarrier.wait(q_bar, 0)
+    mbarrier.wait(bars[0], 0)
     if HAS_ROPE:
         rotate_tile(q, table, b, row0, S, INTERLEAVED, False)
         if SAVE_Q_ROT:
             tma.async_copy_shared_to_global(q_rot_desc, [b, row0, h, 0], q_box)
-    mbarrier.wait(k_ready.index(0), 0)
-    s = warpgroup_mma_wait(0, deps=[issue_nt(q, k_ring.index(0), s_layout)])
-    mbarrier.arrive(k_empty.index(0), count=1)
-    m_i = gl.full([SUB_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
-    l_i = gl.zeros([SUB_M], gl.float32, gl.SliceLayout(1, s_layout))
-    p, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, 0, S, True, s_layout, o_layout,
-                                       dtype)
-    o = gl.zeros([SUB_M, HEAD_DIM], gl.float32, o_layout)
-    n_full = S // BLOCK_N
-    for j in range(1, n_full):
-        p, o, m_i, l_i = _ws_step(j, c, q, p, o, m_i, l_i, qk_scale, S, rings, bars, False,
-                                  PINGPONG, s_layout, o_layout, dtype)
-    if (n_full > 0) & (n_full < n_blocks):
-        p, o, m_i, l_i = _ws_step(n_full, c, q, p, o, m_i, l_i, qk_scale, S, rings, bars, True,
-                                  PINGPONG, s_layout, o_layout, dtype)
-    last = (n_blocks - 1) % STAGES
-    mbarrier.wait(v_ready.index(last), ((n_blocks - 1) // STAGES) & 1)
-    o = warpgroup_mma(p, box_tile(v_ring.index(last)), o, is_async=True)
-    o, p = warpgroup_mma_wait(0, deps=[o, p])
+    if PAIRS != _ALL:
+        o, m_i, l_i = _ws_listed_keys(c, q, S, walk, (groups, row0), qk_scale, rings, bars,
+                                      PAIRS, PINGPONG, s_layout, o_layout, dtype)
+    else:
+        o, m_i, l_i = _ws_all_keys(c, q, S, n_blocks, qk_scale, rings, bars, PINGPONG,
+                                   s_layout, o_layout, dtype)
     if SAVE_Q_ROT:  # the epilogue overwrites the tile that the q_rot store reads
         tma.store_wait(0)
-    _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S, s_layout, o_layout)
+    _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S, s_layout, o_layout,
+              PAIRS != _ALL)
 
 
 @gluon.jit
-def attention_fwd_ws_kernel(
-    # TMA descriptors over q, k, v, out, q_rot (B, S, H, D) 16-bit: boxes [1, 64, 1, D] (q, out,
-    # q_rot), [1, BLOCK_N, 1, D] (k, v); one program per (64 CONSUMERS query rows, head, batch)
-    q_desc, k_desc, v_desc, o_desc,
-    q_rot_desc,                   # SAVE_Q_ROT: the rotated q's (else out's, never stored to)
-    # pointers
-    lse_ptr,                      # (B, H, S) float32, contiguous
-    cos_ptr, sin_ptr,             # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit
-                                  # pair stride; else any pointers, never read
-    # sizes
-    S,                            # tokens per sequence (keys and queries)
-    # strides (elements) of the tables: batch, token
-    stride_tb, stride_ts,
-    # scalars
-    qk_scale,                     # softmax_scale * log2(e), > 0
-    # meta-parameters
-    STAGES: gl.constexpr,         # slots of the K and V rings
-    CONSUMERS: gl.constexpr,      # consumer warpgroups (2 or 3), 64 query rows each
-    KV_GROUP: gl.constexpr,       # query heads per kv head (GQA): K, V of head h // KV_GROUP
-    PINGPONG: gl.constexpr,       # consumers take turns issuing their wgmmas (_ws_step)
-    # HAS_ROPE: each consumer rotates its Q tile by Geo-RoPE where the tile already sits in
-    # shared memory, so q needs no pass through the Geo-RoPE kernel (a read and a write of all
-    # of q); k still takes that pass, in the launcher, because every Q block reads every K
-    # tile and rotating K here would repeat the work once per Q block.
-    HAS_ROPE: gl.constexpr,
-    INTERLEAVED: gl.constexpr,    # HAS_ROPE: pairs (2p, 2p+1), else rotate-half
-    SAVE_Q_ROT: gl.constexpr,     # HAS_ROPE: also store the rotated Q tiles (for a backward)
-    CONSUMER_REGS: gl.constexpr,  # registers per thread of each worker consumer (setmaxnreg)
-    PRODUCER_REGS: gl.constexpr,  # registers per thread of the producer warp (setmaxnreg)
-    num_warps: gl.constexpr,      # 4: the default partition is one consumer warpgroup
-):
-    gl.static_assert(num_warps == 4, "the default partition is one consumer warpgroup")
-    SUB_M: gl.constexpr = q_desc.block_type.shape[1]
+def _allocate(q_desc, k_desc, v_desc, STAGES: gl.constexpr, CONSUMERS: gl.constexpr):
+    """``(rings, bars)``: the Q boxes and K, V rings in shared memory, and their initialised
+    barriers ``(q_bar, k_ready, k_empty, v_ready, v_empty, turns)`` (module docstring)."""
     dtype: gl.constexpr = q_desc.dtype
-    h = gl.program_id(1)
-    b = gl.program_id(2)
-    start_m = gl.program_id(0) * (CONSUMERS * SUB_M)
     q_boxes = gl.allocate_shared_memory(dtype, [CONSUMERS] + q_desc.block_type.shape,
                                         q_desc.layout)
     k_ring = gl.allocate_shared_memory(dtype, [STAGES] + k_desc.block_type.shape, k_desc.layout)
@@ -279,24 +329,72 @@ def attention_fwd_ws_kernel(
         mbarrier.init(v_empty.index(i), count=CONSUMERS)
     for i in gl.static_range(CONSUMERS):
         mbarrier.init(turns.index(i), count=1)
+    return (q_boxes, k_ring, v_ring), (q_bar, k_ready, k_empty, v_ready, v_empty, turns)
+
+
+@gluon.jit
+def attention_fwd_ws_kernel(
+    # TMA descriptors over q, k, v, out, q_rot (B, S, H, D) 16-bit: boxes [1, 64, 1, D] (q, out,
+    # q_rot), [1, BLOCK_N, 1, D] (k, v); one program per (64 CONSUMERS query rows, head, batch)
+    q_desc, k_desc, v_desc, o_desc,
+    q_rot_desc,                   # SAVE_Q_ROT: the rotated q's (else out's, never stored to)
+    # pointers
+    lse_ptr,                      # (B, H, S) float32, contiguous
+    cos_ptr, sin_ptr,             # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit
+                                  # pair stride; else any pointers, never read
+    mask_ptr, block_map_ptr,      # HAS_MASK: int8 group table (B or 1, G, G) and its int32
+                                  # block map for this tile (..attention.blocks); else unread
+    # sizes: tokens per sequence (keys and queries); HAS_MASK: per group, groups (G GROUP_L = S)
+    S, GROUP_L, G,
+    # strides (elements): cos/sin tables' batch and token, group table's and block map's batch
+    stride_tb, stride_ts, stride_mb, stride_bb,  # (the last two 0: one table for all)
+    # scalars
+    qk_scale,                     # softmax_scale * log2(e), > 0
+    # meta-parameters
+    STAGES: gl.constexpr,         # slots of the K and V rings
+    CONSUMERS: gl.constexpr,      # consumer warpgroups (2 or 3), 64 query rows each
+    KV_GROUP: gl.constexpr,       # query heads per kv head (GQA): K, V of head h // KV_GROUP
+    PINGPONG: gl.constexpr,       # consumers take turns issuing their wgmmas (_ws_step)
+    # HAS_ROPE: each consumer rotates its Q tile by Geo-RoPE in shared memory (q needs no pass
+    # through the Geo-RoPE kernel); k takes that pass, in the launcher: every Q block reads
+    # every K tile, so rotating K here would repeat the work once per Q block.
+    HAS_ROPE: gl.constexpr,
+    INTERLEAVED: gl.constexpr,    # HAS_ROPE: pairs (2p, 2p+1), else rotate-half
+    SAVE_Q_ROT: gl.constexpr,     # HAS_ROPE: also store the rotated Q tiles (for a backward)
+    HAS_MASK: gl.constexpr,       # a group mask: the key blocks its block map lists
+    GROUP_SPAN: gl.constexpr,     # HAS_MASK: masks.column_span(GROUP_L, BLOCK_N)
+    CONSUMER_REGS: gl.constexpr,  # registers per thread of each worker consumer (setmaxnreg)
+    PRODUCER_REGS: gl.constexpr,  # registers per thread of the producer warp (setmaxnreg)
+    num_warps: gl.constexpr,      # 4: the default partition is one consumer warpgroup
+):
+    gl.static_assert(num_warps == 4, "the default partition is one consumer warpgroup")
+    SUB_M: gl.constexpr = q_desc.block_type.shape[1]
+    h = gl.program_id(1)
+    b = gl.program_id(2)
+    start_m = gl.program_id(0) * (CONSUMERS * SUB_M)
+    rings, bars = _allocate(q_desc, k_desc, v_desc, STAGES, CONSUMERS)
     n_blocks = gl.cdiv(S, k_desc.block_type.shape[1])
-    rings = (q_boxes, k_ring, v_ring)
-    bars = (q_bar, k_ready, k_empty, v_ready, v_empty, turns)
     table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
-    common = (rings, bars, (o_desc, q_rot_desc, lse_ptr), table, b, h, gl.num_programs(1),
-              start_m, S, n_blocks, qk_scale)
-    producer_args = ((q_desc, k_desc, v_desc), rings, bars, b, h, h // KV_GROUP, start_m,
-                     n_blocks)
+    walk = ((block_map_ptr, 0), 0, 0)  # HAS_MASK: this program's row of the block map
+    if HAS_MASK:
+        walk = listed_row(block_map_ptr, b, stride_bb, gl.program_id(0), n_blocks)
+    groups = (mask_ptr + b.to(gl.int64) * stride_mb, GROUP_L, G)
+    common = (rings, bars, (o_desc, q_rot_desc, lse_ptr), table, groups, walk, b, h,
+              gl.num_programs(1), start_m, S, n_blocks, qk_scale)
+    descs = (q_desc, k_desc, v_desc)
+    PAIRS: gl.constexpr = _PAIRS + GROUP_SPAN if HAS_MASK else _ALL
     if CONSUMERS == 2:
         gl.warp_specialize([
-            (_ws_consumer, (0, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),
-            (_ws_consumer, (1, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),
-            (_ws_producer, producer_args)], [4, 1], [CONSUMER_REGS, PRODUCER_REGS])
+            (_ws_consumer, (0, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT, PAIRS)),
+            (_ws_consumer, (1, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT, PAIRS)),
+            (_ws_producer, (descs, rings, bars, b, h, h // KV_GROUP, start_m, n_blocks, walk,
+                            HAS_MASK))], [4, 1], [CONSUMER_REGS, PRODUCER_REGS])
     else:
         gl.static_assert(CONSUMERS == 3, "2 or 3 consumer warpgroups")
         gl.warp_specialize([
-            (_ws_consumer, (0, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),
-            (_ws_consumer, (1, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),
-            (_ws_consumer, (2, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT)),
-            (_ws_producer, producer_args)], [4, 4, 1],
+            (_ws_consumer, (0, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT, PAIRS)),
+            (_ws_consumer, (1, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT, PAIRS)),
+            (_ws_consumer, (2, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT, PAIRS)),
+            (_ws_producer, (descs, rings, bars, b, h, h // KV_GROUP, start_m, n_blocks, walk,
+                            HAS_MASK))], [4, 4, 1],
             [CONSUMER_REGS, CONSUMER_REGS, PRODUCER_REGS])

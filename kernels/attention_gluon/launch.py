@@ -5,7 +5,9 @@ The outputs match ``..attention.launch.attention_forward``: out ``(B, S, H, D)``
 the tokens' dtype and lse ``(B, H, S)`` float32 contiguous (natural log), and with geometry the
 rotated q and k where asked, so the Triton backward can consume them. With geometry k goes
 through the Geo-RoPE kernel (``..geo_rope.launch.geo_rope_forward``) and the attention kernel
-rotates each Q tile itself (``HAS_ROPE``).
+rotates each Q tile itself (``HAS_ROPE``). A group mask (``groups``, as the Triton launcher
+takes it) goes to the kernel as its table and the block map of the kernel's tile
+(``..attention.blocks.block_map``: query rows per program x keys per block).
 """
 from __future__ import annotations
 
@@ -14,13 +16,42 @@ import math
 import torch
 
 from .._launch import LOG2E, MAX_GRID_YZ, cdiv, device_guard, tma_addressable
+from ..attention.blocks import block_map
 from ..geo_rope.launch import geo_rope_forward
 from .forward import attention_fwd_ws_kernel
 from .geometry import check_geometry, geometry_args
+from .masks import column_span
 from .tiles import GluonAttentionTiles, gluon_attention_tiles
 from .tokens import GL_DTYPES, supported, token_descriptor
 
 __all__ = ["gluon_attention_forward", "supported"]
+
+
+def _check_groups(q, groups) -> None:
+    """Asserts that ``groups`` (or None) is a group mask of tokens like q: an int8 ``(B or 1,
+    G, G)`` contiguous table on q's device and a group size with ``G * group_size == S``."""
+    if groups is None:
+        return
+    table, group_size = groups
+    B, S = q.shape[:2]
+    assert isinstance(group_size, int) and group_size > 0, group_size
+    assert table.dtype == torch.int8 and table.is_contiguous(), (table.dtype, table.stride())
+    assert table.dim() == 3 and table.shape[0] in (1, B), table.shape
+    assert table.shape[1] == table.shape[2] == S // group_size, (table.shape, S, group_size)
+    assert S % group_size == 0 and table.device == q.device, (S, group_size, table.device)
+
+
+def _mask_args(groups, S: int, tiles: GluonAttentionTiles, like: torch.Tensor):
+    """``(pointers, (group_size, G), batch strides, GROUP_SPAN)`` of the kernel's group mask:
+    the table and its block map for the kernel's tile; ``like`` stands in (never read) without
+    one."""
+    if groups is None:
+        return (like, like), (1, 1), (0, 0), 0
+    table, group_size = groups
+    blocks = block_map(table, group_size, S, tiles.block_m, tiles.block_n)
+    strides = (0, 0) if table.shape[0] == 1 else (table.stride(0), blocks.stride(0))
+    return ((table, blocks), (group_size, table.shape[-1]), strides,
+            column_span(group_size, tiles.block_n))
 
 
 def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:
@@ -39,9 +70,9 @@ def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -
 
 
 def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentionTiles,
-            geometry) -> None:
+            geometry, groups) -> None:
     """One launch of the kernel on TMA-addressable q, k, v (k rotated where geometry is given);
-    ``q_rot`` None: the rotated Q tiles are not stored."""
+    ``q_rot`` None: the rotated Q tiles are not stored; ``groups`` None: no mask."""
     B, S, H, D = q.shape
     rows = tiles.q_rows
     o_desc = token_descriptor(out, rows)
@@ -49,20 +80,24 @@ def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentio
              token_descriptor(v, tiles.block_n), o_desc,
              o_desc if q_rot is None else token_descriptor(q_rot, rows))
     cos, sin, stride_tb, stride_ts, interleaved = geometry_args(geometry, lse)
+    mask_ptrs, mask_sizes, mask_strides, span = _mask_args(groups, S, tiles, lse)
     grid = (cdiv(S, tiles.block_m), H, B)
     attention_fwd_ws_kernel[grid](
-        *descs, lse, cos, sin, S, stride_tb, stride_ts, softmax_scale * LOG2E,
+        *descs, lse, cos, sin, *mask_ptrs, S, *mask_sizes, stride_tb, stride_ts, *mask_strides,
+        softmax_scale * LOG2E,
         STAGES=tiles.stages, CONSUMERS=tiles.consumers, KV_GROUP=H // k.shape[2],
         PINGPONG=tiles.pingpong,
         HAS_ROPE=geometry is not None, INTERLEAVED=interleaved, SAVE_Q_ROT=q_rot is not None,
+        HAS_MASK=groups is not None, GROUP_SPAN=span,
         CONSUMER_REGS=tiles.consumer_regs, PRODUCER_REGS=tiles.producer_regs,
         num_warps=tiles.num_warps, maxnreg=tiles.maxnreg)
 
 
 def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
                             softmax_scale: float, tiles: GluonAttentionTiles | None = None,
-                            geometry=None, save_rotated: bool = False):
-    """Full softmax attention forward of q and k as given, or rotated by Geo-RoPE.
+                            geometry=None, save_rotated: bool = False, groups=None):
+    """Softmax attention forward of q and k as given, or rotated by Geo-RoPE, over all keys or
+    those a group mask allows.
 
     Args:
         q: ``(B, S, H, D)``; k, v: ``(B, S, H_kv, D)`` with ``H_kv`` dividing ``H`` (GQA:
@@ -71,7 +106,8 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
             16-byte aligned strides and base (``supported``; k need not be with geometry: it
             is rotated into a new contiguous tensor).
         softmax_scale: ``c`` in ``softmax(c q k^T)``, finite and > 0.
-        tiles: default ``gluon_attention_tiles(D, q.dtype, S)``.
+        tiles: default ``gluon_attention_tiles(D, q.dtype, S, group_size)`` (group_size None
+            without a mask).
         geometry: ``(rays, pose, ray_freqs, pose_freqs, num_views, interleaved)``: rotate q and
             k by Geo-RoPE (``paiworld.reference.geo_rope``) with rays ``(B, S, 3)``, pose
             ``(B, V, 12)`` (``V = num_views`` dividing S), ray_freqs and pose_freqs
@@ -79,15 +115,21 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
             pair layout. k goes through the Geo-RoPE kernel, q is rotated in the attention
             kernel. None: q and k arrive rotated.
         save_rotated: also return the rotated q and k (needs geometry).
+        groups: ``(table, group_size)``: the int8 ``(B or 1, G, G)`` contiguous table (on q's
+            device, ``G * group_size == S``) of which group of ``group_size`` tokens attends
+            to which (``table[b, i, j] != 0``: the queries of group i may attend to the keys
+            of group j); None: no mask.
 
     Returns:
         ``(out, lse)``: out ``(B, S, H, D)`` contiguous in q's dtype, lse ``(B, H, S)`` float32
         contiguous, ``lse = logsumexp(c q_r k_r^T, -1)`` (natural log; q_r, k_r the rotated
-        q and k, or q and k themselves without geometry). With ``save_rotated``
+        q and k, or q and k themselves without geometry) over the allowed keys; a query with
+        no allowed key gets lse = -inf and out = 0. With ``save_rotated``
         ``(out, lse, q_rot, k_rot)``: q_rot and k_rot (shapes of q and k) contiguous in q's
         dtype.
     """
     _check_inputs(q, k, v, softmax_scale, geometry, save_rotated)
+    _check_groups(q, groups)
     B, S, H, D = q.shape
     out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, S), dtype=torch.float32, device=q.device)
@@ -100,5 +142,6 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
             k = geo_rope_forward(k, None, *geometry, False)[0]
         assert all(tma_addressable(x) for x in (q, k, v)), "q, k, v: not TMA-addressable"
         _launch(q, k, v, out, lse, q_rot, softmax_scale,
-                gluon_attention_tiles(D, q.dtype, S) if tiles is None else tiles, geometry)
+                gluon_attention_tiles(D, q.dtype, S, None if groups is None else groups[1])
+                if tiles is None else tiles, geometry, groups)
     return (out, lse, q_rot, k) if save_rotated else (out, lse)

@@ -93,13 +93,19 @@ def maxnreg(producer_regs: int, consumer_regs: int, consumers: int) -> int:
     return (producer_regs + consumers * consumer_regs) // (consumers + 1)
 
 
-def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int) -> GluonAttentionTiles:
+def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int,
+                          group_size: int | None = None) -> GluonAttentionTiles:
     """The tiles for heads of width ``D`` (64 or 128), ``dtype`` tokens (bfloat16 or float16)
-    and sequences of ``S`` tokens."""
+    and sequences of ``S`` tokens, with a group mask of ``group_size`` tokens per group (None:
+    no mask). Groups narrower than a key block (their pair test walks three or more groups
+    per block, ``masks.py``) take 2 consumers at D 64: at 3 the consumers' 160 registers
+    spill."""
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     block_n = 128
     if D == 128:
         consumers, stages, pingpong = 2, 2, True
+    elif group_size is not None and group_size < block_n:
+        consumers, stages, pingpong = 2, 3, True
     else:
         consumers, stages, pingpong = 3, 3, True
     n_blocks = max(1, cdiv(S, block_n))

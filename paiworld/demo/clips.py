@@ -5,8 +5,9 @@ DiT's inputs for this rank's frames of a batch (``_model_inputs``).
 
 The expensive parts, the rendered clips and the teacher's features, go through the data
 cache (``cache.load_or_build``; ``--cache-dir``, ``--no-cache``): the clips keyed by the scene
-config, the clip counts, the seed and the render batch; the features by the clips' key, the
-teacher, the codec patch and the device type (the teacher runs on the run's device). The
+config, the clip counts, the seed, the render batch and the device type (the clips render on
+the run's device, whose float32 arithmetic may differ from the CPU's in the last bits); the
+features by the clips' key, the teacher, the codec patch and the device type. The
 codec fit, the latents and the conditioning are recomputed from them on every run (cheap),
 so ``--context-frames`` is not part of any key.
 """
@@ -32,21 +33,23 @@ _RENDER_BATCH = 16
 
 
 def _render_pool(num: int, scene_cfg: SceneConfig, generator: torch.Generator,
-                 bar=None) -> dict:
-    """``num`` clips drawn from ``generator`` in batches of 16 (``bar``: advanced per clip)."""
+                 device, bar=None) -> dict:
+    """``num`` clips drawn from ``generator`` in batches of 16, rendered on ``device`` and
+    returned on the CPU (``bar``: advanced per clip)."""
     parts = []
     for i in range(0, num, _RENDER_BATCH):
-        parts.append(generate_clips(min(_RENDER_BATCH, num - i), scene_cfg, generator))
+        clip = generate_clips(min(_RENDER_BATCH, num - i), scene_cfg, generator, device=device)
+        parts.append({k: v.cpu() for k, v in clip.items()})
         if bar is not None:
             bar.update(parts[-1]["rgb"].shape[0])
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 
-def _held_out_clips(num: int, scene_cfg: SceneConfig, seed: int, bar=None) -> dict:
-    """The run's ``num`` held-out clips for ``seed`` (the first ``k`` of them are the same
-    for every ``num >= k``)."""
+def _held_out_clips(num: int, scene_cfg: SceneConfig, seed: int, device, bar=None) -> dict:
+    """The run's ``num`` held-out clips for ``seed``, rendered on ``device`` (the first ``k`` of
+    them are the same for every ``num >= k``)."""
     return _render_pool(num, scene_cfg, torch.Generator().manual_seed(seed + EVAL_SEED_OFFSET),
-                        bar)
+                        device, bar)
 
 
 def _grids(image_size: int, dit_patch: int | None = None):
@@ -107,13 +110,14 @@ def _model_inputs(batch: dict, image_hw, token_grid) -> dict:
                 action_maps=pdist.shard_frames(batch["cond"], 3))
 
 
-def _render_clips(args, scene_cfg: SceneConfig) -> dict[str, torch.Tensor]:
-    """The training pool and the held-out clips, flat (``train/<key>``, ``held_out/<key>``)."""
+def _render_clips(args, scene_cfg: SceneConfig, device) -> dict[str, torch.Tensor]:
+    """The training pool and the held-out clips rendered on ``device``, flat (``train/<key>``,
+    ``held_out/<key>``) on the CPU."""
     with progress(args.train_clips + args.eval_clips, _bars_enabled(args), "render",
                   "clip") as bar:
         train = _render_pool(args.train_clips, scene_cfg,
-                             torch.Generator().manual_seed(args.seed), bar)
-        held_out = _held_out_clips(args.eval_clips, scene_cfg, args.seed, bar)
+                             torch.Generator().manual_seed(args.seed), device, bar)
+        held_out = _held_out_clips(args.eval_clips, scene_cfg, args.seed, device, bar)
     return {**{f"train/{k}": v for k, v in train.items()},
             **{f"held_out/{k}": v for k, v in held_out.items()}}
 
@@ -135,9 +139,11 @@ def _build_data(args, device):
     directory, write = _cache_dir(args), pdist.is_main_process()
     clip_settings = {"scene": asdict(scene_cfg), "train_clips": args.train_clips,
                      "eval_clips": args.eval_clips, "seed": args.seed,
-                     "eval_seed_offset": EVAL_SEED_OFFSET, "render_batch": _RENDER_BATCH}
+                     "eval_seed_offset": EVAL_SEED_OFFSET, "render_batch": _RENDER_BATCH,
+                     "render_device": torch.device(device).type}
     flat, clips_file = cache.load_or_build(directory, "clips", clip_settings,
-                                     lambda: _render_clips(args, scene_cfg), write=write)
+                                           lambda: _render_clips(args, scene_cfg, device),
+                                           write=write)
     clips = {part: {k.split("/", 1)[1]: v for k, v in flat.items() if k.startswith(part + "/")}
              for part in ("train", "held_out")}
     codec = PatchCodec.fit(clips["train"]["rgb"], CODEC_PATCH)

@@ -56,7 +56,7 @@ def _held_out_data(ckpt: dict, run: argparse.Namespace, device: torch.device) ->
     codec = PatchCodec(**ckpt["codec"])
     latent_grid, _, token_grid = _grids(H, ckpt["model_config"]["patch_size"])
     with progress(run.eval_clips, _bars_enabled(run), "render", "clip") as bar:
-        clips = _held_out_clips(run.eval_clips, scene_cfg, run.seed, bar)
+        clips = _held_out_clips(run.eval_clips, scene_cfg, run.seed, device, bar)
     held_out = _prepare(clips, codec, None, token_grid, latent_grid, run.context_frames,
                         device)
     return dict(held_out=held_out, codec=codec, image_hw=(H, W), token_grid=token_grid)

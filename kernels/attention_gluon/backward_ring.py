@@ -1,0 +1,182 @@
+"""What the two Gluon attention backward kernels (``.backward``) share: the walk of a program's
+streamed blocks, the TMA ring that carries them, the row statistics and the epilogue store.
+
+A program owns resident rows (keys in dK/dV, queries in dQ) and streams a list of blocks of the
+other axis, its walk, through a ring of ``STAGES`` slots: item ``t`` of the walk sits in slot
+``t % STAGES`` and is that slot's use ``t // STAGES`` (the barrier phases). The producer side
+(``feed``, ``release``) and the consumers map ``t`` to the same ``(head, block)`` by
+``walk_item``, so they agree on the list however long it is (zero items included).
+
+A walk is ``(h0, n_per, n_every, lists, n_blocks)``: ``HEADS`` heads ``h0 ..`` (dK/dV under GQA:
+the query heads of its kv head; else one), ``n_per`` blocks each. Without a mask these are all
+``n_blocks`` loop blocks in order; with one (``HAS_MASK``), the program's row of the block map
+(``..attention.blocks``, ``lists``: its kind-0 list, the kind-1 list ``1 + n_blocks`` further):
+first the ``n_every`` fully allowed blocks, then the partly allowed ones, for each head.
+"""
+from triton.experimental import gluon
+from triton.experimental.gluon import language as gl
+from triton.experimental.gluon.language.nvidia.hopper import fence_async_shared, mbarrier, tma
+
+from .rotation import rotate_values
+from .tile_ops import box_tile
+
+__all__ = ["walk_of", "walk_block", "walk_item", "load_block", "feed", "release", "stats_rows",
+           "stats_cols", "operand", "grads_out", "allocate"]
+
+
+@gluon.jit
+def walk_of(lists, h0, n_blocks, HEADS: gl.constexpr, HAS_MASK: gl.constexpr):
+    """``(walk, n_items)`` of a program (module docstring); ``lists``: with ``HAS_MASK`` its row
+    of the batch's block map (int32 pointer), else unused."""
+    if HAS_MASK:
+        n_every = gl.load(lists)
+        n_per = n_every + gl.load(lists + 1 + n_blocks)
+    else:
+        n_every = n_blocks
+        n_per = n_blocks
+        lists = n_blocks  # a function returns no None; never read without a mask
+    n_items = n_per if HEADS == 1 else HEADS * n_per
+    return (h0, n_per, n_every, lists, n_blocks), n_items
+
+
+@gluon.jit
+def walk_block(i, walk, HAS_MASK: gl.constexpr):
+    """The loop block of position ``i`` (``< n_per``) of a head's part of ``walk``."""
+    h0, n_per, n_every, lists, n_blocks = walk
+    if HAS_MASK:
+        # kind 0 at lists[1 + i], kind 1 at lists[2 + n_blocks + i - n_every]
+        j = gl.load(lists + 1 + i + (i >= n_every).to(gl.int32) * (1 + n_blocks - n_every))
+    else:
+        j = i
+    return j
+
+
+@gluon.jit
+def walk_item(t, walk, HEADS: gl.constexpr, HAS_MASK: gl.constexpr):
+    """``(head, block)`` of item ``t`` of ``walk``: the head whose rows it streams and the index
+    of its loop block."""
+    h0, n_per, n_every, lists, n_blocks = walk
+    if HEADS == 1:
+        head = h0
+        i = t
+    else:
+        g = t // gl.maximum(n_per, 1)
+        head = h0 + g
+        i = t - g * n_per
+    return head, walk_block(i, walk, HAS_MASK)
+
+
+@gluon.jit
+def load_block(io, t, slot, b, walk, HEADS: gl.constexpr, HAS_MASK: gl.constexpr):
+    """Item ``t`` of ``walk`` (both boxes) into ring slot ``slot`` by TMA, on its "ready"
+    barrier: ``expect`` (this phase's one arrival) counts the bytes of the two boxes."""
+    descs, rings, ready, empty = io
+    ROWS: gl.constexpr = rings[0].shape[2]
+    head, j = walk_item(t, walk, HEADS, HAS_MASK)
+    bar = ready.index(slot)
+    mbarrier.expect(bar, descs[0].block_type.nbytes + descs[1].block_type.nbytes)
+    for i in gl.static_range(2):
+        tma.async_copy_global_to_shared(descs[i], [b, j * ROWS, head, 0], bar,
+                                        rings[i].index(slot))
+
+
+@gluon.jit
+def feed(res_descs, res_boxes, res_bar, io, b, h, start, walk, n_items, PRODUCER: gl.constexpr,
+         HEADS: gl.constexpr, HAS_MASK: gl.constexpr):
+    """The resident pair of every part (``[PARTS, 1, rows, 1, D]`` boxes of head ``h``, part
+    ``c`` at token ``start + c rows``; one ``expect`` of all their bytes), then the walk's
+    items: all, each once both consumers released its slot (``PRODUCER``: the producer warp),
+    or the first ``STAGES`` (one partition: ``release`` loads the rest)."""
+    STAGES: gl.constexpr = io[1][0].shape[0]
+    PARTS: gl.constexpr = res_boxes[0].shape[0]
+    ROWS: gl.constexpr = res_boxes[0].shape[2]
+    mbarrier.expect(res_bar, PARTS * (res_descs[0].block_type.nbytes
+                                      + res_descs[1].block_type.nbytes))
+    for c in gl.static_range(PARTS):
+        for i in gl.static_range(2):
+            tma.async_copy_global_to_shared(res_descs[i], [b, start + c * ROWS, h, 0], res_bar,
+                                            res_boxes[i].index(c))
+    for t in range(n_items if PRODUCER else gl.minimum(n_items, STAGES)):
+        if PRODUCER:
+            mbarrier.wait(io[3].index(t % STAGES), ((t // STAGES) & 1) ^ 1)
+        load_block(io, t, t % STAGES, b, walk, HEADS, HAS_MASK)
+
+
+@gluon.jit
+def release(t, io, b, walk, n_items, PRODUCER: gl.constexpr, HEADS: gl.constexpr,
+            HAS_MASK: gl.constexpr):
+    """Slot ``t % STAGES`` is read no more by this partition: arrive on its "empty" barrier
+    (``PRODUCER``), or refill it with item ``t + STAGES`` behind a CTA barrier."""
+    STAGES: gl.constexpr = io[1][0].shape[0]
+    if PRODUCER:
+        mbarrier.arrive(io[3].index(t % STAGES), count=1)
+    else:
+        gl.thread_barrier()
+        if t + STAGES < n_items:
+            load_block(io, t + STAGES, t % STAGES, b, walk, HEADS, HAS_MASK)
+
+
+@gluon.jit
+def stats_rows(stats, b, h, HEADS: gl.constexpr):
+    """The (b, h) rows of the ``(B, H, S_PAD)`` lse2 and delta (int64 offset); ``H`` is grid
+    axis 1 times ``HEADS`` (the query heads per program head)."""
+    lse2_ptr, delta_ptr, S_PAD = stats
+    if HEADS == 1:
+        base = (b.to(gl.int64) * gl.num_programs(1) + h) * S_PAD
+    else:
+        base = (b.to(gl.int64) * (gl.num_programs(1) * HEADS) + h) * S_PAD
+    return lse2_ptr + base, delta_ptr + base
+
+
+@gluon.jit
+def stats_cols(stats, j, BLOCK_M: gl.constexpr, layout: gl.constexpr):
+    """``(lse2, delta)`` of query block ``j`` along the columns of ``layout`` (padded rows)."""
+    lse2_ptr, delta_ptr = stats
+    cols = j * BLOCK_M + gl.arange(0, BLOCK_M, layout=gl.SliceLayout(0, layout))
+    return gl.load(lse2_ptr + cols), gl.load(delta_ptr + cols)
+
+
+@gluon.jit
+def operand(x, acc_layout: gl.constexpr, dtype: gl.constexpr):
+    """Float32 tile ``x`` in ``dtype`` as the register A operand of a wgmma into ``acc_layout``."""
+    layout: gl.constexpr = gl.DotOperandLayout(operand_index=0, parent=acc_layout, k_width=2)
+    return gl.convert_layout(x.to(dtype), layout)
+
+
+@gluon.jit
+def grads_out(grads, boxes, descs, b, row, h, rope, ROTATE: gl.constexpr,
+              INTERLEAVED: gl.constexpr):
+    """Float32 tiles ``grads`` out through the resident ``boxes``, one TMA store each; tile
+    ``ROTATE`` (-1: none) turned back by Geo-RoPE first (``rope``: ``(table, S)``; tokens
+    ``row ..`` of batch ``b``)."""
+    for i in gl.static_range(len(grads)):
+        grad = grads[i]
+        if i == ROTATE:
+            table, S = rope
+            grad = rotate_values(grad, table, b, row, S, INTERLEAVED, True)
+        box_tile(boxes[i]).store(grad.to(descs[i].dtype))
+    fence_async_shared()
+    for i in gl.static_range(len(grads)):
+        tma.async_copy_shared_to_global(descs[i], [b, row, h, 0], boxes[i])
+    tma.store_wait(0)
+
+
+@gluon.jit
+def allocate(res_descs, descs, PARTS: gl.constexpr, STAGES: gl.constexpr):
+    """``(resident boxes [PARTS, 1, rows, 1, D], io, resident barrier)`` in shared memory; io:
+    the streamed pair's descriptors, ring of ``STAGES`` slots, "ready" and "empty" barriers."""
+    a, b = res_descs
+    c, d = descs
+    res = (gl.allocate_shared_memory(a.dtype, [PARTS] + a.block_type.shape, a.layout),
+           gl.allocate_shared_memory(b.dtype, [PARTS] + b.block_type.shape, b.layout))
+    ring = (gl.allocate_shared_memory(c.dtype, [STAGES] + c.block_type.shape, c.layout),
+            gl.allocate_shared_memory(d.dtype, [STAGES] + d.block_type.shape, d.layout))
+    layout: gl.constexpr = mbarrier.MBarrierLayout()
+    res_bar = gl.allocate_shared_memory(gl.int64, [1], layout)
+    ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], layout)
+    empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], layout)
+    mbarrier.init(res_bar, count=1)
+    for i in gl.static_range(STAGES):
+        mbarrier.init(ready.index(i), count=1)
+        mbarrier.init(empty.index(i), count=PARTS)
+    return res, (descs, ring, ready, empty), res_bar
