@@ -473,39 +473,40 @@ def test_gluon_masked_saves_rotated_and_feeds_itself():
 
 
 _MASKED_COMPILE = """
-import dataclasses, torch
+import dataclasses, os, torch
 import paiworld
 from benchmarks.ptxas_report import compile_only, log_usage, ptxas_log, serialised_wgmma
 from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
 from paiworld.kernels.attention_gluon.tiles import gluon_attention_tiles
 S = 3600
-for D in (64, 128):
-    for dtype, group_size, rope, kv, pingpong in (
-            (torch.bfloat16, 1200, "", 2, True), (torch.float16, 100, "il", 1, True),
-            (torch.bfloat16, 16, "half", 1, False), (torch.float16, 3600, "", 8, False)):
-        q = torch.empty(1, S, 8, D, dtype=dtype)
-        k = torch.empty(1, S, 8 // kv, D, dtype=dtype)
-        geometry = None
-        if rope:
-            geometry = (torch.empty(1, S, 3), torch.empty(1, 3, 12),
-                        *paiworld.geo_rope_frequencies(D), 3, rope == "il")
-        G = S // group_size
-        groups = (torch.ones(1, G, G, dtype=torch.int8), group_size)
-        tiles = dataclasses.replace(gluon_attention_tiles(D, dtype, S, group_size),
-                                    pingpong=pingpong)
-        compiled = []
-        with compile_only(compiled):
-            gluon_attention_forward(q, k, k, D ** -0.5, tiles, geometry, bool(rope), groups)
-        for name, _, c in compiled:
-            if name != "attention_fwd_ws_kernel":
-                continue
-            log = ptxas_log(c.asm["ptx"])
-            regs, spills = log_usage(log)
-            serial = serialised_wgmma(log)
-            stack = "0 bytes stack frame" not in log
-            print(f"D{D} {str(dtype)[6:]} G{group_size} rope {rope or '-'} gqa {kv} "
-                  f"pingpong {int(pingpong)} regs {regs} spill {spills} stack {int(stack)} "
-                  f"smem {c.metadata.shared} serial {int(serial)}")
+cases = [(D, *case) for D in (64, 128) for case in (
+    (torch.bfloat16, 1200, "", 2, True), (torch.float16, 100, "il", 1, True),
+    (torch.bfloat16, 16, "half", 1, False), (torch.float16, 3600, "", 8, False))]
+cases = cases[int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
+for D, dtype, group_size, rope, kv, pingpong in cases:
+    q = torch.empty(1, S, 8, D, dtype=dtype)
+    k = torch.empty(1, S, 8 // kv, D, dtype=dtype)
+    geometry = None
+    if rope:
+        geometry = (torch.empty(1, S, 3), torch.empty(1, 3, 12),
+                    *paiworld.geo_rope_frequencies(D), 3, rope == "il")
+    G = S // group_size
+    groups = (torch.ones(1, G, G, dtype=torch.int8), group_size)
+    tiles = dataclasses.replace(gluon_attention_tiles(D, dtype, S, group_size),
+                                pingpong=pingpong)
+    compiled = []
+    with compile_only(compiled):
+        gluon_attention_forward(q, k, k, D ** -0.5, tiles, geometry, bool(rope), groups)
+    for name, _, c in compiled:
+        if name != "attention_fwd_ws_kernel":
+            continue
+        log = ptxas_log(c.asm["ptx"])
+        regs, spills = log_usage(log)
+        serial = serialised_wgmma(log)
+        stack = "0 bytes stack frame" not in log
+        print(f"D{D} {str(dtype)[6:]} G{group_size} rope {rope or '-'} gqa {kv} "
+              f"pingpong {int(pingpong)} regs {regs} spill {spills} stack {int(stack)} "
+              f"smem {c.metadata.shared} serial {int(serial)}")
 """
 
 

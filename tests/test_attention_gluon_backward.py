@@ -381,7 +381,7 @@ def test_gluon_backward_after_gluon_forward():
 # rotate-half), query heads per kv head, group size (0: no mask), dtype, name, registers,
 # spill bytes, shared memory bytes, and whether ptxas serialised or waited on wgmmas.
 _COMPILE = """
-import torch
+import os, torch
 import paiworld
 from benchmarks.ptxas_report import compile_only, log_usage, ptxas_log, serialised_wgmma
 from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
@@ -397,6 +397,7 @@ cases += [(m, d, S, r, g, gs, dt) for m in ("ws", "pipelined") for d in (64, 128
                                   (3600, 0, 1, 30, bf16), (3600, 0, 1, 12, fp16),
                                   (3600, 0, 1, 1200, bf16), (3600, 0, 2, 100, fp16),
                                   (3600, 1, 8, 300, bf16), (3600, 2, 2, 0, bf16))]
+cases = cases[int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
 for kernel, D, S, rope, ratio, gs, dt in cases:
     q = torch.empty(1, S, 8, D, dtype=dt)
     k = torch.empty(1, S, 8 // ratio, D, dtype=dt)

@@ -110,18 +110,26 @@ def assert_backward_paths_agree(forward, inputs, grads, names) -> None:
 
 
 def sm90_compile_lines(script: str, cwd, count: int) -> list[str]:
-    """The `` regs `` lines that the compile-only ``script`` (Python source) prints, run in a
-    subprocess without the Triton interpreter (which would take over the jit functions Gluon
-    borrows from Triton), from ``cwd``; skips when Triton's bundled ptxas is missing, fails
-    unless the script exits cleanly with ``count`` such lines."""
+    """The `` regs `` lines that the compile-only ``script`` (Python source) prints, run without
+    the Triton interpreter (which would take over the jit functions Gluon borrows from Triton)
+    from ``cwd``, in one subprocess per core (at most 4) at once: the script compiles the
+    cases ``cases[COMPILE_SHARD::COMPILE_SHARDS]`` of its list (environment variables). Skips
+    when Triton's bundled ptxas is missing; fails unless every subprocess exits cleanly and
+    ``count`` lines come back in all."""
     from benchmarks import ptxas_report
 
     if not os.path.exists(ptxas_report._PTXAS):
         pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
-    run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
-                         text=True, timeout=900, cwd=cwd)
-    lines = [line for line in run.stdout.splitlines() if " regs " in line]
-    assert run.returncode == 0 and len(lines) == count, run.stdout + run.stderr[-4000:]
+    shards = max(1, min(4, os.cpu_count() or 1))
+    runs = [subprocess.Popen([sys.executable, "-c", script], cwd=cwd, text=True,
+                             env={**env, "COMPILE_SHARD": str(i), "COMPILE_SHARDS": str(shards)},
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            for i in range(shards)]
+    outputs = [run.communicate(timeout=900) for run in runs]
+    report = "".join(out + err[-4000:] for out, err in outputs)
+    assert all(run.returncode == 0 for run in runs), report
+    lines = [line for out, _ in outputs for line in out.splitlines() if " regs " in line]
+    assert len(lines) == count, report
     return lines
