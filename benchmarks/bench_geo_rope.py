@@ -85,28 +85,29 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     peers = [("eager reference", reference.geo_rope_qk),
              ("torch.compile(reference)", _compiled_reference())]
+    extra = []  # peers of the round trip only
     if device.type == "cuda":
         from paiworld.kernels.geo_rope.op import geo_rope_qk
 
         peers.insert(0, ("triton", geo_rope_qk))
-        peers.insert(1, ("ops.geo_rope_qk (triton)",
-                         functools.partial(ops.geo_rope_qk, backend="triton")))
+        extra = [("ops.geo_rope_qk (triton)",
+                  functools.partial(ops.geo_rope_qk, backend="triton"))]
     elif "cpp" in ops.available_backends("geo_rope_qk", device):
         peers.insert(0, ("cpp", functools.partial(ops.geo_rope_qk, backend="cpp")))
     S = V * L
     shape = f"B{B} S{S} H{H} D{D}"
     out = []
-    variants = [("fwd", _forward_fn, True, False), ("bwd", _backward_fn, True, False),
-                ("fwd+bwd", _round_trip_fn, True, False)]
+    # (label, timed function, interleaved, packed qkv, tensors moved, peers)
+    variants = [("fwd", _forward_fn, True, False, 4, peers),
+                ("bwd", _backward_fn, True, False, 4, peers),
+                ("fwd+bwd", _round_trip_fn, True, False, 8, peers[:1] + extra + peers[1:])]
     if not quick:
-        variants += [("fwd rotate-half", _forward_fn, False, False),
-                     ("fwd qkv-slices", _forward_fn, True, True)]
-    for label, make, interleaved, packed in variants:
+        variants += [("fwd rotate-half", _forward_fn, False, False, 4, peers),
+                     ("fwd qkv-slices", _forward_fn, True, True, 4, peers)]
+    for label, make, interleaved, packed, tensors, variant_peers in variants:
         q, k, geo = _inputs(B, V, L, H, D, dtype, device, packed)
-        nbytes = (8.0 if label == "fwd+bwd" else 4.0) * q.numel() * q.element_size()
-        for name, impl in peers:
-            if name.startswith("ops.") and label != "fwd+bwd":
-                continue
+        nbytes = float(tensors) * q.numel() * q.element_size()
+        for name, impl in variant_peers:
             fn = make(impl, q, k, geo, V, interleaved)
             out.append(Case("geo_rope_qk", label, shape, dtype_name(dtype), name, fn,
                             bytes=nbytes, peak_memory=label.startswith("fwd")))

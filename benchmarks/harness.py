@@ -65,6 +65,14 @@ def dtype_name(dtype: torch.dtype) -> str:
     return str(dtype).replace("torch.", "")
 
 
+def relative_difference(got, want) -> float:
+    """The largest difference of ``got``'s tensors to ``want``'s (pairwise), each relative to
+    the largest magnitude of its ``want`` tensor: a tuning tool's check that a variant computes
+    what the baseline does."""
+    return max(float((g.float() - w.float()).abs().max() / w.float().abs().max())
+               for g, w in zip(got, want))
+
+
 def synchronize(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)

@@ -23,7 +23,7 @@ import dataclasses
 import torch
 
 from benchmarks import bench_geo_rope
-from benchmarks.harness import time_ms
+from benchmarks.harness import relative_difference, time_ms
 from paiworld.kernels._target import target_of
 from paiworld.kernels.attention import launch as triton_launch
 from paiworld.kernels.attention.tiles import attention_tiles
@@ -36,9 +36,7 @@ SHAPES = ((8, 3600, 40, 128), (16, 3072, 16, 64))
 
 def _versus(got, want, against: str) -> str:
     """The largest difference of dq, dk and dv to ``want``'s, relative to its largest value."""
-    diff = max(((a.float() - b.float()).abs().max() / b.float().abs().max()).item()
-               for a, b in zip(got, want))
-    return f"  rel. diff to {against} {diff:.1e}"
+    return f"  rel. diff to {against} {relative_difference(got, want):.1e}"
 
 
 def _cudnn_backward(q, k, v, dout, scale):

@@ -21,7 +21,7 @@ import argparse
 import torch
 
 from benchmarks.bench_attention_masks import _NEIGHBOURS, _flex
-from benchmarks.harness import time_ms
+from benchmarks.harness import relative_difference, time_ms
 from paiworld.kernels._target import target_of
 from paiworld.kernels.attention import launch as triton_launch
 from paiworld.kernels.attention.tiles import attention_tiles
@@ -75,13 +75,6 @@ def _flex_runs(q, k, v, dout, L, allowed):
     return fwd, fwd_bwd
 
 
-def _difference(got, want) -> float:
-    """The largest difference of ``got``'s tensors to ``want``'s, each relative to its
-    largest value."""
-    return max(float((g.float() - w.float()).abs().max() / w.float().abs().max())
-               for g, w in zip(got, want))
-
-
 def _shape_rows(name, B, G, L, allowed):
     """Printed rows of one shape."""
     S = G * L
@@ -97,7 +90,7 @@ def _shape_rows(name, B, G, L, allowed):
         if mask is not None:
             runs["flex"] = _flex_runs(q, k, v, dout, L, allowed)
         for i, step in enumerate(("fwd", "fwd+bwd")):
-            notes[(tag, step)] = _difference(runs["gluon"][i](), runs["triton"][i]())
+            notes[(tag, step)] = relative_difference(runs["gluon"][i](), runs["triton"][i]())
             for peer, fns in runs.items():
                 times[(peer, tag, step)] = time_ms(fns[i], q.device)
     density = float(allowed.float().mean())

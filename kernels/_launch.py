@@ -52,9 +52,8 @@ def direct_forward(*tensors: torch.Tensor | None) -> bool:
     ``grad``) is active, and every tensor is a plain tensor (no subclass such as DTensor or a
     functional tensor). The custom op's dispatch is most of a small op's host time; the direct
     path computes the same thing."""
-    return (not torch.compiler.is_compiling() and _get_current_dispatch_mode() is None
-            and not torch._C._are_functorch_transforms_active()
-            and all(t is None or type(t) is torch.Tensor for t in tensors))
+    return (_untraced_plain(tensors) and _get_current_dispatch_mode() is None
+            and not torch._C._are_functorch_transforms_active())
 
 
 def direct_backward(*grads: torch.Tensor | None) -> bool:
@@ -64,8 +63,14 @@ def direct_backward(*grads: torch.Tensor | None) -> bool:
     (``torch.compile``'s Dynamo, or AOTAutograd, whose ``grads`` are fake or functional tensor
     subclasses) and every incoming gradient is a plain tensor. The direct call skips the custom
     op's dispatch, a large part of a small backward's host time."""
-    return (not torch.is_grad_enabled() and not torch.compiler.is_compiling()
-            and all(g is None or type(g) is torch.Tensor for g in grads))
+    return not torch.is_grad_enabled() and _untraced_plain(grads)
+
+
+def _untraced_plain(tensors) -> bool:
+    """Dynamo is not tracing, and every tensor (None aside) is a plain ``torch.Tensor``. Asked
+    first: under Dynamo the other checks (the dispatch stack) cannot be traced."""
+    return (not torch.compiler.is_compiling()
+            and all(t is None or type(t) is torch.Tensor for t in tensors))
 
 
 def autograd_function(name: str, launch, setup_context, backward) -> type:

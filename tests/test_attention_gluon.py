@@ -216,6 +216,15 @@ def test_gluon_poisoned_outputs_are_all_written(rope):
         assert bool(torch.isfinite(lse).all()), f"B{B} S{S}: lse not all written"
 
 
+def _assert_nan_pattern(out, lse, ref_out, ref_lse) -> None:
+    """The reference has NaN, and out and lse are NaN exactly where it has."""
+    assert bool(ref_out.isnan().any())
+    assert torch.equal(out.isnan(), ref_out.isnan()), (
+        f"out: {int(out.isnan().sum())} NaN vs the reference's {int(ref_out.isnan().sum())}")
+    assert torch.equal(lse.isnan(), ref_lse.isnan()), (
+        f"lse: {int(lse.isnan().sum())} NaN vs the reference's {int(ref_lse.isnan().sum())}")
+
+
 @pytest.mark.gpu
 @hopper_only
 @pytest.mark.parametrize("where", ["q", "k", "v"])
@@ -227,11 +236,7 @@ def test_gluon_nan_in_nan_out(where):
     tensors[where][1, 5, 1, 3] = float("nan")
     out, lse = _forward(tensors["q"], tensors["k"], tensors["v"], D ** -0.5)
     ref_out, ref_lse = _reference(tensors["q"], tensors["k"], tensors["v"], D ** -0.5)
-    assert bool(ref_out.isnan().any())
-    assert torch.equal(out.isnan(), ref_out.isnan()), (
-        f"out: {int(out.isnan().sum())} NaN vs the reference's {int(ref_out.isnan().sum())}")
-    assert torch.equal(lse.isnan(), ref_lse.isnan()), (
-        f"lse: {int(lse.isnan().sum())} NaN vs the reference's {int(ref_lse.isnan().sum())}")
+    _assert_nan_pattern(out, lse, ref_out, ref_lse)
 
 
 @pytest.mark.gpu
@@ -448,11 +453,7 @@ def test_gluon_masked_nan_in_nan_out(where):
         assert bool(sees.any()) and bool(out[0, sees, 1, 3].isnan().all())
         assert not bool(out[0, :, 0].isnan().any()) and not bool(lse.isnan().any())
         return
-    assert bool(ref_out.isnan().any())
-    assert torch.equal(out.isnan(), ref_out.isnan()), (
-        f"out: {int(out.isnan().sum())} NaN vs the reference's {int(ref_out.isnan().sum())}")
-    assert torch.equal(lse.isnan(), ref_lse.isnan()), (
-        f"lse: {int(lse.isnan().sum())} NaN vs the reference's {int(ref_lse.isnan().sum())}")
+    _assert_nan_pattern(out, lse, ref_out, ref_lse)
 
 
 @pytest.mark.gpu

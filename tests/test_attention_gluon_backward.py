@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from paiworld import reference
+from paiworld.reference.cross_view_attention import token_mask
 from tests.utils import (assert_flash_close, hopper_only, poison_allocator, random_geometry,
                          sm90_compile_lines)
 
@@ -44,8 +45,7 @@ def _allowed(groups, S):
     if groups is None:
         return None
     table, group_size = groups
-    token = torch.arange(S, device=table.device) // group_size
-    return (table[:, token][:, :, token] != 0)[:, None]
+    return token_mask(S, group_size, table != 0, False, table.device)[:, None]
 
 
 def _attention(q, k, v, scale, upcast: bool, allowed=None):

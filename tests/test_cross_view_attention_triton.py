@@ -239,7 +239,7 @@ def test_triton_wide_head_route(monkeypatch, interleaved, dtype):
 
 
 def _stand_in_gluon(calls):
-    """The Gluon forward's contract in PyTorch (float32 math): ``(out, lse)`` of attention on
+    """The Gluon forward's contract by ``paiworld.reference``: ``(out, lse)`` of attention on
     the tokens it is given, rotated by Geo-RoPE first where ``geometry`` is given (GQA: each kv
     head serves a group of query heads); records each call's rotated q and k and whether it
     rotated them."""
@@ -249,12 +249,9 @@ def _stand_in_gluon(calls):
             q, k = (reference.geo_rope(x, *geo, num_views=V, interleaved=interleaved).to(x.dtype)
                     for x in (q, k))
         calls.append((q.detach().clone(), k.detach().clone(), geometry is not None))
-        group = q.shape[2] // k.shape[2]
-        kh, vh = (x.repeat_interleave(group, dim=2).transpose(1, 2).float() for x in (k, v))
-        qh = q.transpose(1, 2).float()
-        s = (qh @ kh.transpose(-1, -2)) * softmax_scale
-        out = (torch.softmax(s, dim=-1) @ vh).transpose(1, 2).to(q.dtype).contiguous()
-        return out, torch.logsumexp(s, dim=-1)
+        out, lse = reference.cross_view_attention(q, k, v, num_views=1,
+                                                  softmax_scale=softmax_scale, return_lse=True)
+        return out.contiguous(), lse.float()
     return forward
 
 

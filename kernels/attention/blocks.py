@@ -18,7 +18,7 @@ import torch
 
 from .._launch import cdiv
 
-__all__ = ["block_map"]
+__all__ = ["block_map", "mask_tensors"]
 
 
 def _group_spans(S: int, group_size: int, block: int, device) -> tuple[torch.Tensor, ...]:
@@ -64,3 +64,17 @@ def block_map(table: torch.Tensor, group_size: int, S: int, row_block: int, col_
         # A stable sort of "not listed" puts the listed indices first, in ascending order.
         out[:, :, kind, 1:] = torch.argsort((~listed).to(torch.int8), dim=-1, stable=True)
     return out
+
+
+def mask_tensors(groups, S: int, row_block: int, col_block: int, rows_are_keys: bool = False):
+    """What a masked kernel reads of a group mask: ``((table, blocks), (group_size, G),
+    (table batch stride, blocks batch stride))``.
+
+    ``groups`` is ``(table, group_size)``, the int8 ``(B or 1, G, G)`` contiguous table; blocks
+    is its ``block_map`` for programs of ``row_block`` rows looping over ``col_block``; the
+    batch strides are 0 for one shared table.
+    """
+    table, group_size = groups
+    blocks = block_map(table, group_size, S, row_block, col_block, rows_are_keys)
+    strides = (0, 0) if table.shape[0] == 1 else (table.stride(0), blocks.stride(0))
+    return (table, blocks), (group_size, table.shape[-1]), strides

@@ -25,7 +25,7 @@ from .._launch import LOG2E, MAX_GRID_YZ, cdiv, device_guard, tma_addressable
 from .._target import target_of
 from ..geo_rope.launch import geo_rope_forward
 from . import gluon_route
-from .blocks import block_map
+from .blocks import mask_tensors
 from .backward import attention_delta_kernel, attention_dkdv_kernel, attention_dq_kernel
 from .forward import attention_fwd_kernel
 from .tiles import AttentionTiles, Tile, attention_tiles, tile_width
@@ -141,12 +141,8 @@ def _mask_args(groups, like: torch.Tensor, S: int, meta: dict, rows: str, cols: 
     group_size)``, or None (``like`` stands in, never read)."""
     if groups is None:
         return (like, like), (1, 1), (0, 0), False
-    table, group_size = groups
-    blocks = block_map(table, group_size, S, meta[rows], meta[cols], rows_are_keys)
-    shared = table.shape[0] == 1
-    return ((table, blocks), (group_size, table.shape[-1]),
-            (0, 0) if shared else (table.stride(0), blocks.stride(0)),
-            group_size >= meta["BLOCK_N"])
+    return (*mask_tensors(groups, S, meta[rows], meta[cols], rows_are_keys),
+            groups[1] >= meta["BLOCK_N"])
 
 
 # The launches put heads on grid axis 1 (more than MAX_GRID_YZ are refused) and the batch on
@@ -188,14 +184,16 @@ def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
     """``attention_forward`` by the Gluon kernel: with geometry, k rotated by the Geo-RoPE
     kernel and q by the attention kernel where ``gluon_route.rotates_q``, else both by the
     Geo-RoPE kernel first; the rotated q and k are kept when ``keep``."""
-    empty = torch.empty((0,), dtype=q.dtype, device=q.device)
     if rays is not None and gluon_route.rotates_q(q, keep):
         geometry = (rays, pose, ray_freqs, pose_freqs, num_views, interleaved)
-        return (*gluon_route.forward(q, k, v, softmax_scale, geometry), empty, empty.clone())
-    q, k = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, True)
-    out, lse = gluon_route.forward(q, k, v, softmax_scale)
-    if keep:
-        return out, lse, q, k
+        out, lse = gluon_route.forward(q, k, v, softmax_scale, geometry)
+    else:
+        q, k = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
+                               True)
+        out, lse = gluon_route.forward(q, k, v, softmax_scale)
+        if keep:
+            return out, lse, q, k
+    empty = torch.empty((0,), dtype=q.dtype, device=q.device)
     return out, lse, empty, empty.clone()
 
 

@@ -9,18 +9,16 @@ dtype, with geometry with respect to the unrotated q and k (the epilogues turn d
 """
 from __future__ import annotations
 
-import math
-
 import torch
 
-from ..attention.blocks import block_map
-from .._launch import LOG2E, MAX_GRID_YZ, cdiv, device_guard, tma_addressable
+from ..attention.blocks import mask_tensors
+from .._launch import LOG2E, cdiv, device_guard, tma_addressable
 from .backward import attention_bwd_dkdv_kernel, attention_bwd_dq_kernel
 from .backward_stats import attention_bwd_stats_kernel
 from .backward_tiles import GluonBackwardTiles, gluon_backward_tiles
-from .masks import column_span
+from .masks import check_groups, column_span
 from .geometry import check_geometry, geometry_args
-from .tokens import GL_DTYPES, token_descriptor
+from .tokens import check_tokens, token_descriptor
 
 __all__ = ["gluon_attention_backward"]
 
@@ -41,43 +39,27 @@ def _stats(dout, out, lse, dlse, rows: int, pad: int):
 
 
 def _check(dout, q, k, v, out, lse, softmax_scale, dlse, geometry, groups) -> None:
-    assert q.dim() == 4 and q.shape == out.shape == dout.shape, (q.shape, out.shape, dout.shape)
-    assert k.dim() == 4 and k.shape == v.shape, (k.shape, v.shape)
+    check_tokens(q, k, v, softmax_scale)
+    assert q.shape == out.shape == dout.shape, (q.shape, out.shape, dout.shape)
+    assert out.dtype == dout.dtype == q.dtype, "one token dtype"
+    assert all(x.device == q.device for x in (out, dout, lse)), "one device"
     B, S, H, D = q.shape
-    H_kv = k.shape[2]
-    assert k.shape == (B, S, H_kv, D) and H_kv > 0 and H % H_kv == 0, (q.shape, k.shape)
-    assert q.dtype in GL_DTYPES, q.dtype
-    assert all(x.dtype == q.dtype for x in (k, v, out, dout)), "one token dtype"
-    assert all(x.device == q.device for x in (k, v, out, dout, lse)), "one device"
-    assert math.isfinite(softmax_scale) and softmax_scale > 0, softmax_scale
-    assert D in (64, 128), D
-    assert B <= MAX_GRID_YZ and H <= MAX_GRID_YZ, (B, H)
     assert lse.shape == (B, H, S) and lse.dtype == torch.float32 and lse.is_contiguous(), (
         lse.shape, lse.dtype, lse.stride())
     assert dlse is None or (dlse.shape == (B, H, S) and dlse.device == q.device), dlse
     check_geometry(q, geometry)
-    if groups is not None:
-        table, group_size = groups
-        assert table.dtype == torch.int8 and table.is_contiguous() and table.dim() == 3, (
-            table.dtype, table.stride())
-        G = table.shape[-1]
-        assert table.shape[0] in (1, B) and table.shape[1] == G, (table.shape, B)
-        assert table.device == q.device and group_size > 0 and G * group_size == S, (
-            table.device, G, group_size, S)
+    check_groups(q, groups)
 
 
 def _mask_args(groups, S: int, rows: int, cols: int, rows_are_keys: bool):
     """``(mask_ptr, map_ptr, GROUP_L, G, stride_mb, stride_mapb)`` and ``SPAN`` of a kernel
-    whose programs own ``rows`` tokens and loop over blocks of ``cols``: the table and its
-    block map (batch strides 0 for one shared table); all None (constexpr, no argument of the
-    compiled kernel) without a mask."""
+    whose programs own ``rows`` tokens and loop over blocks of ``cols``
+    (``..attention.blocks.mask_tensors``); all None (constexpr, no argument of the compiled
+    kernel) without a mask."""
     if groups is None:
         return (None,) * 6, 0
-    table, group_size = groups
-    blocks = block_map(table, group_size, S, rows, cols, rows_are_keys)
-    shared = table.shape[0] == 1
-    strides = (0, 0) if shared else (table.stride(0), blocks.stride(0))
-    return (table, blocks, group_size, table.shape[-1], *strides), column_span(group_size, cols)
+    pointers, sizes, strides = mask_tensors(groups, S, rows, cols, rows_are_keys)
+    return (*pointers, *sizes, *strides), column_span(groups[1], cols)
 
 
 def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tensor,
@@ -121,7 +103,8 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
     assert all(tma_addressable(x) for x in (dout, q, k, v, out)), "not TMA-addressable"
     if tiles is None:
         tiles = gluon_backward_tiles(D, q.dtype, S, masked=groups is not None)
-    tiles.check(D, q.element_size())
+    else:
+        tiles.check(D, q.element_size())
     if dlse is not None:
         dlse = dlse.to(torch.float32).contiguous()
     with device_guard(q):

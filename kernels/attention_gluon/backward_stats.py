@@ -6,9 +6,9 @@ dlse`` per query row (``delta`` is the ``sum_j p_ij dp_ij`` of the softmax's der
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 
-__all__ = ["attention_bwd_stats_kernel"]
+from .tile_ops import LOG2E
 
-_LOG2E = gl.constexpr(1.4426950408889634)
+__all__ = ["attention_bwd_stats_kernel"]
 
 
 @gluon.jit
@@ -43,6 +43,6 @@ def attention_bwd_stats_kernel(
     row = b * gl.num_programs(1) + h
     if HAS_DLSE:
         delta -= gl.load(dlse_ptr + row * S + rows, mask=ok, other=0.0)
-    lse2 = gl.load(lse_ptr + row * S + rows, mask=ok, other=float("inf")) * _LOG2E
+    lse2 = gl.load(lse_ptr + row * S + rows, mask=ok, other=float("inf")) * LOG2E
     gl.store(lse2_ptr + row * S_PAD + rows, lse2)
     gl.store(delta_ptr + row * S_PAD + rows, delta)

@@ -31,6 +31,7 @@ Constraints the numbers follow (sm_90: 227 KiB of shared memory and 64 K registe
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import torch
 
@@ -107,6 +108,7 @@ class GluonBackwardTiles:
         assert self.dq_smem_bytes(D, itemsize) <= SMEM, self
 
 
+@functools.lru_cache(maxsize=256)
 def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws",
                          masked: bool = False) -> GluonBackwardTiles:
     """The tiles for heads of width ``D`` (64 or 128), ``dtype`` tokens (bfloat16 or float16),
@@ -131,5 +133,5 @@ def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws",
         kernel=kernel, dkdv_block_n=128, dkdv_block_m=dkdv_m,
         dkdv_stages=stages, dq_block_m=128, dq_block_n=dq_n, dq_stages=stages,
         delta_rows=64, producer_regs=producer, consumer_regs=consumer)
-    tiles.check(D, torch.empty((), dtype=dtype).element_size())
+    tiles.check(D, dtype.itemsize)
     return tiles

@@ -57,12 +57,11 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
                                                               warpgroup_mma_wait)
 
 from .masks import finite_max, listed_block, listed_row, mask_scores, row_stats
-from .tile_ops import box_tile, issue_nt, mma_layout
+from .tile_ops import LN2, box_tile, issue_nt, mma_layout
 from .rotation import rotate_tile
 
 __all__ = ["attention_fwd_ws_kernel"]
 
-_LN2 = gl.constexpr(0.6931471805599453)
 # _softmax_step's masks: none, keys past S, or (_PAIRS + SPAN) masks.py's pair test.
 _ALL, _TAIL, _PAIRS = gl.constexpr(0), gl.constexpr(1), gl.constexpr(2)
 
@@ -107,7 +106,7 @@ def _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S,
     if HAS_MASK:
         lse, l_i = row_stats(m_i, l_i)
     else:
-        lse = (m_i + gl.log2(l_i)) * _LN2
+        lse = (m_i + gl.log2(l_i)) * LN2
     gl.store(lse_ptr + (b.to(gl.int64) * H + h) * S + rows, lse, mask=rows < S)
     inv_l = gl.convert_layout(1.0 / l_i, gl.SliceLayout(1, o_layout))
     out = o * gl.expand_dims(inv_l, 1)

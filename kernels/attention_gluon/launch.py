@@ -11,60 +11,33 @@ takes it) goes to the kernel as its table and the block map of the kernel's tile
 """
 from __future__ import annotations
 
-import math
-
 import torch
 
-from .._launch import LOG2E, MAX_GRID_YZ, cdiv, device_guard, tma_addressable
-from ..attention.blocks import block_map
+from .._launch import LOG2E, cdiv, device_guard, tma_addressable
+from ..attention.blocks import mask_tensors
 from ..geo_rope.launch import geo_rope_forward
 from .forward import attention_fwd_ws_kernel
 from .geometry import check_geometry, geometry_args
-from .masks import column_span
+from .masks import check_groups, column_span
 from .tiles import GluonAttentionTiles, gluon_attention_tiles
-from .tokens import GL_DTYPES, supported, token_descriptor
+from .tokens import check_tokens, supported, token_descriptor
 
 __all__ = ["gluon_attention_forward", "supported"]
 
 
-def _check_groups(q, groups) -> None:
-    """Asserts that ``groups`` (or None) is a group mask of tokens like q: an int8 ``(B or 1,
-    G, G)`` contiguous table on q's device and a group size with ``G * group_size == S``."""
-    if groups is None:
-        return
-    table, group_size = groups
-    B, S = q.shape[:2]
-    assert isinstance(group_size, int) and group_size > 0, group_size
-    assert table.dtype == torch.int8 and table.is_contiguous(), (table.dtype, table.stride())
-    assert table.dim() == 3 and table.shape[0] in (1, B), table.shape
-    assert table.shape[1] == table.shape[2] == S // group_size, (table.shape, S, group_size)
-    assert S % group_size == 0 and table.device == q.device, (S, group_size, table.device)
-
-
 def _mask_args(groups, S: int, tiles: GluonAttentionTiles, like: torch.Tensor):
-    """``(pointers, (group_size, G), batch strides, GROUP_SPAN)`` of the kernel's group mask:
-    the table and its block map for the kernel's tile; ``like`` stands in (never read) without
-    one."""
+    """``(pointers, (group_size, G), batch strides, GROUP_SPAN)`` of the kernel's group mask
+    (``..attention.blocks.mask_tensors`` for the kernel's tile); ``like`` stands in (never
+    read) without one."""
     if groups is None:
         return (like, like), (1, 1), (0, 0), 0
-    table, group_size = groups
-    blocks = block_map(table, group_size, S, tiles.block_m, tiles.block_n)
-    strides = (0, 0) if table.shape[0] == 1 else (table.stride(0), blocks.stride(0))
-    return ((table, blocks), (group_size, table.shape[-1]), strides,
-            column_span(group_size, tiles.block_n))
+    return (*mask_tensors(groups, S, tiles.block_m, tiles.block_n),
+            column_span(groups[1], tiles.block_n))
 
 
 def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:
     """Asserts on the arguments of ``gluon_attention_forward`` (TMA addressing aside)."""
-    assert q.dim() == 4 and k.shape == v.shape, (q.shape, k.shape, v.shape)
-    assert k.dim() == 4 and k.shape[:2] == q.shape[:2] and k.shape[3] == q.shape[3], k.shape
-    assert q.shape[2] % max(k.shape[2], 1) == 0, (q.shape, k.shape)  # GQA: whole groups
-    assert q.dtype in GL_DTYPES and k.dtype == v.dtype == q.dtype, (q.dtype, k.dtype, v.dtype)
-    assert q.device == k.device == v.device, (q.device, k.device, v.device)
-    assert math.isfinite(softmax_scale) and softmax_scale > 0, softmax_scale
-    B, S, H, D = q.shape
-    assert D in (64, 128), D
-    assert B <= MAX_GRID_YZ and H <= MAX_GRID_YZ, (B, H)
+    check_tokens(q, k, v, softmax_scale)
     assert geometry is not None or not save_rotated, "save_rotated: rotated by what geometry?"
     check_geometry(q, geometry)
 
@@ -129,7 +102,7 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
         dtype.
     """
     _check_inputs(q, k, v, softmax_scale, geometry, save_rotated)
-    _check_groups(q, groups)
+    check_groups(q, groups)
     B, S, H, D = q.shape
     out = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, H, S), dtype=torch.float32, device=q.device)

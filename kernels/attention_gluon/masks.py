@@ -29,21 +29,39 @@ the online softmax subtracts ``finite_max(m)`` (0 for such rows) and never forms
 rows (``finite_max(lse)``: their scores are all -inf, so p = 0). NaN scores of allowed pairs go
 through unchanged.
 """
+import torch
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 
-__all__ = ["UNROLLED_SPAN", "column_span", "listed_row", "listed_block", "group_entries",
-           "mask_tile", "mask_scores", "finite_max", "row_stats"]
+from .._launch import cdiv
+from .tile_ops import LN2
+
+__all__ = ["UNROLLED_SPAN", "check_groups", "column_span", "listed_row", "listed_block",
+           "group_entries", "mask_tile", "mask_scores", "finite_max", "row_stats"]
 
 UNROLLED_SPAN = 2  # the most column groups per tile whose walk is unrolled (more spill)
-_LN2 = gl.constexpr(0.6931471805599453)
+
+
+def check_groups(q, groups) -> None:
+    """Host side: asserts that ``groups`` (or None) is a group mask of tokens like q ``(B, S,
+    H, D)``: an int8 ``(B or 1, G, G)`` contiguous table on q's device and an int group size
+    with ``G * group_size == S``."""
+    if groups is None:
+        return
+    table, group_size = groups
+    B, S = q.shape[:2]
+    assert isinstance(group_size, int) and group_size > 0, group_size
+    assert table.dtype == torch.int8 and table.is_contiguous(), (table.dtype, table.stride())
+    assert table.dim() == 3 and table.shape[0] in (1, B), table.shape
+    assert table.shape[1] == table.shape[2] == S // group_size, (table.shape, S, group_size)
+    assert S % group_size == 0 and table.device == q.device, (S, group_size, table.device)
 
 
 def column_span(group_size: int, cols: int) -> int:
     """Host side: the ``SPAN`` constexpr of tiles ``cols`` columns wide starting at multiples of
     ``cols``: the most groups such a tile touches (``cdiv(cols - 1, group_size) + 1``), or 0
     when that is more than ``UNROLLED_SPAN`` (the walk then loops)."""
-    span = -(-(cols - 1) // group_size) + 1
+    span = cdiv(cols - 1, group_size) + 1
     return span if span <= UNROLLED_SPAN else 0
 
 
@@ -145,5 +163,5 @@ def row_stats(m, l):
     no allowed column (l == 0) gets lse = -inf and l' = 1, so its out (o = 0) is 0."""
     empty = l == 0.0
     l = gl.where(empty, 1.0, l)
-    lse = gl.where(empty, float("-inf"), (m + gl.log2(l)) * _LN2)
+    lse = gl.where(empty, float("-inf"), (m + gl.log2(l)) * LN2)
     return lse, l

@@ -1,10 +1,18 @@
 """Tile helpers the Gluon attention kernels share: the wgmma accumulator layout, the 2-D view
-of a TMA box in shared memory and the ``A B^T`` product of a tile with a box."""
+of a TMA box in shared memory, the ``A B^T`` product of a tile with a box, and the log
+constants of their base-2 softmax."""
+import math
+
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import warpgroup_mma
 
-__all__ = ["mma_layout", "box_tile", "issue_nt"]
+from .._launch import LOG2E as _LOG2E
+
+__all__ = ["mma_layout", "box_tile", "issue_nt", "LN2", "LOG2E"]
+
+LN2 = gl.constexpr(math.log(2.0))  # lse = ln2 (m + log2 l) from the base-2 running max m
+LOG2E = gl.constexpr(_LOG2E)  # scores to base 2: 2^(x log2 e) = e^x
 
 
 @gluon.constexpr_function

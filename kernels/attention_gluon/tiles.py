@@ -30,6 +30,7 @@ with and without it).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import torch
 
@@ -93,13 +94,14 @@ def maxnreg(producer_regs: int, consumer_regs: int, consumers: int) -> int:
     return (producer_regs + consumers * consumer_regs) // (consumers + 1)
 
 
+@functools.lru_cache(maxsize=256)
 def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int,
                           group_size: int | None = None) -> GluonAttentionTiles:
     """The tiles for heads of width ``D`` (64 or 128), ``dtype`` tokens (bfloat16 or float16)
     and sequences of ``S`` tokens, with a group mask of ``group_size`` tokens per group (None:
-    no mask). Groups narrower than a key block (their pair test walks three or more groups
-    per block, ``masks.py``) take 2 consumers at D 64: at 3 the consumers' 160 registers
-    spill."""
+    no mask). Groups narrower than a key block (a block then spans two or more groups,
+    each walked by the pair test, ``masks.py``) take 2 consumers at D 64: at 3 the consumers'
+    160 registers spill."""
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     block_n = 128
     if D == 128:

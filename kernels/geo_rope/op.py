@@ -62,7 +62,7 @@ def _transposed(ctx, grad: torch.Tensor | None) -> torch.Tensor | None:
         return None
     args = (*ctx.saved_tensors, ctx.num_views, ctx.interleaved, not ctx.inverse)
     if direct_backward(grad):
-        return geo_rope_forward(grad, None, *args)[0]
+        return _launch(grad, *args)
     return _geo_rope_op(grad, *args)
 
 

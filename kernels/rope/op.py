@@ -59,7 +59,7 @@ def _transposed(ctx, grad: torch.Tensor | None) -> torch.Tensor | None:
         return None
     args = (*ctx.saved_tensors, ctx.rotary_dim, ctx.interleaved, not ctx.inverse)
     if direct_backward(grad):
-        return rope_forward(grad, None, *args)[0]
+        return _launch(grad, *args)
     return _rope_op(grad, *args)
 
 
