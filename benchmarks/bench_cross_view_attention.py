@@ -10,10 +10,13 @@ SDPA and FlexAttention get the ``(B, H, S, D)`` views of the same tensors (no co
 user of this layout would call them. Peers without Geo-RoPE (SDPA backends, FlexAttention,
 Triton plain) are the ceiling the fused kernel is measured against; the ``+ Geo-RoPE`` rows
 compute the op. On a compute capability 9.0 GPU the D 128 and D 64 shapes (and the quick one)
-also time the Gluon forward (``kernels/attention_gluon``; no autograd, so forward cases only):
-on the tokens as given ("gluon (no rope)", next to SDPA cuDNN's) and with Geo-RoPE ("gluon +
-Geo-RoPE": k by the Geo-RoPE kernel, q in the attention kernel). They are left out (and Gluon
-is not imported) on any other device.
+also time the Gluon kernels through their launchers (``kernels/attention_gluon``; no autograd):
+the forward on the tokens as given ("gluon (no rope)", next to SDPA cuDNN's) and with
+Geo-RoPE ("gluon + Geo-RoPE": k by the Geo-RoPE kernel, q in the attention kernel), and the
+forward then the backward (dq and dk rotated back by the Geo-RoPE kernel) with q and k rotated
+by the Geo-RoPE kernel first or q rotated in the forward kernel, which stores it for the
+backward: the two routes the Triton backend can take there. They are left out (and Gluon is
+not imported) on any other device.
 """
 from __future__ import annotations
 
@@ -97,20 +100,41 @@ def _peers(device: torch.device, V: int, geometry):
 
 
 def _gluon_peers(q: torch.Tensor, V: int, geometry):
-    """``{name: fn(q, k, v) -> out}``: the Gluon forward where ``supported(q)`` holds (a
-    compute capability 9.0 GPU; imported only there), else nothing."""
+    """``({name: fn(q, k, v) -> out}, {name: fn(q, k, v, dout) -> (dq, dk, dv)})``: the Gluon
+    forward, and its forward then backward, where ``supported(q)`` holds (a compute
+    capability 9.0 GPU; imported only there), else nothing."""
     if q.device.type != "cuda" or torch.cuda.get_device_capability(q.device) != (9, 0):
-        return {}
+        return {}, {}
+    from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward, supported
+    from paiworld.kernels.geo_rope.launch import geo_rope_forward
 
     if not supported(q):
-        return {}
+        return {}, {}
     scale = q.shape[-1] ** -0.5
     geo = (*geometry, V, True)
+
+    def backward(dout, q_rot, k_rot, v, out, lse):
+        dq, dk, dv = gluon_attention_backward(dout, q_rot, k_rot, v, out, lse, scale)
+        geo_rope_forward(dq, dk, *geo, True, in_place=True)
+        return dq, dk, dv
+
+    def rotation_pass(q, k, v, dout):
+        q_rot, k_rot = geo_rope_forward(q, k, *geo, False)
+        return backward(dout, q_rot, k_rot, v, *gluon_attention_forward(q_rot, k_rot, v, scale))
+
+    def rotated_in_kernel(q, k, v, dout):
+        out, lse, q_rot, k_rot = gluon_attention_forward(q, k, v, scale, geometry=geo,
+                                                         save_rotated=True)
+        return backward(dout, q_rot, k_rot, v, out, lse)
+
     return {
         "gluon (no rope)": lambda q, k, v: gluon_attention_forward(q, k, v, scale)[0],
         "gluon + Geo-RoPE": lambda q, k, v: gluon_attention_forward(q, k, v, scale,
                                                                     geometry=geo)[0],
+    }, {
+        "gluon fwd+bwd, Geo-RoPE kernel on q and k": rotation_pass,
+        "gluon fwd+bwd, q rotated in kernel and saved": rotated_in_kernel,
     }
 
 
@@ -145,13 +169,21 @@ def _shape_cases(device, B, V, L, H, D, dtype, peers=None):
                           flops=flops))
         cases.append(Case("cross_view_attention", "fwd+bwd", shape, dtype_name(dtype), name,
                           fwd_bwd, flops=3.5 * flops, peak_memory=True))
-    for name, fn in (_gluon_peers(q, V, (rays, pose, rf, pf)) if peers is None else {}).items():
+    forward, training = _gluon_peers(q, V, (rays, pose, rf, pf)) if peers is None else ({}, {})
+    for name, fn in forward.items():
         def fwd(fn=fn):
             with torch.no_grad():
                 return fn(q, k, v)
 
         cases.append(Case("cross_view_attention", "fwd", shape, dtype_name(dtype), name, fwd,
                           flops=flops))
+    for name, fn in training.items():
+        def fwd_bwd(fn=fn):
+            with torch.no_grad():
+                return fn(q, k, v, dout)
+
+        cases.append(Case("cross_view_attention", "fwd+bwd", shape, dtype_name(dtype), name,
+                          fwd_bwd, flops=3.5 * flops, peak_memory=True))
     cases.sort(key=lambda c: c.group)
     return cases
 

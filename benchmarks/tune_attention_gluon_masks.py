@@ -10,13 +10,16 @@ alone and the forward followed by the backward from its out and lse, masked and 
 masked row gives its time over its own kernels' full time (the mask's density is the ideal)
 and FlexAttention's time (compiled, the equivalent block mask, through autograd) over its own;
 each Gluon row the largest difference of its outputs to the Triton kernels', relative to
-their largest value (a broken kernel shows there). Not part of ``python -m benchmarks.run``:
+their largest value (a broken kernel shows there); one more row per shape times the masked
+forward+backward with the dK/dV kernel at 64 queries per step (the unmasked default; it
+spills under a mask) against the default 32. Not part of ``python -m benchmarks.run``:
 a hang of a new kernel would stop the whole run. The routes in
 ``kernels/attention/gluon_route.py`` follow it.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import torch
 
@@ -47,17 +50,24 @@ def _triton_runs(q, k, v, dout, scale, groups):
     return fwd, fwd_bwd
 
 
-def _gluon_runs(q, k, v, dout, scale, groups):
-    """``(fwd, fwd_bwd)`` by the Gluon kernels."""
+def _gluon_runs(q, k, v, dout, scale, groups, dkdv_block_m=None):
+    """``(fwd, fwd_bwd)`` by the Gluon kernels, the dK/dV kernel at its default queries per
+    step or ``dkdv_block_m``."""
     from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
+    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
+
+    tiles = gluon_backward_tiles(D, q.dtype, q.shape[1], masked=groups is not None)
+    if dkdv_block_m is not None:
+        tiles = dataclasses.replace(tiles, dkdv_block_m=dkdv_block_m)
 
     def fwd():
         return gluon_attention_forward(q, k, v, scale, groups=groups)
 
     def fwd_bwd():
         out, lse = fwd()
-        return gluon_attention_backward(dout, q, k, v, out, lse, scale, groups=groups)
+        return gluon_attention_backward(dout, q, k, v, out, lse, scale, groups=groups,
+                                        tiles=tiles)
     return fwd, fwd_bwd
 
 
@@ -89,6 +99,10 @@ def _shape_rows(name, B, G, L, allowed):
                 "gluon": _gluon_runs(q, k, v, dout, scale, mask)}
         if mask is not None:
             runs["flex"] = _flex_runs(q, k, v, dout, L, allowed)
+            # The masked dK/dV kernel at 64 queries per step, as unmasked (it spills there).
+            wide = _gluon_runs(q, k, v, dout, scale, mask, dkdv_block_m=64)[1]
+            wide_diff = relative_difference(wide(), runs["triton"][1]())
+            wide_ms = time_ms(wide, q.device)
         for i, step in enumerate(("fwd", "fwd+bwd")):
             notes[(tag, step)] = relative_difference(runs["gluon"][i](), runs["triton"][i]())
             for peer, fns in runs.items():
@@ -105,6 +119,10 @@ def _shape_rows(name, B, G, L, allowed):
             lines.append(f"{name} B{B} S{S} {step} {peer:6s} masked {ms:8.3f} ms, full "
                          f"{full:8.3f} ms, masked/full {ms / full:4.2f} (density "
                          f"{density:4.2f}), {flex / ms:4.2f}x flex{diff}")
+    masked = times[("gluon", "masked", "fwd+bwd")]
+    lines.append(f"{name} B{B} S{S} fwd+bwd gluon  masked, dK/dV 64 queries per step "
+                 f"{wide_ms:8.3f} ms ({wide_ms / masked:4.2f}x the default); rel. diff to "
+                 f"triton masked {wide_diff:.1e}")
     print("\n".join(lines), flush=True)
     return lines
 

@@ -222,9 +222,9 @@ def test_triton_wide_head_route(monkeypatch, interleaved, dtype):
     rotations = []
     real = launch.geo_rope_forward
 
-    def spy(q, k, *args):
+    def spy(q, k, *args, **kwargs):
         rotations.append((k is not None, args[-1]))
-        return real(q, k, *args)
+        return real(q, k, *args, **kwargs)
 
     monkeypatch.setattr(launch, "geo_rope_forward", spy)
     B, V, L, H, D = 1, 3, 13, 2, 32
@@ -238,38 +238,75 @@ def test_triton_wide_head_route(monkeypatch, interleaved, dtype):
     assert rotations == [(True, False)], f"rotation launches (with k, inverse): {rotations}"
 
 
+def _group_kwargs(groups):
+    """The reference's mask arguments for a launcher's ``groups`` (``(int8 table (B or 1, G,
+    G), group_size)``, or None)."""
+    if groups is None:
+        return {}
+    table, group_size = groups
+    return dict(group_size=group_size, group_mask=(table[0] if table.shape[0] == 1 else table)
+                .bool())
+
+
 def _stand_in_gluon(calls):
     """The Gluon forward's contract by ``paiworld.reference``: ``(out, lse)`` of attention on
     the tokens it is given, rotated by Geo-RoPE first where ``geometry`` is given (GQA: each kv
-    head serves a group of query heads); records each call's rotated q and k and whether it
-    rotated them."""
-    def forward(q, k, v, softmax_scale, geometry=None):
+    head serves a group of query heads), under the group mask ``groups``; records each call's
+    rotated q and k, whether it rotated them and its mask. ``save_rotated``: the rotated q
+    and k returned too."""
+    def forward(q, k, v, softmax_scale, geometry=None, groups=None, save_rotated=False):
         if geometry is not None:
             *geo, V, interleaved = geometry
             q, k = (reference.geo_rope(x, *geo, num_views=V, interleaved=interleaved).to(x.dtype)
                     for x in (q, k))
-        calls.append((q.detach().clone(), k.detach().clone(), geometry is not None))
+        calls.append((q.detach().clone(), k.detach().clone(), geometry is not None, groups))
         out, lse = reference.cross_view_attention(q, k, v, num_views=1,
-                                                  softmax_scale=softmax_scale, return_lse=True)
-        return out.contiguous(), lse.float()
+                                                  softmax_scale=softmax_scale, return_lse=True,
+                                                  **_group_kwargs(groups))
+        got = out.contiguous(), lse.float()
+        return (*got, q.contiguous(), k.contiguous()) if save_rotated else got
     return forward
 
 
 def _stand_in_gluon_backward(calls):
-    """The Gluon backward's contract in PyTorch (float32 math): ``(dq, dk, dv)`` of plain
-    attention on the (rotated) tokens it is given; records each call. With P = softmax(c q
-    k^T): dv = P^T dout, ds = P (dout v^T - rowsum(dout out) + dlse), dq = c ds k,
+    """The Gluon backward's contract in PyTorch (float32 math): ``(dq, dk, dv)`` of attention
+    on the (rotated) tokens it is given, kv heads shared by groups of query heads (their
+    gradients summed over each group), under the group mask ``groups``; records each call's
+    q shape and mask. With P = softmax(c q k^T) over the allowed keys (0 elsewhere, and in
+    rows with none): dv = P^T dout, ds = P (dout v^T - rowsum(dout out) + dlse), dq = c ds k,
     dk = c ds^T q."""
-    def backward(dout, dlse, q, k, v, out, lse, softmax_scale):
-        calls.append(q.shape)
-        qh, kh, vh, oh, gh = (x.transpose(1, 2).float() for x in (q, k, v, out, dout))
-        p = torch.softmax((qh @ kh.transpose(-1, -2)) * softmax_scale, dim=-1)
+    def backward(dout, dlse, q, k, v, out, lse, softmax_scale, groups=None):
+        calls.append((q.shape, groups))
+        per_kv = q.shape[2] // k.shape[2]
+        qh, oh, gh = (x.transpose(1, 2).float() for x in (q, out, dout))
+        kh, vh = (x.transpose(1, 2).float().repeat_interleave(per_kv, dim=1) for x in (k, v))
+        s = (qh @ kh.transpose(-1, -2)) * softmax_scale
+        if groups is not None:
+            table, L = groups
+            allowed = table.bool().repeat_interleave(L, 1).repeat_interleave(L, 2)[:, None]
+            s = s.masked_fill(~allowed, float("-inf"))
+        p = torch.softmax(s, dim=-1).nan_to_num(0.0)
         row = (gh * oh).sum(-1) - (0 if dlse is None else dlse.float())
         ds = p * (gh @ vh.transpose(-1, -2) - row[..., None])
-        grads = (softmax_scale * ds @ kh, softmax_scale * ds.transpose(-1, -2) @ qh,
-                 p.transpose(-1, -2) @ gh)
-        return tuple(g.transpose(1, 2).to(dout.dtype).contiguous() for g in grads)
+        dq, dk, dv = (softmax_scale * ds @ kh, softmax_scale * ds.transpose(-1, -2) @ qh,
+                      p.transpose(-1, -2) @ gh)
+        B, H, S, D = dk.shape
+        dk, dv = (g.view(B, H // per_kv, per_kv, S, D).sum(2) for g in (dk, dv))
+        return tuple(g.transpose(1, 2).to(dout.dtype).contiguous() for g in (dq, dk, dv))
     return backward
+
+
+def _route_to_stand_ins(monkeypatch, gluon_backward: bool):
+    """The Gluon route as on an sm_90 GPU, its kernels stood in for: ``(forward calls,
+    backward calls)``, each recorded by the stand-ins."""
+    from paiworld.kernels.attention import gluon_route
+
+    calls, backward_calls = [], []
+    monkeypatch.setattr(gluon_route, "forward_reads", lambda q, k, v: True)
+    monkeypatch.setattr(gluon_route, "backward_reads", lambda *tokens: gluon_backward)
+    monkeypatch.setattr(gluon_route, "forward", _stand_in_gluon(calls))
+    monkeypatch.setattr(gluon_route, "backward", _stand_in_gluon_backward(backward_calls))
+    return calls, backward_calls
 
 
 @pytest.mark.parametrize("geo,H_kv,gluon_backward,D",
@@ -282,17 +319,11 @@ def _stand_in_gluon_backward(calls):
 def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backward, D):
     """Where the Gluon kernels read the tokens (an sm_90 GPU; stood in for here), the triton
     backend runs the Gluon forward on q and k rotated by Geo-RoPE (k with fewer heads too:
-    GQA; q by the Geo-RoPE kernel with k where the backward reads the rotated q, else by the
-    Gluon kernel itself at D 128), and the Gluon backward where it reads them (else the Triton
-    backward), whose dq and dk are rotated back: out, lse and every gradient match. Explicit
-    tiles, a mask or a negative scale keep the Triton kernels."""
-    from paiworld.kernels.attention import gluon_route
-
-    calls, backward_calls = [], []
-    monkeypatch.setattr(gluon_route, "forward_reads", lambda q, k, v: True)
-    monkeypatch.setattr(gluon_route, "backward_reads", lambda *tokens: gluon_backward)
-    monkeypatch.setattr(gluon_route, "forward", _stand_in_gluon(calls))
-    monkeypatch.setattr(gluon_route, "backward", _stand_in_gluon_backward(backward_calls))
+    GQA; q by the Gluon kernel itself at D 128, which then returns it rotated for the
+    backward, else by the Geo-RoPE kernel with k), and the Gluon backward where it reads them
+    (else the Triton backward), whose dq and dk are rotated back: out, lse and every gradient
+    match. Explicit tiles or a negative scale keep the Triton kernels."""
+    calls, backward_calls = _route_to_stand_ins(monkeypatch, gluon_backward)
     B, V, L, H = 1, 3, 13, 2
     q = _tokens(B, V * L, H, D, torch.float32)[0]
     k, v = _tokens(B, V * L, H_kv, D, torch.float32)[:2]
@@ -300,35 +331,66 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
     _check_parity(q, k, v, geometry, V, True, None, lse_grad=True)
     assert len(calls) == 1, f"{len(calls)} Gluon forward calls"
     assert len(backward_calls) == gluon_backward, f"{len(backward_calls)} Gluon backward calls"
-    assert not calls[0][2], "the Gluon kernel rotated q, which the backward reads rotated"
+    assert calls[0][2] == (geo and D == 128), f"q rotated in the kernel at D {D}"
     want = ((reference.geo_rope(q, *geometry, num_views=V),
              reference.geo_rope(k, *geometry, num_views=V)) if geo else (q, k))
     for name, got, ref in zip("qk", calls[0][:2], want):
         assert torch.allclose(got, ref.detach(), atol=1e-5), f"{name}: not rotated as Geo-RoPE"
     out = launch.attention_forward(q.detach(), k.detach(), v.detach(), *geometry, V, True,
                                    D ** -0.5, False)[0]
-    assert calls[-1][2] == (geo and D == 128), f"without a backward, q rotated in the kernel: {D}"
+    assert calls[-1][2] == (geo and D == 128), f"without a backward: q rotated in the kernel, {D}"
     ref = reference.cross_view_attention(*(x.detach().double() for x in (q, k, v)), num_views=V,
                                          **dict(zip(("rays", "pose", "ray_freqs", "pose_freqs"),
                                                     geometry)))
     torch.testing.assert_close(out.double(), ref, atol=1e-4, rtol=1e-4)
     taken = len(calls)
     target = target_of(q.device)
-    table = torch.ones(1, V, V, dtype=torch.int8, device=q.device)
     for label, args in {
             "tiles": dict(tiles=attention_tiles(D, q.dtype, geo, target)),
-            "mask": dict(groups=(table, L)),
             "negative scale": dict(softmax_scale=-0.2)}.items():
-        kwargs = {"tiles": None, "groups": None, "softmax_scale": 0.2, **args}
+        kwargs = {"tiles": None, "softmax_scale": 0.2, **args}
         out, lse, q_rot, k_rot = launch.attention_forward(
             q.detach(), k.detach(), v.detach(), *geometry, V, True, kwargs["softmax_scale"],
-            True, kwargs["tiles"], kwargs["groups"])
+            True, kwargs["tiles"])
         q_rot, k_rot = (q, k) if not geo else (q_rot, k_rot)
         launch.attention_backward(torch.ones_like(out), None, q_rot.detach(), k_rot.detach(),
                                   v.detach(), out, lse, *geometry, V, True,
-                                  kwargs["softmax_scale"], kwargs["tiles"], kwargs["groups"])
+                                  kwargs["softmax_scale"], kwargs["tiles"])
         assert len(calls) == taken, f"{label}: took the Gluon forward"
         assert len(backward_calls) == gluon_backward, f"{label}: took the Gluon backward"
+
+
+@pytest.mark.parametrize("H_kv,causal,D", [(2, False, 32), (1, True, 32), (2, True, 128)],
+                         ids=["views-mask", "mqa-causal-mask", "q-rotated-in-kernel"])
+def test_triton_route_takes_group_masks_to_the_gluon_kernels(monkeypatch, H_kv, causal, D):
+    """A group mask (an empty query group among them) reaches the Gluon forward and backward
+    as the table the Triton kernels would read; through ``paiworld.ops`` with Geo-RoPE and GQA
+    the outputs and gradients match the float64 reference, and the empty group's rows are 0."""
+    calls, backward_calls = _route_to_stand_ins(monkeypatch, True)
+    B, V, L, H = 2, 3, 5, 2
+    S = V * L
+    q = _tokens(B, S, H, D, torch.float32)[0]
+    k, v = _tokens(B, S, H_kv, D, torch.float32)[:2]
+    geometry = _geometry(B, S, V, D, True)
+    mask = torch.rand(B, V, V, device=DEVICE) < 0.6
+    mask[:, -1] = False
+    kwargs = dict(num_views=V, group_size=L, group_mask=mask, causal_groups=causal,
+                  **dict(zip(("rays", "pose", "ray_freqs", "pose_freqs"), geometry)))
+    out = cross_view_attention(q, k, v, **kwargs)
+    dout = torch.randn_like(out)
+    grads = torch.autograd.grad(out, (q, k, v), dout)
+    allowed = mask & torch.ones(V, V, dtype=torch.bool, device=DEVICE).tril() if causal else mask
+    assert len(calls) == len(backward_calls) == 1, (len(calls), len(backward_calls))
+    for label, groups in (("forward", calls[0][3]), ("backward", backward_calls[0][1])):
+        assert groups is not None and groups[1] == L, f"{label}: mask {groups}"
+        assert torch.equal(groups[0].bool(), allowed), f"{label}: table {groups[0]}"
+    tokens = [x.detach().double().requires_grad_() for x in (q, k, v)]
+    ref = reference.cross_view_attention(*tokens, **kwargs)
+    ref_grads = torch.autograd.grad(ref, tokens, dout.double())
+    for name, got, want in zip(("out", "dq", "dk", "dv"), (out, *grads), (ref, *ref_grads)):
+        torch.testing.assert_close(got.double(), want, atol=1e-4, rtol=1e-4,
+                                   msg=lambda m, name=name: f"{name}: {m}")
+    assert torch.equal(out[:, -L:], torch.zeros_like(out[:, -L:])), "the empty group's rows"
 
 
 @pytest.mark.parametrize("D", [32, 256])

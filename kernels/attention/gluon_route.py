@@ -1,19 +1,19 @@
 """Where the Triton backend's launchers hand a call to the Gluon kernels for sm_90
 (``..attention_gluon``), and the calls themselves on tokens already rotated.
 
-Forward: full attention (GQA included), bfloat16/float16, D 64 or 128, TMA-addressable tokens.
-With Geo-RoPE k is rotated by the Geo-RoPE kernel, and q by the attention kernel itself (each Q
-tile after its load) where ``rotates_q`` says so: at a head dim of ``ROTATING_HEAD_DIMS`` when
-the rotated q is not kept for a backward; elsewhere q goes through the Geo-RoPE kernel with k.
+Forward: full or group-masked attention, GQA included, bfloat16/float16, D 64 or 128,
+TMA-addressable tokens. With Geo-RoPE k is rotated by the Geo-RoPE kernel, and q by the
+attention kernel itself (each Q tile after its load, stored too where a backward will read it)
+at a head dim of ``ROTATING_HEAD_DIMS``; elsewhere q goes through the Geo-RoPE kernel with k.
 The in-kernel rotation saves the pass over q and, at D 128, measured faster than it
 (``benchmarks/bench_cross_view_attention.py``: "gluon + Geo-RoPE" against "triton fused +
-Geo-RoPE"); at D 64 the pass is faster, and the variant that also stores the rotated Q tiles
-for the backward has not been timed against it.
-Backward: the same without GQA and at D 128 only: at D 64 the Triton backward is as
-fast (``benchmarks/tune_attention_gluon_backward.py``; numbers in ``benchmarks/results/``).
-Both return what the Triton launchers return for plain attention, so either side can pair
-with the other. Other devices never import Gluon: the predicates answer False before any
-import.
+Geo-RoPE", and the two "gluon fwd+bwd" rows); at D 64 the pass is faster.
+Backward: the same tokens and masks at a head dim of ``BACKWARD_HEAD_DIMS``: at D 64 the
+Triton backward of full attention is as fast (``benchmarks/tune_attention_gluon_backward.py``).
+With a group mask or GQA the Gluon kernels measured faster than the Triton ones forward and
+backward (``benchmarks/tune_attention_gluon_masks.py``; numbers in ``benchmarks/results/``).
+Both return what the Triton launchers return, so either side can pair with the other. Other
+devices never import Gluon: the predicates answer False before any import.
 """
 from __future__ import annotations
 
@@ -41,32 +41,36 @@ def forward_reads(q, k, v) -> bool:
 
 
 def backward_reads(dout, q, k, v, out) -> bool:
-    """The Gluon backward takes these tensors: what the forward reads, k and v with q's heads,
-    a head dim of ``BACKWARD_HEAD_DIMS``, dout and out TMA-addressable too."""
-    return (q.shape[-1] in BACKWARD_HEAD_DIMS and k.shape == q.shape and v.shape == q.shape
-            and forward_reads(q, k, v) and tma_addressable(dout) and tma_addressable(out))
+    """The Gluon backward takes these tensors: what the forward reads at a head dim of
+    ``BACKWARD_HEAD_DIMS``, dout and out TMA-addressable too."""
+    return (q.shape[-1] in BACKWARD_HEAD_DIMS and forward_reads(q, k, v)
+            and tma_addressable(dout) and tma_addressable(out))
 
 
-def rotates_q(q, keep_rotated: bool) -> bool:
-    """The Gluon forward rotates q itself (given geometry) for tokens like ``q``, the rotated
-    q kept for a backward (``keep_rotated``) or not."""
-    return q.shape[-1] in ROTATING_HEAD_DIMS and not keep_rotated
+def rotates_q(q) -> bool:
+    """The Gluon forward rotates q itself (given geometry) for tokens like ``q``."""
+    return q.shape[-1] in ROTATING_HEAD_DIMS
 
 
 def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, softmax_scale: float,
-            geometry=None):
+            geometry=None, groups=None, save_rotated: bool = False):
     """``(out, lse)`` of attention by the Gluon forward: q ``(B, S, H, D)``, k and v
     ``(B, S, H_kv, D)``, rotated by ``geometry`` (``attention_gluon.launch``; None: q and k
-    arrive rotated); out ``(B, S, H, D)`` contiguous in q's dtype, lse ``(B, H, S)`` float32
-    (natural log)."""
+    arrive rotated), under the group mask ``groups`` (as the Triton launcher takes it; None:
+    none); out ``(B, S, H, D)`` contiguous in q's dtype, lse ``(B, H, S)`` float32 (natural
+    log; -inf where a query has no allowed key, whose out is 0). ``save_rotated`` (with
+    geometry): ``(out, lse, q_rot, k_rot)``, the rotated q and k contiguous."""
     from ..attention_gluon.launch import gluon_attention_forward
 
-    return gluon_attention_forward(q, k, v, softmax_scale, geometry=geometry)
+    return gluon_attention_forward(q, k, v, softmax_scale, geometry=geometry,
+                                   save_rotated=save_rotated, groups=groups)
 
 
-def backward(dout, dlse, q, k, v, out, lse, softmax_scale: float):
-    """``(dq, dk, dv)`` of plain attention by the Gluon backward (q and k as the forward read
-    them): ``(B, S, H, D)`` each, contiguous in q's dtype. dlse ``(B, H, S)`` or None."""
+def backward(dout, dlse, q, k, v, out, lse, softmax_scale: float, groups=None):
+    """``(dq, dk, dv)`` of attention by the Gluon backward (q and k as the forward read them,
+    ``groups`` its mask): dq ``(B, S, H, D)``, dk and dv ``(B, S, H_kv, D)``, contiguous in
+    q's dtype. dlse ``(B, H, S)`` or None."""
     from ..attention_gluon.backward_launch import gluon_attention_backward
 
-    return gluon_attention_backward(dout, q, k, v, out, lse, softmax_scale, dlse)
+    return gluon_attention_backward(dout, q, k, v, out, lse, softmax_scale, dlse,
+                                    groups=groups)

@@ -4,11 +4,11 @@
 wide heads, by the Geo-RoPE kernel) and launches the forward on the descriptor (TMA) path or
 the pointer path; ``attention_backward`` launches delta, dK/dV and dQ. Both take an
 ``AttentionTiles`` (default: ``attention_tiles`` for their inputs). Where the Gluon kernels
-for sm_90 take the call (``.gluon_route``; default tiles, no mask, a positive scale), the
-forward runs the Gluon forward (Geo-RoPE: k rotated by the Geo-RoPE kernel, q by the Gluon
-kernel or with k, as ``gluon_route.rotates_q`` says), and the backward the Gluon backward,
-whose dq and dk the Geo-RoPE kernel then rotates back; each side's outputs are what the other
-reads.
+for sm_90 take the call (``.gluon_route``; default tiles and a positive scale, with or
+without a group mask), the forward runs the Gluon forward (Geo-RoPE: k rotated by the Geo-RoPE
+kernel, q by the Gluon kernel or with k, as ``gluon_route.rotates_q`` says), and the backward
+the Gluon backward, whose dq and dk the Geo-RoPE kernel then rotates back; each side's outputs
+are what the other reads.
 """
 from __future__ import annotations
 
@@ -99,6 +99,15 @@ def _descriptor(x: torch.Tensor) -> TensorDescriptor:
     return TensorDescriptor(x, list(x.shape), list(x.stride()), [1, 1, 1, x.shape[-1]])
 
 
+def _rotate_pair(q, k, geo, in_place: bool = False):
+    """``(q, k)`` rotated by the Geo-RoPE kernel (``geo``: its arguments after k): one launch,
+    or two for GQA, where k has heads of its own count."""
+    if k.shape == q.shape:
+        return geo_rope_forward(q, k, *geo, in_place=in_place)
+    return (geo_rope_forward(q, None, *geo, in_place=in_place)[0],
+            geo_rope_forward(k, None, *geo, in_place=in_place)[0])
+
+
 def _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
                     rotate_q: bool):
     """``(q_in, k_in)`` as the forward reads them: k rotated by the Geo-RoPE kernel, and q with
@@ -109,10 +118,7 @@ def _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interlea
     geo = (rays, pose, ray_freqs, pose_freqs, num_views, interleaved, False)
     if not rotate_q:
         return q, geo_rope_forward(k, None, *geo)[0]
-    if k.shape == q.shape:
-        return geo_rope_forward(q, k, *geo)
-    # GQA: k has heads of its own count, so q and k rotate apart.
-    return geo_rope_forward(q, None, *geo)[0], geo_rope_forward(k, None, *geo)[0]
+    return _rotate_pair(q, k, geo)
 
 
 def _forward_tokens(q_in, k_in, v, out, q_rot, store_q_rot: bool, tma: bool,
@@ -173,24 +179,27 @@ def _cat_batch(parts) -> torch.Tensor:
     return parts[0] if parts[0].dim() == 1 else torch.cat(parts)
 
 
-def _gluon_may(softmax_scale: float, tiles, groups) -> bool:
-    """A call the Gluon kernels may take, tokens aside: the default tiles, no mask, a positive
-    scale (``gluon_route`` says which tokens)."""
-    return tiles is None and groups is None and softmax_scale > 0
+def _gluon_may(softmax_scale: float, tiles) -> bool:
+    """A call the Gluon kernels may take, tokens aside: the default tiles and a positive scale
+    (``gluon_route`` says which tokens)."""
+    return tiles is None and softmax_scale > 0
 
 
 def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
-                   interleaved: bool, softmax_scale: float, keep: bool):
+                   interleaved: bool, softmax_scale: float, keep: bool, groups):
     """``attention_forward`` by the Gluon kernel: with geometry, k rotated by the Geo-RoPE
     kernel and q by the attention kernel where ``gluon_route.rotates_q``, else both by the
     Geo-RoPE kernel first; the rotated q and k are kept when ``keep``."""
-    if rays is not None and gluon_route.rotates_q(q, keep):
+    if rays is not None and gluon_route.rotates_q(q):
         geometry = (rays, pose, ray_freqs, pose_freqs, num_views, interleaved)
-        out, lse = gluon_route.forward(q, k, v, softmax_scale, geometry)
+        got = gluon_route.forward(q, k, v, softmax_scale, geometry, groups, save_rotated=keep)
+        if keep:
+            return got
+        out, lse = got
     else:
         q, k = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
                                True)
-        out, lse = gluon_route.forward(q, k, v, softmax_scale)
+        out, lse = gluon_route.forward(q, k, v, softmax_scale, groups=groups)
         if keep:
             return out, lse, q, k
     empty = torch.empty((0,), dtype=q.dtype, device=q.device)
@@ -198,13 +207,14 @@ def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
 
 
 def _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs,
-                    num_views: int, interleaved: bool, softmax_scale: float):
+                    num_views: int, interleaved: bool, softmax_scale: float, groups):
     """``attention_backward`` by the Gluon kernel: the gradients with respect to the rotated q
     and k, which the Geo-RoPE kernel then rotates back in place (the transposed rotation)."""
-    dq, dk, dv = gluon_route.backward(dout, dlse, q_rot, k_rot, v, out, lse, softmax_scale)
+    dq, dk, dv = gluon_route.backward(dout, dlse, q_rot, k_rot, v, out, lse, softmax_scale,
+                                      groups)
     if rays is not None:
-        geo_rope_forward(dq, dk, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, True,
-                         in_place=True)
+        _rotate_pair(dq, dk, (rays, pose, ray_freqs, pose_freqs, num_views, interleaved, True),
+                     in_place=True)
     return dq, dk, dv
 
 
@@ -242,9 +252,9 @@ def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int
         return tuple(_cat_batch(p) for p in zip(*parts))
     has_rope = rays is not None
     keep = has_rope and save_rotated
-    if _gluon_may(softmax_scale, tiles, groups) and gluon_route.forward_reads(q, k, v):
+    if _gluon_may(softmax_scale, tiles) and gluon_route.forward_reads(q, k, v):
         return _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views,
-                              interleaved, softmax_scale, keep)
+                              interleaved, softmax_scale, keep, groups)
     if tiles is None:
         tiles = attention_tiles(D, q.dtype, has_rope, target_of(q.device))
     if groups is not None:
@@ -316,10 +326,10 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
                                     softmax_scale, tiles, _groups_slice(b, groups))
                  for b in _batch_chunks(B)]
         return tuple(torch.cat(p) for p in zip(*parts))
-    if (_gluon_may(softmax_scale, tiles, groups)
-            and gluon_route.backward_reads(dout, q_rot, k_rot, v, out)):
+    if _gluon_may(softmax_scale, tiles) and gluon_route.backward_reads(dout, q_rot, k_rot, v,
+                                                                      out):
         return _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
-                               pose_freqs, num_views, interleaved, softmax_scale)
+                               pose_freqs, num_views, interleaved, softmax_scale, groups)
     H_kv = k_rot.shape[2]
     dq = torch.empty((B, S, H, D), dtype=q_rot.dtype, device=q_rot.device)
     dk = torch.empty((B, S, H_kv, D), dtype=q_rot.dtype, device=q_rot.device)

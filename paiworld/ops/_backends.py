@@ -156,9 +156,9 @@ def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: i
     where it can). float32 tokens go to SDPA too: the fused kernel's float32 path uses exact
     FMA dots. Elsewhere: ``"sdpa"``, or ``"reference"`` when ``return_lse`` (neither SDPA nor
     the C++ backend returns lse). ``masked`` (a group mask) with 16-bit tokens on CUDA: the
-    Triton kernels, which skip forbidden block pairs where SDPA computes every score under a
-    dense mask (they measure faster at the view and causal-frame masks of
-    ``benchmarks/bench_attention_masks.py``). ``gqa`` (k/v with fewer heads, no mask): SDPA
+    fused kernels (the Gluon ones on sm_90), which skip forbidden block pairs where SDPA
+    computes every score under a dense mask (they measure faster at the view and causal-frame
+    masks of ``benchmarks/bench_attention_masks.py``). ``gqa`` (k/v with fewer heads, no mask): SDPA
     (``enable_gqa``), which measures faster than the fused kernel there. ``gluon_inference``
     (no gradient is needed and the Gluon forward exists for the card, dtype and head dim:
     ``cross_view_attention``): ``"triton"``, whose Geo-RoPE kernel + Gluon forward measures
