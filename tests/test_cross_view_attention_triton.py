@@ -252,9 +252,8 @@ def _stand_in_gluon(calls):
     """The Gluon forward's contract by ``paiworld.reference``: ``(out, lse)`` of attention on
     the tokens it is given, rotated by Geo-RoPE first where ``geometry`` is given (GQA: each kv
     head serves a group of query heads), under the group mask ``groups``; records each call's
-    rotated q and k, whether it rotated them and its mask. ``save_rotated``: the rotated q
-    and k returned too."""
-    def forward(q, k, v, softmax_scale, geometry=None, groups=None, save_rotated=False):
+    rotated q and k, whether it rotated them and its mask."""
+    def forward(q, k, v, softmax_scale, geometry=None, groups=None):
         if geometry is not None:
             *geo, V, interleaved = geometry
             q, k = (reference.geo_rope(x, *geo, num_views=V, interleaved=interleaved).to(x.dtype)
@@ -263,8 +262,7 @@ def _stand_in_gluon(calls):
         out, lse = reference.cross_view_attention(q, k, v, num_views=1,
                                                   softmax_scale=softmax_scale, return_lse=True,
                                                   **_group_kwargs(groups))
-        got = out.contiguous(), lse.float()
-        return (*got, q.contiguous(), k.contiguous()) if save_rotated else got
+        return out.contiguous(), lse.float()
     return forward
 
 
@@ -319,10 +317,10 @@ def _route_to_stand_ins(monkeypatch, gluon_backward: bool):
 def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backward, D):
     """Where the Gluon kernels read the tokens (an sm_90 GPU; stood in for here), the triton
     backend runs the Gluon forward on q and k rotated by Geo-RoPE (k with fewer heads too:
-    GQA; q by the Gluon kernel itself at D 128, which then returns it rotated for the
-    backward, else by the Geo-RoPE kernel with k), and the Gluon backward where it reads them
-    (else the Triton backward), whose dq and dk are rotated back: out, lse and every gradient
-    match. Explicit tiles or a negative scale keep the Triton kernels."""
+    GQA; q by the Geo-RoPE kernel with k where the backward reads the rotated q, else by the
+    Gluon kernel itself at D 128), and the Gluon backward where it reads them (else the Triton
+    backward), whose dq and dk are rotated back: out, lse and every gradient match. Explicit
+    tiles or a negative scale keep the Triton kernels."""
     calls, backward_calls = _route_to_stand_ins(monkeypatch, gluon_backward)
     B, V, L, H = 1, 3, 13, 2
     q = _tokens(B, V * L, H, D, torch.float32)[0]
@@ -331,7 +329,7 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
     _check_parity(q, k, v, geometry, V, True, None, lse_grad=True)
     assert len(calls) == 1, f"{len(calls)} Gluon forward calls"
     assert len(backward_calls) == gluon_backward, f"{len(backward_calls)} Gluon backward calls"
-    assert calls[0][2] == (geo and D == 128), f"q rotated in the kernel at D {D}"
+    assert not calls[0][2], "the Gluon kernel rotated q, which the backward reads rotated"
     want = ((reference.geo_rope(q, *geometry, num_views=V),
              reference.geo_rope(k, *geometry, num_views=V)) if geo else (q, k))
     for name, got, ref in zip("qk", calls[0][:2], want):
@@ -361,7 +359,7 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
 
 
 @pytest.mark.parametrize("H_kv,causal,D", [(2, False, 32), (1, True, 32), (2, True, 128)],
-                         ids=["views-mask", "mqa-causal-mask", "q-rotated-in-kernel"])
+                         ids=["views-mask", "mqa-causal-mask", "D128-gqa-causal-mask"])
 def test_triton_route_takes_group_masks_to_the_gluon_kernels(monkeypatch, H_kv, causal, D):
     """A group mask (an empty query group among them) reaches the Gluon forward and backward
     as the table the Triton kernels would read; through ``paiworld.ops`` with Geo-RoPE and GQA

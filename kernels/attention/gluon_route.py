@@ -3,11 +3,13 @@
 
 Forward: full or group-masked attention, GQA included, bfloat16/float16, D 64 or 128,
 TMA-addressable tokens. With Geo-RoPE k is rotated by the Geo-RoPE kernel, and q by the
-attention kernel itself (each Q tile after its load, stored too where a backward will read it)
-at a head dim of ``ROTATING_HEAD_DIMS``; elsewhere q goes through the Geo-RoPE kernel with k.
-The in-kernel rotation saves the pass over q and, at D 128, measured faster than it
-(``benchmarks/bench_cross_view_attention.py``: "gluon + Geo-RoPE" against "triton fused +
-Geo-RoPE", and the two "gluon fwd+bwd" rows); at D 64 the pass is faster.
+attention kernel itself (each Q tile after its load) where ``rotates_q`` says so: at a head dim
+of ``ROTATING_HEAD_DIMS`` when the rotated q is not kept for a backward; elsewhere q goes
+through the Geo-RoPE kernel with k. The in-kernel rotation saves the pass over q and, at D 128,
+measured faster than it (``benchmarks/bench_cross_view_attention.py``: "gluon + Geo-RoPE"
+against "triton fused + Geo-RoPE"); at D 64 the pass is faster. The variant that also stores
+the rotated Q tiles for the backward is timed against the pass by the same benchmark's two
+"gluon fwd+bwd" rows; until they are measured the route keeps the pass there.
 Backward: the same tokens and masks at a head dim of ``BACKWARD_HEAD_DIMS``: at D 64 the
 Triton backward of full attention is as fast (``benchmarks/tune_attention_gluon_backward.py``).
 With a group mask or GQA the Gluon kernels measured faster than the Triton ones forward and
@@ -47,23 +49,22 @@ def backward_reads(dout, q, k, v, out) -> bool:
             and tma_addressable(dout) and tma_addressable(out))
 
 
-def rotates_q(q) -> bool:
-    """The Gluon forward rotates q itself (given geometry) for tokens like ``q``."""
-    return q.shape[-1] in ROTATING_HEAD_DIMS
+def rotates_q(q, keep_rotated: bool) -> bool:
+    """The Gluon forward rotates q itself (given geometry) for tokens like ``q``, the rotated
+    q kept for a backward (``keep_rotated``) or not."""
+    return q.shape[-1] in ROTATING_HEAD_DIMS and not keep_rotated
 
 
 def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, softmax_scale: float,
-            geometry=None, groups=None, save_rotated: bool = False):
+            geometry=None, groups=None):
     """``(out, lse)`` of attention by the Gluon forward: q ``(B, S, H, D)``, k and v
     ``(B, S, H_kv, D)``, rotated by ``geometry`` (``attention_gluon.launch``; None: q and k
     arrive rotated), under the group mask ``groups`` (as the Triton launcher takes it; None:
     none); out ``(B, S, H, D)`` contiguous in q's dtype, lse ``(B, H, S)`` float32 (natural
-    log; -inf where a query has no allowed key, whose out is 0). ``save_rotated`` (with
-    geometry): ``(out, lse, q_rot, k_rot)``, the rotated q and k contiguous."""
+    log; -inf where a query has no allowed key, whose out is 0)."""
     from ..attention_gluon.launch import gluon_attention_forward
 
-    return gluon_attention_forward(q, k, v, softmax_scale, geometry=geometry,
-                                   save_rotated=save_rotated, groups=groups)
+    return gluon_attention_forward(q, k, v, softmax_scale, geometry=geometry, groups=groups)
 
 
 def backward(dout, dlse, q, k, v, out, lse, softmax_scale: float, groups=None):

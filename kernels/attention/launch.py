@@ -190,12 +190,9 @@ def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
     """``attention_forward`` by the Gluon kernel: with geometry, k rotated by the Geo-RoPE
     kernel and q by the attention kernel where ``gluon_route.rotates_q``, else both by the
     Geo-RoPE kernel first; the rotated q and k are kept when ``keep``."""
-    if rays is not None and gluon_route.rotates_q(q):
+    if rays is not None and gluon_route.rotates_q(q, keep):
         geometry = (rays, pose, ray_freqs, pose_freqs, num_views, interleaved)
-        got = gluon_route.forward(q, k, v, softmax_scale, geometry, groups, save_rotated=keep)
-        if keep:
-            return got
-        out, lse = got
+        out, lse = gluon_route.forward(q, k, v, softmax_scale, geometry, groups)
     else:
         q, k = _rotated_inputs(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved,
                                True)
