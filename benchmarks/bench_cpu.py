@@ -153,9 +153,10 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     f_model, f_teacher = torch.randn(G, M, C), torch.randn(G, M, C)
     anchors = torch.stack([torch.randperm(M)[:K] for _ in range(G)])
     fwd_flops = 2.0 * G * M * K * (C + C)
+    bwd_flops = 4.0 * G * M * K * C
     shape = f"G{G} M{M} C{C} K{K}"
     for label, make, flops in (("fwd", _loss_forward, fwd_flops),
-                               ("fwd+bwd", _loss_forward_backward, fwd_flops + 4.0 * G * M * K * C)):
+                               ("fwd+bwd", _loss_forward_backward, fwd_flops + bwd_flops)):
         for name, impl in loss_peers:
             out.append(Case("cpu relation_loss", label, shape, "float32", name,
                             make(impl, f_model, f_teacher, anchors), flops=flops))

@@ -5,7 +5,8 @@ forward and forward + backward, in the same groups.
 Full shapes: B 8, S 3600, H 40, D 128, bfloat16, the angles of a 3D RoPE shared by the batch
 ``(1, S, 64)`` float32, both pair layouts. GB/s counts q and k read and written, and for
 forward + backward also the incoming gradients read and the token gradients written (twice
-the forward's bytes); the angles are a small fraction of that and not counted. The kernel's target is the copy bandwidth of the same run.
+the forward's bytes); the angles are a small fraction of that and not counted. The kernel's
+target is the copy bandwidth of the same run.
 """
 from __future__ import annotations
 
@@ -44,7 +45,8 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     B, S, H, D = (1, 48, 2, 32) if quick else (8, 3600, 40, 128)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     own = "triton" if device.type == "cuda" else "cpp"
-    peers = [("eager reference", _reference), ("torch.compile(reference)", torch.compile(_reference))]
+    peers = [("eager reference", _reference),
+             ("torch.compile(reference)", torch.compile(_reference))]
     if own in ops.available_backends("rope_qk", device):
         peers.insert(0, (own, functools.partial(ops.rope_qk, backend=own)))
     q = torch.randn(B, S, H, D, device=device, dtype=dtype)

@@ -31,7 +31,8 @@ status=0
 
 { nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv
   python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
-  echo "commit ${PAIWORLD_COMMIT:-$(git rev-parse --short HEAD 2>/dev/null)}"; } | tee "$OUT/env.txt"
+  echo "commit ${PAIWORLD_COMMIT:-$(git rev-parse --short HEAD 2>/dev/null)}"
+} | tee "$OUT/env.txt"
 python -c "import paiworld.kernels.attention.op" || exit 1
 
 NEW_KERNEL_TESTS=${NEW_KERNEL_TESTS:-tests/test_attention_gluon_backward.py}

@@ -71,7 +71,8 @@ def test_build_from_empty_cache_under_lock(cache_build):
     assert len(dirs) == 1, f"the two builds report different directories: {dirs}"
     built = Path(dirs.pop())
     assert built.parent == cache_build.cache / "cpp"
-    assert f"torch-{torch.__version__}" in built.name and f"paiworld-{paiworld.__version__}" in built.name
+    assert f"torch-{torch.__version__}" in built.name, built.name
+    assert f"paiworld-{paiworld.__version__}" in built.name, built.name
     assert (built / "paiworld_cpp.so").is_file() and (built / "build.ok").is_file()
     compiled = [r for r in cache_build.results if "compiling" in r.err]
     assert len(compiled) == 1, ("exactly one of two concurrent builds must compile, the other "

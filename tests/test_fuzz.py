@@ -2,9 +2,9 @@
 (transposed, sliced, expanded), dtypes and backends of every public op, each checked against
 the float64 reference (flash-attn's rule, output and gradients; the base for attention is
 unfused attention in the tokens' dtype) or required to raise a ValueError, TypeError or
-BackendUnavailableError, with a message. On a CUDA machine the tensors are CUDA tensors. The case list is fixed by the seeds, so a
-failure names its case and reproduces; shapes stay small so the whole file runs in well
-under a minute on two cores.
+BackendUnavailableError, with a message. On a CUDA machine the tensors are CUDA tensors. The
+case list is fixed by the seeds, so a failure names its case and reproduces; shapes stay small
+so the whole file runs in well under a minute on two cores.
 """
 from __future__ import annotations
 

@@ -379,6 +379,6 @@ def test_default_frequencies_are_built_once_and_serve_a_later_backward():
     (dx,) = torch.autograd.grad(geo_rope(x, rays, pose, num_views=V).sum(), x)
     ref = x.detach().double().requires_grad_()
     (ref_dx,) = torch.autograd.grad(reference.geo_rope(
-        ref, rays.double(), pose.double(), *(f.double() for f in geo_rope_frequencies(D, device=DEVICE)),
-        num_views=V).sum(), ref)
+        ref, rays.double(), pose.double(),
+        *(f.double() for f in geo_rope_frequencies(D, device=DEVICE)), num_views=V).sum(), ref)
     assert_close("dx", dx, ref_dx, atol=1e-5)

@@ -44,7 +44,8 @@ def _where(diff: torch.Tensor) -> str:
 def assert_close(name: str, actual: torch.Tensor, expected: torch.Tensor, *, atol: float,
                  rtol: float = 0.0) -> None:
     """Elementwise ``|a - e| <= atol + rtol |e|``; NaN anywhere fails; the message says where."""
-    assert actual.shape == expected.shape, f"{name}: shape {tuple(actual.shape)} != {tuple(expected.shape)}"
+    assert actual.shape == expected.shape, (
+        f"{name}: shape {tuple(actual.shape)} != {tuple(expected.shape)}")
     a, e = actual.double(), expected.double()
     diff = (a - e).abs()
     bad = ~(diff <= atol + rtol * e.abs())

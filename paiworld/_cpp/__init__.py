@@ -4,9 +4,9 @@
 ``build`` compiles and caches the extension (``python -m paiworld._cpp build`` does it ahead
 of use; the first call of the backend otherwise takes about a minute to compile, once per
 version); ``ops`` registers the custom ops and holds the backend's ``geo_rope``,
-``geo_rope_qk``, ``rope``, ``rope_qk``, ``qk_norm_rope`` and ``relation_loss``. Without a usable compiler
-``import paiworld`` still works: ``unavailable_reason()`` says why, ``backend="auto"`` falls
-back to the reference, and ``backend="cpp"`` raises
+``geo_rope_qk``, ``rope``, ``rope_qk``, ``qk_norm_rope`` and ``relation_loss``. Without a
+usable compiler ``import paiworld`` still works: ``unavailable_reason()`` says why,
+``backend="auto"`` falls back to the reference, and ``backend="cpp"`` raises
 ``paiworld.errors.BackendUnavailableError``.
 """
 from __future__ import annotations
