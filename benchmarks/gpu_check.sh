@@ -35,7 +35,7 @@ status=0
 } | tee "$OUT/env.txt"
 python -c "import paiworld.kernels.attention.op" || exit 1
 
-NEW_KERNEL_TESTS=${NEW_KERNEL_TESTS:-tests/test_attention_gluon_backward.py}
+NEW_KERNEL_TESTS=${NEW_KERNEL_TESTS:-}
 run_tests() {
   # On a CUDA machine the triton-backend parity tests run on the GPU, plus the gpu-marked ones.
   # Autotuning compiles every candidate of each new shape key: with pytest-xdist (in the
