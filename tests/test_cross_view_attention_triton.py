@@ -363,7 +363,8 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
 def test_triton_route_takes_group_masks_to_the_gluon_kernels(monkeypatch, H_kv, causal, D):
     """A group mask (an empty query group among them) reaches the Gluon forward and backward
     as the table the Triton kernels would read; through ``paiworld.ops`` with Geo-RoPE and GQA
-    the outputs and gradients match the float64 reference, and the empty group's rows are 0."""
+    the outputs and gradients match the float64 reference, and the empty group's rows are 0;
+    without gradients too (q rotated by the Gluon kernel at D 128)."""
     calls, backward_calls = _route_to_stand_ins(monkeypatch, True)
     B, V, L, H = 2, 3, 5, 2
     S = V * L
@@ -389,6 +390,10 @@ def test_triton_route_takes_group_masks_to_the_gluon_kernels(monkeypatch, H_kv, 
         torch.testing.assert_close(got.double(), want, atol=1e-4, rtol=1e-4,
                                    msg=lambda m, name=name: f"{name}: {m}")
     assert torch.equal(out[:, -L:], torch.zeros_like(out[:, -L:])), "the empty group's rows"
+    with torch.no_grad():  # no backward: at D 128 the Gluon kernel rotates q, under the mask
+        again = cross_view_attention(q, k, v, **kwargs)
+    assert calls[-1][2] == (D == 128) and calls[-1][3] is not None, (D, calls[-1][2:])
+    torch.testing.assert_close(again.double(), ref, atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("D", [32, 256])
