@@ -413,6 +413,8 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
                                  tiles=gluon_backward_tiles(D, dt, S, kernel, bool(gs)),
                                  geometry=geometry, groups=groups)
     for name, _, c in compiled:
+        if not name.startswith("attention_bwd"):  # the Geo-RoPE table kernel
+            continue
         log = ptxas_log(c.asm["ptx"])
         regs, spills = log_usage(log)
         serial = serialised_wgmma(log)

@@ -13,7 +13,8 @@ import torch
 
 from paiworld import geo_rope_frequencies, ops, reference
 from paiworld.kernels.geo_rope import op as _registers_geo_rope_ops  # noqa: F401
-from paiworld.kernels.geo_rope.launch import geo_rope_forward
+from paiworld.kernels.geo_rope.launch import geo_rope_forward, geo_rope_table
+from paiworld.reference.geo_rope import geo_rope_angles
 from tests.utils import (DEVICE, assert_backward_paths_agree, assert_close,
                          assert_flash_close, poison_allocator, random_geometry)
 
@@ -288,6 +289,25 @@ def test_empty_batch():
     geo = random_geometry(0, 6, 3, 32)
     q_out, k_out = geo_rope_qk(q, k, *geo, num_views=3)
     assert q_out.shape == q.shape and k_out.shape == k.shape
+
+
+@pytest.mark.parametrize("B,S,D,V,strided,dtype", [
+    (2, 15, 32, 3, False, torch.float32), (1, 37, 80, 1, True, torch.float32),
+    (1, 130, 128, 5, False, torch.float64), (0, 6, 64, 3, False, torch.float32)],
+    ids=["D32-V3", "D80-V1-strided", "D128-V5-f64-tail-program", "empty"])
+def test_table_is_cos_and_sin_of_the_reference_angles(B, S, D, V, strided, dtype):
+    """The table kernel (what the Gluon attention kernels read): cos and sin of the reference
+    angles (``geo_rope_angles``) formed in float32, every entry written (poisoned outputs), any
+    geometry strides and dtype, a tail program, no tokens."""
+    rays, pose, rf, pf = random_geometry(B, S, V, D, dtype=dtype)
+    if strided:
+        rays = torch.cat([rays, rays], dim=-1)[..., ::2]
+    poison_allocator(rays.device)
+    cos, sin = geo_rope_table(rays, pose, rf, pf, V)
+    angles = geo_rope_angles(rays, pose, rf, pf, V, torch.float32).double()
+    for name, got, want in (("cos", cos, angles.cos()), ("sin", sin, angles.sin())):
+        assert got.dtype == torch.float32 and got.is_contiguous(), (name, got.dtype)
+        assert_close(name, got, want, atol=2e-6)
 
 
 # ----------------------------------------------------------------------------------------------

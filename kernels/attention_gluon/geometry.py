@@ -11,7 +11,8 @@ from __future__ import annotations
 import torch
 
 from paiworld._dtypes import GEOMETRY_DTYPES
-from paiworld.reference.geo_rope import geo_rope_angles
+
+from ..geo_rope.launch import geo_rope_table
 
 __all__ = ["check_geometry", "rotation_table", "geometry_args"]
 
@@ -33,11 +34,10 @@ def check_geometry(q: torch.Tensor, geometry) -> None:
 def rotation_table(geometry) -> tuple[torch.Tensor, torch.Tensor]:
     """``(cos, sin)`` of every token's pair angles: ``(B, S, D/2)`` float32 contiguous each, ray
     pairs then pose pairs (``paiworld.reference.geo_rope_angles`` in float32: one product of
-    float32 factors per angle, as the Geo-RoPE kernel forms them)."""
+    float32 factors per angle, as the Geo-RoPE kernel forms them), by one launch of the
+    Geo-RoPE table kernel."""
     rays, pose, ray_freqs, pose_freqs, num_views, _ = geometry
-    with torch.no_grad():
-        angles = geo_rope_angles(rays, pose, ray_freqs, pose_freqs, num_views, torch.float32)
-        return angles.cos(), angles.sin()
+    return geo_rope_table(rays, pose, ray_freqs, pose_freqs, num_views)
 
 
 def geometry_args(geometry, like: torch.Tensor):

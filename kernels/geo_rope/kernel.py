@@ -1,4 +1,6 @@
-"""The Geo-RoPE kernel: one pass over q (and k), all heads of a block of tokens per program.
+"""The Geo-RoPE kernel: one pass over q (and k), all heads of a block of tokens per program;
+and the table kernel: the cos and sin of every token's pair angles, for kernels that rotate
+one head per program and would otherwise form each angle once per head (the Gluon attention).
 
 Forward ``y = R(theta) x``, pairwise ``(y1, y2) = (x1 c - x2 s, x1 s + x2 c)``. The map is a
 rotation, so its derivative is the transposed rotation ``R(theta)^T = R(-theta)``: the
@@ -24,7 +26,7 @@ from .rotation import (
     token_block,
 )
 
-__all__ = ["geo_rope_kernel"]
+__all__ = ["geo_rope_kernel", "geo_rope_table_kernel"]
 
 
 @triton.jit
@@ -158,3 +160,33 @@ def geo_rope_kernel(
                            tl.cos(theta_r)[:, None, :], sin_r, tl.cos(theta_p)[:, None, :],
                            sin_p, H, stride_qh, stride_qd, stride_kh, stride_kd, HEAD_DIM,
                            D_POW2, BLOCK_H, HAS_K)
+
+
+@triton.jit
+def geo_rope_table_kernel(
+    # pointers (cos_ptr, sin_ptr: contiguous (B, S, 2N) float32 outputs)
+    rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, cos_ptr, sin_ptr,
+    # sizes (N: pairs per half, D / 4)
+    n_tokens, S, L, N,
+    # strides (elements)
+    stride_rb, stride_rs, stride_rc,
+    stride_pb, stride_pv, stride_pc,
+    stride_rf, stride_pf,
+    # meta-parameters
+    PAIRS: tl.constexpr,    # next power of two >= 2N: the tile width in pairs (masked past 2N)
+    BLOCK_T: tl.constexpr,  # tokens per program
+):
+    # cos and sin of every pair angle of BLOCK_T flat tokens n = b * S + s, in the pair order
+    # of geo_rope_pair_angles (ray pairs, then pose pairs): the table a kernel that rotates one
+    # head at a time reads instead of forming each angle once per head. int64 offsets (B S D/2
+    # may pass 2^31).
+    offs_n = tl.program_id(0).to(tl.int64) * BLOCK_T + tl.arange(0, BLOCK_T)
+    tok_mask = offs_n < n_tokens
+    cos, sin = geo_rope_cos_sin(rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, offs_n,
+                                tok_mask, S, L, N, stride_rb, stride_rs, stride_rc, stride_pb,
+                                stride_pv, stride_pc, stride_rf, stride_pf, PAIRS, False)
+    p = tl.arange(0, PAIRS)
+    offs = offs_n[:, None] * (2 * N) + p[None, :]
+    mask = tok_mask[:, None] & (p < 2 * N)[None, :]
+    tl.store(cos_ptr + offs, cos, mask=mask)
+    tl.store(sin_ptr + offs, sin, mask=mask)

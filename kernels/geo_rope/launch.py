@@ -11,12 +11,17 @@ import torch
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
 from .._launch import LaunchCache, cdiv, device_guard, launch_key, next_power_of_2
-from .kernel import geo_rope_kernel
+from .kernel import geo_rope_kernel, geo_rope_table_kernel
 from .tiles import GeoRopeTiles, geo_rope_tiles
 
-__all__ = ["geo_rope_forward", "rotary_outputs"]
+__all__ = ["geo_rope_forward", "geo_rope_table", "rotary_outputs"]
 
 _LAUNCH = LaunchCache(geo_rope_kernel)
+_TABLE_LAUNCH = LaunchCache(geo_rope_table_kernel)
+# Table entries per program of the table kernel (a [2048 / P, P] float32 tile of each output,
+# P = next_pow2(D/2)): 16 per thread and output at 4 warps, so registers stay low and many
+# programs are resident to cover the write latency.
+_TABLE_TILE = 2048
 
 
 def geo_rope_forward(
@@ -89,3 +94,35 @@ def rotary_outputs(q: torch.Tensor, k: torch.Tensor | None, tiles: GeoRopeTiles 
     elif tiles is None:
         tiles = geo_rope_tiles(H, D, q.element_size())
     return q_out, k_out, k_in, k_dst, tiles
+
+
+def geo_rope_table(rays: torch.Tensor, pose: torch.Tensor, ray_freqs: torch.Tensor,
+                   pose_freqs: torch.Tensor, num_views: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Launch the table kernel: the cosine and sine of every pair angle of every token.
+
+    Args:
+        rays: ``(B, S, 3)`` float32/float64. pose: ``(B, num_views, 12)`` float32/float64.
+        ray_freqs, pose_freqs: ``(D/4,)`` float32/float64. num_views: ``V`` with ``S % V == 0``.
+
+    Returns:
+        ``(cos, sin)``: ``(B, S, D/2)`` float32 contiguous each, ray pairs then pose pairs
+        (the angles of ``paiworld.reference.geo_rope_angles``, formed in float32 as the
+        Geo-RoPE kernel forms them).
+    """
+    B, S = rays.shape[:2]
+    N = ray_freqs.shape[0]
+    cos, sin = (torch.empty((B, S, 2 * N), dtype=torch.float32, device=rays.device)
+                for _ in range(2))
+    n_tokens = B * S
+    if n_tokens == 0 or N == 0:
+        return cos, sin
+    pointers = (rays, pose, ray_freqs, pose_freqs, cos, sin)
+    sizes = (n_tokens, S, S // num_views, N, *rays.stride(), *pose.stride(),
+             ray_freqs.stride(0), pose_freqs.stride(0))
+    pairs = next_power_of_2(2 * N)
+    block_t = max(1, _TABLE_TILE // pairs)
+    meta = dict(PAIRS=pairs, BLOCK_T=block_t, num_warps=4)
+    with device_guard(rays):
+        _TABLE_LAUNCH(launch_key(pointers, sizes, N), (cdiv(n_tokens, block_t),),
+                      (*pointers, *sizes), meta)
+    return cos, sin

@@ -7,8 +7,9 @@ A head of width ``D`` has ``D/2`` pairs, ``N = D/4`` per half (``docs/convention
                    = pose[b, s // L, j % 12] * pose_freqs[j]      for p >= N, j = p - N  (pose)
 
 and a pair ``(x1, x2)`` becomes ``(x1 cos - x2 sin, x1 sin + x2 cos)``. The angles are built
-in float32 from the geometry inside the kernels (no cos/sin table, no per-token angle tensor
-in memory). The Geo-RoPE kernel (``kernel.py``) and the attention kernels use these.
+in float32 from the geometry inside the kernels (no per-token angle tensor in memory). The
+Geo-RoPE kernel (``kernel.py``) and the Triton attention kernels use these; the table kernel
+(``kernel.py``) writes their cos and sin once for the Gluon attention kernels.
 
 Fusing Geo-RoPE into another kernel (one head per program): for a block of flat token ids
 ``offs_n = b * S + s`` (int64), ``geo_rope_cos_sin(..., PAIRS=D_POW2 // 2)`` gives
