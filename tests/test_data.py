@@ -219,6 +219,19 @@ def test_rays_that_miss_everything_get_sky_and_zero_depth():
     torch.testing.assert_close(sky, sky[:1].expand_as(sky), atol=1e-6, rtol=0)
 
 
+def test_render_does_not_depend_on_its_chunk_size():
+    """One frame per chunk, the default chunks and every frame in one chunk give the same
+    pixels and depths (chunks are whole frames; a GPU takes larger ones by default)."""
+    scenes = sample_scenes(2, CONFIG, torch.Generator().manual_seed(3))
+    default = render(scenes, CONFIG)
+    for max_elements in (1, 1 << 30):
+        for name, got, want in zip(("rgb", "depth"), render(scenes, CONFIG,
+                                                             max_elements=max_elements), default):
+            assert torch.equal(got, want), (
+                f"{name} with max_elements {max_elements}: differs by up to "
+                f"{float((got - want).abs().max()):.2e}")
+
+
 def test_dataset_items_are_fixed_and_collate():
     ds = SceneDataset(5, SceneConfig(image_size=16, frames=2), seed=2)
     assert len(ds) == 5

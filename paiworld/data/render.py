@@ -31,6 +31,11 @@ _CHECKER_SHARPNESS = 2.0
 _FLOOR_HALF_EXTENT = 2.0  # the floor ends 2 m out; beyond is sky (depth 0)
 _EPS = 1e-6
 _TINY = 1e-12
+# Rays x primitive slots per chunk, by device type. A chunk is a few hundred tensor ops over
+# its elements. On the CPU small chunks stay in cache; on a GPU each op costs a launch of some
+# microseconds whatever its size, so chunks there are as large as a few hundred MiB of
+# temporaries allow. Chunks are whole frames: the pixels do not depend on their size.
+_CHUNK_ELEMENTS = {"cpu": 1 << 19, "cuda": 1 << 23}
 
 
 def _rotate_z(v: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
@@ -196,13 +201,14 @@ def _shade_chunk(o, d, z_axis, prims, groups):
     return rgb, depth
 
 
-def render(scenes: Scenes, config: SceneConfig, *, max_elements: int = 1 << 19):
+def render(scenes: Scenes, config: SceneConfig, *, max_elements: int | None = None):
     """Render every view and frame of ``scenes``.
 
     Args:
         scenes: from ``sample_scenes`` (any device; computed there in float32).
         config: the ``SceneConfig`` the scenes were drawn with (image size, supersampling).
-        max_elements: rays x primitive slots handled per chunk (bounds peak memory).
+        max_elements: rays x primitive slots handled per chunk (bounds peak memory); default
+            2^19 on the CPU, 2^23 on a GPU.
 
     Returns:
         ``(rgb, depth)``: ``rgb (B, V, 3, T, H, W)`` float32 in ``[0, 1]``; ``depth
@@ -234,6 +240,8 @@ def render(scenes: Scenes, config: SceneConfig, *, max_elements: int = 1 << 19):
     slots_total = sum(slot.shape[1] for _, slot, _ in groups)
 
     N = dirs.shape[1]
+    if max_elements is None:
+        max_elements = _CHUNK_ELEMENTS.get(eye.device.type, _CHUNK_ELEMENTS["cpu"])
     chunk = max(1, max_elements // (N * max(slots_total, 1)))
     rgbs, depths = [], []
     for i in range(0, F_, chunk):
