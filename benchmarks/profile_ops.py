@@ -109,33 +109,20 @@ def _masked_attention_targets(device):
 
 def _gluon_backward_targets(device):
     """The Gluon backward (ws, B 8, H 40, S 3600, D 128, q and k given rotated) with dq and dk
-    turned back by Geo-RoPE in its epilogues, and followed by the Geo-RoPE kernel instead: which
-    kernel carries the difference between the two. Nothing on other cards."""
+    turned back by Geo-RoPE in its epilogues, and followed by the Geo-RoPE kernel instead
+    (``tune_attention_gluon_backward.geo_rope_backwards``): which kernel carries the difference
+    between the two. Nothing on other cards."""
     if torch.cuda.get_device_capability(device) != (9, 0):
         return {}
-    import paiworld
-    from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
+    from benchmarks.tune_attention_gluon_backward import geo_rope_backwards
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
-    from paiworld.kernels.geo_rope.launch import geo_rope_forward
 
-    B, V, L, H, D = 8, 3, 1200, 40, 128
-    q, k, v, dout = (torch.randn(B, V * L, H, D, device=device, dtype=torch.bfloat16)
+    B, S, H, D = 8, 3600, 40, 128
+    q, k, v, dout = (torch.randn(B, S, H, D, device=device, dtype=torch.bfloat16)
                      for _ in range(4))
-    rays = torch.nn.functional.normalize(torch.randn(B, V * L, 3, device=device), dim=-1)
-    geometry = (rays, torch.randn(B, V, 12, device=device),
-                *paiworld.geo_rope_frequencies(D, device=device), V, True)
-    scale = D ** -0.5
-    out, lse = gluon_attention_forward(q, k, v, scale)
-
-    def epilogue():
-        return gluon_attention_backward(dout, q, k, v, out, lse, scale, geometry=geometry)
-
-    def then_kernel():
-        dq, dk, dv = gluon_attention_backward(dout, q, k, v, out, lse, scale)
-        geo_rope_forward(dq, dk, *geometry, True, in_place=True)
-        return dq, dk, dv
-
-    shape = f"B{B} H{H} S{V * L} D{D}"
+    out, lse = gluon_attention_forward(q, k, v, D ** -0.5)
+    epilogue, then_kernel = geo_rope_backwards(q, k, v, dout, out, lse, D ** -0.5)
+    shape = f"B{B} H{H} S{S} D{D}"
     return {f"gluon bwd, Geo-RoPE in the epilogues {shape}": epilogue,
             f"gluon bwd, then the Geo-RoPE kernel {shape}": then_kernel}
 

@@ -49,9 +49,10 @@ def _cudnn_backward(q, k, v, dout, scale):
     return lambda: torch.autograd.grad(out, (qh, kh, vh), g, retain_graph=True)
 
 
-def _geo_rope_rows(q, k, v, dout, out, lse, scale):
-    """``{name: (fn, difference text)}``: the Geo-RoPE backward in the epilogues and as a pass
-    after it."""
+def geo_rope_backwards(q, k, v, dout, out, lse, scale):
+    """``(epilogue, rotation_pass)``: the ws Gluon backward of q and k given rotated (3 views
+    of random geometry), dq and dk turned back by Geo-RoPE in its epilogues, or by the Geo-RoPE
+    kernel after it."""
     from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
     from paiworld.kernels.geo_rope.launch import geo_rope_forward
 
@@ -67,6 +68,13 @@ def _geo_rope_rows(q, k, v, dout, out, lse, scale):
         dq, dk, dv = gluon_attention_backward(dout, q, k, v, out, lse, scale)
         geo_rope_forward(dq, dk, *geometry, True, in_place=True)
         return dq, dk, dv
+    return epilogue, rotation_pass
+
+
+def _geo_rope_rows(q, k, v, dout, out, lse, scale):
+    """``{name: (fn, difference text)}``: the Geo-RoPE backward in the epilogues and as a pass
+    after it."""
+    epilogue, rotation_pass = geo_rope_backwards(q, k, v, dout, out, lse, scale)
     return {"ws + Geo-RoPE, epilogue": (epilogue, _versus(epilogue(), rotation_pass(),
                                                           "the pass")),
             "ws, then Geo-RoPE kernel": (rotation_pass, "")}
