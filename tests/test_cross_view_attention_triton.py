@@ -22,6 +22,7 @@ from paiworld import ops, reference
 from paiworld.kernels._target import target_of
 from paiworld.kernels.attention import launch, op as _registers_attention_ops  # noqa: F401
 from paiworld.kernels.attention.tiles import attention_tiles
+from paiworld.reference.cross_view_attention import token_mask
 from paiworld.ops._backends import attention_auto_backend
 from tests.utils import DEVICE, assert_flash_close, poison_allocator, random_geometry
 
@@ -281,7 +282,7 @@ def _stand_in_gluon_backward(calls):
         s = (qh @ kh.transpose(-1, -2)) * softmax_scale
         if groups is not None:
             table, L = groups
-            allowed = table.bool().repeat_interleave(L, 1).repeat_interleave(L, 2)[:, None]
+            allowed = token_mask(q.shape[1], L, table.bool(), False, table.device)[:, None]
             s = s.masked_fill(~allowed, float("-inf"))
         p = torch.softmax(s, dim=-1).nan_to_num(0.0)
         row = (gh * oh).sum(-1) - (0 if dlse is None else dlse.float())

@@ -60,10 +60,10 @@ from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgrou
                                                               warpgroup_mma_wait)
 
 from .backward_dq import dq_part
-from .backward_ring import (allocate, feed, grads_out, operand, release, stats_cols, stats_rows,
+from .backward_ring import (allocate, feed, grads_out, release, stats_cols, stats_rows,
                             walk_block, walk_of)
-from .masks import mask_tile
-from .tile_ops import box_tile, issue_nt, mma_layout
+from .masks import mask_tile, row_lists
+from .tile_ops import box_tile, issue_nt, mma_layout, operand
 
 __all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
 
@@ -223,10 +223,9 @@ def _run(res_descs, descs, outs, stats, S, qk_scale, softmax_scale, rope, mask_a
     n_blocks = gl.cdiv(S, descs[0].block_type.shape[1])
     table, maps, GROUP_L, G, stride_mb, stride_mapb = mask_args
     if HAS_MASK:
-        # the batch's table; the program's row of its block map, 2 lists of 1 + n_blocks each
+        # the batch's table; the program's row of its block map
         mask = (table + b.to(gl.int64) * stride_mb,
-                maps + b.to(gl.int64) * stride_mapb + gl.program_id(0) * (2 + 2 * n_blocks),
-                GROUP_L, G)
+                row_lists(maps, b, stride_mapb, gl.program_id(0), n_blocks), GROUP_L, G)
     else:
         mask = (table, maps, GROUP_L, G)
     if WARP_SPECIALIZE:

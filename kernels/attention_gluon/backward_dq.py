@@ -14,9 +14,9 @@ from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
-from .backward_ring import grads_out, operand, release, stats_rows, walk_of
-from .masks import mask_tile
-from .tile_ops import box_tile, issue_nt, mma_layout
+from .backward_ring import grads_out, release, stats_rows, walk_of
+from .masks import every_block, mask_tile, partial_block
+from .tile_ops import box_tile, issue_nt, keys_below, mma_layout, operand
 
 __all__ = ["dq_part"]
 
@@ -40,8 +40,7 @@ def _dq_step(t, j, q, g, dq, lse2, delta, qk_scale, S, io, b, walk, n_items, gro
     dp = issue_nt(g, v_ring.index(slot), s_layout)
     s = warpgroup_mma_wait(1, deps=[s])
     if MASKED:
-        cols = j * BLOCK_N + gl.arange(0, BLOCK_N, layout=gl.SliceLayout(0, s_layout))
-        s = gl.where(gl.expand_dims(cols < S, 0), s, float("-inf"))
+        s = keys_below(s, j * BLOCK_N, S, s_layout)
     p = gl.exp2(s * qk_scale - gl.expand_dims(lse2, 1))
     if PAIRS:
         p = mask_tile(p, groups, row0, j * BLOCK_N, 0.0, SPAN, False)
@@ -84,11 +83,11 @@ def dq_part(c: gl.constexpr, res_boxes, res_bar, outs, io, stats, b, h, start_m,
         n_every = walk[2]
         groups = (table, GROUP_L, G)
         for i in range(n_every):
-            dq = _dq_step(i, gl.load(lists + 1 + i), q, g, dq, lse2, delta, qk_scale, S, io, b,
+            dq = _dq_step(i, every_block(lists, i), q, g, dq, lse2, delta, qk_scale, S, io, b,
                           walk, n_items, groups, row0, False, False, SPAN, HAS_MASK, PRODUCER,
                           s_layout, dq_layout)
         for i in range(n_items - n_every):
-            dq = _dq_step(n_every + i, gl.load(lists + 2 + n_blocks + i), q, g, dq, lse2, delta,
+            dq = _dq_step(n_every + i, partial_block(lists, i), q, g, dq, lse2, delta,
                           qk_scale, S, io, b, walk, n_items, groups, row0, False, True, SPAN,
                           HAS_MASK, PRODUCER, s_layout, dq_layout)
     else:

@@ -7,45 +7,44 @@ other axis, its walk, through a ring of ``STAGES`` slots: item ``t`` of the walk
 (``feed``, ``release``) and the consumers map ``t`` to the same ``(head, block)`` by
 ``walk_item``, so they agree on the list however long it is (zero items included).
 
-A walk is ``(h0, n_per, n_every, lists, n_blocks)``: ``HEADS`` heads ``h0 ..`` (dK/dV under GQA:
-the query heads of its kv head; else one), ``n_per`` blocks each. Without a mask these are all
+A walk is ``(h0, n_per, n_every, lists)``: ``HEADS`` heads ``h0 ..`` (dK/dV under GQA: the
+query heads of its kv head; else one), ``n_per`` blocks each. Without a mask these are all
 ``n_blocks`` loop blocks in order; with one (``HAS_MASK``), the program's row of the block map
-(``..attention.blocks``, ``lists``: its kind-0 list, the kind-1 list ``1 + n_blocks`` further):
-first the ``n_every`` fully allowed blocks, then the partly allowed ones, for each head.
+(``..attention.blocks``; ``lists`` as ``.masks.row_lists`` gives it): first the ``n_every``
+fully allowed blocks, then the partly allowed ones, for each head.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import fence_async_shared, mbarrier, tma
 
+from .masks import listed_block, listed_counts
 from .rotation import rotate_values
 from .tile_ops import box_tile
 
 __all__ = ["walk_of", "walk_block", "walk_item", "load_block", "feed", "release", "stats_rows",
-           "stats_cols", "operand", "grads_out", "allocate"]
+           "stats_cols", "grads_out", "allocate"]
 
 
 @gluon.jit
 def walk_of(lists, h0, n_blocks, HEADS: gl.constexpr, HAS_MASK: gl.constexpr):
     """``(walk, n_items)`` of a program (module docstring); ``lists``: with ``HAS_MASK`` its row
-    of the batch's block map (int32 pointer), else unused."""
+    of the batch's block map (``.masks.row_lists``), else unused."""
     if HAS_MASK:
-        n_every = gl.load(lists)
-        n_per = n_every + gl.load(lists + 1 + n_blocks)
+        n_every, n_per = listed_counts(lists)
     else:
         n_every = n_blocks
         n_per = n_blocks
         lists = n_blocks  # a function returns no None; never read without a mask
     n_items = n_per if HEADS == 1 else HEADS * n_per
-    return (h0, n_per, n_every, lists, n_blocks), n_items
+    return (h0, n_per, n_every, lists), n_items
 
 
 @gluon.jit
 def walk_block(i, walk, HAS_MASK: gl.constexpr):
     """The loop block of position ``i`` (``< n_per``) of a head's part of ``walk``."""
-    h0, n_per, n_every, lists, n_blocks = walk
+    h0, n_per, n_every, lists = walk
     if HAS_MASK:
-        # kind 0 at lists[1 + i], kind 1 at lists[2 + n_blocks + i - n_every]
-        j = gl.load(lists + 1 + i + (i >= n_every).to(gl.int32) * (1 + n_blocks - n_every))
+        j = listed_block(lists, n_every, i)
     else:
         j = i
     return j
@@ -55,7 +54,7 @@ def walk_block(i, walk, HAS_MASK: gl.constexpr):
 def walk_item(t, walk, HEADS: gl.constexpr, HAS_MASK: gl.constexpr):
     """``(head, block)`` of item ``t`` of ``walk``: the head whose rows it streams and the index
     of its loop block."""
-    h0, n_per, n_every, lists, n_blocks = walk
+    h0, n_per, n_every, lists = walk
     if HEADS == 1:
         head = h0
         i = t
@@ -134,13 +133,6 @@ def stats_cols(stats, j, BLOCK_M: gl.constexpr, layout: gl.constexpr):
     lse2_ptr, delta_ptr = stats
     cols = j * BLOCK_M + gl.arange(0, BLOCK_M, layout=gl.SliceLayout(0, layout))
     return gl.load(lse2_ptr + cols), gl.load(delta_ptr + cols)
-
-
-@gluon.jit
-def operand(x, acc_layout: gl.constexpr, dtype: gl.constexpr):
-    """Float32 tile ``x`` in ``dtype`` as the register A operand of a wgmma into ``acc_layout``."""
-    layout: gl.constexpr = gl.DotOperandLayout(operand_index=0, parent=acc_layout, k_width=2)
-    return gl.convert_layout(x.to(dtype), layout)
 
 
 @gluon.jit

@@ -57,7 +57,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
                                                               warpgroup_mma_wait)
 
 from .masks import finite_max, listed_block, listed_row, mask_scores, row_stats
-from .tile_ops import LN2, box_tile, issue_nt, mma_layout
+from .tile_ops import LN2, box_tile, issue_nt, keys_below, mma_layout, operand
 from .rotation import rotate_tile
 
 __all__ = ["attention_fwd_ws_kernel"]
@@ -75,7 +75,6 @@ def _softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED: gl.constexpr,
     and a partial last block; full blocks, ``_ALL``, skip the compare and select); ``_PAIRS +
     SPAN``: so do the pairs the mask forbids (``mask``: ``(groups, row0)``, ``masks.py``), and
     rows with no allowed key yet subtract 0, not their -inf max."""
-    BLOCK_N: gl.constexpr = s.shape[1]
     if MASKED >= _PAIRS:
         groups, row0 = mask
         s = mask_scores(s, groups, row0, start_n, MASKED - _PAIRS, False)
@@ -83,15 +82,13 @@ def _softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED: gl.constexpr,
         m_use = finite_max(m_new)
     else:
         if MASKED == _TAIL:
-            cols = start_n + gl.arange(0, BLOCK_N, layout=gl.SliceLayout(0, s_layout))
-            s = gl.where(gl.expand_dims(cols < S, 0), s, float("-inf"))
+            s = keys_below(s, start_n, S, s_layout)
         m_new = gl.maximum(m_i, gl.max(s, axis=1) * qk_scale)
         m_use = m_new
     p = gl.exp2(s * qk_scale - gl.expand_dims(m_use, 1))
     alpha = gl.exp2(m_i - m_use)
     l_new = l_i * alpha + gl.sum(p, axis=1)
-    p = gl.convert_layout(p.to(dtype), gl.DotOperandLayout(operand_index=0, parent=o_layout,
-                                                            k_width=2))
+    p = operand(p, o_layout, dtype)
     alpha = gl.convert_layout(alpha, gl.SliceLayout(1, o_layout))
     return p, alpha, m_new, l_new
 

@@ -29,10 +29,8 @@ def _mask_args(groups, S: int, tiles: GluonAttentionTiles, like: torch.Tensor):
     """``(pointers, (group_size, G), batch strides, GROUP_SPAN)`` of the kernel's group mask
     (``..attention.blocks.mask_tensors`` for the kernel's tile); ``like`` stands in (never
     read) without one."""
-    if groups is None:
-        return (like, like), (1, 1), (0, 0), 0
-    return (*mask_tensors(groups, S, tiles.block_m, tiles.block_n),
-            column_span(groups[1], tiles.block_n))
+    return (*mask_tensors(groups, S, tiles.block_m, tiles.block_n, like=like),
+            0 if groups is None else column_span(groups[1], tiles.block_n))
 
 
 def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:

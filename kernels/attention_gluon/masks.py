@@ -36,8 +36,9 @@ from triton.experimental.gluon import language as gl
 from .._launch import cdiv
 from .tile_ops import LN2
 
-__all__ = ["UNROLLED_SPAN", "check_groups", "column_span", "listed_row", "listed_block",
-           "group_entries", "mask_tile", "mask_scores", "finite_max", "row_stats"]
+__all__ = ["UNROLLED_SPAN", "check_groups", "column_span", "row_lists", "listed_counts",
+           "listed_row", "every_block", "partial_block", "listed_block", "group_entries",
+           "mask_tile", "mask_scores", "finite_max", "row_stats"]
 
 UNROLLED_SPAN = 2  # the most column groups per tile whose walk is unrolled (more spill)
 
@@ -66,15 +67,44 @@ def column_span(group_size: int, cols: int) -> int:
 
 
 @gluon.jit
-def listed_row(block_map, b, stride_b, row, n_cols):
-    """``(lists, n_every, n)``: where row block ``row`` of batch ``b`` keeps its lists in a block
-    map (``..attention.blocks``; int32 pointer, batch stride ``stride_b``, 0 when shared;
-    ``n_cols`` loop blocks), how many of its blocks are fully allowed and how many are listed
-    in all (item ``i < n`` is ``listed_block(lists, n_every, i)``)."""
+def row_lists(block_map, b, stride_b, row, n_cols):
+    """``lists``: where row block ``row`` of batch ``b`` keeps its lists in a block map
+    (``..attention.blocks``; int32 pointer, batch stride ``stride_b``, 0 when shared; ``n_cols``
+    loop blocks): ``(its kind-0 list, the length of a list)``, the kind-1 list one length
+    further."""
     width = 1 + n_cols
-    every = block_map + b.to(gl.int64) * stride_b + row * (2 * width)
+    return block_map + b.to(gl.int64) * stride_b + row * (2 * width), width
+
+
+@gluon.jit
+def listed_counts(lists):
+    """``(n_every, n)`` of a row's ``lists``: how many of its blocks are fully allowed and how
+    many are listed in all."""
+    every, width = lists
     n_every = gl.load(every)
-    return (every, width), n_every, n_every + gl.load(every + width)
+    return n_every, n_every + gl.load(every + width)
+
+
+@gluon.jit
+def listed_row(block_map, b, stride_b, row, n_cols):
+    """``(lists, n_every, n)`` of row block ``row`` (``row_lists``, ``listed_counts``): item
+    ``i < n`` of its walk is ``listed_block(lists, n_every, i)``."""
+    lists = row_lists(block_map, b, stride_b, row, n_cols)
+    n_every, n = listed_counts(lists)
+    return lists, n_every, n
+
+
+@gluon.jit
+def every_block(lists, i):
+    """The loop block of the row's ``i``-th fully allowed block."""
+    return gl.load(lists[0] + 1 + i)
+
+
+@gluon.jit
+def partial_block(lists, i):
+    """The loop block of the row's ``i``-th partly allowed block."""
+    every, width = lists
+    return gl.load(every + width + 1 + i)
 
 
 @gluon.jit

@@ -1,6 +1,7 @@
 """Tile helpers the Gluon attention kernels share: the wgmma accumulator layout, the 2-D view
-of a TMA box in shared memory, the ``A B^T`` product of a tile with a box, and the log
-constants of their base-2 softmax."""
+of a TMA box in shared memory, the ``A B^T`` product of a tile with a box, a float32 tile as a
+register operand, the bound of a key block past S, and the log constants of their base-2
+softmax."""
 import math
 
 from triton.experimental import gluon
@@ -9,7 +10,7 @@ from triton.experimental.gluon.language.nvidia.hopper import warpgroup_mma
 
 from .._launch import LOG2E as _LOG2E
 
-__all__ = ["mma_layout", "box_tile", "issue_nt", "LN2", "LOG2E"]
+__all__ = ["mma_layout", "box_tile", "issue_nt", "operand", "keys_below", "LN2", "LOG2E"]
 
 LN2 = gl.constexpr(math.log(2.0))  # lse = ln2 (m + log2 l) from the base-2 running max m
 LOG2E = gl.constexpr(_LOG2E)  # scores to base 2: 2^(x log2 e) = e^x
@@ -37,3 +38,18 @@ def issue_nt(a, b_box, layout: gl.constexpr):
     COLS: gl.constexpr = b_box.shape[1]
     acc = gl.zeros([ROWS, COLS], gl.float32, layout)
     return warpgroup_mma(a, box_tile(b_box).permute((1, 0)), acc, use_acc=False, is_async=True)
+
+
+@gluon.jit
+def operand(x, acc_layout: gl.constexpr, dtype: gl.constexpr):
+    """Float32 tile ``x`` in ``dtype`` as the register A operand of a wgmma into ``acc_layout``."""
+    layout: gl.constexpr = gl.DotOperandLayout(operand_index=0, parent=acc_layout, k_width=2)
+    return gl.convert_layout(x.to(dtype), layout)
+
+
+@gluon.jit
+def keys_below(s, start_n, S, layout: gl.constexpr):
+    """The score tile ``s`` (``[rows, BLOCK_N]`` in ``layout``, keys ``start_n ..`` on the
+    columns) with -inf at the keys at or past S."""
+    cols = start_n + gl.arange(0, s.shape[1], layout=gl.SliceLayout(0, layout))
+    return gl.where(gl.expand_dims(cols < S, 0), s, float("-inf"))
