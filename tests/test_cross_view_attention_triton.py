@@ -621,3 +621,35 @@ def test_gpu_batch_past_the_grid_limit():
     q, k, v = (torch.randn(B, S, H, D, device=DEVICE, dtype=torch.bfloat16, requires_grad=True)
                for _ in range(3))
     _check_parity(q, k, v, random_geometry(B, S, V, D), V, True, None)
+
+
+def _autotuner_stand_in(real):
+    """``launch._launchable`` as the GPU sees it for a list of candidates: an autotuner (here
+    bound to the first candidate, running the TMA pre-hook on the full arguments as the
+    autotuner does) and no fixed meta-parameters. The interpreter cannot benchmark."""
+    def launchable(kind, candidates):
+        kernel, meta = real(kind, candidates[:1])
+
+        class Tuned:
+            def __getitem__(self, grid):
+                def call(*args, **kwargs):
+                    if kind == "fwd_tma":
+                        launch._fwd_tma_pre_hook({**dict(zip(kernel.arg_names, args)),
+                                                  **kwargs, **meta})
+                    return kernel[grid](*args, **kwargs, **meta)
+                return call
+        return Tuned(), {}
+
+    return launchable
+
+
+@pytest.mark.parametrize("geo", [False, True], ids=["plain", "geo-rope"])
+def test_autotuned_launch(monkeypatch, geo):
+    """Unmasked launches over several candidates (an autotuner, no fixed tile) read no tile
+    size in the launcher: out, lse and gradients match the reference."""
+    monkeypatch.setattr(launch, "_launchable", _autotuner_stand_in(launch._launchable))
+    B, V, L, H, D = 1, 3, 13, 2, 32
+    q, k, v = _tokens(B, V * L, H, D, torch.float16)
+    tiles = attention_tiles(D, q.dtype, geo, target_of(q.device))
+    _check_parity(q, k, v, _geometry(B, V * L, V, D, geo), V, False, None, lse_grad=True,
+                  run=_launchers(tiles))

@@ -145,8 +145,10 @@ def _mask_args(groups, like: torch.Tensor, S: int, meta: dict, rows: str, cols: 
     the table and its block map for the kernel's tile (``meta[rows]`` x ``meta[cols]``
     tokens; keys ``meta["BLOCK_N"]``). ``groups`` is ``(table (B or 1, G, G) int8 contiguous,
     group_size)``, or None (``like`` stands in, never read)."""
-    return (*mask_tensors(groups, S, meta[rows], meta[cols], rows_are_keys, like),
-            groups is not None and groups[1] >= meta["BLOCK_N"])
+    if groups is None:  # an autotuned launch has no fixed tile (``meta`` empty) and needs none
+        return (*mask_tensors(None, S, 0, 0, like=like), False)
+    return (*mask_tensors(groups, S, meta[rows], meta[cols], rows_are_keys),
+            groups[1] >= meta["BLOCK_N"])
 
 
 # The launches put heads on grid axis 1 (more than MAX_GRID_YZ are refused) and the batch on
