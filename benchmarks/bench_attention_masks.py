@@ -8,6 +8,9 @@ Full shapes, bf16, H 40 / H_kv 8, D 128:
 
 - ``views``: B 8, 3 views x 1200 tokens (S 3600), each view attending to itself and the next
   one (6 of 9 view pairs);
+- ``view halves``: the same tokens in 6 groups of 600 (each view split in two), a group
+  attending to both halves of its own view and to the same half of the next view (18 of 36
+  pairs: half density; groups not a multiple of the kernels' tiles);
 - ``causal frames``: B 1, 8 frames x 3600 tokens (S 28800), block-causal (36 of 64 pairs).
 
 FLOPs count the allowed pairs only: ``4 B H S^2 D`` times the mask's density forward, 2.5x
@@ -27,6 +30,15 @@ from paiworld.reference.cross_view_attention import token_mask
 __all__ = ["cases"]
 
 _NEIGHBOURS = torch.tensor([[True, True, False], [False, True, True], [True, False, True]])
+
+
+def _view_halves() -> torch.Tensor:
+    """``(6, 6)`` bool: 3 views of 2 groups each; group i attends to both groups of its view
+    and to the group of the same half in the next view (18 of 36 pairs)."""
+    view, half = torch.arange(6) // 2, torch.arange(6) % 2
+    own = view[:, None] == view[None, :]
+    nxt = ((view[:, None] + 1) % 3 == view[None, :]) & (half[:, None] == half[None, :])
+    return own | nxt
 
 
 def _flex(group_size: int, allowed_groups: torch.Tensor, S: int, device):
@@ -112,5 +124,7 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
                                torch.ones(3, 3, dtype=torch.bool).tril(), True))
     return (_shape_cases(device, "views", 8, 3, 1200, 40, 8, 128, torch.bfloat16, _NEIGHBOURS,
                          False)
+            + _shape_cases(device, "view halves", 8, 6, 600, 40, 8, 128, torch.bfloat16,
+                           _view_halves(), False)
             + _shape_cases(device, "causal frames", 1, 8, 3600, 40, 8, 128, torch.bfloat16,
                            causal8, True))
