@@ -5,6 +5,9 @@ skipped, fully allowed and partly masked, and groups that do not align with the 
 queries with no key, ``torch.compile``, and clear errors for bad masks and head counts."""
 from __future__ import annotations
 
+import functools
+import importlib
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -294,3 +297,68 @@ def test_bad_kv_heads_are_clear_errors(k_heads, v_heads, match):
                                                                      device=DEVICE)
     with pytest.raises(ValueError, match=match):
         ops.cross_view_attention(q, k, v, num_views=2)
+
+
+# FlexAttention's route of the sdpa backend: its block of 128 tokens against groups that cut
+# it, a tail block, batched masks with an empty group, GQA, causal groups.
+FLEX_CASES = [
+    pytest.param(2, 339, 4, 2, 32, 3, 113, "batched-empty", False, id="S339-L113-gqa2-empty"),
+    pytest.param(1, 600, 2, 1, 80, 5, 120, None, True, id="S600-causal-mqa-D80",
+                 marks=pytest.mark.slow),
+    pytest.param(1, 384, 2, 2, 16, 3, 128, "shared", True, id="S384-block-aligned",
+                 marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize("B,S,H,H_kv,D,V,group_size,kind,causal", FLEX_CASES)
+def test_sdpa_route_flex_attention_forward(monkeypatch, B, S, H, H_kv, D, V, group_size, kind,
+                                           causal):
+    """The sdpa backend's FlexAttention route (taken on CUDA; here forced, compiled for the
+    CPU, forward only: PyTorch's CPU FlexAttention has no backward) against the float64
+    reference; skipped or wrongly listed blocks show in the output."""
+    module = importlib.import_module("paiworld.ops.cross_view_attention")
+    calls = []
+    real = module.flex_group_attention
+    monkeypatch.setattr(module, "uses_flex", lambda q: True)
+    monkeypatch.setattr(module, "flex_group_attention",
+                        lambda *a: calls.append(a[3].shape) or real(*a))
+    q, k, v = (t.detach() for t in _tokens(B, S, H, H_kv, D, torch.float32))
+    geo = random_geometry(B, S, V, D)
+    mask = _mask(kind, B, S, group_size)
+    kwargs = dict(num_views=V, rays=geo[0], pose=geo[1], ray_freqs=geo[2], pose_freqs=geo[3],
+                  group_size=group_size, group_mask=mask, causal_groups=causal)
+    got = ops.cross_view_attention(q, k, v, backend="sdpa", **kwargs)
+    assert calls, "the sdpa route did not run FlexAttention"
+    want = reference.cross_view_attention(*(t.to(F64) for t in (q, k, v)), **kwargs)
+    base = _in_dtype(q, k, v, **kwargs)
+    assert_flash_close("out", got, want, base, factor=2.0, atol=1e-5)
+    if kind is not None and "empty" in kind:
+        rows = slice(S - group_size, S)
+        assert torch.equal(got[:, rows], torch.zeros_like(got[:, rows])), "empty rows"
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("S,group_size,kind,causal,H_kv", [
+    pytest.param(3600, 1200, "shared", False, 2, id="3-views-x-1200-gqa4"),
+    pytest.param(3600, 720, "batched-empty", False, 1, id="L720-cuts-tiles-mqa"),
+    pytest.param(1200, 400, None, True, 8, id="3-causal-frames-x-400"),
+])
+def test_gpu_sdpa_masks_through_flex_attention(S, group_size, kind, causal, H_kv):
+    """bf16 at training lengths on the sdpa backend (FlexAttention on CUDA), outputs and
+    gradients by flash-attn's rule."""
+    _check_backend("sdpa", 1, S, 8, H_kv, 128, 3, group_size, kind, causal, torch.bfloat16)
+
+
+@pytest.mark.gpu
+def test_gpu_sdpa_masks_compile():
+    """The sdpa backend's FlexAttention route under ``torch.compile`` (Inductor), two masks
+    of one shape: the outputs match the eager call."""
+    B, S, H, D, V = 1, 600, 4, 64, 3
+    q, k, v = (t.detach() for t in _tokens(B, S, H, 2, D, torch.bfloat16))
+    compiled = torch.compile(functools.partial(ops.cross_view_attention, num_views=V,
+                                               group_size=S // V, backend="sdpa"))
+    for _ in range(2):
+        mask = torch.rand(V, V, device=DEVICE) < 0.6
+        want = ops.cross_view_attention(q, k, v, num_views=V, group_size=S // V,
+                                        group_mask=mask, backend="sdpa")
+        assert_close("compiled", compiled(q, k, v, group_mask=mask), want, atol=2e-2)

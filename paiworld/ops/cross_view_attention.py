@@ -12,6 +12,7 @@ from ._backends import attention_auto_backend, check_backend, check_kernel_dtype
 from ._validation import check_bool, check_groups, check_kv, check_num_views, check_tokens, \
     resolve_geometry
 from ._double_backward import guard_inputs
+from ._flex_mask import flex_group_attention, uses_flex
 from ._geometry_grad import geometry_requires_grad, rotate_with_geometry_grad
 from .geo_rope import geo_rope, geo_rope_qk
 
@@ -32,10 +33,11 @@ def _rope(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, backe
 
 def _sdpa(q, k, v, groups, softmax_scale):
     """SDPA over ``(B, S, H, D)`` tokens (k, v with ``H_kv`` heads) with the group mask of
-    ``groups`` (``(group_size, group_mask, causal_groups)``, or None: none), given to SDPA as
-    a dense bool ``(B or 1, 1, S, S)``. A query group with no allowed key gets zero rows: SDPA
-    sees it unmasked (a finite softmax), then the rows are replaced, so they send no
-    gradient. The tables are built at group level and expanded once."""
+    ``groups`` (``(group_size, group_mask, causal_groups)``, or None: none). On CUDA the mask
+    goes to FlexAttention as a block mask (``_flex_mask.uses_flex``), else to SDPA as a dense
+    bool ``(B or 1, 1, S, S)``: a query group with no allowed key gets zero rows there (SDPA
+    sees it unmasked, a finite softmax, then the rows are replaced, so they send no
+    gradient). The tables are built at group level."""
     qh, kh, vh = (x.transpose(1, 2) for x in (q, k, v))
     gqa = k.shape[2] != q.shape[2]
     if groups is None:
@@ -43,6 +45,8 @@ def _sdpa(q, k, v, groups, softmax_scale):
                                               enable_gqa=gqa).transpose(1, 2)
     L = groups[0]
     allowed = allowed_groups(q.shape[1], *groups, q.device)
+    if uses_flex(q):
+        return flex_group_attention(q, k, v, allowed, L, softmax_scale)
     empty = ~allowed.any(dim=-1, keepdim=True)  # (B or 1, G, 1)
     mask = (allowed | empty).repeat_interleave(L, 1).repeat_interleave(L, 2)
     out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=mask.unsqueeze(1),
@@ -117,10 +121,12 @@ def cross_view_attention(
         causal_groups: group ``i`` attends to groups ``j <= i`` only (AND ``group_mask``).
             A query whose keys are all masked gets a zero output and ``lse = -inf``, and sends
             no gradient. Every backend takes masks and GQA; the triton kernels skip the
-            block pairs the mask forbids (``"auto"`` picks SDPA for them, or the triton
-            kernels for ``return_lse`` on CUDA). A NaN in a masked key stays out of the
-            reference's and the triton kernels' output; SDPA adds the mask to the scores, so
-            on the SDPA routes it reaches every query of its batch entry.
+            block pairs the mask forbids (``"auto"`` takes them for 16-bit tokens on CUDA),
+            and on CUDA the sdpa backend gives the mask to FlexAttention (compiled, with the
+            equivalent block mask), elsewhere to SDPA as a dense bool mask. A NaN in a masked
+            key stays out of the reference's and the triton kernels' output; on the SDPA
+            routes it may reach other queries (SDPA adds the mask to the scores;
+            FlexAttention reads every key of a partly allowed block).
         backend: ``"auto"`` (CUDA: fused Triton kernel or Triton Geo-RoPE + SDPA, chosen per
             shape, and without gradients on sm_90 the triton backend's Gluon forward; CPU:
             Geo-RoPE + SDPA, or the reference when ``return_lse``), ``"triton"``, ``"sdpa"``

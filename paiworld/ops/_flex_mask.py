@@ -1,0 +1,76 @@
+"""The sdpa route's group masks through FlexAttention.
+
+A group mask is block-structured, which FlexAttention's block mask expresses directly: blocks
+with no allowed pair are skipped, blocks with every pair allowed run without the mask, and the
+rest evaluate ``mask_mod`` (a lookup in the group table) pair by pair. The block mask is built
+from the group table (``kernels.attention.blocks.block_map``, the fused kernels' own block
+lists, at FlexAttention's block of 128 tokens), never from an ``(S, S)`` tensor. A query row
+with no allowed key comes out as zeros with zero gradients, as the op defines.
+"""
+from __future__ import annotations
+
+import functools
+
+import torch
+
+from paiworld.kernels.attention.blocks import block_map
+
+__all__ = ["flex_group_attention", "uses_flex"]
+
+# FlexAttention's default tile, for queries and keys; the block mask is built for it.
+BLOCK = 128
+
+
+def uses_flex(q: torch.Tensor) -> bool:
+    """Whether the sdpa route gives a group mask to FlexAttention (compiled) rather than to
+    SDPA as a dense bool mask: for 16- and 32-bit floats on CUDA, where FlexAttention is the
+    faster of the two (it skips the masked blocks). PyTorch's CPU FlexAttention has no
+    backward."""
+    return q.device.type == "cuda" and q.dtype in (torch.float16, torch.bfloat16, torch.float32)
+
+
+@functools.cache
+def _compiled_flex():
+    from torch.nn.attention.flex_attention import flex_attention
+
+    # Built on first use (nothing compiles at import); one compile per shape, as static
+    # shapes give FlexAttention its fixed tiles (a recompile with dynamic shapes can fail
+    # to build on the CPU).
+    return torch.compile(flex_attention, dynamic=False)
+
+
+def group_block_mask(allowed: torch.Tensor, group_size: int, S: int):
+    """FlexAttention's ``BlockMask`` for ``allowed`` (bool ``(B or 1, G, G)``, group i's
+    queries may attend to group j's keys) over ``S = G * group_size`` tokens."""
+    from torch.nn.attention.flex_attention import BlockMask
+
+    G = allowed.shape[-1]
+    lists = block_map(allowed, group_size, S, BLOCK, BLOCK)  # (B or 1, n, 2, 1 + n)
+    partial, full = (lists[:, None, :, kind] for kind in (1, 0))  # (B or 1, 1, n, 1 + n)
+    shared = allowed.shape[0] == 1
+
+    def mask_mod(b, h, q_idx, kv_idx):
+        # Tail blocks pass indices past S; the clamp keeps the lookup inside the table (those
+        # positions are dropped by FlexAttention's own bounds).
+        qg = torch.clamp(q_idx // group_size, max=G - 1)
+        kg = torch.clamp(kv_idx // group_size, max=G - 1)
+        return allowed[0 if shared else b, qg, kg]
+
+    return BlockMask.from_kv_blocks(
+        partial[..., 0].contiguous(), partial[..., 1:].contiguous(),
+        full[..., 0].contiguous(), full[..., 1:].contiguous(),
+        BLOCK_SIZE=BLOCK, mask_mod=mask_mod, seq_lengths=(S, S))
+
+
+def flex_group_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                         allowed: torch.Tensor, group_size: int,
+                         softmax_scale: float | None) -> torch.Tensor:
+    """Masked attention by FlexAttention: ``q`` ``(B, S, H, D)``, ``k``/``v``
+    ``(B, S, H_kv, D)`` (``H % H_kv == 0``), ``allowed`` bool ``(B or 1, G, G)``; returns
+    ``(B, S, H, D)`` in q's dtype. Compiled (FlexAttention's eager path computes every
+    score; on the CPU it has no backward)."""
+    block_mask = group_block_mask(allowed, group_size, q.shape[1])
+    out = _compiled_flex()(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
+                           block_mask=block_mask, scale=softmax_scale,
+                           enable_gqa=k.shape[2] != q.shape[2])
+    return out.transpose(1, 2)
