@@ -4,8 +4,8 @@
     TRITON_INTERPRET=1 python -m benchmarks.tune_qk_norm_rope --smoke
 
 At the benchmark shape (bf16, B 8, S 3600 as 3 views, H 40, D 128, Geo-RoPE, interleaved)
-every tile of ``CANDIDATES`` (tokens per program, heads per step, warps) runs the backward
-launcher alone, then the forward's: median ms (``benchmarks.harness.time_ms``), GB/s for
+every tile of ``CANDIDATES`` (tokens per program, heads per step, warps, the backward's
+pipeline stages) runs the backward launcher alone, then the forward's (one stage): median ms (``benchmarks.harness.time_ms``), GB/s for
 the bytes each moves (backward: q, k, their gradients read, dq, dk written; forward: q, k
 read, outputs written) and the share of the copy ceiling measured in the same run, and the
 largest difference of dq to the first candidate's (a broken tile shows there). ``--smoke``
@@ -20,13 +20,14 @@ import torch
 
 from benchmarks import bench_geo_rope
 from benchmarks.harness import measure_ceilings, time_ms
-from paiworld.kernels.geo_rope.tiles import GeoRopeTiles
 from paiworld.kernels.qk_norm_rope.launch import qk_norm_rope_backward, qk_norm_rope_forward
-from paiworld.kernels.qk_norm_rope.tiles import qk_norm_rope_tiles
+from paiworld.kernels.qk_norm_rope.tiles import QkNormRopeTiles, qk_norm_rope_tiles
 
-# (tokens per program, heads per loop step, warps)
-CANDIDATES = ((2, 8, 4), (4, 4, 4), (4, 8, 4), (8, 4, 4), (16, 2, 4), (2, 4, 4), (1, 8, 4),
-              (8, 2, 4), (4, 8, 8), (2, 8, 8))
+# (tokens per program, heads per loop step, warps, backward pipeline stages)
+CANDIDATES = ((2, 8, 4, 1), (4, 4, 4, 1), (4, 8, 4, 1), (8, 4, 4, 1), (16, 2, 4, 1),
+              (2, 4, 4, 1), (1, 8, 4, 1), (8, 2, 4, 1), (4, 8, 8, 1), (2, 8, 8, 1),
+              (2, 8, 4, 2), (2, 8, 4, 3), (4, 8, 4, 2), (4, 4, 4, 2), (16, 2, 4, 2),
+              (1, 8, 4, 2), (2, 4, 4, 2), (2, 4, 4, 3))
 
 
 def _inputs(B, V, L, H, D, dtype, device):
@@ -40,7 +41,8 @@ def _inputs(B, V, L, H, D, dtype, device):
 
 def _row(kind, tiles, ms, nbytes, copy_gbps, diff="") -> str:
     gbps = nbytes / ms / 1e6
-    return (f"{kind} t{tiles.block_t:<2d} h{tiles.block_h:<2d} w{tiles.num_warps}: {ms:7.3f} ms "
+    return (f"{kind} t{tiles.block_t:<2d} h{tiles.block_h:<2d} w{tiles.num_warps} "
+            f"s{tiles.stages}: {ms:7.3f} ms "
             f"{gbps:6.0f} GB/s {gbps / copy_gbps:4.0%} of copy {diff}")
 
 
@@ -59,8 +61,8 @@ def main(argv=None) -> None:
     print(lines[-1], flush=True)
     token_bytes = q.numel() * q.element_size()
     first = None
-    for bt, bh, warps in CANDIDATES:
-        tiles = GeoRopeTiles(block_t=bt, block_h=bh, num_warps=warps)
+    for bt, bh, warps, stages in CANDIDATES:
+        tiles = QkNormRopeTiles(block_t=bt, block_h=bh, num_warps=warps, stages=stages)
 
         def backward():
             return qk_norm_rope_backward(g_q, g_k, q, k, w_q, w_k, 1e-6, None, geometry, True,
@@ -71,8 +73,8 @@ def main(argv=None) -> None:
         lines.append(_row("bwd", tiles, time_ms(backward, device), 6 * token_bytes,
                           copy_gbps, diff))
         print(lines[-1], flush=True)
-    for bt, bh, warps in CANDIDATES:
-        tiles = GeoRopeTiles(block_t=bt, block_h=bh, num_warps=warps)
+    for bt, bh, warps, _ in (c for c in CANDIDATES if c[3] == 1):
+        tiles = QkNormRopeTiles(block_t=bt, block_h=bh, num_warps=warps)
         ms = time_ms(lambda: qk_norm_rope_forward(q, k, w_q, w_k, 1e-6, None, geometry, True,
                                                   tiles), device)
         lines.append(_row("fwd", tiles, ms, 4 * token_bytes, copy_gbps))

@@ -175,7 +175,7 @@ def _norm_rotate_heads(x_ptr, w_ptr, out_ptr, offs_n, tok_mask, c1, c2, pair_ok,
     x_tokens = _token_rows(offs_n, S, stride_xb, stride_xs)
     o_tokens = offs_n * H * HEAD_DIM  # the contiguous output
     h0 = 0
-    while h0 < H:  # a runtime bound: the Triton 3.6 interpreter rejects it in range()
+    while h0 < H:  # steps in order: the forward reaches copy speed without pipelining
         x_rows = _head_rows(x_tokens, h0, stride_xh, BLOCK_H)
         o_rows = _head_rows(o_tokens, h0, HEAD_DIM, BLOCK_H)
         th_mask = _head_mask(tok_mask, h0, H, BLOCK_H)
@@ -229,7 +229,8 @@ def _norm_rotate_heads_bwd(x_ptr, w_ptr, g_ptr, dx_ptr, dw_ptr, offs_n, tok_mask
                            pair_ok, cos, sin, S, H, stride_xb, stride_xs, stride_xh, stride_xd,
                            stride_gb, stride_gs, stride_gh, stride_gd, eps,
                            HEAD_DIM: tl.constexpr, P_POW2: tl.constexpr, BLOCK_T: tl.constexpr,
-                           BLOCK_H: tl.constexpr, INTERLEAVED: tl.constexpr):
+                           BLOCK_H: tl.constexpr, INTERLEAVED: tl.constexpr,
+                           STAGES: tl.constexpr):
     """Backward over every head of one tensor: dx into the contiguous ``(B, S, H, D)`` output,
     and this program's row of the weight gradient at ``dw_ptr`` (``(D,)`` float32)."""
     w1, w2 = _pair_weights(w_ptr, c1, c2, pair_ok)
@@ -241,8 +242,7 @@ def _norm_rotate_heads_bwd(x_ptr, w_ptr, g_ptr, dx_ptr, dw_ptr, offs_n, tok_mask
     x_tokens = _token_rows(offs_n, S, stride_xb, stride_xs)
     g_tokens = _token_rows(offs_n, S, stride_gb, stride_gs)
     o_tokens = offs_n * H * HEAD_DIM  # the contiguous dx
-    h0 = 0
-    while h0 < H:
+    for h0 in tl.range(0, H, BLOCK_H, num_stages=STAGES):
         x_rows = _head_rows(x_tokens, h0, stride_xh, BLOCK_H)
         g_rows = _head_rows(g_tokens, h0, stride_gh, BLOCK_H)
         o_rows = _head_rows(o_tokens, h0, HEAD_DIM, BLOCK_H)
@@ -260,7 +260,6 @@ def _norm_rotate_heads_bwd(x_ptr, w_ptr, g_ptr, dx_ptr, dw_ptr, offs_n, tok_mask
                      th_mask, pair_ok, HEAD_DIM, P_POW2, INTERLEAVED)
         dw1 += dn1 * x1 * r
         dw2 += dn2 * x2 * r
-        h0 += BLOCK_H
     tl.store(dw_ptr + c1, tl.sum(tl.sum(dw1, 0), 0), mask=pair_ok)
     tl.store(dw_ptr + c2, tl.sum(tl.sum(dw2, 0), 0), mask=pair_ok)
 
@@ -286,6 +285,7 @@ def qk_norm_rope_bwd_kernel(
     # meta-parameters (as the forward)
     HEAD_DIM: tl.constexpr, P_POW2: tl.constexpr, BLOCK_T: tl.constexpr,
     BLOCK_H: tl.constexpr, INTERLEAVED: tl.constexpr, GEO: tl.constexpr,
+    STAGES: tl.constexpr,       # head steps in flight: later steps' loads issued ahead
 ):
     offs_n, tok_mask, c1, c2, pair_ok, cos, sin = _token_block(
         angles_ptr, rays_ptr, pose_ptr, ray_freqs_ptr, pose_freqs_ptr, n_tokens, S, L, stride_ab,
@@ -295,8 +295,8 @@ def qk_norm_rope_bwd_kernel(
     _norm_rotate_heads_bwd(q_ptr, q_w_ptr, gq_ptr, dq_ptr, dq_w_ptr + pid * HEAD_DIM, offs_n,
                            tok_mask, c1, c2, pair_ok, cos, sin, S, H_q, stride_qb, stride_qs,
                            stride_qh, stride_qd, stride_gqb, stride_gqs, stride_gqh, stride_gqd,
-                           eps, HEAD_DIM, P_POW2, BLOCK_T, BLOCK_H, INTERLEAVED)
+                           eps, HEAD_DIM, P_POW2, BLOCK_T, BLOCK_H, INTERLEAVED, STAGES)
     _norm_rotate_heads_bwd(k_ptr, k_w_ptr, gk_ptr, dk_ptr, dk_w_ptr + pid * HEAD_DIM, offs_n,
                            tok_mask, c1, c2, pair_ok, cos, sin, S, H_k, stride_kb, stride_ks,
                            stride_kh, stride_kd, stride_gkb, stride_gks, stride_gkh, stride_gkd,
-                           eps, HEAD_DIM, P_POW2, BLOCK_T, BLOCK_H, INTERLEAVED)
+                           eps, HEAD_DIM, P_POW2, BLOCK_T, BLOCK_H, INTERLEAVED, STAGES)

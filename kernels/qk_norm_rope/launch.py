@@ -7,10 +7,10 @@ import torch
 
 from paiworld._dtypes import KERNEL_TOKEN_DTYPES
 
+from .._interpreter import patch_interpreter_loops
 from .._launch import LaunchCache, cdiv, device_guard, launch_key, next_power_of_2
-from ..geo_rope.tiles import GeoRopeTiles
 from .kernel import qk_norm_rope_bwd_kernel, qk_norm_rope_fwd_kernel
-from .tiles import qk_norm_rope_tiles
+from .tiles import QkNormRopeTiles, qk_norm_rope_tiles
 
 __all__ = ["qk_norm_rope_forward", "qk_norm_rope_backward"]
 
@@ -30,7 +30,7 @@ def _rotation_args(angles, geometry, like: torch.Tensor):
     return (like, rays, pose, ray_freqs, pose_freqs), strides, rays.shape[1] // num_views, True
 
 
-def _plan(q: torch.Tensor, tiles: GeoRopeTiles | None, backward: bool):
+def _plan(q: torch.Tensor, tiles: QkNormRopeTiles | None, backward: bool):
     B, S, H, D = q.shape
     if tiles is None and B * S > 0:
         tiles = qk_norm_rope_tiles(max(H, 1), D, q.element_size(), backward)
@@ -38,7 +38,7 @@ def _plan(q: torch.Tensor, tiles: GeoRopeTiles | None, backward: bool):
 
 
 def qk_norm_rope_forward(q, k, q_weight, k_weight, eps: float, angles, geometry,
-                         interleaved: bool, tiles: GeoRopeTiles | None = None):
+                         interleaved: bool, tiles: QkNormRopeTiles | None = None):
     """Forward launch.
 
     Args:
@@ -74,7 +74,7 @@ def qk_norm_rope_forward(q, k, q_weight, k_weight, eps: float, angles, geometry,
 
 
 def qk_norm_rope_backward(grad_q, grad_k, q, k, q_weight, k_weight, eps: float, angles,
-                          geometry, interleaved: bool, tiles: GeoRopeTiles | None = None):
+                          geometry, interleaved: bool, tiles: QkNormRopeTiles | None = None):
     """Backward launch: ``(dq, dk, dq_weight, dk_weight)`` given the outputs' gradients
     ``grad_q``, ``grad_k`` (shapes of q and k, q's dtype, any strides) and the forward's
     inputs (tiles: default ``qk_norm_rope_tiles(H, D, ..., True)``). dq, dk: contiguous, q's
@@ -95,9 +95,10 @@ def qk_norm_rope_backward(grad_q, grad_k, q, k, q_weight, k_weight, eps: float, 
     sizes = (n_tokens, S, L, H, k.shape[2], *q.stride(), *k.stride(), *grad_q.stride(),
              *grad_k.stride(), *strides)
     meta = dict(HEAD_DIM=D, P_POW2=next_power_of_2(D // 2), BLOCK_T=tiles.block_t,
-                BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, GEO=geo,
+                BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, GEO=geo, STAGES=tiles.stages,
                 num_warps=tiles.num_warps)
     key = launch_key(pointers, sizes, D, tiles, interleaved, geo)
+    patch_interpreter_loops()
     with device_guard(q):
         _BACKWARD(key, (programs,), (*pointers, *sizes, eps), meta)
     return dq, dk, rows_q.sum(0), rows_k.sum(0)
