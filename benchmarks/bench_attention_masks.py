@@ -1,6 +1,6 @@
 """Masked and GQA attention (``ops.cross_view_attention`` with ``group_mask`` / ``causal_groups``
 and k, v of fewer heads; ``auto`` and, on CUDA, the Triton kernels that skip forbidden block
-pairs) against what a user would write: SDPA with the dense bool mask and FlexAttention
+pairs and the sdpa backend's FlexAttention route) against what a user would write: SDPA with the dense bool mask and FlexAttention
 (compiled) with the equivalent block mask, and the same ops unmasked for scale; forward and
 forward+backward, no Geo-RoPE (the attention core alone).
 
@@ -85,6 +85,9 @@ def _peers(device, S: int, group_size: int, allowed_groups: torch.Tensor, causal
                                                               num_views=1, backend="triton")
         peers["flex_attention compiled + block mask"] = _flex(group_size, allowed_groups, S,
                                                               device)
+        # The op's own FlexAttention route: the block mask built from the group table per call.
+        peers["paiworld sdpa (FlexAttention route)"] = functools.partial(
+            ops.cross_view_attention, num_views=1, backend="sdpa", **mask)
     return peers
 
 
