@@ -337,6 +337,26 @@ def test_sdpa_route_flex_attention_forward(monkeypatch, B, S, H, H_kv, D, V, gro
         assert torch.equal(got[:, rows], torch.zeros_like(got[:, rows])), "empty rows"
 
 
+def test_sdpa_route_flex_attention_under_compile(monkeypatch):
+    """The FlexAttention route (forced, as on CUDA) traces in one graph under
+    ``torch.compile`` (``aot_eager``: the CPU runs FlexAttention's eager path), the block
+    mask built inside it; two masks of one shape match the reference."""
+    module = importlib.import_module("paiworld.ops.cross_view_attention")
+    monkeypatch.setattr(module, "uses_flex", lambda q: True)
+    B, S, H, D, V = 1, 384, 4, 32, 3
+    q, k, v = (t.detach() for t in _tokens(B, S, H, 2, D, torch.float32))
+    compiled = torch.compile(functools.partial(ops.cross_view_attention, num_views=V,
+                                               group_size=S // V, backend="sdpa"),
+                             backend="aot_eager", fullgraph=True)
+    for mask in (torch.eye(V, dtype=torch.bool, device=DEVICE),
+                 torch.ones(V, V, dtype=torch.bool, device=DEVICE).tril()):
+        with torch.no_grad():
+            got = compiled(q, k, v, group_mask=mask)
+        want = reference.cross_view_attention(*(t.to(F64) for t in (q, k, v)), num_views=V,
+                                              group_size=S // V, group_mask=mask)
+        assert_close("compiled", got, want, atol=1e-5)
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("S,group_size,kind,causal,H_kv", [
     pytest.param(3600, 1200, "shared", False, 2, id="3-views-x-1200-gqa4"),
