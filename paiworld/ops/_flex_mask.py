@@ -13,8 +13,6 @@ import functools
 
 import torch
 
-from paiworld.kernels.attention.blocks import block_map
-
 __all__ = ["flex_group_attention", "uses_flex"]
 
 # FlexAttention's default tile, for queries and keys; the block mask is built for it.
@@ -43,6 +41,8 @@ def group_block_mask(allowed: torch.Tensor, group_size: int, S: int):
     """FlexAttention's ``BlockMask`` for ``allowed`` (bool ``(B or 1, G, G)``, group i's
     queries may attend to group j's keys) over ``S = G * group_size`` tokens."""
     from torch.nn.attention.flex_attention import BlockMask
+
+    from paiworld.kernels.attention.blocks import block_map  # imports Triton: on first use
 
     G = allowed.shape[-1]
     lists = block_map(allowed, group_size, S, BLOCK, BLOCK)  # (B or 1, n, 2, 1 + n)
