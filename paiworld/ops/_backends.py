@@ -159,8 +159,8 @@ def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: i
     fused kernels (the Gluon ones on sm_90), which skip forbidden block pairs where SDPA
     computes every score under a dense mask (they measure faster than it and than
     FlexAttention at the view and causal-frame masks of
-    ``benchmarks/bench_attention_masks.py``); float32 masked tokens: the sdpa backend (on
-    CUDA FlexAttention with the block mask). ``gqa`` (k/v with fewer heads, no mask): SDPA
+    ``benchmarks/bench_attention_masks.py``); float32 masked tokens: the sdpa backend.
+    ``gqa`` (k/v with fewer heads, no mask): SDPA
     (``enable_gqa``), which measures faster than the fused kernel there. ``gluon_inference``
     (no gradient is needed and the Gluon forward exists for the card, dtype and head dim:
     ``cross_view_attention``): ``"triton"``, whose Geo-RoPE kernel + Gluon forward measures

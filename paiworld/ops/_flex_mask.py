@@ -21,10 +21,12 @@ BLOCK = 128
 
 def uses_flex(q: torch.Tensor) -> bool:
     """Whether the sdpa route gives a group mask to FlexAttention (compiled) rather than to
-    SDPA as a dense bool mask: for 16- and 32-bit floats on CUDA, where FlexAttention is the
-    faster of the two (it skips the masked blocks). PyTorch's CPU FlexAttention has no
-    backward."""
-    return q.device.type == "cuda" and q.dtype in (torch.float16, torch.bfloat16, torch.float32)
+    SDPA as a dense bool mask: for 16-bit heads of at most 128 channels on CUDA, where
+    FlexAttention is the faster of the two (it skips the masked blocks). Wider heads and
+    float32 keep SDPA: FlexAttention's backward tiles for them need more shared memory than
+    many CUDA cards have. PyTorch's CPU FlexAttention has no backward."""
+    return (q.device.type == "cuda" and q.dtype in (torch.float16, torch.bfloat16)
+            and q.shape[-1] <= 128)
 
 
 @functools.cache

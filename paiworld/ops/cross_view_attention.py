@@ -33,11 +33,11 @@ def _rope(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, backe
 
 def _sdpa(q, k, v, groups, softmax_scale):
     """SDPA over ``(B, S, H, D)`` tokens (k, v with ``H_kv`` heads) with the group mask of
-    ``groups`` (``(group_size, group_mask, causal_groups)``, or None: none). On CUDA the mask
-    goes to FlexAttention as a block mask (``_flex_mask.uses_flex``), else to SDPA as a dense
-    bool ``(B or 1, 1, S, S)``: a query group with no allowed key gets zero rows there (SDPA
-    sees it unmasked, a finite softmax, then the rows are replaced, so they send no
-    gradient). The tables are built at group level."""
+    ``groups`` (``(group_size, group_mask, causal_groups)``, or None: none). Where
+    ``_flex_mask.uses_flex`` (CUDA) the mask goes to FlexAttention as a block mask, else to
+    SDPA as a dense bool ``(B or 1, 1, S, S)``: a query group with no allowed key gets zero
+    rows there (SDPA sees it unmasked, a finite softmax, then the rows are replaced, so they
+    send no gradient). The tables are built at group level."""
     qh, kh, vh = (x.transpose(1, 2) for x in (q, k, v))
     gqa = k.shape[2] != q.shape[2]
     if groups is None:
@@ -122,8 +122,9 @@ def cross_view_attention(
             A query whose keys are all masked gets a zero output and ``lse = -inf``, and sends
             no gradient. Every backend takes masks and GQA; the triton kernels skip the
             block pairs the mask forbids (``"auto"`` takes them for 16-bit tokens on CUDA),
-            and on CUDA the sdpa backend gives the mask to FlexAttention (compiled, with the
-            equivalent block mask), elsewhere to SDPA as a dense bool mask. A NaN in a masked
+            and on CUDA the sdpa backend gives the mask of 16-bit heads up to 128 wide to
+            FlexAttention (compiled, with the equivalent block mask), else to SDPA as a
+            dense bool mask. A NaN in a masked
             key stays out of the reference's and the triton kernels' output; on the SDPA
             routes it may reach other queries (SDPA adds the mask to the scores;
             FlexAttention reads every key of a partly allowed block).
