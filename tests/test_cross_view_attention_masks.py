@@ -300,12 +300,13 @@ def test_bad_kv_heads_are_clear_errors(k_heads, v_heads, match):
 
 
 # FlexAttention's route of the sdpa backend: its block of 128 tokens against groups that cut
-# it, a tail block, batched masks with an empty group, GQA, causal groups.
+# it, a tail block, batched masks with an empty group, a mask shared by the batch, GQA,
+# causal groups.
 FLEX_CASES = [
     pytest.param(2, 339, 4, 2, 32, 3, 113, "batched-empty", False, id="S339-L113-gqa2-empty"),
     pytest.param(1, 600, 2, 1, 80, 5, 120, None, True, id="S600-causal-mqa-D80",
                  marks=pytest.mark.slow),
-    pytest.param(1, 384, 2, 2, 16, 3, 128, "shared", True, id="S384-block-aligned",
+    pytest.param(2, 384, 2, 2, 16, 3, 128, "shared", True, id="S384-block-aligned-shared",
                  marks=pytest.mark.slow),
 ]
 
