@@ -390,10 +390,14 @@ def test_sdpa_route_flex_attention_under_compile(monkeypatch):
     pytest.param(3600, 720, "batched-empty", False, 1, id="L720-cuts-tiles-mqa"),
     pytest.param(1200, 400, None, True, 8, id="3-causal-frames-x-400"),
 ])
-def test_gpu_sdpa_masks_through_flex_attention(S, group_size, kind, causal, H_kv):
+def test_gpu_sdpa_masks_through_flex_attention(monkeypatch, S, group_size, kind, causal, H_kv):
     """bf16 at training lengths on the sdpa backend (FlexAttention on CUDA), outputs and
     gradients by flash-attn's rule."""
+    module = importlib.import_module("paiworld.ops.cross_view_attention")
+    calls, real = [], module.flex_group_attention
+    monkeypatch.setattr(module, "flex_group_attention", lambda *a: calls.append(1) or real(*a))
     _check_backend("sdpa", 1, S, 8, H_kv, 128, 3, group_size, kind, causal, torch.bfloat16)
+    assert calls, "the sdpa route did not run FlexAttention"
 
 
 @pytest.mark.gpu
