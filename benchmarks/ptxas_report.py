@@ -240,8 +240,10 @@ def rope_report() -> int:
 
 def qk_norm_rope_report() -> int:
     """The fused RMSNorm + rotary kernels at the benchmark shape (B 8, S 3600, H 40, D 128),
-    forward and backward, angles and Geo-RoPE geometry, both layouts, bf16."""
+    forward and backward, angles and Geo-RoPE geometry, both layouts, bf16; and the backward
+    under the register cap the tune tool tries."""
     from paiworld.kernels.qk_norm_rope.launch import qk_norm_rope_backward, qk_norm_rope_forward
+    from paiworld.kernels.qk_norm_rope.tiles import QkNormRopeTiles
 
     B, S, H, D, V = 8, 3600, 40, 128, 3
     q = torch.empty(B, S, H, D, dtype=torch.bfloat16)
@@ -257,7 +259,12 @@ def qk_norm_rope_report() -> int:
                 qk_norm_rope_forward(q, q, w, w, 1e-6, angles, geometry, interleaved)
                 qk_norm_rope_backward(q, q, q, q, w, w, 1e-6, angles, geometry, interleaved)
             over += report(f"qk_norm_rope {name} {'il' if interleaved else 'half'}", compiled)
-    return over
+    # The register cap the tune tool tries (``benchmarks/tune_qk_norm_rope.py``).
+    capped = QkNormRopeTiles(block_t=2, block_h=8, num_warps=4, max_registers=80)
+    compiled = []
+    with compile_only(compiled):
+        qk_norm_rope_backward(q, q, q, q, w, w, 1e-6, *rotations["geo"], True, capped)
+    return over + report("qk_norm_rope geo il, 80 regs", compiled)
 
 
 def compile_gluon_attention(D: int, dtype: torch.dtype, S: int, tiles, rope: str = "",

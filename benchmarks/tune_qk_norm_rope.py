@@ -5,7 +5,7 @@
 
 At the benchmark shape (bf16, B 8, S 3600 as 3 views, H 40, D 128, Geo-RoPE, interleaved)
 every tile of ``CANDIDATES`` (tokens per program, heads per step, warps, the backward's
-pipeline stages) runs the backward launcher alone, then the forward's (one stage): median ms (``benchmarks.harness.time_ms``), GB/s for
+pipeline stages and register cap) runs the backward launcher alone, then the forward's: median ms (``benchmarks.harness.time_ms``), GB/s for
 the bytes each moves (backward: q, k, their gradients read, dq, dk written; forward: q, k
 read, outputs written) and the share of the copy ceiling measured in the same run, and the
 largest difference of dq to the first candidate's (a broken tile shows there). ``--smoke``
@@ -23,11 +23,14 @@ from benchmarks.harness import measure_ceilings, time_ms
 from paiworld.kernels.qk_norm_rope.launch import qk_norm_rope_backward, qk_norm_rope_forward
 from paiworld.kernels.qk_norm_rope.tiles import QkNormRopeTiles, qk_norm_rope_tiles
 
-# (tokens per program, heads per loop step, warps, backward pipeline stages)
-CANDIDATES = ((2, 8, 4, 1), (4, 4, 4, 1), (4, 8, 4, 1), (8, 4, 4, 1), (16, 2, 4, 1),
-              (2, 4, 4, 1), (1, 8, 4, 1), (8, 2, 4, 1), (4, 8, 8, 1), (2, 8, 8, 1),
-              (2, 8, 4, 2), (2, 8, 4, 3), (4, 8, 4, 2), (4, 4, 4, 2), (16, 2, 4, 2),
-              (1, 8, 4, 2), (2, 4, 4, 2), (2, 4, 4, 3))
+# (tokens per program, heads per loop step, warps, backward pipeline stages, backward register
+# cap or None). The cap of 80 is the lowest at which the benchmark's backward (interleaved
+# Geo-RoPE, 2 x 8) compiles for sm_90 without spills.
+CANDIDATES = ((2, 8, 4, 1, None), (4, 4, 4, 1, None), (4, 8, 4, 1, None), (8, 4, 4, 1, None),
+              (16, 2, 4, 1, None), (2, 4, 4, 1, None), (1, 8, 4, 1, None), (8, 2, 4, 1, None),
+              (4, 8, 8, 1, None), (2, 8, 8, 1, None), (2, 8, 4, 1, 80), (2, 8, 4, 2, None),
+              (2, 8, 4, 3, None), (4, 8, 4, 2, None), (4, 4, 4, 2, None), (16, 2, 4, 2, None),
+              (1, 8, 4, 2, None), (2, 4, 4, 2, None), (2, 4, 4, 3, None))
 
 
 def _inputs(B, V, L, H, D, dtype, device):
@@ -41,8 +44,9 @@ def _inputs(B, V, L, H, D, dtype, device):
 
 def _row(kind, tiles, ms, nbytes, copy_gbps, diff="") -> str:
     gbps = nbytes / ms / 1e6
+    cap = f" r{tiles.max_registers}" if tiles.max_registers else ""
     return (f"{kind} t{tiles.block_t:<2d} h{tiles.block_h:<2d} w{tiles.num_warps} "
-            f"s{tiles.stages}: {ms:7.3f} ms "
+            f"s{tiles.stages}{cap}: {ms:7.3f} ms "
             f"{gbps:6.0f} GB/s {gbps / copy_gbps:4.0%} of copy {diff}")
 
 
@@ -61,8 +65,9 @@ def main(argv=None) -> None:
     print(lines[-1], flush=True)
     token_bytes = q.numel() * q.element_size()
     first = None
-    for bt, bh, warps, stages in CANDIDATES:
-        tiles = QkNormRopeTiles(block_t=bt, block_h=bh, num_warps=warps, stages=stages)
+    for bt, bh, warps, stages, cap in CANDIDATES:
+        tiles = QkNormRopeTiles(block_t=bt, block_h=bh, num_warps=warps, stages=stages,
+                                max_registers=cap)
 
         def backward():
             return qk_norm_rope_backward(g_q, g_k, q, k, w_q, w_k, 1e-6, None, geometry, True,
@@ -73,7 +78,7 @@ def main(argv=None) -> None:
         lines.append(_row("bwd", tiles, time_ms(backward, device), 6 * token_bytes,
                           copy_gbps, diff))
         print(lines[-1], flush=True)
-    for bt, bh, warps, _ in (c for c in CANDIDATES if c[3] == 1):
+    for bt, bh, warps, _, _ in (c for c in CANDIDATES if c[3:] == (1, None)):
         tiles = QkNormRopeTiles(block_t=bt, block_h=bh, num_warps=warps)
         ms = time_ms(lambda: qk_norm_rope_forward(q, k, w_q, w_k, 1e-6, None, geometry, True,
                                                   tiles), device)

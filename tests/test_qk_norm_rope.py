@@ -250,3 +250,38 @@ def test_angle_gradients_ask_for_the_reference(backend):
         ops.qk_norm_rope(q, k, w, w, angles=angles, backend=backend)
     with torch.no_grad():
         ops.qk_norm_rope(q, k, w, w, angles=angles, backend=backend)  # nothing to differentiate
+
+
+# Compiles the backward at the benchmark shape with the register cap the tune tool tries and
+# without, and prints one `` regs `` line each (``tests.utils.sm90_compile_lines``).
+_COMPILE = """
+import os, torch
+from benchmarks.ptxas_report import compile_only, ptxas_usage
+from paiworld import geo_rope_frequencies
+from paiworld.kernels.qk_norm_rope.launch import qk_norm_rope_backward
+from paiworld.kernels.qk_norm_rope.tiles import QkNormRopeTiles
+B, S, H, D, V = 8, 3600, 40, 128, 3
+q, w = torch.empty(B, S, H, D, dtype=torch.bfloat16), torch.empty(D)
+geometry = (torch.empty(B, S, 3), torch.empty(B, V, 12), *geo_rope_frequencies(D), V)
+caps = [None, 80][int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
+for cap in caps:
+    compiled = []
+    with compile_only(compiled):
+        qk_norm_rope_backward(q, q, q, q, w, w, 1e-6, None, geometry, True,
+                              QkNormRopeTiles(2, 8, 4, max_registers=cap))
+    regs, spills = ptxas_usage(compiled[0][2].asm["ptx"])
+    print(f"cap {cap} regs {regs} spill {spills}")
+"""
+
+
+@pytest.mark.slow
+def test_backward_register_cap_reaches_ptxas(tmp_path):
+    """``QkNormRopeTiles.max_registers`` reaches ptxas (sm_90, the stand-in driver of
+    ``benchmarks.ptxas_report``; nothing runs): the capped backward uses at most 80
+    registers, fewer than without the cap, and spills nothing."""
+    from tests.utils import sm90_compile_lines
+
+    lines = dict(line.split(" regs ") for line in sm90_compile_lines(_COMPILE, tmp_path, 2))
+    regs = {cap: int(rest.split()[0]) for cap, rest in lines.items()}
+    assert regs["cap 80"] <= 80 < regs["cap None"], lines
+    assert lines["cap 80"].endswith("spill 0"), lines

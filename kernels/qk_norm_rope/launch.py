@@ -97,6 +97,8 @@ def qk_norm_rope_backward(grad_q, grad_k, q, k, q_weight, k_weight, eps: float, 
     meta = dict(HEAD_DIM=D, P_POW2=next_power_of_2(D // 2), BLOCK_T=tiles.block_t,
                 BLOCK_H=tiles.block_h, INTERLEAVED=interleaved, GEO=geo, STAGES=tiles.stages,
                 num_warps=tiles.num_warps)
+    if tiles.max_registers is not None:
+        meta["maxnreg"] = tiles.max_registers
     key = launch_key(pointers, sizes, D, tiles, interleaved, geo)
     patch_interpreter_loops()
     with device_guard(q):

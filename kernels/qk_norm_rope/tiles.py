@@ -10,7 +10,10 @@ is in ``benchmarks/results/`` (``sweep-*-qk-norm-rope-bwd-tiles-*``), and
 
 The backward's head steps can be software-pipelined (``stages`` > 1: the loads of the next
 steps are issued, through shared memory, while a step's reductions run); one stage keeps each
-step's loads, reductions and stores in order.
+step's loads, reductions and stores in order. ``max_registers`` caps ptxas's registers per
+thread: fewer registers let more programs reside per multiprocessor, which hides the memory
+latency, as long as nothing spills (for sm_90 the interleaved Geo-RoPE backward at 2 tokens x
+8 heads fits 80 without spills; rotate-half layouts spill there).
 """
 from __future__ import annotations
 
@@ -26,12 +29,14 @@ __all__ = ["QkNormRopeTiles", "qk_norm_rope_tiles"]
 class QkNormRopeTiles:
     """Launch shape of the fused kernels: a program normalises and rotates ``block_t``
     tokens, walking their heads ``block_h`` at a time (tile ``[block_t, block_h, D]``),
-    the backward's head loop ``stages`` deep (the forward ignores it)."""
+    the backward's head loop ``stages`` deep and its registers per thread capped at
+    ``max_registers`` (None: no cap; the forward ignores both)."""
 
     block_t: int
     block_h: int
     num_warps: int = 4
     stages: int = 1
+    max_registers: int | None = None
 
 
 @functools.cache
