@@ -5,10 +5,11 @@
 
 At the benchmark shape (bf16, B 8, S 3600 as 3 views, H 40, D 128, Geo-RoPE, interleaved)
 every tile of ``CANDIDATES`` (tokens per program, heads per step, warps, the backward's
-pipeline stages and register cap) runs the backward launcher alone, then the forward's: median ms (``benchmarks.harness.time_ms``), GB/s for
-the bytes each moves (backward: q, k, their gradients read, dq, dk written; forward: q, k
-read, outputs written) and the share of the copy ceiling measured in the same run, and the
-largest difference of dq to the first candidate's (a broken tile shows there). ``--smoke``
+pipeline stages and register cap) runs the backward launcher alone, then the forward's:
+median ms (``benchmarks.harness.time_ms``), GB/s for the bytes each moves (backward: q, k,
+their gradients read, dq, dk written; forward: q, k read, outputs written) and the share of
+the copy ceiling measured in the same run, and the largest difference of dq to the first
+candidate's (a broken tile shows there). ``--smoke``
 runs a tiny shape on the CPU interpreter to check the script itself. The winner goes into
 ``kernels/qk_norm_rope/tiles.py``.
 """
