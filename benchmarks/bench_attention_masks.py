@@ -1,8 +1,8 @@
 """Masked and GQA attention (``ops.cross_view_attention`` with ``group_mask`` / ``causal_groups``
 and k, v of fewer heads; ``auto`` and, on CUDA, the Triton kernels that skip forbidden block
-pairs and the sdpa backend's FlexAttention route) against what a user would write: SDPA with the dense bool mask and FlexAttention
-(compiled) with the equivalent block mask, and the same ops unmasked for scale; forward and
-forward+backward, no Geo-RoPE (the attention core alone).
+pairs and the sdpa backend's FlexAttention route) against what a user would write: SDPA with
+the dense bool mask and FlexAttention (compiled) with the equivalent block mask, and the same
+ops unmasked for scale; forward and forward+backward, no Geo-RoPE (the attention core alone).
 
 Full shapes, bf16, H 40 / H_kv 8, D 128:
 

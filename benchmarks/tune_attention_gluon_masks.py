@@ -98,14 +98,15 @@ def _shape_rows(name, B, G, L, allowed):
     for tag, mask in (("masked", groups), ("full", None)):
         runs = {"triton": _triton_runs(q, k, v, dout, scale, mask),
                 "gluon": _gluon_runs(q, k, v, dout, scale, mask)}
+        want = [fn() for fn in runs["triton"]]  # what the Gluon rows are compared with
         if mask is not None:
             runs["flex"] = _flex_runs(q, k, v, dout, L, allowed)
             # The masked dK/dV kernel at 64 queries per step, as unmasked (it spills there).
             wide = _gluon_runs(q, k, v, dout, scale, mask, dkdv_block_m=64)[1]
-            wide_diff = relative_difference(wide(), runs["triton"][1]())
+            wide_diff = relative_difference(wide(), want[1])
             wide_ms = time_ms(wide, q.device)
         for i, step in enumerate(("fwd", "fwd+bwd")):
-            notes[(tag, step)] = relative_difference(runs["gluon"][i](), runs["triton"][i]())
+            notes[(tag, step)] = relative_difference(runs["gluon"][i](), want[i])
             for peer, fns in runs.items():
                 times[(peer, tag, step)] = time_ms(fns[i], q.device)
     density = float(allowed.float().mean())

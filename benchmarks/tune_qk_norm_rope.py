@@ -24,15 +24,14 @@ from benchmarks.harness import measure_ceilings, time_ms
 from paiworld.kernels.qk_norm_rope.launch import qk_norm_rope_backward, qk_norm_rope_forward
 from paiworld.kernels.qk_norm_rope.tiles import QkNormRopeTiles, qk_norm_rope_tiles
 
-# (tokens per program, heads per loop step, warps, backward pipeline stages, backward register
-# cap or None). The cap of 80 is the lowest at which the benchmark's backward (interleaved
-# Geo-RoPE, 2 x 8) compiles for sm_90 without spills.
-CANDIDATES = ((2, 8, 4, 1, None), (4, 4, 4, 1, None), (4, 8, 4, 1, None), (8, 4, 4, 1, None),
-              (16, 2, 4, 1, None), (2, 4, 4, 1, None), (1, 8, 4, 1, None), (8, 2, 4, 1, None),
-              (4, 8, 8, 1, None), (2, 8, 8, 1, None), (2, 8, 4, 1, 80), (2, 8, 4, 2, None),
-              (2, 8, 4, 3, None), (4, 8, 4, 2, None), (4, 4, 4, 2, None), (16, 2, 4, 2, None),
-              (1, 8, 4, 2, None), (2, 4, 4, 2, None), (2, 4, 4, 3, None))
-
+# Tokens per program, heads per loop step, warps, the backward's pipeline stages and register
+# cap. The cap of 80 is the lowest at which the benchmark's backward (interleaved Geo-RoPE,
+# 2 x 8) compiles for sm_90 without spills.
+_T = QkNormRopeTiles
+CANDIDATES = (_T(2, 8), _T(4, 4), _T(4, 8), _T(8, 4), _T(16, 2), _T(2, 4), _T(1, 8), _T(8, 2),
+              _T(4, 8, 8), _T(2, 8, 8), _T(2, 8, max_registers=80), _T(2, 8, stages=2),
+              _T(2, 8, stages=3), _T(4, 8, stages=2), _T(4, 4, stages=2), _T(16, 2, stages=2),
+              _T(1, 8, stages=2), _T(2, 4, stages=2), _T(2, 4, stages=3))
 
 def _inputs(B, V, L, H, D, dtype, device):
     """q, k and their incoming gradients, weights and the geometry of the Geo-RoPE benchmark."""
@@ -66,10 +65,7 @@ def main(argv=None) -> None:
     print(lines[-1], flush=True)
     token_bytes = q.numel() * q.element_size()
     first = None
-    for bt, bh, warps, stages, cap in CANDIDATES:
-        tiles = QkNormRopeTiles(block_t=bt, block_h=bh, num_warps=warps, stages=stages,
-                                max_registers=cap)
-
+    for tiles in CANDIDATES:
         def backward():
             return qk_norm_rope_backward(g_q, g_k, q, k, w_q, w_k, 1e-6, None, geometry, True,
                                          tiles)
@@ -79,8 +75,7 @@ def main(argv=None) -> None:
         lines.append(_row("bwd", tiles, time_ms(backward, device), 6 * token_bytes,
                           copy_gbps, diff))
         print(lines[-1], flush=True)
-    for bt, bh, warps, _, _ in (c for c in CANDIDATES if c[3:] == (1, None)):
-        tiles = QkNormRopeTiles(block_t=bt, block_h=bh, num_warps=warps)
+    for tiles in (c for c in CANDIDATES if c.stages == 1 and c.max_registers is None):
         ms = time_ms(lambda: qk_norm_rope_forward(q, k, w_q, w_k, 1e-6, None, geometry, True,
                                                   tiles), device)
         lines.append(_row("fwd", tiles, ms, 4 * token_bytes, copy_gbps))

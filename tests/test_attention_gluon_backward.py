@@ -316,11 +316,17 @@ MASKS = {
 def test_gluon_backward_group_mask_parity(case, kernel):
     """Under a group mask (lse -inf for queries with no allowed key, as the forward gives it):
     parity with an lse gradient, exact zeros where nothing is allowed (``_check``)."""
+    _check_mask_case(case, kernel)
+
+
+def _check_mask_case(case, kernel, **tiles):
+    """``_check`` of the ``MASKS`` case with an lse gradient, tiles replaced by ``tiles``."""
     B, S, H, H_kv, D, group_size, kind, shared = MASKS[case]
     q, dout = _tokens(B, S, H, D, torch.bfloat16, 2)
     k, v = _tokens(B, S, H_kv, D, torch.bfloat16, 2)
     groups = (_table(kind, 1 if shared else B, S // group_size), group_size)
-    _check(q, k, v, dout, torch.randn(B, H, S, device="cuda"), kernel=kernel, groups=groups)
+    _check(q, k, v, dout, torch.randn(B, H, S, device="cuda"), kernel=kernel, groups=groups,
+           **tiles)
 
 
 # The masked dK/dV kernel at D 128 with the unmasked tile's 64 queries per step (the default
@@ -330,12 +336,7 @@ def test_gluon_backward_group_mask_parity(case, kernel):
 @pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("case", [c for c, m in MASKS.items() if m[4] == 128])
 def test_gluon_backward_group_mask_64_query_steps(case, kernel):
-    B, S, H, H_kv, D, group_size, kind, shared = MASKS[case]
-    q, dout = _tokens(B, S, H, D, torch.bfloat16, 2)
-    k, v = _tokens(B, S, H_kv, D, torch.bfloat16, 2)
-    groups = (_table(kind, 1 if shared else B, S // group_size), group_size)
-    _check(q, k, v, dout, torch.randn(B, H, S, device="cuda"), kernel=kernel, groups=groups,
-           dkdv_block_m=64)
+    _check_mask_case(case, kernel, dkdv_block_m=64)
 
 
 @pytest.mark.gpu

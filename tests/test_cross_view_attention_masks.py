@@ -311,18 +311,24 @@ FLEX_CASES = [
 ]
 
 
+def _flex_route(monkeypatch, force: bool) -> list:
+    """Records the sdpa route's FlexAttention calls (the list returned); ``force``: take the
+    route on any device, as on CUDA."""
+    module = importlib.import_module("paiworld.ops.cross_view_attention")
+    calls, real = [], module.flex_group_attention
+    monkeypatch.setattr(module, "flex_group_attention", lambda *a: calls.append(1) or real(*a))
+    if force:
+        monkeypatch.setattr(module, "uses_flex", lambda q: True)
+    return calls
+
+
 @pytest.mark.parametrize("B,S,H,H_kv,D,V,group_size,kind,causal", FLEX_CASES)
 def test_sdpa_route_flex_attention_forward(monkeypatch, B, S, H, H_kv, D, V, group_size, kind,
                                            causal):
     """The sdpa backend's FlexAttention route (taken on CUDA; here forced, compiled for the
     CPU, forward only: PyTorch's CPU FlexAttention has no backward) against the float64
     reference; skipped or wrongly listed blocks show in the output."""
-    module = importlib.import_module("paiworld.ops.cross_view_attention")
-    calls = []
-    real = module.flex_group_attention
-    monkeypatch.setattr(module, "uses_flex", lambda q: True)
-    monkeypatch.setattr(module, "flex_group_attention",
-                        lambda *a: calls.append(a[3].shape) or real(*a))
+    calls = _flex_route(monkeypatch, force=True)
     q, k, v = (t.detach() for t in _tokens(B, S, H, H_kv, D, torch.float32))
     geo = random_geometry(B, S, V, D)
     mask = _mask(kind, B, S, group_size)
@@ -368,8 +374,7 @@ def test_sdpa_route_flex_attention_under_compile(monkeypatch):
     """The FlexAttention route (forced, as on CUDA) traces in one graph under
     ``torch.compile`` (``aot_eager``: the CPU runs FlexAttention's eager path), the block
     mask built inside it; two masks of one shape match the reference."""
-    module = importlib.import_module("paiworld.ops.cross_view_attention")
-    monkeypatch.setattr(module, "uses_flex", lambda q: True)
+    _flex_route(monkeypatch, force=True)
     B, S, H, D, V = 1, 384, 4, 32, 3
     q, k, v = (t.detach() for t in _tokens(B, S, H, 2, D, torch.float32))
     compiled = torch.compile(functools.partial(ops.cross_view_attention, num_views=V,
@@ -393,9 +398,7 @@ def test_sdpa_route_flex_attention_under_compile(monkeypatch):
 def test_gpu_sdpa_masks_through_flex_attention(monkeypatch, S, group_size, kind, causal, H_kv):
     """bf16 at training lengths on the sdpa backend (FlexAttention on CUDA), outputs and
     gradients by flash-attn's rule."""
-    module = importlib.import_module("paiworld.ops.cross_view_attention")
-    calls, real = [], module.flex_group_attention
-    monkeypatch.setattr(module, "flex_group_attention", lambda *a: calls.append(1) or real(*a))
+    calls = _flex_route(monkeypatch, force=False)
     _check_backend("sdpa", 1, S, 8, H_kv, 128, 3, group_size, kind, causal, torch.bfloat16)
     assert calls, "the sdpa route did not run FlexAttention"
 

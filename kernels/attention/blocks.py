@@ -18,7 +18,7 @@ import torch
 
 from .._launch import cdiv
 
-__all__ = ["block_map", "mask_tensors"]
+__all__ = ["block_map", "mask_tensors", "no_mask_tensors"]
 
 
 def _group_spans(S: int, group_size: int, block: int, device) -> tuple[torch.Tensor, ...]:
@@ -66,19 +66,21 @@ def block_map(table: torch.Tensor, group_size: int, S: int, row_block: int, col_
     return out
 
 
-def mask_tensors(groups, S: int, row_block: int, col_block: int, rows_are_keys: bool = False,
-                 like: torch.Tensor | None = None):
+def mask_tensors(groups, S: int, row_block: int, col_block: int, rows_are_keys: bool = False):
     """What a masked kernel reads of a group mask: ``((table, blocks), (group_size, G),
     (table batch stride, blocks batch stride))``.
 
     ``groups`` is ``(table, group_size)``, the int8 ``(B or 1, G, G)`` contiguous table; blocks
     is its ``block_map`` for programs of ``row_block`` rows looping over ``col_block``; the
-    batch strides are 0 for one shared table. ``groups`` None (no mask): ``like`` stands in
-    for both tensors (never read), with sizes 1 and strides 0.
+    batch strides are 0 for one shared table.
     """
-    if groups is None:
-        return (like, like), (1, 1), (0, 0)
     table, group_size = groups
     blocks = block_map(table, group_size, S, row_block, col_block, rows_are_keys)
     strides = (0, 0) if table.shape[0] == 1 else (table.stride(0), blocks.stride(0))
     return (table, blocks), (group_size, table.shape[-1]), strides
+
+
+def no_mask_tensors(like: torch.Tensor):
+    """``mask_tensors``' shape for a launch without a mask: ``like`` stands in for both
+    tensors (never read), sizes 1, strides 0."""
+    return (like, like), (1, 1), (0, 0)

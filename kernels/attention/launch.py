@@ -25,7 +25,7 @@ from .._launch import LOG2E, MAX_GRID_YZ, cdiv, device_guard, tma_addressable
 from .._target import target_of
 from ..geo_rope.launch import geo_rope_forward
 from . import gluon_route
-from .blocks import mask_tensors
+from .blocks import mask_tensors, no_mask_tensors
 from .backward import attention_delta_kernel, attention_dkdv_kernel, attention_dq_kernel
 from .forward import attention_fwd_kernel
 from .tiles import AttentionTiles, Tile, attention_tiles, tile_width
@@ -146,7 +146,7 @@ def _mask_args(groups, like: torch.Tensor, S: int, meta: dict, rows: str, cols: 
     tokens; keys ``meta["BLOCK_N"]``). ``groups`` is ``(table (B or 1, G, G) int8 contiguous,
     group_size)``, or None (``like`` stands in, never read)."""
     if groups is None:  # an autotuned launch has no fixed tile (``meta`` empty) and needs none
-        return (*mask_tensors(None, S, 0, 0, like=like), False)
+        return (*no_mask_tensors(like), False)
     return (*mask_tensors(groups, S, meta[rows], meta[cols], rows_are_keys),
             groups[1] >= meta["BLOCK_N"])
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 
 from .._launch import LOG2E, cdiv, device_guard, tma_addressable
-from ..attention.blocks import mask_tensors
+from ..attention.blocks import mask_tensors, no_mask_tensors
 from ..geo_rope.launch import geo_rope_forward
 from .forward import attention_fwd_ws_kernel
 from .geometry import check_geometry, geometry_args
@@ -29,8 +29,10 @@ def _mask_args(groups, S: int, tiles: GluonAttentionTiles, like: torch.Tensor):
     """``(pointers, (group_size, G), batch strides, GROUP_SPAN)`` of the kernel's group mask
     (``..attention.blocks.mask_tensors`` for the kernel's tile); ``like`` stands in (never
     read) without one."""
-    return (*mask_tensors(groups, S, tiles.block_m, tiles.block_n, like=like),
-            0 if groups is None else column_span(groups[1], tiles.block_n))
+    if groups is None:
+        return (*no_mask_tensors(like), 0)
+    return (*mask_tensors(groups, S, tiles.block_m, tiles.block_n),
+            column_span(groups[1], tiles.block_n))
 
 
 def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:

@@ -124,10 +124,10 @@ def cross_view_attention(
             block pairs the mask forbids (``"auto"`` takes them for 16-bit tokens on CUDA),
             and on CUDA the sdpa backend gives the mask of 16-bit heads up to 128 wide to
             FlexAttention (compiled, with the equivalent block mask), else to SDPA as a
-            dense bool mask. A NaN in a masked
-            key stays out of the reference's and the triton kernels' output; on the SDPA
-            routes it may reach other queries (SDPA adds the mask to the scores;
-            FlexAttention reads every key of a partly allowed block).
+            dense bool mask. A NaN in a masked key stays out of the reference's and the
+            triton kernels' output; on the SDPA routes it may reach other queries (SDPA adds
+            the mask to the scores; FlexAttention reads every key of a partly allowed
+            block).
         backend: ``"auto"`` (CUDA: fused Triton kernel or Triton Geo-RoPE + SDPA, chosen per
             shape, and without gradients on sm_90 the triton backend's Gluon forward; CPU:
             Geo-RoPE + SDPA, or the reference when ``return_lse``), ``"triton"``, ``"sdpa"``
