@@ -47,7 +47,7 @@ over the ring does not block. ``setmaxnreg`` moves registers to the consumers (t
 ``maxnreg`` sets the total). With ``PINGPONG`` the consumers issue their wgmmas in turn.
 
 With ``HAS_ROPE`` a consumer rotates its Q tile in shared memory between the Q barrier and its
-first wgmma (the other tiles and the K/V loads are not held up); with ``SAVE_Q_ROT`` it also
+first wgmma, its cosines and sines loaded before the barrier is waited for (the other tiles and the K/V loads are not held up); with ``SAVE_Q_ROT`` it also
 stores it (one TMA store, waited for before the epilogue reuses the tile) for the backward.
 """
 from triton.experimental import gluon
@@ -58,7 +58,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
 
 from .masks import finite_max, listed_block, listed_row, mask_scores, row_stats
 from .tile_ops import LN2, box_tile, issue_nt, keys_below, mma_layout, operand
-from .rotation import rotate_tile
+from .rotation import rotate_tile, tile_angles
 
 __all__ = ["attention_fwd_ws_kernel"]
 
@@ -284,9 +284,11 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
     row0 = start_m + c * SUB_M
     q_box = q_boxes.index(c)
     q = box_tile(q_box)
+    if HAS_ROPE:
+        angles = tile_angles(q, table, b, row0, S, INTERLEAVED)
     mbarrier.wait(bars[0], 0)
     if HAS_ROPE:
-        rotate_tile(q, table, b, row0, S, INTERLEAVED, False)
+        rotate_tile(q, angles, INTERLEAVED)
         if SAVE_Q_ROT:
             tma.async_copy_shared_to_global(q_rot_desc, [b, row0, h, 0], q_box)
     if PAIRS != _ALL:

@@ -1,7 +1,8 @@
 """Geo-RoPE of a token tile, for the Gluon attention kernels (sm_90).
 
 The forward's consumer warpgroup rotates its ``[rows, D]`` Q tile in shared memory once the
-tile's TMA copy has landed (``rotate_tile``): shared memory to registers (float32), each pair
+tile's TMA copy has landed (``rotate_tile``, with the tile's cosines and sines loaded by
+``tile_angles`` before the copy is waited for): shared memory to registers (float32), each pair
 turned by its token's angle, back to shared memory in the token dtype, then
 ``fence_async_shared`` and a barrier of the partition's warps, so the wgmmas (async proxy,
 reading the whole tile) see every thread's rotated rows. The backward's epilogues turn their
@@ -34,7 +35,7 @@ from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import fence_async_shared
 
-__all__ = ["rotate_tile", "rotate_values"]
+__all__ = ["tile_angles", "rotate_tile", "rotate_values"]
 
 
 @gluon.constexpr_function
@@ -59,34 +60,70 @@ def _table(ptr, rows, rows_ok, cols, other: gl.constexpr):
 
 
 @gluon.jit
-def _turn(x1, x2, table, rows, rows_ok, cols, INVERSE: gl.constexpr):
-    """``(x1 cos - x2 sin, x1 sin + x2 cos)`` with the table's cos and sin at ``cols`` (sin
-    negated with ``INVERSE``), joined along a new last axis."""
-    cos = _table(table[0], rows, rows_ok, cols, 1.0)
-    sin = _table(table[1], rows, rows_ok, cols, 0.0)
-    if INVERSE:
-        sin = -sin
-    return gl.join(x1 * cos - x2 * sin, x1 * sin + x2 * cos)
+def _pairs(x, INTERLEAVED: gl.constexpr):
+    """``[T, D]`` -> ``[T, N, 2, 2]`` (token, pair, e, half; see the module docstring)."""
+    T: gl.constexpr = x.shape[0]
+    N: gl.constexpr = x.shape[1] // 4
+    if INTERLEAVED:  # (token, half, pair, e)
+        return gl.permute(x.reshape([T, 2, N, 2]), (0, 2, 3, 1))
+    else:  # (token, half, e, pair)
+        return gl.permute(x.reshape([T, 2, 2, N]), (0, 3, 2, 1))
 
 
 @gluon.jit
-def _rotate_halves(x, table, b, row0, S, INVERSE: gl.constexpr):
-    """Rotate ``x`` ``[T, N, 2, 2]`` float32 (token, pair, e, half; see the module docstring)
-    by the angles of tokens ``row0 .. row0 + T`` of batch ``b`` (their negatives with
-    ``INVERSE``); same shape and layout."""
-    ray, pose = gl.split(x)
-    x1r, x2r = gl.split(ray)
-    x1p, x2p = gl.split(pose)
-    layout: gl.constexpr = x1r.type.layout
-    T: gl.constexpr = x1r.shape[0]
-    N: gl.constexpr = x1r.shape[1]
+def _channels(y, INTERLEAVED: gl.constexpr):
+    """The inverse of ``_pairs``: ``[T, N, 2, 2]`` -> ``[T, D]``."""
+    T: gl.constexpr = y.shape[0]
+    D: gl.constexpr = 4 * y.shape[1]
+    if INTERLEAVED:
+        return gl.permute(y, (0, 3, 1, 2)).reshape([T, D])
+    else:
+        return gl.permute(y, (0, 3, 2, 1)).reshape([T, D])
+
+
+@gluon.jit
+def _angles(table, b, row0, S, like):
+    """``(cos_ray, sin_ray, cos_pose, sin_pose)`` of tokens ``row0 .. row0 + T`` of batch
+    ``b``, each ``[T, N]`` float32 in the layout of ``like`` (an operand split from
+    ``_pairs``); tokens at or past S get cos 1, sin 0."""
+    layout: gl.constexpr = like.type.layout
+    T: gl.constexpr = like.shape[0]
+    N: gl.constexpr = like.shape[1]
     s = row0 + gl.arange(0, T, layout=gl.SliceLayout(1, layout))
     s_ok = s < S
     rows = b.to(gl.int64) * table[2] + s.to(gl.int64) * table[3]  # batch, token strides
     j = gl.arange(0, N, layout=gl.SliceLayout(0, layout))
-    ray = _turn(x1r, x2r, table, rows, s_ok, j, INVERSE)
-    pose = _turn(x1p, x2p, table, rows, s_ok, j + N, INVERSE)
-    return gl.join(ray, pose)
+    return (_table(table[0], rows, s_ok, j, 1.0), _table(table[1], rows, s_ok, j, 0.0),
+            _table(table[0], rows, s_ok, j + N, 1.0), _table(table[1], rows, s_ok, j + N, 0.0))
+
+
+@gluon.jit
+def _operand(y):
+    """The first of the four ``[T, N]`` operands of ``_pairs``'s ``y`` (its layout is
+    theirs)."""
+    ray, pose = gl.split(y)
+    x1, x2 = gl.split(ray)
+    return x1
+
+
+@gluon.jit
+def _turn(x1, x2, cos, sin):
+    """``(x1 cos - x2 sin, x1 sin + x2 cos)``, joined along a new last axis."""
+    return gl.join(x1 * cos - x2 * sin, x1 * sin + x2 * cos)
+
+
+@gluon.jit
+def _rotate_halves(y, angles, INVERSE: gl.constexpr):
+    """Turn ``y`` ``[T, N, 2, 2]`` float32 (``_pairs``) by ``angles`` (``_angles``, in the
+    layout of ``y``'s operands; by their negatives with ``INVERSE``); same shape and layout."""
+    cos_ray, sin_ray, cos_pose, sin_pose = angles
+    if INVERSE:
+        sin_ray = -sin_ray
+        sin_pose = -sin_pose
+    ray, pose = gl.split(y)
+    x1r, x2r = gl.split(ray)
+    x1p, x2p = gl.split(pose)
+    return gl.join(_turn(x1r, x2r, cos_ray, sin_ray), _turn(x1p, x2p, cos_pose, sin_pose))
 
 
 @gluon.jit
@@ -94,31 +131,36 @@ def rotate_values(x, table, b, row0, S, INTERLEAVED: gl.constexpr, INVERSE: gl.c
     """Geo-RoPE of the float32 ``[T, D]`` tile ``x`` (registers, any layout that keeps
     channels ``c``, ``c ^ 1``, ``c + N`` and ``c + 2N`` in one thread): rows ``row0 .. row0 +
     T`` of batch ``b``, by ``-theta`` with ``INVERSE``; returns float32 ``[T, D]``."""
-    T: gl.constexpr = x.shape[0]
-    D: gl.constexpr = x.shape[1]
-    N: gl.constexpr = D // 4
-    if INTERLEAVED:  # (token, half, pair, e) -> (token, pair, e, half)
-        x = gl.permute(x.reshape([T, 2, N, 2]), (0, 2, 3, 1))
-        y = gl.permute(_rotate_halves(x, table, b, row0, S, INVERSE), (0, 3, 1, 2))
-    else:  # (token, half, e, pair) -> (token, pair, e, half)
-        x = gl.permute(x.reshape([T, 2, 2, N]), (0, 3, 2, 1))
-        y = gl.permute(_rotate_halves(x, table, b, row0, S, INVERSE), (0, 3, 2, 1))
-    return y.reshape([T, D])
+    y = _pairs(x, INTERLEAVED)
+    angles = _angles(table, b, row0, S, _operand(y))
+    return _channels(_rotate_halves(y, angles, INVERSE), INTERLEAVED)
 
 
 @gluon.jit
-def rotate_tile(q, table, b, row0, S, INTERLEAVED: gl.constexpr, INVERSE: gl.constexpr):
-    """Geo-RoPE of the token tile ``q`` (a ``[T, D]`` shared-memory view, 16-bit, D 64 or 128,
-    ``T = 16 num_warps``) in place: rows ``row0 .. row0 + T`` of batch ``b`` (those at or past
-    S are left as they are: angle 0), by ``-theta`` with ``INVERSE``; then a fence and a barrier
-    of the partition's warps, after which wgmmas or TMA stores may read it.
+def tile_angles(q, table, b, row0, S, INTERLEAVED: gl.constexpr):
+    """The cosines and sines ``rotate_tile`` turns the ``[T, D]`` shared-memory tile ``q`` by
+    (rows ``row0 .. row0 + T`` of batch ``b``), loaded into registers. Called before the tile's
+    TMA copy is waited for, so the table's global loads are in flight during the wait instead
+    of after it, on the path to the first wgmma.
 
     ``table``: ``(cos_ptr, sin_ptr, stride_tb, stride_ts)``: the ``(B, S, D/2)`` float32
     tables of ``.geometry.rotation_table`` and their batch and token strides in elements
     (unit pair stride). ``INTERLEAVED``: the pair layout.
     """
     gl.static_assert(q.shape[1] % 64 == 0, "c and c + N in one thread: N a multiple of 16")
-    x = q.load(_load_layout(gl.num_warps())).to(gl.float32)
-    q.store(rotate_values(x, table, b, row0, S, INTERLEAVED, INVERSE).to(q.dtype))
+    T: gl.constexpr = q.shape[0]
+    D: gl.constexpr = q.shape[1]
+    probe = gl.zeros([T, D], gl.float32, _load_layout(gl.num_warps()))
+    return _angles(table, b, row0, S, _operand(_pairs(probe, INTERLEAVED)))
+
+
+@gluon.jit
+def rotate_tile(q, angles, INTERLEAVED: gl.constexpr):
+    """Geo-RoPE of the token tile ``q`` (a ``[T, D]`` shared-memory view, 16-bit, D 64 or 128,
+    ``T = 16 num_warps``) in place, by ``angles`` (``tile_angles``; rows at or past S are left
+    as they are: angle 0); then a fence and a barrier of the partition's warps, after which
+    wgmmas or TMA stores may read it. ``INTERLEAVED``: the pair layout."""
+    x = _pairs(q.load(_load_layout(gl.num_warps())).to(gl.float32), INTERLEAVED)
+    q.store(_channels(_rotate_halves(x, angles, False), INTERLEAVED).to(q.dtype))
     fence_async_shared()
     gl.thread_barrier()
