@@ -31,7 +31,10 @@ _T = QkNormRopeTiles
 CANDIDATES = (_T(2, 8), _T(4, 4), _T(4, 8), _T(8, 4), _T(16, 2), _T(2, 4), _T(1, 8), _T(8, 2),
               _T(4, 8, 8), _T(2, 8, 8), _T(2, 8, max_registers=80), _T(2, 8, stages=2),
               _T(2, 8, stages=3), _T(4, 8, stages=2), _T(4, 4, stages=2), _T(16, 2, stages=2),
-              _T(1, 8, stages=2), _T(2, 4, stages=2), _T(2, 4, stages=3))
+              _T(1, 8, stages=2), _T(2, 4, stages=2), _T(2, 4, stages=3), _T(2, 4, stages=4),
+              _T(1, 8, stages=3), _T(4, 4, stages=3), _T(8, 2, stages=3), _T(4, 2, stages=3),
+              _T(2, 2, stages=3), _T(2, 4, stages=3, max_registers=80),
+              _T(2, 4, 2, stages=3), _T(1, 4, stages=3))
 
 def _inputs(B, V, L, H, D, dtype, device):
     """q, k and their incoming gradients, weights and the geometry of the Geo-RoPE benchmark."""
