@@ -12,9 +12,9 @@ masked row gives its time over its own kernels' full time (the mask's density is
 and FlexAttention's time (compiled, the equivalent block mask, through autograd) over its own;
 each Gluon row the largest difference of its outputs to the Triton kernels', relative to
 their largest value (a broken kernel shows there); one more row per shape times the masked
-forward+backward with the dK/dV kernel at 64 queries per step (the unmasked default; it
-spills under a mask) against the default 32. Not part of ``python -m benchmarks.run``:
-a hang of a new kernel would stop the whole run. The routes in
+forward+backward with the dK/dV kernel at 32 queries per step (no spills under a mask)
+against the default 64. Not part of ``python -m benchmarks.run``: a hang of a new kernel
+would stop the whole run. The routes in
 ``kernels/attention/gluon_route.py`` follow it.
 """
 from __future__ import annotations
@@ -58,7 +58,7 @@ def _gluon_runs(q, k, v, dout, scale, groups, dkdv_block_m=None):
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
 
-    tiles = gluon_backward_tiles(D, q.dtype, q.shape[1], masked=groups is not None)
+    tiles = gluon_backward_tiles(D, q.dtype, q.shape[1])
     if dkdv_block_m is not None:
         tiles = dataclasses.replace(tiles, dkdv_block_m=dkdv_block_m)
 
@@ -101,10 +101,10 @@ def _shape_rows(name, B, G, L, allowed):
         want = [fn() for fn in runs["triton"]]  # what the Gluon rows are compared with
         if mask is not None:
             runs["flex"] = _flex_runs(q, k, v, dout, L, allowed)
-            # The masked dK/dV kernel at 64 queries per step, as unmasked (it spills there).
-            wide = _gluon_runs(q, k, v, dout, scale, mask, dkdv_block_m=64)[1]
-            wide_diff = relative_difference(wide(), want[1])
-            wide_ms = time_ms(wide, q.device)
+            # The masked dK/dV kernel at 32 queries per step (the default 64 spills a little).
+            narrow = _gluon_runs(q, k, v, dout, scale, mask, dkdv_block_m=32)[1]
+            narrow_diff = relative_difference(narrow(), want[1])
+            narrow_ms = time_ms(narrow, q.device)
         for i, step in enumerate(("fwd", "fwd+bwd")):
             notes[(tag, step)] = relative_difference(runs["gluon"][i](), want[i])
             for peer, fns in runs.items():
@@ -122,9 +122,9 @@ def _shape_rows(name, B, G, L, allowed):
                          f"{full:8.3f} ms, masked/full {ms / full:4.2f} (density "
                          f"{density:4.2f}), {flex / ms:4.2f}x flex{diff}")
     masked = times[("gluon", "masked", "fwd+bwd")]
-    lines.append(f"{name} B{B} S{S} fwd+bwd gluon  masked, dK/dV 64 queries per step "
-                 f"{wide_ms:8.3f} ms ({wide_ms / masked:4.2f}x the default); rel. diff to "
-                 f"triton masked {wide_diff:.1e}")
+    lines.append(f"{name} B{B} S{S} fwd+bwd gluon  masked, dK/dV 32 queries per step "
+                 f"{narrow_ms:8.3f} ms ({narrow_ms / masked:4.2f}x the default); rel. diff to "
+                 f"triton masked {narrow_diff:.1e}")
     print("\n".join(lines), flush=True)
     return lines
 

@@ -34,7 +34,7 @@ def _backward(dout, q, k, v, out, lse, scale, dlse=None, kernel="ws", geometry=N
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
     B, S, H, D = q.shape
-    policy = dataclasses.replace(gluon_backward_tiles(D, q.dtype, S, kernel, groups is not None),
+    policy = dataclasses.replace(gluon_backward_tiles(D, q.dtype, S, kernel),
                                  **tiles)
     return gluon_attention_backward(dout, q, k, v, out, lse, scale, dlse, policy, geometry,
                                     groups)
@@ -329,14 +329,14 @@ def _check_mask_case(case, kernel, **tiles):
            **tiles)
 
 
-# The masked dK/dV kernel at D 128 with the unmasked tile's 64 queries per step (the default
-# under a mask is 32: at 64 a few scalars of the walk's loop state spill).
+# The masked dK/dV kernel at D 128 with 32 queries per step (the alternative the masks tune
+# tool times against the default 64, which spills a few scalars of the walk's loop state).
 @pytest.mark.gpu
 @hopper_only
 @pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("case", [c for c, m in MASKS.items() if m[4] == 128])
-def test_gluon_backward_group_mask_64_query_steps(case, kernel):
-    _check_mask_case(case, kernel, dkdv_block_m=64)
+def test_gluon_backward_group_mask_32_query_steps(case, kernel):
+    _check_mask_case(case, kernel, dkdv_block_m=32)
 
 
 @pytest.mark.gpu
@@ -426,7 +426,7 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
     compiled = []
     with compile_only(compiled):
         gluon_attention_backward(q, q, k, k, q, torch.empty(1, 8, S), D ** -0.5,
-                                 tiles=gluon_backward_tiles(D, dt, S, kernel, bool(gs)),
+                                 tiles=gluon_backward_tiles(D, dt, S, kernel),
                                  geometry=geometry, groups=groups)
     for name, _, c in compiled:
         if not name.startswith("attention_bwd"):  # the Geo-RoPE table kernel
@@ -439,11 +439,18 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
 """
 
 
-# Spills the compile test accepts, in bytes, by the start of the compile line: one scalar of
-# the masked GQA dK/dV walk, stored once after the epilogue's TMA store and loaded once (read
-# in the SASS; outside the key loop). Any other spill, or a larger one here, fails.
-_KNOWN_SPILLS = {
-    "ws D128 S3600 rope 0 kv_group 2 group 100 torch.float16 attention_bwd_dkdv_kernel": 4}
+# Spill bytes the compile test accepts. The masked dK/dV kernels at D 128 keep some of the
+# walk's loop state (block-list position, counts) in local memory beside the 64-query S^T and
+# dP^T tiles: read in the SASS of the causal-frames case, a few loads and stores per step
+# around the barriers, outside the wgmma groups; 64 queries per step measured faster on sm_90
+# than 32 without spills. Any other spill, or a larger one, fails.
+_MASKED_DKDV_SPILL_BYTES = 256
+
+
+def _spill_allowance(line: str) -> int:
+    _, D, *_, group, _, name = line.split(" regs ")[0].split()
+    masked_dkdv = D == "D128" and group != "0" and name == "attention_bwd_dkdv_kernel"
+    return _MASKED_DKDV_SPILL_BYTES if masked_dkdv else 0
 
 
 @pytest.mark.slow
@@ -451,7 +458,7 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     """Every backward kernel with its default tiles at D 64 and 128 (both modes, with and
     without Geo-RoPE, GQA, group masks) compiles for sm_90 (the stand-in driver of
     ``benchmarks.ptxas_report``, Triton's bundled ptxas; nothing runs; ``sm90_compile_lines``):
-    no register spills (but ``_KNOWN_SPILLS``), no serialised or waited-on wgmma, shared memory
+    no register spills (but ``_spill_allowance``), no serialised or waited-on wgmma, shared memory
     within a block's 227 KiB."""
     # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x
     # 2 pair layouts, GQA / masks: 2 modes x 2 head dims x 8) x (stats, dK/dV, dQ)
@@ -461,6 +468,6 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
                      "attention_bwd_dq_kernel"}, names
     for line in lines:
         fields = dict(re.findall(r"(rope|regs|spill|smem|serial) (\d+)", line))
-        assert int(fields["spill"]) <= _KNOWN_SPILLS.get(line.split(" regs ")[0], 0), line
+        assert int(fields["spill"]) <= _spill_allowance(line), line
         assert int(fields["serial"]) == 0, line
         assert int(fields["smem"]) <= 227 * 1024, line

@@ -81,7 +81,7 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
             a query with none, whose gradients are then 0).
         softmax_scale: ``c`` in ``softmax(c q k^T)``, finite and > 0.
         dlse: ``(B, H, S)`` gradient of lse (any float dtype), or None (lse not used).
-        tiles: default ``gluon_backward_tiles(D, q.dtype, S, masked=groups is not None)``.
+        tiles: default ``gluon_backward_tiles(D, q.dtype, S)``.
         geometry: ``(rays, pose, ray_freqs, pose_freqs, num_views, interleaved)`` by which q
             and k were rotated (``paiworld.reference.geo_rope``; ``.geometry``): dq and dk are
             then the gradients with respect to the unrotated q and k. None: plain attention.
@@ -102,7 +102,7 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
         return dq, dk, dv
     assert all(tma_addressable(x) for x in (dout, q, k, v, out)), "not TMA-addressable"
     if tiles is None:
-        tiles = gluon_backward_tiles(D, q.dtype, S, masked=groups is not None)
+        tiles = gluon_backward_tiles(D, q.dtype, S)
     else:
         tiles.check(D, q.element_size())
     if dlse is not None:

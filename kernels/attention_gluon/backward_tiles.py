@@ -109,28 +109,26 @@ class GluonBackwardTiles:
 
 
 @functools.lru_cache(maxsize=256)
-def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws",
-                         masked: bool = False) -> GluonBackwardTiles:
+def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws"
+                         ) -> GluonBackwardTiles:
     """The tiles for heads of width ``D`` (64 or 128), ``dtype`` tokens (bfloat16 or float16),
-    sequences of ``S`` tokens (no choice depends on it: the rings keep their slots),
-    ``kernel`` (``BACKWARD_KERNELS``) and a group mask or none (``masked``).
+    sequences of ``S`` tokens (no choice depends on it: the rings keep their slots) and
+    ``kernel`` (``BACKWARD_KERNELS``), with a group mask or without.
 
     dK/dV: 128 keys per program (two warpgroups share each Q/dO tile), 64 queries per step
-    (registers; 32 under a mask at D 128). dQ: 128 queries per program, 64 keys per step at
-    D 128 (128 spill there when S is not a multiple of 16) and 128 at D 64. Both rings: 3
-    slots for ws at D 128 (measured faster than 2 on sm_90 at B 8, H 40, S 3600; 160 KiB of
-    shared memory per kernel), else 2.
+    (registers; under a mask at D 128 the walk's loop state spills a few scalars, measured
+    faster on sm_90 than 32 queries per step without spills). dQ: 128 queries per program, 64
+    keys per step at D 128 (128 spill there when S is not a multiple of 16) and 128 at D 64.
+    Both rings: 3 slots for ws at D 128 (measured faster than 2 on sm_90 at B 8, H 40, S 3600;
+    160 KiB of shared memory per kernel), else 2.
     """
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     assert kernel in BACKWARD_KERNELS, kernel
-    dkdv_m, dq_n = 64, (64 if D == 128 else 128)
-    if masked and D == 128:
-        # the walk's state and the pair test beside 64-query S^T, dP^T tiles spill
-        dkdv_m = 32
+    dq_n = 64 if D == 128 else 128
     stages = 3 if kernel == "ws" and D == 128 else 2
     producer, consumer = register_split(2)
     tiles = GluonBackwardTiles(
-        kernel=kernel, dkdv_block_n=128, dkdv_block_m=dkdv_m,
+        kernel=kernel, dkdv_block_n=128, dkdv_block_m=64,
         dkdv_stages=stages, dq_block_m=128, dq_block_n=dq_n, dq_stages=stages,
         delta_rows=64, producer_regs=producer, consumer_regs=consumer)
     tiles.check(D, dtype.itemsize)
