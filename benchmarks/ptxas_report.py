@@ -30,7 +30,7 @@ import subprocess
 import tempfile
 
 import torch
-import triton
+from triton import knobs
 from triton.backends.compiler import GPUTarget
 from triton.runtime import driver
 from triton.runtime.jit import JITFunction
@@ -44,7 +44,6 @@ from paiworld.kernels.relation_loss.launch import relation_loss_forward
 from paiworld.kernels.relation_loss.tiles import relation_loss_tiles
 
 _TARGET = GPUTarget("cuda", 90, 32)
-_PTXAS = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
 _SMEM_LIMIT = 227 * 1024
 # An sm_90 card as the tile policies see it (132 multiprocessors: an H100 SXM).
 _GPU = Target(gpu=True, tma=True, multiprocessors=132)
@@ -88,6 +87,12 @@ def compile_only(compiled: list):
         driver._active = active
 
 
+def ptxas_path() -> str:
+    """The ptxas Triton compiles with (its bundled one unless ``TRITON_PTXAS_PATH`` names
+    another): the PTX it emits has that ptxas's ISA version, which an older ptxas rejects."""
+    return knobs.nvidia.ptxas.path
+
+
 def ptxas_log(ptx: str) -> str:
     """``ptxas -v``'s report (its stderr) on a PTX kernel, for the target the PTX names."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -95,8 +100,11 @@ def ptxas_log(ptx: str) -> str:
         with open(path, "w") as f:
             f.write(ptx)
         arch = re.search(r"\.target\s+(\w+)", ptx).group(1)
-        return subprocess.run([_PTXAS, "-v", f"--gpu-name={arch}", path, "-o", os.devnull],
-                              capture_output=True, text=True, check=True).stderr
+        run = subprocess.run([ptxas_path(), "-v", f"--gpu-name={arch}", path, "-o", os.devnull],
+                             capture_output=True, text=True)
+    if run.returncode != 0:
+        raise RuntimeError(f"{ptxas_path()} failed ({run.returncode}): {run.stderr.strip()}")
+    return run.stderr
 
 
 def log_usage(log: str) -> tuple[int, int]:

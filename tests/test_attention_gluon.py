@@ -274,13 +274,13 @@ def test_gluon_lse_feeds_the_triton_backward(rope):
 def test_gluon_kernel_compiles_for_sm90():
     """The kernel with its default tiles at D 64 and 128, plain and with Geo-RoPE of Q (both
     pair layouts, and storing the rotated q), compiles for sm_90 (the stand-in driver of
-    ``benchmarks.ptxas_report``, Triton's bundled ptxas; nothing runs): no register spills,
+    ``benchmarks.ptxas_report``, Triton's ptxas; nothing runs): no register spills,
     shared memory within a block's 227 KiB. A subprocess without the interpreter, which would
     otherwise take over the jit functions Gluon borrows from Triton."""
     from benchmarks import ptxas_report
 
-    if not os.path.exists(ptxas_report._PTXAS):
-        pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
+    if not os.path.exists(ptxas_report.ptxas_path()):
+        pytest.skip(f"Triton's ptxas is missing ({ptxas_report.ptxas_path()})")
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", "attention_gluon",
                           "--head-dims", "64", "128"], env=env, capture_output=True,
@@ -516,7 +516,7 @@ def test_gluon_masked_kernel_compiles_for_sm90(tmp_path):
     """The masked kernel at D 64 and 128, bf16 and fp16, groups wider than a key block and
     narrower (the unrolled and the looped walk of ``masks.py``), with and without GQA and
     Geo-RoPE (storing the rotated q), ping-pong on and off, compiles for sm_90 (stand-in
-    driver, Triton's bundled ptxas; nothing runs): no spills, no stack frame, no serialised
+    driver, Triton's ptxas; nothing runs): no spills, no stack frame, no serialised
     wgmma, shared memory within a block's 227 KiB."""
     for line in sm90_compile_lines(_MASKED_COMPILE, tmp_path, 8):
         fields = dict(re.findall(r"(regs|spill|stack|smem|serial) (\d+)", line))

@@ -8,7 +8,7 @@ takes out and lse from the float64 reference (rounded as a forward would store t
 tests do not depend on a forward kernel; one test chains the Gluon forward. With Geo-RoPE the
 kernel takes q and k rotated (the float64 rotation, rounded) and returns the gradients with
 respect to the unrotated q and k, compared with autograd through the rotation and the attention.
-The CPU test compiles every kernel for sm_90 (Triton's bundled ptxas, nothing run) and checks
+The CPU test compiles every kernel for sm_90 (Triton's ptxas, nothing run) and checks
 registers, spills, wgmma serialisation and shared memory.
 """
 from __future__ import annotations
@@ -457,7 +457,7 @@ def _spill_allowance(line: str) -> int:
 def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     """Every backward kernel with its default tiles at D 64 and 128 (both modes, with and
     without Geo-RoPE, GQA, group masks) compiles for sm_90 (the stand-in driver of
-    ``benchmarks.ptxas_report``, Triton's bundled ptxas; nothing runs; ``sm90_compile_lines``):
+    ``benchmarks.ptxas_report``, Triton's ptxas; nothing runs; ``sm90_compile_lines``):
     no register spills (but ``_spill_allowance``), no serialised or waited-on wgmma, shared memory
     within a block's 227 KiB."""
     # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x

@@ -371,12 +371,12 @@ def test_second_backward_raises():
 ])
 def test_gpu_tiles_compile_for_sm90(target, shapes):
     """The fixed GPU tiles of the four kernels compile for sm_90 within a block's shared
-    memory (compiled here with Triton's bundled ptxas, nothing run): at both benchmark shapes,
+    memory (compiled here with Triton's ptxas, nothing run): at both benchmark shapes,
     and on the paths those skip (a few slots, h in its own buffer, h streamed; each feature
     dtype), where the interpreter runs tile shapes the compiler rejects (a ``tl.dot``
     reduction under 16)."""
-    if not os.path.exists(ptxas_report._PTXAS):
-        pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
+    if not os.path.exists(ptxas_report.ptxas_path()):
+        pytest.skip(f"Triton's ptxas is missing ({ptxas_report.ptxas_path()})")
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", target], env=env,
                          capture_output=True, text=True, timeout=600, cwd=REPO)

@@ -115,12 +115,12 @@ def sm90_compile_lines(script: str, cwd, count: int) -> list[str]:
     the Triton interpreter (which would take over the jit functions Gluon borrows from Triton)
     from ``cwd``, in one subprocess per core (at most 4) at once: the script compiles the
     cases ``cases[COMPILE_SHARD::COMPILE_SHARDS]`` of its list (environment variables). Skips
-    when Triton's bundled ptxas is missing; fails unless every subprocess exits cleanly and
+    when Triton's ptxas is missing; fails unless every subprocess exits cleanly and
     ``count`` lines come back in all."""
     from benchmarks import ptxas_report
 
-    if not os.path.exists(ptxas_report._PTXAS):
-        pytest.skip(f"Triton's bundled ptxas is missing ({ptxas_report._PTXAS})")
+    if not os.path.exists(ptxas_report.ptxas_path()):
+        pytest.skip(f"Triton's ptxas is missing ({ptxas_report.ptxas_path()})")
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
     shards = max(1, min(4, os.cpu_count() or 1))
