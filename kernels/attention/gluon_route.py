@@ -5,11 +5,11 @@ Forward: full or group-masked attention, GQA included, bfloat16/float16, D 64 or
 TMA-addressable tokens. With Geo-RoPE k is rotated by the Geo-RoPE kernel, and q by the
 attention kernel itself (each Q tile after its load) where ``rotates_q`` says so: at a head dim
 of ``ROTATING_HEAD_DIMS`` when the rotated q is not kept for a backward; elsewhere q goes
-through the Geo-RoPE kernel with k. The in-kernel rotation saves the pass over q and, at D 128,
-measured faster than it (``benchmarks/bench_cross_view_attention.py``: "gluon + Geo-RoPE"
-against "triton fused + Geo-RoPE"); at D 64 the pass is faster. The variant that also stores
-the rotated Q tiles for the backward is timed against the pass by the same benchmark's two
-"gluon fwd+bwd" rows; until they are measured the route keeps the pass there.
+through the Geo-RoPE kernel with k. The in-kernel rotation saves the pass over q and measured
+faster than it at D 64 and 128 (``benchmarks/bench_cross_view_attention.py``: "gluon +
+Geo-RoPE" against "triton fused + Geo-RoPE"). For a backward the pass stays: the variant that
+also stores the rotated Q tiles measured slower than it at D 128 (the same benchmark's two
+"gluon fwd+bwd" rows).
 Backward: the same tokens and masks at a head dim of ``BACKWARD_HEAD_DIMS``: at D 64 the
 Triton backward of full attention is as fast (``benchmarks/tune_attention_gluon_backward.py``).
 With a group mask or GQA the Gluon kernels measured faster than the Triton ones forward and
@@ -27,7 +27,7 @@ __all__ = ["forward_reads", "backward_reads", "rotates_q", "forward", "backward"
 
 # The head dims at which the Gluon forward may rotate Q itself, and those the Gluon backward
 # takes (module docstring).
-ROTATING_HEAD_DIMS = (128,)
+ROTATING_HEAD_DIMS = (64, 128)
 BACKWARD_HEAD_DIMS = (128,)
 
 

@@ -47,8 +47,9 @@ over the ring does not block. ``setmaxnreg`` moves registers to the consumers (t
 ``maxnreg`` sets the total). With ``PINGPONG`` the consumers issue their wgmmas in turn.
 
 With ``HAS_ROPE`` a consumer rotates its Q tile in shared memory between the Q barrier and its
-first wgmma, its cosines and sines loaded before the barrier is waited for (the other tiles and the K/V loads are not held up); with ``SAVE_Q_ROT`` it also
-stores it (one TMA store, waited for before the epilogue reuses the tile) for the backward.
+first wgmma (the other tiles and the K/V loads are not held up), its cosines and sines loaded
+before the barrier is waited for; with ``SAVE_Q_ROT`` it also stores it (one TMA store, waited
+for before the epilogue reuses the tile) for the backward.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
