@@ -1,19 +1,18 @@
-"""Tile policy of the fused RMSNorm + rotary kernels: Geo-RoPE's tiles (the same memory
-pattern: a block of tokens, their heads a few at a time), with half the tokens per program in
-the backward, which holds the tokens, their gradients and their products at once: halving the
-tile keeps its registers per thread (and so the warps resident per multiprocessor, which hide
-the memory latency) near the forward's (``python -m benchmarks.ptxas_report qk_norm_rope``).
-Halving the tokens rather than the heads per step also halves the cos/sin each program holds
-and keeps the head loop as short as the forward's; a sweep of the backward's tiles on the GPU
-is in ``benchmarks/results/`` (``sweep-*-qk-norm-rope-bwd-tiles-*``), and
-``python -m benchmarks.tune_qk_norm_rope`` repeats it.
+"""Tile policy of the fused RMSNorm + rotary kernels, from Geo-RoPE's tiles (the same memory
+pattern: a block of tokens, their heads a few at a time).
 
-The backward's head steps can be software-pipelined (``stages`` > 1: the loads of the next
-steps are issued, through shared memory, while a step's reductions run); one stage keeps each
-step's loads, reductions and stores in order. ``max_registers`` caps ptxas's registers per
-thread: fewer registers let more programs reside per multiprocessor, which hides the memory
-latency, as long as nothing spills (for sm_90 the interleaved Geo-RoPE backward at 2 tokens x
-8 heads fits 80 without spills; rotate-half layouts spill there).
+The forward takes Geo-RoPE's tiles. The backward holds the tokens, their gradients and their
+products at once and runs two reductions per head step (the norm and ``u . x``), during which
+a step's loads are done: it takes half the tokens and half the heads per step (a quarter of
+the tile) and pipelines its head loop ``stages`` deep, so the loads of the next steps are in
+flight, through shared memory (cp.async), while a step reduces. At B 8, S 3600, H 40, D 128,
+bf16, Geo-RoPE on sm_90 that measured fastest of the candidates of
+``python -m benchmarks.tune_qk_norm_rope`` (tokens and heads per program, warps, 1-4 stages,
+a register cap; results in ``benchmarks/results/``): deeper pipelines gained at every tile,
+smaller tiles gained with them.
+
+``max_registers`` caps ptxas's registers per thread (more programs per multiprocessor, as long
+as nothing spills); no default sets it: no capped candidate measured faster.
 """
 from __future__ import annotations
 
@@ -43,5 +42,7 @@ class QkNormRopeTiles:
 def qk_norm_rope_tiles(H: int, D: int, element_size: int, backward: bool) -> QkNormRopeTiles:
     """The tiles for ``H`` heads of width ``D`` with ``element_size``-byte tokens."""
     geo = geo_rope_tiles(H, D, element_size)
-    block_t = max(1, geo.block_t // 2) if backward else geo.block_t
-    return QkNormRopeTiles(block_t=block_t, block_h=geo.block_h, num_warps=geo.num_warps)
+    if not backward:
+        return QkNormRopeTiles(block_t=geo.block_t, block_h=geo.block_h, num_warps=geo.num_warps)
+    return QkNormRopeTiles(block_t=max(1, geo.block_t // 2), block_h=max(1, geo.block_h // 2),
+                           num_warps=geo.num_warps, stages=4)
