@@ -347,27 +347,30 @@ def test_sdpa_route_flex_attention_forward(monkeypatch, B, S, H, H_kv, D, V, gro
 EMPTY = [pytest.param(0, 12, id="no-batch"), pytest.param(2, 0, id="no-tokens")]
 
 
-def _check_empty(B, S, dtype):
-    """Empty tokens under a mask on the sdpa backend: empty outputs and gradients of the
-    inputs' shapes."""
+def _check_empty(B, S, dtype, masked):
+    """Empty tokens on the sdpa backend, under a mask or not: empty outputs and gradients of
+    the inputs' shapes."""
     q, k, v = _tokens(B, S, 4, 2, 16, dtype)
-    out = ops.cross_view_attention(q, k, v, num_views=1, group_size=4 if S else 1,
-                                   causal_groups=True, backend="sdpa")
-    assert out.shape == q.shape, out.shape
+    mask = dict(group_size=4 if S else 1, causal_groups=True) if masked else {}
+    out = ops.cross_view_attention(q, k, v, num_views=1, backend="sdpa", **mask)
+    assert isinstance(out, torch.Tensor) and out.shape == q.shape, out
     grads = torch.autograd.grad(out.sum(), (q, k, v), allow_unused=True)
     assert [None if g is None else g.shape for g in grads] == [q.shape, k.shape, v.shape]
 
 
+@pytest.mark.parametrize("masked", [True, False], ids=["masked", "unmasked"])
 @pytest.mark.parametrize("B,S", EMPTY)
-def test_sdpa_route_empty_tokens(B, S):
-    _check_empty(B, S, torch.float32)
+def test_sdpa_route_empty_tokens(B, S, masked):
+    _check_empty(B, S, torch.float32, masked)
 
 
 @pytest.mark.gpu
+@pytest.mark.parametrize("masked", [True, False], ids=["masked", "unmasked"])
 @pytest.mark.parametrize("B,S", EMPTY)
-def test_gpu_sdpa_masks_empty_tokens(B, S):
-    """bf16 on CUDA, where non-empty tokens would take FlexAttention (empty ones keep SDPA)."""
-    _check_empty(B, S, torch.bfloat16)
+def test_gpu_sdpa_masks_empty_tokens(B, S, masked):
+    """bf16 on CUDA, where non-empty masked tokens would take FlexAttention and SDPA's kernels
+    can return no tensor for an empty batch."""
+    _check_empty(B, S, torch.bfloat16, masked)
 
 
 def test_sdpa_route_flex_attention_under_compile(monkeypatch):
