@@ -47,12 +47,12 @@ run_tests() {
   for file in $NEW_KERNEL_TESTS; do
     ignore+=(--ignore "$file")
     [[ -z ${TESTS:-} || " ${TESTS} " == *" $file "* ]] || continue
-    timeout "${NEW_KERNEL_S:-300}" python -m pytest "$file" -q -x -rs -p no:cacheprovider \
+    timeout "${NEW_KERNEL_S:-300}" python -m pytest "$file" -q -x -rfs -p no:cacheprovider \
       > "$OUT/gpu_tests_$(basename "$file" .py).log" 2>&1 || status=1
     tail -n 3 "$OUT/gpu_tests_$(basename "$file" .py).log"
   done
   # shellcheck disable=SC2086
-  python -m pytest ${TESTS:-tests} "${ignore[@]}" -q -rs -p no:cacheprovider "${workers[@]}" \
+  python -m pytest ${TESTS:-tests} "${ignore[@]}" -q -rfs -p no:cacheprovider "${workers[@]}" \
     -k "triton or gpu or cuda" > "$OUT/gpu_tests.log" 2>&1 || status=1
   return $status
 }
