@@ -8,8 +8,8 @@ the tile) and pipelines its head loop ``stages`` deep, so the loads of the next 
 flight, through shared memory (cp.async), while a step reduces. At B 8, S 3600, H 40, D 128,
 bf16, Geo-RoPE on sm_90 that measured fastest of the candidates of
 ``python -m benchmarks.tune_qk_norm_rope`` (tokens and heads per program, warps, 1-4 stages,
-a register cap; results in ``benchmarks/results/``): deeper pipelines gained at every tile,
-smaller tiles gained with them.
+a register cap; results in ``benchmarks/results/``): three stages beat one at every tile timed
+with both, four beat three at 2 x 4.
 
 ``max_registers`` caps ptxas's registers per thread (more programs per multiprocessor, as long
 as nothing spills); no default sets it: no capped candidate measured faster.
