@@ -144,37 +144,64 @@ def collect_cases(device: torch.device, quick: bool, only: list[str] | None = No
     return out
 
 
-def run_cases(cases: list[Case], device: torch.device, ceilings: dict, log=print) -> list[dict]:
-    """Time every case; a failing case is recorded with its error and the run goes on."""
-    rows = []
-    for case in cases:
-        row = {"op": case.op, "variant": case.variant, "shape": case.shape,
-               "dtype": case.dtype, "peer": case.peer, "group": case.group, "name": case.name}
-        try:
-            if case.measure is not None:
-                row.update(case.measure())
-                ms = row["ms"]
-            else:
-                ms = time_ms(case.fn, device)
-                row["ms"] = ms
-            if case.flops:
-                row["tflops"] = case.flops / ms / 1e9
-                row["pct_matmul"] = 100 * row["tflops"] / ceilings["matmul_tflops"]
-            if case.bytes:
-                row["gbps"] = case.bytes / ms / 1e6
-                row["pct_copy"] = 100 * row["gbps"] / ceilings["copy_gbps"]
-            if case.peak_memory and case.measure is None:
-                peak = peak_extra_bytes(case.fn, device)
-                if peak is not None:
-                    row["peak_mib"] = peak / 2 ** 20
-        except Exception as err:  # a peer failing (compile error, OOM) must not stop the run
-            first = str(err).splitlines()[0][:160] if str(err) else ""
-            row["error"] = f"{type(err).__name__}: {first}"
-            log(traceback.format_exc())
-        if device.type == "cuda":
-            torch.cuda.empty_cache()
-        rows.append(row)
-        log(_row_text(row))
+def _time_round(case: Case, device: torch.device) -> dict:
+    """One timing of ``case``: its own ``measure``, else ``time_ms`` of its callable."""
+    if case.measure is not None:
+        return case.measure()
+    return {"ms": time_ms(case.fn, device)}
+
+
+def _error_text(err: Exception) -> str:
+    first = str(err).splitlines()[0][:160] if str(err) else ""
+    return f"{type(err).__name__}: {first}"
+
+
+def _finish(row: dict, case: Case, device: torch.device, ceilings: dict) -> None:
+    """The rates of a timed row, its rounds' times in ``extra``, and the peak memory of one
+    more call where the case asks for it."""
+    ms = row["ms"]
+    if case.flops:
+        row["tflops"] = case.flops / ms / 1e9
+        row["pct_matmul"] = 100 * row["tflops"] / ceilings["matmul_tflops"]
+    if case.bytes:
+        row["gbps"] = case.bytes / ms / 1e6
+        row["pct_copy"] = 100 * row["gbps"] / ceilings["copy_gbps"]
+    if len(row["ms_rounds"]) > 1:
+        rounds = "rounds " + " / ".join(f"{t:.3f}" for t in row["ms_rounds"]) + " ms"
+        row["extra"] = "; ".join(x for x in (row.get("extra"), rounds) if x)
+    if case.peak_memory and case.measure is None:
+        peak = peak_extra_bytes(case.fn, device)
+        if peak is not None:
+            row["peak_mib"] = peak / 2 ** 20
+
+
+def run_cases(cases: list[Case], device: torch.device, ceilings: dict, log=print,
+              rounds: int = 1) -> list[dict]:
+    """Time every case; a failing case is recorded with its error and the run goes on.
+
+    With ``rounds`` > 1 the cases are timed one after another, ``rounds`` times over, and each
+    row keeps its fastest round (its fields from that round; every round's ms in
+    ``ms_rounds`` and ``extra``): a drift of the card's clocks during the run then reaches
+    every peer instead of whichever ran during it."""
+    rows = [{"op": c.op, "variant": c.variant, "shape": c.shape, "dtype": c.dtype,
+             "peer": c.peer, "group": c.group, "name": c.name, "ms_rounds": []} for c in cases]
+    for round_ in range(rounds):
+        for case, row in zip(cases, rows):
+            try:
+                if "error" not in row:
+                    timed = _time_round(case, device)
+                    row["ms_rounds"].append(timed["ms"])
+                    if "ms" not in row or timed["ms"] < row["ms"]:
+                        row.update(timed)
+                if round_ == rounds - 1 and "error" not in row:
+                    _finish(row, case, device, ceilings)
+            except Exception as err:  # a peer failing (compile error, OOM) must not stop the run
+                row["error"] = _error_text(err)
+                log(traceback.format_exc())
+            if device.type == "cuda":
+                torch.cuda.empty_cache()
+            if round_ == rounds - 1:
+                log(_row_text(row))
     return rows
 
 

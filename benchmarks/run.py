@@ -5,6 +5,7 @@
     python -m benchmarks.run --only attention --out /tmp/bench
     python -m benchmarks.run --only cross_view --groups D256 D32   # groups whose names match
     python -m benchmarks.run --peers triton auto cudnn            # peers whose names match
+    python -m benchmarks.run --only cross_view --rounds 3         # each case's fastest of 3
 
 Writes ``results.json``, ``results.md`` and the rows file ``rows-<date>-<device>-<commit>.csv``
 to ``--out`` (``benchmarks/harness.py`` says what a row holds); recorded runs are kept in
@@ -38,7 +39,12 @@ def main(argv=None) -> int:
     parser.add_argument("--peers", nargs="*", help="substrings of peer names to keep")
     parser.add_argument("--device", default=None, help="default: cuda if available, else cpu")
     parser.add_argument("--out", default="benchmarks/out", help="directory for the outputs")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="time a module's cases this many times over, one after another, "
+                             "each keeping its fastest round (harness.run_cases)")
     args = parser.parse_args(argv)
+    if args.rounds < 1:
+        parser.error(f"--rounds must be at least 1, got {args.rounds}")
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda given but no CUDA device is available")
@@ -51,7 +57,8 @@ def main(argv=None) -> int:
     for module, cases in collect_cases(device, args.quick, args.only):
         cases = _keep(cases, args.groups, args.peers)
         print(f"## {module}: {len(cases)} cases", flush=True)
-        rows += run_cases(cases, device, ceilings, log=lambda s: print(s, flush=True))
+        rows += run_cases(cases, device, ceilings, log=lambda s: print(s, flush=True),
+                          rounds=args.rounds)
     paths = save(Path(args.out), rows, ceilings, meta)
     print()
     print(format_markdown(rows, ceilings, meta))

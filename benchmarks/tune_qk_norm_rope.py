@@ -25,16 +25,17 @@ from paiworld.kernels.qk_norm_rope.launch import qk_norm_rope_backward, qk_norm_
 from paiworld.kernels.qk_norm_rope.tiles import QkNormRopeTiles, qk_norm_rope_tiles
 
 # Tokens per program, heads per loop step, warps, the backward's pipeline stages and register
-# cap. The cap of 80 is the lowest at which the benchmark's backward (interleaved Geo-RoPE,
-# 2 x 8) compiles for sm_90 without spills.
+# cap: the default backward tile first, then its neighbours in tile and depth, then unpipelined
+# tiles (the forward rows take those). Earlier sweeps (``benchmarks/results/sweep-*``) dropped
+# 8 warps, 2 stages and 4 x 8 backward tiles, all slower. The cap of 80 is the lowest at which
+# the 2 x 8 backward (interleaved Geo-RoPE) compiles for sm_90 without spills.
 _T = QkNormRopeTiles
-CANDIDATES = (_T(2, 8), _T(4, 4), _T(4, 8), _T(8, 4), _T(16, 2), _T(2, 4), _T(1, 8), _T(8, 2),
-              _T(4, 8, 8), _T(2, 8, 8), _T(2, 8, max_registers=80), _T(2, 8, stages=2),
-              _T(2, 8, stages=3), _T(4, 8, stages=2), _T(4, 4, stages=2), _T(16, 2, stages=2),
-              _T(1, 8, stages=2), _T(2, 4, stages=2), _T(2, 4, stages=3), _T(2, 4, stages=4),
-              _T(1, 8, stages=3), _T(4, 4, stages=3), _T(8, 2, stages=3), _T(4, 2, stages=3),
-              _T(2, 2, stages=3), _T(2, 4, stages=3, max_registers=80),
-              _T(2, 4, 2, stages=3), _T(1, 4, stages=3))
+CANDIDATES = (_T(2, 4, stages=4), _T(2, 4, stages=3), _T(2, 4, stages=5), _T(4, 4, stages=4),
+              _T(2, 8, stages=4), _T(2, 2, stages=4), _T(1, 4, stages=4), _T(8, 2, stages=4),
+              _T(4, 2, stages=4), _T(2, 4, 2, stages=4), _T(2, 4, stages=4, max_registers=80),
+              _T(2, 8, stages=3), _T(4, 4, stages=3), _T(8, 2, stages=3),
+              _T(4, 8), _T(2, 8), _T(4, 4), _T(8, 4), _T(16, 2), _T(2, 4), _T(8, 2),
+              _T(2, 8, max_registers=80))
 
 def _inputs(B, V, L, H, D, dtype, device):
     """q, k and their incoming gradients, weights and the geometry of the Geo-RoPE benchmark."""

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from benchmarks import bench_attention_masks, bench_qk_norm_rope, bench_train_step, compare
-from benchmarks.harness import baseline_of, format_markdown, run_cases
+from benchmarks.harness import Case, baseline_of, format_markdown, run_cases
 
 
 
@@ -71,6 +71,33 @@ def test_quick_training_step_case_runs():
                                    "matmul_dtype": "float32", "matmul_n": 1,
                                    "matmul_tflops": 1.0}, meta)
     assert "vs PyTorch eager" in table and "tokens/s" in table
+
+
+def test_rounds_keep_each_cases_fastest_round():
+    """With rounds, every case is timed once per round, in order, and keeps its fastest
+    round's fields (the other rounds' times listed); a case failing in a later round is
+    recorded as failed, and the others go on."""
+    order = []
+
+    def timings(name, times):
+        it = iter(times)
+
+        def measure():
+            order.append(name)
+            ms = next(it)
+            if ms is None:
+                raise RuntimeError(f"{name} broke")
+            return {"ms": ms, "extra": f"{name} at {ms}"}
+        return Case("op", "fwd", "S1", "float32", name, fn=None, flops=1e9, measure=measure)
+
+    cases = [timings("a", [3.0, 1.0, 2.0]), timings("b", [1.5, None, 9.0])]
+    rows = run_cases(cases, torch.device("cpu"), {"matmul_tflops": 1.0, "copy_gbps": 1.0},
+                     log=lambda _: None, rounds=3)
+    assert order == ["a", "b", "a", "b", "a"], order
+    a, b = rows
+    assert a["ms"] == 1.0 and a["tflops"] == 1.0 and a["ms_rounds"] == [3.0, 1.0, 2.0], a
+    assert a["extra"] == "a at 1.0; rounds 3.000 / 1.000 / 2.000 ms", a
+    assert b["error"] == "RuntimeError: b broke" and b["ms_rounds"] == [1.5], b
 
 
 def _run_file(path, device, rows):
