@@ -7,8 +7,8 @@ or with ``HAS_ROPE`` each consumer rotates its Q tile, ``rotation.py``):
 
     s = c q k^T  (c = softmax_scale > 0),  lse = logsumexp(s, -1),  out = exp(s - lse) v
 
-(lse natural log, float32, ``(B, H, S)``). Online softmax over key blocks in base 2, with
-``qk_scale = c log2(e)``:
+(lse natural log, float32, ``(B, H, S)``). Online softmax over key blocks in base 2
+(``softmax.py``), with ``qk_scale = c log2(e)``:
 
     m' = max(m, qk_scale * rowmax(q k^T)),   p = 2^(qk_scale q k^T - m'),
     alpha = 2^(m - m'),   l' = alpha l + rowsum(p),   o' = alpha o + p v,
@@ -28,6 +28,8 @@ With ``HAS_MASK`` a group table (``masks.py``) and its block map for this tile
 (``..attention.blocks``) set the loop: producer and consumers walk the program's key blocks,
 every pair allowed then some, as one sequence of ring uses (their phases agree however long it
 is; an empty row uses none: out = 0, lse = -inf), masking the first and the partly allowed.
+A consumer reads the next partly allowed block's index a step ahead, and a masked step's table
+entries before it waits for K, so neither load's latency sits between S and the softmax.
 
 Per warpgroup of 64 query rows the key loop is pipelined across the two products:
 
@@ -53,66 +55,15 @@ for before the epilogue reuses the tile) for the backward.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
-from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared, mbarrier,
-                                                              tma, warpgroup_mma,
+from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, tma, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
-from .masks import finite_max, listed_block, listed_row, mask_scores, row_stats
-from .tile_ops import LN2, box_tile, issue_nt, keys_below, mma_layout, operand
+from .masks import listed_block, listed_row
 from .rotation import rotate_tile, tile_angles
+from .softmax import NO_MASK, PAIR_MASK, TAIL_MASK, epilogue, softmax_step, with_entries
+from .tile_ops import box_tile, issue_nt, mma_layout
 
 __all__ = ["attention_fwd_ws_kernel"]
-
-# _softmax_step's masks: none, keys past S, or (_PAIRS + SPAN) masks.py's pair test.
-_ALL, _TAIL, _PAIRS = gl.constexpr(0), gl.constexpr(1), gl.constexpr(2)
-
-
-@gluon.jit
-def _softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED: gl.constexpr,
-                  s_layout: gl.constexpr, o_layout: gl.constexpr, dtype: gl.constexpr):
-    """One key block of the online softmax: ``(p, alpha, m', l')`` for raw scores ``s``
-    (q k^T, float32), with p in the token dtype as the A operand of the P V wgmma and alpha in
-    the rows of the O accumulator. ``MASKED``: ``_TAIL``: keys at or past S get -inf (block 0
-    and a partial last block; full blocks, ``_ALL``, skip the compare and select); ``_PAIRS +
-    SPAN``: so do the pairs the mask forbids (``mask``: ``(groups, row0)``, ``masks.py``), and
-    rows with no allowed key yet subtract 0, not their -inf max."""
-    if MASKED >= _PAIRS:
-        groups, row0 = mask
-        s = mask_scores(s, groups, row0, start_n, MASKED - _PAIRS, False)
-        m_new = gl.maximum(m_i, gl.max(s, axis=1) * qk_scale)
-        m_use = finite_max(m_new)
-    else:
-        if MASKED == _TAIL:
-            s = keys_below(s, start_n, S, s_layout)
-        m_new = gl.maximum(m_i, gl.max(s, axis=1) * qk_scale)
-        m_use = m_new
-    p = gl.exp2(s * qk_scale - gl.expand_dims(m_use, 1))
-    alpha = gl.exp2(m_i - m_use)
-    l_new = l_i * alpha + gl.sum(p, axis=1)
-    p = operand(p, o_layout, dtype)
-    alpha = gl.convert_layout(alpha, gl.SliceLayout(1, o_layout))
-    return p, alpha, m_new, l_new
-
-
-@gluon.jit
-def _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S,
-              s_layout: gl.constexpr, o_layout: gl.constexpr, HAS_MASK: gl.constexpr):
-    """lse of the rows below S, and out = o / l through the Q box's shared memory and one TMA
-    store (rows past S dropped by the hardware); ``HAS_MASK``: ``masks.row_stats``."""
-    ROWS: gl.constexpr = q_box.shape[1]
-    rows = row0 + gl.arange(0, ROWS, layout=gl.SliceLayout(1, s_layout))
-    if HAS_MASK:
-        lse, l_i = row_stats(m_i, l_i)
-    else:
-        lse = (m_i + gl.log2(l_i)) * LN2
-    gl.store(lse_ptr + (b.to(gl.int64) * H + h) * S + rows, lse, mask=rows < S)
-    inv_l = gl.convert_layout(1.0 / l_i, gl.SliceLayout(1, o_layout))
-    out = o * gl.expand_dims(inv_l, 1)
-    box_tile(q_box).store(out.to(o_desc.dtype))
-    fence_async_shared()
-    tma.async_copy_shared_to_global(o_desc, [b, row0, h, 0], q_box)
-    tma.store_wait(0)
-
 
 @gluon.jit
 def _load_kv(j, start_n, descs, rings, bars, b, h_kv):
@@ -156,7 +107,7 @@ def _ws_producer(descs, rings, bars, b, h, h_kv, start_m, n_blocks, walk,
 def _ws_step(j, start_n, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, mask, rings, bars,
              MASKED: gl.constexpr, PINGPONG: gl.constexpr, s_layout: gl.constexpr,
              o_layout: gl.constexpr, dtype: gl.constexpr):
-    """Ring use ``j >= 1`` (keys ``start_n ..``; ``MASKED``, ``mask``: ``_softmax_step``) of
+    """Ring use ``j >= 1`` (keys ``start_n ..``; ``MASKED``, ``mask``: ``softmax_step``) of
     consumer ``c``: frees K_j's slot once S_j is done, V_{j-1}'s once O is. ``PINGPONG``: the
     consumers issue their two wgmmas in turn (c waits for its turn barrier, then passes it to
     c + 1), so one's softmax overlaps the others' products; consumer 0 goes first."""
@@ -168,6 +119,8 @@ def _ws_step(j, start_n, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, mask, 
     NEXT: gl.constexpr = (c + 1) % CONSUMERS
     slot = j % STAGES
     prev = (j - 1) % STAGES
+    if MASKED > PAIR_MASK:
+        mask = with_entries(mask, start_n, MASKED - PAIR_MASK, s_layout, q.shape[0])
     mbarrier.wait(k_ready.index(slot), (j // STAGES) & 1)
     if PINGPONG:
         mbarrier.wait(turns.index(c), (j - 1 + FIRST) & 1)
@@ -178,8 +131,8 @@ def _ws_step(j, start_n, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, mask, 
         mbarrier.arrive(turns.index(NEXT), count=1)
     s = warpgroup_mma_wait(1, deps=[s])
     mbarrier.arrive(k_empty.index(slot), count=1)
-    p_next, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED,
-                                            s_layout, o_layout, dtype)
+    p_next, alpha, m_i, l_i = softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED,
+                                           s_layout, o_layout, dtype)
     o, p = warpgroup_mma_wait(0, deps=[o, p])
     mbarrier.arrive(v_empty.index(prev), count=1)
     o = o * gl.expand_dims(alpha, 1)
@@ -191,13 +144,15 @@ def _ws_first(q, S, start_n, mask, qk_scale, rings, bars, MASKED: gl.constexpr,
               s_layout: gl.constexpr, o_layout: gl.constexpr, dtype: gl.constexpr):
     """Ring use 0 (keys ``start_n ..``): ``(p, m, l)`` of S_0 = Q K_0^T from m = -inf, l = 0."""
     SUB_M: gl.constexpr = q.shape[0]
+    if MASKED > PAIR_MASK:
+        mask = with_entries(mask, start_n, MASKED - PAIR_MASK, s_layout, SUB_M)
     mbarrier.wait(bars[1].index(0), 0)
     s = warpgroup_mma_wait(0, deps=[issue_nt(q, rings[1].index(0), s_layout)])
     mbarrier.arrive(bars[2].index(0), count=1)
     m_i = gl.full([SUB_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
     l_i = gl.zeros([SUB_M], gl.float32, gl.SliceLayout(1, s_layout))
-    p, alpha, m_i, l_i = _softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED,
-                                       s_layout, o_layout, dtype)
+    p, alpha, m_i, l_i = softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED,
+                                      s_layout, o_layout, dtype)
     return p, m_i, l_i
 
 
@@ -220,16 +175,16 @@ def _ws_all_keys(c: gl.constexpr, q, S, n_blocks, qk_scale, rings, bars, PINGPON
     SUB_M: gl.constexpr = q.shape[0]
     HEAD_DIM: gl.constexpr = q.shape[1]
     BLOCK_N: gl.constexpr = rings[1].shape[2]
-    p, m_i, l_i = _ws_first(q, S, 0, None, qk_scale, rings, bars, _TAIL, s_layout, o_layout,
+    p, m_i, l_i = _ws_first(q, S, 0, None, qk_scale, rings, bars, TAIL_MASK, s_layout, o_layout,
                             dtype)
     o = gl.zeros([SUB_M, HEAD_DIM], gl.float32, o_layout)
     n_full = S // BLOCK_N
     for j in range(1, n_full):
         p, o, m_i, l_i = _ws_step(j, j * BLOCK_N, c, q, p, o, m_i, l_i, qk_scale, S, None,
-                                  rings, bars, _ALL, PINGPONG, s_layout, o_layout, dtype)
+                                  rings, bars, NO_MASK, PINGPONG, s_layout, o_layout, dtype)
     if (n_full > 0) & (n_full < n_blocks):
         p, o, m_i, l_i = _ws_step(n_full, n_full * BLOCK_N, c, q, p, o, m_i, l_i, qk_scale, S,
-                                  None, rings, bars, _TAIL, PINGPONG, s_layout, o_layout, dtype)
+                                  None, rings, bars, TAIL_MASK, PINGPONG, s_layout, o_layout, dtype)
     return _ws_last(p, o, n_blocks, rings, bars), m_i, l_i
 
 
@@ -240,7 +195,7 @@ def _ws_listed_keys(c: gl.constexpr, q, S, walk, mask, qk_scale, rings, bars,
     """``(o, m, l)`` of consumer ``c`` over the blocks of the program's block-map row (``walk``:
     ``masks.listed_row``): ring use j is its item j (kind 0 first), as the producer counts.
     The first block is masked pair by pair whatever its kind
-    (``mask``, ``PAIRS``: ``_softmax_step``), the other kind-0 blocks run unmasked. An empty
+    (``mask``, ``PAIRS``: ``softmax_step``), the other kind-0 blocks run unmasked. An empty
     row touches no ring barrier: ``o = 0, m = -inf, l = 0``."""
     SUB_M: gl.constexpr = q.shape[0]
     HEAD_DIM: gl.constexpr = q.shape[1]
@@ -255,9 +210,12 @@ def _ws_listed_keys(c: gl.constexpr, q, S, walk, mask, qk_scale, rings, bars,
                                 o_layout, dtype)
         for j in range(1, n_every):
             p, o, m_i, l_i = _ws_step(j, 0, c, q, p, o, m_i, l_i, qk_scale, S, mask, rings,
-                                      bars, _ALL, PINGPONG, s_layout, o_layout, dtype)
-        for j in range(gl.maximum(n_every, 1), n):
-            start_n = listed_block(lists, n_every, j) * BLOCK_N
+                                      bars, NO_MASK, PINGPONG, s_layout, o_layout, dtype)
+        j0 = gl.maximum(n_every, 1)
+        block = listed_block(lists, n_every, gl.minimum(j0, n - 1))
+        for j in range(j0, n):
+            start_n = block * BLOCK_N
+            block = listed_block(lists, n_every, gl.minimum(j + 1, n - 1))  # loaded a step ahead
             p, o, m_i, l_i = _ws_step(j, start_n, c, q, p, o, m_i, l_i, qk_scale, S, mask,
                                       rings, bars, PAIRS, PINGPONG, s_layout, o_layout, dtype)
         o = _ws_last(p, o, n, rings, bars)
@@ -269,7 +227,7 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
                  INTERLEAVED: gl.constexpr, SAVE_Q_ROT: gl.constexpr, PAIRS: gl.constexpr):
     """Consumer warpgroup ``c``: the 64 query rows ``start_m + 64 c`` (rotated in shared memory
     first with ``HAS_ROPE``) through the pipelined key loop (module docstring; every key
-    block, or with a mask, ``PAIRS`` its ``_softmax_step`` mode, those its block-map row
+    block, or with a mask, ``PAIRS`` its ``softmax_step`` mode, those its block-map row
     lists), then its epilogue."""
     rings, bars, outs, table, groups, walk, b, h, H, start_m, S, n_blocks, qk_scale = common
     q_boxes, k_ring = rings[0], rings[1]
@@ -292,7 +250,7 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
         rotate_tile(q, angles, INTERLEAVED)
         if SAVE_Q_ROT:
             tma.async_copy_shared_to_global(q_rot_desc, [b, row0, h, 0], q_box)
-    if PAIRS != _ALL:
+    if PAIRS != NO_MASK:
         o, m_i, l_i = _ws_listed_keys(c, q, S, walk, (groups, row0), qk_scale, rings, bars,
                                       PAIRS, PINGPONG, s_layout, o_layout, dtype)
     else:
@@ -300,8 +258,8 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
                                    s_layout, o_layout, dtype)
     if SAVE_Q_ROT:  # the epilogue overwrites the tile that the q_rot store reads
         tma.store_wait(0)
-    _epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S, s_layout, o_layout,
-              PAIRS != _ALL)
+    epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S, s_layout, o_layout,
+             PAIRS != NO_MASK)
 
 
 @gluon.jit
@@ -381,7 +339,7 @@ def attention_fwd_ws_kernel(
     common = (rings, bars, (o_desc, q_rot_desc, lse_ptr), table, groups, walk, b, h,
               gl.num_programs(1), start_m, S, n_blocks, qk_scale)
     descs = (q_desc, k_desc, v_desc)
-    PAIRS: gl.constexpr = _PAIRS + GROUP_SPAN if HAS_MASK else _ALL
+    PAIRS: gl.constexpr = PAIR_MASK + GROUP_SPAN if HAS_MASK else NO_MASK
     if CONSUMERS == 2:
         gl.warp_specialize([
             (_ws_consumer, (0, common, PINGPONG, HAS_ROPE, INTERLEAVED, SAVE_Q_ROT, PAIRS)),

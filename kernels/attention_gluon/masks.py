@@ -38,7 +38,8 @@ from .tile_ops import LN2
 
 __all__ = ["UNROLLED_SPAN", "check_groups", "column_span", "row_lists", "listed_counts",
            "listed_row", "every_block", "partial_block", "listed_block", "group_entries",
-           "mask_tile", "mask_scores", "finite_max", "row_stats"]
+           "tile_entries", "mask_tile", "mask_tile_with", "mask_scores", "finite_max",
+           "row_stats"]
 
 UNROLLED_SPAN = 2  # the most column groups per tile whose walk is unrolled (more spill)
 
@@ -136,12 +137,52 @@ def group_entries(groups, rows, g, ROWS_ARE_KEYS: gl.constexpr):
 
 
 @gluon.jit
-def _mask_group(x, rows, cols, g, fill, groups, ROWS_ARE_KEYS: gl.constexpr):
-    """``x`` with ``fill`` at the columns of group ``g`` whose rows may not attend to it."""
-    group_size = groups[1]
-    entries = group_entries(groups, rows, g, ROWS_ARE_KEYS)
+def _apply_group(x, cols, g, entries, fill, group_size):
+    """``x`` with ``fill`` at the columns of group ``g`` whose rows' ``entries`` (their
+    ``group_entries`` against ``g``) are 0."""
     in_g = gl.expand_dims((cols >= g * group_size) & (cols < (g + 1) * group_size), 0)
     return gl.where(in_g & gl.expand_dims(entries == 0, 1), fill, x)
+
+
+@gluon.jit
+def _mask_group(x, rows, cols, g, fill, groups, ROWS_ARE_KEYS: gl.constexpr):
+    """``x`` with ``fill`` at the columns of group ``g`` whose rows may not attend to it."""
+    return _apply_group(x, cols, g, group_entries(groups, rows, g, ROWS_ARE_KEYS), fill,
+                        groups[1])
+
+
+@gluon.jit
+def tile_entries(groups, row0, col0, ROWS: gl.constexpr, layout: gl.constexpr,
+                 SPAN: gl.constexpr, ROWS_ARE_KEYS: gl.constexpr):
+    """``(e0, e1)``: the table entries the unrolled pair test (``SPAN`` 1 or 2) of a tile of
+    ``ROWS`` rows in ``layout`` at ``(row0, col0)`` reads, ``[ROWS]`` int8 each
+    (``group_entries`` against its first and second column groups; ``e1`` is ``e0`` when SPAN
+    is 1). Loaded before the tile's product is waited for, so their latency overlaps it
+    (``mask_tile_with``)."""
+    gl.static_assert((SPAN == 1) | (SPAN == 2), "an unrolled walk (UNROLLED_SPAN)")
+    rows = row0 + gl.arange(0, ROWS, layout=gl.SliceLayout(1, layout))
+    first = col0 // groups[1]
+    e0 = group_entries(groups, rows, first, ROWS_ARE_KEYS)
+    if SPAN == 2:
+        e1 = group_entries(groups, rows, first + 1, ROWS_ARE_KEYS)
+    else:
+        e1 = e0
+    return e0, e1
+
+
+@gluon.jit
+def mask_tile_with(x, entries, groups, col0, fill, SPAN: gl.constexpr):
+    """``mask_tile`` of the unrolled walk (``SPAN`` 1 or 2) with its table entries loaded
+    ahead (``tile_entries`` of the same tile)."""
+    layout: gl.constexpr = x.type.layout
+    COLS: gl.constexpr = x.shape[1]
+    group_size = groups[1]
+    cols = col0 + gl.arange(0, COLS, layout=gl.SliceLayout(0, layout))
+    first = col0 // group_size
+    x = _apply_group(x, cols, first, entries[0], fill, group_size)
+    if SPAN == 2:
+        x = _apply_group(x, cols, first + 1, entries[1], fill, group_size)
+    return x
 
 
 @gluon.jit
