@@ -62,7 +62,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgrou
 from .backward_dq import dq_part
 from .backward_ring import (allocate, feed, grads_out, release, stats_cols, stats_rows,
                             walk_block, walk_of)
-from .masks import mask_tile, row_lists
+from .masks import mask_tile, mask_tile_with, row_lists, tile_entries
 from .tile_ops import box_tile, issue_nt, mma_layout, operand
 
 __all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
@@ -104,13 +104,17 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     slot = t % STAGES
     q_box = q_ring.index(slot)
     g_box = g_ring.index(slot)
+    if PAIRS and SPAN > 0:  # the pair test's table entries, loaded before the wait
+        entries = tile_entries(groups, row0, j * BLOCK_M, ROWS, st_layout, SPAN, True)
     mbarrier.wait(ready.index(slot), (t // STAGES) & 1)
     acc = gl.zeros([ROWS, BLOCK_M], gl.float32, st_layout) - gl.expand_dims(delta, 0)
     dpt = warpgroup_mma(v, box_tile(g_box).permute((1, 0)), acc, is_async=True)
     st = issue_nt(k, q_box, st_layout)
     dpt, st = warpgroup_mma_wait(0, deps=[dpt, st])
     pt = gl.exp2(st * qk_scale - gl.expand_dims(lse2, 0))
-    if PAIRS:
+    if PAIRS and SPAN > 0:
+        pt = mask_tile_with(pt, entries, groups, j * BLOCK_M, 0.0, SPAN)
+    elif PAIRS:
         pt = mask_tile(pt, groups, row0, j * BLOCK_M, 0.0, SPAN, True)
     dst_op = operand(pt * dpt, kv_layout, q_ring.dtype)
     pt_op = operand(pt, kv_layout, q_ring.dtype)

@@ -15,7 +15,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgrou
                                                               warpgroup_mma_wait)
 
 from .backward_ring import grads_out, release, stats_rows, walk_of
-from .masks import every_block, mask_tile, partial_block
+from .masks import every_block, mask_tile, mask_tile_with, partial_block, tile_entries
 from .tile_ops import box_tile, issue_nt, keys_below, mma_layout, operand
 
 __all__ = ["dq_part"]
@@ -35,6 +35,8 @@ def _dq_step(t, j, q, g, dq, lse2, delta, qk_scale, S, io, b, walk, n_items, gro
     BLOCK_N: gl.constexpr = k_ring.shape[2]
     slot = t % STAGES
     k_box = k_ring.index(slot)
+    if PAIRS and SPAN > 0:  # the pair test's table entries, loaded before the wait
+        entries = tile_entries(groups, row0, j * BLOCK_N, q.shape[0], s_layout, SPAN, False)
     mbarrier.wait(ready.index(slot), (t // STAGES) & 1)
     s = issue_nt(q, k_box, s_layout)
     dp = issue_nt(g, v_ring.index(slot), s_layout)
@@ -42,7 +44,9 @@ def _dq_step(t, j, q, g, dq, lse2, delta, qk_scale, S, io, b, walk, n_items, gro
     if MASKED:
         s = keys_below(s, j * BLOCK_N, S, s_layout)
     p = gl.exp2(s * qk_scale - gl.expand_dims(lse2, 1))
-    if PAIRS:
+    if PAIRS and SPAN > 0:
+        p = mask_tile_with(p, entries, groups, j * BLOCK_N, 0.0, SPAN)
+    elif PAIRS:
         p = mask_tile(p, groups, row0, j * BLOCK_N, 0.0, SPAN, False)
     dp = warpgroup_mma_wait(0, deps=[dp])
     ds_op = operand(p * (dp - gl.expand_dims(delta, 1)), dq_layout, k_ring.dtype)
