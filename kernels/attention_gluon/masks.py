@@ -20,7 +20,10 @@ layout, a few per thread) and, on the tile, a compare of the column against the 
 bounds and a select. No ``[ROWS, COLS]`` gather and no mask tile is held: the tile itself is
 rewritten, so the registers of a wgmma pipeline stage are not crowded. ``SPAN`` up to
 ``UNROLLED_SPAN`` unrolls the walk; a larger one (narrow groups) walks the groups the tile
-touches in a loop.
+touches in a loop. The unrolled walk's entries depend only on the tile's position, so the
+kernels load them (``tile_entries``) before waiting for the tile's operands and apply them
+after its product (``mask_tile_with``): the loads' latency then overlaps the wait and the
+wgmma instead of following them.
 
 Masked scores are -inf; a row with no allowed column yet keeps its running max at -inf, so
 the online softmax subtracts ``finite_max(m)`` (0 for such rows) and never forms
