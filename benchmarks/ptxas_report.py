@@ -249,9 +249,8 @@ def rope_report() -> int:
 def qk_norm_rope_report() -> int:
     """The fused RMSNorm + rotary kernels at the benchmark shape (B 8, S 3600, H 40, D 128),
     forward and backward, angles and Geo-RoPE geometry, both layouts, bf16; and the backward
-    under the register cap the tune tool tries."""
+    with each register-capped tile the tune tool tries."""
     from paiworld.kernels.qk_norm_rope.launch import qk_norm_rope_backward, qk_norm_rope_forward
-    from paiworld.kernels.qk_norm_rope.tiles import QkNormRopeTiles
 
     B, S, H, D, V = 8, 3600, 40, 128, 3
     q = torch.empty(B, S, H, D, dtype=torch.bfloat16)
@@ -267,12 +266,16 @@ def qk_norm_rope_report() -> int:
                 qk_norm_rope_forward(q, q, w, w, 1e-6, angles, geometry, interleaved)
                 qk_norm_rope_backward(q, q, q, q, w, w, 1e-6, angles, geometry, interleaved)
             over += report(f"qk_norm_rope {name} {'il' if interleaved else 'half'}", compiled)
-    # The register cap the tune tool tries (``benchmarks/tune_qk_norm_rope.py``).
-    capped = QkNormRopeTiles(block_t=2, block_h=8, num_warps=4, max_registers=80)
-    compiled = []
-    with compile_only(compiled):
-        qk_norm_rope_backward(q, q, q, q, w, w, 1e-6, *rotations["geo"], True, capped)
-    return over + report("qk_norm_rope geo il, 80 regs", compiled)
+    # The register-capped candidates of the tune tool.
+    from benchmarks.tune_qk_norm_rope import CANDIDATES
+
+    for tiles in (c for c in CANDIDATES if c.max_registers is not None):
+        compiled = []
+        with compile_only(compiled):
+            qk_norm_rope_backward(q, q, q, q, w, w, 1e-6, *rotations["geo"], True, tiles)
+        over += report(f"qk_norm_rope geo il {tiles.block_t}x{tiles.block_h} s{tiles.stages}, "
+                       f"{tiles.max_registers} regs", compiled)
+    return over
 
 
 def compile_gluon_attention(D: int, dtype: torch.dtype, S: int, tiles, rope: str = "",

@@ -10,18 +10,15 @@ ptxas, nothing run) and checks registers and shared memory.
 from __future__ import annotations
 
 import math
-import os
 import re
-import subprocess
-import sys
 
 import pytest
 import torch
 
 from paiworld import reference
 from paiworld.reference.cross_view_attention import token_mask
-from tests.utils import (REPO, assert_flash_close, hopper_only, poison_allocator, random_geometry,
-                         sm90_compile_lines)
+from tests.utils import (assert_flash_close, hopper_only, poison_allocator, ptxas_report_run,
+                         random_geometry, sm90_compile_lines)
 
 F64 = torch.float64
 
@@ -279,13 +276,7 @@ def test_gluon_kernel_compiles_for_sm90():
     otherwise take over the jit functions Gluon borrows from Triton."""
     from benchmarks import ptxas_report
 
-    if not os.path.exists(ptxas_report.ptxas_path()):
-        pytest.skip(f"Triton's ptxas is missing ({ptxas_report.ptxas_path()})")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", "attention_gluon",
-                          "--head-dims", "64", "128"], env=env, capture_output=True,
-                         text=True, timeout=600, cwd=REPO)
-    lines = [line for line in run.stdout.splitlines() if "smem" in line]
+    run, lines = ptxas_report_run("attention_gluon", "--head-dims", "64", "128")
     assert run.returncode == 0 and len(lines) == 2 * len(ptxas_report.GLUON_VARIANTS), (
         run.stdout + run.stderr[-4000:])
     assert sum("rope" in line for line in lines) == 2 * (len(ptxas_report.GLUON_VARIANTS) - 1)

@@ -319,9 +319,9 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
     """Where the Gluon kernels read the tokens (an sm_90 GPU; stood in for here), the triton
     backend runs the Gluon forward on q and k rotated by Geo-RoPE (k with fewer heads too:
     GQA; q by the Geo-RoPE kernel with k where the backward reads the rotated q, else by the
-    Gluon kernel itself at D 64 and 128), and the Gluon backward where it reads them (else the Triton
-    backward), whose dq and dk are rotated back: out, lse and every gradient match. Explicit
-    tiles or a negative scale keep the Triton kernels."""
+    Gluon kernel itself at D 64 and 128), and the Gluon backward where it reads them (else the
+    Triton backward), whose dq and dk are rotated back: out, lse and every gradient match.
+    Explicit tiles or a negative scale keep the Triton kernels."""
     calls, backward_calls = _route_to_stand_ins(monkeypatch, gluon_backward)
     B, V, L, H = 1, 3, 13, 2
     q = _tokens(B, V * L, H, D, torch.float32)[0]
@@ -337,7 +337,8 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
         assert torch.allclose(got, ref.detach(), atol=1e-5), f"{name}: not rotated as Geo-RoPE"
     out = launch.attention_forward(q.detach(), k.detach(), v.detach(), *geometry, V, True,
                                    D ** -0.5, False)[0]
-    assert calls[-1][2] == (geo and D in (64, 128)), f"without a backward: q rotated in the kernel, {D}"
+    rotated = geo and D in (64, 128)
+    assert calls[-1][2] == rotated, f"without a backward: q rotated in the kernel, {D}"
     ref = reference.cross_view_attention(*(x.detach().double() for x in (q, k, v)), num_views=V,
                                          **dict(zip(("rays", "pose", "ray_freqs", "pose_freqs"),
                                                     geometry)))

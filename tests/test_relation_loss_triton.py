@@ -12,9 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import os
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -26,7 +23,8 @@ from paiworld.kernels._target import Target, target_of
 from paiworld.kernels.relation_loss import op as _registers_relation_ops  # noqa: F401
 from paiworld.kernels.relation_loss.tiles import relation_loss_tiles
 from paiworld.reference.relation_loss import NORM_EPS
-from tests.utils import DEVICE, REPO, assert_close, assert_flash_close, poison_allocator
+from tests.utils import (DEVICE, assert_close, assert_flash_close, poison_allocator,
+                         ptxas_report_run)
 
 pytest.importorskip("triton")
 
@@ -375,12 +373,7 @@ def test_gpu_tiles_compile_for_sm90(target, shapes):
     and on the paths those skip (a few slots, h in its own buffer, h streamed; each feature
     dtype), where the interpreter runs tile shapes the compiler rejects (a ``tl.dot``
     reduction under 16)."""
-    if not os.path.exists(ptxas_report.ptxas_path()):
-        pytest.skip(f"Triton's ptxas is missing ({ptxas_report.ptxas_path()})")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", target], env=env,
-                         capture_output=True, text=True, timeout=600, cwd=REPO)
-    lines = [line for line in run.stdout.splitlines() if "smem" in line]
+    run, lines = ptxas_report_run(target)
     assert run.returncode == 0 and len(lines) == 4 * len(shapes), (
         run.stdout + run.stderr[-4000:])
 

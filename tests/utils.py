@@ -110,18 +110,33 @@ def assert_backward_paths_agree(forward, inputs, grads, names) -> None:
         assert torch.equal(eager, recorded), f"{name}: the two backward paths differ"
 
 
-def sm90_compile_lines(script: str, cwd, count: int) -> list[str]:
-    """The `` regs `` lines that the compile-only ``script`` (Python source) prints, run without
-    the Triton interpreter (which would take over the jit functions Gluon borrows from Triton)
-    from ``cwd``, in one subprocess per core (at most 4) at once: the script compiles the
-    cases ``cases[COMPILE_SHARD::COMPILE_SHARDS]`` of its list (environment variables). Skips
-    when Triton's ptxas is missing; fails unless every subprocess exits cleanly and
-    ``count`` lines come back in all."""
+def compile_env() -> dict:
+    """The environment of an sm_90 compile subprocess: this one's without the Triton
+    interpreter (which would take over the jit functions Gluon borrows from Triton). Skips the
+    test when Triton's ptxas is missing."""
     from benchmarks import ptxas_report
 
     if not os.path.exists(ptxas_report.ptxas_path()):
         pytest.skip(f"Triton's ptxas is missing ({ptxas_report.ptxas_path()})")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    return {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+
+
+def ptxas_report_run(*args: str) -> tuple[subprocess.CompletedProcess, list[str]]:
+    """``python -m benchmarks.ptxas_report *args`` from the repository (``compile_env``): the
+    finished run and its report lines (those naming ``smem``)."""
+    run = subprocess.run([sys.executable, "-m", "benchmarks.ptxas_report", *args],
+                         env=compile_env(), capture_output=True, text=True, timeout=600,
+                         cwd=REPO)
+    return run, [line for line in run.stdout.splitlines() if "smem" in line]
+
+
+def sm90_compile_lines(script: str, cwd, count: int) -> list[str]:
+    """The `` regs `` lines that the compile-only ``script`` (Python source) prints, run without
+    the Triton interpreter (``compile_env``) from ``cwd``, in one subprocess per core (at most
+    4) at once: the script compiles the cases ``cases[COMPILE_SHARD::COMPILE_SHARDS]`` of its
+    list (environment variables). Fails unless every subprocess exits cleanly and ``count``
+    lines come back in all."""
+    env = compile_env()
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
     shards = max(1, min(4, os.cpu_count() or 1))
     runs = [subprocess.Popen([sys.executable, "-c", script], cwd=cwd, text=True,

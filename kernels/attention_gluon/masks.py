@@ -41,8 +41,7 @@ from .tile_ops import LN2
 
 __all__ = ["UNROLLED_SPAN", "check_groups", "column_span", "row_lists", "listed_counts",
            "listed_row", "every_block", "partial_block", "listed_block", "group_entries",
-           "tile_entries", "mask_tile", "mask_tile_with", "mask_scores", "finite_max",
-           "row_stats"]
+           "tile_entries", "mask_tile", "mask_tile_with", "finite_max", "row_stats"]
 
 UNROLLED_SPAN = 2  # the most column groups per tile whose walk is unrolled (more spill)
 
@@ -203,23 +202,16 @@ def mask_tile(x, groups, row0, col0, fill, SPAN: gl.constexpr, ROWS_ARE_KEYS: gl
     layout: gl.constexpr = x.type.layout
     ROWS: gl.constexpr = x.shape[0]
     COLS: gl.constexpr = x.shape[1]
-    group_size = groups[1]
-    rows = row0 + gl.arange(0, ROWS, layout=gl.SliceLayout(1, layout))
-    cols = col0 + gl.arange(0, COLS, layout=gl.SliceLayout(0, layout))
-    first = col0 // group_size
     if SPAN > 0:
-        for k in gl.static_range(SPAN):
-            x = _mask_group(x, rows, cols, first + k, fill, groups, ROWS_ARE_KEYS)
+        entries = tile_entries(groups, row0, col0, ROWS, layout, SPAN, ROWS_ARE_KEYS)
+        x = mask_tile_with(x, entries, groups, col0, fill, SPAN)
     else:
-        for g in range(first, (col0 + COLS - 1) // group_size + 1):
+        group_size = groups[1]
+        rows = row0 + gl.arange(0, ROWS, layout=gl.SliceLayout(1, layout))
+        cols = col0 + gl.arange(0, COLS, layout=gl.SliceLayout(0, layout))
+        for g in range(col0 // group_size, (col0 + COLS - 1) // group_size + 1):
             x = _mask_group(x, rows, cols, g, fill, groups, ROWS_ARE_KEYS)
     return x
-
-
-@gluon.jit
-def mask_scores(s, groups, row0, col0, SPAN: gl.constexpr, ROWS_ARE_KEYS: gl.constexpr):
-    """The float32 score tile ``s`` with -inf where its pair is not allowed (``mask_tile``)."""
-    return mask_tile(s, groups, row0, col0, float("-inf"), SPAN, ROWS_ARE_KEYS)
 
 
 @gluon.jit

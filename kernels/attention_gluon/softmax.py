@@ -16,7 +16,7 @@ from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import fence_async_shared, tma
 
-from .masks import finite_max, mask_scores, mask_tile_with, row_stats, tile_entries
+from .masks import finite_max, mask_tile, mask_tile_with, row_stats, tile_entries
 from .tile_ops import LN2, box_tile, keys_below, operand
 
 __all__ = ["NO_MASK", "TAIL_MASK", "PAIR_MASK", "softmax_step", "with_entries", "epilogue"]
@@ -42,7 +42,7 @@ def softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED: gl.constexpr,
             s = mask_tile_with(s, entries, groups, start_n, float("-inf"), MASKED - PAIR_MASK)
         else:
             groups, row0 = mask
-            s = mask_scores(s, groups, row0, start_n, 0, False)
+            s = mask_tile(s, groups, row0, start_n, float("-inf"), 0, False)
         m_new = gl.maximum(m_i, gl.max(s, axis=1) * qk_scale)
         m_use = finite_max(m_new)
     else:

@@ -24,10 +24,10 @@ def uses_flex(q: torch.Tensor) -> bool:
     SDPA as a dense bool mask: for 16-bit heads of at most 128 channels on CUDA, where
     FlexAttention is the faster of the two (it skips the masked blocks). Wider heads and
     float32 keep SDPA: FlexAttention's backward tiles for them need more shared memory than
-    many CUDA cards have. PyTorch's CPU FlexAttention has no backward. Empty tokens keep
-    SDPA too (FlexAttention's kernels index past a zero-length sequence)."""
+    many CUDA cards have. PyTorch's CPU FlexAttention has no backward. (Empty tokens never
+    ask: the sdpa route answers them before any mask.)"""
     return (q.device.type == "cuda" and q.dtype in (torch.float16, torch.bfloat16)
-            and q.shape[-1] <= 128 and q.numel() > 0)
+            and q.shape[-1] <= 128)
 
 
 @functools.cache

@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from paiworld.reference.cross_view_attention import allowed_groups
+from paiworld.reference.cross_view_attention import cross_view_attention as _reference
 
 from ._backends import attention_auto_backend, check_backend, check_kernel_dtype, get_impl
 from ._validation import check_bool, check_groups, check_kv, check_num_views, check_tokens, \
@@ -31,16 +32,6 @@ def _rope(q, k, rays, pose, ray_freqs, pose_freqs, num_views, interleaved, backe
                           backend=backend) for x in (q, k))
 
 
-def _empty_attention(qh, kh, vh, softmax_scale):
-    """Attention of ``(B, H, S, D)`` heads with no tokens or no batch, by plain tensor ops: an
-    empty output in the autograd graph, whose gradients are the inputs' empty shapes (SDPA's
-    CUDA kernels can return no tensor at all for an empty batch)."""
-    per_kv = qh.shape[1] // kh.shape[1]
-    kh, vh = (x.repeat_interleave(per_kv, 1) for x in (kh, vh))
-    scale = qh.shape[-1] ** -0.5 if softmax_scale is None else softmax_scale
-    return torch.softmax((qh @ kh.transpose(-1, -2)) * scale, dim=-1) @ vh
-
-
 def _sdpa(q, k, v, groups, softmax_scale):
     """SDPA over ``(B, S, H, D)`` tokens (k, v with ``H_kv`` heads) with the group mask of
     ``groups`` (``(group_size, group_mask, causal_groups)``, or None: none). Where
@@ -48,10 +39,12 @@ def _sdpa(q, k, v, groups, softmax_scale):
     SDPA as a dense bool ``(B or 1, 1, S, S)``: a query group with no allowed key gets zero
     rows there (SDPA sees it unmasked, a finite softmax, then the rows are replaced, so they
     send no gradient). The tables are built at group level."""
+    if q.numel() == 0:
+        # no tokens or no batch: the reference's plain tensor ops give the empty output in the
+        # autograd graph (SDPA's CUDA kernels can return no tensor for an empty batch)
+        return _reference(q, k, v, num_views=1, softmax_scale=softmax_scale)
     qh, kh, vh = (x.transpose(1, 2) for x in (q, k, v))
     gqa = k.shape[2] != q.shape[2]
-    if q.numel() == 0:
-        return _empty_attention(qh, kh, vh, softmax_scale).transpose(1, 2)
     if groups is None:
         return F.scaled_dot_product_attention(qh, kh, vh, scale=softmax_scale,
                                               enable_gqa=gqa).transpose(1, 2)
