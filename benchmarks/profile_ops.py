@@ -1,7 +1,7 @@
 """Where an op's time goes on the GPU: per-kernel device time, host launch time, and the median.
 
     python -m benchmarks.profile_ops relation_loss attention rotary attention_masked \
-        gluon_backward                       # all: the default (the last on sm_90 only)
+        gluon_backward auto_rope             # all: the default (gluon_backward on sm_90 only)
     python -m benchmarks.profile_ops --host relation_loss      # + the host side in detail
 
 For each target (a fwd+bwd call at the benchmark shape) it prints the median time from
@@ -127,9 +127,42 @@ def _gluon_backward_targets(device):
             f"gluon bwd, then the Geo-RoPE kernel {shape}": then_kernel}
 
 
+def _auto_rope_targets(device):
+    """Forward+backward through autograd at the cross-view benchmark's two head dims (3 views,
+    bf16): ``auto`` with Geo-RoPE and SDPA cuDNN without it, as ``bench_cross_view_attention``
+    times them: which kernels carry the difference (the rotation's passes, copies)."""
+    from paiworld import geo_rope_frequencies, ops
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    out = {}
+    for B, S, H, D in ((8, 3600, 40, 128), (16, 3072, 16, 64)):
+        q, k, v = (torch.randn(B, S, H, D, device=device, dtype=torch.bfloat16,
+                               requires_grad=True) for _ in range(3))
+        dout = torch.randn_like(q)
+        rays = torch.nn.functional.normalize(torch.randn(B, S, 3, device=device), dim=-1)
+        pose = torch.randn(B, 3, 12, device=device)
+        rf, pf = geo_rope_frequencies(D, device=device)
+
+        def auto(q=q, k=k, v=v, dout=dout, geo=(rays, pose, rf, pf)):
+            o = ops.cross_view_attention(q, k, v, num_views=3, rays=geo[0], pose=geo[1],
+                                         ray_freqs=geo[2], pose_freqs=geo[3])
+            return torch.autograd.grad(o, (q, k, v), dout)
+
+        def cudnn(q=q, k=k, v=v, dout=dout):
+            with sdpa_kernel([SDPBackend.CUDNN_ATTENTION]):
+                o = torch.nn.functional.scaled_dot_product_attention(
+                    q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)).transpose(1, 2)
+            return torch.autograd.grad(o, (q, k, v), dout)
+
+        shape = f"B{B} H{H} S{S} D{D}"
+        out[f"auto + Geo-RoPE fwd+bwd {shape}"] = auto
+        out[f"sdpa cudnn (no rope) fwd+bwd {shape}"] = cudnn
+    return out
+
+
 TARGETS = {"relation_loss": _relation_targets, "attention": _attention_targets,
            "rotary": _rotary_targets, "attention_masked": _masked_attention_targets,
-           "gluon_backward": _gluon_backward_targets}
+           "gluon_backward": _gluon_backward_targets, "auto_rope": _auto_rope_targets}
 
 
 def host_ms(fn, iters: int = 10) -> float:
