@@ -11,7 +11,9 @@ Full shapes, bf16, H 40 / H_kv 8, D 128:
 - ``view halves``: the same tokens in 6 groups of 600 (each view split in two), a group
   attending to both halves of its own view and to the same half of the next view (18 of 36
   pairs: half density; groups not a multiple of the kernels' tiles);
-- ``causal frames``: B 1, 8 frames x 3600 tokens (S 28800), block-causal (36 of 64 pairs).
+- ``causal frames``: B 1, 8 frames x 3600 tokens (S 28800), block-causal (36 of 64 pairs);
+- ``frame chunks``: the same tokens, each frame attending to the 4 frames of its chunk (32 of
+  64 pairs: half density at the frame shape, whose groups cut the tiles at chunk edges only).
 
 FLOPs count the allowed pairs only: ``4 B H S^2 D`` times the mask's density forward, 2.5x
 that backward. Quick (CPU or GPU): B 1, 3 groups of 32 tokens, H 4 / H_kv 2, D 32.
@@ -39,6 +41,13 @@ def _view_halves() -> torch.Tensor:
     own = view[:, None] == view[None, :]
     nxt = ((view[:, None] + 1) % 3 == view[None, :]) & (half[:, None] == half[None, :])
     return own | nxt
+
+
+def _frame_chunks() -> torch.Tensor:
+    """``(8, 8)`` bool: 8 frames in 2 chunks of 4; a frame attends to the frames of its chunk
+    (32 of 64 pairs)."""
+    chunk = torch.arange(8) // 4
+    return chunk[:, None] == chunk[None, :]
 
 
 def _flex(group_size: int, allowed_groups: torch.Tensor, S: int, device):

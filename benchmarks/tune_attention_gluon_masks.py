@@ -1,12 +1,12 @@
 """Time the Gluon attention kernels with group masks and GQA against the Triton kernels and
 FlexAttention on an sm_90 GPU, and print the table.
 
-    python -m benchmarks.tune_attention_gluon_masks
+    python -m benchmarks.tune_attention_gluon_masks [--only "frame chunks" ...]
 
 At the shapes of ``benchmarks/bench_attention_masks.py`` (bf16, H 40 / H_kv 8, D 128; views:
 B 8, 3 x 1200 tokens, each view attending to itself and the next; view halves: the same
 tokens in 6 groups of 600 at half density; causal frames: B 1, 8 x 3600 tokens,
-block-causal), the launchers called directly (no autograd, no Geo-RoPE): the forward
+block-causal; frame chunks: the same tokens, 2 chunks of 4 frames at half density), the launchers called directly (no autograd, no Geo-RoPE): the forward
 alone and the forward followed by the backward from its out and lse, masked and full. Each
 masked row gives its time over its own kernels' full time (the mask's density is the ideal)
 and FlexAttention's time (compiled, the equivalent block mask, through autograd) over its own;
@@ -24,7 +24,7 @@ import dataclasses
 
 import torch
 
-from benchmarks.bench_attention_masks import _NEIGHBOURS, _flex, _view_halves
+from benchmarks.bench_attention_masks import _NEIGHBOURS, _flex, _frame_chunks, _view_halves
 from benchmarks.harness import relative_difference, time_ms
 from paiworld.kernels._target import target_of
 from paiworld.kernels.attention import launch as triton_launch
@@ -32,7 +32,8 @@ from paiworld.kernels.attention.tiles import attention_tiles
 
 H, H_KV, D = 40, 8, 128
 SHAPES = (("views", 8, 3, 1200, _NEIGHBOURS), ("view halves", 8, 6, 600, _view_halves()),
-          ("causal frames", 1, 8, 3600, torch.ones(8, 8, dtype=torch.bool).tril()))
+          ("causal frames", 1, 8, 3600, torch.ones(8, 8, dtype=torch.bool).tril()),
+          ("frame chunks", 1, 8, 3600, _frame_chunks()))
 
 
 def _triton_runs(q, k, v, dout, scale, groups):
@@ -130,9 +131,13 @@ def _shape_rows(name, B, G, L, allowed):
 
 
 def main(argv=None) -> None:
-    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    names = [shape[0] for shape in SHAPES]
+    parser.add_argument("--only", nargs="+", choices=names, default=names, metavar="SHAPE",
+                        help=f"shapes to time, of {', '.join(map(repr, names))} (default: all)")
+    only = parser.parse_args(argv).only
     lines = [torch.cuda.get_device_name()]
-    for name, B, G, L, allowed in SHAPES:
+    for name, B, G, L, allowed in (shape for shape in SHAPES if shape[0] in only):
         lines += _shape_rows(name, B, G, L, allowed)
     print("\n=== Gluon attention with masks and GQA ===")
     print("\n".join(lines))
