@@ -32,10 +32,14 @@ from paiworld.kernels.attention.tiles import attention_tiles
 VARIANTS = {"": {}, " 3 stages": {"dkdv_stages": 3, "dq_stages": 3},
             " dq 128 keys": {"dq_block_n": 128}, " dq 64 keys": {"dq_block_n": 64}}
 # Variants at one head dim only: at D 64 the dK/dV step has the registers for 128 queries (its
-# sm_90 compile spills 64 B), which halves its barrier round trips per key block.
+# sm_90 compile spills 64 B), which halves its barrier round trips per key block; and for dQ
+# summed by TMA reduction in the dK/dV kernel (no dQ kernel; ws only: the "pipelined" rows of
+# these variants are skipped).
 HEAD_DIM_VARIANTS = {64: {" dkdv 128 queries": {"dkdv_block_m": 128},
                           " dkdv 128 queries 3 stages": {"dkdv_block_m": 128,
-                                                         "dkdv_stages": 3}}}
+                                                         "dkdv_stages": 3},
+                          " dq reduce": {"dq_reduce": True},
+                          " dq reduce 3 stages": {"dq_reduce": True, "dkdv_stages": 3}}}
 SHAPES = ((8, 3600, 40, 128), (16, 3072, 16, 64))
 
 
@@ -108,6 +112,8 @@ def main(argv=None) -> None:
         for mode in ("ws", "pipelined"):
             base = gluon_backward_tiles(D, q.dtype, S, mode)
             for name, fields in {**VARIANTS, **HEAD_DIM_VARIANTS.get(D, {})}.items():
+                if fields.get("dq_reduce") and mode != "ws":
+                    continue
                 tiles = dataclasses.replace(base, **fields)
 
                 def gluon_bwd(tiles=tiles):

@@ -255,6 +255,65 @@ def test_gluon_backward_poisoned_outputs_are_all_written(kernel):
         assert all(torch.equal(a, b) for a, b in zip(first, again)), "not deterministic"
 
 
+# D 64 shapes of every tail kind for the dQ reduction (ws tiles with ``dq_reduce``).
+REDUCE_SHAPES = {name: shape for name, shape in SHAPES.items() if shape[3] == 64}
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("stages", [2, 3], ids=["stages2", "stages3"])
+@pytest.mark.parametrize("shape", list(REDUCE_SHAPES), ids=list(REDUCE_SHAPES))
+def test_gluon_backward_dq_reduce_parity(shape, stages):
+    """dQ summed over the key blocks by the dK/dV kernel's TMA reductions into float32 (no dQ
+    kernel), with an lse gradient; dq starts from NaN-poisoned memory."""
+    B, S, H, D, dtype = REDUCE_SHAPES[shape]
+    q, k, v, dout = _tokens(B, S, H, D, dtype)
+    _check(q, k, v, dout, torch.randn(B, H, S, device="cuda"), dq_reduce=True,
+           dkdv_stages=stages)
+
+
+@pytest.mark.gpu
+@hopper_only
+def test_gluon_backward_dq_reduce_yields_to_deterministic_mode():
+    """Under ``torch.use_deterministic_algorithms`` the dQ reduction's tiles run the dQ
+    kernel: the gradients equal the default tiles' bit for bit, run after run."""
+    B, S, H, D = 2, 700, 2, 64
+    q, k, v, dout = _tokens(B, S, H, D, torch.bfloat16)
+    out, lse = _attention(q, k, v, D ** -0.5, upcast=True)
+    out, lse = out.to(q.dtype).contiguous(), lse.float().contiguous()
+    want = _backward(dout, q, k, v, out, lse, D ** -0.5)
+    previous = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        runs = [_backward(dout, q, k, v, out, lse, D ** -0.5, dq_reduce=True) for _ in range(2)]
+    finally:
+        torch.use_deterministic_algorithms(previous)
+    for got in runs:
+        for name, a, b in zip(("dq", "dk", "dv"), got, want):
+            assert torch.equal(a, b), f"{name} differs from the dQ kernel's under determinism"
+    fast = _backward(dout, q, k, v, out, lse, D ** -0.5, dq_reduce=True)
+    tol = 2 ** -6 * want[0].float().abs().max().item()
+    assert (fast[0].float() - want[0].float()).abs().max().item() <= tol, "reduced dq"
+
+
+def test_gluon_backward_dq_reduce_tiles_are_checked():
+    """The dQ reduction is a warp-specialised D 64 option, its shared memory counted: a dS^T
+    tile (16-bit) and a float32 dQ box per part beside K, V and the ring."""
+    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+
+    base = gluon_backward_tiles(64, torch.bfloat16, 3600)
+    reduce = dataclasses.replace(base, dq_reduce=True)
+    reduce.check(64, 2)
+    extra = reduce.dkdv_smem_bytes(64, 2) - base.dkdv_smem_bytes(64, 2)
+    assert extra == 64 * 128 * 2 + 2 * 64 * 64 * 4, extra
+    for tiles, D in ((dataclasses.replace(gluon_backward_tiles(128, torch.bfloat16, 3600),
+                                          dq_reduce=True, dkdv_stages=2), 128),
+                     (dataclasses.replace(gluon_backward_tiles(64, torch.bfloat16, 3600,
+                                                               "pipelined"), dq_reduce=True), 64)):
+        with pytest.raises(AssertionError):
+            tiles.check(D, 2)
+
+
 # (B, S, H, H_kv, D, dtype): GQA ratios 2 and 8, odd S (partial tiles).
 GQA_SHAPES = {
     "S333-H4/2-D64-bf16": (2, 333, 4, 2, 64, torch.bfloat16),
@@ -397,7 +456,7 @@ def test_gluon_backward_after_gluon_forward():
 # rotate-half), query heads per kv head, group size (0: no mask), dtype, name, registers,
 # spill bytes, shared memory bytes, and whether ptxas serialised or waited on wgmmas.
 _COMPILE = """
-import os, torch
+import dataclasses, os, torch
 import paiworld
 from benchmarks.ptxas_report import compile_only, log_usage, ptxas_log, serialised_wgmma
 from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
@@ -413,6 +472,8 @@ cases += [(m, d, S, r, g, gs, dt) for m in ("ws", "pipelined") for d in (64, 128
                                   (3600, 0, 1, 30, bf16), (3600, 0, 1, 12, fp16),
                                   (3600, 0, 1, 1200, bf16), (3600, 0, 2, 100, fp16),
                                   (3600, 1, 8, 300, bf16), (3600, 2, 2, 0, bf16))]
+# dQ summed by TMA reduction in the dK/dV kernel (no dQ kernel), at D 64
+cases += [("ws-reduce", 64, s, 0, 1, 0, dt) for s, dt in ((113, fp16), (3600, bf16))]
 cases = cases[int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
 for kernel, D, S, rope, ratio, gs, dt in cases:
     q = torch.empty(1, S, 8, D, dtype=dt)
@@ -425,8 +486,9 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
         groups = (torch.ones(1, S // gs, S // gs, dtype=torch.int8), gs)
     compiled = []
     with compile_only(compiled):
-        gluon_attention_backward(q, q, k, k, q, torch.empty(1, 8, S), D ** -0.5,
-                                 tiles=gluon_backward_tiles(D, dt, S, kernel),
+        tiles = gluon_backward_tiles(D, dt, S, kernel.split("-")[0])
+        tiles = dataclasses.replace(tiles, dq_reduce=kernel.endswith("reduce"))
+        gluon_attention_backward(q, q, k, k, q, torch.empty(1, 8, S), D ** -0.5, tiles=tiles,
                                  geometry=geometry, groups=groups)
     for name, _, c in compiled:
         if not name.startswith("attention_bwd"):  # the Geo-RoPE table kernel
@@ -456,13 +518,14 @@ def _spill_allowance(line: str) -> int:
 @pytest.mark.slow
 def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     """Every backward kernel with its default tiles at D 64 and 128 (both modes, with and
-    without Geo-RoPE, GQA, group masks) compiles for sm_90 (the stand-in driver of
+    without Geo-RoPE, GQA, group masks; the dQ reduction at D 64) compiles for sm_90 (the stand-in driver of
     ``benchmarks.ptxas_report``, Triton's ptxas; nothing runs; ``sm90_compile_lines``):
     no register spills (but ``_spill_allowance``), no serialised or waited-on wgmma, shared memory
     within a block's 227 KiB."""
     # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x
-    # 2 pair layouts, GQA / masks: 2 modes x 2 head dims x 8) x (stats, dK/dV, dQ)
-    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3)
+    # 2 pair layouts, GQA / masks: 2 modes x 2 head dims x 8) x (stats, dK/dV, dQ), and the dQ
+    # reduction at 2 lengths x (stats, dK/dV)
+    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 2 * 2)
     names = {line.split()[10] for line in lines}
     assert names == {"attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel",
                      "attention_bwd_dq_kernel"}, names

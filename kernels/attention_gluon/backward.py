@@ -1,5 +1,6 @@
 """Gluon attention backward kernels for sm_90: TMA loads into mbarrier-guarded shared-memory
-rings, wgmma (``warpgroup_mma``) with float32 accumulators for every product, no atomics.
+rings, wgmma (``warpgroup_mma``) with float32 accumulators for every product, no atomics
+(except the dK/dV kernel's optional dQ reduction, ``DQ_REDUCE``).
 
 Per batch and query head (q, k rotated: softmax attention, full or under a group mask), with
 ``g = dL/d out``,
@@ -56,16 +57,23 @@ gradients with respect to the unrotated q and k: no rotation pass over dq and dk
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
-from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgroup_mma,
+from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared, mbarrier, tma,
+                                                              warpgroup_mma,
                                                               warpgroup_mma_wait)
 
 from .backward_dq import dq_part
 from .backward_ring import (allocate, feed, grads_out, release, stats_cols, stats_rows,
                             walk_block, walk_of)
 from .masks import mask_tile, mask_tile_with, row_lists, tile_entries
-from .tile_ops import box_tile, issue_nt, mma_layout, operand
+from .tile_ops import box_tile, issue_nt, mma_layout, operand, tma_reduce_add
 
 __all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
+
+
+@gluon.constexpr_function
+def ds_layout(rows, cols, dtype):
+    """Shared layout of a ``[rows, cols]`` dS^T tile that a wgmma reads transposed (as A)."""
+    return gl.NVMMASharedLayout.get_default_for([rows, cols], dtype)
 
 
 @gluon.jit
@@ -88,14 +96,16 @@ def _next_stats(stats, g, i, walk, BLOCK_M: gl.constexpr, layout: gl.constexpr,
 
 @gluon.jit
 def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, walk, n_items,
-               groups, row0, PAIRS: gl.constexpr, SPAN: gl.constexpr, KV_GROUP: gl.constexpr,
-               HAS_MASK: gl.constexpr, PRODUCER: gl.constexpr, st_layout: gl.constexpr,
-               kv_layout: gl.constexpr):
+               groups, row0, red, PAIRS: gl.constexpr, SPAN: gl.constexpr,
+               KV_GROUP: gl.constexpr, HAS_MASK: gl.constexpr, PRODUCER: gl.constexpr,
+               DQ_REDUCE: gl.constexpr, st_layout: gl.constexpr, kv_layout: gl.constexpr):
     """Item ``t`` of the walk (position ``i`` of query head ``g``, query block ``j``; its
     ``lse2``, ``delta`` given), then its slot released; returns dK, dV and the next item's
     stats, loaded while the accumulating wgmmas run (``stats``: the rows of head ``g``, with
     ``S_PAD`` beside a GQA or masked walk). ``PAIRS``: p = 0 where the group mask ``groups``
-    (``(table, GROUP_L, G)``) forbids the pair of key ``row0 ..`` and query."""
+    (``(table, GROUP_L, G)``) forbids the pair of key ``row0 ..`` and query. ``DQ_REDUCE``:
+    also ``c dS K`` of these keys, added to the float32 dQ of query head ``h`` by a TMA
+    reduction (``red``: ``(dS^T tile, dQ box, dQ descriptor, h, c)``)."""
     descs, rings, ready, empty = io
     q_ring, g_ring = rings
     STAGES: gl.constexpr = q_ring.shape[0]
@@ -116,16 +126,35 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
         pt = mask_tile_with(pt, entries, groups, j * BLOCK_M, 0.0, SPAN)
     elif PAIRS:
         pt = mask_tile(pt, groups, row0, j * BLOCK_M, 0.0, SPAN, True)
-    dst_op = operand(pt * dpt, kv_layout, q_ring.dtype)
+    dst = pt * dpt
+    dst_op = operand(dst, kv_layout, q_ring.dtype)
     pt_op = operand(pt, kv_layout, q_ring.dtype)
     dv = warpgroup_mma(pt_op, box_tile(g_box), dv, is_async=True)
     dk = warpgroup_mma(dst_op, box_tile(q_box), dk, is_async=True)
+    if DQ_REDUCE:
+        # dQ = dS K with dS^T through shared memory (a wgmma's A in registers cannot be
+        # transposed); its accumulator starts from zero each step: the sum is in global memory
+        ds_tile, dq_box, dq_desc, h, c = red
+        HEAD_DIM: gl.constexpr = k.shape[1]
+        ds_tile.store(dst.to(q_ring.dtype))
+        fence_async_shared()
+        dq = warpgroup_mma(ds_tile.permute((1, 0)), k,
+                           gl.zeros([BLOCK_M, HEAD_DIM], gl.float32, kv_layout),
+                           use_acc=False, is_async=True)
     if KV_GROUP == 1 and not HAS_MASK:
         lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
     else:
         lse2, delta = _next_stats(stats, g, i, walk, BLOCK_M, st_layout, KV_GROUP, HAS_MASK)
-    dk, dv, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, pt_op, dst_op])
-    release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
+    if DQ_REDUCE:
+        dk, dv, dq, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, dq, pt_op, dst_op])
+        release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
+        tma.store_wait(0)  # the previous step's reduction has read the box
+        box_tile(dq_box).store(dq * c)
+        fence_async_shared()
+        tma_reduce_add(dq_desc, [b, j * BLOCK_M, h, 0], dq_box)
+    else:
+        dk, dv, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, pt_op, dst_op])
+        release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
     return dk, dv, lse2, delta
 
 
@@ -136,9 +165,20 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
                HAS_MASK: gl.constexpr, SPAN: gl.constexpr):
     """Part ``c``'s keys (resident K, V boxes of kv head ``h``) over the walk's query blocks;
     dK, dV out through them (dK turned back by Geo-RoPE with ``HAS_ROPE``). ``mask``:
-    ``(table, lists, GROUP_L, G)`` with ``HAS_MASK``."""
+    ``(table, lists, GROUP_L, G)`` with ``HAS_MASK``. ``out_descs``: dK's and dV's
+    descriptors, then for the dQ reduction (full attention only) dQ's and the per-part
+    ``(dS^T tiles, dQ boxes)``."""
     k_boxes, v_boxes = res_boxes
-    dk_desc, dv_desc = out_descs
+    DQ_REDUCE: gl.constexpr = len(out_descs) == 4
+    dk_desc = out_descs[0]
+    dv_desc = out_descs[1]
+    if DQ_REDUCE:
+        gl.static_assert(KV_GROUP == 1 and not HAS_MASK and not HAS_ROPE,
+                         "dQ reduction: full attention of rotated or plain tokens only")
+        red = (out_descs[3][0].index(c), out_descs[3][1].index(c), out_descs[2], h,
+               softmax_scale)
+    else:
+        red = out_descs
     ROWS: gl.constexpr = k_boxes.shape[2]
     HEAD_DIM: gl.constexpr = k_boxes.shape[4]
     BLOCK_M: gl.constexpr = io[1][0].shape[2]
@@ -170,8 +210,9 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
         for t in range(n_items):
             dk, dv, lse2, delta = _dkdv_step(t, 0, t, t, box_tile(k_box), box_tile(v_box), dk,
                                              dv, lse2, delta, qk_scale, stats, io, b, walk,
-                                             n_items, groups, row0, False, SPAN, KV_GROUP,
-                                             HAS_MASK, PRODUCER, st_layout, kv_layout)
+                                             n_items, groups, row0, red, False, SPAN, KV_GROUP,
+                                             HAS_MASK, PRODUCER, DQ_REDUCE, st_layout,
+                                             kv_layout)
     else:
         for g in range(KV_GROUP):
             # the rows of query head g; with a mask: the fully allowed blocks (positions
@@ -181,15 +222,15 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
                 dk, dv, lse2, delta = _dkdv_step(
                     g * n_per + i, g, i, walk_block(i, walk, HAS_MASK), box_tile(k_box),
                     box_tile(v_box), dk, dv, lse2, delta, qk_scale, stats, io, b, walk, n_items,
-                    groups, row0, False, SPAN, KV_GROUP, HAS_MASK, PRODUCER, st_layout,
-                    kv_layout)
+                    groups, row0, red, False, SPAN, KV_GROUP, HAS_MASK, PRODUCER, False,
+                    st_layout, kv_layout)
             if HAS_MASK:
                 for i in range(n_every, n_per):
                     dk, dv, lse2, delta = _dkdv_step(
                         g * n_per + i, g, i, walk_block(i, walk, HAS_MASK), box_tile(k_box),
                         box_tile(v_box), dk, dv, lse2, delta, qk_scale, stats, io, b, walk,
-                        n_items, groups, row0, True, SPAN, KV_GROUP, HAS_MASK, PRODUCER,
-                        st_layout, kv_layout)
+                        n_items, groups, row0, red, True, SPAN, KV_GROUP, HAS_MASK, PRODUCER,
+                        False, st_layout, kv_layout)
     grads_out((dv, dk * softmax_scale), (v_box, k_box), (dv_desc, dk_desc), b, row0, h, rope,
               1 if HAS_ROPE else -1, INTERLEAVED)
 
@@ -224,6 +265,15 @@ def _run(res_descs, descs, outs, stats, S, qk_scale, softmax_scale, rope, mask_a
     b = gl.program_id(2)
     start = gl.program_id(0) * (PARTS * res_descs[0].block_type.shape[1])
     res, io, res_bar = allocate(res_descs, descs, PARTS, STAGES)
+    if DKDV:
+        if len(outs) == 3:  # the dQ reduction: a dS^T tile and a float32 dQ box per part
+            ROWS: gl.constexpr = res_descs[0].block_type.shape[1]
+            COLS: gl.constexpr = descs[0].block_type.shape[1]
+            outs = (outs[0], outs[1], outs[2], (
+                gl.allocate_shared_memory(descs[0].dtype, [PARTS, ROWS, COLS],
+                                          ds_layout(ROWS, COLS, descs[0].dtype)),
+                gl.allocate_shared_memory(gl.float32, [PARTS] + outs[2].block_type.shape,
+                                          outs[2].layout)))
     n_blocks = gl.cdiv(S, descs[0].block_type.shape[1])
     table, maps, GROUP_L, G, stride_mb, stride_mapb = mask_args
     if HAS_MASK:
@@ -265,6 +315,7 @@ def attention_bwd_dkdv_kernel(
     # PARTS, 1, D]) and (B, S, H, D) ones (q, dout; [1, BLOCK_M, 1, D]); a program per
     # (BLOCK_N keys, kv head, batch)
     k_desc, v_desc, dk_desc, dv_desc, q_desc, g_desc,
+    dq_desc,                        # DQ_REDUCE: float32 (B, S, H, D), boxes [1, BLOCK_M, 1, D]
     # pointers
     lse2_ptr, delta_ptr,            # (B, H, S_PAD) float32: attention_bwd_stats_kernel's
     cos_ptr, sin_ptr,               # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit
@@ -291,10 +342,18 @@ def attention_bwd_dkdv_kernel(
     KV_GROUP: gl.constexpr,         # query heads per kv head (H / H_kv)
     HAS_MASK: gl.constexpr,         # a group mask: the query blocks of the block map's row
     SPAN: gl.constexpr,             # HAS_MASK: masks.column_span(GROUP_L, BLOCK_M)
+    # DQ_REDUCE (ws, full attention): each step also adds c dS K into dq_desc's float32 dQ by
+    # a TMA reduction, so no dQ kernel recomputes S and dP (5 products instead of 7); the
+    # order of the adds is not fixed (not deterministic).
+    DQ_REDUCE: gl.constexpr,
     num_warps: gl.constexpr,        # one partition: BLOCK_N / 16; ws: 4 (consumer 0)
 ):
     table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
-    _run((k_desc, v_desc), (q_desc, g_desc), (dk_desc, dv_desc), (lse2_ptr, delta_ptr, S_PAD),
+    if DQ_REDUCE:
+        outs = (dk_desc, dv_desc, dq_desc)
+    else:
+        outs = (dk_desc, dv_desc)
+    _run((k_desc, v_desc), (q_desc, g_desc), outs, (lse2_ptr, delta_ptr, S_PAD),
          S, qk_scale, softmax_scale, (table, S),
          (mask_ptr, map_ptr, GROUP_L, G, stride_mb, stride_mapb), True, STAGES,
          WARP_SPECIALIZE, CONSUMER_REGS, PRODUCER_REGS, HAS_ROPE, INTERLEAVED, KV_GROUP,

@@ -3,7 +3,9 @@
 
 Three launches: the row statistics (``.backward_stats``: lse2, delta, padded, per query head),
 then dK/dV and dQ (``.backward``), each with the block map of its own tile under a group mask
-(``..attention.blocks``). The gradients match ``..attention.launch.attention_backward``:
+(``..attention.blocks``); with the tiles' ``dq_reduce`` (full attention, not under
+``torch.use_deterministic_algorithms``) the dK/dV kernel also sums dQ into a float32 buffer by
+TMA reductions and no dQ kernel runs. The gradients match ``..attention.launch.attention_backward``:
 ``(dq, dk, dv)`` contiguous, shapes of q, k, v (GQA: k, v with ``H_kv`` heads), in the tokens'
 dtype, with geometry with respect to the unrotated q and k (the epilogues turn dq and dk back).
 """
@@ -60,6 +62,17 @@ def _mask_args(groups, S: int, rows: int, cols: int, rows_are_keys: bool):
         return (None,) * 6, 0
     pointers, sizes, strides = mask_tensors(groups, S, rows, cols, rows_are_keys)
     return (*pointers, *sizes, *strides), column_span(groups[1], cols)
+
+
+def _dq_sum(tiles: GluonBackwardTiles, q, k, geometry, groups) -> torch.Tensor | None:
+    """The zeroed float32 ``(B, S, H, D)`` buffer the dK/dV kernel sums dQ into by TMA
+    reduction (``tiles.dq_reduce``), for full attention with q's heads (no mask, no GQA), no
+    Geo-RoPE to undo on dq, and not under ``torch.use_deterministic_algorithms`` (the
+    reduction's order of adds is not fixed); else None (the dQ kernel runs)."""
+    if (tiles.dq_reduce and geometry is None and groups is None and k.shape[2] == q.shape[2]
+            and not torch.are_deterministic_algorithms_enabled()):
+        return torch.zeros(q.shape, dtype=torch.float32, device=q.device)
+    return None
 
 
 def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tensor,
@@ -126,10 +139,15 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
 
         m, n = tiles.dkdv_block_m, tiles.dkdv_block_n // tiles.parts
         rest, kw = args(tiles.dkdv_block_n, tiles.dkdv_block_m, True)
+        dq_sum = _dq_sum(tiles, q, k, geometry, groups)
         attention_bwd_dkdv_kernel[(cdiv(S, tiles.dkdv_block_n), H_kv, B)](
             *(token_descriptor(x, n) for x in (k, v, dk, dv)),
-            token_descriptor(q, m), token_descriptor(dout, m), *rest,
-            STAGES=tiles.dkdv_stages, num_warps=tiles.dkdv_warps, **kw)
+            token_descriptor(q, m), token_descriptor(dout, m),
+            None if dq_sum is None else token_descriptor(dq_sum, m), *rest,
+            STAGES=tiles.dkdv_stages, DQ_REDUCE=dq_sum is not None,
+            num_warps=tiles.dkdv_warps, **kw)
+        if dq_sum is not None:
+            return dq.copy_(dq_sum), dk, dv
         m, n = tiles.dq_block_m // tiles.parts, tiles.dq_block_n
         rest, kw = args(tiles.dq_block_m, tiles.dq_block_n, False)
         attention_bwd_dq_kernel[(cdiv(S, tiles.dq_block_m), H, B)](

@@ -58,6 +58,10 @@ class GluonBackwardTiles:
     delta_rows: int     # queries per program of the stats kernel (lse2, delta)
     producer_regs: int  # ws: registers per thread of the producer warpgroup (setmaxnreg)
     consumer_regs: int  # ws: registers per thread of each consumer warpgroup (setmaxnreg)
+    # ws, full attention: the dK/dV kernel adds each step's dQ into a float32 buffer by TMA
+    # reduction and no dQ kernel runs (not deterministic: under
+    # ``torch.use_deterministic_algorithms`` the launcher runs the dQ kernel instead)
+    dq_reduce: bool = False
 
     @property
     def parts(self) -> int:
@@ -83,8 +87,12 @@ class GluonBackwardTiles:
         return maxnreg(self.producer_regs, self.consumer_regs, self.parts)
 
     def dkdv_smem_bytes(self, D: int, itemsize: int) -> int:
-        """Shared memory of the dK/dV kernel's tiles: K, V, the Q/dO ring (barriers aside)."""
-        return 2 * (self.dkdv_block_n + self.dkdv_stages * self.dkdv_block_m) * D * itemsize
+        """Shared memory of the dK/dV kernel's tiles: K, V, the Q/dO ring, with ``dq_reduce``
+        a dS^T tile and a float32 dQ box per part (barriers aside)."""
+        tiles = 2 * (self.dkdv_block_n + self.dkdv_stages * self.dkdv_block_m) * D * itemsize
+        if self.dq_reduce:
+            tiles += self.dkdv_block_m * (self.dkdv_block_n * itemsize + self.parts * D * 4)
+        return tiles
 
     def dq_smem_bytes(self, D: int, itemsize: int) -> int:
         """Shared memory of the dQ kernel's tiles: Q, dO, the K and V rings (barriers aside)."""
@@ -98,6 +106,8 @@ class GluonBackwardTiles:
         assert self.dkdv_block_n % (ROWS_PER_WARPGROUP * self.parts) == 0, self
         assert self.dq_block_m % (ROWS_PER_WARPGROUP * self.parts) == 0, self
         assert max(self.dkdv_warps, self.dq_warps) <= _MAX_WARPS, self
+        # at D 128 the step's extra dQ accumulator spills and serialises the wgmmas (sm_90)
+        assert not self.dq_reduce or (self.kernel == "ws" and D == 64), self
         if self.kernel == "ws":
             assert self.dkdv_block_n == self.dq_block_m == 128, self
             assert self.consumer_regs <= 255 and self.consumer_regs % 8 == 0, self
@@ -120,7 +130,8 @@ def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws"
     faster on sm_90 than 32 queries per step without spills). dQ: 128 queries per program, 64
     keys per step at D 128 (128 spill there when S is not a multiple of 16) and 128 at D 64.
     Both rings: 3 slots for ws at D 128 (measured faster than 2 on sm_90 at B 8, H 40, S 3600;
-    160 KiB of shared memory per kernel), else 2.
+    160 KiB of shared memory per kernel), else 2. ``dq_reduce`` off: the tune tool
+    (``benchmarks/tune_attention_gluon_backward.py``) times it against the dQ kernel.
     """
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     assert kernel in BACKWARD_KERNELS, kernel

@@ -13,6 +13,8 @@ from .._launch import MAX_GRID_YZ, tma_addressable
 __all__ = ["GL_DTYPES", "supported", "check_tokens", "token_descriptor"]
 
 GL_DTYPES = {torch.bfloat16: gl.bfloat16, torch.float16: gl.float16}
+# The float32 accumulator the backward's dK/dV kernel may reduce dQ into (never a token).
+_DESCRIPTOR_DTYPES = {**GL_DTYPES, torch.float32: gl.float32}
 
 
 def supported(q: torch.Tensor) -> bool:
@@ -40,7 +42,8 @@ def check_tokens(q, k, v, softmax_scale: float) -> None:
 
 
 def token_descriptor(x: torch.Tensor, rows: int) -> TensorDescriptor:
-    """4-D descriptor of a ``(B, S, H, D)`` tensor with boxes ``[1, rows, 1, D]``."""
+    """4-D descriptor of a ``(B, S, H, D)`` tensor (16-bit tokens, or a float32 accumulator)
+    with boxes ``[1, rows, 1, D]``."""
     box = [1, rows, 1, x.shape[-1]]
-    layout = gl.NVMMASharedLayout.get_default_for(box, GL_DTYPES[x.dtype])
+    layout = gl.NVMMASharedLayout.get_default_for(box, _DESCRIPTOR_DTYPES[x.dtype])
     return TensorDescriptor(x, list(x.shape), list(x.stride()), box, layout)
