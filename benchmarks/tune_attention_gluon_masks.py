@@ -6,8 +6,9 @@ FlexAttention on an sm_90 GPU, and print the table.
 At the shapes of ``benchmarks/bench_attention_masks.py`` (bf16, H 40 / H_kv 8, D 128; views:
 B 8, 3 x 1200 tokens, each view attending to itself and the next; view halves: the same
 tokens in 6 groups of 600 at half density; causal frames: B 1, 8 x 3600 tokens,
-block-causal; frame chunks: the same tokens, 2 chunks of 4 frames at half density), the launchers called directly (no autograd, no Geo-RoPE): the forward
-alone and the forward followed by the backward from its out and lse, masked and full. Each
+block-causal; frame chunks: the same tokens, 2 chunks of 4 frames at half density), the
+launchers called directly (no autograd, no Geo-RoPE): the forward alone and the forward
+followed by the backward from its out and lse, masked and full. Each
 masked row gives its time over its own kernels' full time (the mask's density is the ideal)
 and FlexAttention's time (compiled, the equivalent block mask, through autograd) over its own;
 each Gluon row the largest difference of its outputs to the Triton kernels', relative to

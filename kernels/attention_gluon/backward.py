@@ -174,7 +174,7 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
     dv_desc = out_descs[1]
     if DQ_REDUCE:
         gl.static_assert(KV_GROUP == 1 and not HAS_MASK and not HAS_ROPE,
-                         "dQ reduction: full attention of rotated or plain tokens only")
+                         "dQ reduction: one query head per kv head, no mask, no Geo-RoPE")
         red = (out_descs[3][0].index(c), out_descs[3][1].index(c), out_descs[2], h,
                softmax_scale)
     else:

@@ -5,9 +5,10 @@ Three launches: the row statistics (``.backward_stats``: lse2, delta, padded, pe
 then dK/dV and dQ (``.backward``), each with the block map of its own tile under a group mask
 (``..attention.blocks``); with the tiles' ``dq_reduce`` (full attention, not under
 ``torch.use_deterministic_algorithms``) the dK/dV kernel also sums dQ into a float32 buffer by
-TMA reductions and no dQ kernel runs. The gradients match ``..attention.launch.attention_backward``:
-``(dq, dk, dv)`` contiguous, shapes of q, k, v (GQA: k, v with ``H_kv`` heads), in the tokens'
-dtype, with geometry with respect to the unrotated q and k (the epilogues turn dq and dk back).
+TMA reductions and no dQ kernel runs. The gradients match
+``..attention.launch.attention_backward``: ``(dq, dk, dv)`` contiguous, shapes of q, k, v
+(GQA: k, v with ``H_kv`` heads), in the tokens' dtype, with geometry with respect to the
+unrotated q and k (the epilogues turn dq and dk back).
 """
 from __future__ import annotations
 
