@@ -57,15 +57,14 @@ gradients with respect to the unrotated q and k: no rotation pass over dq and dk
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
-from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared, mbarrier, tma,
-                                                              warpgroup_mma,
+from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgroup_mma,
                                                               warpgroup_mma_wait)
 
 from .backward_dq import dq_part
-from .backward_ring import (allocate, feed, grads_out, release, stats_cols, stats_rows,
-                            walk_block, walk_of)
+from .backward_ring import (allocate, dq_add, dq_issue, feed, grads_out, release, stats_cols,
+                            stats_rows, walk_block, walk_of)
 from .masks import mask_tile, mask_tile_with, row_lists, tile_entries
-from .tile_ops import box_tile, issue_nt, mma_layout, operand, tma_reduce_add
+from .tile_ops import box_tile, issue_nt, mma_layout, operand
 
 __all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
 
@@ -132,15 +131,7 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     dv = warpgroup_mma(pt_op, box_tile(g_box), dv, is_async=True)
     dk = warpgroup_mma(dst_op, box_tile(q_box), dk, is_async=True)
     if DQ_REDUCE:
-        # dQ = dS K with dS^T through shared memory (a wgmma's A in registers cannot be
-        # transposed); its accumulator starts from zero each step: the sum is in global memory
-        ds_tile, dq_box, dq_desc, h, c = red
-        HEAD_DIM: gl.constexpr = k.shape[1]
-        ds_tile.store(dst.to(q_ring.dtype))
-        fence_async_shared()
-        dq = warpgroup_mma(ds_tile.permute((1, 0)), k,
-                           gl.zeros([BLOCK_M, HEAD_DIM], gl.float32, kv_layout),
-                           use_acc=False, is_async=True)
+        dq = dq_issue(dst, k, red, kv_layout)
     if KV_GROUP == 1 and not HAS_MASK:
         lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
     else:
@@ -148,10 +139,7 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     if DQ_REDUCE:
         dk, dv, dq, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, dq, pt_op, dst_op])
         release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
-        tma.store_wait(0)  # the previous step's reduction has read the box
-        box_tile(dq_box).store(dq * c)
-        fence_async_shared()
-        tma_reduce_add(dq_desc, [b, j * BLOCK_M, h, 0], dq_box)
+        dq_add(dq, red, b, j)
     else:
         dk, dv, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, pt_op, dst_op])
         release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
