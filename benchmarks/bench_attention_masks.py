@@ -127,16 +127,20 @@ def _shape_cases(device, name, B, G, L, H, H_kv, D, dtype, allowed_groups, causa
     return out
 
 
+# The full shapes (module docstring), H 40 / H_kv 8, D 128: (name, B, G, L, allowed groups,
+# block-causal), also timed at the launchers by ``benchmarks/tune_attention_gluon_masks.py``.
+MASK_SHAPES = (("views", 8, 3, 1200, _NEIGHBOURS, False),
+               ("view halves", 8, 6, 600, _view_halves(), False),
+               ("causal frames", 1, 8, 3600, torch.ones(8, 8, dtype=torch.bool).tril(), True),
+               ("frame chunks", 1, 8, 3600, _frame_chunks(), False))
+
+
 def cases(device: torch.device, quick: bool) -> list[Case]:
-    causal8 = torch.ones(8, 8, dtype=torch.bool).tril()
     if quick:
         dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
         return (_shape_cases(device, "views", 1, 3, 32, 4, 2, 32, dtype, _NEIGHBOURS, False)
                 + _shape_cases(device, "causal frames", 1, 3, 32, 4, 2, 32, dtype,
                                torch.ones(3, 3, dtype=torch.bool).tril(), True))
-    return (_shape_cases(device, "views", 8, 3, 1200, 40, 8, 128, torch.bfloat16, _NEIGHBOURS,
-                         False)
-            + _shape_cases(device, "view halves", 8, 6, 600, 40, 8, 128, torch.bfloat16,
-                           _view_halves(), False)
-            + _shape_cases(device, "causal frames", 1, 8, 3600, 40, 8, 128, torch.bfloat16,
-                           causal8, True))
+    return [case for name, B, G, L, allowed, causal in MASK_SHAPES
+            for case in _shape_cases(device, name, B, G, L, 40, 8, 128, torch.bfloat16,
+                                     allowed, causal)]

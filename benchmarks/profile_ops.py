@@ -28,7 +28,7 @@ from torch.profiler import ProfilerActivity, profile
 from triton.runtime.jit import JITFunction
 from triton.testing import do_bench
 
-from benchmarks import bench_geo_rope, bench_relation_loss
+from benchmarks import bench_cross_view_attention, bench_geo_rope, bench_relation_loss
 
 
 def _relation_targets(device):
@@ -129,34 +129,18 @@ def _gluon_backward_targets(device):
 
 def _auto_rope_targets(device):
     """Forward+backward through autograd at the cross-view benchmark's two head dims (3 views,
-    bf16): ``auto`` with Geo-RoPE and SDPA cuDNN without it, as ``bench_cross_view_attention``
-    times them: which kernels carry the difference (the rotation's passes, copies)."""
-    from paiworld import geo_rope_frequencies, ops
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-
+    bf16): its peers ``auto`` with Geo-RoPE and SDPA cuDNN without it: which kernels carry the
+    difference (the rotation's passes, copies)."""
     out = {}
     for B, S, H, D in ((8, 3600, 40, 128), (16, 3072, 16, 64)):
-        q, k, v = (torch.randn(B, S, H, D, device=device, dtype=torch.bfloat16,
-                               requires_grad=True) for _ in range(3))
+        q, k, geo = bench_geo_rope._inputs(B, 3, S // 3, H, D, torch.bfloat16, device, False)
+        q, k, v = (x.requires_grad_() for x in (q, k, torch.randn_like(q)))
         dout = torch.randn_like(q)
-        rays = torch.nn.functional.normalize(torch.randn(B, S, 3, device=device), dim=-1)
-        pose = torch.randn(B, 3, 12, device=device)
-        rf, pf = geo_rope_frequencies(D, device=device)
-
-        def auto(q=q, k=k, v=v, dout=dout, geo=(rays, pose, rf, pf)):
-            o = ops.cross_view_attention(q, k, v, num_views=3, rays=geo[0], pose=geo[1],
-                                         ray_freqs=geo[2], pose_freqs=geo[3])
-            return torch.autograd.grad(o, (q, k, v), dout)
-
-        def cudnn(q=q, k=k, v=v, dout=dout):
-            with sdpa_kernel([SDPBackend.CUDNN_ATTENTION]):
-                o = torch.nn.functional.scaled_dot_product_attention(
-                    q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)).transpose(1, 2)
-            return torch.autograd.grad(o, (q, k, v), dout)
-
-        shape = f"B{B} H{H} S{S} D{D}"
-        out[f"auto + Geo-RoPE fwd+bwd {shape}"] = auto
-        out[f"sdpa cudnn (no rope) fwd+bwd {shape}"] = cudnn
+        peers = bench_cross_view_attention._peers(device, 3, geo)
+        for name in ("auto + Geo-RoPE", "sdpa cudnn (no rope)"):
+            def fwd_bwd(fn=peers[name], q=q, k=k, v=v, dout=dout):
+                return torch.autograd.grad(fn(q, k, v), (q, k, v), dout)
+            out[f"{name} fwd+bwd B{B} H{H} S{S} D{D}"] = fwd_bwd
     return out
 
 

@@ -25,16 +25,15 @@ import dataclasses
 
 import torch
 
-from benchmarks.bench_attention_masks import _NEIGHBOURS, _flex, _frame_chunks, _view_halves
+from benchmarks.bench_attention_masks import MASK_SHAPES, _flex
 from benchmarks.harness import relative_difference, time_ms
 from paiworld.kernels._target import target_of
 from paiworld.kernels.attention import launch as triton_launch
 from paiworld.kernels.attention.tiles import attention_tiles
 
 H, H_KV, D = 40, 8, 128
-SHAPES = (("views", 8, 3, 1200, _NEIGHBOURS), ("view halves", 8, 6, 600, _view_halves()),
-          ("causal frames", 1, 8, 3600, torch.ones(8, 8, dtype=torch.bool).tril()),
-          ("frame chunks", 1, 8, 3600, _frame_chunks()))
+# (name, B, G, L, allowed groups): the masks benchmark's shapes, causal frames by their table
+SHAPES = tuple(shape[:5] for shape in MASK_SHAPES)
 
 
 def _triton_runs(q, k, v, dout, scale, groups):

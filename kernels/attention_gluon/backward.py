@@ -97,14 +97,15 @@ def _next_stats(stats, g, i, walk, BLOCK_M: gl.constexpr, layout: gl.constexpr,
 def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, walk, n_items,
                groups, row0, red, PAIRS: gl.constexpr, SPAN: gl.constexpr,
                KV_GROUP: gl.constexpr, HAS_MASK: gl.constexpr, PRODUCER: gl.constexpr,
-               DQ_REDUCE: gl.constexpr, st_layout: gl.constexpr, kv_layout: gl.constexpr):
+               st_layout: gl.constexpr, kv_layout: gl.constexpr):
     """Item ``t`` of the walk (position ``i`` of query head ``g``, query block ``j``; its
     ``lse2``, ``delta`` given), then its slot released; returns dK, dV and the next item's
     stats, loaded while the accumulating wgmmas run (``stats``: the rows of head ``g``, with
     ``S_PAD`` beside a GQA or masked walk). ``PAIRS``: p = 0 where the group mask ``groups``
-    (``(table, GROUP_L, G)``) forbids the pair of key ``row0 ..`` and query. ``DQ_REDUCE``:
-    also ``c dS K`` of these keys, added to the float32 dQ of query head ``h`` by a TMA
-    reduction (``red``: ``(dS^T tile, dQ box, dQ descriptor, h, c)``)."""
+    (``(table, GROUP_L, G)``) forbids the pair of key ``row0 ..`` and query. ``red``: empty,
+    or for the dQ reduction ``(dS^T tile, dQ box, dQ descriptor, h, c)``: also ``c dS K`` of
+    these keys, added to the float32 dQ of query head ``h`` by a TMA reduction."""
+    DQ_REDUCE: gl.constexpr = len(red) > 0
     descs, rings, ready, empty = io
     q_ring, g_ring = rings
     STAGES: gl.constexpr = q_ring.shape[0]
@@ -166,7 +167,7 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
         red = (out_descs[3][0].index(c), out_descs[3][1].index(c), out_descs[2], h,
                softmax_scale)
     else:
-        red = out_descs
+        red = ()
     ROWS: gl.constexpr = k_boxes.shape[2]
     HEAD_DIM: gl.constexpr = k_boxes.shape[4]
     BLOCK_M: gl.constexpr = io[1][0].shape[2]
@@ -199,8 +200,7 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
             dk, dv, lse2, delta = _dkdv_step(t, 0, t, t, box_tile(k_box), box_tile(v_box), dk,
                                              dv, lse2, delta, qk_scale, stats, io, b, walk,
                                              n_items, groups, row0, red, False, SPAN, KV_GROUP,
-                                             HAS_MASK, PRODUCER, DQ_REDUCE, st_layout,
-                                             kv_layout)
+                                             HAS_MASK, PRODUCER, st_layout, kv_layout)
     else:
         for g in range(KV_GROUP):
             # the rows of query head g; with a mask: the fully allowed blocks (positions
@@ -210,15 +210,15 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
                 dk, dv, lse2, delta = _dkdv_step(
                     g * n_per + i, g, i, walk_block(i, walk, HAS_MASK), box_tile(k_box),
                     box_tile(v_box), dk, dv, lse2, delta, qk_scale, stats, io, b, walk, n_items,
-                    groups, row0, red, False, SPAN, KV_GROUP, HAS_MASK, PRODUCER, False,
-                    st_layout, kv_layout)
+                    groups, row0, (), False, SPAN, KV_GROUP, HAS_MASK, PRODUCER, st_layout,
+                    kv_layout)
             if HAS_MASK:
                 for i in range(n_every, n_per):
                     dk, dv, lse2, delta = _dkdv_step(
                         g * n_per + i, g, i, walk_block(i, walk, HAS_MASK), box_tile(k_box),
                         box_tile(v_box), dk, dv, lse2, delta, qk_scale, stats, io, b, walk,
-                        n_items, groups, row0, red, True, SPAN, KV_GROUP, HAS_MASK, PRODUCER,
-                        False, st_layout, kv_layout)
+                        n_items, groups, row0, (), True, SPAN, KV_GROUP, HAS_MASK, PRODUCER,
+                        st_layout, kv_layout)
     grads_out((dv, dk * softmax_scale), (v_box, k_box), (dv_desc, dk_desc), b, row0, h, rope,
               1 if HAS_ROPE else -1, INTERLEAVED)
 
