@@ -31,15 +31,15 @@ from paiworld.kernels.attention.tiles import attention_tiles
 # name -> fields of the default ``GluonBackwardTiles`` replaced (``dataclasses.replace``).
 VARIANTS = {"": {}, " 3 stages": {"dkdv_stages": 3, "dq_stages": 3},
             " dq 128 keys": {"dq_block_n": 128}, " dq 64 keys": {"dq_block_n": 64}}
-# Variants at one head dim only: at D 64 the dK/dV step has the registers for 128 queries (its
-# sm_90 compile spills 64 B), which halves its barrier round trips per key block; and for dQ
-# summed by TMA reduction in the dK/dV kernel (no dQ kernel; ws only: the "pipelined" rows of
-# these variants are skipped).
-HEAD_DIM_VARIANTS = {64: {" dkdv 128 queries": {"dkdv_block_m": 128},
-                          " dkdv 128 queries 3 stages": {"dkdv_block_m": 128,
-                                                         "dkdv_stages": 3},
-                          " dq reduce": {"dq_reduce": True},
-                          " dq reduce 3 stages": {"dq_reduce": True, "dkdv_stages": 3}}}
+# Variants at one head dim only. At D 64 the default ws tiles sum dQ by TMA reduction in the
+# dK/dV kernel: against it the dQ kernel (the "pipelined" rows keep it), and the dK/dV step at
+# 128 queries with the dQ kernel (its sm_90 compile spills 64 B), which halves its barrier round
+# trips per key block.
+HEAD_DIM_VARIANTS = {64: {" dq kernel, 2 stages": {"dq_reduce": False, "dkdv_stages": 2},
+                          " dq reduce 2 stages": {"dkdv_stages": 2},
+                          " dkdv 128 queries, dq kernel": {"dkdv_block_m": 128,
+                                                           "dq_reduce": False,
+                                                           "dkdv_stages": 2}}}
 SHAPES = ((8, 3600, 40, 128), (16, 3072, 16, 64))
 
 
@@ -112,9 +112,14 @@ def main(argv=None) -> None:
         for mode in ("ws", "pipelined"):
             base = gluon_backward_tiles(D, q.dtype, S, mode)
             for name, fields in {**VARIANTS, **HEAD_DIM_VARIANTS.get(D, {})}.items():
-                if fields.get("dq_reduce") and mode != "ws":
+                if mode != "ws" and name in HEAD_DIM_VARIANTS.get(D, {}):
                     continue
                 tiles = dataclasses.replace(base, **fields)
+                try:
+                    tiles.check(D, q.element_size())
+                except AssertionError:  # over the shared memory or registers of sm_90
+                    print(f"B{B} S{S} H{H} D{D} {mode + name}: tiles do not fit, skipped")
+                    continue
 
                 def gluon_bwd(tiles=tiles):
                     return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)

@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from paiworld import reference
+from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 from paiworld.reference.cross_view_attention import token_mask
 from tests.utils import (assert_flash_close, hopper_only, poison_allocator, random_geometry,
                          sm90_compile_lines)
@@ -31,7 +32,6 @@ KERNELS = ("ws", "pipelined")
 def _backward(dout, q, k, v, out, lse, scale, dlse=None, kernel="ws", geometry=None,
               groups=None, **tiles):
     from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
-    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
     B, S, H, D = q.shape
     policy = dataclasses.replace(gluon_backward_tiles(D, q.dtype, S, kernel),
@@ -205,7 +205,7 @@ def test_gluon_backward_geo_rope_matches_the_rotation_pass():
 VARIANTS = {
     "stages1": dict(dkdv_stages=1, dq_stages=1),
     "stages3": dict(dkdv_stages=3, dq_stages=3),
-    "narrow": dict(dkdv_block_m=32, dq_block_n=64),
+    "narrow": dict(dkdv_block_m=32, dq_block_n=64, dq_reduce=False),
 }
 
 
@@ -241,7 +241,9 @@ def test_gluon_backward_strided_inputs(D, kernel):
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_gluon_backward_poisoned_outputs_are_all_written(kernel):
     """dq, dk, dv come from torch.empty on NaN-poisoned memory: every element, the rows of the
-    last (partial) tiles included, is written and finite; two runs agree bit for bit."""
+    last (partial) tiles included, is written and finite; two runs agree bit for bit (dq too
+    where the dK/dV kernel does not sum it by TMA reduction, whose order of adds is not
+    fixed)."""
     for B, S, H, D in ((3, 77, 2, 128), (2, 200, 3, 64), (1, 129, 1, 128)):
         q, k, v, dout = _tokens(B, S, H, D, torch.bfloat16)
         out, lse = _attention(q, k, v, D ** -0.5, upcast=True)
@@ -252,7 +254,9 @@ def test_gluon_backward_poisoned_outputs_are_all_written(kernel):
             assert bool(torch.isfinite(grad).all()), f"B{B} S{S}: {name} not all written"
         poison_allocator("cuda")
         again = _backward(dout, q, k, v, out, lse, D ** -0.5, kernel=kernel)
-        assert all(torch.equal(a, b) for a, b in zip(first, again)), "not deterministic"
+        reduces = gluon_backward_tiles(D, q.dtype, S, kernel).dq_reduce
+        for name, a, b in list(zip(("dq", "dk", "dv"), first, again))[reduces:]:
+            assert torch.equal(a, b), f"B{B} S{S}: {name} not deterministic"
 
 
 # D 64 shapes of every tail kind for the dQ reduction (ws tiles with ``dq_reduce``).
@@ -276,12 +280,12 @@ def test_gluon_backward_dq_reduce_parity(shape, stages):
 @hopper_only
 def test_gluon_backward_dq_reduce_yields_to_deterministic_mode():
     """Under ``torch.use_deterministic_algorithms`` the dQ reduction's tiles run the dQ
-    kernel: the gradients equal the default tiles' bit for bit, run after run."""
+    kernel: the gradients equal the dQ kernel's tiles' bit for bit, run after run."""
     B, S, H, D = 2, 700, 2, 64
     q, k, v, dout = _tokens(B, S, H, D, torch.bfloat16)
     out, lse = _attention(q, k, v, D ** -0.5, upcast=True)
     out, lse = out.to(q.dtype).contiguous(), lse.float().contiguous()
-    want = _backward(dout, q, k, v, out, lse, D ** -0.5)
+    want = _backward(dout, q, k, v, out, lse, D ** -0.5, dq_reduce=False)
     previous = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True)
     try:
@@ -297,19 +301,20 @@ def test_gluon_backward_dq_reduce_yields_to_deterministic_mode():
 
 
 def test_gluon_backward_dq_reduce_tiles_are_checked():
-    """The dQ reduction is a warp-specialised D 64 option, its shared memory counted: a dS^T
-    tile (16-bit) and a float32 dQ box per part beside K, V and the ring."""
-    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
-
-    base = gluon_backward_tiles(64, torch.bfloat16, 3600)
-    reduce = dataclasses.replace(base, dq_reduce=True)
-    reduce.check(64, 2)
+    """The dQ reduction is the warp-specialised D 64 default, its shared memory counted: a dS^T
+    tile (16-bit) and a float32 dQ box per part beside K, V and the ring; its dQ product needs
+    steps of a multiple of 64 queries (the wgmma's M)."""
+    reduce = gluon_backward_tiles(64, torch.bfloat16, 3600)
+    assert reduce.dq_reduce, reduce
+    base = dataclasses.replace(reduce, dq_reduce=False)
+    base.check(64, 2)
     extra = reduce.dkdv_smem_bytes(64, 2) - base.dkdv_smem_bytes(64, 2)
     assert extra == 64 * 128 * 2 + 2 * 64 * 64 * 4, extra
     for tiles, D in ((dataclasses.replace(gluon_backward_tiles(128, torch.bfloat16, 3600),
                                           dq_reduce=True, dkdv_stages=2), 128),
                      (dataclasses.replace(gluon_backward_tiles(64, torch.bfloat16, 3600,
-                                                               "pipelined"), dq_reduce=True), 64)):
+                                                               "pipelined"), dq_reduce=True), 64),
+                     (dataclasses.replace(reduce, dkdv_block_m=32), 64)):
         with pytest.raises(AssertionError):
             tiles.check(D, 2)
 

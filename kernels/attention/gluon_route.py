@@ -10,10 +10,13 @@ faster than it at D 64 and 128 (``benchmarks/bench_cross_view_attention.py``: "g
 Geo-RoPE" against "triton fused + Geo-RoPE"). For a backward the pass stays: the variant that
 also stores the rotated Q tiles measured slower than it at D 128 (the same benchmark's two
 "gluon fwd+bwd" rows).
-Backward: the same tokens and masks at a head dim of ``BACKWARD_HEAD_DIMS``: at D 64 the
-Triton backward of full attention is as fast (``benchmarks/tune_attention_gluon_backward.py``).
-With a group mask or GQA the Gluon kernels measured faster than the Triton ones forward and
-backward (``benchmarks/tune_attention_gluon_masks.py``; numbers in ``benchmarks/results/``).
+Backward: the same tokens and masks at a head dim of ``BACKWARD_HEAD_DIMS``; at one of
+``REDUCING_HEAD_DIMS`` only full attention with q's heads, no Geo-RoPE and not under
+``torch.use_deterministic_algorithms``: the calls whose dQ the dK/dV kernel sums by TMA
+reduction, which measured faster than the Triton backward there, while with the dQ kernel the
+Triton backward is as fast (``benchmarks/tune_attention_gluon_backward.py``). With a group mask
+or GQA the Gluon kernels measured faster than the Triton ones forward and backward at D 128
+(``benchmarks/tune_attention_gluon_masks.py``; numbers in ``benchmarks/results/``).
 Both return what the Triton launchers return, so either side can pair with the other. Other
 devices never import Gluon: the predicates answer False before any import.
 """
@@ -25,10 +28,12 @@ from .._launch import tma_addressable
 
 __all__ = ["forward_reads", "backward_reads", "rotates_q", "forward", "backward"]
 
-# The head dims at which the Gluon forward may rotate Q itself, and those the Gluon backward
-# takes (module docstring).
+# The head dims at which the Gluon forward may rotate Q itself, those at which the Gluon
+# backward takes every call it reads, and those at which it takes the calls its dQ reduction
+# serves (module docstring).
 ROTATING_HEAD_DIMS = (64, 128)
 BACKWARD_HEAD_DIMS = (128,)
+REDUCING_HEAD_DIMS = (64,)
 
 
 def forward_reads(q, k, v) -> bool:
@@ -42,10 +47,15 @@ def forward_reads(q, k, v) -> bool:
     return supported(q) and tma_addressable(k) and tma_addressable(v)
 
 
-def backward_reads(dout, q, k, v, out) -> bool:
-    """The Gluon backward takes these tensors: what the forward reads at a head dim of
-    ``BACKWARD_HEAD_DIMS``, dout and out TMA-addressable too."""
-    return (q.shape[-1] in BACKWARD_HEAD_DIMS and forward_reads(q, k, v)
+def backward_reads(dout, q, k, v, out, plain: bool) -> bool:
+    """The Gluon backward takes these tensors: what the forward reads, dout and out
+    TMA-addressable too, at a head dim of ``BACKWARD_HEAD_DIMS``, or of ``REDUCING_HEAD_DIMS``
+    where the call is ``plain`` (no Geo-RoPE, no mask), k has q's heads and the algorithms
+    need not be deterministic."""
+    D = q.shape[-1]
+    reduces = (D in REDUCING_HEAD_DIMS and plain and k.shape[2] == q.shape[2]
+               and not torch.are_deterministic_algorithms_enabled())
+    return ((D in BACKWARD_HEAD_DIMS or reduces) and forward_reads(q, k, v)
             and tma_addressable(dout) and tma_addressable(out))
 
 

@@ -108,6 +108,7 @@ class GluonBackwardTiles:
         assert max(self.dkdv_warps, self.dq_warps) <= _MAX_WARPS, self
         # at D 128 the step's extra dQ accumulator spills and serialises the wgmmas (sm_90)
         assert not self.dq_reduce or (self.kernel == "ws" and D == 64), self
+        assert not self.dq_reduce or self.dkdv_block_m % 64 == 0, self  # the dQ wgmma's M
         if self.kernel == "ws":
             assert self.dkdv_block_n == self.dq_block_m == 128, self
             assert self.consumer_regs <= 255 and self.consumer_regs % 8 == 0, self
@@ -130,17 +131,20 @@ def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws"
     faster on sm_90 than 32 queries per step without spills). dQ: 128 queries per program, 64
     keys per step at D 128 (128 spill there when S is not a multiple of 16) and 128 at D 64.
     Both rings: 3 slots for ws at D 128 (measured faster than 2 on sm_90 at B 8, H 40, S 3600;
-    160 KiB of shared memory per kernel), else 2. ``dq_reduce`` off: the tune tool
-    (``benchmarks/tune_attention_gluon_backward.py``) times it against the dQ kernel.
+    160 KiB of shared memory per kernel), else 2. ``dq_reduce`` for ws at D 64, with 3 dK/dV
+    slots: dQ summed in the dK/dV kernel measured faster than the dQ kernel on sm_90 at B 16,
+    H 16, S 3072 (``benchmarks/tune_attention_gluon_backward.py``); the launcher runs the dQ
+    kernel where the reduction does not apply.
     """
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     assert kernel in BACKWARD_KERNELS, kernel
     dq_n = 64 if D == 128 else 128
     stages = 3 if kernel == "ws" and D == 128 else 2
+    reduce = kernel == "ws" and D == 64
     producer, consumer = register_split(2)
     tiles = GluonBackwardTiles(
         kernel=kernel, dkdv_block_n=128, dkdv_block_m=64,
-        dkdv_stages=stages, dq_block_m=128, dq_block_n=dq_n, dq_stages=stages,
-        delta_rows=64, producer_regs=producer, consumer_regs=consumer)
+        dkdv_stages=3 if reduce else stages, dq_block_m=128, dq_block_n=dq_n, dq_stages=stages,
+        delta_rows=64, producer_regs=producer, consumer_regs=consumer, dq_reduce=reduce)
     tiles.check(D, dtype.itemsize)
     return tiles
