@@ -25,7 +25,7 @@ import functools
 import torch
 import torch.nn.functional as F
 
-from benchmarks.harness import Case, dtype_name
+from benchmarks.harness import Case, compiled_flex_attention, dtype_name
 from paiworld import ops
 from paiworld.reference.cross_view_attention import token_mask
 
@@ -52,7 +52,7 @@ def _frame_chunks() -> torch.Tensor:
 
 def _flex(group_size: int, allowed_groups: torch.Tensor, S: int, device):
     """FlexAttention with the block mask of ``allowed_groups (G, G)``, compiled."""
-    from torch.nn.attention.flex_attention import create_block_mask, flex_attention
+    from torch.nn.attention.flex_attention import create_block_mask
 
     table = allowed_groups.to(device)
 
@@ -60,7 +60,7 @@ def _flex(group_size: int, allowed_groups: torch.Tensor, S: int, device):
         return table[q_idx // group_size, kv_idx // group_size]
 
     block_mask = create_block_mask(mask_mod, None, None, S, S, device=device)
-    compiled = torch.compile(flex_attention, dynamic=False)
+    compiled = compiled_flex_attention()
 
     def run(q, k, v):
         return compiled(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 import paiworld
-from benchmarks.harness import Case, dtype_name
+from benchmarks.harness import Case, compiled_flex_attention, dtype_name
 from paiworld import ops, reference
 
 
@@ -44,9 +44,7 @@ def _sdpa(backend):
 
 
 def _flex():
-    from torch.nn.attention.flex_attention import flex_attention
-
-    compiled = torch.compile(flex_attention, dynamic=False)
+    compiled = compiled_flex_attention()
 
     def run(q, k, v):
         return compiled(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)).transpose(1, 2)

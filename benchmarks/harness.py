@@ -106,6 +106,22 @@ def peak_extra_bytes(fn: Callable[[], Any], device: torch.device) -> float | Non
     return float(torch.cuda.max_memory_allocated(device) - before)
 
 
+def compiled_flex_attention() -> Callable[..., torch.Tensor]:
+    """``flex_attention`` compiled (static shapes) as a peer: ``fn(q, k, v, **kwargs)`` with
+    FlexAttention's arguments, q/k/v ``(B, H, S, D)``. Each shape, mask and grad mode is one
+    compile of ``flex_attention``, shared by every benchmark of the process: more than Dynamo's
+    default recompile limit, past which the call would run FlexAttention's eager path (every
+    score materialised). The calls raise the limit and fail rather than fall back."""
+    from torch.nn.attention.flex_attention import flex_attention
+
+    compiled = torch.compile(flex_attention, dynamic=False)
+
+    def run(q, k, v, **kwargs):
+        with torch._dynamo.config.patch(recompile_limit=64, fail_on_recompile_limit_hit=True):
+            return compiled(q, k, v, **kwargs)
+    return run
+
+
 def measure_ceilings(device: torch.device, quick: bool) -> dict:
     """Copy bandwidth (GB/s, read + write) and matmul rate (TFLOP/s) of ``device``."""
     if device.type == "cuda":

@@ -373,6 +373,33 @@ def test_gpu_sdpa_masks_empty_tokens(B, S, masked):
     _check_empty(B, S, torch.bfloat16, masked)
 
 
+def test_sdpa_route_flex_attention_compiles_per_shape(monkeypatch):
+    """Masks of 3, 6 and 8 groups over one length share the FlexAttention route's one compile
+    (forced, as on CUDA; CPU forward), each matching the reference; past Dynamo's recompile
+    limit the route raises an error naming it rather than run FlexAttention's eager path,
+    which materialises every score."""
+    from torch._dynamo.utils import counters
+
+    _flex_route(monkeypatch, force=True)
+    torch._dynamo.reset()
+    counters.clear()
+    B, S, H, D = 1, 240, 2, 16
+    q, k, v = (t.detach() for t in _tokens(B, S, H, 2, D, torch.float32))
+    for G in (3, 6, 8):
+        mask = _group_mask(1, G, batched=False, empty_row=False)
+        kwargs = dict(num_views=1, group_size=S // G, group_mask=mask)
+        got = ops.cross_view_attention(q, k, v, backend="sdpa", **kwargs)
+        want = reference.cross_view_attention(*(t.to(F64) for t in (q, k, v)), **kwargs)
+        assert_close(f"{G} groups", got, want, atol=1e-5)
+    assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
+    q, k, v = (t.detach() for t in _tokens(B, 2 * S, H, 2, D, torch.float32))
+    with torch._dynamo.config.patch(recompile_limit=1):
+        with pytest.raises(RuntimeError, match="recompile_limit"):
+            ops.cross_view_attention(q, k, v, backend="sdpa", num_views=1, group_size=S // 3,
+                                     group_mask=_group_mask(1, 6, batched=False,
+                                                            empty_row=False))
+
+
 def test_sdpa_route_flex_attention_under_compile(monkeypatch):
     """The FlexAttention route (forced, as on CUDA) traces in one graph under
     ``torch.compile`` (``aot_eager``: the CPU runs FlexAttention's eager path), the block

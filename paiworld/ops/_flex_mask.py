@@ -32,12 +32,24 @@ def uses_flex(q: torch.Tensor) -> bool:
 
 @functools.cache
 def _compiled_flex():
-    from torch.nn.attention.flex_attention import flex_attention
-
     # Built on first use (nothing compiles at import); one compile per shape, as static
     # shapes give FlexAttention its fixed tiles (a recompile with dynamic shapes can fail
-    # to build on the CPU).
-    return torch.compile(flex_attention, dynamic=False)
+    # to build on the CPU). A function of this module, so that its compiles are counted apart
+    # from other code compiling ``flex_attention`` in the same process.
+    return torch.compile(_attend, dynamic=False)
+
+
+def _attend(q, k, v, block_mask, scale, enable_gqa):
+    from torch.nn.attention.flex_attention import flex_attention
+
+    return flex_attention(q, k, v, block_mask=block_mask, scale=scale, enable_gqa=enable_gqa)
+
+
+def _table_side(G: int) -> int:
+    """The side of the padded group table: a power of two of at least 8, so that masks of up
+    to that many groups share one compile (the table's shape is part of the compile's key;
+    its values and the group size are not)."""
+    return max(8, 1 << (G - 1).bit_length())
 
 
 def group_block_mask(allowed: torch.Tensor, group_size: int, S: int):
@@ -47,17 +59,20 @@ def group_block_mask(allowed: torch.Tensor, group_size: int, S: int):
 
     from paiworld.kernels.attention.blocks import block_map  # imports Triton: on first use
 
-    G = allowed.shape[-1]
+    B_mask, G = allowed.shape[0], allowed.shape[-1]
     lists = block_map(allowed, group_size, S, BLOCK, BLOCK)  # (B or 1, n, 2, 1 + n)
     partial, full = (lists[:, None, :, kind] for kind in (1, 0))  # (B or 1, 1, n, 1 + n)
-    shared = allowed.shape[0] == 1
+    side = _table_side(G)
+    table = allowed.new_zeros((B_mask, side, side))
+    table[:, :G, :G] = allowed
+    # The group of every position FlexAttention may ask for: tail blocks pass indices up to
+    # the last block's end, which the clamp keeps inside the table (FlexAttention drops them).
+    n = lists.shape[1]
+    group_of = torch.clamp(torch.arange(n * BLOCK, device=allowed.device) // group_size,
+                           max=G - 1)
 
     def mask_mod(b, h, q_idx, kv_idx):
-        # Tail blocks pass indices past S; the clamp keeps the lookup inside the table (those
-        # positions are dropped by FlexAttention's own bounds).
-        qg = torch.clamp(q_idx // group_size, max=G - 1)
-        kg = torch.clamp(kv_idx // group_size, max=G - 1)
-        return allowed[0 if shared else b, qg, kg]
+        return table[0 if B_mask == 1 else b, group_of[q_idx], group_of[kv_idx]]
 
     return BlockMask.from_kv_blocks(
         partial[..., 0].contiguous(), partial[..., 1:].contiguous(),
@@ -73,7 +88,19 @@ def flex_group_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     ``(B, S, H, D)`` in q's dtype. Compiled (FlexAttention's eager path computes every
     score; on the CPU it has no backward)."""
     block_mask = group_block_mask(allowed, group_size, q.shape[1])
-    out = _compiled_flex()(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
-                           block_mask=block_mask, scale=softmax_scale,
-                           enable_gqa=k.shape[2] != q.shape[2])
+    args = (q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), block_mask,
+            softmax_scale, k.shape[2] != q.shape[2])
+    if torch.compiler.is_compiling():  # inside the caller's compile: traced into its graph
+        return _attend(*args).transpose(1, 2)
+    try:
+        # Past Dynamo's recompile limit the compiled call would fall back to FlexAttention's
+        # eager path, which materialises every score: an error instead.
+        with torch._dynamo.config.patch(fail_on_recompile_limit_hit=True):
+            out = _compiled_flex()(*args)
+    except torch._dynamo.exc.FailOnRecompileLimitHit as err:
+        raise RuntimeError(
+            "cross_view_attention(backend='sdpa') with a group mask: the FlexAttention route "
+            f"has been compiled for torch._dynamo.config.recompile_limit "
+            f"({torch._dynamo.config.recompile_limit}) shapes already; raise that limit, or "
+            "use backend='triton' (CUDA)") from err
     return out.transpose(1, 2)
