@@ -31,11 +31,14 @@ from paiworld.kernels.attention.tiles import attention_tiles
 # name -> fields of the default ``GluonBackwardTiles`` replaced (``dataclasses.replace``).
 VARIANTS = {"": {}, " 3 stages": {"dkdv_stages": 3, "dq_stages": 3},
             " dq 128 keys": {"dq_block_n": 128}, " dq 64 keys": {"dq_block_n": 64}}
-# Variants at one head dim only. At D 64 the default ws tiles sum dQ by TMA reduction in the
-# dK/dV kernel: against it the dQ kernel (the "pipelined" rows keep it), and the dK/dV step at
-# 128 queries with the dQ kernel (its sm_90 compile spills 64 B), which halves its barrier round
-# trips per key block.
-HEAD_DIM_VARIANTS = {64: {" dq kernel, 2 stages": {"dq_reduce": False, "dkdv_stages": 2},
+# Variants at one head dim only (ws; the "pipelined" rows keep the dQ kernel). At D 64 the
+# default ws tiles sum dQ by TMA reduction in the dK/dV kernel: against it the dQ kernel, and
+# the dK/dV step at 128 queries with the dQ kernel (its sm_90 compile spills 64 B), which halves
+# its barrier round trips per key block. At D 128 the reduction against the default dQ kernel
+# (its sm_90 compile spills 8 B at 2 slots, 28 B at 3).
+HEAD_DIM_VARIANTS = {128: {" dq reduce": {"dq_reduce": True},
+                           " dq reduce 2 stages": {"dq_reduce": True, "dkdv_stages": 2}},
+                     64: {" dq kernel, 2 stages": {"dq_reduce": False, "dkdv_stages": 2},
                           " dq reduce 2 stages": {"dkdv_stages": 2},
                           " dkdv 128 queries, dq kernel": {"dkdv_block_m": 128,
                                                            "dq_reduce": False,

@@ -259,8 +259,9 @@ def test_gluon_backward_poisoned_outputs_are_all_written(kernel):
             assert torch.equal(a, b), f"B{B} S{S}: {name} not deterministic"
 
 
-# D 64 shapes of every tail kind for the dQ reduction (ws tiles with ``dq_reduce``).
-REDUCE_SHAPES = {name: shape for name, shape in SHAPES.items() if shape[3] == 64}
+# The dQ reduction (ws tiles with ``dq_reduce``) at every shape: one column chunk of dQ per
+# step at D 64, two at D 128.
+REDUCE_SHAPES = SHAPES
 
 
 @pytest.mark.gpu
@@ -301,22 +302,25 @@ def test_gluon_backward_dq_reduce_yields_to_deterministic_mode():
 
 
 def test_gluon_backward_dq_reduce_tiles_are_checked():
-    """The dQ reduction is the warp-specialised D 64 default, its shared memory counted: a dS^T
-    tile (16-bit) and a float32 dQ box per part beside K, V and the ring; its dQ product needs
-    steps of a multiple of 64 queries (the wgmma's M)."""
+    """The dQ reduction is the warp-specialised D 64 default and a D 128 option, its shared
+    memory counted: a dS^T tile (16-bit) and a float32 dQ box of 64 columns per part beside K,
+    V and the ring; its dQ product needs steps of a multiple of 64 queries (the wgmma's M) and
+    the ws kernel."""
     reduce = gluon_backward_tiles(64, torch.bfloat16, 3600)
     assert reduce.dq_reduce, reduce
-    base = dataclasses.replace(reduce, dq_reduce=False)
-    base.check(64, 2)
-    extra = reduce.dkdv_smem_bytes(64, 2) - base.dkdv_smem_bytes(64, 2)
-    assert extra == 64 * 128 * 2 + 2 * 64 * 64 * 4, extra
-    for tiles, D in ((dataclasses.replace(gluon_backward_tiles(128, torch.bfloat16, 3600),
-                                          dq_reduce=True, dkdv_stages=2), 128),
-                     (dataclasses.replace(gluon_backward_tiles(64, torch.bfloat16, 3600,
-                                                               "pipelined"), dq_reduce=True), 64),
-                     (dataclasses.replace(reduce, dkdv_block_m=32), 64)):
+    assert not gluon_backward_tiles(128, torch.bfloat16, 3600).dq_reduce
+    for D in (64, 128):
+        base = dataclasses.replace(gluon_backward_tiles(D, torch.bfloat16, 3600),
+                                   dq_reduce=False)
+        with_reduce = dataclasses.replace(base, dq_reduce=True)
+        with_reduce.check(D, 2)
+        extra = with_reduce.dkdv_smem_bytes(D, 2) - base.dkdv_smem_bytes(D, 2)
+        assert extra == 64 * 128 * 2 + 2 * 64 * 64 * 4, (D, extra)
+    for tiles in (dataclasses.replace(gluon_backward_tiles(64, torch.bfloat16, 3600,
+                                                           "pipelined"), dq_reduce=True),
+                  dataclasses.replace(reduce, dkdv_block_m=32)):
         with pytest.raises(AssertionError):
-            tiles.check(D, 2)
+            tiles.check(64, 2)
 
 
 # (B, S, H, H_kv, D, dtype): GQA ratios 2 and 8, odd S (partial tiles).
@@ -477,8 +481,9 @@ cases += [(m, d, S, r, g, gs, dt) for m in ("ws", "pipelined") for d in (64, 128
                                   (3600, 0, 1, 30, bf16), (3600, 0, 1, 12, fp16),
                                   (3600, 0, 1, 1200, bf16), (3600, 0, 2, 100, fp16),
                                   (3600, 1, 8, 300, bf16), (3600, 2, 2, 0, bf16))]
-# dQ summed by TMA reduction in the dK/dV kernel (no dQ kernel), at D 64
-cases += [("ws-reduce", 64, s, 0, 1, 0, dt) for s, dt in ((113, fp16), (3600, bf16))]
+# dQ summed by TMA reduction in the dK/dV kernel (no dQ kernel)
+cases += [("ws-reduce", d, s, 0, 1, 0, dt) for d in (64, 128)
+          for s, dt in ((113, fp16), (3600, bf16))]
 cases = cases[int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
 for kernel, D, S, rope, ratio, gs, dt in cases:
     q = torch.empty(1, S, 8, D, dtype=dt)
@@ -512,26 +517,33 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
 # around the barriers, outside the wgmma groups; 64 queries per step measured faster on sm_90
 # than 32 without spills. Any other spill, or a larger one, fails.
 _MASKED_DKDV_SPILL_BYTES = 256
+# The dQ reduction's dK/dV kernel at D 128 (a tile option, not the default) keeps a few
+# registers of loop state in local memory beside dK and dV (128 of its 240 registers) and the
+# 64-column dQ chunk; the tune tool times it against the dQ kernel as it compiles.
+_REDUCE_DKDV_SPILL_BYTES = 32
 
 
 def _spill_allowance(line: str) -> int:
-    _, D, *_, group, _, name = line.split(" regs ")[0].split()
-    masked_dkdv = D == "D128" and group != "0" and name == "attention_bwd_dkdv_kernel"
-    return _MASKED_DKDV_SPILL_BYTES if masked_dkdv else 0
+    kernel, D, *_, group, _, name = line.split(" regs ")[0].split()
+    if D != "D128" or name != "attention_bwd_dkdv_kernel":
+        return 0
+    if kernel == "ws-reduce":
+        return _REDUCE_DKDV_SPILL_BYTES
+    return _MASKED_DKDV_SPILL_BYTES if group != "0" else 0
 
 
 @pytest.mark.slow
 def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     """Every backward kernel with its default tiles at D 64 and 128 (both modes, with and
-    without Geo-RoPE, GQA, group masks; the dQ reduction at D 64) compiles for sm_90 (the
+    without Geo-RoPE, GQA, group masks; the dQ reduction) compiles for sm_90 (the
     stand-in driver of ``benchmarks.ptxas_report``, Triton's ptxas; nothing runs;
     ``sm90_compile_lines``):
     no register spills (but ``_spill_allowance``), no serialised or waited-on wgmma, shared memory
     within a block's 227 KiB."""
     # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x
     # 2 pair layouts, GQA / masks: 2 modes x 2 head dims x 8) x (stats, dK/dV, dQ), and the dQ
-    # reduction at 2 lengths x (stats, dK/dV)
-    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 2 * 2)
+    # reduction at 2 head dims x 2 lengths x (stats, dK/dV)
+    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 4 * 2)
     names = {line.split()[10] for line in lines}
     assert names == {"attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel",
                      "attention_bwd_dq_kernel"}, names

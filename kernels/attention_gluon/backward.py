@@ -61,8 +61,8 @@ from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgrou
                                                               warpgroup_mma_wait)
 
 from .backward_dq import dq_part
-from .backward_ring import (allocate, dq_add, dq_issue, feed, grads_out, release, stats_cols,
-                            stats_rows, walk_block, walk_of)
+from .backward_ring import (allocate, dq_add, dq_issue, ds_store, feed, grads_out, release,
+                            stats_cols, stats_rows, walk_block, walk_of)
 from .masks import mask_tile, mask_tile_with, row_lists, tile_entries
 from .tile_ops import box_tile, issue_nt, mma_layout, operand
 
@@ -106,6 +106,10 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     or for the dQ reduction ``(dS^T tile, dQ box, dQ descriptor, h, c)``: also ``c dS K`` of
     these keys, added to the float32 dQ of query head ``h`` by a TMA reduction."""
     DQ_REDUCE: gl.constexpr = len(red) > 0
+    # dQ in one column chunk (D 64): issued beside dK and dV; in several (D 128), whose
+    # accumulator would not fit beside dK, dV and the operands: after them
+    CHUNKS: gl.constexpr = k.shape[1] // red[1].shape[3] if DQ_REDUCE else 0
+    EARLY_DQ: gl.constexpr = CHUNKS == 1
     descs, rings, ready, empty = io
     q_ring, g_ring = rings
     STAGES: gl.constexpr = q_ring.shape[0]
@@ -132,18 +136,26 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     dv = warpgroup_mma(pt_op, box_tile(g_box), dv, is_async=True)
     dk = warpgroup_mma(dst_op, box_tile(q_box), dk, is_async=True)
     if DQ_REDUCE:
-        dq = dq_issue(dst, k, red, kv_layout)
+        ds_store(dst, red)
+    if EARLY_DQ:
+        dq = dq_issue(k, red, 0)
     if KV_GROUP == 1 and not HAS_MASK:
-        lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
+        if CHUNKS < 2:
+            lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
     else:
         lse2, delta = _next_stats(stats, g, i, walk, BLOCK_M, st_layout, KV_GROUP, HAS_MASK)
-    if DQ_REDUCE:
+    if EARLY_DQ:
         dk, dv, dq, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, dq, pt_op, dst_op])
         release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
-        dq_add(dq, red, b, j)
+        dq_add(dq, red, b, j, 0)
     else:
         dk, dv, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, pt_op, dst_op])
         release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
+        if DQ_REDUCE:  # dQ's column chunks after dK and dV, the operands' registers free;
+            for n in gl.static_range(CHUNKS):  # the next stats after them
+                dq = warpgroup_mma_wait(0, deps=[dq_issue(k, red, n)])
+                dq_add(dq, red, b, j, n)
+            lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
     return dk, dv, lse2, delta
 
 
@@ -331,8 +343,8 @@ def attention_bwd_dkdv_kernel(
     HAS_MASK: gl.constexpr,         # a group mask: the query blocks of the block map's row
     SPAN: gl.constexpr,             # HAS_MASK: masks.column_span(GROUP_L, BLOCK_M)
     # DQ_REDUCE (ws, full attention): each step also adds c dS K into dq_desc's float32 dQ by
-    # a TMA reduction, so no dQ kernel recomputes S and dP (5 products instead of 7); the
-    # order of the adds is not fixed (not deterministic).
+    # TMA reductions of its boxes' column chunks, so no dQ kernel recomputes S and dP (5
+    # products instead of 7); the order of the adds is not fixed (not deterministic).
     DQ_REDUCE: gl.constexpr,
     num_warps: gl.constexpr,        # one partition: BLOCK_N / 16; ws: 4 (consumer 0)
 ):

@@ -1,6 +1,6 @@
 """What the two Gluon attention backward kernels (``.backward``) share: the walk of a program's
 streamed blocks, the TMA ring that carries them, the row statistics and the epilogue store;
-and the dK/dV kernel's optional dQ reduction (``dq_issue``, ``dq_add``).
+and the dK/dV kernel's optional dQ reduction (``ds_store``, ``dq_issue``, ``dq_add``).
 
 A program owns resident rows (keys in dK/dV, queries in dQ) and streams a list of blocks of the
 other axis, its walk, through a ring of ``STAGES`` slots: item ``t`` of the walk sits in slot
@@ -21,10 +21,10 @@ from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared
 
 from .masks import listed_block, listed_counts
 from .rotation import rotate_values
-from .tile_ops import box_tile, tma_reduce_add
+from .tile_ops import box_tile, mma_layout, tma_reduce_add
 
 __all__ = ["walk_of", "walk_block", "walk_item", "load_block", "feed", "release", "stats_rows",
-           "stats_cols", "grads_out", "dq_issue", "dq_add", "allocate"]
+           "stats_cols", "grads_out", "ds_store", "dq_issue", "dq_add", "allocate"]
 
 
 @gluon.jit
@@ -156,32 +156,41 @@ def grads_out(grads, boxes, descs, b, row, h, rope, ROTATE: gl.constexpr,
 
 
 @gluon.jit
-def dq_issue(ds_t, k, red, layout: gl.constexpr):
-    """Issue ``dS K`` (async; a fresh float32 ``[queries, D]`` accumulator in ``layout``) for
-    the dK/dV kernel's dQ reduction: the float32 ``ds_t`` (dS^T, ``[keys, queries]``) goes
-    through the part's shared tile of ``red`` (a wgmma's A in registers cannot be transposed),
-    which its wgmma reads transposed; ``k``: the part's ``[keys, D]`` tile."""
+def ds_store(ds_t, red):
+    """The float32 ``ds_t`` (dS^T, ``[keys, queries]``) into the part's shared tile of ``red``
+    for the dK/dV kernel's dQ reduction: a wgmma's A in registers cannot be transposed, so
+    ``dq_issue`` reads it from there."""
     ds_tile = red[0]
-    COLS: gl.constexpr = ds_t.shape[1]
-    HEAD_DIM: gl.constexpr = k.shape[1]
     ds_tile.store(ds_t.to(ds_tile.dtype))
     fence_async_shared()
-    return warpgroup_mma(ds_tile.permute((1, 0)), k,
-                         gl.zeros([COLS, HEAD_DIM], gl.float32, layout), use_acc=False,
+
+
+@gluon.jit
+def dq_issue(k, red, n: gl.constexpr):
+    """Issue column chunk ``n`` of ``dS K`` (async; a fresh float32 ``[queries, CHUNK]``
+    accumulator, ``CHUNK`` the dQ box's width) from the dS^T tile ``ds_store`` left in ``red``,
+    read transposed, and ``CHUNK`` columns of ``k`` (the part's ``[keys, D]`` tile)."""
+    ds_tile = red[0]
+    COLS: gl.constexpr = ds_tile.shape[1]
+    CHUNK: gl.constexpr = red[1].shape[3]
+    layout: gl.constexpr = mma_layout(gl.num_warps(), CHUNK)
+    return warpgroup_mma(ds_tile.permute((1, 0)), k.slice(n * CHUNK, CHUNK, dim=1),
+                         gl.zeros([COLS, CHUNK], gl.float32, layout), use_acc=False,
                          is_async=True)
 
 
 @gluon.jit
-def dq_add(dq, red, b, j):
-    """``c dq`` (query block ``j`` of batch ``b``, head ``h``) added into the float32 dQ by
-    one TMA reduction from the part's box (``red``: ``(dS^T tile, dQ box, dQ descriptor, h,
-    c)``), once the previous one has read the box."""
+def dq_add(dq, red, b, j, n: gl.constexpr):
+    """``c dq`` (column chunk ``n`` of query block ``j`` of batch ``b``, head ``h``) added into
+    the float32 dQ by one TMA reduction from the part's box (``red``: ``(dS^T tile, dQ box, dQ
+    descriptor, h, c)``), once the previous one has read the box."""
     ds_tile, dq_box, dq_desc, h, c = red
     BLOCK_M: gl.constexpr = dq.shape[0]
+    CHUNK: gl.constexpr = dq.shape[1]
     tma.store_wait(0)
     box_tile(dq_box).store(dq * c)
     fence_async_shared()
-    tma_reduce_add(dq_desc, [b, j * BLOCK_M, h, 0], dq_box)
+    tma_reduce_add(dq_desc, [b, j * BLOCK_M, h, n * CHUNK], dq_box)
 
 
 @gluon.jit

@@ -18,12 +18,17 @@ Constraints the numbers follow (sm_90: 227 KiB of shared memory and 64 K registe
   float32 each, S^T (then P^T) and dP^T ``dkdv_block_m / 2`` each, P^T and dS^T (16-bit
   register operands) ``dkdv_block_m / 4`` each, lse2 and delta ``dkdv_block_m / 4`` each: 64
   queries per step (at D 128, 128 would need 64 more for S^T and dP^T beside 128 for dK, dV).
+- The dQ reduction (``dq_reduce``) adds a ``[dkdv_block_m, DQ_REDUCE_COLS]`` float32
+  accumulator (``DQ_REDUCE_COLS / 2`` per thread), one column chunk of dQ at a time, and its
+  product reads dS^T as a wgmma's A from shared memory, so ``dkdv_block_m`` is a multiple of
+  64 (the wgmma's M).
 - Registers per thread of a warpgroup of the dQ kernel (64 query rows): dQ ``D / 2``, S (then
   P) and dP ``dq_block_n / 2`` each, dS ``dq_block_n / 4``: at D 128, 64 keys per step.
 - Gluon tensors have power-of-two shapes and a wgmma's K is a multiple of 16, so every block
   is a power of two from 16; a TMA box has at most 256 rows.
 - Shared memory: the dK/dV kernel holds K and V (``dkdv_block_n`` rows each) and
-  ``dkdv_stages`` Q and dO boxes (``dkdv_block_m`` rows each); the dQ kernel holds Q and dO
+  ``dkdv_stages`` Q and dO boxes (``dkdv_block_m`` rows each), with ``dq_reduce`` a dS^T tile
+  and a float32 dQ box of ``DQ_REDUCE_COLS`` columns per part; the dQ kernel holds Q and dO
   (``dq_block_m`` rows each) and ``dq_stages`` K and V boxes (``dq_block_n`` rows each). The
   rings keep their slots on short sequences (slots past the last block stay unused): the
   register file already holds one program per multiprocessor.
@@ -37,9 +42,10 @@ import torch
 
 from .tiles import REGISTERS, ROWS_PER_WARPGROUP, SMEM, maxnreg, register_split
 
-__all__ = ["GluonBackwardTiles", "gluon_backward_tiles", "BACKWARD_KERNELS"]
+__all__ = ["GluonBackwardTiles", "gluon_backward_tiles", "BACKWARD_KERNELS", "DQ_REDUCE_COLS"]
 
 BACKWARD_KERNELS = ("ws", "pipelined")
+DQ_REDUCE_COLS = 64      # dQ columns per TMA reduction of the dK/dV kernel (module docstring)
 
 _MAX_WARPS = 8           # 255 registers per thread at most (64 K per block / 256 threads)
 
@@ -91,7 +97,8 @@ class GluonBackwardTiles:
         a dS^T tile and a float32 dQ box per part (barriers aside)."""
         tiles = 2 * (self.dkdv_block_n + self.dkdv_stages * self.dkdv_block_m) * D * itemsize
         if self.dq_reduce:
-            tiles += self.dkdv_block_m * (self.dkdv_block_n * itemsize + self.parts * D * 4)
+            tiles += self.dkdv_block_m * (self.dkdv_block_n * itemsize
+                                          + self.parts * min(D, DQ_REDUCE_COLS) * 4)
         return tiles
 
     def dq_smem_bytes(self, D: int, itemsize: int) -> int:
@@ -106,8 +113,7 @@ class GluonBackwardTiles:
         assert self.dkdv_block_n % (ROWS_PER_WARPGROUP * self.parts) == 0, self
         assert self.dq_block_m % (ROWS_PER_WARPGROUP * self.parts) == 0, self
         assert max(self.dkdv_warps, self.dq_warps) <= _MAX_WARPS, self
-        # at D 128 the step's extra dQ accumulator spills and serialises the wgmmas (sm_90)
-        assert not self.dq_reduce or (self.kernel == "ws" and D == 64), self
+        assert not self.dq_reduce or self.kernel == "ws", self
         assert not self.dq_reduce or self.dkdv_block_m % 64 == 0, self  # the dQ wgmma's M
         if self.kernel == "ws":
             assert self.dkdv_block_n == self.dq_block_m == 128, self
@@ -134,7 +140,9 @@ def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws"
     160 KiB of shared memory per kernel), else 2. ``dq_reduce`` for ws at D 64, with 3 dK/dV
     slots: dQ summed in the dK/dV kernel measured faster than the dQ kernel on sm_90 at B 16,
     H 16, S 3072 (``benchmarks/tune_attention_gluon_backward.py``); the launcher runs the dQ
-    kernel where the reduction does not apply.
+    kernel where the reduction does not apply. At D 128 the reduction is an option the tune
+    tool times (its dK/dV kernel keeps a few registers of loop state in local memory on
+    sm_90), not the default.
     """
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     assert kernel in BACKWARD_KERNELS, kernel

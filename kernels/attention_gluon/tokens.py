@@ -41,9 +41,9 @@ def check_tokens(q, k, v, softmax_scale: float) -> None:
     assert B <= MAX_GRID_YZ and H <= MAX_GRID_YZ, (B, H)
 
 
-def token_descriptor(x: torch.Tensor, rows: int) -> TensorDescriptor:
+def token_descriptor(x: torch.Tensor, rows: int, cols: int | None = None) -> TensorDescriptor:
     """4-D descriptor of a ``(B, S, H, D)`` tensor (16-bit tokens, or a float32 accumulator)
-    with boxes ``[1, rows, 1, D]``."""
-    box = [1, rows, 1, x.shape[-1]]
+    with boxes ``[1, rows, 1, cols]`` (default ``cols``: D)."""
+    box = [1, rows, 1, x.shape[-1] if cols is None else cols]
     layout = gl.NVMMASharedLayout.get_default_for(box, _DESCRIPTOR_DTYPES[x.dtype])
     return TensorDescriptor(x, list(x.shape), list(x.stride()), box, layout)
