@@ -302,10 +302,34 @@ def _route_to_stand_ins(monkeypatch, gluon_backward: bool):
 
     calls, backward_calls = [], []
     monkeypatch.setattr(gluon_route, "forward_reads", lambda q, k, v: True)
-    monkeypatch.setattr(gluon_route, "backward_reads", lambda *tokens: gluon_backward)
+    monkeypatch.setattr(gluon_route, "backward_reads", lambda *tokens, masked: gluon_backward)
     monkeypatch.setattr(gluon_route, "forward", _stand_in_gluon(calls))
     monkeypatch.setattr(gluon_route, "backward", _stand_in_gluon_backward(backward_calls))
     return calls, backward_calls
+
+
+@pytest.mark.parametrize("D,H_kv,masked,deterministic,takes", [
+    (128, 4, False, False, True), (128, 2, True, True, True), (64, 4, False, False, True),
+    (64, 4, True, False, False), (64, 2, False, False, False), (64, 4, False, True, False),
+    (32, 4, False, False, False)],
+    ids=["D128", "D128-gqa-masked-deterministic", "D64", "D64-masked", "D64-gqa",
+         "D64-deterministic", "D32"])
+def test_gluon_backward_route_by_head_dim(monkeypatch, D, H_kv, masked, deterministic, takes):
+    """Where the Gluon forward reads the tokens (stood in for), the Gluon backward takes every
+    call at D 128, and at D 64 only those its dQ reduction serves: no mask, k with q's heads,
+    not under deterministic algorithms (Geo-RoPE is undone after it, so it does not count)."""
+    from paiworld.kernels.attention import gluon_route
+
+    monkeypatch.setattr(gluon_route, "forward_reads", lambda q, k, v: True)
+    q = torch.empty(1, 8, 4, D)
+    k = torch.empty(1, 8, H_kv, D)
+    previous = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(deterministic)
+    try:
+        got = gluon_route.backward_reads(q, q, k, k, q, masked=masked)
+    finally:
+        torch.use_deterministic_algorithms(previous)
+    assert got == takes, (D, H_kv, masked, deterministic)
 
 
 @pytest.mark.parametrize("geo,H_kv,gluon_backward,D",

@@ -11,10 +11,14 @@ Geo-RoPE" against "triton fused + Geo-RoPE"). For a backward the pass stays: the
 also stores the rotated Q tiles measured slower than it at D 128 (the same benchmark's two
 "gluon fwd+bwd" rows).
 Backward: the same tokens and masks at a head dim of ``BACKWARD_HEAD_DIMS``; at one of
-``REDUCING_HEAD_DIMS`` only full attention with q's heads, no Geo-RoPE and not under
+``REDUCING_HEAD_DIMS`` only full attention with q's heads, not under
 ``torch.use_deterministic_algorithms``: the calls whose dQ the dK/dV kernel sums by TMA
 reduction, which measured faster than the Triton backward there, while with the dQ kernel the
-Triton backward is as fast (``benchmarks/tune_attention_gluon_backward.py``). With a group mask
+Triton backward is as fast (``benchmarks/tune_attention_gluon_backward.py``). With Geo-RoPE the
+backward takes the rotated tokens and the Geo-RoPE kernel turns dq and dk back after it, so
+the rotation never stands in the reduction's way (at D 64 this measured faster than the Triton
+backward with Geo-RoPE: ``benchmarks/bench_cross_view_attention.py``, "gluon fwd+bwd, Geo-RoPE
+kernel on q and k" against "triton fused + Geo-RoPE"). With a group mask
 or GQA the Gluon kernels measured faster than the Triton ones forward and backward at D 128
 (``benchmarks/tune_attention_gluon_masks.py``; numbers in ``benchmarks/results/``).
 Both return what the Triton launchers return, so either side can pair with the other. Other
@@ -47,13 +51,13 @@ def forward_reads(q, k, v) -> bool:
     return supported(q) and tma_addressable(k) and tma_addressable(v)
 
 
-def backward_reads(dout, q, k, v, out, plain: bool) -> bool:
+def backward_reads(dout, q, k, v, out, masked: bool) -> bool:
     """The Gluon backward takes these tensors: what the forward reads, dout and out
     TMA-addressable too, at a head dim of ``BACKWARD_HEAD_DIMS``, or of ``REDUCING_HEAD_DIMS``
-    where the call is ``plain`` (no Geo-RoPE, no mask), k has q's heads and the algorithms
-    need not be deterministic."""
+    where the call has no group mask (``masked``), k has q's heads and the algorithms need not
+    be deterministic."""
     D = q.shape[-1]
-    reduces = (D in REDUCING_HEAD_DIMS and plain and k.shape[2] == q.shape[2]
+    reduces = (D in REDUCING_HEAD_DIMS and not masked and k.shape[2] == q.shape[2]
                and not torch.are_deterministic_algorithms_enabled())
     return ((D in BACKWARD_HEAD_DIMS or reduces) and forward_reads(q, k, v)
             and tma_addressable(dout) and tma_addressable(out))

@@ -324,7 +324,7 @@ def attention_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_fr
                  for b in _batch_chunks(B)]
         return tuple(torch.cat(p) for p in zip(*parts))
     if _gluon_may(softmax_scale, tiles) and gluon_route.backward_reads(
-            dout, q_rot, k_rot, v, out, plain=rays is None and groups is None):
+            dout, q_rot, k_rot, v, out, masked=groups is not None):
         return _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs,
                                pose_freqs, num_views, interleaved, softmax_scale, groups)
     H_kv = k_rot.shape[2]
