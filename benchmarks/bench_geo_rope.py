@@ -6,7 +6,11 @@ bytes of q and k read and written (backward: the incoming gradients read, the to
 written; "fwd+bwd", the forward with gradients and one ``autograd.grad``: both); geometry is a
 few KiB and not counted. The kernel's target is the copy bandwidth of the same run. The
 "triton" peer is the backend's function (``paiworld.kernels.geo_rope.op``), without
-``paiworld.ops``'s validation; "fwd+bwd" also times the call through ``paiworld.ops``.
+``paiworld.ops``'s validation; "fwd+bwd" also times the call through ``paiworld.ops``. The
+"CUDA graph" variants (CUDA only) replay the same calls' launches from a CUDA graph: a short
+call's plain timing is its host side where that is longer than its kernels (autograd's engine
+and the launches), while a training step's host runs ahead of the GPU; these give the device
+time.
 """
 from __future__ import annotations
 
@@ -104,12 +108,18 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     if not quick:
         variants += [("fwd rotate-half", _forward_fn, False, False, 4, peers),
                      ("fwd qkv-slices", _forward_fn, True, True, 4, peers)]
+    if device.type == "cuda":  # the device time of the same calls (module docstring)
+        graphed = [p for p in peers if p[0] != "eager reference"]
+        variants += [("bwd, CUDA graph", _backward_fn, True, False, 4, graphed),
+                     ("fwd+bwd, CUDA graph", _round_trip_fn, True, False, 8, graphed)]
     for label, make, interleaved, packed, tensors, variant_peers in variants:
         q, k, geo = _inputs(B, V, L, H, D, dtype, device, packed)
         nbytes = float(tensors) * q.numel() * q.element_size()
+        graph = label.endswith("CUDA graph")
         for name, impl in variant_peers:
             fn = make(impl, q, k, geo, V, interleaved)
             out.append(Case("geo_rope_qk", label, shape, dtype_name(dtype), name, fn,
-                            bytes=nbytes, peak_memory=label.startswith("fwd")))
+                            bytes=nbytes, peak_memory=label.startswith("fwd") and not graph,
+                            graph=graph))
     return out
 

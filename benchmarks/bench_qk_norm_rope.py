@@ -8,7 +8,10 @@ Full shapes: B 8, S 3600, H 40, D 128, bfloat16, weights float32, rotation from 
 and k read and written forward (4 tensors), the backward alone (from a graph built once) q, k
 and their incoming gradients read and dq, dk written (6 tensors), forward + backward both
 (10 tensors); weights, angles and geometry are a small fraction and not counted. The fused
-kernels' target is the copy bandwidth of the run.
+kernels' target is the copy bandwidth of the run. The "CUDA graph" variants (CUDA only) replay
+the same calls' launches from a CUDA graph, their device time: the plain timing of a backward
+this short measures its host side (autograd's engine, the launches and the weight-gradient
+sums) on hosts slower than its kernels, while a training step's host runs ahead of the GPU.
 """
 from __future__ import annotations
 
@@ -106,13 +109,18 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
     tensor_bytes = q.numel() * q.element_size()
     shape = f"B{B} S{S} H{H} D{D}"
     out = []
+    variants = [("fwd", _fwd, 4.0, peers), ("bwd", _bwd, 6.0, peers),
+                ("fwd+bwd", _fwd_bwd, 10.0, peers)]
+    if device.type == "cuda":  # the device time of the same calls (module docstring)
+        graphed = [p for p in peers if p[0].startswith(("triton", "torch.compile"))]
+        variants += [("bwd, CUDA graph", _bwd, 6.0, graphed),
+                     ("fwd+bwd, CUDA graph", _fwd_bwd, 10.0, graphed)]
     for rotation_name, rotation in _rotations(B, S, D, device).items():
-        for variant, make, nbytes in (("fwd", _fwd, 4.0 * tensor_bytes),
-                                      ("bwd", _bwd, 6.0 * tensor_bytes),
-                                      ("fwd+bwd", _fwd_bwd, 10.0 * tensor_bytes)):
-            for name, impl in peers:
+        for variant, make, tensors, variant_peers in variants:
+            for name, impl in variant_peers:
                 out.append(Case("qk_norm_rope", f"{variant} {rotation_name}", shape,
                                 dtype_name(dtype), name,
-                                make(impl, q, k, wq, wk, rotation), bytes=nbytes,
-                                peak_memory=variant == "fwd"))
+                                make(impl, q, k, wq, wk, rotation),
+                                bytes=tensors * tensor_bytes, peak_memory=variant == "fwd",
+                                graph=variant.endswith("CUDA graph")))
     return out

@@ -38,7 +38,8 @@ class Case:
     by ``peer``. ``flops`` and ``bytes`` give the rates; ``peak_memory`` also records the extra
     peak CUDA memory of one call. ``measure``, where given, times the case itself instead of
     ``time_ms(fn)``: it returns the row's ``ms`` and any other fields (``peak_mib``, ``extra``,
-    ...), for cases that own their warm-up and state (a training step)."""
+    ...), for cases that own their warm-up and state (a training step). ``graph``: time the
+    callable's launches replayed from a CUDA graph (``time_ms(graph=True)``)."""
 
     op: str
     variant: str
@@ -50,6 +51,7 @@ class Case:
     bytes: float = 0.0
     peak_memory: bool = False
     measure: Callable[[], dict] | None = None
+    graph: bool = False
 
     @property
     def group(self) -> str:
@@ -78,11 +80,17 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_ms(fn: Callable[[], Any], device: torch.device, *, budget_s: float = 0.5) -> float:
-    """Median milliseconds of one call of ``fn``."""
+def time_ms(fn: Callable[[], Any], device: torch.device, *, budget_s: float = 0.5,
+            graph: bool = False) -> float:
+    """Median milliseconds of one call of ``fn``. ``graph`` (CUDA): its launches captured in a
+    CUDA graph and replayed (``do_bench_cudagraph``, no host work between the kernels): the
+    device time of a call, which is what it costs a training step whose host runs ahead of
+    the GPU, where the plain timing of a short call measures its host side."""
     if device.type == "cuda":
-        from triton.testing import do_bench
+        from triton.testing import do_bench, do_bench_cudagraph
 
+        if graph:
+            return float(do_bench_cudagraph(fn, rep=100, return_mode="median"))
         return float(do_bench(fn, warmup=25, rep=100, return_mode="median"))
     fn()
     times = []
@@ -164,7 +172,7 @@ def _time_round(case: Case, device: torch.device) -> dict:
     """One timing of ``case``: its own ``measure``, else ``time_ms`` of its callable."""
     if case.measure is not None:
         return case.measure()
-    return {"ms": time_ms(case.fn, device)}
+    return {"ms": time_ms(case.fn, device, graph=case.graph)}
 
 
 def _error_text(err: Exception) -> str:
