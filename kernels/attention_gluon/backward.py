@@ -61,8 +61,8 @@ from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgrou
                                                               warpgroup_mma_wait)
 
 from .backward_dq import dq_part
-from .backward_ring import (allocate, dq_add, dq_issue, ds_store, feed, grads_out, release,
-                            stats_cols, stats_rows, walk_block, walk_of)
+from .backward_ring import (allocate, dq_add, dq_issue, ds_store, feed, grads_out, next_stats,
+                            release, stats_cols, stats_rows, walk_block, walk_of)
 from .masks import mask_tile, mask_tile_with, row_lists, tile_entries
 from .tile_ops import box_tile, issue_nt, mma_layout, operand
 
@@ -73,24 +73,6 @@ __all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
 def ds_layout(rows, cols, dtype):
     """Shared layout of a ``[rows, cols]`` dS^T tile that a wgmma reads transposed (as A)."""
     return gl.NVMMASharedLayout.get_default_for([rows, cols], dtype)
-
-
-@gluon.jit
-def _next_stats(stats, g, i, walk, BLOCK_M: gl.constexpr, layout: gl.constexpr,
-                KV_GROUP: gl.constexpr, HAS_MASK: gl.constexpr):
-    """``(lse2, delta)`` of the item after position ``i`` of query head ``g`` of the dK/dV walk,
-    along the columns of ``layout``: the next position, the next head's first (its rows are
-    ``S_PAD`` further), or past the last item the last position again (read, never used).
-    ``stats``: ``(lse2, delta, S_PAD)`` with the rows of head ``g``."""
-    lse2_ptr, delta_ptr, S_PAD = stats
-    n_per = walk[1]
-    i1 = gl.minimum(i + 1, n_per - 1)
-    if KV_GROUP > 1:
-        wrap = ((i + 1 >= n_per) & (g + 1 < KV_GROUP)).to(gl.int32)
-        i1 = i1 * (1 - wrap)
-        lse2_ptr += wrap * S_PAD
-        delta_ptr += wrap * S_PAD
-    return stats_cols((lse2_ptr, delta_ptr), walk_block(i1, walk, HAS_MASK), BLOCK_M, layout)
 
 
 @gluon.jit
@@ -143,7 +125,7 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
         if CHUNKS < 2:
             lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
     else:
-        lse2, delta = _next_stats(stats, g, i, walk, BLOCK_M, st_layout, KV_GROUP, HAS_MASK)
+        lse2, delta = next_stats(stats, g, i, walk, BLOCK_M, st_layout, KV_GROUP, HAS_MASK)
     if EARLY_DQ:
         dk, dv, dq, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, dq, pt_op, dst_op])
         release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)

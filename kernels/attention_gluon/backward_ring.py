@@ -24,7 +24,7 @@ from .rotation import rotate_values
 from .tile_ops import box_tile, mma_layout, tma_reduce_add
 
 __all__ = ["walk_of", "walk_block", "walk_item", "load_block", "feed", "release", "stats_rows",
-           "stats_cols", "grads_out", "ds_store", "dq_issue", "dq_add", "allocate"]
+           "stats_cols", "next_stats", "grads_out", "ds_store", "dq_issue", "dq_add", "allocate"]
 
 
 @gluon.jit
@@ -135,6 +135,24 @@ def stats_cols(stats, j, BLOCK_M: gl.constexpr, layout: gl.constexpr):
     lse2_ptr, delta_ptr = stats
     cols = j * BLOCK_M + gl.arange(0, BLOCK_M, layout=gl.SliceLayout(0, layout))
     return gl.load(lse2_ptr + cols), gl.load(delta_ptr + cols)
+
+
+@gluon.jit
+def next_stats(stats, g, i, walk, BLOCK_M: gl.constexpr, layout: gl.constexpr,
+                KV_GROUP: gl.constexpr, HAS_MASK: gl.constexpr):
+    """``(lse2, delta)`` of the item after position ``i`` of query head ``g`` of the dK/dV walk,
+    along the columns of ``layout``: the next position, the next head's first (its rows are
+    ``S_PAD`` further), or past the last item the last position again (read, never used).
+    ``stats``: ``(lse2, delta, S_PAD)`` with the rows of head ``g``."""
+    lse2_ptr, delta_ptr, S_PAD = stats
+    n_per = walk[1]
+    i1 = gl.minimum(i + 1, n_per - 1)
+    if KV_GROUP > 1:
+        wrap = ((i + 1 >= n_per) & (g + 1 < KV_GROUP)).to(gl.int32)
+        i1 = i1 * (1 - wrap)
+        lse2_ptr += wrap * S_PAD
+        delta_ptr += wrap * S_PAD
+    return stats_cols((lse2_ptr, delta_ptr), walk_block(i1, walk, HAS_MASK), BLOCK_M, layout)
 
 
 @gluon.jit
