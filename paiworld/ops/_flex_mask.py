@@ -65,14 +65,14 @@ def group_block_mask(allowed: torch.Tensor, group_size: int, S: int):
     side = _table_side(G)
     table = allowed.new_zeros((B_mask, side, side))
     table[:, :G, :G] = allowed
-    # The group of every position FlexAttention may ask for: tail blocks pass indices up to
-    # the last block's end, which the clamp keeps inside the table (FlexAttention drops them).
-    n = lists.shape[1]
-    group_of = torch.clamp(torch.arange(n * BLOCK, device=allowed.device) // group_size,
-                           max=G - 1)
+    # The group of every token; the tail tiles of FlexAttention's kernels pass indices past S,
+    # which the clamps keep inside the lookups (FlexAttention drops those positions).
+    group_of = torch.arange(S, device=allowed.device) // group_size
 
     def mask_mod(b, h, q_idx, kv_idx):
-        return table[0 if B_mask == 1 else b, group_of[q_idx], group_of[kv_idx]]
+        qg = group_of[torch.clamp(q_idx, max=S - 1)]
+        kg = group_of[torch.clamp(kv_idx, max=S - 1)]
+        return table[0 if B_mask == 1 else b, qg, kg]
 
     return BlockMask.from_kv_blocks(
         partial[..., 0].contiguous(), partial[..., 1:].contiguous(),
