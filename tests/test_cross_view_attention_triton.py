@@ -22,6 +22,7 @@ from paiworld import ops, reference
 from paiworld.kernels._target import target_of
 from paiworld.kernels.attention import launch, op as _registers_attention_ops  # noqa: F401
 from paiworld.kernels.attention.tiles import attention_tiles
+from paiworld.kernels.geo_rope.launch import geo_rope_forward
 from paiworld.reference.cross_view_attention import token_mask
 from paiworld.ops._backends import attention_auto_backend
 from tests.utils import DEVICE, assert_flash_close, poison_allocator, random_geometry
@@ -273,9 +274,10 @@ def _stand_in_gluon_backward(calls):
     gradients summed over each group), under the group mask ``groups``; records each call's
     q shape and mask. With P = softmax(c q k^T) over the allowed keys (0 elsewhere, and in
     rows with none): dv = P^T dout, ds = P (dout v^T - rowsum(dout out) + dlse), dq = c ds k,
-    dk = c ds^T q."""
-    def backward(dout, dlse, q, k, v, out, lse, softmax_scale, groups=None):
-        calls.append((q.shape, groups))
+    dk = c ds^T q; with ``geometry``, dq and dk turned back by its transposed rotation (the
+    Geo-RoPE kernel's inverse). Records whether geometry came too."""
+    def backward(dout, dlse, q, k, v, out, lse, softmax_scale, groups=None, geometry=None):
+        calls.append((q.shape, groups, geometry is not None))
         per_kv = q.shape[2] // k.shape[2]
         qh, oh, gh = (x.transpose(1, 2).float() for x in (q, out, dout))
         kh, vh = (x.transpose(1, 2).float().repeat_interleave(per_kv, dim=1) for x in (k, v))
@@ -291,7 +293,10 @@ def _stand_in_gluon_backward(calls):
                       p.transpose(-1, -2) @ gh)
         B, H, S, D = dk.shape
         dk, dv = (g.view(B, H // per_kv, per_kv, S, D).sum(2) for g in (dk, dv))
-        return tuple(g.transpose(1, 2).to(dout.dtype).contiguous() for g in (dq, dk, dv))
+        dq, dk, dv = (g.transpose(1, 2).to(dout.dtype).contiguous() for g in (dq, dk, dv))
+        if geometry is not None:
+            dq, dk = geo_rope_forward(dq, dk, *geometry, True)
+        return dq, dk, dv
     return backward
 
 
@@ -354,6 +359,8 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
     _check_parity(q, k, v, geometry, V, True, None, lse_grad=True)
     assert len(calls) == 1, f"{len(calls)} Gluon forward calls"
     assert len(backward_calls) == gluon_backward, f"{len(backward_calls)} Gluon backward calls"
+    if gluon_backward:
+        assert backward_calls[0][2] == (geo and D == 128), "dq, dk turned back in the kernel"
     assert not calls[0][2], "the Gluon kernel rotated q, which the backward reads rotated"
     want = ((reference.geo_rope(q, *geometry, num_views=V),
              reference.geo_rope(k, *geometry, num_views=V)) if geo else (q, k))
