@@ -7,10 +7,11 @@ written; "fwd+bwd", the forward with gradients and one ``autograd.grad``: both);
 few KiB and not counted. The kernel's target is the copy bandwidth of the same run. The
 "triton" peer is the backend's function (``paiworld.kernels.geo_rope.op``), without
 ``paiworld.ops``'s validation; "fwd+bwd" also times the call through ``paiworld.ops``. The
-"CUDA graph" variants (CUDA only) replay the same calls' launches from a CUDA graph: a short
-call's plain timing is its host side where that is longer than its kernels (autograd's engine
-and the launches), while a training step's host runs ahead of the GPU; these give the device
-time.
+"fwd+bwd, CUDA graph" variant (CUDA only) replays the round trip's launches from a CUDA graph:
+a short call's plain timing is its host side where that is longer than its kernels (autograd's
+engine and the launches), while a training step's host runs ahead of the GPU; this gives the
+device time. (The backward alone is not graphed: its graph is built outside the timed call, on
+another stream than the capture's, where autograd would run its kernels.)
 """
 from __future__ import annotations
 
@@ -110,8 +111,7 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
                      ("fwd qkv-slices", _forward_fn, True, True, 4, peers)]
     if device.type == "cuda":  # the device time of the same calls (module docstring)
         graphed = [p for p in peers if p[0] != "eager reference"]
-        variants += [("bwd, CUDA graph", _backward_fn, True, False, 4, graphed),
-                     ("fwd+bwd, CUDA graph", _round_trip_fn, True, False, 8, graphed)]
+        variants += [("fwd+bwd, CUDA graph", _round_trip_fn, True, False, 8, graphed)]
     for label, make, interleaved, packed, tensors, variant_peers in variants:
         q, k, geo = _inputs(B, V, L, H, D, dtype, device, packed)
         nbytes = float(tensors) * q.numel() * q.element_size()

@@ -8,10 +8,11 @@ Full shapes: B 8, S 3600, H 40, D 128, bfloat16, weights float32, rotation from 
 and k read and written forward (4 tensors), the backward alone (from a graph built once) q, k
 and their incoming gradients read and dq, dk written (6 tensors), forward + backward both
 (10 tensors); weights, angles and geometry are a small fraction and not counted. The fused
-kernels' target is the copy bandwidth of the run. The "CUDA graph" variants (CUDA only) replay
-the same calls' launches from a CUDA graph, their device time: the plain timing of a backward
-this short measures its host side (autograd's engine, the launches and the weight-gradient
-sums) on hosts slower than its kernels, while a training step's host runs ahead of the GPU.
+kernels' target is the copy bandwidth of the run. The "fwd+bwd, CUDA graph" variant (CUDA
+only) replays the round trip's launches from a CUDA graph, its device time: the plain timing of
+a backward this short measures its host side (autograd's engine, the launches and the
+weight-gradient sums) on hosts slower than its kernels, while a training step's host runs
+ahead of the GPU. The backward's device time is the difference to the forward's.
 """
 from __future__ import annotations
 
@@ -113,8 +114,7 @@ def cases(device: torch.device, quick: bool) -> list[Case]:
                 ("fwd+bwd", _fwd_bwd, 10.0, peers)]
     if device.type == "cuda":  # the device time of the same calls (module docstring)
         graphed = [p for p in peers if p[0].startswith(("triton", "torch.compile"))]
-        variants += [("bwd, CUDA graph", _bwd, 6.0, graphed),
-                     ("fwd+bwd, CUDA graph", _fwd_bwd, 10.0, graphed)]
+        variants += [("fwd+bwd, CUDA graph", _fwd_bwd, 10.0, graphed)]
     for rotation_name, rotation in _rotations(B, S, D, device).items():
         for variant, make, tensors, variant_peers in variants:
             for name, impl in variant_peers:
