@@ -22,8 +22,8 @@ against "ws, then Geo-RoPE kernel"); elsewhere the Geo-RoPE kernel turns them ba
 so the rotation never stands in the dQ reduction's way (at D 64 the pass measured faster than
 the epilogues there, and than the Triton backward with Geo-RoPE:
 ``benchmarks/bench_cross_view_attention.py``, "gluon fwd+bwd, Geo-RoPE kernel on q and k"
-against "triton fused + Geo-RoPE"). With a group mask
-or GQA the Gluon kernels measured faster than the Triton ones forward and backward at D 128
+against "triton fused + Geo-RoPE"). With a group mask or GQA the Gluon kernels measured
+faster than the Triton ones forward and backward at D 128
 (``benchmarks/tune_attention_gluon_masks.py``; numbers in ``benchmarks/results/``).
 Both return what the Triton launchers return, so either side can pair with the other. Other
 devices never import Gluon: the predicates answer False before any import.

@@ -92,6 +92,7 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     # accumulator would not fit beside dK, dV and the operands: after them
     CHUNKS: gl.constexpr = k.shape[1] // red[1].shape[3] if DQ_REDUCE else 0
     EARLY_DQ: gl.constexpr = CHUNKS == 1
+    LATE_DQ: gl.constexpr = CHUNKS > 1
     descs, rings, ready, empty = io
     q_ring, g_ring = rings
     STAGES: gl.constexpr = q_ring.shape[0]
@@ -122,7 +123,7 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     if EARLY_DQ:
         dq = dq_issue(k, red, 0)
     if KV_GROUP == 1 and not HAS_MASK:
-        if CHUNKS < 2:
+        if not LATE_DQ:
             lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
     else:
         lse2, delta = next_stats(stats, g, i, walk, BLOCK_M, st_layout, KV_GROUP, HAS_MASK)
@@ -133,7 +134,7 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     else:
         dk, dv, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, pt_op, dst_op])
         release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
-        if DQ_REDUCE:  # dQ's column chunks after dK and dV, the operands' registers free;
+        if LATE_DQ:  # dQ's column chunks after dK and dV, the operands' registers free;
             for n in gl.static_range(CHUNKS):  # the next stats after them
                 dq = warpgroup_mma_wait(0, deps=[dq_issue(k, red, n)])
                 dq_add(dq, red, b, j, n)

@@ -139,7 +139,7 @@ def stats_cols(stats, j, BLOCK_M: gl.constexpr, layout: gl.constexpr):
 
 @gluon.jit
 def next_stats(stats, g, i, walk, BLOCK_M: gl.constexpr, layout: gl.constexpr,
-                KV_GROUP: gl.constexpr, HAS_MASK: gl.constexpr):
+               KV_GROUP: gl.constexpr, HAS_MASK: gl.constexpr):
     """``(lse2, delta)`` of the item after position ``i`` of query head ``g`` of the dK/dV walk,
     along the columns of ``layout``: the next position, the next head's first (its rows are
     ``S_PAD`` further), or past the last item the last position again (read, never used).
