@@ -11,7 +11,8 @@ backward through autograd, as medians (``benchmarks.harness.time_ms``); each row
 difference of dq, dk and dv to the Triton backward's, relative to its largest value (a broken
 tile shows there). With Geo-RoPE (3 views, q and k given rotated): the warp-specialised
 backward turning dq and dk back in its epilogues, against the plain one followed by the
-Geo-RoPE kernel's inverse rotation in place (the difference is to the latter).
+Geo-RoPE kernel's inverse rotation in place (the difference is to the latter), with the
+default tiles and with the other choice of the dQ reduction (which the epilogues exclude).
 Not part of ``python -m benchmarks.run``: a hang of a new kernel would stop the whole run.
 The winner goes into ``kernels/attention_gluon/backward_tiles.py``.
 """
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 
 import torch
 
@@ -64,7 +66,7 @@ def _cudnn_backward(q, k, v, dout, scale):
 def geo_rope_backwards(q, k, v, dout, out, lse, scale):
     """``(epilogue, rotation_pass)``: the ws Gluon backward of q and k given rotated (3 views
     of random geometry), dq and dk turned back by Geo-RoPE in its epilogues, or by the Geo-RoPE
-    kernel after it."""
+    kernel after it (``rotation_pass(tiles)``; default the launcher's tiles)."""
     from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
     from paiworld.kernels.geo_rope.launch import geo_rope_forward
 
@@ -76,8 +78,8 @@ def geo_rope_backwards(q, k, v, dout, out, lse, scale):
     def epilogue():
         return gluon_attention_backward(dout, q, k, v, out, lse, scale, geometry=geometry)
 
-    def rotation_pass():
-        dq, dk, dv = gluon_attention_backward(dout, q, k, v, out, lse, scale)
+    def rotation_pass(tiles=None):
+        dq, dk, dv = gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
         geo_rope_forward(dq, dk, *geometry, True, in_place=True)
         return dq, dk, dv
     return epilogue, rotation_pass
@@ -85,11 +87,19 @@ def geo_rope_backwards(q, k, v, dout, out, lse, scale):
 
 def _geo_rope_rows(q, k, v, dout, out, lse, scale):
     """``{name: (fn, difference text)}``: the Geo-RoPE backward in the epilogues and as a pass
-    after it."""
+    after it, the pass also with the other choice of ``dq_reduce`` (the epilogues take the dQ
+    kernel: the launcher runs it where geometry is given)."""
+    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+
     epilogue, rotation_pass = geo_rope_backwards(q, k, v, dout, out, lse, scale)
-    return {"ws + Geo-RoPE, epilogue": (epilogue, _versus(epilogue(), rotation_pass(),
-                                                          "the pass")),
-            "ws, then Geo-RoPE kernel": (rotation_pass, "")}
+    base = gluon_backward_tiles(q.shape[-1], q.dtype, q.shape[1])
+    other = dataclasses.replace(base, dq_reduce=not base.dq_reduce)
+    other_pass = functools.partial(rotation_pass, other)
+    want = rotation_pass()
+    return {"ws + Geo-RoPE, epilogue": (epilogue, _versus(epilogue(), want, "the pass")),
+            "ws, then Geo-RoPE kernel": (rotation_pass, ""),
+            f"ws {'dq reduce' if other.dq_reduce else 'dq kernel'}, then Geo-RoPE kernel": (
+                other_pass, _versus(other_pass(), want, "the pass"))}
 
 
 def main(argv=None) -> None:
