@@ -37,10 +37,15 @@ VARIANTS = {"": {}, " 3 stages": {"dkdv_stages": 3, "dq_stages": 3},
 # default ws tiles sum dQ by TMA reduction in the dK/dV kernel: against it the dQ kernel, and
 # the dK/dV step at 128 queries with the dQ kernel (its sm_90 compile spills 64 B), which halves
 # its barrier round trips per key block. At D 128 the reduction against the default dQ kernel
-# (its sm_90 compile spills 8 B at 2 slots, 28 B at 3).
+# (its sm_90 compile spills 8 B at 2 slots, 28 B at 3). At both, the reduction split between
+# the parts (half of dQ's columns each, one TMA reduction per part and step; at D 128 24 B of
+# spills at 2 slots, 32 B at 3).
 HEAD_DIM_VARIANTS = {128: {" dq reduce": {"dq_reduce": True},
-                           " dq reduce 2 stages": {"dq_reduce": True, "dkdv_stages": 2}},
-                     64: {" dq kernel, 2 stages": {"dq_reduce": False, "dkdv_stages": 2},
+                           " dq reduce 2 stages": {"dq_reduce": True, "dkdv_stages": 2},
+                           " dq split": {"dq_reduce": True, "dq_split": True},
+                           " dq split 2 stages": {"dq_reduce": True, "dq_split": True,
+                                                  "dkdv_stages": 2}},
+                     64: {" dq split": {"dq_split": True}," dq kernel, 2 stages": {"dq_reduce": False, "dkdv_stages": 2},
                           " dq reduce 2 stages": {"dkdv_stages": 2},
                           " dkdv 128 queries, dq kernel": {"dkdv_block_m": 128,
                                                            "dq_reduce": False,

@@ -266,15 +266,17 @@ REDUCE_SHAPES = SHAPES
 
 @pytest.mark.gpu
 @hopper_only
+@pytest.mark.parametrize("split", [False, True], ids=["chunks", "split"])
 @pytest.mark.parametrize("stages", [2, 3], ids=["stages2", "stages3"])
 @pytest.mark.parametrize("shape", list(REDUCE_SHAPES), ids=list(REDUCE_SHAPES))
-def test_gluon_backward_dq_reduce_parity(shape, stages):
+def test_gluon_backward_dq_reduce_parity(shape, stages, split):
     """dQ summed over the key blocks by the dK/dV kernel's TMA reductions into float32 (no dQ
-    kernel), with an lse gradient; dq starts from NaN-poisoned memory."""
+    kernel), in column chunks or split between the parts, with an lse gradient; dq starts
+    from NaN-poisoned memory."""
     B, S, H, D, dtype = REDUCE_SHAPES[shape]
     q, k, v, dout = _tokens(B, S, H, D, dtype)
     _check(q, k, v, dout, torch.randn(B, H, S, device="cuda"), dq_reduce=True,
-           dkdv_stages=stages)
+           dkdv_stages=stages, dq_split=split)
 
 
 @pytest.mark.gpu
@@ -316,9 +318,15 @@ def test_gluon_backward_dq_reduce_tiles_are_checked():
         with_reduce.check(D, 2)
         extra = with_reduce.dkdv_smem_bytes(D, 2) - base.dkdv_smem_bytes(D, 2)
         assert extra == 64 * 128 * 2 + 2 * 64 * 64 * 4, (D, extra)
+        # split: two buffers of dS^T tiles, each part's box half of D wide
+        split = dataclasses.replace(with_reduce, dq_split=True)
+        split.check(D, 2)
+        extra = split.dkdv_smem_bytes(D, 2) - base.dkdv_smem_bytes(D, 2)
+        assert extra == 2 * 64 * 128 * 2 + 2 * 64 * (D // 2) * 4, (D, extra)
     for tiles in (dataclasses.replace(gluon_backward_tiles(64, torch.bfloat16, 3600,
                                                            "pipelined"), dq_reduce=True),
-                  dataclasses.replace(reduce, dkdv_block_m=32)):
+                  dataclasses.replace(reduce, dkdv_block_m=32),
+                  dataclasses.replace(reduce, dq_reduce=False, dq_split=True)):
         with pytest.raises(AssertionError):
             tiles.check(64, 2)
 
@@ -482,7 +490,7 @@ cases += [(m, d, S, r, g, gs, dt) for m in ("ws", "pipelined") for d in (64, 128
                                   (3600, 0, 1, 1200, bf16), (3600, 0, 2, 100, fp16),
                                   (3600, 1, 8, 300, bf16), (3600, 2, 2, 0, bf16))]
 # dQ summed by TMA reduction in the dK/dV kernel (no dQ kernel)
-cases += [("ws-reduce", d, s, 0, 1, 0, dt) for d in (64, 128)
+cases += [(m, d, s, 0, 1, 0, dt) for m in ("ws-reduce", "ws-split") for d in (64, 128)
           for s, dt in ((113, fp16), (3600, bf16))]
 cases = cases[int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
 for kernel, D, S, rope, ratio, gs, dt in cases:
@@ -497,7 +505,8 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
     compiled = []
     with compile_only(compiled):
         tiles = gluon_backward_tiles(D, dt, S, kernel.split("-")[0])
-        tiles = dataclasses.replace(tiles, dq_reduce=kernel.endswith("reduce"))
+        tiles = dataclasses.replace(tiles, dq_reduce=kernel in ("ws-reduce", "ws-split"),
+                                    dq_split=kernel == "ws-split")
         gluon_attention_backward(q, q, k, k, q, torch.empty(1, 8, S), D ** -0.5, tiles=tiles,
                                  geometry=geometry, groups=groups)
     for name, _, c in compiled:
@@ -517,9 +526,10 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
 # around the barriers, outside the wgmma groups; 64 queries per step measured faster on sm_90
 # than 32 without spills. Any other spill, or a larger one, fails.
 _MASKED_DKDV_SPILL_BYTES = 256
-# The dQ reduction's dK/dV kernel at D 128 (a tile option, not the default) keeps a few
-# registers of loop state in local memory beside dK and dV (128 of its 240 registers) and the
-# 64-column dQ chunk; the tune tool times it against the dQ kernel as it compiles.
+# The dQ reduction's dK/dV kernel at D 128 (in chunks or split; tile options, not the default)
+# keeps a few registers of loop state in local memory beside dK and dV (128 of its 240
+# registers) and the 64-column dQ accumulator; the tune tool times it against the dQ kernel as
+# it compiles.
 _REDUCE_DKDV_SPILL_BYTES = 32
 
 
@@ -527,7 +537,7 @@ def _spill_allowance(line: str) -> int:
     kernel, D, *_, group, _, name = line.split(" regs ")[0].split()
     if D != "D128" or name != "attention_bwd_dkdv_kernel":
         return 0
-    if kernel == "ws-reduce":
+    if kernel in ("ws-reduce", "ws-split"):
         return _REDUCE_DKDV_SPILL_BYTES
     return _MASKED_DKDV_SPILL_BYTES if group != "0" else 0
 
@@ -542,8 +552,8 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     within a block's 227 KiB."""
     # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x
     # 2 pair layouts, GQA / masks: 2 modes x 2 head dims x 8) x (stats, dK/dV, dQ), and the dQ
-    # reduction at 2 head dims x 2 lengths x (stats, dK/dV)
-    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 4 * 2)
+    # reduction (in chunks, split) at 2 head dims x 2 lengths x (stats, dK/dV)
+    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 8 * 2)
     names = {line.split()[10] for line in lines}
     assert names == {"attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel",
                      "attention_bwd_dq_kernel"}, names

@@ -62,24 +62,19 @@ from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgrou
 
 from .backward_dq import dq_part
 from .backward_ring import (allocate, dq_add, dq_issue, ds_store, feed, grads_out, next_stats,
-                            release, stats_cols, stats_rows, walk_block, walk_of)
+                            reduction_smem, release, split_dq, split_store, stats_cols,
+                            stats_rows, walk_block, walk_of)
 from .masks import mask_tile, mask_tile_with, row_lists, tile_entries
 from .tile_ops import box_tile, issue_nt, mma_layout, operand
 
 __all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
 
 
-@gluon.constexpr_function
-def ds_layout(rows, cols, dtype):
-    """Shared layout of a ``[rows, cols]`` dS^T tile that a wgmma reads transposed (as A)."""
-    return gl.NVMMASharedLayout.get_default_for([rows, cols], dtype)
-
-
 @gluon.jit
 def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, walk, n_items,
                groups, row0, red, PAIRS: gl.constexpr, SPAN: gl.constexpr,
                KV_GROUP: gl.constexpr, HAS_MASK: gl.constexpr, PRODUCER: gl.constexpr,
-               st_layout: gl.constexpr, kv_layout: gl.constexpr):
+               st_layout: gl.constexpr, kv_layout: gl.constexpr, PART: gl.constexpr = 0):
     """Item ``t`` of the walk (position ``i`` of query head ``g``, query block ``j``; its
     ``lse2``, ``delta`` given), then its slot released; returns dK, dV and the next item's
     stats, loaded while the accumulating wgmmas run (``stats``: the rows of head ``g``, with
@@ -88,11 +83,12 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     or for the dQ reduction ``(dS^T tile, dQ box, dQ descriptor, h, c)``: also ``c dS K`` of
     these keys, added to the float32 dQ of query head ``h`` by a TMA reduction."""
     DQ_REDUCE: gl.constexpr = len(red) > 0
+    SPLIT: gl.constexpr = len(red) == 7
     # dQ in one column chunk (D 64): issued beside dK and dV; in several (D 128), whose
-    # accumulator would not fit beside dK, dV and the operands: after them
+    # accumulator would not fit beside dK, dV and the operands, or split: after them
     CHUNKS: gl.constexpr = k.shape[1] // red[1].shape[3] if DQ_REDUCE else 0
-    EARLY_DQ: gl.constexpr = CHUNKS == 1
-    LATE_DQ: gl.constexpr = CHUNKS > 1
+    EARLY_DQ: gl.constexpr = CHUNKS == 1 and not SPLIT
+    LATE_DQ: gl.constexpr = DQ_REDUCE and not EARLY_DQ
     descs, rings, ready, empty = io
     q_ring, g_ring = rings
     STAGES: gl.constexpr = q_ring.shape[0]
@@ -118,7 +114,9 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     pt_op = operand(pt, kv_layout, q_ring.dtype)
     dv = warpgroup_mma(pt_op, box_tile(g_box), dv, is_async=True)
     dk = warpgroup_mma(dst_op, box_tile(q_box), dk, is_async=True)
-    if DQ_REDUCE:
+    if SPLIT:
+        split_store(dst, red, t, PART)
+    elif DQ_REDUCE:
         ds_store(dst, red)
     if EARLY_DQ:
         dq = dq_issue(k, red, 0)
@@ -134,10 +132,13 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     else:
         dk, dv, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, pt_op, dst_op])
         release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
-        if LATE_DQ:  # dQ's column chunks after dK and dV, the operands' registers free;
-            for n in gl.static_range(CHUNKS):  # the next stats after them
+        if SPLIT:  # the part's columns after dK and dV; the next stats after them
+            dq_add(split_dq(red, t, PART), red, b, j, PART)
+        elif LATE_DQ:  # dQ's column chunks after dK and dV, the operands' registers free
+            for n in gl.static_range(CHUNKS):
                 dq = warpgroup_mma_wait(0, deps=[dq_issue(k, red, n)])
                 dq_add(dq, red, b, j, n)
+        if LATE_DQ:
             lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
     return dk, dv, lse2, delta
 
@@ -159,8 +160,11 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
     if DQ_REDUCE:
         gl.static_assert(KV_GROUP == 1 and not HAS_MASK and not HAS_ROPE,
                          "dQ reduction: one query head per kv head, no mask, no Geo-RoPE")
-        red = (out_descs[3][0].index(c), out_descs[3][1].index(c), out_descs[2], h,
-               softmax_scale)
+        smem = out_descs[3]
+        if len(smem) == 3:  # split between the parts: every tile, the K boxes, the barrier
+            red = (smem[0], smem[1].index(c), out_descs[2], h, softmax_scale, k_boxes, smem[2])
+        else:
+            red = (smem[0].index(c), smem[1].index(c), out_descs[2], h, softmax_scale)
     else:
         red = ()
     ROWS: gl.constexpr = k_boxes.shape[2]
@@ -195,7 +199,7 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
             dk, dv, lse2, delta = _dkdv_step(t, 0, t, t, box_tile(k_box), box_tile(v_box), dk,
                                              dv, lse2, delta, qk_scale, stats, io, b, walk,
                                              n_items, groups, row0, red, False, SPAN, KV_GROUP,
-                                             HAS_MASK, PRODUCER, st_layout, kv_layout)
+                                             HAS_MASK, PRODUCER, st_layout, kv_layout, PART=c)
     else:
         for g in range(KV_GROUP):
             # the rows of query head g; with a mask: the fully allowed blocks (positions
@@ -214,6 +218,9 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
                         box_tile(v_box), dk, dv, lse2, delta, qk_scale, stats, io, b, walk,
                         n_items, groups, row0, (), True, SPAN, KV_GROUP, HAS_MASK, PRODUCER,
                         st_layout, kv_layout)
+    if len(red) == 7:  # the other parts' last dQ products read this part's K box, which the
+        mbarrier.arrive(red[6], count=1)  # epilogue overwrites with dK
+        mbarrier.wait(red[6], n_items & 1)
     grads_out((dv, dk * softmax_scale), (v_box, k_box), (dv_desc, dk_desc), b, row0, h, rope,
               1 if HAS_ROPE else -1, INTERLEAVED)
 
@@ -241,7 +248,7 @@ def _run(res_descs, descs, outs, stats, S, qk_scale, softmax_scale, rope, mask_a
          DKDV: gl.constexpr, STAGES: gl.constexpr, WARP_SPECIALIZE: gl.constexpr,
          CONSUMER_REGS: gl.constexpr, PRODUCER_REGS: gl.constexpr, HAS_ROPE: gl.constexpr,
          INTERLEAVED: gl.constexpr, KV_GROUP: gl.constexpr, HAS_MASK: gl.constexpr,
-         SPAN: gl.constexpr):
+         SPAN: gl.constexpr, DQ_SPLIT: gl.constexpr = False):
     """A kernel: ``_part`` over its resident rows, in one partition or 2 beside a producer."""
     PARTS: gl.constexpr = 2 if WARP_SPECIALIZE else 1
     h = gl.program_id(1)
@@ -249,14 +256,9 @@ def _run(res_descs, descs, outs, stats, S, qk_scale, softmax_scale, rope, mask_a
     start = gl.program_id(0) * (PARTS * res_descs[0].block_type.shape[1])
     res, io, res_bar = allocate(res_descs, descs, PARTS, STAGES)
     if DKDV:
-        if len(outs) == 3:  # the dQ reduction: a dS^T tile and a float32 dQ box per part
-            ROWS: gl.constexpr = res_descs[0].block_type.shape[1]
-            COLS: gl.constexpr = descs[0].block_type.shape[1]
-            outs = (outs[0], outs[1], outs[2], (
-                gl.allocate_shared_memory(descs[0].dtype, [PARTS, ROWS, COLS],
-                                          ds_layout(ROWS, COLS, descs[0].dtype)),
-                gl.allocate_shared_memory(gl.float32, [PARTS] + outs[2].block_type.shape,
-                                          outs[2].layout)))
+        if len(outs) == 3:  # the dQ reduction
+            outs = (outs[0], outs[1], outs[2],
+                    reduction_smem(res_descs, descs, outs[2], PARTS, DQ_SPLIT))
     n_blocks = gl.cdiv(S, descs[0].block_type.shape[1])
     table, maps, GROUP_L, G, stride_mb, stride_mapb = mask_args
     if HAS_MASK:
@@ -329,6 +331,9 @@ def attention_bwd_dkdv_kernel(
     # TMA reductions of its boxes' column chunks, so no dQ kernel recomputes S and dP (5
     # products instead of 7); the order of the adds is not fixed (not deterministic).
     DQ_REDUCE: gl.constexpr,
+    # DQ_SPLIT (with DQ_REDUCE): each part adds half of dQ's columns over both parts' keys,
+    # the parts meeting at a barrier each step (backward_ring.split_dq)
+    DQ_SPLIT: gl.constexpr,
     num_warps: gl.constexpr,        # one partition: BLOCK_N / 16; ws: 4 (consumer 0)
 ):
     table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
@@ -340,7 +345,7 @@ def attention_bwd_dkdv_kernel(
          S, qk_scale, softmax_scale, (table, S),
          (mask_ptr, map_ptr, GROUP_L, G, stride_mb, stride_mapb), True, STAGES,
          WARP_SPECIALIZE, CONSUMER_REGS, PRODUCER_REGS, HAS_ROPE, INTERLEAVED, KV_GROUP,
-         HAS_MASK, SPAN)
+         HAS_MASK, SPAN, DQ_SPLIT)
 
 
 @gluon.jit

@@ -18,7 +18,7 @@ from ..attention.blocks import mask_tensors
 from .._launch import LOG2E, cdiv, device_guard, tma_addressable
 from .backward import attention_bwd_dkdv_kernel, attention_bwd_dq_kernel
 from .backward_stats import attention_bwd_stats_kernel
-from .backward_tiles import DQ_REDUCE_COLS, GluonBackwardTiles, gluon_backward_tiles
+from .backward_tiles import GluonBackwardTiles, gluon_backward_tiles
 from .masks import check_groups, column_span
 from .geometry import check_geometry, geometry_args
 from .tokens import check_tokens, token_descriptor
@@ -144,9 +144,9 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
         attention_bwd_dkdv_kernel[(cdiv(S, tiles.dkdv_block_n), H_kv, B)](
             *(token_descriptor(x, n) for x in (k, v, dk, dv)),
             token_descriptor(q, m), token_descriptor(dout, m),
-            None if dq_sum is None else token_descriptor(dq_sum, m, DQ_REDUCE_COLS), *rest,
-            STAGES=tiles.dkdv_stages, DQ_REDUCE=dq_sum is not None,
-            num_warps=tiles.dkdv_warps, **kw)
+            None if dq_sum is None else token_descriptor(dq_sum, m, tiles.dq_reduce_cols(D)),
+            *rest, STAGES=tiles.dkdv_stages, DQ_REDUCE=dq_sum is not None,
+            DQ_SPLIT=dq_sum is not None and tiles.dq_split, num_warps=tiles.dkdv_warps, **kw)
         if dq_sum is not None:
             return dq.copy_(dq_sum), dk, dv
         m, n = tiles.dq_block_m // tiles.parts, tiles.dq_block_n

@@ -1,6 +1,7 @@
 """What the two Gluon attention backward kernels (``.backward``) share: the walk of a program's
 streamed blocks, the TMA ring that carries them, the row statistics and the epilogue store;
-and the dK/dV kernel's optional dQ reduction (``ds_store``, ``dq_issue``, ``dq_add``).
+and the dK/dV kernel's optional dQ reduction (``reduction_smem``, ``ds_store``, ``dq_issue``,
+``dq_add``; split between the parts: ``split_store``, ``split_dq``).
 
 A program owns resident rows (keys in dK/dV, queries in dQ) and streams a list of blocks of the
 other axis, its walk, through a ring of ``STAGES`` slots: item ``t`` of the walk sits in slot
@@ -17,14 +18,21 @@ fully allowed blocks, then the partly allowed ones, for each head.
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared, mbarrier, tma,
-                                                              warpgroup_mma)
+                                                              warpgroup_mma, warpgroup_mma_wait)
 
 from .masks import listed_block, listed_counts
 from .rotation import rotate_values
 from .tile_ops import box_tile, mma_layout, tma_reduce_add
 
 __all__ = ["walk_of", "walk_block", "walk_item", "load_block", "feed", "release", "stats_rows",
-           "stats_cols", "next_stats", "grads_out", "ds_store", "dq_issue", "dq_add", "allocate"]
+           "stats_cols", "next_stats", "grads_out", "ds_store", "dq_issue", "dq_add", "split_store",
+           "split_dq", "reduction_smem", "allocate"]
+
+
+@gluon.constexpr_function
+def ds_layout(rows, cols, dtype):
+    """Shared layout of a ``[rows, cols]`` dS^T tile that a wgmma reads transposed (as A)."""
+    return gl.NVMMASharedLayout.get_default_for([rows, cols], dtype)
 
 
 @gluon.jit
@@ -200,15 +208,69 @@ def dq_issue(k, red, n: gl.constexpr):
 @gluon.jit
 def dq_add(dq, red, b, j, n: gl.constexpr):
     """``c dq`` (column chunk ``n`` of query block ``j`` of batch ``b``, head ``h``) added into
-    the float32 dQ by one TMA reduction from the part's box (``red``: ``(dS^T tile, dQ box, dQ
-    descriptor, h, c)``), once the previous one has read the box."""
-    ds_tile, dq_box, dq_desc, h, c = red
+    the float32 dQ by one TMA reduction from the part's box (``red``: ``(dS^T tile(s), dQ box,
+    dQ descriptor, h, c, ...)``), once the previous one has read the box."""
+    dq_box = red[1]
     BLOCK_M: gl.constexpr = dq.shape[0]
     CHUNK: gl.constexpr = dq.shape[1]
     tma.store_wait(0)
-    box_tile(dq_box).store(dq * c)
+    box_tile(dq_box).store(dq * red[4])
     fence_async_shared()
-    tma_reduce_add(dq_desc, [b, j * BLOCK_M, h, n * CHUNK], dq_box)
+    tma_reduce_add(red[2], [b, j * BLOCK_M, red[3], n * CHUNK], dq_box)
+
+
+@gluon.jit
+def split_store(ds_t, red, t, PART: gl.constexpr):
+    """The split dQ reduction's ``ds_store`` (``red``: ``(dS^T tiles [2 * PARTS, keys,
+    queries], dQ box, dQ descriptor, h, c, K boxes, barrier)``): dS^T of item ``t`` into
+    part ``PART``'s tile of buffer ``t % 2``, then its arrival on the parts' barrier."""
+    tiles = red[0]
+    PARTS: gl.constexpr = red[5].shape[0]
+    tile = tiles.index((t % 2) * PARTS + PART)
+    tile.store(ds_t.to(tile.dtype))
+    fence_async_shared()
+    mbarrier.arrive(red[6], count=1)
+
+
+@gluon.jit
+def split_dq(red, t, PART: gl.constexpr):
+    """Part ``PART``'s columns of ``dS K`` for item ``t`` over every part's keys, once all parts
+    stored their dS^T (phase ``t % 2`` of the barrier); float32 ``[queries, D / PARTS]``.
+    Buffer ``t % 2`` is written again at item ``t + 2``, after every part has passed this
+    wait at ``t + 1``, which each does only once its product of ``t`` completed."""
+    tiles = red[0]
+    k_boxes = red[5]
+    PARTS: gl.constexpr = k_boxes.shape[0]
+    COLS: gl.constexpr = tiles.shape[2]
+    CHUNK: gl.constexpr = red[1].shape[3]
+    mbarrier.wait(red[6], t & 1)
+    dq = gl.zeros([COLS, CHUNK], gl.float32, mma_layout(gl.num_warps(), CHUNK))
+    for p in gl.static_range(PARTS):
+        dq = warpgroup_mma(tiles.index((t % 2) * PARTS + p).permute((1, 0)),
+                           box_tile(k_boxes.index(p)).slice(PART * CHUNK, CHUNK, dim=1), dq,
+                           use_acc=p > 0, is_async=True)
+    return warpgroup_mma_wait(0, deps=[dq])
+
+
+@gluon.jit
+def reduction_smem(res_descs, descs, dq_desc, PARTS: gl.constexpr, SPLIT: gl.constexpr):
+    """The dK/dV kernel's shared memory for the dQ reduction: dS^T tiles (``[PARTS, keys,
+    queries]``; split: two buffers of them), a float32 dQ box per part, and with ``SPLIT``
+    the parts' barrier (one arrival per part)."""
+    ROWS: gl.constexpr = res_descs[0].block_type.shape[1]
+    COLS: gl.constexpr = descs[0].block_type.shape[1]
+    dtype: gl.constexpr = descs[0].dtype
+    tiles = gl.allocate_shared_memory(dtype, [(2 if SPLIT else 1) * PARTS, ROWS, COLS],
+                                      ds_layout(ROWS, COLS, dtype))
+    boxes = gl.allocate_shared_memory(gl.float32, [PARTS] + dq_desc.block_type.shape,
+                                      dq_desc.layout)
+    if SPLIT:
+        meet = gl.allocate_shared_memory(gl.int64, [1], mbarrier.MBarrierLayout())
+        mbarrier.init(meet, count=PARTS)
+        smem = (tiles, boxes, meet)
+    else:
+        smem = (tiles, boxes)
+    return smem
 
 
 @gluon.jit

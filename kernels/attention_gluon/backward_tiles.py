@@ -28,7 +28,8 @@ Constraints the numbers follow (sm_90: 227 KiB of shared memory and 64 K registe
   is a power of two from 16; a TMA box has at most 256 rows.
 - Shared memory: the dK/dV kernel holds K and V (``dkdv_block_n`` rows each) and
   ``dkdv_stages`` Q and dO boxes (``dkdv_block_m`` rows each), with ``dq_reduce`` a dS^T tile
-  and a float32 dQ box of ``DQ_REDUCE_COLS`` columns per part; the dQ kernel holds Q and dO
+  and a float32 dQ box of ``DQ_REDUCE_COLS`` columns per part (``dq_split``: two buffers of
+  the dS^T tiles, boxes of D / 2 columns); the dQ kernel holds Q and dO
   (``dq_block_m`` rows each) and ``dq_stages`` K and V boxes (``dq_block_n`` rows each). The
   rings keep their slots on short sequences (slots past the last block stay unused): the
   register file already holds one program per multiprocessor.
@@ -68,6 +69,10 @@ class GluonBackwardTiles:
     # reduction and no dQ kernel runs (not deterministic: under
     # ``torch.use_deterministic_algorithms`` the launcher runs the dQ kernel instead)
     dq_reduce: bool = False
+    # with dq_reduce: each part sums half of dQ's columns over both parts' keys (their dS^T
+    # tiles side by side in shared memory, double-buffered, the parts meeting at a barrier
+    # each step), one TMA reduction per part and step instead of D / DQ_REDUCE_COLS
+    dq_split: bool = False
 
     @property
     def parts(self) -> int:
@@ -97,9 +102,15 @@ class GluonBackwardTiles:
         a dS^T tile and a float32 dQ box per part (barriers aside)."""
         tiles = 2 * (self.dkdv_block_n + self.dkdv_stages * self.dkdv_block_m) * D * itemsize
         if self.dq_reduce:
-            tiles += self.dkdv_block_m * (self.dkdv_block_n * itemsize
-                                          + self.parts * min(D, DQ_REDUCE_COLS) * 4)
+            ds_buffers = 2 if self.dq_split else 1
+            tiles += self.dkdv_block_m * (ds_buffers * self.dkdv_block_n * itemsize
+                                          + self.parts * self.dq_reduce_cols(D) * 4)
         return tiles
+
+    def dq_reduce_cols(self, D: int) -> int:
+        """Columns of each float32 dQ box the dQ reduction adds: a part's half of D with
+        ``dq_split``, else a chunk of ``DQ_REDUCE_COLS``."""
+        return D // self.parts if self.dq_split else min(D, DQ_REDUCE_COLS)
 
     def dq_smem_bytes(self, D: int, itemsize: int) -> int:
         """Shared memory of the dQ kernel's tiles: Q, dO, the K and V rings (barriers aside)."""
@@ -115,6 +126,7 @@ class GluonBackwardTiles:
         assert max(self.dkdv_warps, self.dq_warps) <= _MAX_WARPS, self
         assert not self.dq_reduce or self.kernel == "ws", self
         assert not self.dq_reduce or self.dkdv_block_m % 64 == 0, self  # the dQ wgmma's M
+        assert not self.dq_split or self.dq_reduce, self
         if self.kernel == "ws":
             assert self.dkdv_block_n == self.dq_block_m == 128, self
             assert self.consumer_regs <= 255 and self.consumer_regs % 8 == 0, self
