@@ -7,6 +7,9 @@
 #   bash benchmarks/gpu_check.sh bench [MODULE...]        # benchmarks whose module names match
 #   bash benchmarks/gpu_check.sh compare TREE [MODULE...] # TREE against this tree
 #   bash benchmarks/gpu_check.sh check TREE [MODULE...]   # the GPU tests and compare
+#   bash benchmarks/gpu_check.sh tune [TOOL...]           # benchmarks/tune_<TOOL>.py, each under
+#                                                         # TUNE_S seconds (default 240;
+#                                                         # TOOL default attention_gluon_backward)
 #   TESTS="tests/test_geo_rope_triton.py" bash benchmarks/gpu_check.sh all geo_rope
 #   QUICK=1 ...                                           # compare/check at the quick shapes
 #   HEAD_DIMS="D128 D64" ...                              # compare/check these attention groups
@@ -115,6 +118,19 @@ if [[ $mode == bench || $mode == all ]]; then
   echo "=== summary ==="
   [[ $mode == all ]] && tail -n 3 "$OUT/gpu_tests.log"
   cat "$OUT/results.md" 2>/dev/null || tail -n 40 "$OUT/bench.log"
+fi
+if [[ $mode == tune ]]; then
+  tools=("$@")
+  [[ ${#tools[@]} -eq 0 ]] && tools=(attention_gluon_backward)
+  for tool in "${tools[@]}"; do
+    timeout "${TUNE_S:-240}" python -m "benchmarks.tune_$tool" > "$OUT/tune_$tool.txt" 2>&1 \
+      || status=1
+  done
+  echo "=== summary ==="
+  for tool in "${tools[@]}"; do
+    grep -E "Traceback|Error" "$OUT/tune_$tool.txt" | head -n 5
+    sed -n '/^=== /,$p' "$OUT/tune_$tool.txt"
+  done
 fi
 if [[ $mode == compare || $mode == check ]]; then
   tree=$1
