@@ -22,8 +22,8 @@ import torch
 from paiworld import reference
 from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 from paiworld.reference.cross_view_attention import token_mask
-from tests.utils import (assert_flash_close, hopper_only, poison_allocator, random_geometry,
-                         sm90_compile_lines)
+from tests.utils import (assert_flash_close, deterministic_algorithms, hopper_only,
+                         poison_allocator, random_geometry, sm90_compile_lines)
 
 F64 = torch.float64
 KERNELS = ("ws", "pipelined")
@@ -259,21 +259,16 @@ def test_gluon_backward_poisoned_outputs_are_all_written(kernel):
             assert torch.equal(a, b), f"B{B} S{S}: {name} not deterministic"
 
 
-# The dQ reduction (ws tiles with ``dq_reduce``) at every shape: one column chunk of dQ per
-# step at D 64, two at D 128.
-REDUCE_SHAPES = SHAPES
-
-
 @pytest.mark.gpu
 @hopper_only
 @pytest.mark.parametrize("split", [False, True], ids=["chunks", "split"])
 @pytest.mark.parametrize("stages", [2, 3], ids=["stages2", "stages3"])
-@pytest.mark.parametrize("shape", list(REDUCE_SHAPES), ids=list(REDUCE_SHAPES))
+@pytest.mark.parametrize("shape", list(SHAPES), ids=list(SHAPES))
 def test_gluon_backward_dq_reduce_parity(shape, stages, split):
     """dQ summed over the key blocks by the dK/dV kernel's TMA reductions into float32 (no dQ
-    kernel), in column chunks or split between the parts, with an lse gradient; dq starts
-    from NaN-poisoned memory."""
-    B, S, H, D, dtype = REDUCE_SHAPES[shape]
+    kernel), in column chunks (one per step at D 64, two at D 128) or split between the parts,
+    with an lse gradient, at every shape; dq starts from NaN-poisoned memory."""
+    B, S, H, D, dtype = SHAPES[shape]
     q, k, v, dout = _tokens(B, S, H, D, dtype)
     _check(q, k, v, dout, torch.randn(B, H, S, device="cuda"), dq_reduce=True,
            dkdv_stages=stages, dq_split=split)
@@ -289,12 +284,8 @@ def test_gluon_backward_dq_reduce_yields_to_deterministic_mode():
     out, lse = _attention(q, k, v, D ** -0.5, upcast=True)
     out, lse = out.to(q.dtype).contiguous(), lse.float().contiguous()
     want = _backward(dout, q, k, v, out, lse, D ** -0.5, dq_reduce=False)
-    previous = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(True)
-    try:
+    with deterministic_algorithms(True):
         runs = [_backward(dout, q, k, v, out, lse, D ** -0.5, dq_reduce=True) for _ in range(2)]
-    finally:
-        torch.use_deterministic_algorithms(previous)
     for got in runs:
         for name, a, b in zip(("dq", "dk", "dv"), got, want):
             assert torch.equal(a, b), f"{name} differs from the dQ kernel's under determinism"

@@ -25,7 +25,8 @@ from paiworld.kernels.attention.tiles import attention_tiles
 from paiworld.kernels.geo_rope.launch import geo_rope_forward
 from paiworld.reference.cross_view_attention import token_mask
 from paiworld.ops._backends import attention_auto_backend
-from tests.utils import DEVICE, assert_flash_close, poison_allocator, random_geometry
+from tests.utils import (DEVICE, assert_flash_close, deterministic_algorithms, poison_allocator,
+                         random_geometry)
 
 cross_view_attention = functools.partial(ops.cross_view_attention, backend="triton")
 
@@ -326,14 +327,10 @@ def test_gluon_backward_route_by_head_dim(monkeypatch, D, H_kv, masked, determin
     from paiworld.kernels.attention import gluon_route
 
     monkeypatch.setattr(gluon_route, "forward_reads", lambda q, k, v: True)
-    q = torch.empty(1, 8, 4, D)
-    k = torch.empty(1, 8, H_kv, D)
-    previous = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(deterministic)
-    try:
+    q = torch.empty(1, 8, 4, D, dtype=torch.bfloat16)
+    k = torch.empty(1, 8, H_kv, D, dtype=torch.bfloat16)
+    with deterministic_algorithms(deterministic):
         got = gluon_route.backward_reads(q, q, k, k, q, masked=masked)
-    finally:
-        torch.use_deterministic_algorithms(previous)
     assert got == takes, (D, H_kv, masked, deterministic)
 
 

@@ -1,6 +1,7 @@
 """Shared test helpers: realistic geometry, flash-attn-style error checks, poisoned memory."""
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import subprocess
@@ -70,6 +71,18 @@ def assert_flash_close(name: str, out: torch.Tensor, ref: torch.Tensor, base: to
     bound = factor * base_err + atol
     assert err <= bound, (f"{name}: max error {err:.3e} at {_where(diff)} exceeds "
                           f"{factor} x PyTorch's {base_err:.3e} + {atol:.1e} = {bound:.3e}")
+
+
+@contextlib.contextmanager
+def deterministic_algorithms(on: bool):
+    """``torch.use_deterministic_algorithms(on)`` inside the block, the previous setting
+    after it."""
+    previous = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(on)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous)
 
 
 def poison_allocator(device: str | torch.device, nbytes: int = 1 << 26) -> None:

@@ -38,8 +38,8 @@ __all__ = ["forward_reads", "backward_reads", "rotates_q", "rotates_grads", "for
            "backward"]
 
 # The head dims at which the Gluon forward may rotate Q itself, those at which the Gluon
-# backward takes every call it reads, and those at which it takes the calls its dQ reduction
-# serves (module docstring).
+# backward takes every call it reads, and those at which it takes the calls its default tiles'
+# dQ reduction serves (module docstring; ``GluonBackwardTiles.reduces_dq``).
 ROTATING_HEAD_DIMS = (64, 128)
 BACKWARD_HEAD_DIMS = (128,)
 REDUCING_HEAD_DIMS = (64,)
@@ -61,13 +61,19 @@ def forward_reads(q, k, v) -> bool:
 def backward_reads(dout, q, k, v, out, masked: bool) -> bool:
     """The Gluon backward takes these tensors: what the forward reads, dout and out
     TMA-addressable too, at a head dim of ``BACKWARD_HEAD_DIMS``, or of ``REDUCING_HEAD_DIMS``
-    where the call has no group mask (``masked``), k has q's heads and the algorithms need not
-    be deterministic."""
+    where its default tiles reduce dQ for the call (``masked``: under a group mask; the
+    backward gets the rotated tokens, so Geo-RoPE does not count)."""
     D = q.shape[-1]
-    reduces = (D in REDUCING_HEAD_DIMS and not masked and k.shape[2] == q.shape[2]
-               and not torch.are_deterministic_algorithms_enabled())
-    return ((D in BACKWARD_HEAD_DIMS or reduces) and forward_reads(q, k, v)
-            and tma_addressable(dout) and tma_addressable(out))
+    if D not in BACKWARD_HEAD_DIMS + REDUCING_HEAD_DIMS:
+        return False
+    if not (forward_reads(q, k, v) and tma_addressable(dout) and tma_addressable(out)):
+        return False
+    if D in BACKWARD_HEAD_DIMS:
+        return True
+    from ..attention_gluon.backward_tiles import gluon_backward_tiles
+
+    tiles = gluon_backward_tiles(D, q.dtype, q.shape[1])
+    return tiles.reduces_dq(q, k, rotated=False, masked=masked)
 
 
 def rotates_q(q, keep_rotated: bool) -> bool:

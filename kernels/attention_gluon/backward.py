@@ -81,7 +81,9 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     ``S_PAD`` beside a GQA or masked walk). ``PAIRS``: p = 0 where the group mask ``groups``
     (``(table, GROUP_L, G)``) forbids the pair of key ``row0 ..`` and query. ``red``: empty,
     or for the dQ reduction ``(dS^T tile, dQ box, dQ descriptor, h, c)``: also ``c dS K`` of
-    these keys, added to the float32 dQ of query head ``h`` by a TMA reduction."""
+    these keys, added to the float32 dQ of query head ``h`` by TMA reductions; split between
+    the parts (part ``PART``), ``(dS^T tiles, dQ box, dQ descriptor, h, c, K boxes,
+    barrier)``."""
     DQ_REDUCE: gl.constexpr = len(red) > 0
     SPLIT: gl.constexpr = len(red) == 7
     # dQ in one column chunk (D 64): issued beside dK and dV; in several (D 128), whose
@@ -167,6 +169,7 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
             red = (smem[0].index(c), smem[1].index(c), out_descs[2], h, softmax_scale)
     else:
         red = ()
+    SPLIT: gl.constexpr = len(red) == 7
     ROWS: gl.constexpr = k_boxes.shape[2]
     HEAD_DIM: gl.constexpr = k_boxes.shape[4]
     BLOCK_M: gl.constexpr = io[1][0].shape[2]
@@ -218,7 +221,7 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
                         box_tile(v_box), dk, dv, lse2, delta, qk_scale, stats, io, b, walk,
                         n_items, groups, row0, (), True, SPAN, KV_GROUP, HAS_MASK, PRODUCER,
                         st_layout, kv_layout)
-    if len(red) == 7:  # the other parts' last dQ products read this part's K box, which the
+    if SPLIT:  # the other parts' last dQ products read this part's K box, which the
         mbarrier.arrive(red[6], count=1)  # epilogue overwrites with dK
         mbarrier.wait(red[6], n_items & 1)
     grads_out((dv, dk * softmax_scale), (v_box, k_box), (dv_desc, dk_desc), b, row0, h, rope,
@@ -300,7 +303,8 @@ def attention_bwd_dkdv_kernel(
     # PARTS, 1, D]) and (B, S, H, D) ones (q, dout; [1, BLOCK_M, 1, D]); a program per
     # (BLOCK_N keys, kv head, batch)
     k_desc, v_desc, dk_desc, dv_desc, q_desc, g_desc,
-    dq_desc,                        # DQ_REDUCE: float32 (B, S, H, D), boxes [1, BLOCK_M, 1, D]
+    dq_desc,                        # DQ_REDUCE: float32 (B, S, H, D), boxes [1, BLOCK_M, 1,
+                                    # GluonBackwardTiles.dq_reduce_cols(D)]
     # pointers
     lse2_ptr, delta_ptr,            # (B, H, S_PAD) float32: attention_bwd_stats_kernel's
     cos_ptr, sin_ptr,               # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit

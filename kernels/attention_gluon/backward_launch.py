@@ -67,11 +67,8 @@ def _mask_args(groups, S: int, rows: int, cols: int, rows_are_keys: bool):
 
 def _dq_sum(tiles: GluonBackwardTiles, q, k, geometry, groups) -> torch.Tensor | None:
     """The zeroed float32 ``(B, S, H, D)`` buffer the dK/dV kernel sums dQ into by TMA
-    reduction (``tiles.dq_reduce``), for full attention with q's heads (no mask, no GQA), no
-    Geo-RoPE to undo on dq, and not under ``torch.use_deterministic_algorithms`` (the
-    reduction's order of adds is not fixed); else None (the dQ kernel runs)."""
-    if (tiles.dq_reduce and geometry is None and groups is None and k.shape[2] == q.shape[2]
-            and not torch.are_deterministic_algorithms_enabled()):
+    reduction where ``tiles.reduces_dq`` for this call; else None (the dQ kernel runs)."""
+    if tiles.reduces_dq(q, k, geometry is not None, groups is not None):
         return torch.zeros(q.shape, dtype=torch.float32, device=q.device)
     return None
 
