@@ -113,7 +113,10 @@ def main(argv=None) -> None:
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
 
-    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--skip", nargs="*", default=(), metavar="TEXT",
+                        help="leave out the tile variants whose names contain TEXT")
+    skip = parser.parse_args(argv).skip
     lines = [torch.cuda.get_device_name()]
     for B, S, H, D in SHAPES:
         q, k, v, dout = (torch.randn(B, S, H, D, device="cuda", dtype=torch.bfloat16)
@@ -132,6 +135,8 @@ def main(argv=None) -> None:
             base = gluon_backward_tiles(D, q.dtype, S, mode)
             for name, fields in {**VARIANTS, **HEAD_DIM_VARIANTS.get(D, {})}.items():
                 if mode != "ws" and name in HEAD_DIM_VARIANTS.get(D, {}):
+                    continue
+                if any(text in name for text in skip):
                     continue
                 tiles = dataclasses.replace(base, **fields)
                 try:
