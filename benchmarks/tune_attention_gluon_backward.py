@@ -10,9 +10,10 @@ warp-specialised and single-partition modes with a few tile variants of
 backward through autograd, as medians (``benchmarks.harness.time_ms``); each row's largest
 difference of dq, dk and dv to the Triton backward's, relative to its largest value (a broken
 tile shows there). With Geo-RoPE (3 views, q and k given rotated): the warp-specialised
-backward turning dq and dk back in its epilogues, against the plain one followed by the
-Geo-RoPE kernel's inverse rotation in place (the difference is to the latter), with the
-default tiles and with the other choice of the dQ reduction (which the epilogues exclude).
+backward turning dq and dk back itself (in its epilogues; with the dQ reduction, dk in the
+epilogue and the float32 dQ sum as it is cast), with the default tiles and with the other
+choice of the dQ reduction, against the plain one followed by the Geo-RoPE kernel's inverse
+rotation in place (the difference is to the latter).
 Not part of ``python -m benchmarks.run``: a hang of a new kernel would stop the whole run.
 The winner goes into ``kernels/attention_gluon/backward_tiles.py``.
 """
@@ -71,8 +72,9 @@ def _cudnn_backward(q, k, v, dout, scale):
 
 def geo_rope_backwards(q, k, v, dout, out, lse, scale):
     """``(epilogue, rotation_pass)``: the ws Gluon backward of q and k given rotated (3 views
-    of random geometry), dq and dk turned back by Geo-RoPE in its epilogues, or by the Geo-RoPE
-    kernel after it (``rotation_pass(tiles)``; default the launcher's tiles)."""
+    of random geometry), dq and dk turned back by Geo-RoPE in the kernels
+    (``epilogue(tiles)``), or by the Geo-RoPE kernel after it (``rotation_pass(tiles)``; both
+    default to the launcher's tiles)."""
     from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
     from paiworld.kernels.geo_rope.launch import geo_rope_forward
 
@@ -81,8 +83,9 @@ def geo_rope_backwards(q, k, v, dout, out, lse, scale):
     geo = bench_geo_rope._inputs(B, V, S // V, 1, D, q.dtype, q.device, packed=False)[2]
     geometry = (*geo, V, True)
 
-    def epilogue():
-        return gluon_attention_backward(dout, q, k, v, out, lse, scale, geometry=geometry)
+    def epilogue(tiles=None):
+        return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles,
+                                        geometry=geometry)
 
     def rotation_pass(tiles=None):
         dq, dk, dv = gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
@@ -92,20 +95,21 @@ def geo_rope_backwards(q, k, v, dout, out, lse, scale):
 
 
 def _geo_rope_rows(q, k, v, dout, out, lse, scale):
-    """``{name: (fn, difference text)}``: the Geo-RoPE backward in the epilogues and as a pass
-    after it, the pass also with the other choice of ``dq_reduce`` (the epilogues take the dQ
-    kernel: the launcher runs it where geometry is given)."""
+    """``{name: (fn, difference text)}``: the Geo-RoPE backward turning dq and dk back itself
+    (the epilogues; with the dQ reduction, dk's epilogue and the dQ sum's cast) with the
+    default tiles and with the other choice of ``dq_reduce``, and the default one followed by a
+    Geo-RoPE pass (the difference is to it)."""
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
     epilogue, rotation_pass = geo_rope_backwards(q, k, v, dout, out, lse, scale)
     base = gluon_backward_tiles(q.shape[-1], q.dtype, q.shape[1])
     other = dataclasses.replace(base, dq_reduce=not base.dq_reduce)
-    other_pass = functools.partial(rotation_pass, other)
+    other_epilogue = functools.partial(epilogue, other)
     want = rotation_pass()
     return {"ws + Geo-RoPE, epilogue": (epilogue, _versus(epilogue(), want, "the pass")),
-            "ws, then Geo-RoPE kernel": (rotation_pass, ""),
-            f"ws {'dq reduce' if other.dq_reduce else 'dq kernel'}, then Geo-RoPE kernel": (
-                other_pass, _versus(other_pass(), want, "the pass"))}
+            f"ws {'dq reduce' if other.dq_reduce else 'dq kernel'} + Geo-RoPE, epilogue": (
+                other_epilogue, _versus(other_epilogue(), want, "the pass")),
+            "ws, then Geo-RoPE kernel": (rotation_pass, "")}
 
 
 def main(argv=None) -> None:

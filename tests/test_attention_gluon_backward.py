@@ -276,6 +276,20 @@ def test_gluon_backward_dq_reduce_parity(shape, stages, split):
 
 @pytest.mark.gpu
 @hopper_only
+@pytest.mark.parametrize("split", [False, True], ids=["chunks", "split"])
+@pytest.mark.parametrize("shape", list(ROPE_SHAPES), ids=list(ROPE_SHAPES))
+def test_gluon_backward_dq_reduce_geo_rope_parity(shape, split):
+    """The dQ reduction with Geo-RoPE: dk turned back in the epilogue, the float32 dQ sum by
+    the Geo-RoPE kernel as it is cast; the gradients of the unrotated q and k match."""
+    B, S, H, D, dtype, V, interleaved = ROPE_SHAPES[shape]
+    q, k, v, dout = _tokens(B, S, H, D, dtype)
+    geometry = (*random_geometry(B, S, V, D, device="cuda"), V, interleaved)
+    _check(q, k, v, dout, torch.randn(B, H, S, device="cuda"), geometry=geometry,
+           dq_reduce=True, dq_split=split)
+
+
+@pytest.mark.gpu
+@hopper_only
 def test_gluon_backward_dq_reduce_yields_to_deterministic_mode():
     """Under ``torch.use_deterministic_algorithms`` the dQ reduction's tiles run the dQ
     kernel: the gradients equal the dQ kernel's tiles' bit for bit, run after run."""
@@ -480,9 +494,9 @@ cases += [(m, d, S, r, g, gs, dt) for m in ("ws", "pipelined") for d in (64, 128
                                   (3600, 0, 1, 30, bf16), (3600, 0, 1, 12, fp16),
                                   (3600, 0, 1, 1200, bf16), (3600, 0, 2, 100, fp16),
                                   (3600, 1, 8, 300, bf16), (3600, 2, 2, 0, bf16))]
-# dQ summed by TMA reduction in the dK/dV kernel (no dQ kernel)
-cases += [(m, d, s, 0, 1, 0, dt) for m in ("ws-reduce", "ws-split") for d in (64, 128)
-          for s, dt in ((113, fp16), (3600, bf16))]
+# dQ summed by TMA reduction in the dK/dV kernel (no dQ kernel), with Geo-RoPE too
+cases += [(m, d, s, r, 1, 0, dt) for m in ("ws-reduce", "ws-split") for d in (64, 128)
+          for s, r, dt in ((113, 0, fp16), (3600, 0, bf16), (3600, 1, bf16), (3600, 2, bf16))]
 cases = cases[int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
 for kernel, D, S, rope, ratio, gs, dt in cases:
     q = torch.empty(1, S, 8, D, dtype=dt)
@@ -536,15 +550,15 @@ def _spill_allowance(line: str) -> int:
 @pytest.mark.slow
 def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     """Every backward kernel with its default tiles at D 64 and 128 (both modes, with and
-    without Geo-RoPE, GQA, group masks; the dQ reduction) compiles for sm_90 (the
+    without Geo-RoPE, GQA, group masks; the dQ reduction, with Geo-RoPE too) compiles for sm_90 (the
     stand-in driver of ``benchmarks.ptxas_report``, Triton's ptxas; nothing runs;
     ``sm90_compile_lines``):
     no register spills (but ``_spill_allowance``), no serialised or waited-on wgmma, shared memory
     within a block's 227 KiB."""
     # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x
     # 2 pair layouts, GQA / masks: 2 modes x 2 head dims x 8) x (stats, dK/dV, dQ), and the dQ
-    # reduction (in chunks, split) at 2 head dims x 2 lengths x (stats, dK/dV)
-    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 8 * 2)
+    # reduction (in chunks, split) at 2 head dims x (2 lengths, 2 pair layouts) x (stats, dK/dV)
+    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 16 * 2)
     names = {line.split()[10] for line in lines}
     assert names == {"attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel",
                      "attention_bwd_dq_kernel"}, names

@@ -125,6 +125,23 @@ def test_inverse_undoes_forward(interleaved):
     assert torch.equal(q_only, q_rot)
 
 
+@pytest.mark.parametrize("out_dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("interleaved", [True, False], ids=["il", "half"])
+def test_float32_sum_rotated_as_it_is_cast(interleaved, out_dtype):
+    """``out_dtype``: a float32 tensor (a gradient summed in float32) rotated and stored in 16
+    bits in one pass is the float32 rotation rounded once, element for element (to one
+    bfloat16 ulp: the Triton interpreter truncates float32 to bfloat16, a GPU rounds to
+    nearest)."""
+    B, S, H, D, V = 2, 15, 3, 64, 3
+    x = _tokens(B, S, H, D, torch.float32)
+    geo = random_geometry(B, S, V, D)
+    want, _ = geo_rope_forward(x, None, *geo, V, interleaved, True)
+    got, _ = geo_rope_forward(x, None, *geo, V, interleaved, True, out_dtype=out_dtype)
+    assert got.dtype == out_dtype and got.is_contiguous(), (got.dtype, got.stride())
+    ulp = 2.0 ** -7 if out_dtype == torch.bfloat16 else 0.0
+    assert_close("rotated and cast", got, want.to(out_dtype), atol=0, rtol=ulp)
+
+
 GRAD_CASES = [
     (1, 9, 3, 32, 3, True, torch.float32),
     (2, 10, 3, 80, 5, False, torch.float32),

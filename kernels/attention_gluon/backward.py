@@ -53,7 +53,9 @@ scale dK, dQ by c and store through the resident tiles (their last readers are d
 and dK accumulators back in registers, in float32 before the 16-bit store
 (``rotation.rotate_values``, by -theta: the transposed rotation; the accumulator layout keeps
 each pair and both halves in one thread, so no value moves), and the kernels return the
-gradients with respect to the unrotated q and k: no rotation pass over dq and dk follows.
+gradients with respect to the unrotated q and k: no rotation pass over dq and dk follows
+(with ``DQ_REDUCE`` only dK: the summed dQ is the rotated q's, and the launcher's float32 to
+16-bit cast of it is a Geo-RoPE pass by -theta).
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
@@ -160,8 +162,8 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
     dk_desc = out_descs[0]
     dv_desc = out_descs[1]
     if DQ_REDUCE:
-        gl.static_assert(KV_GROUP == 1 and not HAS_MASK and not HAS_ROPE,
-                         "dQ reduction: one query head per kv head, no mask, no Geo-RoPE")
+        gl.static_assert(KV_GROUP == 1 and not HAS_MASK,
+                         "dQ reduction: one query head per kv head, no mask")
         smem = out_descs[3]
         if len(smem) == 3:  # split between the parts: every tile, the K boxes, the barrier
             red = (smem[0], smem[1].index(c), out_descs[2], h, softmax_scale, k_boxes, smem[2])
@@ -333,7 +335,8 @@ def attention_bwd_dkdv_kernel(
     SPAN: gl.constexpr,             # HAS_MASK: masks.column_span(GROUP_L, BLOCK_M)
     # DQ_REDUCE (ws, full attention): each step also adds c dS K into dq_desc's float32 dQ by
     # TMA reductions of its boxes' column chunks, so no dQ kernel recomputes S and dP (5
-    # products instead of 7); the order of the adds is not fixed (not deterministic).
+    # products instead of 7); the order of the adds is not fixed (not deterministic). With
+    # HAS_ROPE the sum is the rotated q's dQ (the launcher turns it back).
     DQ_REDUCE: gl.constexpr,
     # DQ_SPLIT (with DQ_REDUCE): each part adds half of dQ's columns over both parts' keys,
     # the parts meeting at a barrier each step (backward_ring.split_dq)

@@ -5,7 +5,8 @@ Three launches: the row statistics (``.backward_stats``: lse2, delta, padded, pe
 then dK/dV and dQ (``.backward``), each with the block map of its own tile under a group mask
 (``..attention.blocks``); with the tiles' ``dq_reduce`` (full attention, not under
 ``torch.use_deterministic_algorithms``) the dK/dV kernel also sums dQ into a float32 buffer by
-TMA reductions and no dQ kernel runs. The gradients match
+TMA reductions and no dQ kernel runs: the buffer's cast to 16 bits is a copy, or with Geo-RoPE
+the Geo-RoPE kernel's inverse rotation (the sum is the rotated q's dQ). The gradients match
 ``..attention.launch.attention_backward``: ``(dq, dk, dv)`` contiguous, shapes of q, k, v
 (GQA: k, v with ``H_kv`` heads), in the tokens' dtype, with geometry with respect to the
 unrotated q and k (the epilogues turn dq and dk back).
@@ -16,6 +17,7 @@ import torch
 
 from ..attention.blocks import mask_tensors
 from .._launch import LOG2E, cdiv, device_guard, tma_addressable
+from ..geo_rope.launch import geo_rope_forward
 from .backward import attention_bwd_dkdv_kernel, attention_bwd_dq_kernel
 from .backward_stats import attention_bwd_stats_kernel
 from .backward_tiles import GluonBackwardTiles, gluon_backward_tiles
@@ -68,7 +70,7 @@ def _mask_args(groups, S: int, rows: int, cols: int, rows_are_keys: bool):
 def _dq_sum(tiles: GluonBackwardTiles, q, k, geometry, groups) -> torch.Tensor | None:
     """The zeroed float32 ``(B, S, H, D)`` buffer the dK/dV kernel sums dQ into by TMA
     reduction where ``tiles.reduces_dq`` for this call; else None (the dQ kernel runs)."""
-    if tiles.reduces_dq(q, k, geometry is not None, groups is not None):
+    if tiles.reduces_dq(q, k, groups is not None):
         return torch.zeros(q.shape, dtype=torch.float32, device=q.device)
     return None
 
@@ -144,8 +146,10 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
             None if dq_sum is None else token_descriptor(dq_sum, m, tiles.dq_reduce_cols(D)),
             *rest, STAGES=tiles.dkdv_stages, DQ_REDUCE=dq_sum is not None,
             DQ_SPLIT=dq_sum is not None and tiles.dq_split, num_warps=tiles.dkdv_warps, **kw)
-        if dq_sum is not None:
+        if dq_sum is not None and geometry is None:
             return dq.copy_(dq_sum), dk, dv
+        if dq_sum is not None:  # dQ of the rotated q: turned back as it is cast
+            return geo_rope_forward(dq_sum, None, *geometry, True, out_dtype=q.dtype)[0], dk, dv
         m, n = tiles.dq_block_m // tiles.parts, tiles.dq_block_n
         rest, kw = args(tiles.dq_block_m, tiles.dq_block_n, False)
         attention_bwd_dq_kernel[(cdiv(S, tiles.dq_block_m), H, B)](

@@ -107,14 +107,13 @@ class GluonBackwardTiles:
                                           + self.parts * self.dq_reduce_cols(D) * 4)
         return tiles
 
-    def reduces_dq(self, q: torch.Tensor, k: torch.Tensor, rotated: bool, masked: bool
-                   ) -> bool:
+    def reduces_dq(self, q: torch.Tensor, k: torch.Tensor, masked: bool) -> bool:
         """Whether the dK/dV kernel sums dQ by TMA reduction for q ``(B, S, H, D)`` and k
-        ``(B, S, H_kv, D)``: ``dq_reduce``, full attention (not ``masked``) with q's heads, no
-        Geo-RoPE to undo on dq in the epilogue (not ``rotated``), and not under
-        ``torch.use_deterministic_algorithms`` (the reduction's order of adds is not fixed);
-        else the dQ kernel runs."""
-        return (self.dq_reduce and not rotated and not masked and k.shape[2] == q.shape[2]
+        ``(B, S, H_kv, D)``: ``dq_reduce``, full attention (not ``masked``) with q's heads, and
+        not under ``torch.use_deterministic_algorithms`` (the reduction's order of adds is not
+        fixed); else the dQ kernel runs. Geo-RoPE does not count: the sum's cast turns it
+        back."""
+        return (self.dq_reduce and not masked and k.shape[2] == q.shape[2]
                 and not torch.are_deterministic_algorithms_enabled())
 
     def dq_reduce_cols(self, D: int) -> int:

@@ -36,6 +36,7 @@ def geo_rope_forward(
     inverse: bool,
     tiles: GeoRopeTiles | None = None,
     in_place: bool = False,
+    out_dtype: torch.dtype | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Launch the Geo-RoPE kernel once on q (and k).
 
@@ -50,12 +51,14 @@ def geo_rope_forward(
         tiles: the launch shape; default ``geo_rope_tiles(H, D, q.element_size())``.
         in_place: write over q and k (contiguous; each program reads its elements before it
             writes them) instead of new tensors.
+        out_dtype: the new tensors' dtype (float16/bfloat16/float32), default q's: a float32
+            sum (the Gluon backward's dQ) rotated and cast in one pass.
 
     Returns:
-        ``(q_out, k_out)``: contiguous ``(B, S, H, D)`` tensors in q's dtype, new or q and k
-        themselves (``k_out`` is None when ``k`` is None). Math in float32.
+        ``(q_out, k_out)``: contiguous ``(B, S, H, D)`` tensors in ``out_dtype``, new or q and
+        k themselves (``k_out`` is None when ``k`` is None). Math in float32.
     """
-    q_out, k_out, k_in, k_dst, tiles = rotary_outputs(q, k, tiles, in_place)
+    q_out, k_out, k_in, k_dst, tiles = rotary_outputs(q, k, tiles, in_place, out_dtype)
     if tiles is None:
         return q_out, k_out
     B, S, H, D = q.shape
@@ -74,19 +77,23 @@ def geo_rope_forward(
 
 
 def rotary_outputs(q: torch.Tensor, k: torch.Tensor | None, tiles: GeoRopeTiles | None,
-                   in_place: bool = False):
+                   in_place: bool = False, out_dtype: torch.dtype | None = None):
     """What a rotary launch on q (and k) needs: ``(q_out, k_out, k_in, k_dst, tiles)`` with
-    contiguous outputs, new or (``in_place``) q and k themselves (``k_out`` None without k), the
+    contiguous outputs, new in ``out_dtype`` (default q's) or (``in_place``) q and k themselves
+    (``k_out`` None without k), the
     kernel's k arguments (q's stand in without k, never read or written then: ``HAS_K`` is
     False) and the tiles (default ``geo_rope_tiles``), None when there is nothing to launch (no
     tokens or no heads)."""
     assert q.dtype in KERNEL_TOKEN_DTYPES and (k is None or k.dtype == q.dtype), q.dtype
+    out_dtype = q.dtype if out_dtype is None else out_dtype
+    assert out_dtype in KERNEL_TOKEN_DTYPES, out_dtype
     if in_place:
         assert q.is_contiguous() and (k is None or k.is_contiguous()), "in place: contiguous"
+        assert out_dtype == q.dtype, "in place: q's dtype"
         q_out, k_out = q, k
     else:
-        q_out = torch.empty(q.shape, dtype=q.dtype, device=q.device)
-        k_out = None if k is None else torch.empty(k.shape, dtype=k.dtype, device=k.device)
+        q_out = torch.empty(q.shape, dtype=out_dtype, device=q.device)
+        k_out = None if k is None else torch.empty(k.shape, dtype=out_dtype, device=k.device)
     k_in, k_dst = (q, q_out) if k is None else (k, k_out)
     B, S, H, D = q.shape
     if B * S == 0 or H == 0:
