@@ -295,8 +295,8 @@ def _stand_in_gluon_backward(calls):
         B, H, S, D = dk.shape
         dk, dv = (g.view(B, H // per_kv, per_kv, S, D).sum(2) for g in (dk, dv))
         dq, dk, dv = (g.transpose(1, 2).to(dout.dtype).contiguous() for g in (dq, dk, dv))
-        if geometry is not None:
-            dq, dk = geo_rope_forward(dq, dk, *geometry, True)
+        if geometry is not None:  # one launch each: dk may have fewer heads (GQA)
+            dq, dk = (geo_rope_forward(g, None, *geometry, True)[0] for g in (dq, dk))
         return dq, dk, dv
     return backward
 

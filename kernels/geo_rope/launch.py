@@ -85,6 +85,7 @@ def rotary_outputs(q: torch.Tensor, k: torch.Tensor | None, tiles: GeoRopeTiles 
     False) and the tiles (default ``geo_rope_tiles``), None when there is nothing to launch (no
     tokens or no heads)."""
     assert q.dtype in KERNEL_TOKEN_DTYPES and (k is None or k.dtype == q.dtype), q.dtype
+    assert k is None or k.shape == q.shape, (q.shape, k.shape)
     out_dtype = q.dtype if out_dtype is None else out_dtype
     assert out_dtype in KERNEL_TOKEN_DTYPES, out_dtype
     if in_place:
