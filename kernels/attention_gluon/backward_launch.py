@@ -75,6 +75,14 @@ def _dq_sum(tiles: GluonBackwardTiles, q, k, geometry, groups) -> torch.Tensor |
     return None
 
 
+def _dq_of_sum(dq: torch.Tensor, dq_sum: torch.Tensor, geometry) -> torch.Tensor:
+    """The 16-bit dq of the dK/dV kernel's float32 sum in one pass: a copy into ``dq``, or with
+    geometry the Geo-RoPE kernel's inverse rotation (the sum is the rotated q's dQ)."""
+    if geometry is None:
+        return dq.copy_(dq_sum)
+    return geo_rope_forward(dq_sum, None, *geometry, True, out_dtype=dq.dtype)[0]
+
+
 def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tensor,
                              v: torch.Tensor, out: torch.Tensor, lse: torch.Tensor,
                              softmax_scale: float, dlse: torch.Tensor | None = None,
@@ -146,10 +154,8 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
             None if dq_sum is None else token_descriptor(dq_sum, m, tiles.dq_reduce_cols(D)),
             *rest, STAGES=tiles.dkdv_stages, DQ_REDUCE=dq_sum is not None,
             DQ_SPLIT=dq_sum is not None and tiles.dq_split, num_warps=tiles.dkdv_warps, **kw)
-        if dq_sum is not None and geometry is None:
-            return dq.copy_(dq_sum), dk, dv
-        if dq_sum is not None:  # dQ of the rotated q: turned back as it is cast
-            return geo_rope_forward(dq_sum, None, *geometry, True, out_dtype=q.dtype)[0], dk, dv
+        if dq_sum is not None:
+            return _dq_of_sum(dq, dq_sum, geometry), dk, dv
         m, n = tiles.dq_block_m // tiles.parts, tiles.dq_block_n
         rest, kw = args(tiles.dq_block_m, tiles.dq_block_n, False)
         attention_bwd_dq_kernel[(cdiv(S, tiles.dq_block_m), H, B)](
