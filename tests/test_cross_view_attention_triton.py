@@ -347,7 +347,7 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
     backend runs the Gluon forward on q and k rotated by Geo-RoPE (k with fewer heads too:
     GQA; q by the Geo-RoPE kernel with k where the backward reads the rotated q, else by the
     Gluon kernel itself at D 64 and 128), and the Gluon backward where it reads them (else the
-    Triton backward), which turns dq and dk back itself: out, lse and every gradient match.
+    Triton backward), whose dq and dk are rotated back: out, lse and every gradient match.
     Explicit tiles or a negative scale keep the Triton kernels."""
     calls, backward_calls = _route_to_stand_ins(monkeypatch, gluon_backward)
     B, V, L, H = 1, 3, 13, 2
@@ -358,7 +358,7 @@ def test_triton_route_to_the_gluon_kernels(monkeypatch, geo, H_kv, gluon_backwar
     assert len(calls) == 1, f"{len(calls)} Gluon forward calls"
     assert len(backward_calls) == gluon_backward, f"{len(backward_calls)} Gluon backward calls"
     if gluon_backward:
-        assert backward_calls[0][2] == geo, "dq, dk turned back by the Gluon backward"
+        assert backward_calls[0][2] == (geo and D == 128), "dq, dk turned back in the kernel"
     assert not calls[0][2], "the Gluon kernel rotated q, which the backward reads rotated"
     want = ((reference.geo_rope(q, *geometry, num_views=V),
              reference.geo_rope(k, *geometry, num_views=V)) if geo else (q, k))

@@ -15,12 +15,16 @@ Backward: the same tokens and masks at a head dim of ``BACKWARD_HEAD_DIMS``; at 
 ``torch.use_deterministic_algorithms``: the calls whose dQ the dK/dV kernel sums by TMA
 reduction, which measured faster than the Triton backward there, while with the dQ kernel the
 Triton backward is as fast (``benchmarks/tune_attention_gluon_backward.py``). With Geo-RoPE the
-backward takes the rotated tokens and turns dk back in the dK/dV kernel's epilogue, where the
-tile already sits in shared memory, and dq in the dQ kernel's, or with the dQ reduction in the
-float32 sum's cast to 16 bits, which is then a Geo-RoPE pass instead of a copy: no pass over dq
-and dk follows (measured faster than one at D 128 in the same tune tool: "ws + Geo-RoPE,
-epilogue" against "ws, then Geo-RoPE kernel"). With a group mask or GQA the Gluon kernels
-measured faster than the Triton ones forward and backward at D 128
+backward takes the rotated tokens; at a head dim of ``EPILOGUE_ROTATION_HEAD_DIMS`` it turns dq
+and dk back in its epilogues, where the tiles already sit in shared memory (measured faster
+than a Geo-RoPE pass after it at D 128 in the same tune tool: "ws + Geo-RoPE, epilogue"
+against "ws, then Geo-RoPE kernel"); elsewhere the Geo-RoPE kernel turns them back after it
+(at D 64 the pass measured faster in the same tune tool than the kernel's own rotation with
+the dQ reduction, dk in its epilogue and the dQ sum as it is cast; and than the Triton
+backward with Geo-RoPE:
+``benchmarks/bench_cross_view_attention.py``, "gluon fwd+bwd, Geo-RoPE kernel on q and k"
+against "triton fused + Geo-RoPE"). With a group mask or GQA the Gluon kernels measured
+faster than the Triton ones forward and backward at D 128
 (``benchmarks/tune_attention_gluon_masks.py``; numbers in ``benchmarks/results/``).
 Both return what the Triton launchers return, so either side can pair with the other. Other
 devices never import Gluon: the predicates answer False before any import.
@@ -31,7 +35,8 @@ import torch
 
 from .._launch import tma_addressable
 
-__all__ = ["forward_reads", "backward_reads", "rotates_q", "forward", "backward"]
+__all__ = ["forward_reads", "backward_reads", "rotates_q", "rotates_grads", "forward",
+           "backward"]
 
 # The head dims at which the Gluon forward may rotate Q itself, those at which the Gluon
 # backward takes every call it reads, and those at which it takes the calls its default tiles'
@@ -39,6 +44,8 @@ __all__ = ["forward_reads", "backward_reads", "rotates_q", "forward", "backward"
 ROTATING_HEAD_DIMS = (64, 128)
 BACKWARD_HEAD_DIMS = (128,)
 REDUCING_HEAD_DIMS = (64,)
+# The head dims at which the Gluon backward turns Geo-RoPE's dq and dk back itself.
+EPILOGUE_ROTATION_HEAD_DIMS = (128,)
 
 
 def forward_reads(q, k, v) -> bool:
@@ -86,6 +93,12 @@ def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, softmax_scale: fl
     from ..attention_gluon.launch import gluon_attention_forward
 
     return gluon_attention_forward(q, k, v, softmax_scale, geometry=geometry, groups=groups)
+
+
+def rotates_grads(q) -> bool:
+    """The Gluon backward turns Geo-RoPE's dq and dk back in its epilogues (given geometry)
+    for tokens like ``q``; else the Geo-RoPE kernel does it after the backward."""
+    return q.shape[-1] in EPILOGUE_ROTATION_HEAD_DIMS
 
 
 def backward(dout, dlse, q, k, v, out, lse, softmax_scale: float, groups=None,

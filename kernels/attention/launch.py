@@ -205,12 +205,19 @@ def _gluon_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
 
 def _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs, pose_freqs,
                     num_views: int, interleaved: bool, softmax_scale: float, groups):
-    """``attention_backward`` by the Gluon kernel, which turns dq and dk back by the transposed
-    rotation itself (given geometry)."""
+    """``attention_backward`` by the Gluon kernel: with geometry, dq and dk turned back by the
+    transposed rotation in its epilogues where ``gluon_route.rotates_grads``, else by the
+    Geo-RoPE kernel in place after it."""
     geometry = None if rays is None else (rays, pose, ray_freqs, pose_freqs, num_views,
                                           interleaved)
-    return gluon_route.backward(dout, dlse, q_rot, k_rot, v, out, lse, softmax_scale, groups,
-                                geometry)
+    if geometry is not None and gluon_route.rotates_grads(q_rot):
+        return gluon_route.backward(dout, dlse, q_rot, k_rot, v, out, lse, softmax_scale,
+                                    groups, geometry)
+    dq, dk, dv = gluon_route.backward(dout, dlse, q_rot, k_rot, v, out, lse, softmax_scale,
+                                      groups)
+    if geometry is not None:
+        _rotate_pair(dq, dk, (*geometry, True), in_place=True)
+    return dq, dk, dv
 
 
 def attention_forward(q, k, v, rays, pose, ray_freqs, pose_freqs, num_views: int,
