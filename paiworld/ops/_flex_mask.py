@@ -52,9 +52,12 @@ def _table_side(G: int) -> int:
     return max(8, 1 << (G - 1).bit_length())
 
 
-def group_block_mask(allowed: torch.Tensor, group_size: int, S: int):
+def group_block_mask(allowed: torch.Tensor, group_size: int, S: int, traced: bool = False):
     """FlexAttention's ``BlockMask`` for ``allowed`` (bool ``(B or 1, G, G)``, group i's
-    queries may attend to group j's keys) over ``S = G * group_size`` tokens."""
+    queries may attend to group j's keys) over ``S = G * group_size`` tokens. ``traced``: for
+    a call inside the caller's ``torch.compile`` graph, whose compile is the caller's: the
+    ``mask_mod`` indexes ``allowed`` by group directly (Inductor's FlexAttention lowering
+    rejects the padded lookup tables below when they are built inside the traced graph)."""
     from torch.nn.attention.flex_attention import BlockMask
 
     from paiworld.kernels.attention.blocks import block_map  # imports Triton: on first use
@@ -62,17 +65,23 @@ def group_block_mask(allowed: torch.Tensor, group_size: int, S: int):
     B_mask, G = allowed.shape[0], allowed.shape[-1]
     lists = block_map(allowed, group_size, S, BLOCK, BLOCK)  # (B or 1, n, 2, 1 + n)
     partial, full = (lists[:, None, :, kind] for kind in (1, 0))  # (B or 1, 1, n, 1 + n)
-    side = _table_side(G)
-    table = allowed.new_zeros((B_mask, side, side))
-    table[:, :G, :G] = allowed
-    # The group of every token; the tail tiles of FlexAttention's kernels pass indices past S,
-    # which the clamps keep inside the lookups (FlexAttention drops those positions).
-    group_of = torch.arange(S, device=allowed.device) // group_size
+    # The tail tiles of FlexAttention's kernels pass indices past S, which the clamps keep
+    # inside the lookups (FlexAttention drops those positions).
+    if traced:
+        def mask_mod(b, h, q_idx, kv_idx):
+            qg = torch.clamp(q_idx // group_size, max=G - 1)
+            kg = torch.clamp(kv_idx // group_size, max=G - 1)
+            return allowed[0 if B_mask == 1 else b, qg, kg]
+    else:
+        side = _table_side(G)
+        table = allowed.new_zeros((B_mask, side, side))
+        table[:, :G, :G] = allowed
+        group_of = torch.arange(S, device=allowed.device) // group_size  # each token's group
 
-    def mask_mod(b, h, q_idx, kv_idx):
-        qg = group_of[torch.clamp(q_idx, max=S - 1)]
-        kg = group_of[torch.clamp(kv_idx, max=S - 1)]
-        return table[0 if B_mask == 1 else b, qg, kg]
+        def mask_mod(b, h, q_idx, kv_idx):
+            qg = group_of[torch.clamp(q_idx, max=S - 1)]
+            kg = group_of[torch.clamp(kv_idx, max=S - 1)]
+            return table[0 if B_mask == 1 else b, qg, kg]
 
     return BlockMask.from_kv_blocks(
         partial[..., 0].contiguous(), partial[..., 1:].contiguous(),
@@ -87,10 +96,11 @@ def flex_group_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     ``(B, S, H_kv, D)`` (``H % H_kv == 0``), ``allowed`` bool ``(B or 1, G, G)``; returns
     ``(B, S, H, D)`` in q's dtype. Compiled (FlexAttention's eager path computes every
     score; on the CPU it has no backward)."""
-    block_mask = group_block_mask(allowed, group_size, q.shape[1])
+    traced = torch.compiler.is_compiling()  # inside the caller's compile, into its graph
+    block_mask = group_block_mask(allowed, group_size, q.shape[1], traced)
     args = (q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), block_mask,
             softmax_scale, k.shape[2] != q.shape[2])
-    if torch.compiler.is_compiling():  # inside the caller's compile: traced into its graph
+    if traced:
         return _attend(*args).transpose(1, 2)
     try:
         # Past Dynamo's recompile limit the compiled call would fall back to FlexAttention's
