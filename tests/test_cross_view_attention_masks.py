@@ -401,15 +401,17 @@ def test_sdpa_route_flex_attention_compiles_per_shape(monkeypatch):
 
 
 def test_sdpa_route_flex_attention_under_compile(monkeypatch):
-    """The FlexAttention route (forced, as on CUDA) traces in one graph under
-    ``torch.compile`` (``aot_eager``: the CPU runs FlexAttention's eager path), the block
-    mask built inside it; two masks of one shape match the reference."""
-    _flex_route(monkeypatch, force=True)
+    """The FlexAttention route (forced, as on CUDA) under ``torch.compile``: the block mask
+    built in a graph of its own, whose inputs include the group table (``aot_eager``:
+    FlexAttention's eager path; Inductor's lowering, which takes a ``mask_mod``'s captured
+    tensors only as graph inputs, is the GPU test's: its CPU template fails to build in some
+    processes); two masks of one shape match the reference."""
+    calls = _flex_route(monkeypatch, force=True)
     B, S, H, D, V = 1, 384, 4, 32, 3
     q, k, v = (t.detach() for t in _tokens(B, S, H, 2, D, torch.float32))
     compiled = torch.compile(functools.partial(ops.cross_view_attention, num_views=V,
                                                group_size=S // V, backend="sdpa"),
-                             backend="aot_eager", fullgraph=True)
+                             backend="aot_eager")
     for mask in (torch.eye(V, dtype=torch.bool, device=DEVICE),
                  torch.ones(V, V, dtype=torch.bool, device=DEVICE).tril()):
         with torch.no_grad():
@@ -417,6 +419,7 @@ def test_sdpa_route_flex_attention_under_compile(monkeypatch):
         want = reference.cross_view_attention(*(t.to(F64) for t in (q, k, v)), num_views=V,
                                               group_size=S // V, group_mask=mask)
         assert_close("compiled", got, want, atol=1e-5)
+    assert calls, "the sdpa route did not run FlexAttention"
 
 
 @pytest.mark.gpu

@@ -96,12 +96,11 @@ def flex_group_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     ``(B, S, H_kv, D)`` (``H % H_kv == 0``), ``allowed`` bool ``(B or 1, G, G)``; returns
     ``(B, S, H, D)`` in q's dtype. Compiled (FlexAttention's eager path computes every
     score; on the CPU it has no backward)."""
-    traced = torch.compiler.is_compiling()  # inside the caller's compile, into its graph
-    block_mask = group_block_mask(allowed, group_size, q.shape[1], traced)
+    if torch.compiler.is_compiling():
+        return _in_own_graph(q, k, v, allowed, group_size, softmax_scale)
+    block_mask = group_block_mask(allowed, group_size, q.shape[1])
     args = (q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), block_mask,
             softmax_scale, k.shape[2] != q.shape[2])
-    if traced:
-        return _attend(*args).transpose(1, 2)
     try:
         # Past Dynamo's recompile limit the compiled call would fall back to FlexAttention's
         # eager path, which materialises every score: an error instead.
@@ -114,3 +113,16 @@ def flex_group_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
             f"({torch._dynamo.config.recompile_limit}) shapes already; raise that limit, or "
             "use backend='triton' (CUDA)") from err
     return out.transpose(1, 2)
+
+
+def _traced(q, k, v, allowed, group_size: int, softmax_scale):
+    block_mask = group_block_mask(allowed, group_size, q.shape[1], traced=True)
+    return _attend(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), block_mask,
+                   softmax_scale, k.shape[2] != q.shape[2]).transpose(1, 2)
+
+
+# Under the caller's torch.compile: a graph break before the call, whose callee the caller's
+# compile then traces as a graph of its own, with ``allowed`` among its inputs. Inductor's
+# FlexAttention lowering takes a mask_mod's captured tensors as graph inputs only, not as
+# tensors computed in the same graph (the group table is computed from the mask).
+_in_own_graph = torch.compiler.disable(_traced, recursive=False)
