@@ -80,10 +80,9 @@ def rotary_outputs(q: torch.Tensor, k: torch.Tensor | None, tiles: GeoRopeTiles 
                    in_place: bool = False, out_dtype: torch.dtype | None = None):
     """What a rotary launch on q (and k) needs: ``(q_out, k_out, k_in, k_dst, tiles)`` with
     contiguous outputs, new in ``out_dtype`` (default q's) or (``in_place``) q and k themselves
-    (``k_out`` None without k), the
-    kernel's k arguments (q's stand in without k, never read or written then: ``HAS_K`` is
-    False) and the tiles (default ``geo_rope_tiles``), None when there is nothing to launch (no
-    tokens or no heads)."""
+    (``k_out`` None without k), the kernel's k arguments (q's stand in without k, never read or
+    written then: ``HAS_K`` is False) and the tiles (default ``geo_rope_tiles``), None when
+    there is nothing to launch (no tokens or no heads)."""
     assert q.dtype in KERNEL_TOKEN_DTYPES and (k is None or k.dtype == q.dtype), q.dtype
     assert k is None or k.shape == q.shape, (q.shape, k.shape)
     out_dtype = q.dtype if out_dtype is None else out_dtype

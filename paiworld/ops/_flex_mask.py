@@ -116,6 +116,8 @@ def flex_group_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
 
 
 def _traced(q, k, v, allowed, group_size: int, softmax_scale):
+    """``flex_group_attention`` as the caller's compile traces it: FlexAttention in the
+    graph, its ``mask_mod`` reading ``allowed`` by group."""
     block_mask = group_block_mask(allowed, group_size, q.shape[1], traced=True)
     return _attend(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), block_mask,
                    softmax_scale, k.shape[2] != q.shape[2]).transpose(1, 2)
