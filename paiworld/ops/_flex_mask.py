@@ -97,7 +97,7 @@ def flex_group_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     ``(B, S, H, D)`` in q's dtype. Compiled (FlexAttention's eager path computes every
     score; on the CPU it has no backward)."""
     if torch.compiler.is_compiling():
-        return _in_own_graph(q, k, v, allowed, group_size, softmax_scale)
+        return _in_own_graph()(q, k, v, allowed, group_size, softmax_scale)
     block_mask = group_block_mask(allowed, group_size, q.shape[1])
     args = (q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), block_mask,
             softmax_scale, k.shape[2] != q.shape[2])
@@ -123,8 +123,11 @@ def _traced(q, k, v, allowed, group_size: int, softmax_scale):
                    softmax_scale, k.shape[2] != q.shape[2]).transpose(1, 2)
 
 
-# Under the caller's torch.compile: a graph break before the call, whose callee the caller's
-# compile then traces as a graph of its own, with ``allowed`` among its inputs. Inductor's
-# FlexAttention lowering takes a mask_mod's captured tensors as graph inputs only, not as
-# tensors computed in the same graph (the group table is computed from the mask).
-_in_own_graph = torch.compiler.disable(_traced, recursive=False)
+@functools.cache
+def _in_own_graph():
+    # Under the caller's torch.compile: a graph break before the call, whose callee the
+    # caller's compile then traces as a graph of its own, with ``allowed`` among its inputs.
+    # Inductor's FlexAttention lowering takes a mask_mod's captured tensors as graph inputs
+    # only, not as tensors computed in the same graph (the group table is computed from the
+    # mask). Built on first use: torch.compiler.disable imports Dynamo (and Triton).
+    return torch.compiler.disable(_traced, recursive=False)
