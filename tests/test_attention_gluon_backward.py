@@ -550,11 +550,10 @@ def _spill_allowance(line: str) -> int:
 @pytest.mark.slow
 def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     """Every backward kernel with its default tiles at D 64 and 128 (both modes, with and
-    without Geo-RoPE, GQA, group masks; the dQ reduction, with Geo-RoPE too) compiles for sm_90 (the
-    stand-in driver of ``benchmarks.ptxas_report``, Triton's ptxas; nothing runs;
-    ``sm90_compile_lines``):
-    no register spills (but ``_spill_allowance``), no serialised or waited-on wgmma, shared memory
-    within a block's 227 KiB."""
+    without Geo-RoPE, GQA, group masks; the dQ reduction, with Geo-RoPE too) compiles for
+    sm_90 (the stand-in driver of ``benchmarks.ptxas_report``, Triton's ptxas; nothing runs;
+    ``sm90_compile_lines``): no register spills (but ``_spill_allowance``), no serialised or
+    waited-on wgmma, shared memory within a block's 227 KiB."""
     # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x
     # 2 pair layouts, GQA / masks: 2 modes x 2 head dims x 8) x (stats, dK/dV, dQ), and the dQ
     # reduction (in chunks, split) at 2 head dims x (2 lengths, 2 pair layouts) x (stats, dK/dV)

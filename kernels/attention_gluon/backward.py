@@ -121,7 +121,7 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     if SPLIT:
         split_store(dst, red, t, PART)
     elif DQ_REDUCE:
-        ds_store(dst, red)
+        ds_store(dst, red[0])
     if EARLY_DQ:
         dq = dq_issue(k, red, 0)
     if KV_GROUP == 1 and not HAS_MASK:

@@ -67,7 +67,7 @@ def _mask_args(groups, S: int, rows: int, cols: int, rows_are_keys: bool):
     return (*pointers, *sizes, *strides), column_span(groups[1], cols)
 
 
-def _dq_sum(tiles: GluonBackwardTiles, q, k, geometry, groups) -> torch.Tensor | None:
+def _dq_sum(tiles: GluonBackwardTiles, q, k, groups) -> torch.Tensor | None:
     """The zeroed float32 ``(B, S, H, D)`` buffer the dK/dV kernel sums dQ into by TMA
     reduction where ``tiles.reduces_dq`` for this call; else None (the dQ kernel runs)."""
     if tiles.reduces_dq(q, k, groups is not None):
@@ -147,7 +147,7 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
 
         m, n = tiles.dkdv_block_m, tiles.dkdv_block_n // tiles.parts
         rest, kw = args(tiles.dkdv_block_n, tiles.dkdv_block_m, True)
-        dq_sum = _dq_sum(tiles, q, k, geometry, groups)
+        dq_sum = _dq_sum(tiles, q, k, groups)
         attention_bwd_dkdv_kernel[(cdiv(S, tiles.dkdv_block_n), H_kv, B)](
             *(token_descriptor(x, n) for x in (k, v, dk, dv)),
             token_descriptor(q, m), token_descriptor(dout, m),

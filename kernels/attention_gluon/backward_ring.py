@@ -182,12 +182,11 @@ def grads_out(grads, boxes, descs, b, row, h, rope, ROTATE: gl.constexpr,
 
 
 @gluon.jit
-def ds_store(ds_t, red):
-    """The float32 ``ds_t`` (dS^T, ``[keys, queries]``) into the part's shared tile of ``red``
-    for the dK/dV kernel's dQ reduction: a wgmma's A in registers cannot be transposed, so
-    ``dq_issue`` reads it from there."""
-    ds_tile = red[0]
-    ds_tile.store(ds_t.to(ds_tile.dtype))
+def ds_store(ds_t, tile):
+    """The float32 ``ds_t`` (dS^T, ``[keys, queries]``) into the shared ``tile`` for the dK/dV
+    kernel's dQ reduction (the part's tile of ``red``): a wgmma's A in registers cannot be
+    transposed, so ``dq_issue`` / ``split_dq`` read it from there."""
+    tile.store(ds_t.to(tile.dtype))
     fence_async_shared()
 
 
@@ -224,11 +223,8 @@ def split_store(ds_t, red, t, PART: gl.constexpr):
     """The split dQ reduction's ``ds_store`` (``red``: ``(dS^T tiles [2 * PARTS, keys,
     queries], dQ box, dQ descriptor, h, c, K boxes, barrier)``): dS^T of item ``t`` into
     part ``PART``'s tile of buffer ``t % 2``, then its arrival on the parts' barrier."""
-    tiles = red[0]
     PARTS: gl.constexpr = red[5].shape[0]
-    tile = tiles.index((t % 2) * PARTS + PART)
-    tile.store(ds_t.to(tile.dtype))
-    fence_async_shared()
+    ds_store(ds_t, red[0].index((t % 2) * PARTS + PART))
     mbarrier.arrive(red[6], count=1)
 
 

@@ -39,10 +39,14 @@ def _compiled_flex():
     return torch.compile(_attend, dynamic=False)
 
 
-def _attend(q, k, v, block_mask, scale, enable_gqa):
+def _attend(q, k, v, block_mask, scale):
+    """FlexAttention of ``(B, S, H, D)`` tokens (k, v with ``H_kv`` heads), ``(B, S, H, D)``
+    out."""
     from torch.nn.attention.flex_attention import flex_attention
 
-    return flex_attention(q, k, v, block_mask=block_mask, scale=scale, enable_gqa=enable_gqa)
+    return flex_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
+                          block_mask=block_mask, scale=scale,
+                          enable_gqa=k.shape[2] != q.shape[2]).transpose(1, 2)
 
 
 def _table_side(G: int) -> int:
@@ -55,9 +59,10 @@ def _table_side(G: int) -> int:
 def group_block_mask(allowed: torch.Tensor, group_size: int, S: int, traced: bool = False):
     """FlexAttention's ``BlockMask`` for ``allowed`` (bool ``(B or 1, G, G)``, group i's
     queries may attend to group j's keys) over ``S = G * group_size`` tokens. ``traced``: for
-    a call inside the caller's ``torch.compile`` graph, whose compile is the caller's: the
-    ``mask_mod`` indexes ``allowed`` by group directly (Inductor's FlexAttention lowering
-    rejects the padded lookup tables below when they are built inside the traced graph)."""
+    a call inside the caller's ``torch.compile``, whose compile is the caller's: the
+    ``mask_mod`` indexes ``allowed`` (an input of that graph, ``_in_own_graph``) by group
+    directly; the padded lookup tables below would be tensors computed inside the graph, which
+    Inductor's FlexAttention lowering does not take."""
     from torch.nn.attention.flex_attention import BlockMask
 
     from paiworld.kernels.attention.blocks import block_map  # imports Triton: on first use
@@ -99,28 +104,24 @@ def flex_group_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     if torch.compiler.is_compiling():
         return _in_own_graph()(q, k, v, allowed, group_size, softmax_scale)
     block_mask = group_block_mask(allowed, group_size, q.shape[1])
-    args = (q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), block_mask,
-            softmax_scale, k.shape[2] != q.shape[2])
     try:
         # Past Dynamo's recompile limit the compiled call would fall back to FlexAttention's
         # eager path, which materialises every score: an error instead.
         with torch._dynamo.config.patch(fail_on_recompile_limit_hit=True):
-            out = _compiled_flex()(*args)
+            return _compiled_flex()(q, k, v, block_mask, softmax_scale)
     except torch._dynamo.exc.FailOnRecompileLimitHit as err:
         raise RuntimeError(
             "cross_view_attention(backend='sdpa') with a group mask: the FlexAttention route "
             f"has been compiled for torch._dynamo.config.recompile_limit "
             f"({torch._dynamo.config.recompile_limit}) shapes already; raise that limit, or "
             "use backend='triton' (CUDA)") from err
-    return out.transpose(1, 2)
 
 
 def _traced(q, k, v, allowed, group_size: int, softmax_scale):
     """``flex_group_attention`` as the caller's compile traces it: FlexAttention in the
     graph, its ``mask_mod`` reading ``allowed`` by group."""
     block_mask = group_block_mask(allowed, group_size, q.shape[1], traced=True)
-    return _attend(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), block_mask,
-                   softmax_scale, k.shape[2] != q.shape[2]).transpose(1, 2)
+    return _attend(q, k, v, block_mask, softmax_scale)
 
 
 @functools.cache
