@@ -129,15 +129,17 @@ def _gluon_backward_targets(device):
 
 def _auto_rope_targets(device):
     """Forward+backward through autograd at the cross-view benchmark's two head dims (3 views,
-    bf16): its peers ``auto`` with Geo-RoPE and SDPA cuDNN without it: which kernels carry the
-    difference (the rotation's passes, copies)."""
+    bf16): its peers ``auto`` and the Triton backend with Geo-RoPE, the Triton backend and SDPA
+    cuDNN without it: which kernels carry the differences (the rotation's passes, copies, the
+    backward's own kernels)."""
     out = {}
     for B, S, H, D in ((8, 3600, 40, 128), (16, 3072, 16, 64)):
         q, k, geo = bench_geo_rope._inputs(B, 3, S // 3, H, D, torch.bfloat16, device, False)
         q, k, v = (x.requires_grad_() for x in (q, k, torch.randn_like(q)))
         dout = torch.randn_like(q)
         peers = bench_cross_view_attention._peers(device, 3, geo)
-        for name in ("auto + Geo-RoPE", "sdpa cudnn (no rope)"):
+        for name in ("auto + Geo-RoPE", "triton fused + Geo-RoPE", "triton plain (no rope)",
+                     "sdpa cudnn (no rope)"):
             def fwd_bwd(fn=peers[name], q=q, k=k, v=v, dout=dout):
                 return torch.autograd.grad(fn(q, k, v), (q, k, v), dout)
             out[f"{name} fwd+bwd B{B} H{H} S{S} D{D}"] = fwd_bwd
