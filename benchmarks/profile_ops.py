@@ -109,12 +109,13 @@ def _masked_attention_targets(device):
 
 def _gluon_backward_targets(device):
     """The Gluon backward (ws, B 8, H 40, S 3600, D 128, q and k given rotated) with dq and dk
-    turned back by Geo-RoPE in its epilogues, and followed by the Geo-RoPE kernel instead
-    (``tune_attention_gluon_backward.geo_rope_backwards``): which kernel carries the difference
-    between the two. Nothing on other cards."""
+    turned back by Geo-RoPE in its epilogues, followed by the Geo-RoPE kernel instead
+    (``tune_attention_gluon_backward.geo_rope_backwards``), and without Geo-RoPE: which kernel
+    carries the differences. Nothing on other cards."""
     if torch.cuda.get_device_capability(device) != (9, 0):
         return {}
     from benchmarks.tune_attention_gluon_backward import geo_rope_backwards
+    from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
 
     B, S, H, D = 8, 3600, 40, 128
@@ -124,7 +125,9 @@ def _gluon_backward_targets(device):
     epilogue, then_kernel = geo_rope_backwards(q, k, v, dout, out, lse, D ** -0.5)
     shape = f"B{B} H{H} S{S} D{D}"
     return {f"gluon bwd, Geo-RoPE in the epilogues {shape}": epilogue,
-            f"gluon bwd, then the Geo-RoPE kernel {shape}": then_kernel}
+            f"gluon bwd, then the Geo-RoPE kernel {shape}": then_kernel,
+            f"gluon bwd, no Geo-RoPE {shape}": lambda: gluon_attention_backward(
+                dout, q, k, v, out, lse, D ** -0.5)}
 
 
 def _auto_rope_targets(device):
