@@ -14,6 +14,9 @@ backward turning dq and dk back itself (in its epilogues; with the dQ reduction,
 epilogue and the float32 dQ sum as it is cast), with the default tiles and with the other
 choice of the dQ reduction, against the plain one followed by the Geo-RoPE kernel's inverse
 rotation in place (the difference is to the latter).
+``--rounds N`` times the rows in turn N times over, each keeping its fastest round (a clock or
+thermal drift over the run then reaches every row alike), ``--only TEXT`` keeps the rows whose
+names contain a TEXT (and the Triton and cuDNN rows), ``--skip TEXT`` drops those.
 Not part of ``python -m benchmarks.run``: a hang of a new kernel would stop the whole run.
 The winner goes into ``kernels/attention_gluon/backward_tiles.py``.
 """
@@ -94,22 +97,41 @@ def geo_rope_backwards(q, k, v, dout, out, lse, scale):
     return epilogue, rotation_pass
 
 
-def _geo_rope_rows(q, k, v, dout, out, lse, scale):
-    """``{name: (fn, difference text)}``: the Geo-RoPE backward turning dq and dk back itself
-    (the epilogues; with the dQ reduction, dk's epilogue and the dQ sum's cast) with the
-    default tiles and with the other choice of ``dq_reduce``, and the default one followed by a
-    Geo-RoPE pass (the difference is to it)."""
+def _geo_rope_rows(q, k, v, dout, out, lse, scale, keep):
+    """``{name: (fn, difference text)}`` of the rows whose names ``keep`` accepts: the
+    Geo-RoPE backward turning dq and dk back itself (the epilogues; with the dQ reduction, dk's
+    epilogue and the dQ sum's cast) with the default tiles and with the other choice of
+    ``dq_reduce``, and the default one followed by a Geo-RoPE pass (the difference is to it)."""
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
     epilogue, rotation_pass = geo_rope_backwards(q, k, v, dout, out, lse, scale)
     base = gluon_backward_tiles(q.shape[-1], q.dtype, q.shape[1])
     other = dataclasses.replace(base, dq_reduce=not base.dq_reduce)
-    other_epilogue = functools.partial(epilogue, other)
-    want = rotation_pass()
-    return {"ws + Geo-RoPE, epilogue": (epilogue, _versus(epilogue(), want, "the pass")),
-            f"ws {'dq reduce' if other.dq_reduce else 'dq kernel'} + Geo-RoPE, epilogue": (
-                other_epilogue, _versus(other_epilogue(), want, "the pass")),
-            "ws, then Geo-RoPE kernel": (rotation_pass, "")}
+    other_name = f"ws {'dq reduce' if other.dq_reduce else 'dq kernel'} + Geo-RoPE, epilogue"
+    fns = {"ws + Geo-RoPE, epilogue": epilogue,
+           other_name: functools.partial(epilogue, other),
+           "ws, then Geo-RoPE kernel": rotation_pass}
+    fns = {name: fn for name, fn in fns.items() if keep(name)}
+    want = rotation_pass() if fns else None
+    return {name: (fn, "" if fn is rotation_pass else _versus(fn(), want, "the pass"))
+            for name, fn in fns.items()}
+
+
+def _kept(name: str, only, skip) -> bool:
+    """Whether row ``name`` is timed: it contains a text of ``only`` (or ``only`` is empty)
+    and none of ``skip``."""
+    return ((not only or any(text in name for text in only))
+            and not any(text in name for text in skip))
+
+
+def _fastest_rounds(rows, device, rounds: int) -> dict[str, float]:
+    """``{name: ms}``: every row's callable timed once per round, rows in turn, keeping each
+    row's fastest round."""
+    times: dict[str, float] = {}
+    for _ in range(rounds):
+        for name, (fn, _) in rows.items():
+            times[name] = min(time_ms(fn, device), times.get(name, float("inf")))
+    return times
 
 
 def main(argv=None) -> None:
@@ -119,8 +141,13 @@ def main(argv=None) -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip", nargs="*", default=(), metavar="TEXT",
-                        help="leave out the tile variants whose names contain TEXT")
-    skip = parser.parse_args(argv).skip
+                        help="leave out the rows whose names contain TEXT")
+    parser.add_argument("--only", nargs="*", default=(), metavar="TEXT",
+                        help="keep only the rows whose names contain TEXT (and triton, cudnn)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="time the rows in turn this many times, each keeping its fastest")
+    args = parser.parse_args(argv)
+    keep = functools.partial(_kept, only=args.only, skip=args.skip)
     lines = [torch.cuda.get_device_name()]
     for B, S, H, D in SHAPES:
         q, k, v, dout = (torch.randn(B, S, H, D, device="cuda", dtype=torch.bfloat16)
@@ -140,7 +167,7 @@ def main(argv=None) -> None:
             for name, fields in {**VARIANTS, **HEAD_DIM_VARIANTS.get(D, {})}.items():
                 if mode != "ws" and name in HEAD_DIM_VARIANTS.get(D, {}):
                     continue
-                if any(text in name for text in skip):
+                if not keep(mode + name):
                     continue
                 tiles = dataclasses.replace(base, **fields)
                 try:
@@ -152,8 +179,8 @@ def main(argv=None) -> None:
                 def gluon_bwd(tiles=tiles):
                     return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
                 rows[mode + name] = (gluon_bwd, _versus(gluon_bwd(), want, "triton"))
-        rows.update(_geo_rope_rows(q, k, v, dout, out, lse, scale))
-        times = {name: time_ms(fn, q.device) for name, (fn, _) in rows.items()}
+        rows.update(_geo_rope_rows(q, k, v, dout, out, lse, scale, keep))
+        times = _fastest_rounds(rows, q.device, args.rounds)
         for name, (_, diff_text) in rows.items():
             lines.append(f"B{B} S{S} H{H} D{D} {name:26s} {times[name]:8.3f} ms  "
                          f"{times['cudnn'] / times[name]:5.2f}x cuDNN{diff_text}")

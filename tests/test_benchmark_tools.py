@@ -1,7 +1,7 @@
 """The benchmark suite's own logic on the CPU: the speed-up baseline of a group, the training
 step's FLOP count and kernel breakdown rules, one quick training-step case run, the masked
-attention and RMSNorm + RoPE peers computing one thing each, and the two-tree comparison's
-pairing of rounds."""
+attention and RMSNorm + RoPE peers computing one thing each, the two-tree comparison's pairing
+of rounds, and the backward tune tool's rounds and choice of rows."""
 import json
 
 import pytest
@@ -178,3 +178,24 @@ def test_qk_norm_rope_tile_sweep_runs_on_the_interpreter(capsys):
     rows = [line for line in table.splitlines() if line.startswith("bwd")]
     assert len(rows) == len(tune_qk_norm_rope.CANDIDATES)
     assert all(float(line.rsplit(" ", 1)[1]) < 1e-4 for line in rows), table
+
+
+def test_gluon_backward_tune_rows_in_turn_keep_their_fastest_round(monkeypatch):
+    """The backward tune tool times its rows in turn once per round and keeps each row's
+    fastest; ``--only`` keeps the rows naming one of its texts, ``--skip`` drops them."""
+    from benchmarks import tune_attention_gluon_backward as tune
+
+    order, times = [], {"a": iter([3.0, 1.0, 2.0]), "b": iter([1.5, 4.0, 9.0])}
+
+    def fake_time_ms(fn, device):
+        order.append(fn())
+        return next(times[order[-1]])
+    monkeypatch.setattr(tune, "time_ms", fake_time_ms)
+    rows = {"a": (lambda: "a", ""), "b": (lambda: "b", "")}
+    got = tune._fastest_rounds(rows, torch.device("cpu"), rounds=3)
+    assert order == ["a", "b"] * 3, order
+    assert got == {"a": 1.0, "b": 1.5}, got
+    assert tune._kept("ws dq split", only=("split",), skip=())
+    assert not tune._kept("ws dq split", only=("Geo-RoPE",), skip=())
+    assert not tune._kept("ws dq split", only=(), skip=("dq",))
+    assert tune._kept("ws", only=(), skip=())
