@@ -296,19 +296,20 @@ def compile_gluon_attention(D: int, dtype: torch.dtype, S: int, tiles, rope: str
     compiled = []
     with compile_only(compiled):
         gluon_attention_forward(q, q, q, D ** -0.5, tiles, geometry, save_rotated)
-    return [c for c in compiled if c[0] == "attention_fwd_ws_kernel"]
+    return [c for c in compiled if c[0].startswith("attention_fwd_")]
 
 
-# (label suffix, rope layout, save_rotated) of the Gluon forward's variants.
-GLUON_VARIANTS = (("", "", False), (" rope il", "il", False), (" rope half", "half", False),
-                  (" rope il q_rot", "il", True))
+# (label suffix, rope layout, save_rotated, persistent) of the Gluon forward's variants.
+GLUON_VARIANTS = (("", "", False, False), (" rope il", "il", False, False),
+                  (" rope half", "half", False, False), (" rope il q_rot", "il", True, False),
+                  (" persistent", "", False, True), (" persistent rope il", "il", False, True))
 
 
 def attention_gluon_report(head_dims) -> int:
     """The Gluon forward (warp-specialised) with its default tiles at S 3600, bf16, each head dim
     of ``head_dims`` the kernel takes (64, 128): plain, with Geo-RoPE of Q in either pair
-    layout, and storing the rotated q; returns the count of kernels over the shared-memory
-    limit."""
+    layout, storing the rotated q, and the persistent kernel plain and with Geo-RoPE; returns
+    the count of kernels over the shared-memory limit."""
     from paiworld.kernels.attention_gluon.tiles import gluon_attention_tiles
 
     over = 0
@@ -316,9 +317,10 @@ def attention_gluon_report(head_dims) -> int:
         tiles = gluon_attention_tiles(D, torch.bfloat16, 3600)
         meta = {"BLOCK_M": tiles.block_m, "BLOCK_N": tiles.block_n,
                 "num_warps": tiles.num_warps, "num_stages": tiles.stages}
-        for suffix, rope, save_rotated in GLUON_VARIANTS:
-            compiled = compile_gluon_attention(D, torch.bfloat16, 3600, tiles, rope,
-                                               save_rotated)
+        for suffix, rope, save_rotated, persistent in GLUON_VARIANTS:
+            compiled = compile_gluon_attention(
+                D, torch.bfloat16, 3600, dataclasses.replace(tiles, persistent=persistent), rope,
+                save_rotated)
             over += report(f"gluon ws D{D}{suffix}", [(n, meta, c) for n, _, c in compiled])
     return over
 

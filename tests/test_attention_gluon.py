@@ -9,6 +9,7 @@ ptxas, nothing run) and checks registers and shared memory.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 
@@ -21,12 +22,18 @@ from tests.utils import (assert_flash_close, hopper_only, poison_allocator, ptxa
                          random_geometry, sm90_compile_lines)
 
 F64 = torch.float64
+# The forward's two kernels: a program per tile, or persistent (a program per multiprocessor).
+KERNELS = {"grid": False, "persistent": True}
 
 
-def _forward(q, k, v, scale, geometry=None, save_rotated=False):
+def _forward(q, k, v, scale, geometry=None, save_rotated=False, kernel="grid"):
+    """The launcher with its default tiles, made persistent for ``kernel`` "persistent"."""
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
+    from paiworld.kernels.attention_gluon.tiles import gluon_attention_tiles
 
-    return gluon_attention_forward(q, k, v, scale, None, geometry, save_rotated)
+    tiles = dataclasses.replace(gluon_attention_tiles(q.shape[-1], q.dtype, q.shape[1]),
+                                persistent=KERNELS[kernel])
+    return gluon_attention_forward(q, k, v, scale, tiles, geometry, save_rotated)
 
 
 def _reference(q, k, v, scale):
@@ -64,10 +71,10 @@ def _expected(q, k, v, scale, geometry):
     return ref, _same_dtype(*_rotated(q, k, geometry), v, scale)
 
 
-def _check(q, k, v, scale=None, geometry=None):
+def _check(q, k, v, scale=None, geometry=None, kernel="grid"):
     scale = q.shape[-1] ** -0.5 if scale is None else scale
     poison_allocator(q.device)
-    out, lse = _forward(q, k, v, scale, geometry)
+    out, lse = _forward(q, k, v, scale, geometry, kernel=kernel)
     B, S, H, D = q.shape
     assert out.shape == (B, S, H, D) and out.dtype == q.dtype and out.is_contiguous()
     assert lse.shape == (B, H, S) and lse.dtype == torch.float32 and lse.is_contiguous()
@@ -109,20 +116,45 @@ ROPE_SHAPES = {
 LAYOUTS = {"interleaved": True, "rotate-half": False}
 
 
+# (B, S, H, D, dtype): more tiles than an H100 or H200 has multiprocessors (132), so each
+# persistent program walks several (up to 4 here), its last one partial in rows.
+MANY_TILE_SHAPES = {
+    "B4-S2000-H8-D128-bf16": (4, 2000, 8, 128, torch.bfloat16),
+    "B2-S3072-H16-D64-bf16": (2, 3072, 16, 64, torch.bfloat16),
+    "B3-S1111-H16-D128-fp16": (3, 1111, 16, 128, torch.float16),
+    "B2-S3600-H5-D64-fp16": (2, 3600, 5, 64, torch.float16),
+}
+
+
 @pytest.mark.gpu
 @hopper_only
+@pytest.mark.parametrize("kernel", list(KERNELS))
 @pytest.mark.parametrize("shape", list(SHAPES), ids=list(SHAPES))
-def test_gluon_parity(shape):
-    _check(*_tokens(*SHAPES[shape]))
+def test_gluon_parity(shape, kernel):
+    _check(*_tokens(*SHAPES[shape]), kernel=kernel)
 
 
 @pytest.mark.gpu
 @hopper_only
+@pytest.mark.parametrize("kernel", list(KERNELS))
 @pytest.mark.parametrize("layout", list(LAYOUTS))
 @pytest.mark.parametrize("shape", list(ROPE_SHAPES), ids=list(ROPE_SHAPES))
-def test_gluon_geo_rope_parity(shape, layout):
+def test_gluon_geo_rope_parity(shape, layout, kernel):
     B, S, H, D, dtype, V = ROPE_SHAPES[shape]
-    _check(*_tokens(B, S, H, D, dtype), geometry=_geometry(B, S, V, D, LAYOUTS[layout]))
+    _check(*_tokens(B, S, H, D, dtype), geometry=_geometry(B, S, V, D, LAYOUTS[layout]),
+           kernel=kernel)
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("rope", [False, True])
+@pytest.mark.parametrize("shape", list(MANY_TILE_SHAPES), ids=list(MANY_TILE_SHAPES))
+def test_gluon_persistent_walks_many_tiles(shape, rope):
+    """Each persistent program takes several tiles in turn (its ring uses, ping-pong turns and
+    Q buffers counting on across them): every tile's rows match the reference."""
+    B, S, H, D, dtype = MANY_TILE_SHAPES[shape]
+    geometry = _geometry(B, S, 3, D, True) if rope else None
+    _check(*_tokens(B, S, H, D, dtype), geometry=geometry, kernel="persistent")
 
 
 # (B, S, H, H_kv, D, dtype, V or None): GQA ratios 2 and 8, with and without Geo-RoPE.
@@ -136,8 +168,9 @@ GQA_SHAPES = {
 
 @pytest.mark.gpu
 @hopper_only
+@pytest.mark.parametrize("kernel", list(KERNELS))
 @pytest.mark.parametrize("shape", list(GQA_SHAPES), ids=list(GQA_SHAPES))
-def test_gluon_gqa_parity(shape):
+def test_gluon_gqa_parity(shape, kernel):
     """k and v with fewer heads: query head h reads kv head h // (H / H_kv), as expanding k
     and v to H heads would give."""
     B, S, H, H_kv, D, dtype, V = GQA_SHAPES[shape]
@@ -146,7 +179,7 @@ def test_gluon_gqa_parity(shape):
     geometry = None if V is None else _geometry(B, S, V, D, True)
     scale = D ** -0.5
     poison_allocator("cuda")
-    out, lse = _forward(q, k, v, scale, geometry)
+    out, lse = _forward(q, k, v, scale, geometry, kernel=kernel)
     k_all, v_all = (x.repeat_interleave(H // H_kv, dim=2) for x in (k, v))
     (ref_out, ref_lse), (base_out, base_lse) = _expected(q, k_all, v_all, scale, geometry)
     assert_flash_close("out", out, ref_out, base_out, atol=1e-3)
@@ -185,30 +218,33 @@ def test_gluon_geo_rope_saves_rotated(D, layout):
 
 @pytest.mark.gpu
 @hopper_only
+@pytest.mark.parametrize("kernel", list(KERNELS))
 @pytest.mark.parametrize("D", [64, 128])
-def test_gluon_strided_inputs(D):
+def test_gluon_strided_inputs(D, kernel):
     """q, k, v as slices of a packed (B, S, 3, H, D) qkv, and as (B, H, S, D) transposes."""
     B, S, H = 2, 300, 3
     qkv = torch.randn(B, S, 3, H, D, device="cuda", dtype=torch.bfloat16)
     q, k, v = qkv.unbind(2)
     assert not q.is_contiguous()
-    _check(q, k, v)
+    _check(q, k, v, kernel=kernel)
     q, k, v = (torch.randn(B, H, S, D, device="cuda", dtype=torch.float16).transpose(1, 2)
                for _ in range(3))
-    _check(q, k, v, scale=0.3)
+    _check(q, k, v, scale=0.3, kernel=kernel)
 
 
 @pytest.mark.gpu
 @hopper_only
+@pytest.mark.parametrize("kernel", list(KERNELS))
 @pytest.mark.parametrize("rope", [False, True])
-def test_gluon_poisoned_outputs_are_all_written(rope):
+def test_gluon_poisoned_outputs_are_all_written(rope, kernel):
     """Outputs come from torch.empty on NaN-poisoned memory: every element, the rows of the
-    last (partial) Q tile included, is written and finite."""
-    for B, S, H, D in ((3, 77, 2, 128), (2, 200, 3, 64), (1, 129, 1, 128)):
+    last (partial) Q tile included, is written and finite (persistent: with more tiles than
+    programs too)."""
+    for B, S, H, D in ((3, 77, 2, 128), (2, 200, 3, 64), (1, 129, 1, 128), (7, 1000, 11, 128)):
         q, k, v = _tokens(B, S, H, D, torch.bfloat16)
         geometry = _geometry(B, S, 1, D, True) if rope else None
         poison_allocator("cuda")
-        out, lse = _forward(q, k, v, D ** -0.5, geometry)
+        out, lse = _forward(q, k, v, D ** -0.5, geometry, kernel=kernel)
         assert bool(torch.isfinite(out).all()), f"B{B} S{S}: out not all written"
         assert bool(torch.isfinite(lse).all()), f"B{B} S{S}: lse not all written"
 
@@ -224,14 +260,15 @@ def _assert_nan_pattern(out, lse, ref_out, ref_lse) -> None:
 
 @pytest.mark.gpu
 @hopper_only
+@pytest.mark.parametrize("kernel", list(KERNELS))
 @pytest.mark.parametrize("where", ["q", "k", "v"])
-def test_gluon_nan_in_nan_out(where):
+def test_gluon_nan_in_nan_out(where, kernel):
     """A NaN in q poisons its query's row (out and lse), in k its head's every row, in v one
     channel of its head: the same pattern as the float64 reference, the rest finite."""
     B, S, H, D = 2, 150, 2, 64
     tensors = dict(zip("qkv", _tokens(B, S, H, D, torch.bfloat16)))
     tensors[where][1, 5, 1, 3] = float("nan")
-    out, lse = _forward(tensors["q"], tensors["k"], tensors["v"], D ** -0.5)
+    out, lse = _forward(tensors["q"], tensors["k"], tensors["v"], D ** -0.5, kernel=kernel)
     ref_out, ref_lse = _reference(tensors["q"], tensors["k"], tensors["v"], D ** -0.5)
     _assert_nan_pattern(out, lse, ref_out, ref_lse)
 
@@ -267,23 +304,31 @@ def test_gluon_lse_feeds_the_triton_backward(rope):
         assert torch.allclose(a.float(), b.float(), atol=2e-2, rtol=2e-2), name
 
 
+# The persistent kernel at D 64 with Geo-RoPE: 3 consumers at 160 registers each keep a word
+# of its rotation's state in local memory on sm_90 (the tile loop's counters beside it).
+_PERSISTENT_D64_ROPE_SPILL_BYTES = 8
+
+
 @pytest.mark.slow
 def test_gluon_kernel_compiles_for_sm90():
-    """The kernel with its default tiles at D 64 and 128, plain and with Geo-RoPE of Q (both
-    pair layouts, and storing the rotated q), compiles for sm_90 (the stand-in driver of
-    ``benchmarks.ptxas_report``, Triton's ptxas; nothing runs): no register spills,
-    shared memory within a block's 227 KiB. A subprocess without the interpreter, which would
-    otherwise take over the jit functions Gluon borrows from Triton."""
+    """The kernels with the default tiles at D 64 and 128, plain and with Geo-RoPE of Q (both
+    pair layouts, and storing the rotated q), and the persistent one plain and with Geo-RoPE,
+    compile for sm_90 (the stand-in driver of ``benchmarks.ptxas_report``, Triton's ptxas;
+    nothing runs): no register spills (but ``_PERSISTENT_D64_ROPE_SPILL_BYTES``), shared memory
+    within a block's 227 KiB. A subprocess without the interpreter, which would otherwise take
+    over the jit functions Gluon borrows from Triton."""
     from benchmarks import ptxas_report
 
     run, lines = ptxas_report_run("attention_gluon", "--head-dims", "64", "128")
     assert run.returncode == 0 and len(lines) == 2 * len(ptxas_report.GLUON_VARIANTS), (
         run.stdout + run.stderr[-4000:])
-    assert sum("rope" in line for line in lines) == 2 * (len(ptxas_report.GLUON_VARIANTS) - 1)
+    with_rope = sum(bool(rope) for _, rope, _, _ in ptxas_report.GLUON_VARIANTS)
+    assert sum("rope" in line for line in lines) == 2 * with_rope, lines
     for line in lines:
         spill = re.search(r"spill\s+(\d+) B", line)
         smem = re.search(r"smem\s+([\d.]+) KiB", line)
-        assert spill and int(spill.group(1)) == 0, line
+        allowed = _PERSISTENT_D64_ROPE_SPILL_BYTES if "D64 persistent rope" in line else 0
+        assert spill and int(spill.group(1)) <= allowed, line
         assert smem and float(smem.group(1)) <= 227, line
 
 

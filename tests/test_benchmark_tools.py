@@ -23,6 +23,7 @@ def test_train_step_kernel_categories():
         "nvjet_tst_128x256_64x4_1x2_h_bz_coopA_TNT": "matmul",
         "attention_bwd_dkdv_kernel": "attention bwd", "attention_bwd_dq_kernel": "attention bwd",
         "attention_fwd_ws_kernel": "attention fwd",
+        "attention_fwd_persistent_kernel": "attention fwd",
         "sm80_xmma_fprop_implicit_gemm_indexed_bf16": "REPA projector conv",
         "relation_loss_kernel": "REPA relation loss",
         "geo_rope_kernel": "RoPE", "rope_kernel": "RoPE",

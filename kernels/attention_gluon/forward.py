@@ -52,6 +52,10 @@ With ``HAS_ROPE`` a consumer rotates its Q tile in shared memory between the Q b
 first wgmma (the other tiles and the K/V loads are not held up), its cosines and sines loaded
 before the barrier is waited for; with ``SAVE_Q_ROT`` it also stores it (one TMA store, waited
 for before the epilogue reuses the tile) for the backward.
+
+One program per tile here; ``forward_persistent.py`` runs the same key loop
+(``ws_first_keys``, ``ws_later_keys``) in a persistent grid, its ring uses and turns counting on
+over a program's tiles, hence the loop's ring-use and turn arguments.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
@@ -63,10 +67,11 @@ from .rotation import rotate_tile, tile_angles
 from .softmax import NO_MASK, PAIR_MASK, TAIL_MASK, epilogue, softmax_step, with_entries
 from .tile_ops import box_tile, issue_nt, mma_layout
 
-__all__ = ["attention_fwd_ws_kernel"]
+__all__ = ["attention_fwd_ws_kernel", "allocate", "load_kv", "ws_first_keys", "ws_later_keys"]
+
 
 @gluon.jit
-def _load_kv(j, start_n, descs, rings, bars, b, h_kv):
+def load_kv(j, start_n, descs, rings, bars, b, h_kv):
     """Ring use ``j`` (slot ``j % STAGES``, whose use ``j // STAGES`` sets the phases): K, then
     V, of keys ``start_n ..`` by TMA once all consumers released the slot; its "ready" barrier
     completes when the box has landed (``expect``: the phase's one arrival)."""
@@ -85,35 +90,37 @@ def _load_kv(j, start_n, descs, rings, bars, b, h_kv):
 def _ws_producer(descs, rings, bars, b, h, h_kv, start_m, n_blocks, walk,
                  HAS_MASK: gl.constexpr):
     """The producer warp: the Q tiles (head ``h``) on one barrier, then K and V (head ``h_kv``)
-    of every key block (``HAS_MASK``: those ``walk`` lists) through the rings (``_load_kv``)."""
+    of every key block (``HAS_MASK``: those ``walk`` lists) through the rings (``load_kv``)."""
     q_boxes = rings[0]
     CONSUMERS: gl.constexpr = q_boxes.shape[0]
     SUB_M: gl.constexpr = q_boxes.shape[2]
     BLOCK_N: gl.constexpr = rings[1].shape[2]
-    mbarrier.expect(bars[0], CONSUMERS * descs[0].block_type.nbytes)
+    q_bar = bars[0].index(0)
+    mbarrier.expect(q_bar, CONSUMERS * descs[0].block_type.nbytes)
     for c in gl.static_range(CONSUMERS):
-        tma.async_copy_global_to_shared(descs[0], [b, start_m + c * SUB_M, h, 0], bars[0],
+        tma.async_copy_global_to_shared(descs[0], [b, start_m + c * SUB_M, h, 0], q_bar,
                                         q_boxes.index(c))
     if HAS_MASK:
         lists, n_every, n = walk
         for j in range(n):
-            _load_kv(j, listed_block(lists, n_every, j) * BLOCK_N, descs, rings, bars, b, h_kv)
+            load_kv(j, listed_block(lists, n_every, j) * BLOCK_N, descs, rings, bars, b, h_kv)
     else:
         for j in range(n_blocks):
-            _load_kv(j, j * BLOCK_N, descs, rings, bars, b, h_kv)
+            load_kv(j, j * BLOCK_N, descs, rings, bars, b, h_kv)
 
 
 @gluon.jit
-def _ws_step(j, start_n, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, mask, rings, bars,
-             MASKED: gl.constexpr, PINGPONG: gl.constexpr, s_layout: gl.constexpr,
+def _ws_step(j, turn, start_n, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, mask, rings,
+             bars, MASKED: gl.constexpr, PINGPONG: gl.constexpr, s_layout: gl.constexpr,
              o_layout: gl.constexpr, dtype: gl.constexpr):
-    """Ring use ``j >= 1`` (keys ``start_n ..``; ``MASKED``, ``mask``: ``softmax_step``) of
-    consumer ``c``: frees K_j's slot once S_j is done, V_{j-1}'s once O is. ``PINGPONG``: the
-    consumers issue their two wgmmas in turn (c waits for its turn barrier, then passes it to
-    c + 1), so one's softmax overlaps the others' products; consumer 0 goes first."""
+    """Ring use ``j`` (keys ``start_n ..``; ``MASKED``, ``mask``: ``softmax_step``) of
+    consumer ``c``, after ring use ``j - 1`` of the same row: frees K_j's slot once S_j is
+    done, V_{j-1}'s once O is. ``PINGPONG``: the consumers issue their two wgmmas in turn (c
+    waits for its turn barrier, then passes it to c + 1), so one's softmax overlaps the
+    others' products; consumer 0 goes first; ``turn``: the consumer's steps before this one."""
     q_boxes, k_ring, v_ring = rings
-    q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars
-    CONSUMERS: gl.constexpr = q_boxes.shape[0]
+    q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars[:6]
+    CONSUMERS: gl.constexpr = turns.shape[0]
     STAGES: gl.constexpr = k_ring.shape[0]
     FIRST: gl.constexpr = 1 if c == 0 else 0
     NEXT: gl.constexpr = (c + 1) % CONSUMERS
@@ -123,7 +130,7 @@ def _ws_step(j, start_n, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, mask, 
         mask = with_entries(mask, start_n, MASKED - PAIR_MASK, s_layout, q.shape[0])
     mbarrier.wait(k_ready.index(slot), (j // STAGES) & 1)
     if PINGPONG:
-        mbarrier.wait(turns.index(c), (j - 1 + FIRST) & 1)
+        mbarrier.wait(turns.index(c), (turn + FIRST) & 1)
     s = issue_nt(q, k_ring.index(slot), s_layout)
     mbarrier.wait(v_ready.index(prev), ((j - 1) // STAGES) & 1)
     o = warpgroup_mma(p, box_tile(v_ring.index(prev)), o, is_async=True)
@@ -140,15 +147,18 @@ def _ws_step(j, start_n, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, mask, 
 
 
 @gluon.jit
-def _ws_first(q, S, start_n, mask, qk_scale, rings, bars, MASKED: gl.constexpr,
+def _ws_first(j, q, S, start_n, mask, qk_scale, rings, bars, MASKED: gl.constexpr,
               s_layout: gl.constexpr, o_layout: gl.constexpr, dtype: gl.constexpr):
-    """Ring use 0 (keys ``start_n ..``): ``(p, m, l)`` of S_0 = Q K_0^T from m = -inf, l = 0."""
+    """Ring use ``j``, a row's first (keys ``start_n ..``): ``(p, m, l)`` of S = Q K^T from
+    m = -inf, l = 0."""
     SUB_M: gl.constexpr = q.shape[0]
+    STAGES: gl.constexpr = rings[1].shape[0]
     if MASKED > PAIR_MASK:
         mask = with_entries(mask, start_n, MASKED - PAIR_MASK, s_layout, SUB_M)
-    mbarrier.wait(bars[1].index(0), 0)
-    s = warpgroup_mma_wait(0, deps=[issue_nt(q, rings[1].index(0), s_layout)])
-    mbarrier.arrive(bars[2].index(0), count=1)
+    slot = j % STAGES
+    mbarrier.wait(bars[1].index(slot), (j // STAGES) & 1)
+    s = warpgroup_mma_wait(0, deps=[issue_nt(q, rings[1].index(slot), s_layout)])
+    mbarrier.arrive(bars[2].index(slot), count=1)
     m_i = gl.full([SUB_M], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
     l_i = gl.zeros([SUB_M], gl.float32, gl.SliceLayout(1, s_layout))
     p, alpha, m_i, l_i = softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED,
@@ -158,7 +168,7 @@ def _ws_first(q, S, start_n, mask, qk_scale, rings, bars, MASKED: gl.constexpr,
 
 @gluon.jit
 def _ws_last(p, o, n, rings, bars):
-    """O += P V of the last ring use ``n - 1``, waited for."""
+    """O += P V of ring use ``n - 1``, a row's last, waited for."""
     STAGES: gl.constexpr = rings[2].shape[0]
     last = (n - 1) % STAGES
     mbarrier.wait(bars[3].index(last), ((n - 1) // STAGES) & 1)
@@ -168,24 +178,35 @@ def _ws_last(p, o, n, rings, bars):
 
 
 @gluon.jit
-def _ws_all_keys(c: gl.constexpr, q, S, n_blocks, qk_scale, rings, bars, PINGPONG: gl.constexpr,
-                 s_layout: gl.constexpr, o_layout: gl.constexpr, dtype: gl.constexpr):
-    """``(o, m, l)`` of consumer ``c`` over every key block (ring use j: block j), block 0 and
-    a partial last block masked by S."""
+def ws_first_keys(q, S, base, qk_scale, rings, bars, s_layout: gl.constexpr,
+                  o_layout: gl.constexpr, dtype: gl.constexpr):
+    """``(p, m, l)`` of key block 0 (ring use ``base``), masked by S, for ``ws_later_keys``."""
+    return _ws_first(base, q, S, 0, None, qk_scale, rings, bars, TAIL_MASK, s_layout, o_layout,
+                     dtype)
+
+
+@gluon.jit
+def ws_later_keys(c: gl.constexpr, q, first, S, n_blocks, base, turn, qk_scale, rings, bars,
+                  PINGPONG: gl.constexpr, s_layout: gl.constexpr, o_layout: gl.constexpr,
+                  dtype: gl.constexpr):
+    """``(o, m, l)`` of consumer ``c`` over every key block, block 0's ``first``
+    (``ws_first_keys``) given: block j is ring use ``base + j`` and the step's turn ``turn + j
+    - 1``; a partial last block masked by S."""
     SUB_M: gl.constexpr = q.shape[0]
     HEAD_DIM: gl.constexpr = q.shape[1]
     BLOCK_N: gl.constexpr = rings[1].shape[2]
-    p, m_i, l_i = _ws_first(q, S, 0, None, qk_scale, rings, bars, TAIL_MASK, s_layout, o_layout,
-                            dtype)
+    p, m_i, l_i = first
     o = gl.zeros([SUB_M, HEAD_DIM], gl.float32, o_layout)
     n_full = S // BLOCK_N
     for j in range(1, n_full):
-        p, o, m_i, l_i = _ws_step(j, j * BLOCK_N, c, q, p, o, m_i, l_i, qk_scale, S, None,
-                                  rings, bars, NO_MASK, PINGPONG, s_layout, o_layout, dtype)
+        p, o, m_i, l_i = _ws_step(base + j, turn + j - 1, j * BLOCK_N, c, q, p, o, m_i, l_i,
+                                  qk_scale, S, None, rings, bars, NO_MASK, PINGPONG, s_layout,
+                                  o_layout, dtype)
     if (n_full > 0) & (n_full < n_blocks):
-        p, o, m_i, l_i = _ws_step(n_full, n_full * BLOCK_N, c, q, p, o, m_i, l_i, qk_scale, S,
-                                  None, rings, bars, TAIL_MASK, PINGPONG, s_layout, o_layout, dtype)
-    return _ws_last(p, o, n_blocks, rings, bars), m_i, l_i
+        p, o, m_i, l_i = _ws_step(base + n_full, turn + n_full - 1, n_full * BLOCK_N, c, q, p,
+                                  o, m_i, l_i, qk_scale, S, None, rings, bars, TAIL_MASK,
+                                  PINGPONG, s_layout, o_layout, dtype)
+    return _ws_last(p, o, base + n_blocks, rings, bars), m_i, l_i
 
 
 @gluon.jit
@@ -206,18 +227,19 @@ def _ws_listed_keys(c: gl.constexpr, q, S, walk, mask, qk_scale, rings, bars,
     o = gl.zeros([SUB_M, HEAD_DIM], gl.float32, o_layout)
     if n > 0:
         first = listed_block(lists, n_every, 0) * BLOCK_N
-        p, m_i, l_i = _ws_first(q, S, first, mask, qk_scale, rings, bars, PAIRS, s_layout,
+        p, m_i, l_i = _ws_first(0, q, S, first, mask, qk_scale, rings, bars, PAIRS, s_layout,
                                 o_layout, dtype)
         for j in range(1, n_every):
-            p, o, m_i, l_i = _ws_step(j, 0, c, q, p, o, m_i, l_i, qk_scale, S, mask, rings,
-                                      bars, NO_MASK, PINGPONG, s_layout, o_layout, dtype)
+            p, o, m_i, l_i = _ws_step(j, j - 1, 0, c, q, p, o, m_i, l_i, qk_scale, S, mask,
+                                      rings, bars, NO_MASK, PINGPONG, s_layout, o_layout, dtype)
         j0 = gl.maximum(n_every, 1)
         block = listed_block(lists, n_every, gl.minimum(j0, n - 1))
         for j in range(j0, n):
             start_n = block * BLOCK_N
             block = listed_block(lists, n_every, gl.minimum(j + 1, n - 1))  # loaded a step ahead
-            p, o, m_i, l_i = _ws_step(j, start_n, c, q, p, o, m_i, l_i, qk_scale, S, mask,
-                                      rings, bars, PAIRS, PINGPONG, s_layout, o_layout, dtype)
+            p, o, m_i, l_i = _ws_step(j, j - 1, start_n, c, q, p, o, m_i, l_i, qk_scale, S,
+                                      mask, rings, bars, PAIRS, PINGPONG, s_layout, o_layout,
+                                      dtype)
         o = _ws_last(p, o, n, rings, bars)
     return o, m_i, l_i
 
@@ -245,7 +267,7 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
     q = box_tile(q_box)
     if HAS_ROPE:
         angles = tile_angles(q, table, b, row0, S, INTERLEAVED)
-    mbarrier.wait(bars[0], 0)
+    mbarrier.wait(bars[0].index(0), 0)
     if HAS_ROPE:
         rotate_tile(q, angles, INTERLEAVED)
         if SAVE_Q_ROT:
@@ -254,31 +276,40 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
         o, m_i, l_i = _ws_listed_keys(c, q, S, walk, (groups, row0), qk_scale, rings, bars,
                                       PAIRS, PINGPONG, s_layout, o_layout, dtype)
     else:
-        o, m_i, l_i = _ws_all_keys(c, q, S, n_blocks, qk_scale, rings, bars, PINGPONG,
-                                   s_layout, o_layout, dtype)
+        first = ws_first_keys(q, S, 0, qk_scale, rings, bars, s_layout, o_layout, dtype)
+        o, m_i, l_i = ws_later_keys(c, q, first, S, n_blocks, 0, 0, qk_scale, rings, bars,
+                                    PINGPONG, s_layout, o_layout, dtype)
     if SAVE_Q_ROT:  # the epilogue overwrites the tile that the q_rot store reads
         tma.store_wait(0)
     epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S, s_layout, o_layout,
              PAIRS != NO_MASK)
+    tma.store_wait(0)
 
 
 @gluon.jit
-def _allocate(q_desc, k_desc, v_desc, STAGES: gl.constexpr, CONSUMERS: gl.constexpr):
-    """``(rings, bars)``: the Q boxes and K, V rings in shared memory, and their initialised
-    barriers ``(q_bar, k_ready, k_empty, v_ready, v_empty, turns)`` (module docstring)."""
+def allocate(q_desc, k_desc, v_desc, STAGES: gl.constexpr, CONSUMERS: gl.constexpr,
+             Q_BUFFERS: gl.constexpr):
+    """``(rings, bars)``: ``Q_BUFFERS`` sets of Q boxes (box ``CONSUMERS i + c`` is consumer
+    c's of set i) and the K, V rings in shared memory, and their initialised barriers
+    ``(q_ready, k_ready, k_empty, v_ready, v_empty, turns, q_empty)`` (module docstring;
+    ``q_ready[i]`` completes when set i has landed, ``q_empty[i]`` once every consumer is done
+    with it: the persistent kernel's, ``forward_persistent.py``)."""
     dtype: gl.constexpr = q_desc.dtype
-    q_boxes = gl.allocate_shared_memory(dtype, [CONSUMERS] + q_desc.block_type.shape,
+    q_boxes = gl.allocate_shared_memory(dtype, [Q_BUFFERS * CONSUMERS] + q_desc.block_type.shape,
                                         q_desc.layout)
     k_ring = gl.allocate_shared_memory(dtype, [STAGES] + k_desc.block_type.shape, k_desc.layout)
     v_ring = gl.allocate_shared_memory(dtype, [STAGES] + v_desc.block_type.shape, v_desc.layout)
     bar_layout: gl.constexpr = mbarrier.MBarrierLayout()
-    q_bar = gl.allocate_shared_memory(gl.int64, [1], bar_layout)
+    q_ready = gl.allocate_shared_memory(gl.int64, [Q_BUFFERS, 1], bar_layout)
+    q_empty = gl.allocate_shared_memory(gl.int64, [Q_BUFFERS, 1], bar_layout)
     k_ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], bar_layout)
     k_empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], bar_layout)
     v_ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], bar_layout)
     v_empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], bar_layout)
     turns = gl.allocate_shared_memory(gl.int64, [CONSUMERS, 1], bar_layout)
-    mbarrier.init(q_bar, count=1)
+    for i in gl.static_range(Q_BUFFERS):
+        mbarrier.init(q_ready.index(i), count=1)
+        mbarrier.init(q_empty.index(i), count=CONSUMERS)
     for i in gl.static_range(STAGES):
         mbarrier.init(k_ready.index(i), count=1)
         mbarrier.init(v_ready.index(i), count=1)
@@ -286,7 +317,8 @@ def _allocate(q_desc, k_desc, v_desc, STAGES: gl.constexpr, CONSUMERS: gl.conste
         mbarrier.init(v_empty.index(i), count=CONSUMERS)
     for i in gl.static_range(CONSUMERS):
         mbarrier.init(turns.index(i), count=1)
-    return (q_boxes, k_ring, v_ring), (q_bar, k_ready, k_empty, v_ready, v_empty, turns)
+    return (q_boxes, k_ring, v_ring), (q_ready, k_ready, k_empty, v_ready, v_empty, turns,
+                                       q_empty)
 
 
 @gluon.jit
@@ -329,7 +361,7 @@ def attention_fwd_ws_kernel(
     h = gl.program_id(1)
     b = gl.program_id(2)
     start_m = gl.program_id(0) * (CONSUMERS * SUB_M)
-    rings, bars = _allocate(q_desc, k_desc, v_desc, STAGES, CONSUMERS)
+    rings, bars = allocate(q_desc, k_desc, v_desc, STAGES, CONSUMERS, 1)
     n_blocks = gl.cdiv(S, k_desc.block_type.shape[1])
     table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
     walk = ((block_map_ptr, 0), 0, 0)  # HAS_MASK: this program's row of the block map

@@ -7,16 +7,20 @@ rotated q and k where asked, so the Triton backward can consume them. With geome
 through the Geo-RoPE kernel (``..geo_rope.launch.geo_rope_forward``) and the attention kernel
 rotates each Q tile itself (``HAS_ROPE``). A group mask (``groups``, as the Triton launcher
 takes it) goes to the kernel as its table and the block map of the kernel's tile
-(``..attention.blocks.block_map``: query rows per program x keys per block).
+(``..attention.blocks.block_map``: query rows per program x keys per block). Tiles with
+``persistent`` launch ``.forward_persistent`` instead: a grid of one program per multiprocessor
+(full attention, no stored rotated q).
 """
 from __future__ import annotations
 
 import torch
 
 from .._launch import LOG2E, cdiv, device_guard, tma_addressable
+from .._target import target_of
 from ..attention.blocks import mask_tensors, no_mask_tensors
 from ..geo_rope.launch import geo_rope_forward
 from .forward import attention_fwd_ws_kernel
+from .forward_persistent import attention_fwd_persistent_kernel
 from .geometry import check_geometry, geometry_args
 from .masks import check_groups, column_span
 from .tiles import GluonAttentionTiles, gluon_attention_tiles
@@ -33,6 +37,15 @@ def _mask_args(groups, S: int, tiles: GluonAttentionTiles, like: torch.Tensor):
         return (*no_mask_tensors(like), 0)
     return (*mask_tensors(groups, S, tiles.block_m, tiles.block_n),
             column_span(groups[1], tiles.block_n))
+
+
+def _programs(q: torch.Tensor) -> int:
+    """Programs of the persistent grid: one per multiprocessor of q's GPU (its tiles' shared
+    memory holds one program per multiprocessor); any count for the compile-only stand-in of
+    ``benchmarks/ptxas_report.py`` (CPU tensors), whose kernel does not depend on it."""
+    if q.device.type != "cuda":
+        return 1
+    return target_of(q.device).multiprocessors
 
 
 def _check_inputs(q, k, v, softmax_scale: float, geometry, save_rotated: bool) -> None:
@@ -53,6 +66,16 @@ def _launch(q, k, v, out, lse, q_rot, softmax_scale: float, tiles: GluonAttentio
              token_descriptor(v, tiles.block_n), o_desc,
              o_desc if q_rot is None else token_descriptor(q_rot, rows))
     cos, sin, stride_tb, stride_ts, interleaved = geometry_args(geometry, lse)
+    if tiles.persistent:
+        assert groups is None and q_rot is None, "persistent: full attention, q_rot not stored"
+        n_tiles = cdiv(S, tiles.block_m) * H * B
+        attention_fwd_persistent_kernel[(min(n_tiles, _programs(q)),)](
+            *descs[:4], lse, cos, sin, S, H, B, stride_tb, stride_ts, softmax_scale * LOG2E,
+            STAGES=tiles.stages, CONSUMERS=tiles.consumers, KV_GROUP=H // k.shape[2],
+            PINGPONG=tiles.pingpong, HAS_ROPE=geometry is not None, INTERLEAVED=interleaved,
+            CONSUMER_REGS=tiles.consumer_regs, PRODUCER_REGS=tiles.producer_regs,
+            num_warps=tiles.num_warps, maxnreg=tiles.maxnreg)
+        return
     mask_ptrs, mask_sizes, mask_strides, span = _mask_args(groups, S, tiles, lse)
     grid = (cdiv(S, tiles.block_m), H, B)
     attention_fwd_ws_kernel[grid](

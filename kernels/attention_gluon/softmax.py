@@ -72,7 +72,9 @@ def with_entries(mask, start_n, SPAN: gl.constexpr, s_layout: gl.constexpr,
 def epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S,
              s_layout: gl.constexpr, o_layout: gl.constexpr, HAS_MASK: gl.constexpr):
     """lse of the rows below S, and out = o / l through the Q box's shared memory and one TMA
-    store (rows past S dropped by the hardware); ``HAS_MASK``: ``masks.row_stats``."""
+    store (rows past S dropped by the hardware), issued, not waited for: the caller's
+    ``tma.store_wait`` comes before the box is written again and before the program ends;
+    ``HAS_MASK``: ``masks.row_stats``."""
     ROWS: gl.constexpr = q_box.shape[1]
     rows = row0 + gl.arange(0, ROWS, layout=gl.SliceLayout(1, s_layout))
     if HAS_MASK:
@@ -85,4 +87,3 @@ def epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S,
     box_tile(q_box).store(out.to(o_desc.dtype))
     fence_async_shared()
     tma.async_copy_shared_to_global(o_desc, [b, row0, h, 0], q_box)
-    tma.store_wait(0)

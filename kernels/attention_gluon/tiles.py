@@ -11,8 +11,9 @@ Constraints the numbers follow (sm_90: 227 KiB of shared memory and 64 K registe
   S tile costs ``BLOCK_N / 2`` float32 registers per thread, the O accumulator ``D / 2``, and
   P (16-bit, register operand) ``BLOCK_N / 4`` twice over (the one in flight and the next).
 - Gluon tensors have power-of-two shapes, so ``BLOCK_N`` is 64 or 128 (not 176).
-- Shared memory: the Q tiles plus ``stages`` K and V boxes; the ring holds no more slots than
-  there are key blocks (short sequences then fit two programs per multiprocessor).
+- Shared memory: the Q tiles (two sets for the persistent kernel) plus ``stages`` K and V
+  boxes; the ring holds no more slots than there are key blocks (short sequences then fit two
+  programs per multiprocessor).
 - Warp specialisation: warps and registers are handed out per warpgroup, so the 1-warp
   producer takes a whole warpgroup's registers at ``producer_regs``; the consumers share the
   rest, in multiples of 8 per thread; ``maxnreg`` is the launch's per-thread budget over all
@@ -55,6 +56,9 @@ class GluonAttentionTiles:
     pingpong: bool       # consumers take turns issuing their wgmmas
     producer_regs: int   # registers per thread of the producer warpgroup (setmaxnreg)
     consumer_regs: int   # registers per thread of each consumer warpgroup (setmaxnreg)
+    # one program per multiprocessor walking the tiles, its Q boxes double-buffered
+    # (``forward_persistent.py``): full attention without a stored rotated q only
+    persistent: bool = False
 
     @property
     def block_m(self) -> int:
@@ -77,8 +81,10 @@ class GluonAttentionTiles:
         return maxnreg(self.producer_regs, self.consumer_regs, self.consumers)
 
     def smem_bytes(self, D: int, itemsize: int) -> int:
-        """Shared memory of the tiles: Q boxes, K and V rings (barriers not counted)."""
-        return (self.block_m + 2 * self.stages * self.block_n) * D * itemsize
+        """Shared memory of the tiles: Q boxes (two sets when persistent), K and V rings
+        (barriers not counted)."""
+        q_sets = 2 if self.persistent else 1
+        return (q_sets * self.block_m + 2 * self.stages * self.block_n) * D * itemsize
 
 
 def register_split(consumers: int) -> tuple[int, int]:
