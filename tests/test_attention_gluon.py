@@ -304,18 +304,12 @@ def test_gluon_lse_feeds_the_triton_backward(rope):
         assert torch.allclose(a.float(), b.float(), atol=2e-2, rtol=2e-2), name
 
 
-# The persistent kernel at D 64 with Geo-RoPE: 3 consumers at 160 registers each keep a word
-# of its rotation's state in local memory on sm_90 (the tile loop's counters beside it).
-_PERSISTENT_D64_ROPE_SPILL_BYTES = 8
-
-
 @pytest.mark.slow
 def test_gluon_kernel_compiles_for_sm90():
     """The kernels with the default tiles at D 64 and 128, plain and with Geo-RoPE of Q (both
     pair layouts, and storing the rotated q), and the persistent one plain and with Geo-RoPE,
     compile for sm_90 (the stand-in driver of ``benchmarks.ptxas_report``, Triton's ptxas;
-    nothing runs): no register spills (but ``_PERSISTENT_D64_ROPE_SPILL_BYTES``), shared memory
-    within a block's 227 KiB. A subprocess without the interpreter, which would otherwise take
+    nothing runs): no register spills, shared memory within a block's 227 KiB. A subprocess without the interpreter, which would otherwise take
     over the jit functions Gluon borrows from Triton."""
     from benchmarks import ptxas_report
 
@@ -327,8 +321,7 @@ def test_gluon_kernel_compiles_for_sm90():
     for line in lines:
         spill = re.search(r"spill\s+(\d+) B", line)
         smem = re.search(r"smem\s+([\d.]+) KiB", line)
-        allowed = _PERSISTENT_D64_ROPE_SPILL_BYTES if "D64 persistent rope" in line else 0
-        assert spill and int(spill.group(1)) <= allowed, line
+        assert spill and int(spill.group(1)) == 0, line
         assert smem and float(smem.group(1)) <= 227, line
 
 

@@ -168,12 +168,14 @@ def _ws_first(j, q, S, start_n, mask, qk_scale, rings, bars, MASKED: gl.constexp
 
 @gluon.jit
 def _ws_last(p, o, n, rings, bars):
-    """O += P V of ring use ``n - 1``, a row's last, waited for."""
+    """O += P V of ring use ``n - 1``, a row's last, waited for; then V's slot is freed (the
+    persistent kernel's producer refills it for its next tile)."""
     STAGES: gl.constexpr = rings[2].shape[0]
     last = (n - 1) % STAGES
     mbarrier.wait(bars[3].index(last), ((n - 1) // STAGES) & 1)
     o = warpgroup_mma(p, box_tile(rings[2].index(last)), o, is_async=True)
     o, p = warpgroup_mma_wait(0, deps=[o, p])
+    mbarrier.arrive(bars[4].index(last), count=1)
     return o
 
 
