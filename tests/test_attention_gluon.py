@@ -309,8 +309,9 @@ def test_gluon_kernel_compiles_for_sm90():
     """The kernels with the default tiles at D 64 and 128, plain and with Geo-RoPE of Q (both
     pair layouts, and storing the rotated q), and the persistent one plain and with Geo-RoPE,
     compile for sm_90 (the stand-in driver of ``benchmarks.ptxas_report``, Triton's ptxas;
-    nothing runs): no register spills, shared memory within a block's 227 KiB. A subprocess without the interpreter, which would otherwise take
-    over the jit functions Gluon borrows from Triton."""
+    nothing runs): no register spills, shared memory within a block's 227 KiB. A subprocess
+    without the interpreter, which would otherwise take over the jit functions Gluon borrows
+    from Triton."""
     from benchmarks import ptxas_report
 
     run, lines = ptxas_report_run("attention_gluon", "--head-dims", "64", "128")
