@@ -117,11 +117,12 @@ LAYOUTS = {"interleaved": True, "rotate-half": False}
 
 
 # (B, S, H, D, dtype): more tiles than an H100 or H200 has multiprocessors (132), so each
-# persistent program walks several (up to 4 here), its last one partial in rows.
+# persistent program walks several (up to 4 here), the last of a head partial in rows; S a
+# multiple of the 3 views of the Geo-RoPE case.
 MANY_TILE_SHAPES = {
-    "B4-S2000-H8-D128-bf16": (4, 2000, 8, 128, torch.bfloat16),
+    "B4-S2001-H8-D128-bf16": (4, 2001, 8, 128, torch.bfloat16),
     "B2-S3072-H16-D64-bf16": (2, 3072, 16, 64, torch.bfloat16),
-    "B3-S1111-H16-D128-fp16": (3, 1111, 16, 128, torch.float16),
+    "B3-S1110-H16-D128-fp16": (3, 1110, 16, 128, torch.float16),
     "B2-S3600-H5-D64-fp16": (2, 3600, 5, 64, torch.float16),
 }
 
