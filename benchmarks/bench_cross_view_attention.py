@@ -12,8 +12,9 @@ Triton plain) are the ceiling the fused kernel is measured against; the ``+ Geo-
 compute the op. On a compute capability 9.0 GPU the D 128 and D 64 shapes (and the quick one)
 also time the Gluon kernels through their launchers (``kernels/attention_gluon``; no autograd):
 the forward on the tokens as given ("gluon (no rope)", next to SDPA cuDNN's) and with
-Geo-RoPE ("gluon + Geo-RoPE": k by the Geo-RoPE kernel, q in the attention kernel), both also
-with the persistent kernel ("gluon persistent ...": a program per multiprocessor), and the
+Geo-RoPE ("gluon + Geo-RoPE": k by the Geo-RoPE kernel, q in the attention kernel), both with
+the default tiles and with the other kernel ("gluon persistent ...", a program per
+multiprocessor, where the default is a program per tile, and the reverse), and the
 forward then the backward (dq and dk rotated back by the Geo-RoPE kernel) with q and k rotated
 by the Geo-RoPE kernel first or q rotated in the forward kernel, which stores it for the
 backward: the two routes the Triton backend can take there. They are left out (and Gluon is
@@ -114,8 +115,9 @@ def _gluon_peers(q: torch.Tensor, V: int, geometry):
         return {}, {}
     scale = q.shape[-1] ** -0.5
     geo = (*geometry, V, True)
-    persistent = dataclasses.replace(gluon_attention_tiles(q.shape[-1], q.dtype, q.shape[1]),
-                                     persistent=True)
+    default = gluon_attention_tiles(q.shape[-1], q.dtype, q.shape[1])
+    other = dataclasses.replace(default, persistent=not default.persistent)
+    other_name = "gluon persistent" if other.persistent else "gluon, a program per tile,"
 
     def backward(dout, q_rot, k_rot, v, out, lse):
         dq, dk, dv = gluon_attention_backward(dout, q_rot, k_rot, v, out, lse, scale)
@@ -135,10 +137,10 @@ def _gluon_peers(q: torch.Tensor, V: int, geometry):
         "gluon (no rope)": lambda q, k, v: gluon_attention_forward(q, k, v, scale)[0],
         "gluon + Geo-RoPE": lambda q, k, v: gluon_attention_forward(q, k, v, scale,
                                                                     geometry=geo)[0],
-        "gluon persistent (no rope)": lambda q, k, v: gluon_attention_forward(
-            q, k, v, scale, persistent)[0],
-        "gluon persistent + Geo-RoPE": lambda q, k, v: gluon_attention_forward(
-            q, k, v, scale, persistent, geometry=geo)[0],
+        f"{other_name} (no rope)": lambda q, k, v: gluon_attention_forward(
+            q, k, v, scale, other)[0],
+        f"{other_name} + Geo-RoPE": lambda q, k, v: gluon_attention_forward(
+            q, k, v, scale, other, geometry=geo)[0],
     }, {
         "gluon fwd+bwd, Geo-RoPE kernel on q and k": rotation_pass,
         "gluon fwd+bwd, q rotated in kernel and saved": rotated_in_kernel,

@@ -4,8 +4,9 @@ The ``gpu`` tests run the warp-specialised kernel of ``kernels/attention_gluon``
 capability 9.0 device (skipped elsewhere), on rotated q and k and with Geo-RoPE (k by the
 Geo-RoPE kernel, q in the attention kernel): tolerance the flash-attn way, error against
 float64 at most 2x the error of PyTorch computing the same attention (and rotation) in the
-inputs' dtype, plus 1e-3. The CPU test compiles every variant for sm_90 (Triton's bundled
-ptxas, nothing run) and checks registers and shared memory.
+inputs' dtype, plus 1e-3; both kernels, a program per tile and persistent, where each
+applies. The CPU tests compile every variant for sm_90 (Triton's bundled ptxas, nothing run)
+and check registers and shared memory, and which kernel the tile policy takes.
 """
 from __future__ import annotations
 
@@ -325,6 +326,23 @@ def test_gluon_kernel_compiles_for_sm90():
         smem = re.search(r"smem\s+([\d.]+) KiB", line)
         assert spill and int(spill.group(1)) == 0, line
         assert smem and float(smem.group(1)) <= 227, line
+
+
+@pytest.mark.parametrize("D, S, group_size, stores_q_rot, persistent", [
+    (128, 3600, None, False, True), (128, 129, None, False, True),
+    (128, 128, None, False, False), (128, 3600, 1200, False, False),
+    (128, 3600, None, True, False), (64, 3600, None, False, False)],
+    ids=["D128-full", "D128-two-blocks", "D128-one-block", "D128-masked", "D128-q_rot",
+         "D64-full"])
+def test_gluon_tiles_choose_the_persistent_kernel(D, S, group_size, stores_q_rot, persistent):
+    """The forward's tile policy takes the persistent kernel at D 128 for full attention
+    without a stored rotated q, unless the ring has a single slot; its tiles fit sm_90's
+    shared memory either way."""
+    from paiworld.kernels.attention_gluon.tiles import SMEM, gluon_attention_tiles
+
+    tiles = gluon_attention_tiles(D, torch.bfloat16, S, group_size, stores_q_rot)
+    assert tiles.persistent == persistent, tiles
+    assert tiles.smem_bytes(D, 2) <= SMEM, tiles
 
 
 # Group masks: ``groups = (table, group_size)``, the int8 (B or 1, G, G) table of which group of

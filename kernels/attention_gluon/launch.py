@@ -102,8 +102,8 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
             16-byte aligned strides and base (``supported``; k need not be with geometry: it
             is rotated into a new contiguous tensor).
         softmax_scale: ``c`` in ``softmax(c q k^T)``, finite and > 0.
-        tiles: default ``gluon_attention_tiles(D, q.dtype, S, group_size)`` (group_size None
-            without a mask).
+        tiles: default ``gluon_attention_tiles(D, q.dtype, S, group_size, save_rotated)``
+            (group_size None without a mask).
         geometry: ``(rays, pose, ray_freqs, pose_freqs, num_views, interleaved)``: rotate q and
             k by Geo-RoPE (``paiworld.reference.geo_rope``) with rays ``(B, S, 3)``, pose
             ``(B, V, 12)`` (``V = num_views`` dividing S), ray_freqs and pose_freqs
@@ -133,11 +133,12 @@ def gluon_attention_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     if B * S * H == 0:
         k_rot = torch.empty(k.shape, dtype=q.dtype, device=q.device)
         return (out, lse, q_rot, k_rot) if save_rotated else (out, lse)
+    if tiles is None:
+        tiles = gluon_attention_tiles(D, q.dtype, S, None if groups is None else groups[1],
+                                      save_rotated)
     with device_guard(q):
         if geometry is not None:
             k = geo_rope_forward(k, None, *geometry, False)[0]
         assert all(tma_addressable(x) for x in (q, k, v)), "q, k, v: not TMA-addressable"
-        _launch(q, k, v, out, lse, q_rot, softmax_scale,
-                gluon_attention_tiles(D, q.dtype, S, None if groups is None else groups[1])
-                if tiles is None else tiles, geometry, groups)
+        _launch(q, k, v, out, lse, q_rot, softmax_scale, tiles, geometry, groups)
     return (out, lse, q_rot, k) if save_rotated else (out, lse)

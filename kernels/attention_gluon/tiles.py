@@ -23,7 +23,8 @@ Choices (bf16 at B 8, H 40, S 3600, D 128 and B 16, H 16, S 3072, D 64, the fast
 candidates measured on sm_90: ring depth 2-4, ping-pong on/off, 2 or 3 consumers, BLOCK_N
 64/128): D 128 takes 2 consumers at 240 registers with a 2-slot ring and ping-pong (a third
 consumer would spill at 160); D 64 takes 3 consumers at 160 registers with a 3-slot ring and
-ping-pong (softmax-heavier per product, so three warpgroups hide it better than two). The
+ping-pong (softmax-heavier per product, so three warpgroups hide it better than two); D 128
+full attention runs the persistent kernel (``gluon_attention_tiles`` says where). The
 Geo-RoPE of the Q tiles (``HAS_ROPE``) takes the same tiles: its registers are live only
 before the key loop, which sets the budget (ptxas starts to spill at the same consumer budget
 with and without it).
@@ -101,13 +102,20 @@ def maxnreg(producer_regs: int, consumer_regs: int, consumers: int) -> int:
 
 
 @functools.lru_cache(maxsize=256)
-def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int,
-                          group_size: int | None = None) -> GluonAttentionTiles:
+def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int, group_size: int | None = None,
+                          stores_q_rot: bool = False) -> GluonAttentionTiles:
     """The tiles for heads of width ``D`` (64 or 128), ``dtype`` tokens (bfloat16 or float16)
     and sequences of ``S`` tokens, with a group mask of ``group_size`` tokens per group (None:
-    no mask). Groups narrower than a key block (a block then spans two or more groups,
-    each walked by the pair test, ``masks.py``) take 2 consumers at D 64: at 3 the consumers'
-    160 registers spill."""
+    no mask), storing the rotated q or not (``stores_q_rot``). Groups narrower than a key
+    block (a block then spans two or more groups, each walked by the pair test, ``masks.py``)
+    take 2 consumers at D 64: at 3 the consumers' 160 registers spill.
+
+    Persistent at D 128 for full attention without a stored rotated q, where the ring has
+    more than one slot: measured faster than a program per tile on sm_90 at B 8, H 40, S 3600,
+    with and without Geo-RoPE, and slower at D 64 (B 16, H 16, S 3072;
+    ``benchmarks/bench_cross_view_attention.py``, "gluon persistent" rows). With a one-slot
+    ring (S up to one key block) the per-tile grid fits two programs per multiprocessor, which
+    a persistent grid of one per multiprocessor would give up."""
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     block_n = 128
     if D == 128:
@@ -118,9 +126,10 @@ def gluon_attention_tiles(D: int, dtype: torch.dtype, S: int,
         consumers, stages, pingpong = 3, 3, True
     n_blocks = max(1, cdiv(S, block_n))
     stages = min(stages, n_blocks)
+    persistent = D == 128 and group_size is None and not stores_q_rot and stages > 1
     producer, consumer = register_split(consumers)
     tiles = GluonAttentionTiles(consumers=consumers, block_n=block_n, stages=stages,
                                 pingpong=pingpong, producer_regs=producer,
-                                consumer_regs=consumer)
+                                consumer_regs=consumer, persistent=persistent)
     assert tiles.smem_bytes(D, 2) <= SMEM, tiles
     return tiles
