@@ -71,15 +71,13 @@ def _consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.cons
     """Consumer warpgroup ``c``: rows ``start_m + 64 c`` of each of the program's tiles (module
     docstring), the last output store waited for before the program ends."""
     rings, bars, o_desc, lse_ptr, table, sched, n_local, S, n_blocks, qk_scale = common
-    q_boxes, k_ring, v_ring = rings
+    q_boxes, k_ring = rings[0], rings[1]
     q_ready, q_empty = bars[0], bars[6]
     CONSUMERS: gl.constexpr = q_boxes.shape[0] // 2
     SUB_M: gl.constexpr = q_boxes.shape[2]
-    BLOCK_N: gl.constexpr = k_ring.shape[2]
-    HEAD_DIM: gl.constexpr = q_boxes.shape[4]
-    dtype: gl.constexpr = o_desc.dtype
-    s_layout: gl.constexpr = mma_layout(gl.num_warps(), BLOCK_N)
-    o_layout: gl.constexpr = mma_layout(gl.num_warps(), HEAD_DIM)
+    # the S tile's accumulator (keys of a K box) and O's (a Q box's channels)
+    s_layout: gl.constexpr = mma_layout(gl.num_warps(), k_ring.shape[2])
+    o_layout: gl.constexpr = mma_layout(gl.num_warps(), q_boxes.shape[4])
     H = sched[3]
     for i in range(n_local):
         b, h, start_m = _tile(sched, i)
@@ -93,13 +91,15 @@ def _consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.cons
         if HAS_ROPE:
             rotate_tile(q, angles, INTERLEAVED)
         base = i * n_blocks
-        first = ws_first_keys(q, S, base, qk_scale, rings, bars, s_layout, o_layout, dtype)
+        first = ws_first_keys(q, S, base, qk_scale, rings, bars, s_layout, o_layout,
+                              o_desc.dtype)
         if i > 0:  # the previous tile's output store (one thread's) has read its box
             tma.store_wait(0)
             gl.thread_barrier()
             mbarrier.arrive(q_empty.index(1 - buf), count=1)
         o, m_i, l_i = ws_later_keys(c, q, first, S, n_blocks, base, i * (n_blocks - 1),
-                                    qk_scale, rings, bars, PINGPONG, s_layout, o_layout, dtype)
+                                    qk_scale, rings, bars, PINGPONG, s_layout, o_layout,
+                                    o_desc.dtype)
         epilogue(o, m_i, l_i, q_box, o_desc, lse_ptr, b, h, H, row0, S, s_layout, o_layout,
                  False)
     tma.store_wait(0)
