@@ -20,10 +20,9 @@ and dk back in its epilogues, where the tiles already sit in shared memory (meas
 than a Geo-RoPE pass after it at D 128 in the same tune tool: "ws + Geo-RoPE, epilogue"
 against "ws, then Geo-RoPE kernel"); elsewhere the Geo-RoPE kernel turns them back after it
 (at D 64 the pass measured faster in the same tune tool than the kernel's own rotation with
-the dQ reduction, dk in its epilogue and the dQ sum as it is cast; and than the Triton
-backward with Geo-RoPE:
-``benchmarks/bench_cross_view_attention.py``, "gluon fwd+bwd, Geo-RoPE kernel on q and k"
-against "triton fused + Geo-RoPE"). With a group mask or GQA the Gluon kernels measured
+the dQ reduction, dk in its epilogue and the dQ sum as it is cast, and than the Triton
+backward with Geo-RoPE in ``benchmarks/bench_cross_view_attention.py``: "gluon fwd+bwd,
+Geo-RoPE kernel on q and k" against "triton fused + Geo-RoPE"). With a group mask or GQA the Gluon kernels measured
 faster than the Triton ones forward and backward at D 128
 (``benchmarks/tune_attention_gluon_masks.py``; numbers in ``benchmarks/results/``).
 Both return what the Triton launchers return, so either side can pair with the other. Other

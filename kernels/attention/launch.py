@@ -210,12 +210,10 @@ def _gluon_backward(dout, dlse, q_rot, k_rot, v, out, lse, rays, pose, ray_freqs
     Geo-RoPE kernel in place after it."""
     geometry = None if rays is None else (rays, pose, ray_freqs, pose_freqs, num_views,
                                           interleaved)
-    if geometry is not None and gluon_route.rotates_grads(q_rot):
-        return gluon_route.backward(dout, dlse, q_rot, k_rot, v, out, lse, softmax_scale,
-                                    groups, geometry)
+    in_kernel = geometry is not None and gluon_route.rotates_grads(q_rot)
     dq, dk, dv = gluon_route.backward(dout, dlse, q_rot, k_rot, v, out, lse, softmax_scale,
-                                      groups)
-    if geometry is not None:
+                                      groups, geometry if in_kernel else None)
+    if geometry is not None and not in_kernel:
         _rotate_pair(dq, dk, (*geometry, True), in_place=True)
     return dq, dk, dv
 

@@ -118,8 +118,8 @@ def _ws_step(j, turn, start_n, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, 
     done, V_{j-1}'s once O is. ``PINGPONG``: the consumers issue their two wgmmas in turn (c
     waits for its turn barrier, then passes it to c + 1), so one's softmax overlaps the
     others' products; consumer 0 goes first; ``turn``: the consumer's steps before this one."""
-    q_boxes, k_ring, v_ring = rings
-    q_bar, k_ready, k_empty, v_ready, v_empty, turns = bars[:6]
+    k_ring, v_ring = rings[1], rings[2]
+    k_ready, k_empty, v_ready, v_empty, turns = bars[1:6]
     CONSUMERS: gl.constexpr = turns.shape[0]
     STAGES: gl.constexpr = k_ring.shape[0]
     FIRST: gl.constexpr = 1 if c == 0 else 0

@@ -35,8 +35,8 @@ __all__ = ["attention_fwd_persistent_kernel"]
 
 @gluon.jit
 def _tile(sched, i):
-    """``(b, h, start_m)`` of the program's tile ``i`` (``sched``: ``(pid, programs, n_m,
-    H)``, ``n_m`` query tiles of ``BLOCK_M`` rows per head)."""
+    """``(b, h, start_m)`` of the program's tile ``i`` (``sched``: ``(pid, programs, n_m, H,
+    BLOCK_M)``, ``n_m`` query tiles of ``BLOCK_M`` rows per head)."""
     pid, programs, n_m, H, BLOCK_M = sched
     t = pid + i * programs
     return t // (n_m * H), (t // n_m) % H, (t % n_m) * BLOCK_M
