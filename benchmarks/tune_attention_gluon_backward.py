@@ -112,9 +112,23 @@ def _geo_rope_rows(q, k, v, dout, out, lse, scale, keep):
            other_name: functools.partial(epilogue, other),
            "ws, then Geo-RoPE kernel": rotation_pass}
     fns = {name: fn for name, fn in fns.items() if keep(name)}
+    if other_name in fns and not _fits(other, q, True, other_name):
+        del fns[other_name]
     want = rotation_pass() if fns else None
     return {name: (fn, "" if fn is rotation_pass else _versus(fn(), want, "the pass"))
             for name, fn in fns.items()}
+
+
+def _fits(tiles, q, rope: bool, name: str) -> bool:
+    """Whether ``tiles`` fit sm_90 for tokens like ``q`` (``rope``: with Geo-RoPE's angles);
+    if not, says that row ``name`` is skipped."""
+    try:
+        tiles.check(q.shape[-1], q.element_size(), rope)
+    except AssertionError:  # over the shared memory or registers of sm_90
+        B, S, H, D = q.shape
+        print(f"B{B} S{S} H{H} D{D} {name}: tiles do not fit, skipped")
+        return False
+    return True
 
 
 def _kept(name: str, only, skip) -> bool:
@@ -170,10 +184,7 @@ def main(argv=None) -> None:
                 if not keep(mode + name):
                     continue
                 tiles = dataclasses.replace(base, **fields)
-                try:
-                    tiles.check(D, q.element_size())
-                except AssertionError:  # over the shared memory or registers of sm_90
-                    print(f"B{B} S{S} H{H} D{D} {mode + name}: tiles do not fit, skipped")
+                if not _fits(tiles, q, False, mode + name):
                     continue
 
                 def gluon_bwd(tiles=tiles):

@@ -274,10 +274,15 @@ def test_gluon_backward_dq_reduce_parity(shape, stages, split):
            dkdv_stages=stages, dq_split=split)
 
 
+# The dQ reduction's tiles leave room for Geo-RoPE's angles at D 64 only (at D 128 its dS^T
+# tile and dQ boxes beside K, V and the ring take the angles' 64 KiB).
+REDUCE_ROPE_SHAPES = {name: shape for name, shape in ROPE_SHAPES.items() if shape[3] == 64}
+
+
 @pytest.mark.gpu
 @hopper_only
 @pytest.mark.parametrize("split", [False, True], ids=["chunks", "split"])
-@pytest.mark.parametrize("shape", list(ROPE_SHAPES), ids=list(ROPE_SHAPES))
+@pytest.mark.parametrize("shape", list(REDUCE_ROPE_SHAPES), ids=list(REDUCE_ROPE_SHAPES))
 def test_gluon_backward_dq_reduce_geo_rope_parity(shape, split):
     """The dQ reduction with Geo-RoPE: dk turned back in the epilogue, the float32 dQ sum by
     the Geo-RoPE kernel as it is cast; the gradients of the unrotated q and k match."""
@@ -334,6 +339,26 @@ def test_gluon_backward_dq_reduce_tiles_are_checked():
                   dataclasses.replace(reduce, dq_reduce=False, dq_split=True)):
         with pytest.raises(AssertionError):
             tiles.check(64, 2)
+
+
+def test_gluon_backward_tiles_count_the_angles():
+    """With Geo-RoPE each kernel also holds its resident rows' float32 cosines and sines (D / 2
+    each per row) in shared memory: the defaults fit with them at D 64 and 128 in both modes,
+    the dQ reduction at D 64 only."""
+    for D in (64, 128):
+        for kernel in ("ws", "pipelined"):
+            tiles = gluon_backward_tiles(D, torch.bfloat16, 3600, kernel)
+            tiles.check(D, 2, rope=True)
+            extra = tiles.dkdv_smem_bytes(D, 2, True) - tiles.dkdv_smem_bytes(D, 2)
+            assert extra == tiles.dkdv_block_n * D * 4, (D, kernel, extra)
+            extra = tiles.dq_smem_bytes(D, 2, True) - tiles.dq_smem_bytes(D, 2)
+            assert extra == tiles.dq_block_m * D * 4, (D, kernel, extra)
+    reduce_128 = dataclasses.replace(gluon_backward_tiles(128, torch.bfloat16, 3600),
+                                     dq_reduce=True)
+    reduce_128.check(128, 2)
+    for tiles in (reduce_128, dataclasses.replace(reduce_128, dq_split=True)):
+        with pytest.raises(AssertionError):
+            tiles.check(128, 2, rope=True)
 
 
 # (B, S, H, H_kv, D, dtype): GQA ratios 2 and 8, odd S (partial tiles).
@@ -494,9 +519,11 @@ cases += [(m, d, S, r, g, gs, dt) for m in ("ws", "pipelined") for d in (64, 128
                                   (3600, 0, 1, 30, bf16), (3600, 0, 1, 12, fp16),
                                   (3600, 0, 1, 1200, bf16), (3600, 0, 2, 100, fp16),
                                   (3600, 1, 8, 300, bf16), (3600, 2, 2, 0, bf16))]
-# dQ summed by TMA reduction in the dK/dV kernel (no dQ kernel), with Geo-RoPE too
+# dQ summed by TMA reduction in the dK/dV kernel (no dQ kernel), with Geo-RoPE too where its
+# angles fit beside the reduction's tiles (D 64)
 cases += [(m, d, s, r, 1, 0, dt) for m in ("ws-reduce", "ws-split") for d in (64, 128)
-          for s, r, dt in ((113, 0, fp16), (3600, 0, bf16), (3600, 1, bf16), (3600, 2, bf16))]
+          for s, r, dt in ((113, 0, fp16), (3600, 0, bf16), (3600, 1, bf16), (3600, 2, bf16))
+          if d == 64 or r == 0]
 cases = cases[int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
 for kernel, D, S, rope, ratio, gs, dt in cases:
     q = torch.empty(1, S, 8, D, dtype=dt)
@@ -556,8 +583,9 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     waited-on wgmma, shared memory within a block's 227 KiB."""
     # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x
     # 2 pair layouts, GQA / masks: 2 modes x 2 head dims x 8) x (stats, dK/dV, dQ), and the dQ
-    # reduction (in chunks, split) at 2 head dims x (2 lengths, 2 pair layouts) x (stats, dK/dV)
-    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 16 * 2)
+    # reduction (in chunks, split) at 2 head dims x 2 lengths and at D 64 x 2 pair layouts, x
+    # (stats, dK/dV)
+    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 12 * 2)
     names = {line.split()[10] for line in lines}
     assert names == {"attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel",
                      "attention_bwd_dq_kernel"}, names

@@ -52,10 +52,11 @@ scale dK, dQ by c and store through the resident tiles (their last readers are d
 ``HAS_ROPE`` (q and k were rotated by Geo-RoPE before the forward) the epilogues turn the dQ
 and dK accumulators back in registers, in float32 before the 16-bit store
 (``rotation.rotate_values``, by -theta: the transposed rotation; the accumulator layout keeps
-each pair and both halves in one thread, so no value moves), and the kernels return the
-gradients with respect to the unrotated q and k: no rotation pass over dq and dk follows
-(with ``DQ_REDUCE`` only dK: the summed dQ is the rotated q's, and the launcher's float32 to
-16-bit cast of it is a Geo-RoPE pass by -theta).
+each pair and both halves in one thread, so no value moves; the rows' cosines and sines are
+copied into shared memory by TMA when the part starts, ``rotation.load_angles``), and the
+kernels return the gradients with respect to the unrotated q and k: no rotation pass over dq
+and dk follows (with ``DQ_REDUCE`` only dK: the summed dQ is the rotated q's, and the
+launcher's float32 to 16-bit cast of it is a Geo-RoPE pass by -theta).
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
@@ -67,6 +68,7 @@ from .backward_ring import (allocate, dq_add, dq_issue, ds_store, feed, grads_ou
                             reduction_smem, release, split_dq, split_store, stats_cols,
                             stats_rows, walk_block, walk_of)
 from .masks import mask_tile, mask_tile_with, row_lists, tile_entries
+from .rotation import angle_boxes, load_angles
 from .tile_ops import box_tile, issue_nt, mma_layout, operand
 
 __all__ = ["attention_bwd_dkdv_kernel", "attention_bwd_dq_kernel"]
@@ -196,6 +198,8 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
     dv = gl.zeros([ROWS, HEAD_DIM], gl.float32, kv_layout)
     mbarrier.wait(res_bar, 0)
     row0 = start_n + c * ROWS
+    if HAS_ROPE:  # the epilogue's angles, landed long before it
+        load_angles(rope, c, b, row0)
     groups = (table, GROUP_L, G)
     n_per = walk[1]
     n_every = walk[2]
@@ -227,7 +231,7 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
         mbarrier.arrive(red[6], count=1)  # epilogue overwrites with dK
         mbarrier.wait(red[6], n_items & 1)
     grads_out((dv, dk * softmax_scale), (v_box, k_box), (dv_desc, dk_desc), b, row0, h, rope,
-              1 if HAS_ROPE else -1, INTERLEAVED)
+              c, 1 if HAS_ROPE else -1, INTERLEAVED)
 
 
 @gluon.jit
@@ -260,6 +264,8 @@ def _run(res_descs, descs, outs, stats, S, qk_scale, softmax_scale, rope, mask_a
     b = gl.program_id(2)
     start = gl.program_id(0) * (PARTS * res_descs[0].block_type.shape[1])
     res, io, res_bar = allocate(res_descs, descs, PARTS, STAGES)
+    if HAS_ROPE:
+        rope = angle_boxes(rope, PARTS)
     if DKDV:
         if len(outs) == 3:  # the dQ reduction
             outs = (outs[0], outs[1], outs[2],
@@ -307,17 +313,17 @@ def attention_bwd_dkdv_kernel(
     k_desc, v_desc, dk_desc, dv_desc, q_desc, g_desc,
     dq_desc,                        # DQ_REDUCE: float32 (B, S, H, D), boxes [1, BLOCK_M, 1,
                                     # GluonBackwardTiles.dq_reduce_cols(D)]
+    cos_desc, sin_desc,             # HAS_ROPE: float32 (B, S, D/2) tables (geometry.py), boxes
+                                    # [1, BLOCK_N / PARTS, D/4]; else None
     # pointers
     lse2_ptr, delta_ptr,            # (B, H, S_PAD) float32: attention_bwd_stats_kernel's
-    cos_ptr, sin_ptr,               # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit
-                                    # pair stride; else any pointers, never read
     mask_ptr, map_ptr,              # HAS_MASK: int8 (B or 1, G, G) table, int32 block map of
                                     # this tile with keys on the rows (..attention.blocks)
     # sizes
     S, S_PAD,                       # tokens per sequence; the stats' row length
     GROUP_L, G,                     # HAS_MASK: tokens per group, groups (G GROUP_L = S)
-    # strides (elements) of the tables: batch, token; of the mask's table and map: batch
-    stride_tb, stride_ts, stride_mb, stride_mapb,
+    # strides (elements) of the mask's table and map: batch
+    stride_mb, stride_mapb,
     # scalars
     qk_scale,                       # softmax_scale * log2(e), > 0
     softmax_scale,                  # c, applied to dk in the epilogue
@@ -343,13 +349,12 @@ def attention_bwd_dkdv_kernel(
     DQ_SPLIT: gl.constexpr,
     num_warps: gl.constexpr,        # one partition: BLOCK_N / 16; ws: 4 (consumer 0)
 ):
-    table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
     if DQ_REDUCE:
         outs = (dk_desc, dv_desc, dq_desc)
     else:
         outs = (dk_desc, dv_desc)
     _run((k_desc, v_desc), (q_desc, g_desc), outs, (lse2_ptr, delta_ptr, S_PAD),
-         S, qk_scale, softmax_scale, (table, S),
+         S, qk_scale, softmax_scale, (cos_desc, sin_desc),
          (mask_ptr, map_ptr, GROUP_L, G, stride_mb, stride_mapb), True, STAGES,
          WARP_SPECIALIZE, CONSUMER_REGS, PRODUCER_REGS, HAS_ROPE, INTERLEAVED, KV_GROUP,
          HAS_MASK, SPAN, DQ_SPLIT)
@@ -361,17 +366,17 @@ def attention_bwd_dq_kernel(
     # PARTS, 1, D]) and (B, S, H_kv, D) ones (k, v; [1, BLOCK_N, 1, D]); a program per
     # (BLOCK_M queries, head, batch)
     q_desc, g_desc, dq_desc, k_desc, v_desc,
+    cos_desc, sin_desc,             # HAS_ROPE: float32 (B, S, D/2) tables (geometry.py), boxes
+                                    # [1, BLOCK_M / PARTS, D/4]; else None
     # pointers
     lse2_ptr, delta_ptr,            # (B, H, S_PAD) float32: attention_bwd_stats_kernel's
-    cos_ptr, sin_ptr,               # HAS_ROPE: (B, S, D/2) float32 tables (geometry.py), unit
-                                    # pair stride; else any pointers, never read
     mask_ptr, map_ptr,              # HAS_MASK: int8 (B or 1, G, G) table, int32 block map of
                                     # this tile (..attention.blocks)
     # sizes
     S, S_PAD,                       # tokens per sequence; the stats' row length
     GROUP_L, G,                     # HAS_MASK: tokens per group, groups (G GROUP_L = S)
-    # strides (elements) of the tables: batch, token; of the mask's table and map: batch
-    stride_tb, stride_ts, stride_mb, stride_mapb,
+    # strides (elements) of the mask's table and map: batch
+    stride_mb, stride_mapb,
     # scalars
     qk_scale,                       # softmax_scale * log2(e), > 0
     softmax_scale,                  # c, applied to dq in the epilogue
@@ -387,9 +392,8 @@ def attention_bwd_dq_kernel(
     SPAN: gl.constexpr,             # HAS_MASK: masks.column_span(GROUP_L, BLOCK_N)
     num_warps: gl.constexpr,        # one partition: BLOCK_M / 16; ws: 4 (consumer 0)
 ):
-    table = (cos_ptr, sin_ptr, stride_tb, stride_ts)
     _run((q_desc, g_desc), (k_desc, v_desc), (dq_desc,), (lse2_ptr, delta_ptr, S_PAD), S,
-         qk_scale, softmax_scale, (table, S),
+         qk_scale, softmax_scale, (cos_desc, sin_desc),
          (mask_ptr, map_ptr, GROUP_L, G, stride_mb, stride_mapb), False, STAGES,
          WARP_SPECIALIZE, CONSUMER_REGS, PRODUCER_REGS, HAS_ROPE, INTERLEAVED, KV_GROUP,
          HAS_MASK, SPAN)

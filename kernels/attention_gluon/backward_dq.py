@@ -16,6 +16,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgrou
 
 from .backward_ring import grads_out, release, stats_rows, walk_of
 from .masks import every_block, mask_tile, mask_tile_with, partial_block, tile_entries
+from .rotation import load_angles
 from .tile_ops import box_tile, issue_nt, keys_below, mma_layout, operand
 
 __all__ = ["dq_part"]
@@ -83,6 +84,8 @@ def dq_part(c: gl.constexpr, res_boxes, res_bar, outs, io, stats, b, h, start_m,
     g = box_tile(g_boxes.index(c))
     dq = gl.zeros([ROWS, HEAD_DIM], gl.float32, dq_layout)
     mbarrier.wait(res_bar, 0)
+    if HAS_ROPE:  # the epilogue's angles, landed long before it
+        load_angles(rope, c, b, row0)
     if HAS_MASK:
         n_every = walk[2]
         groups = (table, GROUP_L, G)
@@ -103,5 +106,5 @@ def dq_part(c: gl.constexpr, res_boxes, res_bar, outs, io, stats, b, h, start_m,
             dq = _dq_step(n_full, n_full, q, g, dq, lse2, delta, qk_scale, S, io, b, walk,
                           n_items, mask, row0, True, False, SPAN, HAS_MASK, PRODUCER, s_layout,
                           dq_layout)
-    grads_out((dq * softmax_scale,), (q_boxes.index(c),), outs, b, row0, h, rope,
+    grads_out((dq * softmax_scale,), (q_boxes.index(c),), outs, b, row0, h, rope, c,
               0 if HAS_ROPE else -1, INTERLEAVED)

@@ -22,7 +22,7 @@ from .backward import attention_bwd_dkdv_kernel, attention_bwd_dq_kernel
 from .backward_stats import attention_bwd_stats_kernel
 from .backward_tiles import GluonBackwardTiles, gluon_backward_tiles
 from .masks import check_groups, column_span
-from .geometry import check_geometry, geometry_args
+from .geometry import check_geometry, rotation_table, table_descriptors
 from .tokens import check_tokens, token_descriptor
 
 __all__ = ["gluon_attention_backward"]
@@ -125,25 +125,26 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
     if tiles is None:
         tiles = gluon_backward_tiles(D, q.dtype, S)
     else:
-        tiles.check(D, q.element_size())
+        tiles.check(D, q.element_size(), geometry is not None)
     if dlse is not None:
         dlse = dlse.to(torch.float32).contiguous()
     with device_guard(q):
         pad = max(tiles.dkdv_block_m, tiles.dq_block_m, tiles.delta_rows)
         lse2, delta, s_pad = _stats(dout, out, lse, dlse, tiles.delta_rows, pad)
-        cos, sin, stride_tb, stride_ts, interleaved = geometry_args(geometry, lse)
+        tables = None if geometry is None else rotation_table(geometry)
         meta = dict(WARP_SPECIALIZE=tiles.kernel == "ws", CONSUMER_REGS=tiles.consumer_regs,
                     PRODUCER_REGS=tiles.producer_regs, HAS_ROPE=geometry is not None,
-                    INTERLEAVED=interleaved, KV_GROUP=H // H_kv, HAS_MASK=groups is not None,
-                    maxnreg=tiles.maxnreg)
+                    INTERLEAVED=geometry is None or geometry[5], KV_GROUP=H // H_kv,
+                    HAS_MASK=groups is not None, maxnreg=tiles.maxnreg)
 
         def args(rows: int, cols: int, rows_are_keys: bool):
-            """The kernels' arguments after the descriptors, and their meta-parameters."""
+            """The kernels' arguments after the token descriptors (the angle tables' with
+            boxes of a part's ``rows / parts`` tokens first), and their meta-parameters."""
             (table, blocks, group_l, G, stride_mb, stride_mapb), span = _mask_args(
                 groups, S, rows, cols, rows_are_keys)
-            return (lse2, delta, cos, sin, table, blocks, S, s_pad, group_l, G, stride_tb,
-                    stride_ts, stride_mb, stride_mapb, softmax_scale * LOG2E,
-                    softmax_scale), dict(meta, SPAN=span)
+            return (*table_descriptors(tables, rows // tiles.parts), lse2, delta, table,
+                    blocks, S, s_pad, group_l, G, stride_mb, stride_mapb,
+                    softmax_scale * LOG2E, softmax_scale), dict(meta, SPAN=span)
 
         m, n = tiles.dkdv_block_m, tiles.dkdv_block_n // tiles.parts
         rest, kw = args(tiles.dkdv_block_n, tiles.dkdv_block_m, True)

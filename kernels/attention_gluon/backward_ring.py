@@ -164,16 +164,16 @@ def next_stats(stats, g, i, walk, BLOCK_M: gl.constexpr, layout: gl.constexpr,
 
 
 @gluon.jit
-def grads_out(grads, boxes, descs, b, row, h, rope, ROTATE: gl.constexpr,
+def grads_out(grads, boxes, descs, b, row, h, rope, PART: gl.constexpr, ROTATE: gl.constexpr,
               INTERLEAVED: gl.constexpr):
     """Float32 tiles ``grads`` out through the resident ``boxes``, one TMA store each; tile
-    ``ROTATE`` (-1: none) turned back by Geo-RoPE first (``rope``: ``(table, S)``; tokens
-    ``row ..`` of batch ``b``)."""
+    ``ROTATE`` (-1: none) turned back by Geo-RoPE first, by the angles of part ``PART`` in
+    ``rope`` (``.rotation.angle_boxes``, copied by ``load_angles`` at the program's start;
+    tokens ``row ..`` of batch ``b``)."""
     for i in gl.static_range(len(grads)):
         grad = grads[i]
         if i == ROTATE:
-            table, S = rope
-            grad = rotate_values(grad, table, b, row, S, INTERLEAVED, True)
+            grad = rotate_values(grad, rope, PART, INTERLEAVED, True)
         box_tile(boxes[i]).store(grad.to(descs[i].dtype))
     fence_async_shared()
     for i in gl.static_range(len(grads)):

@@ -30,7 +30,9 @@ Constraints the numbers follow (sm_90: 227 KiB of shared memory and 64 K registe
   ``dkdv_stages`` Q and dO boxes (``dkdv_block_m`` rows each), with ``dq_reduce`` a dS^T tile
   and a float32 dQ box of ``DQ_REDUCE_COLS`` columns per part (``dq_split``: two buffers of
   the dS^T tiles, boxes of D / 2 columns); the dQ kernel holds Q and dO
-  (``dq_block_m`` rows each) and ``dq_stages`` K and V boxes (``dq_block_n`` rows each). The
+  (``dq_block_m`` rows each) and ``dq_stages`` K and V boxes (``dq_block_n`` rows each). With
+  Geo-RoPE each also holds its resident rows' cosines and sines, ``D / 2`` float32 each per
+  row (the epilogue's angles). The
   rings keep their slots on short sequences (slots past the last block stay unused): the
   register file already holds one program per multiprocessor.
 """
@@ -97,10 +99,12 @@ class GluonBackwardTiles:
             return None
         return maxnreg(self.producer_regs, self.consumer_regs, self.parts)
 
-    def dkdv_smem_bytes(self, D: int, itemsize: int) -> int:
+    def dkdv_smem_bytes(self, D: int, itemsize: int, rope: bool = False) -> int:
         """Shared memory of the dK/dV kernel's tiles: K, V, the Q/dO ring, with ``dq_reduce``
-        a dS^T tile and a float32 dQ box per part (barriers aside)."""
+        a dS^T tile and a float32 dQ box per part, with Geo-RoPE (``rope``) the keys' float32
+        cosines and sines (barriers aside)."""
         tiles = 2 * (self.dkdv_block_n + self.dkdv_stages * self.dkdv_block_m) * D * itemsize
+        tiles += self.dkdv_block_n * D * 4 if rope else 0
         if self.dq_reduce:
             ds_buffers = 2 if self.dq_split else 1
             tiles += self.dkdv_block_m * (ds_buffers * self.dkdv_block_n * itemsize
@@ -121,12 +125,14 @@ class GluonBackwardTiles:
         ``dq_split``, else a chunk of ``DQ_REDUCE_COLS``."""
         return D // self.parts if self.dq_split else min(D, DQ_REDUCE_COLS)
 
-    def dq_smem_bytes(self, D: int, itemsize: int) -> int:
-        """Shared memory of the dQ kernel's tiles: Q, dO, the K and V rings (barriers aside)."""
-        return 2 * (self.dq_block_m + self.dq_stages * self.dq_block_n) * D * itemsize
+    def dq_smem_bytes(self, D: int, itemsize: int, rope: bool = False) -> int:
+        """Shared memory of the dQ kernel's tiles: Q, dO, the K and V rings, with Geo-RoPE
+        (``rope``) the queries' float32 cosines and sines (barriers aside)."""
+        angles = self.dq_block_m * D * 4 if rope else 0
+        return 2 * (self.dq_block_m + self.dq_stages * self.dq_block_n) * D * itemsize + angles
 
-    def check(self, D: int, itemsize: int) -> None:
-        """Assert the constraints of the module docstring."""
+    def check(self, D: int, itemsize: int, rope: bool = False) -> None:
+        """Assert the constraints of the module docstring (``rope``: with Geo-RoPE)."""
         for rows in (self.dkdv_block_n, self.dkdv_block_m, self.dq_block_m, self.dq_block_n):
             assert 16 <= rows <= 256 and rows & (rows - 1) == 0, self
         assert self.kernel in BACKWARD_KERNELS, self
@@ -142,8 +148,8 @@ class GluonBackwardTiles:
             used = (self.producer_regs + self.parts * self.consumer_regs) * 128
             assert used <= REGISTERS, self
         assert min(self.dkdv_stages, self.dq_stages) >= 1, self
-        assert self.dkdv_smem_bytes(D, itemsize) <= SMEM, self
-        assert self.dq_smem_bytes(D, itemsize) <= SMEM, self
+        assert self.dkdv_smem_bytes(D, itemsize, rope) <= SMEM, self
+        assert self.dq_smem_bytes(D, itemsize, rope) <= SMEM, self
 
 
 @functools.lru_cache(maxsize=256)
@@ -175,5 +181,5 @@ def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws"
         kernel=kernel, dkdv_block_n=128, dkdv_block_m=64,
         dkdv_stages=3 if reduce else stages, dq_block_m=128, dq_block_n=dq_n, dq_stages=stages,
         delta_rows=64, producer_regs=producer, consumer_regs=consumer, dq_reduce=reduce)
-    tiles.check(D, dtype.itemsize)
+    tiles.check(D, dtype.itemsize, rope=True)
     return tiles

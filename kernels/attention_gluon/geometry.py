@@ -1,5 +1,6 @@
 """The Geo-RoPE geometry arguments of the Gluon attention kernels: the launchers' asserts, the
-cosine and sine tables ``rotation.py`` reads, and the kernels' table arguments.
+cosine and sine tables ``rotation.py`` reads, and the kernels' table arguments (pointers for
+the forward, TMA descriptors for the backward).
 
 ``geometry`` is ``(rays, pose, ray_freqs, pose_freqs, num_views, interleaved)``: rays
 ``(B, S, 3)``, pose ``(B, V, 12)`` (``V = num_views`` dividing S), ray_freqs and pose_freqs
@@ -9,12 +10,14 @@ layout; or None.
 from __future__ import annotations
 
 import torch
+from triton.experimental.gluon import language as gl
+from triton.experimental.gluon.nvidia.hopper import TensorDescriptor
 
 from paiworld._dtypes import GEOMETRY_DTYPES
 
 from ..geo_rope.launch import geo_rope_table
 
-__all__ = ["check_geometry", "rotation_table", "geometry_args"]
+__all__ = ["check_geometry", "rotation_table", "geometry_args", "table_descriptors"]
 
 
 def check_geometry(q: torch.Tensor, geometry) -> None:
@@ -47,3 +50,16 @@ def geometry_args(geometry, like: torch.Tensor):
         return like, like, 0, 0, True
     cos, sin = rotation_table(geometry)
     return cos, sin, cos.stride(0), cos.stride(1), geometry[5]
+
+
+def table_descriptors(tables, rows: int):
+    """``(cos, sin)`` TMA descriptors over the ``(B, S, 1, D/2)`` views of ``rotation_table``'s
+    ``tables`` with boxes ``[1, rows, 1, D/4]`` (one half's pairs of ``rows`` tokens:
+    ``rotation.load_angles``); ``(None, None)`` for no tables."""
+    if tables is None:
+        return None, None
+    box = [1, rows, 1, tables[0].shape[-1] // 2]
+    layout = gl.NVMMASharedLayout.get_default_for(box, gl.float32)
+    views = (t.unsqueeze(2) for t in tables)
+    return tuple(TensorDescriptor(t, list(t.shape), list(t.stride()), box, layout)
+                 for t in views)

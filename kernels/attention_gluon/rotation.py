@@ -8,7 +8,11 @@ turned by its token's angle, back to shared memory in the token dtype, then
 reading the whole tile) see every thread's rotated rows. The backward's epilogues turn their
 float32 dQ and dK accumulators back in registers (``rotate_values`` with ``INVERSE``: by
 ``-theta``, the transposed rotation, which maps the gradient with respect to the rotated
-tokens to the gradient with respect to the tokens) before the 16-bit store.
+tokens to the gradient with respect to the tokens) before the 16-bit store. Their cosines and
+sines come from shared memory: TMA copies of the rows' table entries, issued when the program
+starts (``load_angles``) and landed long before the epilogue, which would otherwise wait on
+every thread's scattered global loads of them (one 4-byte entry per pair, after the main
+loop, with nothing left to overlap).
 
 The angles are those of ``paiworld.reference.geo_rope_angles``, but the kernels read their
 cosines and sines from a table built once per call (``.geometry.rotation_table``: ``(B, S,
@@ -28,14 +32,15 @@ without a select. A split takes its size-2 axis from a thread's own registers: t
 gives each thread 8 contiguous channels and repeats every 16 columns, and a wgmma accumulator
 gives each thread channel pairs ``(2t, 2t + 1)`` repeating every 8 columns, so in either
 channels ``c``, ``c ^ 1``, ``c + N`` and ``c + 2N`` (N = 16 or 32 for D 64 or 128) sit in one
-thread and no value crosses threads. Rows past S (zero-filled by the TMA copy, or accumulator
-rows the store drops) get cos 1 and sin 0: left as they are.
+thread and no value crosses threads. Rows of a Q tile past S (zero-filled by the TMA copy) get
+cos 1 and sin 0 and are left as they are; accumulator rows past S, which the store drops, get
+the zeros the angles' TMA copy fills in.
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
-from triton.experimental.gluon.language.nvidia.hopper import fence_async_shared
+from triton.experimental.gluon.language.nvidia.hopper import fence_async_shared, mbarrier, tma
 
-__all__ = ["tile_angles", "rotate_tile", "rotate_values"]
+__all__ = ["tile_angles", "rotate_tile", "angle_boxes", "load_angles", "rotate_values"]
 
 
 @gluon.constexpr_function
@@ -127,13 +132,59 @@ def _rotate_halves(y, angles, INVERSE: gl.constexpr):
 
 
 @gluon.jit
-def rotate_values(x, table, b, row0, S, INTERLEAVED: gl.constexpr, INVERSE: gl.constexpr):
+def angle_boxes(descs, PARTS: gl.constexpr):
+    """``(descs, boxes, bars)``: for each of ``PARTS`` row blocks, shared memory for the four
+    ``[1, T, 1, N]`` angle boxes of ``descs`` (``load_angles``; ``boxes`` ``[4 PARTS, 1, T, 1,
+    N]`` float32, part ``c``'s at ``4 c ..``) and a barrier they land on (``bars`` ``[PARTS,
+    1]``)."""
+    desc = descs[0]
+    boxes = gl.allocate_shared_memory(gl.float32, [4 * PARTS] + desc.block_type.shape,
+                                      desc.layout)
+    bars = gl.allocate_shared_memory(gl.int64, [PARTS, 1], mbarrier.MBarrierLayout())
+    for c in gl.static_range(PARTS):
+        mbarrier.init(bars.index(c), count=1)
+    return descs, boxes, bars
+
+
+@gluon.jit
+def load_angles(rope, c: gl.constexpr, b, row0):
+    """Issue the TMA copies of the cosines and sines of tokens ``row0 .. row0 + T`` of batch
+    ``b`` into part ``c``'s boxes of ``rope`` (``angle_boxes``: cos and sin of the ray pairs,
+    then of the pose pairs), all on the part's barrier (one ``expect`` of their bytes).
+    ``rope[0]``: ``(cos, sin)`` descriptors over the ``(B, S, 1, D/2)`` view of the tables of
+    ``.geometry.rotation_table`` with boxes ``[1, T, 1, N]``; tokens past S are zero-filled
+    (their rows are never stored)."""
+    descs, boxes, bars = rope
+    N: gl.constexpr = boxes.shape[4]
+    bar = bars.index(c)
+    mbarrier.expect(bar, 4 * descs[0].block_type.nbytes)
+    for half in gl.static_range(2):
+        for i in gl.static_range(2):
+            tma.async_copy_global_to_shared(descs[i], [b, row0, 0, half * N], bar,
+                                            boxes.index(4 * c + 2 * half + i))
+
+
+@gluon.jit
+def rotate_values(x, rope, c: gl.constexpr, INTERLEAVED: gl.constexpr, INVERSE: gl.constexpr):
     """Geo-RoPE of the float32 ``[T, D]`` tile ``x`` (registers, any layout that keeps
-    channels ``c``, ``c ^ 1``, ``c + N`` and ``c + 2N`` in one thread): rows ``row0 .. row0 +
-    T`` of batch ``b``, by ``-theta`` with ``INVERSE``; returns float32 ``[T, D]``."""
+    channels ``c``, ``c ^ 1``, ``c + N`` and ``c + 2N`` in one thread) by the angles of part
+    ``c`` in ``rope`` (``load_angles``'s copies, waited for here), by ``-theta`` with
+    ``INVERSE``; returns float32 ``[T, D]``."""
+    _, boxes, bars = rope
     y = _pairs(x, INTERLEAVED)
-    angles = _angles(table, b, row0, S, _operand(y))
+    layout: gl.constexpr = _operand(y).type.layout
+    mbarrier.wait(bars.index(c), 0)
+    angles = (_box_tile(boxes.index(4 * c)).load(layout),
+              _box_tile(boxes.index(4 * c + 1)).load(layout),
+              _box_tile(boxes.index(4 * c + 2)).load(layout),
+              _box_tile(boxes.index(4 * c + 3)).load(layout))
     return _channels(_rotate_halves(y, angles, INVERSE), INTERLEAVED)
+
+
+@gluon.jit
+def _box_tile(box):
+    """The ``[T, N]`` view of a ``[1, T, 1, N]`` box."""
+    return box.reshape([box.shape[1], box.shape[3]])
 
 
 @gluon.jit
