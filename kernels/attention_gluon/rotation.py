@@ -40,6 +40,8 @@ from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import fence_async_shared, mbarrier, tma
 
+from .tile_ops import box_tile
+
 __all__ = ["tile_angles", "rotate_tile", "angle_boxes", "load_angles", "rotate_values"]
 
 
@@ -147,44 +149,39 @@ def angle_boxes(descs, PARTS: gl.constexpr):
 
 
 @gluon.jit
-def load_angles(rope, c: gl.constexpr, b, row0):
+def load_angles(rope, part: gl.constexpr, b, row0):
     """Issue the TMA copies of the cosines and sines of tokens ``row0 .. row0 + T`` of batch
-    ``b`` into part ``c``'s boxes of ``rope`` (``angle_boxes``: cos and sin of the ray pairs,
-    then of the pose pairs), all on the part's barrier (one ``expect`` of their bytes).
+    ``b`` into the boxes of part ``part`` in ``rope`` (``angle_boxes``: cos and sin of the ray
+    pairs, then of the pose pairs), all on the part's barrier (one ``expect`` of their bytes).
     ``rope[0]``: ``(cos, sin)`` descriptors over the ``(B, S, 1, D/2)`` view of the tables of
     ``.geometry.rotation_table`` with boxes ``[1, T, 1, N]``; tokens past S are zero-filled
     (their rows are never stored)."""
     descs, boxes, bars = rope
     N: gl.constexpr = boxes.shape[4]
-    bar = bars.index(c)
+    bar = bars.index(part)
     mbarrier.expect(bar, 4 * descs[0].block_type.nbytes)
     for half in gl.static_range(2):
         for i in gl.static_range(2):
             tma.async_copy_global_to_shared(descs[i], [b, row0, 0, half * N], bar,
-                                            boxes.index(4 * c + 2 * half + i))
+                                            boxes.index(4 * part + 2 * half + i))
 
 
 @gluon.jit
-def rotate_values(x, rope, c: gl.constexpr, INTERLEAVED: gl.constexpr, INVERSE: gl.constexpr):
+def rotate_values(x, rope, part: gl.constexpr, INTERLEAVED: gl.constexpr,
+                  INVERSE: gl.constexpr):
     """Geo-RoPE of the float32 ``[T, D]`` tile ``x`` (registers, any layout that keeps
     channels ``c``, ``c ^ 1``, ``c + N`` and ``c + 2N`` in one thread) by the angles of part
-    ``c`` in ``rope`` (``load_angles``'s copies, waited for here), by ``-theta`` with
+    ``part`` in ``rope`` (``load_angles``'s copies, waited for here), by ``-theta`` with
     ``INVERSE``; returns float32 ``[T, D]``."""
     _, boxes, bars = rope
     y = _pairs(x, INTERLEAVED)
     layout: gl.constexpr = _operand(y).type.layout
-    mbarrier.wait(bars.index(c), 0)
-    angles = (_box_tile(boxes.index(4 * c)).load(layout),
-              _box_tile(boxes.index(4 * c + 1)).load(layout),
-              _box_tile(boxes.index(4 * c + 2)).load(layout),
-              _box_tile(boxes.index(4 * c + 3)).load(layout))
+    mbarrier.wait(bars.index(part), 0)
+    angles = (box_tile(boxes.index(4 * part)).load(layout),
+              box_tile(boxes.index(4 * part + 1)).load(layout),
+              box_tile(boxes.index(4 * part + 2)).load(layout),
+              box_tile(boxes.index(4 * part + 3)).load(layout))
     return _channels(_rotate_halves(y, angles, INVERSE), INTERLEAVED)
-
-
-@gluon.jit
-def _box_tile(box):
-    """The ``[T, N]`` view of a ``[1, T, 1, N]`` box."""
-    return box.reshape([box.shape[1], box.shape[3]])
 
 
 @gluon.jit
