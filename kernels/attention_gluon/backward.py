@@ -65,8 +65,8 @@ from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgrou
 
 from .backward_dq import dq_part
 from .backward_ring import (allocate, dq_add, dq_issue, ds_store, feed, grads_out, next_stats,
-                            reduction_smem, release, split_dq, split_store, stats_cols,
-                            stats_rows, walk_block, walk_of)
+                            part_reduction, reduction_smem, release, split_dq, split_store,
+                            stats_cols, stats_rows, walk_block, walk_of)
 from .masks import mask_tile, mask_tile_with, row_lists, tile_entries
 from .rotation import angle_boxes, load_angles
 from .tile_ops import box_tile, issue_nt, mma_layout, operand
@@ -160,19 +160,11 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
     descriptors, then for the dQ reduction (full attention only) dQ's and the per-part
     ``(dS^T tiles, dQ boxes)``."""
     k_boxes, v_boxes = res_boxes
-    DQ_REDUCE: gl.constexpr = len(out_descs) == 4
     dk_desc = out_descs[0]
     dv_desc = out_descs[1]
-    if DQ_REDUCE:
-        gl.static_assert(KV_GROUP == 1 and not HAS_MASK,
-                         "dQ reduction: one query head per kv head, no mask")
-        smem = out_descs[3]
-        if len(smem) == 3:  # split between the parts: every tile, the K boxes, the barrier
-            red = (smem[0], smem[1].index(c), out_descs[2], h, softmax_scale, k_boxes, smem[2])
-        else:
-            red = (smem[0].index(c), smem[1].index(c), out_descs[2], h, softmax_scale)
-    else:
-        red = ()
+    red = part_reduction(out_descs, c, h, softmax_scale, k_boxes)
+    gl.static_assert(len(red) == 0 or (KV_GROUP == 1 and not HAS_MASK),
+                     "dQ reduction: one query head per kv head, no mask")
     SPLIT: gl.constexpr = len(red) == 7
     ROWS: gl.constexpr = k_boxes.shape[2]
     HEAD_DIM: gl.constexpr = k_boxes.shape[4]

@@ -138,8 +138,7 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
                     HAS_MASK=groups is not None, maxnreg=tiles.maxnreg)
 
         def args(rows: int, cols: int, rows_are_keys: bool):
-            """The kernels' arguments after the token descriptors (the angle tables' with
-            boxes of a part's ``rows / parts`` tokens first), and their meta-parameters."""
+            """The kernels' arguments after the token descriptors, and their meta-parameters."""
             (table, blocks, group_l, G, stride_mb, stride_mapb), span = _mask_args(
                 groups, S, rows, cols, rows_are_keys)
             return (*table_descriptors(tables, rows // tiles.parts), lse2, delta, table,

@@ -1,7 +1,7 @@
 """What the two Gluon attention backward kernels (``.backward``) share: the walk of a program's
 streamed blocks, the TMA ring that carries them, the row statistics and the epilogue store;
 and the dK/dV kernel's optional dQ reduction (``reduction_smem``, ``ds_store``, ``dq_issue``,
-``dq_add``; split between the parts: ``split_store``, ``split_dq``).
+``dq_add``, ``part_reduction``; split between the parts: ``split_store``, ``split_dq``).
 
 A program owns resident rows (keys in dK/dV, queries in dQ) and streams a list of blocks of the
 other axis, its walk, through a ring of ``STAGES`` slots: item ``t`` of the walk sits in slot
@@ -26,7 +26,7 @@ from .tile_ops import box_tile, mma_layout, tma_reduce_add
 
 __all__ = ["walk_of", "walk_block", "walk_item", "load_block", "feed", "release", "stats_rows",
            "stats_cols", "next_stats", "grads_out", "ds_store", "dq_issue", "dq_add", "split_store",
-           "split_dq", "reduction_smem", "allocate"]
+           "split_dq", "reduction_smem", "part_reduction", "allocate"]
 
 
 @gluon.constexpr_function
@@ -267,6 +267,24 @@ def reduction_smem(res_descs, descs, dq_desc, PARTS: gl.constexpr, SPLIT: gl.con
     else:
         smem = (tiles, boxes)
     return smem
+
+
+@gluon.jit
+def part_reduction(out_descs, c: gl.constexpr, h, softmax_scale, k_boxes):
+    """Part ``c``'s ``red`` for the dK/dV steps (``out_descs``: dK's and dV's descriptors,
+    then with the dQ reduction dQ's and ``reduction_smem``'s tiles; ``k_boxes``: the parts'
+    resident K boxes): empty without the reduction, else ``(dS^T tile, dQ box, dQ descriptor,
+    h, c)``, split between the parts ``(dS^T tiles, dQ box, dQ descriptor, h, c, K boxes,
+    barrier)``."""
+    if len(out_descs) == 4:
+        smem = out_descs[3]
+        if len(smem) == 3:  # split between the parts: every tile, the K boxes, the barrier
+            red = (smem[0], smem[1].index(c), out_descs[2], h, softmax_scale, k_boxes, smem[2])
+        else:
+            red = (smem[0].index(c), smem[1].index(c), out_descs[2], h, softmax_scale)
+    else:
+        red = ()
+    return red
 
 
 @gluon.jit
