@@ -21,6 +21,7 @@ import torch
 
 from paiworld import reference
 from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+from paiworld.kernels.attention_gluon.geometry import table_descriptors
 from paiworld.reference.cross_view_attention import token_mask
 from tests.utils import (assert_flash_close, deterministic_algorithms, hopper_only,
                          poison_allocator, random_geometry, sm90_compile_lines)
@@ -343,8 +344,9 @@ def test_gluon_backward_dq_reduce_tiles_are_checked():
 
 def test_gluon_backward_tiles_count_the_angles():
     """With Geo-RoPE each kernel also holds its resident rows' float32 cosines and sines (D / 2
-    each per row) in shared memory: the defaults fit with them at D 64 and 128 in both modes,
-    the dQ reduction at D 64 only."""
+    each per row) in shared memory, copied in four boxes per part (cos and sin of each half's
+    D / 4 pairs): the defaults fit with them at D 64 and 128 in both modes, the dQ reduction
+    at D 64 only."""
     for D in (64, 128):
         for kernel in ("ws", "pipelined"):
             tiles = gluon_backward_tiles(D, torch.bfloat16, 3600, kernel)
@@ -353,6 +355,18 @@ def test_gluon_backward_tiles_count_the_angles():
             assert extra == tiles.dkdv_block_n * D * 4, (D, kernel, extra)
             extra = tiles.dq_smem_bytes(D, 2, True) - tiles.dq_smem_bytes(D, 2)
             assert extra == tiles.dq_block_m * D * 4, (D, kernel, extra)
+    for D in (64, 128):  # the four boxes a part copies: what the tiles count per row
+        tiles = gluon_backward_tiles(D, torch.bfloat16, 3600)
+        rows = tiles.dkdv_block_n // tiles.parts
+        tables = tuple(torch.zeros(2, 113, D // 2) for _ in range(2))
+        for desc in table_descriptors(tables, rows):
+            assert desc.shape == [2, 113, 1, D // 2], (D, desc.shape)
+            assert desc.strides == [113 * D // 2, D // 2, D // 2, 1], (D, desc.strides)
+            assert desc.block_shape == [1, rows, 1, D // 4], (D, desc.block_shape)
+            # a box row is one swizzle span: conflict-free loads in the accumulator layout
+            assert desc.layout.swizzle_byte_width == D, (D, desc.layout)
+        assert 4 * tiles.parts * rows * (D // 4) * 4 == tiles.dkdv_block_n * D * 4
+    assert table_descriptors(None, 64) == (None, None)
     reduce_128 = dataclasses.replace(gluon_backward_tiles(128, torch.bfloat16, 3600),
                                      dq_reduce=True)
     reduce_128.check(128, 2)
