@@ -1,7 +1,8 @@
 """The benchmark suite's own logic on the CPU: the speed-up baseline of a group, the training
 step's FLOP count and kernel breakdown rules, one quick training-step case run, the masked
 attention and RMSNorm + RoPE peers computing one thing each, the two-tree comparison's pairing
-of rounds, and the backward tune tool's rounds and choice of rows."""
+of rounds, and the backward tune tool's rounds, choice of rows and fit check."""
+import dataclasses
 import json
 
 import pytest
@@ -200,3 +201,19 @@ def test_gluon_backward_tune_rows_in_turn_keep_their_fastest_round(monkeypatch):
     assert not tune._kept("ws dq split", only=("Geo-RoPE",), skip=())
     assert not tune._kept("ws dq split", only=(), skip=("dq",))
     assert tune._kept("ws", only=(), skip=())
+
+
+def test_gluon_backward_tune_skips_tiles_that_do_not_fit(capsys):
+    """The tune tool leaves out (and says so) a row whose tiles do not fit sm_90, with the
+    Geo-RoPE angles counted for the Geo-RoPE rows: the D 128 dQ reduction fits without them
+    only."""
+    from benchmarks import tune_attention_gluon_backward as tune
+    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+
+    q = torch.empty(8, 3600, 40, 128, dtype=torch.bfloat16)
+    reduce = dataclasses.replace(gluon_backward_tiles(128, q.dtype, 3600), dq_reduce=True)
+    assert tune._fits(reduce, q, False, "ws dq reduce")
+    assert capsys.readouterr().out == ""
+    assert not tune._fits(reduce, q, True, "ws dq reduce + Geo-RoPE, epilogue")
+    assert capsys.readouterr().out == (
+        "B8 S3600 H40 D128 ws dq reduce + Geo-RoPE, epilogue: tiles do not fit, skipped\n")
