@@ -47,7 +47,13 @@ run_tests() {
   # NEW_KERNEL_TESTS (kernels not yet run on a GPU, which may hang on a barrier) run first on
   # their own, under NEW_KERNEL_S seconds, so a hang costs that much and the rest still runs.
   local workers=() ignore=() file status=0
-  python -c "import xdist" 2>/dev/null && workers=(-n 8)
+  # One worker per core but two (the compiles are CPU-bound; the GPU has room for the
+  # workers' contexts), at most 14.
+  local n
+  n=$(( $(nproc) - 2 ))
+  (( n > 14 )) && n=14
+  (( n < 1 )) && n=1
+  python -c "import xdist" 2>/dev/null && workers=(-n "$n")
   for file in $NEW_KERNEL_TESTS; do
     ignore+=(--ignore "$file")
     [[ -z ${TESTS:-} || " ${TESTS} " == *" $file "* ]] || continue
