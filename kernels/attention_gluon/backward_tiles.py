@@ -169,7 +169,8 @@ def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws"
     H 16, S 3072 (``benchmarks/tune_attention_gluon_backward.py``); the launcher runs the dQ
     kernel where the reduction does not apply. At D 128 the reduction is an option the tune
     tool times (its dK/dV kernel keeps a few registers of loop state in local memory on
-    sm_90), not the default.
+    sm_90), not the default, and only without Geo-RoPE (its tiles leave no room for the
+    angles).
     """
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     assert kernel in BACKWARD_KERNELS, kernel
