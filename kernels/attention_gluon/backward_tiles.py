@@ -32,9 +32,8 @@ Constraints the numbers follow (sm_90: 227 KiB of shared memory and 64 K registe
   the dS^T tiles, boxes of D / 2 columns); the dQ kernel holds Q and dO
   (``dq_block_m`` rows each) and ``dq_stages`` K and V boxes (``dq_block_n`` rows each). With
   Geo-RoPE each also holds its resident rows' cosines and sines, ``D / 2`` float32 each per
-  row (the epilogue's angles). The
-  rings keep their slots on short sequences (slots past the last block stay unused): the
-  register file already holds one program per multiprocessor.
+  row (the epilogue's angles). The rings keep their slots on short sequences (slots past the
+  last block stay unused): the register file already holds one program per multiprocessor.
 """
 from __future__ import annotations
 
@@ -51,6 +50,12 @@ BACKWARD_KERNELS = ("ws", "pipelined")
 DQ_REDUCE_COLS = 64      # dQ columns per TMA reduction of the dK/dV kernel (module docstring)
 
 _MAX_WARPS = 8           # 255 registers per thread at most (64 K per block / 256 threads)
+
+
+def _angle_bytes(rows: int, D: int, rope: bool) -> int:
+    """Shared memory of ``rows`` resident tokens' Geo-RoPE angles (``rope``): a float32
+    cosine and sine per pair, ``D / 2`` pairs."""
+    return rows * D * 4 if rope else 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,7 +109,7 @@ class GluonBackwardTiles:
         a dS^T tile and a float32 dQ box per part, with Geo-RoPE (``rope``) the keys' float32
         cosines and sines (barriers aside)."""
         tiles = 2 * (self.dkdv_block_n + self.dkdv_stages * self.dkdv_block_m) * D * itemsize
-        tiles += self.dkdv_block_n * D * 4 if rope else 0
+        tiles += _angle_bytes(self.dkdv_block_n, D, rope)
         if self.dq_reduce:
             ds_buffers = 2 if self.dq_split else 1
             tiles += self.dkdv_block_m * (ds_buffers * self.dkdv_block_n * itemsize
@@ -128,8 +133,8 @@ class GluonBackwardTiles:
     def dq_smem_bytes(self, D: int, itemsize: int, rope: bool = False) -> int:
         """Shared memory of the dQ kernel's tiles: Q, dO, the K and V rings, with Geo-RoPE
         (``rope``) the queries' float32 cosines and sines (barriers aside)."""
-        angles = self.dq_block_m * D * 4 if rope else 0
-        return 2 * (self.dq_block_m + self.dq_stages * self.dq_block_n) * D * itemsize + angles
+        return (2 * (self.dq_block_m + self.dq_stages * self.dq_block_n) * D * itemsize
+                + _angle_bytes(self.dq_block_m, D, rope))
 
     def check(self, D: int, itemsize: int, rope: bool = False) -> None:
         """Assert the constraints of the module docstring (``rope``: with Geo-RoPE)."""

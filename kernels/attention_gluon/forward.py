@@ -63,11 +63,23 @@ from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, tma, war
                                                               warpgroup_mma_wait)
 
 from .masks import listed_block, listed_row
-from .rotation import rotate_tile, tile_angles
+from .rotation import q_landed
 from .softmax import NO_MASK, PAIR_MASK, TAIL_MASK, epilogue, softmax_step, with_entries
 from .tile_ops import box_tile, issue_nt, mma_layout
 
-__all__ = ["attention_fwd_ws_kernel", "allocate", "load_kv", "ws_first_keys", "ws_later_keys"]
+__all__ = ["attention_fwd_ws_kernel", "allocate", "load_q", "load_kv", "ws_first_keys",
+           "ws_later_keys"]
+
+
+@gluon.jit
+def load_q(desc, q_boxes, first, bar, b, h, start_m, CONSUMERS: gl.constexpr):
+    """A tile's Q boxes by TMA on ``bar`` (one ``expect`` of their bytes): consumer c's rows
+    ``start_m + 64 c`` of head ``h`` into box ``first + c``."""
+    SUB_M: gl.constexpr = q_boxes.shape[2]
+    mbarrier.expect(bar, CONSUMERS * desc.block_type.nbytes)
+    for c in gl.static_range(CONSUMERS):
+        tma.async_copy_global_to_shared(desc, [b, start_m + c * SUB_M, h, 0], bar,
+                                        q_boxes.index(first + c))
 
 
 @gluon.jit
@@ -91,15 +103,8 @@ def _ws_producer(descs, rings, bars, b, h, h_kv, start_m, n_blocks, walk,
                  HAS_MASK: gl.constexpr):
     """The producer warp: the Q tiles (head ``h``) on one barrier, then K and V (head ``h_kv``)
     of every key block (``HAS_MASK``: those ``walk`` lists) through the rings (``load_kv``)."""
-    q_boxes = rings[0]
-    CONSUMERS: gl.constexpr = q_boxes.shape[0]
-    SUB_M: gl.constexpr = q_boxes.shape[2]
     BLOCK_N: gl.constexpr = rings[1].shape[2]
-    q_bar = bars[0].index(0)
-    mbarrier.expect(q_bar, CONSUMERS * descs[0].block_type.nbytes)
-    for c in gl.static_range(CONSUMERS):
-        tma.async_copy_global_to_shared(descs[0], [b, start_m + c * SUB_M, h, 0], q_bar,
-                                        q_boxes.index(c))
+    load_q(descs[0], rings[0], 0, bars[0].index(0), b, h, start_m, rings[0].shape[0])
     if HAS_MASK:
         lists, n_every, n = walk
         for j in range(n):
@@ -267,13 +272,9 @@ def _ws_consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.c
     row0 = start_m + c * SUB_M
     q_box = q_boxes.index(c)
     q = box_tile(q_box)
-    if HAS_ROPE:
-        angles = tile_angles(q, table, b, row0, S, INTERLEAVED)
-    mbarrier.wait(bars[0].index(0), 0)
-    if HAS_ROPE:
-        rotate_tile(q, angles, INTERLEAVED)
-        if SAVE_Q_ROT:
-            tma.async_copy_shared_to_global(q_rot_desc, [b, row0, h, 0], q_box)
+    q_landed(q, bars[0], 0, 0, table, b, row0, S, HAS_ROPE, INTERLEAVED)
+    if SAVE_Q_ROT:
+        tma.async_copy_shared_to_global(q_rot_desc, [b, row0, h, 0], q_box)
     if PAIRS != NO_MASK:
         o, m_i, l_i = _ws_listed_keys(c, q, S, walk, (groups, row0), qk_scale, rings, bars,
                                       PAIRS, PINGPONG, s_layout, o_layout, dtype)

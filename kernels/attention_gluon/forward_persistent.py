@@ -25,8 +25,8 @@ from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import mbarrier, tma
 
-from .forward import allocate, load_kv, ws_first_keys, ws_later_keys
-from .rotation import rotate_tile, tile_angles
+from .forward import allocate, load_kv, load_q, ws_first_keys, ws_later_keys
+from .rotation import q_landed
 from .softmax import epilogue
 from .tile_ops import box_tile, mma_layout
 
@@ -50,17 +50,12 @@ def _producer(descs, rings, bars, sched, n_local, n_blocks, KV_GROUP: gl.constex
     q_boxes, k_ring = rings[0], rings[1]
     q_ready, q_empty = bars[0], bars[6]
     CONSUMERS: gl.constexpr = q_boxes.shape[0] // 2
-    SUB_M: gl.constexpr = q_boxes.shape[2]
     BLOCK_N: gl.constexpr = k_ring.shape[2]
     for i in range(n_local):
         b, h, start_m = _tile(sched, i)
         buf = i % 2
         mbarrier.wait(q_empty.index(buf), ((i // 2) & 1) ^ 1)
-        bar = q_ready.index(buf)
-        mbarrier.expect(bar, CONSUMERS * descs[0].block_type.nbytes)
-        for c in gl.static_range(CONSUMERS):
-            tma.async_copy_global_to_shared(descs[0], [b, start_m + c * SUB_M, h, 0], bar,
-                                            q_boxes.index(buf * CONSUMERS + c))
+        load_q(descs[0], q_boxes, buf * CONSUMERS, q_ready.index(buf), b, h, start_m, CONSUMERS)
         for j in range(n_blocks):
             load_kv(i * n_blocks + j, j * BLOCK_N, descs, rings, bars, b, h // KV_GROUP)
 
@@ -85,11 +80,7 @@ def _consumer(c: gl.constexpr, common, PINGPONG: gl.constexpr, HAS_ROPE: gl.cons
         row0 = start_m + c * SUB_M
         q_box = q_boxes.index(buf * CONSUMERS + c)
         q = box_tile(q_box)
-        if HAS_ROPE:
-            angles = tile_angles(q, table, b, row0, S, INTERLEAVED)
-        mbarrier.wait(q_ready.index(buf), (i // 2) & 1)
-        if HAS_ROPE:
-            rotate_tile(q, angles, INTERLEAVED)
+        q_landed(q, q_ready, buf, i // 2, table, b, row0, S, HAS_ROPE, INTERLEAVED)
         base = i * n_blocks
         first = ws_first_keys(q, S, base, qk_scale, rings, bars, s_layout, o_layout,
                               o_desc.dtype)

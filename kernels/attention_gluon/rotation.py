@@ -42,7 +42,8 @@ from triton.experimental.gluon.language.nvidia.hopper import fence_async_shared,
 
 from .tile_ops import box_tile
 
-__all__ = ["tile_angles", "rotate_tile", "angle_boxes", "load_angles", "rotate_values"]
+__all__ = ["tile_angles", "rotate_tile", "q_landed", "angle_boxes", "load_angles",
+           "rotate_values"]
 
 
 @gluon.constexpr_function
@@ -131,6 +132,19 @@ def _rotate_halves(y, angles, INVERSE: gl.constexpr):
     x1r, x2r = gl.split(ray)
     x1p, x2p = gl.split(pose)
     return gl.join(_turn(x1r, x2r, cos_ray, sin_ray), _turn(x1p, x2p, cos_pose, sin_pose))
+
+
+@gluon.jit
+def q_landed(q, bars, buf, use, table, b, row0, S, HAS_ROPE: gl.constexpr,
+             INTERLEAVED: gl.constexpr):
+    """Wait for the Q tile ``q`` (rows ``row0 ..`` of batch ``b``) to land: use ``use`` of Q
+    set ``buf``'s barrier in ``bars``; with ``HAS_ROPE`` its angles loaded before the wait
+    (``tile_angles``) and the tile rotated after it (``rotate_tile``), ready for the wgmmas."""
+    if HAS_ROPE:
+        angles = tile_angles(q, table, b, row0, S, INTERLEAVED)
+    mbarrier.wait(bars.index(buf), use & 1)
+    if HAS_ROPE:
+        rotate_tile(q, angles, INTERLEAVED)
 
 
 @gluon.jit
