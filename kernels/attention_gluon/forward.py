@@ -36,7 +36,8 @@ Per warpgroup of 64 query rows the key loop is pipelined across the two products
     iteration j:  issue S_j = Q K_j^T (async);  issue O += P_{j-1} V_{j-1} (async);
                   wait until only the newer wgmma is in flight (S_j done);
                   softmax of S_j (P_j, alpha_j) while the tensor cores run P_{j-1} V_{j-1};
-                  wait for O (P_{j-1} stays live until then: it is a register operand);
+                  wait for O (P_{j-1} stays live until then: it is a register operand;
+                  P_j passes through the same wait);
                   O *= alpha_j.
 
 ``gl.warp_specialize`` runs ``CONSUMERS`` consumer warpgroups (the default partition and
@@ -145,7 +146,10 @@ def _ws_step(j, turn, start_n, c: gl.constexpr, q, p, o, m_i, l_i, qk_scale, S, 
     mbarrier.arrive(k_empty.index(slot), count=1)
     p_next, alpha, m_i, l_i = softmax_step(s, m_i, l_i, qk_scale, start_n, S, mask, MASKED,
                                            s_layout, o_layout, dtype)
-    o, p = warpgroup_mma_wait(0, deps=[o, p])
+    # P_j goes through the wait with P_{j-1}: packed into the registers of the next step's
+    # operand before it, it could overwrite the ones this P V wgmma still reads (ptxas then
+    # serialises every wgmma of the kernel) or be repacked after it with byte permutes.
+    o, p, p_next = warpgroup_mma_wait(0, deps=[o, p, p_next])
     mbarrier.arrive(v_empty.index(prev), count=1)
     o = o * gl.expand_dims(alpha, 1)
     return p_next, o, m_i, l_i
