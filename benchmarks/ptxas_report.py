@@ -11,13 +11,16 @@ machine without a GPU.
 
 Each target runs the launchers at a benchmark shape on CPU tensors with a stand-in Triton
 driver: every launch compiles for sm_90 and returns without running (no kernel executes,
-outputs stay unwritten), and ``ptxas -v`` reports each compiled kernel's registers per thread
-and spill bytes; shared memory is what Triton's allocator gave the kernel (a block may use
-227 KiB on sm_90). The tiles are the policies' for a GPU target of 132 multiprocessors:
-relation loss at the benchmark shapes (``relation_loss_tiles``), attention every candidate of
-``attention_tiles`` at each head dim of ``--head-dims``, with and without Geo-RoPE. A config
-that spills or does not fit shows here before it costs device time (the exit status is 1 when a
-kernel does not fit); whether a spill costs speed is for the GPU to say.
+outputs stay unwritten), and ``ptxas -v`` reports each compiled kernel's registers per thread,
+spill bytes and whether it serialised the kernel's wgmma (``serial 1``: each waits for the one
+before); shared memory is what Triton's allocator gave the kernel (a block may use 227 KiB on
+sm_90). The Gluon forward's lines also count its SASS's byte permutes (``prmt``: without
+Geo-RoPE none, its P operand packed in place). The tiles are the policies' for a GPU target of
+132 multiprocessors: relation loss at the benchmark shapes (``relation_loss_tiles``),
+attention every candidate of ``attention_tiles`` at each head dim of ``--head-dims``, with and
+without Geo-RoPE. A config that spills, serialises or does not fit shows here before it costs
+device time (the exit status is 1 when a kernel does not fit); whether a spill costs speed is
+for the GPU to say.
 """
 from __future__ import annotations
 
@@ -125,18 +128,36 @@ def ptxas_usage(ptx: str) -> tuple[int, int]:
     return log_usage(ptxas_log(ptx))
 
 
-def report(label: str, compiled: list) -> int:
-    """Print one line per compiled kernel; return how many need more shared memory than a
-    block may have."""
+def sass_count(cubin: bytes, opcode: str) -> int:
+    """How many instructions of ``opcode`` (e.g. ``PRMT``, a byte permute) a compiled kernel's
+    SASS holds, from Triton's ``nvdisasm``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "kernel.cubin")
+        with open(path, "wb") as f:
+            f.write(cubin)
+        run = subprocess.run([knobs.nvidia.nvdisasm.path, "-c", path], capture_output=True,
+                             text=True)
+    if run.returncode != 0:
+        raise RuntimeError(f"nvdisasm failed ({run.returncode}): {run.stderr.strip()}")
+    return len(re.findall(rf"\s{re.escape(opcode)}[\s.]", run.stdout))
+
+
+def report(label: str, compiled: list, permutes: bool = False) -> int:
+    """Print one line per compiled kernel (registers, spills, shared memory, whether ptxas
+    serialised its wgmma, and with ``permutes`` its SASS's byte permutes); return how many need
+    more shared memory than a block may have."""
     over = 0
     for name, options, kernel in compiled:
-        regs, spills = ptxas_usage(kernel.asm["ptx"])
+        log = ptxas_log(kernel.asm["ptx"])
+        regs, spills = log_usage(log)
         smem = kernel.metadata.shared
         flag = "  OVER 227 KiB" if smem > _SMEM_LIMIT else ""
         over += smem > _SMEM_LIMIT
         meta = " ".join(f"{k}={v}" for k, v in options.items())
+        extra = f"  prmt {sass_count(kernel.asm['cubin'], 'PRMT')}" if permutes else ""
         print(f"{label:28s} {name:26s} {meta:58s} regs {regs:3d}  spill {spills:5d} B  "
-              f"smem {smem / 1024:6.1f} KiB{flag}", flush=True)
+              f"smem {smem / 1024:6.1f} KiB  serial {int(serialised_wgmma(log))}{extra}{flag}",
+              flush=True)
     return over
 
 
@@ -321,7 +342,8 @@ def attention_gluon_report(head_dims) -> int:
             compiled = compile_gluon_attention(
                 D, torch.bfloat16, 3600, dataclasses.replace(tiles, persistent=persistent), rope,
                 save_rotated)
-            over += report(f"gluon ws D{D}{suffix}", [(n, meta, c) for n, _, c in compiled])
+            over += report(f"gluon ws D{D}{suffix}", [(n, meta, c) for n, _, c in compiled],
+                           permutes=True)
     return over
 
 

@@ -311,9 +311,10 @@ def test_gluon_kernel_compiles_for_sm90():
     """The kernels with the default tiles at D 64 and 128, plain and with Geo-RoPE of Q (both
     pair layouts, and storing the rotated q), and the persistent one plain and with Geo-RoPE,
     compile for sm_90 (the stand-in driver of ``benchmarks.ptxas_report``, Triton's ptxas;
-    nothing runs): no register spills, shared memory within a block's 227 KiB. A subprocess
-    without the interpreter, which would otherwise take over the jit functions Gluon borrows
-    from Triton."""
+    nothing runs): no register spills, shared memory within a block's 227 KiB, no serialised
+    wgmma, and without Geo-RoPE no byte permute in the SASS (the softmax's P packed straight
+    into the registers of the P V operand). A subprocess without the interpreter, which would
+    otherwise take over the jit functions Gluon borrows from Triton."""
     from benchmarks import ptxas_report
 
     run, lines = ptxas_report_run("attention_gluon", "--head-dims", "64", "128")
@@ -326,6 +327,9 @@ def test_gluon_kernel_compiles_for_sm90():
         smem = re.search(r"smem\s+([\d.]+) KiB", line)
         assert spill and int(spill.group(1)) == 0, line
         assert smem and float(smem.group(1)) <= 227, line
+        assert re.search(r"serial 0", line), line
+        permutes = re.search(r"prmt (\d+)", line)
+        assert permutes and ("rope" in line or int(permutes.group(1)) == 0), line
 
 
 @pytest.mark.parametrize("D, S, group_size, stores_q_rot, persistent", [
