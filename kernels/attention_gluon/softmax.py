@@ -11,6 +11,9 @@ row max ``m`` and sum ``l`` (base 2, ``qk_scale = c log2(e)``):
 masking the scores first (``NO_MASK``: nothing; ``TAIL_MASK``: keys at or past S; ``PAIR_MASK
 + SPAN``: those and the pairs a group mask forbids, ``masks.py``). The epilogue writes ``lse =
 ln(2) (m + log2(l))`` and ``out = o / l``.
+
+Every exp2 runs on the special-function unit: computing a share of them as a polynomial on the
+FMA pipe measured slower on sm_90 at D 64 and 128 (``benchmarks/RESULTS.md``).
 """
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
