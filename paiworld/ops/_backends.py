@@ -164,7 +164,9 @@ def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: i
     (``enable_gqa``), which measures faster than the fused kernel there. ``gluon_inference``
     (no gradient is needed and the Gluon forward exists for the card, dtype and head dim:
     ``cross_view_attention``): ``"triton"``, whose Geo-RoPE kernel + Gluon forward measures
-    faster than Geo-RoPE + cuDNN; with gradients cuDNN's backward is the faster one.
+    faster than Geo-RoPE + cuDNN; with gradients ``"sdpa"``: Geo-RoPE + cuDNN measures faster
+    at D 128 on sm_90 and within a few percent at D 64, ahead on one card and behind on
+    another (``benchmarks/RESULTS.md``).
     """
     if device.type != "cuda" or _triton_problem(device) is not None or dtype == torch.float64:
         return "reference" if return_lse else "sdpa"
