@@ -96,18 +96,24 @@ def ptxas_path() -> str:
     return knobs.nvidia.ptxas.path
 
 
+def _run_on_file(cmd: list[str], name: str, data: str | bytes) -> subprocess.CompletedProcess:
+    """``cmd`` run on ``data`` written to a temporary file ``name`` (its path appended last),
+    output as text; a RuntimeError naming the tool when it fails."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, name)
+        with open(path, "wb" if isinstance(data, bytes) else "w") as f:
+            f.write(data)
+        run = subprocess.run([*cmd, path], capture_output=True, text=True)
+    if run.returncode != 0:
+        raise RuntimeError(f"{cmd[0]} failed ({run.returncode}): {run.stderr.strip()}")
+    return run
+
+
 def ptxas_log(ptx: str) -> str:
     """``ptxas -v``'s report (its stderr) on a PTX kernel, for the target the PTX names."""
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "kernel.ptx")
-        with open(path, "w") as f:
-            f.write(ptx)
-        arch = re.search(r"\.target\s+(\w+)", ptx).group(1)
-        run = subprocess.run([ptxas_path(), "-v", f"--gpu-name={arch}", path, "-o", os.devnull],
-                             capture_output=True, text=True)
-    if run.returncode != 0:
-        raise RuntimeError(f"{ptxas_path()} failed ({run.returncode}): {run.stderr.strip()}")
-    return run.stderr
+    arch = re.search(r"\.target\s+(\w+)", ptx).group(1)
+    return _run_on_file([ptxas_path(), "-v", f"--gpu-name={arch}", "-o", os.devnull],
+                        "kernel.ptx", ptx).stderr
 
 
 def log_usage(log: str) -> tuple[int, int]:
@@ -119,7 +125,7 @@ def log_usage(log: str) -> tuple[int, int]:
 
 def serialised_wgmma(log: str) -> bool:
     """Whether a ``ptxas_log`` report says ptxas serialised (or waited on) the kernel's wgmma
-    (warnings C7510, C7517)."""
+    (warnings C7510, C7517, and every notice that names them serialized, such as C7513)."""
     return "C7517" in log or "C7510" in log or "serialized" in log
 
 
@@ -131,15 +137,8 @@ def ptxas_usage(ptx: str) -> tuple[int, int]:
 def sass_count(cubin: bytes, opcode: str) -> int:
     """How many instructions of ``opcode`` (e.g. ``PRMT``, a byte permute) a compiled kernel's
     SASS holds, from Triton's ``nvdisasm``."""
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "kernel.cubin")
-        with open(path, "wb") as f:
-            f.write(cubin)
-        run = subprocess.run([knobs.nvidia.nvdisasm.path, "-c", path], capture_output=True,
-                             text=True)
-    if run.returncode != 0:
-        raise RuntimeError(f"nvdisasm failed ({run.returncode}): {run.stderr.strip()}")
-    return len(re.findall(rf"\s{re.escape(opcode)}[\s.]", run.stdout))
+    sass = _run_on_file([knobs.nvidia.nvdisasm.path, "-c"], "kernel.cubin", cubin).stdout
+    return len(re.findall(rf"\s{re.escape(opcode)}[\s.]", sass))
 
 
 def report(label: str, compiled: list, permutes: bool = False) -> int:
