@@ -12,8 +12,9 @@ difference of dq, dk and dv to the Triton backward's, relative to its largest va
 tile shows there). With Geo-RoPE (3 views, q and k given rotated): the warp-specialised
 backward turning dq and dk back itself (in its epilogues; with the dQ reduction, dk in the
 epilogue and the float32 dQ sum as it is cast), with the default tiles and with the other
-choice of the dQ reduction, against the plain one followed by the Geo-RoPE kernel's inverse
-rotation in place (the difference is to the latter).
+choice of the dQ reduction, and the single-partition mode at 64 rows per program (two programs
+per multiprocessor), against the plain one followed by the Geo-RoPE kernel's inverse rotation
+in place (the difference is to the latter).
 ``--rounds N`` times the rows in turn N times over, each keeping its fastest round (a clock or
 thermal drift over the run then reaches every row alike), ``--only TEXT`` keeps the rows whose
 names contain a TEXT (and the Triton and cuDNN rows), ``--skip TEXT`` drops those.
@@ -55,6 +56,13 @@ HEAD_DIM_VARIANTS = {128: {" dq reduce": {"dq_reduce": True},
                           " dkdv 128 queries, dq kernel": {"dkdv_block_m": 128,
                                                            "dq_reduce": False,
                                                            "dkdv_stages": 2}}}
+# Variants of the single-partition mode only: 64 resident rows per program (4 warps), so two
+# programs share a multiprocessor (their sm_90 compiles stay under 256 registers per thread
+# and half the shared memory; with Geo-RoPE's angles at D 128, with one slot), each one's
+# first loads and epilogue beside the other's loop. Timed with Geo-RoPE too.
+PIPELINED_VARIANTS = {" 64 rows": {"dkdv_block_n": 64, "dq_block_m": 64},
+                      " 64 rows 1 stage": {"dkdv_block_n": 64, "dq_block_m": 64,
+                                           "dkdv_stages": 1, "dq_stages": 1}}
 SHAPES = ((8, 3600, 40, 128), (16, 3072, 16, 64))
 
 
@@ -119,6 +127,25 @@ def _geo_rope_rows(q, k, v, dout, out, lse, scale, keep):
             for name, fn in fns.items()}
 
 
+def _pipelined_geo_rope_rows(q, k, v, dout, out, lse, scale, keep):
+    """``{name: (fn, difference text)}``: the single-partition variants of
+    ``PIPELINED_VARIANTS`` turning dq and dk back by Geo-RoPE in their epilogues, where their
+    tiles fit beside the angles and ``keep`` accepts the name; differences to the ws backward
+    followed by the Geo-RoPE pass."""
+    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+
+    epilogue, rotation_pass = geo_rope_backwards(q, k, v, dout, out, lse, scale)
+    base = gluon_backward_tiles(q.shape[-1], q.dtype, q.shape[1], "pipelined")
+    rows = {}
+    for name, fields in PIPELINED_VARIANTS.items():
+        name = f"pipelined{name} + Geo-RoPE, epilogue"
+        tiles = dataclasses.replace(base, **fields)
+        if keep(name) and _fits(tiles, q, True, name):
+            rows[name] = functools.partial(epilogue, tiles)
+    want = rotation_pass() if rows else None
+    return {name: (fn, _versus(fn(), want, "the pass")) for name, fn in rows.items()}
+
+
 def _fits(tiles, q, rope: bool, name: str) -> bool:
     """Whether ``tiles`` fit sm_90 for tokens like ``q`` (``rope``: with Geo-RoPE's angles);
     if not, says that row ``name`` is skipped."""
@@ -178,9 +205,8 @@ def main(argv=None) -> None:
                 "cudnn": (_cudnn_backward(q, k, v, dout, scale), "")}
         for mode in ("ws", "pipelined"):
             base = gluon_backward_tiles(D, q.dtype, S, mode)
-            for name, fields in {**VARIANTS, **HEAD_DIM_VARIANTS.get(D, {})}.items():
-                if mode != "ws" and name in HEAD_DIM_VARIANTS.get(D, {}):
-                    continue
+            only_mode = HEAD_DIM_VARIANTS.get(D, {}) if mode == "ws" else PIPELINED_VARIANTS
+            for name, fields in {**VARIANTS, **only_mode}.items():
                 if not keep(mode + name):
                     continue
                 tiles = dataclasses.replace(base, **fields)
@@ -191,6 +217,7 @@ def main(argv=None) -> None:
                     return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
                 rows[mode + name] = (gluon_bwd, _versus(gluon_bwd(), want, "triton"))
         rows.update(_geo_rope_rows(q, k, v, dout, out, lse, scale, keep))
+        rows.update(_pipelined_geo_rope_rows(q, k, v, dout, out, lse, scale, keep))
         times = _fastest_rounds(rows, q.device, args.rounds)
         for name, (_, diff_text) in rows.items():
             lines.append(f"B{B} S{S} H{H} D{D} {name:26s} {times[name]:8.3f} ms  "

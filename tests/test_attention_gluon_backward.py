@@ -221,6 +221,25 @@ def test_gluon_backward_tile_variants(D, kernel, variant):
            **VARIANTS[variant])
 
 
+# The single partition at 64 resident rows per program (4 warps: two programs fit a
+# multiprocessor), ring depths 1 and 2, plain and with Geo-RoPE, odd S.
+SMALL_PROGRAMS = {"S113-D64-1slot": (113, 64, 1, False), "S333-D128-2slots": (333, 128, 2, False),
+                  "S1000-D128-1slot-rope": (1000, 128, 1, True),
+                  "S600-D64-2slots-rope": (600, 64, 2, True)}
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("case", list(SMALL_PROGRAMS), ids=list(SMALL_PROGRAMS))
+def test_gluon_backward_64_row_programs(case):
+    S, D, stages, rope = SMALL_PROGRAMS[case]
+    q, k, v, dout = _tokens(2, S, 2, D, torch.bfloat16)
+    geometry = (*random_geometry(2, S, 3, D, device="cuda"), 3, False) if rope else None
+    _check(q, k, v, dout, torch.randn(2, 2, S, device="cuda"), kernel="pipelined",
+           geometry=geometry, dkdv_block_n=64, dq_block_m=64, dkdv_stages=stages,
+           dq_stages=stages)
+
+
 @pytest.mark.gpu
 @hopper_only
 @pytest.mark.parametrize("kernel", KERNELS)
@@ -538,6 +557,8 @@ cases += [(m, d, S, r, g, gs, dt) for m in ("ws", "pipelined") for d in (64, 128
 cases += [(m, d, s, r, 1, 0, dt) for m in ("ws-reduce", "ws-split") for d in (64, 128)
           for s, r, dt in ((113, 0, fp16), (3600, 0, bf16), (3600, 1, bf16), (3600, 2, bf16))
           if d == 64 or r == 0]
+# the single partition at 64 resident rows per program (a tile option), with Geo-RoPE too
+cases += [("pipelined-64", d, 3600, r, 1, 0, bf16) for d in (64, 128) for r in (0, 1)]
 cases = cases[int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
 for kernel, D, S, rope, ratio, gs, dt in cases:
     q = torch.empty(1, S, 8, D, dtype=dt)
@@ -553,6 +574,8 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
         tiles = gluon_backward_tiles(D, dt, S, kernel.split("-")[0])
         tiles = dataclasses.replace(tiles, dq_reduce=kernel in ("ws-reduce", "ws-split"),
                                     dq_split=kernel == "ws-split")
+        if kernel == "pipelined-64":
+            tiles = dataclasses.replace(tiles, dkdv_block_n=64, dq_block_m=64)
         gluon_attention_backward(q, q, k, k, q, torch.empty(1, 8, S), D ** -0.5, tiles=tiles,
                                  geometry=geometry, groups=groups)
     for name, _, c in compiled:
@@ -594,12 +617,14 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     without Geo-RoPE, GQA, group masks; the dQ reduction, with Geo-RoPE too) compiles for
     sm_90 (the stand-in driver of ``benchmarks.ptxas_report``, Triton's ptxas; nothing runs;
     ``sm90_compile_lines``): no register spills (but ``_spill_allowance``), no serialised or
-    waited-on wgmma, shared memory within a block's 227 KiB."""
+    waited-on wgmma, shared memory within a block's 227 KiB; the single partition at 64 rows
+    per program (a tile option) small enough for two programs per multiprocessor."""
     # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x
     # 2 pair layouts, GQA / masks: 2 modes x 2 head dims x 8) x (stats, dK/dV, dQ), and the dQ
     # reduction (in chunks, split) at 2 head dims x 2 lengths and at D 64 x 2 pair layouts, x
-    # (stats, dK/dV)
-    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 12 * 2)
+    # (stats, dK/dV), the single partition at 64 rows at 2 head dims x with and without
+    # Geo-RoPE x (stats, dK/dV, dQ)
+    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 12 * 2 + 4 * 3)
     names = {line.split()[10] for line in lines}
     assert names == {"attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel",
                      "attention_bwd_dq_kernel"}, names
@@ -608,3 +633,6 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
         assert int(fields["spill"]) <= _spill_allowance(line), line
         assert int(fields["serial"]) == 0, line
         assert int(fields["smem"]) <= 227 * 1024, line
+        if line.startswith("pipelined-64") and fields["rope"] == "0":
+            # two programs per multiprocessor: 64 K registers, 228 KiB of shared memory
+            assert int(fields["regs"]) <= 256 and 2 * int(fields["smem"]) <= 228 * 1024, line

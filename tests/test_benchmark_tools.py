@@ -217,3 +217,18 @@ def test_gluon_backward_tune_skips_tiles_that_do_not_fit(capsys):
     assert not tune._fits(reduce, q, True, "ws dq reduce + Geo-RoPE, epilogue")
     assert capsys.readouterr().out == (
         "B8 S3600 H40 D128 ws dq reduce + Geo-RoPE, epilogue: tiles do not fit, skipped\n")
+
+
+def test_gluon_backward_tune_small_programs_fit_with_the_angles():
+    """The tune tool's single-partition variants at 64 rows per program are one warpgroup per
+    kernel and fit sm_90 at both head dims with Geo-RoPE's angles (their Geo-RoPE rows run)."""
+    from benchmarks import tune_attention_gluon_backward as tune
+    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+
+    for D in (64, 128):
+        q = torch.empty(8, 3600, 2, D, dtype=torch.bfloat16)
+        base = gluon_backward_tiles(D, q.dtype, 3600, "pipelined")
+        for name, fields in tune.PIPELINED_VARIANTS.items():
+            tiles = dataclasses.replace(base, **fields)
+            assert tiles.dkdv_warps == tiles.dq_warps == 4, (D, name, tiles)
+            assert tune._fits(tiles, q, True, "pipelined" + name), (D, name)
