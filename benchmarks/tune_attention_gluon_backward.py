@@ -108,42 +108,29 @@ def geo_rope_backwards(q, k, v, dout, out, lse, scale):
 def _geo_rope_rows(q, k, v, dout, out, lse, scale, keep):
     """``{name: (fn, difference text)}`` of the rows whose names ``keep`` accepts: the
     Geo-RoPE backward turning dq and dk back itself (the epilogues; with the dQ reduction, dk's
-    epilogue and the dQ sum's cast) with the default tiles and with the other choice of
-    ``dq_reduce``, and the default one followed by a Geo-RoPE pass (the difference is to it)."""
+    epilogue and the dQ sum's cast) with the default tiles, with the other choice of
+    ``dq_reduce`` and with the single-partition tiles of ``PIPELINED_VARIANTS`` (each where it
+    fits beside the angles), and the default one followed by a Geo-RoPE pass (the difference
+    is to it)."""
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
     epilogue, rotation_pass = geo_rope_backwards(q, k, v, dout, out, lse, scale)
     base = gluon_backward_tiles(q.shape[-1], q.dtype, q.shape[1])
     other = dataclasses.replace(base, dq_reduce=not base.dq_reduce)
-    other_name = f"ws {'dq reduce' if other.dq_reduce else 'dq kernel'} + Geo-RoPE, epilogue"
-    fns = {"ws + Geo-RoPE, epilogue": epilogue,
-           other_name: functools.partial(epilogue, other),
-           "ws, then Geo-RoPE kernel": rotation_pass}
-    fns = {name: fn for name, fn in fns.items() if keep(name)}
-    if other_name in fns and not _fits(other, q, True, other_name):
-        del fns[other_name]
+    pipelined = gluon_backward_tiles(q.shape[-1], q.dtype, q.shape[1], "pipelined")
+    # the epilogue rows' tiles (None: the default)
+    epilogue_tiles = {
+        "ws + Geo-RoPE, epilogue": None,
+        f"ws {'dq reduce' if other.dq_reduce else 'dq kernel'} + Geo-RoPE, epilogue": other,
+        **{f"pipelined{name} + Geo-RoPE, epilogue": dataclasses.replace(pipelined, **fields)
+           for name, fields in PIPELINED_VARIANTS.items()}}
+    fns = {name: functools.partial(epilogue, tiles) for name, tiles in epilogue_tiles.items()
+           if keep(name) and (tiles is None or _fits(tiles, q, True, name))}
+    if keep("ws, then Geo-RoPE kernel"):
+        fns["ws, then Geo-RoPE kernel"] = rotation_pass
     want = rotation_pass() if fns else None
     return {name: (fn, "" if fn is rotation_pass else _versus(fn(), want, "the pass"))
             for name, fn in fns.items()}
-
-
-def _pipelined_geo_rope_rows(q, k, v, dout, out, lse, scale, keep):
-    """``{name: (fn, difference text)}``: the single-partition variants of
-    ``PIPELINED_VARIANTS`` turning dq and dk back by Geo-RoPE in their epilogues, where their
-    tiles fit beside the angles and ``keep`` accepts the name; differences to the ws backward
-    followed by the Geo-RoPE pass."""
-    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
-
-    epilogue, rotation_pass = geo_rope_backwards(q, k, v, dout, out, lse, scale)
-    base = gluon_backward_tiles(q.shape[-1], q.dtype, q.shape[1], "pipelined")
-    rows = {}
-    for name, fields in PIPELINED_VARIANTS.items():
-        name = f"pipelined{name} + Geo-RoPE, epilogue"
-        tiles = dataclasses.replace(base, **fields)
-        if keep(name) and _fits(tiles, q, True, name):
-            rows[name] = functools.partial(epilogue, tiles)
-    want = rotation_pass() if rows else None
-    return {name: (fn, _versus(fn(), want, "the pass")) for name, fn in rows.items()}
 
 
 def _fits(tiles, q, rope: bool, name: str) -> bool:
@@ -217,7 +204,6 @@ def main(argv=None) -> None:
                     return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
                 rows[mode + name] = (gluon_bwd, _versus(gluon_bwd(), want, "triton"))
         rows.update(_geo_rope_rows(q, k, v, dout, out, lse, scale, keep))
-        rows.update(_pipelined_geo_rope_rows(q, k, v, dout, out, lse, scale, keep))
         times = _fastest_rounds(rows, q.device, args.rounds)
         for name, (_, diff_text) in rows.items():
             lines.append(f"B{B} S{S} H{H} D{D} {name:26s} {times[name]:8.3f} ms  "

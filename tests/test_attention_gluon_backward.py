@@ -559,6 +559,10 @@ cases += [(m, d, s, r, 1, 0, dt) for m in ("ws-reduce", "ws-split") for d in (64
           if d == 64 or r == 0]
 # the single partition at 64 resident rows per program (a tile option), with Geo-RoPE too
 cases += [("pipelined-64", d, 3600, r, 1, 0, bf16) for d in (64, 128) for r in (0, 1)]
+# the tile fields each mode sets over its kernel's defaults (plain modes: the dQ kernel)
+MODES = {"ws": dict(dq_reduce=False), "pipelined": dict(dq_reduce=False),
+         "ws-reduce": dict(dq_reduce=True), "ws-split": dict(dq_reduce=True, dq_split=True),
+         "pipelined-64": dict(dq_reduce=False, dkdv_block_n=64, dq_block_m=64)}
 cases = cases[int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
 for kernel, D, S, rope, ratio, gs, dt in cases:
     q = torch.empty(1, S, 8, D, dtype=dt)
@@ -571,11 +575,8 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
         groups = (torch.ones(1, S // gs, S // gs, dtype=torch.int8), gs)
     compiled = []
     with compile_only(compiled):
-        tiles = gluon_backward_tiles(D, dt, S, kernel.split("-")[0])
-        tiles = dataclasses.replace(tiles, dq_reduce=kernel in ("ws-reduce", "ws-split"),
-                                    dq_split=kernel == "ws-split")
-        if kernel == "pipelined-64":
-            tiles = dataclasses.replace(tiles, dkdv_block_n=64, dq_block_m=64)
+        tiles = dataclasses.replace(gluon_backward_tiles(D, dt, S, kernel.split("-")[0]),
+                                    **MODES[kernel])
         gluon_attention_backward(q, q, k, k, q, torch.empty(1, 8, S), D ** -0.5, tiles=tiles,
                                  geometry=geometry, groups=groups)
     for name, _, c in compiled:
