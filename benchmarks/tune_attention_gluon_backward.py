@@ -36,26 +36,20 @@ from paiworld.kernels.attention import launch as triton_launch
 from paiworld.kernels.attention.tiles import attention_tiles
 
 # name -> fields of the default ``GluonBackwardTiles`` replaced (``dataclasses.replace``).
-VARIANTS = {"": {}, " 3 stages": {"dkdv_stages": 3, "dq_stages": 3},
-            " dq 128 keys": {"dq_block_n": 128}, " dq 64 keys": {"dq_block_n": 64}}
-# Variants at one head dim only (ws; the "pipelined" rows keep the dQ kernel). At D 64 the
-# default ws tiles sum dQ by TMA reduction in the dK/dV kernel: against it the dQ kernel, and
-# the dK/dV step at 128 queries with the dQ kernel (its sm_90 compile spills 64 B), which halves
-# its barrier round trips per key block. At D 128 the reduction against the default dQ kernel
-# (its sm_90 compile spills 8 B at 2 slots, 28 B at 3). At both, the reduction split between
-# the parts (half of dQ's columns each, one TMA reduction per part and step; at D 128 24 B of
-# spills at 2 slots, 32 B at 3).
-HEAD_DIM_VARIANTS = {128: {" dq reduce": {"dq_reduce": True},
-                           " dq reduce 2 stages": {"dq_reduce": True, "dkdv_stages": 2},
-                           " dq split": {"dq_reduce": True, "dq_split": True},
-                           " dq split 2 stages": {"dq_reduce": True, "dq_split": True,
-                                                  "dkdv_stages": 2}},
-                     64: {" dq split": {"dq_split": True},
-                          " dq kernel, 2 stages": {"dq_reduce": False, "dkdv_stages": 2},
-                          " dq reduce 2 stages": {"dkdv_stages": 2},
-                          " dkdv 128 queries, dq kernel": {"dkdv_block_m": 128,
-                                                           "dq_reduce": False,
-                                                           "dkdv_stages": 2}}}
+# ws: the default sums dQ in the dK/dV kernel, split between the parts (2 slots); against it
+# the split with 3 slots (D 64 only: at D 128 it does not fit), the reduction in column chunks
+# (one per step at D 64, two at D 128; 3 slots at D 64, 2 at D 128, where its sm_90 compile
+# spills a few registers of loop state), and the dQ kernel (3 slots at D 128, 2 at D 64), with
+# 64 or 128 keys per step. "pipelined" (one partition) runs the dQ kernel.
+VARIANTS = {"ws": {"": {}, " 3 stages": {"dkdv_stages": 3},
+                   " dq chunks": {"dq_split": False},
+                   " dq chunks 3 stages": {"dq_split": False, "dkdv_stages": 3}},
+            "pipelined": {"": {}, " 3 stages": {"dkdv_stages": 3, "dq_stages": 3},
+                          " dq 128 keys": {"dq_block_n": 128},
+                          " dq 64 keys": {"dq_block_n": 64}}}
+# ws with the dQ kernel: the tiles of calls whose dQ is not summed (``reducible=False``), fields
+# replaced.
+DQ_KERNEL_VARIANTS = {" dq kernel": {}, " dq kernel 2 stages": {"dkdv_stages": 2, "dq_stages": 2}}
 # Variants of the single-partition mode only: 64 resident rows per program (4 warps), so two
 # programs share a multiprocessor (their sm_90 compiles stay under 256 registers per thread
 # and half the shared memory; with Geo-RoPE's angles at D 128, with one slot), each one's
@@ -64,6 +58,20 @@ PIPELINED_VARIANTS = {" 64 rows": {"dkdv_block_n": 64, "dq_block_m": 64},
                       " 64 rows 1 stage": {"dkdv_block_n": 64, "dq_block_m": 64,
                                            "dkdv_stages": 1, "dq_stages": 1}}
 SHAPES = ((8, 3600, 40, 128), (16, 3072, 16, 64))
+
+
+def _variants(D: int, dtype: torch.dtype, S: int):
+    """``(mode, name, base tiles, fields)`` of every plain row at head dim ``D``."""
+    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+
+    rows = [("ws", name, gluon_backward_tiles(D, dtype, S), fields)
+            for name, fields in VARIANTS["ws"].items()]
+    rows += [("ws", name, gluon_backward_tiles(D, dtype, S, reducible=False), fields)
+             for name, fields in DQ_KERNEL_VARIANTS.items()]
+    pipelined = gluon_backward_tiles(D, dtype, S, "pipelined")
+    rows += [("pipelined", name, pipelined, fields)
+             for name, fields in {**VARIANTS["pipelined"], **PIPELINED_VARIANTS}.items()]
+    return rows
 
 
 def _versus(got, want, against: str) -> str:
@@ -115,13 +123,13 @@ def _geo_rope_rows(q, k, v, dout, out, lse, scale, keep):
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
     epilogue, rotation_pass = geo_rope_backwards(q, k, v, dout, out, lse, scale)
-    base = gluon_backward_tiles(q.shape[-1], q.dtype, q.shape[1])
-    other = dataclasses.replace(base, dq_reduce=not base.dq_reduce)
-    pipelined = gluon_backward_tiles(q.shape[-1], q.dtype, q.shape[1], "pipelined")
+    D, S = q.shape[-1], q.shape[1]
+    pipelined = gluon_backward_tiles(D, q.dtype, S, "pipelined")
     # the epilogue rows' tiles (None: the default)
     epilogue_tiles = {
         "ws + Geo-RoPE, epilogue": None,
-        f"ws {'dq reduce' if other.dq_reduce else 'dq kernel'} + Geo-RoPE, epilogue": other,
+        "ws dq kernel + Geo-RoPE, epilogue": gluon_backward_tiles(D, q.dtype, S,
+                                                                  reducible=False),
         **{f"pipelined{name} + Geo-RoPE, epilogue": dataclasses.replace(pipelined, **fields)
            for name, fields in PIPELINED_VARIANTS.items()}}
     fns = {name: functools.partial(epilogue, tiles) for name, tiles in epilogue_tiles.items()
@@ -164,7 +172,6 @@ def _fastest_rounds(rows, device, rounds: int) -> dict[str, float]:
 
 def main(argv=None) -> None:
     from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
-    from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -190,19 +197,14 @@ def main(argv=None) -> None:
         want = triton_bwd()
         rows = {"triton": (triton_bwd, _versus(want, want, "triton")),
                 "cudnn": (_cudnn_backward(q, k, v, dout, scale), "")}
-        for mode in ("ws", "pipelined"):
-            base = gluon_backward_tiles(D, q.dtype, S, mode)
-            only_mode = HEAD_DIM_VARIANTS.get(D, {}) if mode == "ws" else PIPELINED_VARIANTS
-            for name, fields in {**VARIANTS, **only_mode}.items():
-                if not keep(mode + name):
-                    continue
-                tiles = dataclasses.replace(base, **fields)
-                if not _fits(tiles, q, False, mode + name):
-                    continue
+        for mode, name, base, fields in _variants(D, q.dtype, S):
+            tiles = dataclasses.replace(base, **fields)
+            if not keep(mode + name) or not _fits(tiles, q, False, mode + name):
+                continue
 
-                def gluon_bwd(tiles=tiles):
-                    return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
-                rows[mode + name] = (gluon_bwd, _versus(gluon_bwd(), want, "triton"))
+            def gluon_bwd(tiles=tiles):
+                return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
+            rows[mode + name] = (gluon_bwd, _versus(gluon_bwd(), want, "triton"))
         rows.update(_geo_rope_rows(q, k, v, dout, out, lse, scale, keep))
         times = _fastest_rounds(rows, q.device, args.rounds)
         for name, (_, diff_text) in rows.items():

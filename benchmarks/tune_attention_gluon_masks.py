@@ -59,7 +59,7 @@ def _gluon_runs(q, k, v, dout, scale, groups, dkdv_block_m=None):
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
     from paiworld.kernels.attention_gluon.launch import gluon_attention_forward
 
-    tiles = gluon_backward_tiles(D, q.dtype, q.shape[1])
+    tiles = gluon_backward_tiles(D, q.dtype, q.shape[1], reducible=False)  # masked: dQ kernel
     if dkdv_block_m is not None:
         tiles = dataclasses.replace(tiles, dkdv_block_m=dkdv_block_m)
 

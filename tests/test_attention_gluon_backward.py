@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from paiworld import reference
-from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+from paiworld.kernels.attention_gluon.backward_tiles import dq_reducible, gluon_backward_tiles
 from paiworld.kernels.attention_gluon.geometry import table_descriptors
 from paiworld.reference.cross_view_attention import token_mask
 from tests.utils import (assert_flash_close, deterministic_algorithms, hopper_only,
@@ -35,7 +35,8 @@ def _backward(dout, q, k, v, out, lse, scale, dlse=None, kernel="ws", geometry=N
     from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
 
     B, S, H, D = q.shape
-    policy = dataclasses.replace(gluon_backward_tiles(D, q.dtype, S, kernel),
+    reducible = dq_reducible(q, k, groups is not None)
+    policy = dataclasses.replace(gluon_backward_tiles(D, q.dtype, S, kernel, reducible),
                                  **tiles)
     return gluon_attention_backward(dout, q, k, v, out, lse, scale, dlse, policy, geometry,
                                     groups)
@@ -224,7 +225,7 @@ def test_gluon_backward_tile_variants(D, kernel, variant):
 # The single partition at 64 resident rows per program (4 warps: two programs fit a
 # multiprocessor), ring depths 1 and 2, plain and with Geo-RoPE, odd S.
 SMALL_PROGRAMS = {"S113-D64-1slot": (113, 64, 1, False), "S333-D128-2slots": (333, 128, 2, False),
-                  "S1000-D128-1slot-rope": (1000, 128, 1, True),
+                  "S999-D128-1slot-rope": (999, 128, 1, True),
                   "S600-D64-2slots-rope": (600, 64, 2, True)}
 
 
@@ -279,15 +280,21 @@ def test_gluon_backward_poisoned_outputs_are_all_written(kernel):
             assert torch.equal(a, b), f"B{B} S{S}: {name} not deterministic"
 
 
+# (shape, dK/dV slots, split): every shape in chunks and split with 2 and 3 slots, but the
+# split at D 128 with 3 (its dS^T buffers and the ring would pass 227 KiB)
+REDUCE_CASES = {f"{name}-stages{stages}-{'split' if split else 'chunks'}": (name, stages, split)
+                for name, shape in SHAPES.items() for stages in (2, 3) for split in (False, True)
+                if not (split and stages == 3 and shape[3] == 128)}
+
+
 @pytest.mark.gpu
 @hopper_only
-@pytest.mark.parametrize("split", [False, True], ids=["chunks", "split"])
-@pytest.mark.parametrize("stages", [2, 3], ids=["stages2", "stages3"])
-@pytest.mark.parametrize("shape", list(SHAPES), ids=list(SHAPES))
-def test_gluon_backward_dq_reduce_parity(shape, stages, split):
+@pytest.mark.parametrize("case", list(REDUCE_CASES))
+def test_gluon_backward_dq_reduce_parity(case):
     """dQ summed over the key blocks by the dK/dV kernel's TMA reductions into float32 (no dQ
     kernel), in column chunks (one per step at D 64, two at D 128) or split between the parts,
     with an lse gradient, at every shape; dq starts from NaN-poisoned memory."""
+    shape, stages, split = REDUCE_CASES[case]
     B, S, H, D, dtype = SHAPES[shape]
     q, k, v, dout = _tokens(B, S, H, D, dtype)
     _check(q, k, v, dout, torch.randn(B, H, S, device="cuda"), dq_reduce=True,
@@ -334,29 +341,33 @@ def test_gluon_backward_dq_reduce_yields_to_deterministic_mode():
 
 
 def test_gluon_backward_dq_reduce_tiles_are_checked():
-    """The dQ reduction is the warp-specialised D 64 default and a D 128 option, its shared
-    memory counted: a dS^T tile (16-bit) and a float32 dQ box of 64 columns per part beside K,
-    V and the ring; its dQ product needs steps of a multiple of 64 queries (the wgmma's M) and
-    the ws kernel."""
-    reduce = gluon_backward_tiles(64, torch.bfloat16, 3600)
-    assert reduce.dq_reduce, reduce
-    assert not gluon_backward_tiles(128, torch.bfloat16, 3600).dq_reduce
+    """The dQ reduction split between the parts is the warp-specialised default for calls whose
+    dQ may be summed (2 dK/dV slots), the dQ kernel the default for the others (3 slots at D
+    128); the reduction's shared memory is counted: one dS^T tile (16-bit) and a float32 dQ box
+    of 64 columns per part in column chunks, three buffers of both parts' tiles and a box of
+    half of D per part split; its dQ product needs steps of a multiple of 64 queries (the
+    wgmma's M) and the ws kernel."""
     for D in (64, 128):
-        base = dataclasses.replace(gluon_backward_tiles(D, torch.bfloat16, 3600),
-                                   dq_reduce=False)
-        with_reduce = dataclasses.replace(base, dq_reduce=True)
-        with_reduce.check(D, 2)
-        extra = with_reduce.dkdv_smem_bytes(D, 2) - base.dkdv_smem_bytes(D, 2)
+        split = gluon_backward_tiles(D, torch.bfloat16, 3600)
+        assert split.dq_reduce and split.dq_split and split.dkdv_stages == 2, split
+        kernel = gluon_backward_tiles(D, torch.bfloat16, 3600, reducible=False)
+        assert not kernel.dq_reduce and kernel.dkdv_stages == (3 if D == 128 else 2), kernel
+        assert not gluon_backward_tiles(D, torch.bfloat16, 3600, "pipelined").dq_reduce
+        base = dataclasses.replace(split, dq_reduce=False, dq_split=False)
+        chunks = dataclasses.replace(split, dq_split=False)
+        chunks.check(D, 2)
+        extra = chunks.dkdv_smem_bytes(D, 2) - base.dkdv_smem_bytes(D, 2)
         assert extra == 64 * 128 * 2 + 2 * 64 * 64 * 4, (D, extra)
-        # split: two buffers of dS^T tiles, each part's box half of D wide
-        split = dataclasses.replace(with_reduce, dq_split=True)
-        split.check(D, 2)
         extra = split.dkdv_smem_bytes(D, 2) - base.dkdv_smem_bytes(D, 2)
-        assert extra == 2 * 64 * 128 * 2 + 2 * 64 * (D // 2) * 4, (D, extra)
+        assert extra == 3 * 64 * 128 * 2 + 2 * 64 * (D // 2) * 4, (D, extra)
+        if D == 128:  # the split's buffers fit beside 2 slots, not 3
+            with pytest.raises(AssertionError):
+                dataclasses.replace(split, dkdv_stages=3).check(D, 2)
+    reduce = gluon_backward_tiles(64, torch.bfloat16, 3600)
     for tiles in (dataclasses.replace(gluon_backward_tiles(64, torch.bfloat16, 3600,
                                                            "pipelined"), dq_reduce=True),
                   dataclasses.replace(reduce, dkdv_block_m=32),
-                  dataclasses.replace(reduce, dq_reduce=False, dq_split=True)):
+                  dataclasses.replace(reduce, dq_reduce=False)):
         with pytest.raises(AssertionError):
             tiles.check(64, 2)
 
@@ -364,16 +375,20 @@ def test_gluon_backward_dq_reduce_tiles_are_checked():
 def test_gluon_backward_tiles_count_the_angles():
     """With Geo-RoPE each kernel also holds its resident rows' float32 cosines and sines (D / 2
     each per row) in shared memory, copied in four boxes per part (cos and sin of each half's
-    D / 4 pairs): the defaults fit with them at D 64 and 128 in both modes, the dQ reduction
-    at D 64 only."""
+    D / 4 pairs): the dQ kernel's tiles hold them in both modes at D 64 and 128, the dK/dV
+    kernel's too but with the split dQ reduction at D 128, where a Geo-RoPE pass turns dk back
+    instead (``dkdv_holds_angles``)."""
     for D in (64, 128):
-        for kernel in ("ws", "pipelined"):
-            tiles = gluon_backward_tiles(D, torch.bfloat16, 3600, kernel)
+        for kernel, reducible in (("ws", True), ("ws", False), ("pipelined", True)):
+            tiles = gluon_backward_tiles(D, torch.bfloat16, 3600, kernel, reducible)
             tiles.check(D, 2, rope=True)
             extra = tiles.dkdv_smem_bytes(D, 2, True) - tiles.dkdv_smem_bytes(D, 2)
             assert extra == tiles.dkdv_block_n * D * 4, (D, kernel, extra)
             extra = tiles.dq_smem_bytes(D, 2, True) - tiles.dq_smem_bytes(D, 2)
             assert extra == tiles.dq_block_m * D * 4, (D, kernel, extra)
+            holds = tiles.dkdv_holds_angles(D, 2)
+            assert holds == (D == 64 or not tiles.dq_reduce), (D, kernel, reducible)
+            assert holds == (tiles.dkdv_smem_bytes(D, 2, True) <= 227 * 1024), (D, kernel)
     for D in (64, 128):  # the four boxes a part copies: what the tiles count per row
         tiles = gluon_backward_tiles(D, torch.bfloat16, 3600)
         rows = tiles.dkdv_block_n // tiles.parts
@@ -386,12 +401,6 @@ def test_gluon_backward_tiles_count_the_angles():
             assert desc.layout.swizzle_byte_width == D, (D, desc.layout)
         assert 4 * tiles.parts * rows * (D // 4) * 4 == tiles.dkdv_block_n * D * 4
     assert table_descriptors(None, 64) == (None, None)
-    reduce_128 = dataclasses.replace(gluon_backward_tiles(128, torch.bfloat16, 3600),
-                                     dq_reduce=True)
-    reduce_128.check(128, 2)
-    for tiles in (reduce_128, dataclasses.replace(reduce_128, dq_split=True)):
-        with pytest.raises(AssertionError):
-            tiles.check(128, 2, rope=True)
 
 
 # (B, S, H, H_kv, D, dtype): GQA ratios 2 and 8, odd S (partial tiles).
@@ -540,7 +549,7 @@ import dataclasses, os, torch
 import paiworld
 from benchmarks.ptxas_report import compile_only, log_usage, ptxas_log, serialised_wgmma
 from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
-from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
+from paiworld.kernels.attention_gluon.backward_tiles import dq_reducible, gluon_backward_tiles
 bf16, fp16 = torch.bfloat16, torch.float16
 cases = [(m, d, s, 0, 1, 0, bf16) for m in ("ws", "pipelined") for d in (64, 128)
          for s in ((113, 3600) if m == "ws" else (3600,))]
@@ -552,17 +561,18 @@ cases += [(m, d, S, r, g, gs, dt) for m in ("ws", "pipelined") for d in (64, 128
                                   (3600, 0, 1, 30, bf16), (3600, 0, 1, 12, fp16),
                                   (3600, 0, 1, 1200, bf16), (3600, 0, 2, 100, fp16),
                                   (3600, 1, 8, 300, bf16), (3600, 2, 2, 0, bf16))]
-# dQ summed by TMA reduction in the dK/dV kernel (no dQ kernel), with Geo-RoPE too where its
-# angles fit beside the reduction's tiles (D 64)
+# dQ summed by TMA reduction in the dK/dV kernel (no dQ kernel): split between the parts (the
+# default) with Geo-RoPE too (at D 128 without the angles: a pass turns dk back), in column
+# chunks with Geo-RoPE where its angles fit beside the reduction's tiles (D 64)
 cases += [(m, d, s, r, 1, 0, dt) for m in ("ws-reduce", "ws-split") for d in (64, 128)
           for s, r, dt in ((113, 0, fp16), (3600, 0, bf16), (3600, 1, bf16), (3600, 2, bf16))
-          if d == 64 or r == 0]
+          if m == "ws-split" or d == 64 or r == 0]
 # the single partition at 64 resident rows per program (a tile option), with Geo-RoPE too
 cases += [("pipelined-64", d, 3600, r, 1, 0, bf16) for d in (64, 128) for r in (0, 1)]
-# the tile fields each mode sets over its kernel's defaults (plain modes: the dQ kernel)
-MODES = {"ws": dict(dq_reduce=False), "pipelined": dict(dq_reduce=False),
-         "ws-reduce": dict(dq_reduce=True), "ws-split": dict(dq_reduce=True, dq_split=True),
-         "pipelined-64": dict(dq_reduce=False, dkdv_block_n=64, dq_block_m=64)}
+# each mode's tiles: the policy's for its kernel, for calls whose dQ is summed or not, with
+# fields replaced (plain modes: the dQ kernel)
+MODES = {"ws": (False, {}), "pipelined": (False, {}), "ws-reduce": (True, dict(dq_split=False)),
+         "ws-split": (True, {}), "pipelined-64": (False, dict(dkdv_block_n=64, dq_block_m=64))}
 cases = cases[int(os.environ["COMPILE_SHARD"])::int(os.environ["COMPILE_SHARDS"])]
 for kernel, D, S, rope, ratio, gs, dt in cases:
     q = torch.empty(1, S, 8, D, dtype=dt)
@@ -575,8 +585,9 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
         groups = (torch.ones(1, S // gs, S // gs, dtype=torch.int8), gs)
     compiled = []
     with compile_only(compiled):
-        tiles = dataclasses.replace(gluon_backward_tiles(D, dt, S, kernel.split("-")[0]),
-                                    **MODES[kernel])
+        reducible, fields = MODES[kernel]
+        tiles = dataclasses.replace(
+            gluon_backward_tiles(D, dt, S, kernel.split("-")[0], reducible), **fields)
         gluon_attention_backward(q, q, k, k, q, torch.empty(1, 8, S), D ** -0.5, tiles=tiles,
                                  geometry=geometry, groups=groups)
     for name, _, c in compiled:
@@ -596,11 +607,11 @@ for kernel, D, S, rope, ratio, gs, dt in cases:
 # around the barriers, outside the wgmma groups; 64 queries per step measured faster on sm_90
 # than 32 without spills. Any other spill, or a larger one, fails.
 _MASKED_DKDV_SPILL_BYTES = 256
-# The dQ reduction's dK/dV kernel at D 128 (in chunks or split; tile options, not the default)
-# keeps a few registers of loop state in local memory beside dK and dV (128 of its 240
-# registers) and the 64-column dQ accumulator; the tune tool times it against the dQ kernel as
-# it compiles.
-_REDUCE_DKDV_SPILL_BYTES = 32
+# The dQ reduction's dK/dV kernel at D 128 (split between the parts, the default, or in
+# chunks) keeps a few registers of loop state in local memory beside dK and dV (128 of its 240
+# registers), the 64-column dQ accumulator and (split) the operands of the dK and dV products
+# in flight beside it; the tune tool times it as it compiles.
+_REDUCE_DKDV_SPILL_BYTES = 48
 
 
 def _spill_allowance(line: str) -> int:
@@ -622,10 +633,10 @@ def test_gluon_backward_kernels_compile_for_sm90(tmp_path):
     per program (a tile option) small enough for two programs per multiprocessor."""
     # (ws: 2 head dims x 2 lengths, pipelined: 2 head dims, Geo-RoPE: 2 modes x 2 head dims x
     # 2 pair layouts, GQA / masks: 2 modes x 2 head dims x 8) x (stats, dK/dV, dQ), and the dQ
-    # reduction (in chunks, split) at 2 head dims x 2 lengths and at D 64 x 2 pair layouts, x
-    # (stats, dK/dV), the single partition at 64 rows at 2 head dims x with and without
-    # Geo-RoPE x (stats, dK/dV, dQ)
-    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 12 * 2 + 4 * 3)
+    # reduction (in chunks, split) at 2 head dims x 2 lengths and with Geo-RoPE x 2 pair
+    # layouts (split: 2 head dims, chunks: D 64), x (stats, dK/dV), the single partition at 64
+    # rows at 2 head dims x with and without Geo-RoPE x (stats, dK/dV, dQ)
+    lines = sm90_compile_lines(_COMPILE, tmp_path, 46 * 3 + 14 * 2 + 4 * 3)
     names = {line.split()[10] for line in lines}
     assert names == {"attention_bwd_stats_kernel", "attention_bwd_dkdv_kernel",
                      "attention_bwd_dq_kernel"}, names

@@ -205,18 +205,25 @@ def test_gluon_backward_tune_rows_in_turn_keep_their_fastest_round(monkeypatch):
 
 def test_gluon_backward_tune_skips_tiles_that_do_not_fit(capsys):
     """The tune tool leaves out (and says so) a row whose tiles do not fit sm_90, with the
-    Geo-RoPE angles counted for the Geo-RoPE rows: the D 128 dQ reduction fits without them
-    only."""
+    Geo-RoPE angles counted for the Geo-RoPE rows where the kernel holds them: at D 128 the
+    split dQ reduction does not fit with 3 dK/dV slots, and fits with Geo-RoPE (a pass turns dk
+    back: no angles); the dQ kernel with 4 slots fits without the angles only."""
     from benchmarks import tune_attention_gluon_backward as tune
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
     q = torch.empty(8, 3600, 40, 128, dtype=torch.bfloat16)
-    reduce = dataclasses.replace(gluon_backward_tiles(128, q.dtype, 3600), dq_reduce=True)
-    assert tune._fits(reduce, q, False, "ws dq reduce")
+    split = gluon_backward_tiles(128, q.dtype, 3600)
+    assert tune._fits(split, q, True, "ws + Geo-RoPE, epilogue")
     assert capsys.readouterr().out == ""
-    assert not tune._fits(reduce, q, True, "ws dq reduce + Geo-RoPE, epilogue")
+    assert not tune._fits(dataclasses.replace(split, dkdv_stages=3), q, False, "ws 3 stages")
+    assert capsys.readouterr().out == "B8 S3600 H40 D128 ws 3 stages: tiles do not fit, skipped\n"
+    deep = dataclasses.replace(gluon_backward_tiles(128, q.dtype, 3600, reducible=False),
+                               dq_stages=4)
+    assert tune._fits(deep, q, False, "ws dq kernel 4 stages")
+    assert capsys.readouterr().out == ""
+    assert not tune._fits(deep, q, True, "ws dq kernel 4 stages + Geo-RoPE")
     assert capsys.readouterr().out == (
-        "B8 S3600 H40 D128 ws dq reduce + Geo-RoPE, epilogue: tiles do not fit, skipped\n")
+        "B8 S3600 H40 D128 ws dq kernel 4 stages + Geo-RoPE: tiles do not fit, skipped\n")
 
 
 def test_gluon_backward_tune_small_programs_fit_with_the_angles():

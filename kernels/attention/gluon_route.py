@@ -16,13 +16,15 @@ Backward: the same tokens and masks at a head dim of ``BACKWARD_HEAD_DIMS``; at 
 reduction, which measured faster than the Triton backward there, while with the dQ kernel the
 Triton backward is as fast (``benchmarks/tune_attention_gluon_backward.py``). With Geo-RoPE the
 backward takes the rotated tokens; at a head dim of ``EPILOGUE_ROTATION_HEAD_DIMS`` it turns dq
-and dk back in its epilogues, where the tiles already sit in shared memory (at D 128 as fast
-as a Geo-RoPE pass after it, within 1% on sm_90 in the same tune tool: "ws + Geo-RoPE,
-epilogue" against "ws, then Geo-RoPE kernel"; the epilogue is kept there because it moves no
-extra bytes, where the pass reads and writes dq and dk once more); elsewhere the Geo-RoPE
-kernel turns them back after it (at D 64 the pass measured faster in the same tune tool than
-the kernel's own rotation with the dQ reduction, dk in its epilogue and the dQ sum as it is
-cast, and than the Triton backward with Geo-RoPE in
+and dk back itself: dq as its float32 sum is cast (the dQ reduction) or in the dQ kernel's
+epilogue, dk in the dK/dV kernel's epilogue or, where its tiles leave no room for the angles
+(the split reduction at D 128), by a Geo-RoPE pass over dk alone (at D 128 faster on sm_90 in
+the same tune tool than the dQ kernel's tiles with both epilogues and than a pass over dq and
+dk: "ws + Geo-RoPE, epilogue" against "ws dq kernel + Geo-RoPE, epilogue" and "ws, then
+Geo-RoPE kernel"); elsewhere the Geo-RoPE kernel turns them back after it (at D 64 the pass
+measured faster in the same tune tool than the kernel's own rotation with the dQ reduction in
+column chunks, dk in its epilogue and the dQ sum as it is cast, and than the Triton backward
+with Geo-RoPE in
 ``benchmarks/bench_cross_view_attention.py``: "gluon fwd+bwd, Geo-RoPE kernel on q and k"
 against "triton fused + Geo-RoPE"). With a group mask or GQA the Gluon kernels measured
 faster than the Triton ones forward and backward at D 128

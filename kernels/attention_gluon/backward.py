@@ -66,7 +66,7 @@ from triton.experimental.gluon.language.nvidia.hopper import (mbarrier, warpgrou
 from .backward_dq import dq_part
 from .backward_ring import (allocate, dq_add, dq_issue, ds_store, feed, grads_out, next_stats,
                             part_reduction, reduction_smem, release, split_dq, split_store,
-                            stats_cols, stats_rows, walk_block, walk_of)
+                            split_tail, stats_cols, stats_rows, walk_block, walk_of)
 from .masks import mask_tile, mask_tile_with, row_lists, tile_entries
 from .rotation import angle_boxes, load_angles
 from .tile_ops import box_tile, issue_nt, mma_layout, operand
@@ -87,14 +87,15 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     or for the dQ reduction ``(dS^T tile, dQ box, dQ descriptor, h, c)``: also ``c dS K`` of
     these keys, added to the float32 dQ of query head ``h`` by TMA reductions; split between
     the parts (part ``PART``), ``(dS^T tiles, dQ box, dQ descriptor, h, c, K boxes,
-    barrier)``."""
+    barriers)``: the previous item's product, issued beside this one's dK and dV."""
     DQ_REDUCE: gl.constexpr = len(red) > 0
     SPLIT: gl.constexpr = len(red) == 7
     # dQ in one column chunk (D 64): issued beside dK and dV; in several (D 128), whose
-    # accumulator would not fit beside dK, dV and the operands, or split: after them
+    # accumulator would not fit beside dK, dV and the operands: after them; split: the
+    # previous item's beside dK and dV
     CHUNKS: gl.constexpr = k.shape[1] // red[1].shape[3] if DQ_REDUCE else 0
     EARLY_DQ: gl.constexpr = CHUNKS == 1 and not SPLIT
-    LATE_DQ: gl.constexpr = DQ_REDUCE and not EARLY_DQ
+    LATE_DQ: gl.constexpr = DQ_REDUCE and not EARLY_DQ and not SPLIT
     descs, rings, ready, empty = io
     q_ring, g_ring = rings
     STAGES: gl.constexpr = q_ring.shape[0]
@@ -118,16 +119,18 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     dst = pt * dpt
     dst_op = operand(dst, kv_layout, q_ring.dtype)
     pt_op = operand(pt, kv_layout, q_ring.dtype)
+    if SPLIT:  # dS^T out before the issue: its float32 registers free for dQ's
+        split_store(dst, red, t, PART)
     dv = warpgroup_mma(pt_op, box_tile(g_box), dv, is_async=True)
     dk = warpgroup_mma(dst_op, box_tile(q_box), dk, is_async=True)
-    if SPLIT:
-        split_store(dst, red, t, PART)
+    if SPLIT:  # the previous item's dQ columns beside this one's dK and dV
+        dq = split_dq(red, t - 1, PART)
     elif DQ_REDUCE:
         ds_store(dst, red[0])
     if EARLY_DQ:
         dq = dq_issue(k, red, 0)
     if KV_GROUP == 1 and not HAS_MASK:
-        if not LATE_DQ:
+        if not (LATE_DQ or SPLIT):
             lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
     else:
         lse2, delta = next_stats(stats, g, i, walk, BLOCK_M, st_layout, KV_GROUP, HAS_MASK)
@@ -135,12 +138,18 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
         dk, dv, dq, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, dq, pt_op, dst_op])
         release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
         dq_add(dq, red, b, j, 0)
+    elif SPLIT:  # dK and dV (and the slot) first, then dQ's product (one wgmma per part)
+        PARTS: gl.constexpr = red[5].shape[0]
+        dk, dv, pt_op, dst_op = warpgroup_mma_wait(PARTS, deps=[dk, dv, pt_op, dst_op])
+        release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
+        lse2, delta = stats_cols(stats, gl.minimum(t + 1, n_items - 1), BLOCK_M, st_layout)
+        dq = warpgroup_mma_wait(0, deps=[dq])
+        if t > 0:  # none before the first item
+            dq_add(dq, red, b, j - 1, PART)
     else:
         dk, dv, pt_op, dst_op = warpgroup_mma_wait(0, deps=[dk, dv, pt_op, dst_op])
         release(t, io, b, walk, n_items, PRODUCER, KV_GROUP, HAS_MASK)
-        if SPLIT:  # the part's columns after dK and dV; the next stats after them
-            dq_add(split_dq(red, t, PART), red, b, j, PART)
-        elif LATE_DQ:  # dQ's column chunks after dK and dV, the operands' registers free
+        if LATE_DQ:  # dQ's column chunks after dK and dV, the operands' registers free
             for n in gl.static_range(CHUNKS):
                 dq = warpgroup_mma_wait(0, deps=[dq_issue(k, red, n)])
                 dq_add(dq, red, b, j, n)
@@ -219,9 +228,8 @@ def _dkdv_part(c: gl.constexpr, res_boxes, res_bar, out_descs, io, stats, b, h, 
                         box_tile(v_box), dk, dv, lse2, delta, qk_scale, stats, io, b, walk,
                         n_items, groups, row0, (), True, SPAN, KV_GROUP, HAS_MASK, PRODUCER,
                         st_layout, kv_layout)
-    if SPLIT:  # the other parts' last dQ products read this part's K box, which the
-        mbarrier.arrive(red[6], count=1)  # epilogue overwrites with dK
-        mbarrier.wait(red[6], n_items & 1)
+    if SPLIT:  # the last item's dQ columns; every part's reads this part's K box, which the
+        split_tail(red, b, n_items, c)  # epilogue overwrites with dK
     grads_out((dv, dk * softmax_scale), (v_box, k_box), (dv_desc, dk_desc), b, row0, h, rope,
               c, 1 if HAS_ROPE else -1, INTERLEAVED)
 
@@ -337,7 +345,7 @@ def attention_bwd_dkdv_kernel(
     # HAS_ROPE the sum is the rotated q's dQ (the launcher turns it back).
     DQ_REDUCE: gl.constexpr,
     # DQ_SPLIT (with DQ_REDUCE): each part adds half of dQ's columns over both parts' keys,
-    # the parts meeting at a barrier each step (backward_ring.split_dq)
+    # each item's a step late (backward_ring.split_store)
     DQ_SPLIT: gl.constexpr,
     num_warps: gl.constexpr,        # one partition: BLOCK_N / 16; ws: 4 (consumer 0)
 ):

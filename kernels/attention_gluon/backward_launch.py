@@ -9,7 +9,8 @@ TMA reductions and no dQ kernel runs: the buffer's cast to 16 bits is a copy, or
 the Geo-RoPE kernel's inverse rotation (the sum is the rotated q's dQ). The gradients match
 ``..attention.launch.attention_backward``: ``(dq, dk, dv)`` contiguous, shapes of q, k, v
 (GQA: k, v with ``H_kv`` heads), in the tokens' dtype, with geometry with respect to the
-unrotated q and k (the epilogues turn dq and dk back).
+unrotated q and k (the epilogues turn dq and dk back; where the dK/dV kernel's tiles leave no
+room for the angles, a Geo-RoPE pass over dk follows it).
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from .._launch import LOG2E, cdiv, device_guard, tma_addressable
 from ..geo_rope.launch import geo_rope_forward
 from .backward import attention_bwd_dkdv_kernel, attention_bwd_dq_kernel
 from .backward_stats import attention_bwd_stats_kernel
-from .backward_tiles import GluonBackwardTiles, gluon_backward_tiles
+from .backward_tiles import GluonBackwardTiles, dq_reducible, gluon_backward_tiles
 from .masks import check_groups, column_span
 from .geometry import check_geometry, rotation_table, table_descriptors
 from .tokens import check_tokens, token_descriptor
@@ -102,7 +103,8 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
             a query with none, whose gradients are then 0).
         softmax_scale: ``c`` in ``softmax(c q k^T)``, finite and > 0.
         dlse: ``(B, H, S)`` gradient of lse (any float dtype), or None (lse not used).
-        tiles: default ``gluon_backward_tiles(D, q.dtype, S)``.
+        tiles: default ``gluon_backward_tiles(D, q.dtype, S)``, for calls whose dQ may be
+            summed (``dq_reducible``) or not.
         geometry: ``(rays, pose, ray_freqs, pose_freqs, num_views, interleaved)`` by which q
             and k were rotated (``paiworld.reference.geo_rope``; ``.geometry``): dq and dk are
             then the gradients with respect to the unrotated q and k. None: plain attention.
@@ -123,7 +125,8 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
         return dq, dk, dv
     assert all(tma_addressable(x) for x in (dout, q, k, v, out)), "not TMA-addressable"
     if tiles is None:
-        tiles = gluon_backward_tiles(D, q.dtype, S)
+        tiles = gluon_backward_tiles(D, q.dtype, S,
+                                     reducible=dq_reducible(q, k, groups is not None))
     else:
         tiles.check(D, q.element_size(), geometry is not None)
     if dlse is not None:
@@ -132,21 +135,26 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
         pad = max(tiles.dkdv_block_m, tiles.dq_block_m, tiles.delta_rows)
         lse2, delta, s_pad = _stats(dout, out, lse, dlse, tiles.delta_rows, pad)
         tables = None if geometry is None else rotation_table(geometry)
+        # dk turned back in the dK/dV kernel's epilogue where its tiles hold the angles, else
+        # by a Geo-RoPE pass after it
+        dkdv_tables = tables if tiles.dkdv_holds_angles(D, q.element_size()) else None
         meta = dict(WARP_SPECIALIZE=tiles.kernel == "ws", CONSUMER_REGS=tiles.consumer_regs,
-                    PRODUCER_REGS=tiles.producer_regs, HAS_ROPE=geometry is not None,
+                    PRODUCER_REGS=tiles.producer_regs,
                     INTERLEAVED=geometry is None or geometry[5], KV_GROUP=H // H_kv,
                     HAS_MASK=groups is not None, maxnreg=tiles.maxnreg)
 
-        def args(rows: int, cols: int, rows_are_keys: bool):
-            """The kernels' arguments after the token descriptors, and their meta-parameters."""
+        def args(rows: int, cols: int, rows_are_keys: bool, angles):
+            """The kernels' arguments after the token descriptors, and their meta-parameters
+            (``angles``: the rotation tables the kernel turns its gradient back by, or None)."""
             (table, blocks, group_l, G, stride_mb, stride_mapb), span = _mask_args(
                 groups, S, rows, cols, rows_are_keys)
-            return (*table_descriptors(tables, rows // tiles.parts), lse2, delta, table,
+            return (*table_descriptors(angles, rows // tiles.parts), lse2, delta, table,
                     blocks, S, s_pad, group_l, G, stride_mb, stride_mapb,
-                    softmax_scale * LOG2E, softmax_scale), dict(meta, SPAN=span)
+                    softmax_scale * LOG2E, softmax_scale), dict(meta, SPAN=span,
+                                                                HAS_ROPE=angles is not None)
 
         m, n = tiles.dkdv_block_m, tiles.dkdv_block_n // tiles.parts
-        rest, kw = args(tiles.dkdv_block_n, tiles.dkdv_block_m, True)
+        rest, kw = args(tiles.dkdv_block_n, tiles.dkdv_block_m, True, dkdv_tables)
         dq_sum = _dq_sum(tiles, q, k, groups)
         attention_bwd_dkdv_kernel[(cdiv(S, tiles.dkdv_block_n), H_kv, B)](
             *(token_descriptor(x, n) for x in (k, v, dk, dv)),
@@ -154,10 +162,12 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
             None if dq_sum is None else token_descriptor(dq_sum, m, tiles.dq_reduce_cols(D)),
             *rest, STAGES=tiles.dkdv_stages, DQ_REDUCE=dq_sum is not None,
             DQ_SPLIT=dq_sum is not None and tiles.dq_split, num_warps=tiles.dkdv_warps, **kw)
+        if geometry is not None and dkdv_tables is None:
+            geo_rope_forward(dk, None, *geometry, True, in_place=True)
         if dq_sum is not None:
             return _dq_of_sum(dq, dq_sum, geometry), dk, dv
         m, n = tiles.dq_block_m // tiles.parts, tiles.dq_block_n
-        rest, kw = args(tiles.dq_block_m, tiles.dq_block_n, False)
+        rest, kw = args(tiles.dq_block_m, tiles.dq_block_n, False, tables)
         attention_bwd_dq_kernel[(cdiv(S, tiles.dq_block_m), H, B)](
             *(token_descriptor(x, m) for x in (q, dout, dq)),
             token_descriptor(k, n), token_descriptor(v, n), *rest,

@@ -1,7 +1,8 @@
 """What the two Gluon attention backward kernels (``.backward``) share: the walk of a program's
 streamed blocks, the TMA ring that carries them, the row statistics and the epilogue store;
 and the dK/dV kernel's optional dQ reduction (``reduction_smem``, ``ds_store``, ``dq_issue``,
-``dq_add``, ``part_reduction``; split between the parts: ``split_store``, ``split_dq``).
+``dq_add``, ``part_reduction``; split between the parts: ``split_store``, ``split_dq``,
+``split_tail``).
 
 A program owns resident rows (keys in dK/dV, queries in dQ) and streams a list of blocks of the
 other axis, its walk, through a ring of ``STAGES`` slots: item ``t`` of the walk sits in slot
@@ -20,13 +21,15 @@ from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import (fence_async_shared, mbarrier, tma,
                                                               warpgroup_mma, warpgroup_mma_wait)
 
+from .backward_tiles import DQ_SPLIT_BUFFERS
 from .masks import listed_block, listed_counts
 from .rotation import rotate_values
 from .tile_ops import box_tile, mma_layout, tma_reduce_add
 
 __all__ = ["walk_of", "walk_block", "walk_item", "load_block", "feed", "release", "stats_rows",
-           "stats_cols", "next_stats", "grads_out", "ds_store", "dq_issue", "dq_add", "split_store",
-           "split_dq", "reduction_smem", "part_reduction", "allocate"]
+           "stats_cols", "next_stats", "grads_out", "ds_store", "dq_issue", "dq_add",
+           "split_store", "split_dq", "split_meet", "split_tail", "SPLIT_BUFFERS",
+           "reduction_smem", "part_reduction", "allocate"]
 
 
 @gluon.constexpr_function
@@ -218,51 +221,83 @@ def dq_add(dq, red, b, j, n: gl.constexpr):
     tma_reduce_add(red[2], [b, j * BLOCK_M, red[3], n * CHUNK], dq_box)
 
 
+SPLIT_BUFFERS = gl.constexpr(DQ_SPLIT_BUFFERS)
+
+
 @gluon.jit
 def split_store(ds_t, red, t, PART: gl.constexpr):
-    """The split dQ reduction's ``ds_store`` (``red``: ``(dS^T tiles [2 * PARTS, keys,
-    queries], dQ box, dQ descriptor, h, c, K boxes, barrier)``): dS^T of item ``t`` into
-    part ``PART``'s tile of buffer ``t % 2``, then its arrival on the parts' barrier."""
+    """The split dQ reduction's ``ds_store`` (``red``: ``(dS^T tiles [SPLIT_BUFFERS * PARTS,
+    keys, queries], dQ box, dQ descriptor, h, c, K boxes, barriers [SPLIT_BUFFERS])``): once
+    every part stored item ``t - 1``'s (barrier ``(t - 1) % SPLIT_BUFFERS``), dS^T of item
+    ``t`` into part ``PART``'s tile of buffer ``t % SPLIT_BUFFERS``, then this part's arrival
+    on that buffer's barrier. The buffer's previous tiles (item ``t - 3``) were last read in
+    step ``t - 2``, which every part finished before storing item ``t - 1``; likewise that
+    barrier's previous phase (item ``t - 3``) is complete."""
     PARTS: gl.constexpr = red[5].shape[0]
-    ds_store(ds_t, red[0].index((t % 2) * PARTS + PART))
-    mbarrier.arrive(red[6], count=1)
+    split_meet(red, t - 1)
+    ds_store(ds_t, red[0].index((t % SPLIT_BUFFERS) * PARTS + PART))
+    mbarrier.arrive(red[6].index(t % SPLIT_BUFFERS), count=1)
 
 
 @gluon.jit
 def split_dq(red, t, PART: gl.constexpr):
-    """Part ``PART``'s columns of ``dS K`` for item ``t`` over every part's keys, once all parts
-    stored their dS^T (phase ``t % 2`` of the barrier); float32 ``[queries, D / PARTS]``.
-    Buffer ``t % 2`` is written again at item ``t + 2``, after every part has passed this
-    wait at ``t + 1``, which each does only once its product of ``t`` completed."""
+    """Issue part ``PART``'s columns of ``dS K`` for item ``t`` over every part's keys (async;
+    float32 ``[queries, D / PARTS]``, one wgmma per part), from buffer ``t % SPLIT_BUFFERS``
+    that ``split_store`` filled: the caller has passed that barrier's phase (in its
+    ``split_store`` of item ``t + 1``, or ``split_meet``). ``t = -1`` (before the first item)
+    reads a buffer not yet written; its caller drops the product."""
     tiles = red[0]
     k_boxes = red[5]
     PARTS: gl.constexpr = k_boxes.shape[0]
     COLS: gl.constexpr = tiles.shape[2]
     CHUNK: gl.constexpr = red[1].shape[3]
-    mbarrier.wait(red[6], t & 1)
+    buf = (t + SPLIT_BUFFERS) % SPLIT_BUFFERS  # t = -1 too
     dq = gl.zeros([COLS, CHUNK], gl.float32, mma_layout(gl.num_warps(), CHUNK))
     for p in gl.static_range(PARTS):
-        dq = warpgroup_mma(tiles.index((t % 2) * PARTS + p).permute((1, 0)),
+        dq = warpgroup_mma(tiles.index(buf * PARTS + p).permute((1, 0)),
                            box_tile(k_boxes.index(p)).slice(PART * CHUNK, CHUNK, dim=1), dq,
                            use_acc=p > 0, is_async=True)
-    return warpgroup_mma_wait(0, deps=[dq])
+    return dq
+
+
+@gluon.jit
+def split_meet(red, t):
+    """Wait until every part arrived on barrier ``t % SPLIT_BUFFERS`` for item ``t``; for
+    ``t = -1`` at once (parity 1 of a fresh barrier: its phase before the first counts as
+    complete), so the first step waits without a branch."""
+    use = (t + SPLIT_BUFFERS) // SPLIT_BUFFERS - 1  # t // SPLIT_BUFFERS, rounded down
+    mbarrier.wait(red[6].index((t + SPLIT_BUFFERS) % SPLIT_BUFFERS), use & 1)
+
+
+@gluon.jit
+def split_tail(red, b, n_items, PART: gl.constexpr):
+    """After a part's last step: its product of the last item (``n_items - 1``, once every part
+    stored it) added into dQ, then every part's arrival for item ``n_items`` (never stored), so
+    that no part's epilogue overwrites its K box while another part's last product reads it."""
+    last = n_items - 1
+    split_meet(red, last)
+    dq = warpgroup_mma_wait(0, deps=[split_dq(red, last, PART)])
+    dq_add(dq, red, b, last, PART)
+    mbarrier.arrive(red[6].index(n_items % SPLIT_BUFFERS), count=1)
+    split_meet(red, n_items)
 
 
 @gluon.jit
 def reduction_smem(res_descs, descs, dq_desc, PARTS: gl.constexpr, SPLIT: gl.constexpr):
     """The dK/dV kernel's shared memory for the dQ reduction: dS^T tiles (``[PARTS, keys,
-    queries]``; split: two buffers of them), a float32 dQ box per part, and with ``SPLIT``
-    the parts' barrier (one arrival per part)."""
+    queries]``; split: ``SPLIT_BUFFERS`` buffers of them), a float32 dQ box per part, and with
+    ``SPLIT`` a barrier per buffer (one arrival per part)."""
     ROWS: gl.constexpr = res_descs[0].block_type.shape[1]
     COLS: gl.constexpr = descs[0].block_type.shape[1]
     dtype: gl.constexpr = descs[0].dtype
-    tiles = gl.allocate_shared_memory(dtype, [(2 if SPLIT else 1) * PARTS, ROWS, COLS],
-                                      ds_layout(ROWS, COLS, dtype))
+    tiles = gl.allocate_shared_memory(dtype, [(SPLIT_BUFFERS if SPLIT else 1) * PARTS, ROWS,
+                                              COLS], ds_layout(ROWS, COLS, dtype))
     boxes = gl.allocate_shared_memory(gl.float32, [PARTS] + dq_desc.block_type.shape,
                                       dq_desc.layout)
     if SPLIT:
-        meet = gl.allocate_shared_memory(gl.int64, [1], mbarrier.MBarrierLayout())
-        mbarrier.init(meet, count=PARTS)
+        meet = gl.allocate_shared_memory(gl.int64, [SPLIT_BUFFERS, 1], mbarrier.MBarrierLayout())
+        for i in gl.static_range(SPLIT_BUFFERS):
+            mbarrier.init(meet.index(i), count=PARTS)
         smem = (tiles, boxes, meet)
     else:
         smem = (tiles, boxes)

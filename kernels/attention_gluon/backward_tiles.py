@@ -28,11 +28,12 @@ Constraints the numbers follow (sm_90: 227 KiB of shared memory and 64 K registe
   is a power of two from 16; a TMA box has at most 256 rows.
 - Shared memory: the dK/dV kernel holds K and V (``dkdv_block_n`` rows each) and
   ``dkdv_stages`` Q and dO boxes (``dkdv_block_m`` rows each), with ``dq_reduce`` a dS^T tile
-  and a float32 dQ box of ``DQ_REDUCE_COLS`` columns per part (``dq_split``: two buffers of
-  the dS^T tiles, boxes of D / 2 columns); the dQ kernel holds Q and dO
-  (``dq_block_m`` rows each) and ``dq_stages`` K and V boxes (``dq_block_n`` rows each). With
-  Geo-RoPE each also holds its resident rows' cosines and sines, ``D / 2`` float32 each per
-  row (the epilogue's angles). The rings keep their slots on short sequences (slots past the
+  and a float32 dQ box of ``DQ_REDUCE_COLS`` columns per part (``dq_split``:
+  ``DQ_SPLIT_BUFFERS`` buffers of the dS^T tiles, boxes of D / 2 columns); the dQ kernel holds
+  Q and dO (``dq_block_m`` rows each) and ``dq_stages`` K and V boxes (``dq_block_n`` rows
+  each). With Geo-RoPE each also holds its resident rows' cosines and sines, ``D / 2`` float32
+  each per row (the epilogue's angles; the dK/dV kernel only where they fit,
+  ``dkdv_holds_angles``). The rings keep their slots on short sequences (slots past the
   last block stay unused): the register file already holds one program per multiprocessor.
 """
 from __future__ import annotations
@@ -44,10 +45,15 @@ import torch
 
 from .tiles import REGISTERS, ROWS_PER_WARPGROUP, SMEM, maxnreg, register_split
 
-__all__ = ["GluonBackwardTiles", "gluon_backward_tiles", "BACKWARD_KERNELS", "DQ_REDUCE_COLS"]
+__all__ = ["GluonBackwardTiles", "gluon_backward_tiles", "dq_reducible", "BACKWARD_KERNELS",
+           "DQ_REDUCE_COLS", "DQ_SPLIT_BUFFERS"]
 
 BACKWARD_KERNELS = ("ws", "pipelined")
 DQ_REDUCE_COLS = 64      # dQ columns per TMA reduction of the dK/dV kernel (module docstring)
+# dq_split: buffers of the parts' dS^T tiles. Item t's are read by every part in step t + 1
+# (beside item t + 1's dK and dV), so a part may run a step ahead of the other; with three it
+# writes item t + 1's while the other part still reads item t - 1's.
+DQ_SPLIT_BUFFERS = 3
 
 _MAX_WARPS = 8           # 255 registers per thread at most (64 K per block / 256 threads)
 
@@ -77,8 +83,9 @@ class GluonBackwardTiles:
     # ``torch.use_deterministic_algorithms`` the launcher runs the dQ kernel instead)
     dq_reduce: bool = False
     # with dq_reduce: each part sums half of dQ's columns over both parts' keys (their dS^T
-    # tiles side by side in shared memory, double-buffered, the parts meeting at a barrier
-    # each step), one TMA reduction per part and step instead of D / DQ_REDUCE_COLS
+    # tiles side by side in shared memory, DQ_SPLIT_BUFFERS buffers, each item's product one
+    # step late, so the parts wait on each other only a step apart), one TMA reduction per
+    # part and step instead of D / DQ_REDUCE_COLS
     dq_split: bool = False
 
     @property
@@ -111,19 +118,21 @@ class GluonBackwardTiles:
         tiles = 2 * (self.dkdv_block_n + self.dkdv_stages * self.dkdv_block_m) * D * itemsize
         tiles += _angle_bytes(self.dkdv_block_n, D, rope)
         if self.dq_reduce:
-            ds_buffers = 2 if self.dq_split else 1
+            ds_buffers = DQ_SPLIT_BUFFERS if self.dq_split else 1
             tiles += self.dkdv_block_m * (ds_buffers * self.dkdv_block_n * itemsize
                                           + self.parts * self.dq_reduce_cols(D) * 4)
         return tiles
 
     def reduces_dq(self, q: torch.Tensor, k: torch.Tensor, masked: bool) -> bool:
-        """Whether the dK/dV kernel sums dQ by TMA reduction for q ``(B, S, H, D)`` and k
-        ``(B, S, H_kv, D)``: ``dq_reduce``, full attention (not ``masked``) with q's heads, and
-        not under ``torch.use_deterministic_algorithms`` (the reduction's order of adds is not
-        fixed); else the dQ kernel runs. Geo-RoPE does not count: the sum's cast turns it
-        back."""
-        return (self.dq_reduce and not masked and k.shape[2] == q.shape[2]
-                and not torch.are_deterministic_algorithms_enabled())
+        """Whether the dK/dV kernel sums dQ by TMA reduction for q and k: ``dq_reduce`` and
+        ``dq_reducible(q, k, masked)``; else the dQ kernel runs."""
+        return self.dq_reduce and dq_reducible(q, k, masked)
+
+    def dkdv_holds_angles(self, D: int, itemsize: int) -> bool:
+        """Whether the dK/dV kernel's tiles leave room for its keys' Geo-RoPE angles, so that
+        its epilogue turns dK back; where they do not (the split dQ reduction at D 128), a
+        Geo-RoPE pass over dk follows the kernel."""
+        return self.dkdv_smem_bytes(D, itemsize, rope=True) <= SMEM
 
     def dq_reduce_cols(self, D: int) -> int:
         """Columns of each float32 dQ box the dQ reduction adds: a part's half of D with
@@ -153,39 +162,50 @@ class GluonBackwardTiles:
             used = (self.producer_regs + self.parts * self.consumer_regs) * 128
             assert used <= REGISTERS, self
         assert min(self.dkdv_stages, self.dq_stages) >= 1, self
-        assert self.dkdv_smem_bytes(D, itemsize, rope) <= SMEM, self
+        assert self.dkdv_smem_bytes(D, itemsize, rope and self.dkdv_holds_angles(D, itemsize)
+                                    ) <= SMEM, self
         assert self.dq_smem_bytes(D, itemsize, rope) <= SMEM, self
 
 
+def dq_reducible(q: torch.Tensor, k: torch.Tensor, masked: bool) -> bool:
+    """Whether a call's dQ may be summed by the dK/dV kernel's TMA reduction, for q ``(B, S, H,
+    D)`` and k ``(B, S, H_kv, D)``: full attention (not ``masked``) with q's heads, not under
+    ``torch.use_deterministic_algorithms`` (the reduction's order of adds is not fixed).
+    Geo-RoPE does not count: the sum's cast turns it back."""
+    return (not masked and k.shape[2] == q.shape[2]
+            and not torch.are_deterministic_algorithms_enabled())
+
+
 @functools.lru_cache(maxsize=256)
-def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws"
-                         ) -> GluonBackwardTiles:
+def gluon_backward_tiles(D: int, dtype: torch.dtype, S: int, kernel: str = "ws",
+                         reducible: bool = True) -> GluonBackwardTiles:
     """The tiles for heads of width ``D`` (64 or 128), ``dtype`` tokens (bfloat16 or float16),
-    sequences of ``S`` tokens (no choice depends on it: the rings keep their slots) and
-    ``kernel`` (``BACKWARD_KERNELS``), with a group mask or without.
+    sequences of ``S`` tokens (no choice depends on it: the rings keep their slots),
+    ``kernel`` (``BACKWARD_KERNELS``), for calls whose dQ the dK/dV kernel may sum
+    (``reducible``: ``dq_reducible``) or not (group masks, GQA, deterministic).
 
     dK/dV: 128 keys per program (two warpgroups share each Q/dO tile), 64 queries per step
     (registers; under a mask at D 128 the walk's loop state spills a few scalars, measured
-    faster on sm_90 than 32 queries per step without spills). dQ: 128 queries per program, 64
-    keys per step at D 128 (128 spill there when S is not a multiple of 16) and 128 at D 64.
-    Both rings: 3 slots for ws at D 128 (measured faster than 2 on sm_90 at B 8, H 40, S 3600;
-    160 KiB of shared memory per kernel), else 2. ``dq_reduce`` for ws at D 64, with 3 dK/dV
-    slots: dQ summed in the dK/dV kernel measured faster than the dQ kernel on sm_90 at B 16,
-    H 16, S 3072 (``benchmarks/tune_attention_gluon_backward.py``); the launcher runs the dQ
-    kernel where the reduction does not apply. At D 128 the reduction is an option the tune
-    tool times (its dK/dV kernel keeps a few registers of loop state in local memory on
-    sm_90), not the default, and only without Geo-RoPE (its tiles leave no room for the
-    angles).
+    faster on sm_90 than 32 queries per step without spills). ws, ``reducible``: dQ summed in
+    the dK/dV kernel, split between the parts (``dq_split``), with 2 dK/dV slots (at D 128 the
+    split's dS^T buffers leave no room for a third, nor for Geo-RoPE's angles: a pass turns dk
+    back); measured faster on sm_90 than the dQ kernel and than the reduction in column chunks
+    at B 8, H 40, S 3600, D 128 and B 16, H 16, S 3072, D 64, and at D 64 than 3 slots
+    (``benchmarks/tune_attention_gluon_backward.py``). Else the dQ kernel: 128 queries per
+    program, 64 keys per step at D 128 (128 spill there when S is not a multiple of 16) and
+    128 at D 64; both rings with 3 slots for ws at D 128 (measured faster than 2 on sm_90 at
+    B 8, H 40, S 3600; 160 KiB of shared memory per kernel), else 2.
     """
     assert D in (64, 128) and dtype in (torch.float16, torch.bfloat16), (D, dtype)
     assert kernel in BACKWARD_KERNELS, kernel
     dq_n = 64 if D == 128 else 128
     stages = 3 if kernel == "ws" and D == 128 else 2
-    reduce = kernel == "ws" and D == 64
+    split = kernel == "ws" and reducible
     producer, consumer = register_split(2)
     tiles = GluonBackwardTiles(
         kernel=kernel, dkdv_block_n=128, dkdv_block_m=64,
-        dkdv_stages=3 if reduce else stages, dq_block_m=128, dq_block_n=dq_n, dq_stages=stages,
-        delta_rows=64, producer_regs=producer, consumer_regs=consumer, dq_reduce=reduce)
+        dkdv_stages=2 if split else stages, dq_block_m=128, dq_block_n=dq_n, dq_stages=stages,
+        delta_rows=64, producer_regs=producer, consumer_regs=consumer, dq_reduce=split,
+        dq_split=split)
     tiles.check(D, dtype.itemsize, rope=True)
     return tiles
