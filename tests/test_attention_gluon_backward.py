@@ -202,12 +202,14 @@ def test_gluon_backward_geo_rope_matches_the_rotation_pass():
         assert (a.float() - b.float()).abs().max().item() <= tol, name
 
 
-# Other tiles: ring depths 1 and 3 (slot reuse and barrier phases wrapping many times),
-# narrower steps (more blocks per loop).
+# Other tiles: ring depths 1 and 3 (slot reuse and barrier phases wrapping many times; 3 with
+# the dQ kernel: the split reduction's buffers leave no room for them at D 128), narrower
+# steps (more blocks per loop).
+DQ_KERNEL = dict(dq_reduce=False, dq_split=False)
 VARIANTS = {
     "stages1": dict(dkdv_stages=1, dq_stages=1),
-    "stages3": dict(dkdv_stages=3, dq_stages=3),
-    "narrow": dict(dkdv_block_m=32, dq_block_n=64, dq_reduce=False),
+    "stages3": dict(dkdv_stages=3, dq_stages=3, **DQ_KERNEL),
+    "narrow": dict(dkdv_block_m=32, dq_block_n=64, **DQ_KERNEL),
 }
 
 
@@ -329,7 +331,7 @@ def test_gluon_backward_dq_reduce_yields_to_deterministic_mode():
     q, k, v, dout = _tokens(B, S, H, D, torch.bfloat16)
     out, lse = _attention(q, k, v, D ** -0.5, upcast=True)
     out, lse = out.to(q.dtype).contiguous(), lse.float().contiguous()
-    want = _backward(dout, q, k, v, out, lse, D ** -0.5, dq_reduce=False)
+    want = _backward(dout, q, k, v, out, lse, D ** -0.5, **DQ_KERNEL)
     with deterministic_algorithms(True):
         runs = [_backward(dout, q, k, v, out, lse, D ** -0.5, dq_reduce=True) for _ in range(2)]
     for got in runs:

@@ -90,9 +90,8 @@ def _dkdv_step(t, g, i, j, k, v, dk, dv, lse2, delta, qk_scale, stats, io, b, wa
     barriers)``: the previous item's product, issued beside this one's dK and dV."""
     DQ_REDUCE: gl.constexpr = len(red) > 0
     SPLIT: gl.constexpr = len(red) == 7
-    # dQ in one column chunk (D 64): issued beside dK and dV; in several (D 128), whose
-    # accumulator would not fit beside dK, dV and the operands: after them; split: the
-    # previous item's beside dK and dV
+    # dQ in one column chunk (D 64): issued beside dK and dV; in several (D 128: registers)
+    # after them; split: the previous item's beside dK and dV
     CHUNKS: gl.constexpr = k.shape[1] // red[1].shape[3] if DQ_REDUCE else 0
     EARLY_DQ: gl.constexpr = CHUNKS == 1 and not SPLIT
     LATE_DQ: gl.constexpr = DQ_REDUCE and not EARLY_DQ and not SPLIT

@@ -84,6 +84,32 @@ def _dq_of_sum(dq: torch.Tensor, dq_sum: torch.Tensor, geometry) -> torch.Tensor
     return geo_rope_forward(dq_sum, None, *geometry, True, out_dtype=dq.dtype)[0]
 
 
+def _tiles_for(tiles: GluonBackwardTiles | None, q, k, geometry, groups) -> GluonBackwardTiles:
+    """``tiles`` checked for the call (with Geo-RoPE's angles where ``geometry``), or the
+    policy's: for a call whose dQ may be summed (``dq_reducible``) or not."""
+    D = q.shape[-1]
+    if tiles is None:
+        return gluon_backward_tiles(D, q.dtype, q.shape[1],
+                                    reducible=dq_reducible(q, k, groups is not None))
+    tiles.check(D, q.element_size(), geometry is not None)
+    return tiles
+
+
+def _angle_tables(tiles: GluonBackwardTiles, q, geometry, reduces: bool):
+    """The rotation tables (``.geometry.rotation_table``) by which the dK/dV and the dQ kernel
+    turn dk and dq back in their epilogues, each None where it does not: without geometry; the
+    dK/dV kernel where its tiles leave no room for the angles (a Geo-RoPE pass over dk follows
+    it); the dQ kernel where the dK/dV kernel sums dQ (``reduces``: the sum's cast turns it
+    back)."""
+    if geometry is None:
+        return None, None
+    dkdv = tiles.dkdv_holds_angles(q.shape[-1], q.element_size())
+    if not dkdv and reduces:
+        return None, None
+    tables = rotation_table(geometry)
+    return (tables if dkdv else None), (None if reduces else tables)
+
+
 def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tensor,
                              v: torch.Tensor, out: torch.Tensor, lse: torch.Tensor,
                              softmax_scale: float, dlse: torch.Tensor | None = None,
@@ -117,27 +143,19 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
         dtype.
     """
     _check(dout, q, k, v, out, lse, softmax_scale, dlse, geometry, groups)
-    B, S, H, D = q.shape
-    H_kv = k.shape[2]
+    (B, S, H, D), H_kv = q.shape, k.shape[2]
     dq = torch.empty((B, S, H, D), dtype=q.dtype, device=q.device)
     dk, dv = (torch.empty((B, S, H_kv, D), dtype=q.dtype, device=q.device) for _ in range(2))
     if B * S * H == 0:
         return dq, dk, dv
     assert all(tma_addressable(x) for x in (dout, q, k, v, out)), "not TMA-addressable"
-    if tiles is None:
-        tiles = gluon_backward_tiles(D, q.dtype, S,
-                                     reducible=dq_reducible(q, k, groups is not None))
-    else:
-        tiles.check(D, q.element_size(), geometry is not None)
-    if dlse is not None:
-        dlse = dlse.to(torch.float32).contiguous()
+    tiles = _tiles_for(tiles, q, k, geometry, groups)
+    dlse = None if dlse is None else dlse.to(torch.float32).contiguous()
     with device_guard(q):
         pad = max(tiles.dkdv_block_m, tiles.dq_block_m, tiles.delta_rows)
         lse2, delta, s_pad = _stats(dout, out, lse, dlse, tiles.delta_rows, pad)
-        tables = None if geometry is None else rotation_table(geometry)
-        # dk turned back in the dK/dV kernel's epilogue where its tiles hold the angles, else
-        # by a Geo-RoPE pass after it
-        dkdv_tables = tables if tiles.dkdv_holds_angles(D, q.element_size()) else None
+        dq_sum = _dq_sum(tiles, q, k, groups)
+        dkdv_tables, dq_tables = _angle_tables(tiles, q, geometry, dq_sum is not None)
         meta = dict(WARP_SPECIALIZE=tiles.kernel == "ws", CONSUMER_REGS=tiles.consumer_regs,
                     PRODUCER_REGS=tiles.producer_regs,
                     INTERLEAVED=geometry is None or geometry[5], KV_GROUP=H // H_kv,
@@ -155,7 +173,6 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
 
         m, n = tiles.dkdv_block_m, tiles.dkdv_block_n // tiles.parts
         rest, kw = args(tiles.dkdv_block_n, tiles.dkdv_block_m, True, dkdv_tables)
-        dq_sum = _dq_sum(tiles, q, k, groups)
         attention_bwd_dkdv_kernel[(cdiv(S, tiles.dkdv_block_n), H_kv, B)](
             *(token_descriptor(x, n) for x in (k, v, dk, dv)),
             token_descriptor(q, m), token_descriptor(dout, m),
@@ -167,7 +184,7 @@ def gluon_attention_backward(dout: torch.Tensor, q: torch.Tensor, k: torch.Tenso
         if dq_sum is not None:
             return _dq_of_sum(dq, dq_sum, geometry), dk, dv
         m, n = tiles.dq_block_m // tiles.parts, tiles.dq_block_n
-        rest, kw = args(tiles.dq_block_m, tiles.dq_block_n, False, tables)
+        rest, kw = args(tiles.dq_block_m, tiles.dq_block_n, False, dq_tables)
         attention_bwd_dq_kernel[(cdiv(S, tiles.dq_block_m), H, B)](
             *(token_descriptor(x, m) for x in (q, dout, dq)),
             token_descriptor(k, n), token_descriptor(v, n), *rest,
