@@ -10,11 +10,12 @@ warp-specialised and single-partition modes with a few tile variants of
 backward through autograd, as medians (``benchmarks.harness.time_ms``); each row's largest
 difference of dq, dk and dv to the Triton backward's, relative to its largest value (a broken
 tile shows there). With Geo-RoPE (3 views, q and k given rotated): the warp-specialised
-backward turning dq and dk back itself (in its epilogues; with the dQ reduction, dk in the
-epilogue and the float32 dQ sum as it is cast), with the default tiles and with the other
-choice of the dQ reduction, and the single-partition mode at 64 rows per program (two programs
-per multiprocessor), against the plain one followed by the Geo-RoPE kernel's inverse rotation
-in place (the difference is to the latter).
+backward turning dq and dk back itself (with the dQ reduction the float32 dQ sum as it is cast,
+dk in the epilogue or, where the angles do not fit, by a Geo-RoPE pass over dk; with the dQ
+kernel both in the epilogues), with the default tiles and with the dQ kernel's, and the
+single-partition mode at 64 rows per program (two programs per multiprocessor), against the
+plain one followed by the Geo-RoPE kernel's inverse rotation in place (the difference is to
+the latter).
 ``--rounds N`` times the rows in turn N times over, each keeping its fastest round (a clock or
 thermal drift over the run then reaches every row alike), ``--only TEXT`` keeps the rows whose
 names contain a TEXT (and the Triton and cuDNN rows), ``--skip TEXT`` drops those.
@@ -115,11 +116,10 @@ def geo_rope_backwards(q, k, v, dout, out, lse, scale):
 
 def _geo_rope_rows(q, k, v, dout, out, lse, scale, keep):
     """``{name: (fn, difference text)}`` of the rows whose names ``keep`` accepts: the
-    Geo-RoPE backward turning dq and dk back itself (the epilogues; with the dQ reduction, dk's
-    epilogue and the dQ sum's cast) with the default tiles, with the other choice of
-    ``dq_reduce`` and with the single-partition tiles of ``PIPELINED_VARIANTS`` (each where it
-    fits beside the angles), and the default one followed by a Geo-RoPE pass (the difference
-    is to it)."""
+    Geo-RoPE backward turning dq and dk back itself (module docstring) with the default tiles,
+    with the dQ kernel's (``reducible=False``) and with the single-partition tiles of
+    ``PIPELINED_VARIANTS`` (each where it fits), and the default one followed by a Geo-RoPE
+    pass (the difference is to it)."""
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
     epilogue, rotation_pass = geo_rope_backwards(q, k, v, dout, out, lse, scale)
