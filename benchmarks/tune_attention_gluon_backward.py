@@ -39,9 +39,9 @@ from paiworld.kernels.attention.tiles import attention_tiles
 # name -> fields of the default ``GluonBackwardTiles`` replaced (``dataclasses.replace``).
 # ws: the default sums dQ in the dK/dV kernel, split between the parts (2 slots); against it
 # the split with 3 slots (D 64 only: at D 128 it does not fit), the reduction in column chunks
-# (one per step at D 64, two at D 128; 3 slots at D 64, 2 at D 128, where its sm_90 compile
-# spills a few registers of loop state), and the dQ kernel (3 slots at D 128, 2 at D 64), with
-# 64 or 128 keys per step. "pipelined" (one partition) runs the dQ kernel.
+# (one per step at D 64, two at D 128) with 2 and 3 slots, and the dQ kernel with its own
+# slots (3 at D 128, 2 at D 64) and with 2. "pipelined" (one partition) runs the dQ kernel.
+# A variant whose tiles equal an earlier row's of its mode is not timed again.
 VARIANTS = {"ws": {"": {}, " 3 stages": {"dkdv_stages": 3},
                    " dq chunks": {"dq_split": False},
                    " dq chunks 3 stages": {"dq_split": False, "dkdv_stages": 3}},
@@ -62,17 +62,22 @@ SHAPES = ((8, 3600, 40, 128), (16, 3072, 16, 64))
 
 
 def _variants(D: int, dtype: torch.dtype, S: int):
-    """``(mode, name, base tiles, fields)`` of every plain row at head dim ``D``."""
+    """``(mode + name, tiles)`` of every plain row at head dim ``D``, each distinct tile set
+    once (the first name that gives it)."""
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
-    rows = [("ws", name, gluon_backward_tiles(D, dtype, S), fields)
-            for name, fields in VARIANTS["ws"].items()]
-    rows += [("ws", name, gluon_backward_tiles(D, dtype, S, reducible=False), fields)
-             for name, fields in DQ_KERNEL_VARIANTS.items()]
+    dq_kernel = gluon_backward_tiles(D, dtype, S, reducible=False)
     pipelined = gluon_backward_tiles(D, dtype, S, "pipelined")
-    rows += [("pipelined", name, pipelined, fields)
-             for name, fields in {**VARIANTS["pipelined"], **PIPELINED_VARIANTS}.items()]
-    return rows
+    named = [("ws" + name, dataclasses.replace(gluon_backward_tiles(D, dtype, S), **fields))
+             for name, fields in VARIANTS["ws"].items()]
+    named += [("ws" + name, dataclasses.replace(dq_kernel, **fields))
+              for name, fields in DQ_KERNEL_VARIANTS.items()]
+    named += [("pipelined" + name, dataclasses.replace(pipelined, **fields))
+              for name, fields in {**VARIANTS["pipelined"], **PIPELINED_VARIANTS}.items()]
+    rows = {}  # tiles -> the first name
+    for name, tiles in named:
+        rows.setdefault(tiles, name)
+    return [(name, tiles) for tiles, name in rows.items()]
 
 
 def _versus(got, want, against: str) -> str:
@@ -197,14 +202,13 @@ def main(argv=None) -> None:
         want = triton_bwd()
         rows = {"triton": (triton_bwd, _versus(want, want, "triton")),
                 "cudnn": (_cudnn_backward(q, k, v, dout, scale), "")}
-        for mode, name, base, fields in _variants(D, q.dtype, S):
-            tiles = dataclasses.replace(base, **fields)
-            if not keep(mode + name) or not _fits(tiles, q, False, mode + name):
+        for name, tiles in _variants(D, q.dtype, S):
+            if not keep(name) or not _fits(tiles, q, False, name):
                 continue
 
             def gluon_bwd(tiles=tiles):
                 return gluon_attention_backward(dout, q, k, v, out, lse, scale, tiles=tiles)
-            rows[mode + name] = (gluon_bwd, _versus(gluon_bwd(), want, "triton"))
+            rows[name] = (gluon_bwd, _versus(gluon_bwd(), want, "triton"))
         rows.update(_geo_rope_rows(q, k, v, dout, out, lse, scale, keep))
         times = _fastest_rounds(rows, q.device, args.rounds)
         for name, (_, diff_text) in rows.items():

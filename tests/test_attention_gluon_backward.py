@@ -551,7 +551,7 @@ import dataclasses, os, torch
 import paiworld
 from benchmarks.ptxas_report import compile_only, log_usage, ptxas_log, serialised_wgmma
 from paiworld.kernels.attention_gluon.backward_launch import gluon_attention_backward
-from paiworld.kernels.attention_gluon.backward_tiles import dq_reducible, gluon_backward_tiles
+from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 bf16, fp16 = torch.bfloat16, torch.float16
 cases = [(m, d, s, 0, 1, 0, bf16) for m in ("ws", "pipelined") for d in (64, 128)
          for s in ((113, 3600) if m == "ws" else (3600,))]

@@ -251,7 +251,7 @@ def split_dq(red, t, PART: gl.constexpr):
     PARTS: gl.constexpr = k_boxes.shape[0]
     COLS: gl.constexpr = tiles.shape[2]
     CHUNK: gl.constexpr = red[1].shape[3]
-    buf = (t + SPLIT_BUFFERS) % SPLIT_BUFFERS  # t = -1 too
+    buf = _split_buffer(t)
     dq = gl.zeros([COLS, CHUNK], gl.float32, mma_layout(gl.num_warps(), CHUNK))
     for p in gl.static_range(PARTS):
         dq = warpgroup_mma(tiles.index(buf * PARTS + p).permute((1, 0)),
@@ -261,12 +261,18 @@ def split_dq(red, t, PART: gl.constexpr):
 
 
 @gluon.jit
+def _split_buffer(t):
+    """The buffer (and barrier) of item ``t``, ``t = -1`` included (``%`` truncates)."""
+    return (t + SPLIT_BUFFERS) % SPLIT_BUFFERS
+
+
+@gluon.jit
 def split_meet(red, t):
     """Wait until every part arrived on barrier ``t % SPLIT_BUFFERS`` for item ``t``; for
     ``t = -1`` at once (parity 1 of a fresh barrier: its phase before the first counts as
     complete), so the first step waits without a branch."""
     use = (t + SPLIT_BUFFERS) // SPLIT_BUFFERS - 1  # t // SPLIT_BUFFERS, rounded down
-    mbarrier.wait(red[6].index((t + SPLIT_BUFFERS) % SPLIT_BUFFERS), use & 1)
+    mbarrier.wait(red[6].index(_split_buffer(t)), use & 1)
 
 
 @gluon.jit
