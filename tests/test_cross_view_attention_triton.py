@@ -25,8 +25,8 @@ from paiworld.kernels.attention.tiles import attention_tiles
 from paiworld.kernels.geo_rope.launch import geo_rope_forward
 from paiworld.reference.cross_view_attention import token_mask
 from paiworld.ops._backends import attention_auto_backend
-from tests.utils import (DEVICE, assert_flash_close, deterministic_algorithms, poison_allocator,
-                         random_geometry)
+from tests.utils import (DEVICE, assert_flash_close, deterministic_algorithms, hopper_only,
+                         poison_allocator, random_geometry)
 
 cross_view_attention = functools.partial(ops.cross_view_attention, backend="triton")
 
@@ -549,7 +549,7 @@ def test_triton_kernel_parity_gpu_with_explicit_tiles(D, dtype):
 def test_auto_backend_rule(D, dtype, return_lse, masked, gqa, gluon, expected):
     """The rule on CUDA tensors (no GPU needed to ask it)."""
     choice = attention_auto_backend(torch.device("cuda"), dtype, D, return_lse=return_lse,
-                                    masked=masked, gqa=gqa, gluon_inference=gluon)
+                                    masked=masked, gqa=gqa, gluon=gluon)
     assert choice == expected, (D, dtype, return_lse, masked, gqa, gluon, choice)
 
 
@@ -585,6 +585,53 @@ def test_auto_without_gradients_compiles_into_one_graph():
         compiled = torch.compile(attend, fullgraph=True, backend="aot_eager")(q, k, v)
         eager = attend(q, k, v)
     assert torch.equal(compiled, eager), (compiled.float() - eager.float()).abs().max()
+
+
+@pytest.mark.gpu
+@hopper_only
+@pytest.mark.parametrize("D", [64, 128])
+@pytest.mark.parametrize("deterministic,expected", [(False, "triton"), (True, "sdpa")],
+                         ids=["default", "deterministic"])
+def test_auto_with_gradients_on_sm90(D, deterministic, expected):
+    """With gradients on sm_90, ``auto`` runs the triton backend (its Gluon kernels) where
+    their backward sums dQ in the dK/dV kernel, and Geo-RoPE + SDPA under
+    ``torch.use_deterministic_algorithms``: its out and dv equal that backend's bit for bit
+    (the two backends' differ at these inputs)."""
+    B, V, L, H = 1, 3, 100, 2
+    q, k, v = _tokens(B, V * L, H, D, torch.bfloat16)
+    rays, pose, _, _ = random_geometry(B, V * L, V, D)
+    dout = torch.randn_like(q)
+
+    def run(backend):
+        out = ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose,
+                                       backend=backend)
+        return out, torch.autograd.grad(out, v, dout)[0]
+    with deterministic_algorithms(deterministic):
+        got, want = run("auto"), run(expected)
+        other = run("sdpa" if expected == "triton" else "triton")
+    assert not torch.equal(want[0], other[0]), "the backends agree: the test cannot tell"
+    for name, a, b in zip(("out", "dv"), got, want):
+        assert torch.equal(a, b), (f"auto's {name} is not {expected}'s",
+                                   (a.float() - b.float()).abs().max())
+
+
+@pytest.mark.gpu
+def test_auto_with_gradients_compiles_into_one_graph():
+    """``auto``'s rule with gradients traces into one graph under
+    ``torch.compile(fullgraph=True)`` and gives the eager call's out and dv."""
+    B, V, L, H, D = 1, 3, 100, 2, 64
+    q, k, v = _tokens(B, V * L, H, D, torch.bfloat16)
+    rays, pose, _, _ = random_geometry(B, V * L, V, D)
+    dout = torch.randn_like(q)
+
+    def attend(q, k, v):
+        return ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose)
+    outs = []
+    for fn in (torch.compile(attend, fullgraph=True, backend="aot_eager"), attend):
+        out = fn(q, k, v)
+        outs.append((out, torch.autograd.grad(out, v, dout)[0]))
+    for name, a, b in zip(("out", "dv"), *outs):
+        assert torch.equal(a, b), (name, (a.float() - b.float()).abs().max())
 
 
 @pytest.mark.parametrize("geo", [False, True], ids=["plain", "geo-rope"])

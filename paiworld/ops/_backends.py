@@ -146,7 +146,7 @@ def default_backend(op: str, device: torch.device, dtype: torch.dtype) -> str:
 
 def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: int, *,
                            return_lse: bool, masked: bool = False, gqa: bool = False,
-                           gluon_inference: bool = False) -> str:
+                           gluon: bool = False) -> str:
     """What ``"auto"`` runs for ``cross_view_attention`` of tokens on ``device``.
 
     CUDA (Triton installed, 16/32-bit tokens): ``"triton"`` (the fused kernels) when
@@ -161,12 +161,11 @@ def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: i
     FlexAttention at the view and causal-frame masks of
     ``benchmarks/bench_attention_masks.py``); float32 masked tokens: the sdpa backend.
     ``gqa`` (k/v with fewer heads, no mask): SDPA
-    (``enable_gqa``), which measures faster than the fused kernel there. ``gluon_inference``
-    (no gradient is needed and the Gluon forward exists for the card, dtype and head dim:
-    ``cross_view_attention``): ``"triton"``, whose Geo-RoPE kernel + Gluon forward measures
-    faster than Geo-RoPE + cuDNN; with gradients ``"sdpa"``: Geo-RoPE + cuDNN measures faster
-    at D 128 on sm_90 and within a few percent at D 64, ahead on one card and behind on
-    another (``benchmarks/RESULTS.md``).
+    (``enable_gqa``), which measures faster than the fused kernel there. ``gluon`` (the
+    triton backend runs the call on its Gluon kernels: ``cross_view_attention`` asks, for an
+    sm_90 GPU and 16-bit heads of 64 or 128; with gradients only where the Gluon backward sums
+    dQ in its dK/dV kernel): ``"triton"``. With Geo-RoPE those kernels measure faster than
+    Geo-RoPE + cuDNN there, forward and forward+backward (``benchmarks/RESULTS.md``).
     """
     if device.type != "cuda" or _triton_problem(device) is not None or dtype == torch.float64:
         return "reference" if return_lse else "sdpa"
@@ -176,7 +175,7 @@ def attention_auto_backend(device: torch.device, dtype: torch.dtype, head_dim: i
         return "triton" if dtype in (torch.float16, torch.bfloat16) else "sdpa"
     if gqa:
         return "sdpa"
-    if gluon_inference:
+    if gluon:
         return "triton"
     if dtype in (torch.float16, torch.bfloat16) and head_dim <= _FUSED_MAX_HEAD_DIM:
         return "triton"

@@ -159,14 +159,18 @@ def cross_view_attention(
                      interleaved, softmax_scale, return_lse, groups)
 
 
-def _gluon_inference(q, k, v, geometry) -> bool:
-    """No gradient is needed and the Gluon forward of the triton backend exists for q's card,
-    dtype and head dim (``kernels/attention/gluon_route.py``: sm_90, 16-bit, D 64 or 128)."""
+def _gluon_serves(q, k, v, geometry) -> bool:
+    """The triton backend runs this unmasked call on its Gluon kernels
+    (``kernels/attention/gluon_route.py``): q on an sm_90 GPU, 16-bit heads of 64 or 128; when
+    a gradient is needed, the backward's dQ reduction too (k with q's heads, not under
+    ``torch.use_deterministic_algorithms``)."""
     if (q.device.type != "cuda" or torch.version.hip is not None or q.shape[-1] not in (64, 128)
             or q.dtype not in (torch.float16, torch.bfloat16)):
         return False
-    if torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad
-                                       for t in (q, k, v, *geometry)):
+    needs_grad = torch.is_grad_enabled() and any(
+        isinstance(t, torch.Tensor) and t.requires_grad for t in (q, k, v, *geometry))
+    if needs_grad and (k.shape[2] != q.shape[2]
+                       or torch.are_deterministic_algorithms_enabled()):
         return False
     # get_device_properties, not get_device_capability: torch.compile folds it to a constant.
     props = torch.cuda.get_device_properties(q.device)
@@ -182,7 +186,7 @@ def _dispatch(backend, q, k, v, num_views, geometry, interleaved, softmax_scale,
         backend = attention_auto_backend(q.device, q.dtype, q.shape[-1], return_lse=return_lse,
                                          masked=groups is not None,
                                          gqa=k.shape[2] != q.shape[2],
-                                         gluon_inference=_gluon_inference(q, k, v, geometry))
+                                         gluon=_gluon_serves(q, k, v, geometry))
     if backend in ("sdpa", "cpp"):
         if return_lse:
             raise ValueError(f"return_lse=True is not supported by backend {backend!r}; use "
