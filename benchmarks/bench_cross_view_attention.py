@@ -15,9 +15,11 @@ the forward on the tokens as given ("gluon (no rope)", next to SDPA cuDNN's) and
 Geo-RoPE ("gluon + Geo-RoPE": k by the Geo-RoPE kernel, q in the attention kernel), both with
 the default tiles and with the other kernel ("gluon persistent ...", a program per
 multiprocessor, where the default is a program per tile, and the reverse), and the
-forward then the backward (dq and dk rotated back by the Geo-RoPE kernel) with q and k rotated
-by the Geo-RoPE kernel first or q rotated in the forward kernel, which stores it for the
-backward: the two routes the Triton backend can take there. They are left out (and Gluon is
+forward then the backward, with q and k rotated by the Geo-RoPE kernel first or q rotated in
+the forward kernel, which stores it for the backward, and dq and dk turned back by the Geo-RoPE
+kernel after the backward or by the backward itself ("... turned back in the backward": as the
+dQ sum is cast, dk in the dK/dV epilogue or, where its tiles leave no room for the angles, by
+a pass over dk): the routes the Triton backend can take there. They are left out (and Gluon is
 not imported) on any other device.
 """
 from __future__ import annotations
@@ -119,19 +121,29 @@ def _gluon_peers(q: torch.Tensor, V: int, geometry):
     other = dataclasses.replace(default, persistent=not default.persistent)
     other_name = "gluon persistent" if other.persistent else "gluon, a program per tile,"
 
-    def backward(dout, q_rot, k_rot, v, out, lse):
+    def backward_then_pass(dout, q_rot, k_rot, v, out, lse):
         dq, dk, dv = gluon_attention_backward(dout, q_rot, k_rot, v, out, lse, scale)
         geo_rope_forward(dq, dk, *geo, True, in_place=True)
         return dq, dk, dv
 
-    def rotation_pass(q, k, v, dout):
-        q_rot, k_rot = geo_rope_forward(q, k, *geo, False)
-        return backward(dout, q_rot, k_rot, v, *gluon_attention_forward(q_rot, k_rot, v, scale))
+    def backward_turning_back(dout, q_rot, k_rot, v, out, lse):
+        return gluon_attention_backward(dout, q_rot, k_rot, v, out, lse, scale, geometry=geo)
 
-    def rotated_in_kernel(q, k, v, dout):
-        out, lse, q_rot, k_rot = gluon_attention_forward(q, k, v, scale, geometry=geo,
-                                                         save_rotated=True)
-        return backward(dout, q_rot, k_rot, v, out, lse)
+    def rotation_pass(backward):
+        def run(q, k, v, dout):
+            q_rot, k_rot = geo_rope_forward(q, k, *geo, False)
+            return backward(dout, q_rot, k_rot, v,
+                            *gluon_attention_forward(q_rot, k_rot, v, scale))
+        return run
+
+    def rotated_in_kernel(backward):
+        def run(q, k, v, dout):
+            out, lse, q_rot, k_rot = gluon_attention_forward(q, k, v, scale, geometry=geo,
+                                                             save_rotated=True)
+            return backward(dout, q_rot, k_rot, v, out, lse)
+        return run
+
+    turned_back = ", dq and dk turned back in the backward"
 
     return {
         "gluon (no rope)": lambda q, k, v: gluon_attention_forward(q, k, v, scale)[0],
@@ -142,8 +154,12 @@ def _gluon_peers(q: torch.Tensor, V: int, geometry):
         f"{other_name} + Geo-RoPE": lambda q, k, v: gluon_attention_forward(
             q, k, v, scale, other, geometry=geo)[0],
     }, {
-        "gluon fwd+bwd, Geo-RoPE kernel on q and k": rotation_pass,
-        "gluon fwd+bwd, q rotated in kernel and saved": rotated_in_kernel,
+        "gluon fwd+bwd, Geo-RoPE kernel on q and k": rotation_pass(backward_then_pass),
+        "gluon fwd+bwd, q rotated in kernel and saved": rotated_in_kernel(backward_then_pass),
+        "gluon fwd+bwd, Geo-RoPE kernel on q and k" + turned_back:
+            rotation_pass(backward_turning_back),
+        "gluon fwd+bwd, q rotated in kernel and saved" + turned_back:
+            rotated_in_kernel(backward_turning_back),
     }
 
 
