@@ -12,10 +12,11 @@ difference of dq, dk and dv to the Triton backward's, relative to its largest va
 tile shows there). With Geo-RoPE (3 views, q and k given rotated): the warp-specialised
 backward turning dq and dk back itself (with the dQ reduction the float32 dQ sum as it is cast,
 dk in the epilogue or, where the angles do not fit, by a Geo-RoPE pass over dk; with the dQ
-kernel both in the epilogues), with the default tiles and with the dQ kernel's, and the
-single-partition mode at 64 rows per program (two programs per multiprocessor), against the
-plain one followed by the Geo-RoPE kernel's inverse rotation in place (the difference is to
-the latter).
+kernel both in the epilogues), with the default tiles, with them but dk turned back by a
+Geo-RoPE pass where their dK/dV kernel would hold the angles (``dk_epilogue=False``: at D 64),
+with the dQ kernel's tiles, and the single-partition mode at 64 rows per program (two
+programs per multiprocessor), against the plain one followed by the Geo-RoPE kernel's inverse
+rotation in place (the difference is to the latter).
 ``--rounds N`` times the rows in turn N times over, each keeping its fastest round (a clock or
 thermal drift over the run then reaches every row alike), ``--only TEXT`` keeps the rows whose
 names contain a TEXT (and the Triton and cuDNN rows), ``--skip TEXT`` drops those.
@@ -122,17 +123,23 @@ def geo_rope_backwards(q, k, v, dout, out, lse, scale):
 def _geo_rope_rows(q, k, v, dout, out, lse, scale, keep):
     """``{name: (fn, difference text)}`` of the rows whose names ``keep`` accepts: the
     Geo-RoPE backward turning dq and dk back itself (module docstring) with the default tiles,
-    with the dQ kernel's (``reducible=False``) and with the single-partition tiles of
+    with them but dk turned back by a pass (``dk_epilogue=False``, where the default's dK/dV
+    kernel holds the angles), with the dQ kernel's (``reducible=False``) and with the
+    single-partition tiles of
     ``PIPELINED_VARIANTS`` (each where it fits), and the default one followed by a Geo-RoPE
     pass (the difference is to it)."""
     from paiworld.kernels.attention_gluon.backward_tiles import gluon_backward_tiles
 
     epilogue, rotation_pass = geo_rope_backwards(q, k, v, dout, out, lse, scale)
     D, S = q.shape[-1], q.shape[1]
+    default = gluon_backward_tiles(D, q.dtype, S)
     pipelined = gluon_backward_tiles(D, q.dtype, S, "pipelined")
-    # the epilogue rows' tiles (None: the default)
+    # the epilogue rows' tiles (None: the default); "dk by a pass" only where the default's
+    # dK/dV kernel holds the angles (else it is the default)
+    dk_pass = ({"ws + Geo-RoPE, dk by a pass": dataclasses.replace(default, dk_epilogue=False)}
+               if default.dkdv_holds_angles(D, q.element_size()) else {})
     epilogue_tiles = {
-        "ws + Geo-RoPE, epilogue": None,
+        "ws + Geo-RoPE, epilogue": None, **dk_pass,
         "ws dq kernel + Geo-RoPE, epilogue": gluon_backward_tiles(D, q.dtype, S,
                                                                   reducible=False),
         **{f"pipelined{name} + Geo-RoPE, epilogue": dataclasses.replace(pipelined, **fields)

@@ -310,16 +310,18 @@ REDUCE_ROPE_SHAPES = {name: shape for name, shape in ROPE_SHAPES.items() if shap
 
 @pytest.mark.gpu
 @hopper_only
+@pytest.mark.parametrize("dk_epilogue", [True, False], ids=["dk-epilogue", "dk-pass"])
 @pytest.mark.parametrize("split", [False, True], ids=["chunks", "split"])
 @pytest.mark.parametrize("shape", list(REDUCE_ROPE_SHAPES), ids=list(REDUCE_ROPE_SHAPES))
-def test_gluon_backward_dq_reduce_geo_rope_parity(shape, split):
-    """The dQ reduction with Geo-RoPE: dk turned back in the epilogue, the float32 dQ sum by
-    the Geo-RoPE kernel as it is cast; the gradients of the unrotated q and k match."""
+def test_gluon_backward_dq_reduce_geo_rope_parity(shape, split, dk_epilogue):
+    """The dQ reduction with Geo-RoPE: dk turned back in the epilogue (or, without
+    ``dk_epilogue``, by a Geo-RoPE pass after the kernel), the float32 dQ sum by the Geo-RoPE
+    kernel as it is cast; the gradients of the unrotated q and k match."""
     B, S, H, D, dtype, V, interleaved = ROPE_SHAPES[shape]
     q, k, v, dout = _tokens(B, S, H, D, dtype)
     geometry = (*random_geometry(B, S, V, D, device="cuda"), V, interleaved)
     _check(q, k, v, dout, torch.randn(B, H, S, device="cuda"), geometry=geometry,
-           dq_reduce=True, dq_split=split)
+           dq_reduce=True, dq_split=split, dk_epilogue=dk_epilogue)
 
 
 @pytest.mark.gpu
@@ -391,6 +393,9 @@ def test_gluon_backward_tiles_count_the_angles():
             holds = tiles.dkdv_holds_angles(D, 2)
             assert holds == (D == 64 or not tiles.dq_reduce), (D, kernel, reducible)
             assert holds == (tiles.dkdv_smem_bytes(D, 2, True) <= 227 * 1024), (D, kernel)
+            passing = dataclasses.replace(tiles, dk_epilogue=False)
+            assert not passing.dkdv_holds_angles(D, 2), (D, kernel, reducible)
+            passing.check(D, 2, rope=True)
     for D in (64, 128):  # the four boxes a part copies: what the tiles count per row
         tiles = gluon_backward_tiles(D, torch.bfloat16, 3600)
         rows = tiles.dkdv_block_n // tiles.parts

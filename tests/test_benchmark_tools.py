@@ -226,6 +226,32 @@ def test_gluon_backward_tune_skips_tiles_that_do_not_fit(capsys):
         "B8 S3600 H40 D128 ws dq kernel 4 stages + Geo-RoPE: tiles do not fit, skipped\n")
 
 
+def test_gluon_backward_tune_geo_rope_rows(monkeypatch):
+    """The tune tool's Geo-RoPE rows: the default tiles turning dq and dk back, the dQ
+    kernel's, the single partition's and the pass after the plain backward; "dk by a pass"
+    (the default with ``dk_epilogue=False``) at D 64 only, where the default's dK/dV kernel
+    holds the angles (at D 128 it is the default)."""
+    from benchmarks import tune_attention_gluon_backward as tune
+
+    def backwards(q, k, v, dout, out, lse, scale):
+        return (lambda tiles=None: ("epilogue", tiles)), (lambda tiles=None: ("pass", tiles))
+    monkeypatch.setattr(tune, "geo_rope_backwards", backwards)
+    monkeypatch.setattr(tune, "_versus", lambda got, want, against: got)
+    for D in (64, 128):
+        q = torch.empty(16, 3072, 16, D, dtype=torch.bfloat16)
+        rows = tune._geo_rope_rows(q, q, q, q, q, None, D ** -0.5, keep=lambda name: True)
+        named = {"ws + Geo-RoPE, epilogue", "ws dq kernel + Geo-RoPE, epilogue",
+                 "ws, then Geo-RoPE kernel",
+                 *(f"pipelined{name} + Geo-RoPE, epilogue" for name in tune.PIPELINED_VARIANTS)}
+        if D == 64:
+            named.add("ws + Geo-RoPE, dk by a pass")
+        assert set(rows) == named, (D, sorted(rows))
+        assert rows["ws + Geo-RoPE, epilogue"][1] == ("epilogue", None), D
+        if D == 64:
+            _, (_, tiles) = rows["ws + Geo-RoPE, dk by a pass"]
+            assert not tiles.dk_epilogue and tiles.dq_split, tiles
+
+
 def test_gluon_backward_tune_small_programs_fit_with_the_angles():
     """The tune tool's single-partition variants at 64 rows per program are one warpgroup per
     kernel and fit sm_90 at both head dims with Geo-RoPE's angles (their Geo-RoPE rows run)."""

@@ -87,6 +87,10 @@ class GluonBackwardTiles:
     # step late, so the parts wait on each other only a step apart), one TMA reduction per
     # part and step instead of D / DQ_REDUCE_COLS
     dq_split: bool = False
+    # with Geo-RoPE: the dK/dV epilogue turns dk back by its keys' angles where they fit
+    # (``dkdv_holds_angles``); False: a Geo-RoPE pass over dk follows the kernel, and the
+    # kernel's shared memory holds no angles (a tile option the tune tool times)
+    dk_epilogue: bool = True
 
     @property
     def parts(self) -> int:
@@ -129,10 +133,11 @@ class GluonBackwardTiles:
         return self.dq_reduce and dq_reducible(q, k, masked)
 
     def dkdv_holds_angles(self, D: int, itemsize: int) -> bool:
-        """Whether the dK/dV kernel's tiles leave room for its keys' Geo-RoPE angles, so that
-        its epilogue turns dK back; where they do not (the split dQ reduction at D 128), a
-        Geo-RoPE pass over dk follows the kernel."""
-        return self.dkdv_smem_bytes(D, itemsize, rope=True) <= SMEM
+        """Whether the dK/dV kernel holds its keys' Geo-RoPE angles, so that its epilogue turns
+        dK back: with ``dk_epilogue`` where its tiles leave room for them. Where they do not
+        (the split dQ reduction at D 128), or without ``dk_epilogue``, a Geo-RoPE pass over dk
+        follows the kernel."""
+        return self.dk_epilogue and self.dkdv_smem_bytes(D, itemsize, rope=True) <= SMEM
 
     def dq_reduce_cols(self, D: int) -> int:
         """Columns of each float32 dQ box the dQ reduction adds: a part's half of D with
