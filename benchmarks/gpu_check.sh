@@ -15,6 +15,7 @@
 #   HEAD_DIMS="D128 D64" ...                              # compare/check these attention groups
 #   ROUNDS=3 ...                                          # compare/check rounds (default 2)
 #   BENCH_ROUNDS=3 ...                                    # bench/all: each case's fastest of 3
+#   BENCH_GROUPS="D128 D64" ...                           # bench/all: these case groups only
 #   PAIWORLD_COMMIT=abc1234 ...                           # the commit of a tree without .git
 #   NEW_KERNEL_TESTS="tests/a.py" NEW_KERNEL_S=300 ...    # run alone first, under a timeout
 #
@@ -118,8 +119,10 @@ fi
 if [[ $mode == bench || $mode == all ]]; then
   only=()
   [[ $# -gt 0 ]] && only=(--only "$@")
+  groups=()
+  [[ -n ${BENCH_GROUPS:-} ]] && read -r -a groups <<< "$BENCH_GROUPS"
   python -m benchmarks.run --out "$OUT" --rounds "${BENCH_ROUNDS:-1}" "${only[@]}" \
-    > "$OUT/bench.log" 2>&1 || status=1
+    ${groups[0]:+--groups "${groups[@]}"} > "$OUT/bench.log" 2>&1 || status=1
   grep -E "Traceback|Error" "$OUT/bench.log" | head -n 20
   echo "=== summary ==="
   [[ $mode == all ]] && tail -n 3 "$OUT/gpu_tests.log"
