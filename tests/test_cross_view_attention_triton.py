@@ -571,20 +571,25 @@ def test_auto_backend_is_usable():
 
 
 @pytest.mark.gpu
-def test_auto_without_gradients_compiles_into_one_graph():
-    """``auto``'s rule without gradients (which asks for the card) traces into one graph under
-    ``torch.compile(fullgraph=True)`` and gives the eager call's output."""
+@pytest.mark.parametrize("grad", [False, True], ids=["no-grad", "grad"])
+def test_auto_compiles_into_one_graph(grad):
+    """``auto``'s rule (which asks for the card and, with gradients, for the backward's dQ
+    reduction) traces into one graph under ``torch.compile(fullgraph=True)`` and gives the
+    eager call's output (and dv)."""
     B, V, L, H, D = 1, 3, 100, 2, 64
-    q, k, v = (torch.randn(B, V * L, H, D, device=DEVICE, dtype=torch.bfloat16)
-               for _ in range(3))
+    q, k, v = _tokens(B, V * L, H, D, torch.bfloat16)
     rays, pose, _, _ = random_geometry(B, V * L, V, D)
+    dout = torch.randn_like(q)
 
     def attend(q, k, v):
         return ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose)
-    with torch.no_grad():
-        compiled = torch.compile(attend, fullgraph=True, backend="aot_eager")(q, k, v)
-        eager = attend(q, k, v)
-    assert torch.equal(compiled, eager), (compiled.float() - eager.float()).abs().max()
+    outs = []
+    for fn in (torch.compile(attend, fullgraph=True, backend="aot_eager"), attend):
+        with torch.set_grad_enabled(grad):
+            out = fn(q, k, v)
+        outs.append((out, torch.autograd.grad(out, v, dout)[0]) if grad else (out,))
+    for name, a, b in zip(("out", "dv"), *outs):
+        assert torch.equal(a, b), (name, (a.float() - b.float()).abs().max())
 
 
 @pytest.mark.gpu
@@ -613,25 +618,6 @@ def test_auto_with_gradients_on_sm90(D, deterministic, expected):
     for name, a, b in zip(("out", "dv"), got, want):
         assert torch.equal(a, b), (f"auto's {name} is not {expected}'s",
                                    (a.float() - b.float()).abs().max())
-
-
-@pytest.mark.gpu
-def test_auto_with_gradients_compiles_into_one_graph():
-    """``auto``'s rule with gradients traces into one graph under
-    ``torch.compile(fullgraph=True)`` and gives the eager call's out and dv."""
-    B, V, L, H, D = 1, 3, 100, 2, 64
-    q, k, v = _tokens(B, V * L, H, D, torch.bfloat16)
-    rays, pose, _, _ = random_geometry(B, V * L, V, D)
-    dout = torch.randn_like(q)
-
-    def attend(q, k, v):
-        return ops.cross_view_attention(q, k, v, num_views=V, rays=rays, pose=pose)
-    outs = []
-    for fn in (torch.compile(attend, fullgraph=True, backend="aot_eager"), attend):
-        out = fn(q, k, v)
-        outs.append((out, torch.autograd.grad(out, v, dout)[0]))
-    for name, a, b in zip(("out", "dv"), *outs):
-        assert torch.equal(a, b), (name, (a.float() - b.float()).abs().max())
 
 
 @pytest.mark.parametrize("geo", [False, True], ids=["plain", "geo-rope"])

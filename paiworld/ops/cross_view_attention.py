@@ -162,19 +162,21 @@ def cross_view_attention(
 def _gluon_serves(q, k, v, geometry) -> bool:
     """The triton backend runs this unmasked call on its Gluon kernels
     (``kernels/attention/gluon_route.py``): q on an sm_90 GPU, 16-bit heads of 64 or 128; when
-    a gradient is needed, the backward's dQ reduction too (k with q's heads, not under
-    ``torch.use_deterministic_algorithms``)."""
+    a gradient is needed, the backward's dQ reduction too (``dq_reducible``: k with q's heads,
+    not under ``torch.use_deterministic_algorithms``)."""
     if (q.device.type != "cuda" or torch.version.hip is not None or q.shape[-1] not in (64, 128)
             or q.dtype not in (torch.float16, torch.bfloat16)):
         return False
-    needs_grad = torch.is_grad_enabled() and any(
-        isinstance(t, torch.Tensor) and t.requires_grad for t in (q, k, v, *geometry))
-    if needs_grad and (k.shape[2] != q.shape[2]
-                       or torch.are_deterministic_algorithms_enabled()):
-        return False
     # get_device_properties, not get_device_capability: torch.compile folds it to a constant.
     props = torch.cuda.get_device_properties(q.device)
-    return (props.major, props.minor) == (9, 0)
+    if (props.major, props.minor) != (9, 0):
+        return False
+    if not (torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad
+                                            for t in (q, k, v, *geometry))):
+        return True
+    from paiworld.kernels.attention_gluon.backward_tiles import dq_reducible  # imports no Triton
+
+    return dq_reducible(q, k, masked=False)
 
 
 def _dispatch(backend, q, k, v, num_views, geometry, interleaved, softmax_scale, return_lse,
